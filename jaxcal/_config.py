@@ -1,0 +1,50 @@
+"""Process-wide numerical set-up: float64 in JAX and single-threaded BLAS.
+
+Imported first by ``jaxcal/__init__.py``. Calibration needs float64 throughout, so jaxcal
+turns on ``jax_enable_x64`` when it is imported (before any array is created). Small LAPACK
+calls (the QR, Cholesky and eigen-decompositions that the solvers make many of) are up to
+three orders of magnitude slower with multi-threaded OpenBLAS on small machines, so unless the
+user has chosen a thread count (``OPENBLAS_NUM_THREADS`` or ``JAXCAL_BLAS_THREADS``) jaxcal
+limits BLAS to one thread with threadpoolctl.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", os.environ.get("JAXCAL_BLAS_THREADS", "1"))
+
+import jax  # noqa: E402
+
+jax.config.update("jax_enable_x64", True)
+
+
+def _limit_blas_threads() -> None:
+    n = os.environ.get("JAXCAL_BLAS_THREADS", os.environ.get("OPENBLAS_NUM_THREADS", "1"))
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # pragma: no cover - threadpoolctl is a core dependency
+        return
+    threadpool_limits(limits=int(n), user_api="blas")
+
+
+_limit_blas_threads()
+
+
+def enable_compilation_cache(path: str | None = None) -> str:
+    """Turn on JAX's persistent compilation cache so a second process does not recompile.
+
+    Args:
+      path: cache folder; default ``$JAXCAL_CACHE_DIR`` or ``~/.cache/jaxcal/jax``.
+
+    Returns:
+      The folder used.
+    """
+    path = path or os.environ.get(
+        "JAXCAL_CACHE_DIR", os.path.join(os.path.expanduser("~"), ".cache", "jaxcal", "jax")
+    )
+    os.makedirs(path, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    return path

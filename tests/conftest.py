@@ -1,0 +1,26 @@
+"""Test set-up: float64, strict rank promotion, single-threaded BLAS, jaxcal warnings as errors."""
+
+import os
+import pathlib
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import jax  # noqa: E402
+
+jax.config.update("jax_enable_x64", True)
+jax.config.update("jax_numpy_rank_promotion", "raise")
+
+import jaxcal  # noqa: E402,F401
+import pytest  # noqa: E402
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+SHARED_DATA = REPO.parent / "shared" / "data"
+BUNDLED_DATA = REPO / "data"
+
+
+def shared_set(name: str) -> pathlib.Path:
+    """Path of a data set in ../shared/data, skipping the test when it is absent."""
+    path = SHARED_DATA / name
+    if not path.exists():
+        pytest.skip(f"data set {name!r} not found at {path} (it lives in ../shared/data, not in the repo)")
+    return path
