@@ -1,0 +1,245 @@
+"""The camera: intrinsics, a lens model and its coefficients; projection and its inverses.
+
+``Camera`` is a pytree (an ``equinox.Module``) whose lens model is a static field: the model's
+configuration decides the traced program, the intrinsics and coefficients are traced. All
+functions here broadcast over leading axes ``(...)`` of the points; to batch over cameras,
+``jax.vmap`` over a stacked ``Camera``.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+
+from jaxcal._errors import InputError
+from jaxcal.models.lens import Fisheye, LensModel
+from jaxcal.models.undistort import DEFAULT_MAX_ITER, DEFAULT_TOL, UndistortResult, solve_inverse
+
+
+class Camera(eqx.Module):
+    """A calibrated camera.
+
+    Attributes:
+      intrinsics: (5,) ``fx, fy, cx, cy, s`` in pixels (``s`` = skew, ``K[0, 1]``).
+      coeffs: (model.n_coeffs,) distortion coefficients in the model's order
+        (``docs/conventions.md``).
+      model: the lens model (static).
+    """
+
+    intrinsics: Array
+    coeffs: Array
+    model: LensModel = eqx.field(static=True)
+
+    @property
+    def K(self) -> Array:
+        """The 3×3 camera matrix."""
+        return intrinsics_to_matrix(self.intrinsics)
+
+
+def intrinsics_to_matrix(intrinsics: Array) -> Array:
+    """``(fx, fy, cx, cy, s)`` → the 3×3 matrix ``[[fx, s, cx], [0, fy, cy], [0, 0, 1]]``."""
+    fx, fy, cx, cy, s = (intrinsics[..., i] for i in range(5))
+    z, o = jnp.zeros_like(fx), jnp.ones_like(fx)
+    return jnp.stack(
+        [jnp.stack([fx, s, cx], -1), jnp.stack([z, fy, cy], -1), jnp.stack([z, z, o], -1)], -2
+    )
+
+
+def _is_concrete(x) -> bool:
+    return not isinstance(x, jax.core.Tracer)
+
+
+def make_camera(
+    model: LensModel,
+    K: Array | np.ndarray | None = None,
+    coeffs: Array | np.ndarray | None = None,
+    *,
+    intrinsics: Array | np.ndarray | None = None,
+) -> Camera:
+    """Build a validated :class:`Camera` from a 3×3 matrix ``K`` or an ``intrinsics`` vector.
+
+    Raises:
+      InputError: wrong shapes, non-finite values, non-positive focal lengths, or a
+        coefficient vector whose length does not match the model.
+      TypeError: ``model`` is not a :class:`LensModel`.
+    """
+    if not isinstance(model, LensModel):
+        raise TypeError(f"model: expected a jaxcal LensModel, got {type(model).__name__}")
+    if (K is None) == (intrinsics is None):
+        raise InputError("make_camera: give exactly one of K (3x3) or intrinsics (5,)")
+    if K is not None:
+        K = np.asarray(K, dtype=np.float64)
+        if K.shape != (3, 3):
+            raise InputError(f"K: expected shape (3, 3), got {K.shape}")
+        intr = np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]])
+    else:
+        intr = np.asarray(intrinsics, dtype=np.float64)
+        if intr.shape != (5,):
+            raise InputError(f"intrinsics: expected shape (5,) (fx, fy, cx, cy, s), got {intr.shape}")
+    if not np.all(np.isfinite(intr)):
+        raise InputError(f"intrinsics: must be finite, got {intr.tolist()}")
+    if intr[0] <= 0 or intr[1] <= 0:
+        raise InputError(f"focal length: fx and fy must be > 0, got fx={intr[0]}, fy={intr[1]}")
+    c = np.zeros(model.n_coeffs) if coeffs is None else np.asarray(coeffs, dtype=np.float64).ravel()
+    if c.shape != (model.n_coeffs,):
+        raise InputError(
+            f"coeffs: model {model.name!r} takes {model.n_coeffs} coefficients "
+            f"({' '.join(model.coeff_names)}), got {c.shape[0]}"
+        )
+    if not np.all(np.isfinite(c)):
+        raise InputError(f"coeffs: must be finite, got {c.tolist()}")
+    return Camera(jnp.asarray(intr), jnp.asarray(c), model)
+
+
+def _check_points(name: str, x: Array, last: int) -> Array:
+    x = jnp.asarray(x)
+    if x.ndim < 1 or x.shape[-1] != last:
+        raise InputError(f"{name}: expected shape (..., {last}), got {tuple(x.shape)}")
+    if not jnp.issubdtype(x.dtype, jnp.floating):
+        x = x.astype(jnp.float64)
+    if _is_concrete(x) and not bool(jnp.all(jnp.isfinite(x))):
+        raise InputError(f"{name}: contains NaN or inf")
+    return x.astype(jnp.float64)
+
+
+def normalized_to_pixels(intrinsics: Array, p_d: Array) -> Array:
+    """Normalised distorted coordinates (..., 2) → pixels (..., 2)."""
+    fx, fy, cx, cy, s = (intrinsics[i] for i in range(5))
+    x, y = p_d[..., 0], p_d[..., 1]
+    return jnp.stack([fx * x + s * y + cx, fy * y + cy], axis=-1)
+
+
+def pixels_to_normalized(intrinsics: Array, q: Array) -> Array:
+    """Pixels (..., 2) → normalised distorted coordinates (..., 2) (inverse of ``K``)."""
+    fx, fy, cx, cy, s = (intrinsics[i] for i in range(5))
+    y = (q[..., 1] - cy) / fy
+    x = (q[..., 0] - cx - s * y) / fx
+    return jnp.stack([x, y], axis=-1)
+
+
+def project(camera: Camera, p_cam: Array) -> Array:
+    """Project points in the camera frame to pixels.
+
+    Args:
+      camera: the camera.
+      p_cam: (..., 3) points in the camera frame (any unit; Z > 0 in front of the camera, and
+        for the fisheye model any direction off the optical axis up to 180°).
+
+    Returns:
+      (..., 2) pixels, OpenCV's pixel-centre convention (``docs/conventions.md``).
+    """
+    p_cam = _check_points("p_cam", p_cam, 3)
+    return normalized_to_pixels(camera.intrinsics, camera.model.distort_ray(camera.coeffs, p_cam))
+
+
+def distort(camera: Camera, p: Array) -> Array:
+    """Normalised undistorted (..., 2) → normalised distorted (..., 2) coordinates."""
+    p = _check_points("p", p, 2)
+    return camera.model.distort(camera.coeffs, p)
+
+
+def undistort(
+    camera: Camera,
+    p_d: Array,
+    max_iter: int = DEFAULT_MAX_ITER,
+    tol: float = DEFAULT_TOL,
+) -> UndistortResult:
+    """Normalised distorted (..., 2) → normalised undistorted coordinates, with a verdict.
+
+    Solves ``D(p) = p_d`` per point (see :mod:`jaxcal.models.undistort`). Differentiable with
+    respect to ``p_d`` and the camera by implicit differentiation.
+
+    Returns:
+      :class:`UndistortResult` with ``p`` (..., 2), ``converged`` (...,), ``residual`` (...,)
+      and ``iterations`` (...,).
+    """
+    p_d = _check_points("p_d", p_d, 2)
+    return _undistort_flat(camera, p_d, max_iter, tol)
+
+
+def _undistort_flat(camera: Camera, p_d: Array, max_iter: int, tol: float) -> UndistortResult:
+    shape = p_d.shape[:-1]
+    flat = p_d.reshape(-1, 2)
+    model, coeffs = camera.model, camera.coeffs
+
+    def one(target):
+        if isinstance(model, Fisheye):
+            return _undistort_fisheye_point(coeffs, target, max_iter, tol)
+        return solve_inverse(lambda x: model.distort(coeffs, x), target, None, max_iter, tol)
+
+    res = jax.vmap(one)(flat)
+    return UndistortResult(
+        res.p.reshape(shape + (2,)),
+        res.converged.reshape(shape),
+        res.residual.reshape(shape),
+        res.iterations.reshape(shape),
+    )
+
+
+def _fisheye_theta(coeffs: Array, theta_d: Array, max_iter: int, tol: float) -> UndistortResult:
+    """Solve ``θ_d(θ) = theta_d`` for ``θ`` on the increasing branch (1-D, via the 2-D solver)."""
+    model = Fisheye()
+
+    def fun(x):
+        return jnp.stack([model.theta_d(coeffs, x[0]), x[1]])
+
+    target = jnp.stack([theta_d, jnp.zeros_like(theta_d)])
+    return solve_inverse(fun, target, None, max_iter, tol)
+
+
+def _undistort_fisheye_point(coeffs: Array, p_d: Array, max_iter: int, tol: float):
+    sq = jnp.sum(p_d * p_d)
+    nz = sq > 0
+    rd = jnp.where(nz, jnp.sqrt(jnp.where(nz, sq, 1.0)), 0.0)
+    sol = _fisheye_theta(coeffs, rd, max_iter, tol)
+    theta = sol.p[0]
+    ok = sol.converged & (theta < 0.5 * jnp.pi)
+    safe_rd = jnp.where(nz, rd, 1.0)
+    scale = jnp.where(nz, jnp.tan(theta) / safe_rd, 1.0)
+    return UndistortResult(p_d * scale, ok, sol.residual, sol.iterations)
+
+
+def undistort_pixels(
+    camera: Camera, q: Array, max_iter: int = DEFAULT_MAX_ITER, tol: float = DEFAULT_TOL
+) -> UndistortResult:
+    """Pixels (..., 2) → normalised undistorted coordinates (..., 2), with a verdict.
+
+    The equivalent of ``cv2.undistortPoints(q, K, dist)`` (without ``R``, ``P``), except that
+    non-converged points are flagged.
+    """
+    q = _check_points("q", q, 2)
+    return _undistort_flat(camera, pixels_to_normalized(camera.intrinsics, q), max_iter, tol)
+
+
+def unproject(
+    camera: Camera, q: Array, max_iter: int = DEFAULT_MAX_ITER, tol: float = DEFAULT_TOL
+) -> tuple[Array, Array]:
+    """Pixels (..., 2) → unit rays (..., 3) in the camera frame, and the ``converged`` flags.
+
+    For the fisheye model the ray is built from the angle θ directly, so it is valid past 90°
+    off axis, where no normalised (``Z = 1``) point exists.
+    """
+    q = _check_points("q", q, 2)
+    p_d = pixels_to_normalized(camera.intrinsics, q)
+    if isinstance(camera.model, Fisheye):
+        flat = p_d.reshape(-1, 2)
+
+        def one(pd):
+            sq = jnp.sum(pd * pd)
+            nz = sq > 0
+            rd = jnp.where(nz, jnp.sqrt(jnp.where(nz, sq, 1.0)), 0.0)
+            sol = _fisheye_theta(camera.coeffs, rd, max_iter, tol)
+            theta = sol.p[0]
+            direction = jnp.where(nz, pd / jnp.where(nz, rd, 1.0), 0.0)
+            ray = jnp.concatenate([jnp.sin(theta) * direction, jnp.cos(theta)[None]])
+            return ray, sol.converged & (theta < jnp.pi)
+
+        rays, ok = jax.vmap(one)(flat)
+        return rays.reshape(p_d.shape[:-1] + (3,)), ok.reshape(p_d.shape[:-1])
+    res = _undistort_flat(camera, p_d, max_iter, tol)
+    ones = jnp.ones(res.p.shape[:-1] + (1,), res.p.dtype)
+    h = jnp.concatenate([res.p, ones], axis=-1)
+    return h / jnp.linalg.norm(h, axis=-1, keepdims=True), res.converged

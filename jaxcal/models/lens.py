@@ -1,0 +1,273 @@
+"""Lens models: static configuration plus a pure distortion function of a coefficient vector.
+
+A lens model is a frozen, hashable dataclass that holds the *static* configuration of a family
+(number of coefficients, degrees, radial variable). It is used as a static field of
+:class:`jaxcal.models.Camera`, so it decides the traced program while the coefficients are traced.
+
+Every model maps normalised undistorted coordinates ``p = (X/Z, Y/Z)`` to normalised distorted
+coordinates ``p_d`` (``distort``); ``distort_ray`` does the same from a point in the camera frame and
+is what ``project`` uses (it differs only for the fisheye model, which is defined on the ray angle
+and so reaches past 90° off axis). Arrays carry any leading batch shape ``(...)``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import ClassVar
+
+import jax.numpy as jnp
+from jax import Array
+
+from jaxcal.models._safe import safe_norm
+
+
+@dataclasses.dataclass(frozen=True)
+class LensModel:
+    """Base of all lens models (abstract). Subclasses are final."""
+
+    family: ClassVar[str] = "abstract"
+
+    @property
+    def name(self) -> str:
+        """The name the model has on the command line and in ``calibration.json``."""
+        raise NotImplementedError
+
+    @property
+    def coeff_names(self) -> tuple[str, ...]:
+        raise NotImplementedError
+
+    @property
+    def n_coeffs(self) -> int:
+        return len(self.coeff_names)
+
+    def zero_coeffs(self) -> Array:
+        """Coefficients of the identity distortion."""
+        return jnp.zeros((self.n_coeffs,))
+
+    def distort(self, coeffs: Array, p: Array) -> Array:
+        """Normalised undistorted ``p (..., 2)`` to normalised distorted ``(..., 2)``."""
+        raise NotImplementedError
+
+    def distort_ray(self, coeffs: Array, p_cam: Array) -> Array:
+        """Point in the camera frame ``(..., 3)`` to normalised distorted ``(..., 2)``."""
+        return self.distort(coeffs, p_cam[..., :2] / p_cam[..., 2:3])
+
+    def radial_factor(self, coeffs: Array, r: Array) -> Array:
+        """``L(r) = r_d / r`` of the radial part at undistorted normalised radius ``r``."""
+        raise NotImplementedError
+
+
+@dataclasses.dataclass(frozen=True)
+class Pinhole(LensModel):
+    """No distortion: ``p_d = p``."""
+
+    family: ClassVar[str] = "pinhole"
+
+    @property
+    def name(self) -> str:
+        return "pinhole"
+
+    @property
+    def coeff_names(self) -> tuple[str, ...]:
+        return ()
+
+    def distort(self, coeffs: Array, p: Array) -> Array:
+        return p
+
+    def radial_factor(self, coeffs: Array, r: Array) -> Array:
+        return jnp.ones_like(r)
+
+
+_OPENCV_NAMES = ("k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6", "s1", "s2", "s3", "s4", "tx", "ty")
+
+
+@dataclasses.dataclass(frozen=True)
+class OpenCV(LensModel):
+    """OpenCV's radial–tangential model with 4, 5, 8, 12 or 14 coefficients.
+
+    Coefficient order is OpenCV's: ``k1 k2 p1 p2 k3 k4 k5 k6 s1 s2 s3 s4 τx τy``; see
+    ``docs/conventions.md`` for the formula (that of ``cv2.projectPoints``).
+    """
+
+    n: int = 5
+    family: ClassVar[str] = "opencv"
+
+    def __post_init__(self) -> None:
+        if self.n not in (4, 5, 8, 12, 14):
+            raise ValueError(f"OpenCV model: n must be 4, 5, 8, 12 or 14, got {self.n!r}")
+
+    @property
+    def name(self) -> str:
+        return f"opencv{self.n}"
+
+    @property
+    def coeff_names(self) -> tuple[str, ...]:
+        return _OPENCV_NAMES[: self.n]
+
+    def _full(self, coeffs: Array) -> Array:
+        return jnp.concatenate([coeffs, jnp.zeros((14 - self.n,), coeffs.dtype)])
+
+    def radial_factor(self, coeffs: Array, r: Array) -> Array:
+        c = self._full(coeffs)
+        rho = r * r
+        num = 1 + rho * (c[0] + rho * (c[1] + rho * c[4]))
+        den = 1 + rho * (c[5] + rho * (c[6] + rho * c[7]))
+        return num / den
+
+    def distort(self, coeffs: Array, p: Array) -> Array:
+        c = self._full(coeffs)
+        x, y = p[..., 0], p[..., 1]
+        rho = x * x + y * y
+        num = 1 + rho * (c[0] + rho * (c[1] + rho * c[4]))
+        den = 1 + rho * (c[5] + rho * (c[6] + rho * c[7]))
+        L = num / den
+        p1, p2 = c[2], c[3]
+        xy2 = 2 * x * y
+        xd = x * L + p1 * xy2 + p2 * (rho + 2 * x * x) + rho * (c[8] + c[9] * rho)
+        yd = y * L + p1 * (rho + 2 * y * y) + p2 * xy2 + rho * (c[10] + c[11] * rho)
+        if self.n < 14:
+            return jnp.stack([xd, yd], axis=-1)
+        return _tilt(c[12], c[13], xd, yd)
+
+
+def tilt_matrix(tau_x: Array, tau_y: Array) -> Array:
+    """OpenCV's tilted-sensor projection matrix (``computeTiltProjectionMatrix``), (3, 3)."""
+    cx, sx = jnp.cos(tau_x), jnp.sin(tau_x)
+    cy, sy = jnp.cos(tau_y), jnp.sin(tau_y)
+    rot_x = jnp.array([[1.0, 0.0, 0.0], [0.0, cx, sx], [0.0, -sx, cx]])
+    rot_y = jnp.array([[cy, 0.0, -sy], [0.0, 1.0, 0.0], [sy, 0.0, cy]])
+    rot = rot_y @ rot_x
+    proj_z = jnp.array(
+        [[rot[2, 2], 0.0, -rot[0, 2]], [0.0, rot[2, 2], -rot[1, 2]], [0.0, 0.0, 1.0]]
+    )
+    return proj_z @ rot
+
+
+def _tilt(tau_x: Array, tau_y: Array, xd: Array, yd: Array) -> Array:
+    m = tilt_matrix(tau_x, tau_y)
+    h = jnp.stack([xd, yd, jnp.ones_like(xd)], axis=-1) @ m.T
+    return h[..., :2] / h[..., 2:3]
+
+
+@dataclasses.dataclass(frozen=True)
+class RationalRadial(LensModel):
+    """Radial model ``L = f/g``, ``f = 1 + Σ aᵢ sⁱ`` (i ≤ n), ``g = 1 + Σ bⱼ sʲ`` (j ≤ m).
+
+    ``s = r`` (``variable="r"``, the seed's form, odd powers allowed) or ``s = r²``
+    (``variable="r2"``, OpenCV's). ``p_d = L(r)·p``. Coefficients ``(a1..an, b1..bm)``. The
+    polynomial model is ``m = 0``.
+    """
+
+    num_degree: int = 3
+    den_degree: int = 3
+    variable: str = "r"
+    family: ClassVar[str] = "rational"
+
+    def __post_init__(self) -> None:
+        if self.variable not in ("r", "r2"):
+            raise ValueError(f"RationalRadial: variable must be 'r' or 'r2', got {self.variable!r}")
+        if self.num_degree < 0 or self.den_degree < 0 or self.num_degree + self.den_degree == 0:
+            raise ValueError(
+                "RationalRadial: degrees must be >= 0 and not both 0, got "
+                f"num_degree={self.num_degree}, den_degree={self.den_degree}"
+            )
+
+    @property
+    def name(self) -> str:
+        kind = "polynomial" if self.den_degree == 0 else "rational"
+        return f"{kind}-{self.variable}"
+
+    @property
+    def coeff_names(self) -> tuple[str, ...]:
+        return tuple(f"a{i}" for i in range(1, self.num_degree + 1)) + tuple(
+            f"b{j}" for j in range(1, self.den_degree + 1)
+        )
+
+    def numerator(self, coeffs: Array) -> Array:
+        """Coefficients of f in ascending powers of the radial variable, constant 1 first."""
+        return jnp.concatenate([jnp.ones((1,), coeffs.dtype), coeffs[: self.num_degree]])
+
+    def denominator(self, coeffs: Array) -> Array:
+        return jnp.concatenate([jnp.ones((1,), coeffs.dtype), coeffs[self.num_degree :]])
+
+    def radial_factor(self, coeffs: Array, r: Array) -> Array:
+        s = r if self.variable == "r" else r * r
+        f = jnp.polyval(self.numerator(coeffs)[::-1], s)
+        g = jnp.polyval(self.denominator(coeffs)[::-1], s)
+        return f / g
+
+    def distort(self, coeffs: Array, p: Array) -> Array:
+        s = safe_norm(p) if self.variable == "r" else jnp.sum(p * p, axis=-1)
+        f = jnp.polyval(self.numerator(coeffs)[::-1], s)
+        g = jnp.polyval(self.denominator(coeffs)[::-1], s)
+        return p * (f / g)[..., None]
+
+
+@dataclasses.dataclass(frozen=True)
+class Division(LensModel):
+    """Fitzgibbon's one-parameter division model, ``p = p_d / (1 + λ r_d²)``.
+
+    Forward (distortion) map in closed form: ``p_d = 2p / (1 + √(1 − 4λr²))``; defined where
+    ``4λr² ≤ 1`` (always for barrel lenses, λ < 0). Outside that, the result is NaN.
+    """
+
+    family: ClassVar[str] = "division"
+
+    @property
+    def name(self) -> str:
+        return "division"
+
+    @property
+    def coeff_names(self) -> tuple[str, ...]:
+        return ("lambda",)
+
+    def radial_factor(self, coeffs: Array, r: Array) -> Array:
+        return 2.0 / (1.0 + jnp.sqrt(1.0 - 4.0 * coeffs[0] * r * r))
+
+    def distort(self, coeffs: Array, p: Array) -> Array:
+        rho = jnp.sum(p * p, axis=-1)
+        return p * (2.0 / (1.0 + jnp.sqrt(1.0 - 4.0 * coeffs[0] * rho)))[..., None]
+
+
+@dataclasses.dataclass(frozen=True)
+class Fisheye(LensModel):
+    """OpenCV's ``cv2.fisheye`` model (Kannala–Brandt, equidistant with a θ-polynomial).
+
+    ``θ = atan2(√(X²+Y²), Z)``, ``θ_d = θ(1 + k1θ² + k2θ⁴ + k3θ⁶ + k4θ⁸)``,
+    ``p_d = θ_d · (X, Y) / √(X²+Y²)``. Coefficients ``k1 k2 k3 k4``.
+    """
+
+    family: ClassVar[str] = "fisheye"
+
+    @property
+    def name(self) -> str:
+        return "fisheye"
+
+    @property
+    def coeff_names(self) -> tuple[str, ...]:
+        return ("k1", "k2", "k3", "k4")
+
+    @staticmethod
+    def theta_d(coeffs: Array, theta: Array) -> Array:
+        t2 = theta * theta
+        return theta * (1 + t2 * (coeffs[0] + t2 * (coeffs[1] + t2 * (coeffs[2] + t2 * coeffs[3]))))
+
+    def radial_factor(self, coeffs: Array, r: Array) -> Array:
+        theta = jnp.arctan(r)
+        safe_r = jnp.where(r > 0, r, 1.0)
+        return jnp.where(r > 0, self.theta_d(coeffs, theta) / safe_r, 1.0)
+
+    def distort(self, coeffs: Array, p: Array) -> Array:
+        ones = jnp.ones(p.shape[:-1] + (1,), p.dtype)
+        return self.distort_ray(coeffs, jnp.concatenate([p, ones], axis=-1))
+
+    def distort_ray(self, coeffs: Array, p_cam: Array) -> Array:
+        xy = p_cam[..., :2]
+        rxy = safe_norm(xy)
+        theta = jnp.arctan2(rxy, p_cam[..., 2])
+        td = self.theta_d(coeffs, theta)
+        # θ_d / r_xy → (1/Z) as r_xy → 0; the double where keeps the gradient finite there.
+        small = rxy < 1e-12 * jnp.abs(p_cam[..., 2])
+        safe_rxy = jnp.where(small, 1.0, rxy)
+        scale = jnp.where(small, 1.0 / p_cam[..., 2], td / safe_rxy)
+        return xy * scale[..., None]
