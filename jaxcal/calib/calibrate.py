@@ -1,0 +1,262 @@
+"""Planar-target calibration, the user-facing entry point (validation → traced fit → result)."""
+
+from __future__ import annotations
+
+import time
+import warnings
+from collections.abc import Sequence
+
+import jax.numpy as jnp
+import numpy as np
+
+from jaxcal._errors import InputError, JaxcalWarning
+from jaxcal.calib import core, lm
+from jaxcal.calib.observations import Observations, make_observations
+from jaxcal.calib.result import INTRINSIC_NAMES, Calibration
+from jaxcal.geometry import find_homography, so3
+from jaxcal.models import LensModel, model_from_name
+
+GROUPS = {
+    "principal_point": ("cx", "cy"),
+    "focal_length": ("fx", "fy"),
+    "tangential": ("p1", "p2"),
+    "prism": ("s1", "s2", "s3", "s4"),
+    "tilt": ("tx", "ty"),
+}
+LOSSES = ("linear", "huber", "cauchy")
+PARALLEL_PLANES_DEG = 0.5  # board normals all within this angle: Zhang's degenerate case
+
+
+def parameter_names(model: LensModel) -> tuple[str, ...]:
+    """Names of the shared parameters: ``fx fy cx cy skew`` then the model's coefficients."""
+    return INTRINSIC_NAMES + model.coeff_names
+
+
+def tie_matrix(model: LensModel, fix: Sequence[str]) -> tuple[np.ndarray, bool]:
+    """The (P, P) tie matrix for a list of fixed names/groups, and whether fx/fy is tied.
+
+    Raises:
+      InputError: an unknown name (the message lists the valid ones).
+    """
+    names = parameter_names(model)
+    tie = np.eye(len(names))
+    aspect = False
+    for item in fix:
+        key = item.strip()
+        if not key:
+            continue
+        if key == "aspect_ratio":
+            aspect = True
+            continue
+        targets = GROUPS.get(key, (key,))
+        for name in targets:
+            if name not in names:
+                if key in GROUPS and model.family != "opencv":
+                    continue  # e.g. "tangential" on a model without tangential terms
+                valid = ", ".join(names + tuple(GROUPS) + ("aspect_ratio",))
+                raise InputError(f"fix: unknown parameter {key!r} for model {model.name!r}; "
+                                 f"valid: {valid}")
+            j = names.index(name)
+            tie[j, j] = 0.0
+    if aspect:
+        if tie[0, 0] == 0 or tie[1, 1] == 0:
+            raise InputError("fix: aspect_ratio cannot be combined with fixing fx or fy")
+        tie[:, 0] = 0.0
+        tie[0, 1] = 1.0  # fx moves with fy (scaled by the aspect ratio below)
+    return tie, aspect
+
+
+def _check_views(obs: Observations, names: Sequence[str], image_size) -> None:
+    n_views = obs.n_views
+    if n_views < 3:
+        raise InputError(f"calibration needs at least 3 usable views, got {n_views}")
+    w, h = image_size
+    if not (w > 0 and h > 0):
+        raise InputError(f"image_size: expected positive (width, height), got {image_size}")
+    o = np.asarray(obs.object_points)
+    q = np.asarray(obs.image_points)
+    m = np.asarray(obs.mask)
+    normals = []
+    f0 = max(w, h)
+    K = np.array([[f0, 0, (w - 1) / 2], [0, f0, (h - 1) / 2], [0, 0, 1.0]])
+    for i in range(n_views):
+        H = np.asarray(find_homography(o[i, :, :2], q[i], m[i]))
+        if not np.all(np.isfinite(H)):
+            raise InputError(f"{names[i]}: no homography from board to image (degenerate points)")
+        M = np.linalg.solve(K, H)
+        n = np.cross(M[:, 0], M[:, 1])
+        normals.append(n / np.linalg.norm(n))
+    normals = np.array(normals)
+    cosines = np.abs(normals @ normals[0])
+    if np.all(cosines > np.cos(np.radians(PARALLEL_PLANES_DEG))):
+        raise InputError(
+            f"all {n_views} board planes are parallel (normals within {PARALLEL_PLANES_DEG}°): "
+            "Zhang's method needs views of the board at different orientations"
+        )
+
+
+def _robust_weights(res_px: np.ndarray, mask: np.ndarray, loss: str, scale: float) -> np.ndarray:
+    e = np.linalg.norm(res_px, axis=-1)
+    if loss == "huber":
+        w = np.where(e <= scale, 1.0, scale / np.maximum(e, 1e-300))
+    elif loss == "cauchy":
+        w = 1.0 / (1.0 + (e / scale) ** 2)
+    else:
+        w = np.ones_like(e)
+    return np.where(mask, w, 0.0)
+
+
+def calibrate(
+    object_points: Sequence | Observations,
+    image_points: Sequence | None = None,
+    image_size: tuple[int, int] = (0, 0),
+    model: str | LensModel = "opencv5",
+    *,
+    view_names: Sequence[str] | None = None,
+    fix: Sequence[str] = ("skew",),
+    loss: str = "linear",
+    loss_scale_px: float = 1.0,
+    reject_outliers: float | None = None,
+    max_iter: int = 100,
+    irls_rounds: int = 5,
+) -> Calibration:
+    """Calibrate a camera from views of a planar target.
+
+    Args:
+      object_points: V arrays (N_i, 3) of board points (z = 0), or an :class:`Observations`.
+      image_points: V arrays (N_i, 2) of detected corners, pixels (OpenCV's pixel centres).
+      image_size: (width, height) in pixels.
+      model: a model name (:data:`jaxcal.models.MODEL_NAMES`) or a :class:`LensModel`.
+      view_names: names for the views (file names), used in messages and results.
+      fix: parameters kept at their start value: names (``fx fy cx cy skew`` and the model's
+        coefficients) or groups ``principal_point``, ``focal_length``, ``tangential``,
+        ``prism``, ``tilt``, and ``aspect_ratio`` (fx/fy = 1, as OpenCV's
+        ``CALIB_FIX_ASPECT_RATIO`` without a guess). Coefficients start at 0, so fixing one is
+        OpenCV's ``CALIB_FIX_K1``…, ``CALIB_ZERO_TANGENT_DIST``. Skew is fixed by default.
+      loss: ``linear`` (least squares), ``huber`` or ``cauchy`` on the per-point reprojection
+        error (by iteratively reweighted least squares), scale ``loss_scale_px``.
+      reject_outliers: if given, points whose error exceeds this many robust standard
+        deviations are removed and the fit repeated until none is; they are reported.
+      max_iter: LM iteration cap per solve.
+
+    Returns:
+      A :class:`Calibration`.
+
+    Raises:
+      InputError: naming the view or argument: fewer than 3 views, fewer than 4 points in a
+        view, collinear board points, NaN/inf, mismatched counts, all board planes parallel,
+        unknown model or parameter names.
+    """
+    t_start = time.perf_counter()
+    if isinstance(model, str):
+        model = model_from_name(model)
+    elif not isinstance(model, LensModel):
+        raise TypeError(f"model: expected a model name or LensModel, got {type(model).__name__}")
+    if loss not in LOSSES:
+        raise InputError(f"loss: expected one of {LOSSES}, got {loss!r}")
+    if not (np.isfinite(loss_scale_px) and loss_scale_px > 0):
+        raise InputError(f"loss_scale_px: expected a positive number, got {loss_scale_px}")
+    if isinstance(object_points, Observations):
+        obs = object_points
+        names = tuple(view_names or [f"view {i}" for i in range(obs.n_views)])
+    else:
+        if image_points is None:
+            raise InputError("image_points: required with per-view object_points")
+        names = tuple(view_names or [f"view {i}" for i in range(len(object_points))])
+        obs = make_observations(object_points, image_points, names)
+    try:
+        w_img, h_img = (int(image_size[0]), int(image_size[1]))
+    except (TypeError, ValueError, IndexError):
+        raise InputError(f"image_size: expected (width, height), got {image_size!r}") from None
+    _check_views(obs, names, (w_img, h_img))
+
+    tie, aspect = tie_matrix(model, fix)
+    options = lm.LMOptions(max_iter=max_iter)
+    size = jnp.array([float(w_img), float(h_img)])
+    mask = np.asarray(obs.mask)
+    base_w = mask.astype(np.float64)
+
+    fit = core.jitted_fit(model)
+    res = fit(obs.object_points, obs.image_points, jnp.asarray(base_w), size, jnp.asarray(tie),
+              jnp.asarray(1.0), options)
+    refine = core.jitted_refine(model)
+    cov_fn = core.jitted_covariance(model)
+    total_iters = int(res.iterations)
+
+    def residuals(r):
+        return np.asarray(cov_fn(r.theta, r.R, r.t, obs.object_points, obs.image_points,
+                                 jnp.asarray(base_w), jnp.asarray(tie))[1])
+
+    rejected: list[tuple[str, int]] = []
+    use = mask.copy()
+    for _round in range(10):
+        weights = use.astype(np.float64)
+        if loss != "linear":
+            for _ in range(irls_rounds):
+                weights = _robust_weights(residuals(res), use, loss, loss_scale_px)
+                res = refine(res.theta, res.R, res.t, obs.object_points, obs.image_points,
+                             jnp.asarray(weights), jnp.asarray(tie), options)
+                total_iters += int(res.iterations)
+        if reject_outliers is None:
+            break
+        e = np.linalg.norm(residuals(res), axis=-1)
+        sigma = np.median(e[use]) / np.sqrt(2 * np.log(2))  # Rayleigh median → σ
+        bad = use & (e > reject_outliers * sigma)
+        if not bad.any():
+            break
+        for v, i in zip(*np.nonzero(bad), strict=True):
+            rejected.append((names[v], int(i)))
+        use = use & ~bad
+        if np.any(use.sum(axis=1) < 4):
+            v = int(np.argmin(use.sum(axis=1)))
+            raise InputError(f"{names[v]}: fewer than 4 points left after outlier rejection")
+        res = refine(res.theta, res.R, res.t, obs.object_points, obs.image_points,
+                     jnp.asarray(use.astype(np.float64)), jnp.asarray(tie), options)
+        total_iters += int(res.iterations)
+        base_w = use.astype(np.float64)
+
+    return _result(model, (w_img, h_img), obs, names, res, tie, use, rejected, total_iters,
+                   cov_fn, time.perf_counter() - t_start)
+
+
+def _result(model, image_size, obs, names, res, tie, use, rejected, iters, cov_fn, elapsed):
+    w = jnp.asarray(use.astype(np.float64))
+    S, r = cov_fn(res.theta, res.R, res.t, obs.object_points, obs.image_points, w, jnp.asarray(tie))
+    r = np.asarray(r)
+    S = np.asarray(S)
+    tie_np = np.asarray(tie)
+    free = np.any(tie_np != 0, axis=0)
+    n_pts = int(use.sum())
+    sq = np.sum(r**2, axis=-1) * use
+    ssr = float(sq.sum())
+    rms = float(np.sqrt(ssr / n_pts))
+    per_view = np.sqrt(sq.sum(axis=1) / np.maximum(use.sum(axis=1), 1))
+    n_views = int(np.sum(use.any(axis=1)))
+    dof = 2 * n_pts - int(free.sum()) - 6 * n_views
+    sigma2 = ssr / max(dof, 1)
+    status_code = int(res.status)
+    status = lm.STATUS_NAMES.get(status_code, "failed")
+    try:
+        cov_z = np.linalg.inv(S)
+        cov = sigma2 * tie_np @ cov_z @ tie_np.T
+        cov[~np.any(tie_np != 0, axis=1)] = 0.0
+        cov[:, ~np.any(tie_np != 0, axis=1)] = 0.0
+    except np.linalg.LinAlgError:
+        cov = np.full((len(free), len(free)), np.nan)
+        warnings.warn("covariance: the normal matrix is singular (unobservable parameters)",
+                      JaxcalWarning, stacklevel=3)
+    std = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    theta = np.asarray(res.theta)
+    camera = core.camera_from_theta(model, jnp.asarray(theta))
+    rvecs = np.asarray(so3.log(res.R))
+    tvecs = np.asarray(res.t)
+    if not np.isfinite(rms):
+        status = "failed: non-finite result"
+    return Calibration(
+        model=model, image_size=tuple(image_size), camera=camera, rms_px=rms,
+        per_view_rms_px=per_view, view_names=tuple(names), rvecs=rvecs, tvecs=tvecs,
+        param_names=parameter_names(model), std_dev=std, covariance=cov,
+        residuals_px=np.where(use[..., None], r, 0.0), mask=use, rejected=tuple(rejected),
+        status=status, iterations=iters, n_points=n_pts,
+        extras={"time_s": elapsed, "sigma_px": float(np.sqrt(sigma2))},
+    )

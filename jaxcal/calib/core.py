@@ -1,0 +1,192 @@
+"""The traced core of planar calibration: residuals, initialisation and the structured LM.
+
+``fit_arrays`` is a pure function of padded arrays and a static lens model: it initialises
+(homographies, Zhang or the fisheye start, poses) and refines everything by the block-structured
+LM of :mod:`jaxcal.calib.lm`. It jits and vmaps over a batch of problems of the same padded size.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import Array
+
+from jaxcal.calib import lm, zhang
+from jaxcal.geometry import apply_homography, find_homography
+from jaxcal.models import Camera, Fisheye, LensModel
+
+
+class ViewData(NamedTuple):
+    """Per-view data of the residual: board points (N, 3), pixels (N, 2), weights (N,)."""
+
+    object_points: Array
+    image_points: Array
+    weights: Array
+
+
+class FitResult(NamedTuple):
+    theta: Array  # (5 + n_coeffs,) intrinsics then coefficients
+    R: Array  # (V, 3, 3) R_cam_board
+    t: Array  # (V, 3) t_cam_board
+    cost: Array
+    iterations: Array
+    status: Array
+    theta_init: Array
+
+
+def camera_from_theta(model: LensModel, theta: Array) -> Camera:
+    return Camera(theta[:5], theta[5:], model)
+
+
+def make_residual(model: LensModel):
+    """Residual of one view in pixels, ``√w·(projected − observed)``, (2N,), zero where w = 0."""
+
+    def res(theta, R, t, d: ViewData):
+        cam = camera_from_theta(model, theta)
+        p_cam = d.object_points @ R.T + t
+        p_d = model.distort_ray(cam.coeffs, p_cam)
+        fx, fy, cx, cy, s = (theta[i] for i in range(5))
+        q = jnp.stack([fx * p_d[:, 0] + s * p_d[:, 1] + cx, fy * p_d[:, 1] + cy], axis=-1)
+        e = (q - d.image_points) * jnp.sqrt(d.weights)[:, None]
+        return jnp.where(d.weights[:, None] > 0, e, 0.0).reshape(-1)
+
+    return res
+
+
+def _poses(K: Array, Hs: Array) -> tuple[Array, Array]:
+    return jax.vmap(lambda H: zhang.pose_from_homography(K, H))(Hs)
+
+
+def init_pinhole(model: LensModel, obs_o, obs_q, mask, image_size):
+    view_mask = jnp.any(mask, axis=-1)
+    Hs = zhang.homographies(obs_o, obs_q, mask)
+    intr = zhang.initial_intrinsics(Hs, view_mask, image_size)
+    K = jnp.array([[intr[0], 0.0, intr[2]], [0.0, intr[1], intr[3]], [0.0, 0.0, 1.0]])
+    R, t = _poses(K, Hs)
+    theta = jnp.concatenate([intr, model.zero_coeffs()])
+    return theta, R, t
+
+
+FISHEYE_THETA_MAX = 1.3  # rad: points further off axis are left out of the start
+
+
+def _equidistant_normalise(q, mask, f, cx, cy):
+    d = q - jnp.array([cx, cy])
+    r = jnp.linalg.norm(d, axis=-1)
+    th = r / f
+    ok = mask & (th < FISHEYE_THETA_MAX)
+    scale = jnp.where(r > 0, jnp.tan(jnp.minimum(th, FISHEYE_THETA_MAX)) / jnp.where(r > 0, r, 1.0), 1.0 / f)
+    return d * scale[:, None], ok
+
+
+def init_fisheye(model: LensModel, obs_o, obs_q, mask, image_size):
+    """Equidistant start: pick f on a grid by the homography fit of the rectified points."""
+    w, h = image_size[0], image_size[1]
+    cx, cy = (w - 1) / 2, (h - 1) / 2
+    f_grid = jnp.maximum(w, h) * jnp.geomspace(0.1, 2.0, 24)
+
+    def score(f):
+        def view(o, q, m):
+            p, ok = _equidistant_normalise(q, m, f, cx, cy)
+            H = find_homography(o[:, :2], p, ok)
+            pr = apply_homography(H, o[:, :2])
+            # compare in pixels through the equidistant map
+            rr = jnp.linalg.norm(pr, axis=-1)
+            qr = pr * (f * jnp.arctan(rr) / jnp.where(rr > 0, rr, 1.0))[:, None]
+            e = jnp.sum((qr + jnp.array([cx, cy]) - q) ** 2, axis=-1)
+            return jnp.sum(jnp.where(ok, e, 0.0)), jnp.sum(ok), H
+
+        e, n, Hs = jax.vmap(view)(obs_o, obs_q, mask)
+        s = jnp.sum(e) / jnp.maximum(jnp.sum(n), 1)
+        return jnp.where(jnp.isfinite(s), s, jnp.inf), Hs
+
+    scores, Hs_all = jax.vmap(score)(f_grid)
+    k = jnp.argmin(scores)
+    f = f_grid[k]
+    Hs = Hs_all[k]
+    R, t = _poses(jnp.eye(3), Hs)
+    theta = jnp.concatenate([jnp.array([f, f, cx, cy, 0.0]), model.zero_coeffs()])
+    return theta, R, t
+
+
+def initialise(model: LensModel, obs_o, obs_q, mask, image_size):
+    if isinstance(model, Fisheye):
+        return init_fisheye(model, obs_o, obs_q, mask, image_size)
+    return init_pinhole(model, obs_o, obs_q, mask, image_size)
+
+
+def refine(model, theta0, R0, t0, obs_o, obs_q, weights, tie, options: lm.LMOptions):
+    view_mask = jnp.any(weights > 0, axis=-1)
+    data = ViewData(obs_o, obs_q, weights)
+    theta0 = theta0 @ jnp.eye(theta0.shape[0])  # copy
+    return lm.solve(make_residual(model), theta0, R0, t0, data, tie, view_mask, options)
+
+
+def tie_initial(theta0: Array, tie: Array, aspect: Array) -> Array:
+    """Make the start consistent with the ties: fixed aspect ratio ⇒ fx = aspect·fy."""
+    tied = (tie[0, 1] != 0)
+    return theta0.at[0].set(jnp.where(tied, aspect * theta0[1], theta0[0]))
+
+
+def fit_arrays(
+    model: LensModel,
+    obs_o: Array,
+    obs_q: Array,
+    weights: Array,
+    image_size: Array,
+    tie: Array,
+    aspect: Array,
+    options: lm.LMOptions = lm.LMOptions(),
+    theta0: Array | None = None,
+) -> FitResult:
+    """Initialise and refine one calibration (pure, jittable, vmappable).
+
+    Args:
+      model: lens model (static).
+      obs_o: (V, N, 3) board points; obs_q: (V, N, 2) pixels; weights: (V, N) (0 = unused).
+      image_size: (2,) width, height.
+      tie: (P, P) tie matrix of the shared parameters (see :mod:`jaxcal.calib.lm`).
+      aspect: fx/fy imposed when the tie matrix ties fx to fy.
+      theta0: optional start for the intrinsics and coefficients (poses are re-initialised).
+    """
+    mask = weights > 0
+    th_init, R0, t0 = initialise(model, obs_o, obs_q, mask, image_size)
+    if theta0 is not None:
+        th_init = theta0
+    th_init = tie_initial(th_init, tie, aspect)
+    res = refine(model, th_init, R0, t0, obs_o, obs_q, weights, tie, options)
+    return FitResult(res.theta, res.R, res.t, res.cost, res.iterations, res.status, th_init)
+
+
+@functools.cache
+def jitted_fit(model: LensModel, with_theta0: bool = False):
+    """A jitted :func:`fit_arrays` for ``model`` (cached, so each model compiles once per process)."""
+    if with_theta0:
+        return jax.jit(lambda o, q, w, s, tie, a, opt, th0: fit_arrays(model, o, q, w, s, tie, a, opt, th0))
+    return jax.jit(lambda o, q, w, s, tie, a, opt: fit_arrays(model, o, q, w, s, tie, a, opt))
+
+
+@functools.cache
+def jitted_refine(model: LensModel):
+    return jax.jit(lambda th, R, t, o, q, w, tie, opt: refine(model, th, R, t, o, q, w, tie, opt))
+
+
+@functools.cache
+def jitted_covariance(model: LensModel):
+    """Jitted undamped reduced normal matrix ``S`` (P, P) and per-view residuals at a solution."""
+
+    def f(theta, R, t, o, q, w, tie):
+        data = ViewData(o, q, w)
+        view_mask = jnp.any(w > 0, axis=-1)
+        res_fn = make_residual(model)
+        U, W, V, *_ = lm.normal_blocks(res_fn, theta, R, t, data, tie, view_mask)
+        free = jnp.any(tie != 0, axis=0)
+        S = lm.reduced_matrix(U, W, V, free)
+        unweighted = ViewData(o, q, (w > 0).astype(w.dtype))
+        r = jax.vmap(lambda Ri, ti, di: res_fn(theta, Ri, ti, di))(R, t, unweighted)
+        return S, r.reshape(o.shape[0], o.shape[1], 2)
+
+    return jax.jit(f)

@@ -1,0 +1,225 @@
+"""Block-structured Levenberg–Marquardt for bundle-type problems (shared parameters + poses).
+
+The problem: minimise ``½ Σ_v |r_v(θ, T_v)|²`` over shared parameters ``θ`` (P,) and one rigid
+pose ``T_v = (R_v, t_v)`` per view. The residuals of view v depend only on θ and T_v, so the
+normal matrix is block-arrow, ``[[U, W], [Wᵀ, V]]`` with V block-diagonal 6×6. Each step
+eliminates the poses (Schur complement ``U − Σ W_v V_v⁻¹ W_vᵀ``), solves the small reduced system
+and back-substitutes: the cost of a step is linear in the number of views.
+
+Poses are updated on the manifold, ``R ← exp(ω)·R``, ``t ← t + δt``, so no rotation
+parameterisation is singular. Shared parameters are tied by a ``tie`` matrix (P, P): the step is
+``δθ = tie · δz``; a zero column fixes a parameter, a column with two entries ties two of them
+(e.g. a fixed aspect ratio). The tie matrix and every numeric knob are traced: changing which
+parameters are fixed does not recompile. Damping follows Marquardt's scaling (a running maximum of
+the diagonal of JᵀJ, as MINPACK does) with Nielsen's update of λ.
+
+Everything is a pure function of arrays: ``solve`` jits and vmaps over a batch of problems.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import Array
+
+from jaxcal.geometry import so3
+
+# status codes
+CONVERGED = 0
+MAX_STEPS = 1
+NON_FINITE = 2
+STALLED = 3
+STATUS_NAMES = {CONVERGED: "converged", MAX_STEPS: "max_steps", NON_FINITE: "non_finite",
+                STALLED: "stalled"}
+
+ResidualFn = Callable[[Array, Array, Array, Any], Array]
+"""``res(theta (P,), R (3,3), t (3,), view_data) -> (M,)`` residuals of one view."""
+
+
+class LMOptions(NamedTuple):
+    """Numeric knobs (all traced).
+
+    Attributes:
+      max_iter: iteration cap (static under jit only through the loop bound; traced here).
+      ftol: stop when an accepted step lowers the cost by less than ``ftol·cost``.
+      xtol: stop when the scaled step is below ``xtol·(|scaled x| + xtol)``.
+      gtol: stop when the scaled gradient's max norm is below ``gtol``.
+      lambda0: initial damping relative to the scaled diagonal.
+    """
+
+    max_iter: int = 100
+    ftol: float = 1e-12
+    xtol: float = 1e-12
+    gtol: float = 1e-14
+    lambda0: float = 1e-3
+
+
+class LMResult(NamedTuple):
+    theta: Array
+    R: Array
+    t: Array
+    cost: Array  # ½ Σ r²
+    iterations: Array
+    status: Array
+
+
+def _apply(theta, R, t, tie, dz, dxi):
+    theta = theta + tie @ dz
+    R = so3.exp(dxi[:, :3]) @ R
+    t = t + dxi[:, 3:]
+    return theta, R, t
+
+
+def _cost(res_fn, theta, R, t, data):
+    r = jax.vmap(lambda Ri, ti, di: res_fn(theta, Ri, ti, di))(R, t, data)
+    return 0.5 * jnp.sum(r * r)
+
+
+def linearize(res_fn: ResidualFn, theta: Array, R: Array, t: Array, data: Any):
+    """Residuals and Jacobians of every view: r (V, M), Jθ (V, M, P), Jξ (V, M, 6)."""
+    P = theta.shape[0]
+
+    def view(Ri, ti, di):
+        def f(x):
+            Rn = so3.exp(x[P : P + 3]) @ Ri
+            return res_fn(x[:P], Rn, ti + x[P + 3 :], di)
+
+        x0 = jnp.concatenate([theta, jnp.zeros((6,), theta.dtype)])
+        r = f(x0)
+        J = jax.jacfwd(f)(x0)
+        return r, J[:, :P], J[:, P:]
+
+    return jax.vmap(view)(R, t, data)
+
+
+def normal_blocks(res_fn, theta, R, t, data, tie, view_mask):
+    """Gauss–Newton blocks U (P,P), W (V,P,6), V (V,6,6), gradients gθ (P,), gξ (V,6)."""
+    r, Jt, Jx = linearize(res_fn, theta, R, t, data)
+    Jt = Jt @ tie
+    U = jnp.einsum("vmp,vmq->pq", Jt, Jt)
+    W = jnp.einsum("vmp,vmk->vpk", Jt, Jx)
+    V = jnp.einsum("vmk,vml->vkl", Jx, Jx)
+    eye6 = jnp.eye(6, dtype=theta.dtype)
+    V = jnp.where(view_mask[:, None, None], V, eye6)
+    gt = jnp.einsum("vmp,vm->p", Jt, r)
+    gx = jnp.einsum("vmk,vm->vk", Jx, r)
+    return U, W, V, gt, gx, 0.5 * jnp.sum(r * r)
+
+
+def reduced_matrix(U, W, V, free):
+    """Schur complement ``U − Σ W V⁻¹ Wᵀ`` (undamped), with fixed directions set to identity."""
+    Vinv_Wt = jnp.linalg.solve(V, jnp.swapaxes(W, -1, -2))
+    S = U - jnp.einsum("vpk,vkq->pq", W, Vinv_Wt)
+    return jnp.where(free[:, None] & free[None, :], S, jnp.diag(jnp.where(free, 0.0, 1.0)))
+
+
+def solve(
+    res_fn: ResidualFn,
+    theta0: Array,
+    R0: Array,
+    t0: Array,
+    data: Any,
+    tie: Array,
+    view_mask: Array,
+    options: LMOptions = LMOptions(),
+) -> LMResult:
+    """Minimise ``½ Σ_v |res_fn(θ, R_v, t_v, data_v)|²`` (see the module docstring).
+
+    Args:
+      res_fn: residual function of one view (static: it decides the traced program).
+      theta0: (P,) shared parameters.
+      R0, t0: (V, 3, 3), (V, 3) initial poses.
+      data: pytree of per-view data with leading axis V.
+      tie: (P, P) tie matrix (identity = all free).
+      view_mask: (V,) bool; views that are false keep their pose and carry no weight (their
+        residuals must be zero).
+      options: :class:`LMOptions`.
+    """
+    dtype = theta0.dtype
+    free = jnp.any(tie != 0, axis=0)
+    opts = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), options._asdict())
+
+    def blocks(theta, R, t):
+        return normal_blocks(res_fn, theta, R, t, data, tie, view_mask)
+
+    U, W, V, gt, gx, cost = blocks(theta0, R0, t0)
+    eps = jnp.finfo(dtype).eps
+    dU = jnp.diag(U)
+    dV = jnp.diagonal(V, axis1=-2, axis2=-1)
+
+    init = dict(
+        theta=theta0, R=R0, t=t0, U=U, W=W, V=V, gt=gt, gx=gx, cost=cost,
+        dU=dU, dV=dV, lam=opts["lambda0"], nu=jnp.asarray(2.0, dtype),
+        it=jnp.asarray(0, jnp.int32), done=jnp.asarray(False), status=jnp.asarray(MAX_STEPS),
+    )
+
+    def cond(s):
+        return (~s["done"]) & (s["it"] < options.max_iter)
+
+    def body(s):
+        dU = jnp.maximum(s["dU"], jnp.diag(s["U"]))
+        dV = jnp.maximum(s["dV"], jnp.diagonal(s["V"], axis1=-2, axis2=-1))
+        dU_f = jnp.where(free, jnp.maximum(dU, eps), 1.0)
+        dV_f = jnp.maximum(dV, eps)
+        lam = s["lam"]
+        Ud = jnp.where(free[:, None] & free[None, :], s["U"], 0.0) + jnp.diag(
+            jnp.where(free, lam * dU_f, 1.0)
+        )
+        Vd = s["V"] + jax.vmap(jnp.diag)(lam * dV_f)
+        gt = jnp.where(free, s["gt"], 0.0)
+        Vinv_Wt = jnp.linalg.solve(Vd, jnp.swapaxes(s["W"], -1, -2))  # (V, 6, P)
+        Vinv_g = jnp.linalg.solve(Vd, s["gx"][..., None])[..., 0]  # (V, 6)
+        S = Ud - jnp.einsum("vpk,vkq->pq", s["W"], Vinv_Wt)
+        b = gt - jnp.einsum("vpk,vk->p", s["W"], Vinv_g)
+        dz = -jnp.linalg.solve(S, b)
+        dz = jnp.where(free, dz, 0.0)
+        dxi = -(Vinv_g + jnp.einsum("vkp,p->vk", Vinv_Wt, dz))
+        dxi = jnp.where(view_mask[:, None], dxi, 0.0)
+
+        pred = 0.5 * (lam * (jnp.sum(dU_f * dz * dz * free) + jnp.sum(dV_f * dxi * dxi))
+                      - jnp.dot(gt, dz) - jnp.sum(s["gx"] * dxi))
+        th_n, R_n, t_n = _apply(s["theta"], s["R"], s["t"], tie, dz, dxi)
+        U_n, W_n, V_n, gt_n, gx_n, cost_n = blocks(th_n, R_n, t_n)
+        finite = jnp.isfinite(cost_n)
+        rho = (s["cost"] - cost_n) / jnp.maximum(pred, 1e-300)
+        accept = finite & (cost_n < s["cost"]) & (pred > 0)
+
+        # Nielsen's damping update
+        lam_acc = lam * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
+        lam_new = jnp.where(accept, lam_acc, lam * s["nu"])
+        nu_new = jnp.where(accept, 2.0, 2.0 * s["nu"])
+
+        sel = lambda a, b: jnp.where(accept, a, b)  # noqa: E731
+        new = dict(
+            theta=sel(th_n, s["theta"]), R=sel(R_n, s["R"]), t=sel(t_n, s["t"]),
+            U=sel(U_n, s["U"]), W=sel(W_n, s["W"]), V=sel(V_n, s["V"]),
+            gt=sel(gt_n, s["gt"]), gx=sel(gx_n, s["gx"]), cost=sel(cost_n, s["cost"]),
+            dU=dU, dV=dV, lam=lam_new, nu=nu_new, it=s["it"] + 1,
+        )
+        # convergence tests (on the scaled problem)
+        xs = jnp.concatenate([jnp.sqrt(dU_f) * s["theta"] * free, jnp.zeros(1)])
+        step = jnp.sqrt(jnp.sum(dU_f * dz * dz * free) + jnp.sum(dV_f * dxi * dxi))
+        small_f = accept & (s["cost"] - cost_n <= opts["ftol"] * s["cost"])
+        small_x = accept & (step <= opts["xtol"] * (jnp.linalg.norm(xs) + opts["xtol"]))
+        g_scaled = jnp.concatenate(
+            [jnp.abs(new["gt"] * free) / jnp.sqrt(dU_f), (jnp.abs(new["gx"]) / jnp.sqrt(dV_f)).ravel()]
+        )
+        small_g = jnp.max(g_scaled) <= opts["gtol"] * jnp.maximum(jnp.sqrt(2 * new["cost"]), 1e-300)
+        tiny_cost = new["cost"] <= 1e-30
+        converged = small_f | small_x | small_g | tiny_cost
+        stalled = (~accept) & (lam_new > 1e16)
+        nonfinite = ~jnp.isfinite(s["cost"])
+        done = converged | stalled | nonfinite
+        status = jnp.where(
+            nonfinite, NON_FINITE, jnp.where(converged, CONVERGED, jnp.where(stalled, STALLED, MAX_STEPS))
+        )
+        new["done"] = done
+        new["status"] = status.astype(s["status"].dtype)
+        return new
+
+    out = jax.lax.while_loop(cond, body, init)
+    status = jnp.where(jnp.isfinite(out["cost"]), out["status"], NON_FINITE)
+    return LMResult(out["theta"], out["R"], out["t"], out["cost"], out["it"], status)
