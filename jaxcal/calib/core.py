@@ -46,7 +46,7 @@ def make_residual(model: LensModel):
 
     def res(theta, R, t, d: ViewData):
         cam = camera_from_theta(model, theta)
-        p_cam = d.object_points @ R.T + t
+        p_cam = d.object_points @ R.T + t[None, :]
         p_d = model.distort_ray(cam.coeffs, p_cam)
         fx, fy, cx, cy, s = (theta[i] for i in range(5))
         q = jnp.stack([fx * p_d[:, 0] + s * p_d[:, 1] + cx, fy * p_d[:, 1] + cy], axis=-1)
@@ -57,7 +57,12 @@ def make_residual(model: LensModel):
 
 
 def _poses(K: Array, Hs: Array) -> tuple[Array, Array]:
-    return jax.vmap(lambda H: zhang.pose_from_homography(K, H))(Hs)
+    R, t = jax.vmap(lambda H: zhang.pose_from_homography(K, H))(Hs)
+    ok = jnp.all(jnp.isfinite(R), axis=(1, 2)) & jnp.all(jnp.isfinite(t), axis=1)
+    # views without points (padding) get a harmless pose
+    R = jnp.where(ok[:, None, None], R, jnp.eye(3))
+    t = jnp.where(ok[:, None], t, jnp.array([0.0, 0.0, 1.0]))
+    return R, t
 
 
 def init_pinhole(model: LensModel, obs_o, obs_q, mask, image_size):
@@ -74,7 +79,7 @@ FISHEYE_THETA_MAX = 1.3  # rad: points further off axis are left out of the star
 
 
 def _equidistant_normalise(q, mask, f, cx, cy):
-    d = q - jnp.array([cx, cy])
+    d = q - jnp.array([cx, cy])[None, :]
     r = jnp.linalg.norm(d, axis=-1)
     th = r / f
     ok = mask & (th < FISHEYE_THETA_MAX)
@@ -96,7 +101,7 @@ def init_fisheye(model: LensModel, obs_o, obs_q, mask, image_size):
             # compare in pixels through the equidistant map
             rr = jnp.linalg.norm(pr, axis=-1)
             qr = pr * (f * jnp.arctan(rr) / jnp.where(rr > 0, rr, 1.0))[:, None]
-            e = jnp.sum((qr + jnp.array([cx, cy]) - q) ** 2, axis=-1)
+            e = jnp.sum((qr + jnp.array([cx, cy])[None, :] - q) ** 2, axis=-1)
             return jnp.sum(jnp.where(ok, e, 0.0)), jnp.sum(ok), H
 
         e, n, Hs = jax.vmap(view)(obs_o, obs_q, mask)
@@ -158,7 +163,12 @@ def fit_arrays(
         th_init = theta0
     th_init = tie_initial(th_init, tie, aspect)
     res = refine(model, th_init, R0, t0, obs_o, obs_q, weights, tie, options)
-    return FitResult(res.theta, res.R, res.t, res.cost, res.iterations, res.status, th_init)
+    n_views = jnp.sum(jnp.sum(weights > 0, axis=-1) >= 4)
+    finite_in = jnp.all(jnp.isfinite(obs_q)) & jnp.all(jnp.isfinite(obs_o))
+    status = jnp.where(
+        ~finite_in, lm.NON_FINITE, jnp.where(n_views < 3, lm.DEGENERATE, res.status)
+    ).astype(res.status.dtype)
+    return FitResult(res.theta, res.R, res.t, res.cost, res.iterations, status, th_init)
 
 
 @functools.cache
@@ -167,6 +177,16 @@ def jitted_fit(model: LensModel, with_theta0: bool = False):
     if with_theta0:
         return jax.jit(lambda o, q, w, s, tie, a, opt, th0: fit_arrays(model, o, q, w, s, tie, a, opt, th0))
     return jax.jit(lambda o, q, w, s, tie, a, opt: fit_arrays(model, o, q, w, s, tie, a, opt))
+
+
+@functools.cache
+def jitted_fit_batch(model: LensModel):
+    """Jitted, vmapped :func:`fit_arrays` over a leading batch axis of (o, q, w, image_size)."""
+
+    def one(o, q, w, s, tie, a, opt):
+        return fit_arrays(model, o, q, w, s, tie, a, opt)
+
+    return jax.jit(jax.vmap(one, in_axes=(0, 0, 0, 0, None, None, None)))
 
 
 @functools.cache

@@ -32,8 +32,9 @@ CONVERGED = 0
 MAX_STEPS = 1
 NON_FINITE = 2
 STALLED = 3
+DEGENERATE = 4
 STATUS_NAMES = {CONVERGED: "converged", MAX_STEPS: "max_steps", NON_FINITE: "non_finite",
-                STALLED: "stalled"}
+                STALLED: "stalled", DEGENERATE: "degenerate"}
 
 ResidualFn = Callable[[Array, Array, Array, Any], Array]
 """``res(theta (P,), R (3,3), t (3,), view_data) -> (M,)`` residuals of one view."""
@@ -51,8 +52,8 @@ class LMOptions(NamedTuple):
     """
 
     max_iter: int = 100
-    ftol: float = 1e-12
-    xtol: float = 1e-12
+    ftol: float = 1e-15
+    xtol: float = 1e-13
     gtol: float = 1e-14
     lambda0: float = 1e-3
 
@@ -95,8 +96,12 @@ def linearize(res_fn: ResidualFn, theta: Array, R: Array, t: Array, data: Any):
     return jax.vmap(view)(R, t, data)
 
 
-def normal_blocks(res_fn, theta, R, t, data, tie, view_mask):
-    """Gauss–Newton blocks U (P,P), W (V,P,6), V (V,6,6), gradients gθ (P,), gξ (V,6)."""
+def normal_blocks(res_fn, theta, R, t, data, tie, view_mask, global_res_fn=None):
+    """Gauss–Newton blocks U (P,P), W (V,P,6), V (V,6,6), gradients gθ (P,), gξ (V,6), cost.
+
+    ``global_res_fn(theta) -> (G,)`` adds residuals that depend on the shared parameters only
+    (priors, penalties, augmented-Lagrangian terms); they enter U, gθ and the cost.
+    """
     r, Jt, Jx = linearize(res_fn, theta, R, t, data)
     Jt = Jt @ tie
     U = jnp.einsum("vmp,vmq->pq", Jt, Jt)
@@ -106,7 +111,14 @@ def normal_blocks(res_fn, theta, R, t, data, tie, view_mask):
     V = jnp.where(view_mask[:, None, None], V, eye6)
     gt = jnp.einsum("vmp,vm->p", Jt, r)
     gx = jnp.einsum("vmk,vm->vk", Jx, r)
-    return U, W, V, gt, gx, 0.5 * jnp.sum(r * r)
+    cost = 0.5 * jnp.sum(r * r)
+    if global_res_fn is not None:
+        rg = global_res_fn(theta)
+        Jg = jax.jacfwd(global_res_fn)(theta) @ tie
+        U = U + Jg.T @ Jg
+        gt = gt + Jg.T @ rg
+        cost = cost + 0.5 * jnp.sum(rg * rg)
+    return U, W, V, gt, gx, cost
 
 
 def reduced_matrix(U, W, V, free):
@@ -125,6 +137,7 @@ def solve(
     tie: Array,
     view_mask: Array,
     options: LMOptions = LMOptions(),
+    global_res_fn: Callable[[Array], Array] | None = None,
 ) -> LMResult:
     """Minimise ``½ Σ_v |res_fn(θ, R_v, t_v, data_v)|²`` (see the module docstring).
 
@@ -137,13 +150,15 @@ def solve(
       view_mask: (V,) bool; views that are false keep their pose and carry no weight (their
         residuals must be zero).
       options: :class:`LMOptions`.
+      global_res_fn: optional residuals of the shared parameters alone (see
+        :func:`normal_blocks`), static.
     """
     dtype = theta0.dtype
     free = jnp.any(tie != 0, axis=0)
     opts = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), options._asdict())
 
     def blocks(theta, R, t):
-        return normal_blocks(res_fn, theta, R, t, data, tie, view_mask)
+        return normal_blocks(res_fn, theta, R, t, data, tie, view_mask, global_res_fn)
 
     U, W, V, gt, gx, cost = blocks(theta0, R0, t0)
     eps = jnp.finfo(dtype).eps
@@ -159,12 +174,11 @@ def solve(
     def cond(s):
         return (~s["done"]) & (s["it"] < options.max_iter)
 
-    def body(s):
+    def propose(s, lam):
         dU = jnp.maximum(s["dU"], jnp.diag(s["U"]))
         dV = jnp.maximum(s["dV"], jnp.diagonal(s["V"], axis1=-2, axis2=-1))
         dU_f = jnp.where(free, jnp.maximum(dU, eps), 1.0)
         dV_f = jnp.maximum(dV, eps)
-        lam = s["lam"]
         Ud = jnp.where(free[:, None] & free[None, :], s["U"], 0.0) + jnp.diag(
             jnp.where(free, lam * dU_f, 1.0)
         )
@@ -178,11 +192,17 @@ def solve(
         dz = jnp.where(free, dz, 0.0)
         dxi = -(Vinv_g + jnp.einsum("vkp,p->vk", Vinv_Wt, dz))
         dxi = jnp.where(view_mask[:, None], dxi, 0.0)
-
         pred = 0.5 * (lam * (jnp.sum(dU_f * dz * dz * free) + jnp.sum(dV_f * dxi * dxi))
                       - jnp.dot(gt, dz) - jnp.sum(s["gx"] * dxi))
         th_n, R_n, t_n = _apply(s["theta"], s["R"], s["t"], tie, dz, dxi)
         U_n, W_n, V_n, gt_n, gx_n, cost_n = blocks(th_n, R_n, t_n)
+        new = dict(theta=th_n, R=R_n, t=t_n, U=U_n, W=W_n, V=V_n, gt=gt_n, gx=gx_n, cost=cost_n)
+        return new, pred, dz, dxi, dU, dV, dU_f, dV_f
+
+    def body(s):
+        lam = s["lam"]
+        prop, pred, dz, dxi, dU, dV, dU_f, dV_f = propose(s, lam)
+        cost_n = prop["cost"]
         finite = jnp.isfinite(cost_n)
         rho = (s["cost"] - cost_n) / jnp.maximum(pred, 1e-300)
         accept = finite & (cost_n < s["cost"]) & (pred > 0)
@@ -192,13 +212,8 @@ def solve(
         lam_new = jnp.where(accept, lam_acc, lam * s["nu"])
         nu_new = jnp.where(accept, 2.0, 2.0 * s["nu"])
 
-        sel = lambda a, b: jnp.where(accept, a, b)  # noqa: E731
-        new = dict(
-            theta=sel(th_n, s["theta"]), R=sel(R_n, s["R"]), t=sel(t_n, s["t"]),
-            U=sel(U_n, s["U"]), W=sel(W_n, s["W"]), V=sel(V_n, s["V"]),
-            gt=sel(gt_n, s["gt"]), gx=sel(gx_n, s["gx"]), cost=sel(cost_n, s["cost"]),
-            dU=dU, dV=dV, lam=lam_new, nu=nu_new, it=s["it"] + 1,
-        )
+        new = {k: jnp.where(accept, prop[k], s[k]) for k in prop}
+        new.update(dU=dU, dV=dV, lam=lam_new, nu=nu_new, it=s["it"] + 1)
         # convergence tests (on the scaled problem)
         xs = jnp.concatenate([jnp.sqrt(dU_f) * s["theta"] * free, jnp.zeros(1)])
         step = jnp.sqrt(jnp.sum(dU_f * dz * dz * free) + jnp.sum(dV_f * dxi * dxi))
@@ -209,7 +224,9 @@ def solve(
         )
         small_g = jnp.max(g_scaled) <= opts["gtol"] * jnp.maximum(jnp.sqrt(2 * new["cost"]), 1e-300)
         tiny_cost = new["cost"] <= 1e-30
-        converged = small_f | small_x | small_g | tiny_cost
+        # the quadratic model promises nothing above rounding: at the optimum
+        flat = (~accept) & finite & (pred <= 16 * eps * s["cost"])
+        converged = small_f | small_x | small_g | tiny_cost | flat
         stalled = (~accept) & (lam_new > 1e16)
         nonfinite = ~jnp.isfinite(s["cost"])
         done = converged | stalled | nonfinite
@@ -220,6 +237,17 @@ def solve(
         new["status"] = status.astype(s["status"].dtype)
         return new
 
+    def polish(_, s):
+        # Gauss–Newton steps at the end: they solve the gradient equation to the precision of
+        # the linear algebra, where comparing cost values could only resolve √eps.
+        prop, *_ = propose(s, jnp.asarray(1e-14, dtype))
+        ok = jnp.isfinite(prop["cost"]) & (prop["cost"] <= s["cost"] * (1 + 1e-10)) & (
+            s["status"] == CONVERGED)
+        out = dict(s)
+        out.update({k: jnp.where(ok, prop[k], s[k]) for k in prop})
+        return out
+
     out = jax.lax.while_loop(cond, body, init)
+    out = jax.lax.fori_loop(0, 2, polish, out)
     status = jnp.where(jnp.isfinite(out["cost"]), out["status"], NON_FINITE)
     return LMResult(out["theta"], out["R"], out["t"], out["cost"], out["it"], status)

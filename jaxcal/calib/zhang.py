@@ -50,7 +50,7 @@ def intrinsics_zhang(Hs: Array, view_mask: Array, image_size: Array) -> tuple[Ar
     Hn = jnp.einsum("ij,vjk->vik", A, Hs)
     Hn = Hn / jnp.linalg.norm(Hn.reshape(Hn.shape[0], -1), axis=-1)[:, None, None]
     rows = jax.vmap(lambda H: jnp.stack([_v(H, 0, 1), _v(H, 0, 0) - _v(H, 1, 1)]))(Hn)
-    rows = rows * view_mask[:, None, None]
+    rows = jnp.where(view_mask[:, None, None], rows, 0.0)
     M = jnp.concatenate([rows.reshape(-1, 6), jnp.array([[0.0, 1.0, 0, 0, 0, 0]])], axis=0)
     _, _, vt = jnp.linalg.svd(M, full_matrices=False)
     b = vt[-1]
@@ -88,8 +88,8 @@ def intrinsics_centred(Hs: Array, view_mask: Array, image_size: Array) -> Array:
         return jnp.stack([r1[0], r2[0]]), jnp.stack([r1[1], r2[1]])
 
     Ar, br = jax.vmap(rows)(Hc / jnp.linalg.norm(Hc[:, :, :2].reshape(Hc.shape[0], -1), axis=-1)[:, None, None])
-    Ar = (Ar * view_mask[:, None, None]).reshape(-1, 2)
-    br = (br * view_mask[:, None]).reshape(-1)
+    Ar = jnp.where(view_mask[:, None, None], Ar, 0.0).reshape(-1, 2)
+    br = jnp.where(view_mask[:, None], br, 0.0).reshape(-1)
     ab = jnp.linalg.lstsq(Ar, br)[0]
     f = 1.0 / jnp.sqrt(jnp.abs(ab))
     f_default = jnp.maximum(w, h)

@@ -1,0 +1,156 @@
+"""Flat-extension rank test and extraction of global minimisers from a moment vector.
+
+Henrion & Lasserre, "Detecting global optimality and extracting solutions in GloptiPoly"
+(2005): if ``rank M_t(y) = rank M_{t−d}(y) = r`` for some ``t`` (d the constraints' largest
+half-degree, ``t`` at least the objective's half-degree), then y (to degree 2t) is the moment
+vector of an r-atomic measure supported on the feasible set, the relaxation is exact and its
+atoms are global minimisers. They are recovered by linear algebra:
+
+1. factor ``M_t = V Vᵀ`` (V: N_t × r, from the eigen-decomposition);
+2. reduce V to column echelon form ``U = V V_w⁻¹``, with ``w`` a set of r monomials of degree
+   ≤ t−1 whose rows of V are independent (chosen greedily by degree, like GloptiPoly's
+   echelon form); then every row of U expresses a monomial in the basis ``w``;
+3. multiplication matrices ``N_i``: row j is the row of U of the monomial ``x_i · w_j``; the
+   eigenvalues of ``N_i`` are the i-th coordinates of the atoms, with common eigenvectors;
+4. simultaneous diagonalisation: the ordered real Schur form ``N = Q T Qᵀ`` of a random convex
+   combination ``N = Σ λ_i N_i`` gives the atoms ``x_i^(k) = q_kᵀ N_i q_k``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from math import comb
+
+import numpy as np
+import scipy.linalg
+
+# Relative eigenvalue below which the moment matrix is taken as rank-deficient, and the
+# smallest accepted ratio between the last kept and the first dropped eigenvalue. An
+# interior-point solution has its "zero" eigenvalues at ~1e-9 (strict complementarity) to
+# ~1e-5 (degenerate faces) of the largest; nonzero ones are the atoms' weights × |v(x)|².
+RANK_TOL = 1e-5
+MIN_GAP = 1e2
+
+
+@dataclass(frozen=True)
+class RankTest:
+    """Numerical ranks of the moment matrices M_t, t = 0..δ.
+
+    Attributes:
+      ranks: rank of M_t by t.
+      gaps: ratio σ_{r}/σ_{r+1} (1-based) between the last kept and the first dropped
+        eigenvalue of M_t, by t (inf when M_t has full numerical rank).
+      eigenvalues: eigenvalues of M_t, descending, by t.
+      d: the constraint half-degree in the flatness condition.
+      flat_order: the smallest t with rank M_t = rank M_{t−d} and clear gaps, or None.
+      passed: flat_order is not None.
+    """
+
+    ranks: dict[int, int]
+    gaps: dict[int, float]
+    eigenvalues: dict[int, np.ndarray] = field(repr=False)
+    d: int
+    flat_order: int | None
+
+    @property
+    def passed(self) -> bool:
+        return self.flat_order is not None
+
+    @property
+    def rank(self) -> int | None:
+        return None if self.flat_order is None else self.ranks[self.flat_order]
+
+
+def numerical_rank(M: np.ndarray, rank_tol: float = RANK_TOL) -> tuple[int, float, np.ndarray]:
+    """(rank, gap, eigenvalues descending) of a symmetric PSD matrix."""
+    ev = np.linalg.eigvalsh(0.5 * (M + M.T))[::-1]
+    top = max(ev[0], np.finfo(float).tiny)
+    r = int(np.sum(ev > rank_tol * top))
+    if r >= ev.size:
+        return r, np.inf, ev
+    gap = ev[r - 1] / max(ev[r], top * 1e-16) if r > 0 else 0.0
+    return r, float(gap), ev
+
+
+def rank_test(relax, y: np.ndarray, d: int, t_min: int, rank_tol: float = RANK_TOL,
+              min_gap: float = MIN_GAP) -> RankTest:
+    """Flat-extension test on the moment matrices of ``y`` (see module docstring)."""
+    ranks, gaps, evs = {}, {}, {}
+    for t in range(relax.order + 1):
+        r, g, ev = numerical_rank(relax.moment_matrix(y, t), rank_tol)
+        ranks[t], gaps[t], evs[t] = r, g, ev
+    flat = None
+    for t in range(max(t_min, d), relax.order + 1):
+        clear = gaps[t] >= min_gap and gaps[t - d] >= min_gap
+        if ranks[t] == ranks[t - d] and clear:
+            flat = t
+            break
+    return RankTest(ranks, gaps, evs, d, flat)
+
+
+@dataclass(frozen=True)
+class Extraction:
+    points: np.ndarray  # (r, n)
+    weights: np.ndarray  # (r,) atom weights fitted to the first column of M_t
+    residual: float  # ‖M_t − Σ w_k v_k v_kᵀ‖ / ‖M_t‖
+    commutator: float  # max ‖N_i N_j − N_j N_i‖ / ‖N_i‖‖N_j‖
+
+
+def _select_rows(V: np.ndarray, degrees: np.ndarray, r: int, tau: float = 1e-3) -> list[int]:
+    """r rows of V, low degree first, each far from the span of the previous ones."""
+    chosen: list[int] = []
+    Q = np.zeros((V.shape[1], 0))
+    scale = np.max(np.linalg.norm(V, axis=1))
+    for deg in np.unique(degrees):
+        cand = list(np.nonzero(degrees == deg)[0])
+        while cand and len(chosen) < r:
+            R = V[cand] - (V[cand] @ Q) @ Q.T
+            norms = np.linalg.norm(R, axis=1)
+            k = int(np.argmax(norms))
+            if norms[k] <= tau * scale:
+                break
+            chosen.append(cand.pop(k))
+            Q = np.concatenate([Q, (R[k] / norms[k])[:, None]], axis=1)
+    return chosen
+
+
+def extract(relax, y: np.ndarray, t: int, r: int, seed: int = 0) -> Extraction | None:
+    """Atoms of the r-atomic measure of y from M_t (None when the linear algebra fails)."""
+    n = relax.nvars
+    basis = relax.basis[: comb(n + t, n)]
+    M = relax.moment_matrix(y, t)
+    lam, vec = np.linalg.eigh(0.5 * (M + M.T))
+    lam, vec = lam[::-1][:r], vec[:, ::-1][:, :r]
+    if np.any(lam <= 0):
+        return None
+    V = vec * np.sqrt(lam)[None, :]
+    low = basis.shape[0] if t == 0 else comb(n + t - 1, n)
+    w = _select_rows(V[:low], basis[:low].sum(axis=1), r)
+    if len(w) < r:
+        return None
+    U = np.linalg.solve(V[w].T, V.T).T  # U[w] = I
+    pos = {tuple(e): i for i, e in enumerate(basis)}
+    Ns = []
+    for i in range(n):
+        e = np.zeros(n, np.int64)
+        e[i] = 1
+        rows = [pos.get(tuple(basis[j] + e)) for j in w]
+        if any(k is None for k in rows):
+            return None
+        Ns.append(U[rows])
+    rng = np.random.default_rng(seed)
+    lam_mix = rng.uniform(0.1, 1.0, n)
+    lam_mix /= lam_mix.sum()
+    N = sum(li * Ni for li, Ni in zip(lam_mix, Ns, strict=False))
+    _, Q = scipy.linalg.schur(N, output="real")
+    pts = np.stack([np.einsum("ik,ij,jk->k", Q, Ni, Q) for Ni in Ns], axis=1)  # (r, n)
+    comm = 0.0
+    for i in range(n):
+        for j in range(i + 1, n):
+            den = np.linalg.norm(Ns[i]) * np.linalg.norm(Ns[j]) + 1e-300
+            comm = max(comm, np.linalg.norm(Ns[i] @ Ns[j] - Ns[j] @ Ns[i]) / den)
+    Bv = np.prod(pts[None, :, :] ** basis[:, None, :], axis=2)  # (N_t, r)
+    wts = np.linalg.lstsq(Bv, M[:, 0], rcond=None)[0]
+    fit = (Bv * wts[None, :]) @ Bv.T
+    resid = float(np.linalg.norm(M - fit) / np.linalg.norm(M))
+    return Extraction(pts, wts, resid, float(comm))

@@ -1,0 +1,136 @@
+"""Parametric problems: analyse once, then solve each data instance by a coefficient fill.
+
+GpoSolver's idea (Heller & Pajdla, "GpoSolver: a Matlab/C++ toolbox for global polynomial
+optimization", Optim. Methods Softw. 31 (2016)): when the coefficients of a polynomial problem
+are functions of data but its supports are not, the monomial bases and the sparsity pattern of
+the SDP are computed once. Here the user's ``build(data)`` is traced by JAX once; the jitted
+function ``data → (coefficients, A data, b, q)`` then fills Clarabel's arrays in the
+precomputed CSC pattern (a gather and a segment sum), and Clarabel solves.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import jax
+import numpy as np
+import scipy.sparse as sp
+
+from jaxcal._errors import InputError
+from jaxcal.polyopt import _clarabel
+from jaxcal.polyopt.polynomial import Polynomial
+from jaxcal.polyopt.problem import Problem, make_problem
+from jaxcal.polyopt.relaxation import Conic, MomentRelaxation, RelaxationSize
+from jaxcal.polyopt.solve import PolyoptResult, SolveOptions, finish
+
+__all__ = ["ParametricProblem"]
+
+
+def _as_problem(out: Any) -> Problem:
+    if isinstance(out, Problem):
+        return out
+    if isinstance(out, Polynomial):
+        return make_problem(out)
+    if isinstance(out, Mapping):
+        return make_problem(**out)
+    if isinstance(out, tuple):
+        return make_problem(*out)
+    raise InputError("build: expected it to return a Polynomial, a Problem, a mapping with keys "
+                     "objective/inequalities/equalities/matrix_inequalities or a tuple of them, "
+                     f"got {type(out).__name__}")
+
+
+def _signature(problem: Problem) -> tuple:
+    return tuple((p.exponents.shape, p.exponents.tobytes()) for p in problem.polynomials()) + (
+        len(problem.inequalities), len(problem.equalities),
+        tuple(G.size for G in problem.matrix_inequalities))
+
+
+class ParametricProblem:
+    """A polynomial problem whose coefficients are a JAX function of data.
+
+    Args:
+      build: ``build(data)`` returns the problem (a Polynomial objective, or a mapping / tuple
+        of objective, inequalities, equalities, matrix_inequalities) built with the polynomial
+        arithmetic from the (traced) data. Its supports must not depend on the data values
+        (no Python branching on data; coefficients that happen to be zero are kept). Of a
+        traced matrix inequality only the upper triangle is read.
+      example_data: a data pytree of the shapes later instances will have.
+      order: relaxation order (None: the smallest valid one).
+      sign_symmetry, options: as in :func:`jaxcal.polyopt.solve`.
+      reuse_solver: keep one Clarabel solver and update its q, A, b for each instance (with
+        presolve and chordal decomposition off) instead of creating a new one.
+
+    Attributes:
+      relaxation: the :class:`MomentRelaxation` (pattern); size: its :class:`RelaxationSize`;
+      analysis_time: seconds spent tracing and analysing.
+    """
+
+    def __init__(self, build: Callable[[Any], Any], example_data: Any, order: int | None = None,
+                 *, sign_symmetry: Any = "auto", options: SolveOptions | None = None,
+                 reuse_solver: bool = True):
+        t0 = time.perf_counter()
+        self._build = build
+        self.options = options or SolveOptions()
+        self.reuse_solver = reuse_solver
+        state: dict[str, Any] = {}
+
+        def analyse(data):
+            prob = _as_problem(build(data))
+            state["relax"] = MomentRelaxation(prob, order, sign_symmetry)
+            state["signature"] = _signature(prob)
+            state["skeleton"] = prob.with_coefficients(
+                np.ones(sum(p.nterms for p in prob.polynomials())))
+            return prob.coefficient_vector()
+
+        jax.eval_shape(analyse, example_data)
+        self.relaxation: MomentRelaxation = state["relax"]
+        self._skeleton: Problem = state["skeleton"]
+        self._signature = state["signature"]
+        relax = self.relaxation
+
+        def fill(data):
+            prob = _as_problem(build(data))
+            if _signature(prob) != self._signature:
+                raise InputError("build: the supports of the problem changed with the data "
+                                 "(a parametric problem needs fixed supports)")
+            c = prob.coefficient_vector()
+            return (c,) + relax.assemble_jax(c)
+
+        self._fill = jax.jit(fill)
+        self._cones = relax.cones()
+        self._settings = _clarabel.settings(self.options.solver_options, relax.size,
+                                            reusable=reuse_solver)
+        self._solver = None
+        self.analysis_time = time.perf_counter() - t0
+
+    @property
+    def size(self) -> RelaxationSize:
+        return self.relaxation.size
+
+    def coefficients(self, data: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray,
+                                               float]:
+        """(coefficient slots, A data (CSC order), b, q, offset) for one instance, NumPy."""
+        c, a, b, q, off = jax.block_until_ready(self._fill(data))
+        return (np.asarray(c), np.asarray(a), np.asarray(b), np.asarray(q), float(off))
+
+    def solve(self, data: Any) -> PolyoptResult:
+        """Fill the coefficients for ``data`` and solve; see :func:`jaxcal.polyopt.solve`."""
+        t0 = time.perf_counter()
+        c, a, b, q, off = self.coefficients(data)
+        if not (np.all(np.isfinite(c))):
+            raise InputError("data: the problem's coefficients are not finite for this data")
+        relax = self.relaxation
+        A = sp.csc_matrix((a, relax.a_indices, relax.a_indptr),
+                          shape=(relax.n_rows, relax.free.size))
+        if self._solver is None or not self.reuse_solver:
+            self._solver = _clarabel.make_solver(q, A, b, self._cones, self._settings)
+        else:
+            self._solver.update(q=q, A=a, b=b)
+        fill_time = time.perf_counter() - t0
+        sol = _clarabel.run(self._solver)
+        problem = self._skeleton.with_coefficients(c)
+        conic = Conic(q, A, b, off, self._cones)
+        return finish(problem, relax, conic, sol, self.options, fill_time)

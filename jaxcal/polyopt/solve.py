@@ -1,0 +1,356 @@
+"""Entry point: ``solve`` a polynomial optimisation problem by its moment relaxation."""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from jaxcal._errors import InputError
+from jaxcal.polyopt import _clarabel
+from jaxcal.polyopt._monomials import symmetry_class
+from jaxcal.polyopt._polish import polish as _polish
+from jaxcal.polyopt.certificate import MIN_GAP, RANK_TOL, RankTest, extract, rank_test
+from jaxcal.polyopt.problem import Problem, make_problem
+from jaxcal.polyopt.relaxation import Conic, MomentRelaxation, RelaxationSize
+
+__all__ = ["PolyoptResult", "SolveOptions", "solve"]
+
+# Moments beyond this mean the relaxation is unbounded (Clarabel may still say Solved, e.g. on
+# the Motzkin polynomial) or the variables are badly scaled; no bound is reported then.
+MAX_MOMENT = 1e8
+
+
+@dataclass(frozen=True)
+class SolveOptions:
+    """Numerical knobs of :func:`solve` (all have defaults).
+
+    Attributes:
+      optimality_tol: a point attains the bound when ``|f(x) − bound| ≤ optimality_tol ·
+        scale``, ``scale = max(1, |bound|, max |objective coefficient|)``: the solver's
+        accuracy is relative to the size of the data, not of the minimum (a least-squares
+        objective with large coefficients and a minimum near 0 is only known to ~1e-8 of its
+        coefficients).
+      feasibility_tol: largest accepted constraint violation of a minimiser (g ≥ −tol,
+        |h| ≤ tol, λ_min(G) ≥ −tol).
+      rank_tol: relative eigenvalue threshold of the numerical rank (``certificate.RANK_TOL``).
+      min_gap: smallest eigenvalue ratio at the rank cut for a clear rank.
+      max_polish_move: largest distance (relative to 1 + |x|) a polished point may move from
+        the extracted one and still count as extracted.
+      polish: run SLSQP from each extracted point.
+      seed: seed of the random combination in the extraction.
+      solver_options: extra Clarabel settings (``clarabel.DefaultSettings`` attribute names).
+    """
+
+    optimality_tol: float = 1e-6
+    feasibility_tol: float = 1e-7
+    rank_tol: float = RANK_TOL
+    min_gap: float = MIN_GAP
+    max_polish_move: float = 1e-3
+    polish: bool = True
+    seed: int = 0
+    solver_options: dict | None = None
+
+
+@dataclass(frozen=True)
+class PolyoptResult:
+    """Outcome of a moment relaxation.
+
+    Attributes:
+      bound: lower bound on the minimum (``min`` of Clarabel's primal and dual objectives plus
+        the objective's constant); +inf when the relaxation (hence the problem) is infeasible,
+        −inf when it is unbounded, nan on numerical trouble.
+      certified: True only when the flat-extension rank test passed, the minimisers were
+        extracted, and each is feasible and attains the bound within tolerance.
+      minimizers: (k, n) global minimisers (polished), empty unless extraction succeeded.
+      order: relaxation order δ used.
+      status: "optimal", "optimal_inaccurate" (Clarabel's AlmostSolved), "infeasible",
+        "unbounded" or "numerical_trouble".
+      next_order: order to try next when not certified (None when certified or infeasible).
+      values: (k,) objective at the minimisers.
+      best_point: the best feasible point found (extracted, or polished first-order moments),
+        or None; best_value its objective; gap = best_value − bound (≥ 0 up to accuracy).
+      bound_attained: best_point is feasible and attains the bound within tolerance: the bound
+        is then the global minimum even without the rank test. This is the certificate that
+        sign-symmetric problems (hand-eye: minimisers ±q) get at low orders, where the
+        symmetric atoms cannot give a flat moment matrix (rank M_1 < number of atoms).
+      rank_test: ranks and eigenvalue gaps of the moment matrices.
+      size: the relaxation's size.
+      message: a sentence explaining the outcome.
+      build_time, solve_time, certify_time: seconds.
+      solver_status, iterations: Clarabel's raw status and iteration count.
+      moments: (N,) the moment vector y; moment_exponents: (N, n) its exponents (moments of
+        the scaled variables u when ``scaling`` is not None).
+      scaling: (lower, upper) mapped to [−1, 1] by the change of variables, or None.
+    """
+
+    bound: float
+    certified: bool
+    minimizers: np.ndarray
+    order: int
+    status: str
+    next_order: int | None
+    values: np.ndarray
+    best_point: np.ndarray | None
+    best_value: float
+    gap: float
+    bound_attained: bool
+    rank_test: RankTest | None
+    size: RelaxationSize
+    message: str
+    build_time: float
+    solve_time: float
+    certify_time: float
+    solver_status: str
+    iterations: int
+    moments: np.ndarray = field(repr=False)
+    moment_exponents: np.ndarray = field(repr=False)
+    scaling: tuple[np.ndarray, np.ndarray] | None = None
+
+
+def solve(objective: Any, inequalities: Any = (), equalities: Any = (),
+          matrix_inequalities: Any = (), order: int | None = None, *,
+          sign_symmetry: Any = "auto", scaling: Any = "auto",
+          options: SolveOptions | None = None, verbose: bool = False) -> PolyoptResult:
+    """Globally minimise a polynomial by the order-δ moment relaxation, with a certificate.
+
+        minimise p0(x)  s.t.  g_i(x) ≥ 0,  h_j(x) = 0,  G_k(x) ⪰ 0.
+
+    Args:
+      objective: p0, a :class:`Polynomial` or ``{exponent tuple: coefficient}`` (its tuple
+        length is the number of variables n).
+      inequalities: sequence of g_i (same forms), meaning ``g_i(x) ≥ 0``.
+      equalities: sequence of h_j, meaning ``h_j(x) = 0``.
+      matrix_inequalities: sequence of square symmetric nested lists of polynomials (or
+        :class:`PolynomialMatrix`), meaning ``G_k(x) ⪰ 0``.
+      order: relaxation order δ; None for the smallest valid one
+        (max(1, ⌈deg/2⌉ of objective and constraints)).
+      sign_symmetry: "auto" drops the moments that vanish by every sign symmetry
+        ``x_S → −x_S`` of the (scaled) problem (exact: the bound is unchanged; the moment
+        matrices split into blocks); None keeps them all; or a list of variable groups to use.
+      scaling: the relaxation is built in ``u`` with ``x = c + w ∘ u`` (exact change of
+        variables; minimisers are reported in x). "auto" maps each variable with bounds
+        implied by a single constraint (``a ± x_i ≥ 0``, ``r − x_i² ≥ 0``, a ball or sphere)
+        to [−1, 1] — moments of very different sizes are what makes interior-point solvers
+        stall; None for no scaling; or ``(lower, upper)`` arrays of your own (not imposed as
+        constraints, only used for the change of variables).
+      options: :class:`SolveOptions`.
+      verbose: print the relaxation size before solving.
+
+    Returns:
+      :class:`PolyoptResult`. Never raises on solver trouble: see ``status`` and ``message``.
+
+    Raises:
+      jaxcal.InputError: malformed polynomials, variables out of range, a non-symmetric matrix
+        inequality, or an order below the constraints' half-degree.
+
+    References: Lasserre, "Global optimization with polynomials and the problem of moments",
+    SIAM J. Optim. 11 (2001); Henrion & Lasserre, "Detecting global optimality and extracting
+    solutions in GloptiPoly" (2005), "Convergent relaxations of polynomial matrix inequalities
+    and static output feedback", IEEE TAC 51 (2006).
+    """
+    t0 = time.perf_counter()
+    problem = make_problem(objective, inequalities, equalities, matrix_inequalities)
+    if problem.objective.is_traced:
+        raise InputError("objective: traced (JAX) coefficients; use ParametricProblem to solve "
+                         "problems whose coefficients are functions of data")
+    problem = problem.with_coefficients(np.asarray(problem.coefficient_vector()))
+    transform = _scaling(problem, scaling)
+    scaled = problem if transform is None else problem.substitute(*transform)
+    scaled, fscale = scaled.normalised(objective=False, constraints=True)
+    relax = MomentRelaxation(scaled, order, sign_symmetry)
+    conic = relax.assemble(np.asarray(scaled.coefficient_vector()))
+    build_time = time.perf_counter() - t0
+    if verbose:
+        print(relax.size)
+    opts = options or SolveOptions()
+    s = _clarabel.settings(opts.solver_options, relax.size)
+    solver = _clarabel.make_solver(conic.q, conic.A, conic.b, conic.cones, s)
+    return finish(problem, relax, conic, _clarabel.run(solver), opts, build_time, transform,
+                  fscale)
+
+
+def _scaling(problem: Problem, scaling: Any) -> tuple[np.ndarray, np.ndarray] | None:
+    n = problem.nvars
+    if scaling is None or scaling is False:
+        return None
+    if isinstance(scaling, str):
+        if scaling != "auto":
+            raise InputError(f"scaling: expected None, 'auto' or (lower, upper), got {scaling!r}")
+        lo, hi = problem.variable_bounds()
+    else:
+        try:
+            lo, hi = (np.asarray(v, np.float64).reshape(n) for v in scaling)
+        except (TypeError, ValueError):
+            raise InputError(f"scaling: expected (lower, upper), two arrays of {n} numbers") \
+                from None
+        if not np.all(np.isfinite(lo) & np.isfinite(hi) & (hi > lo)):
+            raise InputError("scaling: expected finite lower < upper for every variable")
+    ok = np.isfinite(lo) & np.isfinite(hi) & (hi > lo)
+    lo, hi = np.where(ok, lo, -1.0), np.where(ok, hi, 1.0)
+    center, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
+    if np.allclose(center, 0.0, atol=1e-12) and np.allclose(half, 1.0, rtol=1e-12):
+        return None
+    return center, half
+
+
+def _scale(problem: Problem, bound: float) -> float:
+    c = float(np.max(np.abs(np.asarray(problem.objective.coefficients)), initial=0.0))
+    return max(1.0, abs(bound) if np.isfinite(bound) else 0.0, c)
+
+
+def finish(problem: Problem, relax: MomentRelaxation, conic: Conic,
+           sol: _clarabel.ConicSolution, opts: SolveOptions, build_time: float,
+           transform: tuple[np.ndarray, np.ndarray] | None = None,
+           objective_scale: float = 1.0) -> PolyoptResult:
+    """Certificate, extraction and polishing after a Clarabel solve (shared with parametric).
+
+    ``problem`` is in the user's variables x; the relaxation may be in u, x = c + w ∘ u
+    (``transform = (c, w)``), with its objective divided by ``objective_scale``.
+    """
+    t0 = time.perf_counter()
+    n, order = problem.nvars, relax.order
+    empty = np.zeros((0, n))
+    c_, w_ = transform if transform is not None else (np.zeros(n), np.ones(n))
+    common = dict(order=order, size=relax.size, build_time=build_time,
+                  solve_time=sol.solve_time, solver_status=sol.raw_status,
+                  iterations=sol.iterations, moment_exponents=relax.moments,
+                  scaling=(c_ - w_, c_ + w_) if transform is not None else None)
+    y = relax.moment_vector(sol.x) if sol.x.size == relax.free.size else None
+    big = float(np.max(np.abs(y))) if y is not None else np.nan
+    if sol.outcome in ("optimal", "optimal_inaccurate") and not big <= MAX_MOMENT:
+        sol = dataclasses.replace(sol, outcome="numerical_trouble",
+                                  raw_status=sol.raw_status + f" (moments reach {big:.2g})")
+    if sol.outcome not in ("optimal", "optimal_inaccurate"):
+        bound, nxt, msg = {
+            "infeasible": (np.inf, None, "the relaxation is infeasible, so the problem is "
+                           "infeasible"),
+            "unbounded": (-np.inf, order + 1, "the relaxation is unbounded below: no finite "
+                          "bound at this order (a compact feasible set, e.g. a ball "
+                          "constraint, makes the bounds finite)"),
+        }.get(sol.outcome, (np.nan, order + 1,
+                            f"Clarabel stopped with {sol.raw_status}: no reliable bound"
+                            + (" (moments beyond 1e8 mean the relaxation is probably unbounded "
+                               "or badly scaled: add a ball constraint or rescale)"
+                               if big > MAX_MOMENT else "")))
+        return PolyoptResult(bound=bound, certified=False, minimizers=empty, status=sol.outcome,
+                             next_order=nxt, values=np.zeros(0), best_point=None,
+                             best_value=np.nan, gap=np.nan, bound_attained=False,
+                             rank_test=None, message=msg,
+                             certify_time=time.perf_counter() - t0,
+                             moments=np.full(len(relax.moments), np.nan), **common)
+
+    bound = objective_scale * (min(sol.primal_objective, sol.dual_objective) + conic.offset)
+    # flatness is tested from t = d up; for t below the objective's half-degree the rank test
+    # alone does not prove exactness, the attained bound below does
+    d = problem.constraint_half_degree
+    rt = rank_test(relax, y, d, d, opts.rank_tol, opts.min_gap)
+    scale = _scale(problem, bound)
+    f = problem.objective
+
+    def refine(x: np.ndarray) -> np.ndarray:
+        return _polish(problem, x, opts.feasibility_tol) if opts.polish else x
+
+    mins, vals, reason = empty, np.zeros(0), ""
+    extracted_ok = False
+    if rt.passed:
+        ex = extract(relax, y, rt.flat_order, rt.rank, opts.seed)
+        if ex is None:
+            reason = "the rank test passed but the extraction's linear algebra failed"
+        else:
+            raw = c_ + w_ * ex.points
+            pts = np.array([refine(p) for p in raw]).reshape(-1, n)
+            moved = np.linalg.norm(pts - raw, axis=1) / (1 + np.linalg.norm(raw, axis=1))
+            vals = np.asarray(f.evaluate(pts)).reshape(-1)
+            viol = np.array([problem.violation(p) for p in pts])
+            feasible = viol <= opts.feasibility_tol
+            attains = np.abs(vals - bound) <= opts.optimality_tol * scale
+            close = moved <= opts.max_polish_move
+            mins = pts
+            extracted_ok = bool(np.all(feasible & attains & close))
+            if not extracted_ok:
+                bad = int(np.argmin(feasible & attains & close))
+                reason = (f"extracted point {bad} does not certify: violation {viol[bad]:.2e}, "
+                          f"f − bound = {vals[bad] - bound:.2e}, polish moved it "
+                          f"{moved[bad]:.2e}")
+    else:
+        reason = (f"rank test failed (ranks {rt.ranks}, gaps "
+                  f"{ {t: float(f'{g:.3g}') for t, g in rt.gaps.items()} })")
+
+    # best feasible point: the extracted ones, else polished guesses read from the moments
+    cands = list(mins)
+    if not extracted_ok:
+        cands += [refine(c_ + w_ * u) for u in _guesses(relax, y)]
+    cvals = [float(f.evaluate(c)) for c in cands]
+    feas = [problem.violation(c) <= opts.feasibility_tol for c in cands]
+    best_point, best_value = None, np.nan
+    if any(feas):
+        k = int(np.argmin([v if ok else np.inf for v, ok in zip(cvals, feas, strict=False)]))
+        best_point, best_value = np.asarray(cands[k]), cvals[k]
+    gap = best_value - bound
+    below = np.isfinite(gap) and gap < -10 * opts.optimality_tol * scale
+    attained = bool(np.isfinite(gap) and abs(gap) <= opts.optimality_tol * scale)
+    certified = bool(rt.passed and extracted_ok and not below)
+    if certified:
+        msg = (f"global minimum certified at order {order}: rank {rt.rank} flat at t = "
+               f"{rt.flat_order}, {len(mins)} minimiser(s)")
+        mins = _unique_rows(mins, 1e-6)
+        vals = np.asarray(f.evaluate(mins)).reshape(-1)
+    elif below:
+        msg = (f"a feasible point lies {-gap:.3g} below the bound: the solver's bound is not "
+               "reliable (numerical trouble); try solver_options with tighter tolerances")
+        mins, vals = empty, np.zeros(0)
+    else:
+        msg = f"not certified at order {order}: {reason}; try order {order + 1}"
+        if attained:
+            msg += (" (but best_point is feasible and attains the bound: the bound is the "
+                    "global minimum and best_point a global minimiser)")
+        mins, vals = empty, np.zeros(0)
+    return PolyoptResult(
+        bound=float(bound), certified=certified, minimizers=mins, status=sol.outcome,
+        next_order=None if certified else order + 1, values=vals, best_point=best_point,
+        best_value=float(best_value), gap=float(gap), bound_attained=attained and not below,
+        rank_test=rt, message=msg,
+        certify_time=time.perf_counter() - t0, moments=y, **common,
+    )
+
+
+def _guesses(relax: MomentRelaxation, y: np.ndarray) -> list[np.ndarray]:
+    """Candidate points (in the relaxation's variables) read from the moments.
+
+    The first-order moments; the leading eigenvector of the second moments E[x xᵀ] (for a
+    measure on ±x* it is ±x*); and, under sign symmetries, that of each symmetric block of
+    E[x xᵀ] (for a measure on the orbit of one point x* each block is x*_B x*_Bᵀ).
+    """
+    n = relax.nvars
+    first = y[1 : n + 1].copy()
+    second = relax.moment_matrix(y, 1)[1:, 1:]
+    lam, vec = np.linalg.eigh(second)
+    whole = vec[:, -1] * np.sqrt(max(lam[-1], 0.0))  # the orbit ±x* without symmetry blocks
+    if relax.sym.shape[0] == 0:
+        return [first, whole]
+    eye = np.eye(n, dtype=np.int64)
+    odd = symmetry_class(eye, relax.sym) != 0
+    guess = first.copy()
+    pair_class = symmetry_class((eye[:, None, :] + eye[None, :, :]).reshape(-1, n), relax.sym)
+    same = (pair_class.reshape(n, n) == 0) & odd[:, None] & odd[None, :]
+    seen = np.zeros(n, bool)
+    for i in np.nonzero(odd)[0]:
+        if seen[i]:
+            continue
+        block = np.nonzero(same[i])[0]
+        seen[block] = True
+        lam, vec = np.linalg.eigh(second[np.ix_(block, block)])
+        guess[block] = vec[:, -1] * np.sqrt(max(lam[-1], 0.0))
+    return [first, guess, whole]
+
+
+def _unique_rows(pts: np.ndarray, tol: float) -> np.ndarray:
+    out: list[np.ndarray] = []
+    for p in pts:
+        if all(np.linalg.norm(p - q) > tol * (1 + np.linalg.norm(q)) for q in out):
+            out.append(p)
+    return np.array(out).reshape(-1, pts.shape[1])

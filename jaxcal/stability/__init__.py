@@ -1,0 +1,86 @@
+"""Certified-stable radial distortion (DESIGN.md §5; Heller, Henrion, Pajdla, ACCV 2014).
+
+- :mod:`~jaxcal.stability.gram`: Markov–Lukács map from Gram matrices (Clarabel svec) to
+  polynomials non-negative on an interval.
+- :mod:`~jaxcal.stability.families`: radial parts of the camera models as ``(f, g)``.
+- :mod:`~jaxcal.stability.constraints`: the shape-constraint catalogue.
+- :mod:`~jaxcal.stability.system`: constraints as Gram equalities (forced roots divided out).
+- :mod:`~jaxcal.stability.diagnose`: the independent certificate (exact Sturm root counts).
+- :mod:`~jaxcal.stability.radius`: choosing ``r̄`` (image corners, field of view).
+- :mod:`~jaxcal.stability.warm_start`: the Clarabel QP with PSD cones.
+
+Host-side (numpy, Clarabel, exact rationals); nothing here is traced.
+"""
+
+from jaxcal.stability.constraints import (
+    CONSTRAINT_NAMES,
+    DEFAULT_CONSTRAINTS,
+    constraint_polynomial,
+    expand,
+    is_bilinear,
+)
+from jaxcal.stability.diagnose import ConstraintCheck, Diagnosis, check_constraint, diagnose
+from jaxcal.stability.families import (
+    MODEL_NAMES,
+    RadialFamily,
+    radial_coefficients,
+    radial_family,
+    radial_polynomials,
+)
+from jaxcal.stability.gram import MarkovLukacs, gram_polynomial, markov_lukacs, smat, svec
+from jaxcal.stability.radius import (
+    RadiusResult,
+    image_corners,
+    invert_radial_map,
+    radius_from_fov,
+    radius_from_image,
+)
+from jaxcal.stability.system import ConstraintSystem, GramConstraint, build_system
+from jaxcal.stability.warm_start import (
+    CoveringWarmStart,
+    GramBlocks,
+    NonnegativityCertificate,
+    WarmStart,
+    design_matrix,
+    nonnegativity_certificate,
+    warm_start,
+    warm_start_covering_image,
+)
+
+__all__ = [
+    "CONSTRAINT_NAMES",
+    "DEFAULT_CONSTRAINTS",
+    "MODEL_NAMES",
+    "ConstraintCheck",
+    "ConstraintSystem",
+    "Diagnosis",
+    "GramBlocks",
+    "GramConstraint",
+    "MarkovLukacs",
+    "NonnegativityCertificate",
+    "RadialFamily",
+    "RadiusResult",
+    "CoveringWarmStart",
+    "WarmStart",
+    "build_system",
+    "check_constraint",
+    "constraint_polynomial",
+    "design_matrix",
+    "diagnose",
+    "expand",
+    "gram_polynomial",
+    "image_corners",
+    "invert_radial_map",
+    "is_bilinear",
+    "markov_lukacs",
+    "nonnegativity_certificate",
+    "radial_coefficients",
+    "radial_family",
+    "radial_polynomials",
+    "radius_from_fov",
+    "radius_from_image",
+    "smat",
+    "svec",
+    "warm_start",
+    "warm_start_covering_image",
+]

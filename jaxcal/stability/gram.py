@@ -1,0 +1,198 @@
+"""Markov–Lukács parameterisation of polynomials non-negative on an interval.
+
+A univariate polynomial ``p`` of degree ``d`` is non-negative on ``[a, b]`` (``a < b``) if and
+only if (Markov–Lukács theorem; Heller, Henrion, Pajdla, ACCV 2014, and DESIGN.md §5)
+
+- ``d = 2n``:   ``p = s + (x - a)(b - x) t``,  ``s = v_nᵀ S v_n``,  ``t = v_{n-1}ᵀ T v_{n-1}``;
+- ``d = 2n+1``: ``p = (x - a) s + (b - x) t``, ``s = v_nᵀ S v_n``,  ``t = v_nᵀ T v_n``;
+
+with ``v_n = (1, x, …, xⁿ)`` and ``S, T ⪰ 0``. The representation at degree bound ``d`` also
+covers every polynomial of lower degree that is non-negative on ``[a, b]``.
+
+The coefficients of ``p`` are a linear map of the Gram entries. Gram matrices are stored as
+Clarabel's ``svec``: the upper triangle, column by column, off-diagonal entries scaled by √2
+(so that ``svec(X)·svec(Y) = trace(X Y)``). Polynomial coefficients are in ascending powers.
+
+Everything here is plain numpy (host side); ``svec``/``smat`` also accept jax arrays.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from jaxcal._errors import InputError
+
+SQRT2 = math.sqrt(2.0)
+
+
+def svec_size(n: int) -> int:
+    """Length of the svec of an ``n × n`` symmetric matrix: ``n(n+1)/2``."""
+    return n * (n + 1) // 2
+
+
+def svec_side(length: int) -> int:
+    """Side ``n`` of the symmetric matrix whose svec has ``length`` entries."""
+    n = int(round((math.sqrt(8 * length + 1) - 1) / 2))
+    if svec_size(n) != length:
+        raise InputError(f"svec length must be n(n+1)/2 for some n, got {length}")
+    return n
+
+
+def _svec_index(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Row index, column index (row ≤ col) and scale of each svec entry, in Clarabel order."""
+    rows, cols = [], []
+    for j in range(n):
+        for i in range(j + 1):
+            rows.append(i)
+            cols.append(j)
+    rows_a, cols_a = np.array(rows, dtype=int), np.array(cols, dtype=int)
+    scale = np.where(rows_a == cols_a, 1.0, SQRT2)
+    return rows_a, cols_a, scale
+
+
+def svec(X):
+    """Clarabel svec of symmetric ``X`` (..., n, n) → (..., n(n+1)/2): upper triangle by columns,
+    off-diagonal entries times √2. Works on numpy and jax arrays."""
+    n = X.shape[-1]
+    rows, cols, scale = _svec_index(n)
+    return X[..., rows, cols] * scale
+
+
+def smat(v):
+    """Inverse of :func:`svec`: (..., n(n+1)/2) → symmetric (..., n, n). numpy or jax input."""
+    n = svec_side(v.shape[-1])
+    rows, cols, scale = _svec_index(n)
+    # Build with a fixed linear map so that the same code serves numpy and jax arrays.
+    lift = np.zeros((n * n, v.shape[-1]))
+    for k, (i, j, s) in enumerate(zip(rows, cols, scale, strict=True)):
+        lift[i * n + j, k] = 1.0 / s
+        lift[j * n + i, k] = 1.0 / s
+    flat = v @ lift.T
+    return flat.reshape(*v.shape[:-1], n, n)
+
+
+def gram_coefficient_map(n: int) -> np.ndarray:
+    """Matrix ``G`` (2n−1, n(n+1)/2) with ``coeffs(v_{n−1}ᵀ X v_{n−1}) = G · svec(X)``.
+
+    ``n`` is the side of the Gram matrix (``v`` has ``n`` monomials, degree ``n − 1``); the
+    coefficient of ``x^k`` is the sum of the k-th anti-diagonal of ``X``.
+    """
+    rows, cols, scale = _svec_index(n)
+    G = np.zeros((max(2 * n - 1, 1), svec_size(n)))
+    for k, (i, j, s) in enumerate(zip(rows, cols, scale, strict=True)):
+        # diagonal entry contributes once; an off-diagonal pair contributes 2·X_ij = √2·svec.
+        G[i + j, k] = 1.0 if i == j else 2.0 / s
+    return G
+
+
+def _poly_mul_matrix(mult: np.ndarray, n_in: int) -> np.ndarray:
+    """Matrix of ``c ↦ coeffs(mult · c)`` for ascending coefficient vectors of length ``n_in``."""
+    out = np.zeros((n_in + len(mult) - 1, n_in))
+    for j in range(n_in):
+        out[j : j + len(mult), j] = mult
+    return out
+
+
+@dataclasses.dataclass(frozen=True)
+class MarkovLukacs:
+    """Linear map from Gram matrices to the coefficients of a polynomial ≥ 0 on ``[a, b]``.
+
+    ``coeffs(p) = matrix @ concatenate([svec(S), svec(T)])``.
+
+    Attributes:
+      degree: degree bound ``d`` of ``p``.
+      a, b: the interval.
+      sizes: sides of the Gram blocks ``(side_S, side_T)``; ``side_T`` is 0 for ``d = 0``.
+      matrix: (d + 1, svec_size(side_S) + svec_size(side_T)).
+    """
+
+    degree: int
+    a: float
+    b: float
+    sizes: tuple[int, int]
+    matrix: np.ndarray
+
+    @property
+    def n_gram(self) -> int:
+        """Number of svec entries of S and T together."""
+        return svec_size(self.sizes[0]) + svec_size(self.sizes[1])
+
+    def split(self, gram: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Split a stacked svec vector into the matrices ``(S, T)`` (T is 0×0 for d = 0)."""
+        ns = svec_size(self.sizes[0])
+        S = smat(np.asarray(gram[:ns]))
+        T = smat(np.asarray(gram[ns:])) if self.sizes[1] else np.zeros((0, 0))
+        return S, T
+
+
+def markov_lukacs(degree: int, a: float = 0.0, b: float = 1.0) -> MarkovLukacs:
+    """Markov–Lukács map for polynomials of degree ≤ ``degree`` non-negative on ``[a, b]``.
+
+    Args:
+      degree: d ≥ 0.
+      a, b: interval ends, ``a < b``, finite.
+
+    Returns:
+      A :class:`MarkovLukacs` whose ``matrix`` maps ``(svec S, svec T)`` to ascending
+      coefficients of ``p`` (length d + 1).
+    """
+    if int(degree) != degree or degree < 0:
+        raise InputError(f"degree must be a non-negative integer, got {degree!r}")
+    a, b = float(a), float(b)
+    if not (math.isfinite(a) and math.isfinite(b) and a < b):
+        raise InputError(f"interval [a, b] must be finite with a < b, got [{a}, {b}]")
+    d = int(degree)
+    if d == 0:
+        return MarkovLukacs(0, a, b, (1, 0), np.ones((1, 1)))
+    half = d // 2
+    if d % 2 == 0:
+        side_s, side_t = half + 1, half
+        mult_s = np.array([1.0])
+        mult_t = np.array([-a * b, a + b, -1.0])  # (x − a)(b − x)
+    else:
+        side_s = side_t = half + 1
+        mult_s = np.array([-a, 1.0])  # x − a
+        mult_t = np.array([b, -1.0])  # b − x
+    Ms = _poly_mul_matrix(mult_s, 2 * side_s - 1) @ gram_coefficient_map(side_s)
+    Mt = _poly_mul_matrix(mult_t, 2 * side_t - 1) @ gram_coefficient_map(side_t)
+    M = np.zeros((d + 1, Ms.shape[1] + Mt.shape[1]))
+    M[: Ms.shape[0], : Ms.shape[1]] = Ms
+    M[: Mt.shape[0], Ms.shape[1] :] = Mt
+    return MarkovLukacs(d, a, b, (side_s, side_t), M)
+
+
+def gram_polynomial(S: np.ndarray, T: np.ndarray, a: float, b: float) -> np.ndarray:
+    """Coefficients (ascending) of the Markov–Lukács polynomial built from ``S`` and ``T``.
+
+    The parity follows the shapes: ``T`` one smaller than ``S`` gives the even form
+    ``s + (x − a)(b − x) t``, equal sides the odd form ``(x − a)s + (b − x)t``. Computed by
+    direct polynomial products (no svec), so it is an independent check of
+    :func:`markov_lukacs`.
+    """
+    S, T = np.asarray(S, float), np.asarray(T, float)
+
+    def quad(X):
+        n = X.shape[0]
+        c = np.zeros(max(2 * n - 1, 1))
+        for i in range(n):
+            for j in range(n):
+                c[i + j] += X[i, j]
+        return c
+
+    s = quad(S)
+    if T.size == 0:
+        return s
+    t = quad(T)
+    if T.shape[0] == S.shape[0] - 1:
+        return np.polynomial.polynomial.polyadd(
+            s, np.polynomial.polynomial.polymul([-a * b, a + b, -1.0], t)
+        )
+    if T.shape[0] == S.shape[0]:
+        return np.polynomial.polynomial.polyadd(
+            np.polynomial.polynomial.polymul([-a, 1.0], s),
+            np.polynomial.polynomial.polymul([b, -1.0], t),
+        )
+    raise InputError(f"T must have side {S.shape[0]} or {S.shape[0] - 1}, got {T.shape[0]}")

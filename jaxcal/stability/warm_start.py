@@ -1,0 +1,551 @@
+"""Warm start: the linearised distortion fit under Gram constraints, solved by Clarabel.
+
+With the intrinsics and poses fixed, let ``p_i`` be the undistorted normalised points (from the
+poses) and ``û_i`` the observed normalised distorted points (``K⁻¹ q_i``). The radial model
+``û = L(x) p`` with ``L = f/g`` gives the residual (DESIGN.md §5, pipeline step 3)
+
+    ρ_i = w_i · ( g(x_i) (û_i − o_i) − f(x_i) p_i ) ∈ ℝ²,
+
+linear in the radial coefficients ``k = (a1 … an, b1 … bm)`` (``o_i``: the non-radial part of
+the distortion at ``p_i``, held fixed; 0 by default). For ``fisheye`` the input point is
+``θ_i · p_i/|p_i|`` (``x_i = θ_i``); for ``division`` (whose certified map is the
+undistortion) the roles swap: ``g(x_i) p_i − û_i`` with ``x_i = |û_i|``.
+
+Minimising ``½ Σ |ρ_i|²`` subject to the Markov–Lukács equalities of
+:mod:`jaxcal.stability.system` and ``S_j, T_j ⪰ 0`` is a convex QP with PSD cones; Clarabel
+takes the quadratic objective directly (no Schur complement / epigraph LMI).
+
+**Bilinear constraints** (``injective``, ``increasing``, ``decreasing`` for rational models)
+are not convex in ``k``. They are handled by a local method that keeps every iterate feasible:
+
+1. the fit with the affine constraints only; if it already satisfies the bilinear ones (checked
+   by a Gram feasibility solve at fixed ``k``) it is returned;
+2. otherwise a feasible start: the denominator is fixed (at that fit's ``g`` when it stays
+   above ``HEALTHY_DENOMINATOR`` on the interval, else ``g = 1``) and the numerator solved —
+   with ``g`` fixed every constraint is affine in ``f``;
+3. sequential convex steps: each bilinear constraint is linearised at the current point
+   (``P(f,g) = P(f0,g) + P(f,g0) − P(f0,g0) + B(f−f0, g−g0)``, the last term dropped), the
+   convex QP solved jointly in ``(f, g)``, and the step halved until the true constraints hold
+   (with half the margin, checked by a Gram feasibility solve). The objective is convex, so
+   every accepted step decreases it.
+
+The result is feasible and locally improved, not a global optimum of the non-convex problem
+(a moment relaxation through ``jaxcal.polyopt`` would be the route to a global answer; it is
+not used here). The constrained refinement on the true reprojection error comes after.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+
+import numpy as np
+
+from jaxcal._errors import InputError
+from jaxcal.stability import _clarabel
+from jaxcal.stability.constraints import expand, is_bilinear
+from jaxcal.stability.diagnose import Diagnosis, diagnose
+from jaxcal.stability.families import (
+    RadialFamily,
+    model_length,
+    radial_coefficients,
+    radial_family,
+    radial_indices,
+)
+from jaxcal.stability.gram import markov_lukacs, smat, svec_size
+from jaxcal.stability.system import ConstraintSystem, build_system
+
+HEALTHY_DENOMINATOR = 0.05  # min of g on [0, r̄] (g(0) = 1) to start the bilinear fit from it
+MAX_BACKTRACK = 12
+
+
+@dataclasses.dataclass(frozen=True)
+class GramBlocks:
+    """Gram matrices of one constraint (in the scaled variable ``x = t/t̄``, see
+    :mod:`jaxcal.stability.system`): ``ĥ − margin = ML(svec S, svec T)``."""
+
+    name: str
+    S: np.ndarray
+    T: np.ndarray
+    min_eigenvalue: float
+
+
+@dataclasses.dataclass(frozen=True)
+class WarmStart:
+    """Result of :func:`warm_start`.
+
+    Attributes:
+      coefficients: (n + m,) radial coefficients ``(a1 … an, b1 … bm)``.
+      model_coefficients: the model's full vector with the radial entries replaced (other
+        entries, e.g. OpenCV's p1 p2, from ``coeffs0`` or 0).
+      gram: Gram matrices of the last solve, one entry per constraint block.
+      status: Clarabel status of the last solve; solved: whether it was Solved/AlmostSolved.
+      objective: ``½ Σ |ρ_i|²`` at the result.
+      unconstrained_objective: the same for the unconstrained least-squares fit (reference).
+      bilinear_steps: conic solves spent on bilinear constraints (0: none was needed).
+      certified: the independent :func:`diagnose` passes on ``[0, r_max]``.
+      diagnosis: that diagnosis.
+      solve_time_s: total Clarabel solve time (its own clock).
+    """
+
+    coefficients: np.ndarray
+    model_coefficients: np.ndarray
+    gram: tuple[GramBlocks, ...]
+    status: str
+    solved: bool
+    objective: float
+    unconstrained_objective: float
+    bilinear_steps: int
+    certified: bool
+    diagnosis: Diagnosis
+    solve_time_s: float
+
+
+def design_matrix(
+    family: RadialFamily, p, u_hat, offset=None, weights=None
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(A, c)`` with residuals ``ρ = A k − c`` stacked as (2N,) (x then y per point).
+
+    Args:
+      family: radial family.
+      p: (N, 2) undistorted normalised points (or (N, 3) camera-frame points, needed for
+        fisheye rays past 90°).
+      u_hat: (N, 2) observed normalised distorted points.
+      offset: (N, 2) non-radial part of the distortion held fixed (default 0).
+      weights: (N,) residual weights (default 1).
+    """
+    p = np.asarray(p, float)
+    u = np.asarray(u_hat, float)
+    N = u.shape[0]
+    if u.ndim != 2 or u.shape[1] != 2 or p.ndim != 2 or p.shape[0] != N or p.shape[1] not in (2, 3):
+        raise InputError(f"p must be (N, 2) or (N, 3) and u_hat (N, 2), got {p.shape}, {u.shape}")
+    if not (np.all(np.isfinite(p)) and np.all(np.isfinite(u))):
+        raise InputError("p and u_hat must be finite")
+    if p.shape[1] == 3:
+        if family.argument == "theta":
+            rho = np.hypot(p[:, 0], p[:, 1])
+            theta = np.arctan2(rho, p[:, 2])
+            unit = np.where(rho[:, None] > 0, p[:, :2] / np.where(rho > 0, rho, 1.0)[:, None], 0.0)
+            p_in = theta[:, None] * unit
+        else:
+            if np.any(p[:, 2] <= 0):
+                raise InputError("camera-frame points must have Z > 0 for pinhole models")
+            p_in = p[:, :2] / p[:, 2:3]
+    elif family.argument == "theta":
+        rho = np.hypot(p[:, 0], p[:, 1])
+        scale = np.where(rho > 0, np.arctan(rho) / np.where(rho > 0, rho, 1.0), 1.0)
+        p_in = p * scale[:, None]
+    else:
+        p_in = p
+    if offset is not None:
+        o = np.asarray(offset, float)
+        if o.shape != u.shape:
+            raise InputError(f"offset must have shape {u.shape}, got {o.shape}")
+        u = u - o
+    w = np.ones(N) if weights is None else np.asarray(weights, float)
+    if w.shape != (N,) or np.any(w < 0) or not np.all(np.isfinite(w)):
+        raise InputError(f"weights must be (N,) = ({N},) non-negative, got shape {w.shape}")
+    if family.argument == "r_d":  # division: g(|û|) p − f û, f = 1
+        src, dst = u, p_in
+    else:
+        src, dst = p_in, u
+    x = np.hypot(src[:, 0], src[:, 1])
+    t = x**family.power
+    pw_f = t[:, None] ** np.arange(1, family.n + 1)[None, :]
+    pw_g = t[:, None] ** np.arange(1, family.m + 1)[None, :]
+    # ρ = (g·dst − f·src) w = (dst − src) w + Σ b_j t^j dst w − Σ a_i t^i src w
+    blocks = []
+    for c in range(2):
+        blocks.append(np.concatenate([-pw_f * src[:, c : c + 1], pw_g * dst[:, c : c + 1]], axis=1))
+    A = np.stack(blocks, axis=1).reshape(2 * N, family.n_radial) * np.repeat(w, 2)[:, None]
+    c = -((dst - src) * w[:, None]).reshape(2 * N)
+    return A, c
+
+
+class _Problem:
+    """The least-squares data of a warm start, shared by its subproblems.
+
+    Variables of each conic subproblem: ``x = (κ, y, gram)`` with ``k = D κ``
+    (``D = diag(t̄^−deg)``, so ``κ`` are the coefficients in ``t/t̄``), ``y = w R (κ − κ_ls)``
+    (``A D = Q R``; ``κ_ls`` the unconstrained least-squares solution) and objective ``½|y|²``
+    = ``w²`` × (the fit's objective − its unconstrained minimum). Lifting the residual keeps
+    the conditioning of ``R`` rather than of ``RᵀR`` (rational design matrices reach
+    condition numbers ~1e8); the weight ``w`` is chosen so that the optimum is of order one,
+    because Clarabel's absolute gap tolerance would otherwise stop far from it.
+    """
+
+    def __init__(self, family: RadialFamily, A, c, t_max: float, opts):
+        self.family = family
+        self.A, self.c = A, c
+        self.nk = family.n_radial
+        self.col_scale = t_max ** -np.concatenate(
+            [np.arange(1, family.n + 1), np.arange(1, family.m + 1)]
+        ).astype(float)
+        As = A * self.col_scale[None, :]
+        _, self.R = np.linalg.qr(As)
+        self.kappa_ls = np.linalg.lstsq(As, c, rcond=None)[0]
+        self.k_ls = self.kappa_ls * self.col_scale
+        self.obj_ls = self.objective(self.k_ls)
+        self.opts = opts
+        self.solve_time = 0.0
+
+    def objective(self, k) -> float:
+        r = self.A @ k - self.c
+        return 0.5 * float(r @ r)
+
+    def solve(self, system: ConstraintSystem, k_fixed, free, weight: float):
+        nk = self.nk
+        nx = 2 * nk + system.n_gram
+        P = np.zeros((nx, nx))
+        P[nk : 2 * nk, nk : 2 * nk] = np.eye(nk)
+        R0 = np.zeros((nk, nx))
+        R0[:, :nk] = weight * self.R
+        R0[:, nk : 2 * nk] = -np.eye(nk)
+        rows, rhs, psd = [R0], [weight * self.R @ self.kappa_ls], []
+        off = 2 * nk
+        for blk in system.blocks:
+            # e + E D κ − margin δ0 − ML gram = 0
+            R = np.zeros((blk.degree + 1, nx))
+            R[:, :nk] = blk.E * self.col_scale[None, :]
+            R[:, off : off + blk.ml.n_gram] = -blk.ml.matrix
+            r = -blk.e.copy()
+            r[0] += system.margin
+            rows.append(R)
+            rhs.append(r)
+            psd.append((off, blk.ml.sizes[0]))
+            if blk.ml.sizes[1]:
+                psd.append((off + svec_size(blk.ml.sizes[0]), blk.ml.sizes[1]))
+            off += blk.ml.n_gram
+        fixed = np.flatnonzero(~np.asarray(free, bool))
+        if fixed.size:
+            R = np.zeros((fixed.size, nx))
+            R[np.arange(fixed.size), fixed] = 1.0
+            rows.append(R)
+            rhs.append(np.asarray(k_fixed, float)[fixed] / self.col_scale[fixed])
+        sol = _clarabel.solve(
+            P, np.zeros(nx), np.concatenate(rows, axis=0), np.concatenate(rhs), psd, self.opts
+        )
+        self.solve_time += sol.solve_time_s
+        k = sol.x[:nk] * self.col_scale
+        grams = []
+        off = 2 * nk
+        for blk in system.blocks:
+            g = sol.x[off : off + blk.ml.n_gram]
+            ns = svec_size(blk.ml.sizes[0])
+            S = smat(g[:ns])
+            T = smat(g[ns:]) if blk.ml.sizes[1] else np.zeros((0, 0))
+            lam = min(np.linalg.eigvalsh(S)[0], np.linalg.eigvalsh(T)[0] if T.size else np.inf)
+            grams.append(GramBlocks(blk.name, S, T, float(lam)))
+            off += blk.ml.n_gram
+        return k, tuple(grams), sol
+
+    def solve_scaled(self, system: ConstraintSystem, k_fixed, free, max_passes: int = 4):
+        """Solve, re-weighting the objective until its optimum is of order one."""
+        weight = 1.0 / max(float(np.linalg.norm(self.c)), 1e-300)
+        for _ in range(max_passes):
+            k, grams, sol = self.solve(system, k_fixed, free, weight)
+            if not sol.solved:
+                return k, grams, sol
+            excess = weight**2 * max(self.objective(k) - self.obj_ls, 0.0)
+            if excess >= 1e-2 or weight**2 * float(self.c @ self.c) > 1e16:
+                break
+            weight /= np.sqrt(max(excess, 1e-6))
+        return k, grams, sol
+
+
+def warm_start(
+    model: str,
+    p,
+    u_hat,
+    r_max: float,
+    constraints: str | Sequence[str] | None = None,
+    *,
+    n: int | None = None,
+    m: int | None = None,
+    coeffs0=None,
+    offset=None,
+    weights=None,
+    margin: float = 1e-6,
+    max_bilinear_steps: int = 20,
+    rel_tol: float = 1e-6,
+    solver_settings: dict | None = None,
+) -> WarmStart:
+    """Linearised, Gram-constrained distortion fit with K and poses fixed.
+
+    Args:
+      model: model name (``docs/conventions.md``); n, m: degrees for rational/polynomial.
+      p: (N, 2) undistorted normalised points, or (N, 3) camera-frame points.
+      u_hat: (N, 2) observed normalised distorted points ``K⁻¹ q``.
+      r_max: interval end in the radial argument (r; θ for fisheye; r_d for division),
+        e.g. from :func:`jaxcal.stability.radius_from_image`.
+      constraints: catalogue names/aliases (default ``stable``).
+      coeffs0: the model's current coefficient vector (non-radial entries are copied to the
+        result). Default zeros.
+      offset: (N, 2) non-radial distortion at ``p`` held fixed (e.g. OpenCV tangential terms).
+      weights: (N,) residual weights.
+      margin: relative margin of each reduced constraint polynomial (keeps the certificate
+        strict after the solver's tolerance).
+      max_bilinear_steps, rel_tol: budget of sequential convex steps and their stopping rule
+        (relative objective decrease) for bilinear constraints.
+      solver_settings: Clarabel settings overrides (e.g. ``{"tol_gap_rel": 1e-10}``).
+
+    Returns:
+      :class:`WarmStart`. ``certified`` comes from :func:`diagnose` on the result, not from
+      the Gram matrices.
+    """
+
+    family = radial_family(model, n, m)
+    nk = family.n_radial
+    full_len = model_length(model, family)
+    if coeffs0 is None:
+        coeffs0 = np.zeros(full_len)
+    radial_coefficients(model, coeffs0, n, m)
+    coeffs0 = np.asarray(coeffs0, float).reshape(-1)
+    r_max = float(r_max)
+    if not (np.isfinite(r_max) and r_max > 0):
+        raise InputError(f"r_max must be positive and finite, got {r_max!r}")
+    if margin < 0:
+        raise InputError(f"margin must be ≥ 0, got {margin}")
+    names = expand(constraints)
+    A, c = design_matrix(family, p, u_hat, offset, weights)
+    if A.shape[0] < nk:
+        raise InputError(f"need at least {nk} residuals for {nk} coefficients, got {A.shape[0]}")
+    prob = _Problem(
+        family, A, c, r_max**family.power, _clarabel.settings(**(solver_settings or {}))
+    )
+    all_free = np.ones(nk, bool)
+    none_free = np.zeros(nk, bool)
+
+    def feasible_at(k, margin=margin):
+        sysk = build_system(family, names, r_max, margin=margin, k_fixed=k, free=none_free)
+        if sysk.infeasible:
+            return None
+        _, grams, sol = prob.solve(sysk, k, none_free, 1.0)
+        return grams if sol.status == "Solved" else None
+
+    affine = [nm for nm in names if not is_bilinear(nm, family)]
+    bilinear = [nm for nm in names if is_bilinear(nm, family)]
+    system = build_system(family, affine, r_max, margin=margin)
+    if system.infeasible:
+        raise InputError(f"constraints {system.infeasible} cannot hold for any coefficients")
+    k, bilinear_steps = prob.k_ls, 0
+    grams = feasible_at(k)  # the unconstrained fit may already satisfy everything
+    status, ok = "Solved", grams is not None
+    if grams is None:
+        k, grams, sol = prob.solve_scaled(system, k, all_free)
+        status, ok = sol.status, sol.solved
+        if bilinear and ok:
+            g_fixed = feasible_at(k)
+            if g_fixed is not None:
+                grams = g_fixed
+            else:
+                k, grams, status, ok, bilinear_steps = _bilinear_fit(
+                    prob,
+                    model,
+                    family,
+                    names,
+                    k,
+                    coeffs0,
+                    r_max,
+                    margin,
+                    max_bilinear_steps,
+                    rel_tol,
+                    n,
+                    m,
+                    feasible_at,
+                )
+    full = _full(model, family, coeffs0, k)
+    diag = diagnose(model, full, r_max, names, n=n, m=m)
+    return WarmStart(
+        coefficients=k,
+        model_coefficients=full,
+        gram=grams,
+        status=status,
+        solved=bool(ok),
+        objective=prob.objective(k),
+        unconstrained_objective=prob.obj_ls,
+        bilinear_steps=bilinear_steps,
+        certified=bool(diag.stable),
+        diagnosis=diag,
+        solve_time_s=prob.solve_time,
+    )
+
+
+def _bilinear_fit(
+    prob, model, family, names, k, coeffs0, r_max, margin, max_iter, rel_tol, n, m, feasible_at
+):
+    """Feasible start by one numerator solve at fixed denominator, then sequential convex
+    steps with backtracking (see the module docstring). Returns
+    ``(k, grams, status, ok, iterations)``."""
+    nk = family.n_radial
+    num = np.zeros(nk, bool)
+    num[: family.n] = True
+    starts = []
+    chk = diagnose(model, _full(model, family, coeffs0, k), r_max, ["no_pole"], n=n, m=m)
+    if chk.stable and chk.check("no_pole").min_value >= HEALTHY_DENOMINATOR:
+        starts.append(k.copy())
+    starts.append(np.concatenate([k[: family.n], np.zeros(family.m)]))
+    status = "NotRun"
+    for kk in starts:
+        sysk = build_system(family, names, r_max, margin=margin, k_fixed=kk, free=num)
+        if sysk.infeasible:
+            status = "Infeasible"
+            continue
+        k0, grams, sol = prob.solve_scaled(sysk, kk, num)
+        status = sol.status
+        if sol.status == "Solved":
+            break
+    else:
+        return k, (), status, False, 0
+    obj0 = prob.objective(k0)
+    all_free = np.ones(nk, bool)
+    steps = 1
+    for _ in range(max_iter):
+        sysl = build_system(family, names, r_max, margin=margin, linearize_at=k0)
+        kt, _, sol = prob.solve_scaled(sysl, k0, all_free)
+        steps += 1
+        if not sol.solved or prob.objective(kt) >= obj0 * (1.0 - rel_tol):
+            break
+        alpha, accepted = 1.0, None
+        for _ in range(MAX_BACKTRACK):
+            kc = k0 + alpha * (kt - k0)
+            accepted = feasible_at(kc, 0.5 * margin)
+            if accepted is not None:
+                break
+            alpha *= 0.5
+        if accepted is None:
+            break
+        obj = prob.objective(kc)
+        k0, grams = kc, accepted
+        done = obj0 - obj <= rel_tol * max(obj, 1e-300)
+        obj0 = obj
+        if done:
+            break
+    return k0, grams, "Solved", True, steps
+
+
+def _full(model: str, family: RadialFamily, coeffs0: np.ndarray, k: np.ndarray) -> np.ndarray:
+    out = coeffs0.astype(float).copy()
+    out[radial_indices(model, family)] = k
+    return out
+
+
+@dataclasses.dataclass(frozen=True)
+class NonnegativityCertificate:
+    """Result of :func:`nonnegativity_certificate`: Clarabel status, feasibility, Gram
+    matrices (``p = ML(S, T)`` on ``[a, b]``) and their smallest eigenvalue."""
+
+    status: str
+    feasible: bool
+    infeasible: bool
+    S: np.ndarray
+    T: np.ndarray
+    min_eigenvalue: float
+
+
+def nonnegativity_certificate(
+    p, a: float, b: float, solver_settings: dict | None = None
+) -> NonnegativityCertificate:
+    """Look for Markov–Lukács Gram matrices proving ``p ≥ 0`` on ``[a, b]`` (Clarabel).
+
+    Args:
+      p: ascending coefficients of a fixed polynomial.
+      a, b: the interval.
+
+    Returns:
+      :class:`NonnegativityCertificate`; ``infeasible`` is Clarabel's verdict that no
+      ``S, T ⪰ 0`` exist (``p`` is negative somewhere on ``[a, b]``).
+    """
+    p = np.asarray(p, float).reshape(-1)
+    if p.size == 0 or not np.all(np.isfinite(p)):
+        raise InputError(f"p must be a non-empty finite coefficient vector, got {p!r}")
+    ml = markov_lukacs(p.size - 1, a, b)
+    ns = svec_size(ml.sizes[0])
+    psd = [(0, ml.sizes[0])] + ([(ns, ml.sizes[1])] if ml.sizes[1] else [])
+    opts = _clarabel.settings(**(solver_settings or {}))
+    sol = _clarabel.solve(None, np.zeros(ml.n_gram), ml.matrix, p, psd, opts)
+    S, T = ml.split(sol.x)
+    lam = min(np.linalg.eigvalsh(S)[0], np.linalg.eigvalsh(T)[0] if T.size else np.inf)
+    return NonnegativityCertificate(
+        status=sol.status,
+        feasible=sol.status == "Solved",
+        infeasible=sol.status in _clarabel.INFEASIBLE,
+        S=S,
+        T=T,
+        min_eigenvalue=float(lam),
+    )
+
+
+@dataclasses.dataclass(frozen=True)
+class CoveringWarmStart:
+    """Result of :func:`warm_start_covering_image`: the last warm start, the certified radius
+    ``r_max`` (≥ the image corners' radius under the result when ``covered``), the corners'
+    radius under the result, and the radii tried."""
+
+    warm_start: WarmStart
+    r_max: float
+    corner_radius: float | None
+    covered: bool
+    radii_tried: tuple[float, ...]
+
+
+def warm_start_covering_image(
+    model: str,
+    p,
+    u_hat,
+    K,
+    image_size,
+    constraints: str | Sequence[str] | None = None,
+    *,
+    r_max0: float | None = None,
+    grow: float = 1.05,
+    max_rounds: int = 6,
+    corners: str = "extent",
+    **kwargs,
+) -> CoveringWarmStart:
+    """Warm start whose certified interval covers the image corners (DESIGN.md §5, "Choosing
+    r̄"): fit on ``[0, r̄]``, undistort the corners with the result, and if they need a larger
+    radius set ``r̄ ← grow · r_corners`` and refit, until covered or ``max_rounds``.
+
+    Args:
+      model, p, u_hat, constraints, kwargs: as :func:`warm_start`.
+      K, image_size, corners: as :func:`jaxcal.stability.radius_from_image`.
+      r_max0: first radius (default: ``grow`` × the largest radius of the data, i.e. of ``p``
+        for pinhole models, ``θ`` for fisheye, ``|û|`` for division).
+    """
+    from jaxcal.stability.radius import radius_from_image
+
+    family = radial_family(model, kwargs.get("n"), kwargs.get("m"))
+    if r_max0 is None:
+        src = np.asarray(u_hat if family.argument == "r_d" else p, float)
+        if src.shape[-1] == 3:
+            rho = np.hypot(src[:, 0], src[:, 1])
+            x = np.arctan2(rho, src[:, 2]) if family.argument == "theta" else rho / src[:, 2]
+        else:
+            x = np.hypot(src[:, 0], src[:, 1])
+            if family.argument == "theta":
+                x = np.arctan(x)
+        r_max0 = grow * float(np.max(x))
+    r_bar = float(r_max0)
+    tried: list[float] = []
+    ws, rc = None, None
+    for _ in range(max_rounds):
+        tried.append(r_bar)
+        ws = warm_start(model, p, u_hat, r_bar, constraints, **kwargs)
+        rad = radius_from_image(
+            model,
+            ws.model_coefficients,
+            K,
+            image_size,
+            n=kwargs.get("n"),
+            m=kwargs.get("m"),
+            corners=corners,
+        )
+        rc = rad.r_max
+        if rc is not None and rc <= r_bar:
+            return CoveringWarmStart(ws, r_bar, rc, True, tuple(tried))
+        # not reached: the branch folds inside; certify further out so the fold is pushed away
+        r_bar = grow * (rc if rc is not None else max(r_bar, rad.branch_end or r_bar))
+        if family.argument == "theta":
+            r_bar = min(r_bar, np.pi)
+    return CoveringWarmStart(ws, tried[-1], rc, False, tuple(tried))
