@@ -180,12 +180,13 @@ def calibrate(
     res = fit(obs.object_points, obs.image_points, jnp.asarray(base_w), size, jnp.asarray(tie),
               jnp.asarray(1.0), options)
     refine = core.jitted_refine(model)
-    cov_fn = core.jitted_covariance(model)
     total_iters = int(res.iterations)
+    weights = base_w
 
-    def residuals(r):
-        return np.asarray(cov_fn(r.theta, r.R, r.t, obs.object_points, obs.image_points,
-                                 jnp.asarray(base_w), jnp.asarray(tie))[1])
+    def residuals(r, w):
+        # unweighted residuals of the points in use (every weight in use is > 0)
+        rr = np.asarray(r.residuals).reshape(w.shape + (2,))
+        return np.where(w[..., None] > 0, rr / np.sqrt(np.where(w > 0, w, 1.0))[..., None], 0.0)
 
     rejected: list[tuple[str, int]] = []
     use = mask.copy()
@@ -193,13 +194,13 @@ def calibrate(
         weights = use.astype(np.float64)
         if loss != "linear":
             for _ in range(irls_rounds):
-                weights = _robust_weights(residuals(res), use, loss, loss_scale_px)
+                weights = _robust_weights(residuals(res, weights), use, loss, loss_scale_px)
                 res = refine(res.theta, res.R, res.t, obs.object_points, obs.image_points,
                              jnp.asarray(weights), jnp.asarray(tie), options)
                 total_iters += int(res.iterations)
         if reject_outliers is None:
             break
-        e = np.linalg.norm(residuals(res), axis=-1)
+        e = np.linalg.norm(residuals(res, weights), axis=-1)
         sigma = np.median(e[use]) / np.sqrt(2 * np.log(2))  # Rayleigh median → σ
         bad = use & (e > reject_outliers * sigma)
         if not bad.any():
@@ -210,20 +211,20 @@ def calibrate(
         if np.any(use.sum(axis=1) < 4):
             v = int(np.argmin(use.sum(axis=1)))
             raise InputError(f"{names[v]}: fewer than 4 points left after outlier rejection")
+        weights = use.astype(np.float64)
         res = refine(res.theta, res.R, res.t, obs.object_points, obs.image_points,
-                     jnp.asarray(use.astype(np.float64)), jnp.asarray(tie), options)
+                     jnp.asarray(weights), jnp.asarray(tie), options)
         total_iters += int(res.iterations)
-        base_w = use.astype(np.float64)
 
-    return _result(model, (w_img, h_img), obs, names, res, tie, use, rejected, total_iters,
-                   cov_fn, time.perf_counter() - t_start)
+    r = residuals(res, weights)
+    return _result(model, (w_img, h_img), names, res, r, tie, use, rejected, total_iters,
+                   time.perf_counter() - t_start)
 
 
-def _result(model, image_size, obs, names, res, tie, use, rejected, iters, cov_fn, elapsed):
-    w = jnp.asarray(use.astype(np.float64))
-    S, r = cov_fn(res.theta, res.R, res.t, obs.object_points, obs.image_points, w, jnp.asarray(tie))
-    r = np.asarray(r)
-    S = np.asarray(S)
+def _result(model, image_size, names, res, r, tie, use, rejected, iters, elapsed):
+    # covariance from the (weighted) normal matrix of the last solve: for a robust loss this is
+    # the usual IRLS approximation
+    S = np.asarray(res.reduced)
     tie_np = np.asarray(tie)
     free = np.any(tie_np != 0, axis=0)
     n_pts = int(use.sum())
@@ -235,6 +236,7 @@ def _result(model, image_size, obs, names, res, tie, use, rejected, iters, cov_f
     dof = 2 * n_pts - int(free.sum()) - 6 * n_views
     sigma2 = ssr / max(dof, 1)
     status_code = int(res.status)
+    res_theta = res.theta
     status = lm.STATUS_NAMES.get(status_code, "failed")
     try:
         cov_z = np.linalg.inv(S)

@@ -35,6 +35,8 @@ class FitResult(NamedTuple):
     iterations: Array
     status: Array
     theta_init: Array
+    reduced: Array  # (P, P) undamped reduced normal matrix at the solution
+    residuals: Array  # (V, N, 2) weighted residuals √w·(projected − observed), pixels
 
 
 def camera_from_theta(model: LensModel, theta: Array) -> Camera:
@@ -168,7 +170,8 @@ def fit_arrays(
     status = jnp.where(
         ~finite_in, lm.NON_FINITE, jnp.where(n_views < 3, lm.DEGENERATE, res.status)
     ).astype(res.status.dtype)
-    return FitResult(res.theta, res.R, res.t, res.cost, res.iterations, status, th_init)
+    return FitResult(res.theta, res.R, res.t, res.cost, res.iterations, status, th_init,
+                     res.reduced, res.residuals.reshape(obs_q.shape))
 
 
 @functools.cache
@@ -192,21 +195,3 @@ def jitted_fit_batch(model: LensModel):
 @functools.cache
 def jitted_refine(model: LensModel):
     return jax.jit(lambda th, R, t, o, q, w, tie, opt: refine(model, th, R, t, o, q, w, tie, opt))
-
-
-@functools.cache
-def jitted_covariance(model: LensModel):
-    """Jitted undamped reduced normal matrix ``S`` (P, P) and per-view residuals at a solution."""
-
-    def f(theta, R, t, o, q, w, tie):
-        data = ViewData(o, q, w)
-        view_mask = jnp.any(w > 0, axis=-1)
-        res_fn = make_residual(model)
-        U, W, V, *_ = lm.normal_blocks(res_fn, theta, R, t, data, tie, view_mask)
-        free = jnp.any(tie != 0, axis=0)
-        S = lm.reduced_matrix(U, W, V, free)
-        unweighted = ViewData(o, q, (w > 0).astype(w.dtype))
-        r = jax.vmap(lambda Ri, ti, di: res_fn(theta, Ri, ti, di))(R, t, unweighted)
-        return S, r.reshape(o.shape[0], o.shape[1], 2)
-
-    return jax.jit(f)

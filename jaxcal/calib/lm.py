@@ -33,6 +33,7 @@ MAX_STEPS = 1
 NON_FINITE = 2
 STALLED = 3
 DEGENERATE = 4
+N_POLISH = 2
 STATUS_NAMES = {CONVERGED: "converged", MAX_STEPS: "max_steps", NON_FINITE: "non_finite",
                 STALLED: "stalled", DEGENERATE: "degenerate"}
 
@@ -62,9 +63,11 @@ class LMResult(NamedTuple):
     theta: Array
     R: Array
     t: Array
-    cost: Array  # ½ Σ r²
+    cost: Array  # ½ Σ r² (including global residuals)
     iterations: Array
     status: Array
+    reduced: Array  # (P, P) undamped Schur complement at the solution (fixed directions = I)
+    residuals: Array  # (V, M) per-view residuals at the solution
 
 
 def _apply(theta, R, t, tie, dz, dxi):
@@ -97,7 +100,8 @@ def linearize(res_fn: ResidualFn, theta: Array, R: Array, t: Array, data: Any):
 
 
 def normal_blocks(res_fn, theta, R, t, data, tie, view_mask, global_res_fn=None):
-    """Gauss–Newton blocks U (P,P), W (V,P,6), V (V,6,6), gradients gθ (P,), gξ (V,6), cost.
+    """Gauss–Newton blocks U (P,P), W (V,P,6), V (V,6,6), gradients gθ (P,), gξ (V,6), cost,
+    and the per-view residuals r (V, M).
 
     ``global_res_fn(theta) -> (G,)`` adds residuals that depend on the shared parameters only
     (priors, penalties, augmented-Lagrangian terms); they enter U, gθ and the cost.
@@ -118,7 +122,7 @@ def normal_blocks(res_fn, theta, R, t, data, tie, view_mask, global_res_fn=None)
         U = U + Jg.T @ Jg
         gt = gt + Jg.T @ rg
         cost = cost + 0.5 * jnp.sum(rg * rg)
-    return U, W, V, gt, gx, cost
+    return U, W, V, gt, gx, cost, r
 
 
 def reduced_matrix(U, W, V, free):
@@ -160,19 +164,20 @@ def solve(
     def blocks(theta, R, t):
         return normal_blocks(res_fn, theta, R, t, data, tie, view_mask, global_res_fn)
 
-    U, W, V, gt, gx, cost = blocks(theta0, R0, t0)
+    U, W, V, gt, gx, cost, r0 = blocks(theta0, R0, t0)
     eps = jnp.finfo(dtype).eps
     dU = jnp.diag(U)
     dV = jnp.diagonal(V, axis1=-2, axis2=-1)
 
     init = dict(
-        theta=theta0, R=R0, t=t0, U=U, W=W, V=V, gt=gt, gx=gx, cost=cost,
+        theta=theta0, R=R0, t=t0, U=U, W=W, V=V, gt=gt, gx=gx, cost=cost, r=r0,
         dU=dU, dV=dV, lam=opts["lambda0"], nu=jnp.asarray(2.0, dtype),
         it=jnp.asarray(0, jnp.int32), done=jnp.asarray(False), status=jnp.asarray(MAX_STEPS),
+        pol=jnp.asarray(0, jnp.int32),
     )
 
     def cond(s):
-        return (~s["done"]) & (s["it"] < options.max_iter)
+        return (~s["done"]) & ((s["it"] < options.max_iter) | (s["pol"] > 0))
 
     def propose(s, lam):
         dU = jnp.maximum(s["dU"], jnp.diag(s["U"]))
@@ -195,17 +200,24 @@ def solve(
         pred = 0.5 * (lam * (jnp.sum(dU_f * dz * dz * free) + jnp.sum(dV_f * dxi * dxi))
                       - jnp.dot(gt, dz) - jnp.sum(s["gx"] * dxi))
         th_n, R_n, t_n = _apply(s["theta"], s["R"], s["t"], tie, dz, dxi)
-        U_n, W_n, V_n, gt_n, gx_n, cost_n = blocks(th_n, R_n, t_n)
-        new = dict(theta=th_n, R=R_n, t=t_n, U=U_n, W=W_n, V=V_n, gt=gt_n, gx=gx_n, cost=cost_n)
+        U_n, W_n, V_n, gt_n, gx_n, cost_n, r_n = blocks(th_n, R_n, t_n)
+        new = dict(theta=th_n, R=R_n, t=t_n, U=U_n, W=W_n, V=V_n, gt=gt_n, gx=gx_n, cost=cost_n,
+                   r=r_n)
         return new, pred, dz, dxi, dU, dV, dU_f, dV_f
 
     def body(s):
+        # After convergence, N_POLISH Gauss–Newton steps (λ ≈ 0, accepted unless the cost rises
+        # above rounding): they solve the gradient equation to the precision of the linear
+        # algebra, where comparing cost values alone resolves only √eps.
+        polishing = s["pol"] > 0
         lam = s["lam"]
-        prop, pred, dz, dxi, dU, dV, dU_f, dV_f = propose(s, lam)
+        prop, pred, dz, dxi, dU, dV, dU_f, dV_f = propose(s, jnp.where(polishing, 1e-14, lam))
         cost_n = prop["cost"]
         finite = jnp.isfinite(cost_n)
         rho = (s["cost"] - cost_n) / jnp.maximum(pred, 1e-300)
-        accept = finite & (cost_n < s["cost"]) & (pred > 0)
+        accept_lm = finite & (cost_n < s["cost"]) & (pred > 0)
+        accept_pol = finite & (cost_n <= s["cost"] * (1 + 1e-10))
+        accept = jnp.where(polishing, accept_pol, accept_lm)
 
         # Nielsen's damping update
         lam_acc = lam * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
@@ -213,7 +225,10 @@ def solve(
         nu_new = jnp.where(accept, 2.0, 2.0 * s["nu"])
 
         new = {k: jnp.where(accept, prop[k], s[k]) for k in prop}
-        new.update(dU=dU, dV=dV, lam=lam_new, nu=nu_new, it=s["it"] + 1)
+        new.update(dU=dU, dV=dV, lam=jnp.where(polishing, lam, lam_new),
+                   nu=jnp.where(polishing, s["nu"], nu_new),
+                   it=s["it"] + jnp.where(polishing, 0, 1).astype(s["it"].dtype))
+        accept = accept_lm
         # convergence tests (on the scaled problem)
         xs = jnp.concatenate([jnp.sqrt(dU_f) * s["theta"] * free, jnp.zeros(1)])
         step = jnp.sqrt(jnp.sum(dU_f * dz * dz * free) + jnp.sum(dV_f * dxi * dxi))
@@ -229,25 +244,17 @@ def solve(
         converged = small_f | small_x | small_g | tiny_cost | flat
         stalled = (~accept) & (lam_new > 1e16)
         nonfinite = ~jnp.isfinite(s["cost"])
-        done = converged | stalled | nonfinite
         status = jnp.where(
             nonfinite, NON_FINITE, jnp.where(converged, CONVERGED, jnp.where(stalled, STALLED, MAX_STEPS))
         )
+        pol_new = jnp.where(polishing, s["pol"] + 1, jnp.where(converged, 1, 0))
+        done = jnp.where(polishing, pol_new > N_POLISH, stalled | nonfinite)
+        new["pol"] = pol_new.astype(s["pol"].dtype)
         new["done"] = done
-        new["status"] = status.astype(s["status"].dtype)
+        new["status"] = jnp.where(polishing, s["status"], status.astype(s["status"].dtype))
         return new
 
-    def polish(_, s):
-        # Gauss–Newton steps at the end: they solve the gradient equation to the precision of
-        # the linear algebra, where comparing cost values could only resolve √eps.
-        prop, *_ = propose(s, jnp.asarray(1e-14, dtype))
-        ok = jnp.isfinite(prop["cost"]) & (prop["cost"] <= s["cost"] * (1 + 1e-10)) & (
-            s["status"] == CONVERGED)
-        out = dict(s)
-        out.update({k: jnp.where(ok, prop[k], s[k]) for k in prop})
-        return out
-
     out = jax.lax.while_loop(cond, body, init)
-    out = jax.lax.fori_loop(0, 2, polish, out)
     status = jnp.where(jnp.isfinite(out["cost"]), out["status"], NON_FINITE)
-    return LMResult(out["theta"], out["R"], out["t"], out["cost"], out["it"], status)
+    S = reduced_matrix(out["U"], out["W"], out["V"], free)
+    return LMResult(out["theta"], out["R"], out["t"], out["cost"], out["it"], status, S, out["r"])

@@ -1,0 +1,32 @@
+# Two commands on a fresh machine (Python >= 3.11 and pip):
+#   make demo   set up a virtual environment and calibrate the bundled sample images
+#   make test   set up the same environment and run the test suite
+PYTHON ?= python3
+VENV ?= .venv
+PY := $(VENV)/bin/python
+# Small LAPACK calls are 50-1800x slower with multi-threaded OpenBLAS on small machines.
+export OPENBLAS_NUM_THREADS := 1
+
+.PHONY: demo test bench lint clean
+
+$(VENV)/.installed: pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -e ".[dev]"
+	$(PY) -m ipykernel install --sys-prefix --name python3 >/dev/null
+	touch $@
+
+demo: $(VENV)/.installed
+	$(VENV)/bin/jaxcal demo --out demo_out
+
+test: $(VENV)/.installed
+	$(PY) -m pytest -q
+
+bench: $(VENV)/.installed
+	$(PY) benchmarks/bench_calibrate.py --quick
+
+lint: $(VENV)/.installed
+	$(VENV)/bin/ruff check jaxcal tests benchmarks
+
+clean:
+	rm -rf $(VENV) demo_out .pytest_cache

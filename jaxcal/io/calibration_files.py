@@ -1,0 +1,405 @@
+"""Calibration files: ``calibration.json`` (jaxcal's own) and OpenCV ``FileStorage`` YAML.
+
+``calibration.json`` is :meth:`jaxcal.calib.result.Calibration.to_dict` written as strict JSON
+(non-finite numbers become ``null``). The YAML file is what ``cv2.FileStorage`` reads, with
+``camera_matrix`` and ``distortion_coefficients`` as ``!!opencv-matrix`` nodes and
+``image_width``, ``image_height`` (the layout of OpenCV's ``calibration.cpp`` sample). The YAML
+text is written here, so writing needs no OpenCV; reading uses ``cv2.FileStorage`` when OpenCV
+is installed and a small parser of that layout otherwise. Nothing is ever unpickled or
+evaluated. See ``docs/file_formats.md``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import re
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from jaxcal._errors import InputError
+from jaxcal.io._json import dumps, to_json_value
+from jaxcal.models import MODEL_NAMES, Camera, LensModel, make_camera, model_from_name
+
+if TYPE_CHECKING:
+    from jaxcal.calib.result import Calibration
+
+_ROS_MODEL_NAMES = {"plumb_bob": None, "rational_polynomial": "opencv8", "equidistant": "fisheye"}
+_OPENCV_BY_COUNT = {
+    0: "pinhole",
+    4: "opencv4",
+    5: "opencv5",
+    8: "opencv8",
+    12: "opencv12",
+    14: "opencv14",
+}
+
+
+# ----------------------------------------------------------------------------- JSON
+
+
+def calibration_to_json_text(calibration: Calibration) -> str:
+    """The text of ``calibration.json``."""
+    return dumps(to_json_value(calibration.to_dict())) + "\n"
+
+
+def write_calibration_json(path: str | os.PathLike, calibration: Calibration) -> None:
+    """Write ``calibration.to_dict()`` to ``path`` as strict JSON (``docs/file_formats.md``)."""
+    Path(path).write_text(calibration_to_json_text(calibration), encoding="utf-8")
+
+
+def model_from_config(name: str, config: dict[str, Any] | None = None) -> LensModel:
+    """The lens model of a ``model`` name plus its ``model_config`` (degrees of rational models)."""
+    config = config or {}
+    key = str(name).strip().lower()
+    if key.startswith(("rational", "polynomial")):
+        num = config.get("num_degree")
+        den = config.get("den_degree")
+        return model_from_name(key, num, None if key.startswith("polynomial") else den)
+    return model_from_name(key)
+
+
+def _camera_from_fields(where: str, model: LensModel, K: Any, coeffs: Any) -> Camera:
+    try:
+        K = np.asarray(K, dtype=np.float64)
+        coeffs = np.asarray([] if coeffs is None else coeffs, dtype=np.float64).ravel()
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"{where}: camera matrix or distortion is not numeric ({exc})") from None
+    if model.n_coeffs == 0 and coeffs.size and np.all(coeffs == 0):
+        coeffs = np.zeros(0)
+    try:
+        return make_camera(model, K, coeffs)
+    except InputError as exc:
+        raise InputError(f"{where}: {exc}") from None
+
+
+def read_calibration_json(path: str | os.PathLike) -> tuple[dict[str, Any], Camera]:
+    """Read a ``calibration.json``.
+
+    Returns:
+      The parsed dict (as written) and the :class:`jaxcal.models.Camera` it describes
+      (model from ``model``/``model_config``, ``camera_matrix``, ``dist_coeffs``).
+
+    Raises:
+      InputError: unreadable file, not JSON, or missing/invalid fields (named).
+    """
+    p = Path(path)
+    where = f"calibration file {p}"
+    try:
+        data = json.loads(p.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise InputError(f"{where}: no such file") from None
+    except json.JSONDecodeError as exc:
+        raise InputError(f"{where}: not valid JSON ({exc.msg} at line {exc.lineno})") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"{where}: cannot be read ({exc})") from None
+    if not isinstance(data, dict):
+        raise InputError(f"{where}: expected a JSON object at the top level")
+    for key in ("model", "image_size", "camera_matrix", "dist_coeffs"):
+        if key not in data:
+            raise InputError(f"{where}: missing the field {key!r}")
+    try:
+        model = model_from_config(data["model"], data.get("model_config"))
+    except (InputError, TypeError, ValueError) as exc:
+        raise InputError(f"{where}: field 'model': {exc}") from None
+    return data, _camera_from_fields(where, model, data["camera_matrix"], data["dist_coeffs"])
+
+
+# ----------------------------------------------------------------------------- YAML writing
+
+
+def _num(x: float) -> str:
+    x = float(x)
+    if not math.isfinite(x):
+        raise InputError(f"OpenCV YAML: cannot write the non-finite value {x}")
+    return repr(x)
+
+
+def _matrix(name: str, a: np.ndarray) -> str:
+    a = np.atleast_2d(np.asarray(a, dtype=np.float64))
+    rows, cols = a.shape
+    values = [_num(v) for v in a.ravel()]
+    lines = [", ".join(values[i : i + 4]) for i in range(0, len(values), 4)]
+    data = ",\n       ".join(lines)
+    return (
+        f"{name}: !!opencv-matrix\n   rows: {rows}\n   cols: {cols}\n   dt: d\n"
+        f"   data: [ {data} ]\n"
+    )
+
+
+def _string(s: str) -> str:
+    if '"' in s or "\n" in s:
+        raise InputError(f"OpenCV YAML: cannot write the string {s!r}")
+    return f'"{s}"'
+
+
+def opencv_yaml_text(calibration: Calibration) -> str:
+    """The text of ``calibration.yaml`` (``cv2.FileStorage`` YAML)."""
+    cal = calibration
+    model = cal.model
+    coeffs = np.asarray(cal.dist_coeffs, dtype=np.float64)
+    if model.n_coeffs == 0:  # pinhole: OpenCV's zero 5-vector means "no distortion"
+        coeffs = np.zeros(5)
+    W, H = (int(v) for v in cal.image_size)
+    out = ["%YAML:1.0", "---"]
+    if not model.name.startswith(("opencv", "pinhole", "fisheye")):
+        out.append(
+            f"# distortion_coefficients are jaxcal's {model.name} coefficients "
+            f"({' '.join(model.coeff_names)}); OpenCV's functions do not implement this model."
+        )
+    elif model.name == "fisheye":
+        out.append("# fisheye model: use distortion_coefficients with cv2.fisheye functions.")
+    out += [
+        f"image_width: {W}",
+        f"image_height: {H}",
+        f"distortion_model: {_string(model.name)}",
+        f"distortion_names: {_string(' '.join(model.coeff_names))}",
+    ]
+    cfg = getattr(model, "num_degree", None)
+    if cfg is not None:
+        out += [f"num_degree: {int(model.num_degree)}", f"den_degree: {int(model.den_degree)}"]
+    out.append(_matrix("camera_matrix", np.asarray(cal.K)).rstrip("\n"))
+    out.append(_matrix("distortion_coefficients", coeffs[None, :]).rstrip("\n"))
+    out += [
+        f"avg_reprojection_error: {_num(cal.rms_px)}",
+        f"nframes: {len(cal.view_names)}",
+        f"n_points: {int(cal.n_points)}",
+        f"status: {_string(str(cal.status))}",
+    ]
+    return "\n".join(out) + "\n"
+
+
+def write_opencv_yaml(path: str | os.PathLike, calibration: Calibration) -> None:
+    """Write ``calibration`` as an OpenCV ``FileStorage`` YAML file (no OpenCV needed).
+
+    Fields: ``image_width``, ``image_height`` (ints), ``camera_matrix`` (3×3) and
+    ``distortion_coefficients`` (1×n, the model's order: OpenCV's for OpenCV models,
+    ``cv2.fisheye``'s k1..k4 for ``fisheye``; five zeros for ``pinhole``) as ``!!opencv-matrix``
+    with ``dt: d``; ``distortion_model`` (jaxcal model name), ``distortion_names``,
+    ``avg_reprojection_error`` (RMS, px), ``nframes``, ``n_points``, ``status``; and
+    ``num_degree``/``den_degree`` for the rational and polynomial families.
+    """
+    Path(path).write_text(opencv_yaml_text(calibration), encoding="utf-8")
+
+
+# ----------------------------------------------------------------------------- YAML reading
+
+_DT = {
+    "u": np.uint8,
+    "c": np.int8,
+    "w": np.uint16,
+    "s": np.int16,
+    "i": np.int32,
+    "f": np.float32,
+    "d": np.float64,
+}
+_INT_RE = re.compile(r"^[+-]?\d+$")
+_FLOAT_RE = re.compile(r"^[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?$")
+_SPECIAL = {".nan": math.nan, ".inf": math.inf, "-.inf": -math.inf, "+.inf": math.inf}
+
+
+def _scalar(token: str) -> Any:
+    t = token.strip()
+    if len(t) >= 2 and t[0] == t[-1] and t[0] in "\"'":
+        return t[1:-1]
+    if _INT_RE.match(t):
+        return int(t)
+    if _FLOAT_RE.match(t):
+        return float(t)
+    if t.lower() in _SPECIAL:
+        return _SPECIAL[t.lower()]
+    return t
+
+
+def _flow_list(where: str, text: str) -> list[Any]:
+    inner = text.strip()
+    if not (inner.startswith("[") and inner.endswith("]")):
+        raise InputError(f"{where}: expected a [ ... ] list, got {text[:60]!r}")
+    inner = inner[1:-1].strip()
+    return [_scalar(t) for t in inner.split(",")] if inner else []
+
+
+def _take_flow(where: str, first: str, lines: list[str], i: int) -> tuple[str, int]:
+    """Join a ``[ ... ]`` value that may continue over the following lines."""
+    text = first
+    while "]" not in text:
+        if i >= len(lines):
+            raise InputError(f"{where}: unterminated [ ... ] list")
+        text += " " + lines[i].strip()
+        i += 1
+    return text, i
+
+
+def _parse_matrix(where: str, fields: dict[str, Any]) -> np.ndarray:
+    for key in ("rows", "cols", "dt", "data"):
+        if key not in fields:
+            raise InputError(f"{where}: !!opencv-matrix without {key!r}")
+    rows, cols, dt, data = fields["rows"], fields["cols"], str(fields["dt"]), fields["data"]
+    if not (isinstance(rows, int) and isinstance(cols, int)) or dt not in _DT:
+        raise InputError(
+            f"{where}: bad !!opencv-matrix header rows={rows!r} cols={cols!r} dt={dt!r}"
+        )
+    if not isinstance(data, list) or not all(isinstance(v, (int, float)) for v in data):
+        raise InputError(f"{where}: !!opencv-matrix data must be a list of numbers")
+    if len(data) != rows * cols:
+        raise InputError(f"{where}: !!opencv-matrix has {len(data)} values, expected {rows}x{cols}")
+    a = np.asarray(data, dtype=np.float64).astype(_DT[dt])
+    return a.reshape(rows, cols).astype(np.float64)
+
+
+def parse_opencv_yaml(text: str, where: str = "<text>") -> dict[str, Any]:
+    """Parse the top level of an OpenCV ``FileStorage`` YAML text (without OpenCV).
+
+    Supports what calibration files hold: scalars (int, float, strings), ``[ ... ]`` lists of
+    scalars and ``!!opencv-matrix`` nodes (returned as float64 arrays of shape (rows, cols)).
+
+    Raises:
+      InputError: anything else (nested mappings, malformed lines), naming the line.
+    """
+    lines = text.splitlines()
+    if not lines or not lines[0].startswith("%YAML"):
+        raise InputError(f"{where}: not an OpenCV YAML file (the first line must be %YAML:1.0)")
+    out: dict[str, Any] = {}
+    i = 1
+    while i < len(lines):
+        line = lines[i].rstrip()
+        i += 1
+        if not line.strip() or line.strip() == "---" or line.lstrip().startswith("#"):
+            continue
+        loc = f"{where}, line {i}"
+        if line[0].isspace() or ":" not in line:
+            raise InputError(f"{loc}: unexpected line {line.strip()[:60]!r}")
+        key, _, value = line.partition(":")
+        key, value = key.strip(), value.strip()
+        if value == "!!opencv-matrix":
+            fields: dict[str, Any] = {}
+            while i < len(lines) and lines[i][:1].isspace() and lines[i].strip():
+                sub = lines[i].strip()
+                i += 1
+                k, _, v = sub.partition(":")
+                k, v = k.strip(), v.strip()
+                if v.startswith("["):
+                    v, i = _take_flow(loc, v, lines, i)
+                    fields[k] = _flow_list(loc, v)
+                else:
+                    fields[k] = _scalar(v)
+            out[key] = _parse_matrix(f"{loc} ({key})", fields)
+        elif value.startswith("["):
+            value, i = _take_flow(loc, value, lines, i)
+            out[key] = _flow_list(loc, value)
+        elif value == "" or value.startswith(("{", "!!")):
+            raise InputError(f"{loc}: {key!r}: nested or tagged values are not supported")
+        else:
+            out[key] = _scalar(value)
+    return out
+
+
+def _read_with_cv2(cv2, p: Path) -> dict[str, Any]:
+    try:
+        fs = cv2.FileStorage(str(p), cv2.FILE_STORAGE_READ)
+    except (cv2.error, SystemError) as exc:  # cv2 5 wraps its parse error in SystemError
+        detail = " ".join(str(exc.__cause__ or exc).split())[:200]
+        raise InputError(f"OpenCV YAML {p}: OpenCV cannot parse it ({detail})") from None
+    if not fs.isOpened():
+        raise InputError(f"OpenCV YAML {p}: OpenCV cannot open it")
+    try:
+        out: dict[str, Any] = {}
+        for key in fs.root().keys():
+            node = fs.getNode(key)
+            if node.isMap():
+                m = node.mat()
+                if m is None:
+                    raise InputError(f"OpenCV YAML {p}: {key!r}: nested mappings are not supported")
+                out[key] = np.asarray(m, dtype=np.float64).reshape(m.shape[0], -1)
+            elif node.isInt():
+                out[key] = int(node.real())
+            elif node.isReal():
+                out[key] = float(node.real())
+            elif node.isString():
+                out[key] = node.string()
+            elif node.isSeq():
+                out[key] = [_node_scalar(node.at(j)) for j in range(node.size())]
+            else:
+                out[key] = None
+        return out
+    finally:
+        fs.release()
+
+
+def _node_scalar(node) -> Any:
+    if node.isInt():
+        return int(node.real())
+    if node.isReal():
+        return float(node.real())
+    if node.isString():
+        return node.string()
+    return None
+
+
+def read_opencv_yaml(
+    path: str | os.PathLike, *, use_cv2: bool | None = None
+) -> tuple[dict[str, Any], Camera | None]:
+    """Read an OpenCV ``FileStorage`` YAML calibration file.
+
+    Args:
+      path: the file.
+      use_cv2: parse with ``cv2.FileStorage`` (True), with jaxcal's parser (False), or with
+        OpenCV when it is installed (None).
+
+    Returns:
+      The top-level fields (matrices as float64 arrays (rows, cols), scalars, strings) and the
+      :class:`Camera` of ``camera_matrix`` and ``distortion_coefficients`` (None when the file
+      has no ``camera_matrix``). The model comes from ``distortion_model`` when it is a jaxcal
+      name (or a ROS one: ``plumb_bob``, ``rational_polynomial``, ``equidistant``), otherwise
+      from the number of coefficients (0 pinhole, 4/5/8/12/14 ``opencvN``).
+
+    Raises:
+      InputError: unreadable or malformed file, or fields that make no camera.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(f"OpenCV YAML {p}: no such file")
+    cv2 = None
+    if use_cv2 is not False:
+        try:
+            import cv2
+        except ImportError:
+            if use_cv2:
+                from jaxcal.io.detect import import_cv2
+
+                import_cv2()
+    if cv2 is not None:
+        fields = _read_with_cv2(cv2, p)
+    else:
+        try:
+            text = p.read_text(encoding="utf-8")
+        except (OSError, UnicodeDecodeError) as exc:
+            raise InputError(f"OpenCV YAML {p}: cannot be read ({exc})") from None
+        fields = parse_opencv_yaml(text, f"OpenCV YAML {p}")
+    if "camera_matrix" not in fields:
+        return fields, None
+    where = f"OpenCV YAML {p}"
+    d = fields.get("distortion_coefficients")
+    d = np.zeros(0) if d is None else np.asarray(d, dtype=np.float64).ravel()
+    model = _yaml_model(where, fields, d.size)
+    return fields, _camera_from_fields(where, model, fields["camera_matrix"], d)
+
+
+def _yaml_model(where: str, fields: dict[str, Any], n: int) -> LensModel:
+    name = fields.get("distortion_model")
+    if isinstance(name, str) and name in _ROS_MODEL_NAMES:
+        name = _ROS_MODEL_NAMES[name]
+    if isinstance(name, str) and name.strip().lower() in MODEL_NAMES:
+        try:
+            return model_from_config(name, fields)
+        except InputError as exc:
+            raise InputError(f"{where}: distortion_model: {exc}") from None
+    if n not in _OPENCV_BY_COUNT:
+        raise InputError(
+            f"{where}: cannot tell the model of {n} distortion coefficients "
+            "(expected 0, 4, 5, 8, 12 or 14, or a distortion_model field)"
+        )
+    return model_from_name(_OPENCV_BY_COUNT[n])

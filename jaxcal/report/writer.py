@@ -1,0 +1,193 @@
+"""``write_report``: draw the panels to PNGs and an ``index.html`` with the key numbers."""
+
+from __future__ import annotations
+
+import dataclasses
+import html
+import os
+from collections.abc import Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from jaxcal.io._json import dumps, to_json_value
+from jaxcal.report.data import ReportData, make_report_data
+
+if TYPE_CHECKING:
+    from jaxcal.calib.result import Calibration
+    from jaxcal.report.panels import PanelFn
+
+PNG_DPI = 100
+MATPLOTLIB_MISSING = "the report needs matplotlib, which is not installed: pip install jaxcal[plot]"
+
+
+@dataclasses.dataclass(frozen=True)
+class ReportResult:
+    """What :func:`write_report` wrote.
+
+    Attributes:
+      out_dir: the report folder.
+      index: path of ``index.html`` (None when skipped).
+      figures: paths of the PNGs, in panel order.
+      numbers: ``{panel name: key numbers}`` (also written to ``summary.json``).
+      skipped: why no report was written (matplotlib missing), else None.
+      failed_panels: ``(panel function name, error)`` for panels that raised.
+    """
+
+    out_dir: Path
+    index: Path | None
+    figures: tuple[Path, ...]
+    numbers: dict[str, dict[str, Any]]
+    skipped: str | None = None
+    failed_panels: tuple[tuple[str, str], ...] = ()
+
+
+def _have_matplotlib() -> bool:
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def write_report(
+    out_dir: str | os.PathLike,
+    calibration: Calibration,
+    observations_or_corner_set: Any,
+    panels: Sequence[PanelFn] | None = None,
+) -> ReportResult:
+    """Write the calibration report: one PNG per panel, ``index.html`` and ``summary.json``.
+
+    Args:
+      out_dir: folder to write into (created).
+      calibration: the result.
+      observations_or_corner_set: the data it was fitted to (``Observations`` or ``CornerSet``).
+      panels: panel functions (default :data:`jaxcal.report.panels.DEFAULT_PANELS`: residual
+        scatter and per-view RMS, coverage, distortion curve).
+
+    Returns:
+      A :class:`ReportResult`. If matplotlib is not installed nothing is written and
+      ``skipped`` says why. A panel that raises is left out and listed in ``failed_panels``
+      (the others are still written).
+    """
+    out = Path(out_dir)
+    if not _have_matplotlib():
+        return ReportResult(out, None, (), {}, skipped=MATPLOTLIB_MISSING)
+    from jaxcal.report.panels import DEFAULT_PANELS
+
+    data = make_report_data(calibration, observations_or_corner_set)
+    out.mkdir(parents=True, exist_ok=True)
+    panel_fns = list(DEFAULT_PANELS if panels is None else panels)
+    written, numbers, failed, shown = [], {}, [], []
+    for fn in panel_fns:
+        try:
+            panel = fn(data)
+        except Exception as exc:  # noqa: BLE001 - one broken panel must not lose the others
+            failed.append((getattr(fn, "__name__", repr(fn)), f"{type(exc).__name__}: {exc}"))
+            continue
+        if panel is None:
+            continue
+        if panel.name in numbers:
+            raise ValueError(f"report: two panels are named {panel.name!r}")
+        path = out / f"{panel.name}.png"
+        panel.figure.savefig(path, dpi=PNG_DPI)
+        written.append(path)
+        numbers[panel.name] = to_json_value(panel.numbers)
+        shown.append(panel)
+    summary = {
+        "calibration": _key_numbers(calibration),
+        "panels": numbers,
+        "failed_panels": [{"panel": n, "error": e} for n, e in failed],
+    }
+    (out / "summary.json").write_text(dumps(summary) + "\n")
+    index = out / "index.html"
+    index.write_text(_html(calibration, data, shown, numbers, failed), encoding="utf-8")
+    return ReportResult(out, index, tuple(written), numbers, None, tuple(failed))
+
+
+def _key_numbers(cal: Calibration) -> dict[str, Any]:
+    std = dict(zip(cal.param_names, np.asarray(cal.std_dev).tolist(), strict=True))
+    return to_json_value(
+        {
+            "model": cal.model.name,
+            "status": cal.status,
+            "iterations": int(cal.iterations),
+            "rms_px": float(cal.rms_px),
+            "n_views": len(cal.view_names),
+            "n_points": int(cal.n_points),
+            "camera_matrix": np.asarray(cal.K).tolist(),
+            "dist_coeffs": dict(
+                zip(cal.model.coeff_names, np.asarray(cal.dist_coeffs).tolist(), strict=True)
+            ),
+            "std_dev": std,
+            "rejected": len(cal.rejected),
+        }
+    )
+
+
+def _fmt(v: Any) -> str:
+    if isinstance(v, float):
+        return f"{v:.6g}"
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_fmt(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "; ".join(f"{k}: {_fmt(x)}" for k, x in v.items())
+    return "—" if v is None else str(v)
+
+
+def _table(rows: Sequence[tuple[str, Any]]) -> str:
+    body = "".join(
+        f"<tr><th>{html.escape(str(k))}</th><td>{html.escape(_fmt(v))}</td></tr>" for k, v in rows
+    )
+    return f"<table>{body}</table>"
+
+
+def _html(cal, data: ReportData, panels, numbers, failed) -> str:
+    K = np.asarray(cal.K)
+    std = dict(zip(cal.param_names, np.asarray(cal.std_dev, dtype=float), strict=True))
+    intr = [
+        (n, f"{v:.6g} ± {std.get(n, float('nan')):.2g}")
+        for n, v in zip(
+            ("fx", "fy", "cx", "cy", "skew"),
+            (K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]),
+            strict=True,
+        )
+    ]
+    dist = [
+        (n, f"{v:.6g} ± {std.get(n, float('nan')):.2g}")
+        for n, v in zip(cal.model.coeff_names, np.asarray(cal.dist_coeffs), strict=True)
+    ]
+    head = [
+        ("model", cal.model.name),
+        ("status", cal.status),
+        ("iterations", cal.iterations),
+        ("RMS (px)", f"{cal.rms_px:.6f}"),
+        ("views", len(cal.view_names)),
+        ("points", cal.n_points),
+        ("rejected points", len(cal.rejected)),
+        ("image size (px)", f"{cal.image_size[0]} x {cal.image_size[1]}"),
+    ]
+    views = [(n, f"{v:.4f}") for n, v in zip(cal.view_names, cal.per_view_rms_px, strict=True)]
+    parts = [
+        "<!DOCTYPE html><html><head><meta charset='utf-8'><title>jaxcal calibration report</title>",
+        "<style>body{font-family:sans-serif;max-width:1250px;margin:auto}"
+        "table{border-collapse:collapse;margin:0.5em 0}th,td{border:1px solid #ccc;"
+        "padding:2px 8px;text-align:left}img{max-width:100%}.cols{display:flex;gap:2em;"
+        "flex-wrap:wrap}</style></head><body>",
+        "<h1>jaxcal calibration report</h1><div class='cols'>",
+        "<div><h3>Result</h3>" + _table(head) + "</div>",
+        "<div><h3>Intrinsics (± 1σ)</h3>" + _table(intr) + "</div>",
+        "<div><h3>Distortion (± 1σ)</h3>" + _table(dist) + "</div>",
+        "<div><h3>Per-view RMS (px)</h3>" + _table(views) + "</div></div>",
+    ]
+    for p in panels:
+        parts.append(f"<h2>{html.escape(p.title)}</h2>")
+        parts.append(f"<img src='{html.escape(p.name)}.png' alt='{html.escape(p.title)}'>")
+        if p.caption:
+            parts.append(f"<p>{html.escape(p.caption)}</p>")
+        parts.append(_table(list(numbers[p.name].items())))
+    if failed:
+        parts.append("<h2>Panels that failed</h2>" + _table(failed))
+    parts.append("</body></html>\n")
+    return "\n".join(parts)
