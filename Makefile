@@ -17,7 +17,7 @@ $(VENV)/.installed: pyproject.toml
 	touch $@
 
 demo: $(VENV)/.installed
-	$(VENV)/bin/jaxcal demo --out demo_out
+	$(VENV)/bin/jaxcal calibrate data/opencv_left_chessboard/images --board 9x6 --square 0.025 --out demo_out
 
 test: $(VENV)/.installed
 	$(PY) -m pytest -q
