@@ -41,6 +41,7 @@ class Camera(eqx.Module):
 
 def intrinsics_to_matrix(intrinsics: Array) -> Array:
     """``(fx, fy, cx, cy, s)`` → the 3×3 matrix ``[[fx, s, cx], [0, fy, cy], [0, 0, 1]]``."""
+    intrinsics = jnp.asarray(intrinsics, jnp.float64)
     fx, fy, cx, cy, s = (intrinsics[..., i] for i in range(5))
     z, o = jnp.zeros_like(fx), jnp.ones_like(fx)
     return jnp.stack(
@@ -74,15 +75,27 @@ def make_camera(
         K = np.asarray(K, dtype=np.float64)
         if K.shape != (3, 3):
             raise InputError(f"K: expected shape (3, 3), got {K.shape}")
+        if np.all(np.isfinite(K)) and not (
+            K[1, 0] == 0 and K[2, 0] == 0 and K[2, 1] == 0 and K[2, 2] == 1
+        ):
+            raise InputError(
+                "K: expected an upper-triangular camera matrix with K[2, 2] = 1 "
+                f"(rows [fx, s, cx], [0, fy, cy], [0, 0, 1]), got {K.tolist()}"
+            )
         intr = np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]])
     else:
         intr = np.asarray(intrinsics, dtype=np.float64)
         if intr.shape != (5,):
-            raise InputError(f"intrinsics: expected shape (5,) (fx, fy, cx, cy, s), got {intr.shape}")
+            raise InputError(
+                f"intrinsics: expected shape (5,) (fx, fy, cx, cy, s), got {intr.shape}"
+            )
+    arg = "K" if K is not None else "intrinsics"
     if not np.all(np.isfinite(intr)):
-        raise InputError(f"intrinsics: must be finite, got {intr.tolist()}")
+        raise InputError(f"{arg}: expected finite values, got {intr.tolist()}")
     if intr[0] <= 0 or intr[1] <= 0:
-        raise InputError(f"focal length: fx and fy must be > 0, got fx={intr[0]}, fy={intr[1]}")
+        raise InputError(
+            f"{arg}: expected focal lengths fx > 0 and fy > 0, got fx={intr[0]}, fy={intr[1]}"
+        )
     c = np.zeros(model.n_coeffs) if coeffs is None else np.asarray(coeffs, dtype=np.float64).ravel()
     if c.shape != (model.n_coeffs,):
         raise InputError(
@@ -90,7 +103,7 @@ def make_camera(
             f"({' '.join(model.coeff_names)}), got {c.shape[0]}"
         )
     if not np.all(np.isfinite(c)):
-        raise InputError(f"coeffs: must be finite, got {c.tolist()}")
+        raise InputError(f"coeffs: expected finite values, got {c.tolist()}")
     return Camera(jnp.asarray(intr), jnp.asarray(c), model)
 
 
@@ -100,13 +113,20 @@ def _check_points(name: str, x: Array, last: int) -> Array:
         raise InputError(f"{name}: expected shape (..., {last}), got {tuple(x.shape)}")
     if not jnp.issubdtype(x.dtype, jnp.floating):
         x = x.astype(jnp.float64)
-    if _is_concrete(x) and not bool(jnp.all(jnp.isfinite(x))):
-        raise InputError(f"{name}: contains NaN or inf")
+    if _is_concrete(x):
+        finite = np.isfinite(np.asarray(x))
+        if not finite.all():
+            first = tuple(int(i) for i in np.argwhere(~finite)[0])
+            raise InputError(
+                f"{name}: expected finite values, got {int((~finite).sum())} NaN/inf "
+                f"entries (first at index {first})"
+            )
     return x.astype(jnp.float64)
 
 
 def normalized_to_pixels(intrinsics: Array, p_d: Array) -> Array:
     """Normalised distorted coordinates (..., 2) → pixels (..., 2)."""
+    intrinsics, p_d = jnp.asarray(intrinsics, jnp.float64), jnp.asarray(p_d, jnp.float64)
     fx, fy, cx, cy, s = (intrinsics[i] for i in range(5))
     x, y = p_d[..., 0], p_d[..., 1]
     return jnp.stack([fx * x + s * y + cx, fy * y + cy], axis=-1)
@@ -114,6 +134,7 @@ def normalized_to_pixels(intrinsics: Array, p_d: Array) -> Array:
 
 def pixels_to_normalized(intrinsics: Array, q: Array) -> Array:
     """Pixels (..., 2) → normalised distorted coordinates (..., 2) (inverse of ``K``)."""
+    intrinsics, q = jnp.asarray(intrinsics, jnp.float64), jnp.asarray(q, jnp.float64)
     fx, fy, cx, cy, s = (intrinsics[i] for i in range(5))
     y = (q[..., 1] - cy) / fy
     x = (q[..., 0] - cx - s * y) / fx
@@ -160,6 +181,9 @@ def undistort(
     return _undistort_flat(camera, p_d, max_iter, tol)
 
 
+# Jitted (cached per lens model and shape; max_iter and tol are traced) so that an eager call
+# does not re-trace the Newton loop each time.
+@jax.jit
 def _undistort_flat(camera: Camera, p_d: Array, max_iter: int, tol: float) -> UndistortResult:
     shape = p_d.shape[:-1]
     flat = p_d.reshape(-1, 2)
@@ -225,21 +249,26 @@ def unproject(
     q = _check_points("q", q, 2)
     p_d = pixels_to_normalized(camera.intrinsics, q)
     if isinstance(camera.model, Fisheye):
-        flat = p_d.reshape(-1, 2)
-
-        def one(pd):
-            sq = jnp.sum(pd * pd)
-            nz = sq > 0
-            rd = jnp.where(nz, jnp.sqrt(jnp.where(nz, sq, 1.0)), 0.0)
-            sol = _fisheye_theta(camera.coeffs, rd, max_iter, tol)
-            theta = sol.p[0]
-            direction = jnp.where(nz, pd / jnp.where(nz, rd, 1.0), 0.0)
-            ray = jnp.concatenate([jnp.sin(theta) * direction, jnp.cos(theta)[None]])
-            return ray, sol.converged & (theta < jnp.pi)
-
-        rays, ok = jax.vmap(one)(flat)
+        rays, ok = _unproject_fisheye_flat(camera.coeffs, p_d.reshape(-1, 2), max_iter, tol)
         return rays.reshape(p_d.shape[:-1] + (3,)), ok.reshape(p_d.shape[:-1])
     res = _undistort_flat(camera, p_d, max_iter, tol)
     ones = jnp.ones(res.p.shape[:-1] + (1,), res.p.dtype)
     h = jnp.concatenate([res.p, ones], axis=-1)
     return h / jnp.linalg.norm(h, axis=-1, keepdims=True), res.converged
+
+
+@jax.jit
+def _unproject_fisheye_flat(
+    coeffs: Array, p_d: Array, max_iter: int, tol: float
+) -> tuple[Array, Array]:
+    def one(pd):
+        sq = jnp.sum(pd * pd)
+        nz = sq > 0
+        rd = jnp.where(nz, jnp.sqrt(jnp.where(nz, sq, 1.0)), 0.0)
+        sol = _fisheye_theta(coeffs, rd, max_iter, tol)
+        theta = sol.p[0]
+        direction = jnp.where(nz, pd / jnp.where(nz, rd, 1.0), 0.0)
+        ray = jnp.concatenate([jnp.sin(theta) * direction, jnp.cos(theta)[None]])
+        return ray, sol.converged & (theta < jnp.pi)
+
+    return jax.vmap(one)(p_d)

@@ -1,0 +1,128 @@
+"""Undistortion that says when it fails: a lens that folds over inside the image, the
+orientation-preserving branch, and undistort∘distort = id as a property (hypothesis).
+
+All calls undistort 825 points (a 33×25 image grid) so that the compiled Newton loop of each
+model is shared with the other test files.
+"""
+
+import jax.numpy as jnp
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from jaxcal.models import (
+    OpenCV,
+    RationalRadial,
+    make_camera,
+    normalized_to_pixels,
+    pixels_to_normalized,
+    undistort,
+    undistort_pixels,
+)
+
+ROUNDTRIP_TOL_PX = 1e-9  # issue 2
+INVERSE_TOL = 1e-12  # normalised units, undistort∘distort on a mild lens
+FOLD_MARGIN = 1e-3  # pixels this close (relatively) to the fold's image circle may go either way
+W, H = 640, 480
+NX, NY = 33, 25
+N = NX * NY
+K = np.array([[500.0, 0.0, 319.5], [0.0, 500.0, 239.5], [0.0, 0.0, 1.0]])
+
+
+def image_grid():
+    u, v = np.meshgrid(np.linspace(-0.5, W - 0.5, NX), np.linspace(-0.5, H - 0.5, NY))
+    return np.stack([u, v], -1).reshape(-1, 2)
+
+
+def miss_px(cam, p, q):
+    back = normalized_to_pixels(cam.intrinsics, cam.model.distort(cam.coeffs, jnp.asarray(p)))
+    return np.linalg.norm(np.asarray(back) - q, axis=-1)
+
+
+def test_fold_over_inside_the_image_is_flagged():
+    """opencv5 with k1 = -0.5 only: r_d = r(1 + k1 r²) rises to r_d* = (2/3)/√(-3k1) at
+    r* = 1/√(-3k1) and falls after. Pixels with r_d > r_d* (inside this 640×480 image, whose
+    corners are at r_d = 0.8) have no preimage and must be flagged; every other pixel converges,
+    on the branch r < r*, and every converged pixel round-trips."""
+    k1 = -0.5
+    cam = make_camera(OpenCV(5), K, [k1, 0, 0, 0, 0])
+    r_star = 1 / np.sqrt(-3 * k1)
+    rd_star = r_star * (1 + k1 * r_star**2)
+    q = image_grid()
+    rd = np.linalg.norm(np.asarray(pixels_to_normalized(cam.intrinsics, q)), axis=-1)
+    assert np.any(rd > rd_star) and np.any(rd < rd_star)
+    res = undistort_pixels(cam, q)
+    conv = np.asarray(res.converged)
+    assert not np.any(conv[rd > rd_star])
+    assert np.all(conv[rd < (1 - FOLD_MARGIN) * rd_star])
+    assert miss_px(cam, res.p, q)[conv].max() < ROUNDTRIP_TOL_PX
+    assert np.linalg.norm(np.asarray(res.p)[conv], axis=-1).max() < r_star
+    # the flagged pixels carry a residual that says so
+    assert np.all(np.asarray(res.residual)[rd > rd_star] > 1e-6)
+
+
+def test_newton_stays_on_the_orientation_preserving_branch():
+    """A rational lens (k1 = -0.3, k2 = 0.05, k4 = -0.5, k6 = 0.2) folds at r* ≈ 1.02. Just
+    inside the fold's image circle each p_d has two preimages, one each side of r*; started from
+    p_d, an unguarded Newton iteration lands on the far one (det D' < 0). undistort must return
+    the near one, converged."""
+    c = np.array([-0.3, 0.05, 0.0, 0.0, 0.0, -0.5, 0.0, 0.2])
+    cam = make_camera(OpenCV(8), K, c)
+    model = RationalRadial(3, 3, "r2")
+    radial = jnp.asarray([-0.3, 0.05, 0.0, -0.5, 0.0, 0.2])
+    r = np.linspace(0.0, 3.0, 300001)
+    rd = r * np.asarray(model.radial_factor(radial, jnp.asarray(r)))
+    i_star = np.argmax(np.diff(rd) <= 0)
+    r_star = r[i_star]
+    assert 0.9 < r_star < 1.1
+    # points on the near branch, r ∈ [0.8 r*, 0.999 r*], in all directions
+    rr = np.linspace(0.8, 0.999, NY) * r_star
+    ang = np.linspace(-np.pi, np.pi, NX, endpoint=False)
+    p_true = np.stack(np.meshgrid(ang, rr), -1).reshape(-1, 2)
+    p_true = np.column_stack(
+        [p_true[:, 1] * np.cos(p_true[:, 0]), p_true[:, 1] * np.sin(p_true[:, 0])]
+    )
+    p_d = np.asarray(cam.model.distort(cam.coeffs, jnp.asarray(p_true)))
+    res = undistort(cam, p_d)
+    assert bool(np.all(res.converged))
+    np.testing.assert_allclose(np.asarray(res.p), p_true, rtol=0, atol=1e-9)
+
+
+def _mild_opencv5(k1, k2, p1, p2):
+    return make_camera(OpenCV(5), K, [k1, k2, p1, p2, 0.0])
+
+
+# d r_d / d r = 1 + 3 k1 r² + 5 k2 r⁴ > 0.3 for r ≤ 0.8 on these ranges: injective on the disc
+@settings(max_examples=25, deadline=None)
+@given(
+    k1=st.floats(-0.3, 0.1),
+    k2=st.floats(-0.05, 0.05),
+    p1=st.floats(-0.005, 0.005),
+    p2=st.floats(-0.005, 0.005),
+    seed=st.integers(0, 2**31 - 1),
+)
+def test_property_undistort_inverts_distort_in_the_field_of_view(k1, k2, p1, p2, seed):
+    cam = _mild_opencv5(k1, k2, p1, p2)
+    rng = np.random.default_rng(seed)
+    r = 0.8 * np.sqrt(rng.uniform(0.0, 1.0, N))
+    a = rng.uniform(-np.pi, np.pi, N)
+    p = np.column_stack([r * np.cos(a), r * np.sin(a)])
+    res = undistort(cam, cam.model.distort(cam.coeffs, jnp.asarray(p)))
+    assert bool(np.all(res.converged))
+    assert np.abs(np.asarray(res.p) - p).max() < INVERSE_TOL
+
+
+@settings(max_examples=15, deadline=None)
+@given(
+    coeffs=st.lists(st.floats(-0.05, 0.05), min_size=6, max_size=6),
+    seed=st.integers(0, 2**31 - 1),
+)
+def test_property_rational_r_undistort_inverts_distort(coeffs, seed):
+    """The seed's rational model in r with small coefficients: |L − 1| ≤ 0.2 and monotone r_d
+    on r ≤ 0.8."""
+    cam = make_camera(RationalRadial(3, 3, "r"), K, coeffs)
+    rng = np.random.default_rng(seed)
+    p = rng.uniform(-0.55, 0.55, (N, 2))
+    res = undistort(cam, cam.model.distort(cam.coeffs, jnp.asarray(p)))
+    assert bool(np.all(res.converged))
+    assert np.abs(np.asarray(res.p) - p).max() < INVERSE_TOL
