@@ -6,14 +6,15 @@ import time
 import warnings
 from collections.abc import Sequence
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
 from jaxcal._errors import InputError, JaxcalWarning
-from jaxcal.calib import core, lm
+from jaxcal.calib import core, lm, zhang
 from jaxcal.calib.observations import Observations, make_observations
 from jaxcal.calib.result import INTRINSIC_NAMES, Calibration
-from jaxcal.geometry import find_homography, so3
+from jaxcal.geometry import so3
 from jaxcal.models import LensModel, model_from_name
 
 GROUPS = {
@@ -66,6 +67,9 @@ def tie_matrix(model: LensModel, fix: Sequence[str]) -> tuple[np.ndarray, bool]:
     return tie, aspect
 
 
+_homographies = jax.jit(zhang.homographies)
+
+
 def _check_views(obs: Observations, names: Sequence[str], image_size) -> None:
     n_views = obs.n_views
     if n_views < 3:
@@ -73,14 +77,12 @@ def _check_views(obs: Observations, names: Sequence[str], image_size) -> None:
     w, h = image_size
     if not (w > 0 and h > 0):
         raise InputError(f"image_size: expected positive (width, height), got {image_size}")
-    o = np.asarray(obs.object_points)
-    q = np.asarray(obs.image_points)
-    m = np.asarray(obs.mask)
     normals = []
     f0 = max(w, h)
     K = np.array([[f0, 0, (w - 1) / 2], [0, f0, (h - 1) / 2], [0, 0, 1.0]])
+    Hs = np.asarray(_homographies(obs.object_points, obs.image_points, obs.mask))
     for i in range(n_views):
-        H = np.asarray(find_homography(o[i, :, :2], q[i], m[i]))
+        H = Hs[i]
         if not np.all(np.isfinite(H)):
             raise InputError(f"{names[i]}: no homography from board to image (degenerate points)")
         M = np.linalg.solve(K, H)
