@@ -216,7 +216,7 @@ def test_bad_input_names_the_view(mutate, message):
 
 
 def test_parallel_planes_rejected():
-    cam = truth("opencv5")
+    cam = make_camera(model_from_name("opencv5"), TRUE_K, [-0.02, 0.0, 0.0, 0.0, 0.0])
     sp = synthetic_problem(cam, SIZE, n_views=1, seed=7)
     R = np.asarray(so3.exp(jnp.asarray(sp.rvecs[0])))
     imgs = []

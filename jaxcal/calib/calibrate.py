@@ -25,7 +25,7 @@ GROUPS = {
     "tilt": ("tx", "ty"),
 }
 LOSSES = ("linear", "huber", "cauchy")
-PARALLEL_PLANES_DEG = 0.5  # board normals all within this angle: Zhang's degenerate case
+PARALLEL_PLANES_DEG = 3.0  # plane orientations (in conditioned pixels) all within this angle
 
 
 def parameter_names(model: LensModel) -> tuple[str, ...]:
@@ -77,16 +77,16 @@ def _check_views(obs: Observations, names: Sequence[str], image_size) -> None:
     w, h = image_size
     if not (w > 0 and h > 0):
         raise InputError(f"image_size: expected positive (width, height), got {image_size}")
-    normals = []
-    f0 = max(w, h)
-    K = np.array([[f0, 0, (w - 1) / 2], [0, f0, (h - 1) / 2], [0, 0, 1.0]])
+    # For views of parallel planes the first two homography columns span the same plane
+    # (K·span(r1, r2)), whatever K is: compare the normals of those spans.
+    A = np.asarray(zhang._conditioner(jnp.array([float(w), float(h)])))
     Hs = np.asarray(_homographies(obs.object_points, obs.image_points, obs.mask))
+    normals = []
     for i in range(n_views):
-        H = Hs[i]
+        H = A @ Hs[i]
         if not np.all(np.isfinite(H)):
             raise InputError(f"{names[i]}: no homography from board to image (degenerate points)")
-        M = np.linalg.solve(K, H)
-        n = np.cross(M[:, 0], M[:, 1])
+        n = np.cross(H[:, 0], H[:, 1])
         normals.append(n / np.linalg.norm(n))
     normals = np.array(normals)
     cosines = np.abs(normals @ normals[0])
