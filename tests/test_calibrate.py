@@ -84,6 +84,7 @@ TRUE_COEFFS = {
 }
 SIZE = (640, 480)
 N_VIEWS = 12
+BOARD = (9, 6)  # with 12 views: the same padded size (16 × 64) as the bundled set
 
 
 def truth(name):
@@ -93,7 +94,7 @@ def truth(name):
 @pytest.mark.parametrize("name", list(TRUE_COEFFS))
 def test_noise_free_recovers_truth(name):
     cam = truth(name)
-    sp = synthetic_problem(cam, SIZE, n_views=N_VIEWS, seed=1)
+    sp = synthetic_problem(cam, SIZE, board=BOARD, n_views=N_VIEWS, seed=1)
     cal = calibrate(sp.object_points, sp.image_points, SIZE, name)
     assert cal.rms_px < 1e-6
     est = np.concatenate([cal.camera.intrinsics[:4], cal.camera.coeffs])
@@ -109,7 +110,7 @@ def test_noisy_rms_and_uncertainty():
     cam = truth("opencv5")
     inside = []
     for seed in (2, 3):
-        sp = synthetic_problem(cam, SIZE, n_views=N_VIEWS, seed=seed, noise_px=sigma)
+        sp = synthetic_problem(cam, SIZE, board=BOARD, n_views=N_VIEWS, seed=seed, noise_px=sigma)
         cal = calibrate(sp.object_points, sp.image_points, SIZE, "opencv5")
         N = cal.n_points
         P = 4 + 5 + 6 * N_VIEWS
@@ -128,10 +129,10 @@ def test_batch_equals_separate_and_isolates_bad_items():
     cam = truth("opencv5")
     items = []
     for k in range(8):
-        sp = synthetic_problem(cam, SIZE, n_views=5 + k, seed=10 + k, noise_px=0.1)
-        n_pts = 70 - 7 * (k % 3)  # drop rows of the board in some items
+        sp = synthetic_problem(cam, SIZE, board=BOARD, n_views=5 + k, seed=10 + k, noise_px=0.1)
+        n_pts = 54 - 9 * (k % 3)  # drop rows of the board in some items
         items.append(([o[:n_pts] for o in sp.object_points], [q[:n_pts] for q in sp.image_points]))
-    V, N = 12, 70
+    V, N = 16, 64  # the padded size calibrate() uses for these, so its program is shared
     O = np.zeros((8, V, N, 3))
     Q = np.zeros((8, V, N, 2))
     W = np.zeros((8, V, N))
@@ -163,9 +164,9 @@ def test_batch_equals_separate_and_isolates_bad_items():
 
 def test_robust_loss_and_outlier_rejection():
     cam = truth("opencv5")
-    sp = synthetic_problem(cam, SIZE, n_views=N_VIEWS, seed=4, noise_px=0.2)
+    sp = synthetic_problem(cam, SIZE, board=BOARD, n_views=N_VIEWS, seed=4, noise_px=0.2)
     imgs = [q.copy() for q in sp.image_points]
-    corrupted = [(1, 5), (4, 33), (7, 60)]
+    corrupted = [(1, 5), (4, 33), (7, 50)]
     for v, i in corrupted:
         imgs[v][i] += np.array([15.0, -12.0])
     names = [f"img{v:02d}.png" for v in range(N_VIEWS)]
@@ -181,7 +182,7 @@ def test_robust_loss_and_outlier_rejection():
 
 def test_fixed_parameters_stay_fixed():
     cam = truth("opencv5")
-    sp = synthetic_problem(cam, SIZE, n_views=N_VIEWS, seed=5, noise_px=0.2)
+    sp = synthetic_problem(cam, SIZE, board=BOARD, n_views=N_VIEWS, seed=5, noise_px=0.2)
     cal = calibrate(sp.object_points, sp.image_points, SIZE, "opencv5",
                     fix=("skew", "tangential", "k3", "aspect_ratio"))
     c = np.asarray(cal.camera.coeffs)
@@ -191,7 +192,7 @@ def test_fixed_parameters_stay_fixed():
 
 
 def _views(n=4, seed=6):
-    sp = synthetic_problem(truth("opencv5"), SIZE, n_views=n, seed=seed)
+    sp = synthetic_problem(truth("opencv5"), SIZE, board=BOARD, n_views=n, seed=seed)
     return [o.copy() for o in sp.object_points], [q.copy() for q in sp.image_points]
 
 
@@ -202,7 +203,7 @@ def _views(n=4, seed=6):
         (lambda O, Q: (O, Q[:-1]), "views"),
         (lambda O, Q: ([O[0][:3]] + O[1:], [Q[0][:3]] + Q[1:]), "view 0: needs at least 4"),
         (lambda O, Q: (O, [Q[0]] + [Q[1][:-1]] + Q[2:]), "view 1"),
-        (lambda O, Q: (O, Q[:2] + [np.where(np.arange(70)[:, None] == 7, np.nan, Q[2])] + Q[3:]),
+        (lambda O, Q: (O, Q[:2] + [np.where(np.arange(54)[:, None] == 7, np.nan, Q[2])] + Q[3:]),
          "view 2: NaN"),
         (lambda O, Q: ([O[0][::10][:, :] * np.array([1.0, 0.0, 0.0])] + O[1:],
                        [Q[0][::10]] + Q[1:]), "collinear"),
@@ -217,7 +218,7 @@ def test_bad_input_names_the_view(mutate, message):
 
 def test_parallel_planes_rejected():
     cam = make_camera(model_from_name("opencv5"), TRUE_K, [-0.02, 0.0, 0.0, 0.0, 0.0])
-    sp = synthetic_problem(cam, SIZE, n_views=1, seed=7)
+    sp = synthetic_problem(cam, SIZE, board=BOARD, n_views=1, seed=7)
     R = np.asarray(so3.exp(jnp.asarray(sp.rvecs[0])))
     imgs = []
     from jaxcal.models import project

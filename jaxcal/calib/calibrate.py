@@ -175,6 +175,8 @@ def calibrate(
     tie, aspect = tie_matrix(model, fix)
     options = lm.LMOptions(max_iter=max_iter)
     size = jnp.array([float(w_img), float(h_img)])
+    n_views, n_max = obs.mask.shape
+    obs = _pad_to_bucket(obs)
     mask = np.asarray(obs.mask)
     base_w = mask.astype(np.float64)
 
@@ -210,17 +212,42 @@ def calibrate(
         for v, i in zip(*np.nonzero(bad), strict=True):
             rejected.append((names[v], int(i)))
         use = use & ~bad
-        if np.any(use.sum(axis=1) < 4):
-            v = int(np.argmin(use.sum(axis=1)))
+        if np.any(use[:n_views].sum(axis=1) < 4):
+            v = int(np.argmin(use[:n_views].sum(axis=1)))
             raise InputError(f"{names[v]}: fewer than 4 points left after outlier rejection")
         weights = use.astype(np.float64)
         res = refine(res.theta, res.R, res.t, obs.object_points, obs.image_points,
                      jnp.asarray(weights), jnp.asarray(tie), options)
         total_iters += int(res.iterations)
 
-    r = residuals(res, weights)
-    return _result(model, (w_img, h_img), names, res, r, tie, use, rejected, total_iters,
-                   time.perf_counter() - t_start)
+    r = residuals(res, weights)[:n_views, :n_max]
+    return _result(model, (w_img, h_img), names, res, r, tie, use[:n_views, :n_max], rejected,
+                   total_iters, time.perf_counter() - t_start)
+
+
+VIEW_BUCKET = 8
+POINT_BUCKET = 32
+
+
+def _pad_to_bucket(obs: Observations) -> Observations:
+    """Pad views and points up to multiples of the buckets (masked), so that calibrations of
+    similar sizes share one compiled program."""
+    V, N = obs.mask.shape
+    Vb = -(-V // VIEW_BUCKET) * VIEW_BUCKET
+    Nb = -(-N // POINT_BUCKET) * POINT_BUCKET
+    if (Vb, Nb) == (V, N):
+        return obs
+    O = np.zeros((Vb, Nb, 3))
+    Q = np.zeros((Vb, Nb, 2))
+    M = np.zeros((Vb, Nb), bool)
+    O[:V, :N], Q[:V, :N], M[:V, :N] = obs.object_points, obs.image_points, obs.mask
+    # finite filler: copies of each view's first point, and of view 0 for the padded views
+    O[:V, N:], Q[:V, N:] = O[:V, :1], Q[:V, :1]
+    O[V:], Q[V:] = O[0, 0], Q[0, 0]
+    return Observations(jnp.asarray(O), jnp.asarray(Q), jnp.asarray(M))
+
+
+_log_jit = jax.jit(so3.log)
 
 
 def _result(model, image_size, names, res, r, tie, use, rejected, iters, elapsed):
@@ -252,8 +279,9 @@ def _result(model, image_size, names, res, r, tie, use, rejected, iters, elapsed
     std = np.sqrt(np.maximum(np.diag(cov), 0.0))
     theta = np.asarray(res.theta)
     camera = core.camera_from_theta(model, jnp.asarray(theta))
-    rvecs = np.asarray(so3.log(res.R))
-    tvecs = np.asarray(res.t)
+    n_views = len(names)
+    rvecs = np.asarray(_log_jit(res.R))[:n_views]
+    tvecs = np.asarray(res.t)[:n_views]
     if not np.isfinite(rms):
         status = "failed: non-finite result"
     return Calibration(

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -39,6 +40,19 @@ def board_points(cols: int, rows: int, square: float) -> np.ndarray:
     return np.stack([ii.ravel() * square, jj.ravel() * square, np.zeros(ii.size)], axis=1)
 
 
+@jax.jit
+def _candidates(camera, uv, tilt_vec, spin, dist, obj, centre):
+    """Rays through the pixels ``uv``, board rotations, projected corners and validity."""
+    rays, ok = unproject(camera, uv)
+    spin_vec = jnp.stack([jnp.zeros_like(spin), jnp.zeros_like(spin), spin], axis=-1)
+    R = so3.exp(tilt_vec) @ so3.exp(spin_vec)
+    t = rays * dist[:, None] - jnp.einsum("bij,j->bi", R, centre)
+    p_cam = jnp.einsum("bij,nj->bni", R, obj) + t[:, None, :]
+    front = jnp.all(p_cam[..., 2] > 0.05 * dist[:, None], axis=1)
+    q = project(camera, p_cam)
+    return rays, R, q, ok & front
+
+
 def synthetic_problem(
     camera: Camera,
     image_size: tuple[int, int],
@@ -72,36 +86,35 @@ def synthetic_problem(
     width = obj[:, 0].max() - obj[:, 0].min()
     fx = float(camera.intrinsics[0])
     rvecs, tvecs, imgs = [], [], []
-    tries = 0
-    while len(rvecs) < n_views:
-        tries += 1
-        if tries > 200 * n_views:
-            raise RuntimeError("synthetic_problem: could not place the board; loosen the settings")
-        u = (w - 1) / 2 + (rng.uniform(-0.5, 0.5)) * region * w
-        v = (h - 1) / 2 + (rng.uniform(-0.5, 0.5)) * region * h
-        ray, ok = unproject(camera, jnp.array([u, v]))
-        if not bool(ok):
-            continue
-        ray = np.asarray(ray)
-        frac = rng.uniform(*board_fraction)
-        dist = fx * width / (frac * w)
-        axis = rng.normal(size=3)
-        axis /= np.linalg.norm(axis)
-        tilt = np.radians(rng.uniform(0, max_tilt_deg))
-        spin = rng.uniform(-np.pi, np.pi)
-        # board z axis points away from the camera, then tilted
-        R = np.asarray(so3.exp(axis * tilt)) @ np.asarray(so3.exp(np.array([0.0, 0.0, spin])))
-        t = ray * dist - R @ centre
-        p_cam = obj @ R.T + t
-        if np.any(p_cam[:, 2] <= 0.05 * dist):
-            continue
-        q = np.asarray(project(camera, jnp.asarray(p_cam)))
+    batch = 64
+    for _attempt in range(max(50, 10 * n_views)):
+        if len(rvecs) >= n_views:
+            break
+        uv = np.stack([(w - 1) / 2 + rng.uniform(-0.5, 0.5, batch) * region * w,
+                       (h - 1) / 2 + rng.uniform(-0.5, 0.5, batch) * region * h], axis=1)
+        frac = rng.uniform(*board_fraction, batch)
+        axis = rng.normal(size=(batch, 3))
+        axis /= np.linalg.norm(axis, axis=1, keepdims=True)
+        tilt = np.radians(rng.uniform(0, max_tilt_deg, batch))
+        spin = rng.uniform(-np.pi, np.pi, batch)
+        rays, R, q, ok = _candidates(camera, jnp.asarray(uv), jnp.asarray(axis * tilt[:, None]),
+                                     jnp.asarray(spin), jnp.asarray(fx * width / (frac * w)),
+                                     jnp.asarray(obj), jnp.asarray(centre))
+        q, ok, R = np.asarray(q), np.asarray(ok), np.asarray(R)
         margin = 2.0
-        if not (np.all(np.isfinite(q)) and np.all(q[:, 0] > margin) and np.all(q[:, 0] < w - 1 - margin)
-                and np.all(q[:, 1] > margin) and np.all(q[:, 1] < h - 1 - margin)):
-            continue
-        rvecs.append(np.asarray(so3.log(jnp.asarray(R))))
-        tvecs.append(t)
-        imgs.append(q + rng.normal(scale=noise_px, size=q.shape) if noise_px > 0 else q)
+        inside = (ok & np.all(np.isfinite(q), axis=(1, 2))
+                  & np.all((q[..., 0] > margin) & (q[..., 0] < w - 1 - margin), axis=1)
+                  & np.all((q[..., 1] > margin) & (q[..., 1] < h - 1 - margin), axis=1))
+        for k in np.nonzero(inside)[0]:
+            if len(rvecs) >= n_views:
+                break
+            dist = fx * width / (frac[k] * w)
+            t = np.asarray(rays[k]) * dist - R[k] @ centre
+            rvecs.append(np.asarray(so3.log(jnp.asarray(R[k]))))
+            tvecs.append(t)
+            qk = q[k]
+            imgs.append(qk + rng.normal(scale=noise_px, size=qk.shape) if noise_px > 0 else qk)
+    if len(rvecs) < n_views:
+        raise RuntimeError("synthetic_problem: could not place the board; loosen the settings")
     return SyntheticProblem(camera, (int(w), int(h)), [obj.copy() for _ in imgs], imgs,
                             np.array(rvecs), np.array(tvecs), float(noise_px))
