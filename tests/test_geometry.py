@@ -54,7 +54,15 @@ def _quat_exp(x):
 
 
 # Module-level jitted functions and Jacobians: compiled once for the whole file.
-GRAD_FUNS = {name: jax.jit(f) for name, f in (("exp", so3.exp), ("log_exp", _log_exp), ("quat_exp", _quat_exp), ("log", so3.log))}
+GRAD_FUNS = {
+    name: jax.jit(f)
+    for name, f in (
+        ("exp", so3.exp),
+        ("log_exp", _log_exp),
+        ("quat_exp", _quat_exp),
+        ("log", so3.log),
+    )
+}
 JACFWD = {name: jax.jit(jax.jacfwd(f)) for name, f in GRAD_FUNS.items()}
 JACREV = {name: jax.jit(jax.jacrev(f)) for name, f in GRAD_FUNS.items()}
 
@@ -78,7 +86,7 @@ def test_exp_matches_scipy_and_opencv():
     r = np.concatenate([random_rvecs(rng, 50), special_rvecs()])
     R = np.asarray(exp_j(r))
     np.testing.assert_allclose(R, Rotation.from_rotvec(r).as_matrix(), atol=EXACT_TOL)
-    for ri, Ri in zip(r[:10], R[:10]):
+    for ri, Ri in zip(r[:10], R[:10], strict=True):
         np.testing.assert_allclose(Ri, cv2.Rodrigues(ri)[0], atol=EXACT_TOL)
 
 
@@ -168,7 +176,9 @@ def test_log_gradient_in_matrix_entries_matches_finite_differences():
         R = np.asarray(so3.exp(theta * np.array([0.0, 0.6, 0.8])))
         jf = np.asarray(JACFWD["log"](R))
         np.testing.assert_allclose(jf, np.asarray(JACREV["log"](R)), atol=1e-12)
-        np.testing.assert_allclose(jf, central_fd(GRAD_FUNS["log"], R), rtol=GRAD_RTOL, atol=GRAD_RTOL)
+        np.testing.assert_allclose(
+            jf, central_fd(GRAD_FUNS["log"], R), rtol=GRAD_RTOL, atol=GRAD_RTOL
+        )
 
 
 def test_gradients_finite_at_zero_angle():
@@ -202,10 +212,17 @@ def test_jit_equals_eager_and_vmap_equals_loop():
     r = random_rvecs(rng, 6)
     R = np.asarray(so3.exp(r))
     # eager on the batch against jit on the batch; jit(vmap) against a loop of jitted single calls
-    for f, x in ((so3.exp, r), (so3.log, R), (so3.to_quaternion, R), (se3.exp, rng.normal(size=(6, 6)))):
+    for f, x in (
+        (so3.exp, r),
+        (so3.log, R),
+        (so3.to_quaternion, R),
+        (se3.exp, rng.normal(size=(6, 6))),
+    ):
         fj = jax.jit(f)
         np.testing.assert_allclose(fj(x), f(x), atol=1e-15)
-        np.testing.assert_allclose(jax.jit(jax.vmap(f))(x), np.stack([fj(xi) for xi in x]), atol=1e-15)
+        np.testing.assert_allclose(
+            jax.jit(jax.vmap(f))(x), np.stack([fj(xi) for xi in x]), atol=1e-15
+        )
     # batch axes: (2, 3, 3) input gives (2, 3, 3, 3)
     assert so3.exp(r.reshape(2, 3, 3)).shape == (2, 3, 3, 3)
 
@@ -224,7 +241,9 @@ def test_se3_against_numpy_and_expm():
     np.testing.assert_allclose(se3.inverse(T), np.linalg.inv(Tn), atol=1e-12)
     np.testing.assert_allclose(se3.compose(T[:5], T[5:]), Tn[:5] @ Tn[5:], atol=1e-12)
     p = rng.normal(size=(10, 3))
-    np.testing.assert_allclose(se3.act(T, p), np.einsum("nij,nj->ni", Tn[:, :3, :3], p) + tv, atol=1e-12)
+    np.testing.assert_allclose(
+        se3.act(T, p), np.einsum("nij,nj->ni", Tn[:, :3, :3], p) + tv, atol=1e-12
+    )
     r2, t2 = se3.to_rvec_tvec(T)
     np.testing.assert_allclose(r2, Rotation.from_rotvec(rv).as_rotvec(), atol=1e-11)
     np.testing.assert_allclose(t2, tv, atol=0)
@@ -233,7 +252,7 @@ def test_se3_against_numpy_and_expm():
     xi = np.concatenate([xi, [[0.1, 0.2, 0.3, 0, 0, 0], [0.1, 0.2, 0.3, 1e-9, 0, 0]]])
     T_xi = np.asarray(se3.exp(xi))
     K = np.asarray(so3.hat(xi[:, 3:]))
-    for x, Tx, Kx in zip(xi, T_xi, K):
+    for x, Tx, Kx in zip(xi, T_xi, K, strict=True):
         M = np.zeros((4, 4))
         M[:3, :3] = Kx
         M[:3, 3] = x[:3]
@@ -259,7 +278,9 @@ def test_property_compose_inverse(a, b, batch):
     Tab = se3.compose(Ta, Tb)
     eye = np.broadcast_to(np.eye(4), batch + (4, 4))
     np.testing.assert_allclose(se3.compose(Tab, se3.inverse(Tab)), eye, atol=1e-11)
-    np.testing.assert_allclose(se3.inverse(Tab), se3.compose(se3.inverse(Tb), se3.inverse(Ta)), atol=1e-11)
+    np.testing.assert_allclose(
+        se3.inverse(Tab), se3.compose(se3.inverse(Tb), se3.inverse(Ta)), atol=1e-11
+    )
     assert Tab.shape == batch + (4, 4)
 
 
@@ -290,10 +311,16 @@ def test_find_homography_matches_opencv_noise_free():
     H, src, dst = _homography_data(rng)
     ours = np.asarray(find_h_j(src, dst))
     ref, _ = cv2.findHomography(src, dst, 0)
-    np.testing.assert_allclose(ours, H, rtol=H_NOISEFREE_RTOL, atol=H_NOISEFREE_RTOL * np.abs(H).max())
+    np.testing.assert_allclose(
+        ours, H, rtol=H_NOISEFREE_RTOL, atol=H_NOISEFREE_RTOL * np.abs(H).max()
+    )
     assert np.abs(np.asarray(homography.apply_homography(ours, src)) - dst).max() < 1e-9
-    np.testing.assert_allclose(ours, ref, rtol=H_OPENCV_RTOL, atol=H_OPENCV_RTOL * np.abs(ref).max())
-    d = np.asarray(homography.apply_homography(ours, src)) - np.asarray(homography.apply_homography(ref, src))
+    np.testing.assert_allclose(
+        ours, ref, rtol=H_OPENCV_RTOL, atol=H_OPENCV_RTOL * np.abs(ref).max()
+    )
+    d = np.asarray(homography.apply_homography(ours, src)) - np.asarray(
+        homography.apply_homography(ref, src)
+    )
     assert np.abs(d).max() < H_OPENCV_PX
 
 
@@ -302,7 +329,9 @@ def test_find_homography_close_to_opencv_noisy_and_masked():
     H, src, dst = _homography_data(rng, n=60, noise=0.3)
     ours = np.asarray(find_h_j(src, dst))
     ref, _ = cv2.findHomography(src, dst, 0)
-    d = np.asarray(homography.apply_homography(ours, src)) - np.asarray(homography.apply_homography(ref, src))
+    d = np.asarray(homography.apply_homography(ours, src)) - np.asarray(
+        homography.apply_homography(ref, src)
+    )
     assert np.abs(d).max() < H_NOISY_PX
     # masked: same as the subset; masked-out points (even garbage) contribute nothing
     mask = np.arange(60) % 3 != 0
@@ -319,9 +348,11 @@ def test_find_homography_vmap_equals_loop():
     src = np.stack([d[1] for d in data])
     dst = np.stack([d[2] for d in data])
     batched = np.asarray(jax.jit(jax.vmap(find_homography))(src, dst))
-    for b, (_, s, d) in zip(batched, data):
+    for b, (_, s, d) in zip(batched, data, strict=True):
         np.testing.assert_allclose(b, find_h_j(s, d), rtol=1e-10, atol=1e-10 * np.abs(b).max())
-    np.testing.assert_allclose(find_h_j(src[0], dst[0]), find_homography(src[0], dst[0]), rtol=1e-12)
+    np.testing.assert_allclose(
+        find_h_j(src[0], dst[0]), find_homography(src[0], dst[0]), rtol=1e-12
+    )
 
 
 def test_validate_homography_input():

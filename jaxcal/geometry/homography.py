@@ -80,7 +80,10 @@ def find_homography(src: ArrayLike, dst: ArrayLike, mask: ArrayLike | None = Non
 
 
 def apply_homography(H: ArrayLike, p: ArrayLike) -> Array:
-    """``H @ [p, 1]`` dehomogenised: ``H (..., 3, 3)``, ``p (..., 2)`` (broadcast) ``-> (..., 2)``."""
+    """``H @ [p, 1]`` dehomogenised.
+
+    ``H (..., 3, 3)``, ``p (..., 2)`` (broadcast) ``-> (..., 2)``.
+    """
     H = jnp.asarray(H, dtype=jnp.float64)
     p = jnp.asarray(p, dtype=jnp.float64)
     ph = jnp.concatenate([p, jnp.ones(p.shape[:-1] + (1,))], axis=-1)
@@ -121,4 +124,6 @@ def validate_homography_input(
         c = arr - arr.mean(axis=0)
         sv = np.linalg.svd(c, compute_uv=False)
         if sv[0] == 0.0 or sv[-1] < COLLINEAR_RTOL * sv[0]:
-            raise InputError(f"{name}: expected points in general position, received collinear points")
+            raise InputError(
+                f"{name}: expected points in general position, received collinear points"
+            )

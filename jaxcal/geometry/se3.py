@@ -38,7 +38,10 @@ def _f64(x: ArrayLike) -> Array:
 
 
 def from_rotation_translation(R: ArrayLike, t: ArrayLike) -> Array:
-    """``T = [[R, t], [0, 1]]``: ``R (..., 3, 3)``, ``t (..., 3)`` (broadcast) ``-> (..., 4, 4)``."""
+    """``T = [[R, t], [0, 1]]``.
+
+    ``R (..., 3, 3)``, ``t (..., 3)`` (broadcast) ``-> (..., 4, 4)``.
+    """
     R, t = _f64(R), _f64(t)
     batch = jnp.broadcast_shapes(R.shape[:-2], t.shape[:-1])
     R = jnp.broadcast_to(R, batch + (3, 3))
@@ -59,7 +62,7 @@ def translation(T: ArrayLike) -> Array:
 
 
 def from_rvec_tvec(rvec: ArrayLike, tvec: ArrayLike) -> Array:
-    """``T`` from OpenCV's ``rvec, tvec`` (``(..., 3)`` each): ``[[Rodrigues(rvec), tvec], [0, 1]]``."""
+    """``T = [[Rodrigues(rvec), tvec], [0, 1]]`` from OpenCV's ``rvec, tvec``, ``(..., 3)`` each."""
     return from_rotation_translation(so3.exp(rvec), tvec)
 
 

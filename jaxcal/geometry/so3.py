@@ -63,7 +63,7 @@ def hat(w: ArrayLike) -> Array:
 
 
 def vee(K: ArrayLike) -> Array:
-    """Inverse of :func:`hat` on the skew part: ``vee(K) = ((K - Kᵀ)/2)ˇ``, ``(..., 3, 3) -> (..., 3)``."""
+    """Inverse of :func:`hat` on the skew part: ``((K − Kᵀ)/2)ˇ``, ``(..., 3, 3) -> (..., 3)``."""
     K = _f64(K)
     return 0.5 * jnp.stack(
         [K[..., 2, 1] - K[..., 1, 2], K[..., 0, 2] - K[..., 2, 0], K[..., 1, 0] - K[..., 0, 1]], -1

@@ -1,0 +1,223 @@
+"""Hand-eye accuracy and time per method, jaxcal against OpenCV, on a seeded synthetic sweep.
+
+Each trial draws an eye-in-hand scene (:func:`jaxcal.handeye.make_scene`: 10–30 poses, noise
+0.1° and 1 mm RMS on both pose sets) and solves it with every jaxcal method (the classical
+closed forms, the certified global methods, and global + LM refinement) and with OpenCV's
+``calibrateHandEye`` (TSAI, PARK, HORAUD, ANDREFF, DANIILIDIS) and
+``calibrateRobotWorldHandEye`` (SHAH, LI). Reported per method: median and 90th percentile of
+the rotation (deg) and translation (mm) errors of ``T_gripper_cam`` against the truth, the same
+for ``T_base_target``, the largest difference from OpenCV's answer for the same algorithm, the
+certification rate of the global methods, and the median steady-state time per calibration
+(first calls, which compile, are timed apart).
+
+    OPENBLAS_NUM_THREADS=1 python benchmarks/bench_handeye.py [--trials 100] [--json out.json]
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import platform  # noqa: E402
+import time  # noqa: E402
+import warnings  # noqa: E402
+
+import cv2  # noqa: E402
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+from scipy.spatial.transform import Rotation  # noqa: E402
+
+import jaxcal  # noqa: E402
+from jaxcal import handeye  # noqa: E402
+
+CV_HE = {
+    "tsai": cv2.CALIB_HAND_EYE_TSAI,
+    "park": cv2.CALIB_HAND_EYE_PARK,
+    "horaud": cv2.CALIB_HAND_EYE_HORAUD,
+    "andreff": cv2.CALIB_HAND_EYE_ANDREFF,
+    "daniilidis": cv2.CALIB_HAND_EYE_DANIILIDIS,
+}
+CV_RW = {"shah": cv2.CALIB_ROBOT_WORLD_HAND_EYE_SHAH, "li": cv2.CALIB_ROBOT_WORLD_HAND_EYE_LI}
+SIZES = (10, 15, 20, 30)
+
+
+def _inv(T):
+    out = np.eye(4)
+    out[:3, :3] = T[:3, :3].T
+    out[:3, 3] = -T[:3, :3].T @ T[:3, 3]
+    return out
+
+
+def opencv_solve(name, Tb, Tc):
+    """OpenCV's (T_gripper_cam, T_base_target or None) for one method."""
+    Rc = [T[:3, :3] for T in Tc]
+    tc = [T[:3, 3:4] for T in Tc]
+    if name in CV_HE:
+        R, t = cv2.calibrateHandEye(
+            [T[:3, :3] for T in Tb], [T[:3, 3:4] for T in Tb], Rc, tc, method=CV_HE[name]
+        )
+        X = np.eye(4)
+        X[:3, :3], X[:3, 3] = R, t[:, 0]
+        return X, None
+    Tgb = [_inv(T) for T in Tb]
+    Rbw, tbw, Rgc, tgc = cv2.calibrateRobotWorldHandEye(
+        Rc, tc, [T[:3, :3] for T in Tgb], [T[:3, 3:4] for T in Tgb], method=CV_RW[name]
+    )
+    T_target_base, T_cam_gripper = np.eye(4), np.eye(4)
+    T_target_base[:3, :3], T_target_base[:3, 3] = Rbw, tbw[:, 0]
+    T_cam_gripper[:3, :3], T_cam_gripper[:3, 3] = Rgc, tgc[:, 0]
+    return _inv(T_cam_gripper), _inv(T_target_base)
+
+
+def errors(T, T_true):
+    rot = np.degrees(
+        (Rotation.from_matrix(T[:3, :3]).inv() * Rotation.from_matrix(T_true[:3, :3])).magnitude()
+    )
+    return float(rot), float(1e3 * np.linalg.norm(T[:3, 3] - T_true[:3, 3]))
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--trials", type=int, default=100)
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args()
+
+    ours = list(handeye.METHODS) + ["global+refine"]
+    rec = {
+        m: {"rx": [], "tx": [], "rz": [], "tz": [], "time": [], "cert": [], "vs_cv": []}
+        for m in ours
+    }
+    cvrec = {m: {"rx": [], "tx": [], "time": []} for m in list(CV_HE) + list(CV_RW)}
+    compile_time = {}
+    seen_sizes = set()
+    for trial in range(args.trials):
+        n = SIZES[trial % len(SIZES)]
+        sc = handeye.make_scene(trial, n, 0.1, 1.0)
+        first = n not in seen_sizes
+        seen_sizes.add(n)
+        cv_X = {}
+        for m in cvrec:
+            t0 = time.perf_counter()
+            X, _ = opencv_solve(m, sc.T_base_gripper, sc.T_cam_target)
+            cvrec[m]["time"].append(time.perf_counter() - t0)
+            cv_X[m] = X
+            rx, tx = errors(X, sc.X_true)
+            cvrec[m]["rx"].append(rx)
+            cvrec[m]["tx"].append(tx)
+        for m in ours:
+            method, refine = ("global", True) if m == "global+refine" else (m, False)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", jaxcal.JaxcalWarning)
+                if first:  # compile for this size, timed apart
+                    t0 = time.perf_counter()
+                    handeye.calibrate(
+                        sc.T_base_gripper, sc.T_cam_target, method=method, refine_result=refine
+                    )
+                    compile_time.setdefault(m, []).append(time.perf_counter() - t0)
+                t0 = time.perf_counter()
+                r = handeye.calibrate(
+                    sc.T_base_gripper, sc.T_cam_target, method=method, refine_result=refine
+                )
+                rec[m]["time"].append(time.perf_counter() - t0)
+            for key, T, Tt in (("x", r.X, sc.X_true), ("z", r.Z, sc.Z_true)):
+                e_r, e_t = errors(T, Tt)
+                rec[m]["r" + key].append(e_r)
+                rec[m]["t" + key].append(e_t)
+            rec[m]["cert"].append(r.certified)
+            if m in cv_X:
+                rec[m]["vs_cv"].append(float(np.abs(r.X - cv_X[m]).max()))
+
+    def q(v, p):
+        return float(np.percentile(v, p))
+
+    header = (
+        f"jaxcal {jaxcal.__version__}, jax {jax.__version__}, OpenCV {cv2.__version__}, "
+        f"float64, {platform.machine()} {os.cpu_count()} CPUs; {args.trials} trials, "
+        f"n in {SIZES}, noise 0.1 deg / 1 mm RMS on both pose sets"
+    )
+    print(header)
+    print(
+        f"{'method':15s} {'rot med':>8s} {'rot p90':>8s} {'tr med':>8s} {'tr p90':>8s} "
+        f"{'Z rot':>7s} {'Z tr':>7s} {'vs cv':>9s} {'cert':>5s} {'ms':>8s} {'cv ms':>7s} "
+        f"{'ratio':>6s}"
+    )
+    table = {}
+    for m in ours:
+        d = rec[m]
+        cert = [c for c in d["cert"] if c is not None]
+        t_ms = 1e3 * np.median(d["time"])
+        row = {
+            "rot_deg_median": q(d["rx"], 50),
+            "rot_deg_p90": q(d["rx"], 90),
+            "trans_mm_median": q(d["tx"], 50),
+            "trans_mm_p90": q(d["tx"], 90),
+            "Z_rot_deg_median": q(d["rz"], 50),
+            "Z_trans_mm_median": q(d["tz"], 50),
+            "max_abs_diff_vs_opencv": max(d["vs_cv"]) if d["vs_cv"] else None,
+            "certified_rate": float(np.mean(cert)) if cert else None,
+            "time_ms_median": float(t_ms),
+            "compile_s_mean": float(np.mean(compile_time.get(m, [np.nan]))),
+        }
+        cv_ms = 1e3 * np.median(cvrec[m]["time"]) if m in cvrec else None
+        row["opencv_time_ms_median"] = cv_ms
+        table[m] = row
+        nan = float("nan")
+        vs_cv = row["max_abs_diff_vs_opencv"]
+        cert_rate = row["certified_rate"]
+        print(
+            f"{m:15s} {row['rot_deg_median']:8.4f} {row['rot_deg_p90']:8.4f} "
+            f"{row['trans_mm_median']:8.3f} {row['trans_mm_p90']:8.3f} "
+            f"{row['Z_rot_deg_median']:7.4f} {row['Z_trans_mm_median']:7.3f} "
+            f"{vs_cv if vs_cv is not None else nan:9.1e} "
+            f"{cert_rate if cert_rate is not None else nan:5.2f} "
+            f"{t_ms:8.2f} {cv_ms if cv_ms is not None else nan:7.3f} "
+            f"{t_ms / cv_ms if cv_ms else nan:6.1f}"
+        )
+    print("OpenCV:")
+    cvtable = {}
+    for m, d in cvrec.items():
+        cvtable[m] = {
+            "rot_deg_median": q(d["rx"], 50),
+            "rot_deg_p90": q(d["rx"], 90),
+            "trans_mm_median": q(d["tx"], 50),
+            "trans_mm_p90": q(d["tx"], 90),
+            "time_ms_median": float(1e3 * np.median(d["time"])),
+        }
+        print(
+            f"{m.upper():15s} {cvtable[m]['rot_deg_median']:8.4f} {cvtable[m]['rot_deg_p90']:8.4f} "
+            f"{cvtable[m]['trans_mm_median']:8.3f} {cvtable[m]['trans_mm_p90']:8.3f} "
+            f"{'':7s} {'':7s} {'':9s} {'':5s} {cvtable[m]['time_ms_median']:8.3f}"
+        )
+    best_r = min(v["rot_deg_median"] for v in cvtable.values())
+    best_t = min(v["trans_mm_median"] for v in cvtable.values())
+    print(
+        f"best OpenCV median: {best_r:.4f} deg, {best_t:.3f} mm; global: "
+        f"{table['global']['rot_deg_median']:.4f} deg, "
+        f"{table['global']['trans_mm_median']:.3f} mm; "
+        f"global+refine: {table['global+refine']['rot_deg_median']:.4f} deg, "
+        f"{table['global+refine']['trans_mm_median']:.3f} mm"
+    )
+    print(
+        "compile (first call per size) s:",
+        {m: round(v["compile_s_mean"], 2) for m, v in table.items()},
+    )
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(
+                {
+                    "header": header,
+                    "jaxcal": table,
+                    "opencv": cvtable,
+                    "trials": args.trials,
+                    "sizes": SIZES,
+                },
+                fh,
+                indent=2,
+            )
+
+
+if __name__ == "__main__":
+    main()

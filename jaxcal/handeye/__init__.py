@@ -1,0 +1,54 @@
+"""Hand-eye (AX = XB) and robot-world (AX = ZB) calibration.
+
+``calibrate(T_base_gripper, T_cam_target, setup, method, refine_result)`` returns a
+:class:`HandEyeResult` (``T_gripper_cam`` and ``T_base_target`` eye-in-hand, ``T_base_cam`` and
+``T_gripper_target`` eye-to-hand) with per-pose residuals, consistency, covariance and, for the
+global methods, the certificate of global optimality. The classical closed forms (Tsai–Lenz,
+Park–Martin, Horaud–Dornaika, Andreff, Daniilidis; Shah, Li) are in :mod:`.classical`, the
+polynomial formulation in :mod:`.polynomial`, the certified global solve in :mod:`.globalopt`,
+LM refinement in :mod:`.refine` (SE(3) residuals) and :mod:`.reprojection` (board corners
+through the chain). See ``docs/handeye.md``.
+"""
+
+from jaxcal.handeye import (
+    classical,
+    diagnostics,
+    globalopt,
+    io,
+    polynomial,
+    poses,
+    refine,
+    reprojection,
+    synthetic,
+)
+from jaxcal.handeye.calibrate import METHODS, HandEyeResult, calibrate, transform_names
+from jaxcal.handeye.globalopt import GlobalSolution, solve_axxb, solve_axzb
+from jaxcal.handeye.io import read_pose_csv, read_robot_camera
+from jaxcal.handeye.poses import validate_poses
+from jaxcal.handeye.reprojection import refine_reprojection
+from jaxcal.handeye.synthetic import HandEyeScene, make_scene
+
+__all__ = [
+    "METHODS",
+    "GlobalSolution",
+    "HandEyeResult",
+    "HandEyeScene",
+    "calibrate",
+    "classical",
+    "diagnostics",
+    "globalopt",
+    "io",
+    "make_scene",
+    "polynomial",
+    "poses",
+    "read_pose_csv",
+    "read_robot_camera",
+    "refine",
+    "refine_reprojection",
+    "reprojection",
+    "solve_axxb",
+    "solve_axzb",
+    "synthetic",
+    "transform_names",
+    "validate_poses",
+]
