@@ -10,8 +10,13 @@ import jax  # noqa: E402
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
 
-import jaxcal  # noqa: E402,F401
 import pytest  # noqa: E402
+
+import jaxcal  # noqa: E402,F401
+
+REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
+# compiled programs persist across test runs and subprocesses (the CLI tests)
+jaxcal.enable_compilation_cache(os.environ.get("JAXCAL_CACHE_DIR", str(REPO_ROOT / ".jax_cache")))
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 SHARED_DATA = REPO.parent / "shared" / "data"
@@ -22,5 +27,7 @@ def shared_set(name: str) -> pathlib.Path:
     """Path of a data set in ../shared/data, skipping the test when it is absent."""
     path = SHARED_DATA / name
     if not path.exists():
-        pytest.skip(f"data set {name!r} not found at {path} (it lives in ../shared/data, not in the repo)")
+        pytest.skip(
+            f"data set {name!r} not found at {path} (it lives in ../shared/data, not in the repo)"
+        )
     return path

@@ -31,7 +31,9 @@ def load_corners(path):
 
 def check_against_reference(path, model):
     O, Q, size, names = load_corners(path)
-    ref = json.loads((path / "opencv_reference.json").read_text())["calibrations"][OPENCV_KEYS[model]]
+    ref = json.loads((path / "opencv_reference.json").read_text())["calibrations"][
+        OPENCV_KEYS[model]
+    ]
     if "K" not in ref:  # OpenCV failed on this set; fall back to its guided fit
         pytest.skip(f"no OpenCV reference for {model}")
     cal = calibrate(O, Q, size, model, view_names=names)
@@ -50,8 +52,14 @@ def opencv_std(O, Q, size, model):
     crit = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 1000, np.finfo(float).eps)
     flags = {"opencv5": 0, "opencv8": cv2.CALIB_RATIONAL_MODEL}[model]
     out = cv2.calibrateCameraExtended(
-        [o.astype(np.float32) for o in O], [q.astype(np.float32) for q in Q], size, None, None,
-        flags=flags, criteria=crit)
+        [o.astype(np.float32) for o in O],
+        [q.astype(np.float32) for q in Q],
+        size,
+        None,
+        None,
+        flags=flags,
+        criteria=crit,
+    )
     return out[5].ravel()
 
 
@@ -67,9 +75,13 @@ def test_bundled_chessboard_matches_opencv(model):
 
 @pytest.mark.parametrize(
     "dataset,model",
-    [("fisheye_gmsl_mono", "fisheye"), ("fisheye_gmsl_mono", "opencv8"),
-     ("fisheye_gmsl_mono", "opencv5"), ("handeye_kuka_1", "opencv5"),
-     ("handeye_kuka_1", "opencv8")],
+    [
+        ("fisheye_gmsl_mono", "fisheye"),
+        ("fisheye_gmsl_mono", "opencv8"),
+        ("fisheye_gmsl_mono", "opencv5"),
+        ("handeye_kuka_1", "opencv5"),
+        ("handeye_kuka_1", "opencv8"),
+    ],
 )
 def test_shared_sets_match_opencv(dataset, model):
     check_against_reference(shared_set(dataset), model)
@@ -146,14 +158,22 @@ def test_batch_equals_separate_and_isolates_bad_items():
     opts = lm.LMOptions()
     size = jnp.broadcast_to(jnp.array(SIZE, float), (8, 2))
     batch = core.jitted_fit_batch(model)(
-        jnp.asarray(O), jnp.asarray(Q_bad), jnp.asarray(W), size, jnp.asarray(tie), 1.0, opts)
+        jnp.asarray(O), jnp.asarray(Q_bad), jnp.asarray(W), size, jnp.asarray(tie), 1.0, opts
+    )
     single = core.jitted_fit(model)
     for k in range(8):
         if k == 3:
             assert int(batch.status[k]) == lm.NON_FINITE
             continue
-        one = single(jnp.asarray(O[k]), jnp.asarray(Q[k]), jnp.asarray(W[k]), size[k],
-                     jnp.asarray(tie), 1.0, opts)
+        one = single(
+            jnp.asarray(O[k]),
+            jnp.asarray(Q[k]),
+            jnp.asarray(W[k]),
+            size[k],
+            jnp.asarray(tie),
+            1.0,
+            opts,
+        )
         assert int(batch.status[k]) == lm.CONVERGED
         np.testing.assert_allclose(batch.theta[k], one.theta, rtol=1e-9, atol=1e-9)
     # padding does not change the answer: item 0 without padding, through the public API
@@ -171,8 +191,16 @@ def test_robust_loss_and_outlier_rejection():
         imgs[v][i] += np.array([15.0, -12.0])
     names = [f"img{v:02d}.png" for v in range(N_VIEWS)]
     plain = calibrate(sp.object_points, imgs, SIZE, "opencv5", view_names=names)
-    robust = calibrate(sp.object_points, imgs, SIZE, "opencv5", view_names=names,
-                       loss="cauchy", loss_scale_px=1.0, reject_outliers=5.0)
+    robust = calibrate(
+        sp.object_points,
+        imgs,
+        SIZE,
+        "opencv5",
+        view_names=names,
+        loss="cauchy",
+        loss_scale_px=1.0,
+        reject_outliers=5.0,
+    )
     assert sorted(robust.rejected) == sorted((names[v], i) for v, i in corrupted)
     err_plain = abs(plain.K[0, 0] - TRUE_K[0][0])
     err_robust = abs(robust.K[0, 0] - TRUE_K[0][0])
@@ -183,8 +211,13 @@ def test_robust_loss_and_outlier_rejection():
 def test_fixed_parameters_stay_fixed():
     cam = truth("opencv5")
     sp = synthetic_problem(cam, SIZE, board=BOARD, n_views=N_VIEWS, seed=5, noise_px=0.2)
-    cal = calibrate(sp.object_points, sp.image_points, SIZE, "opencv5",
-                    fix=("skew", "tangential", "k3", "aspect_ratio"))
+    cal = calibrate(
+        sp.object_points,
+        sp.image_points,
+        SIZE,
+        "opencv5",
+        fix=("skew", "tangential", "k3", "aspect_ratio"),
+    )
     c = np.asarray(cal.camera.coeffs)
     assert c[2] == 0 and c[3] == 0 and c[4] == 0
     assert cal.K[0, 0] == pytest.approx(cal.K[1, 1], rel=1e-15)
@@ -203,10 +236,17 @@ def _views(n=4, seed=6):
         (lambda O, Q: (O, Q[:-1]), "views"),
         (lambda O, Q: ([O[0][:3]] + O[1:], [Q[0][:3]] + Q[1:]), "view 0: needs at least 4"),
         (lambda O, Q: (O, [Q[0]] + [Q[1][:-1]] + Q[2:]), "view 1"),
-        (lambda O, Q: (O, Q[:2] + [np.where(np.arange(54)[:, None] == 7, np.nan, Q[2])] + Q[3:]),
-         "view 2: NaN"),
-        (lambda O, Q: ([O[0][::10][:, :] * np.array([1.0, 0.0, 0.0])] + O[1:],
-                       [Q[0][::10]] + Q[1:]), "collinear"),
+        (
+            lambda O, Q: (O, Q[:2] + [np.where(np.arange(54)[:, None] == 7, np.nan, Q[2])] + Q[3:]),
+            "view 2: NaN",
+        ),
+        (
+            lambda O, Q: (
+                [O[0][::10][:, :] * np.array([1.0, 0.0, 0.0])] + O[1:],
+                [Q[0][::10]] + Q[1:],
+            ),
+            "collinear",
+        ),
     ],
 )
 def test_bad_input_names_the_view(mutate, message):
@@ -222,6 +262,7 @@ def test_parallel_planes_rejected():
     R = np.asarray(so3.exp(jnp.asarray(sp.rvecs[0])))
     imgs = []
     from jaxcal.models import project
+
     for shift in ([0, 0, 0], [0.05, 0.02, 0.1], [-0.04, 0.03, 0.2]):
         p = sp.object_points[0] @ R.T + sp.tvecs[0] + np.array(shift)
         imgs.append(np.asarray(project(cam, jnp.asarray(p))))

@@ -55,8 +55,9 @@ def tie_matrix(model: LensModel, fix: Sequence[str]) -> tuple[np.ndarray, bool]:
                 if key in GROUPS and model.family != "opencv":
                     continue  # e.g. "tangential" on a model without tangential terms
                 valid = ", ".join(names + tuple(GROUPS) + ("aspect_ratio",))
-                raise InputError(f"fix: unknown parameter {key!r} for model {model.name!r}; "
-                                 f"valid: {valid}")
+                raise InputError(
+                    f"fix: unknown parameter {key!r} for model {model.name!r}; valid: {valid}"
+                )
             j = names.index(name)
             tie[j, j] = 0.0
     if aspect:
@@ -181,8 +182,15 @@ def calibrate(
     base_w = mask.astype(np.float64)
 
     fit = core.jitted_fit(model)
-    res = fit(obs.object_points, obs.image_points, jnp.asarray(base_w), size, jnp.asarray(tie),
-              jnp.asarray(1.0), options)
+    res = fit(
+        obs.object_points,
+        obs.image_points,
+        jnp.asarray(base_w),
+        size,
+        jnp.asarray(tie),
+        jnp.asarray(1.0),
+        options,
+    )
     refine = core.jitted_refine(model)
     total_iters = int(res.iterations)
     weights = base_w
@@ -199,8 +207,16 @@ def calibrate(
         if loss != "linear":
             for _ in range(irls_rounds):
                 weights = _robust_weights(residuals(res, weights), use, loss, loss_scale_px)
-                res = refine(res.theta, res.R, res.t, obs.object_points, obs.image_points,
-                             jnp.asarray(weights), jnp.asarray(tie), options)
+                res = refine(
+                    res.theta,
+                    res.R,
+                    res.t,
+                    obs.object_points,
+                    obs.image_points,
+                    jnp.asarray(weights),
+                    jnp.asarray(tie),
+                    options,
+                )
                 total_iters += int(res.iterations)
         if reject_outliers is None:
             break
@@ -216,13 +232,31 @@ def calibrate(
             v = int(np.argmin(use[:n_views].sum(axis=1)))
             raise InputError(f"{names[v]}: fewer than 4 points left after outlier rejection")
         weights = use.astype(np.float64)
-        res = refine(res.theta, res.R, res.t, obs.object_points, obs.image_points,
-                     jnp.asarray(weights), jnp.asarray(tie), options)
+        res = refine(
+            res.theta,
+            res.R,
+            res.t,
+            obs.object_points,
+            obs.image_points,
+            jnp.asarray(weights),
+            jnp.asarray(tie),
+            options,
+        )
         total_iters += int(res.iterations)
 
     r = residuals(res, weights)[:n_views, :n_max]
-    return _result(model, (w_img, h_img), names, res, r, tie, use[:n_views, :n_max], rejected,
-                   total_iters, time.perf_counter() - t_start)
+    return _result(
+        model,
+        (w_img, h_img),
+        names,
+        res,
+        r,
+        tie,
+        use[:n_views, :n_max],
+        rejected,
+        total_iters,
+        time.perf_counter() - t_start,
+    )
 
 
 VIEW_BUCKET = 8
@@ -265,7 +299,6 @@ def _result(model, image_size, names, res, r, tie, use, rejected, iters, elapsed
     dof = 2 * n_pts - int(free.sum()) - 6 * n_views
     sigma2 = ssr / max(dof, 1)
     status_code = int(res.status)
-    res_theta = res.theta
     status = lm.STATUS_NAMES.get(status_code, "failed")
     try:
         cov_z = np.linalg.inv(S)
@@ -274,8 +307,11 @@ def _result(model, image_size, names, res, r, tie, use, rejected, iters, elapsed
         cov[:, ~np.any(tie_np != 0, axis=1)] = 0.0
     except np.linalg.LinAlgError:
         cov = np.full((len(free), len(free)), np.nan)
-        warnings.warn("covariance: the normal matrix is singular (unobservable parameters)",
-                      JaxcalWarning, stacklevel=3)
+        warnings.warn(
+            "covariance: the normal matrix is singular (unobservable parameters)",
+            JaxcalWarning,
+            stacklevel=3,
+        )
     std = np.sqrt(np.maximum(np.diag(cov), 0.0))
     theta = np.asarray(res.theta)
     camera = core.camera_from_theta(model, jnp.asarray(theta))
@@ -285,10 +321,22 @@ def _result(model, image_size, names, res, r, tie, use, rejected, iters, elapsed
     if not np.isfinite(rms):
         status = "failed: non-finite result"
     return Calibration(
-        model=model, image_size=tuple(image_size), camera=camera, rms_px=rms,
-        per_view_rms_px=per_view, view_names=tuple(names), rvecs=rvecs, tvecs=tvecs,
-        param_names=parameter_names(model), std_dev=std, covariance=cov,
-        residuals_px=np.where(use[..., None], r, 0.0), mask=use, rejected=tuple(rejected),
-        status=status, iterations=iters, n_points=n_pts,
+        model=model,
+        image_size=tuple(image_size),
+        camera=camera,
+        rms_px=rms,
+        per_view_rms_px=per_view,
+        view_names=tuple(names),
+        rvecs=rvecs,
+        tvecs=tvecs,
+        param_names=parameter_names(model),
+        std_dev=std,
+        covariance=cov,
+        residuals_px=np.where(use[..., None], r, 0.0),
+        mask=use,
+        rejected=tuple(rejected),
+        status=status,
+        iterations=iters,
+        n_points=n_pts,
         extras={"time_s": elapsed, "sigma_px": float(np.sqrt(sigma2))},
     )

@@ -85,7 +85,9 @@ def _equidistant_normalise(q, mask, f, cx, cy):
     r = jnp.linalg.norm(d, axis=-1)
     th = r / f
     ok = mask & (th < FISHEYE_THETA_MAX)
-    scale = jnp.where(r > 0, jnp.tan(jnp.minimum(th, FISHEYE_THETA_MAX)) / jnp.where(r > 0, r, 1.0), 1.0 / f)
+    scale = jnp.where(
+        r > 0, jnp.tan(jnp.minimum(th, FISHEYE_THETA_MAX)) / jnp.where(r > 0, r, 1.0), 1.0 / f
+    )
     return d * scale[:, None], ok
 
 
@@ -134,7 +136,7 @@ def refine(model, theta0, R0, t0, obs_o, obs_q, weights, tie, options: lm.LMOpti
 
 def tie_initial(theta0: Array, tie: Array, aspect: Array) -> Array:
     """Make the start consistent with the ties: fixed aspect ratio ⇒ fx = aspect·fy."""
-    tied = (tie[0, 1] != 0)
+    tied = tie[0, 1] != 0
     return theta0.at[0].set(jnp.where(tied, aspect * theta0[1], theta0[0]))
 
 
@@ -170,15 +172,26 @@ def fit_arrays(
     status = jnp.where(
         ~finite_in, lm.NON_FINITE, jnp.where(n_views < 3, lm.DEGENERATE, res.status)
     ).astype(res.status.dtype)
-    return FitResult(res.theta, res.R, res.t, res.cost, res.iterations, status, th_init,
-                     res.reduced, res.residuals.reshape(obs_q.shape))
+    return FitResult(
+        res.theta,
+        res.R,
+        res.t,
+        res.cost,
+        res.iterations,
+        status,
+        th_init,
+        res.reduced,
+        res.residuals.reshape(obs_q.shape),
+    )
 
 
 @functools.cache
 def jitted_fit(model: LensModel, with_theta0: bool = False):
-    """A jitted :func:`fit_arrays` for ``model`` (cached, so each model compiles once per process)."""
+    """A jitted :func:`fit_arrays` for ``model``, cached: each model compiles once per process."""
     if with_theta0:
-        return jax.jit(lambda o, q, w, s, tie, a, opt, th0: fit_arrays(model, o, q, w, s, tie, a, opt, th0))
+        return jax.jit(
+            lambda o, q, w, s, tie, a, opt, th0: fit_arrays(model, o, q, w, s, tie, a, opt, th0)
+        )
     return jax.jit(lambda o, q, w, s, tie, a, opt: fit_arrays(model, o, q, w, s, tie, a, opt))
 
 

@@ -34,8 +34,13 @@ NON_FINITE = 2
 STALLED = 3
 DEGENERATE = 4
 N_POLISH = 2
-STATUS_NAMES = {CONVERGED: "converged", MAX_STEPS: "max_steps", NON_FINITE: "non_finite",
-                STALLED: "stalled", DEGENERATE: "degenerate"}
+STATUS_NAMES = {
+    CONVERGED: "converged",
+    MAX_STEPS: "max_steps",
+    NON_FINITE: "non_finite",
+    STALLED: "stalled",
+    DEGENERATE: "degenerate",
+}
 
 ResidualFn = Callable[[Array, Array, Array, Any], Array]
 """``res(theta (P,), R (3,3), t (3,), view_data) -> (M,)`` residuals of one view."""
@@ -170,9 +175,23 @@ def solve(
     dV = jnp.diagonal(V, axis1=-2, axis2=-1)
 
     init = dict(
-        theta=theta0, R=R0, t=t0, U=U, W=W, V=V, gt=gt, gx=gx, cost=cost, r=r0,
-        dU=dU, dV=dV, lam=opts["lambda0"], nu=jnp.asarray(2.0, dtype),
-        it=jnp.asarray(0, jnp.int32), done=jnp.asarray(False), status=jnp.asarray(MAX_STEPS),
+        theta=theta0,
+        R=R0,
+        t=t0,
+        U=U,
+        W=W,
+        V=V,
+        gt=gt,
+        gx=gx,
+        cost=cost,
+        r=r0,
+        dU=dU,
+        dV=dV,
+        lam=opts["lambda0"],
+        nu=jnp.asarray(2.0, dtype),
+        it=jnp.asarray(0, jnp.int32),
+        done=jnp.asarray(False),
+        status=jnp.asarray(MAX_STEPS),
         pol=jnp.asarray(0, jnp.int32),
     )
 
@@ -197,12 +216,16 @@ def solve(
         dz = jnp.where(free, dz, 0.0)
         dxi = -(Vinv_g + jnp.einsum("vkp,p->vk", Vinv_Wt, dz))
         dxi = jnp.where(view_mask[:, None], dxi, 0.0)
-        pred = 0.5 * (lam * (jnp.sum(dU_f * dz * dz * free) + jnp.sum(dV_f * dxi * dxi))
-                      - jnp.dot(gt, dz) - jnp.sum(s["gx"] * dxi))
+        pred = 0.5 * (
+            lam * (jnp.sum(dU_f * dz * dz * free) + jnp.sum(dV_f * dxi * dxi))
+            - jnp.dot(gt, dz)
+            - jnp.sum(s["gx"] * dxi)
+        )
         th_n, R_n, t_n = _apply(s["theta"], s["R"], s["t"], tie, dz, dxi)
         U_n, W_n, V_n, gt_n, gx_n, cost_n, r_n = blocks(th_n, R_n, t_n)
-        new = dict(theta=th_n, R=R_n, t=t_n, U=U_n, W=W_n, V=V_n, gt=gt_n, gx=gx_n, cost=cost_n,
-                   r=r_n)
+        new = dict(
+            theta=th_n, R=R_n, t=t_n, U=U_n, W=W_n, V=V_n, gt=gt_n, gx=gx_n, cost=cost_n, r=r_n
+        )
         return new, pred, dz, dxi, dU, dV, dU_f, dV_f
 
     def body(s):
@@ -225,9 +248,13 @@ def solve(
         nu_new = jnp.where(accept, 2.0, 2.0 * s["nu"])
 
         new = {k: jnp.where(accept, prop[k], s[k]) for k in prop}
-        new.update(dU=dU, dV=dV, lam=jnp.where(polishing, lam, lam_new),
-                   nu=jnp.where(polishing, s["nu"], nu_new),
-                   it=s["it"] + jnp.where(polishing, 0, 1).astype(s["it"].dtype))
+        new.update(
+            dU=dU,
+            dV=dV,
+            lam=jnp.where(polishing, lam, lam_new),
+            nu=jnp.where(polishing, s["nu"], nu_new),
+            it=s["it"] + jnp.where(polishing, 0, 1).astype(s["it"].dtype),
+        )
         accept = accept_lm
         # convergence tests (on the scaled problem)
         xs = jnp.concatenate([jnp.sqrt(dU_f) * s["theta"] * free, jnp.zeros(1)])
@@ -235,7 +262,10 @@ def solve(
         small_f = accept & (s["cost"] - cost_n <= opts["ftol"] * s["cost"])
         small_x = accept & (step <= opts["xtol"] * (jnp.linalg.norm(xs) + opts["xtol"]))
         g_scaled = jnp.concatenate(
-            [jnp.abs(new["gt"] * free) / jnp.sqrt(dU_f), (jnp.abs(new["gx"]) / jnp.sqrt(dV_f)).ravel()]
+            [
+                jnp.abs(new["gt"] * free) / jnp.sqrt(dU_f),
+                (jnp.abs(new["gx"]) / jnp.sqrt(dV_f)).ravel(),
+            ]
         )
         small_g = jnp.max(g_scaled) <= opts["gtol"] * jnp.maximum(jnp.sqrt(2 * new["cost"]), 1e-300)
         tiny_cost = new["cost"] <= 1e-30
@@ -245,7 +275,9 @@ def solve(
         stalled = (~accept) & (lam_new > 1e16)
         nonfinite = ~jnp.isfinite(s["cost"])
         status = jnp.where(
-            nonfinite, NON_FINITE, jnp.where(converged, CONVERGED, jnp.where(stalled, STALLED, MAX_STEPS))
+            nonfinite,
+            NON_FINITE,
+            jnp.where(converged, CONVERGED, jnp.where(stalled, STALLED, MAX_STEPS)),
         )
         pol_new = jnp.where(polishing, s["pol"] + 1, jnp.where(converged, 1, 0))
         done = jnp.where(polishing, pol_new > N_POLISH, stalled | nonfinite)

@@ -78,9 +78,7 @@ def make_observations(
         o = _as_points(f"object_points of {name}", o, 3)
         q = _as_points(f"image_points of {name}", q, 2)
         if o.shape[0] != q.shape[0]:
-            raise InputError(
-                f"{name}: {o.shape[0]} board points but {q.shape[0]} image points"
-            )
+            raise InputError(f"{name}: {o.shape[0]} board points but {q.shape[0]} image points")
         if o.shape[0] < min_points:
             raise InputError(f"{name}: needs at least {min_points} points, got {o.shape[0]}")
         if not (np.all(np.isfinite(o)) and np.all(np.isfinite(q))):
@@ -97,7 +95,9 @@ def make_observations(
     return pad_observations(objs, imgs)
 
 
-def pad_observations(objs: Sequence[np.ndarray], imgs: Sequence[np.ndarray], n_max: int | None = None):
+def pad_observations(
+    objs: Sequence[np.ndarray], imgs: Sequence[np.ndarray], n_max: int | None = None
+):
     """Stack per-view arrays into an :class:`Observations`, padding with masked copies."""
     n_max = n_max or max(o.shape[0] for o in objs)
     V = len(objs)

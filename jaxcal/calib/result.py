@@ -80,9 +80,7 @@ class Calibration:
             "camera_matrix": self.K.tolist(),
             "dist_coeffs": self.dist_coeffs.tolist(),
             "dist_names": list(self.model.coeff_names),
-            "std_dev": {
-                n: float(s) for n, s in zip(self.param_names, self.std_dev, strict=True)
-            },
+            "std_dev": {n: float(s) for n, s in zip(self.param_names, self.std_dev, strict=True)},
             "rvecs": {n: r.tolist() for n, r in zip(self.view_names, self.rvecs, strict=True)},
             "tvecs": {n: t.tolist() for n, t in zip(self.view_names, self.tvecs, strict=True)},
             "rejected": [{"view": v, "point": int(i)} for v, i in self.rejected],

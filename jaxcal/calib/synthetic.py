@@ -90,21 +90,35 @@ def synthetic_problem(
     for _attempt in range(max(50, 10 * n_views)):
         if len(rvecs) >= n_views:
             break
-        uv = np.stack([(w - 1) / 2 + rng.uniform(-0.5, 0.5, batch) * region * w,
-                       (h - 1) / 2 + rng.uniform(-0.5, 0.5, batch) * region * h], axis=1)
+        uv = np.stack(
+            [
+                (w - 1) / 2 + rng.uniform(-0.5, 0.5, batch) * region * w,
+                (h - 1) / 2 + rng.uniform(-0.5, 0.5, batch) * region * h,
+            ],
+            axis=1,
+        )
         frac = rng.uniform(*board_fraction, batch)
         axis = rng.normal(size=(batch, 3))
         axis /= np.linalg.norm(axis, axis=1, keepdims=True)
         tilt = np.radians(rng.uniform(0, max_tilt_deg, batch))
         spin = rng.uniform(-np.pi, np.pi, batch)
-        rays, R, q, ok = _candidates(camera, jnp.asarray(uv), jnp.asarray(axis * tilt[:, None]),
-                                     jnp.asarray(spin), jnp.asarray(fx * width / (frac * w)),
-                                     jnp.asarray(obj), jnp.asarray(centre))
+        rays, R, q, ok = _candidates(
+            camera,
+            jnp.asarray(uv),
+            jnp.asarray(axis * tilt[:, None]),
+            jnp.asarray(spin),
+            jnp.asarray(fx * width / (frac * w)),
+            jnp.asarray(obj),
+            jnp.asarray(centre),
+        )
         q, ok, R = np.asarray(q), np.asarray(ok), np.asarray(R)
         margin = 2.0
-        inside = (ok & np.all(np.isfinite(q), axis=(1, 2))
-                  & np.all((q[..., 0] > margin) & (q[..., 0] < w - 1 - margin), axis=1)
-                  & np.all((q[..., 1] > margin) & (q[..., 1] < h - 1 - margin), axis=1))
+        inside = (
+            ok
+            & np.all(np.isfinite(q), axis=(1, 2))
+            & np.all((q[..., 0] > margin) & (q[..., 0] < w - 1 - margin), axis=1)
+            & np.all((q[..., 1] > margin) & (q[..., 1] < h - 1 - margin), axis=1)
+        )
         for k in np.nonzero(inside)[0]:
             if len(rvecs) >= n_views:
                 break
@@ -116,5 +130,12 @@ def synthetic_problem(
             imgs.append(qk + rng.normal(scale=noise_px, size=qk.shape) if noise_px > 0 else qk)
     if len(rvecs) < n_views:
         raise RuntimeError("synthetic_problem: could not place the board; loosen the settings")
-    return SyntheticProblem(camera, (int(w), int(h)), [obj.copy() for _ in imgs], imgs,
-                            np.array(rvecs), np.array(tvecs), float(noise_px))
+    return SyntheticProblem(
+        camera,
+        (int(w), int(h)),
+        [obj.copy() for _ in imgs],
+        imgs,
+        np.array(rvecs),
+        np.array(tvecs),
+        float(noise_px),
+    )

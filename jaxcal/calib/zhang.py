@@ -27,21 +27,24 @@ def homographies(object_points: Array, image_points: Array, mask: Array) -> Arra
 
 def _v(H: Array, i: int, j: int) -> Array:
     hi, hj = H[:, i], H[:, j]
-    return jnp.stack([
-        hi[0] * hj[0],
-        hi[0] * hj[1] + hi[1] * hj[0],
-        hi[1] * hj[1],
-        hi[2] * hj[0] + hi[0] * hj[2],
-        hi[2] * hj[1] + hi[1] * hj[2],
-        hi[2] * hj[2],
-    ])
+    return jnp.stack(
+        [
+            hi[0] * hj[0],
+            hi[0] * hj[1] + hi[1] * hj[0],
+            hi[1] * hj[1],
+            hi[2] * hj[0] + hi[0] * hj[2],
+            hi[2] * hj[1] + hi[1] * hj[2],
+            hi[2] * hj[2],
+        ]
+    )
 
 
 def _conditioner(image_size: Array) -> Array:
     w, h = image_size[0], image_size[1]
     s = jnp.maximum(w, h)
-    return jnp.array([[1.0 / s, 0.0, -(w - 1) / (2 * s)], [0.0, 1.0 / s, -(h - 1) / (2 * s)],
-                      [0.0, 0.0, 1.0]])
+    return jnp.array(
+        [[1.0 / s, 0.0, -(w - 1) / (2 * s)], [0.0, 1.0 / s, -(h - 1) / (2 * s)], [0.0, 0.0, 1.0]]
+    )
 
 
 def intrinsics_zhang(Hs: Array, view_mask: Array, image_size: Array) -> tuple[Array, Array]:
@@ -67,9 +70,15 @@ def intrinsics_zhang(Hs: Array, view_mask: Array, image_size: Array) -> tuple[Ar
     intr = jnp.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2], 0.0])
     w, h = image_size[0], image_size[1]
     valid = (
-        (den > 0) & (lam / B11 > 0) & jnp.all(jnp.isfinite(intr))
-        & (intr[2] > 0.1 * w) & (intr[2] < 0.9 * w) & (intr[3] > 0.1 * h) & (intr[3] < 0.9 * h)
-        & (intr[0] > 0) & (intr[1] > 0)
+        (den > 0)
+        & (lam / B11 > 0)
+        & jnp.all(jnp.isfinite(intr))
+        & (intr[2] > 0.1 * w)
+        & (intr[2] < 0.9 * w)
+        & (intr[3] > 0.1 * h)
+        & (intr[3] < 0.9 * h)
+        & (intr[0] > 0)
+        & (intr[1] > 0)
     )
     return intr, valid
 
@@ -80,14 +89,20 @@ def intrinsics_centred(Hs: Array, view_mask: Array, image_size: Array) -> Array:
     cx, cy = (w - 1) / 2, (h - 1) / 2
     T = jnp.array([[1.0, 0.0, -cx], [0.0, 1.0, -cy], [0.0, 0.0, 1.0]])
     Hc = jnp.einsum("ij,vjk->vik", T, Hs)
+
     # with K = diag(fx, fy, 1): h_iᵀ diag(a, b, 1) h_j, a = 1/fx², b = 1/fy²
     def rows(H):
         h1, h2 = H[:, 0], H[:, 1]
         r1 = jnp.array([h1[0] * h2[0], h1[1] * h2[1]]), -h1[2] * h2[2]
-        r2 = jnp.array([h1[0] ** 2 - h2[0] ** 2, h1[1] ** 2 - h2[1] ** 2]), -(h1[2] ** 2 - h2[2] ** 2)
+        r2 = (
+            jnp.array([h1[0] ** 2 - h2[0] ** 2, h1[1] ** 2 - h2[1] ** 2]),
+            -(h1[2] ** 2 - h2[2] ** 2),
+        )
         return jnp.stack([r1[0], r2[0]]), jnp.stack([r1[1], r2[1]])
 
-    Ar, br = jax.vmap(rows)(Hc / jnp.linalg.norm(Hc[:, :, :2].reshape(Hc.shape[0], -1), axis=-1)[:, None, None])
+    Ar, br = jax.vmap(rows)(
+        Hc / jnp.linalg.norm(Hc[:, :, :2].reshape(Hc.shape[0], -1), axis=-1)[:, None, None]
+    )
     Ar = jnp.where(view_mask[:, None, None], Ar, 0.0).reshape(-1, 2)
     br = jnp.where(view_mask[:, None], br, 0.0).reshape(-1)
     ab = jnp.linalg.lstsq(Ar, br)[0]
