@@ -7,9 +7,18 @@ Rows:
   the habilitation summary's formulation), 140 residuals, rational-r 3/3, convex constraints
   (``no_pole``, ``positive``, ``barrel``) on data from the slides' unstable ``L_l``;
 - the full ``stable`` warm start (bilinear injectivity by sequential convex steps);
-- ``diagnose`` (exact Sturm certificate) on OpenCV's rational fit.
+- ``diagnose`` (exact Sturm certificate) on OpenCV's rational fit;
+- the stable pipeline (``jaxcal.stability.pipeline.calibrate_stable``): the seeded synthetic
+  wide-angle suite (equidistant lens, 120–145° diagonal, board in the central half of the
+  image, 0.3 px noise, 640×480, 13 views of a 9×6 board) fitted with ``rational-r`` and
+  ``opencv8``, unconstrained vs ``stable`` vs ``stable + barrel + decreasing``, and OpenCV's
+  rational fit (``cv2.calibrateCamera``, ``CALIB_RATIONAL_MODEL``) diagnosed by ``diagnose``:
+  how often the unconstrained fits fail on the image, RMS ratios, the error against the true
+  camera at the image corners, and the time of the unconstrained fit, the warm start and the
+  constrained refinement; then the real image sets.
 
-Usage: ``python benchmarks/bench_stable.py [--json PATH] [--repeat N]``.
+Usage: ``python benchmarks/bench_stable.py [--json PATH] [--repeat N] [--suite N]``
+(``--suite 0`` skips the pipeline part).
 """
 
 import os
@@ -180,11 +189,218 @@ def _schur_epigraph(A, c, r_max):
     return run
 
 
+SUITE_SIZE = (640, 480)
+BARREL = ("stable", "barrel", "decreasing")
+
+
+def _suite_case(seed: int):
+    """(true camera, synthetic problem, fov) of suite case ``seed`` (as tests/test_stability_suite)."""
+    import math
+
+    from jaxcal.calib.synthetic import synthetic_problem
+    from jaxcal.models import make_camera, model_from_name
+
+    rng = np.random.default_rng(seed)
+    fov = math.radians(rng.uniform(120.0, 145.0))
+    w, h = SUITE_SIZE
+    f = math.hypot(w, h) / 2 / (fov / 2)
+    K = np.array([[f, 0.0, (w - 1) / 2], [0.0, f, (h - 1) / 2], [0.0, 0.0, 1.0]])
+    cam = make_camera(model_from_name("fisheye"), K, np.zeros(4))
+    prob = synthetic_problem(cam, SUITE_SIZE, n_views=13, region=0.5, noise_px=0.3, seed=seed,
+                             board=(9, 6))
+    return cam, prob, fov
+
+
+def _corner_error(true_cam, fit_cam, size) -> float:
+    import jax.numpy as jnp
+
+    from jaxcal.models import project, unproject
+    from jaxcal.stability import image_corners
+
+    q = jnp.asarray(image_corners(size))
+    rays, _ = unproject(true_cam, q)
+    e = np.linalg.norm(np.asarray(project(fit_cam, rays)) - np.asarray(q), axis=-1)
+    return float(np.max(np.where(np.isfinite(e), e, np.inf)))
+
+
+def _image_certified(model, coeffs, K, size) -> bool:
+    """The unconstrained fit's verdict on the image: corners reachable and ``stable`` holds."""
+    from jaxcal.stability import radius_from_image
+
+    rad = radius_from_image(model, coeffs, K, size)
+    return bool(rad.reached and diagnose(model, coeffs, rad.r_max).stable)
+
+
+def _opencv_rational(prob):
+    import cv2
+
+    from jaxcal.models import OpenCV, make_camera
+
+    crit = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 1000, np.finfo(float).eps)
+    t0 = time.perf_counter()
+    rms, K, dist, _, _ = cv2.calibrateCamera(
+        [o.astype(np.float32) for o in prob.object_points],
+        [q.astype(np.float32).reshape(-1, 1, 2) for q in prob.image_points],
+        SUITE_SIZE, None, None, flags=cv2.CALIB_RATIONAL_MODEL, criteria=crit)
+    t = time.perf_counter() - t0
+    dist = np.asarray(dist, float).ravel()[:8]
+    return rms, make_camera(OpenCV(8), np.asarray(K), dist), t
+
+
+def _suite(n_cases: int) -> dict:
+    from jaxcal.calib import calibrate
+    from jaxcal.stability.pipeline import calibrate_stable
+
+    try:
+        import cv2  # noqa: F401
+
+        have_cv2 = True
+    except ImportError:
+        have_cv2 = False
+    cases = []
+    for seed in range(n_cases):
+        true_cam, prob, fov = _suite_case(seed)
+        row = {"seed": seed, "fov_deg": float(np.degrees(fov))}
+        for model in ("rational-r", "opencv8"):
+            t0 = time.perf_counter()
+            unc = calibrate(prob.object_points, prob.image_points, SUITE_SIZE, model)
+            t_unc = time.perf_counter() - t0
+            m = {"unc_rms": unc.rms_px, "unc_time_s": t_unc,
+                 "unc_certified": _image_certified(model, unc.dist_coeffs, unc.K, SUITE_SIZE),
+                 "unc_corner_px": _corner_error(true_cam, unc.camera, SUITE_SIZE)}
+            for label, cons in (("stable", None), ("barrel", BARREL)):
+                t0 = time.perf_counter()
+                cal = calibrate_stable(prob.object_points, prob.image_points, SUITE_SIZE, model,
+                                       constraints=cons)
+                st = cal.extras["stability"]
+                m[label] = {
+                    "rms": cal.rms_px,
+                    "rms_ratio": cal.rms_px / st["unconstrained_rms_px"],
+                    "certified": bool(st["certified"] and st["covers_image"]),
+                    "method": st["method"],
+                    "corner_px": _corner_error(true_cam, cal.camera, SUITE_SIZE),
+                    "time_s": time.perf_counter() - t0,
+                    "warm_start_s": st["time_s"]["warm_start"],
+                    "refinement_s": st["time_s"]["refinement"],
+                    "rounds": len((st.get("refinement") or {}).get("rounds", [])),
+                }
+            row[model] = m
+        if have_cv2:
+            rms, cam, t = _opencv_rational(prob)
+            row["opencv_rational"] = {
+                "rms": float(rms), "time_s": t,
+                "certified": _image_certified("opencv8", np.asarray(cam.coeffs), np.asarray(cam.K),
+                                              SUITE_SIZE),
+                "corner_px": _corner_error(true_cam, cam, SUITE_SIZE)}
+        cases.append(row)
+        print(f"  case {seed}: done", flush=True)
+    return {"cases": cases, "summary": _summarise(cases)}
+
+
+def _summarise(cases) -> dict:
+    out = {}
+    n = len(cases)
+    for model in ("rational-r", "opencv8"):
+        rows = [c[model] for c in cases]
+        later = rows[1:] or rows  # the first case carries the compilations
+        s = {
+            "unconstrained_not_certified": sum(not r["unc_certified"] for r in rows),
+            "cases": n,
+            "unc_corner_px_median": float(np.median([r["unc_corner_px"] for r in rows])),
+            "unc_time_s_median": float(np.median([r["unc_time_s"] for r in later])),
+        }
+        for label in ("stable", "barrel"):
+            rr = [r[label] for r in rows]
+            repaired = [x for x in rr if not x["method"].startswith("unconstrained")]
+            s[label] = {
+                "certified": sum(x["certified"] for x in rr),
+                "rms_ratio_max": float(max(x["rms_ratio"] for x in rr)),
+                "rms_ratio_median_repaired": float(np.median([x["rms_ratio"] for x in repaired]))
+                if repaired else 1.0,
+                "corner_px_median": float(np.median([x["corner_px"] for x in rr])),
+                "warm_start_s_median_repaired": float(np.median(
+                    [x["warm_start_s"] for x in repaired[1:] or repaired])) if repaired else 0.0,
+                "refinement_s_median_repaired": float(np.median(
+                    [x["refinement_s"] for x in repaired[1:] or repaired])) if repaired else 0.0,
+                "repaired": len(repaired),
+            }
+        out[model] = s
+    if "opencv_rational" in cases[0]:
+        rr = [c["opencv_rational"] for c in cases]
+        out["opencv_rational"] = {
+            "not_certified": sum(not r["certified"] for r in rr), "cases": n,
+            "corner_px_median": float(np.median([r["corner_px"] for r in rr])),
+            "time_s_median": float(np.median([r["time_s"] for r in rr])),
+        }
+    return out
+
+
+def _real_sets() -> list[dict]:
+    from jaxcal.stability.pipeline import calibrate_stable
+
+    here = os.path.dirname(os.path.abspath(__file__))
+    sets = [os.path.join(here, "..", "data", "opencv_left_chessboard"),
+            os.path.join(here, "..", "..", "shared", "data", "handeye_kuka_1"),
+            os.path.join(here, "..", "..", "shared", "data", "fisheye_gmsl_mono")]
+    rows = []
+    for path in sets:
+        if not os.path.exists(os.path.join(path, "corners.json")):
+            continue
+        d = json.load(open(os.path.join(path, "corners.json")))
+        O = [np.array(v["object_points"], float) for v in d["images"]]
+        Q = [np.array(v["image_points"], float) for v in d["images"]]
+        size = tuple(d["image_size"])
+        for model in ("rational-r", "opencv8", "fisheye"):
+            if model == "fisheye" and "fisheye" not in path:
+                continue
+            t0 = time.perf_counter()
+            try:
+                cal = calibrate_stable(O, Q, size, model)
+            except jaxcal.InputError as exc:
+                rows.append({"set": os.path.basename(path), "model": model, "error": str(exc)})
+                continue
+            st = cal.extras["stability"]
+            rows.append({"set": os.path.basename(path), "model": model, "rms": cal.rms_px,
+                         "unc_rms": st["unconstrained_rms_px"],
+                         "rms_ratio": cal.rms_px / st["unconstrained_rms_px"],
+                         "certified": bool(st["certified"] and st["covers_image"]),
+                         "method": st["method"], "r_max": st["r_max"],
+                         "time_s": time.perf_counter() - t0})
+            print(f"  {rows[-1]}", flush=True)
+    return rows
+
+
+def _print_suite(res: dict) -> None:
+    sm = res["summary"]
+    print(f"\n# stable pipeline, synthetic wide-angle suite ({sm['rational-r']['cases']} cases)")
+    print(f"{'fit':34s} {'not cert.':>9s} {'cert.':>6s} {'RMS ratio max':>13s} "
+          f"{'RMS ratio med*':>14s} {'corner px med':>13s} {'ws s*':>6s} {'refine s*':>9s}")
+    for model in ("rational-r", "opencv8"):
+        s = sm[model]
+        print(f"{model + ' unconstrained (jaxcal)':34s} {s['unconstrained_not_certified']:>9d} "
+              f"{'':>6s} {'':>13s} {'':>14s} {s['unc_corner_px_median']:13.1f}  "
+              f"(fit {s['unc_time_s_median']:.2f} s)")
+        for label in ("stable", "barrel"):
+            x = s[label]
+            name = f"{model} {'stable' if label == 'stable' else 'stable+barrel+decreasing'}"
+            print(f"{name:34s} {'':>9s} {x['certified']:>6d} {x['rms_ratio_max']:13.4f} "
+                  f"{x['rms_ratio_median_repaired']:14.4f} {x['corner_px_median']:13.1f} "
+                  f"{x['warm_start_s_median_repaired']:6.2f} {x['refinement_s_median_repaired']:9.2f}")
+    if "opencv_rational" in sm:
+        s = sm["opencv_rational"]
+        print(f"{'OpenCV calibrateCamera rational':34s} {s['not_certified']:>9d} {'':>6s} "
+              f"{'':>13s} {'':>14s} {s['corner_px_median']:13.1f}  (fit {s['time_s_median']:.2f} s)")
+    print("(* over the cases the pipeline had to repair, compile-carrying first case excluded "
+          "from times; corner px: largest distance over the 4 image corners between the corner "
+          "and its true ray projected by the fit)")
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", help="write results to this file")
     ap.add_argument("--repeat", type=int, default=20)
     ap.add_argument("--points", type=int, default=70, help="points (2 residuals each)")
+    ap.add_argument("--suite", type=int, default=20, help="synthetic suite cases (0: skip)")
     args = ap.parse_args()
     import clarabel
     import jax
@@ -281,9 +497,23 @@ def main():
             )
         )
     print(f"(first call of the convex warm start: {1e3 * first:.2f} ms; all times median wall)")
+    out = {"header": header, "rows": rows}
+    if args.suite > 0:
+        print(f"\nrunning the stable pipeline on {args.suite} synthetic cases and the real sets ...")
+        out["suite"] = _suite(args.suite)
+        out["real_sets"] = _real_sets()
+        _print_suite(out["suite"])
+        print("\n# real sets")
+        for r in out["real_sets"]:
+            if "error" in r:
+                print(f"{r['set']:24s} {r['model']:12s} refused: {r['error'][:110]}...")
+            else:
+                print(f"{r['set']:24s} {r['model']:12s} RMS {r['rms']:.4f} (unconstrained "
+                      f"{r['unc_rms']:.4f}, ratio {r['rms_ratio']:.4f}) certified {r['certified']} "
+                      f"{r['method']}, {r['time_s']:.1f} s")
     if args.json:
         with open(args.json, "w") as fh:
-            json.dump({"header": header, "rows": rows}, fh, indent=2, default=float)
+            json.dump(out, fh, indent=2, default=float)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,251 @@
+"""The traced part of a batch, and its scheduler: chunks, rounds with compaction, sharding.
+
+A vmapped ``while_loop`` runs until its slowest item stops (finished items are frozen, but the
+body still computes every item), so a batch costs ``B × max(steps)``. The scheduler keeps that
+near ``B × median(steps)``:
+
+1. round 0 initialises and refines every item with a step cap ``round_steps``
+   (:func:`jaxcal.calib.core.fit_arrays` with ``LMOptions(max_iter=round_steps)``);
+2. the items that stopped on the cap (status ``MAX_STEPS``) are gathered into a new, smaller
+   batch (*compaction*) and continued from their current θ, R, t by
+   :func:`jaxcal.calib.core.refine` for another ``round_steps``;
+3. until none is left or an item has used ``max_iter`` steps in all.
+
+Batch sizes are powers of two (at least ``min_batch``, at most ``chunk_size``, a multiple of the
+number of devices), so a run compiles a handful of programs. Filler rows repeat a real item with
+zero weights and are discarded.
+
+Sharding: with a :class:`jax.sharding.Mesh`, the batch axis is split over all its devices
+(``NamedSharding(mesh, PartitionSpec(axes))``) and the vmapped solver runs under
+``jax.shard_map``: each device runs its own while-loop on its own items, with no communication,
+so a device stops when its slowest item does, and each item is computed exactly as it would be
+on one device (results do not depend on the mesh). Under ``jax.distributed`` every process
+runs the same scheduler on the same host data (its devices receive their own shards) and gathers
+every result (``process_allgather``), so all processes take the same decisions.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import time
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from jaxcal.calib import core, lm
+from jaxcal.batch._prepare import Padded, bucket_batch
+from jaxcal.models import LensModel
+
+FIELDS = ("theta", "R", "t", "cost", "iterations", "status", "reduced", "residuals")
+CPU_CHUNK_PER_DEVICE = 64
+ACCELERATOR_CHUNK_PER_DEVICE = 1024
+# Initial damping of a continued item (relative to the scaled diagonal). The solver does not
+# return its final damping, and restarting from the default 1e-3 costs a continued item ~10
+# steps before λ is small again; an item that ran a full round is past the first steps, and a
+# too small λ costs a few rejected steps (Nielsen doubles it each time). An item whose cost did
+# not fall in its last round (every step rejected) continues with CONTINUE_LAMBDA_UP times more.
+CONTINUE_LAMBDA = 1e-6
+CONTINUE_LAMBDA_UP = 1e3
+CONTINUE_LAMBDA_MAX = 1.0
+
+
+def _one_fit(model: LensModel):
+    def fit(o, q, w, s, tie, aspect, opts):
+        r = core.fit_arrays(model, o, q, w, s, tie, aspect, opts)
+        return tuple(getattr(r, f) for f in FIELDS)
+
+    return fit
+
+
+def _one_refine(model: LensModel):
+    def refine(theta, R, t, o, q, w, lambda0, tie, opts):
+        opts = opts._replace(lambda0=lambda0)
+        r = core.refine(model, theta, R, t, o, q, w, tie, opts)
+        return (r.theta, r.R, r.t, r.cost, r.iterations, r.status, r.reduced,
+                r.residuals.reshape(q.shape))
+
+    return refine
+
+
+@functools.cache
+def jitted_batch(model: LensModel, kind: str, mesh: Mesh | None):
+    """Jitted vmapped fit (``kind='fit'``) or refine (``'refine'``), sharded over ``mesh``."""
+    if kind == "fit":
+        fn, in_axes = _one_fit(model), (0, 0, 0, 0, None, None, None)
+    else:
+        fn, in_axes = _one_refine(model), (0, 0, 0, 0, 0, 0, 0, None, None)
+    batched = jax.vmap(fn, in_axes=in_axes)
+    if mesh is None:
+        return jax.jit(batched)
+    # shard_map, not a sharded jit: each device runs the while-loop over its own items, with no
+    # collective in the loop (the global loop condition would need an all-reduce per step, and
+    # the slowest item anywhere would hold every device)
+    spec = batch_sharding(mesh).spec
+    in_specs = tuple(spec if a == 0 else PartitionSpec() for a in in_axes)
+    return jax.jit(jax.shard_map(batched, mesh=mesh, in_specs=in_specs, out_specs=spec,
+                                 check_vma=False))
+
+
+def batch_sharding(mesh: Mesh) -> NamedSharding:
+    """The leading (batch) axis split over every axis of ``mesh``."""
+    return NamedSharding(mesh, PartitionSpec(tuple(mesh.axis_names)))
+
+
+def _put(x: np.ndarray, sharding: NamedSharding | None):
+    if sharding is None:
+        return jnp.asarray(x)
+    return jax.make_array_from_callback(x.shape, sharding, lambda idx: x[idx])
+
+
+def _get(x) -> np.ndarray:
+    if getattr(x, "is_fully_addressable", True):
+        return np.asarray(x)
+    from jax.experimental import multihost_utils
+
+    return np.asarray(multihost_utils.process_allgather(x, tiled=True))
+
+
+def default_chunk_size(mesh: Mesh | None) -> int:
+    devices = list(mesh.devices.flat) if mesh is not None else [jax.devices()[0]]
+    per = CPU_CHUNK_PER_DEVICE if devices[0].platform == "cpu" else ACCELERATOR_CHUNK_PER_DEVICE
+    return per * len(devices)
+
+
+@dataclasses.dataclass
+class State:
+    """Per-item solver state on the host (one row per fit-ready item)."""
+
+    theta: np.ndarray
+    R: np.ndarray
+    t: np.ndarray
+    cost: np.ndarray
+    iterations: np.ndarray
+    status: np.ndarray
+    reduced: np.ndarray
+    residuals: np.ndarray
+    rounds: np.ndarray
+    lambda0: np.ndarray  # damping to continue with
+
+    @classmethod
+    def empty(cls, n: int, P: int, V: int, N: int) -> State:
+        nan = np.nan
+        return cls(np.full((n, P), nan), np.full((n, V, 3, 3), nan), np.full((n, V, 3), nan),
+                   np.full(n, nan), np.zeros(n, np.int64), np.full(n, lm.MAX_STEPS, np.int64),
+                   np.full((n, P, P), nan), np.full((n, V, N, 2), nan), np.zeros(n, np.int64),
+                   np.full(n, CONTINUE_LAMBDA))
+
+
+@dataclasses.dataclass
+class RoundStats:
+    round: int
+    step_cap: int
+    items: int
+    batches: int
+    batch_size: int
+    max_steps: int  # longest item of the round: LM steps + polishing steps (loop bodies run)
+    paid_item_steps: int  # Σ over batches of batch size × its longest item (the work done)
+    time_s: float
+
+
+def _options(k: int) -> lm.LMOptions:
+    d = lm.LMOptions(max_iter=int(k))._asdict()
+    return lm.LMOptions(**{f: np.asarray(v) for f, v in d.items()})
+
+
+def run(
+    model: LensModel,
+    data: Padded,
+    tie: np.ndarray,
+    *,
+    max_iter: int,
+    round_steps: int | None,
+    chunk_size: int,
+    mesh: Mesh | None,
+    on_done: Callable[[int], None] | None = None,
+) -> tuple[State, list[RoundStats]]:
+    """Fit every item of ``data`` (see the module docstring); returns the state and round stats.
+
+    ``round_steps=None`` turns compaction off: one round with the cap ``max_iter``.
+    """
+    n, V, N = data.w.shape
+    P = tie.shape[0]
+    state = State.empty(n, P, V, N)
+    ndev = 1 if mesh is None else mesh.size
+    sharding = None if mesh is None else batch_sharding(mesh)
+    rep = None if mesh is None else NamedSharding(mesh, PartitionSpec())
+    chunk = max(ndev, (chunk_size // ndev) * ndev)
+    min_batch = min(chunk, int(math.ceil(max(8, ndev) / ndev) * ndev))
+    tie_d = _put(np.asarray(tie, np.float64), rep)
+    aspect_d = _put(np.asarray(1.0), rep)
+    fit = jitted_batch(model, "fit", mesh)
+    refine = jitted_batch(model, "refine", mesh)
+    step_cap = max_iter if round_steps is None else min(round_steps, max_iter)
+    todo = np.arange(n)
+    stats: list[RoundStats] = []
+    r = 0
+    while todo.size:
+        t0 = time.perf_counter()
+        opts = jax.tree_util.tree_map(lambda x: _put(x, rep), _options(step_cap))
+        B = min(chunk, bucket_batch(todo.size, ndev, min_batch))
+        batches = [todo[i : i + B] for i in range(0, todo.size, B)]
+        paid = 0
+        max_steps = 0
+
+        def launch(idx):
+            rows = np.concatenate([idx, np.full(B - idx.size, idx[0])])
+            wmask = np.zeros((B, 1, 1))
+            wmask[: idx.size] = 1.0
+            o, q = _put(data.o[rows], sharding), _put(data.q[rows], sharding)
+            w = _put(data.w[rows] * wmask, sharding)
+            if r == 0:
+                return fit(o, q, w, _put(data.size[rows], sharding), tie_d, aspect_d, opts)
+            return refine(_put(state.theta[rows], sharding), _put(state.R[rows], sharding),
+                          _put(state.t[rows], sharding), o, q, w,
+                          _put(state.lambda0[rows], sharding), tie_d, opts)
+
+        def collect(idx, out):
+            nonlocal paid, max_steps
+            host = [_get(x)[: idx.size] for x in out]
+            if r > 0:  # no accepted step in this round: continue more damped
+                stuck = ~(host[FIELDS.index("cost")] < state.cost[idx])
+                state.lambda0[idx] = np.where(
+                    stuck, np.minimum(state.lambda0[idx] * CONTINUE_LAMBDA_UP, CONTINUE_LAMBDA_MAX),
+                    CONTINUE_LAMBDA)
+            for f, v in zip(FIELDS, host, strict=True):
+                if f == "iterations":
+                    getattr(state, f)[idx] += v
+                else:
+                    getattr(state, f)[idx] = v
+            state.rounds[idx] += 1
+            steps = int(np.max(host[FIELDS.index("iterations")])) + lm.N_POLISH
+            paid += B * steps
+            max_steps = max(max_steps, steps)
+            if on_done is not None:
+                st = host[FIELDS.index("status")]
+                on_done(int(np.sum(st != lm.MAX_STEPS)))
+
+        # one batch in flight while the previous one is copied back (JAX dispatches async)
+        pending = None
+        for idx in batches:
+            out = launch(idx)
+            if pending is not None:
+                collect(*pending)
+            pending = (idx, out)
+        collect(*pending)
+        stats.append(RoundStats(r, step_cap, int(todo.size), len(batches), B, max_steps, paid,
+                                time.perf_counter() - t0))
+        maxed = state.status[todo] == lm.MAX_STEPS
+        more = maxed & (state.iterations[todo] < max_iter) & (round_steps is not None)
+        if on_done is not None and np.any(maxed & ~more):
+            on_done(int(np.sum(maxed & ~more)))
+        todo = todo[more]
+        if not todo.size:
+            break
+        step_cap = int(min(round_steps, np.min(max_iter - state.iterations[todo])))
+        r += 1
+    return state, stats

@@ -1,0 +1,259 @@
+"""Host-side preparation of a batch: normalise the items, screen them, pad them (numpy only).
+
+Each item is screened before anything is traced, so bad data never enters the batch:
+
+- ``empty``: no views, or no view with any point;
+- ``non_finite``: a NaN or inf coordinate anywhere in the item;
+- ``degenerate``: board points off the plane z = 0, fewer than 3 usable views, or every board
+  plane parallel to the first one (Zhang's degenerate configuration, the same test as
+  :func:`jaxcal.calib.calibrate`: normals within ``PARALLEL_PLANES_DEG``).
+
+A view with fewer than 4 points, or with collinear board or image points, is dropped from its
+item (and reported in the item's ``dropped_views``); :func:`jaxcal.calib.calibrate` raises on such
+a view instead. Items that pass are padded to a common ``(V, N)`` taken from a grid of sizes
+(:func:`bucket`), so batches of similar items share one compiled program.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from jaxcal._errors import InputError
+from jaxcal.calib.calibrate import PARALLEL_PLANES_DEG
+from jaxcal.geometry.homography import COLLINEAR_RTOL
+
+MIN_POINTS = 4
+MIN_VIEWS = 3
+PLANE_RTOL = 1e-9  # |z| of board points relative to their extent (as make_observations)
+
+
+@dataclasses.dataclass(frozen=True)
+class PreparedItem:
+    """One screened item.
+
+    Attributes:
+      name: item name.
+      status: ``None`` when the item is to be fitted, else ``empty``/``non_finite``/``degenerate``.
+      message: why the item was screened out ('' otherwise).
+      image_size: (width, height).
+      view_names: names of the views kept.
+      object_points, image_points: the kept views, (N_i, 3) and (N_i, 2) float64.
+      dropped_views: (view name, reason) of views left out.
+    """
+
+    name: str
+    status: str | None
+    message: str
+    image_size: tuple[int, int]
+    view_names: tuple[str, ...]
+    object_points: tuple[np.ndarray, ...]
+    image_points: tuple[np.ndarray, ...]
+    dropped_views: tuple[tuple[str, str], ...] = ()
+
+    @property
+    def n_views(self) -> int:
+        return len(self.view_names)
+
+    @property
+    def n_points_max(self) -> int:
+        return max((o.shape[0] for o in self.object_points), default=0)
+
+
+def bucket(n: int) -> int:
+    """Round ``n`` up to the grid 1…8, then four sizes per octave (8, 10, 12, 14, 16, 20, …).
+
+    Padding costs at most 25 % and batches whose sizes differ a little share one shape.
+    """
+    if n <= 8:
+        return max(int(n), 1)
+    e = 2 ** (math.floor(math.log2(n)) - 2)
+    return int(math.ceil(n / e) * e)
+
+
+def bucket_batch(n: int, multiple: int = 1, minimum: int = 1) -> int:
+    """Batch size for ``n`` items: a power of two ≥ ``minimum``, rounded up to ``multiple``."""
+    b = max(minimum, 1 << max(int(n) - 1, 0).bit_length())
+    return int(math.ceil(b / multiple) * multiple)
+
+
+def _as_array(item: str, what: str, a: Any, width: int) -> np.ndarray:
+    try:
+        x = np.asarray(a, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"{item}: {what} is not a numeric array ({exc})") from None
+    if x.size == 0:
+        return np.zeros((0, width))
+    if x.ndim == 2 and width == 3 and x.shape[1] == 2:  # board points given without z
+        x = np.concatenate([x, np.zeros((x.shape[0], 1))], axis=1)
+    if x.ndim != 2 or x.shape[1] != width:
+        raise InputError(f"{item}: {what}: expected shape (N, {width}), got {x.shape}")
+    return x
+
+
+def _image_size(item: str, size: Any) -> tuple[int, int]:
+    try:
+        w, h = (float(size[0]), float(size[1]))
+        if len(size) != 2:
+            raise ValueError
+    except (TypeError, ValueError, IndexError):
+        raise InputError(f"{item}: image_size: expected (width, height), got {size!r}") from None
+    if not (math.isfinite(w) and math.isfinite(h) and w > 0 and h > 0 and w == int(w)
+            and h == int(h)):
+        raise InputError(f"{item}: image_size: expected two positive integers, got {size!r}")
+    return int(w), int(h)
+
+
+def normalise_item(problem: Any, name: str) -> tuple[list, list, tuple[int, int], list[str]]:
+    """``(object_points, image_points, image_size[, view_names])`` or a ``CornerSet`` → lists.
+
+    Raises:
+      InputError: naming the item, for a malformed item (not a tuple of 3 or 4, counts that do
+        not match, arrays of the wrong shape).
+    """
+    if hasattr(problem, "object_points") and hasattr(problem, "image_points") and hasattr(
+        problem, "image_size"
+    ):
+        objs, imgs, size = problem.object_points, problem.image_points, problem.image_size
+        names = getattr(problem, "names", None)
+    elif isinstance(problem, (tuple, list)) and len(problem) in (3, 4):
+        objs, imgs, size = problem[0], problem[1], problem[2]
+        names = problem[3] if len(problem) == 4 else None
+    else:
+        raise InputError(
+            f"{name}: expected (object_points, image_points, image_size[, view_names]) or a "
+            f"CornerSet, got {type(problem).__name__}"
+        )
+    objs, imgs = list(objs), list(imgs)
+    if len(objs) != len(imgs):
+        raise InputError(f"{name}: {len(objs)} views of board points but {len(imgs)} of image "
+                         "points")
+    names = [f"view {i}" for i in range(len(objs))] if names is None else [str(n) for n in names]
+    if len(names) != len(objs):
+        raise InputError(f"{name}: {len(names)} view names for {len(objs)} views")
+    o_list, q_list = [], []
+    for vn, o, q in zip(names, objs, imgs, strict=True):
+        o = _as_array(name, f"object_points of {vn}", o, 3)
+        q = _as_array(name, f"image_points of {vn}", q, 2)
+        if o.shape[0] != q.shape[0]:
+            raise InputError(f"{name}: {vn}: {o.shape[0]} board points but {q.shape[0]} image "
+                             "points")
+        o_list.append(o)
+        q_list.append(q)
+    return o_list, q_list, _image_size(name, size), names
+
+
+def _collinear(p: np.ndarray) -> bool:
+    c = p - p.mean(axis=0)
+    sv = np.linalg.svd(c, compute_uv=False)
+    return bool(sv[0] == 0.0 or sv[-1] < COLLINEAR_RTOL * sv[0])
+
+
+def _hartley(p: np.ndarray) -> np.ndarray:
+    c = p.mean(axis=0)
+    d = np.linalg.norm(p - c, axis=1).mean()
+    s = math.sqrt(2.0) / d if d > 0 else 1.0
+    return np.array([[s, 0.0, -s * c[0]], [0.0, s, -s * c[1]], [0.0, 0.0, 1.0]])
+
+
+def homography_np(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """Normalised DLT homography ``dst ~ H [src, 1]`` (numpy twin of ``find_homography``)."""
+    Ts, Td = _hartley(src), _hartley(dst)
+    xs = np.c_[src, np.ones(len(src))] @ Ts.T
+    xd = np.c_[dst, np.ones(len(dst))] @ Td.T
+    x, y, u, v = xs[:, 0], xs[:, 1], xd[:, 0], xd[:, 1]
+    z, o = np.zeros_like(x), np.ones_like(x)
+    A = np.concatenate([np.stack([z, z, z, -x, -y, -o, v * x, v * y, v], 1),
+                        np.stack([x, y, o, z, z, z, -u * x, -u * y, -u], 1)])
+    _, _, vt = np.linalg.svd(A, full_matrices=False)
+    H = np.linalg.solve(Td, vt[-1].reshape(3, 3) @ Ts)
+    return H / H[2, 2]
+
+
+def planes_parallel(objs: Sequence[np.ndarray], imgs: Sequence[np.ndarray],
+                    image_size: tuple[int, int]) -> bool:
+    """Every board normal (from the homography, with f = max(w, h)) within the threshold."""
+    w, h = image_size
+    f0 = max(w, h)
+    K = np.array([[f0, 0, (w - 1) / 2], [0, f0, (h - 1) / 2], [0, 0, 1.0]])
+    normals = []
+    for o, q in zip(objs, imgs, strict=True):
+        M = np.linalg.solve(K, homography_np(o[:, :2], q))
+        n = np.cross(M[:, 0], M[:, 1])
+        normals.append(n / np.linalg.norm(n))
+    normals = np.array(normals)
+    cosines = np.abs(normals @ normals[0])
+    return bool(np.all(cosines > math.cos(math.radians(PARALLEL_PLANES_DEG))))
+
+
+def screen_item(problem: Any, name: str) -> PreparedItem:
+    """Normalise and screen one item (see the module docstring)."""
+    objs, imgs, size, names = normalise_item(problem, name)
+
+    def out(status, message, keep=(), dropped=()):
+        keep = list(keep)
+        return PreparedItem(name, status, message, size, tuple(names[i] for i in keep),
+                            tuple(objs[i] for i in keep), tuple(imgs[i] for i in keep),
+                            tuple(dropped))
+
+    if not objs or all(o.shape[0] == 0 for o in objs):
+        return out("empty", "no views with points")
+    for vn, o, q in zip(names, objs, imgs, strict=True):
+        bad = np.flatnonzero(~(np.all(np.isfinite(o), 1) & np.all(np.isfinite(q), 1)))
+        if bad.size:
+            return out("non_finite", f"{vn}: NaN or inf at point(s) {bad[:10].tolist()}")
+    keep, dropped = [], []
+    for i, (vn, o, q) in enumerate(zip(names, objs, imgs, strict=True)):
+        if o.shape[0] < MIN_POINTS:
+            dropped.append((vn, f"{o.shape[0]} points (needs {MIN_POINTS})"))
+            continue
+        if np.max(np.abs(o[:, 2])) > PLANE_RTOL * max(1.0, np.max(np.abs(o[:, :2]))):
+            return out("degenerate", f"{vn}: board points must lie on the plane z = 0")
+        if _collinear(o[:, :2]) or _collinear(q):
+            dropped.append((vn, "collinear points"))
+            continue
+        keep.append(i)
+    if len(keep) < MIN_VIEWS:
+        return out("degenerate", f"{len(keep)} usable views (needs {MIN_VIEWS} with "
+                   f"{MIN_POINTS}+ points in general position)", keep, dropped)
+    if planes_parallel([objs[i] for i in keep], [imgs[i] for i in keep], size):
+        return out("degenerate", f"all {len(keep)} board planes are parallel (normals within "
+                   f"{PARALLEL_PLANES_DEG}°): Zhang's method needs different orientations",
+                   keep, dropped)
+    return out(None, "", keep, dropped)
+
+
+@dataclasses.dataclass(frozen=True)
+class Padded:
+    """Items stacked to a common shape: o (B, V, N, 3), q (B, V, N, 2), w (B, V, N), size (B, 2)."""
+
+    o: np.ndarray
+    q: np.ndarray
+    w: np.ndarray
+    size: np.ndarray
+
+
+def pad_items(items: Sequence[PreparedItem], V: int, N: int) -> Padded:
+    """Stack fit-ready items into (B, V, N) arrays; padding copies real data with zero weight.
+
+    Padded points repeat the view's first point and padded views repeat the item's first view,
+    so every array entry is finite and well-conditioned, and weight 0 keeps them out of the fit.
+    """
+    B = len(items)
+    o = np.zeros((B, V, N, 3))
+    q = np.zeros((B, V, N, 2))
+    w = np.zeros((B, V, N))
+    size = np.zeros((B, 2))
+    for b, it in enumerate(items):
+        size[b] = it.image_size
+        for v, (ov, qv) in enumerate(zip(it.object_points, it.image_points, strict=True)):
+            n = ov.shape[0]
+            o[b, v, :n], q[b, v, :n], w[b, v, :n] = ov, qv, 1.0
+            o[b, v, n:], q[b, v, n:] = ov[0], qv[0]
+        nv = it.n_views
+        o[b, nv:], q[b, nv:] = o[b, 0], q[b, 0]
+    return Padded(o, q, w, size)

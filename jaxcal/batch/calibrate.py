@@ -1,0 +1,163 @@
+"""``calibrate_batch``: many planar-target calibrations of one lens model in one call."""
+
+from __future__ import annotations
+
+import contextlib
+import time
+from collections.abc import Iterator, Sequence
+from typing import Any
+
+import jax
+import numpy as np
+from jax.sharding import Mesh
+
+from jaxcal._errors import InputError
+from jaxcal.batch import _engine
+from jaxcal.batch._prepare import bucket, pad_items, screen_item
+from jaxcal.batch.result import BatchResult, assemble
+from jaxcal.calib import lm
+from jaxcal.calib.calibrate import tie_matrix
+from jaxcal.models import LensModel, model_from_name
+
+ROUND_STEPS = 20  # LM steps per round: most items of a well-posed problem converge in one
+PADDING = ("bucket", "max")
+
+
+def device_mesh(devices: Sequence[jax.Device] | None = None, axis: str = "batch") -> Mesh:
+    """A 1-D :class:`jax.sharding.Mesh` named ``axis`` over ``devices`` (default: every device
+    of every process, ``jax.devices()``)."""
+    devs = list(jax.devices() if devices is None else devices)
+    if not devs:
+        raise InputError("devices: expected at least one device, got none")
+    return Mesh(np.array(devs), (axis,))
+
+
+@contextlib.contextmanager
+def _progress(total: int, enabled: bool) -> Iterator[Any]:
+    bar = None
+    if enabled and jax.process_index() == 0:
+        try:
+            from tqdm.auto import tqdm
+        except ImportError:  # optional: no bar without tqdm
+            tqdm = None
+        if tqdm is not None:
+            bar = tqdm(total=total, unit="cal", desc="calibrating", leave=False)
+    try:
+        yield (lambda n: bar.update(n)) if bar is not None else None
+    finally:
+        if bar is not None:
+            bar.close()
+
+
+def calibrate_batch(
+    problems: Sequence[Any],
+    model: str | LensModel = "opencv5",
+    *,
+    names: Sequence[str] | None = None,
+    fix: Sequence[str] = ("skew",),
+    max_iter: int = 100,
+    round_steps: int | None = ROUND_STEPS,
+    chunk_size: int | None = None,
+    padding: str = "bucket",
+    progress: bool = False,
+    mesh: Mesh | None = None,
+) -> BatchResult:
+    """Calibrate many cameras (one lens model) at once: padded, masked, vmapped, sharded.
+
+    Each item is screened on the host first (:mod:`jaxcal.batch._prepare`): items with NaN/inf,
+    no points, fewer than 3 usable views or parallel board planes get their status and never
+    enter the batch. The others are padded to one (V, N) and fitted by the traced core
+    (:func:`jaxcal.calib.core.fit_arrays`: Zhang start + structured LM), in chunks, in rounds of
+    ``round_steps`` LM steps with compaction (only unconverged items continue), optionally
+    sharded over the devices of ``mesh``. Each item's result equals
+    :func:`jaxcal.calib.calibrate` on it alone (to the solver's precision) and does not depend
+    on the other items, the chunking or the mesh.
+
+    Args:
+      problems: B items, each ``(object_points, image_points, image_size[, view_names])`` with
+        V_i arrays (N_ij, 3) (or (N_ij, 2)) of board points (z = 0) and (N_ij, 2) pixels, or a
+        :class:`jaxcal.io.CornerSet`. Items may differ in views and points.
+      model: a model name or :class:`jaxcal.models.LensModel`, shared by the batch.
+      names: B item names (default ``item 0``, ``item 1``, …).
+      fix: parameters held at their start value, as :func:`jaxcal.calib.calibrate`.
+      max_iter: total LM iteration cap per item (over all rounds).
+      round_steps: LM steps per round (compaction); ``None``: a single round of ``max_iter``
+        (no compaction: every batch runs as long as its slowest item).
+      chunk_size: items per vmapped batch (default: 64 per CPU device, 1024 per accelerator);
+        batches larger than memory are split into chunks of this size.
+      padding: ``"bucket"`` (V and N rounded up to a grid of sizes, fewer compilations) or
+        ``"max"`` (the batch's largest V and N exactly).
+      progress: show a progress bar (tqdm, when installed; on process 0 only).
+      mesh: a :class:`jax.sharding.Mesh` (e.g. :func:`device_mesh`) to shard the batch axis over
+        its devices, across processes under ``jax.distributed``; None: the default device.
+
+    Returns:
+      A :class:`BatchResult` (items in input order, with statuses and run statistics).
+
+    Raises:
+      InputError: a malformed item (named), an unknown model or parameter name, bad options.
+    """
+    t_start = time.perf_counter()
+    if isinstance(model, str):
+        model = model_from_name(model)
+    elif not isinstance(model, LensModel):
+        raise TypeError(f"model: expected a model name or LensModel, got {type(model).__name__}")
+    problems = list(problems)
+    if names is None:
+        names = [f"item {i}" for i in range(len(problems))]
+    names = [str(n) for n in names]
+    if len(names) != len(problems):
+        raise InputError(f"names: expected {len(problems)} names, got {len(names)}")
+    for label, v in (("max_iter", max_iter), ("round_steps", round_steps),
+                     ("chunk_size", chunk_size)):
+        if v is not None and (isinstance(v, bool) or not isinstance(v, (int, np.integer))
+                              or v < 1):
+            raise InputError(f"{label}: expected a positive integer, got {v!r}")
+    if padding not in PADDING:
+        raise InputError(f"padding: expected one of {PADDING}, got {padding!r}")
+    if mesh is not None and not isinstance(mesh, Mesh):
+        raise InputError(f"mesh: expected a jax.sharding.Mesh or None, got {type(mesh).__name__}")
+    tie, _aspect = tie_matrix(model, fix)
+
+    prepared = [screen_item(p, n) for p, n in zip(problems, names, strict=True)]
+    fitted = np.array([i for i, p in enumerate(prepared) if p.status is None], dtype=np.int64)
+    ok = [prepared[i] for i in fitted]
+    V = max((p.n_views for p in ok), default=1)
+    N = max((p.n_points_max for p in ok), default=1)
+    if padding == "bucket":
+        V, N = bucket(V), bucket(N)
+    chunk = chunk_size or _engine.default_chunk_size(mesh)
+    with _progress(len(problems), progress) as tick:
+        if tick is not None and len(problems) > len(ok):
+            tick(len(problems) - len(ok))
+        if ok:
+            state, rounds = _engine.run(
+                model, pad_items(ok, V, N), tie, max_iter=max_iter, round_steps=round_steps,
+                chunk_size=chunk, mesh=mesh, on_done=tick)
+        else:
+            state, rounds = _engine.State.empty(0, tie.shape[0], V, N), []
+    elapsed_fit = time.perf_counter() - t_start
+    steps = state.iterations
+    paid = sum(r.paid_item_steps for r in rounds)
+    useful = int(np.sum(steps)) + lm.N_POLISH * len(ok)
+    stats = {
+        "n_items": len(problems),
+        "n_fitted": len(ok),
+        "padded": [int(V), int(N)],
+        "chunk_size": int(chunk),
+        "devices": 1 if mesh is None else int(mesh.size),
+        "processes": int(jax.process_count()),
+        "round_steps": round_steps,
+        "max_iter": int(max_iter),
+        "rounds": [r.__dict__.copy() for r in rounds],
+        "steps_median": float(np.median(steps)) if len(ok) else 0.0,
+        "steps_max": int(np.max(steps)) if len(ok) else 0,
+        "paid_item_steps": int(paid),
+        "useful_item_steps": int(useful),
+    }
+    result = assemble(model, prepared, fitted, state, tie, stats)
+    elapsed = time.perf_counter() - t_start
+    stats["fit_time_s"] = elapsed_fit
+    stats["time_s"] = elapsed
+    stats["calibrations_per_s"] = len(problems) / elapsed if elapsed > 0 else float("inf")
+    return result

@@ -1,0 +1,186 @@
+"""Results of a batch: one :class:`BatchItem` per input, in input order (host-side, numpy)."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections import Counter
+from collections.abc import Iterator, Sequence
+from typing import Any
+
+import jax.numpy as jnp
+import numpy as np
+
+from jaxcal.batch._engine import State
+from jaxcal.batch._prepare import PreparedItem
+from jaxcal.calib import lm
+from jaxcal.calib.calibrate import parameter_names
+from jaxcal.calib.result import Calibration
+from jaxcal.geometry import so3
+from jaxcal.models import Camera, LensModel
+
+STATUSES = ("converged", "max_steps", "stalled", "non_finite", "degenerate", "empty")
+"""Item statuses: the solver's (``converged``: a convergence test passed; ``max_steps``: the
+``max_iter`` cap was reached first; ``stalled``: no step lowered the cost at any damping;
+``non_finite``: NaN/inf in the data or the iterates) and the host's screening
+(``degenerate``: too few usable views or all board planes parallel; ``empty``: no points)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class BatchItem:
+    """The outcome of one item.
+
+    Attributes:
+      name: the item's name.
+      status: one of :data:`STATUSES`.
+      message: why, for a screened or failed item ('' for a converged one).
+      calibration: the :class:`jaxcal.calib.Calibration` (same content and ``to_dict()``
+        schema as :func:`jaxcal.calib.calibrate`), or None when no fit ran or it is not finite.
+      iterations: LM iterations over all rounds (0 when no fit ran).
+      rounds: rounds the item took part in.
+    """
+
+    name: str
+    status: str
+    message: str
+    calibration: Calibration | None
+    iterations: int
+    rounds: int
+
+    @property
+    def rms_px(self) -> float:
+        return float("nan") if self.calibration is None else float(self.calibration.rms_px)
+
+
+@dataclasses.dataclass(frozen=True)
+class BatchResult:
+    """Per-item results in input order, and the run's statistics.
+
+    Attributes:
+      model: the lens model shared by the batch.
+      items: one :class:`BatchItem` per input.
+      stats: JSON-serialisable facts of the run: ``time_s``, ``calibrations_per_s``, ``padded``
+        (V, N), ``chunk_size``, ``devices``, ``processes``, ``rounds`` (per round: step cap,
+        items, batch size, longest item, paid item-steps, seconds), ``steps_median``,
+        ``steps_max``, ``paid_item_steps``, ``useful_item_steps`` (their ratio is the fraction
+        of the vmapped work that was not spent waiting for the slowest item).
+    """
+
+    model: LensModel
+    items: tuple[BatchItem, ...]
+    stats: dict[str, Any]
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def __iter__(self) -> Iterator[BatchItem]:
+        return iter(self.items)
+
+    def __getitem__(self, i: int) -> BatchItem:
+        return self.items[i]
+
+    @property
+    def statuses(self) -> tuple[str, ...]:
+        return tuple(it.status for it in self.items)
+
+    @property
+    def theta(self) -> np.ndarray:
+        """(B, 5 + n_coeffs) ``fx fy cx cy skew`` then the coefficients; NaN rows without a fit."""
+        P = 5 + self.model.n_coeffs
+        out = np.full((len(self.items), P), np.nan)
+        for i, it in enumerate(self.items):
+            if it.calibration is not None:
+                c = it.calibration.camera
+                out[i] = np.concatenate([np.asarray(c.intrinsics), np.asarray(c.coeffs)])
+        return out
+
+    @property
+    def rms_px(self) -> np.ndarray:
+        return np.array([it.rms_px for it in self.items])
+
+    @property
+    def iterations(self) -> np.ndarray:
+        return np.array([it.iterations for it in self.items])
+
+    def counts(self) -> dict[str, int]:
+        """Number of items per status."""
+        return dict(Counter(self.statuses))
+
+
+def _covariance(S: np.ndarray, tie: np.ndarray, sigma2: float) -> np.ndarray:
+    try:
+        cov = sigma2 * tie @ np.linalg.inv(S) @ tie.T
+    except np.linalg.LinAlgError:
+        return np.full(S.shape, np.nan)
+    fixed = ~np.any(tie != 0, axis=1)
+    cov[fixed] = 0.0
+    cov[:, fixed] = 0.0
+    return cov
+
+
+def calibration_of(model: LensModel, item: PreparedItem, st: State, k: int, rvecs: np.ndarray,
+                   tie: np.ndarray) -> Calibration:
+    """The :class:`Calibration` of fitted row ``k``, computed as :func:`jaxcal.calib.calibrate`
+    does (RMS over the used points, σ² = Σ|e|² / (2N − P_free − 6V), covariance σ²·S⁻¹ from the
+    undamped reduced normal matrix at the solution)."""
+    V, N = item.n_views, item.n_points_max
+    use = np.zeros((V, N), bool)
+    for v, o in enumerate(item.object_points):
+        use[v, : o.shape[0]] = True
+    r = np.where(use[..., None], st.residuals[k, :V, :N], 0.0)
+    free = np.any(tie != 0, axis=0)
+    n_pts = int(use.sum())
+    sq = np.sum(r**2, axis=-1) * use
+    ssr = float(sq.sum())
+    rms = float(np.sqrt(ssr / n_pts))
+    per_view = np.sqrt(sq.sum(axis=1) / np.maximum(use.sum(axis=1), 1))
+    dof = 2 * n_pts - int(free.sum()) - 6 * V
+    sigma2 = ssr / max(dof, 1)
+    cov = _covariance(st.reduced[k], tie, sigma2)
+    std = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    status = lm.STATUS_NAMES.get(int(st.status[k]), "failed")
+    if not np.isfinite(rms):
+        status = "failed: non-finite result"
+    extras: dict[str, Any] = {"sigma_px": float(np.sqrt(sigma2)), "rounds": int(st.rounds[k])}
+    if item.dropped_views:
+        extras["dropped_views"] = [{"view": v, "reason": why} for v, why in item.dropped_views]
+    theta = st.theta[k]
+    camera = Camera(jnp.asarray(theta[:5]), jnp.asarray(theta[5:]), model)
+    return Calibration(
+        model=model, image_size=item.image_size, camera=camera, rms_px=rms,
+        per_view_rms_px=per_view, view_names=item.view_names, rvecs=rvecs[k, :V],
+        tvecs=st.t[k, :V].copy(), param_names=parameter_names(model), std_dev=std,
+        covariance=cov, residuals_px=r, mask=use, rejected=(), status=status,
+        iterations=int(st.iterations[k]), n_points=n_pts, extras=extras,
+    )
+
+
+def assemble(model: LensModel, prepared: Sequence[PreparedItem], fitted: np.ndarray, st: State,
+             tie: np.ndarray, stats: dict[str, Any]) -> BatchResult:
+    """Items in input order: screened ones with their status, fitted rows ``fitted[k]`` of ``st``."""
+    rvecs = np.asarray(so3.log(jnp.asarray(st.R))) if len(fitted) else np.zeros((0, 0, 3))
+    row = {int(i): k for k, i in enumerate(fitted)}
+    items = []
+    for i, p in enumerate(prepared):
+        if i not in row:
+            items.append(BatchItem(p.name, str(p.status), p.message, None, 0, 0))
+            continue
+        k = row[i]
+        code = int(st.status[k])
+        status = lm.STATUS_NAMES.get(code, "non_finite")
+        cal = None
+        message = ""
+        if np.all(np.isfinite(st.theta[k])) and np.isfinite(st.cost[k]):
+            cal = calibration_of(model, p, st, k, rvecs, tie)
+            if not np.isfinite(cal.rms_px):
+                status, cal = "non_finite", None
+        else:
+            status = "non_finite"
+        if status == "non_finite":
+            message = "the iterates became NaN or inf"
+        elif status == "max_steps":
+            message = f"not converged in {int(st.iterations[k])} iterations"
+        elif status == "stalled":
+            message = "no step lowered the cost (damping exhausted)"
+        items.append(BatchItem(p.name, status, message, cal, int(st.iterations[k]),
+                               int(st.rounds[k])))
+    return BatchResult(model, tuple(items), stats)

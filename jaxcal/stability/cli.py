@@ -1,0 +1,346 @@
+"""Command-line pieces of :mod:`jaxcal.stability` (wired into ``jaxcal/cli.py``).
+
+- ``jaxcal calibrate ... --stable [--constraints a,b,...] [--r-max R | --fov DEG]``:
+  :func:`add_stable_arguments` adds the options to the calibrate sub-parser,
+  :func:`stable_requested` says whether any was given (each implies ``--stable``) and
+  :func:`stable_kwargs` turns them into keyword arguments of
+  :func:`jaxcal.stability.pipeline.calibrate_stable`.
+- ``jaxcal diagnose``: :func:`add_diagnose_arguments` and :func:`main_diagnose` certify a
+  distortion model read from a ``calibration.json``, an OpenCV YAML file, or the command line
+  (``--model NAME --coeffs ... [--camera-matrix ... --image-size W H | --r-max R | --fov DEG]``).
+  Exit status 0 when certified stable, 1 when not, so it can guard a pipeline.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from jaxcal._errors import InputError
+
+EXIT_STABLE, EXIT_UNSTABLE = 0, 1
+
+
+def _parse_constraints(text: str | None) -> list[str] | None:
+    if text is None:
+        return None
+    from jaxcal.stability.constraints import expand
+
+    names = [c.strip() for c in text.split(",") if c.strip()]
+    if not names:
+        raise InputError(f"--constraints: expected names separated by commas, got {text!r}")
+    try:
+        expand(names)
+    except InputError as exc:
+        raise InputError(f"--constraints: {exc}") from None
+    return names
+
+
+def _positive(name: str, value: float | None) -> float | None:
+    if value is None:
+        return None
+    if not (math.isfinite(value) and value > 0):
+        raise InputError(f"{name}: expected a positive number, got {value}")
+    return float(value)
+
+
+# ----------------------------------------------------------------------------- calibrate
+
+
+def add_stable_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add ``--stable``, ``--constraints``, ``--r-max`` and ``--fov`` to a calibrate parser."""
+    g = parser.add_argument_group("certified-stable distortion (jaxcal.stability)")
+    g.add_argument(
+        "--stable",
+        action="store_true",
+        help="fit a distortion certified free of poles, zero crossings and fold-overs on the "
+        "whole image (unconstrained fit, diagnosis, warm start, constrained refinement)",
+    )
+    g.add_argument(
+        "--constraints",
+        default=None,
+        metavar="a,b,...",
+        help="shape constraints (implies --stable): no_pole, positive, injective, barrel, "
+        "pincushion, decreasing, increasing, f_ge_1, g_ge_1, f_le_1, or the aliases stable "
+        "(default: no_pole,positive,injective), seed (f_ge_1,g_ge_1), polynomial_barrel",
+    )
+    g.add_argument(
+        "--r-max",
+        type=float,
+        default=None,
+        metavar="R",
+        help="certify on [0, R] in the model's radial argument (r; θ in radians for fisheye) "
+        "instead of the image corners' radius (implies --stable)",
+    )
+    g.add_argument(
+        "--fov",
+        type=float,
+        default=None,
+        metavar="DEG",
+        help="certify up to this diagonal field of view in degrees (implies --stable)",
+    )
+
+
+def stable_requested(args: argparse.Namespace) -> bool:
+    """Whether the command line asks for a stable fit (``--stable`` or any of its options)."""
+    return bool(
+        getattr(args, "stable", False)
+        or getattr(args, "constraints", None) is not None
+        or getattr(args, "r_max", None) is not None
+        or getattr(args, "fov", None) is not None
+    )
+
+
+def stable_kwargs(args: argparse.Namespace) -> dict[str, Any]:
+    """Keyword arguments of :func:`jaxcal.stability.pipeline.calibrate_stable` from the
+    options of :func:`add_stable_arguments` (``constraints``, ``r_max``, ``fov_deg``).
+
+    Raises:
+      InputError: both ``--r-max`` and ``--fov``, a non-positive value, an unknown constraint.
+    """
+    r_max = _positive("--r-max", getattr(args, "r_max", None))
+    fov = _positive("--fov", getattr(args, "fov", None))
+    if r_max is not None and fov is not None:
+        raise InputError("--r-max and --fov: give one of them, not both")
+    if fov is not None and fov >= 360:
+        raise InputError(f"--fov: expected degrees below 360, got {fov}")
+    return {
+        "constraints": _parse_constraints(getattr(args, "constraints", None)),
+        "r_max": r_max,
+        "fov_deg": fov,
+    }
+
+
+# ----------------------------------------------------------------------------- diagnose
+
+
+def add_diagnose_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments of ``jaxcal diagnose``."""
+    parser.description = (
+        "Certify a radial distortion model: isolate every real root of the numerator f, the "
+        "denominator g and the injectivity polynomial on [0, r̄] (exact Sturm sequences). "
+        "Exit status 0 when certified stable, 1 when not."
+    )
+    parser.add_argument(
+        "calibration",
+        nargs="?",
+        metavar="CALIBRATION",
+        help="calibration.json (jaxcal), or an OpenCV YAML file (camera_matrix, "
+        "distortion_coefficients, image_width, image_height); or give --model and --coeffs",
+    )
+    parser.add_argument("--model", default=None, metavar="NAME", help="model name (without a file)")
+    parser.add_argument(
+        "--coeffs",
+        type=float,
+        nargs="+",
+        default=None,
+        metavar="K",
+        help="coefficients in the model's order (docs/conventions.md); rational-r: the "
+        "numerator's then the denominator's, ascending, constant terms 1 implied "
+        "(k1 k2 k3 k4 k5 k6 for the 3/3 form)",
+    )
+    parser.add_argument("--num-degree", type=int, default=None, metavar="N",
+                        help="numerator degree of rational-*/polynomial-* (default 3)")
+    parser.add_argument("--den-degree", type=int, default=None, metavar="M",
+                        help="denominator degree of rational-* (default 3)")
+    parser.add_argument(
+        "--camera-matrix",
+        type=float,
+        nargs="+",
+        default=None,
+        metavar="V",
+        help="9 entries of K row by row, or fx fy cx cy [skew] (with --image-size: r̄ from "
+        "the image corners)",
+    )
+    parser.add_argument("--image-size", type=int, nargs=2, default=None, metavar=("W", "H"))
+    parser.add_argument(
+        "--r-max",
+        type=float,
+        default=None,
+        metavar="R",
+        help="end of the interval in the model's radial argument (default: the undistorted "
+        "radius of the image corners)",
+    )
+    parser.add_argument("--fov", type=float, default=None, metavar="DEG",
+                        help="end of the interval as a diagonal field of view in degrees")
+    parser.add_argument(
+        "--constraints",
+        default=None,
+        metavar="a,b,...",
+        help="constraints or aliases (default stable = no_pole,positive,injective)",
+    )
+    parser.add_argument("--margin", type=float, default=0.0,
+                        help="required margin of each reduced polynomial (default 0)")
+    parser.add_argument(
+        "--json",
+        nargs="?",
+        const="-",
+        default=None,
+        metavar="PATH",
+        help="print the diagnosis as JSON (or write it to PATH and print the text)",
+    )
+
+
+def _camera_matrix(values) -> np.ndarray:
+    v = np.asarray(values, float)
+    if v.size == 9:
+        return v.reshape(3, 3)
+    if v.size in (4, 5):
+        fx, fy, cx, cy = v[:4]
+        s = v[4] if v.size == 5 else 0.0
+        return np.array([[fx, s, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+    raise InputError(
+        f"--camera-matrix: expected 9 entries or fx fy cx cy [skew], got {v.size} values"
+    )
+
+
+def _from_file(path: str):
+    """(model name, n, m, coefficients, K, image size) of a calibration file."""
+    from jaxcal.io import read_calibration_json, read_opencv_yaml
+
+    if path.lower().endswith((".yaml", ".yml")):
+        fields, camera = read_opencv_yaml(path)
+        if camera is None:
+            raise InputError(f"{path}: no camera_matrix")
+        try:
+            size = (int(fields["image_width"]), int(fields["image_height"]))
+        except (KeyError, TypeError, ValueError):
+            size = None
+    else:
+        data, camera = read_calibration_json(path)
+        size = tuple(int(v) for v in data["image_size"])
+    model = camera.model
+    return (model.name, getattr(model, "num_degree", None), getattr(model, "den_degree", None),
+            np.asarray(camera.coeffs), np.asarray(camera.K), size)
+
+
+def _from_arguments(args):
+    if args.model is None or args.coeffs is None:
+        raise InputError("diagnose: give a calibration file, or --model NAME and --coeffs ...")
+    from jaxcal.stability.families import radial_family
+
+    name = args.model.strip().lower()
+    n, m = args.num_degree, args.den_degree
+    if name.startswith("polynomial") and m is None:
+        m = 0
+    radial_family(name, n, m)  # validates the name and degrees
+    K = _camera_matrix(args.camera_matrix) if args.camera_matrix is not None else None
+    size = tuple(args.image_size) if args.image_size is not None else None
+    return name, n, m, np.asarray(args.coeffs, float), K, size
+
+
+def _fmt(v: float | None) -> str:
+    return "none" if v is None else f"{v:.6g}"
+
+
+def main_diagnose(args: argparse.Namespace) -> int:
+    """Run ``jaxcal diagnose``; returns 0 when the model is certified stable, 1 when not.
+
+    Raises:
+      InputError: unreadable input, inconsistent options (exit status 2 in ``jaxcal``).
+    """
+    from jaxcal.stability import diagnose, radius_from_fov, radius_from_image
+    from jaxcal.stability.families import radial_coefficients
+
+    if args.calibration is not None:
+        if args.model is not None or args.coeffs is not None:
+            raise InputError("diagnose: give a calibration file or --model/--coeffs, not both")
+        name, n, m, coeffs, K, size = _from_file(args.calibration)
+        if args.camera_matrix is not None:
+            K = _camera_matrix(args.camera_matrix)
+        if args.image_size is not None:
+            size = tuple(args.image_size)
+    else:
+        name, n, m, coeffs, K, size = _from_arguments(args)
+    if name.startswith("polynomial"):
+        m = None
+    radial_coefficients(name, coeffs, n, m)  # validates the coefficient count
+    names = _parse_constraints(args.constraints)
+    r_max = _positive("--r-max", args.r_max)
+    fov = _positive("--fov", args.fov)
+    if r_max is not None and fov is not None:
+        raise InputError("--r-max and --fov: give one of them, not both")
+    margin = float(args.margin)
+    if not (math.isfinite(margin) and margin >= 0):
+        raise InputError(f"--margin: expected a non-negative number, got {args.margin}")
+
+    interval: dict[str, Any] = {}
+    if r_max is None and fov is not None:
+        r_max = radius_from_fov(name, math.radians(fov), coeffs, n=n, m=m)
+        interval = {"source": "fov", "fov_deg": fov}
+    elif r_max is not None:
+        interval = {"source": "r_max"}
+    if r_max is None:
+        if K is None or size is None:
+            raise InputError(
+                "diagnose: give --r-max R, --fov DEG, or --camera-matrix and --image-size W H "
+                "(the interval must be known)"
+            )
+        rad = radius_from_image(name, coeffs, K, size, n=n, m=m)
+        interval = {"source": "image corners", "message": rad.message,
+                    "reached": rad.reached, "branch_end": rad.branch_end}
+        if not rad.reached:
+            return _report_unreachable(args, name, rad, interval)
+        r_max = rad.r_max
+    d = diagnose(name, coeffs, r_max, names, n=n, m=m, margin=margin)
+    out = {**d.to_dict(), "interval": interval}
+    text = _text(d, interval)
+    _emit(args, text, out)
+    return EXIT_STABLE if d.stable else EXIT_UNSTABLE
+
+
+def _text(d, interval: dict[str, Any]) -> list[str]:
+    lines = [f"model: {d.model} ({d.argument} in [0, {d.r_max:.6g}])"]
+    if interval.get("message"):
+        lines.append(f"interval: {interval['message']}")
+    lines.append("constraints:")
+    for c in d.checks:
+        roots = ", ".join(f"{v:.6g}" for v in c.roots) or "none"
+        lines.append(
+            f"  {c.name:<12} {'ok  ' if c.satisfied else 'FAIL'} min margin {c.min_reduced:.4g} "
+            f"at {c.argmin_reduced:.4g}; roots in range: {roots}"
+        )
+    lines.append("roots in range:")
+    labels = {"f": "numerator f", "g": "denominator g (poles)",
+              "injectivity": "injectivity q (fold-over)"}
+    for key, label in labels.items():
+        vals = ", ".join(f"{v:.6g}" for v in d.roots.get(key, ())) or "none"
+        lines.append(f"  {label:<26} {vals}")
+    lines.append(
+        f"verdict: {'certified stable' if d.stable else 'NOT certified'} on "
+        f"[0, {d.r_max:.6g}]"
+        + ("" if d.stable else f" (first pole {_fmt(d.first_pole)}, first zero "
+           f"{_fmt(d.first_zero)}, fold-over {_fmt(d.fold_over)})")
+    )
+    return lines
+
+
+def _report_unreachable(args, name, rad, interval) -> int:
+    text = [
+        f"model: {name}",
+        f"interval: {rad.message}",
+        "verdict: NOT certified: the model cannot undistort the whole image",
+    ]
+    out = {"model": name, "certified": False, "r_max": None, "roots": {}, "min_margin": {},
+           "interval": interval, "reason": rad.message}
+    _emit(args, text, out)
+    return EXIT_UNSTABLE
+
+
+def _emit(args, text: list[str], out: dict[str, Any]) -> None:
+    from jaxcal.io._json import dumps, to_json_value
+
+    if args.json == "-":
+        print(dumps(to_json_value(out)), flush=True)
+        return
+    for line in text:
+        print(line, flush=True)
+    if args.json:
+        Path(args.json).write_text(dumps(to_json_value(out)) + "\n", encoding="utf-8")
+        print(f"wrote {args.json}", file=sys.stderr, flush=True)
+

@@ -1,0 +1,454 @@
+"""Certified-stable calibration: unconstrained fit, diagnosis, warm start, refinement, certificate.
+
+:func:`calibrate_stable` runs the pipeline of DESIGN.md §5 ("final breakdown" of the seed):
+
+1. :func:`jaxcal.calib.calibrate` without constraints;
+2. :func:`jaxcal.stability.diagnose` on ``[0, r̄]``: ``r̄`` is the undistorted radius of the image
+   corners under that fit (or the user's ``r_max`` / ``fov_deg``). If it is certified (and
+   covers the image) it is returned as it is: the constraints cost nothing;
+3. otherwise the warm start (:func:`jaxcal.stability.warm_start_covering_image`, Clarabel) with K
+   and the poses of step 1 fixed: ``p_i`` the undistorted points from the poses, ``û_i = K⁻¹q_i``;
+   OpenCV's tangential terms held fixed through the offset. The interval is enlarged (fit →
+   undistort corners → enlarge) until it covers the image corners;
+4. the constrained refinement of everything on the reprojection error
+   (:func:`jaxcal.stability.refine.refine_stable`), keeping the Gram constraints and the image
+   corners inside the certified interval;
+5. the certificate: :func:`diagnose` on the final coefficients, independently of the Gram
+   matrices. If the refinement does not pass it, the warm start's certified coefficients are kept
+   and only K and the poses are refined (``method = "warm start only"``).
+
+Host-side orchestration; the traced parts are the calibration's and the refinement's jitted
+solvers.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import jax.numpy as jnp
+import numpy as np
+
+from jaxcal._errors import InputError
+from jaxcal.calib import Calibration, calibrate, make_observations, tie_matrix
+from jaxcal.calib import lm as calib_lm
+from jaxcal.geometry import so3
+from jaxcal.models import Camera, LensModel, OpenCV, model_from_name
+from jaxcal.stability.constraints import expand
+from jaxcal.stability.diagnose import Diagnosis, diagnose
+from jaxcal.stability.families import radial_family, radial_indices
+from jaxcal.stability.radius import image_corners, radius_from_fov, radius_from_image
+from jaxcal.stability.refine import (
+    ALOptions,
+    StableRefinement,
+    model_degrees,
+    refine_stable,
+)
+from jaxcal.stability.warm_start import warm_start, warm_start_covering_image
+
+SUPPORTED_MODELS = (
+    "pinhole",
+    "rational-r",
+    "rational-r2",
+    "polynomial-r",
+    "polynomial-r2",
+    "opencv4",
+    "opencv5",
+    "opencv8",
+    "fisheye",
+)
+MAX_PINHOLE_ANGLE_DEG = 85.0  # a pinhole model's certified interval may reach atan(r̄) ≤ this
+CORNER_SLACK = 1e-6  # r̄ = (1 + slack) × the corners' radius when the fit is checked as it is
+COVER_GROW = 1.15  # r̄ ← grow × r_corners in the covering warm start
+COVER_ROUNDS = 12
+WARM_MARGIN = 1e-6  # margin of the warm start (relative, system.py normalisation)
+REFINE_MARGIN = 1e-7  # margin of the refinement (relative, refine.py normalisation)
+ENLARGE_ROUNDS = 4  # refinements with r̄ enlarged while the corners press against its end
+PRESSING_RATIO = 1.02  # the corners press when their radius × this exceeds r̄
+FALLBACK_OUTER = 3  # outer iterations of the K/pose refinement at fixed distortion
+
+METHOD_UNCONSTRAINED = "unconstrained already stable"
+METHOD_REFINED = "warm start + AL refinement"
+METHOD_WARM = "warm start only"
+
+
+def _argument_radius(model: LensModel, p_cam: np.ndarray) -> np.ndarray:
+    """The radial argument (r or θ) of camera-frame points (N, 3)."""
+    rho = np.hypot(p_cam[:, 0], p_cam[:, 1])
+    if model.name == "fisheye":
+        return np.arctan2(rho, p_cam[:, 2])
+    return rho / p_cam[:, 2]
+
+
+def _offset(model: LensModel, coeffs: np.ndarray, p_cam: np.ndarray) -> np.ndarray | None:
+    """OpenCV's non-radial part of the distortion at the points (held fixed in the warm start)."""
+    if not isinstance(model, OpenCV):
+        return None
+    fam = radial_family(model.name)
+    c = np.asarray(coeffs, float).copy()
+    c[radial_indices(model.name, fam)] = 0.0
+    p = p_cam[:, :2] / p_cam[:, 2:3]
+    return np.asarray(model.distort(jnp.asarray(c), jnp.asarray(p))) - p
+
+
+def _calibration_from(
+    base: Calibration,
+    model: LensModel,
+    ref: StableRefinement,
+    theta: np.ndarray,
+    use: np.ndarray,
+    tie: np.ndarray,
+    status: str,
+    iterations: int,
+) -> Calibration:
+    """A :class:`Calibration` with the same fields as ``base`` at the refined parameters.
+
+    ``std_dev``/``covariance``: the Gauss–Newton covariance at the final parameters of the
+    free parameters of ``tie``, the shape constraints ignored — exact where no constraint is
+    active, an overstatement of the coefficients' uncertainty where one is.
+    """
+    V, N = use.shape
+    r = ref.residuals[:V, :N]
+    S = ref.reduced
+    free = np.any(tie != 0, axis=0)
+    n_pts = int(use.sum())
+    sq = np.sum(r**2, axis=-1) * use
+    ssr = float(sq.sum())
+    rms = float(np.sqrt(ssr / n_pts))
+    per_view = np.sqrt(sq.sum(axis=1) / np.maximum(use.sum(axis=1), 1))
+    n_views = int(np.sum(use.any(axis=1)))
+    dof = 2 * n_pts - int(free.sum()) - 6 * n_views
+    sigma2 = ssr / max(dof, 1)
+    try:
+        cov = sigma2 * tie @ np.linalg.inv(S) @ tie.T
+        fixed = ~np.any(tie != 0, axis=1)
+        cov[fixed] = 0.0
+        cov[:, fixed] = 0.0
+    except np.linalg.LinAlgError:
+        cov = np.full((len(free), len(free)), np.nan)
+    std = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    camera = Camera(jnp.asarray(theta[:5]), jnp.asarray(theta[5:]), model)
+    return dataclasses.replace(
+        base,
+        camera=camera,
+        rms_px=rms,
+        per_view_rms_px=per_view,
+        rvecs=np.asarray(so3.log(jnp.asarray(ref.R[:V]))),
+        tvecs=np.asarray(ref.t[:V]),
+        std_dev=std,
+        covariance=cov,
+        residuals_px=np.where(use[..., None], r, 0.0),
+        status=status,
+        iterations=int(iterations),
+        extras={**base.extras, "sigma_px": float(np.sqrt(sigma2))},
+    )
+
+
+def _pad(o, q, use, R, t, view_bucket: int = 8, point_bucket: int = 32):
+    """Pad views and points to bucket multiples (zero weight), so that problems of similar
+    sizes share one compiled refinement."""
+    V, N = use.shape
+    Vb = -(-V // view_bucket) * view_bucket
+    Nb = -(-N // point_bucket) * point_bucket
+    O = np.zeros((Vb, Nb, 3))
+    Q = np.zeros((Vb, Nb, 2))
+    W = np.zeros((Vb, Nb))
+    O[:V, :N], Q[:V, :N], W[:V, :N] = o, q, use
+    O[:V, N:], Q[:V, N:] = o[:, :1], q[:, :1]
+    O[V:], Q[V:] = o[0, 0], q[0, 0]
+    Rp = np.tile(np.eye(3), (Vb, 1, 1))
+    tp = np.tile(np.array([0.0, 0.0, 1.0]), (Vb, 1))
+    Rp[:V], tp[:V] = R, t
+    return O, Q, W, Rp, tp
+
+
+def _roots_by_constraint(d: Diagnosis) -> dict[str, list[float]]:
+    return {c.name: [float(v) for v in c.roots] for c in d.checks}
+
+
+def _unconstrained_interval(model, cal, user_r, size, data_r):
+    """(r̄ to diagnose the unconstrained fit on, whether it covers the image, corner radius)."""
+    n, m = model_degrees(model)
+    rad = radius_from_image(model.name, np.asarray(cal.dist_coeffs), cal.K, size, n=n, m=m)
+    if user_r is not None:
+        covers = rad.reached and rad.r_max is not None and rad.r_max <= user_r
+        return user_r, covers, rad.r_max
+    if rad.reached:
+        return rad.r_max * (1 + CORNER_SLACK), True, rad.r_max
+    # the fit cannot reach the corners: diagnose where it fails, beyond the data
+    end = rad.branch_end if rad.branch_end is not None else data_r
+    return 1.05 * max(end, data_r), False, None
+
+
+def calibrate_stable(
+    object_points: Sequence,
+    image_points: Sequence,
+    image_size: tuple[int, int],
+    model: str | LensModel = "rational-r",
+    *,
+    constraints: str | Sequence[str] | None = None,
+    r_max: float | None = None,
+    fov_deg: float | None = None,
+    view_names: Sequence[str] | None = None,
+    fix: Sequence[str] = ("skew",),
+    al_options: ALOptions = ALOptions(),
+    lm_options: calib_lm.LMOptions = calib_lm.LMOptions(max_iter=100),
+    **calibrate_kwargs,
+) -> Calibration:
+    """Calibrate with a radial distortion certified stable on the whole image (or ``[0, r_max]``).
+
+    Args:
+      object_points, image_points, image_size, view_names, fix: as :func:`jaxcal.calib.calibrate`.
+      model: one of :data:`SUPPORTED_MODELS` (default ``rational-r``, the seed's 3/3 form).
+        OpenCV models: the radial part ``k1 k2 k3 (k4 k5 k6)`` is constrained; the tangential
+        ``p1 p2`` are free in the refinement and held fixed (as an offset) in the warm start.
+      constraints: catalogue names or aliases (:mod:`jaxcal.stability.constraints`). Default
+        ``stable`` = no pole, ``L > 0``, injective radial map: what "the undistortion is
+        well-defined on the whole image" means, for any lens (barrel or pincushion). Add
+        ``barrel`` / ``decreasing`` (or ``pincushion`` / ``increasing``) when the lens type
+        is known; the seed's ``f ≥ 1, g ≥ 1`` is the alias ``seed``.
+      r_max: certify on ``[0, r_max]`` (radial argument: r, or θ for fisheye) instead of the
+        image corners' radius; the result says whether it covers the image.
+      fov_deg: certify up to this diagonal field of view instead (``r = tan(fov/2)``; θ for
+        fisheye). Pinhole-based models refuse ``fov ≥ 180°``.
+      al_options, lm_options: knobs of the constrained refinement (outer / inner loops).
+      calibrate_kwargs: passed to :func:`jaxcal.calib.calibrate` (``loss``,
+        ``reject_outliers``, ``max_iter``, ...). Robust losses and outlier rejection act on the
+        unconstrained fit; its inlier mask is kept and the constrained refinement is least
+        squares on those points.
+
+    Returns:
+      A :class:`Calibration` (RMS, per-view RMS, residuals, std_dev and status at the final
+      parameters) with ``extras["stability"]``: ``certified``, ``r_max``, ``argument``,
+      ``constraints``, ``roots`` (per constraint, in ``[0, r_max]``; empty when certified),
+      ``min_margin``, ``covers_image``, ``corner_radius``, ``unconstrained_rms_px``,
+      ``unconstrained_certified``, ``unconstrained_roots``, ``method``
+      (``"unconstrained already stable"``, ``"warm start + AL refinement"`` or
+      ``"warm start only"``), ``fallback_reason``, ``refinement`` and ``time_s``.
+
+    Raises:
+      InputError: unsupported model, both ``r_max`` and ``fov_deg``, a field of view a pinhole
+        model cannot represent, or a lens whose image corners lie beyond what a pinhole-based
+        model can certify (about 90° off axis: use ``fisheye`` or give ``r_max``).
+    """
+    t_start = time.perf_counter()
+    if isinstance(model, str):
+        model = model_from_name(model)
+    if model.name not in SUPPORTED_MODELS:
+        raise InputError(
+            f"model: calibrate_stable supports {', '.join(SUPPORTED_MODELS)}; got {model.name!r}"
+        )
+    names = expand(constraints)
+    if r_max is not None and fov_deg is not None:
+        raise InputError("give r_max or fov_deg, not both")
+    n, m = model_degrees(model)
+    family = radial_family(model.name, n, m)
+    user_r = None
+    if r_max is not None:
+        user_r = float(r_max)
+        if not (math.isfinite(user_r) and user_r > 0):
+            raise InputError(f"r_max: expected a positive finite radius, got {r_max!r}")
+    elif fov_deg is not None:
+        user_r = radius_from_fov(model.name, math.radians(float(fov_deg)), n=n, m=m)
+    size = (int(image_size[0]), int(image_size[1]))
+
+    cal = calibrate(object_points, image_points, size, model, view_names=view_names, fix=fix,
+                    **calibrate_kwargs)
+    t_unc = time.perf_counter() - t_start
+    obs = make_observations(object_points, image_points, cal.view_names)
+    use = np.asarray(cal.mask)
+    o, q = np.asarray(obs.object_points), np.asarray(obs.image_points)
+    R0 = np.asarray(so3.exp(jnp.asarray(cal.rvecs)))
+    t0 = np.asarray(cal.tvecs)
+    p_cam = np.einsum("vij,vnj->vni", R0, o) + t0[:, None, :]
+    data_r = float(np.max(_argument_radius(model, p_cam[use])))
+
+    r_unc, covers_unc, corner_unc = _unconstrained_interval(model, cal, user_r, size, data_r)
+    coeffs_unc = np.asarray(cal.dist_coeffs)
+    d_unc = diagnose(model.name, coeffs_unc, r_unc, names, n=n, m=m)
+    unc_ok = bool(d_unc.stable and (covers_unc or user_r is not None))
+    base_info: dict[str, Any] = {
+        "constraints": list(names),
+        "argument": family.argument,
+        "unconstrained_rms_px": float(cal.rms_px),
+        "unconstrained_certified": unc_ok,
+        "unconstrained_r_max": float(r_unc),
+        "unconstrained_roots": _roots_by_constraint(d_unc),
+    }
+    if unc_ok or model.name == "pinhole":
+        info = {
+            **base_info,
+            "certified": bool(d_unc.stable),
+            "r_max": float(r_unc),
+            "roots": _roots_by_constraint(d_unc),
+            "min_margin": d_unc.min_margin,
+            "covers_image": bool(covers_unc),
+            "corner_radius": corner_unc,
+            "method": METHOD_UNCONSTRAINED,
+            "fallback_reason": None,
+            "refinement": None,
+            "time_s": {"unconstrained": t_unc, "warm_start": 0.0, "refinement": 0.0},
+        }
+        return dataclasses.replace(cal, extras={**cal.extras, "stability": info})
+
+    # ---- warm start (K and poses of the unconstrained fit fixed) → refinement of everything;
+    # while the image corners press against the end of the interval, enlarge it and start
+    # again from the unconstrained fit. The certified round with the lowest RMS is kept.
+    tie, _ = tie_matrix(model, fix)
+    Op, Qp, Wp, Rp, tp = _pad(o, q, use, R0, t0)
+    theta_unc = np.concatenate([np.asarray(cal.camera.intrinsics), coeffs_unc])
+    corners = image_corners(size) if user_r is None else None
+    r_start = user_r
+    t_ws = t_ref = 0.0
+    rounds: list[dict[str, Any]] = []
+    candidates = []
+    first_ws = None
+    for _round in range(ENLARGE_ROUNDS):
+        t_ws0 = time.perf_counter()
+        try:
+            ws, r_bar = _warm(model, family, names, theta_unc, R0, t0, o, q, use, size, r_start,
+                              user_r is None)
+        except InputError:
+            if first_ws is None:
+                raise
+            break
+        t_ws += time.perf_counter() - t_ws0
+        first_ws = first_ws or (ws, r_bar)
+        theta_ws = np.concatenate([theta_unc[:5], ws.model_coefficients])
+        t_ref0 = time.perf_counter()
+        ref = refine_stable(model, theta_ws, Rp, tp, Op, Qp, Wp, tie, r_bar, names,
+                            margin=REFINE_MARGIN, lm_options=lm_options, al_options=al_options,
+                            corners=corners)
+        t_ref += time.perf_counter() - t_ref0
+        covers, corner_r = _coverage(model, ref.theta, size, r_bar)
+        good = ref.certified and ref.status != "non_finite" and (corners is None or covers)
+        rms = _rms(ref, use)
+        rounds.append({"r_max": float(r_bar), "rms_px": rms, "certified": bool(good),
+                       "corner_radius": corner_r, "status": ref.status})
+        if good:
+            candidates.append((rms, ws, r_bar, ref))
+        pressing = corners is not None and corner_r is not None and (
+            corner_r * PRESSING_RATIO > r_bar)
+        if not pressing:
+            break
+        r_start = COVER_GROW * r_bar
+    method, reason = METHOD_REFINED, None
+    if candidates:
+        _, ws, r_bar, final = min(candidates, key=lambda c: c[0])
+    else:
+        ws, r_bar = first_ws
+        reason = (
+            f"no refinement passed the certificate with the image covered ({rounds}): kept "
+            "the warm start's certified coefficients, refined K and poses only"
+        )
+        theta_ws = np.concatenate([theta_unc[:5], ws.model_coefficients])
+        t_ref0 = time.perf_counter()
+        final = refine_stable(model, theta_ws, Rp, tp, Op, Qp, Wp, _fixed_coeff_tie(tie),
+                              r_bar, names, margin=REFINE_MARGIN, lm_options=lm_options,
+                              al_options=al_options._replace(max_outer=FALLBACK_OUTER),
+                              corners=corners)
+        final = dataclasses.replace(final, theta=np.concatenate([final.theta[:5],
+                                                                 ws.model_coefficients]))
+        t_ref += time.perf_counter() - t_ref0
+        method = METHOD_WARM
+
+    d_fin = diagnose(model.name, final.theta[5:], r_bar, names, n=n, m=m)
+    covers, corner_r = _coverage(model, final.theta, size, r_bar)
+    info = {
+        **base_info,
+        "certified": bool(d_fin.stable),
+        "r_max": float(r_bar),
+        "roots": _roots_by_constraint(d_fin),
+        "min_margin": d_fin.min_margin,
+        "covers_image": bool(covers),
+        "corner_radius": corner_r,
+        "method": method,
+        "fallback_reason": reason,
+        "refinement": {**_refinement_info(final), "rounds": rounds},
+        "warm_start": {"status": ws.status, "objective": ws.objective,
+                       "unconstrained_objective": ws.unconstrained_objective},
+        "time_s": {"unconstrained": t_unc, "warm_start": t_ws, "refinement": t_ref},
+    }
+    status = "converged" if final.status == "converged" else f"constrained: {final.status}"
+    iters = cal.iterations + final.lm_iterations
+    out = _calibration_from(cal, model, final, final.theta, use,
+                            tie if method == METHOD_REFINED else _fixed_coeff_tie(tie),
+                            status, iters)
+    extras = {**out.extras, "stability": info, "time_s": time.perf_counter() - t_start}
+    return dataclasses.replace(out, extras=extras)
+
+
+def _rms(ref: StableRefinement, use: np.ndarray) -> float:
+    V, N = use.shape
+    r = ref.residuals[:V, :N]
+    return float(np.sqrt(np.sum(np.sum(r**2, axis=-1) * use) / use.sum()))
+
+
+def _warm(model, family, names, theta, R, t, o, q, use, size, r_start, cover: bool):
+    """Warm start with K (from ``theta``) and the poses fixed; with ``cover`` the interval is
+    enlarged from ``r_start`` (default: the data) until it covers the image corners."""
+    n, m = model_degrees(model)
+    coeffs = np.asarray(theta[5:], float)
+    K = np.array([[theta[0], theta[4], theta[2]], [0.0, theta[1], theta[3]], [0.0, 0.0, 1.0]])
+    p_cam = np.einsum("vij,vnj->vni", R, o) + t[:, None, :]
+    qh = np.concatenate([q, np.ones(q.shape[:-1] + (1,))], axis=-1)
+    u_hat = (qh @ np.linalg.inv(K).T)[..., :2]
+    pts, uh = p_cam[use], u_hat[use]
+    kw = dict(n=n, m=m, coeffs0=coeffs, offset=_offset(model, coeffs, pts), margin=WARM_MARGIN)
+    if cover:
+        res = warm_start_covering_image(model.name, pts, uh, K, size, names, r_max0=r_start,
+                                        grow=COVER_GROW, max_rounds=COVER_ROUNDS, **kw)
+        _check_reach(model, family, res.covered, res.r_max)
+        ws, r_bar = res.warm_start, res.r_max
+    else:
+        ws, r_bar = warm_start(model.name, pts, uh, r_start, names, **kw), r_start
+    if not ws.certified:
+        raise InputError(
+            f"the warm start found no {model.name} distortion satisfying {list(names)} on "
+            f"[0, {r_bar:.6g}] (Clarabel status {ws.status}); try fewer constraints"
+        )
+    return ws, float(r_bar)
+
+
+def _fixed_coeff_tie(tie: np.ndarray) -> np.ndarray:
+    out = tie.copy()
+    out[:, 5:] = 0.0
+    return out
+
+
+def _refinement_info(ref: StableRefinement) -> dict[str, Any]:
+    return {
+        "status": ref.status,
+        "violation": ref.violation,
+        "outer_iterations": ref.outer_iterations,
+        "lm_iterations": ref.lm_iterations,
+        "certified": ref.certified,
+        "min_gram_eigenvalue": ref.min_gram_eigenvalue,
+    }
+
+
+def _coverage(model: LensModel, theta: np.ndarray, size, r_bar: float):
+    """(whether the image corners undistort inside [0, r̄], their radius or None)."""
+    n, m = model_degrees(model)
+    rad = radius_from_image(model.name, theta[5:], theta[:5], size, n=n, m=m)
+    ok = rad.reached and rad.r_max is not None and rad.r_max <= r_bar
+    return bool(ok), (float(rad.r_max) if rad.r_max is not None else None)
+
+
+def _check_reach(model: LensModel, family, covered: bool, r_bar: float) -> None:
+    if family.pinhole and (not covered or math.degrees(math.atan(r_bar)) > MAX_PINHOLE_ANGLE_DEG):
+        raise InputError(
+            f"{model.name}: no certified interval covers the image corners (tried up to "
+            f"r = {r_bar:.4g}, {math.degrees(math.atan(r_bar)):.3g}° off axis): a pinhole-based "
+            f"model cannot represent rays at 90° or more off axis, and past "
+            f"{MAX_PINHOLE_ANGLE_DEG:g}° it squeezes the field into the last pixels. Use "
+            "model='fisheye', or pass r_max (or fov_deg) to certify a stated radius only"
+        )
+    if not covered:
+        raise InputError(
+            f"{model.name}: no certified interval covers the image corners (tried up to "
+            f"{family.argument} = {r_bar:.4g}); pass r_max to certify a stated radius only"
+        )

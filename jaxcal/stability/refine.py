@@ -1,0 +1,735 @@
+"""Constrained refinement of everything (K, poses, distortion) on the true reprojection error.
+
+The shape constraints of :mod:`jaxcal.stability.constraints` are kept exactly as in the warm
+start: each constraint ``j`` is "``ĥ_j(x; k) ≥ margin`` on ``x ∈ [0, 1]``" (the constraint
+polynomial on ``[0, t̄]``, forced roots at 0 divided out, rescaled to ``x = t/t̄`` and
+normalised; see :mod:`jaxcal.stability.system`), and holds when its coefficients match a
+Markov–Lukács combination of PSD Gram blocks:
+
+    c_j(k) := coeffs(ĥ_j(·; k)) − margin·δ₀ = ML_j · svec(G_j),   G_j ⪰ 0.
+
+``c_j`` is affine in the radial coefficients ``k`` for most constraints and bilinear for
+``injective`` / ``increasing`` / ``decreasing`` of rational models; here every ``c_j`` is written
+as the exact quadratic form ``e + E k + ½ kᵀ H k`` (probed from the catalogue on the host,
+checked at a random point), so bilinear constraints need no linearisation.
+
+**Parameterisation.** Each Gram block is ``G = L Lᵀ`` with ``L`` lower triangular (its entries
+are parameters): positive semidefinite by construction, so no barrier or fraction-to-boundary
+rule is needed. (DESIGN.md §5 suggests a log-det barrier; the Cholesky-factor form is the
+simpler equivalent chosen here.)
+
+**Augmented Lagrangian.** The equalities ``v(θ) = c(k) − ML·svec(L Lᵀ) = 0`` are handled by
+multipliers: the inner problem
+
+    min ½ Σ_views |r_v(θ, T_v)|² + ½ ρ |v(θ) + λ/ρ|²
+
+is solved by the block-structured LM of :mod:`jaxcal.calib.lm` (the penalty enters as its
+``global_res_fn``), then ``λ ← λ + ρ v`` and ``ρ ← grow·ρ`` when ``|v|∞`` fell by less than
+``shrink``; the loop stops when ``|v|∞ ≤ tol``. Outer and inner loops are ``lax`` loops: the
+whole refinement is one jitted pure function of arrays (cached per model and constraint
+structure) that also ``vmap``s over a batch of problems (:func:`jitted_refine_batch`).
+
+The result's certificate never comes from the Gram matrices: :func:`refine_stable` re-runs
+:func:`jaxcal.stability.diagnose` on the final coefficients.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from collections.abc import Sequence
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+
+from jaxcal._errors import InputError
+from jaxcal.calib import core, lm
+from jaxcal.models import LensModel, RationalRadial
+from jaxcal.stability import _clarabel
+from jaxcal.stability.constraints import constraint_polynomial, expand
+from jaxcal.stability.diagnose import Diagnosis, diagnose
+from jaxcal.stability.families import (
+    RadialFamily,
+    radial_family,
+    radial_indices,
+    variable_polynomials,
+)
+from jaxcal.stability.gram import markov_lukacs, smat, svec, svec_size
+
+FORM_CHECK_TOL = 1e-9  # quadratic form vs catalogue at a random point (relative)
+GRAM_FLOOR = 1e-9  # eigenvalue floor of a start Gram matrix (relative): strictly inside
+
+# status codes of the refinement
+REFINE_CONVERGED = 0  # |violation|∞ ≤ tol
+REFINE_MAX_OUTER = 1
+REFINE_NON_FINITE = 2
+REFINE_STATUS_NAMES = {
+    REFINE_CONVERGED: "converged",
+    REFINE_MAX_OUTER: "max_outer",
+    REFINE_NON_FINITE: "non_finite",
+}
+
+
+# --------------------------------------------------------------------------- host: the forms
+
+
+@dataclasses.dataclass(frozen=True)
+class ConstraintForms:
+    """All constraints of a fit as ``v(k, G) = e + E k + ½ kᵀHk − ML·svec(G)`` (host side).
+
+    Attributes:
+      family: the radial family; names: constraints requested (catalogue names).
+      blocks: names of the non-trivial constraints, one per block.
+      sides: per block, the sides ``(side_S, side_T)`` of its Gram matrices (0: no T).
+      rows: per block, the number of coefficients ``d + 1`` of its reduced polynomial.
+      mu: per block, the forced-root order divided out.
+      scale: (B,) per block, the normalisation ``s`` (``P(t̄x) = (t̄x)^μ s ĥ(x)``).
+      e: (C,) constant part, margin subtracted from each block's constant coefficient.
+      E: (C, n + m) linear part in the radial coefficients ``k``.
+      H: (C, n + m, n + m) symmetric quadratic part (0 for affine constraints).
+      ML: (C, n_svec) block-diagonal Markov–Lukács matrix on ``[0, 1]``.
+      x_max: interval end in the radial argument; t_max = x_max^power.
+      margin: the margin of each normalised reduced polynomial.
+      dropped: constraints that hold for every ``k`` (constant above the margin).
+    """
+
+    family: RadialFamily
+    names: tuple[str, ...]
+    blocks: tuple[str, ...]
+    sides: tuple[tuple[int, int], ...]
+    rows: tuple[int, ...]
+    mu: tuple[int, ...]
+    scale: np.ndarray
+    e: np.ndarray
+    E: np.ndarray
+    H: np.ndarray
+    ML: np.ndarray
+    x_max: float
+    t_max: float
+    margin: float
+    dropped: tuple[str, ...]
+
+    @property
+    def n_svec(self) -> int:
+        return self.ML.shape[1]
+
+    def values(self, k) -> np.ndarray:
+        """``c(k) = e + E k + ½ kᵀ H k`` (C,), numpy."""
+        k = np.asarray(k, float)
+        return self.e + self.E @ k + 0.5 * np.einsum("cij,i,j->c", self.H, k, k)
+
+
+def _probe_quadratic(fn, nk: int):
+    """``(e, E, H)`` of a vector function that is a polynomial of degree ≤ 2 in ``k``."""
+    zero = np.zeros(nk)
+    f0 = fn(zero)
+    E = np.zeros((f0.size, nk))
+    H = np.zeros((f0.size, nk, nk))
+    plus, minus = [], []
+    for i in range(nk):
+        u = np.zeros(nk)
+        u[i] = 1.0
+        fp, fm = fn(u), fn(-u)
+        plus.append(fp)
+        E[:, i] = 0.5 * (fp - fm)
+        H[:, i, i] = fp + fm - 2.0 * f0
+        minus.append(fm)
+    for i in range(nk):
+        for j in range(i + 1, nk):
+            u = np.zeros(nk)
+            u[i] = u[j] = 1.0
+            fij = fn(u)
+            # f(ei + ej) = f0 + Ei + Ej + ½(Hii + Hjj) + Hij
+            hij = fij - f0 - E[:, i] - E[:, j] - 0.5 * (H[:, i, i] + H[:, j, j])
+            H[:, i, j] = H[:, j, i] = hij
+    return f0, E, H
+
+
+def constraint_forms(
+    family: RadialFamily,
+    constraints: str | Sequence[str] | None,
+    x_max: float,
+    *,
+    margin: float = 1e-6,
+    k_ref=None,
+) -> ConstraintForms:
+    """The constraints of ``family`` on ``[0, x_max]`` as quadratic forms + Markov–Lukács maps.
+
+    Args:
+      family: radial family (:func:`jaxcal.stability.radial_family`).
+      constraints: catalogue names or aliases (None: ``stable``).
+      x_max: interval end in the radial argument (r; θ for fisheye), > 0.
+      margin: each normalised reduced polynomial must stay ≥ margin on ``[0, 1]``.
+      k_ref: (n + m,) radial coefficients used to normalise each block (its reduced polynomial
+        at ``k_ref`` has largest coefficient ≤ 1); default 0.
+
+    Raises:
+      InputError: a constraint that no coefficients can satisfy, or a bad ``x_max``.
+    """
+    x_max = float(x_max)
+    if not (np.isfinite(x_max) and x_max > 0):
+        raise InputError(f"x_max must be positive and finite, got {x_max!r}")
+    names = expand(constraints)
+    nk = family.n_radial
+    t_max = x_max**family.power
+    k_ref = np.zeros(nk) if k_ref is None else np.asarray(k_ref, float)
+    rng = np.random.default_rng(0)
+    k_test = rng.normal(size=nk) * 0.3
+    blocks, sides, rows, mus, scales = [], [], [], [], []
+    es, Es, Hs, MLs, dropped = [], [], [], [], []
+    for name in names:
+        length = 1 + 2 * (family.n + family.m) + 2
+
+        def P(k, name=name, length=length):
+            F, G = variable_polynomials(family, k)
+            p = constraint_polynomial(name, F, G, family.power)
+            out = np.zeros(length)
+            out[: p.size] = p
+            return out
+
+        e, E, H = _probe_quadratic(P, nk)
+        ref = P(k_test)
+        got = e + E @ k_test + 0.5 * np.einsum("cij,i,j->c", H, k_test, k_test)
+        if np.max(np.abs(got - ref)) > FORM_CHECK_TOL * max(1.0, np.max(np.abs(ref))):
+            raise AssertionError(f"constraint {name!r} is not quadratic in the coefficients")
+        nz = np.flatnonzero((e != 0) | np.any(E != 0, axis=1) | np.any(H != 0, axis=(1, 2)))
+        if nz.size == 0:
+            raise InputError(f"constraint {name!r} is identically zero for {family.name}")
+        mu, top = int(nz[0]), int(nz[-1])
+        sc = t_max ** np.arange(0, top - mu + 1, dtype=float)
+        e, E, H = e[mu : top + 1] * sc, E[mu : top + 1] * sc[:, None], H[mu : top + 1] * sc[
+            :, None, None
+        ]
+        if not np.any(E) and not np.any(H):  # the same polynomial for every k
+            if np.all(e[1:] == 0) and e[0] > margin * max(abs(e[0]), 1.0):
+                dropped.append(name)
+                continue
+            raise InputError(f"constraint {name!r} cannot hold for any coefficients")
+        h_ref = e + E @ k_ref + 0.5 * np.einsum("cij,i,j->c", H, k_ref, k_ref)
+        s = float(max(np.max(np.abs(h_ref)), np.max(np.abs(e)), 1e-300))
+        e, E, H = e / s, E / s, H / s
+        e = e.copy()
+        e[0] -= margin
+        d = top - mu
+        ml = markov_lukacs(d, 0.0, 1.0)
+        blocks.append(name)
+        sides.append(tuple(int(v) for v in ml.sizes))
+        rows.append(d + 1)
+        mus.append(mu)
+        scales.append(s)
+        es.append(e)
+        Es.append(E)
+        Hs.append(H)
+        MLs.append(ml.matrix)
+    if not blocks:
+        C, ns = 0, 0
+        ML = np.zeros((0, 0))
+    else:
+        C = sum(rows)
+        ns = sum(m.shape[1] for m in MLs)
+        ML = np.zeros((C, ns))
+        r0 = c0 = 0
+        for m in MLs:
+            ML[r0 : r0 + m.shape[0], c0 : c0 + m.shape[1]] = m
+            r0 += m.shape[0]
+            c0 += m.shape[1]
+    return ConstraintForms(
+        family=family,
+        names=names,
+        blocks=tuple(blocks),
+        sides=tuple(sides),
+        rows=tuple(rows),
+        mu=tuple(mus),
+        scale=np.array(scales),
+        e=np.concatenate(es) if es else np.zeros(0),
+        E=np.concatenate(Es) if Es else np.zeros((0, nk)),
+        H=np.concatenate(Hs) if Hs else np.zeros((0, nk, nk)),
+        ML=ML,
+        x_max=x_max,
+        t_max=float(t_max),
+        margin=float(margin),
+        dropped=tuple(dropped),
+    )
+
+
+def _gram_layout(sides: tuple[tuple[int, int], ...]) -> tuple[int, ...]:
+    """Sides of every Gram matrix in svec order (S then T of each block; T omitted when 0)."""
+    out = []
+    for s, t in sides:
+        out.append(s)
+        if t:
+            out.append(t)
+    return tuple(out)
+
+
+def interior_gram(forms: ConstraintForms, k) -> tuple[np.ndarray, float]:
+    """The most interior Gram matrices representing ``c(k)``: per block,
+    ``max τ`` s.t. ``ML·svec(G) = c(k)``, ``G − τI ⪰ 0`` (Clarabel).
+
+    Returns:
+      ``(gram, tau_min)``: (n_svec,) the stacked svecs, and the smallest ``τ`` over blocks
+      (> 0: ``k`` satisfies every constraint strictly; ≤ 0 or ``nan``: it does not).
+    """
+    c = forms.values(k)
+    out = np.zeros(forms.n_svec)
+    tau_min = np.inf
+    r0 = c0 = 0
+    for sides, nr in zip(forms.sides, forms.rows, strict=True):
+        lay = _gram_layout((sides,))
+        ng = sum(svec_size(s) for s in lay)
+        M = forms.ML[r0 : r0 + nr, c0 : c0 + ng]
+        eye = np.concatenate([svec(np.eye(s)) for s in lay])
+        nx = 2 * ng + 1
+        A = np.zeros((nr + ng, nx))
+        A[:nr, :ng] = M
+        A[nr:, :ng] = np.eye(ng)
+        A[nr:, ng : 2 * ng] = -np.eye(ng)
+        A[nr:, 2 * ng] = -eye
+        b = np.concatenate([c[r0 : r0 + nr], np.zeros(ng)])
+        q = np.zeros(nx)
+        q[2 * ng] = -1.0
+        psd, off = [], ng
+        for s in lay:
+            psd.append((off, s))
+            off += svec_size(s)
+        sol = _clarabel.solve(None, q, A, b, psd)
+        if sol.solved:
+            out[c0 : c0 + ng] = sol.x[:ng]
+            tau_min = min(tau_min, float(sol.x[2 * ng]))
+        else:
+            tau_min = np.nan
+        r0 += nr
+        c0 += ng
+    return out, float(tau_min)
+
+
+def strictly_inside(forms: ConstraintForms, gram, floor: float = GRAM_FLOOR) -> np.ndarray:
+    """Stacked Gram svecs moved strictly inside the PSD cone: each matrix's eigenvalues are
+    floored at ``floor`` × max(1, its largest |eigenvalue|) (a start for the barrier)."""
+    gram = np.asarray(gram, float)
+    out, off = [], 0
+    for s in _gram_layout(forms.sides):
+        ln = svec_size(s)
+        G = smat(gram[off : off + ln])
+        w, V = np.linalg.eigh(0.5 * (G + G.T))
+        w = np.maximum(w, floor * max(1.0, float(np.max(np.abs(w)))))
+        out.append(svec((V * w) @ V.T))
+        off += ln
+    return np.concatenate(out) if out else np.zeros(0)
+
+
+# --------------------------------------------------------------------------- traced part
+
+
+def inverse_barrier_residuals(sides: tuple[tuple[int, int], ...], gram: Array) -> Array:
+    """``vec(L⁻¹)`` (lower triangles) of every Gram block ``G = L Lᵀ``: its squared norm is the
+    inverse barrier ``Σ tr(G⁻¹)``, which grows without bound at the boundary of the PSD cone;
+    NaN when a block is not positive definite (Cholesky fails)."""
+    parts, off = [], 0
+    for s in _gram_layout(sides):
+        ln = svec_size(s)
+        G = smat(gram[off : off + ln])
+        L = jnp.linalg.cholesky(G)
+        Linv = jax.scipy.linalg.solve_triangular(L, jnp.eye(s, dtype=gram.dtype), lower=True)
+        rows, cols = np.tril_indices(s)
+        parts.append(Linv[rows, cols])
+        off += ln
+    return jnp.concatenate(parts) if parts else jnp.zeros((0,), gram.dtype)
+
+
+class ALOptions(NamedTuple):
+    """Knobs of the augmented-Lagrangian / barrier loop (traced).
+
+    Attributes:
+      max_outer: most outer iterations (multiplier and barrier updates).
+      tol: stop when the largest equality violation ``|v|∞`` is at most this (the reduced
+        polynomials are normalised to coefficients of order one, so it is relative) and the
+        barrier weight has reached ``mu_min``.
+      grow: ``ρ ← grow·ρ`` when the violation fell by less than ``shrink``.
+      shrink: required decrease of ``|v|∞`` per outer iteration.
+      rho_max: cap of ``ρ``.
+      mu0, mu_min, mu_decay: barrier weight, relative to the start's reprojection cost
+        (``μ = mu0·cost₀`` first, ``μ ← mu_decay·μ`` per outer iteration, down to
+        ``mu_min·cost₀``).
+    """
+
+    max_outer: int = 40
+    tol: float = 1e-10
+    grow: float = 10.0
+    shrink: float = 0.25
+    rho_max: float = 1e16
+    mu0: float = 1e-1
+    mu_min: float = 1e-12
+    mu_decay: float = 0.2
+
+
+class ALResult(NamedTuple):
+    theta: Array  # (5 + n_coeffs + n_svec,) intrinsics, coefficients, Gram svecs
+    R: Array
+    t: Array
+    reprojection_cost: Array  # ½ Σ r² of the views
+    violation: Array  # |v|∞
+    lam: Array
+    rho: Array
+    mu: Array
+    outer_iterations: Array
+    lm_iterations: Array
+    status: Array
+    reduced: Array  # (5 + n_coeffs,)² undamped Schur complement of the reprojection cost alone
+    residuals: Array  # (V, M) per-view reprojection residuals (weighted), px
+
+
+@dataclasses.dataclass(frozen=True)
+class _Structure:
+    """The static part of a refinement problem (decides the traced program)."""
+
+    model: LensModel
+    sides: tuple[tuple[int, int], ...]
+    radial: tuple[int, ...]  # positions of k = (a1 … an, b1 … bm) in the model's coefficients
+    n: int  # numerator degree in the family's variable
+    power: int  # t = x^power
+    n_corners: int  # image corners whose coverage is kept (0: none)
+
+
+class ConstraintArrays(NamedTuple):
+    """The traced data of the constraints.
+
+    Attributes:
+      ML, e, E, H: the forms of :class:`ConstraintForms` (``v = e + Ek + ½kᵀHk − ML g``).
+      x_max: the interval end ``x̄`` (radial argument).
+      corners: (n_corners, 2) pixels whose normalised distorted radius ``ρ_i = |K⁻¹q_i|``
+        must be reached by the radial map on ``[0, x̄]``: ``x̄ f(t̄) − ρ_i g(t̄) > 0`` (with the
+        map increasing on the interval, the whole image then undistorts inside ``[0, x̄]``).
+    """
+
+    ML: Array
+    e: Array
+    E: Array
+    H: Array
+    x_max: Array
+    corners: Array
+
+
+def _problem_fns(st: _Structure, ca: ConstraintArrays):
+    n_cam = 5 + st.model.n_coeffs
+    base = core.make_residual(st.model)
+    radial = np.asarray(st.radial, dtype=int)
+
+    def res_fn(theta, R, t, d):
+        return base(theta[:n_cam], R, t, d)
+
+    def violation(theta):
+        k = theta[5 + radial]
+        c = ca.e + ca.E @ k + 0.5 * jnp.einsum("cij,i,j->c", ca.H, k, k)
+        return c - ca.ML @ theta[n_cam:]
+
+    def reach(theta):
+        """``(x̄ f(t̄) − ρ_i g(t̄)) / ρ_i`` per corner (> 0: corner reached inside [0, x̄])."""
+        k = theta[5 + radial]
+        t_max = ca.x_max**st.power
+        pw = t_max ** jnp.arange(1, k.shape[0] + 1, dtype=k.dtype)
+        num = 1.0 + jnp.sum(k[: st.n] * pw[: st.n])
+        den = 1.0 + jnp.sum(k[st.n :] * pw[: k.shape[0] - st.n])
+        fx, fy, cx, cy, sk = (theta[i] for i in range(5))
+        yd = (ca.corners[:, 1] - cy) / fy
+        xd = (ca.corners[:, 0] - cx - sk * yd) / fx
+        rho = jnp.sqrt(xd * xd + yd * yd)
+        return (ca.x_max * num - rho * den) / rho
+
+    def barrier(theta):
+        parts = [inverse_barrier_residuals(st.sides, theta[n_cam:])]
+        if st.n_corners:
+            s = reach(theta)
+            parts.append(jnp.where(s > 0, 1.0 / jnp.sqrt(jnp.where(s > 0, s, 1.0)), jnp.nan))
+        return jnp.concatenate(parts)
+
+    return res_fn, violation, barrier
+
+
+def al_refine_arrays(
+    st: _Structure,
+    theta0: Array,
+    R0: Array,
+    t0: Array,
+    data: core.ViewData,
+    tie: Array,
+    ca: ConstraintArrays,
+    rho_scale: Array,
+    lm_options: lm.LMOptions,
+    al_options: ALOptions,
+) -> ALResult:
+    """The augmented-Lagrangian refinement of one problem (pure; see the module docstring).
+
+    Args:
+      st: static structure (model, Gram sides, radial positions, corner count).
+      theta0: (5 + n_coeffs + n_svec,) intrinsics, model coefficients, Gram svecs (every
+        Gram matrix positive definite, every corner reached).
+      R0, t0: (V, 3, 3), (V, 3) poses ``T_cam_board``.
+      data: per-view :class:`jaxcal.calib.core.ViewData` (weights 0 on padding).
+      tie: (P, P) tie matrix over theta (identity on the Gram entries).
+      ca: the constraint data (:class:`ConstraintArrays`).
+      rho_scale: the initial penalty is ``rho_scale · ‖∂r/∂k‖²_F / ‖∂v/∂k‖²_F`` (the
+        penalty's curvature in the radial coefficients ``k`` is ``rho_scale`` times the
+        reprojection cost's).
+    """
+    res_fn, violation, barrier = _problem_fns(st, ca)
+    view_mask = jnp.any(data.weights > 0, axis=-1)
+    dtype = theta0.dtype
+    opts = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), al_options._asdict())
+    v0 = violation(theta0)
+    r0, Jt, _ = lm.linearize(res_fn, theta0, R0, t0, data)
+    idx = 5 + np.asarray(st.radial, dtype=int)
+    a = jnp.sum(Jt[..., idx] ** 2)
+    b = jnp.sum(jax.jacfwd(violation)(theta0)[:, idx] ** 2)
+    rho0 = rho_scale * jnp.where((a > 0) & (b > 0) & jnp.isfinite(a / b), a / b, 1.0)
+    cost0 = jnp.maximum(0.5 * jnp.sum(r0 * r0), jnp.finfo(dtype).tiny)
+    init = dict(
+        theta=theta0, R=R0, t=t0, lam=jnp.zeros_like(v0), rho=rho0.astype(dtype),
+        mu=opts["mu0"] * cost0, viol=jnp.max(jnp.abs(v0), initial=0.0),
+        it=jnp.asarray(0, jnp.int32), lm_it=jnp.asarray(0, jnp.int32),
+        bad=~jnp.all(jnp.isfinite(barrier(theta0))),
+    )
+    mu_min = opts["mu_min"] * cost0
+
+    def cond(s):
+        converged = (s["viol"] <= opts["tol"]) & (s["mu"] <= mu_min * (1 + 1e-12))
+        return (s["it"] < al_options.max_outer) & ((s["it"] == 0) | ~converged) & ~s["bad"]
+
+    def body(s):
+        lam, rho, mu = s["lam"], s["rho"], s["mu"]
+
+        def penalty(theta):
+            return jnp.concatenate([jnp.sqrt(rho) * (violation(theta) + lam / rho),
+                                    jnp.sqrt(mu) * barrier(theta)])
+
+        r = lm.solve(res_fn, s["theta"], s["R"], s["t"], data, tie, view_mask, lm_options,
+                     global_res_fn=penalty)
+        ok = jnp.isfinite(r.cost) & jnp.all(jnp.isfinite(r.theta))
+        theta = jnp.where(ok, r.theta, s["theta"])
+        R = jnp.where(ok, r.R, s["R"])
+        t = jnp.where(ok, r.t, s["t"])
+        v = violation(theta)
+        vn = jnp.max(jnp.abs(v), initial=0.0)
+        lam_n = lam + rho * v
+        rho_n = jnp.where(vn > opts["shrink"] * s["viol"],
+                          jnp.minimum(rho * opts["grow"], opts["rho_max"]), rho)
+        mu_n = jnp.maximum(mu * opts["mu_decay"], mu_min)
+        return dict(theta=theta, R=R, t=t, lam=lam_n, rho=rho_n, mu=mu_n, viol=vn,
+                    it=s["it"] + 1, lm_it=s["lm_it"] + r.iterations, bad=~ok)
+
+    out = jax.lax.while_loop(cond, body, init)
+    # covariance data of the camera parameters from the reprojection cost alone
+    n_cam = 5 + st.model.n_coeffs
+    tie_cam = tie.at[n_cam:, :].set(0.0).at[:, n_cam:].set(0.0)
+    blocks = lm.normal_blocks(res_fn, out["theta"], out["R"], out["t"], data, tie_cam,
+                              view_mask)
+    U, W, V, cost = blocks[0], blocks[1], blocks[2], blocks[5]
+    S = lm.reduced_matrix(U, W, V, jnp.any(tie_cam != 0, axis=0))[:n_cam, :n_cam]
+    resid = jax.vmap(lambda Ri, ti, di: res_fn(out["theta"], Ri, ti, di))(out["R"], out["t"], data)
+    status = jnp.where(
+        out["bad"] | ~jnp.isfinite(cost), REFINE_NON_FINITE,
+        jnp.where(out["viol"] <= opts["tol"], REFINE_CONVERGED, REFINE_MAX_OUTER),
+    )
+    return ALResult(out["theta"], out["R"], out["t"], cost, out["viol"], out["lam"], out["rho"],
+                    out["mu"], out["it"], out["lm_it"], status, S, resid)
+
+
+@functools.cache
+def jitted_refine(st: _Structure):
+    """Jitted :func:`al_refine_arrays` for one static structure (cached: compiles once per
+    model, constraint structure and array shapes)."""
+
+    def f(theta0, R0, t0, data, tie, ca, rho_scale, lm_options, al_options):
+        return al_refine_arrays(st, theta0, R0, t0, data, tie, ca, rho_scale, lm_options,
+                                al_options)
+
+    return jax.jit(f)
+
+
+@functools.cache
+def jitted_refine_batch(st: _Structure):
+    """Jitted, vmapped :func:`al_refine_arrays` over a leading batch axis of
+    ``(theta0, R0, t0, data, ca (except ML), rho_scale)`` (tie, ML and the options shared)."""
+
+    def f(theta0, R0, t0, data, tie, ca, rho_scale, lm_options, al_options):
+        return al_refine_arrays(st, theta0, R0, t0, data, tie, ca, rho_scale, lm_options,
+                                al_options)
+
+    ca_axes = ConstraintArrays(None, 0, 0, 0, 0, 0)
+    return jax.jit(jax.vmap(f, in_axes=(0, 0, 0, 0, None, ca_axes, 0, None, None)))
+
+
+# --------------------------------------------------------------------------- host wrapper
+
+
+@dataclasses.dataclass(frozen=True)
+class StableRefinement:
+    """Result of :func:`refine_stable`.
+
+    Attributes:
+      theta: (5 + n_coeffs,) intrinsics ``fx fy cx cy s`` and the model's coefficients.
+      R, t: (V, 3, 3), (V, 3) refined poses ``T_cam_board``.
+      reprojection_cost: ½ Σ |e|² in px².
+      violation: final ``|v|∞`` of the Gram equalities.
+      status: ``"converged"``, ``"max_outer"`` or ``"non_finite"``.
+      outer_iterations, lm_iterations: work done.
+      forms: the constraint forms used; gram: (n_svec,) final stacked Gram svecs.
+      min_gram_eigenvalue: smallest eigenvalue over the final Gram matrices.
+      diagnosis: :func:`diagnose` of the final coefficients on ``[0, x_max]`` (independent of
+        the Gram matrices); certified: its verdict.
+      rho, mu: final penalty and barrier weight.
+      reduced: (5 + n_coeffs,)² undamped reduced normal matrix of the reprojection cost (poses
+        eliminated; fixed directions = identity) at the result, for covariances.
+      residuals: (V, N, 2) reprojection residuals ``projected − observed`` (weighted), px.
+    """
+
+    theta: np.ndarray
+    R: np.ndarray
+    t: np.ndarray
+    reprojection_cost: float
+    violation: float
+    status: str
+    outer_iterations: int
+    lm_iterations: int
+    forms: ConstraintForms
+    gram: np.ndarray
+    min_gram_eigenvalue: float
+    diagnosis: Diagnosis
+    certified: bool
+    rho: float
+    mu: float
+    reduced: np.ndarray
+    residuals: np.ndarray
+
+
+def model_degrees(model: LensModel) -> tuple[int | None, int | None]:
+    """``(n, m)`` to pass to the stability functions for ``model`` (None for fixed families)."""
+    if isinstance(model, RationalRadial):
+        return model.num_degree, model.den_degree
+    return None, None
+
+
+def prepare_start(
+    model: LensModel,
+    coeffs,
+    x_max: float,
+    constraints: str | Sequence[str] | None = None,
+    *,
+    margin: float = 1e-7,
+) -> tuple[ConstraintForms, np.ndarray, float]:
+    """Constraint forms on ``[0, x_max]`` and start Gram matrices at ``coeffs``.
+
+    Returns ``(forms, gram0, tau)``: ``gram0`` (n_svec,) positive definite (the most interior
+    Gram matrices, eigenvalues floored by :func:`strictly_inside`), ``tau`` > 0 when
+    ``coeffs`` satisfy every constraint with the margin.
+    """
+    family = radial_family(model.name, *model_degrees(model))
+    k0 = np.asarray(coeffs, float)[radial_indices(model.name, family)]
+    forms = constraint_forms(family, constraints, x_max, margin=margin, k_ref=k0)
+    gram, tau = interior_gram(forms, k0)
+    return forms, strictly_inside(forms, gram), tau
+
+
+def _min_eig(forms: ConstraintForms, gram: np.ndarray) -> float:
+    out, off = np.inf, 0
+    for s in _gram_layout(forms.sides):
+        ln = svec_size(s)
+        out = min(out, float(np.linalg.eigvalsh(smat(gram[off : off + ln]))[0]))
+        off += ln
+    return out
+
+
+def refine_stable(
+    model: LensModel,
+    theta0,
+    R0,
+    t0,
+    object_points,
+    image_points,
+    weights,
+    tie,
+    x_max: float,
+    constraints: str | Sequence[str] | None = None,
+    *,
+    margin: float = 1e-7,
+    lm_options: lm.LMOptions = lm.LMOptions(max_iter=100),
+    al_options: ALOptions = ALOptions(),
+    rho_scale: float = 1.0,
+    corners=None,
+) -> StableRefinement:
+    """Refine intrinsics, poses and distortion on the reprojection error under the constraints.
+
+    Args:
+      model: lens model (``rational-*``, ``polynomial-*``, ``opencv4/5/8``, ``fisheye``).
+      theta0: (5 + n_coeffs,) start: intrinsics ``fx fy cx cy s`` and coefficients, which
+        should satisfy the constraints on ``[0, x_max]`` (e.g. the warm start's).
+      R0, t0: (V, 3, 3), (V, 3) start poses ``T_cam_board``.
+      object_points: (V, N, 3) board points; image_points: (V, N, 2) pixels; weights:
+        (V, N) (0 = unused point).
+      tie: (5 + n_coeffs, 5 + n_coeffs) tie matrix of the camera parameters
+        (:func:`jaxcal.calib.tie_matrix`); the Gram entries are always free.
+      x_max: certified interval ``[0, x_max]`` in the model's radial argument.
+      constraints: catalogue names or aliases (default ``stable``).
+      margin: relative margin of each reduced constraint polynomial.
+      lm_options, al_options: inner LM and outer loop knobs.
+      rho_scale: initial penalty relative to the balance of curvatures in the radial
+        coefficients (see :func:`al_refine_arrays`).
+      corners: (C, 2) pixels (e.g. the image corners, :func:`jaxcal.stability.image_corners`)
+        that must stay inside the certified interval: their normalised distorted radius is
+        kept below the radial map's value at ``x_max`` (a barrier term), so that the image
+        undistorts inside ``[0, x_max]``. They must satisfy it at the start. None: no such
+        constraint (a certificate on a user-given interval).
+
+    Returns:
+      :class:`StableRefinement`; ``certified`` from :func:`diagnose` on the result.
+    """
+    theta0 = np.asarray(theta0, float)
+    n_cam = 5 + model.n_coeffs
+    if theta0.shape != (n_cam,):
+        raise InputError(f"theta0 must have shape ({n_cam},) for {model.name}, got {theta0.shape}")
+    tie = np.asarray(tie, float)
+    if tie.shape != (n_cam, n_cam):
+        raise InputError(f"tie must have shape ({n_cam}, {n_cam}), got {tie.shape}")
+    forms, gram0, _ = prepare_start(model, theta0[5:], x_max, constraints, margin=margin)
+    family = forms.family
+    radial = tuple(int(i) for i in radial_indices(model.name, family))
+    corners = np.zeros((0, 2)) if corners is None else np.asarray(corners, float).reshape(-1, 2)
+    st = _Structure(model, forms.sides, radial, family.n, family.power, int(corners.shape[0]))
+    ng = forms.n_svec
+    tie_x = np.zeros((n_cam + ng, n_cam + ng))
+    tie_x[:n_cam, :n_cam] = tie
+    tie_x[n_cam:, n_cam:] = np.eye(ng)
+    th = jnp.asarray(np.concatenate([theta0, gram0]))
+    data = core.ViewData(jnp.asarray(object_points, float), jnp.asarray(image_points, float),
+                         jnp.asarray(weights, float))
+    R0, t0 = jnp.asarray(R0, float), jnp.asarray(t0, float)
+    ca = ConstraintArrays(*(jnp.asarray(a) for a in (forms.ML, forms.e, forms.E, forms.H)),
+                          jnp.asarray(forms.x_max), jnp.asarray(corners))
+    out = jitted_refine(st)(th, R0, t0, data, jnp.asarray(tie_x), ca,
+                            jnp.asarray(float(rho_scale)), lm_options, al_options)
+    theta = np.asarray(out.theta)
+    n, m = model_degrees(model)
+    diag = diagnose(model.name, theta[5:n_cam], forms.x_max, forms.names, n=n, m=m)
+    gram = theta[n_cam:]
+    return StableRefinement(
+        theta=theta[:n_cam],
+        R=np.asarray(out.R),
+        t=np.asarray(out.t),
+        reprojection_cost=float(out.reprojection_cost),
+        violation=float(out.violation),
+        status=REFINE_STATUS_NAMES[int(out.status)],
+        outer_iterations=int(out.outer_iterations),
+        lm_iterations=int(out.lm_iterations),
+        forms=forms,
+        gram=gram,
+        min_gram_eigenvalue=_min_eig(forms, gram) if ng else np.inf,
+        diagnosis=diag,
+        certified=bool(diag.stable),
+        rho=float(out.rho),
+        mu=float(out.mu),
+        reduced=np.asarray(out.reduced),
+        residuals=np.asarray(out.residuals).reshape(np.shape(image_points)),
+    )

@@ -1,0 +1,310 @@
+"""Batched calibration: equal to one-at-a-time, bad items isolated, identical when sharded.
+
+Every batch here has the same padded shape (8 fitted items, V ≤ 12, N = 70 → 80), so the
+process compiles the batched fit and refine once; the sharded runs happen in subprocesses (the
+fake-device flag must be set before jax is imported).
+"""
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import textwrap
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxcal import InputError
+from jaxcal.batch import STATUSES, calibrate_batch
+from jaxcal.batch._prepare import bucket, bucket_batch, screen_item
+from jaxcal.calib import calibrate
+from jaxcal.calib.synthetic import board_points
+from jaxcal.models import make_camera, model_from_name, project
+
+MODEL = "opencv5"
+TRUE_K = np.array([[600.0, 0.0, 330.0], [0.0, 605.0, 245.0], [0.0, 0.0, 1.0]])
+TRUE_COEFFS = np.array([-0.3, 0.1, 0.001, -0.002, -0.02])
+SIZE = (640, 480)
+NOISE_PX = 0.1
+EQ_REL = 1e-9  # batch vs one-at-a-time: relative to max(|value|, 1)
+ROUND_STEPS = 5  # small, so that most items go through several compaction rounds
+SUBPROCESS_TIMEOUT_S = 300
+
+
+def _rotation(rvec: np.ndarray) -> np.ndarray:
+    """Rodrigues' formula, (3,) → (3, 3)."""
+    th = np.linalg.norm(rvec)
+    K = np.array([[0, -rvec[2], rvec[1]], [rvec[2], 0, -rvec[0]], [-rvec[1], rvec[0], 0]]) / th
+    return np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * K @ K
+
+
+def make_item(seed: int, n_views: int, n_rows: int = 7, noise: float = NOISE_PX):
+    """A board of 10 × n_rows corners seen in n_views random poses, all inside the image."""
+    rng = np.random.default_rng(seed)
+    cam = make_camera(model_from_name(MODEL), TRUE_K, TRUE_COEFFS)
+    obj = board_points(10, 7, 0.03)[: 10 * n_rows]
+    n_try = 4 * n_views
+    p = np.zeros((n_try, obj.shape[0], 3))
+    for i in range(n_try):
+        axis = rng.normal(size=3)
+        R = _rotation(axis / np.linalg.norm(axis) * np.radians(rng.uniform(10, 45)))
+        t = np.array([rng.uniform(-0.12, 0.12), rng.uniform(-0.08, 0.08), rng.uniform(0.45, 0.8)])
+        p[i] = obj @ R.T + (t - R @ obj.mean(0))
+    q = np.asarray(project(cam, jnp.asarray(p)))
+    inside = np.all(np.isfinite(q) & (q > 2) & (q < np.array(SIZE) - 3), axis=(1, 2))
+    keep = np.flatnonzero(inside)[:n_views]
+    assert keep.size == n_views
+    imgs = [q[i] + rng.normal(scale=noise, size=q[i].shape) for i in keep]
+    return [obj.copy() for _ in keep], imgs
+
+
+def good_items():
+    """8 items of two shapes: 8 views of 70 points, 12 views of 60 points."""
+    return [make_item(100 + k, n_views=8 + 4 * (k % 2), n_rows=7 - (k % 2)) for k in range(8)]
+
+
+def bad_items(objs, imgs):
+    nan = ([o.copy() for o in objs], [q.copy() for q in imgs], SIZE)
+    nan[1][2][7, 1] = np.nan
+    few = (objs[:2], imgs[:2], SIZE)  # 2 views
+    parallel = ([objs[0]] * 4, [imgs[0] + 0.01 * i for i in range(4)], SIZE)  # one pose 4 times
+    empty = ([], [], SIZE)
+    return {"non_finite": nan, "degenerate_few": few, "degenerate_parallel": parallel,
+            "empty": empty}
+
+
+@pytest.fixture(scope="module")
+def goods():
+    return good_items()
+
+
+@pytest.fixture(scope="module")
+def mixed(goods):
+    """Good items interleaved with a NaN, two degenerate and an empty item."""
+    bads = bad_items(*goods[0])
+    problems, names = [], []
+    for k, (o, q) in enumerate(goods):
+        problems.append((o, q, SIZE))
+        names.append(f"good {k}")
+        if k % 2 == 1:
+            key = list(bads)[k // 2]
+            problems.append(bads[key])
+            names.append(key)
+    return problems, names, calibrate_batch(problems, MODEL, names=names,
+                                            round_steps=ROUND_STEPS)
+
+
+@pytest.fixture(scope="module")
+def separate(goods):
+    return [calibrate(o, q, SIZE, MODEL) for o, q in goods]
+
+
+def assert_same_calibration(a, b, rel=EQ_REL):
+    for name in ("intrinsics", "coeffs"):
+        x, y = np.asarray(getattr(a.camera, name)), np.asarray(getattr(b.camera, name))
+        np.testing.assert_array_less(np.abs(x - y), rel * np.maximum(np.abs(y), 1.0))
+    assert abs(a.rms_px - b.rms_px) <= rel * b.rms_px
+    np.testing.assert_allclose(a.per_view_rms_px, b.per_view_rms_px, rtol=rel, atol=rel)
+    np.testing.assert_allclose(a.rvecs, b.rvecs, rtol=0, atol=rel)
+    np.testing.assert_allclose(a.tvecs, b.tvecs, rtol=0, atol=rel)
+    # standard deviations: from the normal matrix at the solution, so slightly looser
+    np.testing.assert_allclose(a.std_dev, b.std_dev, rtol=1e3 * rel, atol=rel)
+    assert a.residuals_px.shape == b.residuals_px.shape
+    np.testing.assert_array_equal(a.mask, b.mask)
+
+
+def test_mixed_batch_statuses_and_equality_with_one_at_a_time(mixed, separate):
+    problems, names, res = mixed
+    assert len(res) == len(problems)
+    expected = {"non_finite": "non_finite", "degenerate_few": "degenerate",
+                "degenerate_parallel": "degenerate", "empty": "empty"}
+    k = 0
+    for name, item in zip(names, res, strict=True):
+        assert item.name == name and item.status in STATUSES
+        if name in expected:
+            assert item.status == expected[name], (name, item.status, item.message)
+            assert item.calibration is None and item.message
+            continue
+        assert item.status == "converged", (name, item.message)
+        assert_same_calibration(item.calibration, separate[k])
+        assert item.calibration.to_dict().keys() >= separate[k].to_dict().keys() - {"time_s"}
+        k += 1
+    assert k == 8
+    # compaction really happened: several rounds, later rounds with fewer items
+    rounds = res.stats["rounds"]
+    assert len(rounds) >= 2 and rounds[-1]["items"] < rounds[0]["items"]
+    np.testing.assert_array_equal(res.iterations[[n in expected for n in names]], 0)
+
+
+def test_noise_free_items_recover_the_truth():
+    problems = [(*make_item(7 + k, 8 + 2 * k, noise=0.0), SIZE) for k in range(3)]
+    res = calibrate_batch(problems, MODEL, round_steps=ROUND_STEPS)
+    truth = np.concatenate([[600.0, 605.0, 330.0, 245.0, 0.0], TRUE_COEFFS])
+    for item in res:
+        assert item.status == "converged"
+        assert item.calibration.rms_px < 1e-6
+    np.testing.assert_allclose(res.theta, np.broadcast_to(truth, res.theta.shape), rtol=1e-6,
+                               atol=1e-7)
+
+
+def test_without_compaction_same_results(mixed):
+    problems, names, res = mixed
+    plain = calibrate_batch(problems, MODEL, names=names, round_steps=None)
+    assert plain.statuses == res.statuses
+    assert len(plain.stats["rounds"]) == 1
+    for a, b in zip(plain, res, strict=True):
+        if a.calibration is not None:
+            assert_same_calibration(a.calibration, b.calibration)
+
+
+def test_step_cap_reports_max_steps(goods):
+    o, q = goods[3]
+    res = calibrate_batch([(o, q, SIZE)], MODEL, max_iter=3, round_steps=2)
+    assert res[0].status == "max_steps" and res[0].iterations == 3
+    assert res[0].calibration is not None  # the current (unconverged) estimate is kept
+
+
+def test_screening_and_buckets():
+    objs, imgs = make_item(3, 4)
+    short = screen_item(([objs[0][:3]] + objs, [imgs[0][:3]] + imgs, SIZE), "x")
+    assert short.status is None and short.dropped_views[0][0] == "view 0"
+    collinear = screen_item((objs[:2] + [objs[2][:10]], imgs[:2] + [imgs[2][:10]], SIZE), "y")
+    assert collinear.status == "degenerate"
+    lifted = [o + np.array([0.0, 0.0, 0.01]) for o in objs]
+    assert screen_item((lifted, imgs, SIZE), "z").status == "degenerate"
+    with pytest.raises(InputError, match="item 1"):
+        calibrate_batch([(objs, imgs, SIZE), (objs, imgs[:2], SIZE)], MODEL)
+    with pytest.raises(InputError, match="round_steps"):
+        calibrate_batch([(objs, imgs, SIZE)], MODEL, round_steps=0)
+    for n in range(1, 600):
+        b = bucket(n)
+        assert n <= b <= max(n, 8) * 1.25 + 1e-9 and bucket(b) == b
+        m = bucket_batch(n, multiple=4, minimum=8)
+        assert m >= max(n, 8) and m % 4 == 0 and m < 2 * max(n, 8) + 4
+
+
+# ------------------------------------------------------------------------------ sharding
+
+WORKER = textwrap.dedent(
+    """
+    import sys
+    import numpy as np
+    import jax
+    mode, data, out = sys.argv[1], sys.argv[2], sys.argv[3]
+    if mode == "process":
+        pid, port = int(sys.argv[4]), int(sys.argv[5])
+        jax.distributed.initialize(f"127.0.0.1:{port}", num_processes=2, process_id=pid,
+                                   initialization_timeout=120)
+    from jaxcal.batch import calibrate_batch, device_mesh
+    d = np.load(data)
+    problems = [([o for o in d["O"][k, : d["nv"][k]]], [q for q in d["Q"][k, : d["nv"][k]]],
+                 (640, 480)) for k in range(d["O"].shape[0])]
+    mesh = device_mesh()
+    assert mesh.size == 4, mesh
+    chunk = 4 if mode == "devices" else None  # several chunks, one item per device
+    res = calibrate_batch(problems, "opencv5", round_steps=int(d["round_steps"]), mesh=mesh,
+                          chunk_size=chunk)
+    cals = [it.calibration for it in res]
+    np.savez(out, theta=res.theta, rms=res.rms_px, iterations=res.iterations,
+             rvecs=np.concatenate([c.rvecs for c in cals]),
+             tvecs=np.concatenate([c.tvecs for c in cals]), std=np.stack([c.std_dev for c in cals]), devices=res.stats["devices"],
+             processes=res.stats["processes"])
+    if mode == "process":
+        jax.distributed.shutdown()
+    """
+)
+
+
+@pytest.fixture(scope="module")
+def shard_data(tmp_path_factory, goods):
+    tmp = tmp_path_factory.mktemp("batch_shard")
+    O = np.zeros((8, 12, 70, 3))
+    Q = np.zeros((8, 12, 70, 2))
+    nv = np.zeros(8, int)
+    problems = []
+    for k in range(8):  # same views, full boards (equal point counts, so arrays stack)
+        o, q = make_item(300 + k, n_views=8 + k % 5)
+        O[k, : len(o)], Q[k, : len(q)], nv[k] = o, q, len(o)
+        problems.append((o, q, SIZE))
+    np.savez(tmp / "data.npz", O=O, Q=Q, nv=nv, round_steps=ROUND_STEPS)
+    (tmp / "worker.py").write_text(WORKER)
+    ref = calibrate_batch(problems, MODEL, round_steps=ROUND_STEPS)
+    return tmp, ref
+
+
+def _env(n_devices: int) -> dict:
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={n_devices}"
+    env["JAX_PLATFORMS"] = "cpu"
+    env["OPENBLAS_NUM_THREADS"] = "1"
+    return env
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _assert_identical(path, ref):
+    got = np.load(path)
+    cals = [it.calibration for it in ref]
+    np.testing.assert_array_equal(got["theta"], ref.theta)
+    np.testing.assert_array_equal(got["rms"], ref.rms_px)
+    np.testing.assert_array_equal(got["iterations"], ref.iterations)
+    np.testing.assert_array_equal(got["rvecs"], np.concatenate([c.rvecs for c in cals]))
+    np.testing.assert_array_equal(got["tvecs"], np.concatenate([c.tvecs for c in cals]))
+    np.testing.assert_array_equal(got["std"], np.stack([c.std_dev for c in cals]))
+    assert int(got["devices"]) == 4
+    return got
+
+
+def _fail(proc_or_text) -> str:
+    return f"worker failed:\n{proc_or_text}"
+
+
+def test_sharded_over_four_devices_is_identical(shard_data):
+    tmp, ref = shard_data
+    assert all(it.status == "converged" for it in ref)
+    out = tmp / "devices.npz"
+    proc = subprocess.run(
+        [sys.executable, str(tmp / "worker.py"), "devices", str(tmp / "data.npz"), str(out)],
+        env=_env(4), capture_output=True, text=True, timeout=SUBPROCESS_TIMEOUT_S)
+    assert proc.returncode == 0, _fail(proc.stderr[-3000:])
+    got = _assert_identical(out, ref)
+    assert int(got["processes"]) == 1
+
+
+def test_two_processes_with_jax_distributed_are_identical(shard_data):
+    tmp, ref = shard_data
+    port = _free_port()
+    procs = [
+        subprocess.Popen(
+            [sys.executable, str(tmp / "worker.py"), "process", str(tmp / "data.npz"),
+             str(tmp / f"process{i}.npz"), str(i), str(port)],
+            env=_env(2), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        for i in range(2)
+    ]
+    logs = []
+    try:
+        for p in procs:
+            logs.append(p.communicate(timeout=SUBPROCESS_TIMEOUT_S)[0])
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+    for p, log in zip(procs, logs, strict=True):
+        assert p.returncode == 0, _fail(log[-3000:])
+    for i in range(2):
+        got = _assert_identical(tmp / f"process{i}.npz", ref)
+        assert int(got["processes"]) == 2
+
+
+def test_batch_result_is_json_ready(mixed):
+    _, _, res = mixed
+    json.dumps(res.stats)
+    d = next(it for it in res if it.calibration is not None).calibration.to_dict()
+    assert d["status"] == "converged" and d["rounds"] >= 1
