@@ -59,6 +59,20 @@ OPTIONAL_SUBCOMMANDS = (
         "main_diagnose",
         "stability diagnosis of a fitted distortion model",
     ),
+    (
+        "batch",
+        "jaxcal.batch.cli",
+        "add_batch_arguments",
+        "main_batch",
+        "calibrate many cameras in one call (one calibration.json each, summary.jsonl)",
+    ),
+    (
+        "plan-view",
+        "jaxcal.diff.cli",
+        "add_plan_view_arguments",
+        "main_plan_view",
+        "the next board pose that most reduces the projection uncertainty",
+    ),
 )
 
 
@@ -155,6 +169,9 @@ def add_calibrate_arguments(p: argparse.ArgumentParser, with_inputs: bool = True
     p.add_argument("--max-iter", type=int, default=100, help="LM iteration cap (default 100)")
     p.add_argument("--out", default=None, metavar="DIR", help="output folder")
     p.add_argument("--no-report", action="store_true", help="do not draw the report")
+    from jaxcal.stability.cli import add_stable_arguments
+
+    add_stable_arguments(p)
 
 
 def load_corner_set(inputs: Sequence[str], board: str | None, square: float):
@@ -189,8 +206,15 @@ def run_calibration(corner_set, args: argparse.Namespace, out: Path, detected: b
     if not args.loss_scale > 0:
         raise InputError(f"--loss-scale: expected a positive number, got {args.loss_scale}")
     enable_compilation_cache()
+    from jaxcal.stability.cli import stable_kwargs, stable_requested
+
+    fit_fn, extra = calibrate, {}
+    if stable_requested(args):
+        from jaxcal.stability.pipeline import calibrate_stable
+
+        fit_fn, extra = calibrate_stable, stable_kwargs(args)
     with staged_output(out) as tmp:
-        cal = calibrate(
+        cal = fit_fn(
             list(corner_set.object_points),
             list(corner_set.image_points),
             corner_set.image_size,
@@ -201,6 +225,7 @@ def run_calibration(corner_set, args: argparse.Namespace, out: Path, detected: b
             loss_scale_px=args.loss_scale,
             reject_outliers=args.reject_outliers,
             max_iter=args.max_iter,
+            **extra,
         )
         if str(cal.status).startswith("failed") or not np.isfinite(cal.rms_px):
             raise RunFailed(f"calibration failed ({cal.status}); nothing written to {out}")
