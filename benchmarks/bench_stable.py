@@ -194,7 +194,7 @@ BARREL = ("stable", "barrel", "decreasing")
 
 
 def _suite_case(seed: int):
-    """(true camera, synthetic problem, fov) of suite case ``seed`` (as tests/test_stability_suite)."""
+    """(true camera, problem, fov) of suite case ``seed`` (as tests/test_stability_suite.py)."""
     import math
 
     from jaxcal.calib.synthetic import synthetic_problem
@@ -385,11 +385,13 @@ def _print_suite(res: dict) -> None:
             name = f"{model} {'stable' if label == 'stable' else 'stable+barrel+decreasing'}"
             print(f"{name:34s} {'':>9s} {x['certified']:>6d} {x['rms_ratio_max']:13.4f} "
                   f"{x['rms_ratio_median_repaired']:14.4f} {x['corner_px_median']:13.1f} "
-                  f"{x['warm_start_s_median_repaired']:6.2f} {x['refinement_s_median_repaired']:9.2f}")
+                  f"{x['warm_start_s_median_repaired']:6.2f} "
+                  f"{x['refinement_s_median_repaired']:9.2f}")
     if "opencv_rational" in sm:
         s = sm["opencv_rational"]
         print(f"{'OpenCV calibrateCamera rational':34s} {s['not_certified']:>9d} {'':>6s} "
-              f"{'':>13s} {'':>14s} {s['corner_px_median']:13.1f}  (fit {s['time_s_median']:.2f} s)")
+              f"{'':>13s} {'':>14s} {s['corner_px_median']:13.1f}  "
+              f"(fit {s['time_s_median']:.2f} s)")
     print("(* over the cases the pipeline had to repair, compile-carrying first case excluded "
           "from times; corner px: largest distance over the 4 image corners between the corner "
           "and its true ray projected by the fit)")
@@ -499,7 +501,7 @@ def main():
     print(f"(first call of the convex warm start: {1e3 * first:.2f} ms; all times median wall)")
     out = {"header": header, "rows": rows}
     if args.suite > 0:
-        print(f"\nrunning the stable pipeline on {args.suite} synthetic cases and the real sets ...")
+        print(f"\nstable pipeline: {args.suite} synthetic cases and the real sets ...")
         out["suite"] = _suite(args.suite)
         out["real_sets"] = _real_sets()
         _print_suite(out["suite"])

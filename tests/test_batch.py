@@ -18,7 +18,7 @@ import pytest
 
 from jaxcal import InputError
 from jaxcal.batch import STATUSES, calibrate_batch
-from jaxcal.batch._prepare import bucket, bucket_batch, screen_item
+from jaxcal.batch._prepare import bucket, next_pow2, screen_item
 from jaxcal.calib import calibrate
 from jaxcal.calib.synthetic import board_points
 from jaxcal.models import make_camera, model_from_name, project
@@ -159,8 +159,8 @@ def test_without_compaction_same_results(mixed):
             assert_same_calibration(a.calibration, b.calibration)
 
 
-def test_step_cap_reports_max_steps(goods):
-    o, q = goods[3]
+def test_step_cap_reports_max_steps():
+    o, q = make_item(11, 12)
     res = calibrate_batch([(o, q, SIZE)], MODEL, max_iter=3, round_steps=2)
     assert res[0].status == "max_steps" and res[0].iterations == 3
     assert res[0].calibration is not None  # the current (unconverged) estimate is kept
@@ -181,8 +181,8 @@ def test_screening_and_buckets():
     for n in range(1, 600):
         b = bucket(n)
         assert n <= b <= max(n, 8) * 1.25 + 1e-9 and bucket(b) == b
-        m = bucket_batch(n, multiple=4, minimum=8)
-        assert m >= max(n, 8) and m % 4 == 0 and m < 2 * max(n, 8) + 4
+        m = next_pow2(n)
+        assert n <= m < 2 * n and m & (m - 1) == 0
 
 
 # ------------------------------------------------------------------------------ sharding
@@ -199,17 +199,18 @@ WORKER = textwrap.dedent(
                                    initialization_timeout=120)
     from jaxcal.batch import calibrate_batch, device_mesh
     d = np.load(data)
-    problems = [([o for o in d["O"][k, : d["nv"][k]]], [q for q in d["Q"][k, : d["nv"][k]]],
-                 (640, 480)) for k in range(d["O"].shape[0])]
+    problems = [([o[: d["npts"][k]] for o in d["O"][k, : d["nv"][k]]],
+                 [q[: d["npts"][k]] for q in d["Q"][k, : d["nv"][k]]], (640, 480))
+                for k in range(d["O"].shape[0])]
     mesh = device_mesh()
     assert mesh.size == 4, mesh
-    chunk = 4 if mode == "devices" else None  # several chunks, one item per device
     res = calibrate_batch(problems, "opencv5", round_steps=int(d["round_steps"]), mesh=mesh,
-                          chunk_size=chunk)
+                          chunk_size=int(d["chunk"]))
     cals = [it.calibration for it in res]
     np.savez(out, theta=res.theta, rms=res.rms_px, iterations=res.iterations,
              rvecs=np.concatenate([c.rvecs for c in cals]),
-             tvecs=np.concatenate([c.tvecs for c in cals]), std=np.stack([c.std_dev for c in cals]), devices=res.stats["devices"],
+             tvecs=np.concatenate([c.tvecs for c in cals]),
+             std=np.stack([c.std_dev for c in cals]), devices=res.stats["devices"],
              processes=res.stats["processes"])
     if mode == "process":
         jax.distributed.shutdown()
@@ -217,20 +218,27 @@ WORKER = textwrap.dedent(
 )
 
 
+SHARD_CHUNK = 8  # items per device: the reference's batches (1 device) have the same shape
+
+
 @pytest.fixture(scope="module")
 def shard_data(tmp_path_factory, goods):
+    """32 items (16 distinct, twice) and the single-device reference, 4 batches of 8."""
     tmp = tmp_path_factory.mktemp("batch_shard")
-    O = np.zeros((8, 12, 70, 3))
-    Q = np.zeros((8, 12, 70, 2))
-    nv = np.zeros(8, int)
-    problems = []
-    for k in range(8):  # same views, full boards (equal point counts, so arrays stack)
-        o, q = make_item(300 + k, n_views=8 + k % 5)
-        O[k, : len(o)], Q[k, : len(q)], nv[k] = o, q, len(o)
-        problems.append((o, q, SIZE))
-    np.savez(tmp / "data.npz", O=O, Q=Q, nv=nv, round_steps=ROUND_STEPS)
+    items = [make_item(300 + k, n_views=8 + k % 5) for k in range(8)] + list(goods)
+    items = items + items
+    O = np.zeros((len(items), 12, 70, 3))
+    Q = np.zeros((len(items), 12, 70, 2))
+    nv = np.array([len(o) for o, _ in items])
+    npts = np.array([o[0].shape[0] for o, _ in items])
+    for k, (o, q) in enumerate(items):
+        O[k, : nv[k], : npts[k]], Q[k, : nv[k], : npts[k]] = o, q
+    np.savez(tmp / "data.npz", O=O, Q=Q, nv=nv, npts=npts, round_steps=ROUND_STEPS,
+             chunk=SHARD_CHUNK)
     (tmp / "worker.py").write_text(WORKER)
-    ref = calibrate_batch(problems, MODEL, round_steps=ROUND_STEPS)
+    ref = calibrate_batch([(o, q, SIZE) for o, q in items], MODEL, round_steps=ROUND_STEPS,
+                          chunk_size=SHARD_CHUNK)
+    assert ref.stats["rounds"][0]["batches"] == 4
     return tmp, ref
 
 

@@ -11,15 +11,17 @@ near ``B × median(steps)``:
    :func:`jaxcal.calib.core.refine` for another ``round_steps``;
 3. until none is left or an item has used ``max_iter`` steps in all.
 
-Batch sizes are powers of two (at least ``min_batch``, at most ``chunk_size``, a multiple of the
-number of devices), so a run compiles a handful of programs. Filler rows repeat a real item with
-zero weights and are discarded.
+Every batch of a call has the same shape: ``local × devices`` items, with ``local =
+min(chunk_size, next power of two ≥ items / devices)``, so a call compiles one fit and one refine
+program and every device always runs the same program. Filler rows repeat a real item with zero
+weights and are discarded.
 
 Sharding: with a :class:`jax.sharding.Mesh`, the batch axis is split over all its devices
 (``NamedSharding(mesh, PartitionSpec(axes))``) and the vmapped solver runs under
 ``jax.shard_map``: each device runs its own while-loop on its own items, with no communication,
 so a device stops when its slowest item does, and each item is computed exactly as it would be
-on one device (results do not depend on the mesh). Under ``jax.distributed`` every process
+on one device: results are bitwise identical for the same per-device batch (``local``), and
+equal to rounding otherwise. Under ``jax.distributed`` every process
 runs the same scheduler on the same host data (its devices receive their own shards) and gathers
 every result (``process_allgather``), so all processes take the same decisions.
 """
@@ -38,11 +40,11 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from jaxcal.calib import core, lm
-from jaxcal.batch._prepare import Padded, bucket_batch
+from jaxcal.batch._prepare import Padded, next_pow2
 from jaxcal.models import LensModel
 
 FIELDS = ("theta", "R", "t", "cost", "iterations", "status", "reduced", "residuals")
-CPU_CHUNK_PER_DEVICE = 64
+CPU_CHUNK_PER_DEVICE = 16
 ACCELERATOR_CHUNK_PER_DEVICE = 1024
 # Initial damping of a continued item (relative to the scaled diagonal). The solver does not
 # return its final damping, and restarting from the default 1e-3 costs a continued item ~10
@@ -111,9 +113,11 @@ def _get(x) -> np.ndarray:
 
 
 def default_chunk_size(mesh: Mesh | None) -> int:
+    """Items per device per batch: small on CPU (the cost of a batch grows with its size, and
+    memory traffic with it), large on accelerators (a batch costs about the same until the
+    device is full)."""
     devices = list(mesh.devices.flat) if mesh is not None else [jax.devices()[0]]
-    per = CPU_CHUNK_PER_DEVICE if devices[0].platform == "cpu" else ACCELERATOR_CHUNK_PER_DEVICE
-    return per * len(devices)
+    return CPU_CHUNK_PER_DEVICE if devices[0].platform == "cpu" else ACCELERATOR_CHUNK_PER_DEVICE
 
 
 @dataclasses.dataclass
@@ -176,10 +180,14 @@ def run(
     P = tie.shape[0]
     state = State.empty(n, P, V, N)
     ndev = 1 if mesh is None else mesh.size
+    devices = [jax.devices()[0]] if mesh is None else list(mesh.devices.flat)
+    pipelined = devices[0].platform != "cpu"
     sharding = None if mesh is None else batch_sharding(mesh)
     rep = None if mesh is None else NamedSharding(mesh, PartitionSpec())
-    chunk = max(ndev, (chunk_size // ndev) * ndev)
-    min_batch = min(chunk, int(math.ceil(max(8, ndev) / ndev) * ndev))
+    # one batch shape for the whole call: every device always runs the same program on
+    # `local` items, so an item's result does not depend on the device count or its neighbours
+    local = min(chunk_size, next_pow2(math.ceil(n / ndev)))
+    B = local * ndev
     tie_d = _put(np.asarray(tie, np.float64), rep)
     aspect_d = _put(np.asarray(1.0), rep)
     fit = jitted_batch(model, "fit", mesh)
@@ -191,7 +199,6 @@ def run(
     while todo.size:
         t0 = time.perf_counter()
         opts = jax.tree_util.tree_map(lambda x: _put(x, rep), _options(step_cap))
-        B = min(chunk, bucket_batch(todo.size, ndev, min_batch))
         batches = [todo[i : i + B] for i in range(0, todo.size, B)]
         paid = 0
         max_steps = 0
@@ -229,14 +236,20 @@ def run(
                 st = host[FIELDS.index("status")]
                 on_done(int(np.sum(st != lm.MAX_STEPS)))
 
-        # one batch in flight while the previous one is copied back (JAX dispatches async)
+        # on an accelerator, one batch in flight while the previous one is copied back (JAX
+        # dispatches asynchronously); on CPU the host work would compete for the same cores,
+        # and XLA:CPU with several (fake) devices can hang when a launch overlaps a running one
         pending = None
         for idx in batches:
             out = launch(idx)
+            if not pipelined:
+                collect(idx, out)
+                continue
             if pending is not None:
                 collect(*pending)
             pending = (idx, out)
-        collect(*pending)
+        if pending is not None:
+            collect(*pending)
         stats.append(RoundStats(r, step_cap, int(todo.size), len(batches), B, max_steps, paid,
                                 time.perf_counter() - t0))
         maxed = state.status[todo] == lm.MAX_STEPS

@@ -75,10 +75,9 @@ def bucket(n: int) -> int:
     return int(math.ceil(n / e) * e)
 
 
-def bucket_batch(n: int, multiple: int = 1, minimum: int = 1) -> int:
-    """Batch size for ``n`` items: a power of two ≥ ``minimum``, rounded up to ``multiple``."""
-    b = max(minimum, 1 << max(int(n) - 1, 0).bit_length())
-    return int(math.ceil(b / multiple) * multiple)
+def next_pow2(n: int) -> int:
+    """The smallest power of two ≥ ``n`` (1 for n ≤ 1)."""
+    return 1 << max(int(n) - 1, 0).bit_length()
 
 
 def _as_array(item: str, what: str, a: Any, width: int) -> np.ndarray:

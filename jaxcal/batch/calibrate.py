@@ -70,8 +70,8 @@ def calibrate_batch(
     (:func:`jaxcal.calib.core.fit_arrays`: Zhang start + structured LM), in chunks, in rounds of
     ``round_steps`` LM steps with compaction (only unconverged items continue), optionally
     sharded over the devices of ``mesh``. Each item's result equals
-    :func:`jaxcal.calib.calibrate` on it alone (to the solver's precision) and does not depend
-    on the other items, the chunking or the mesh.
+    :func:`jaxcal.calib.calibrate` on it alone (to the solver's precision, ~1e-10 relative) and
+    does not depend on the other items.
 
     Args:
       problems: B items, each ``(object_points, image_points, image_size[, view_names])`` with
@@ -83,8 +83,11 @@ def calibrate_batch(
       max_iter: total LM iteration cap per item (over all rounds).
       round_steps: LM steps per round (compaction); ``None``: a single round of ``max_iter``
         (no compaction: every batch runs as long as its slowest item).
-      chunk_size: items per vmapped batch (default: 64 per CPU device, 1024 per accelerator);
-        batches larger than memory are split into chunks of this size.
+      chunk_size: items per device in one vmapped batch (default 16 on CPU, 1024 on an
+        accelerator); more items are run as several batches of this size (memory). Every batch
+        of a call has ``min(chunk_size, next power of two ≥ fitted items / devices)`` items per
+        device; results are bitwise identical between runs with the same such size, whatever
+        the mesh, and equal to rounding otherwise.
       padding: ``"bucket"`` (V and N rounded up to a grid of sizes, fewer compilations) or
         ``"max"`` (the batch's largest V and N exactly).
       progress: show a progress bar (tqdm, when installed; on process 0 only).

@@ -1,4 +1,12 @@
-"""Differentiable calibration: implicit gradients, projection uncertainty, next best view."""
+"""Differentiable calibration: implicit gradients, projection uncertainty, next best view.
+
+- :func:`differentiable_calibrate` (:mod:`jaxcal.diff.implicit`): the LM calibration with
+  derivatives of every output w.r.t. its inputs, by the implicit function theorem.
+- :mod:`jaxcal.diff.uncertainty`: the parameter covariance propagated through ``project``.
+- :mod:`jaxcal.diff.next_view`: the board pose that most lowers the worst uncertainty.
+- :func:`jaxcal.diff.panel.uncertainty_panel`: the report heat map (not registered on import).
+See ``docs/differentiable.md``.
+"""
 
 from jaxcal.diff.implicit import (
     CalibData,
@@ -6,14 +14,50 @@ from jaxcal.diff.implicit import (
     calibrate_from_data,
     default_tie,
     differentiable_calibrate,
+    make_data,
     reduced_information,
+    schur_solve,
+)
+from jaxcal.diff.next_view import (
+    PlanState,
+    Reachable,
+    ViewPlan,
+    evaluate_views,
+    plan_next_view,
+    plan_state,
+    random_reachable_poses,
+    worst_uncertainty,
+)
+from jaxcal.diff.uncertainty import (
+    calibration_uncertainty,
+    projection_covariance,
+    projection_covariance_boards,
+    projection_uncertainty,
+    uncertainty_map,
+    uncertainty_summary,
 )
 
 __all__ = [
     "CalibData",
     "DiffCalibration",
+    "PlanState",
+    "Reachable",
+    "ViewPlan",
     "calibrate_from_data",
+    "calibration_uncertainty",
     "default_tie",
     "differentiable_calibrate",
+    "evaluate_views",
+    "make_data",
+    "plan_next_view",
+    "plan_state",
+    "projection_covariance",
+    "projection_covariance_boards",
+    "projection_uncertainty",
+    "random_reachable_poses",
     "reduced_information",
+    "schur_solve",
+    "uncertainty_map",
+    "uncertainty_summary",
+    "worst_uncertainty",
 ]

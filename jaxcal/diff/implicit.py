@@ -75,6 +75,8 @@ class DiffCalibration(NamedTuple):
         asked for.
       status: () LM status (:data:`jaxcal.calib.lm.STATUS_NAMES`); gradients are meaningful only
         for ``converged``.
+      sigma2: () the noise variance estimate ``σ̂² = Σ w|e|² / (2·n_points − P_free − 6·n_views)``,
+        px² (``sigma_px²`` of :func:`jaxcal.calib.calibrate`).
     """
 
     theta: Array
@@ -83,6 +85,7 @@ class DiffCalibration(NamedTuple):
     rms: Array
     covariance: Array
     status: Array
+    sigma2: Array
 
 
 class _Base(NamedTuple):
@@ -164,7 +167,10 @@ def _hessian_blocks(model, base: _Base, data: CalibData):
 
     Uv, W, Vb = jax.vmap(per_view)(base.R, base.t, data.object_points, data.image_points,
                                    data.weights)
-    Up = jax.hessian(lambda z: 0.5 * jnp.sum(_prior_residual(base.theta + base.tie @ z, data) ** 2))(z0)
+    def prior_cost(z):
+        return 0.5 * jnp.sum(_prior_residual(base.theta + base.tie @ z, data) ** 2)
+
+    Up = jax.hessian(prior_cost)(z0)
     U = jnp.sum(Uv, axis=0) + Up
     ff = free[:, None] & free[None, :]
     U = jnp.where(ff, U, jnp.diag(jnp.where(free, 0.0, 1.0)))
@@ -237,7 +243,9 @@ def _forward_solve(model, data: CalibData, image_size, tie, aspect, options, the
     return sol.theta, sol.R, sol.t, status, view_mask
 
 
-def reduced_information(model: LensModel, theta, R, t, data: CalibData, tie) -> tuple[Array, Array, Array, Array]:
+def reduced_information(
+    model: LensModel, theta, R, t, data: CalibData, tie
+) -> tuple[Array, Array, Array, Array]:
     """Gauss–Newton blocks at a solution: U (P,P), W (V,P,6), V (V,6,6) and the Schur complement S.
 
     In the tie coordinates ``z`` (``δθ = tie·δz``), fixed directions set to the identity in S;
@@ -266,13 +274,16 @@ def reduced_information(model: LensModel, theta, R, t, data: CalibData, tie) -> 
     return U, W, Vb, S
 
 
-def _covariance(model, theta, R, t, data: CalibData, tie, ssr):
+def _sigma2(data: CalibData, tie, ssr):
     free = jnp.any(tie != 0, axis=0)
-    _, _, _, S = reduced_information(model, theta, R, t, data, tie)
     n_pts = jnp.sum(data.weights > 0)
     n_views = jnp.sum(jnp.any(data.weights > 0, axis=-1))
     dof = 2 * n_pts - jnp.sum(free) - 6 * n_views
-    sigma2 = ssr / jnp.maximum(dof, 1)
+    return ssr / jnp.maximum(dof, 1)
+
+
+def _covariance(model, theta, R, t, data: CalibData, tie, sigma2):
+    _, _, _, S = reduced_information(model, theta, R, t, data, tie)
     cov = sigma2 * tie @ jnp.linalg.inv(S) @ tie.T
     moves = jnp.any(tie != 0, axis=1)
     return jnp.where(moves[:, None] & moves[None, :], cov, 0.0)
@@ -302,14 +313,17 @@ def calibrate_from_data(
         Rn, tn, data.object_points, data.image_points, data.weights)
     ssr = jnp.sum(r * r)
     rms = jnp.sqrt(ssr / jnp.sum(data.weights))
+    sigma2 = _sigma2(data, tie, ssr)
     if with_covariance:
-        cov = _covariance(model, theta, Rn, tn, data, tie, ssr)
+        cov = _covariance(model, theta, Rn, tn, data, tie, sigma2)
     else:
         cov = jnp.zeros((0, 0), theta.dtype)
-    return DiffCalibration(theta, rvecs, tn, rms, cov, status)
+    return DiffCalibration(theta, rvecs, tn, rms, cov, status, sigma2)
 
 
-def make_data(obs_o, obs_q, weights, prior_mean=None, prior_weight=None, n_params=None) -> CalibData:
+def make_data(
+    obs_o, obs_q, weights, prior_mean=None, prior_weight=None, n_params=None
+) -> CalibData:
     """Assemble a :class:`CalibData` (priors default to "none")."""
     obs_o = jnp.asarray(obs_o, jnp.float64)
     obs_q = jnp.asarray(obs_q, jnp.float64)

@@ -247,7 +247,24 @@ def _grid_jacobians(camera: Camera, pts: np.ndarray) -> Array:
     if not bool(jnp.all(ok)):
         raise InputError("grid: some image points cannot be unprojected with this camera "
                          f"({int(np.sum(~np.asarray(ok)))} of {pts.shape[0]})")
-    return jax.jit(jax.vmap(lambda v: projection_jacobian(camera, v)))(ray)
+    return _grid_jac_jit(camera, ray)
+
+
+@jax.jit
+def _grid_jac_jit(camera, ray):
+    return jax.vmap(lambda v: projection_jacobian(camera, v))(ray)
+
+
+@jax.jit
+def _poses_jit(camera, size, reach, centre, board, margin, u):
+    """Poses, centre pixels, distances, tilts and visibility violations of starts u (K, 6)."""
+
+    def one(x):
+        R, t, qc, d, tilt = _pose(camera, size, reach, centre, x)
+        viol, _ = _visibility_violation(camera, size, margin, board, R, t)
+        return R, t, qc, d, tilt, viol
+
+    return jax.vmap(one)(u)
 
 
 def _reach_vector(reachable: Reachable) -> Array:
@@ -299,7 +316,8 @@ def worst_uncertainty(state: PlanState, image_size, grid: tuple[int, int] = (9, 
 
 
 def random_reachable_poses(camera: Camera, board_points, image_size, reachable: Reachable,
-                           n: int, seed: int = 0, max_tries: int = 200) -> tuple[np.ndarray, np.ndarray]:
+                           n: int, seed: int = 0,
+                           max_tries: int = 50) -> tuple[np.ndarray, np.ndarray]:
     """``n`` poses drawn uniformly from the reachable set (rejecting those not fully visible).
 
     Returns:
@@ -311,28 +329,24 @@ def random_reachable_poses(camera: Camera, board_points, image_size, reachable: 
     centre = jnp.asarray(board.mean(axis=0))
     rng = np.random.default_rng(seed)
 
-    @jax.jit
-    def pose_of(u):
-        R, t, *_ = _pose(camera, size, reach, centre, u)
-        viol, _ = _visibility_violation(camera, size, reachable.margin_px, jnp.asarray(board), R, t)
-        return so3.log(R), t, viol
-
     def logit(x):
         return np.log(x) - np.log1p(-x)
 
     out_r, out_t = [], []
-    for _ in range(n * max_tries):
+    batch = max(4 * n, 16)
+    for _ in range(max_tries):
         # uniform in the box and in tilt magnitude; angles uniform
-        x = rng.uniform(1e-6, 1 - 1e-6, size=4)
-        u = np.concatenate([logit(x), rng.uniform(-np.pi, np.pi, size=2)])
-        r, t, viol = pose_of(jnp.asarray(u))
-        if float(viol) <= 0:
-            out_r.append(np.asarray(r))
-            out_t.append(np.asarray(t))
+        x = rng.uniform(1e-6, 1 - 1e-6, size=(batch, 4))
+        u = np.concatenate([logit(x), rng.uniform(-np.pi, np.pi, size=(batch, 2))], axis=1)
+        R, t, _, _, _, viol = _poses_jit(camera, size, reach, centre, jnp.asarray(board),
+                                         jnp.asarray(float(reachable.margin_px)), jnp.asarray(u))
+        for k in np.nonzero(np.asarray(viol) <= 0)[0]:
+            out_r.append(np.asarray(so3.log(R[k])))
+            out_t.append(np.asarray(t[k]))
             if len(out_r) == n:
                 return np.array(out_r), np.array(out_t)
     raise InputError(f"random_reachable_poses: fewer than {n} fully visible poses in "
-                     f"{n * max_tries} draws; widen the reachable set")
+                     f"{batch * max_tries} draws; widen the reachable set")
 
 
 def plan_next_view(
@@ -379,11 +393,8 @@ def plan_next_view(
                   jnp.asarray(float(reachable.margin_px)), jnp.asarray(float(beta)),
                   jnp.asarray(float(learning_rate)), jnp.asarray(u0))
 
-    @jax.jit
-    def poses(u):
-        return jax.vmap(lambda x: _pose(state.camera, size, reach, centre, x))(u)
-
-    R, t, qc, d, tilt = poses(u)
+    R, t, qc, d, tilt, _ = _poses_jit(state.camera, size, reach, centre, jnp.asarray(board),
+                                      jnp.asarray(float(reachable.margin_px)), u)
     after, now = _evaluator(statistic)
     worst, viol, q = after(state, Jg, jnp.asarray(board), size,
                            jnp.asarray(float(reachable.margin_px)), R, t)

@@ -97,8 +97,9 @@ def _check_cov(camera: Camera, cov_theta) -> Array:
     P = 5 + camera.model.n_coeffs
     cov = jnp.asarray(cov_theta, jnp.float64)
     if cov.shape != (P, P):
+        names = " ".join(("fx fy cx cy skew",) + camera.model.coeff_names)
         raise InputError(f"cov_theta: expected ({P}, {P}) for model {camera.model.name!r} "
-                         f"(fx fy cx cy skew, {' '.join(camera.model.coeff_names)}), got {cov.shape}")
+                         f"({names}), got {cov.shape}")
     return cov
 
 
@@ -107,7 +108,8 @@ def projection_covariance(camera: Camera, cov_theta: Array, q: Array) -> tuple[A
 
     Args:
       camera: the calibrated camera.
-      cov_theta: (P, P) covariance of ``θ = (fx fy cx cy skew, coeffs…)`` (``Calibration.covariance``).
+      cov_theta: (P, P) covariance of ``θ = (fx fy cx cy skew, coeffs…)``
+        (``Calibration.covariance``).
       q: (..., 2) pixels.
 
     Returns:
@@ -174,7 +176,7 @@ def uncertainty_summary(camera: Camera, cov_theta: Array, image_size,
 
 
 def calibration_uncertainty(calibration, statistic: str = "worst") -> dict[str, Any] | None:
-    """:func:`uncertainty_summary` of a :class:`jaxcal.calib.Calibration` (None if no covariance)."""
+    """:func:`uncertainty_summary` of a :class:`jaxcal.calib.Calibration` (None: no covariance)."""
     cov = np.asarray(calibration.covariance)
     if not np.all(np.isfinite(cov)):
         return None

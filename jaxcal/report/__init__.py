@@ -8,6 +8,10 @@ report is skipped with a message (``ReportResult.skipped``).
 
 from jaxcal.report.data import ReportData, make_report_data
 from jaxcal.report.panels import DEFAULT_PANELS, Panel, register_panel
+
+from jaxcal.diff.panel import uncertainty_panel  # noqa: E402  (projection uncertainty heat map)
+
+register_panel(uncertainty_panel)
 from jaxcal.report.writer import ReportResult, write_report
 
 __all__ = [

@@ -40,7 +40,12 @@ from jaxcal.models import Camera, LensModel, OpenCV, model_from_name
 from jaxcal.stability.constraints import expand
 from jaxcal.stability.diagnose import Diagnosis, diagnose
 from jaxcal.stability.families import radial_family, radial_indices
-from jaxcal.stability.radius import image_corners, radius_from_fov, radius_from_image
+from jaxcal.stability.radius import (
+    PINHOLE_WARN_ANGLE_DEG,
+    image_corners,
+    radius_from_fov,
+    radius_from_image,
+)
 from jaxcal.stability.refine import (
     ALOptions,
     StableRefinement,
@@ -267,6 +272,8 @@ def calibrate_stable(
     data_r = float(np.max(_argument_radius(model, p_cam[use])))
 
     r_unc, covers_unc, corner_unc = _unconstrained_interval(model, cal, user_r, size, data_r)
+    if user_r is None and covers_unc:
+        _check_reach(model, family, True, r_unc)
     coeffs_unc = np.asarray(cal.dist_coeffs)
     d_unc = diagnose(model.name, coeffs_unc, r_unc, names, n=n, m=m)
     unc_ok = bool(d_unc.stable and (covers_unc or user_r is not None))
@@ -289,6 +296,7 @@ def calibrate_stable(
             "corner_radius": corner_unc,
             "method": METHOD_UNCONSTRAINED,
             "fallback_reason": None,
+            "warning": _angle_warning(family, r_unc),
             "refinement": None,
             "time_s": {"unconstrained": t_unc, "warm_start": 0.0, "refinement": 0.0},
         }
@@ -367,6 +375,7 @@ def calibrate_stable(
         "corner_radius": corner_r,
         "method": method,
         "fallback_reason": reason,
+        "warning": _angle_warning(family, r_bar),
         "refinement": {**_refinement_info(final), "rounds": rounds},
         "warm_start": {"status": ws.status, "objective": ws.objective,
                        "unconstrained_objective": ws.unconstrained_objective},
@@ -436,6 +445,20 @@ def _coverage(model: LensModel, theta: np.ndarray, size, r_bar: float):
     rad = radius_from_image(model.name, theta[5:], theta[:5], size, n=n, m=m)
     ok = rad.reached and rad.r_max is not None and rad.r_max <= r_bar
     return bool(ok), (float(rad.r_max) if rad.r_max is not None else None)
+
+
+def _angle_warning(family, r_bar: float) -> str | None:
+    """A plain warning when a pinhole model's certified interval reaches far off axis."""
+    if not family.pinhole:
+        return None
+    angle = math.degrees(math.atan(r_bar))
+    if angle <= PINHOLE_WARN_ANGLE_DEG:
+        return None
+    return (
+        f"the certified interval reaches {angle:.3g}° off axis: a pinhole-based model cannot "
+        "represent 90°, so the outer field is squeezed into the last pixels; if the lens is "
+        "wider, use the fisheye model"
+    )
 
 
 def _check_reach(model: LensModel, family, covered: bool, r_bar: float) -> None:

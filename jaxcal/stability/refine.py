@@ -13,21 +13,26 @@ Markov–Lukács combination of PSD Gram blocks:
 as the exact quadratic form ``e + E k + ½ kᵀ H k`` (probed from the catalogue on the host,
 checked at a random point), so bilinear constraints need no linearisation.
 
-**Parameterisation.** Each Gram block is ``G = L Lᵀ`` with ``L`` lower triangular (its entries
-are parameters): positive semidefinite by construction, so no barrier or fraction-to-boundary
-rule is needed. (DESIGN.md §5 suggests a log-det barrier; the Cholesky-factor form is the
-simpler equivalent chosen here.)
+**Parameterisation.** The svec entries ``g`` of every Gram block are parameters next to the
+intrinsics, the coefficients and the poses, so the equalities
+``v(θ) = c(k) − ML·g = 0`` are linear in ``g``. The blocks are kept positive definite by the
+**inverse barrier** ``μ Σ tr(G⁻¹) = μ |vec(L⁻¹)|²`` (``G = LLᵀ``), a barrier on the
+eigenvalues written as least-squares residuals ``√μ·vec(L⁻¹)`` so that the LM can carry it
+(a log-det barrier is not a sum of squares). **Fraction to the boundary**: a step that leaves
+the cone makes the Cholesky factor NaN; the LM rejects it and raises its damping, so every
+accepted iterate is strictly inside. Optionally (``corners``) the image corners are kept inside
+the interval by one barrier term per corner on ``x̄ f(t̄) − ρ_i g(t̄) > 0``, ``ρ_i = |K⁻¹q_i|``.
 
-**Augmented Lagrangian.** The equalities ``v(θ) = c(k) − ML·svec(L Lᵀ) = 0`` are handled by
-multipliers: the inner problem
+**Augmented Lagrangian.** The inner problem
 
-    min ½ Σ_views |r_v(θ, T_v)|² + ½ ρ |v(θ) + λ/ρ|²
+    min ½ Σ_views |r_v(θ, T_v)|² + ½ ρ |v(θ) + λ/ρ|² + ½ μ |b(θ)|²
 
-is solved by the block-structured LM of :mod:`jaxcal.calib.lm` (the penalty enters as its
-``global_res_fn``), then ``λ ← λ + ρ v`` and ``ρ ← grow·ρ`` when ``|v|∞`` fell by less than
-``shrink``; the loop stops when ``|v|∞ ≤ tol``. Outer and inner loops are ``lax`` loops: the
-whole refinement is one jitted pure function of arrays (cached per model and constraint
-structure) that also ``vmap``s over a batch of problems (:func:`jitted_refine_batch`).
+is solved by the block-structured LM of :mod:`jaxcal.calib.lm` (the last two terms are its
+``global_res_fn``), then ``λ ← λ + ρ v``, ``ρ ← grow·ρ`` when ``|v|∞`` fell by less than
+``shrink``, and ``μ ← mu_decay·μ``; the loop stops when ``|v|∞ ≤ tol`` with ``μ`` at its floor.
+Outer and inner loops are ``lax`` loops: the whole refinement is one jitted pure function of
+arrays (cached per model and constraint structure) that also ``vmap``s over a batch of problems
+(:func:`jitted_refine_batch`).
 
 The result's certificate never comes from the Gram matrices: :func:`refine_stable` re-runs
 :func:`jaxcal.stability.diagnose` on the final coefficients.

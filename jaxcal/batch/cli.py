@@ -1,0 +1,195 @@
+"""The ``jaxcal batch`` subcommand: calibrate many corners files in one batched call.
+
+``jaxcal batch (DIR | CORNERS.json)... [--model NAME] [--fix a,b] [--out DIR] ...`` reads every
+corners file (a folder stands for its ``*.json`` files and its ``*/corners.json``), calibrates
+them together with :func:`jaxcal.batch.calibrate_batch`, and writes ``OUT/<name>/calibration.json``
+(the schema of ``jaxcal calibrate``) for every item with a result, and ``OUT/summary.jsonl`` with
+one line per input: ``file``, ``name``, ``status``, ``rms_px``, ``iterations``, ``message`` and
+``calibration`` (the written file, relative to OUT, or null). It prints the status counts and the
+throughput. Exit status: 0 when every item converged, 1 when some did not (their lines say why),
+2 for a usage error (no inputs).
+
+Under ``jax.distributed`` (``--coordinator HOST:PORT --num-processes N --process-id I``, the same
+command on every host) the batch is sharded over every device of every process and process 0
+writes the files.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from jaxcal._errors import InputError
+
+EXIT_OK, EXIT_FAILED = 0, 1
+DEFAULT_OUT = "jaxcal_batch_out"
+SUMMARY = "summary.jsonl"
+
+
+def add_batch_arguments(p: argparse.ArgumentParser) -> None:
+    """Arguments of ``jaxcal batch`` (to be wired by ``jaxcal.cli``)."""
+    from jaxcal.batch.calibrate import ROUND_STEPS
+    from jaxcal.models import MODEL_NAMES
+
+    p.add_argument("inputs", nargs="+", metavar="DIR | CORNERS.json",
+                   help="corners files, or folders of them (*.json and */corners.json)")
+    p.add_argument("--model", default="opencv5", metavar="NAME",
+                   help=f"lens model for every item: {', '.join(MODEL_NAMES)} (default opencv5)")
+    p.add_argument("--fix", metavar="a,b,...",
+                   help="parameters to hold fixed (as jaxcal calibrate --fix)")
+    p.add_argument("--fit-skew", action="store_true", help="fit the skew too (fixed by default)")
+    p.add_argument("--max-iter", type=int, default=100, help="LM iteration cap (default 100)")
+    p.add_argument("--round-steps", type=int, default=ROUND_STEPS, metavar="K",
+                   help=f"LM steps per compaction round (default {ROUND_STEPS})")
+    p.add_argument("--no-compaction", action="store_true",
+                   help="one round of --max-iter steps (every batch waits for its slowest item)")
+    p.add_argument("--chunk-size", type=int, default=None, metavar="N",
+                   help="items per device per vmapped batch (default 16 on CPU, 1024 on a GPU)")
+    p.add_argument("--devices", choices=("one", "all"), default="one",
+                   help="shard the batch over all devices (default: the default device only)")
+    p.add_argument("--coordinator", default=None, metavar="HOST:PORT",
+                   help="jax.distributed coordinator (multi-host; implies --devices all)")
+    p.add_argument("--num-processes", type=int, default=None, metavar="N")
+    p.add_argument("--process-id", type=int, default=None, metavar="I")
+    p.add_argument("--out", default=None, metavar="DIR", help=f"output folder ({DEFAULT_OUT})")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def expand_inputs(inputs: list[str]) -> list[Path]:
+    """Files named, and for a folder its ``*.json`` and ``*/corners.json`` (sorted, no repeats)."""
+    files: list[Path] = []
+    for text in inputs:
+        p = Path(text)
+        if p.is_dir():
+            found = sorted(p.glob("*.json")) + sorted(p.glob("*/corners.json"))
+            if not found:
+                raise InputError(f"{p}: no *.json or */corners.json files in this folder")
+            files.extend(found)
+        elif p.is_file():
+            files.append(p)
+        else:
+            raise InputError(f"{p}: no such file or folder")
+    seen: set[Path] = set()
+    out = []
+    for f in files:
+        key = f.resolve()
+        if key not in seen:
+            seen.add(key)
+            out.append(f)
+    return out
+
+
+def output_names(files: list[Path]) -> list[str]:
+    """A unique folder name per input: ``X`` for ``X/corners.json``, else the file's stem."""
+    names: list[str] = []
+    used: dict[str, int] = {}
+    for f in files:
+        base = f.parent.name if f.name == "corners.json" and f.parent.name else f.stem
+        base = base or "item"
+        n = used.get(base, 0) + 1
+        used[base] = n
+        names.append(base if n == 1 else f"{base}_{n}")
+    return names
+
+
+def _distributed(args: argparse.Namespace) -> bool:
+    if args.coordinator is None:
+        if args.num_processes is not None or args.process_id is not None:
+            raise InputError("--num-processes/--process-id need --coordinator HOST:PORT")
+        return False
+    if args.num_processes is None or args.process_id is None:
+        raise InputError("--coordinator needs --num-processes N and --process-id I")
+    import jax
+
+    jax.distributed.initialize(args.coordinator, num_processes=args.num_processes,
+                               process_id=args.process_id)
+    return True
+
+
+def _finite_or_none(x: float) -> float | None:
+    return float(x) if np.isfinite(x) else None
+
+
+def main_batch(args: argparse.Namespace) -> int:
+    """Run ``jaxcal batch``; returns the exit status (see the module docstring)."""
+    from jaxcal._config import enable_compilation_cache
+    from jaxcal.batch import calibrate_batch, device_mesh
+    from jaxcal.io import read_corners, staged_output, write_calibration_json
+    from jaxcal.models import model_from_name
+
+    multi = _distributed(args)
+    import jax
+
+    model = model_from_name(args.model)
+    names_fix = [t.strip() for t in (args.fix or "").split(",") if t.strip()]
+    if not args.fit_skew and "skew" not in names_fix:
+        names_fix.insert(0, "skew")
+    files = expand_inputs(list(args.inputs))
+    names = output_names(files)
+    enable_compilation_cache()
+    t0 = time.perf_counter()
+    problems, kept, unreadable = [], [], {}
+    for i, f in enumerate(files):
+        try:
+            problems.append(read_corners(f))
+            kept.append(i)
+        except InputError as exc:
+            unreadable[i] = str(exc)
+    mesh = device_mesh() if (multi or args.devices == "all") else None
+    res = calibrate_batch(
+        problems, model, names=[names[i] for i in kept], fix=tuple(names_fix),
+        max_iter=args.max_iter, round_steps=None if args.no_compaction else args.round_steps,
+        chunk_size=args.chunk_size, progress=not args.no_progress, mesh=mesh)
+    elapsed = time.perf_counter() - t0
+    by_file = dict(zip(kept, res.items, strict=True))
+    lines: list[dict[str, Any]] = []
+    out = Path(args.out or DEFAULT_OUT)
+    writer = jax.process_index() == 0
+    if writer:
+        with staged_output(out) as tmp:
+            for i, (f, name) in enumerate(zip(files, names, strict=True)):
+                line: dict[str, Any] = {"file": str(f), "name": name}
+                if i in unreadable:
+                    line.update(status="unreadable", rms_px=None, iterations=0,
+                                message=unreadable[i], calibration=None)
+                else:
+                    item = by_file[i]
+                    rel = None
+                    if item.calibration is not None:
+                        rel = f"{name}/calibration.json"
+                        (tmp / name).mkdir()
+                        write_calibration_json(tmp / rel, item.calibration)
+                    line.update(status=item.status, rms_px=_finite_or_none(item.rms_px),
+                                iterations=item.iterations, message=item.message,
+                                calibration=rel)
+                lines.append(line)
+            with open(tmp / SUMMARY, "w", encoding="utf-8") as fh:
+                for line in lines:
+                    fh.write(json.dumps(line) + "\n")
+    counts: dict[str, int] = {}
+    for i in range(len(files)):
+        s = "unreadable" if i in unreadable else by_file[i].status
+        counts[s] = counts.get(s, 0) + 1
+    st = res.stats
+    if writer:
+        print(f"model: {model.name}; {len(files)} inputs: "
+              + ", ".join(f"{k} {v}" for k, v in sorted(counts.items())), flush=True)
+        print(f"throughput: {len(files)} calibrations in {elapsed:.2f} s = "
+              f"{len(files) / elapsed:.1f}/s (compilation included); LM steps median "
+              f"{st['steps_median']:.0f}, max {st['steps_max']}; {len(st['rounds'])} round(s) on "
+              f"{st['devices']} device(s), {st['processes']} process(es)", flush=True)
+        print(f"files: {out / SUMMARY} and {out}/<name>/calibration.json", flush=True)
+        bad = [ln for ln in lines if ln["status"] != "converged"]
+        for ln in bad[:10]:
+            print(f"  {ln['name']}: {ln['status']} {ln['message']}", file=sys.stderr, flush=True)
+        if len(bad) > 10:
+            print(f"  ... and {len(bad) - 10} more (see {SUMMARY})", file=sys.stderr, flush=True)
+    if multi:
+        jax.distributed.shutdown()
+    return EXIT_OK if all(s == "converged" for s in counts) else EXIT_FAILED

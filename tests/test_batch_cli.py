@@ -1,0 +1,69 @@
+"""``jaxcal batch``: one calibration.json per input (as ``jaxcal calibrate``), summary.jsonl."""
+
+import argparse
+import json
+
+import numpy as np
+from test_batch import SIZE, make_item
+
+from jaxcal.batch.cli import SUMMARY, add_batch_arguments, expand_inputs, main_batch, output_names
+from jaxcal.calib import calibrate
+from jaxcal.io import CornerSet, read_calibration_json, write_corners
+
+EQ_REL = 1e-9
+
+
+def _corner_set(objs, imgs):
+    names = tuple(f"img{i:02d}.png" for i in range(len(objs)))
+    return CornerSet(image_size=SIZE, names=names, object_points=tuple(objs),
+                     image_points=tuple(imgs))
+
+
+def _run(argv):
+    p = argparse.ArgumentParser()
+    add_batch_arguments(p)
+    return main_batch(p.parse_args(argv))
+
+
+def test_batch_command_writes_calibrations_and_summary(tmp_path, capsys):
+    data = tmp_path / "in"
+    (data / "cam_a").mkdir(parents=True)
+    good = {"cam_a": make_item(501, 8), "cam_b": make_item(502, 12, n_rows=6)}
+    write_corners(data / "cam_a" / "corners.json", _corner_set(*good["cam_a"]))
+    write_corners(data / "cam_b.json", _corner_set(*good["cam_b"]))
+    objs, imgs = make_item(503, 8)
+    write_corners(data / "cam_c.json", _corner_set(objs[:2], imgs[:2]))  # 2 views: degenerate
+    (data / "cam_d.json").write_text("{not json")
+    out = tmp_path / "out"
+    rc = _run([str(data), "--out", str(out), "--no-progress", "--round-steps", "5"])
+    assert rc == 1  # not every item converged
+    lines = [json.loads(s) for s in (out / SUMMARY).read_text().splitlines()]
+    by_name = {ln["name"]: ln for ln in lines}
+    assert set(by_name) == {"cam_a", "cam_b", "cam_c", "cam_d"}
+    assert by_name["cam_c"]["status"] == "degenerate" and by_name["cam_c"]["calibration"] is None
+    assert by_name["cam_d"]["status"] == "unreadable" and "not valid JSON" in by_name["cam_d"][
+        "message"]
+    for name, (o, q) in good.items():
+        ln = by_name[name]
+        assert ln["status"] == "converged"
+        ref = calibrate(o, q, SIZE, "opencv5", view_names=[f"img{i:02d}.png" for i in range(len(o))])
+        d, camera = read_calibration_json(out / ln["calibration"])
+        assert abs(ln["rms_px"] - ref.rms_px) <= EQ_REL * ref.rms_px
+        assert abs(d["rms_px"] - ref.rms_px) <= EQ_REL * ref.rms_px
+        np.testing.assert_allclose(np.asarray(camera.K), ref.K, rtol=EQ_REL)
+        np.testing.assert_allclose(np.asarray(camera.coeffs), ref.dist_coeffs, rtol=0,
+                                   atol=EQ_REL)
+        expected = json.loads(json.dumps(ref.to_dict(), default=str)).keys() - {"time_s"}
+        assert expected <= d.keys()
+        assert d["per_view_rms_px"].keys() == ref.to_dict()["per_view_rms_px"].keys()
+    printed = capsys.readouterr().out
+    assert "calibrations in" in printed and "converged 2" in printed
+
+
+def test_input_expansion_and_names(tmp_path):
+    (tmp_path / "x").mkdir()
+    for p in (tmp_path / "x" / "corners.json", tmp_path / "b.json", tmp_path / "x.json"):
+        p.write_text("{}")
+    files = expand_inputs([str(tmp_path), str(tmp_path / "b.json")])
+    assert [f.name for f in files] == ["b.json", "x.json", "corners.json"]
+    assert output_names(files) == ["b", "x", "x_2"]
