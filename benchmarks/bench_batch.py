@@ -69,11 +69,17 @@ def header() -> dict:
     except (OSError, StopIteration):
         pass
     return {
-        "platform": platform.platform(), "cpu": cpu, "cpu_count": os.cpu_count(),
-        "load_avg": os.getloadavg(), "python": platform.python_version(),
-        "jax": jax.__version__, "jax_backend": jax.default_backend(),
-        "devices": [str(d) for d in jax.devices()], "jaxcal": jaxcal.__version__,
-        "opencv": cv2.__version__, "dtype": str(jnp.zeros(()).dtype),
+        "platform": platform.platform(),
+        "cpu": cpu,
+        "cpu_count": os.cpu_count(),
+        "load_avg": os.getloadavg(),
+        "python": platform.python_version(),
+        "jax": jax.__version__,
+        "jax_backend": jax.default_backend(),
+        "devices": [str(d) for d in jax.devices()],
+        "jaxcal": jaxcal.__version__,
+        "opencv": cv2.__version__,
+        "dtype": str(jnp.zeros(()).dtype),
         "OPENBLAS_NUM_THREADS": os.environ.get("OPENBLAS_NUM_THREADS"),
     }
 
@@ -92,17 +98,22 @@ def make_fleet(model: str, n: int, views: int, seed: int = 0):
     cams, problems = [], []
     for _ in range(n):
         fx = BASE_K[0] * rng.uniform(0.95, 1.05)
-        K = np.array([[fx, 0, BASE_K[2] + rng.uniform(-10, 10)],
-                      [0, fx * rng.uniform(0.998, 1.002), BASE_K[3] + rng.uniform(-10, 10)],
-                      [0, 0, 1.0]])
+        K = np.array(
+            [
+                [fx, 0, BASE_K[2] + rng.uniform(-10, 10)],
+                [0, fx * rng.uniform(0.998, 1.002), BASE_K[3] + rng.uniform(-10, 10)],
+                [0, 0, 1.0],
+            ]
+        )
         dist = BASE_COEFFS[model] * rng.uniform(0.9, 1.1, size=BASE_COEFFS[model].size)
         imgs = []
         while len(imgs) < views:
             rv = rng.normal(size=3)
             rv *= np.radians(rng.uniform(5, 45)) / np.linalg.norm(rv)
             R = cv2.Rodrigues(rv)[0]
-            t = np.array([rng.uniform(-0.15, 0.15), rng.uniform(-0.1, 0.1),
-                          rng.uniform(0.4, 0.9)]) - R @ obj.mean(0)
+            t = np.array(
+                [rng.uniform(-0.15, 0.15), rng.uniform(-0.1, 0.1), rng.uniform(0.4, 0.9)]
+            ) - R @ obj.mean(0)
             if np.any((obj @ R.T + t)[:, 2] < 0.1):
                 continue
             q = cv2.projectPoints(obj, rv, t, K, dist)[0].reshape(-1, 2)
@@ -119,8 +130,7 @@ def _maxrss_mb(who=resource.RUSAGE_SELF) -> float:
 
 # ---------------------------------------------------------------------------------------- ours
 def run_ours(model, problems, cams, round_steps, max_iter, chunk_size, mesh, repeat):
-    kw = dict(fix=FIX, max_iter=max_iter, round_steps=round_steps, chunk_size=chunk_size,
-              mesh=mesh)
+    kw = dict(fix=FIX, max_iter=max_iter, round_steps=round_steps, chunk_size=chunk_size, mesh=mesh)
     t0 = time.perf_counter()
     res = calibrate_batch(problems, model, **kw)
     first = time.perf_counter() - t0
@@ -130,18 +140,28 @@ def run_ours(model, problems, cams, round_steps, max_iter, chunk_size, mesh, rep
         res = calibrate_batch(problems, model, **kw)
         steady = time.perf_counter() - t0
     st = res.stats
-    fx_err = [abs(it.calibration.K[0, 0] - K[0, 0]) for it, (K, _) in zip(res, cams, strict=True)
-              if it.calibration is not None]
+    fx_err = [
+        abs(it.calibration.K[0, 0] - K[0, 0])
+        for it, (K, _) in zip(res, cams, strict=True)
+        if it.calibration is not None
+    ]
     t = steady if steady is not None else first
     return {
-        "first_call_s": first, "steady_s": steady, "compile_s_approx":
-            None if steady is None else max(first - steady, 0.0),
-        "cal_per_s": len(problems) / t, "counts": res.counts(),
-        "steps_median": st["steps_median"], "steps_max": st["steps_max"],
-        "paid_item_steps": st["paid_item_steps"], "useful_item_steps": st["useful_item_steps"],
-        "rounds": [{k: r[k] for k in ("round", "step_cap", "items", "batch_size", "max_steps",
-                                      "time_s")} for r in st["rounds"]],
-        "rms_px": res.rms_px.tolist(), "fx_err_median": float(np.median(fx_err)),
+        "first_call_s": first,
+        "steady_s": steady,
+        "compile_s_approx": None if steady is None else max(first - steady, 0.0),
+        "cal_per_s": len(problems) / t,
+        "counts": res.counts(),
+        "steps_median": st["steps_median"],
+        "steps_max": st["steps_max"],
+        "paid_item_steps": st["paid_item_steps"],
+        "useful_item_steps": st["useful_item_steps"],
+        "rounds": [
+            {k: r[k] for k in ("round", "step_cap", "items", "batch_size", "max_steps", "time_s")}
+            for r in st["rounds"]
+        ],
+        "rms_px": res.rms_px.tolist(),
+        "fx_err_median": float(np.median(fx_err)),
         "maxrss_mb": _maxrss_mb(),
     }
 
@@ -163,10 +183,14 @@ def run_cv(model, problems, cams, pool_size):
     t0 = time.perf_counter()
     seq = [_cv_one(a) for a in items]
     t_seq = time.perf_counter() - t0
-    out = {"items": len(items), "seq_cal_per_s": len(items) / t_seq,
-           "rms_px": [r for r, _ in seq],
-           "fx_err_median": float(np.median([abs(f - K[0, 0]) for (_, f), (K, _) in
-                                             zip(seq, cams, strict=False)]))}
+    out = {
+        "items": len(items),
+        "seq_cal_per_s": len(items) / t_seq,
+        "rms_px": [r for r, _ in seq],
+        "fx_err_median": float(
+            np.median([abs(f - K[0, 0]) for (_, f), (K, _) in zip(seq, cams, strict=False)])
+        ),
+    }
     if pool_size > 1:
         ctx = mp.get_context("spawn")
         with ctx.Pool(pool_size) as pool:
@@ -201,9 +225,11 @@ def main() -> None:
     mesh = device_mesh() if args.devices == "all" else None
     report = {"header": header(), "args": vars(args), "rows": []}
     print(json.dumps(report["header"]))
-    print(f"{'model':8} {'B':>5} {'mode':12} {'cal/s':>8} {'first s':>8} {'compile s':>9} "
-          f"{'steps med/max':>13} {'paid/useful':>11} {'rounds':>6} {'vs cv seq':>9} "
-          f"{'vs cv pool':>10} {'rms/cv':>7} {'RSS MB':>7}")
+    print(
+        f"{'model':8} {'B':>5} {'mode':12} {'cal/s':>8} {'first s':>8} {'compile s':>9} "
+        f"{'steps med/max':>13} {'paid/useful':>11} {'rounds':>6} {'vs cv seq':>9} "
+        f"{'vs cv pool':>10} {'rms/cv':>7} {'RSS MB':>7}"
+    )
     for model in args.models:
         n_max = max(args.sizes)
         t0 = time.perf_counter()
@@ -218,23 +244,39 @@ def main() -> None:
         modes = [("compaction", args.round_steps)] + ([] if args.no_plain else [("plain", None)])
         for n in args.sizes:
             for mode, rs in modes:
-                r = run_ours(model, problems[:n], cams[:n], rs, args.max_iter, args.chunk_size,
-                             mesh, args.repeat)
+                r = run_ours(
+                    model,
+                    problems[:n],
+                    cams[:n],
+                    rs,
+                    args.max_iter,
+                    args.chunk_size,
+                    mesh,
+                    args.repeat,
+                )
                 ratio = np.array(r["rms_px"][:n_cv]) / np.array(cv["rms_px"][: min(n, n_cv)])
-                row = {"model": model, "B": n, "mode": mode, **r,
-                       "speedup_vs_cv_seq": r["cal_per_s"] / cv["seq_cal_per_s"],
-                       "speedup_vs_cv_pool": r["cal_per_s"] / cv.get("pool_cal_per_s", np.nan),
-                       "rms_ratio_median": float(np.median(ratio)),
-                       "rms_ratio_max": float(np.max(ratio))}
+                row = {
+                    "model": model,
+                    "B": n,
+                    "mode": mode,
+                    **r,
+                    "speedup_vs_cv_seq": r["cal_per_s"] / cv["seq_cal_per_s"],
+                    "speedup_vs_cv_pool": r["cal_per_s"] / cv.get("pool_cal_per_s", np.nan),
+                    "rms_ratio_median": float(np.median(ratio)),
+                    "rms_ratio_max": float(np.max(ratio)),
+                }
                 report["rows"].append(row)
                 comp = "-" if r["compile_s_approx"] is None else f"{r['compile_s_approx']:.1f}"
-                print(f"{model:8} {n:5d} {mode:12} {r['cal_per_s']:8.1f} "
-                      f"{r['first_call_s']:8.1f} {comp:>9} "
-                      f"{r['steps_median']:6.0f}/{r['steps_max']:<6d} "
-                      f"{r['paid_item_steps'] / max(r['useful_item_steps'], 1):11.2f} "
-                      f"{len(r['rounds']):6d} {row['speedup_vs_cv_seq']:9.2f} "
-                      f"{row['speedup_vs_cv_pool']:10.2f} {row['rms_ratio_median']:7.4f} "
-                      f"{r['maxrss_mb']:7.0f}", flush=True)
+                print(
+                    f"{model:8} {n:5d} {mode:12} {r['cal_per_s']:8.1f} "
+                    f"{r['first_call_s']:8.1f} {comp:>9} "
+                    f"{r['steps_median']:6.0f}/{r['steps_max']:<6d} "
+                    f"{r['paid_item_steps'] / max(r['useful_item_steps'], 1):11.2f} "
+                    f"{len(r['rounds']):6d} {row['speedup_vs_cv_seq']:9.2f} "
+                    f"{row['speedup_vs_cv_pool']:10.2f} {row['rms_ratio_median']:7.4f} "
+                    f"{r['maxrss_mb']:7.0f}",
+                    flush=True,
+                )
                 print(f"{'':14} statuses {r['counts']}", flush=True)
     if args.json:
         with open(args.json, "w") as f:

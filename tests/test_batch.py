@@ -71,8 +71,12 @@ def bad_items(objs, imgs):
     few = (objs[:2], imgs[:2], SIZE)  # 2 views
     parallel = ([objs[0]] * 4, [imgs[0] + 0.01 * i for i in range(4)], SIZE)  # one pose 4 times
     empty = ([], [], SIZE)
-    return {"non_finite": nan, "degenerate_few": few, "degenerate_parallel": parallel,
-            "empty": empty}
+    return {
+        "non_finite": nan,
+        "degenerate_few": few,
+        "degenerate_parallel": parallel,
+        "empty": empty,
+    }
 
 
 @pytest.fixture(scope="module")
@@ -92,8 +96,7 @@ def mixed(goods):
             key = list(bads)[k // 2]
             problems.append(bads[key])
             names.append(key)
-    return problems, names, calibrate_batch(problems, MODEL, names=names,
-                                            round_steps=ROUND_STEPS)
+    return problems, names, calibrate_batch(problems, MODEL, names=names, round_steps=ROUND_STEPS)
 
 
 @pytest.fixture(scope="module")
@@ -118,8 +121,12 @@ def assert_same_calibration(a, b, rel=EQ_REL):
 def test_mixed_batch_statuses_and_equality_with_one_at_a_time(mixed, separate):
     problems, names, res = mixed
     assert len(res) == len(problems)
-    expected = {"non_finite": "non_finite", "degenerate_few": "degenerate",
-                "degenerate_parallel": "degenerate", "empty": "empty"}
+    expected = {
+        "non_finite": "non_finite",
+        "degenerate_few": "degenerate",
+        "degenerate_parallel": "degenerate",
+        "empty": "empty",
+    }
     k = 0
     for name, item in zip(names, res, strict=True):
         assert item.name == name and item.status in STATUSES
@@ -145,8 +152,9 @@ def test_noise_free_items_recover_the_truth():
     for item in res:
         assert item.status == "converged"
         assert item.calibration.rms_px < 1e-6
-    np.testing.assert_allclose(res.theta, np.broadcast_to(truth, res.theta.shape), rtol=1e-6,
-                               atol=1e-7)
+    np.testing.assert_allclose(
+        res.theta, np.broadcast_to(truth, res.theta.shape), rtol=1e-6, atol=1e-7
+    )
 
 
 def test_without_compaction_same_results(mixed):
@@ -233,11 +241,13 @@ def shard_data(tmp_path_factory, goods):
     npts = np.array([o[0].shape[0] for o, _ in items])
     for k, (o, q) in enumerate(items):
         O[k, : nv[k], : npts[k]], Q[k, : nv[k], : npts[k]] = o, q
-    np.savez(tmp / "data.npz", O=O, Q=Q, nv=nv, npts=npts, round_steps=ROUND_STEPS,
-             chunk=SHARD_CHUNK)
+    np.savez(
+        tmp / "data.npz", O=O, Q=Q, nv=nv, npts=npts, round_steps=ROUND_STEPS, chunk=SHARD_CHUNK
+    )
     (tmp / "worker.py").write_text(WORKER)
-    ref = calibrate_batch([(o, q, SIZE) for o, q in items], MODEL, round_steps=ROUND_STEPS,
-                          chunk_size=SHARD_CHUNK)
+    ref = calibrate_batch(
+        [(o, q, SIZE) for o, q in items], MODEL, round_steps=ROUND_STEPS, chunk_size=SHARD_CHUNK
+    )
     assert ref.stats["rounds"][0]["batches"] == 4
     return tmp, ref
 
@@ -279,7 +289,11 @@ def test_sharded_over_four_devices_is_identical(shard_data):
     out = tmp / "devices.npz"
     proc = subprocess.run(
         [sys.executable, str(tmp / "worker.py"), "devices", str(tmp / "data.npz"), str(out)],
-        env=_env(4), capture_output=True, text=True, timeout=SUBPROCESS_TIMEOUT_S)
+        env=_env(4),
+        capture_output=True,
+        text=True,
+        timeout=SUBPROCESS_TIMEOUT_S,
+    )
     assert proc.returncode == 0, _fail(proc.stderr[-3000:])
     got = _assert_identical(out, ref)
     assert int(got["processes"]) == 1
@@ -290,9 +304,20 @@ def test_two_processes_with_jax_distributed_are_identical(shard_data):
     port = _free_port()
     procs = [
         subprocess.Popen(
-            [sys.executable, str(tmp / "worker.py"), "process", str(tmp / "data.npz"),
-             str(tmp / f"process{i}.npz"), str(i), str(port)],
-            env=_env(2), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+            [
+                sys.executable,
+                str(tmp / "worker.py"),
+                "process",
+                str(tmp / "data.npz"),
+                str(tmp / f"process{i}.npz"),
+                str(i),
+                str(port),
+            ],
+            env=_env(2),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
         for i in range(2)
     ]
     logs = []

@@ -15,8 +15,9 @@ EQ_REL = 1e-9
 
 def _corner_set(objs, imgs):
     names = tuple(f"img{i:02d}.png" for i in range(len(objs)))
-    return CornerSet(image_size=SIZE, names=names, object_points=tuple(objs),
-                     image_points=tuple(imgs))
+    return CornerSet(
+        image_size=SIZE, names=names, object_points=tuple(objs), image_points=tuple(imgs)
+    )
 
 
 def _run(argv):
@@ -41,18 +42,20 @@ def test_batch_command_writes_calibrations_and_summary(tmp_path, capsys):
     by_name = {ln["name"]: ln for ln in lines}
     assert set(by_name) == {"cam_a", "cam_b", "cam_c", "cam_d"}
     assert by_name["cam_c"]["status"] == "degenerate" and by_name["cam_c"]["calibration"] is None
-    assert by_name["cam_d"]["status"] == "unreadable" and "not valid JSON" in by_name["cam_d"][
-        "message"]
+    assert (
+        by_name["cam_d"]["status"] == "unreadable"
+        and "not valid JSON" in by_name["cam_d"]["message"]
+    )
     for name, (o, q) in good.items():
         ln = by_name[name]
         assert ln["status"] == "converged"
-        ref = calibrate(o, q, SIZE, "opencv5", view_names=[f"img{i:02d}.png" for i in range(len(o))])
+        views = [f"img{i:02d}.png" for i in range(len(o))]
+        ref = calibrate(o, q, SIZE, "opencv5", view_names=views)
         d, camera = read_calibration_json(out / ln["calibration"])
         assert abs(ln["rms_px"] - ref.rms_px) <= EQ_REL * ref.rms_px
         assert abs(d["rms_px"] - ref.rms_px) <= EQ_REL * ref.rms_px
         np.testing.assert_allclose(np.asarray(camera.K), ref.K, rtol=EQ_REL)
-        np.testing.assert_allclose(np.asarray(camera.coeffs), ref.dist_coeffs, rtol=0,
-                                   atol=EQ_REL)
+        np.testing.assert_allclose(np.asarray(camera.coeffs), ref.dist_coeffs, rtol=0, atol=EQ_REL)
         expected = json.loads(json.dumps(ref.to_dict(), default=str)).keys() - {"time_s"}
         assert expected <= d.keys()
         assert d["per_view_rms_px"].keys() == ref.to_dict()["per_view_rms_px"].keys()
@@ -67,3 +70,20 @@ def test_input_expansion_and_names(tmp_path):
     files = expand_inputs([str(tmp_path), str(tmp_path / "b.json")])
     assert [f.name for f in files] == ["b.json", "x.json", "corners.json"]
     assert output_names(files) == ["b", "x", "x_2"]
+
+
+def test_batch_command_stable_reports_certificate(tmp_path):
+    data = tmp_path / "in"
+    data.mkdir()
+    objs, imgs = make_item(504, 8)
+    write_corners(data / "cam_s.json", _corner_set(objs, imgs))
+    out = tmp_path / "out"
+    rc = _run([str(data), "--out", str(out), "--no-progress", "--stable"])
+    assert rc == 0
+    (line,) = [json.loads(s) for s in (out / SUMMARY).read_text().splitlines()]
+    d, camera = read_calibration_json(out / line["calibration"])
+    # a moderate barrel lens: its unconstrained fit is monotonic over the image, so certified
+    assert line["certified"] is True and d["stability"]["certified"] is True
+    ref = calibrate(objs, imgs, SIZE, "opencv5")
+    np.testing.assert_allclose(np.asarray(camera.K), ref.K, rtol=EQ_REL)
+    assert abs(line["rms_px"] - ref.rms_px) <= EQ_REL * ref.rms_px

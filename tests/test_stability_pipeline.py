@@ -69,7 +69,8 @@ def test_constraint_forms_equal_the_catalogue_polynomials(model, names):
         row += nr
         direct = npoly.polyval(t, constraint_polynomial(name, F, G, fam.power))
         rebuilt = s * t**mu * npoly.polyval(t / forms.t_max, h)
-        np.testing.assert_allclose(rebuilt, direct, rtol=FORM_TOL, atol=FORM_TOL * np.abs(direct).max())
+        np.testing.assert_allclose(rebuilt, direct, rtol=FORM_TOL,
+                                   atol=FORM_TOL * np.abs(direct).max())
 
 
 def test_interior_gram_reproduces_the_polynomials_and_is_positive_definite():
@@ -218,8 +219,19 @@ def _check_real(path, model="rational-r"):
     return cal
 
 
-def test_bundled_chessboard_certified():
-    _check_real(BUNDLED_DATA / "opencv_left_chessboard")
+def test_bundled_chessboard_certified(tmp_path, capsys):
+    cal = _check_real(BUNDLED_DATA / "opencv_left_chessboard")
+    from jaxcal.io import write_calibration_json
+
+    path = tmp_path / "calibration.json"
+    write_calibration_json(path, cal)
+    stored = json.loads(path.read_text())
+    assert stored["stability"]["certified"] is True
+    # the written file passes `jaxcal diagnose` on the image, with the same constraints
+    args = _diagnose_parser().parse_args(
+        [str(path), "--constraints", ",".join(stored["stability"]["constraints"])])
+    assert main_diagnose(args) == 0
+    assert "certified stable" in capsys.readouterr().out
 
 
 @pytest.mark.slow

@@ -93,7 +93,7 @@ def test_unconstrained_rational_fit_fails_often(suite):
 
 
 def test_stable_fit_certified_on_the_whole_image(suite):
-    for seed, true_cam, prob, fov, cal in suite:
+    for seed, _true_cam, _prob, _fov, cal in suite:
         s = cal.extras["stability"]
         assert s["certified"] and s["covers_image"], (seed, s["method"], s["fallback_reason"])
         assert all(v == [] for v in s["roots"].values())
@@ -121,10 +121,10 @@ def test_report_corner_errors(suite):
     from jaxcal.calib import calibrate
 
     unc_err, st_err = [], []
-    for seed, true_cam, prob, fov, cal in suite:
+    for _seed, true_cam, prob, _fov, cal in suite:
         unc = calibrate(prob.object_points, prob.image_points, SIZE, "rational-r")
         unc_err.append(corner_error_px(true_cam, unc.camera))
         st_err.append(corner_error_px(true_cam, cal.camera))
         assert np.isfinite(st_err[-1])
-    print(f"\ncorner error px, unconstrained: {np.round(unc_err, 1)} median {np.median(unc_err):.1f}")
-    print(f"corner error px, stable:        {np.round(st_err, 1)} median {np.median(st_err):.1f}")
+    for name, e in (("unconstrained", unc_err), ("stable", st_err)):
+        print(f"\ncorner error px, {name:14s} {np.round(e, 1)} median {np.median(e):.1f}")

@@ -39,8 +39,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from jaxcal.calib import core, lm
 from jaxcal.batch._prepare import Padded, next_pow2
+from jaxcal.calib import core, lm
 from jaxcal.models import LensModel
 
 FIELDS = ("theta", "R", "t", "cost", "iterations", "status", "reduced", "residuals")
@@ -68,8 +68,16 @@ def _one_refine(model: LensModel):
     def refine(theta, R, t, o, q, w, lambda0, tie, opts):
         opts = opts._replace(lambda0=lambda0)
         r = core.refine(model, theta, R, t, o, q, w, tie, opts)
-        return (r.theta, r.R, r.t, r.cost, r.iterations, r.status, r.reduced,
-                r.residuals.reshape(q.shape))
+        return (
+            r.theta,
+            r.R,
+            r.t,
+            r.cost,
+            r.iterations,
+            r.status,
+            r.reduced,
+            r.residuals.reshape(q.shape),
+        )
 
     return refine
 
@@ -89,8 +97,9 @@ def jitted_batch(model: LensModel, kind: str, mesh: Mesh | None):
     # the slowest item anywhere would hold every device)
     spec = batch_sharding(mesh).spec
     in_specs = tuple(spec if a == 0 else PartitionSpec() for a in in_axes)
-    return jax.jit(jax.shard_map(batched, mesh=mesh, in_specs=in_specs, out_specs=spec,
-                                 check_vma=False))
+    return jax.jit(
+        jax.shard_map(batched, mesh=mesh, in_specs=in_specs, out_specs=spec, check_vma=False)
+    )
 
 
 def batch_sharding(mesh: Mesh) -> NamedSharding:
@@ -138,10 +147,18 @@ class State:
     @classmethod
     def empty(cls, n: int, P: int, V: int, N: int) -> State:
         nan = np.nan
-        return cls(np.full((n, P), nan), np.full((n, V, 3, 3), nan), np.full((n, V, 3), nan),
-                   np.full(n, nan), np.zeros(n, np.int64), np.full(n, lm.MAX_STEPS, np.int64),
-                   np.full((n, P, P), nan), np.full((n, V, N, 2), nan), np.zeros(n, np.int64),
-                   np.full(n, CONTINUE_LAMBDA))
+        return cls(
+            np.full((n, P), nan),
+            np.full((n, V, 3, 3), nan),
+            np.full((n, V, 3), nan),
+            np.full(n, nan),
+            np.zeros(n, np.int64),
+            np.full(n, lm.MAX_STEPS, np.int64),
+            np.full((n, P, P), nan),
+            np.full((n, V, N, 2), nan),
+            np.zeros(n, np.int64),
+            np.full(n, CONTINUE_LAMBDA),
+        )
 
 
 @dataclasses.dataclass
@@ -154,6 +171,56 @@ class RoundStats:
     max_steps: int  # longest item of the round: LM steps + polishing steps (loop bodies run)
     paid_item_steps: int  # Σ over batches of batch size × its longest item (the work done)
     time_s: float
+
+
+def _jax_version() -> tuple[int, ...]:
+    parts = []
+    for p in jax.__version__.split(".")[:3]:
+        digits = "".join(c for c in p if c.isdigit())
+        parts.append(int(digits or 0))
+    return tuple(parts)
+
+
+def spmd_safe(mesh: Mesh) -> bool:
+    """Whether the mesh's devices may run one SPMD program concurrently.
+
+    Not on CPU with several devices in one process under jaxlib < 0.11.2: its batched LAPACK
+    kernels (``ParallelBatchMap``) block a thread of XLA:CPU's intra-op pool while waiting for
+    sub-tasks queued on the same pool, and several (fake) devices inside LAPACK calls at once
+    exhaust the pool and deadlock (seen here with 4 fake devices on 2 cores).
+    """
+    devices = list(mesh.devices.flat)
+    if devices[0].platform != "cpu":
+        return True
+    local = [d for d in devices if d.process_index == jax.process_index()]
+    return len(local) <= 1 or _jax_version() >= (0, 11, 2)
+
+
+def _per_device(fn: Callable, sharding: NamedSharding, n_batched: int) -> Callable:
+    """Run ``fn`` (a single-device jitted batch function) on each addressable shard in turn and
+    assemble the outputs into arrays with ``sharding``: the fallback of :func:`spmd_safe`.
+    Each shard is computed by the same program as a single-device run of the same batch."""
+
+    def run(*args):
+        batched, rest = args[:n_batched], args[n_batched:]
+        shards = [{sh.device: sh.data for sh in a.addressable_shards} for a in batched]
+        devices = list(sharding.addressable_devices_indices_map(batched[0].shape))
+        # all shards run on the first local device (fake CPU devices share the cores anyway),
+        # so the program compiles once; each result then moves to its own device
+        outs = []
+        for d in devices:
+            out = fn(*(jax.device_put(s[d], devices[0]) for s in shards), *rest)
+            outs.append(jax.device_put(jax.block_until_ready(out), d))
+        leaves = []
+        for k in range(len(outs[0])):
+            local_shape = outs[0][k].shape
+            shape = (local_shape[0] * sharding.mesh.size,) + local_shape[1:]
+            leaves.append(
+                jax.make_array_from_single_device_arrays(shape, sharding, [o[k] for o in outs])
+            )
+        return tuple(leaves)
+
+    return run
 
 
 def _options(k: int) -> lm.LMOptions:
@@ -188,10 +255,16 @@ def run(
     # `local` items, so an item's result does not depend on the device count or its neighbours
     local = min(chunk_size, next_pow2(math.ceil(n / ndev)))
     B = local * ndev
+    per_device = mesh is not None and not spmd_safe(mesh)
+    if per_device:  # the same program as on one device, one device after the other
+        rep = None
+        fit = _per_device(jitted_batch(model, "fit", None), sharding, n_batched=4)
+        refine = _per_device(jitted_batch(model, "refine", None), sharding, n_batched=7)
+    else:
+        fit = jitted_batch(model, "fit", mesh)
+        refine = jitted_batch(model, "refine", mesh)
     tie_d = _put(np.asarray(tie, np.float64), rep)
     aspect_d = _put(np.asarray(1.0), rep)
-    fit = jitted_batch(model, "fit", mesh)
-    refine = jitted_batch(model, "refine", mesh)
     step_cap = max_iter if round_steps is None else min(round_steps, max_iter)
     todo = np.arange(n)
     stats: list[RoundStats] = []
@@ -203,7 +276,7 @@ def run(
         paid = 0
         max_steps = 0
 
-        def launch(idx):
+        def launch(idx, r=r, opts=opts):
             rows = np.concatenate([idx, np.full(B - idx.size, idx[0])])
             wmask = np.zeros((B, 1, 1))
             wmask[: idx.size] = 1.0
@@ -211,18 +284,28 @@ def run(
             w = _put(data.w[rows] * wmask, sharding)
             if r == 0:
                 return fit(o, q, w, _put(data.size[rows], sharding), tie_d, aspect_d, opts)
-            return refine(_put(state.theta[rows], sharding), _put(state.R[rows], sharding),
-                          _put(state.t[rows], sharding), o, q, w,
-                          _put(state.lambda0[rows], sharding), tie_d, opts)
+            return refine(
+                _put(state.theta[rows], sharding),
+                _put(state.R[rows], sharding),
+                _put(state.t[rows], sharding),
+                o,
+                q,
+                w,
+                _put(state.lambda0[rows], sharding),
+                tie_d,
+                opts,
+            )
 
-        def collect(idx, out):
+        def collect(idx, out, r=r):
             nonlocal paid, max_steps
             host = [_get(x)[: idx.size] for x in out]
             if r > 0:  # no accepted step in this round: continue more damped
                 stuck = ~(host[FIELDS.index("cost")] < state.cost[idx])
                 state.lambda0[idx] = np.where(
-                    stuck, np.minimum(state.lambda0[idx] * CONTINUE_LAMBDA_UP, CONTINUE_LAMBDA_MAX),
-                    CONTINUE_LAMBDA)
+                    stuck,
+                    np.minimum(state.lambda0[idx] * CONTINUE_LAMBDA_UP, CONTINUE_LAMBDA_MAX),
+                    CONTINUE_LAMBDA,
+                )
             for f, v in zip(FIELDS, host, strict=True):
                 if f == "iterations":
                     getattr(state, f)[idx] += v
@@ -250,8 +333,18 @@ def run(
             pending = (idx, out)
         if pending is not None:
             collect(*pending)
-        stats.append(RoundStats(r, step_cap, int(todo.size), len(batches), B, max_steps, paid,
-                                time.perf_counter() - t0))
+        stats.append(
+            RoundStats(
+                r,
+                step_cap,
+                int(todo.size),
+                len(batches),
+                B,
+                max_steps,
+                paid,
+                time.perf_counter() - t0,
+            )
+        )
         maxed = state.status[todo] == lm.MAX_STEPS
         more = maxed & (state.iterations[todo] < max_iter) & (round_steps is not None)
         if on_done is not None and np.any(maxed & ~more):

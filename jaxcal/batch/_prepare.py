@@ -101,8 +101,9 @@ def _image_size(item: str, size: Any) -> tuple[int, int]:
             raise ValueError
     except (TypeError, ValueError, IndexError):
         raise InputError(f"{item}: image_size: expected (width, height), got {size!r}") from None
-    if not (math.isfinite(w) and math.isfinite(h) and w > 0 and h > 0 and w == int(w)
-            and h == int(h)):
+    if not (
+        math.isfinite(w) and math.isfinite(h) and w > 0 and h > 0 and w == int(w) and h == int(h)
+    ):
         raise InputError(f"{item}: image_size: expected two positive integers, got {size!r}")
     return int(w), int(h)
 
@@ -114,8 +115,10 @@ def normalise_item(problem: Any, name: str) -> tuple[list, list, tuple[int, int]
       InputError: naming the item, for a malformed item (not a tuple of 3 or 4, counts that do
         not match, arrays of the wrong shape).
     """
-    if hasattr(problem, "object_points") and hasattr(problem, "image_points") and hasattr(
-        problem, "image_size"
+    if (
+        hasattr(problem, "object_points")
+        and hasattr(problem, "image_points")
+        and hasattr(problem, "image_size")
     ):
         objs, imgs, size = problem.object_points, problem.image_points, problem.image_size
         names = getattr(problem, "names", None)
@@ -129,8 +132,9 @@ def normalise_item(problem: Any, name: str) -> tuple[list, list, tuple[int, int]
         )
     objs, imgs = list(objs), list(imgs)
     if len(objs) != len(imgs):
-        raise InputError(f"{name}: {len(objs)} views of board points but {len(imgs)} of image "
-                         "points")
+        raise InputError(
+            f"{name}: {len(objs)} views of board points but {len(imgs)} of image points"
+        )
     names = [f"view {i}" for i in range(len(objs))] if names is None else [str(n) for n in names]
     if len(names) != len(objs):
         raise InputError(f"{name}: {len(names)} view names for {len(objs)} views")
@@ -139,8 +143,9 @@ def normalise_item(problem: Any, name: str) -> tuple[list, list, tuple[int, int]
         o = _as_array(name, f"object_points of {vn}", o, 3)
         q = _as_array(name, f"image_points of {vn}", q, 2)
         if o.shape[0] != q.shape[0]:
-            raise InputError(f"{name}: {vn}: {o.shape[0]} board points but {q.shape[0]} image "
-                             "points")
+            raise InputError(
+                f"{name}: {vn}: {o.shape[0]} board points but {q.shape[0]} image points"
+            )
         o_list.append(o)
         q_list.append(q)
     return o_list, q_list, _image_size(name, size), names
@@ -166,15 +171,20 @@ def homography_np(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     xd = np.c_[dst, np.ones(len(dst))] @ Td.T
     x, y, u, v = xs[:, 0], xs[:, 1], xd[:, 0], xd[:, 1]
     z, o = np.zeros_like(x), np.ones_like(x)
-    A = np.concatenate([np.stack([z, z, z, -x, -y, -o, v * x, v * y, v], 1),
-                        np.stack([x, y, o, z, z, z, -u * x, -u * y, -u], 1)])
+    A = np.concatenate(
+        [
+            np.stack([z, z, z, -x, -y, -o, v * x, v * y, v], 1),
+            np.stack([x, y, o, z, z, z, -u * x, -u * y, -u], 1),
+        ]
+    )
     _, _, vt = np.linalg.svd(A, full_matrices=False)
     H = np.linalg.solve(Td, vt[-1].reshape(3, 3) @ Ts)
     return H / H[2, 2]
 
 
-def planes_parallel(objs: Sequence[np.ndarray], imgs: Sequence[np.ndarray],
-                    image_size: tuple[int, int]) -> bool:
+def planes_parallel(
+    objs: Sequence[np.ndarray], imgs: Sequence[np.ndarray], image_size: tuple[int, int]
+) -> bool:
     """Every board normal (from the homography, with f = max(w, h)) within the threshold."""
     w, h = image_size
     f0 = max(w, h)
@@ -195,9 +205,16 @@ def screen_item(problem: Any, name: str) -> PreparedItem:
 
     def out(status, message, keep=(), dropped=()):
         keep = list(keep)
-        return PreparedItem(name, status, message, size, tuple(names[i] for i in keep),
-                            tuple(objs[i] for i in keep), tuple(imgs[i] for i in keep),
-                            tuple(dropped))
+        return PreparedItem(
+            name,
+            status,
+            message,
+            size,
+            tuple(names[i] for i in keep),
+            tuple(objs[i] for i in keep),
+            tuple(imgs[i] for i in keep),
+            tuple(dropped),
+        )
 
     if not objs or all(o.shape[0] == 0 for o in objs):
         return out("empty", "no views with points")
@@ -217,12 +234,21 @@ def screen_item(problem: Any, name: str) -> PreparedItem:
             continue
         keep.append(i)
     if len(keep) < MIN_VIEWS:
-        return out("degenerate", f"{len(keep)} usable views (needs {MIN_VIEWS} with "
-                   f"{MIN_POINTS}+ points in general position)", keep, dropped)
+        return out(
+            "degenerate",
+            f"{len(keep)} usable views (needs {MIN_VIEWS} with "
+            f"{MIN_POINTS}+ points in general position)",
+            keep,
+            dropped,
+        )
     if planes_parallel([objs[i] for i in keep], [imgs[i] for i in keep], size):
-        return out("degenerate", f"all {len(keep)} board planes are parallel (normals within "
-                   f"{PARALLEL_PLANES_DEG}°): Zhang's method needs different orientations",
-                   keep, dropped)
+        return out(
+            "degenerate",
+            f"all {len(keep)} board planes are parallel (normals within "
+            f"{PARALLEL_PLANES_DEG}°): Zhang's method needs different orientations",
+            keep,
+            dropped,
+        )
     return out(None, "", keep, dropped)
 
 

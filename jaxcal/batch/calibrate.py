@@ -111,10 +111,12 @@ def calibrate_batch(
     names = [str(n) for n in names]
     if len(names) != len(problems):
         raise InputError(f"names: expected {len(problems)} names, got {len(names)}")
-    for label, v in (("max_iter", max_iter), ("round_steps", round_steps),
-                     ("chunk_size", chunk_size)):
-        if v is not None and (isinstance(v, bool) or not isinstance(v, (int, np.integer))
-                              or v < 1):
+    for label, v in (
+        ("max_iter", max_iter),
+        ("round_steps", round_steps),
+        ("chunk_size", chunk_size),
+    ):
+        if v is not None and (isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1):
             raise InputError(f"{label}: expected a positive integer, got {v!r}")
     if padding not in PADDING:
         raise InputError(f"padding: expected one of {PADDING}, got {padding!r}")
@@ -135,8 +137,15 @@ def calibrate_batch(
             tick(len(problems) - len(ok))
         if ok:
             state, rounds = _engine.run(
-                model, pad_items(ok, V, N), tie, max_iter=max_iter, round_steps=round_steps,
-                chunk_size=chunk, mesh=mesh, on_done=tick)
+                model,
+                pad_items(ok, V, N),
+                tie,
+                max_iter=max_iter,
+                round_steps=round_steps,
+                chunk_size=chunk,
+                mesh=mesh,
+                on_done=tick,
+            )
         else:
             state, rounds = _engine.State.empty(0, tie.shape[0], V, N), []
     elapsed_fit = time.perf_counter() - t_start

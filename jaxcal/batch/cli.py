@@ -4,10 +4,12 @@
 corners file (a folder stands for its ``*.json`` files and its ``*/corners.json``), calibrates
 them together with :func:`jaxcal.batch.calibrate_batch`, and writes ``OUT/<name>/calibration.json``
 (the schema of ``jaxcal calibrate``) for every item with a result, and ``OUT/summary.jsonl`` with
-one line per input: ``file``, ``name``, ``status``, ``rms_px``, ``iterations``, ``message`` and
-``calibration`` (the written file, relative to OUT, or null). It prints the status counts and the
-throughput. Exit status: 0 when every item converged, 1 when some did not (their lines say why),
-2 for a usage error (no inputs).
+one line per input: ``file``, ``name``, ``status``, ``rms_px``, ``iterations``, ``message``,
+``calibration`` (the written file, relative to OUT, or null) and, with ``--stable``,
+``certified``. ``--stable`` runs :func:`jaxcal.stability.pipeline.calibrate_stable` on every
+fitted item after the batch, one item after the other (it is not batched). The command prints
+the status counts and the throughput. Exit status: 0 when every item converged, 1 when some did
+not (their lines say why), 2 for a usage error (no inputs).
 
 Under ``jax.distributed`` (``--coordinator HOST:PORT --num-processes N --process-id I``, the same
 command on every host) the batch is sharded over every device of every process and process 0
@@ -37,26 +39,68 @@ def add_batch_arguments(p: argparse.ArgumentParser) -> None:
     from jaxcal.batch.calibrate import ROUND_STEPS
     from jaxcal.models import MODEL_NAMES
 
-    p.add_argument("inputs", nargs="+", metavar="DIR | CORNERS.json",
-                   help="corners files, or folders of them (*.json and */corners.json)")
-    p.add_argument("--model", default="opencv5", metavar="NAME",
-                   help=f"lens model for every item: {', '.join(MODEL_NAMES)} (default opencv5)")
-    p.add_argument("--fix", metavar="a,b,...",
-                   help="parameters to hold fixed (as jaxcal calibrate --fix)")
+    p.add_argument(
+        "inputs",
+        nargs="+",
+        metavar="DIR | CORNERS.json",
+        help="corners files, or folders of them (*.json and */corners.json)",
+    )
+    p.add_argument(
+        "--model",
+        default="opencv5",
+        metavar="NAME",
+        help=f"lens model for every item: {', '.join(MODEL_NAMES)} (default opencv5)",
+    )
+    p.add_argument(
+        "--fix", metavar="a,b,...", help="parameters to hold fixed (as jaxcal calibrate --fix)"
+    )
     p.add_argument("--fit-skew", action="store_true", help="fit the skew too (fixed by default)")
     p.add_argument("--max-iter", type=int, default=100, help="LM iteration cap (default 100)")
-    p.add_argument("--round-steps", type=int, default=ROUND_STEPS, metavar="K",
-                   help=f"LM steps per compaction round (default {ROUND_STEPS})")
-    p.add_argument("--no-compaction", action="store_true",
-                   help="one round of --max-iter steps (every batch waits for its slowest item)")
-    p.add_argument("--chunk-size", type=int, default=None, metavar="N",
-                   help="items per device per vmapped batch (default 16 on CPU, 1024 on a GPU)")
-    p.add_argument("--devices", choices=("one", "all"), default="one",
-                   help="shard the batch over all devices (default: the default device only)")
-    p.add_argument("--coordinator", default=None, metavar="HOST:PORT",
-                   help="jax.distributed coordinator (multi-host; implies --devices all)")
+    p.add_argument(
+        "--round-steps",
+        type=int,
+        default=ROUND_STEPS,
+        metavar="K",
+        help=f"LM steps per compaction round (default {ROUND_STEPS})",
+    )
+    p.add_argument(
+        "--no-compaction",
+        action="store_true",
+        help="one round of --max-iter steps (every batch waits for its slowest item)",
+    )
+    p.add_argument(
+        "--chunk-size",
+        type=int,
+        default=None,
+        metavar="N",
+        help="items per device per vmapped batch (default 16 on CPU, 1024 on a GPU)",
+    )
+    p.add_argument(
+        "--devices",
+        choices=("one", "all"),
+        default="one",
+        help="shard the batch over all devices (default: the default device only)",
+    )
+    p.add_argument(
+        "--coordinator",
+        default=None,
+        metavar="HOST:PORT",
+        help="jax.distributed coordinator (multi-host; implies --devices all)",
+    )
     p.add_argument("--num-processes", type=int, default=None, metavar="N")
     p.add_argument("--process-id", type=int, default=None, metavar="I")
+    p.add_argument(
+        "--stable",
+        action="store_true",
+        help="then certify each fitted item's radial distortion "
+        "(jaxcal.stability.pipeline.calibrate_stable, one item after the other)",
+    )
+    p.add_argument(
+        "--constraints",
+        default=None,
+        metavar="a,b,...",
+        help="stability constraints for --stable (default: stable)",
+    )
     p.add_argument("--out", default=None, metavar="DIR", help=f"output folder ({DEFAULT_OUT})")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -107,9 +151,50 @@ def _distributed(args: argparse.Namespace) -> bool:
         raise InputError("--coordinator needs --num-processes N and --process-id I")
     import jax
 
-    jax.distributed.initialize(args.coordinator, num_processes=args.num_processes,
-                               process_id=args.process_id)
+    jax.distributed.initialize(
+        args.coordinator, num_processes=args.num_processes, process_id=args.process_id
+    )
     return True
+
+
+def _stabilise(by_file, problems, kept, model, fix, args):
+    """``--stable``: :func:`calibrate_stable` on every fitted item, one after the other."""
+    import dataclasses
+
+    try:
+        from jaxcal.stability.pipeline import calibrate_stable
+    except ImportError as exc:
+        raise InputError(f"--stable: jaxcal.stability.pipeline is not available ({exc})") from None
+    constraints = (
+        None
+        if args.constraints is None
+        else [c.strip() for c in args.constraints.split(",") if c.strip()]
+    )
+    out, certified = dict(by_file), {}
+    for k, i in enumerate(kept):
+        item = by_file[i]
+        if item.calibration is None:
+            continue
+        cs = problems[k]
+        try:
+            cal = calibrate_stable(
+                list(cs.object_points),
+                list(cs.image_points),
+                cs.image_size,
+                model,
+                constraints=constraints,
+                view_names=cs.names,
+                fix=tuple(fix),
+                max_iter=args.max_iter,
+            )
+        except InputError as exc:
+            out[i] = dataclasses.replace(item, message=f"not certified: {exc}")
+            certified[i] = False
+            continue
+        certified[i] = bool(cal.extras.get("stability", {}).get("certified", False))
+        status = cal.status if cal.status in ("converged", "max_steps") else "non_finite"
+        out[i] = dataclasses.replace(item, calibration=cal, status=status)
+    return out, certified
 
 
 def _finite_or_none(x: float) -> float | None:
@@ -143,11 +228,21 @@ def main_batch(args: argparse.Namespace) -> int:
             unreadable[i] = str(exc)
     mesh = device_mesh() if (multi or args.devices == "all") else None
     res = calibrate_batch(
-        problems, model, names=[names[i] for i in kept], fix=tuple(names_fix),
-        max_iter=args.max_iter, round_steps=None if args.no_compaction else args.round_steps,
-        chunk_size=args.chunk_size, progress=not args.no_progress, mesh=mesh)
-    elapsed = time.perf_counter() - t0
+        problems,
+        model,
+        names=[names[i] for i in kept],
+        fix=tuple(names_fix),
+        max_iter=args.max_iter,
+        round_steps=None if args.no_compaction else args.round_steps,
+        chunk_size=args.chunk_size,
+        progress=not args.no_progress,
+        mesh=mesh,
+    )
     by_file = dict(zip(kept, res.items, strict=True))
+    certified: dict[int, bool] = {}
+    if args.stable:
+        by_file, certified = _stabilise(by_file, problems, kept, model, names_fix, args)
+    elapsed = time.perf_counter() - t0
     lines: list[dict[str, Any]] = []
     out = Path(args.out or DEFAULT_OUT)
     writer = jax.process_index() == 0
@@ -156,8 +251,13 @@ def main_batch(args: argparse.Namespace) -> int:
             for i, (f, name) in enumerate(zip(files, names, strict=True)):
                 line: dict[str, Any] = {"file": str(f), "name": name}
                 if i in unreadable:
-                    line.update(status="unreadable", rms_px=None, iterations=0,
-                                message=unreadable[i], calibration=None)
+                    line.update(
+                        status="unreadable",
+                        rms_px=None,
+                        iterations=0,
+                        message=unreadable[i],
+                        calibration=None,
+                    )
                 else:
                     item = by_file[i]
                     rel = None
@@ -165,9 +265,15 @@ def main_batch(args: argparse.Namespace) -> int:
                         rel = f"{name}/calibration.json"
                         (tmp / name).mkdir()
                         write_calibration_json(tmp / rel, item.calibration)
-                    line.update(status=item.status, rms_px=_finite_or_none(item.rms_px),
-                                iterations=item.iterations, message=item.message,
-                                calibration=rel)
+                    if args.stable:
+                        line["certified"] = certified.get(i, False)
+                    line.update(
+                        status=item.status,
+                        rms_px=_finite_or_none(item.rms_px),
+                        iterations=item.iterations,
+                        message=item.message,
+                        calibration=rel,
+                    )
                 lines.append(line)
             with open(tmp / SUMMARY, "w", encoding="utf-8") as fh:
                 for line in lines:
@@ -178,12 +284,18 @@ def main_batch(args: argparse.Namespace) -> int:
         counts[s] = counts.get(s, 0) + 1
     st = res.stats
     if writer:
-        print(f"model: {model.name}; {len(files)} inputs: "
-              + ", ".join(f"{k} {v}" for k, v in sorted(counts.items())), flush=True)
-        print(f"throughput: {len(files)} calibrations in {elapsed:.2f} s = "
-              f"{len(files) / elapsed:.1f}/s (compilation included); LM steps median "
-              f"{st['steps_median']:.0f}, max {st['steps_max']}; {len(st['rounds'])} round(s) on "
-              f"{st['devices']} device(s), {st['processes']} process(es)", flush=True)
+        print(
+            f"model: {model.name}; {len(files)} inputs: "
+            + ", ".join(f"{k} {v}" for k, v in sorted(counts.items())),
+            flush=True,
+        )
+        print(
+            f"throughput: {len(files)} calibrations in {elapsed:.2f} s = "
+            f"{len(files) / elapsed:.1f}/s (compilation included); LM steps median "
+            f"{st['steps_median']:.0f}, max {st['steps_max']}; {len(st['rounds'])} round(s) on "
+            f"{st['devices']} device(s), {st['processes']} process(es)",
+            flush=True,
+        )
         print(f"files: {out / SUMMARY} and {out}/<name>/calibration.json", flush=True)
         bad = [ln for ln in lines if ln["status"] != "converged"]
         for ln in bad[:10]:

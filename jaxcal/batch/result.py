@@ -117,8 +117,9 @@ def _covariance(S: np.ndarray, tie: np.ndarray, sigma2: float) -> np.ndarray:
     return cov
 
 
-def calibration_of(model: LensModel, item: PreparedItem, st: State, k: int, rvecs: np.ndarray,
-                   tie: np.ndarray) -> Calibration:
+def calibration_of(
+    model: LensModel, item: PreparedItem, st: State, k: int, rvecs: np.ndarray, tie: np.ndarray
+) -> Calibration:
     """The :class:`Calibration` of fitted row ``k``, computed as :func:`jaxcal.calib.calibrate`
     does (RMS over the used points, σ² = Σ|e|² / (2N − P_free − 6V), covariance σ²·S⁻¹ from the
     undamped reduced normal matrix at the solution)."""
@@ -146,17 +147,37 @@ def calibration_of(model: LensModel, item: PreparedItem, st: State, k: int, rvec
     theta = st.theta[k]
     camera = Camera(jnp.asarray(theta[:5]), jnp.asarray(theta[5:]), model)
     return Calibration(
-        model=model, image_size=item.image_size, camera=camera, rms_px=rms,
-        per_view_rms_px=per_view, view_names=item.view_names, rvecs=rvecs[k, :V],
-        tvecs=st.t[k, :V].copy(), param_names=parameter_names(model), std_dev=std,
-        covariance=cov, residuals_px=r, mask=use, rejected=(), status=status,
-        iterations=int(st.iterations[k]), n_points=n_pts, extras=extras,
+        model=model,
+        image_size=item.image_size,
+        camera=camera,
+        rms_px=rms,
+        per_view_rms_px=per_view,
+        view_names=item.view_names,
+        rvecs=rvecs[k, :V],
+        tvecs=st.t[k, :V].copy(),
+        param_names=parameter_names(model),
+        std_dev=std,
+        covariance=cov,
+        residuals_px=r,
+        mask=use,
+        rejected=(),
+        status=status,
+        iterations=int(st.iterations[k]),
+        n_points=n_pts,
+        extras=extras,
     )
 
 
-def assemble(model: LensModel, prepared: Sequence[PreparedItem], fitted: np.ndarray, st: State,
-             tie: np.ndarray, stats: dict[str, Any]) -> BatchResult:
-    """Items in input order: screened ones with their status, fitted rows ``fitted[k]`` of ``st``."""
+def assemble(
+    model: LensModel,
+    prepared: Sequence[PreparedItem],
+    fitted: np.ndarray,
+    st: State,
+    tie: np.ndarray,
+    stats: dict[str, Any],
+) -> BatchResult:
+    """Items in input order: screened ones with their status, fitted ones from row ``k`` of
+    ``st`` where ``fitted[k]`` is their input index."""
     rvecs = np.asarray(so3.log(jnp.asarray(st.R))) if len(fitted) else np.zeros((0, 0, 3))
     row = {int(i): k for k, i in enumerate(fitted)}
     items = []
@@ -181,6 +202,7 @@ def assemble(model: LensModel, prepared: Sequence[PreparedItem], fitted: np.ndar
             message = f"not converged in {int(st.iterations[k])} iterations"
         elif status == "stalled":
             message = "no step lowered the cost (damping exhausted)"
-        items.append(BatchItem(p.name, status, message, cal, int(st.iterations[k]),
-                               int(st.rounds[k])))
+        items.append(
+            BatchItem(p.name, status, message, cal, int(st.iterations[k]), int(st.rounds[k]))
+        )
     return BatchResult(model, tuple(items), stats)

@@ -200,7 +200,7 @@ def calibrate_stable(
     view_names: Sequence[str] | None = None,
     fix: Sequence[str] = ("skew",),
     al_options: ALOptions = ALOptions(),
-    lm_options: calib_lm.LMOptions = calib_lm.LMOptions(max_iter=100),
+    lm_options: calib_lm.LMOptions = calib_lm.LMOptions(max_iter=200),
     **calibrate_kwargs,
 ) -> Calibration:
     """Calibrate with a radial distortion certified stable on the whole image (or ``[0, r_max]``).
@@ -232,7 +232,11 @@ def calibrate_stable(
       ``min_margin``, ``covers_image``, ``corner_radius``, ``unconstrained_rms_px``,
       ``unconstrained_certified``, ``unconstrained_roots``, ``method``
       (``"unconstrained already stable"``, ``"warm start + AL refinement"`` or
-      ``"warm start only"``), ``fallback_reason``, ``refinement`` and ``time_s``.
+      ``"warm start only"``), ``fallback_reason``, ``warning`` (a pinhole interval past 80°
+      off axis), ``refinement`` (rounds, violation, iterations), ``warm_start`` and ``time_s``.
+      ``std_dev``/``covariance``: Gauss–Newton at the final parameters, the shape constraints
+      ignored (exact where none is active; an overstatement of the coefficients' uncertainty
+      where one is); in ``warm start only`` the coefficients are fixed (0).
 
     Raises:
       InputError: unsupported model, both ``r_max`` and ``fov_deg``, a field of view a pinhole
@@ -332,7 +336,9 @@ def calibrate_stable(
                             corners=corners)
         t_ref += time.perf_counter() - t_ref0
         covers, corner_r = _coverage(model, ref.theta, size, r_bar)
-        good = ref.certified and ref.status != "non_finite" and (corners is None or covers)
+        # a refinement that ends above its start has failed, whatever its certificate
+        good = (ref.certified and ref.status != "non_finite" and (corners is None or covers)
+                and ref.reprojection_cost <= ref.start_cost)
         rms = _rms(ref, use)
         rounds.append({"r_max": float(r_bar), "rms_px": rms, "certified": bool(good),
                        "corner_radius": corner_r, "status": ref.status})

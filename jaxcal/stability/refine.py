@@ -53,19 +53,34 @@ from jax import Array
 from jaxcal._errors import InputError
 from jaxcal.calib import core, lm
 from jaxcal.models import LensModel, RationalRadial
-from jaxcal.stability import _clarabel
-from jaxcal.stability.constraints import constraint_polynomial, expand
-from jaxcal.stability.diagnose import Diagnosis, diagnose
-from jaxcal.stability.families import (
-    RadialFamily,
-    radial_family,
-    radial_indices,
-    variable_polynomials,
+from jaxcal.stability._forms import (
+    ConstraintForms,
+    _gram_layout,
+    constraint_forms,
+    interior_gram,
+    strictly_inside,
 )
-from jaxcal.stability.gram import markov_lukacs, smat, svec, svec_size
+from jaxcal.stability.diagnose import Diagnosis, diagnose
+from jaxcal.stability.families import radial_family, radial_indices
+from jaxcal.stability.gram import smat, svec_size
 
-FORM_CHECK_TOL = 1e-9  # quadratic form vs catalogue at a random point (relative)
-GRAM_FLOOR = 1e-9  # eigenvalue floor of a start Gram matrix (relative): strictly inside
+__all__ = [
+    "ALOptions",
+    "ALResult",
+    "ConstraintArrays",
+    "ConstraintForms",
+    "StableRefinement",
+    "al_refine_arrays",
+    "constraint_forms",
+    "interior_gram",
+    "jitted_refine",
+    "jitted_refine_batch",
+    "model_degrees",
+    "prepare_start",
+    "refine_stable",
+    "strictly_inside",
+]
+
 
 # status codes of the refinement
 REFINE_CONVERGED = 0  # |violation|∞ ≤ tol
@@ -76,254 +91,6 @@ REFINE_STATUS_NAMES = {
     REFINE_MAX_OUTER: "max_outer",
     REFINE_NON_FINITE: "non_finite",
 }
-
-
-# --------------------------------------------------------------------------- host: the forms
-
-
-@dataclasses.dataclass(frozen=True)
-class ConstraintForms:
-    """All constraints of a fit as ``v(k, G) = e + E k + ½ kᵀHk − ML·svec(G)`` (host side).
-
-    Attributes:
-      family: the radial family; names: constraints requested (catalogue names).
-      blocks: names of the non-trivial constraints, one per block.
-      sides: per block, the sides ``(side_S, side_T)`` of its Gram matrices (0: no T).
-      rows: per block, the number of coefficients ``d + 1`` of its reduced polynomial.
-      mu: per block, the forced-root order divided out.
-      scale: (B,) per block, the normalisation ``s`` (``P(t̄x) = (t̄x)^μ s ĥ(x)``).
-      e: (C,) constant part, margin subtracted from each block's constant coefficient.
-      E: (C, n + m) linear part in the radial coefficients ``k``.
-      H: (C, n + m, n + m) symmetric quadratic part (0 for affine constraints).
-      ML: (C, n_svec) block-diagonal Markov–Lukács matrix on ``[0, 1]``.
-      x_max: interval end in the radial argument; t_max = x_max^power.
-      margin: the margin of each normalised reduced polynomial.
-      dropped: constraints that hold for every ``k`` (constant above the margin).
-    """
-
-    family: RadialFamily
-    names: tuple[str, ...]
-    blocks: tuple[str, ...]
-    sides: tuple[tuple[int, int], ...]
-    rows: tuple[int, ...]
-    mu: tuple[int, ...]
-    scale: np.ndarray
-    e: np.ndarray
-    E: np.ndarray
-    H: np.ndarray
-    ML: np.ndarray
-    x_max: float
-    t_max: float
-    margin: float
-    dropped: tuple[str, ...]
-
-    @property
-    def n_svec(self) -> int:
-        return self.ML.shape[1]
-
-    def values(self, k) -> np.ndarray:
-        """``c(k) = e + E k + ½ kᵀ H k`` (C,), numpy."""
-        k = np.asarray(k, float)
-        return self.e + self.E @ k + 0.5 * np.einsum("cij,i,j->c", self.H, k, k)
-
-
-def _probe_quadratic(fn, nk: int):
-    """``(e, E, H)`` of a vector function that is a polynomial of degree ≤ 2 in ``k``."""
-    zero = np.zeros(nk)
-    f0 = fn(zero)
-    E = np.zeros((f0.size, nk))
-    H = np.zeros((f0.size, nk, nk))
-    plus, minus = [], []
-    for i in range(nk):
-        u = np.zeros(nk)
-        u[i] = 1.0
-        fp, fm = fn(u), fn(-u)
-        plus.append(fp)
-        E[:, i] = 0.5 * (fp - fm)
-        H[:, i, i] = fp + fm - 2.0 * f0
-        minus.append(fm)
-    for i in range(nk):
-        for j in range(i + 1, nk):
-            u = np.zeros(nk)
-            u[i] = u[j] = 1.0
-            fij = fn(u)
-            # f(ei + ej) = f0 + Ei + Ej + ½(Hii + Hjj) + Hij
-            hij = fij - f0 - E[:, i] - E[:, j] - 0.5 * (H[:, i, i] + H[:, j, j])
-            H[:, i, j] = H[:, j, i] = hij
-    return f0, E, H
-
-
-def constraint_forms(
-    family: RadialFamily,
-    constraints: str | Sequence[str] | None,
-    x_max: float,
-    *,
-    margin: float = 1e-6,
-    k_ref=None,
-) -> ConstraintForms:
-    """The constraints of ``family`` on ``[0, x_max]`` as quadratic forms + Markov–Lukács maps.
-
-    Args:
-      family: radial family (:func:`jaxcal.stability.radial_family`).
-      constraints: catalogue names or aliases (None: ``stable``).
-      x_max: interval end in the radial argument (r; θ for fisheye), > 0.
-      margin: each normalised reduced polynomial must stay ≥ margin on ``[0, 1]``.
-      k_ref: (n + m,) radial coefficients used to normalise each block (its reduced polynomial
-        at ``k_ref`` has largest coefficient ≤ 1); default 0.
-
-    Raises:
-      InputError: a constraint that no coefficients can satisfy, or a bad ``x_max``.
-    """
-    x_max = float(x_max)
-    if not (np.isfinite(x_max) and x_max > 0):
-        raise InputError(f"x_max must be positive and finite, got {x_max!r}")
-    names = expand(constraints)
-    nk = family.n_radial
-    t_max = x_max**family.power
-    k_ref = np.zeros(nk) if k_ref is None else np.asarray(k_ref, float)
-    rng = np.random.default_rng(0)
-    k_test = rng.normal(size=nk) * 0.3
-    blocks, sides, rows, mus, scales = [], [], [], [], []
-    es, Es, Hs, MLs, dropped = [], [], [], [], []
-    for name in names:
-        length = 1 + 2 * (family.n + family.m) + 2
-
-        def P(k, name=name, length=length):
-            F, G = variable_polynomials(family, k)
-            p = constraint_polynomial(name, F, G, family.power)
-            out = np.zeros(length)
-            out[: p.size] = p
-            return out
-
-        e, E, H = _probe_quadratic(P, nk)
-        ref = P(k_test)
-        got = e + E @ k_test + 0.5 * np.einsum("cij,i,j->c", H, k_test, k_test)
-        if np.max(np.abs(got - ref)) > FORM_CHECK_TOL * max(1.0, np.max(np.abs(ref))):
-            raise AssertionError(f"constraint {name!r} is not quadratic in the coefficients")
-        nz = np.flatnonzero((e != 0) | np.any(E != 0, axis=1) | np.any(H != 0, axis=(1, 2)))
-        if nz.size == 0:
-            raise InputError(f"constraint {name!r} is identically zero for {family.name}")
-        mu, top = int(nz[0]), int(nz[-1])
-        sc = t_max ** np.arange(0, top - mu + 1, dtype=float)
-        e, E, H = e[mu : top + 1] * sc, E[mu : top + 1] * sc[:, None], H[mu : top + 1] * sc[
-            :, None, None
-        ]
-        if not np.any(E) and not np.any(H):  # the same polynomial for every k
-            if np.all(e[1:] == 0) and e[0] > margin * max(abs(e[0]), 1.0):
-                dropped.append(name)
-                continue
-            raise InputError(f"constraint {name!r} cannot hold for any coefficients")
-        h_ref = e + E @ k_ref + 0.5 * np.einsum("cij,i,j->c", H, k_ref, k_ref)
-        s = float(max(np.max(np.abs(h_ref)), np.max(np.abs(e)), 1e-300))
-        e, E, H = e / s, E / s, H / s
-        e = e.copy()
-        e[0] -= margin
-        d = top - mu
-        ml = markov_lukacs(d, 0.0, 1.0)
-        blocks.append(name)
-        sides.append(tuple(int(v) for v in ml.sizes))
-        rows.append(d + 1)
-        mus.append(mu)
-        scales.append(s)
-        es.append(e)
-        Es.append(E)
-        Hs.append(H)
-        MLs.append(ml.matrix)
-    if not blocks:
-        C, ns = 0, 0
-        ML = np.zeros((0, 0))
-    else:
-        C = sum(rows)
-        ns = sum(m.shape[1] for m in MLs)
-        ML = np.zeros((C, ns))
-        r0 = c0 = 0
-        for m in MLs:
-            ML[r0 : r0 + m.shape[0], c0 : c0 + m.shape[1]] = m
-            r0 += m.shape[0]
-            c0 += m.shape[1]
-    return ConstraintForms(
-        family=family,
-        names=names,
-        blocks=tuple(blocks),
-        sides=tuple(sides),
-        rows=tuple(rows),
-        mu=tuple(mus),
-        scale=np.array(scales),
-        e=np.concatenate(es) if es else np.zeros(0),
-        E=np.concatenate(Es) if Es else np.zeros((0, nk)),
-        H=np.concatenate(Hs) if Hs else np.zeros((0, nk, nk)),
-        ML=ML,
-        x_max=x_max,
-        t_max=float(t_max),
-        margin=float(margin),
-        dropped=tuple(dropped),
-    )
-
-
-def _gram_layout(sides: tuple[tuple[int, int], ...]) -> tuple[int, ...]:
-    """Sides of every Gram matrix in svec order (S then T of each block; T omitted when 0)."""
-    out = []
-    for s, t in sides:
-        out.append(s)
-        if t:
-            out.append(t)
-    return tuple(out)
-
-
-def interior_gram(forms: ConstraintForms, k) -> tuple[np.ndarray, float]:
-    """The most interior Gram matrices representing ``c(k)``: per block,
-    ``max τ`` s.t. ``ML·svec(G) = c(k)``, ``G − τI ⪰ 0`` (Clarabel).
-
-    Returns:
-      ``(gram, tau_min)``: (n_svec,) the stacked svecs, and the smallest ``τ`` over blocks
-      (> 0: ``k`` satisfies every constraint strictly; ≤ 0 or ``nan``: it does not).
-    """
-    c = forms.values(k)
-    out = np.zeros(forms.n_svec)
-    tau_min = np.inf
-    r0 = c0 = 0
-    for sides, nr in zip(forms.sides, forms.rows, strict=True):
-        lay = _gram_layout((sides,))
-        ng = sum(svec_size(s) for s in lay)
-        M = forms.ML[r0 : r0 + nr, c0 : c0 + ng]
-        eye = np.concatenate([svec(np.eye(s)) for s in lay])
-        nx = 2 * ng + 1
-        A = np.zeros((nr + ng, nx))
-        A[:nr, :ng] = M
-        A[nr:, :ng] = np.eye(ng)
-        A[nr:, ng : 2 * ng] = -np.eye(ng)
-        A[nr:, 2 * ng] = -eye
-        b = np.concatenate([c[r0 : r0 + nr], np.zeros(ng)])
-        q = np.zeros(nx)
-        q[2 * ng] = -1.0
-        psd, off = [], ng
-        for s in lay:
-            psd.append((off, s))
-            off += svec_size(s)
-        sol = _clarabel.solve(None, q, A, b, psd)
-        if sol.solved:
-            out[c0 : c0 + ng] = sol.x[:ng]
-            tau_min = min(tau_min, float(sol.x[2 * ng]))
-        else:
-            tau_min = np.nan
-        r0 += nr
-        c0 += ng
-    return out, float(tau_min)
-
-
-def strictly_inside(forms: ConstraintForms, gram, floor: float = GRAM_FLOOR) -> np.ndarray:
-    """Stacked Gram svecs moved strictly inside the PSD cone: each matrix's eigenvalues are
-    floored at ``floor`` × max(1, its largest |eigenvalue|) (a start for the barrier)."""
-    gram = np.asarray(gram, float)
-    out, off = [], 0
-    for s in _gram_layout(forms.sides):
-        ln = svec_size(s)
-        G = smat(gram[off : off + ln])
-        w, V = np.linalg.eigh(0.5 * (G + G.T))
-        w = np.maximum(w, floor * max(1.0, float(np.max(np.abs(w)))))
-        out.append(svec((V * w) @ V.T))
-        off += ln
-    return np.concatenate(out) if out else np.zeros(0)
 
 
 # --------------------------------------------------------------------------- traced part
@@ -366,9 +133,9 @@ class ALOptions(NamedTuple):
     grow: float = 10.0
     shrink: float = 0.25
     rho_max: float = 1e16
-    mu0: float = 1e-1
+    mu0: float = 1e-2
     mu_min: float = 1e-12
-    mu_decay: float = 0.2
+    mu_decay: float = 0.3
 
 
 class ALResult(NamedTuple):
@@ -385,6 +152,7 @@ class ALResult(NamedTuple):
     status: Array
     reduced: Array  # (5 + n_coeffs,)² undamped Schur complement of the reprojection cost alone
     residuals: Array  # (V, M) per-view reprojection residuals (weighted), px
+    start_cost: Array  # ½ Σ r² at theta0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -539,7 +307,8 @@ def al_refine_arrays(
         jnp.where(out["viol"] <= opts["tol"], REFINE_CONVERGED, REFINE_MAX_OUTER),
     )
     return ALResult(out["theta"], out["R"], out["t"], cost, out["viol"], out["lam"], out["rho"],
-                    out["mu"], out["it"], out["lm_it"], status, S, resid)
+                    out["mu"], out["it"], out["lm_it"], status, S, resid,
+                    0.5 * jnp.sum(r0 * r0))
 
 
 @functools.cache
@@ -589,6 +358,7 @@ class StableRefinement:
       reduced: (5 + n_coeffs,)² undamped reduced normal matrix of the reprojection cost (poses
         eliminated; fixed directions = identity) at the result, for covariances.
       residuals: (V, N, 2) reprojection residuals ``projected − observed`` (weighted), px.
+      start_cost: ½ Σ |e|² at the start (px²).
     """
 
     theta: np.ndarray
@@ -608,6 +378,7 @@ class StableRefinement:
     mu: float
     reduced: np.ndarray
     residuals: np.ndarray
+    start_cost: float
 
 
 def model_degrees(model: LensModel) -> tuple[int | None, int | None]:
@@ -660,7 +431,7 @@ def refine_stable(
     constraints: str | Sequence[str] | None = None,
     *,
     margin: float = 1e-7,
-    lm_options: lm.LMOptions = lm.LMOptions(max_iter=100),
+    lm_options: lm.LMOptions = lm.LMOptions(max_iter=200),
     al_options: ALOptions = ALOptions(),
     rho_scale: float = 1.0,
     corners=None,
@@ -737,4 +508,5 @@ def refine_stable(
         mu=float(out.mu),
         reduced=np.asarray(out.reduced),
         residuals=np.asarray(out.residuals).reshape(np.shape(image_points)),
+        start_cost=float(out.start_cost),
     )
