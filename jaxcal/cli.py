@@ -267,6 +267,19 @@ def print_summary(cal, corner_set, out: Path, report, detected: bool) -> None:
     _print("distortion:" + ("" if model.n_coeffs else " none"))
     for n, v in zip(model.coeff_names, np.asarray(cal.dist_coeffs), strict=True):
         _print(f"  {n:>6} = {v: .8g} ± {std.get(n, float('nan')):.3g}")
+    stab = cal.extras.get("stability")
+    if stab:
+        _print(
+            f"stability: {'certified' if stab.get('certified') else 'NOT certified'} on "
+            f"[0, {stab.get('r_max', float('nan')):.4g}] ({', '.join(stab.get('constraints', []))}); "
+            f"{stab.get('method')}; unconstrained RMS {stab.get('unconstrained_rms_px', float('nan')):.6f} px"
+        )
+    unc = cal.extras.get("projection_uncertainty_px")
+    if unc:
+        _print(
+            f"projection uncertainty (1σ, px): centre {unc['centre']:.3g}, "
+            f"corners {', '.join(f'{c:.3g}' for c in unc['corners'])}"
+        )
     _print("per-view RMS (px):")
     width = max(len(n) for n in cal.view_names)
     for n, v in zip(cal.view_names, cal.per_view_rms_px, strict=True):

@@ -30,7 +30,7 @@ class Calibration:
       std_dev: (P,) standard deviations of those parameters (0 for fixed ones), as OpenCV's
         ``stdDeviationsIntrinsics`` (σ² = Σ|e|² / (2N − P_free)).
       covariance: (P, P) their covariance.
-      residuals_px: (V, N, 2) reprojection residuals (observed − projected), 0 where masked.
+      residuals_px: (V, N, 2) reprojection residuals (projected − observed), 0 where masked.
       mask: (V, N) bool, points used in the final fit.
       rejected: list of (view name, point index) rejected as outliers.
       status: ``"converged"``, ``"max_steps"`` or ``"failed: ..."``.

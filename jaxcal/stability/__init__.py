@@ -8,8 +8,12 @@
 - :mod:`~jaxcal.stability.diagnose`: the independent certificate (exact Sturm root counts).
 - :mod:`~jaxcal.stability.radius`: choosing ``r̄`` (image corners, field of view).
 - :mod:`~jaxcal.stability.warm_start`: the Clarabel QP with PSD cones.
+- :mod:`~jaxcal.stability.refine`: the constrained refinement (augmented Lagrangian over the Gram
+  entries, inverse barrier, LM inner solves; jitted).
+- :mod:`~jaxcal.stability.pipeline`: :func:`calibrate_stable`, the whole pipeline.
 
-Host-side (numpy, Clarabel, exact rationals); nothing here is traced.
+The certificate, the warm start and the r̄ choice are host-side (numpy, Clarabel, exact
+rationals); the refinement is traced.
 """
 
 from jaxcal.stability.constraints import (
@@ -84,3 +88,8 @@ __all__ = [
     "warm_start",
     "warm_start_covering_image",
 ]
+
+from jaxcal.stability.pipeline import calibrate_stable  # noqa: E402
+from jaxcal.stability.refine import ALOptions, refine_stable  # noqa: E402
+
+__all__ += ["ALOptions", "calibrate_stable", "refine_stable"]
