@@ -13,7 +13,7 @@ import numpy as np
 from jaxcal.batch._engine import State
 from jaxcal.batch._prepare import PreparedItem
 from jaxcal.calib import lm
-from jaxcal.calib.calibrate import parameter_names
+from jaxcal.calib.calibrate import covariance_from_reduced, fit_statistics, parameter_names
 from jaxcal.calib.result import Calibration
 from jaxcal.geometry import so3
 from jaxcal.models import Camera, LensModel
@@ -106,17 +106,6 @@ class BatchResult:
         return dict(Counter(self.statuses))
 
 
-def _covariance(S: np.ndarray, tie: np.ndarray, sigma2: float) -> np.ndarray:
-    try:
-        cov = sigma2 * tie @ np.linalg.inv(S) @ tie.T
-    except np.linalg.LinAlgError:
-        return np.full(S.shape, np.nan)
-    fixed = ~np.any(tie != 0, axis=1)
-    cov[fixed] = 0.0
-    cov[:, fixed] = 0.0
-    return cov
-
-
 def calibration_of(
     model: LensModel, item: PreparedItem, st: State, k: int, rvecs: np.ndarray, tie: np.ndarray
 ) -> Calibration:
@@ -128,15 +117,9 @@ def calibration_of(
     for v, o in enumerate(item.object_points):
         use[v, : o.shape[0]] = True
     r = np.where(use[..., None], st.residuals[k, :V, :N], 0.0)
-    free = np.any(tie != 0, axis=0)
+    rms, per_view, sigma2 = fit_statistics(r, use, tie)
     n_pts = int(use.sum())
-    sq = np.sum(r**2, axis=-1) * use
-    ssr = float(sq.sum())
-    rms = float(np.sqrt(ssr / n_pts))
-    per_view = np.sqrt(sq.sum(axis=1) / np.maximum(use.sum(axis=1), 1))
-    dof = 2 * n_pts - int(free.sum()) - 6 * V
-    sigma2 = ssr / max(dof, 1)
-    cov = _covariance(st.reduced[k], tie, sigma2)
+    cov = covariance_from_reduced(np.asarray(st.reduced[k]), tie, sigma2)
     std = np.sqrt(np.maximum(np.diag(cov), 0.0))
     status = lm.STATUS_NAMES.get(int(st.status[k]), "failed")
     if not np.isfinite(rms):

@@ -284,12 +284,14 @@ def _pad_to_bucket(obs: Observations) -> Observations:
 _log_jit = jax.jit(so3.log)
 
 
-def _result(model, image_size, names, res, r, tie, use, rejected, iters, elapsed):
-    # covariance from the (weighted) normal matrix of the last solve: for a robust loss this is
-    # the usual IRLS approximation
-    S = np.asarray(res.reduced)
-    tie_np = np.asarray(tie)
-    free = np.any(tie_np != 0, axis=0)
+def fit_statistics(
+    r: np.ndarray, use: np.ndarray, tie: np.ndarray
+) -> tuple[float, np.ndarray, float]:
+    """RMS (px), per-view RMS (V,) and σ² of residuals ``r`` (V, N, 2) over the used points.
+
+    ``σ² = Σ|e|² / (2N − P_free − 6V)``, as OpenCV's ``stdDeviationsIntrinsics`` uses.
+    """
+    free = np.any(tie != 0, axis=0)
     n_pts = int(use.sum())
     sq = np.sum(r**2, axis=-1) * use
     ssr = float(sq.sum())
@@ -297,16 +299,32 @@ def _result(model, image_size, names, res, r, tie, use, rejected, iters, elapsed
     per_view = np.sqrt(sq.sum(axis=1) / np.maximum(use.sum(axis=1), 1))
     n_views = int(np.sum(use.any(axis=1)))
     dof = 2 * n_pts - int(free.sum()) - 6 * n_views
-    sigma2 = ssr / max(dof, 1)
-    status_code = int(res.status)
-    status = lm.STATUS_NAMES.get(status_code, "failed")
+    return rms, per_view, ssr / max(dof, 1)
+
+
+def covariance_from_reduced(S: np.ndarray, tie: np.ndarray, sigma2: float) -> np.ndarray:
+    """Covariance ``σ²·tie·S⁻¹·tieᵀ`` of the shared parameters from the undamped reduced normal
+    matrix ``S`` (poses eliminated); fixed parameters get zero rows and columns, a singular
+    ``S`` gives NaN."""
     try:
-        cov_z = np.linalg.inv(S)
-        cov = sigma2 * tie_np @ cov_z @ tie_np.T
-        cov[~np.any(tie_np != 0, axis=1)] = 0.0
-        cov[:, ~np.any(tie_np != 0, axis=1)] = 0.0
+        cov = sigma2 * tie @ np.linalg.inv(S) @ tie.T
     except np.linalg.LinAlgError:
-        cov = np.full((len(free), len(free)), np.nan)
+        return np.full(S.shape, np.nan)
+    fixed = ~np.any(tie != 0, axis=1)
+    cov[fixed] = 0.0
+    cov[:, fixed] = 0.0
+    return cov
+
+
+def _result(model, image_size, names, res, r, tie, use, rejected, iters, elapsed):
+    # covariance from the (weighted) normal matrix of the last solve: for a robust loss this is
+    # the usual IRLS approximation
+    tie_np = np.asarray(tie)
+    rms, per_view, sigma2 = fit_statistics(r, use, tie_np)
+    n_pts = int(use.sum())
+    status = lm.STATUS_NAMES.get(int(res.status), "failed")
+    cov = covariance_from_reduced(np.asarray(res.reduced), tie_np, sigma2)
+    if np.all(np.isnan(cov)):
         warnings.warn(
             "covariance: the normal matrix is singular (unobservable parameters)",
             JaxcalWarning,

@@ -35,6 +35,7 @@ import numpy as np
 from jaxcal._errors import InputError
 from jaxcal.calib import Calibration, calibrate, make_observations, tie_matrix
 from jaxcal.calib import lm as calib_lm
+from jaxcal.calib.calibrate import covariance_from_reduced, fit_statistics
 from jaxcal.geometry import so3
 from jaxcal.models import Camera, LensModel, OpenCV, model_from_name
 from jaxcal.stability.constraints import expand
@@ -117,23 +118,8 @@ def _calibration_from(
     """
     V, N = use.shape
     r = ref.residuals[:V, :N]
-    S = ref.reduced
-    free = np.any(tie != 0, axis=0)
-    n_pts = int(use.sum())
-    sq = np.sum(r**2, axis=-1) * use
-    ssr = float(sq.sum())
-    rms = float(np.sqrt(ssr / n_pts))
-    per_view = np.sqrt(sq.sum(axis=1) / np.maximum(use.sum(axis=1), 1))
-    n_views = int(np.sum(use.any(axis=1)))
-    dof = 2 * n_pts - int(free.sum()) - 6 * n_views
-    sigma2 = ssr / max(dof, 1)
-    try:
-        cov = sigma2 * tie @ np.linalg.inv(S) @ tie.T
-        fixed = ~np.any(tie != 0, axis=1)
-        cov[fixed] = 0.0
-        cov[:, fixed] = 0.0
-    except np.linalg.LinAlgError:
-        cov = np.full((len(free), len(free)), np.nan)
+    rms, per_view, sigma2 = fit_statistics(r, use, tie)
+    cov = covariance_from_reduced(np.asarray(ref.reduced), tie, sigma2)
     std = np.sqrt(np.maximum(np.diag(cov), 0.0))
     camera = Camera(jnp.asarray(theta[:5]), jnp.asarray(theta[5:]), model)
     return dataclasses.replace(
