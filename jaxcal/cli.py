@@ -9,10 +9,8 @@ Subcommands:
   the RMS, K, distortion, per-view RMS and where the files are.
 - ``jaxcal demo [--out DIR]`` does the same on the bundled OpenCV sample
   ``data/opencv_left_chessboard/corners.json``.
-- ``jaxcal diagnose CALIBRATION [--r-max R] [--constraints ...]`` certifies the fitted radial
-  distortion with :func:`jaxcal.stability.diagnose` over the image (exit status 0 certified,
-  1 not); a ``jaxcal.stability.cli`` with ``add_diagnose_arguments``/``main_diagnose`` replaces
-  it when present.
+- ``jaxcal diagnose`` (``jaxcal.stability.cli``) certifies a fitted radial distortion (exit
+  status 0 certified, 1 not).
 - ``jaxcal handeye`` appears when ``jaxcal.handeye.cli`` provides ``add_handeye_arguments`` and
   ``main_handeye``.
 
@@ -339,98 +337,6 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return _calibrate_and_report(corner_set, args, Path(args.out or DEMO_OUT), False)
 
 
-# ----------------------------------------------------------------------------- diagnose
-
-
-def add_diagnose_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument(
-        "calibration",
-        metavar="CALIBRATION",
-        help="calibration.json, or an OpenCV YAML file (camera_matrix, "
-        "distortion_coefficients, image_width, image_height)",
-    )
-    p.add_argument(
-        "--r-max",
-        type=float,
-        default=None,
-        metavar="R",
-        help="end of the radial interval in the model's argument (default: the "
-        "radius of the image corners)",
-    )
-    p.add_argument(
-        "--constraints",
-        default=None,
-        metavar="a,b,...",
-        help="constraints or aliases of jaxcal.stability (default: stable = "
-        "no_pole, positive, injective)",
-    )
-    p.add_argument("--margin", type=float, default=0.0, help="required margin (default 0)")
-    p.add_argument("--json", default=None, metavar="PATH", help="write the diagnosis as JSON")
-
-
-def _camera_fields(path: str):
-    """(model, coefficients, K, image size) of a calibration.json or an OpenCV YAML file."""
-    from jaxcal.io import read_calibration_json, read_opencv_yaml
-
-    if path.lower().endswith((".yaml", ".yml")):
-        fields, camera = read_opencv_yaml(path)
-        if camera is None:
-            raise InputError(f"{path}: no camera_matrix")
-        try:
-            size = (int(fields["image_width"]), int(fields["image_height"]))
-        except (KeyError, TypeError, ValueError):
-            raise InputError(f"{path}: needs integer image_width and image_height") from None
-    else:
-        data, camera = read_calibration_json(path)
-        size = tuple(int(v) for v in data["image_size"])
-    return camera.model, np.asarray(camera.coeffs), np.asarray(camera.K), size
-
-
-def cmd_diagnose(args: argparse.Namespace) -> int:
-    """Certify the fitted radial distortion (jaxcal.stability) over the image or [0, R]."""
-    from jaxcal.io._json import dumps, to_json_value
-    from jaxcal.stability import diagnose, radius_from_image
-
-    model, coeffs, K, size = _camera_fields(args.calibration)
-    n = getattr(model, "num_degree", None)
-    m = getattr(model, "den_degree", None)
-    constraints = (
-        None
-        if args.constraints is None
-        else [c.strip() for c in args.constraints.split(",") if c.strip()]
-    )
-    _print(f"model: {model.name} ({' '.join(model.coeff_names) or 'no distortion'})")
-    if args.r_max is None:
-        radius = radius_from_image(model.name, coeffs, K, size, n=n, m=m)
-        _print(f"interval: {radius.message}")
-        if not radius.reached:
-            _print("verdict: NOT certified: the model cannot undistort the whole image")
-            return EXIT_FAILED
-        r_max = radius.r_max
-    else:
-        r_max = args.r_max
-    d = diagnose(model.name, coeffs, r_max, constraints, n=n, m=m, margin=args.margin)
-    _print(f"checked on {d.argument} in [0, {d.r_max:.6g}]:")
-    for c in d.checks:
-        roots = ", ".join(f"{v:.6g}" for v in c.roots) or "none"
-        _print(
-            f"  {c.name:<12} {'ok ' if c.satisfied else 'FAIL'}  min {c.min_reduced:.4g} "
-            f"at {c.argmin_reduced:.4g}; roots in range: {roots}"
-        )
-    for label, v in (
-        ("first pole", d.first_pole),
-        ("first zero", d.first_zero),
-        ("fold-over", d.fold_over),
-    ):
-        if v is not None:
-            _print(f"  {label} at {d.argument} = {v:.6g}")
-    if args.json:
-        Path(args.json).write_text(dumps(to_json_value(d.to_dict())) + "\n", encoding="utf-8")
-        _print(f"wrote {args.json}")
-    _print(f"verdict: {'certified stable' if d.stable else 'NOT certified'} on [0, {d.r_max:.6g}]")
-    return EXIT_OK if d.stable else EXIT_FAILED
-
-
 # ----------------------------------------------------------------------------- parser
 
 
@@ -454,13 +360,6 @@ def _optional_subcommands() -> list[tuple[str, str, Callable | None, Callable, s
     return found
 
 
-def _have_stability() -> bool:
-    try:
-        return importlib.util.find_spec("jaxcal.stability.diagnose") is not None
-    except (ImportError, ValueError):
-        return False
-
-
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="jaxcal", description="Camera calibration in JAX (float64)."
@@ -482,15 +381,6 @@ def build_parser() -> argparse.ArgumentParser:
     add_calibrate_arguments(p, with_inputs=False)
     p.set_defaults(func=cmd_demo)
     optional = _optional_subcommands()
-    if "diagnose" not in {o[0] for o in optional} and _have_stability():
-        p = sub.add_parser(
-            "diagnose",
-            help="certify the stability of a fitted distortion model",
-            description="Certify the radial distortion of a calibration "
-            "(jaxcal.stability): exit status 0 certified, 1 not certified.",
-        )
-        add_diagnose_arguments(p)
-        p.set_defaults(func=cmd_diagnose)
     for name, help_text, add, run, reason in optional:
         p = sub.add_parser(name, help=help_text)
         if add is not None:

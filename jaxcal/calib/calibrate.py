@@ -200,6 +200,18 @@ def calibrate(
         rr = np.asarray(r.residuals).reshape(w.shape + (2,))
         return np.where(w[..., None] > 0, rr / np.sqrt(np.where(w > 0, w, 1.0))[..., None], 0.0)
 
+    def resume(r, w):
+        return refine(
+            r.theta,
+            r.R,
+            r.t,
+            obs.object_points,
+            obs.image_points,
+            jnp.asarray(w),
+            jnp.asarray(tie),
+            options,
+        )
+
     rejected: list[tuple[str, int]] = []
     use = mask.copy()
     for _round in range(10):
@@ -207,16 +219,7 @@ def calibrate(
         if loss != "linear":
             for _ in range(irls_rounds):
                 weights = _robust_weights(residuals(res, weights), use, loss, loss_scale_px)
-                res = refine(
-                    res.theta,
-                    res.R,
-                    res.t,
-                    obs.object_points,
-                    obs.image_points,
-                    jnp.asarray(weights),
-                    jnp.asarray(tie),
-                    options,
-                )
+                res = resume(res, weights)
                 total_iters += int(res.iterations)
         if reject_outliers is None:
             break
@@ -232,16 +235,7 @@ def calibrate(
             v = int(np.argmin(use[:n_views].sum(axis=1)))
             raise InputError(f"{names[v]}: fewer than 4 points left after outlier rejection")
         weights = use.astype(np.float64)
-        res = refine(
-            res.theta,
-            res.R,
-            res.t,
-            obs.object_points,
-            obs.image_points,
-            jnp.asarray(weights),
-            jnp.asarray(tie),
-            options,
-        )
+        res = resume(res, weights)
         total_iters += int(res.iterations)
 
     r = residuals(res, weights)[:n_views, :n_max]
