@@ -58,6 +58,54 @@ def make_residual(model: LensModel):
     return res
 
 
+def make_view_jacobian(model: LensModel):
+    """Residuals of one view (as :func:`make_residual`) and their Jacobians by the chain rule.
+
+    Only the lens map is differentiated by forward mode, per point and with respect to the
+    point in the camera frame and the coefficients (``3 + n_coeffs`` tangents); the intrinsics
+    enter linearly and the pose through ``∂p_cam/∂ω = −[R X]×``, ``∂p_cam/∂δt = I`` (left
+    perturbation, :mod:`jaxcal.calib.lm`). Returns ``r (2N,)``, ``Jθ (2N, 5 + n_coeffs)`` and
+    ``Jξ (2N, 6)``, rows interleaved ``(u_0, v_0, u_1, …)``.
+    """
+    nc = model.n_coeffs
+
+    def lens(x):
+        return model.distort_ray(x[3:], x[None, :3])[0]
+
+    lens_jac = jax.vmap(jax.jacfwd(lens))
+
+    def jac(theta, R, t, d: ViewData):
+        coeffs = theta[5:]
+        rx = d.object_points @ R.T
+        p_cam = rx + t[None, :]
+        x = jnp.concatenate([p_cam, jnp.broadcast_to(coeffs, (p_cam.shape[0], nc))], axis=1)
+        p_d = jax.vmap(lens)(x)
+        Jl = lens_jac(x)  # (N, 2, 3 + nc)
+        fx, fy, cx, cy, s = (theta[i] for i in range(5))
+        q = jnp.stack([fx * p_d[:, 0] + s * p_d[:, 1] + cx, fy * p_d[:, 1] + cy], axis=-1)
+        sw = jnp.where(d.weights > 0, jnp.sqrt(d.weights), 0.0)
+        e = (q - d.image_points) * sw[:, None]
+        # ∂q/∂p_d = [[fx, s], [0, fy]]
+        Jq = jnp.stack([fx * Jl[:, 0] + s * Jl[:, 1], fy * Jl[:, 1]], axis=1)  # (N, 2, 3 + nc)
+        zero, one = jnp.zeros_like(p_d[:, 0]), jnp.ones_like(p_d[:, 0])
+        J_int = jnp.stack(
+            [
+                jnp.stack([p_d[:, 0], zero, one, zero, p_d[:, 1]], axis=-1),
+                jnp.stack([zero, p_d[:, 1], zero, one, zero], axis=-1),
+            ],
+            axis=1,
+        )  # (N, 2, 5)
+        Jp = Jq[:, :, :3]
+        # ∂p_cam/∂ω · v = ω × (R X) = −[R X]× ω, so Jp · (−[RX]×) = rows (RX × Jp_row)
+        J_rot = jnp.cross(rx[:, None, :], Jp)
+        Jt = jnp.concatenate([J_int, Jq[:, :, 3:]], axis=-1) * sw[:, None, None]
+        Jx = jnp.concatenate([J_rot, Jp], axis=-1) * sw[:, None, None]
+        n = p_cam.shape[0]
+        return e.reshape(-1), Jt.reshape(2 * n, -1), Jx.reshape(2 * n, 6)
+
+    return jac
+
+
 def _poses(K: Array, Hs: Array) -> tuple[Array, Array]:
     R, t = jax.vmap(lambda H: zhang.pose_from_homography(K, H))(Hs)
     ok = jnp.all(jnp.isfinite(R), axis=(1, 2)) & jnp.all(jnp.isfinite(t), axis=1)
@@ -131,7 +179,17 @@ def refine(model, theta0, R0, t0, obs_o, obs_q, weights, tie, options: lm.LMOpti
     view_mask = jnp.any(weights > 0, axis=-1)
     data = ViewData(obs_o, obs_q, weights)
     theta0 = theta0 @ jnp.eye(theta0.shape[0])  # copy
-    return lm.solve(make_residual(model), theta0, R0, t0, data, tie, view_mask, options)
+    return lm.solve(
+        make_residual(model),
+        theta0,
+        R0,
+        t0,
+        data,
+        tie,
+        view_mask,
+        options,
+        view_jacobian=make_view_jacobian(model),
+    )
 
 
 def tie_initial(theta0: Array, tie: Array, aspect: Array) -> Array:

@@ -45,6 +45,11 @@ STATUS_NAMES = {
 ResidualFn = Callable[[Array, Array, Array, Any], Array]
 """``res(theta (P,), R (3,3), t (3,), view_data) -> (M,)`` residuals of one view."""
 
+ViewJacobianFn = Callable[[Array, Array, Array, Any], tuple[Array, Array, Array]]
+"""``jac(theta, R, t, view_data) -> (r (M,), Jθ (M, P), Jξ (M, 6))``: the residuals of one view
+and their Jacobians for the left pose perturbation ``R ← exp(ω)·R``, ``t ← t + δt``,
+``ξ = (ω, δt)``. Optional: by default both come from ``jax.jacfwd`` of the residual function."""
+
 
 class LMOptions(NamedTuple):
     """Numeric knobs (all traced).
@@ -61,7 +66,7 @@ class LMOptions(NamedTuple):
     ftol: float = 1e-15
     xtol: float = 1e-13
     gtol: float = 1e-14
-    lambda0: float = 1e-3
+    lambda0: float = 1e-5
 
 
 class LMResult(NamedTuple):
@@ -87,8 +92,17 @@ def _cost(res_fn, theta, R, t, data):
     return 0.5 * jnp.sum(r * r)
 
 
-def linearize(res_fn: ResidualFn, theta: Array, R: Array, t: Array, data: Any):
+def linearize(
+    res_fn: ResidualFn,
+    theta: Array,
+    R: Array,
+    t: Array,
+    data: Any,
+    view_jacobian: ViewJacobianFn | None = None,
+):
     """Residuals and Jacobians of every view: r (V, M), Jθ (V, M, P), Jξ (V, M, 6)."""
+    if view_jacobian is not None:
+        return jax.vmap(lambda Ri, ti, di: view_jacobian(theta, Ri, ti, di))(R, t, data)
     P = theta.shape[0]
 
     def view(Ri, ti, di):
@@ -104,14 +118,16 @@ def linearize(res_fn: ResidualFn, theta: Array, R: Array, t: Array, data: Any):
     return jax.vmap(view)(R, t, data)
 
 
-def normal_blocks(res_fn, theta, R, t, data, tie, view_mask, global_res_fn=None):
+def normal_blocks(
+    res_fn, theta, R, t, data, tie, view_mask, global_res_fn=None, view_jacobian=None
+):
     """Gauss–Newton blocks U (P,P), W (V,P,6), V (V,6,6), gradients gθ (P,), gξ (V,6), cost,
     and the per-view residuals r (V, M).
 
     ``global_res_fn(theta) -> (G,)`` adds residuals that depend on the shared parameters only
     (priors, penalties, augmented-Lagrangian terms); they enter U, gθ and the cost.
     """
-    r, Jt, Jx = linearize(res_fn, theta, R, t, data)
+    r, Jt, Jx = linearize(res_fn, theta, R, t, data, view_jacobian)
     Jt = Jt @ tie
     U = jnp.einsum("vmp,vmq->pq", Jt, Jt)
     W = jnp.einsum("vmp,vmk->vpk", Jt, Jx)
@@ -147,6 +163,7 @@ def solve(
     view_mask: Array,
     options: LMOptions = LMOptions(),
     global_res_fn: Callable[[Array], Array] | None = None,
+    view_jacobian: ViewJacobianFn | None = None,
 ) -> LMResult:
     """Minimise ``½ Σ_v |res_fn(θ, R_v, t_v, data_v)|²`` (see the module docstring).
 
@@ -161,13 +178,17 @@ def solve(
       options: :class:`LMOptions`.
       global_res_fn: optional residuals of the shared parameters alone (see
         :func:`normal_blocks`), static.
+      view_jacobian: optional closed-form residuals and Jacobians of one view
+        (:data:`ViewJacobianFn`), static; it must agree with ``res_fn``.
     """
     dtype = theta0.dtype
     free = jnp.any(tie != 0, axis=0)
     opts = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), options._asdict())
 
     def blocks(theta, R, t):
-        return normal_blocks(res_fn, theta, R, t, data, tie, view_mask, global_res_fn)
+        return normal_blocks(
+            res_fn, theta, R, t, data, tie, view_mask, global_res_fn, view_jacobian
+        )
 
     U, W, V, gt, gx, cost, r0 = blocks(theta0, R0, t0)
     eps = jnp.finfo(dtype).eps
