@@ -2,7 +2,8 @@
 
 Each trial draws an eye-in-hand scene (:func:`jaxcal.handeye.make_scene`: 10–30 poses, noise
 0.1° and 1 mm RMS on both pose sets) and solves it with every jaxcal method (the classical
-closed forms, the certified global methods, and global + LM refinement) and with OpenCV's
+closed forms, the certified global methods with the estimated translation weight (the
+default), ``global`` with the fixed weight ``w = 1``, and global + LM refinement) and with OpenCV's
 ``calibrateHandEye`` (TSAI, PARK, HORAUD, ANDREFF, DANIILIDIS) and
 ``calibrateRobotWorldHandEye`` (SHAH, LI). Reported per method: median and 90th percentile of
 the rotation (deg) and translation (mm) errors of ``T_gripper_cam`` against the truth, the same
@@ -85,9 +86,22 @@ def main():
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
 
-    ours = list(handeye.METHODS) + ["global+refine"]
+    ours = list(handeye.METHODS) + ["global w=1", "global+refine"]
+    variants = {  # name: (method, refine, extra keyword arguments)
+        "global w=1": ("global", False, {"translation_weight": 1.0}),
+        "global+refine": ("global", True, {}),
+    }
     rec = {
-        m: {"rx": [], "tx": [], "rz": [], "tz": [], "time": [], "cert": [], "vs_cv": []}
+        m: {
+            "rx": [],
+            "tx": [],
+            "rz": [],
+            "tz": [],
+            "time": [],
+            "cert": [],
+            "vs_cv": [],
+            "weight": [],
+        }
         for m in ours
     }
     cvrec = {m: {"rx": [], "tx": [], "time": []} for m in list(CV_HE) + list(CV_RW)}
@@ -108,18 +122,22 @@ def main():
             cvrec[m]["rx"].append(rx)
             cvrec[m]["tx"].append(tx)
         for m in ours:
-            method, refine = ("global", True) if m == "global+refine" else (m, False)
+            method, refine, kw = variants.get(m, (m, False, {}))
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", jaxcal.JaxcalWarning)
                 if first:  # compile for this size, timed apart
                     t0 = time.perf_counter()
                     handeye.calibrate(
-                        sc.T_base_gripper, sc.T_cam_target, method=method, refine_result=refine
+                        sc.T_base_gripper,
+                        sc.T_cam_target,
+                        method=method,
+                        refine_result=refine,
+                        **kw,
                     )
                     compile_time.setdefault(m, []).append(time.perf_counter() - t0)
                 t0 = time.perf_counter()
                 r = handeye.calibrate(
-                    sc.T_base_gripper, sc.T_cam_target, method=method, refine_result=refine
+                    sc.T_base_gripper, sc.T_cam_target, method=method, refine_result=refine, **kw
                 )
                 rec[m]["time"].append(time.perf_counter() - t0)
             for key, T, Tt in (("x", r.X, sc.X_true), ("z", r.Z, sc.Z_true)):
@@ -127,6 +145,8 @@ def main():
                 rec[m]["r" + key].append(e_r)
                 rec[m]["t" + key].append(e_t)
             rec[m]["cert"].append(r.certified)
+            if r.global_solution is not None:
+                rec[m]["weight"].append(r.global_solution.translation_weight)
             if m in cv_X:
                 rec[m]["vs_cv"].append(float(np.abs(r.X - cv_X[m]).max()))
 
@@ -158,6 +178,7 @@ def main():
             "Z_trans_mm_median": q(d["tz"], 50),
             "max_abs_diff_vs_opencv": max(d["vs_cv"]) if d["vs_cv"] else None,
             "certified_rate": float(np.mean(cert)) if cert else None,
+            "translation_weight_median": float(np.median(d["weight"])) if d["weight"] else None,
             "time_ms_median": float(t_ms),
             "compile_s_mean": float(np.mean(compile_time.get(m, [np.nan]))),
         }
@@ -196,7 +217,10 @@ def main():
     print(
         f"best OpenCV median: {best_r:.4f} deg, {best_t:.3f} mm; global: "
         f"{table['global']['rot_deg_median']:.4f} deg, "
-        f"{table['global']['trans_mm_median']:.3f} mm; "
+        f"{table['global']['trans_mm_median']:.3f} mm (weight: median "
+        f"{table['global']['translation_weight_median']:.2f}/m); global w=1: "
+        f"{table['global w=1']['rot_deg_median']:.4f} deg, "
+        f"{table['global w=1']['trans_mm_median']:.3f} mm; "
         f"global+refine: {table['global+refine']['rot_deg_median']:.4f} deg, "
         f"{table['global+refine']['trans_mm_median']:.3f} mm"
     )

@@ -174,14 +174,45 @@ def test_global_certified_and_no_worse_than_best_opencv_median(noisy_scenes):
 
 # Medians over N_MEDIAN_TRIALS seeded trials (n = 15). Methods that are all near-optimal differ
 # by less than the sampling error of such a median (~10 % for 20 trials): measured here, the
-# global minimum is 6 % (rotation) and 4 % (translation) above the best OpenCV median, while on
-# the 100-trial sweep (benchmarks/bench_handeye.py) it is 1.6 % below in rotation and 1.2 %
-# above in translation. Global + refinement is below the best in both, here and there.
+# global minimum with the estimated translation weight is 12 % below (rotation) and 0.3 % above
+# (translation) the best OpenCV median (with w = 1: 6 % and 4 % above); on the 100-trial sweep
+# (benchmarks/bench_handeye.py) 6 % below and 1.5 % above. Global + refinement is below the best
+# in both, here and there.
 N_MEDIAN_TRIALS = 20
 GLOBAL_MEDIAN_SLACK = 1.10
 
 
 # ------------------------------------------------------------------ the polynomial
+
+
+def test_estimated_translation_weight_is_the_residual_ratio(noisy_scenes):
+    """Default global solve: w² = Σ‖rotation part‖²_F / Σ|translation part|² at the w = 1
+    solution (computed here with numpy), then a certified re-solve at that w."""
+    sc = noisy_scenes[2]
+    A_p, B_p = (np.asarray(a) for a in poses.robot_world_sides(sc.T_base_gripper, sc.T_cam_target))
+
+    def parts(X, Z):
+        rot = A_p[:, :3, :3] @ X[:3, :3] - Z[:3, :3] @ B_p[:, :3, :3]
+        tr = (A_p[:, :3, :3] @ X[:3, 3:4])[..., 0] + A_p[:, :3, 3]
+        tr = tr - (Z[:3, :3] @ B_p[:, :3, 3].T).T - Z[:3, 3]
+        return np.sum(rot**2), np.sum(tr**2)
+
+    g1 = globalopt.solve_axzb(A_p, B_p, 1.0)
+    s_rot, s_tr = parts(g1.X, g1.Z)
+    assert g1.cost == pytest.approx(s_rot + s_tr, rel=1e-8)  # the reduced cost is this sum
+    r = handeye.calibrate(sc.T_base_gripper, sc.T_cam_target)
+    g = r.global_solution
+    assert g.weight_rounds == 1 and g.translation_weight == pytest.approx(np.sqrt(s_rot / s_tr))
+    assert 1.2 < g.translation_weight < 3.0  # ~√(2 s_r²/s_t²) of the noise (0.1°, 1 mm + lever)
+    assert r.certified
+    s_rot2, s_tr2 = parts(g.X, g.Z)
+    assert g.cost == pytest.approx(s_rot2 + g.translation_weight**2 * s_tr2, rel=1e-8)
+    # the re-solve is the minimum of its own weighted cost: no lower than at the w = 1 point
+    assert g.cost <= s_rot + g.translation_weight**2 * s_tr + 1e-12
+    # a fixed weight is honoured and makes no re-solve
+    r1 = handeye.calibrate(sc.T_base_gripper, sc.T_cam_target, translation_weight=1.0)
+    assert r1.global_solution.weight_rounds == 0
+    np.testing.assert_allclose(r1.X, g1.X, atol=1e-9)
 
 
 def test_reduced_cost_equals_direct_cost_minimised_over_translations(noisy_scenes):

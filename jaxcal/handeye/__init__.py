@@ -7,11 +7,14 @@ global methods, the certificate of global optimality. The classical closed forms
 Park–Martin, Horaud–Dornaika, Andreff, Daniilidis; Shah, Li) are in :mod:`.classical`, the
 polynomial formulation in :mod:`.polynomial`, the certified global solve in :mod:`.globalopt`,
 LM refinement in :mod:`.refine` (SE(3) residuals) and :mod:`.reprojection` (board corners
-through the chain). See ``docs/handeye.md``.
+through the chain). ``calibrate_corners(T_base_gripper, camera, observations, ...)`` starts from
+board corners and a calibrated camera: PnP per view (:mod:`.corners`), then as ``calibrate``,
+then the reprojection refinement. See ``docs/handeye.md``.
 """
 
 from jaxcal.handeye import (
     classical,
+    corners,
     diagnostics,
     globalopt,
     io,
@@ -21,7 +24,15 @@ from jaxcal.handeye import (
     reprojection,
     synthetic,
 )
-from jaxcal.handeye.calibrate import METHODS, HandEyeResult, calibrate, transform_names
+from jaxcal.handeye.calibrate import (
+    METHODS,
+    CornerFit,
+    HandEyeResult,
+    calibrate,
+    calibrate_corners,
+    transform_names,
+)
+from jaxcal.handeye.corners import CameraPoses, estimate_camera_poses, read_robot_corners
 from jaxcal.handeye.globalopt import GlobalSolution, solve_axxb, solve_axzb
 from jaxcal.handeye.io import read_pose_csv, read_robot_camera
 from jaxcal.handeye.poses import validate_poses
@@ -30,12 +41,17 @@ from jaxcal.handeye.synthetic import HandEyeScene, make_scene
 
 __all__ = [
     "METHODS",
+    "CameraPoses",
+    "CornerFit",
     "GlobalSolution",
     "HandEyeResult",
     "HandEyeScene",
     "calibrate",
+    "calibrate_corners",
     "classical",
+    "corners",
     "diagnostics",
+    "estimate_camera_poses",
     "globalopt",
     "io",
     "make_scene",
@@ -43,6 +59,7 @@ __all__ = [
     "poses",
     "read_pose_csv",
     "read_robot_camera",
+    "read_robot_corners",
     "refine",
     "refine_reprojection",
     "reprojection",

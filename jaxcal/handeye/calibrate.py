@@ -3,10 +3,14 @@
 Build, then solve: Python validates the poses and the motion (raising
 :class:`jaxcal.InputError` or warning with :class:`jaxcal.JaxcalWarning`), then jitted kernels
 solve; the global method calls the moment relaxation (host-side Clarabel) in between.
+:func:`calibrate_corners` starts from board corners and a calibrated camera instead of camera
+poses: it estimates the poses (:mod:`.corners`), calibrates, and refines on the corners'
+reprojection error through the chain (:mod:`.reprojection`).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import warnings
 from dataclasses import dataclass, field
 
@@ -16,9 +20,16 @@ import numpy as np
 
 from jaxcal._errors import InputError, JaxcalWarning
 from jaxcal.geometry import so3
-from jaxcal.handeye import classical, diagnostics, globalopt, poses, refine
+from jaxcal.handeye import classical, corners, diagnostics, globalopt, poses, refine, reprojection
 
-__all__ = ["METHODS", "HandEyeResult", "calibrate", "transform_names"]
+__all__ = [
+    "METHODS",
+    "CornerFit",
+    "HandEyeResult",
+    "calibrate",
+    "calibrate_corners",
+    "transform_names",
+]
 
 METHODS = ("global", "global-axxb", "tsai", "park", "horaud", "andreff", "daniilidis", "shah", "li")
 
@@ -32,6 +43,40 @@ def transform_names(setup: str) -> tuple[str, str]:
     if setup == "eye-in-hand":
         return "T_gripper_cam", "T_base_target"
     return "T_gripper_target", "T_base_cam"
+
+
+@dataclass(frozen=True)
+class CornerFit:
+    """What a calibration from board corners adds (:func:`calibrate_corners`).
+
+    Attributes:
+      camera_poses: the per-view PnP poses used as ``T_cam_target``
+        (:class:`~jaxcal.handeye.corners.CameraPoses`).
+      chain_rms_px: RMS pixel error of the corners predicted through the chain at the result.
+      chain_per_view_rms_px: ``(n,)`` the same per view.
+      chain_rms_px_before: the chain RMS before the reprojection refinement (equal to
+        ``chain_rms_px`` when it did not run).
+      reprojection_refined: whether the reprojection refinement ran.
+      reprojection_converged: its LM reported success (None when it did not run).
+    """
+
+    camera_poses: corners.CameraPoses
+    chain_rms_px: float
+    chain_per_view_rms_px: np.ndarray
+    chain_rms_px_before: float
+    reprojection_refined: bool
+    reprojection_converged: bool | None
+
+    def to_json(self) -> dict:
+        return {
+            "chain_reprojection_rms_px": self.chain_rms_px,
+            "chain_reprojection_per_view_rms_px": self.chain_per_view_rms_px.tolist(),
+            "chain_reprojection_rms_px_before_refinement": self.chain_rms_px_before,
+            "reprojection_refined": self.reprojection_refined,
+            "reprojection_converged": self.reprojection_converged,
+            "pnp_rms_px": self.camera_poses.rms_px.tolist(),
+            "pnp_status": self.camera_poses.status,
+        }
 
 
 @dataclass(frozen=True)
@@ -55,6 +100,7 @@ class HandEyeResult:
       outliers: indices of outlier poses.
       motion: the motion report (:class:`~jaxcal.handeye.poses.MotionReport`).
       global_solution: the :class:`~jaxcal.handeye.globalopt.GlobalSolution` for global methods.
+      corners: the :class:`CornerFit` of a calibration from corners, else None.
     """
 
     setup: str
@@ -72,6 +118,7 @@ class HandEyeResult:
     outliers: np.ndarray
     motion: poses.MotionReport = field(repr=False)
     global_solution: globalopt.GlobalSolution | None = field(default=None, repr=False)
+    corners: CornerFit | None = field(default=None, repr=False)
 
     @property
     def transforms(self) -> dict[str, np.ndarray]:
@@ -112,9 +159,13 @@ class HandEyeResult:
                     "certificate": g.certificate,
                     "status": g.status,
                     "message": g.message,
+                    "translation_weight": g.translation_weight,
+                    "weight_rounds": g.weight_rounds,
                 },
             }
         )
+        if self.corners is not None:
+            out.update(self.corners.to_json())
         return out
 
 
@@ -134,52 +185,42 @@ def _shah_li(name: str, setup: str, T_base_gripper, T_cam_target):
     )
 
 
-def calibrate(
+def _sigma(rotation_sigma_deg, translation_sigma_mm):
+    if (rotation_sigma_deg is None) != (translation_sigma_mm is None):
+        raise InputError(
+            "rotation_sigma_deg, translation_sigma_mm: expected both or neither, received "
+            f"{rotation_sigma_deg!r} and {translation_sigma_mm!r}"
+        )
+    if rotation_sigma_deg is None:
+        return None
+    return np.radians(rotation_sigma_deg), 1e-3 * translation_sigma_mm
+
+
+@dataclass(frozen=True)
+class _Solved:
+    """The state between solving and assembling the result."""
+
+    X: np.ndarray
+    Z: np.ndarray
+    A_p: np.ndarray
+    B_p: np.ndarray
+    motion: poses.MotionReport
+    g: globalopt.GlobalSolution | None
+    certified: bool | None
+    status: str
+    covariance: np.ndarray
+
+
+def _solve(
     T_base_gripper,
     T_cam_target,
-    setup: str = "eye-in-hand",
-    method: str = "global",
-    refine_result: bool = False,
-    *,
-    translation_weight: float = 1.0,
-    rotation_sigma_deg: float | None = None,
-    translation_sigma_mm: float | None = None,
-    polyopt_options=None,
-) -> HandEyeResult:
-    """Hand-eye (eye-in-hand) or robot-world (eye-to-hand) calibration.
-
-    Eye-in-hand solves ``T_gripper_cam`` and the fixed ``T_base_target``; eye-to-hand solves
-    ``T_base_cam`` and ``T_gripper_target``. The classical AX = XB methods solve the transform
-    attached to the camera (``T_gripper_cam``, or ``T_base_cam`` with OpenCV's eye-to-hand
-    convention of passing ``T_gripper_base`` as the robot poses) from all pose pairs, and the
-    other transform is the chordal mean of its per-pose predictions. Shah and Li solve both.
-    ``"global"`` is the certified global minimum of ``Σ_i ‖A'_i X − Z B'_i‖²_F`` (translations
-    eliminated, 8 quaternion unknowns), ``"global-axxb"`` that of ``Σ_k ‖A_k X − X B_k‖²_F`` over
-    all pairs (4 unknowns). See ``docs/handeye.md``.
-
-    Args:
-      T_base_gripper: ``(n, 4, 4)`` robot poses (gripper → base), metres.
-      T_cam_target: ``(n, 4, 4)`` target poses in the camera (target → camera), metres.
-      setup: "eye-in-hand" or "eye-to-hand".
-      method: one of :data:`METHODS`.
-      refine_result: run LM on the weighted SE(3) residuals afterwards (:mod:`.refine`).
-      translation_weight: ``w`` (1/metre) of the translation part of the global costs.
-      rotation_sigma_deg, translation_sigma_mm: per-axis standard deviations weighting the
-        refinement's residuals and the covariance; None (both) estimates them from the
-        residuals.
-      polyopt_options: :class:`jaxcal.polyopt.SolveOptions` for the global methods.
-
-    Returns:
-      :class:`HandEyeResult`.
-
-    Raises:
-      jaxcal.InputError: bad shapes, mismatched pose counts, fewer than 3 poses,
-        non-orthonormal rotations, an unknown set-up or method, or rotations all about one axis.
-
-    Warns:
-      jaxcal.JaxcalWarning: fewer than three independent rotation axes, few informative motion
-      pairs, outlier poses, a global solve that was not certified.
-    """
+    setup,
+    method,
+    refine_result,
+    translation_weight,
+    sigma,
+    polyopt_options,
+) -> _Solved:
     if method not in METHODS:
         raise InputError(f"method: expected one of {METHODS}, received {method!r}")
     Tb, Tc = poses.validate_poses(T_base_gripper, T_cam_target, setup)
@@ -197,6 +238,12 @@ def calibrate(
         Xi = _inv(A_p) @ Y[None] @ B_p
         return diagnostics.mean_transform(Xi), Y
 
+    def global_solve(kind, A_, B_, guess):
+        if translation_weight is None:
+            return globalopt.solve_auto_weight(kind, A_, B_, 1.0, [guess], polyopt_options)
+        solve = globalopt.solve_axzb if kind == "axzb" else globalopt.solve_axxb
+        return solve(A_, B_, translation_weight, [guess], polyopt_options)
+
     g, certified, status = None, None, "ok"
     if method in _AXXB:
         if method == "tsai" and float(np.sum(classical.tsai_pair_mask(A, B))) < 2:
@@ -212,12 +259,12 @@ def calibrate(
         guess = np.concatenate(
             [np.asarray(_to_quaternion(X0[:3, :3])), np.asarray(_to_quaternion(Z0[:3, :3]))]
         )
-        g = globalopt.solve_axzb(A_p, B_p, translation_weight, [guess], polyopt_options)
+        g = global_solve("axzb", A_p, B_p, guess)
         X, Z = g.X, g.Z
     else:  # global-axxb
         Y0 = np.asarray(_AXXB["park"](A, B))
         guess = np.asarray(_to_quaternion(Y0[:3, :3]))
-        g = globalopt.solve_axxb(A, B, translation_weight, [guess], polyopt_options)
+        g = global_solve("axxb", A, B, guess)
         X, Z = complete(g.X)
     if g is not None:
         certified = g.certified
@@ -227,45 +274,186 @@ def calibrate(
                 f"method {method!r}: global optimality not certified ({g.message}); the result "
                 f"is the best local solution found",
                 JaxcalWarning,
-                stacklevel=2,
+                stacklevel=3,
             )
-
-    if (rotation_sigma_deg is None) != (translation_sigma_mm is None):
-        raise InputError(
-            "rotation_sigma_deg, translation_sigma_mm: expected both or neither, received "
-            f"{rotation_sigma_deg!r} and {translation_sigma_mm!r}"
-        )
-    sigma = (
-        None
-        if rotation_sigma_deg is None
-        else (np.radians(rotation_sigma_deg), 1e-3 * translation_sigma_mm)
-    )
     if refine_result:
         r = refine.refine_geometric(X, Z, A_p, B_p, sigma)
         X, Z, cov = r.X, r.Z, r.covariance
         if not r.converged:
             status = "refine_not_converged"
     else:
-        if sigma is None:
-            sigma = tuple(float(v) for v in refine._residual_sigmas(X, Z, A_p, B_p))
-        cov, _ = refine.covariance(X, Z, A_p, B_p, *sigma)
-    res = diagnostics.pose_residuals(A_p, B_p, X, Z)
+        cov = _covariance(X, Z, A_p, B_p, sigma)
+    return _Solved(np.asarray(X), np.asarray(Z), A_p, B_p, motion, g, certified, status, cov)
+
+
+def _covariance(X, Z, A_p, B_p, sigma):
+    if sigma is None:
+        sigma = tuple(float(v) for v in refine._residual_sigmas(X, Z, A_p, B_p))
+    cov, _ = refine.covariance(X, Z, A_p, B_p, *sigma)
+    return cov
+
+
+def _assemble(setup, method, refined, s: _Solved, corner_fit=None) -> HandEyeResult:
+    res = diagnostics.pose_residuals(s.A_p, s.B_p, s.X, s.Z)
     outliers = diagnostics.warn_outliers(res)
-    sd = np.sqrt(np.clip(np.diag(cov), 0.0, None))
+    sd = np.sqrt(np.clip(np.diag(s.covariance), 0.0, None))
     return HandEyeResult(
         setup=setup,
         method=method,
-        X=np.asarray(X),
-        Z=np.asarray(Z),
-        certified=certified,
-        refined=bool(refine_result),
-        status=status,
+        X=s.X,
+        Z=s.Z,
+        certified=s.certified,
+        refined=bool(refined),
+        status=s.status,
         residuals=res,
-        consistency=diagnostics.consistency(A_p, B_p, X),
-        covariance=cov,
+        consistency=diagnostics.consistency(s.A_p, s.B_p, s.X),
+        covariance=s.covariance,
         std_rotation_deg=np.degrees(sd[3:6]),
         std_translation_mm=1e3 * sd[0:3],
         outliers=outliers,
-        motion=motion,
-        global_solution=g,
+        motion=s.motion,
+        global_solution=s.g,
+        corners=corner_fit,
     )
+
+
+def calibrate(
+    T_base_gripper,
+    T_cam_target,
+    setup: str = "eye-in-hand",
+    method: str = "global",
+    refine_result: bool = False,
+    *,
+    translation_weight: float | None = None,
+    rotation_sigma_deg: float | None = None,
+    translation_sigma_mm: float | None = None,
+    polyopt_options=None,
+) -> HandEyeResult:
+    """Hand-eye (eye-in-hand) or robot-world (eye-to-hand) calibration.
+
+    Eye-in-hand solves ``T_gripper_cam`` and the fixed ``T_base_target``; eye-to-hand solves
+    ``T_base_cam`` and ``T_gripper_target``. The classical AX = XB methods solve the transform
+    attached to the camera (``T_gripper_cam``, or ``T_base_cam`` with OpenCV's eye-to-hand
+    convention of passing ``T_gripper_base`` as the robot poses) from all pose pairs, and the
+    other transform is the chordal mean of its per-pose predictions. Shah and Li solve both.
+    ``"global"`` is the certified global minimum of ``Σ_i ‖R_A'X − R_Z R_B'‖²_F +
+    w²|t-part|²`` (the residuals of ``A'_i X = Z B'_i``; translations eliminated, 8 quaternion
+    unknowns), ``"global-axxb"`` that of the same cost of ``A_k X = X B_k`` over all pairs (4
+    unknowns). By default ``w`` is estimated from the residuals, the maximum-likelihood weight
+    (:func:`jaxcal.handeye.globalopt.solve_auto_weight`). See ``docs/handeye.md``.
+
+    Args:
+      T_base_gripper: ``(n, 4, 4)`` robot poses (gripper → base), metres.
+      T_cam_target: ``(n, 4, 4)`` target poses in the camera (target → camera), metres.
+      setup: "eye-in-hand" or "eye-to-hand".
+      method: one of :data:`METHODS`.
+      refine_result: run LM on the weighted SE(3) residuals afterwards (:mod:`.refine`).
+      translation_weight: ``w`` (1/metre) of the translation part of the global costs; None
+        estimates it (``w = 1`` is the plain 4×4 Frobenius cost).
+      rotation_sigma_deg, translation_sigma_mm: per-axis standard deviations weighting the
+        refinement's residuals and the covariance; None (both) estimates them from the
+        residuals.
+      polyopt_options: :class:`jaxcal.polyopt.SolveOptions` for the global methods.
+
+    Returns:
+      :class:`HandEyeResult`.
+
+    Raises:
+      jaxcal.InputError: bad shapes, mismatched pose counts, fewer than 3 poses,
+        non-orthonormal rotations, an unknown set-up or method, or rotations all about one axis.
+
+    Warns:
+      jaxcal.JaxcalWarning: fewer than three independent rotation axes, few informative motion
+      pairs, outlier poses, a global solve that was not certified.
+    """
+    sigma = _sigma(rotation_sigma_deg, translation_sigma_mm)
+    s = _solve(
+        T_base_gripper,
+        T_cam_target,
+        setup,
+        method,
+        refine_result,
+        translation_weight,
+        sigma,
+        polyopt_options,
+    )
+    return _assemble(setup, method, refine_result, s)
+
+
+def calibrate_corners(
+    T_base_gripper,
+    camera,
+    observations,
+    setup: str = "eye-in-hand",
+    method: str = "global",
+    refine_result: bool = False,
+    *,
+    translation_weight: float | None = None,
+    rotation_sigma_deg: float | None = None,
+    translation_sigma_mm: float | None = None,
+    polyopt_options=None,
+) -> HandEyeResult:
+    """Hand-eye calibration from board corners seen by a calibrated camera.
+
+    1. ``T_cam_target`` of each view by PnP with the camera fixed
+       (:func:`jaxcal.handeye.corners.estimate_camera_poses`);
+    2. :func:`calibrate` on the robot and camera poses (with ``refine_result``: the SE(3)
+       refinement);
+    3. with ``refine_result``: LM on the reprojection error of all corners through the chain
+       base → gripper → camera → pixels (:func:`jaxcal.handeye.refine_reprojection`), from the
+       result of step 2. This uses the corners themselves, not the camera poses.
+
+    The result's residuals, consistency and covariance (of the SE(3) cost, weights estimated
+    from the residuals unless given) are evaluated at the final ``(X, Z)``; its ``corners``
+    field (:class:`CornerFit`) holds the camera poses and the chain reprojection RMS.
+
+    Args:
+      T_base_gripper: ``(n, 4, 4)`` robot pose of each view, metres.
+      camera: :class:`jaxcal.models.Camera` (e.g. from
+        :func:`jaxcal.io.read_calibration_json`).
+      observations: :class:`jaxcal.calib.Observations` of the n views; board points in metres.
+      setup, method, refine_result, translation_weight, rotation_sigma_deg,
+        translation_sigma_mm, polyopt_options: as :func:`calibrate`.
+
+    Returns:
+      :class:`HandEyeResult` with ``corners`` set.
+
+    Raises:
+      jaxcal.InputError: as :func:`calibrate`; a view count different from the robot poses'.
+    """
+    Tb = np.asarray(T_base_gripper, dtype=np.float64)
+    if Tb.ndim != 3 or Tb.shape[0] != observations.n_views:
+        raise InputError(
+            f"T_base_gripper, observations: expected one robot pose per view, received "
+            f"{Tb.shape[0] if Tb.ndim == 3 else Tb.shape} poses and {observations.n_views} views"
+        )
+    sigma = _sigma(rotation_sigma_deg, translation_sigma_mm)
+    cp = corners.estimate_camera_poses(camera, observations)
+    s = _solve(
+        Tb,
+        cp.T_cam_target,
+        setup,
+        method,
+        refine_result,
+        translation_weight,
+        sigma,
+        polyopt_options,
+    )
+    obj = np.asarray(observations.object_points)
+    img = np.asarray(observations.image_points)
+    mask = np.asarray(observations.mask)
+    converged = None
+    if refine_result:
+        rr = reprojection.refine_reprojection(s.X, s.Z, Tb, camera, obj, img, mask, setup)
+        converged = rr.converged
+        status = s.status if rr.converged else "refine_not_converged"
+        cov = _covariance(rr.X, rr.Z, s.A_p, s.B_p, sigma)
+        s = dataclasses.replace(s, X=rr.X, Z=rr.Z, status=status, covariance=cov)
+        rms0, rms, per_view = rr.rms_px_initial, rr.rms_px, rr.per_view_rms_px
+    else:
+        rms0, per_view = reprojection.chain_reprojection_rms(
+            s.X, s.Z, Tb, camera, obj, img, mask, setup
+        )
+        rms = rms0
+    fit = CornerFit(cp, rms, per_view, rms0, bool(refine_result), converged)
+    return _assemble(setup, method, refine_result, s, fit)

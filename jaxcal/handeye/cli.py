@@ -1,14 +1,18 @@
 """The ``jaxcal handeye`` command (host-side).
 
-    jaxcal handeye --robot ROBOT.csv --camera CAMERA.csv [--setup eye-in-hand|eye-to-hand]
+    jaxcal handeye --robot ROBOT.csv (--camera CAMERA.csv | --corners CORNERS.json
+                   --intrinsics CALIBRATION.json) [--setup eye-in-hand|eye-to-hand]
                    [--method global|global-axxb|tsai|park|horaud|andreff|daniilidis|shah|li]
                    [--refine] [--out DIR]
 
-Reads the pose CSVs (:mod:`jaxcal.handeye.io`), calibrates (:func:`jaxcal.handeye.calibrate`)
+Reads the pose CSVs (:mod:`jaxcal.handeye.io`), or the robot CSV, a corners file and a
+calibration file (``calibration.json`` of ``jaxcal calibrate``, or an OpenCV ``FileStorage``
+YAML), calibrates (:func:`jaxcal.handeye.calibrate`, :func:`jaxcal.handeye.calibrate_corners`)
 and writes ``DIR/handeye.json``: ``setup``, ``method``, the two transforms as 4×4 lists in metres
 (``T_gripper_cam`` and ``T_base_target``, or ``T_gripper_target`` and ``T_base_cam``),
 ``certified``, ``residuals`` (per pose), ``consistency`` (``rotation_deg``, ``translation_mm``
-spread), ``status``, standard deviations, outliers, warnings and the inputs.
+spread), ``status``, standard deviations, outliers, warnings and the inputs; from corners also
+``chain_reprojection_rms_px`` (per view too) and the PnP RMS per view.
 """
 
 from __future__ import annotations
@@ -18,11 +22,13 @@ import json
 import pathlib
 import warnings
 
-from jaxcal.handeye.calibrate import METHODS, calibrate
+from jaxcal._errors import InputError
+from jaxcal.handeye.calibrate import METHODS, calibrate, calibrate_corners
+from jaxcal.handeye.corners import read_robot_corners
 from jaxcal.handeye.io import read_robot_camera
 from jaxcal.handeye.poses import SETUPS
 
-__all__ = ["add_handeye_arguments", "main_handeye"]
+__all__ = ["add_handeye_arguments", "main_handeye", "read_intrinsics"]
 
 
 def add_handeye_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
@@ -33,11 +39,22 @@ def add_handeye_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentP
         metavar="ROBOT.csv",
         help="robot poses T_base_gripper: x_m,y_m,z_m,qx,qy,qz,qw per row",
     )
-    parser.add_argument(
+    source = parser.add_mutually_exclusive_group(required=True)
+    source.add_argument(
         "--camera",
-        required=True,
         metavar="CAMERA.csv",
         help="camera poses T_cam_target, same columns, matched by pose_row",
+    )
+    source.add_argument(
+        "--corners",
+        metavar="CORNERS.json",
+        help="board corners per view (board unit: metres); poses by PnP with --intrinsics; "
+        "views matched to robot rows by image name, pose_row or the number in the file name",
+    )
+    parser.add_argument(
+        "--intrinsics",
+        metavar="CALIBRATION.json",
+        help="with --corners: the camera (jaxcal calibration.json or OpenCV YAML)",
     )
     parser.add_argument(
         "--setup",
@@ -52,10 +69,25 @@ def add_handeye_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentP
         help="solver; 'global' is the certified global AX=ZB minimum",
     )
     parser.add_argument(
-        "--refine", action="store_true", help="refine by Levenberg-Marquardt on the SE(3) residuals"
+        "--refine",
+        action="store_true",
+        help="refine by Levenberg-Marquardt on the SE(3) residuals, and with --corners then on "
+        "the corners' reprojection error through the chain",
     )
     parser.add_argument("--out", default=".", metavar="DIR", help="output folder")
     return parser
+
+
+def read_intrinsics(path):
+    """The :class:`jaxcal.models.Camera` of a ``calibration.json`` or an OpenCV YAML file."""
+    from jaxcal.io import read_calibration_json, read_opencv_yaml
+
+    if str(path).lower().endswith((".yaml", ".yml")):
+        _, camera = read_opencv_yaml(path)
+        if camera is None:
+            raise InputError(f"--intrinsics {path}: no camera_matrix in the file")
+        return camera
+    return read_calibration_json(path)[1]
 
 
 def main_handeye(args: argparse.Namespace) -> int:
@@ -64,26 +96,59 @@ def main_handeye(args: argparse.Namespace) -> int:
     Raises:
       jaxcal.InputError: unreadable or inconsistent input files, degenerate motion.
     """
-    Tb, Tc, keys = read_robot_camera(args.robot, args.camera)
+    if args.corners is not None and args.intrinsics is None:
+        raise InputError("--corners: expected --intrinsics CALIBRATION.json too")
+    if args.corners is None and args.intrinsics is not None:
+        raise InputError("--intrinsics: used only with --corners (not with --camera)")
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        result = calibrate(Tb, Tc, setup=args.setup, method=args.method, refine_result=args.refine)
+        if args.corners is None:
+            Tb, Tc, keys = read_robot_camera(args.robot, args.camera)
+            result = calibrate(
+                Tb, Tc, setup=args.setup, method=args.method, refine_result=args.refine
+            )
+            inputs = {"robot": str(args.robot), "camera": str(args.camera), "n_poses": len(keys)}
+        else:
+            camera = read_intrinsics(args.intrinsics)
+            rc = read_robot_corners(args.robot, args.corners)
+            keys = list(rc.names)
+            result = calibrate_corners(
+                rc.T_base_gripper,
+                camera,
+                rc.observations,
+                setup=args.setup,
+                method=args.method,
+                refine_result=args.refine,
+            )
+            inputs = {
+                "robot": str(args.robot),
+                "corners": str(args.corners),
+                "intrinsics": str(args.intrinsics),
+                "n_poses": len(keys),
+                "n_robot_rows": rc.n_robot,
+                "robot_pose_of_view": dict(zip(keys, rc.robot_keys, strict=True)),
+            }
     for w in caught:
         warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
     out = result.to_json()
     for r, k in zip(out["residuals"], keys, strict=True):
         r["key"] = k
     out["warnings"] = [str(w.message) for w in caught]
-    out["inputs"] = {"robot": str(args.robot), "camera": str(args.camera), "n_poses": len(keys)}
+    out["inputs"] = inputs
     folder = pathlib.Path(args.out)
     folder.mkdir(parents=True, exist_ok=True)
     path = folder / "handeye.json"
     path.write_text(json.dumps(out, indent=2))
     c = result.consistency
     names = list(result.transforms)
+    chain = (
+        ""
+        if result.corners is None
+        else f"; chain reprojection RMS {result.corners.chain_rms_px:.3f} px"
+    )
     print(
         f"{args.method} ({args.setup}{', refined' if args.refine else ''}): status "
         f"{result.status}, certified {result.certified}; consistency {c.rotation_deg:.4f} deg, "
-        f"{c.translation_mm:.3f} mm; wrote {path} ({names[0]}, {names[1]})"
+        f"{c.translation_mm:.3f} mm{chain}; wrote {path} ({names[0]}, {names[1]})"
     )
     return 0

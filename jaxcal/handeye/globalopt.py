@@ -15,10 +15,25 @@ scaled to unit largest coefficient). Since the bound is below the global minimum
 passed the rank test (AX = XB: two minimisers ±q), ``"bound_attained"`` when only the gap closed
 (AX = ZB: the four sign combinations (±q_X, ±q_Z) make the order-1 and order-2 moment matrices of
 rank 3 and 4, so flat extension cannot hold at order 2 even though the bound is exact).
+
+The translation weight ``w`` balances the two parts of the cost. :func:`solve_auto_weight`
+estimates it from the data: with isotropic Gaussian rotation errors of per-axis variance ``s_r²``
+(a rotation residual ``δθ`` has ``‖R − R'‖²_F = 2|δθ|²``, to second order) and translation
+errors of per-axis variance ``s_t²``, the negative log-likelihood is proportional to
+``Σ‖rotation part‖²_F + (2 s_r²/s_t²) Σ|translation part|²``, so ``w² = 2 s_r²/s_t²``. Both
+variances are estimated from the residuals of the previous global solve
+(``s_r² = Σ‖·‖²_F/(6n)``, ``s_t² = Σ|·|²/(3n)``), which gives ``w² = Σ‖rotation part‖²_F /
+Σ|translation part|²``. This is two-step feasible generalised least squares: the first solve
+(``w = 1``, a consistent estimate) gives consistent variance estimates, and one re-solve with
+them is asymptotically as efficient as iterating to the fixed point (where the two parts
+contribute equally; more ``rounds`` iterate towards it, the alternating maximisation of the
+likelihood over the transforms and the two variances). Each solve is a certified global solve
+of its weighted cost.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import jax
@@ -30,9 +45,22 @@ from jaxcal import polyopt
 from jaxcal.geometry import se3, so3
 from jaxcal.handeye import polynomial as hp
 
-__all__ = ["GlobalSolution", "solve_axxb", "solve_axzb", "reduced_cost"]
+__all__ = [
+    "GlobalSolution",
+    "cost_parts",
+    "reduced_cost",
+    "solve_auto_weight",
+    "solve_axxb",
+    "solve_axzb",
+]
 
 OPTIMALITY_TOL = 1e-6  # polished value − bound, relative to max(1, |bound|) of the scaled cost
+AUTO_WEIGHT_ROUNDS = 1  # re-solves: two-step feasible GLS (module docstring)
+# No re-solve when the re-estimated weight moves by less than this (relative): well below its
+# own sampling error, about 1/√(3n) (10–18 % for 10–30 poses).
+AUTO_WEIGHT_RTOL = 0.05
+AUTO_WEIGHT_RANGE = (1e-4, 1e4)  # 1/length unit: clamp of the estimated weight
+_TINY = 1e-24  # squared residual sums below this: noise-free data, keep the weight
 
 
 @dataclass(frozen=True)
@@ -50,6 +78,8 @@ class GlobalSolution:
       status: "certified", "not_certified" or the relaxation's failure status.
       message: the relaxation's explanation.
       relaxation: the :class:`jaxcal.polyopt.PolyoptResult`.
+      translation_weight: the weight ``w`` of the cost that was solved.
+      weight_rounds: re-solves with an estimated weight (:func:`solve_auto_weight`; 0 else).
     """
 
     X: np.ndarray
@@ -62,6 +92,8 @@ class GlobalSolution:
     status: str
     message: str
     relaxation: polyopt.PolyoptResult
+    translation_weight: float = 1.0
+    weight_rounds: int = 0
 
 
 def _normalise_blocks(u, nq):
@@ -171,7 +203,9 @@ def solve_axxb(
     Q, T = hp.axxb_reduced(jnp.asarray(A), jnp.asarray(B), translation_weight)
     q, t, val, bound, ok, cert, status, res = _solve(Q, T, 1, initial_guesses, options)
     X = np.asarray(_transform(q, t))
-    return GlobalSolution(X, None, q, val, bound, ok, cert, status, res.message, res)
+    return GlobalSolution(
+        X, None, q, val, bound, ok, cert, status, res.message, res, float(translation_weight)
+    )
 
 
 def solve_axzb(
@@ -192,4 +226,65 @@ def solve_axzb(
     q, t, val, bound, ok, cert, status, res = _solve(Q, T, 2, initial_guesses, options)
     X = np.asarray(_transform(q[:4], t[:3]))
     Z = np.asarray(_transform(q[4:], t[3:]))
-    return GlobalSolution(X, Z, q, val, bound, ok, cert, status, res.message, res)
+    return GlobalSolution(
+        X, Z, q, val, bound, ok, cert, status, res.message, res, float(translation_weight)
+    )
+
+
+def cost_parts(kind: str, A, B, X, Z=None) -> tuple[float, float]:
+    """``(Σ‖rotation part‖²_F, Σ|translation part|²)`` of the AX = XB or AX = ZB residuals.
+
+    Args:
+      kind: "axxb" (``A_k X = X B_k``, ``Z`` unused) or "axzb" (``A_i X = Z B_i``).
+      A, B: ``(n, 4, 4)``; X, Z: ``(4, 4)``.
+    """
+    A, B, X = np.asarray(A), np.asarray(B), np.asarray(X)
+    Z = X if kind == "axxb" else np.asarray(Z)
+    R_A, t_A, R_B, t_B = A[:, :3, :3], A[:, :3, 3], B[:, :3, :3], B[:, :3, 3]
+    rot = R_A @ X[:3, :3] - Z[:3, :3] @ R_B
+    tr = np.einsum("nij,j->ni", R_A, X[:3, 3]) + t_A - t_B @ Z[:3, :3].T - Z[:3, 3]
+    return float(np.sum(rot**2)), float(np.sum(tr**2))
+
+
+def solve_auto_weight(
+    kind: str,
+    A,
+    B,
+    initial_weight: float = 1.0,
+    initial_guesses=(),
+    options=None,
+    rounds: int = AUTO_WEIGHT_ROUNDS,
+) -> GlobalSolution:
+    """Global solve with the translation weight estimated from the residuals (module docstring).
+
+    Solves at ``initial_weight``, sets ``w = sqrt(Σ‖rotation part‖²_F / Σ|translation part|²)``
+    at that solution and re-solves; ``rounds`` re-solves at most, fewer when ``w`` moves by less
+    than ``AUTO_WEIGHT_RTOL``. Noise-free data keep ``initial_weight``.
+
+    Args:
+      kind: "axxb" (:func:`solve_axxb`) or "axzb" (:func:`solve_axzb`).
+      A, B: the poses or motion pairs, as for those functions.
+      initial_weight: ``w`` of the first solve (1/length unit).
+      initial_guesses, options: as for those functions.
+      rounds: re-solves at most (1: two-step feasible GLS).
+
+    Returns:
+      the :class:`GlobalSolution` of the last solve (its ``certified`` refers to that solve's
+      weighted cost; ``translation_weight`` and ``weight_rounds`` say which).
+    """
+    solve = solve_axxb if kind == "axxb" else solve_axzb
+    guesses = list(initial_guesses)
+    w = float(initial_weight)
+    g = solve(A, B, w, guesses, options)
+    done = 0
+    for _ in range(rounds):
+        s_rot, s_tr = cost_parts(kind, A, B, g.X, g.Z)
+        if not (s_rot > _TINY and s_tr > _TINY):
+            break
+        w_new = float(np.clip(np.sqrt(s_rot / s_tr), *AUTO_WEIGHT_RANGE))
+        if abs(w_new - w) <= AUTO_WEIGHT_RTOL * w:
+            break
+        w = w_new
+        g = solve(A, B, w, guesses + [g.q], options)
+        done += 1
+    return dataclasses.replace(g, weight_rounds=done)

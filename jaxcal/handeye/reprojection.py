@@ -12,26 +12,38 @@ the "chain reprojection error" of ``opencv_handeye_reference.json``.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import partial
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optimistix as optx
 
 from jaxcal._errors import InputError
 from jaxcal.geometry import se3
 from jaxcal.models import project
 
-__all__ = ["ReprojectionResult", "chain_camera_poses", "chain_residuals", "refine_reprojection"]
+__all__ = [
+    "ReprojectionResult",
+    "chain_camera_poses",
+    "chain_reprojection_rms",
+    "chain_residuals",
+    "refine_reprojection",
+]
 
 
-def chain_camera_poses(X, Z, T_base_gripper, setup: str = "eye-in-hand"):
-    """Predicted ``T_cam_target_i`` ``(n, 4, 4)`` from the robot poses and ``(X, Z)``."""
+def chain_camera_poses(X, Z, T_base_gripper, setup="eye-in-hand"):
+    """Predicted ``T_cam_target_i`` ``(n, 4, 4)`` from the robot poses and ``(X, Z)``.
+
+    ``setup``: "eye-in-hand" or "eye-to-hand", or a boolean array, True for eye-to-hand (so
+    one compiled program serves both).
+    """
     Tb = jnp.asarray(T_base_gripper)
-    if setup == "eye-in-hand":
-        return se3.inverse(X)[None] @ se3.inverse(Tb) @ Z[None]
-    return se3.inverse(Z)[None] @ Tb @ X[None]
+    if isinstance(setup, str):
+        if setup == "eye-in-hand":
+            return se3.inverse(X)[None] @ se3.inverse(Tb) @ Z[None]
+        return se3.inverse(Z)[None] @ Tb @ X[None]
+    eye_in_hand = se3.inverse(X)[None] @ se3.inverse(Tb) @ Z[None]
+    eye_to_hand = se3.inverse(Z)[None] @ Tb @ X[None]
+    return jnp.where(setup, eye_to_hand, eye_in_hand)
 
 
 def chain_residuals(xi, args):
@@ -57,18 +69,121 @@ class ReprojectionResult:
     converged: bool
 
 
-_SOLVER = optx.LevenbergMarquardt(rtol=1e-10, atol=1e-10)
+MAX_STEPS = 100
+FTOL = 1e-14  # converged: an accepted step lowers the cost by less than FTOL·cost
+XTOL = 1e-12  # ... or a step shorter than XTOL·(|ξ| + XTOL)
 
 
-@partial(jax.jit, static_argnames=("setup",))
+def _levenberg_marquardt(fun, args, n: int):
+    """Minimise ``|fun(ξ, args)|²`` over ``ξ`` (n,) from 0: Marquardt-scaled damping, dense
+    forward-mode Jacobian (n is 12 here). Returns ``(ξ, converged)``; ``converged`` is False
+    when ``MAX_STEPS`` ran out or the damping blew up without a step being accepted."""
+
+    def linearise(x):
+        return fun(x, args), jax.jacfwd(fun)(x, args)
+
+    x0 = jnp.zeros(n)
+    r0, J0 = linearise(x0)
+    init = dict(x=x0, r=r0, J=J0, c=r0 @ r0, lam=jnp.asarray(1e-3), it=0, done=False, ok=False)
+    init = {k: jnp.asarray(v) for k, v in init.items()}
+
+    def body(s):
+        H = s["J"].T @ s["J"]
+        g = s["J"].T @ s["r"]
+        damp = s["lam"] * jnp.diag(jnp.maximum(jnp.diag(H), 1e-300))
+        dx = -jnp.linalg.solve(H + damp, g)
+        xn = s["x"] + dx
+        rn, Jn = linearise(xn)
+        cn = rn @ rn
+        accept = jnp.isfinite(cn) & (cn < s["c"])
+        converged = (
+            (accept & (s["c"] - cn <= FTOL * s["c"]))
+            | (jnp.linalg.norm(dx) <= XTOL * (jnp.linalg.norm(s["x"]) + XTOL))
+            | (s["c"] <= 1e-30)
+        )
+        stalled = (~accept) & (s["lam"] > 1e16)
+        return dict(
+            x=jnp.where(accept, xn, s["x"]),
+            r=jnp.where(accept, rn, s["r"]),
+            J=jnp.where(accept, Jn, s["J"]),
+            c=jnp.where(accept, cn, s["c"]),
+            lam=jnp.where(accept, jnp.maximum(s["lam"] / 3.0, 1e-12), s["lam"] * 4.0),
+            it=s["it"] + 1,
+            done=converged | stalled,
+            ok=converged,
+        )
+
+    out = jax.lax.while_loop(lambda s: (~s["done"]) & (s["it"] < MAX_STEPS), body, init)
+    return out["x"], out["ok"]
+
+
+@jax.jit
 def _run(X0, Z0, Tb, camera, obj, img, mask, setup):
     args = (X0, Z0, Tb, camera, obj, img, mask, setup)
-    sol = optx.least_squares(
-        chain_residuals, _SOLVER, jnp.zeros(12), args=args, max_steps=100, throw=False
-    )
+    xi, ok = _levenberg_marquardt(chain_residuals, args, 12)
     r0 = chain_residuals(jnp.zeros(12), args)
-    r = chain_residuals(sol.value, args)
-    return sol.value, r0, r, sol.result == optx.RESULTS.successful
+    r = chain_residuals(xi, args)
+    return xi, r0, r, ok
+
+
+def _flag(setup: str) -> jax.Array:
+    if setup not in ("eye-in-hand", "eye-to-hand"):
+        raise InputError(f"setup: expected 'eye-in-hand' or 'eye-to-hand', received {setup!r}")
+    return jnp.asarray(setup == "eye-to-hand")
+
+
+def _prepare(T_base_gripper, object_points, image_points, mask):
+    Tb = np.asarray(T_base_gripper, dtype=np.float64)
+    img = np.asarray(image_points, dtype=np.float64)
+    obj = np.asarray(object_points, dtype=np.float64)
+    if obj.ndim == 2:
+        obj = np.broadcast_to(obj, img.shape[:2] + (3,))
+    if img.ndim != 3 or img.shape[0] != Tb.shape[0] or obj.shape[:2] != img.shape[:2]:
+        raise InputError(
+            f"object_points, image_points: expected (n, P, 3) and (n, P, 2) with n = "
+            f"{Tb.shape[0]} robot poses, received {obj.shape} and {img.shape}"
+        )
+    m = np.ones(img.shape[:2]) if mask is None else np.asarray(mask, dtype=np.float64)
+    return Tb, obj, img, m
+
+
+def _rms(r, m, shape):
+    rr = np.asarray(r).reshape(shape)
+    per_view = np.sqrt((rr**2).sum(axis=(1, 2)) / np.maximum(m.sum(axis=1), 1))
+    return float(np.sqrt(np.sum(rr**2) / max(m.sum(), 1))), per_view
+
+
+@jax.jit
+def _residuals_at(X, Z, Tb, camera, obj, img, mask, setup):
+    return chain_residuals(jnp.zeros(12), (X, Z, Tb, camera, obj, img, mask, setup))
+
+
+def chain_reprojection_rms(
+    X,
+    Z,
+    T_base_gripper,
+    camera,
+    object_points,
+    image_points,
+    mask=None,
+    setup: str = "eye-in-hand",
+) -> tuple[float, np.ndarray]:
+    """RMS pixel error of the corners predicted through the chain at ``(X, Z)``, and per view.
+
+    Arguments as :func:`refine_reprojection`. Returns ``(rms_px, per_view_rms_px (n,))``.
+    """
+    Tb, obj, img, m = _prepare(T_base_gripper, object_points, image_points, mask)
+    r = _residuals_at(
+        jnp.asarray(X),
+        jnp.asarray(Z),
+        jnp.asarray(Tb),
+        camera,
+        jnp.asarray(obj),
+        jnp.asarray(img),
+        jnp.asarray(m),
+        _flag(setup),
+    )
+    return _rms(r, m, img.shape)
 
 
 def refine_reprojection(
@@ -95,17 +210,7 @@ def refine_reprojection(
     Returns:
       :class:`ReprojectionResult`.
     """
-    Tb = np.asarray(T_base_gripper, dtype=np.float64)
-    img = np.asarray(image_points, dtype=np.float64)
-    obj = np.asarray(object_points, dtype=np.float64)
-    if obj.ndim == 2:
-        obj = np.broadcast_to(obj, img.shape[:2] + (3,))
-    if img.ndim != 3 or img.shape[0] != Tb.shape[0] or obj.shape[:2] != img.shape[:2]:
-        raise InputError(
-            f"object_points, image_points: expected (n, P, 3) and (n, P, 2) with n = "
-            f"{Tb.shape[0]} robot poses, received {obj.shape} and {img.shape}"
-        )
-    m = np.ones(img.shape[:2]) if mask is None else np.asarray(mask, dtype=np.float64)
+    Tb, obj, img, m = _prepare(T_base_gripper, object_points, image_points, mask)
     xi, r0, r, ok = _run(
         jnp.asarray(X0),
         jnp.asarray(Z0),
@@ -114,18 +219,10 @@ def refine_reprojection(
         jnp.asarray(obj),
         jnp.asarray(img),
         jnp.asarray(m),
-        setup,
+        _flag(setup),
     )
     X = np.asarray(jnp.asarray(X0) @ se3.exp(xi[:6]))
     Z = np.asarray(jnp.asarray(Z0) @ se3.exp(xi[6:]))
-    cnt = m.sum()
-    rr = np.asarray(r).reshape(img.shape)
-    per_view = np.sqrt((rr**2).sum(axis=(1, 2)) / np.maximum(m.sum(axis=1), 1))
-    return ReprojectionResult(
-        X,
-        Z,
-        float(np.sqrt(np.sum(np.asarray(r0) ** 2) / cnt)),
-        float(np.sqrt(np.sum(rr**2) / cnt)),
-        per_view,
-        bool(ok),
-    )
+    rms0, _ = _rms(r0, m, img.shape)
+    rms, per_view = _rms(r, m, img.shape)
+    return ReprojectionResult(X, Z, rms0, rms, per_view, bool(ok))
