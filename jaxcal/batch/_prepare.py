@@ -152,9 +152,16 @@ def normalise_item(problem: Any, name: str) -> tuple[list, list, tuple[int, int]
 
 
 def _collinear(p: np.ndarray) -> bool:
+    """Singular values of the centred points (N, 2): ``σ_min < COLLINEAR_RTOL·σ_max``, from the
+    eigenvalues of the 2×2 scatter matrix in closed form (``λ_min = det/λ_max``)."""
     c = p - p.mean(axis=0)
-    sv = np.linalg.svd(c, compute_uv=False)
-    return bool(sv[0] == 0.0 or sv[-1] < COLLINEAR_RTOL * sv[0])
+    a, b, d = float(c[:, 0] @ c[:, 0]), float(c[:, 0] @ c[:, 1]), float(c[:, 1] @ c[:, 1])
+    half_tr = 0.5 * (a + d)
+    lam_max = half_tr + math.sqrt(max(half_tr * half_tr - (a * d - b * b), 0.0))
+    if lam_max == 0.0:
+        return True
+    lam_min = max(a * d - b * b, 0.0) / lam_max
+    return bool(lam_min < COLLINEAR_RTOL**2 * lam_max)
 
 
 def _hartley(p: np.ndarray) -> np.ndarray:
@@ -189,14 +196,17 @@ def planes_parallel(
     w, h = image_size
     f0 = max(w, h)
     K = np.array([[f0, 0, (w - 1) / 2], [0, f0, (h - 1) / 2], [0, 0, 1.0]])
-    normals = []
+    cos_max = math.cos(math.radians(PARALLEL_PLANES_DEG))
+    n0 = None
     for o, q in zip(objs, imgs, strict=True):
         M = np.linalg.solve(K, homography_np(o[:, :2], q))
         n = np.cross(M[:, 0], M[:, 1])
-        normals.append(n / np.linalg.norm(n))
-    normals = np.array(normals)
-    cosines = np.abs(normals @ normals[0])
-    return bool(np.all(cosines > math.cos(math.radians(PARALLEL_PLANES_DEG))))
+        n = n / np.linalg.norm(n)
+        if n0 is None:
+            n0 = n
+        elif abs(n @ n0) <= cos_max:
+            return False  # one view off the first plane's orientation is enough
+    return True
 
 
 def screen_item(problem: Any, name: str) -> PreparedItem:
