@@ -276,3 +276,50 @@ def test_unknown_names():
         calibrate(O, Q, SIZE, "opencv7")
     with pytest.raises(InputError, match="unknown parameter"):
         calibrate(O, Q, SIZE, "opencv5", fix=("k9",))
+
+
+def _padded(name="rational-r", noise_px=0.2, seed=4):
+    sp = synthetic_problem(truth(name), SIZE, board=BOARD, n_views=N_VIEWS, seed=seed,
+                           noise_px=noise_px)
+    obs = pad_observations(sp.object_points, sp.image_points, n_max=64)
+    V = 16
+    O, Q, W = np.zeros((V, 64, 3)), np.zeros((V, 64, 2)), np.zeros((V, 64))
+    O[:N_VIEWS], Q[:N_VIEWS], W[:N_VIEWS] = obs.object_points, obs.image_points, obs.mask
+    model = model_from_name(name)
+    tie, _ = tie_matrix(model, ("skew",))
+    return model, tuple(map(jnp.asarray, (O, Q, W))), jnp.asarray(tie)
+
+
+def test_resumed_solve_repeats_the_uninterrupted_one():
+    model, (O, Q, W), tie = _padded("opencv5")
+    size = jnp.asarray(SIZE, float)
+    fit = core.jitted_fit(model)
+    full = fit(O, Q, W, size, tie, 1.0, lm.LMOptions())
+    assert int(full.status) == lm.CONVERGED and int(full.iterations) >= 6
+    k = int(full.iterations) // 2
+    part = fit(O, Q, W, size, tie, 1.0, lm.LMOptions(max_iter=k))
+    assert int(part.status) == lm.MAX_STEPS and int(part.iterations) == k
+    rest = core.jitted_refine(model)(part.theta, part.R, part.t, O, Q, W, tie, lm.LMOptions(),
+                                     part.resume)
+    assert int(rest.status) == lm.CONVERGED
+    assert k + int(rest.iterations) == int(full.iterations)
+    np.testing.assert_allclose(rest.theta, full.theta, rtol=1e-10, atol=1e-12)
+    # restarting without the damping state takes a different path (and more steps)
+    cold = core.jitted_refine(model)(part.theta, part.R, part.t, O, Q, W, tie,
+                                     lm.LMOptions(lambda0=1e-3))
+    assert int(cold.iterations) != int(rest.iterations)
+
+
+def test_geodesic_acceleration_reaches_the_same_minimum():
+    model, (O, Q, W), tie = _padded("rational-r")
+    th0, R0, t0 = core.initialise(model, O, Q, W > 0, jnp.asarray(SIZE, float))
+    data = core.ViewData(O, Q, W)
+    vmask = jnp.any(W > 0, axis=-1)
+    out = {}
+    for geo in (False, True):
+        out[geo] = lm.solve(core.make_residual(model), th0, R0, t0, data, tie, vmask,
+                            lm.LMOptions(max_iter=300), geodesic=geo)
+        assert int(out[geo].status) == lm.CONVERGED
+    np.testing.assert_allclose(out[True].cost, out[False].cost, rtol=1e-9)
+    np.testing.assert_allclose(out[True].theta, out[False].theta, rtol=1e-6, atol=1e-8)
+    assert int(out[True].iterations) < int(out[False].iterations)

@@ -7,8 +7,9 @@ near ``B × median(steps)``:
 1. round 0 initialises and refines every item with a step cap ``round_steps``
    (:func:`jaxcal.calib.core.fit_arrays` with ``LMOptions(max_iter=round_steps)``);
 2. the items that stopped on the cap (status ``MAX_STEPS``) are gathered into a new, smaller
-   batch (*compaction*) and continued from their current θ, R, t by
-   :func:`jaxcal.calib.core.refine` for another ``round_steps``;
+   batch (*compaction*) and continued from their current θ, R, t and damping state
+   (:class:`jaxcal.calib.lm.LMResume`) by :func:`jaxcal.calib.core.refine` for another
+   ``round_steps``: a continued item takes the steps an uninterrupted solve would have taken;
 3. until none is left or an item has used ``max_iter`` steps in all.
 
 Every batch of a call has the same shape: ``local × devices`` items, with ``local =
@@ -43,31 +44,25 @@ from jaxcal.batch._prepare import Padded, next_pow2
 from jaxcal.calib import core, lm
 from jaxcal.models import LensModel
 
-FIELDS = ("theta", "R", "t", "cost", "iterations", "status", "reduced", "residuals")
+FIELDS = (
+    "theta", "R", "t", "cost", "iterations", "status", "reduced", "residuals",
+    "lam", "nu", "dU", "dV",
+)
 CPU_CHUNK_PER_DEVICE = 16
 ACCELERATOR_CHUNK_PER_DEVICE = 1024
-# Initial damping of a continued item (relative to the scaled diagonal). The solver does not
-# return its final damping, and restarting from the default 1e-3 costs a continued item ~10
-# steps before λ is small again; an item that ran a full round is past the first steps, and a
-# too small λ costs a few rejected steps (Nielsen doubles it each time). An item whose cost did
-# not fall in its last round (every step rejected) continues with CONTINUE_LAMBDA_UP times more.
-CONTINUE_LAMBDA = 1e-6
-CONTINUE_LAMBDA_UP = 1e3
-CONTINUE_LAMBDA_MAX = 1.0
 
 
 def _one_fit(model: LensModel):
     def fit(o, q, w, s, tie, aspect, opts):
         r = core.fit_arrays(model, o, q, w, s, tie, aspect, opts)
-        return tuple(getattr(r, f) for f in FIELDS)
+        return tuple(getattr(r, f) for f in FIELDS[:8]) + tuple(r.resume)
 
     return fit
 
 
 def _one_refine(model: LensModel):
-    def refine(theta, R, t, o, q, w, lambda0, tie, opts):
-        opts = opts._replace(lambda0=lambda0)
-        r = core.refine(model, theta, R, t, o, q, w, tie, opts)
+    def refine(theta, R, t, o, q, w, lam, nu, dU, dV, tie, opts):
+        r = core.refine(model, theta, R, t, o, q, w, tie, opts, lm.LMResume(lam, nu, dU, dV))
         return (
             r.theta,
             r.R,
@@ -77,6 +72,7 @@ def _one_refine(model: LensModel):
             r.status,
             r.reduced,
             r.residuals.reshape(q.shape),
+            *r.resume,
         )
 
     return refine
@@ -88,7 +84,7 @@ def jitted_batch(model: LensModel, kind: str, mesh: Mesh | None):
     if kind == "fit":
         fn, in_axes = _one_fit(model), (0, 0, 0, 0, None, None, None)
     else:
-        fn, in_axes = _one_refine(model), (0, 0, 0, 0, 0, 0, 0, None, None)
+        fn, in_axes = _one_refine(model), (0,) * 10 + (None, None)
     batched = jax.vmap(fn, in_axes=in_axes)
     if mesh is None:
         return jax.jit(batched)
@@ -142,7 +138,10 @@ class State:
     reduced: np.ndarray
     residuals: np.ndarray
     rounds: np.ndarray
-    lambda0: np.ndarray  # damping to continue with
+    lam: np.ndarray  # damping state to continue with (lm.LMResume)
+    nu: np.ndarray
+    dU: np.ndarray
+    dV: np.ndarray
 
     @classmethod
     def empty(cls, n: int, P: int, V: int, N: int) -> State:
@@ -157,7 +156,10 @@ class State:
             np.full((n, P, P), nan),
             np.full((n, V, N, 2), nan),
             np.zeros(n, np.int64),
-            np.full(n, CONTINUE_LAMBDA),
+            np.full(n, nan),
+            np.full(n, nan),
+            np.full((n, P), nan),
+            np.full((n, V, 6), nan),
         )
 
 
@@ -259,7 +261,7 @@ def run(
     if per_device:  # the same program as on one device, one device after the other
         rep = None
         fit = _per_device(jitted_batch(model, "fit", None), sharding, n_batched=4)
-        refine = _per_device(jitted_batch(model, "refine", None), sharding, n_batched=7)
+        refine = _per_device(jitted_batch(model, "refine", None), sharding, n_batched=10)
     else:
         fit = jitted_batch(model, "fit", mesh)
         refine = jitted_batch(model, "refine", mesh)
@@ -291,7 +293,10 @@ def run(
                 o,
                 q,
                 w,
-                _put(state.lambda0[rows], sharding),
+                _put(state.lam[rows], sharding),
+                _put(state.nu[rows], sharding),
+                _put(state.dU[rows], sharding),
+                _put(state.dV[rows], sharding),
                 tie_d,
                 opts,
             )
@@ -299,13 +304,6 @@ def run(
         def collect(idx, out, r=r):
             nonlocal paid, max_steps
             host = [_get(x)[: idx.size] for x in out]
-            if r > 0:  # no accepted step in this round: continue more damped
-                stuck = ~(host[FIELDS.index("cost")] < state.cost[idx])
-                state.lambda0[idx] = np.where(
-                    stuck,
-                    np.minimum(state.lambda0[idx] * CONTINUE_LAMBDA_UP, CONTINUE_LAMBDA_MAX),
-                    CONTINUE_LAMBDA,
-                )
             for f, v in zip(FIELDS, host, strict=True):
                 if f == "iterations":
                     getattr(state, f)[idx] += v

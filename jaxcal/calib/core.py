@@ -37,6 +37,7 @@ class FitResult(NamedTuple):
     theta_init: Array
     reduced: Array  # (P, P) undamped reduced normal matrix at the solution
     residuals: Array  # (V, N, 2) weighted residuals √w·(projected − observed), pixels
+    resume: lm.LMResume  # damping state to continue the solve from (theta, R, t)
 
 
 def camera_from_theta(model: LensModel, theta: Array) -> Camera:
@@ -72,15 +73,16 @@ def make_view_jacobian(model: LensModel):
     def lens(x):
         return model.distort_ray(x[3:], x[None, :3])[0]
 
-    lens_jac = jax.vmap(jax.jacfwd(lens))
 
     def jac(theta, R, t, d: ViewData):
         coeffs = theta[5:]
         rx = d.object_points @ R.T
         p_cam = rx + t[None, :]
         x = jnp.concatenate([p_cam, jnp.broadcast_to(coeffs, (p_cam.shape[0], nc))], axis=1)
-        p_d = jax.vmap(lens)(x)
-        Jl = lens_jac(x)  # (N, 2, 3 + nc)
+        lens_all = jax.vmap(lens)
+        basis = jnp.broadcast_to(jnp.eye(3 + nc, dtype=x.dtype)[:, None, :], (3 + nc,) + x.shape)
+        p_d, Jl = jax.vmap(lambda v: jax.jvp(lens_all, (x,), (v,)), out_axes=(None, 2))(basis)
+        # Jl: (N, 2, 3 + nc)
         fx, fy, cx, cy, s = (theta[i] for i in range(5))
         q = jnp.stack([fx * p_d[:, 0] + s * p_d[:, 1] + cx, fy * p_d[:, 1] + cy], axis=-1)
         sw = jnp.where(d.weights > 0, jnp.sqrt(d.weights), 0.0)
@@ -175,7 +177,9 @@ def initialise(model: LensModel, obs_o, obs_q, mask, image_size):
     return init_pinhole(model, obs_o, obs_q, mask, image_size)
 
 
-def refine(model, theta0, R0, t0, obs_o, obs_q, weights, tie, options: lm.LMOptions):
+def refine(
+    model, theta0, R0, t0, obs_o, obs_q, weights, tie, options: lm.LMOptions, resume=None
+):
     view_mask = jnp.any(weights > 0, axis=-1)
     data = ViewData(obs_o, obs_q, weights)
     theta0 = theta0 @ jnp.eye(theta0.shape[0])  # copy
@@ -189,6 +193,7 @@ def refine(model, theta0, R0, t0, obs_o, obs_q, weights, tie, options: lm.LMOpti
         view_mask,
         options,
         view_jacobian=make_view_jacobian(model),
+        resume=resume,
     )
 
 
@@ -240,6 +245,7 @@ def fit_arrays(
         th_init,
         res.reduced,
         res.residuals.reshape(obs_q.shape),
+        res.resume,
     )
 
 
@@ -265,4 +271,8 @@ def jitted_fit_batch(model: LensModel):
 
 @functools.cache
 def jitted_refine(model: LensModel):
-    return jax.jit(lambda th, R, t, o, q, w, tie, opt: refine(model, th, R, t, o, q, w, tie, opt))
+    return jax.jit(
+        lambda th, R, t, o, q, w, tie, opt, resume=None: refine(
+            model, th, R, t, o, q, w, tie, opt, resume
+        )
+    )

@@ -34,6 +34,7 @@ NON_FINITE = 2
 STALLED = 3
 DEGENERATE = 4
 N_POLISH = 2
+GEODESIC_ALPHA = 0.75
 STATUS_NAMES = {
     CONVERGED: "converged",
     MAX_STEPS: "max_steps",
@@ -69,6 +70,18 @@ class LMOptions(NamedTuple):
     lambda0: float = 1e-5
 
 
+class LMResume(NamedTuple):
+    """The damping state that continues a solve where it stopped (see ``solve(resume=...)``):
+    λ and Nielsen's factor ν, and the running maxima of the diagonals of U (P,) and V (V, 6)
+    (Marquardt's scaling). Continuing from the returned point with it repeats the steps an
+    uninterrupted solve would have taken."""
+
+    lam: Array
+    nu: Array
+    dU: Array
+    dV: Array
+
+
 class LMResult(NamedTuple):
     theta: Array
     R: Array
@@ -78,6 +91,7 @@ class LMResult(NamedTuple):
     status: Array
     reduced: Array  # (P, P) undamped Schur complement at the solution (fixed directions = I)
     residuals: Array  # (V, M) per-view residuals at the solution
+    resume: LMResume  # damping state to continue from (theta, R, t)
 
 
 def _apply(theta, R, t, tie, dz, dxi):
@@ -119,23 +133,37 @@ def linearize(
 
 
 def normal_blocks(
-    res_fn, theta, R, t, data, tie, view_mask, global_res_fn=None, view_jacobian=None
+    res_fn,
+    theta,
+    R,
+    t,
+    data,
+    tie,
+    view_mask,
+    global_res_fn=None,
+    view_jacobian=None,
+    return_jacobians=False,
 ):
     """Gauss–Newton blocks U (P,P), W (V,P,6), V (V,6,6), gradients gθ (P,), gξ (V,6), cost,
     and the per-view residuals r (V, M).
 
     ``global_res_fn(theta) -> (G,)`` adds residuals that depend on the shared parameters only
-    (priors, penalties, augmented-Lagrangian terms); they enter U, gθ and the cost.
+    (priors, penalties, augmented-Lagrangian terms); they enter U, gθ and the cost. With
+    ``return_jacobians`` the tied Jθ (V, M, P) and Jξ (V, M, 6) are returned as well.
     """
     r, Jt, Jx = linearize(res_fn, theta, R, t, data, view_jacobian)
-    Jt = Jt @ tie
-    U = jnp.einsum("vmp,vmq->pq", Jt, Jt)
-    W = jnp.einsum("vmp,vmk->vpk", Jt, Jx)
-    V = jnp.einsum("vmk,vml->vkl", Jx, Jx)
+    P = Jt.shape[-1]
+    # one product per view gives every block: [Jθ Jξ r]ᵀ[Jθ Jξ r]; the ties act on the small
+    # blocks (tieᵀ U tie, tieᵀ W, tieᵀ gθ) rather than on the Jacobian
+    Jall = jnp.concatenate([Jt, Jx, r[..., None]], axis=-1)
+    H = jnp.einsum("vmi,vmj->vij", Jall, Jall)
+    U = tie.T @ jnp.sum(H[:, :P, :P], axis=0) @ tie
+    W = jnp.einsum("pq,vpk->vqk", tie, H[:, :P, P : P + 6])
+    V = H[:, P : P + 6, P : P + 6]
     eye6 = jnp.eye(6, dtype=theta.dtype)
     V = jnp.where(view_mask[:, None, None], V, eye6)
-    gt = jnp.einsum("vmp,vm->p", Jt, r)
-    gx = jnp.einsum("vmk,vm->vk", Jx, r)
+    gt = tie.T @ jnp.sum(H[:, :P, -1], axis=0)
+    gx = H[:, P : P + 6, -1]
     cost = 0.5 * jnp.sum(r * r)
     if global_res_fn is not None:
         rg = global_res_fn(theta)
@@ -143,7 +171,29 @@ def normal_blocks(
         U = U + Jg.T @ Jg
         gt = gt + Jg.T @ rg
         cost = cost + 0.5 * jnp.sum(rg * rg)
+    if return_jacobians:
+        return U, W, V, gt, gx, cost, r, Jt @ tie, Jx
     return U, W, V, gt, gx, cost, r
+
+
+def _curvature(res_fn, theta, R, t, data, tie, dz, dxi, global_res_fn):
+    """Second directional derivatives ``r_vv`` of the view residuals (V, M) and of the global
+    residuals along the step's curve ``θ + h·tie·δz``, ``R ← exp(h·ω)R``, ``t + h·δt``."""
+
+    def second(f):
+        return jax.jvp(lambda h: jax.jvp(f, (h,), (jnp.ones_like(h),))[1],
+                       (jnp.zeros((), theta.dtype),), (jnp.ones((), theta.dtype),))[1]
+
+    step = tie @ dz
+
+    def view(Ri, ti, di, xi):
+        return second(lambda h: res_fn(theta + h * step, so3.exp(h * xi[:3]) @ Ri,
+                                       ti + h * xi[3:], di))
+
+    rvv = jax.vmap(view)(R, t, data, dxi)
+    if global_res_fn is None:
+        return rvv, None
+    return rvv, second(lambda h: global_res_fn(theta + h * step))
 
 
 def reduced_matrix(U, W, V, free):
@@ -164,6 +214,8 @@ def solve(
     options: LMOptions = LMOptions(),
     global_res_fn: Callable[[Array], Array] | None = None,
     view_jacobian: ViewJacobianFn | None = None,
+    geodesic: bool = False,
+    resume: LMResume | None = None,
 ) -> LMResult:
     """Minimise ``½ Σ_v |res_fn(θ, R_v, t_v, data_v)|²`` (see the module docstring).
 
@@ -180,20 +232,38 @@ def solve(
         :func:`normal_blocks`), static.
       view_jacobian: optional closed-form residuals and Jacobians of one view
         (:data:`ViewJacobianFn`), static; it must agree with ``res_fn``.
+      geodesic: static; add the geodesic acceleration of Transtrum & Sethna (2012) to each
+        damped step: the second directional derivative ``r_vv`` of the residuals along the
+        step ``v`` gives the correction ``a = −(JᵀJ + λD)⁻¹ Jᵀ r_vv`` and the step
+        ``v + a/2``, kept when ``2|a| ≤ GEODESIC_ALPHA·|v|`` (scaled norms), else ``v`` alone.
+        It follows curved valleys (the near-degenerate numerator/denominator direction of
+        rational models) in fewer steps (rational-r, 12 noisy views: 101 instead of 140), at
+        the price of one second-order forward pass per step and of keeping the Jacobians
+        (~1.5× per step): measured on the rational fleet of ``benchmarks/bench_batch.py`` it
+        does not pay (median 57 → 46 steps), so the calibration does not use it by default.
+      resume: the ``resume`` field of an earlier result whose ``theta, R, t`` are the start:
+        the solve continues with its damping instead of ``options.lambda0`` (the iteration
+        count restarts at 0).
     """
     dtype = theta0.dtype
     free = jnp.any(tie != 0, axis=0)
     opts = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), options._asdict())
 
     def blocks(theta, R, t):
-        return normal_blocks(
-            res_fn, theta, R, t, data, tie, view_mask, global_res_fn, view_jacobian
+        out = normal_blocks(
+            res_fn, theta, R, t, data, tie, view_mask, global_res_fn, view_jacobian, geodesic
         )
+        extra = dict(Jt=out[7], Jx=out[8]) if geodesic else {}
+        return out[:7], extra
 
-    U, W, V, gt, gx, cost, r0 = blocks(theta0, R0, t0)
+    (U, W, V, gt, gx, cost, r0), jac0 = blocks(theta0, R0, t0)
     eps = jnp.finfo(dtype).eps
     dU = jnp.diag(U)
     dV = jnp.diagonal(V, axis1=-2, axis2=-1)
+    lam0, nu0 = opts["lambda0"], jnp.asarray(2.0, dtype)
+    if resume is not None:
+        dU, dV = jnp.maximum(dU, resume.dU), jnp.maximum(dV, resume.dV)
+        lam0, nu0 = jnp.asarray(resume.lam, dtype), jnp.asarray(resume.nu, dtype)
 
     init = dict(
         theta=theta0,
@@ -208,12 +278,13 @@ def solve(
         r=r0,
         dU=dU,
         dV=dV,
-        lam=opts["lambda0"],
-        nu=jnp.asarray(2.0, dtype),
+        lam=lam0,
+        nu=nu0,
         it=jnp.asarray(0, jnp.int32),
         done=jnp.asarray(False),
         status=jnp.asarray(MAX_STEPS),
         pol=jnp.asarray(0, jnp.int32),
+        **jac0,
     )
 
     def cond(s):
@@ -242,12 +313,38 @@ def solve(
             - jnp.dot(gt, dz)
             - jnp.sum(s["gx"] * dxi)
         )
+        if geodesic:
+            dz, dxi, pred = accelerate(s, dz, dxi, pred, Vd, S, Vinv_Wt, dU_f, dV_f, lam)
         th_n, R_n, t_n = _apply(s["theta"], s["R"], s["t"], tie, dz, dxi)
-        U_n, W_n, V_n, gt_n, gx_n, cost_n, r_n = blocks(th_n, R_n, t_n)
+        (U_n, W_n, V_n, gt_n, gx_n, cost_n, r_n), jac_n = blocks(th_n, R_n, t_n)
         new = dict(
-            theta=th_n, R=R_n, t=t_n, U=U_n, W=W_n, V=V_n, gt=gt_n, gx=gx_n, cost=cost_n, r=r_n
+            theta=th_n, R=R_n, t=t_n, U=U_n, W=W_n, V=V_n, gt=gt_n, gx=gx_n, cost=cost_n, r=r_n,
+            **jac_n,
         )
         return new, pred, dz, dxi, dU, dV, dU_f, dV_f
+
+    def accelerate(s, vz, vx, pred_v, Vd, S, Vinv_Wt, dU_f, dV_f, lam):
+        rvv, rgvv = _curvature(res_fn, s["theta"], s["R"], s["t"], data, tie, vz, vx,
+                               global_res_fn)
+        ga_t = jnp.einsum("vmp,vm->p", s["Jt"], rvv)
+        if global_res_fn is not None:
+            _, pull = jax.vjp(global_res_fn, s["theta"])
+            ga_t = ga_t + tie.T @ pull(rgvv)[0]
+        ga_t = jnp.where(free, ga_t, 0.0)
+        ga_x = jnp.einsum("vmk,vm->vk", s["Jx"], rvv)
+        Vinv_ga = jnp.linalg.solve(Vd, ga_x[..., None])[..., 0]
+        az = -jnp.linalg.solve(S, ga_t - jnp.einsum("vpk,vk->p", s["W"], Vinv_ga))
+        az = jnp.where(free, az, 0.0)
+        ax = -(Vinv_ga + jnp.einsum("vkp,p->vk", Vinv_Wt, az))
+        ax = jnp.where(view_mask[:, None], ax, 0.0)
+        norm_v = jnp.sqrt(jnp.sum(dU_f * vz * vz * free) + jnp.sum(dV_f * vx * vx))
+        norm_a = jnp.sqrt(jnp.sum(dU_f * az * az * free) + jnp.sum(dV_f * ax * ax))
+        ok = jnp.isfinite(norm_a) & (2.0 * norm_a <= GEODESIC_ALPHA * norm_v)
+        dz = jnp.where(ok, vz + 0.5 * az, vz)
+        dxi = jnp.where(ok, vx + 0.5 * ax, vx)
+        # the gain ratio and the "flat" test keep the damped step's own promise: the linear
+        # model misses the curvature term that the acceleration exploits
+        return dz, dxi, pred_v
 
     def body(s):
         # After convergence, N_POLISH Gauss–Newton steps (λ ≈ 0, accepted unless the cost rises
@@ -310,4 +407,7 @@ def solve(
     out = jax.lax.while_loop(cond, body, init)
     status = jnp.where(jnp.isfinite(out["cost"]), out["status"], NON_FINITE)
     S = reduced_matrix(out["U"], out["W"], out["V"], free)
-    return LMResult(out["theta"], out["R"], out["t"], out["cost"], out["it"], status, S, out["r"])
+    resume_out = LMResume(out["lam"], out["nu"], out["dU"], out["dV"])
+    return LMResult(
+        out["theta"], out["R"], out["t"], out["cost"], out["it"], status, S, out["r"], resume_out
+    )
