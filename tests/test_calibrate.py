@@ -321,5 +321,7 @@ def test_geodesic_acceleration_reaches_the_same_minimum():
                             lm.LMOptions(max_iter=300), geodesic=geo)
         assert int(out[geo].status) == lm.CONVERGED
     np.testing.assert_allclose(out[True].cost, out[False].cost, rtol=1e-9)
-    np.testing.assert_allclose(out[True].theta, out[False].theta, rtol=1e-6, atol=1e-8)
+    # the coefficients lie in a flat valley (numerator and denominator nearly cancel): only
+    # the cost and the intrinsics are determined to this precision
+    np.testing.assert_allclose(out[True].theta[:4], out[False].theta[:4], rtol=1e-7)
     assert int(out[True].iterations) < int(out[False].iterations)
