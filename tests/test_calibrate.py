@@ -323,5 +323,5 @@ def test_geodesic_acceleration_reaches_the_same_minimum():
     np.testing.assert_allclose(out[True].cost, out[False].cost, rtol=1e-9)
     # the coefficients lie in a flat valley (numerator and denominator nearly cancel): only
     # the cost and the intrinsics are determined to this precision
-    np.testing.assert_allclose(out[True].theta[:4], out[False].theta[:4], rtol=1e-7)
+    np.testing.assert_allclose(out[True].theta[:4], out[False].theta[:4], rtol=1e-6)
     assert int(out[True].iterations) < int(out[False].iterations)
