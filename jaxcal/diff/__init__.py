@@ -2,12 +2,24 @@
 
 - :func:`differentiable_calibrate` (:mod:`jaxcal.diff.implicit`): the LM calibration with
   derivatives of every output w.r.t. its inputs, by the implicit function theorem.
+- :func:`differentiable_handeye`, :func:`differentiable_reprojection`
+  (:mod:`jaxcal.diff.handeye`): hand-eye refinement (SE(3) residuals, chain reprojection) with
+  implicit gradients w.r.t. robot poses, camera poses, corners and the camera.
+- :func:`polish_stable`, :func:`stable_kkt` (:mod:`jaxcal.diff.stable`): the certified-stable
+  solve polished to its exact KKT point with the active constraints, differentiated there.
 - :mod:`jaxcal.diff.uncertainty`: the parameter covariance propagated through ``project``.
 - :mod:`jaxcal.diff.next_view`: the board pose that most lowers the worst uncertainty.
 - :func:`jaxcal.diff.panel.uncertainty_panel`: the report heat map (not registered on import).
 See ``docs/differentiable.md``.
 """
 
+from jaxcal.diff.handeye import (
+    DiffHandEye,
+    DiffReprojection,
+    differentiable_handeye,
+    differentiable_refine_geometric,
+    differentiable_reprojection,
+)
 from jaxcal.diff.implicit import (
     CalibData,
     DiffCalibration,
@@ -28,6 +40,14 @@ from jaxcal.diff.next_view import (
     random_reachable_poses,
     worst_uncertainty,
 )
+from jaxcal.diff.stable import (
+    KKTData,
+    StableKKT,
+    StablePolish,
+    polish_stable,
+    prepare_kkt,
+    stable_kkt,
+)
 from jaxcal.diff.uncertainty import (
     calibration_uncertainty,
     projection_covariance,
@@ -40,23 +60,34 @@ from jaxcal.diff.uncertainty import (
 __all__ = [
     "CalibData",
     "DiffCalibration",
+    "DiffHandEye",
+    "DiffReprojection",
+    "KKTData",
     "PlanState",
     "Reachable",
+    "StableKKT",
+    "StablePolish",
     "ViewPlan",
     "calibrate_from_data",
     "calibration_uncertainty",
     "default_tie",
     "differentiable_calibrate",
+    "differentiable_handeye",
+    "differentiable_refine_geometric",
+    "differentiable_reprojection",
     "evaluate_views",
     "make_data",
     "plan_next_view",
     "plan_state",
+    "polish_stable",
+    "prepare_kkt",
     "projection_covariance",
     "projection_covariance_boards",
     "projection_uncertainty",
     "random_reachable_poses",
     "reduced_information",
     "schur_solve",
+    "stable_kkt",
     "uncertainty_map",
     "uncertainty_summary",
     "worst_uncertainty",
