@@ -21,12 +21,19 @@ process's maximum resident set (cumulative, so read it per row in order), and th
 
 Usage: ``python benchmarks/bench_batch.py [--sizes 256 1024] [--models opencv5 opencv8]
 [--views 20] [--round-steps 20] [--max-iter 100] [--chunk-size N] [--cv-items 64] [--pool 2]
-[--devices one|all] [--quick] [--json PATH]``.
+[--devices one|all] [--cpu-devices N] [--quick] [--json PATH]``. On a CPU, ``--devices all
+--cpu-devices 2`` runs the batch on two cores (one fake device each, concurrently).
 """
 
 import os
+import sys
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+if "--cpu-devices" in sys.argv:  # before JAX starts: split the CPU into that many devices
+    _n = sys.argv[sys.argv.index("--cpu-devices") + 1]
+    os.environ["XLA_FLAGS"] = (
+        os.environ.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={_n}"
+    )
 
 import argparse  # noqa: E402
 import json  # noqa: E402
@@ -216,6 +223,12 @@ def main() -> None:
     ap.add_argument("--pool", type=int, default=2)
     ap.add_argument("--repeat", type=int, default=2, help="2: a steady call after the first")
     ap.add_argument("--devices", choices=("one", "all"), default="one")
+    ap.add_argument(
+        "--cpu-devices",
+        type=int,
+        default=None,
+        help="split the CPU into N devices (XLA_FLAGS); with --devices all, one per core",
+    )
     ap.add_argument("--no-plain", action="store_true", help="skip the no-compaction rows")
     ap.add_argument("--quick", action="store_true", help="sizes 32, 8 OpenCV items")
     ap.add_argument("--json", default=None)

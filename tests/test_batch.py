@@ -29,7 +29,7 @@ TRUE_COEFFS = np.array([-0.3, 0.1, 0.001, -0.002, -0.02])
 SIZE = (640, 480)
 NOISE_PX = 0.1
 EQ_REL = 1e-9  # batch vs one-at-a-time: relative to max(|value|, 1)
-ROUND_STEPS = 3  # small, so that most items go through several compaction rounds
+ROUND_STEPS = 2  # small, so that most items go through several compaction rounds
 SUBPROCESS_TIMEOUT_S = 300
 
 

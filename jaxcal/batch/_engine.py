@@ -40,6 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from jaxcal._small_linalg import has_lapack_calls
 from jaxcal.batch._prepare import Padded, next_pow2
 from jaxcal.calib import core, lm
 from jaxcal.models import LensModel
@@ -183,36 +184,60 @@ def _jax_version() -> tuple[int, ...]:
     return tuple(parts)
 
 
-def spmd_safe(mesh: Mesh) -> bool:
+@functools.cache
+def lapack_free(model: LensModel, V: int, N: int, P: int) -> bool:
+    """Whether the batch programs of ``model`` at padded size (V, N) call no LAPACK kernel
+    (:mod:`jaxcal._small_linalg`; the fit and refine programs share the solver)."""
+    f64 = jnp.float64
+    spec = jax.ShapeDtypeStruct
+    opts = lm.LMOptions(*(spec((), jnp.int32 if k == "max_iter" else f64) for k in lm.LMOptions._fields))
+    lowered = jitted_batch(model, "fit", None).lower(
+        spec((1, V, N, 3), f64), spec((1, V, N, 2), f64), spec((1, V, N), f64),
+        spec((1, 2), f64), spec((P, P), f64), spec((), f64), opts,
+    )
+    return not has_lapack_calls(lowered.as_text())
+
+
+def spmd_safe(mesh: Mesh, program_lapack_free: bool = False) -> bool:
     """Whether the mesh's devices may run one SPMD program concurrently.
 
-    Not on CPU with several devices in one process under jaxlib < 0.11.2: its batched LAPACK
-    kernels (``ParallelBatchMap``) block a thread of XLA:CPU's intra-op pool while waiting for
-    sub-tasks queued on the same pool, and several (fake) devices inside LAPACK calls at once
-    exhaust the pool and deadlock (seen here with 4 fake devices on 2 cores).
+    Not on CPU with several devices in one process under jaxlib < 0.11.2 when the program calls
+    LAPACK: its batched LAPACK kernels (``ParallelBatchMap``) block a thread of XLA:CPU's
+    intra-op pool while waiting for sub-tasks queued on the same pool, and several (fake)
+    devices inside LAPACK calls at once exhaust the pool and deadlock (seen here with 4 fake
+    devices on 2 cores). The calibration programs have no LAPACK call (:func:`lapack_free`).
     """
     devices = list(mesh.devices.flat)
-    if devices[0].platform != "cpu":
+    if devices[0].platform != "cpu" or program_lapack_free:
         return True
     local = [d for d in devices if d.process_index == jax.process_index()]
     return len(local) <= 1 or _jax_version() >= (0, 11, 2)
 
 
-def _per_device(fn: Callable, sharding: NamedSharding, n_batched: int) -> Callable:
-    """Run ``fn`` (a single-device jitted batch function) on each addressable shard in turn and
-    assemble the outputs into arrays with ``sharding``: the fallback of :func:`spmd_safe`.
-    Each shard is computed by the same program as a single-device run of the same batch."""
+def _per_device(
+    fn: Callable, sharding: NamedSharding, n_batched: int, concurrent: bool = False
+) -> Callable:
+    """Run ``fn`` (a single-device jitted batch function) on each addressable shard and assemble
+    the outputs into arrays with ``sharding``: at once on every device (``concurrent``) or in
+    turn on the first (the fallback of :func:`spmd_safe`). Each shard is computed by the same
+    program as a single-device run of the same batch."""
 
     def run(*args):
         batched, rest = args[:n_batched], args[n_batched:]
         shards = [{sh.device: sh.data for sh in a.addressable_shards} for a in batched]
         devices = list(sharding.addressable_devices_indices_map(batched[0].shape))
-        # all shards run on the first local device (fake CPU devices share the cores anyway),
-        # so the program compiles once; each result then moves to its own device
-        outs = []
-        for d in devices:
-            out = fn(*(jax.device_put(s[d], devices[0]) for s in shards), *rest)
-            outs.append(jax.device_put(jax.block_until_ready(out), d))
+        if concurrent:
+            # each device runs the single-device program on its shard, all dispatched before
+            # any is awaited: the devices compute at once, each item exactly as on one device
+            outs = [fn(*(s[d] for s in shards), *(jax.device_put(x, d) for x in rest))
+                    for d in devices]
+        else:
+            # all shards run on the first local device, one after the other, so the program
+            # compiles once; each result then moves to its own device
+            outs = []
+            for d in devices:
+                out = fn(*(jax.device_put(s[d], devices[0]) for s in shards), *rest)
+                outs.append(jax.device_put(jax.block_until_ready(out), d))
         leaves = []
         for k in range(len(outs[0])):
             local_shape = outs[0][k].shape
@@ -257,11 +282,15 @@ def run(
     # `local` items, so an item's result does not depend on the device count or its neighbours
     local = min(chunk_size, next_pow2(math.ceil(n / ndev)))
     B = local * ndev
-    per_device = mesh is not None and not spmd_safe(mesh)
-    if per_device:  # the same program as on one device, one device after the other
+    # on CPU meshes (fake devices of one host) each device runs the single-device program on
+    # its shard: results are then bitwise those of one device; at once when the program has no
+    # LAPACK call (see spmd_safe), otherwise in turn
+    per_device = mesh is not None and devices[0].platform == "cpu"
+    if per_device:
+        concurrent = spmd_safe(mesh, lapack_free(model, V, N, P))
         rep = None
-        fit = _per_device(jitted_batch(model, "fit", None), sharding, n_batched=4)
-        refine = _per_device(jitted_batch(model, "refine", None), sharding, n_batched=10)
+        fit = _per_device(jitted_batch(model, "fit", None), sharding, 4, concurrent)
+        refine = _per_device(jitted_batch(model, "refine", None), sharding, 10, concurrent)
     else:
         fit = jitted_batch(model, "fit", mesh)
         refine = jitted_batch(model, "refine", mesh)
