@@ -14,6 +14,9 @@ LAPACK there).
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
+
 import jax
 import jax.numpy as jnp
 from jax import Array
@@ -29,6 +32,12 @@ __all__ = [
     "smallest_eigvec_psd",
     "nearest_rotation",
     "has_lapack_calls",
+    "lapack_free_tracing",
+    "solve_spd",
+    "solve3",
+    "null_vector",
+    "lstsq",
+    "rotation_from",
 ]
 
 UNROLL_MAX = 8  # sizes up to this are unrolled: fast, but the program grows as n²
@@ -180,3 +189,61 @@ def nearest_rotation(M: Array, iters: int = 10) -> Array:
 def has_lapack_calls(lowered_text: str) -> bool:
     """Whether a lowered program (``jax.jit(f).lower(...).as_text()``) calls LAPACK."""
     return "lapack_" in lowered_text
+
+
+# --- the switch: which implementation the calibration code traces ---------------------------
+#
+# ``jaxcal.calib`` and ``jaxcal.geometry`` call the dispatchers below. By default they trace the
+# ``jnp.linalg`` (LAPACK) versions: fastest to compile and the reference numerics. Inside
+# :func:`lapack_free_tracing` (the batch engine traces its programs there) they trace the
+# plain-``jnp`` versions above, so that several CPU devices can run the program at once.
+
+_LAPACK_FREE = contextvars.ContextVar("jaxcal_lapack_free", default=False)
+
+
+@contextlib.contextmanager
+def lapack_free_tracing(on: bool = True):
+    """Within the block, programs traced by jaxcal's calibration code call no LAPACK kernel."""
+    token = _LAPACK_FREE.set(on)
+    try:
+        yield
+    finally:
+        _LAPACK_FREE.reset(token)
+
+
+def solve_spd(A: Array, b: Array) -> Array:
+    """``A⁻¹ b`` for symmetric positive definite ``A``; ``b`` (..., n) or (..., n, k)."""
+    if _LAPACK_FREE.get():
+        return spd_solve(A, b)
+    if b.ndim == A.ndim - 1:
+        return jnp.linalg.solve(A, b[..., None])[..., 0]
+    return jnp.linalg.solve(A, b)
+
+
+def solve3(A: Array, B: Array) -> Array:
+    """``A⁻¹ B`` for a (..., 3, 3) ``A``."""
+    return inv3(A) @ B if _LAPACK_FREE.get() else jnp.linalg.solve(A, B)
+
+
+def null_vector(A: Array) -> Array:
+    """Unit vector minimising ``|A x|`` (the smallest right singular vector of (m, n) ``A``)."""
+    if _LAPACK_FREE.get():
+        return smallest_eigvec_psd(A.T @ A)
+    return jnp.linalg.svd(A, full_matrices=False)[2][-1]
+
+
+def lstsq(A: Array, b: Array) -> Array:
+    """Least-squares solution of ``A x ≈ b`` for (m, n) ``A`` of full column rank (0 if A = 0)."""
+    if _LAPACK_FREE.get():
+        n = A.shape[-1]
+        return spd_solve(A.T @ A + 1e-300 * jnp.eye(n, dtype=A.dtype), A.T @ b)
+    return jnp.linalg.lstsq(A, b)[0]
+
+
+def rotation_from(M: Array) -> Array:
+    """The rotation nearest to (3, 3) ``M`` with ``det M > 0`` (Frobenius norm)."""
+    if _LAPACK_FREE.get():
+        return nearest_rotation(M)
+    u, _, vt = jnp.linalg.svd(M)
+    d = jnp.sign(jnp.linalg.det(u @ vt))
+    return u @ jnp.diag(jnp.array([1.0, 1.0, 1.0]).at[2].set(d)) @ vt

@@ -40,7 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from jaxcal._small_linalg import has_lapack_calls
+from jaxcal._small_linalg import has_lapack_calls, lapack_free_tracing
 from jaxcal.batch._prepare import Padded, next_pow2
 from jaxcal.calib import core, lm
 from jaxcal.models import LensModel
@@ -191,11 +191,18 @@ def lapack_free(model: LensModel, V: int, N: int, P: int) -> bool:
     f64 = jnp.float64
     spec = jax.ShapeDtypeStruct
     opts = lm.LMOptions(*(spec((), jnp.int32 if k == "max_iter" else f64) for k in lm.LMOptions._fields))
-    lowered = jitted_batch(model, "fit", None).lower(
+    with lapack_free_tracing():
+        lowered = _lower_fit(model, V, N, P, opts)
+    return not has_lapack_calls(lowered.as_text())
+
+
+def _lower_fit(model, V, N, P, opts):
+    f64 = jnp.float64
+    spec = jax.ShapeDtypeStruct
+    return jitted_batch(model, "fit", None).lower(
         spec((1, V, N, 3), f64), spec((1, V, N, 2), f64), spec((1, V, N), f64),
         spec((1, 2), f64), spec((P, P), f64), spec((), f64), opts,
     )
-    return not has_lapack_calls(lowered.as_text())
 
 
 def spmd_safe(mesh: Mesh, program_lapack_free: bool = False) -> bool:
@@ -255,7 +262,18 @@ def _options(k: int) -> lm.LMOptions:
     return lm.LMOptions(**{f: np.asarray(v) for f, v in d.items()})
 
 
-def run(
+def run(model: LensModel, *args, **kwargs) -> tuple[State, list[RoundStats]]:
+    """Fit every item of ``data`` (see the module docstring); returns the state and round stats.
+
+    The batch programs are traced without LAPACK calls (:mod:`jaxcal._small_linalg`), on one
+    device as on several, so that every device of a CPU mesh can run its shard at once and
+    an item's result does not depend on the device count.
+    """
+    with lapack_free_tracing():
+        return _run(model, *args, **kwargs)
+
+
+def _run(
     model: LensModel,
     data: Padded,
     tie: np.ndarray,

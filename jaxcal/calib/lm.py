@@ -5,8 +5,8 @@ pose ``T_v = (R_v, t_v)`` per view. The residuals of view v depend only on θ an
 normal matrix is block-arrow, ``[[U, W], [Wᵀ, V]]`` with V block-diagonal 6×6. Each step
 eliminates the poses (Schur complement ``U − Σ W_v V_v⁻¹ W_vᵀ``), solves the small reduced system
 and back-substitutes: the cost of a step is linear in the number of views. The positive
-definite systems are solved by unrolled Cholesky factorisations (:mod:`jaxcal._small_linalg`),
-so a solve has no LAPACK call.
+definite systems go through :func:`jaxcal._small_linalg.solve_spd` (LAPACK, or Cholesky in
+plain ``jnp`` ops when traced for several CPU devices).
 
 Poses are updated on the manifold, ``R ← exp(ω)·R``, ``t ← t + δt``, so no rotation
 parameterisation is singular. Shared parameters are tied by a ``tie`` matrix (P, P): the step is
@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
-from jaxcal._small_linalg import cho_solve, cholesky, spd_solve
+from jaxcal._small_linalg import solve_spd
 from jaxcal.geometry import so3
 
 # status codes
@@ -201,7 +201,7 @@ def _curvature(res_fn, theta, R, t, data, tie, dz, dxi, global_res_fn):
 
 def reduced_matrix(U, W, V, free):
     """Schur complement ``U − Σ W V⁻¹ Wᵀ`` (undamped), with fixed directions set to identity."""
-    Vinv_Wt = spd_solve(V, jnp.swapaxes(W, -1, -2))
+    Vinv_Wt = solve_spd(V, jnp.swapaxes(W, -1, -2))
     S = U - jnp.einsum("vpk,vkq->pq", W, Vinv_Wt)
     return jnp.where(free[:, None] & free[None, :], S, jnp.diag(jnp.where(free, 0.0, 1.0)))
 
@@ -303,12 +303,11 @@ def solve(
         )
         Vd = s["V"] + jax.vmap(jnp.diag)(lam * dV_f)
         gt = jnp.where(free, s["gt"], 0.0)
-        Lv = cholesky(Vd)
-        X = cho_solve(Lv, jnp.concatenate([jnp.swapaxes(s["W"], -1, -2), s["gx"][..., None]], -1))
+        X = solve_spd(Vd, jnp.concatenate([jnp.swapaxes(s["W"], -1, -2), s["gx"][..., None]], -1))
         Vinv_Wt, Vinv_g = X[..., :-1], X[..., -1]  # (V, 6, P), (V, 6)
         S = Ud - jnp.einsum("vpk,vkq->pq", s["W"], Vinv_Wt)
         b = gt - jnp.einsum("vpk,vk->p", s["W"], Vinv_g)
-        dz = -spd_solve(S, b)
+        dz = -solve_spd(S, b)
         dz = jnp.where(free, dz, 0.0)
         dxi = -(Vinv_g + jnp.einsum("vkp,p->vk", Vinv_Wt, dz))
         dxi = jnp.where(view_mask[:, None], dxi, 0.0)
@@ -318,7 +317,7 @@ def solve(
             - jnp.sum(s["gx"] * dxi)
         )
         if geodesic:
-            dz, dxi, pred = accelerate(s, dz, dxi, pred, Lv, S, Vinv_Wt, dU_f, dV_f, lam)
+            dz, dxi, pred = accelerate(s, dz, dxi, pred, Vd, S, Vinv_Wt, dU_f, dV_f, lam)
         th_n, R_n, t_n = _apply(s["theta"], s["R"], s["t"], tie, dz, dxi)
         (U_n, W_n, V_n, gt_n, gx_n, cost_n, r_n), jac_n = blocks(th_n, R_n, t_n)
         new = dict(
@@ -327,7 +326,7 @@ def solve(
         )
         return new, pred, dz, dxi, dU, dV, dU_f, dV_f
 
-    def accelerate(s, vz, vx, pred_v, Lv, S, Vinv_Wt, dU_f, dV_f, lam):
+    def accelerate(s, vz, vx, pred_v, Vd, S, Vinv_Wt, dU_f, dV_f, lam):
         rvv, rgvv = _curvature(res_fn, s["theta"], s["R"], s["t"], data, tie, vz, vx,
                                global_res_fn)
         ga_t = jnp.einsum("vmp,vm->p", s["Jt"], rvv)
@@ -336,8 +335,8 @@ def solve(
             ga_t = ga_t + tie.T @ pull(rgvv)[0]
         ga_t = jnp.where(free, ga_t, 0.0)
         ga_x = jnp.einsum("vmk,vm->vk", s["Jx"], rvv)
-        Vinv_ga = cho_solve(Lv, ga_x)
-        az = -spd_solve(S, ga_t - jnp.einsum("vpk,vk->p", s["W"], Vinv_ga))
+        Vinv_ga = solve_spd(Vd, ga_x)
+        az = -solve_spd(S, ga_t - jnp.einsum("vpk,vk->p", s["W"], Vinv_ga))
         az = jnp.where(free, az, 0.0)
         ax = -(Vinv_ga + jnp.einsum("vkp,p->vk", Vinv_Wt, az))
         ax = jnp.where(view_mask[:, None], ax, 0.0)

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 from jax import Array
 
 from jaxcal.geometry import find_homography
-from jaxcal._small_linalg import inv3, nearest_rotation, smallest_eigvec_psd, spd_solve
+from jaxcal._small_linalg import lstsq, null_vector, rotation_from, solve3
 
 
 def homographies(object_points: Array, image_points: Array, mask: Array) -> Array:
@@ -56,7 +56,7 @@ def intrinsics_zhang(Hs: Array, view_mask: Array, image_size: Array) -> tuple[Ar
     rows = jax.vmap(lambda H: jnp.stack([_v(H, 0, 1), _v(H, 0, 0) - _v(H, 1, 1)]))(Hn)
     rows = jnp.where(view_mask[:, None, None], rows, 0.0)
     M = jnp.concatenate([rows.reshape(-1, 6), jnp.array([[0.0, 1.0, 0, 0, 0, 0]])], axis=0)
-    b = smallest_eigvec_psd(M.T @ M)
+    b = null_vector(M)
     b = jnp.where(b[0] < 0, -b, b)
     B11, B12, B22, B13, B23, B33 = b
     den = B11 * B22 - B12 * B12
@@ -66,7 +66,7 @@ def intrinsics_zhang(Hs: Array, view_mask: Array, image_size: Array) -> tuple[Ar
     beta = jnp.sqrt(lam * B11 / den)
     u0 = -B13 * alpha * alpha / lam
     Kn = jnp.array([[alpha, 0.0, u0], [0.0, beta, v0], [0.0, 0.0, 1.0]])
-    K = inv3(A) @ Kn
+    K = solve3(A, Kn)
     intr = jnp.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2], 0.0])
     w, h = image_size[0], image_size[1]
     valid = (
@@ -105,8 +105,7 @@ def intrinsics_centred(Hs: Array, view_mask: Array, image_size: Array) -> Array:
     )
     Ar = jnp.where(view_mask[:, None, None], Ar, 0.0).reshape(-1, 2)
     br = jnp.where(view_mask[:, None], br, 0.0).reshape(-1)
-    # normal equations of the 2-unknown least squares (tiny shift: all views masked ⇒ 0)
-    ab = spd_solve(Ar.T @ Ar + 1e-300 * jnp.eye(2), Ar.T @ br)
+    ab = lstsq(Ar, br)
     f = 1.0 / jnp.sqrt(jnp.abs(ab))
     f_default = jnp.maximum(w, h)
     f = jnp.where(jnp.isfinite(f) & (ab > 0), f, f_default)
@@ -122,9 +121,9 @@ def initial_intrinsics(Hs: Array, view_mask: Array, image_size: Array) -> Array:
 
 def pose_from_homography(K: Array, H: Array) -> tuple[Array, Array]:
     """``(R, t)`` of ``T_cam_board`` from a board→pixel homography and K (board in front)."""
-    M = inv3(K) @ H
+    M = solve3(K, H)
     scale = 2.0 / (jnp.linalg.norm(M[:, 0]) + jnp.linalg.norm(M[:, 1]))
     scale = jnp.where(M[2, 2] * scale < 0, -scale, scale)
     r1, r2, t = scale * M[:, 0], scale * M[:, 1], scale * M[:, 2]
     Rr = jnp.stack([r1, r2, jnp.cross(r1, r2)], axis=1)  # det = |r1 × r2|² > 0
-    return nearest_rotation(Rr), t
+    return rotation_from(Rr), t

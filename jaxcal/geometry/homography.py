@@ -15,7 +15,7 @@ from jax import Array
 from jax.typing import ArrayLike
 
 from jaxcal._errors import InputError
-from jaxcal._small_linalg import inv3, smallest_eigvec_psd
+from jaxcal._small_linalg import null_vector, solve3
 
 __all__ = ["find_homography", "apply_homography", "validate_homography_input"]
 
@@ -42,8 +42,8 @@ def find_homography(src: ArrayLike, dst: ArrayLike, mask: ArrayLike | None = Non
 
     Both point sets are normalised (Hartley: centroid at 0, mean distance √2, using only the
     masked-in points), the 2N×9 DLT system ``A h = 0`` is built with masked-out rows zeroed, ``h``
-    is its smallest right singular vector (the smallest eigenvector of ``AᵀA``, by inverse
-    iteration: no LAPACK call, see :mod:`jaxcal._small_linalg`), ``H`` is denormalised and scaled so ``H[2, 2] = 1``.
+    is its smallest right singular vector (:func:`jaxcal._small_linalg.null_vector`), ``H`` is
+    denormalised and scaled so ``H[2, 2] = 1``.
     This is the algebraic least-squares solution: OpenCV's ``findHomography(src, dst, 0)`` starts
     from the same DLT and then refines the reprojection error, so the two agree exactly on
     noise-free data and closely on noisy data.
@@ -74,9 +74,9 @@ def find_homography(src: ArrayLike, dst: ArrayLike, mask: ArrayLike | None = Non
     o = jnp.ones_like(x)
     r1 = jnp.stack([z, z, z, -x, -y, -o, v * x, v * y, v], axis=1)
     r2 = jnp.stack([x, y, o, z, z, z, -u * x, -u * y, -u], axis=1)
-    A = jnp.concatenate([r1 * w[:, None], r2 * w[:, None]], axis=0)
-    Hn = smallest_eigvec_psd(A.T @ A).reshape(3, 3)
-    H = inv3(Td) @ Hn @ Ts
+    A = jnp.concatenate([r1 * w[:, None], r2 * w[:, None], jnp.zeros((1, 9))], axis=0)
+    Hn = null_vector(A).reshape(3, 3)
+    H = solve3(Td, Hn @ Ts)
     return H / H[2, 2]
 
 
