@@ -2,10 +2,12 @@
 
 Why not ``jnp.linalg``: on CPU those are LAPACK custom calls, one call per matrix of a batch,
 which under ``vmap`` costs more than the arithmetic of a 6×6 system, and which (jaxlib < 0.11.2,
-XLA:CPU) may deadlock when several CPU devices run them at once. The functions here loop over
-the (small) matrix size with ``fori_loop`` and are vectorised over every leading axis, so a
-batch of systems is a handful of small kernels and a calibration program has no custom call
-at all (:func:`has_lapack_calls` checks a lowered program).
+XLA:CPU) may deadlock when several CPU devices run them at once. The functions here are
+unrolled over the (small) matrix size, or loop over it with ``fori_loop``, and are vectorised
+over every leading axis, so a batch of systems is a handful of small kernels and a program
+traced with them has no custom call (:func:`has_lapack_calls` checks a lowered program). The
+calibration code calls the dispatchers at the end of this module, which pick ``jnp.linalg``
+unless traced inside :func:`lapack_free_tracing` (the batch engine).
 
 Sizes up to :data:`UNROLL_MAX` are unrolled; sizes above :data:`LOOP_MAX`
 fall back to ``jnp.linalg`` in :func:`spd_solve` (n sequential steps of O(n²) work lose to
@@ -102,7 +104,7 @@ def cholesky(A: Array) -> Array:
 
 
 def cho_solve(L: Array, b: Array) -> Array:
-    """Solve ``L Lᵀ x = b`` for ``b`` (..., n) or (..., n, k) given the factor of :func:`cholesky`."""
+    """Solve ``L Lᵀ x = b``, ``b`` (..., n) or (..., n, k), given the factor of :func:`cholesky`."""
     vec = b.ndim == L.ndim - 1
     B = b[..., None] if vec else b
     n = L.shape[-1]
@@ -130,7 +132,7 @@ def cho_solve(L: Array, b: Array) -> Array:
 
 
 def spd_solve(A: Array, b: Array) -> Array:
-    """``A⁻¹ b`` for symmetric positive definite ``A`` (..., n, n), ``b`` (..., n) or (..., n, k)."""
+    """``A⁻¹ b`` for SPD ``A`` (..., n, n), ``b`` (..., n) or (..., n, k)."""
     if A.shape[-1] > LOOP_MAX:
         if b.ndim == A.ndim - 1:
             return jnp.linalg.solve(A, b[..., None])[..., 0]

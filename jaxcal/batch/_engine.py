@@ -190,7 +190,9 @@ def lapack_free(model: LensModel, V: int, N: int, P: int) -> bool:
     (:mod:`jaxcal._small_linalg`; the fit and refine programs share the solver)."""
     f64 = jnp.float64
     spec = jax.ShapeDtypeStruct
-    opts = lm.LMOptions(*(spec((), jnp.int32 if k == "max_iter" else f64) for k in lm.LMOptions._fields))
+    opts = lm.LMOptions(
+        *(spec((), jnp.int32 if k == "max_iter" else f64) for k in lm.LMOptions._fields)
+    )
     with lapack_free_tracing():
         lowered = _lower_fit(model, V, N, P, opts)
     return not has_lapack_calls(lowered.as_text())

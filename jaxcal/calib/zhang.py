@@ -17,8 +17,8 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
-from jaxcal.geometry import find_homography
 from jaxcal._small_linalg import lstsq, null_vector, rotation_from, solve3
+from jaxcal.geometry import find_homography
 
 
 def homographies(object_points: Array, image_points: Array, mask: Array) -> Array:
