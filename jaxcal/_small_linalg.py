@@ -42,7 +42,7 @@ __all__ = [
     "rotation_from",
 ]
 
-UNROLL_MAX = 8  # sizes up to this are unrolled: fast, but the program grows as n²
+UNROLL_MAX = 9  # sizes up to this are unrolled (9: the DLT's 9×9): fast, the program grows as n²
 LOOP_MAX = 24  # up to this a fori_loop over the columns; above, jnp.linalg (LAPACK)
 
 

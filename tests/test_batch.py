@@ -188,7 +188,7 @@ def test_screening_and_buckets():
         calibrate_batch([(objs, imgs, SIZE)], MODEL, round_steps=0)
     for n in range(1, 600):
         b = bucket(n)
-        assert n <= b <= max(n, 8) * 1.25 + 1e-9 and bucket(b) == b
+        assert n <= b <= max(n, 16) * 1.125 + 1e-9 and bucket(b) == b
         m = next_pow2(n)
         assert n <= m < 2 * n and m & (m - 1) == 0
 

@@ -65,13 +65,14 @@ class PreparedItem:
 
 
 def bucket(n: int) -> int:
-    """Round ``n`` up to the grid 1…8, then four sizes per octave (8, 10, 12, 14, 16, 20, …).
+    """Round ``n`` up to the grid 1…16, then eight sizes per octave (16, 18, …, 32, 36, …, 64,
+    72, …).
 
-    Padding costs at most 25 % and batches whose sizes differ a little share one shape.
+    Padding costs at most 12.5 % and batches whose sizes differ a little share one shape.
     """
-    if n <= 8:
+    if n <= 16:
         return max(int(n), 1)
-    e = 2 ** (math.floor(math.log2(n)) - 2)
+    e = 2 ** (math.floor(math.log2(n)) - 3)
     return int(math.ceil(n / e) * e)
 
 

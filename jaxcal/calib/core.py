@@ -62,27 +62,19 @@ def make_residual(model: LensModel):
 def make_view_jacobian(model: LensModel):
     """Residuals of one view (as :func:`make_residual`) and their Jacobians by the chain rule.
 
-    Only the lens map is differentiated by forward mode, per point and with respect to the
-    point in the camera frame and the coefficients (``3 + n_coeffs`` tangents); the intrinsics
-    enter linearly and the pose through ``∂p_cam/∂ω = −[R X]×``, ``∂p_cam/∂δt = I`` (left
-    perturbation, :mod:`jaxcal.calib.lm`). Returns ``r (2N,)``, ``Jθ (2N, 5 + n_coeffs)`` and
-    ``Jξ (2N, 6)``, rows interleaved ``(u_0, v_0, u_1, …)``.
+    Only the lens map has a Jacobian of its own, with respect to the point in the camera frame
+    and the coefficients (:meth:`jaxcal.models.LensModel.ray_jacobian`: closed form for the
+    OpenCV models, forward-mode autodiff otherwise); the intrinsics enter linearly and the pose
+    through ``∂p_cam/∂ω = −[R X]×``, ``∂p_cam/∂δt = I`` (left perturbation,
+    :mod:`jaxcal.calib.lm`). Returns ``r (2N,)``, ``Jθ (2N, 5 + n_coeffs)`` and ``Jξ (2N, 6)``,
+    rows interleaved ``(u_0, v_0, u_1, …)``.
     """
-    nc = model.n_coeffs
-
-    def lens(x):
-        return model.distort_ray(x[3:], x[None, :3])[0]
-
 
     def jac(theta, R, t, d: ViewData):
-        coeffs = theta[5:]
         rx = d.object_points @ R.T
         p_cam = rx + t[None, :]
-        x = jnp.concatenate([p_cam, jnp.broadcast_to(coeffs, (p_cam.shape[0], nc))], axis=1)
-        lens_all = jax.vmap(lens)
-        basis = jnp.broadcast_to(jnp.eye(3 + nc, dtype=x.dtype)[:, None, :], (3 + nc,) + x.shape)
-        p_d, Jl = jax.vmap(lambda v: jax.jvp(lens_all, (x,), (v,)), out_axes=(None, 2))(basis)
-        # Jl: (N, 2, 3 + nc)
+        p_d, J_p, J_c = model.ray_jacobian(theta[5:], p_cam)
+        Jl = jnp.concatenate([J_p, J_c], axis=-1)  # (N, 2, 3 + nc)
         fx, fy, cx, cy, s = (theta[i] for i in range(5))
         q = jnp.stack([fx * p_d[:, 0] + s * p_d[:, 1] + cx, fy * p_d[:, 1] + cy], axis=-1)
         sw = jnp.where(d.weights > 0, jnp.sqrt(d.weights), 0.0)

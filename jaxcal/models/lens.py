@@ -5,9 +5,9 @@ A lens model is a frozen, hashable dataclass that holds the *static* configurati
 :class:`jaxcal.models.Camera`, so it decides the traced program while the coefficients are traced.
 
 Every model maps normalised undistorted coordinates ``p = (X/Z, Y/Z)`` to normalised distorted
-coordinates ``p_d`` (``distort``); ``distort_ray`` does the same from a point in the camera frame and
-is what ``project`` uses (it differs only for the fisheye model, which is defined on the ray angle
-and so reaches past 90° off axis). Arrays carry any leading batch shape ``(...)``.
+coordinates ``p_d`` (``distort``); ``distort_ray`` does the same from a point in the camera frame
+and is what ``project`` uses (it differs only for the fisheye model, which is defined on the ray
+angle and so reaches past 90° off axis). Arrays carry any leading batch shape ``(...)``.
 """
 
 from __future__ import annotations
@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 from typing import ClassVar
 
+import jax
 import jax.numpy as jnp
 from jax import Array
 
@@ -55,6 +56,25 @@ class LensModel:
     def radial_factor(self, coeffs: Array, r: Array) -> Array:
         """``L(r) = r_d / r`` of the radial part at undistorted normalised radius ``r``."""
         raise NotImplementedError
+
+    def ray_jacobian(self, coeffs: Array, p_cam: Array) -> tuple[Array, Array, Array]:
+        """``distort_ray`` of points ``p_cam (N, 3)`` and its Jacobians.
+
+        Returns ``p_d (N, 2)``, ``∂p_d/∂p_cam (N, 2, 3)`` and ``∂p_d/∂coeffs (N, 2, n_coeffs)``.
+        By forward-mode autodiff, per point, with ``3 + n_coeffs`` tangents; models may
+        override it with closed-form derivatives (the calibration's Jacobian uses it).
+        """
+        nc = self.n_coeffs
+        n = p_cam.shape[0]
+
+        def lens(x):
+            return self.distort_ray(x[3:], x[None, :3])[0]
+
+        x = jnp.concatenate([p_cam, jnp.broadcast_to(coeffs, (n, nc))], axis=1)
+        basis = jnp.broadcast_to(jnp.eye(3 + nc, dtype=x.dtype)[:, None, :], (3 + nc,) + x.shape)
+        lens_all = jax.vmap(lens)
+        p_d, J = jax.vmap(lambda v: jax.jvp(lens_all, (x,), (v,)), out_axes=(None, 2))(basis)
+        return p_d, J[:, :, :3], J[:, :, 3:]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -115,19 +135,89 @@ class OpenCV(LensModel):
         return num / den
 
     def distort(self, coeffs: Array, p: Array) -> Array:
-        c = self._full(coeffs)
+        # terms of coefficients the model does not have are left out, not multiplied by zero:
+        # the values are the same (exactly, for finite input) and the traced program is smaller
+        c = coeffs
+        n = self.n
         x, y = p[..., 0], p[..., 1]
         rho = x * x + y * y
-        num = 1 + rho * (c[0] + rho * (c[1] + rho * c[4]))
-        den = 1 + rho * (c[5] + rho * (c[6] + rho * c[7]))
-        L = num / den
+        k3 = c[4] if n >= 5 else 0.0
+        L = 1 + rho * (c[0] + rho * (c[1] + rho * k3))
+        if n >= 8:
+            L = L / (1 + rho * (c[5] + rho * (c[6] + rho * c[7])))
         p1, p2 = c[2], c[3]
         xy2 = 2 * x * y
-        xd = x * L + p1 * xy2 + p2 * (rho + 2 * x * x) + rho * (c[8] + c[9] * rho)
-        yd = y * L + p1 * (rho + 2 * y * y) + p2 * xy2 + rho * (c[10] + c[11] * rho)
-        if self.n < 14:
+        xd = x * L + p1 * xy2 + p2 * (rho + 2 * x * x)
+        yd = y * L + p1 * (rho + 2 * y * y) + p2 * xy2
+        if n >= 12:
+            xd = xd + rho * (c[8] + c[9] * rho)
+            yd = yd + rho * (c[10] + c[11] * rho)
+        if n < 14:
             return jnp.stack([xd, yd], axis=-1)
         return _tilt(c[12], c[13], xd, yd)
+
+    def ray_jacobian(self, coeffs: Array, p_cam: Array) -> tuple[Array, Array, Array]:
+        """Closed-form :meth:`LensModel.ray_jacobian` (the tilted model, n = 14, by autodiff).
+
+        With ``x = X/Z``, ``y = Y/Z``, ``ρ = x² + y²``, ``L = num(ρ)/den(ρ)``:
+        ``∂x_d/∂x = L + 2x²L' + 2p1·y + 6p2·x + 2x·(s1 + 2s2ρ)`` and the like, the coefficient
+        columns are the basis functions of the (linear in k1…k3, p, s; rational in k4…k6) model,
+        and ``∂(x, y)/∂(X, Y, Z) = [[1, 0, −x], [0, 1, −y]]/Z``.
+        """
+        n = self.n
+        if n >= 14:
+            return super().ray_jacobian(coeffs, p_cam)
+        c = coeffs
+        iz = 1.0 / p_cam[:, 2]
+        x, y = p_cam[:, 0] * iz, p_cam[:, 1] * iz
+        rho = x * x + y * y
+        rho2 = rho * rho
+        k3 = c[4] if n >= 5 else 0.0
+        L = 1 + rho * (c[0] + rho * (c[1] + rho * k3))
+        dL = c[0] + rho * (2 * c[1] + 3 * k3 * rho)
+        inv_den = 1.0
+        if n >= 8:
+            inv_den = 1.0 / (1 + rho * (c[5] + rho * (c[6] + rho * c[7])))
+            L = L * inv_den
+            dL = (dL - L * (c[5] + rho * (2 * c[6] + 3 * c[7] * rho))) * inv_den
+        p1, p2 = c[2], c[3]
+        xy = x * y
+        xd = x * L + 2 * p1 * xy + p2 * (rho + 2 * x * x)
+        yd = y * L + p1 * (rho + 2 * y * y) + 2 * p2 * xy
+        gx = gy = 0.0  # 2·d(ρ·(s1 + s2ρ))/dρ, the thin prism's share of ∂/∂x, ∂/∂y
+        if n >= 12:
+            xd = xd + rho * (c[8] + c[9] * rho)
+            yd = yd + rho * (c[10] + c[11] * rho)
+            gx = 2 * (c[8] + 2 * c[9] * rho)
+            gy = 2 * (c[10] + 2 * c[11] * rho)
+        g = 2 * dL
+        dxx = L + x * x * g + 2 * p1 * y + 6 * p2 * x + gx * x
+        dxy = xy * g + 2 * p1 * x + 2 * p2 * y + gx * y
+        dyx = xy * g + 2 * p1 * x + 2 * p2 * y + gy * x
+        dyy = L + y * y * g + 6 * p1 * y + 2 * p2 * x + gy * y
+        J_p = jnp.stack(
+            [
+                jnp.stack([dxx * iz, dxy * iz, -(dxx * x + dxy * y) * iz], axis=-1),
+                jnp.stack([dyx * iz, dyy * iz, -(dyx * x + dyy * y) * iz], axis=-1),
+            ],
+            axis=1,
+        )
+        rx, ry = rho * inv_den, rho2 * inv_den
+        cols_x = [x * rx, x * ry, 2 * xy, rho + 2 * x * x]
+        cols_y = [y * rx, y * ry, rho + 2 * y * y, 2 * xy]
+        if n >= 5:
+            cols_x.append(x * rho * ry)
+            cols_y.append(y * rho * ry)
+        if n >= 8:
+            for pw in (rx, ry, rho * ry):
+                cols_x.append(-x * L * pw)
+                cols_y.append(-y * L * pw)
+        if n >= 12:
+            zero = jnp.zeros_like(x)
+            cols_x += [rho, rho2, zero, zero]
+            cols_y += [zero, zero, rho, rho2]
+        J_c = jnp.stack([jnp.stack(cols_x, axis=-1), jnp.stack(cols_y, axis=-1)], axis=1)
+        return jnp.stack([xd, yd], axis=-1), J_p, J_c
 
 
 def tilt_matrix(tau_x: Array, tau_y: Array) -> Array:
