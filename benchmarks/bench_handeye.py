@@ -3,7 +3,8 @@
 Each trial draws an eye-in-hand scene (:func:`jaxcal.handeye.make_scene`: 10–30 poses, noise
 0.1° and 1 mm RMS on both pose sets) and solves it with every jaxcal method (the classical
 closed forms, the certified global methods with the estimated translation weight (the
-default), ``global`` with the fixed weight ``w = 1``, and global + LM refinement) and with OpenCV's
+default), ``global`` with the fixed weight ``w = 1``, and global + LM refinement, also with the
+L1 rotation loss and/or the decoupled rotation-then-translation refinement) and with OpenCV's
 ``calibrateHandEye`` (TSAI, PARK, HORAUD, ANDREFF, DANIILIDIS) and
 ``calibrateRobotWorldHandEye`` (SHAH, LI). Reported per method: median and 90th percentile of
 the rotation (deg) and translation (mm) errors of ``T_gripper_cam`` against the truth, the same
@@ -86,10 +87,19 @@ def main():
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
 
-    ours = list(handeye.METHODS) + ["global w=1", "global+refine"]
+    ours = list(handeye.METHODS) + [
+        "global w=1",
+        "global+refine",
+        "g+refine l1",
+        "g+refine dec",
+        "g+refine l1 dec",
+    ]
     variants = {  # name: (method, refine, extra keyword arguments)
         "global w=1": ("global", False, {"translation_weight": 1.0}),
         "global+refine": ("global", True, {}),
+        "g+refine l1": ("global", True, {"rotation_loss": "l1"}),
+        "g+refine dec": ("global", True, {"decoupled": True}),
+        "g+refine l1 dec": ("global", True, {"rotation_loss": "l1", "decoupled": True}),
     }
     rec = {
         m: {

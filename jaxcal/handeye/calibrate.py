@@ -220,9 +220,15 @@ def _solve(
     translation_weight,
     sigma,
     polyopt_options,
+    rotation_loss="l2",
+    decoupled=False,
 ) -> _Solved:
     if method not in METHODS:
         raise InputError(f"method: expected one of {METHODS}, received {method!r}")
+    if rotation_loss not in refine.ROTATION_LOSSES:
+        raise InputError(
+            f"rotation_loss: expected one of {refine.ROTATION_LOSSES}, received {rotation_loss!r}"
+        )
     Tb, Tc = poses.validate_poses(T_base_gripper, T_cam_target, setup)
     A_p, B_p = poses.robot_world_sides(Tb, Tc, setup)
     # The camera-side unknown: X (T_gripper_cam) eye-in-hand, Z (T_base_cam) eye-to-hand.
@@ -277,7 +283,9 @@ def _solve(
                 stacklevel=3,
             )
     if refine_result:
-        r = refine.refine_geometric(X, Z, A_p, B_p, sigma)
+        r = refine.refine_geometric(
+            X, Z, A_p, B_p, sigma, rotation_loss=rotation_loss, decoupled=decoupled
+        )
         X, Z, cov = r.X, r.Z, r.covariance
         if not r.converged:
             status = "refine_not_converged"
@@ -327,6 +335,8 @@ def calibrate(
     translation_weight: float | None = None,
     rotation_sigma_deg: float | None = None,
     translation_sigma_mm: float | None = None,
+    rotation_loss: str = "l2",
+    decoupled: bool = False,
     polyopt_options=None,
 ) -> HandEyeResult:
     """Hand-eye (eye-in-hand) or robot-world (eye-to-hand) calibration.
@@ -353,6 +363,10 @@ def calibrate(
       rotation_sigma_deg, translation_sigma_mm: per-axis standard deviations weighting the
         refinement's residuals and the covariance; None (both) estimates them from the
         residuals.
+      rotation_loss: the refinement's loss on each pose's rotation residual: "l2" (squared
+        angle, Gaussian) or "l1" (the angle: least absolute deviations, see :mod:`.refine`).
+      decoupled: refine the rotations from the rotation residuals alone, then the
+        translations by least squares with the rotations fixed (:mod:`.refine`).
       polyopt_options: :class:`jaxcal.polyopt.SolveOptions` for the global methods.
 
     Returns:
@@ -360,7 +374,8 @@ def calibrate(
 
     Raises:
       jaxcal.InputError: bad shapes, mismatched pose counts, fewer than 3 poses,
-        non-orthonormal rotations, an unknown set-up or method, or rotations all about one axis.
+        non-orthonormal rotations, an unknown set-up, method or rotation loss, or rotations
+        all about one axis.
 
     Warns:
       jaxcal.JaxcalWarning: fewer than three independent rotation axes, few informative motion
@@ -376,6 +391,8 @@ def calibrate(
         translation_weight,
         sigma,
         polyopt_options,
+        rotation_loss,
+        decoupled,
     )
     return _assemble(setup, method, refine_result, s)
 
@@ -391,6 +408,8 @@ def calibrate_corners(
     translation_weight: float | None = None,
     rotation_sigma_deg: float | None = None,
     translation_sigma_mm: float | None = None,
+    rotation_loss: str = "l2",
+    decoupled: bool = False,
     polyopt_options=None,
 ) -> HandEyeResult:
     """Hand-eye calibration from board corners seen by a calibrated camera.
@@ -413,7 +432,7 @@ def calibrate_corners(
         :func:`jaxcal.io.read_calibration_json`).
       observations: :class:`jaxcal.calib.Observations` of the n views; board points in metres.
       setup, method, refine_result, translation_weight, rotation_sigma_deg,
-        translation_sigma_mm, polyopt_options: as :func:`calibrate`.
+        translation_sigma_mm, rotation_loss, decoupled, polyopt_options: as :func:`calibrate`.
 
     Returns:
       :class:`HandEyeResult` with ``corners`` set.
@@ -438,6 +457,8 @@ def calibrate_corners(
         translation_weight,
         sigma,
         polyopt_options,
+        rotation_loss,
+        decoupled,
     )
     obj = np.asarray(observations.object_points)
     img = np.asarray(observations.image_points)

@@ -3,7 +3,7 @@
     jaxcal handeye --robot ROBOT.csv (--camera CAMERA.csv | --corners CORNERS.json
                    --intrinsics CALIBRATION.json) [--setup eye-in-hand|eye-to-hand]
                    [--method global|global-axxb|tsai|park|horaud|andreff|daniilidis|shah|li]
-                   [--refine] [--out DIR]
+                   [--refine [--rotation-loss l2|l1] [--decoupled]] [--out DIR]
 
 Reads the pose CSVs (:mod:`jaxcal.handeye.io`), or the robot CSV, a corners file and a
 calibration file (``calibration.json`` of ``jaxcal calibrate``, or an OpenCV ``FileStorage``
@@ -27,6 +27,7 @@ from jaxcal.handeye.calibrate import METHODS, calibrate, calibrate_corners
 from jaxcal.handeye.corners import read_robot_corners
 from jaxcal.handeye.io import read_robot_camera
 from jaxcal.handeye.poses import SETUPS
+from jaxcal.handeye.refine import ROTATION_LOSSES
 
 __all__ = ["add_handeye_arguments", "main_handeye", "read_intrinsics"]
 
@@ -74,6 +75,19 @@ def add_handeye_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentP
         help="refine by Levenberg-Marquardt on the SE(3) residuals, and with --corners then on "
         "the corners' reprojection error through the chain",
     )
+    parser.add_argument(
+        "--rotation-loss",
+        choices=ROTATION_LOSSES,
+        default="l2",
+        help="with --refine: loss on each pose's rotation residual, l2 (squared angle) or l1 "
+        "(the angle: least absolute deviations, minimises the mean angle)",
+    )
+    parser.add_argument(
+        "--decoupled",
+        action="store_true",
+        help="with --refine: fit the rotations from the rotation residuals alone, then the "
+        "translations by least squares with the rotations fixed",
+    )
     parser.add_argument("--out", default=".", metavar="DIR", help="output folder")
     return parser
 
@@ -100,12 +114,17 @@ def main_handeye(args: argparse.Namespace) -> int:
         raise InputError("--corners: expected --intrinsics CALIBRATION.json too")
     if args.corners is None and args.intrinsics is not None:
         raise InputError("--intrinsics: used only with --corners (not with --camera)")
+    loss = getattr(args, "rotation_loss", "l2")
+    decoupled = getattr(args, "decoupled", False)
+    if not args.refine and (loss != "l2" or decoupled):
+        raise InputError("--rotation-loss, --decoupled: used only with --refine")
+    options = {"rotation_loss": loss, "decoupled": decoupled}
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         if args.corners is None:
             Tb, Tc, keys = read_robot_camera(args.robot, args.camera)
             result = calibrate(
-                Tb, Tc, setup=args.setup, method=args.method, refine_result=args.refine
+                Tb, Tc, setup=args.setup, method=args.method, refine_result=args.refine, **options
             )
             inputs = {"robot": str(args.robot), "camera": str(args.camera), "n_poses": len(keys)}
         else:
@@ -119,6 +138,7 @@ def main_handeye(args: argparse.Namespace) -> int:
                 setup=args.setup,
                 method=args.method,
                 refine_result=args.refine,
+                **options,
             )
             inputs = {
                 "robot": str(args.robot),
@@ -133,6 +153,8 @@ def main_handeye(args: argparse.Namespace) -> int:
     out = result.to_json()
     for r, k in zip(out["residuals"], keys, strict=True):
         r["key"] = k
+    if args.refine:
+        out.update(options)
     out["warnings"] = [str(w.message) for w in caught]
     out["inputs"] = inputs
     folder = pathlib.Path(args.out)

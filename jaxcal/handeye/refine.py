@@ -11,6 +11,20 @@ With ``sigma=None`` the two standard deviations are estimated from the residuals
 of refine, re-estimate), the maximum-likelihood weighting for isotropic Gaussian errors.
 The covariance of ``(ξ_X, ξ_Z)`` is ``s² (JᵀJ)⁻¹`` with the Jacobian of the weighted residuals
 and ``s²`` the residual variance per degree of freedom.
+
+Two options change the estimator (``docs/handeye.md``, "Refinement"):
+
+- ``rotation_loss="l1"``: the rotation part of each pose costs its angle ``θ_i = |log R_D|``
+  instead of ``θ_i²/2``, the negative log-likelihood of the 3-D density ``∝ exp(−|ω|/b)``
+  (a least-absolute-deviation fit: on the rotations alone it is the geometric median on SO(3),
+  the minimiser of the mean angle). The scale is ``b = σ_rot/2`` (that density's per-axis
+  standard deviation is ``2b``); estimated, ``b = mean θ_i / 3`` (its maximum likelihood).
+  Minimised by the same LM on the residual ``ω_i (θ_i² + ε²)^(−1/4) √(2/b)`` (Charbonnier
+  smoothing of ``|ω|``; ``ε`` is ``L1_SMOOTHING`` times the RMS angle at the start, which
+  changes the cost by ``O(ε²/θ)``, and keeps the residual smooth at ``θ = 0``).
+- ``decoupled=True``: the rotations ``R_X, R_Z`` from the rotation residuals alone, then the
+  translations by least squares with the rotations fixed (the structure of Tsai, Park,
+  Horaud and Shah); the weights then do not matter. Without it both are fitted jointly.
 """
 
 from __future__ import annotations
@@ -23,9 +37,21 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
+from jaxcal._errors import InputError
 from jaxcal.geometry import se3, so3
 
-__all__ = ["RefineResult", "geometric_residuals", "refine_geometric", "covariance"]
+__all__ = [
+    "ROTATION_LOSSES",
+    "RefineResult",
+    "geometric_residuals",
+    "refine_geometric",
+    "covariance",
+]
+
+ROTATION_LOSSES = ("l2", "l1")
+# Charbonnier smoothing of the L1 rotation loss, relative to the RMS angle at the start.
+L1_SMOOTHING = 1e-4
+_ANGLE_FLOOR = 1e-15  # rad: the smoothing of exact data
 
 
 def geometric_residuals(xi: jax.Array, args) -> jax.Array:
@@ -39,17 +65,56 @@ def geometric_residuals(xi: jax.Array, args) -> jax.Array:
     return jnp.concatenate([r_t, r_rot], axis=1).reshape(-1)
 
 
+def _l1_rotation(omega: jax.Array, b: jax.Array, eps: jax.Array) -> jax.Array:
+    """``(n, 3)`` residuals with ``|r|²/2 ≈ |ω|/b`` (Charbonnier-smoothed by ``eps``)."""
+    theta2 = jnp.sum(omega * omega, axis=1, keepdims=True)
+    return omega * (theta2 + eps * eps) ** -0.25 * jnp.sqrt(2.0 / b)
+
+
+def _l1_residuals(xi: jax.Array, args) -> jax.Array:
+    """Joint residuals ``(6n,)``: translation over ``σ_trans``, rotation with the L1 loss."""
+    X0, Z0, A, B, scale, eps = args
+    X = X0 @ se3.exp(xi[:6])
+    Z = Z0 @ se3.exp(xi[6:])
+    D = se3.inverse(Z)[None] @ A @ X[None] @ se3.inverse(B)
+    r_rot = _l1_rotation(so3.log(se3.rotation(D)), scale[0], eps)
+    r_t = se3.translation(D) / scale[1]
+    return jnp.concatenate([r_t, r_rot], axis=1).reshape(-1)
+
+
+def _rotation_residuals(p: jax.Array, args) -> jax.Array:
+    """Rotation residuals ``(3n,)`` of ``R_X exp(p[:3])``, ``R_Z exp(p[3:])`` alone."""
+    RX0, RZ0, RA, RB, l1, eps = args
+    RX = RX0 @ so3.exp(p[:3])
+    RZ = RZ0 @ so3.exp(p[3:])
+    omega = so3.log(RZ.T[None] @ RA @ RX[None] @ jnp.swapaxes(RB, -1, -2))
+    return jnp.where(l1, _l1_rotation(omega, jnp.ones(()), eps), omega).reshape(-1)
+
+
+def _translation_residuals(t: jax.Array, args) -> jax.Array:
+    """Translation residuals ``(3n,)`` of ``t_X + t[:3]``, ``t_Z + t[3:]`` (rotations fixed)."""
+    X0, Z0, A, B = args
+    X = X0.at[:3, 3].add(t[:3])
+    Z = Z0.at[:3, 3].add(t[3:])
+    D = se3.inverse(Z)[None] @ A @ X[None] @ se3.inverse(B)
+    return se3.translation(D).reshape(-1)
+
+
 @dataclass(frozen=True)
 class RefineResult:
     """Refined ``X``, ``Z`` (4×4), final cost ``Σ r²``, success flag, covariance of the twists.
 
     Attributes:
       X, Z: refined transforms.
-      cost: sum of squared weighted residuals.
+      cost: sum of squared weighted residuals of the Gaussian model at ``sigma`` (the
+        covariance's; for the L1 loss not the cost that was minimised).
       converged: the solver reported success.
       covariance: ``(12, 12)`` of ``(ξ_X, ξ_Z)`` (``rho`` in length units, ``omega`` in radians)
         at the solution, scaled by the residual variance.
-      sigma: ``(σ_rot [rad], σ_trans)`` weights used.
+      sigma: ``(σ_rot [rad], σ_trans)`` weights used (decoupled: the RMS residuals per axis,
+        used only for the covariance; L1: ``σ_rot = 2b``).
+      rotation_loss: "l2" or "l1".
+      decoupled: rotations fitted before translations.
     """
 
     X: np.ndarray
@@ -58,20 +123,38 @@ class RefineResult:
     converged: bool
     covariance: np.ndarray
     sigma: tuple[float, float]
+    rotation_loss: str = "l2"
+    decoupled: bool = False
 
 
 _SOLVER = optx.LevenbergMarquardt(rtol=1e-12, atol=1e-12)
 
 
+def _lm(fn, y0, args, max_steps):
+    sol = optx.least_squares(fn, _SOLVER, y0, args=args, max_steps=max_steps, throw=False)
+    return sol.value, sol.result == optx.RESULTS.successful
+
+
 @partial(jax.jit, static_argnames=("max_steps",))
 def _refine(X0, Z0, A, B, sigma, max_steps=200):
-    args = (X0, Z0, A, B, sigma)
-    sol = optx.least_squares(
-        geometric_residuals, _SOLVER, jnp.zeros(12), args=args, max_steps=max_steps, throw=False
-    )
-    X = X0 @ se3.exp(sol.value[:6])
-    Z = Z0 @ se3.exp(sol.value[6:])
-    return X, Z, sol.result == optx.RESULTS.successful
+    xi, ok = _lm(geometric_residuals, jnp.zeros(12), (X0, Z0, A, B, sigma), max_steps)
+    return X0 @ se3.exp(xi[:6]), Z0 @ se3.exp(xi[6:]), ok
+
+
+@partial(jax.jit, static_argnames=("max_steps",))
+def _refine_l1(X0, Z0, A, B, scale, eps, max_steps=500):
+    xi, ok = _lm(_l1_residuals, jnp.zeros(12), (X0, Z0, A, B, scale, eps), max_steps)
+    return X0 @ se3.exp(xi[:6]), Z0 @ se3.exp(xi[6:]), ok
+
+
+@partial(jax.jit, static_argnames=("max_steps",))
+def _refine_decoupled(X0, Z0, A, B, eps, l1, max_steps=500):
+    args = (X0[:3, :3], Z0[:3, :3], A[:, :3, :3], B[:, :3, :3], l1, eps)
+    p, ok_r = _lm(_rotation_residuals, jnp.zeros(6), args, max_steps)
+    X = X0.at[:3, :3].set(X0[:3, :3] @ so3.exp(p[:3]))
+    Z = Z0.at[:3, :3].set(Z0[:3, :3] @ so3.exp(p[3:]))
+    t, ok_t = _lm(_translation_residuals, jnp.zeros(6), (X, Z, A, B), max_steps)
+    return X.at[:3, 3].add(t[:3]), Z.at[:3, 3].add(t[3:]), ok_r & ok_t
 
 
 @jax.jit
@@ -108,8 +191,36 @@ def _residual_sigmas(X, Z, A, B):
     )
 
 
+@jax.jit
+def _l1_scales(X, Z, A, B):
+    """ML scales ``(b, σ_trans)`` of the L1-rotation / Gaussian-translation model."""
+    r = geometric_residuals(jnp.zeros(12), (X, Z, A, B, jnp.ones(2))).reshape(-1, 6)
+    floor = 1e-12
+    return jnp.array(
+        [
+            jnp.maximum(jnp.mean(jnp.linalg.norm(r[:, 3:], axis=1)) / 3.0, floor),
+            jnp.maximum(jnp.sqrt(jnp.mean(r[:, :3] ** 2)), floor),
+        ]
+    )
+
+
+@jax.jit
+def _smoothing(X, Z, A, B):
+    """``ε`` of the Charbonnier-smoothed L1 loss: ``L1_SMOOTHING`` × the RMS angle."""
+    r = geometric_residuals(jnp.zeros(12), (X, Z, A, B, jnp.ones(2))).reshape(-1, 6)
+    rms = jnp.sqrt(jnp.mean(jnp.sum(r[:, 3:] ** 2, axis=1)))
+    return jnp.maximum(L1_SMOOTHING * rms, _ANGLE_FLOOR)
+
+
 def refine_geometric(
-    X0, Z0, A_prime, B_prime, sigma: tuple[float, float] | None = None
+    X0,
+    Z0,
+    A_prime,
+    B_prime,
+    sigma: tuple[float, float] | None = None,
+    *,
+    rotation_loss: str = "l2",
+    decoupled: bool = False,
 ) -> RefineResult:
     """Refine ``(X, Z)`` from ``(X0, Z0)`` by LM on the weighted SE(3) residuals.
 
@@ -118,13 +229,37 @@ def refine_geometric(
       A_prime, B_prime: ``(n, 4, 4)`` poses of ``A'_i X = Z B'_i``.
       sigma: ``(σ_rot [rad], σ_trans [length unit])`` per-axis standard deviations weighting
         the residuals, or None to estimate them from the residuals (see the module docstring).
+      rotation_loss: "l2" (squared angle, Gaussian) or "l1" (the angle itself: a
+        least-absolute-deviation fit of the rotations, see the module docstring).
+      decoupled: fit the rotations from the rotation residuals alone, then the translations by
+        least squares with the rotations fixed (``sigma`` then only scales the covariance).
 
     Returns:
       :class:`RefineResult` (its ``sigma`` field holds the weights used).
+
+    Raises:
+      jaxcal.InputError: an unknown ``rotation_loss``.
     """
+    if rotation_loss not in ROTATION_LOSSES:
+        raise InputError(
+            f"rotation_loss: expected one of {ROTATION_LOSSES}, received {rotation_loss!r}"
+        )
     A, B = jnp.asarray(A_prime), jnp.asarray(B_prime)
     X, Z = jnp.asarray(X0), jnp.asarray(Z0)
-    if sigma is None:
+    l1 = rotation_loss == "l1"
+    eps = _smoothing(X, Z, A, B)
+    if decoupled:
+        X, Z, ok = _refine_decoupled(X, Z, A, B, eps, jnp.asarray(l1))
+        s = _residual_sigmas(X, Z, A, B) if sigma is None else jnp.asarray(sigma, float)
+    elif l1:
+        fixed = sigma is not None
+        scale = jnp.array([0.5 * float(sigma[0]), float(sigma[1])]) if fixed else None
+        for _ in range(1 if fixed else AUTO_SIGMA_ROUNDS):
+            if not fixed:
+                scale = _l1_scales(X, Z, A, B)
+            X, Z, ok = _refine_l1(X, Z, A, B, scale, eps)
+        s = jnp.array([2.0 * scale[0], scale[1]])
+    elif sigma is None:
         s = jnp.array([np.radians(0.1), 1e-3])
         for _ in range(AUTO_SIGMA_ROUNDS):
             X, Z, ok = _refine(X, Z, A, B, s)
@@ -133,4 +268,13 @@ def refine_geometric(
         s = jnp.array([float(sigma[0]), float(sigma[1])])
         X, Z, ok = _refine(X, Z, A, B, s)
     C, cost = covariance(X, Z, A, B, float(s[0]), float(s[1]))
-    return RefineResult(np.asarray(X), np.asarray(Z), cost, bool(ok), C, (float(s[0]), float(s[1])))
+    return RefineResult(
+        np.asarray(X),
+        np.asarray(Z),
+        cost,
+        bool(ok),
+        C,
+        (float(s[0]), float(s[1])),
+        rotation_loss,
+        bool(decoupled),
+    )
