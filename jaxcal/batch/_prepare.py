@@ -153,16 +153,26 @@ def normalise_item(problem: Any, name: str) -> tuple[list, list, tuple[int, int]
 
 
 def _collinear(p: np.ndarray) -> bool:
-    """Singular values of the centred points (N, 2): ``σ_min < COLLINEAR_RTOL·σ_max``, from the
-    eigenvalues of the 2×2 scatter matrix in closed form (``λ_min = det/λ_max``)."""
-    c = p - p.mean(axis=0)
-    a, b, d = float(c[:, 0] @ c[:, 0]), float(c[:, 0] @ c[:, 1]), float(c[:, 1] @ c[:, 1])
+    """Singular values of the centred points (N, 2): ``σ_min < COLLINEAR_RTOL·σ_max``."""
+    return bool(_collinear_views([p])[0])
+
+
+def _collinear_views(views: Sequence[np.ndarray]) -> np.ndarray:
+    """:func:`_collinear` of each (N_v, 2) point set (N_v ≥ 1), in one pass over all points:
+    the eigenvalues of each 2×2 scatter matrix in closed form (``λ_min = det/λ_max``)."""
+    counts = np.array([v.shape[0] for v in views])
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    p = np.concatenate(views, axis=0)
+    mean = np.add.reduceat(p, starts, axis=0) / counts[:, None]
+    c = p - np.repeat(mean, counts, axis=0)
+    a = np.add.reduceat(c[:, 0] * c[:, 0], starts)
+    b = np.add.reduceat(c[:, 0] * c[:, 1], starts)
+    d = np.add.reduceat(c[:, 1] * c[:, 1], starts)
     half_tr = 0.5 * (a + d)
-    lam_max = half_tr + math.sqrt(max(half_tr * half_tr - (a * d - b * b), 0.0))
-    if lam_max == 0.0:
-        return True
-    lam_min = max(a * d - b * b, 0.0) / lam_max
-    return bool(lam_min < COLLINEAR_RTOL**2 * lam_max)
+    det = a * d - b * b
+    lam_max = half_tr + np.sqrt(np.maximum(half_tr * half_tr - det, 0.0))
+    lam_min = np.maximum(det, 0.0) / np.where(lam_max > 0, lam_max, 1.0)
+    return (lam_max == 0.0) | (lam_min < COLLINEAR_RTOL**2 * lam_max)
 
 
 def _hartley(p: np.ndarray) -> np.ndarray:
@@ -174,20 +184,39 @@ def _hartley(p: np.ndarray) -> np.ndarray:
 
 def homography_np(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     """Normalised DLT homography ``dst ~ H [src, 1]`` (numpy twin of ``find_homography``)."""
-    Ts, Td = _hartley(src), _hartley(dst)
-    xs = np.c_[src, np.ones(len(src))] @ Ts.T
-    xd = np.c_[dst, np.ones(len(dst))] @ Td.T
-    x, y, u, v = xs[:, 0], xs[:, 1], xd[:, 0], xd[:, 1]
+    return _homographies_np(src[None], dst[None])[0]
+
+
+def _hartley_batch(p: np.ndarray) -> np.ndarray:
+    """:func:`_hartley` of each of the (V, N, 2) point sets, (V, 3, 3)."""
+    c = p.mean(axis=1)
+    d = np.linalg.norm(p - c[:, None], axis=2).mean(axis=1)
+    s = np.where(d > 0, math.sqrt(2.0) / np.where(d > 0, d, 1.0), 1.0)
+    T = np.zeros((p.shape[0], 3, 3))
+    T[:, 0, 0] = T[:, 1, 1] = s
+    T[:, 0, 2], T[:, 1, 2] = -s * c[:, 0], -s * c[:, 1]
+    T[:, 2, 2] = 1.0
+    return T
+
+
+def _homographies_np(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """:func:`homography_np` of a stack of views (V, N, 2) → (V, 3, 3)."""
+    Ts, Td = _hartley_batch(src), _hartley_batch(dst)
+    x = src[..., 0] * Ts[:, 0, 0, None] + Ts[:, 0, 2, None]
+    y = src[..., 1] * Ts[:, 1, 1, None] + Ts[:, 1, 2, None]
+    u = dst[..., 0] * Td[:, 0, 0, None] + Td[:, 0, 2, None]
+    v = dst[..., 1] * Td[:, 1, 1, None] + Td[:, 1, 2, None]
     z, o = np.zeros_like(x), np.ones_like(x)
     A = np.concatenate(
         [
-            np.stack([z, z, z, -x, -y, -o, v * x, v * y, v], 1),
-            np.stack([x, y, o, z, z, z, -u * x, -u * y, -u], 1),
-        ]
+            np.stack([z, z, z, -x, -y, -o, v * x, v * y, v], -1),
+            np.stack([x, y, o, z, z, z, -u * x, -u * y, -u], -1),
+        ],
+        axis=1,
     )
     _, _, vt = np.linalg.svd(A, full_matrices=False)
-    H = np.linalg.solve(Td, vt[-1].reshape(3, 3) @ Ts)
-    return H / H[2, 2]
+    H = np.linalg.solve(Td, vt[:, -1].reshape(-1, 3, 3) @ Ts)
+    return H / H[:, 2:, 2:]
 
 
 def planes_parallel(
@@ -198,15 +227,29 @@ def planes_parallel(
     f0 = max(w, h)
     K = np.array([[f0, 0, (w - 1) / 2], [0, f0, (h - 1) / 2], [0, 0, 1.0]])
     cos_max = math.cos(math.radians(PARALLEL_PLANES_DEG))
-    n0 = None
-    for o, q in zip(objs, imgs, strict=True):
-        M = np.linalg.solve(K, homography_np(o[:, :2], q))
-        n = np.cross(M[:, 0], M[:, 1])
-        n = n / np.linalg.norm(n)
-        if n0 is None:
-            n0 = n
-        elif abs(n @ n0) <= cos_max:
-            return False  # one view off the first plane's orientation is enough
+
+    def normals(idx):
+        """Board normals of views ``idx``: stacked where their point counts agree."""
+        sizes = {objs[i].shape[0] for i in idx}
+        if len(sizes) == 1:
+            Hs = _homographies_np(np.stack([objs[i][:, :2] for i in idx]),
+                                  np.stack([imgs[i] for i in idx]))
+        else:
+            Hs = np.stack([homography_np(objs[i][:, :2], imgs[i]) for i in idx])
+        M = np.linalg.solve(K[None], Hs)
+        n = np.cross(M[:, :, 0], M[:, :, 1])
+        return n / np.linalg.norm(n, axis=1, keepdims=True)
+
+    if len(objs) < 2:
+        return True
+    # the second view is nearly always off the first one's orientation: test it alone first
+    n = normals([0, 1])
+    if abs(n[1] @ n[0]) <= cos_max:
+        return False
+    if len(objs) > 2:
+        rest = normals(list(range(2, len(objs))))
+        if np.any(np.abs(rest @ n[0]) <= cos_max):
+            return False
     return True
 
 
@@ -229,18 +272,36 @@ def screen_item(problem: Any, name: str) -> PreparedItem:
 
     if not objs or all(o.shape[0] == 0 for o in objs):
         return out("empty", "no views with points")
-    for vn, o, q in zip(names, objs, imgs, strict=True):
+    if not (np.isfinite(np.concatenate(objs)).all() and np.isfinite(np.concatenate(imgs)).all()):
+        finite = [
+            bool(np.all(np.isfinite(o)) and np.all(np.isfinite(q)))
+            for o, q in zip(objs, imgs, strict=True)
+        ]
+        v = finite.index(False)
+        o, q = objs[v], imgs[v]
         bad = np.flatnonzero(~(np.all(np.isfinite(o), 1) & np.all(np.isfinite(q), 1)))
-        if bad.size:
-            return out("non_finite", f"{vn}: NaN or inf at point(s) {bad[:10].tolist()}")
+        return out("non_finite", f"{names[v]}: NaN or inf at point(s) {bad[:10].tolist()}")
     keep, dropped = [], []
-    for i, (vn, o, q) in enumerate(zip(names, objs, imgs, strict=True)):
-        if o.shape[0] < MIN_POINTS:
-            dropped.append((vn, f"{o.shape[0]} points (needs {MIN_POINTS})"))
+    enough = [i for i, o in enumerate(objs) if o.shape[0] >= MIN_POINTS]
+    if enough:
+        # every usable view's checks in one pass over its points
+        o_all = np.concatenate([objs[i] for i in enough])
+        starts = np.concatenate([[0], np.cumsum([objs[i].shape[0] for i in enough])[:-1]])
+        z_max = np.maximum.reduceat(np.abs(o_all[:, 2]), starts)
+        xy_max = np.maximum.reduceat(np.max(np.abs(o_all[:, :2]), axis=1), starts)
+        off_plane = z_max > PLANE_RTOL * np.maximum(1.0, xy_max)
+        flat = _collinear_views([objs[i][:, :2] for i in enough]) | _collinear_views(
+            [imgs[i] for i in enough]
+        )
+    usable = {i: k for k, i in enumerate(enough)}
+    for i, vn in enumerate(names):
+        if i not in usable:
+            dropped.append((vn, f"{objs[i].shape[0]} points (needs {MIN_POINTS})"))
             continue
-        if np.max(np.abs(o[:, 2])) > PLANE_RTOL * max(1.0, np.max(np.abs(o[:, :2]))):
+        k = usable[i]
+        if off_plane[k]:
             return out("degenerate", f"{vn}: board points must lie on the plane z = 0")
-        if _collinear(o[:, :2]) or _collinear(q):
+        if flat[k]:
             dropped.append((vn, "collinear points"))
             continue
         keep.append(i)
