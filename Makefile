@@ -18,8 +18,9 @@ $(VENV)/.installed: pyproject.toml
 demo: $(VENV)/.installed
 	$(VENV)/bin/jaxcal calibrate data/opencv_left_chessboard/images --board 9x6 --square 0.025 --out demo_out
 
+# one pytest worker per core, each test file on one worker (its module fixtures computed once)
 test: $(VENV)/.installed
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n auto --dist loadfile
 
 bench: $(VENV)/.installed
 	$(PY) benchmarks/bench_calibrate.py --quick

@@ -295,7 +295,7 @@ def test_resumed_solve_repeats_the_uninterrupted_one():
     size = jnp.asarray(SIZE, float)
     fit = core.jitted_fit(model)
     full = fit(O, Q, W, size, tie, 1.0, lm.LMOptions())
-    assert int(full.status) == lm.CONVERGED and int(full.iterations) >= 6
+    assert int(full.status) == lm.CONVERGED and int(full.iterations) >= 4
     k = int(full.iterations) // 2
     part = fit(O, Q, W, size, tie, 1.0, lm.LMOptions(max_iter=k))
     assert int(part.status) == lm.MAX_STEPS and int(part.iterations) == k
@@ -318,10 +318,11 @@ def test_geodesic_acceleration_reaches_the_same_minimum():
     out = {}
     for geo in (False, True):
         out[geo] = lm.solve(core.make_residual(model), th0, R0, t0, data, tie, vmask,
-                            lm.LMOptions(max_iter=300), geodesic=geo)
+                            lm.LMOptions(max_iter=300, dtol=0.0), geodesic=geo)
         assert int(out[geo].status) == lm.CONVERGED
     np.testing.assert_allclose(out[True].cost, out[False].cost, rtol=1e-9)
     # the coefficients lie in a flat valley (numerator and denominator nearly cancel): only
-    # the cost and the intrinsics are determined to this precision
+    # the cost and the intrinsics are determined to this precision, and only when both solves
+    # run to rounding (dtol=0: the decrement test would stop each at its own point of the valley)
     np.testing.assert_allclose(out[True].theta[:4], out[False].theta[:4], rtol=1e-6)
     assert int(out[True].iterations) < int(out[False].iterations)

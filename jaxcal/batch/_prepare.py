@@ -175,20 +175,14 @@ def _collinear_views(views: Sequence[np.ndarray]) -> np.ndarray:
     return (lam_max == 0.0) | (lam_min < COLLINEAR_RTOL**2 * lam_max)
 
 
-def _hartley(p: np.ndarray) -> np.ndarray:
-    c = p.mean(axis=0)
-    d = np.linalg.norm(p - c, axis=1).mean()
-    s = math.sqrt(2.0) / d if d > 0 else 1.0
-    return np.array([[s, 0.0, -s * c[0]], [0.0, s, -s * c[1]], [0.0, 0.0, 1.0]])
-
-
 def homography_np(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     """Normalised DLT homography ``dst ~ H [src, 1]`` (numpy twin of ``find_homography``)."""
     return _homographies_np(src[None], dst[None])[0]
 
 
 def _hartley_batch(p: np.ndarray) -> np.ndarray:
-    """:func:`_hartley` of each of the (V, N, 2) point sets, (V, 3, 3)."""
+    """Hartley similarities (V, 3, 3) taking each of the (V, N, 2) point sets to centroid 0 and
+    mean distance √2."""
     c = p.mean(axis=1)
     d = np.linalg.norm(p - c[:, None], axis=2).mean(axis=1)
     s = np.where(d > 0, math.sqrt(2.0) / np.where(d > 0, d, 1.0), 1.0)
