@@ -152,14 +152,10 @@ def normalise_item(problem: Any, name: str) -> tuple[list, list, tuple[int, int]
     return o_list, q_list, _image_size(name, size), names
 
 
-def _collinear(p: np.ndarray) -> bool:
-    """Singular values of the centred points (N, 2): ``σ_min < COLLINEAR_RTOL·σ_max``."""
-    return bool(_collinear_views([p])[0])
-
-
 def _collinear_views(views: Sequence[np.ndarray]) -> np.ndarray:
-    """:func:`_collinear` of each (N_v, 2) point set (N_v ≥ 1), in one pass over all points:
-    the eigenvalues of each 2×2 scatter matrix in closed form (``λ_min = det/λ_max``)."""
+    """Whether each (N_v, 2) point set (N_v ≥ 1) is collinear, ``σ_min < COLLINEAR_RTOL·σ_max``
+    for the singular values of the centred points, in one pass over all points: the
+    eigenvalues of each 2×2 scatter matrix in closed form (``λ_min = det/λ_max``)."""
     counts = np.array([v.shape[0] for v in views])
     starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
     p = np.concatenate(views, axis=0)

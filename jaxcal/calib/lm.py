@@ -303,11 +303,9 @@ def solve(
     def cond(s):
         return (~s["done"]) & ((s["it"] < options.max_iter) | (s["pol"] > 0))
 
-    def propose(s, lam):
-        dU = jnp.maximum(s["dU"], jnp.diag(s["U"]))
-        dV = jnp.maximum(s["dV"], jnp.diagonal(s["V"], axis1=-2, axis2=-1))
-        dU_f = jnp.where(free, jnp.maximum(dU, eps), 1.0)
-        dV_f = jnp.maximum(dV, eps)
+    def damped_step(s, lam, dU_f, dV_f):
+        """The step ``−(JᵀJ + λD)⁻¹ Jᵀr`` at the state ``s`` by the Schur complement, and the
+        factors the geodesic correction reuses."""
         Ud = jnp.where(free[:, None] & free[None, :], s["U"], 0.0) + jnp.diag(
             jnp.where(free, lam * dU_f, 1.0)
         )
@@ -317,10 +315,17 @@ def solve(
         Vinv_Wt, Vinv_g = X[..., :-1], X[..., -1]  # (V, 6, P), (V, 6)
         S = Ud - jnp.einsum("vpk,vkq->pq", s["W"], Vinv_Wt)
         b = gt - jnp.einsum("vpk,vk->p", s["W"], Vinv_g)
-        dz = -solve_spd(S, b)
-        dz = jnp.where(free, dz, 0.0)
+        dz = jnp.where(free, -solve_spd(S, b), 0.0)
         dxi = -(Vinv_g + jnp.einsum("vkp,p->vk", Vinv_Wt, dz))
         dxi = jnp.where(view_mask[:, None], dxi, 0.0)
+        return dz, dxi, gt, Vd, S, Vinv_Wt
+
+    def propose(s, lam):
+        dU = jnp.maximum(s["dU"], jnp.diag(s["U"]))
+        dV = jnp.maximum(s["dV"], jnp.diagonal(s["V"], axis1=-2, axis2=-1))
+        dU_f = jnp.where(free, jnp.maximum(dU, eps), 1.0)
+        dV_f = jnp.maximum(dV, eps)
+        dz, dxi, gt, Vd, S, Vinv_Wt = damped_step(s, lam, dU_f, dV_f)
         pred = 0.5 * (
             lam * (jnp.sum(dU_f * dz * dz * free) + jnp.sum(dV_f * dxi * dxi))
             - jnp.dot(gt, dz)
@@ -337,20 +342,10 @@ def solve(
         return new, pred, dz, dxi, dU, dV, dU_f, dV_f
 
     def decrement(s, dU_f, dV_f):
-        """½ gᵀ(JᵀJ)⁻¹g at the state ``s`` (a damping of 1e-12 of the scaled diagonal keeps
-        the factorisation defined where JᵀJ is singular)."""
-        lam = 1e-12
-        Ud = jnp.where(free[:, None] & free[None, :], s["U"], 0.0) + jnp.diag(
-            jnp.where(free, lam * dU_f, 1.0)
-        )
-        Vd = s["V"] + jax.vmap(jnp.diag)(lam * dV_f)
-        gt = jnp.where(free, s["gt"], 0.0)
-        X = solve_spd(Vd, jnp.concatenate([jnp.swapaxes(s["W"], -1, -2), s["gx"][..., None]], -1))
-        Vinv_Wt, Vinv_g = X[..., :-1], X[..., -1]
-        S = Ud - jnp.einsum("vpk,vkq->pq", s["W"], Vinv_Wt)
-        b = gt - jnp.einsum("vpk,vk->p", s["W"], Vinv_g)
-        dz = jnp.where(free, solve_spd(S, b), 0.0)
-        dec = 0.5 * (jnp.sum(s["gx"] * Vinv_g) + jnp.dot(b, dz))
+        """½ gᵀ(JᵀJ)⁻¹g at the state ``s``, from the Gauss–Newton step (a damping of 1e-12 of
+        the scaled diagonal keeps the factorisation defined where JᵀJ is singular)."""
+        dz, dxi, gt, *_ = damped_step(s, 1e-12, dU_f, dV_f)
+        dec = -0.5 * (jnp.dot(gt, dz) + jnp.sum(s["gx"] * dxi))
         return jnp.where(jnp.isfinite(dec), dec, jnp.inf)
 
     def accelerate(s, vz, vx, pred_v, Vd, S, Vinv_Wt, dU_f, dV_f, lam):

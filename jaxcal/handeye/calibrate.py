@@ -225,10 +225,7 @@ def _solve(
 ) -> _Solved:
     if method not in METHODS:
         raise InputError(f"method: expected one of {METHODS}, received {method!r}")
-    if rotation_loss not in refine.ROTATION_LOSSES:
-        raise InputError(
-            f"rotation_loss: expected one of {refine.ROTATION_LOSSES}, received {rotation_loss!r}"
-        )
+    refine.check_rotation_loss(rotation_loss)  # before the global solve
     Tb, Tc = poses.validate_poses(T_base_gripper, T_cam_target, setup)
     A_p, B_p = poses.robot_world_sides(Tb, Tc, setup)
     # The camera-side unknown: X (T_gripper_cam) eye-in-hand, Z (T_base_cam) eye-to-hand.

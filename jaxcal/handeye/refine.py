@@ -212,6 +212,14 @@ def _smoothing(X, Z, A, B):
     return jnp.maximum(L1_SMOOTHING * rms, _ANGLE_FLOOR)
 
 
+def check_rotation_loss(rotation_loss: str) -> None:
+    """Raises :class:`jaxcal.InputError` unless ``rotation_loss`` is one of ``ROTATION_LOSSES``."""
+    if rotation_loss not in ROTATION_LOSSES:
+        raise InputError(
+            f"rotation_loss: expected one of {ROTATION_LOSSES}, received {rotation_loss!r}"
+        )
+
+
 def refine_geometric(
     X0,
     Z0,
@@ -240,10 +248,7 @@ def refine_geometric(
     Raises:
       jaxcal.InputError: an unknown ``rotation_loss``.
     """
-    if rotation_loss not in ROTATION_LOSSES:
-        raise InputError(
-            f"rotation_loss: expected one of {ROTATION_LOSSES}, received {rotation_loss!r}"
-        )
+    check_rotation_loss(rotation_loss)
     A, B = jnp.asarray(A_prime), jnp.asarray(B_prime)
     X, Z = jnp.asarray(X0), jnp.asarray(Z0)
     l1 = rotation_loss == "l1"
