@@ -8,6 +8,8 @@ to data made with the same model. Both libraries get the same points.
 Rows per (model, B):
 - ``jaxcal compaction``: rounds of ``--round-steps`` LM steps, only unconverged items continue;
 - ``jaxcal plain``: one vmapped round of ``--max-iter`` steps (each batch waits for its slowest);
+- ``jaxcal workers N`` (with ``--workers N``): compaction in N worker processes, one CPU core and
+  one device each (``calibrate_batch(workers=N)``);
 - ``opencv seq``: ``cv2.calibrateCamera`` one camera after the other (default criteria), and
   ``opencv pool``: the same in a ``--pool``-process pool. OpenCV runs on the first
   ``--cv-items`` cameras only (its rate per camera does not depend on B).
@@ -17,11 +19,12 @@ Calibrations/s are items / wall seconds of the call (host preparation and result
 Steps: LM iterations per item (median, max); ``paid/useful``: the vmapped item-steps run
 (batch × its longest item, per round) over the steps the items needed. Accuracy: the median
 RMS of ours over OpenCV's on the same cameras, and the median |fx − true fx|. Peak memory: the
-process's maximum resident set (cumulative, so read it per row in order), and the pool's.
+process's maximum resident set (cumulative, so read it per row in order) plus, for the worker
+rows, the workers' peak resident sets; and the OpenCV pool's.
 
 Usage: ``python benchmarks/bench_batch.py [--sizes 256 1024] [--models opencv5 opencv8]
 [--views 20] [--round-steps 20] [--max-iter 100] [--chunk-size N] [--cv-items 64] [--pool 2]
-[--devices one|all] [--cpu-devices N] [--quick] [--json PATH]``. On a CPU, ``--devices all
+[--devices one|all] [--cpu-devices N] [--workers N ...] [--quick] [--json PATH]``. On a CPU, ``--devices all
 --cpu-devices 2`` runs the batch on two cores (one fake device each, concurrently).
 """
 
@@ -136,8 +139,24 @@ def _maxrss_mb(who=resource.RUSAGE_SELF) -> float:
 
 
 # ---------------------------------------------------------------------------------------- ours
-def run_ours(model, problems, cams, round_steps, max_iter, chunk_size, mesh, repeat):
-    kw = dict(fix=FIX, max_iter=max_iter, round_steps=round_steps, chunk_size=chunk_size, mesh=mesh)
+def _workers_hwm_mb() -> float:
+    """Sum over the live batch workers of their peak resident set (VmHWM)."""
+    from jaxcal.batch import workers
+
+    total = 0.0
+    for pid in workers.worker_pids():
+        try:
+            with open(f"/proc/{pid}/status") as f:
+                kb = next(int(x.split()[1]) for x in f if x.startswith("VmHWM"))
+            total += kb / 1024.0
+        except (OSError, StopIteration):
+            pass
+    return total
+
+
+def run_ours(model, problems, cams, round_steps, max_iter, chunk_size, mesh, repeat, workers=None):
+    kw = dict(fix=FIX, max_iter=max_iter, round_steps=round_steps, chunk_size=chunk_size, mesh=mesh,
+              workers=workers)
     t0 = time.perf_counter()
     res = calibrate_batch(problems, model, **kw)
     first = time.perf_counter() - t0
@@ -170,6 +189,7 @@ def run_ours(model, problems, cams, round_steps, max_iter, chunk_size, mesh, rep
         "rms_px": res.rms_px.tolist(),
         "fx_err_median": float(np.median(fx_err)),
         "maxrss_mb": _maxrss_mb(),
+        "workers_maxrss_mb": _workers_hwm_mb() if workers else 0.0,
     }
 
 
@@ -230,6 +250,10 @@ def main() -> None:
         help="split the CPU into N devices (XLA_FLAGS); with --devices all, one per core",
     )
     ap.add_argument("--no-plain", action="store_true", help="skip the no-compaction rows")
+    ap.add_argument(
+        "--workers", type=int, nargs="*", default=[],
+        help="also rows with that many worker processes (one CPU core each)",
+    )
     ap.add_argument("--quick", action="store_true", help="sizes 32, 8 OpenCV items")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
@@ -254,9 +278,11 @@ def main() -> None:
         print(f"{model:8} {n_cv:5d} {'opencv seq':12} {cv['seq_cal_per_s']:8.1f}")
         if "pool_cal_per_s" in cv:
             print(f"{model:8} {n_cv:5d} {'opencv pool':12} {cv['pool_cal_per_s']:8.1f}")
-        modes = [("compaction", args.round_steps)] + ([] if args.no_plain else [("plain", None)])
+        modes = [("compaction", args.round_steps, None)]
+        modes += [] if args.no_plain else [("plain", None, None)]
+        modes += [(f"workers {w}", args.round_steps, w) for w in args.workers]
         for n in args.sizes:
-            for mode, rs in modes:
+            for mode, rs, nw in modes:
                 r = run_ours(
                     model,
                     problems[:n],
@@ -264,8 +290,9 @@ def main() -> None:
                     rs,
                     args.max_iter,
                     args.chunk_size,
-                    mesh,
+                    None if nw else mesh,
                     args.repeat,
+                    nw,
                 )
                 ratio = np.array(r["rms_px"][:n_cv]) / np.array(cv["rms_px"][: min(n, n_cv)])
                 row = {
@@ -287,7 +314,7 @@ def main() -> None:
                     f"{r['paid_item_steps'] / max(r['useful_item_steps'], 1):11.2f} "
                     f"{len(r['rounds']):6d} {row['speedup_vs_cv_seq']:9.2f} "
                     f"{row['speedup_vs_cv_pool']:10.2f} {row['rms_ratio_median']:7.4f} "
-                    f"{r['maxrss_mb']:7.0f}",
+                    f"{r['maxrss_mb'] + r['workers_maxrss_mb']:7.0f}",
                     flush=True,
                 )
                 print(f"{'':14} statuses {r['counts']}", flush=True)

@@ -341,3 +341,46 @@ def test_batch_result_is_json_ready(mixed):
     json.dumps(res.stats)
     d = next(it for it in res if it.calibration is not None).calibration.to_dict()
     assert d["status"] == "converged" and d["rounds"] >= 1
+
+
+def test_worker_processes_equal_the_in_process_batch(mixed):
+    """workers=2: items split over two worker processes (one core each), results merged in
+    input order; a bad item's error comes back from its worker and the pool stays usable."""
+    from jaxcal.batch import workers
+
+    problems, names, ref = mixed
+    malformed = list(problems)
+    malformed[3] = ([np.zeros((70, 4))] * 3, [np.zeros((70, 2))] * 3, SIZE)
+    with pytest.raises(InputError, match="bad item"):
+        calibrate_batch(malformed, MODEL, names=names[:3] + ["bad item"] + names[4:], workers=2)
+    try:
+        res = calibrate_batch(problems, MODEL, names=names, round_steps=ROUND_STEPS, workers=2)
+        assert len(workers.worker_pids()) == 2
+    finally:
+        workers.shutdown()
+    assert res.stats["workers"] == 2 and res.stats["n_fitted"] == ref.stats["n_fitted"]
+    assert res.stats["padded"] == ref.stats["padded"]
+    assert [it.name for it in res] == names
+    assert res.statuses == ref.statuses
+    for a, b in zip(res, ref, strict=True):
+        assert a.iterations == b.iterations
+        if b.calibration is not None:
+            assert_same_calibration(a.calibration, b.calibration)
+        else:
+            assert a.calibration is None and a.message == b.message
+
+
+def test_worker_options_are_checked(mixed):
+    from jaxcal.batch import device_mesh
+    from jaxcal.batch.workers import worker_count
+
+    problems, names, _ = mixed
+    for bad in (0, -1, 1.5, True):
+        with pytest.raises(InputError, match="workers"):
+            calibrate_batch(problems, MODEL, workers=bad)
+    with pytest.raises(InputError, match="workers and mesh"):
+        calibrate_batch(problems, MODEL, workers=2, mesh=device_mesh())
+    assert worker_count("auto") >= 1 and worker_count("3") == 3 and worker_count(None) is None
+    for bad in ("0", "two"):
+        with pytest.raises(InputError, match="--workers"):
+            worker_count(bad)

@@ -13,7 +13,7 @@ from jax.sharding import Mesh
 
 from jaxcal._errors import InputError
 from jaxcal.batch import _engine
-from jaxcal.batch._prepare import bucket, pad_items, screen_item
+from jaxcal.batch._prepare import PreparedItem, bucket, pad_items, screen_item
 from jaxcal.batch.result import BatchResult, assemble
 from jaxcal.calib import lm
 from jaxcal.calib.calibrate import tie_matrix
@@ -61,6 +61,7 @@ def calibrate_batch(
     padding: str = "bucket",
     progress: bool = False,
     mesh: Mesh | None = None,
+    workers: int | None = None,
 ) -> BatchResult:
     """Calibrate many cameras (one lens model) at once: padded, masked, vmapped, sharded.
 
@@ -93,6 +94,10 @@ def calibrate_batch(
       progress: show a progress bar (tqdm, when installed; on process 0 only).
       mesh: a :class:`jax.sharding.Mesh` (e.g. :func:`device_mesh`) to shard the batch axis over
         its devices, across processes under ``jax.distributed``; None: the default device.
+      workers: run the batch in this many local worker processes, each pinned to one CPU
+        core with one CPU device (:mod:`jaxcal.batch.workers`; kept alive for later calls);
+        on a CPU this is faster than several devices in one process. None or 1: in this
+        process. Not with ``mesh``.
 
     Returns:
       A :class:`BatchResult` (items in input order, with statuses and run statistics).
@@ -123,42 +128,96 @@ def calibrate_batch(
     if mesh is not None and not isinstance(mesh, Mesh):
         raise InputError(f"mesh: expected a jax.sharding.Mesh or None, got {type(mesh).__name__}")
     tie, _aspect = tie_matrix(model, fix)
+    if workers is not None and (
+        isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1
+    ):
+        raise InputError(f"workers: expected a positive integer or None, got {workers!r}")
+    if workers is not None and workers > 1:
+        if mesh is not None:
+            raise InputError("workers and mesh: choose one (worker processes use one CPU each)")
+        from jaxcal.batch import workers as _workers
 
-    prepared = [screen_item(p, n) for p, n in zip(problems, names, strict=True)]
-    fitted = np.array([i for i, p in enumerate(prepared) if p.status is None], dtype=np.int64)
-    ok = [prepared[i] for i in fitted]
+        return _workers.calibrate_in_workers(
+            int(workers),
+            problems,
+            model,
+            names,
+            dict(
+                fix=tuple(fix), max_iter=max_iter, round_steps=round_steps,
+                chunk_size=chunk_size, padding=padding,
+            ),
+            progress,
+            t_start,
+        )
+    prepared = screen_items(problems, names)
+    V, N = padded_size(prepared, padding)
+    with _progress(len(problems), progress) as tick:
+        result = fit_prepared(
+            model, prepared, tie, V, N, max_iter=max_iter, round_steps=round_steps,
+            chunk_size=chunk_size, mesh=mesh, tick=tick,
+        )
+    return finish(result, t_start)
+
+
+def screen_items(problems: Sequence[Any], names: Sequence[str]) -> list[PreparedItem]:
+    """Each item normalised and screened on the host (:func:`jaxcal.batch._prepare.screen_item`)."""
+    return [screen_item(p, n) for p, n in zip(problems, names, strict=True)]
+
+
+def padded_size(prepared: Sequence[PreparedItem], padding: str) -> tuple[int, int]:
+    """(V, N) the fit-ready items of ``prepared`` are padded to."""
+    ok = [p for p in prepared if p.status is None]
     V = max((p.n_views for p in ok), default=1)
     N = max((p.n_points_max for p in ok), default=1)
     if padding == "bucket":
         V, N = bucket(V), bucket(N)
+    return int(V), int(N)
+
+
+def fit_prepared(
+    model: LensModel,
+    prepared: Sequence[PreparedItem],
+    tie: np.ndarray,
+    V: int,
+    N: int,
+    *,
+    max_iter: int,
+    round_steps: int | None,
+    chunk_size: int | None,
+    mesh: Mesh | None,
+    tick: Any = None,
+) -> BatchResult:
+    """Fit the fit-ready items of ``prepared`` padded to (V, N); the screened ones keep their
+    status. ``stats`` holds the run's counts; :func:`finish` adds the timings."""
+    fitted = np.array([i for i, p in enumerate(prepared) if p.status is None], dtype=np.int64)
+    ok = [prepared[i] for i in fitted]
     chunk = chunk_size or _engine.default_chunk_size(mesh)
-    with _progress(len(problems), progress) as tick:
-        if tick is not None and len(problems) > len(ok):
-            tick(len(problems) - len(ok))
-        if ok:
-            state, rounds = _engine.run(
-                model,
-                pad_items(ok, V, N),
-                tie,
-                max_iter=max_iter,
-                round_steps=round_steps,
-                chunk_size=chunk,
-                mesh=mesh,
-                on_done=tick,
-            )
-        else:
-            state, rounds = _engine.State.empty(0, tie.shape[0], V, N), []
-    elapsed_fit = time.perf_counter() - t_start
+    if tick is not None and len(prepared) > len(ok):
+        tick(len(prepared) - len(ok))
+    if ok:
+        state, rounds = _engine.run(
+            model,
+            pad_items(ok, V, N),
+            tie,
+            max_iter=max_iter,
+            round_steps=round_steps,
+            chunk_size=chunk,
+            mesh=mesh,
+            on_done=tick,
+        )
+    else:
+        state, rounds = _engine.State.empty(0, tie.shape[0], V, N), []
     steps = state.iterations
     paid = sum(r.paid_item_steps for r in rounds)
     useful = int(np.sum(steps)) + lm.N_POLISH * len(ok)
     stats = {
-        "n_items": len(problems),
+        "n_items": len(prepared),
         "n_fitted": len(ok),
         "padded": [int(V), int(N)],
         "chunk_size": int(chunk),
         "devices": 1 if mesh is None else int(mesh.size),
         "processes": int(jax.process_count()),
+        "workers": 1,
         "round_steps": round_steps,
         "max_iter": int(max_iter),
         "rounds": [r.__dict__.copy() for r in rounds],
@@ -167,9 +226,14 @@ def calibrate_batch(
         "paid_item_steps": int(paid),
         "useful_item_steps": int(useful),
     }
-    result = assemble(model, prepared, fitted, state, tie, stats)
+    return assemble(model, prepared, fitted, state, tie, stats)
+
+
+def finish(result: BatchResult, t_start: float) -> BatchResult:
+    """``result`` with the call's wall time and rate in its ``stats``."""
     elapsed = time.perf_counter() - t_start
-    stats["fit_time_s"] = elapsed_fit
-    stats["time_s"] = elapsed
-    stats["calibrations_per_s"] = len(problems) / elapsed if elapsed > 0 else float("inf")
+    result.stats["time_s"] = elapsed
+    result.stats["calibrations_per_s"] = (
+        result.stats["n_items"] / elapsed if elapsed > 0 else float("inf")
+    )
     return result

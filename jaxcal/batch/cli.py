@@ -11,6 +11,9 @@ fitted item after the batch, one item after the other (it is not batched). The c
 the status counts and the throughput. Exit status: 0 when every item converged, 1 when some did
 not (their lines say why), 2 for a usage error (no inputs).
 
+``--workers N`` (or ``auto``: one per core) runs the batch in N local worker processes, one CPU
+core each (:mod:`jaxcal.batch.workers`): on a multi-core CPU the fastest way.
+
 Under ``jax.distributed`` (``--coordinator HOST:PORT --num-processes N --process-id I``, the same
 command on every host) the batch is sharded over every device of every process and process 0
 writes the files.
@@ -80,6 +83,13 @@ def add_batch_arguments(p: argparse.ArgumentParser) -> None:
         choices=("one", "all"),
         default="one",
         help="shard the batch over all devices (default: the default device only)",
+    )
+    p.add_argument(
+        "--workers",
+        default=None,
+        metavar="N|auto",
+        help="run in N local worker processes, one CPU core each (auto: one per core); "
+        "the fastest way on a multi-core CPU",
     )
     p.add_argument(
         "--coordinator",
@@ -208,6 +218,11 @@ def main_batch(args: argparse.Namespace) -> int:
     from jaxcal.io import read_corners, staged_output, write_calibration_json
     from jaxcal.models import model_from_name
 
+    from jaxcal.batch.workers import worker_count
+
+    workers = worker_count(args.workers)
+    if workers is not None and workers > 1 and (args.devices == "all" or args.coordinator):
+        raise InputError("--workers: not with --devices all or --coordinator (choose one)")
     multi = _distributed(args)
     import jax
 
@@ -237,6 +252,7 @@ def main_batch(args: argparse.Namespace) -> int:
         chunk_size=args.chunk_size,
         progress=not args.no_progress,
         mesh=mesh,
+        workers=workers,
     )
     by_file = dict(zip(kept, res.items, strict=True))
     certified: dict[int, bool] = {}
@@ -293,7 +309,8 @@ def main_batch(args: argparse.Namespace) -> int:
             f"throughput: {len(files)} calibrations in {elapsed:.2f} s = "
             f"{len(files) / elapsed:.1f}/s (compilation included); LM steps median "
             f"{st['steps_median']:.0f}, max {st['steps_max']}; {len(st['rounds'])} round(s) on "
-            f"{st['devices']} device(s), {st['processes']} process(es)",
+            f"{st['devices']} device(s), {st['processes']} process(es)"
+            + (f", {st['workers']} worker processes" if st.get("workers", 1) > 1 else ""),
             flush=True,
         )
         print(f"files: {out / SUMMARY} and {out}/<name>/calibration.json", flush=True)

@@ -1,0 +1,60 @@
+"""A worker of :mod:`jaxcal.batch.workers`: ``python -m jaxcal.batch._worker FD CORE CACHE``.
+
+``FD``: the file descriptor of its end of the socket pair; ``CORE``: the CPU core to pin to
+(``-``: none); ``CACHE``: the persistent compilation cache folder ('': none).
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from multiprocessing.connection import Connection
+from typing import Any
+
+
+def _worker_main(conn: Connection, core: int | None, cache_dir: str | None) -> None:
+    """A worker's loop: pin, start JAX, then answer ``screen`` / ``fit`` requests until ``stop``."""
+    if core is not None and hasattr(os, "sched_setaffinity"):
+        os.sched_setaffinity(0, {core})
+    import jaxcal  # noqa: F401  (float64, BLAS threads)
+    from jaxcal.batch import calibrate as cb
+
+    if cache_dir:
+        jaxcal.enable_compilation_cache(cache_dir)
+    prepared: list[Any] = []
+    while True:
+        try:
+            msg = conn.recv()
+        except EOFError:
+            return
+        kind = msg[0]
+        if kind == "stop":
+            return
+        try:
+            if kind == "screen":
+                _, problems, names, padding = msg
+                prepared = cb.screen_items(problems, names)
+                ok = [p for p in prepared if p.status is None]
+                conn.send(("screened", cb.padded_size(prepared, padding), len(ok)))
+            elif kind == "fit":
+                _, model, tie, V, N, kw = msg
+
+                def tick(n: int) -> None:
+                    conn.send(("progress", int(n)))
+
+                result = cb.fit_prepared(model, prepared, tie, V, N, mesh=None, tick=tick, **kw)
+                prepared = []
+                conn.send(("result", result))
+            else:
+                conn.send(("error", RuntimeError(f"unknown request {kind!r}")))
+        except BaseException as exc:  # sent to the parent, which raises it
+            prepared = []
+            try:
+                conn.send(("error", exc))
+            except Exception:
+                conn.send(("error", RuntimeError(f"{type(exc).__name__}: {exc}")))
+
+
+if __name__ == "__main__":
+    _fd, _core, _cache = sys.argv[1:4]
+    _worker_main(Connection(int(_fd)), None if _core == "-" else int(_core), _cache or None)

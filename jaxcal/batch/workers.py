@@ -1,0 +1,251 @@
+"""Local worker processes for batches on a multi-core CPU: one process per core, one device each.
+
+XLA:CPU runs one batch program on one core best: with the whole machine as one device its
+intra-op threads split ops too small to share, and several (fake) devices in one process share
+that thread pool. Measured on the 2-core development machine (``benchmarks/bench_batch.py``),
+two processes pinned to a core each run twice the batch rate of one, while two devices in one
+process reach about 1.3× (see ``docs/batch.md``).
+
+:func:`calibrate_in_workers` splits the items over ``n`` worker processes (item ``i`` to worker
+``i mod n``, which spreads slow and fast items evenly), in two exchanges:
+
+1. every worker screens its items and returns the largest view and point counts, so that the
+   parent can fix one padded size (V, N) for all (the size the single-process call would use);
+2. every worker fits its items at that size with the in-process engine and returns its
+   :class:`BatchResult`; the parent merges them in input order.
+
+Each item is then computed by the same program as in one process, so the results are the
+same as ``workers=1`` (bitwise when every worker fits at least ``chunk_size`` items, to rounding
+otherwise). Workers are fresh interpreters (``python -m jaxcal.batch._worker``; JAX does not survive
+``fork``, and unlike ``multiprocessing``'s spawn this does not re-import the caller's
+``__main__``), connected by a socket pair; each pins itself
+to one core (``os.sched_setaffinity``, where the platform has it) before JAX starts its CPU
+client, uses the parent's persistent compilation cache folder when the parent has one, and stays
+alive for later calls with the same count (a pool per count; :func:`shutdown` or the end of the
+program stops them). The first call pays each worker's start (~3 s) and compilation (in
+parallel, one core each, or loaded from the cache).
+"""
+
+from __future__ import annotations
+
+import atexit
+import os
+import socket
+import subprocess
+import sys
+import threading
+from collections.abc import Sequence
+from multiprocessing.connection import Connection, wait
+from typing import Any
+
+import numpy as np
+
+from jaxcal._errors import InputError
+
+_POOLS: dict[int, _Pool] = {}
+_LOCK = threading.Lock()
+_FORCED_DEVICES = "--xla_force_host_platform_device_count"
+
+
+def available_cores() -> list[int]:
+    """The CPU cores this process may run on (all of ``os.cpu_count()`` where the platform
+    cannot say)."""
+    try:
+        return sorted(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover - not Linux
+        return list(range(os.cpu_count() or 1))
+
+
+class _Pool:
+    """``n`` live worker processes and their pipes."""
+
+    def __init__(self, n: int):
+        import jax
+
+        if os.name != "posix":
+            raise InputError("workers > 1: worker processes need a POSIX system (Linux, macOS)")
+        cores = available_cores()
+        pin = len(cores) > 1
+        cache_dir = jax.config.jax_compilation_cache_dir or ""
+        env = dict(os.environ)
+        # one device per worker, and the caller's import path (jaxcal may come from it)
+        flags = env.get("XLA_FLAGS", "").split()
+        env["XLA_FLAGS"] = " ".join(f for f in flags if not f.startswith(_FORCED_DEVICES))
+        env["PYTHONPATH"] = os.pathsep.join(p for p in sys.path if p)
+        self.procs: list[subprocess.Popen] = []
+        self.conns: list[Connection] = []
+        for k in range(n):
+            mine, theirs = socket.socketpair()
+            core = str(cores[k % len(cores)]) if pin else "-"
+            # a fresh interpreter running jaxcal.batch._worker, not multiprocessing's spawn: the
+            # caller's __main__ is not re-imported (no `if __name__ == "__main__"` needed)
+            p = subprocess.Popen(
+                [sys.executable, "-m", "jaxcal.batch._worker", str(theirs.fileno()), core,
+                 cache_dir],
+                pass_fds=(theirs.fileno(),),
+                stdin=subprocess.DEVNULL,
+                env=env,
+            )
+            theirs.close()
+            self.procs.append(p)
+            self.conns.append(Connection(mine.detach()))
+
+    def alive(self) -> bool:
+        return all(p.poll() is None for p in self.procs)
+
+    def close(self) -> None:
+        for c in self.conns:
+            try:
+                c.send(("stop",))
+            except (OSError, ValueError):
+                pass
+        for p in self.procs:
+            try:
+                p.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+        for c in self.conns:
+            c.close()
+
+
+def _pool(n: int) -> _Pool:
+    with _LOCK:
+        pool = _POOLS.get(n)
+        if pool is not None and not pool.alive():
+            pool.close()
+            pool = None
+        if pool is None:
+            pool = _POOLS[n] = _Pool(n)
+        return pool
+
+
+def worker_pids() -> list[int]:
+    """Process ids of the live worker processes (for monitoring)."""
+    with _LOCK:
+        return [p.pid for pool in _POOLS.values() for p in pool.procs if p.poll() is None]
+
+
+def shutdown() -> None:
+    """Stop every worker process started by :func:`calibrate_in_workers`."""
+    with _LOCK:
+        for pool in _POOLS.values():
+            pool.close()
+        _POOLS.clear()
+
+
+atexit.register(shutdown)
+
+
+def _gather(pool: _Pool, expect: str, tick: Any = None) -> list[Any]:
+    """One answer of kind ``expect`` from every worker (forwarding progress to ``tick``).
+
+    An error raised in a worker (bad input, say) is raised here once every worker has
+    answered, and the pool stays usable; a worker that died takes its pool with it."""
+    answers: dict[int, Any] = {}
+    index = {id(c): k for k, c in enumerate(pool.conns)}
+    errors: list[BaseException] = []
+    died = False
+    while len(answers) < len(pool.conns):
+        pending = [c for k, c in enumerate(pool.conns) if k not in answers]
+        for c in wait(pending):
+            k = index[id(c)]
+            try:
+                msg = c.recv()
+            except (EOFError, OSError):
+                errors.append(RuntimeError(f"jaxcal batch worker {k} exited unexpectedly"))
+                answers[k], died = None, True
+                continue
+            if msg[0] == "progress":
+                if tick is not None:
+                    tick(msg[1])
+            elif msg[0] == "error":
+                errors.append(msg[1])
+                answers[k] = None
+            else:
+                answers[k] = msg[1:]
+    if died:
+        with _LOCK:
+            for n, p in list(_POOLS.items()):
+                if p is pool:
+                    p.close()
+                    del _POOLS[n]
+    if errors:
+        raise errors[0]
+    return [answers[k] for k in range(len(pool.conns))]
+
+
+def calibrate_in_workers(
+    n: int,
+    problems: Sequence[Any],
+    model: Any,
+    names: Sequence[str],
+    options: dict[str, Any],
+    progress: bool,
+    t_start: float,
+) -> Any:
+    """:func:`jaxcal.batch.calibrate_batch` on ``n`` worker processes (module docstring);
+    ``options``: its ``fix, max_iter, round_steps, chunk_size, padding``."""
+    from jaxcal.batch import calibrate as cb
+    from jaxcal.batch.result import BatchResult
+    from jaxcal.calib.calibrate import tie_matrix
+
+    n = min(n, max(len(problems), 1))
+    tie, _ = tie_matrix(model, options["fix"])
+    pool = _pool(n)
+    parts = [list(range(k, len(problems), n)) for k in range(n)]
+    for c, idx in zip(pool.conns, parts, strict=True):
+        c.send(("screen", [problems[i] for i in idx], [names[i] for i in idx],
+                options["padding"]))
+    screened = _gather(pool, "screened")
+    fitted = [m for (_, m) in screened]
+    V = max(s[0] for (s, m) in screened if m) if any(fitted) else 1
+    N = max(s[1] for (s, m) in screened if m) if any(fitted) else 1
+    kw = {k: options[k] for k in ("max_iter", "round_steps", "chunk_size")}
+    with cb._progress(len(problems), progress) as tick:
+        for c in pool.conns:
+            c.send(("fit", model, np.asarray(tie), V, N, kw))
+        results = [a[0] for a in _gather(pool, "result", tick)]
+    items: list[Any] = [None] * len(problems)
+    for idx, res in zip(parts, results, strict=True):
+        for i, it in zip(idx, res.items, strict=True):
+            items[i] = it
+    steps = np.array([it.iterations for it in items if it.rounds > 0], dtype=np.int64)
+    rounds = []
+    for k, r in enumerate(results):
+        rounds.extend(dict(rd, worker=k) for rd in r.stats["rounds"])
+    first = results[0].stats
+    stats = {
+        "n_items": len(problems),
+        "n_fitted": int(sum(fitted)),
+        "padded": [int(V), int(N)],
+        "chunk_size": first["chunk_size"],
+        "devices": 1,
+        "processes": first["processes"],
+        "workers": n,
+        "round_steps": first["round_steps"],
+        "max_iter": first["max_iter"],
+        "rounds": rounds,
+        "steps_median": float(np.median(steps)) if steps.size else 0.0,
+        "steps_max": int(np.max(steps)) if steps.size else 0,
+        "paid_item_steps": int(sum(r.stats["paid_item_steps"] for r in results)),
+        "useful_item_steps": int(sum(r.stats["useful_item_steps"] for r in results)),
+    }
+    return cb.finish(BatchResult(results[0].model, tuple(items), stats), t_start)
+
+
+def worker_count(text: str | int | None) -> int | None:
+    """``--workers`` as given: a count, or ``auto`` (one per available core)."""
+    if text is None:
+        return None
+    if isinstance(text, str) and text.strip().lower() == "auto":
+        return len(available_cores())
+    why = f"--workers: expected a positive integer or 'auto', got {text!r}"
+    try:
+        n = int(text)
+    except (TypeError, ValueError):
+        raise InputError(why) from None
+    if n < 1:
+        raise InputError(why)
+    return n
+
