@@ -24,8 +24,9 @@ rows, the workers' peak resident sets; and the OpenCV pool's.
 
 Usage: ``python benchmarks/bench_batch.py [--sizes 256 1024] [--models opencv5 opencv8]
 [--views 20] [--round-steps 20] [--max-iter 100] [--chunk-size N] [--cv-items 64] [--pool 2]
-[--devices one|all] [--cpu-devices N] [--workers N ...] [--quick] [--json PATH]``. On a CPU, ``--devices all
---cpu-devices 2`` runs the batch on two cores (one fake device each, concurrently).
+[--devices one|all] [--cpu-devices N] [--workers N ...] [--quick] [--json PATH]``. On a CPU,
+``--devices all --cpu-devices 2`` runs the batch on two cores (one fake device each,
+concurrently, in one process); ``--workers 2`` adds rows with two worker processes.
 """
 
 import os

@@ -215,10 +215,9 @@ def main_batch(args: argparse.Namespace) -> int:
     """Run ``jaxcal batch``; returns the exit status (see the module docstring)."""
     from jaxcal._config import enable_compilation_cache
     from jaxcal.batch import calibrate_batch, device_mesh
+    from jaxcal.batch.workers import worker_count
     from jaxcal.io import read_corners, staged_output, write_calibration_json
     from jaxcal.models import model_from_name
-
-    from jaxcal.batch.workers import worker_count
 
     workers = worker_count(args.workers)
     if workers is not None and workers > 1 and (args.devices == "all" or args.coordinator):
