@@ -87,3 +87,19 @@ def test_batch_command_stable_reports_certificate(tmp_path):
     ref = calibrate(objs, imgs, SIZE, "opencv5")
     np.testing.assert_allclose(np.asarray(camera.K), ref.K, rtol=EQ_REL)
     assert abs(line["rms_px"] - ref.rms_px) <= EQ_REL * ref.rms_px
+
+
+def test_batch_command_workers_option_is_checked(tmp_path):
+    import pytest
+
+    from jaxcal import InputError
+
+    objs, imgs = make_item(504, 8)
+    write_corners(tmp_path / "cam.json", _corner_set(objs, imgs))
+    for argv, match in (
+        (["--workers", "two"], "--workers"),
+        (["--workers", "0"], "--workers"),
+        (["--workers", "2", "--devices", "all"], "not with --devices all"),
+    ):
+        with pytest.raises(InputError, match=match):
+            _run([str(tmp_path / "cam.json"), "--out", str(tmp_path / "out"), *argv])
