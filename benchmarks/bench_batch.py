@@ -6,8 +6,10 @@ models ``opencv5`` (OpenCV ``flags=0``) and ``opencv8`` (``CALIB_RATIONAL_MODEL`
 to data made with the same model. Both libraries get the same points.
 
 Rows per (model, B):
-- ``jaxcal compaction``: rounds of ``--round-steps`` LM steps, only unconverged items continue;
-- ``jaxcal plain``: one vmapped round of ``--max-iter`` steps (each batch waits for its slowest);
+- ``jaxcal compaction`` (unless ``--no-inprocess``): rounds of ``--round-steps`` LM steps,
+  only unconverged items continue;
+- ``jaxcal plain`` (unless ``--no-plain``): one vmapped round of ``--max-iter`` steps (each
+  batch waits for its slowest);
 - ``jaxcal workers N`` (with ``--workers N``): compaction in N worker processes, one CPU core and
   one device each (``calibrate_batch(workers=N)``);
 - ``opencv seq``: ``cv2.calibrateCamera`` one camera after the other (default criteria), and
@@ -251,6 +253,7 @@ def main() -> None:
         help="split the CPU into N devices (XLA_FLAGS); with --devices all, one per core",
     )
     ap.add_argument("--no-plain", action="store_true", help="skip the no-compaction rows")
+    ap.add_argument("--no-inprocess", action="store_true", help="only the --workers rows")
     ap.add_argument(
         "--workers", type=int, nargs="*", default=[],
         help="also rows with that many worker processes (one CPU core each)",
@@ -279,7 +282,7 @@ def main() -> None:
         print(f"{model:8} {n_cv:5d} {'opencv seq':12} {cv['seq_cal_per_s']:8.1f}")
         if "pool_cal_per_s" in cv:
             print(f"{model:8} {n_cv:5d} {'opencv pool':12} {cv['pool_cal_per_s']:8.1f}")
-        modes = [("compaction", args.round_steps, None)]
+        modes = [] if args.no_inprocess else [("compaction", args.round_steps, None)]
         modes += [] if args.no_plain else [("plain", None, None)]
         modes += [(f"workers {w}", args.round_steps, w) for w in args.workers]
         for n in args.sizes:
