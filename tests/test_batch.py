@@ -18,7 +18,7 @@ import pytest
 
 from jaxcal import InputError
 from jaxcal.batch import STATUSES, calibrate_batch
-from jaxcal.batch._prepare import bucket, next_pow2, screen_item
+from jaxcal.batch._prepare import bucket, next_pow2, screen_item, screen_items
 from jaxcal.calib import calibrate
 from jaxcal.calib.synthetic import board_points
 from jaxcal.models import make_camera, model_from_name, project
@@ -191,6 +191,24 @@ def test_screening_and_buckets():
         assert n <= b <= max(n, 16) * 1.125 + 1e-9 and bucket(b) == b
         m = next_pow2(n)
         assert n <= m < 2 * n and m & (m - 1) == 0
+
+
+def test_batched_screening_equals_item_by_item(goods):
+    """screen_items (parallel-planes test batched over items) = screen_item one by one."""
+    objs, imgs = goods[0]
+    bads = bad_items(objs, imgs)
+    third_parallel = ([objs[0], objs[0], objs[1]], [imgs[0], imgs[0] + 0.01, imgs[1]], SIZE)
+    uneven = ([objs[0][:40]] + objs[1:], [imgs[0][:40]] + imgs[1:], SIZE)
+    uneven_parallel = ([objs[0][:40], objs[0]] * 2, [imgs[0][:40], imgs[0] + 0.01] * 2, SIZE)
+    problems = [(o, q, SIZE) for o, q in goods] + list(bads.values())
+    problems += [third_parallel, uneven, uneven_parallel]
+    names = [f"p{k}" for k in range(len(problems))]
+    batched = screen_items(problems, names)
+    single = [screen_item(p, n) for p, n in zip(problems, names, strict=True)]
+    assert [(b.status, b.message) for b in batched] == [(s.status, s.message) for s in single]
+    assert [b.status for b in batched[-3:]] == [None, None, "degenerate"]
+    parallel = batched[len(goods) + list(bads).index("degenerate_parallel")]
+    assert parallel.status == "degenerate" and "parallel" in parallel.message
 
 
 # ------------------------------------------------------------------------------ sharding

@@ -213,9 +213,7 @@ def planes_parallel(
     objs: Sequence[np.ndarray], imgs: Sequence[np.ndarray], image_size: tuple[int, int]
 ) -> bool:
     """Every board normal (from the homography, with f = max(w, h)) within the threshold."""
-    w, h = image_size
-    f0 = max(w, h)
-    K = np.array([[f0, 0, (w - 1) / 2], [0, f0, (h - 1) / 2], [0, 0, 1.0]])
+    K = _start_matrix(image_size)
     cos_max = math.cos(math.radians(PARALLEL_PLANES_DEG))
 
     def normals(idx):
@@ -243,8 +241,9 @@ def planes_parallel(
     return True
 
 
-def screen_item(problem: Any, name: str) -> PreparedItem:
-    """Normalise and screen one item (see the module docstring)."""
+def screen_item(problem: Any, name: str, check_planes: bool = True) -> PreparedItem:
+    """Normalise and screen one item (see the module docstring); ``check_planes=False`` leaves
+    out the parallel-planes test (:func:`screen_items` runs it for many items at once)."""
     objs, imgs, size, names = normalise_item(problem, name)
 
     def out(status, message, keep=(), dropped=()):
@@ -303,15 +302,60 @@ def screen_item(problem: Any, name: str) -> PreparedItem:
             keep,
             dropped,
         )
-    if planes_parallel([objs[i] for i in keep], [imgs[i] for i in keep], size):
-        return out(
-            "degenerate",
-            f"all {len(keep)} board planes are parallel (normals within "
-            f"{PARALLEL_PLANES_DEG}°): Zhang's method needs different orientations",
-            keep,
-            dropped,
-        )
-    return out(None, "", keep, dropped)
+    item = out(None, "", keep, dropped)
+    if check_planes and planes_parallel(item.object_points, item.image_points, size):
+        return _parallel(item)
+    return item
+
+
+def _parallel(item: PreparedItem) -> PreparedItem:
+    return dataclasses.replace(
+        item,
+        status="degenerate",
+        message=f"all {item.n_views} board planes are parallel (normals within "
+        f"{PARALLEL_PLANES_DEG}°): Zhang's method needs different orientations",
+    )
+
+
+def _start_matrix(image_size: tuple[int, int]) -> np.ndarray:
+    w, h = image_size
+    f0 = max(w, h)
+    return np.array([[f0, 0, (w - 1) / 2], [0, f0, (h - 1) / 2], [0, 0, 1.0]])
+
+
+def _first_pair_may_be_parallel(items: Sequence[PreparedItem]) -> np.ndarray:
+    """Per item, whether its first two board normals are within the parallel threshold (so
+    that :func:`planes_parallel` must look at the others): all items whose two views have the
+    same point count in one batched homography computation."""
+    out = np.ones(len(items), bool)
+    cos_max = math.cos(math.radians(PARALLEL_PLANES_DEG))
+    groups: dict[int, list[int]] = {}
+    for k, it in enumerate(items):
+        n0, n1 = it.object_points[0].shape[0], it.object_points[1].shape[0]
+        if n0 == n1:
+            groups.setdefault(n0, []).append(k)
+    for ks in groups.values():
+        src = np.stack([items[k].object_points[v][:, :2] for k in ks for v in (0, 1)])
+        dst = np.stack([items[k].image_points[v] for k in ks for v in (0, 1)])
+        K = np.repeat(np.stack([_start_matrix(items[k].image_size) for k in ks]), 2, axis=0)
+        M = np.linalg.solve(K, _homographies_np(src, dst))
+        n = np.cross(M[:, :, 0], M[:, :, 1])
+        n = (n / np.linalg.norm(n, axis=1, keepdims=True)).reshape(len(ks), 2, 3)
+        out[ks] = ~(np.abs(np.sum(n[:, 0] * n[:, 1], axis=1)) <= cos_max)
+    return out
+
+
+def screen_items(problems: Sequence[Any], names: Sequence[str]) -> list[PreparedItem]:
+    """:func:`screen_item` of every item, the common case of the parallel-planes test (the first
+    two views already differ) batched over the items."""
+    prepared = [screen_item(p, n, check_planes=False) for p, n in zip(problems, names, strict=True)]
+    ok = [k for k, p in enumerate(prepared) if p.status is None]
+    maybe = _first_pair_may_be_parallel([prepared[k] for k in ok])
+    for k in np.asarray(ok, dtype=np.int64)[maybe]:
+        it = prepared[k]
+        if planes_parallel(it.object_points, it.image_points, it.image_size):
+            prepared[k] = _parallel(it)
+    return prepared
 
 
 @dataclasses.dataclass(frozen=True)

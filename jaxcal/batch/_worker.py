@@ -18,6 +18,7 @@ def _worker_main(conn: Connection, core: int | None, cache_dir: str | None) -> N
         os.sched_setaffinity(0, {core})
     import jaxcal  # noqa: F401  (float64, BLAS threads)
     from jaxcal.batch import calibrate as cb
+    from jaxcal.batch._prepare import screen_items
 
     if cache_dir:
         jaxcal.enable_compilation_cache(cache_dir)
@@ -33,7 +34,7 @@ def _worker_main(conn: Connection, core: int | None, cache_dir: str | None) -> N
         try:
             if kind == "screen":
                 _, problems, names, padding = msg
-                prepared = cb.screen_items(problems, names)
+                prepared = screen_items(problems, names)
                 ok = [p for p in prepared if p.status is None]
                 conn.send(("screened", cb.padded_size(prepared, padding), len(ok)))
             elif kind == "fit":

@@ -13,7 +13,7 @@ from jax.sharding import Mesh
 
 from jaxcal._errors import InputError
 from jaxcal.batch import _engine
-from jaxcal.batch._prepare import PreparedItem, bucket, pad_items, screen_item
+from jaxcal.batch._prepare import PreparedItem, bucket, pad_items, screen_items
 from jaxcal.batch.result import BatchResult, assemble
 from jaxcal.calib import lm
 from jaxcal.calib.calibrate import tie_matrix
@@ -157,11 +157,6 @@ def calibrate_batch(
             chunk_size=chunk_size, mesh=mesh, tick=tick,
         )
     return finish(result, t_start)
-
-
-def screen_items(problems: Sequence[Any], names: Sequence[str]) -> list[PreparedItem]:
-    """Each item normalised and screened on the host (:func:`jaxcal.batch._prepare.screen_item`)."""
-    return [screen_item(p, n) for p, n in zip(problems, names, strict=True)]
 
 
 def padded_size(prepared: Sequence[PreparedItem], padding: str) -> tuple[int, int]:

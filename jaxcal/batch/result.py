@@ -34,7 +34,8 @@ class BatchItem:
       status: one of :data:`STATUSES`.
       message: why, for a screened or failed item ('' for a converged one).
       calibration: the :class:`jaxcal.calib.Calibration` (same content and ``to_dict()``
-        schema as :func:`jaxcal.calib.calibrate`), or None when no fit ran or it is not finite.
+        schema as :func:`jaxcal.calib.calibrate`; its camera holds NumPy arrays), or None when
+        no fit ran or it is not finite.
       iterations: LM iterations over all rounds (0 when no fit ran).
       rounds: rounds the item took part in.
     """
@@ -128,7 +129,9 @@ def calibration_of(
     if item.dropped_views:
         extras["dropped_views"] = [{"view": v, "reason": why} for v, why in item.dropped_views]
     theta = st.theta[k]
-    camera = Camera(jnp.asarray(theta[:5]), jnp.asarray(theta[5:]), model)
+    # NumPy leaves: a device array per item would cost ~0.1 ms each on the host (and again
+    # when a worker's results are unpickled); every jaxcal function takes either
+    camera = Camera(theta[:5].copy(), theta[5:].copy(), model)
     return Calibration(
         model=model,
         image_size=item.image_size,
