@@ -7,6 +7,7 @@
 from __future__ import annotations
 
 import os
+import signal
 import sys
 from multiprocessing.connection import Connection
 from typing import Any
@@ -14,6 +15,9 @@ from typing import Any
 
 def _worker_main(conn: Connection, core: int | None, cache_dir: str | None) -> None:
     """A worker's loop: pin, start JAX, then answer ``screen`` / ``fit`` requests until ``stop``."""
+    # Ctrl-C in a terminal reaches the whole process group: the parent handles it (and replaces
+    # the pool), a worker finishes its request or is stopped by the parent
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     if core is not None and hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {core})
     import jaxcal  # noqa: F401  (float64, BLAS threads)
@@ -48,7 +52,7 @@ def _worker_main(conn: Connection, core: int | None, cache_dir: str | None) -> N
                 conn.send(("result", result))
             else:
                 conn.send(("error", RuntimeError(f"unknown request {kind!r}")))
-        except BaseException as exc:  # sent to the parent, which raises it
+        except Exception as exc:  # sent to the parent, which raises it
             prepared = []
             try:
                 conn.send(("error", exc))

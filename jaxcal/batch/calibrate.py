@@ -132,9 +132,9 @@ def calibrate_batch(
         isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1
     ):
         raise InputError(f"workers: expected a positive integer or None, got {workers!r}")
-    if workers is not None and workers > 1:
-        if mesh is not None:
-            raise InputError("workers and mesh: choose one (worker processes use one CPU each)")
+    if workers is not None and workers > 1 and mesh is not None:
+        raise InputError("workers and mesh: choose one (worker processes use one CPU each)")
+    if workers is not None and workers > 1 and len(problems) > 1:
         from jaxcal.batch import workers as _workers
 
         return _workers.calibrate_in_workers(

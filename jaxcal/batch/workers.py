@@ -137,11 +137,28 @@ def shutdown() -> None:
 atexit.register(shutdown)
 
 
+class _RemoteError(Exception):
+    """An exception raised in a worker, sent back once every worker has answered."""
+
+    def __init__(self, error: BaseException):
+        super().__init__(str(error))
+        self.error = error
+
+
+def _discard(pool: _Pool) -> None:
+    with _LOCK:
+        for n, p in list(_POOLS.items()):
+            if p is pool:
+                del _POOLS[n]
+        pool.close()
+
+
 def _gather(pool: _Pool, expect: str, tick: Any = None) -> list[Any]:
     """One answer of kind ``expect`` from every worker (forwarding progress to ``tick``).
 
-    An error raised in a worker (bad input, say) is raised here once every worker has
-    answered, and the pool stays usable; a worker that died takes its pool with it."""
+    An error raised in a worker (bad input, say) comes back as :class:`_RemoteError` once every
+    worker has answered (the pool is then in step and stays usable); a worker that died takes
+    its pool with it."""
     answers: dict[int, Any] = {}
     index = {id(c): k for k, c in enumerate(pool.conns)}
     errors: list[BaseException] = []
@@ -165,13 +182,10 @@ def _gather(pool: _Pool, expect: str, tick: Any = None) -> list[Any]:
             else:
                 answers[k] = msg[1:]
     if died:
-        with _LOCK:
-            for n, p in list(_POOLS.items()):
-                if p is pool:
-                    p.close()
-                    del _POOLS[n]
-    if errors:
+        _discard(pool)
         raise errors[0]
+    if errors:
+        raise _RemoteError(errors[0])
     return [answers[k] for k in range(len(pool.conns))]
 
 
@@ -194,18 +208,26 @@ def calibrate_in_workers(
     tie, _ = tie_matrix(model, options["fix"])
     pool = _pool(n)
     parts = [list(range(k, len(problems), n)) for k in range(n)]
-    for c, idx in zip(pool.conns, parts, strict=True):
-        c.send(("screen", [problems[i] for i in idx], [names[i] for i in idx],
-                options["padding"]))
-    screened = _gather(pool, "screened")
-    fitted = [m for (_, m) in screened]
-    V = max(s[0] for (s, m) in screened if m) if any(fitted) else 1
-    N = max(s[1] for (s, m) in screened if m) if any(fitted) else 1
-    kw = {k: options[k] for k in ("max_iter", "round_steps", "chunk_size")}
-    with cb._progress(len(problems), progress) as tick:
-        for c in pool.conns:
-            c.send(("fit", model, np.asarray(tie), V, N, kw))
-        results = [a[0] for a in _gather(pool, "result", tick)]
+    try:
+        for c, idx in zip(pool.conns, parts, strict=True):
+            c.send(("screen", [problems[i] for i in idx], [names[i] for i in idx],
+                    options["padding"]))
+        screened = _gather(pool, "screened")
+        fitted = [m for (_, m) in screened]
+        V = max((s[0] for (s, m) in screened if m), default=1)
+        N = max((s[1] for (s, m) in screened if m), default=1)
+        kw = {k: options[k] for k in ("max_iter", "round_steps", "chunk_size")}
+        with cb._progress(len(problems), progress) as tick:
+            for c in pool.conns:
+                c.send(("fit", model, np.asarray(tie), V, N, kw))
+            results = [a[0] for a in _gather(pool, "result", tick)]
+    except _RemoteError as exc:
+        raise exc.error from None
+    except BaseException:
+        # interrupted (or a pipe broke) mid-exchange: answers may still be on their way, so
+        # this pool is out of step; the next call starts a fresh one
+        _discard(pool)
+        raise
     items: list[Any] = [None] * len(problems)
     for idx, res in zip(parts, results, strict=True):
         for i, it in zip(idx, res.items, strict=True):
