@@ -1,10 +1,11 @@
 """Local worker processes for batches on a multi-core CPU: one process per core, one device each.
 
-XLA:CPU runs one batch program on one core best: with the whole machine as one device its
-intra-op threads split ops too small to share, and several (fake) devices in one process share
-that thread pool. Measured on the 2-core development machine (``benchmarks/bench_batch.py``),
-two processes pinned to a core each run twice the batch rate of one, while two devices in one
-process reach about 1.3× (see ``docs/batch.md``).
+XLA:CPU runs these programs of many small ops best on one core: one device spread over every
+core, or several (fake) devices in one process, share an intra-op thread pool and lose much of
+the extra cores. Measured on the 2-core development machine: two processes pinned to a core
+each ran 14.3 and 14.6 ms per camera at once (one alone: 15.0), and ``benchmarks/bench_batch.py``
+(opencv5, 2000 cameras) gives 303 /s with two workers against 213 /s with two devices in one
+process (``docs/batch.md``).
 
 :func:`calibrate_in_workers` splits the items over ``n`` worker processes (item ``i`` to worker
 ``i mod n``, which spreads slow and fast items evenly), in two exchanges:
@@ -14,14 +15,14 @@ process reach about 1.3× (see ``docs/batch.md``).
 2. every worker fits its items at that size with the in-process engine and returns its
    :class:`BatchResult`; the parent merges them in input order.
 
-Each item is then computed by the same program as in one process, so the results are the
-same as ``workers=1`` (bitwise when every worker fits at least ``chunk_size`` items, to rounding
-otherwise). Workers are fresh interpreters (``python -m jaxcal.batch._worker``; JAX does not survive
-``fork``, and unlike ``multiprocessing``'s spawn this does not re-import the caller's
-``__main__``), connected by a socket pair; each pins itself
-to one core (``os.sched_setaffinity``, where the platform has it) before JAX starts its CPU
-client, uses the parent's persistent compilation cache folder when the parent has one, and stays
-alive for later calls with the same count (a pool per count; :func:`shutdown` or the end of the
+Each item is computed by the same traced program as in one process, so the results equal
+``workers=1`` to rounding (XLA compiles it for one core in a worker and may order reductions
+differently; measured 9e-13 px on fx). Workers are fresh interpreters (``python -m
+jaxcal.batch._worker``: JAX does not survive ``fork``, and unlike ``multiprocessing``'s spawn this
+does not re-import the caller's ``__main__``), connected by a socket pair. Each pins itself to
+one core (``os.sched_setaffinity``, where the platform has it) before JAX starts its CPU client,
+uses the parent's persistent compilation cache folder when the parent has one, and stays alive
+for later calls with the same count (a pool per count; :func:`shutdown` or the end of the
 program stops them). The first call pays each worker's start (~3 s) and compilation (in
 parallel, one core each, or loaded from the cache).
 """
