@@ -93,6 +93,12 @@ def test_batch_command_workers_option_is_checked(tmp_path):
     import pytest
 
     from jaxcal import InputError
+    from jaxcal.batch.cli import _suggest_workers
+    from jaxcal.batch.workers import available_cores
+
+    many_cores = len(available_cores()) > 1
+    assert _suggest_workers(None, None, 100) == many_cores
+    assert not _suggest_workers(2, None, 100) and not _suggest_workers(None, None, 10)
 
     objs, imgs = make_item(504, 8)
     write_corners(tmp_path / "cam.json", _corner_set(objs, imgs))

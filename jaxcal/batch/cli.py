@@ -207,6 +207,21 @@ def _stabilise(by_file, problems, kept, model, fix, args):
     return out, certified
 
 
+def _suggest_workers(workers: int | None, mesh: Any, n_items: int) -> bool:
+    """Whether to point at ``--workers``: a CPU run in one process, several cores, many items."""
+    import jax
+
+    from jaxcal.batch.workers import available_cores
+
+    return (
+        (workers is None or workers == 1)
+        and mesh is None
+        and n_items >= 64
+        and len(available_cores()) > 1
+        and jax.default_backend() == "cpu"
+    )
+
+
 def _finite_or_none(x: float) -> float | None:
     return float(x) if np.isfinite(x) else None
 
@@ -313,6 +328,12 @@ def main_batch(args: argparse.Namespace) -> int:
             flush=True,
         )
         print(f"files: {out / SUMMARY} and {out}/<name>/calibration.json", flush=True)
+        if _suggest_workers(workers, mesh, len(files)):
+            print(
+                "hint: --workers auto runs one worker process per CPU core (faster on a "
+                "multi-core CPU; see docs/batch.md)",
+                flush=True,
+            )
         bad = [ln for ln in lines if ln["status"] != "converged"]
         for ln in bad[:10]:
             print(f"  {ln['name']}: {ln['status']} {ln['message']}", file=sys.stderr, flush=True)
