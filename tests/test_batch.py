@@ -369,13 +369,17 @@ def test_worker_processes_equal_the_in_process_batch(mixed):
     problems, names, ref = mixed
     malformed = list(problems)
     malformed[3] = ([np.zeros((70, 4))] * 3, [np.zeros((70, 2))] * 3, SIZE)
-    with pytest.raises(InputError, match="bad item"):
-        calibrate_batch(malformed, MODEL, names=names[:3] + ["bad item"] + names[4:], workers=2)
     try:
+        with pytest.raises(InputError, match="bad item"):
+            calibrate_batch(
+                malformed, MODEL, names=names[:3] + ["bad item"] + names[4:], workers=2
+            )
+        pids = workers.worker_pids()
         res = calibrate_batch(problems, MODEL, names=names, round_steps=ROUND_STEPS, workers=2)
-        assert len(workers.worker_pids()) == 2
+        assert len(pids) == 2 and workers.worker_pids() == pids  # the same two processes
     finally:
         workers.shutdown()
+    assert workers.worker_pids() == []
     assert res.stats["workers"] == 2 and res.stats["n_fitted"] == ref.stats["n_fitted"]
     assert res.stats["padded"] == ref.stats["padded"]
     assert [it.name for it in res] == names

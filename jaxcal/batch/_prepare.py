@@ -224,9 +224,7 @@ def planes_parallel(
                                   np.stack([imgs[i] for i in idx]))
         else:
             Hs = np.stack([homography_np(objs[i][:, :2], imgs[i]) for i in idx])
-        M = np.linalg.solve(K[None], Hs)
-        n = np.cross(M[:, :, 0], M[:, :, 1])
-        return n / np.linalg.norm(n, axis=1, keepdims=True)
+        return _board_normals(K[None], Hs)
 
     if len(objs) < 2:
         return True
@@ -318,9 +316,18 @@ def _parallel(item: PreparedItem) -> PreparedItem:
 
 
 def _start_matrix(image_size: tuple[int, int]) -> np.ndarray:
+    """The camera matrix the parallel-planes test assumes: f = max(w, h), centred."""
     w, h = image_size
     f0 = max(w, h)
     return np.array([[f0, 0, (w - 1) / 2], [0, f0, (h - 1) / 2], [0, 0, 1.0]])
+
+
+def _board_normals(K: np.ndarray, Hs: np.ndarray) -> np.ndarray:
+    """Unit board normals (V, 3) in the camera frame from homographies (V, 3, 3) and camera
+    matrices K (V or 1, 3, 3): the cross product of the first two columns of K⁻¹H."""
+    M = np.linalg.solve(K, Hs)
+    n = np.cross(M[:, :, 0], M[:, :, 1])
+    return n / np.linalg.norm(n, axis=1, keepdims=True)
 
 
 def _first_pair_may_be_parallel(items: Sequence[PreparedItem]) -> np.ndarray:
@@ -338,9 +345,7 @@ def _first_pair_may_be_parallel(items: Sequence[PreparedItem]) -> np.ndarray:
         src = np.stack([items[k].object_points[v][:, :2] for k in ks for v in (0, 1)])
         dst = np.stack([items[k].image_points[v] for k in ks for v in (0, 1)])
         K = np.repeat(np.stack([_start_matrix(items[k].image_size) for k in ks]), 2, axis=0)
-        M = np.linalg.solve(K, _homographies_np(src, dst))
-        n = np.cross(M[:, :, 0], M[:, :, 1])
-        n = (n / np.linalg.norm(n, axis=1, keepdims=True)).reshape(len(ks), 2, 3)
+        n = _board_normals(K, _homographies_np(src, dst)).reshape(len(ks), 2, 3)
         out[ks] = ~(np.abs(np.sum(n[:, 0] * n[:, 1], axis=1)) <= cos_max)
     return out
 

@@ -142,9 +142,10 @@ def calibrate_batch(
             problems,
             model,
             names,
+            tie,
             dict(
-                fix=tuple(fix), max_iter=max_iter, round_steps=round_steps,
-                chunk_size=chunk_size, padding=padding,
+                max_iter=max_iter, round_steps=round_steps, chunk_size=chunk_size,
+                padding=padding,
             ),
             progress,
             t_start,

@@ -195,18 +195,18 @@ def calibrate_in_workers(
     problems: Sequence[Any],
     model: Any,
     names: Sequence[str],
+    tie: np.ndarray,
     options: dict[str, Any],
     progress: bool,
     t_start: float,
 ) -> Any:
     """:func:`jaxcal.batch.calibrate_batch` on ``n`` worker processes (module docstring);
-    ``options``: its ``fix, max_iter, round_steps, chunk_size, padding``."""
+    ``tie``: the parameter tie matrix; ``options``: ``max_iter, round_steps, chunk_size,
+    padding``."""
     from jaxcal.batch import calibrate as cb
     from jaxcal.batch.result import BatchResult
-    from jaxcal.calib.calibrate import tie_matrix
 
     n = min(n, max(len(problems), 1))
-    tie, _ = tie_matrix(model, options["fix"])
     pool = _pool(n)
     parts = [list(range(k, len(problems), n)) for k in range(n)]
     try:
