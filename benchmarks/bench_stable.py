@@ -35,8 +35,8 @@ import numpy as np  # noqa: E402
 from numpy.polynomial import polynomial as npoly  # noqa: E402
 
 import jaxcal  # noqa: E402,F401
+from jaxcal import _conic  # noqa: E402
 from jaxcal.stability import (  # noqa: E402
-    _clarabel,  # noqa: E402
     design_matrix,
     diagnose,
     radial_family,
@@ -179,7 +179,7 @@ def _schur_epigraph(A, c, r_max):
 
     def run():
         solver = clarabel.DefaultSolver(
-            sp.csc_matrix((nx, nx)), q, Am, bm, cones, _clarabel.settings()
+            sp.csc_matrix((nx, nx)), q, Am, bm, cones, _conic.settings()
         )
         sol = solver.solve()
         k = np.asarray(sol.x[:nk])

@@ -10,7 +10,7 @@ import pytest
 
 import jaxcal
 from jaxcal import polyopt as po
-from jaxcal.polyopt import _clarabel
+from jaxcal._status import CLARABEL
 
 BOUND_RTOL = 1e-6  # ours vs cvxpy's model of the same relaxation
 SVEC_ATOL = 1e-12
@@ -205,9 +205,9 @@ def test_every_clarabel_status_has_an_outcome():
     import clarabel
 
     names = [a for a in dir(clarabel.SolverStatus) if not a.startswith("_")]
-    assert set(names) <= set(_clarabel.OUTCOMES)
-    assert set(_clarabel.OUTCOMES.values()) == {"optimal", "optimal_inaccurate", "infeasible",
-                                               "unbounded", "numerical_trouble"}
+    assert set(names) <= set(CLARABEL)
+    assert {s.name for s in CLARABEL.values()} == {"optimal", "optimal_inaccurate", "infeasible",
+                                                   "unbounded", "numerical_trouble"}
 
 
 # --------------------------------------------------------------- bad input

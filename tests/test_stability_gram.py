@@ -4,9 +4,8 @@ import numpy as np
 import pytest
 from numpy.polynomial import polynomial as npoly
 
-from jaxcal import InputError
+from jaxcal import InputError, _conic
 from jaxcal.stability import (
-    _clarabel,
     _roots,
     gram_polynomial,
     markov_lukacs,
@@ -51,8 +50,8 @@ def test_clarabel_svec_convention_min_eigenvalue():
         A[:, 1:] = np.eye(nz)
         q = np.zeros(1 + nz)
         q[0] = -1.0
-        sol = _clarabel.solve(None, q, A, svec(X), [(1, n)])
-        assert sol.status == "Solved"
+        sol = _conic.solve_qp(None, q, A, svec(X), [(1, n)])
+        assert sol.clarabel_status == "Solved"
         assert sol.x[0] == pytest.approx(np.linalg.eigvalsh(X)[0], abs=1e-7)
 
 

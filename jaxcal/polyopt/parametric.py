@@ -18,8 +18,8 @@ import jax
 import numpy as np
 import scipy.sparse as sp
 
+from jaxcal import _conic
 from jaxcal._errors import InputError
-from jaxcal.polyopt import _clarabel
 from jaxcal.polyopt.polynomial import Polynomial
 from jaxcal.polyopt.problem import Problem, make_problem
 from jaxcal.polyopt.relaxation import Conic, MomentRelaxation, RelaxationSize
@@ -101,8 +101,8 @@ class ParametricProblem:
 
         self._fill = jax.jit(fill)
         self._cones = relax.cones()
-        self._settings = _clarabel.settings(self.options.solver_options, relax.size,
-                                            reusable=reuse_solver)
+        self._settings = _conic.settings(self.options.solver_options,
+                                         psd_sides=relax.size.psd_blocks, reusable=reuse_solver)
         self._solver = None
         self.analysis_time = time.perf_counter() - t0
 
@@ -126,11 +126,11 @@ class ParametricProblem:
         A = sp.csc_matrix((a, relax.a_indices, relax.a_indptr),
                           shape=(relax.n_rows, relax.free.size))
         if self._solver is None or not self.reuse_solver:
-            self._solver = _clarabel.make_solver(q, A, b, self._cones, self._settings)
+            self._solver = _conic.make_solver(q, A, b, self._cones, self._settings)
         else:
             self._solver.update(q=q, A=a, b=b)
         fill_time = time.perf_counter() - t0
-        sol = _clarabel.run(self._solver)
+        sol = _conic.run(self._solver)
         problem = self._skeleton.with_coefficients(c)
         conic = Conic(q, A, b, off, self._cones)
         return finish(problem, relax, conic, sol, self.options, fill_time)

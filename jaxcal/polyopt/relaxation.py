@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 
+from jaxcal import _conic
 from jaxcal._errors import InputError
 from jaxcal.polyopt._monomials import (
     MonomialIndex,
@@ -312,11 +313,7 @@ class MomentRelaxation:
         return data, b, q, jnp.sum(c[self.offset_slot])
 
     def cones(self) -> list:
-        import clarabel
-
-        make = {"zero": clarabel.ZeroConeT, "nonneg": clarabel.NonnegativeConeT,
-                "psd": clarabel.PSDTriangleConeT}
-        return [make[k](d) for k, d in self.cone_layout]
+        return _conic.cones(self.cone_layout)
 
     def moment_vector(self, x: np.ndarray) -> np.ndarray:
         """All moments (N,) from the SDP unknowns x: y_0 = 1, dropped moments 0."""

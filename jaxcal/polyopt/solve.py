@@ -9,8 +9,9 @@ from typing import Any
 
 import numpy as np
 
+from jaxcal import _conic
 from jaxcal._errors import InputError
-from jaxcal.polyopt import _clarabel
+from jaxcal._status import Status, status_name
 from jaxcal.polyopt._monomials import symmetry_class
 from jaxcal.polyopt._polish import polish as _polish
 from jaxcal.polyopt.certificate import MIN_GAP, RANK_TOL, RankTest, extract, rank_test
@@ -67,8 +68,9 @@ class PolyoptResult:
         extracted, and each is feasible and attains the bound within tolerance.
       minimizers: (k, n) global minimisers (polished), empty unless extraction succeeded.
       order: relaxation order δ used.
-      status: "optimal", "optimal_inaccurate" (Clarabel's AlmostSolved), "infeasible",
-        "unbounded" or "numerical_trouble".
+      status: the name of the solver's :class:`jaxcal._status.Status`: "optimal",
+        "optimal_inaccurate" (Clarabel's AlmostSolved), "infeasible", "unbounded" or
+        "numerical_trouble".
       next_order: order to try next when not certified (None when certified or infeasible).
       values: (k,) objective at the minimisers.
       best_point: the best feasible point found (extracted, or polished first-order moments),
@@ -167,9 +169,9 @@ def solve(objective: Any, inequalities: Any = (), equalities: Any = (),
     if verbose:
         print(relax.size)
     opts = options or SolveOptions()
-    s = _clarabel.settings(opts.solver_options, relax.size)
-    solver = _clarabel.make_solver(conic.q, conic.A, conic.b, conic.cones, s)
-    return finish(problem, relax, conic, _clarabel.run(solver), opts, build_time, transform,
+    s = _conic.settings(opts.solver_options, psd_sides=relax.size.psd_blocks)
+    solver = _conic.make_solver(conic.q, conic.A, conic.b, conic.cones, s)
+    return finish(problem, relax, conic, _conic.run(solver), opts, build_time, transform,
                   fscale)
 
 
@@ -203,7 +205,7 @@ def _scale(problem: Problem, bound: float) -> float:
 
 
 def finish(problem: Problem, relax: MomentRelaxation, conic: Conic,
-           sol: _clarabel.ConicSolution, opts: SolveOptions, build_time: float,
+           sol: _conic.ConicSolution, opts: SolveOptions, build_time: float,
            transform: tuple[np.ndarray, np.ndarray] | None = None,
            objective_scale: float = 1.0) -> PolyoptResult:
     """Certificate, extraction and polishing after a Clarabel solve (shared with parametric).
@@ -216,34 +218,36 @@ def finish(problem: Problem, relax: MomentRelaxation, conic: Conic,
     empty = np.zeros((0, n))
     c_, w_ = transform if transform is not None else (np.zeros(n), np.ones(n))
     common = dict(order=order, size=relax.size, build_time=build_time,
-                  solve_time=sol.solve_time, solver_status=sol.raw_status,
+                  solve_time=sol.wall_time_s, solver_status=sol.clarabel_status,
                   iterations=sol.iterations, moment_exponents=relax.moments,
                   scaling=(c_ - w_, c_ + w_) if transform is not None else None)
     y = relax.moment_vector(sol.x) if sol.x.size == relax.free.size else None
     big = float(np.max(np.abs(y))) if y is not None else np.nan
-    if sol.outcome in ("optimal", "optimal_inaccurate") and not big <= MAX_MOMENT:
-        sol = dataclasses.replace(sol, outcome="numerical_trouble",
-                                  raw_status=sol.raw_status + f" (moments reach {big:.2g})")
-    if sol.outcome not in ("optimal", "optimal_inaccurate"):
+    if sol.solved and not big <= MAX_MOMENT:
+        sol = dataclasses.replace(sol, status=Status.numerical_trouble,
+                                  clarabel_status=sol.clarabel_status
+                                  + f" (moments reach {big:.2g})")
+    if not sol.solved:
         bound, nxt, msg = {
-            "infeasible": (np.inf, None, "the relaxation is infeasible, so the problem is "
-                           "infeasible"),
-            "unbounded": (-np.inf, order + 1, "the relaxation is unbounded below: no finite "
-                          "bound at this order (a compact feasible set, e.g. a ball "
-                          "constraint, makes the bounds finite)"),
-        }.get(sol.outcome, (np.nan, order + 1,
-                            f"Clarabel stopped with {sol.raw_status}: no reliable bound"
-                            + (" (moments beyond 1e8 mean the relaxation is probably unbounded "
-                               "or badly scaled: add a ball constraint or rescale)"
-                               if big > MAX_MOMENT else "")))
-        return PolyoptResult(bound=bound, certified=False, minimizers=empty, status=sol.outcome,
+            Status.infeasible: (np.inf, None, "the relaxation is infeasible, so the problem "
+                                "is infeasible"),
+            Status.unbounded: (-np.inf, order + 1, "the relaxation is unbounded below: no "
+                               "finite bound at this order (a compact feasible set, e.g. a ball "
+                               "constraint, makes the bounds finite)"),
+        }.get(sol.status, (np.nan, order + 1,
+                           f"Clarabel stopped with {sol.clarabel_status}: no reliable bound"
+                           + (" (moments beyond 1e8 mean the relaxation is probably unbounded "
+                              "or badly scaled: add a ball constraint or rescale)"
+                              if big > MAX_MOMENT else "")))
+        return PolyoptResult(bound=bound, certified=False, minimizers=empty,
+                             status=status_name(sol.status),
                              next_order=nxt, values=np.zeros(0), best_point=None,
                              best_value=np.nan, gap=np.nan, bound_attained=False,
                              rank_test=None, message=msg,
                              certify_time=time.perf_counter() - t0,
                              moments=np.full(len(relax.moments), np.nan), **common)
 
-    bound = objective_scale * (min(sol.primal_objective, sol.dual_objective) + conic.offset)
+    bound = objective_scale * (min(sol.objective, sol.dual_objective) + conic.offset)
     # flatness is tested from t = d up; for t below the objective's half-degree the rank test
     # alone does not prove exactness, the attained bound below does
     d = problem.constraint_half_degree
@@ -310,7 +314,8 @@ def finish(problem: Problem, relax: MomentRelaxation, conic: Conic,
                     "global minimum and best_point a global minimiser)")
         mins, vals = empty, np.zeros(0)
     return PolyoptResult(
-        bound=float(bound), certified=certified, minimizers=mins, status=sol.outcome,
+        bound=float(bound), certified=certified, minimizers=mins,
+        status=status_name(sol.status),
         next_order=None if certified else order + 1, values=vals, best_point=best_point,
         best_value=float(best_value), gap=float(gap), bound_attained=attained and not below,
         rank_test=rt, message=msg,

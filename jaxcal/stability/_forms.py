@@ -11,8 +11,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from jaxcal import _conic
 from jaxcal._errors import InputError
-from jaxcal.stability import _clarabel
 from jaxcal.stability.constraints import constraint_polynomial, expand
 from jaxcal.stability.families import RadialFamily, variable_polynomials
 from jaxcal.stability.gram import markov_lukacs, smat, svec, svec_size
@@ -240,7 +240,7 @@ def interior_gram(forms: ConstraintForms, k) -> tuple[np.ndarray, float]:
         for s in lay:
             psd.append((off, s))
             off += svec_size(s)
-        sol = _clarabel.solve(None, q, A, b, psd)
+        sol = _conic.solve_qp(None, q, A, b, psd)
         if sol.solved:
             out[c0 : c0 + ng] = sol.x[:ng]
             tau_min = min(tau_min, float(sol.x[2 * ng]))

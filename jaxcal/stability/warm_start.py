@@ -41,8 +41,9 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from jaxcal import _conic
 from jaxcal._errors import InputError
-from jaxcal.stability import _clarabel
+from jaxcal._status import Status
 from jaxcal.stability.constraints import expand, is_bilinear
 from jaxcal.stability.diagnose import Diagnosis, diagnose
 from jaxcal.stability.families import (
@@ -79,7 +80,10 @@ class WarmStart:
       model_coefficients: the model's full vector with the radial entries replaced (other
         entries, e.g. OpenCV's p1 p2, from ``coeffs0`` or 0).
       gram: Gram matrices of the last solve, one entry per constraint block.
-      status: Clarabel status of the last solve; solved: whether it was Solved/AlmostSolved.
+      status: Clarabel's status name of the last solve (``ConicSolution.clarabel_status``:
+        "Solved", "AlmostSolved", ...; "Infeasible" when the fixed-denominator systems are
+        infeasible, "NotRun" when no solve ran); solved: whether it was Solved/AlmostSolved
+        (:class:`jaxcal._status.Status` ``optimal`` or ``optimal_inaccurate``).
       objective: ``½ Σ |ρ_i|²`` at the result.
       unconstrained_objective: the same for the unconstrained least-squares fit (reference).
       bilinear_steps: conic solves spent on bilinear constraints (0: none was needed).
@@ -222,7 +226,7 @@ class _Problem:
             R[np.arange(fixed.size), fixed] = 1.0
             rows.append(R)
             rhs.append(np.asarray(k_fixed, float)[fixed] / self.col_scale[fixed])
-        sol = _clarabel.solve(
+        sol = _conic.solve_qp(
             P, np.zeros(nx), np.concatenate(rows, axis=0), np.concatenate(rhs), psd, self.opts
         )
         self.solve_time += sol.solve_time_s
@@ -310,9 +314,8 @@ def warm_start(
     A, c = design_matrix(family, p, u_hat, offset, weights)
     if A.shape[0] < nk:
         raise InputError(f"need at least {nk} residuals for {nk} coefficients, got {A.shape[0]}")
-    prob = _Problem(
-        family, A, c, r_max**family.power, _clarabel.settings(**(solver_settings or {}))
-    )
+    opts = _conic.settings(solver_settings, argument="solver_settings")
+    prob = _Problem(family, A, c, r_max**family.power, opts)
     all_free = np.ones(nk, bool)
     none_free = np.zeros(nk, bool)
 
@@ -321,7 +324,7 @@ def warm_start(
         if sysk.infeasible:
             return None
         _, grams, sol = prob.solve(sysk, k, none_free, 1.0)
-        return grams if sol.status == "Solved" else None
+        return grams if sol.status is Status.optimal else None
 
     affine = [nm for nm in names if not is_bilinear(nm, family)]
     bilinear = [nm for nm in names if is_bilinear(nm, family)]
@@ -333,7 +336,7 @@ def warm_start(
     status, ok = "Solved", grams is not None
     if grams is None:
         k, grams, sol = prob.solve_scaled(system, k, all_free)
-        status, ok = sol.status, sol.solved
+        status, ok = sol.clarabel_status, sol.solved
         if bilinear and ok:
             g_fixed = feasible_at(k)
             if g_fixed is not None:
@@ -392,8 +395,8 @@ def _bilinear_fit(
             status = "Infeasible"
             continue
         k0, grams, sol = prob.solve_scaled(sysk, kk, num)
-        status = sol.status
-        if sol.status == "Solved":
+        status = sol.clarabel_status
+        if sol.status is Status.optimal:
             break
     else:
         return k, (), status, False, 0
@@ -432,8 +435,9 @@ def _full(model: str, family: RadialFamily, coeffs0: np.ndarray, k: np.ndarray) 
 
 @dataclasses.dataclass(frozen=True)
 class NonnegativityCertificate:
-    """Result of :func:`nonnegativity_certificate`: Clarabel status, feasibility, Gram
-    matrices (``p = ML(S, T)`` on ``[a, b]``) and their smallest eigenvalue."""
+    """Result of :func:`nonnegativity_certificate`: Clarabel's status name, feasibility
+    (Solved), infeasibility (Clarabel's infeasibility certificate), Gram matrices
+    (``p = ML(S, T)`` on ``[a, b]``) and their smallest eigenvalue."""
 
     status: str
     feasible: bool
@@ -462,14 +466,14 @@ def nonnegativity_certificate(
     ml = markov_lukacs(p.size - 1, a, b)
     ns = svec_size(ml.sizes[0])
     psd = [(0, ml.sizes[0])] + ([(ns, ml.sizes[1])] if ml.sizes[1] else [])
-    opts = _clarabel.settings(**(solver_settings or {}))
-    sol = _clarabel.solve(None, np.zeros(ml.n_gram), ml.matrix, p, psd, opts)
+    opts = _conic.settings(solver_settings, argument="solver_settings")
+    sol = _conic.solve_qp(None, np.zeros(ml.n_gram), ml.matrix, p, psd, opts)
     S, T = ml.split(sol.x)
     lam = min(np.linalg.eigvalsh(S)[0], np.linalg.eigvalsh(T)[0] if T.size else np.inf)
     return NonnegativityCertificate(
-        status=sol.status,
-        feasible=sol.status == "Solved",
-        infeasible=sol.status in _clarabel.INFEASIBLE,
+        status=sol.clarabel_status,
+        feasible=sol.status is Status.optimal,
+        infeasible=sol.status is Status.infeasible,
         S=S,
         T=T,
         min_eigenvalue=float(lam),
