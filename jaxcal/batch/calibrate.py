@@ -17,6 +17,7 @@ from jaxcal.batch._prepare import PreparedItem, bucket, pad_items, screen_items
 from jaxcal.batch.result import BatchResult, assemble
 from jaxcal.calib import lm
 from jaxcal.calib.calibrate import tie_matrix
+from jaxcal.calib.config import FitConfig
 from jaxcal.models import LensModel, model_from_name
 
 ROUND_STEPS = 20  # LM steps per round: most items of a well-posed problem converge in one
@@ -127,7 +128,8 @@ def calibrate_batch(
         raise InputError(f"padding: expected one of {PADDING}, got {padding!r}")
     if mesh is not None and not isinstance(mesh, Mesh):
         raise InputError(f"mesh: expected a jax.sharding.Mesh or None, got {type(mesh).__name__}")
-    tie, _aspect = tie_matrix(model, fix)
+    config = FitConfig(fix=fix, max_iter=max_iter)
+    tie, _aspect = tie_matrix(model, config.fix)
     if workers is not None and (
         isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1
     ):
@@ -145,7 +147,7 @@ def calibrate_batch(
             tie,
             dict(
                 max_iter=max_iter, round_steps=round_steps, chunk_size=chunk_size,
-                padding=padding,
+                padding=padding, config=config,
             ),
             progress,
             t_start,
@@ -155,7 +157,7 @@ def calibrate_batch(
     with _progress(len(problems), progress) as tick:
         result = fit_prepared(
             model, prepared, tie, V, N, max_iter=max_iter, round_steps=round_steps,
-            chunk_size=chunk_size, mesh=mesh, tick=tick,
+            chunk_size=chunk_size, mesh=mesh, tick=tick, config=config,
         )
     return finish(result, t_start)
 
@@ -182,6 +184,7 @@ def fit_prepared(
     chunk_size: int | None,
     mesh: Mesh | None,
     tick: Any = None,
+    config: FitConfig | None = None,
 ) -> BatchResult:
     """Fit the fit-ready items of ``prepared`` padded to (V, N); the screened ones keep their
     status. ``stats`` holds the run's counts; :func:`finish` adds the timings."""
@@ -222,7 +225,7 @@ def fit_prepared(
         "paid_item_steps": int(paid),
         "useful_item_steps": int(useful),
     }
-    return assemble(model, prepared, fitted, state, tie, stats)
+    return assemble(model, prepared, fitted, state, tie, stats, config)
 
 
 def finish(result: BatchResult, t_start: float) -> BatchResult:

@@ -13,10 +13,10 @@ import numpy as np
 from jaxcal.batch._engine import State
 from jaxcal.batch._prepare import PreparedItem
 from jaxcal.calib import lm
-from jaxcal.calib.calibrate import covariance_from_reduced, fit_statistics, parameter_names
-from jaxcal.calib.result import Calibration
+from jaxcal.calib.config import FitConfig
+from jaxcal.calib.result import Calibration, build_calibration
 from jaxcal.geometry import so3
-from jaxcal.models import Camera, LensModel
+from jaxcal.models import LensModel
 
 STATUSES = ("converged", "max_steps", "stalled", "non_finite", "degenerate", "empty")
 """Item statuses: the solver's (``converged``: a convergence test passed; ``max_steps``: the
@@ -108,48 +108,37 @@ class BatchResult:
 
 
 def calibration_of(
-    model: LensModel, item: PreparedItem, st: State, k: int, rvecs: np.ndarray, tie: np.ndarray
+    model: LensModel,
+    item: PreparedItem,
+    st: State,
+    k: int,
+    rvecs: np.ndarray,
+    tie: np.ndarray,
+    config: FitConfig | None = None,
 ) -> Calibration:
-    """The :class:`Calibration` of fitted row ``k``, computed as :func:`jaxcal.calib.calibrate`
-    does (RMS over the used points, σ² = Σ|e|² / (2N − P_free − 6V), covariance σ²·S⁻¹ from the
-    undamped reduced normal matrix at the solution)."""
+    """The :class:`Calibration` of fitted row ``k`` (:func:`jaxcal.calib.build_calibration`, as
+    :func:`jaxcal.calib.calibrate` builds its own)."""
     V, N = item.n_views, item.n_points_max
     use = np.zeros((V, N), bool)
     for v, o in enumerate(item.object_points):
         use[v, : o.shape[0]] = True
-    r = np.where(use[..., None], st.residuals[k, :V, :N], 0.0)
-    rms, per_view, sigma2 = fit_statistics(r, use, tie)
-    n_pts = int(use.sum())
-    cov = covariance_from_reduced(np.asarray(st.reduced[k]), tie, sigma2)
-    std = np.sqrt(np.maximum(np.diag(cov), 0.0))
-    status = lm.STATUS_NAMES.get(int(st.status[k]), "failed")
-    if not np.isfinite(rms):
-        status = "failed: non-finite result"
-    extras: dict[str, Any] = {"sigma_px": float(np.sqrt(sigma2)), "rounds": int(st.rounds[k])}
+    extras: dict[str, Any] = {"rounds": int(st.rounds[k])}
     if item.dropped_views:
         extras["dropped_views"] = [{"view": v, "reason": why} for v, why in item.dropped_views]
-    theta = st.theta[k]
-    # NumPy leaves: a device array per item would cost ~0.1 ms each on the host (and again
-    # when a worker's results are unpickled); every jaxcal function takes either
-    camera = Camera(theta[:5].copy(), theta[5:].copy(), model)
-    return Calibration(
-        model=model,
-        image_size=item.image_size,
-        camera=camera,
-        rms_px=rms,
-        per_view_rms_px=per_view,
-        view_names=item.view_names,
-        rvecs=rvecs[k, :V],
-        tvecs=st.t[k, :V].copy(),
-        param_names=parameter_names(model),
-        std_dev=std,
-        covariance=cov,
-        residuals_px=r,
-        mask=use,
-        rejected=(),
-        status=status,
-        iterations=int(st.iterations[k]),
-        n_points=n_pts,
+    return build_calibration(
+        model,
+        item.image_size,
+        item.view_names,
+        st.theta[k],
+        rvecs[k, :V],
+        st.t[k, :V],
+        st.residuals[k, :V, :N],
+        use,
+        tie,
+        st.reduced[k],
+        lm.STATUS_NAMES.get(int(st.status[k]), "failed"),
+        int(st.iterations[k]),
+        config=config,
         extras=extras,
     )
 
@@ -161,6 +150,7 @@ def assemble(
     st: State,
     tie: np.ndarray,
     stats: dict[str, Any],
+    config: FitConfig | None = None,
 ) -> BatchResult:
     """Items in input order: screened ones with their status, fitted ones from row ``k`` of
     ``st`` where ``fitted[k]`` is their input index."""
@@ -177,7 +167,7 @@ def assemble(
         cal = None
         message = ""
         if np.all(np.isfinite(st.theta[k])) and np.isfinite(st.cost[k]):
-            cal = calibration_of(model, p, st, k, rvecs, tie)
+            cal = calibration_of(model, p, st, k, rvecs, tie, config)
             if not np.isfinite(cal.rms_px):
                 status, cal = "non_finite", None
         else:

@@ -202,7 +202,7 @@ def calibrate_in_workers(
 ) -> Any:
     """:func:`jaxcal.batch.calibrate_batch` on ``n`` worker processes (module docstring);
     ``tie``: the parameter tie matrix; ``options``: ``max_iter, round_steps, chunk_size,
-    padding``."""
+    padding, config``."""
     from jaxcal.batch import calibrate as cb
     from jaxcal.batch.result import BatchResult
 
@@ -217,7 +217,7 @@ def calibrate_in_workers(
         fitted = [m for (_, m) in screened]
         V = max((s[0] for (s, m) in screened if m), default=1)
         N = max((s[1] for (s, m) in screened if m), default=1)
-        kw = {k: options[k] for k in ("max_iter", "round_steps", "chunk_size")}
+        kw = {k: options[k] for k in ("max_iter", "round_steps", "chunk_size", "config")}
         with cb._progress(len(problems), progress) as tick:
             for c in pool.conns:
                 c.send(("fit", model, np.asarray(tie), V, N, kw))

@@ -3,17 +3,17 @@
 from __future__ import annotations
 
 import time
-import warnings
 from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxcal._errors import InputError, JaxcalWarning
+from jaxcal._errors import InputError
 from jaxcal.calib import core, lm, zhang
+from jaxcal.calib.config import FitConfig
 from jaxcal.calib.observations import Observations, make_observations
-from jaxcal.calib.result import INTRINSIC_NAMES, Calibration
+from jaxcal.calib.result import Calibration, build_calibration, parameter_names
 from jaxcal.geometry import so3
 from jaxcal.models import LensModel, model_from_name
 
@@ -24,13 +24,7 @@ GROUPS = {
     "prism": ("s1", "s2", "s3", "s4"),
     "tilt": ("tx", "ty"),
 }
-LOSSES = ("linear", "huber", "cauchy")
 PARALLEL_PLANES_DEG = 3.0  # plane orientations (in conditioned pixels) all within this angle
-
-
-def parameter_names(model: LensModel) -> tuple[str, ...]:
-    """Names of the shared parameters: ``fx fy cx cy skew`` then the model's coefficients."""
-    return INTRINSIC_NAMES + model.coeff_names
 
 
 def tie_matrix(model: LensModel, fix: Sequence[str]) -> tuple[np.ndarray, bool]:
@@ -155,10 +149,14 @@ def calibrate(
         model = model_from_name(model)
     elif not isinstance(model, LensModel):
         raise TypeError(f"model: expected a model name or LensModel, got {type(model).__name__}")
-    if loss not in LOSSES:
-        raise InputError(f"loss: expected one of {LOSSES}, got {loss!r}")
-    if not (np.isfinite(loss_scale_px) and loss_scale_px > 0):
-        raise InputError(f"loss_scale_px: expected a positive number, got {loss_scale_px}")
+    config = FitConfig(
+        fix=fix,
+        loss=loss,
+        loss_scale_px=loss_scale_px,
+        reject_outliers=reject_outliers,
+        max_iter=max_iter,
+        irls_rounds=irls_rounds,
+    )
     if isinstance(object_points, Observations):
         obs = object_points
         names = tuple(view_names or [f"view {i}" for i in range(obs.n_views)])
@@ -173,7 +171,7 @@ def calibrate(
         raise InputError(f"image_size: expected (width, height), got {image_size!r}") from None
     _check_views(obs, names, (w_img, h_img))
 
-    tie, aspect = tie_matrix(model, fix)
+    tie, aspect = tie_matrix(model, config.fix)
     options = lm.LMOptions(max_iter=max_iter)
     size = jnp.array([float(w_img), float(h_img)])
     n_views, n_max = obs.mask.shape
@@ -250,6 +248,7 @@ def calibrate(
         rejected,
         total_iters,
         time.perf_counter() - t_start,
+        config,
     )
 
 
@@ -278,77 +277,25 @@ def _pad_to_bucket(obs: Observations) -> Observations:
 _log_jit = jax.jit(so3.log)
 
 
-def fit_statistics(
-    r: np.ndarray, use: np.ndarray, tie: np.ndarray
-) -> tuple[float, np.ndarray, float]:
-    """RMS (px), per-view RMS (V,) and σ² of residuals ``r`` (V, N, 2) over the used points.
-
-    ``σ² = Σ|e|² / (2N − P_free − 6V)``, as OpenCV's ``stdDeviationsIntrinsics`` uses.
-    """
-    free = np.any(tie != 0, axis=0)
-    n_pts = int(use.sum())
-    sq = np.sum(r**2, axis=-1) * use
-    ssr = float(sq.sum())
-    rms = float(np.sqrt(ssr / n_pts))
-    per_view = np.sqrt(sq.sum(axis=1) / np.maximum(use.sum(axis=1), 1))
-    n_views = int(np.sum(use.any(axis=1)))
-    dof = 2 * n_pts - int(free.sum()) - 6 * n_views
-    return rms, per_view, ssr / max(dof, 1)
-
-
-def covariance_from_reduced(S: np.ndarray, tie: np.ndarray, sigma2: float) -> np.ndarray:
-    """Covariance ``σ²·tie·S⁻¹·tieᵀ`` of the shared parameters from the undamped reduced normal
-    matrix ``S`` (poses eliminated); fixed parameters get zero rows and columns, a singular
-    ``S`` gives NaN."""
-    try:
-        cov = sigma2 * tie @ np.linalg.inv(S) @ tie.T
-    except np.linalg.LinAlgError:
-        return np.full(S.shape, np.nan)
-    fixed = ~np.any(tie != 0, axis=1)
-    cov[fixed] = 0.0
-    cov[:, fixed] = 0.0
-    return cov
-
-
-def _result(model, image_size, names, res, r, tie, use, rejected, iters, elapsed):
+def _result(model, image_size, names, res, r, tie, use, rejected, iters, elapsed, config):
     # covariance from the (weighted) normal matrix of the last solve: for a robust loss this is
     # the usual IRLS approximation
-    tie_np = np.asarray(tie)
-    rms, per_view, sigma2 = fit_statistics(r, use, tie_np)
-    n_pts = int(use.sum())
-    status = lm.STATUS_NAMES.get(int(res.status), "failed")
-    cov = covariance_from_reduced(np.asarray(res.reduced), tie_np, sigma2)
-    if np.all(np.isnan(cov)):
-        warnings.warn(
-            "covariance: the normal matrix is singular (unobservable parameters)",
-            JaxcalWarning,
-            stacklevel=3,
-        )
-    std = np.sqrt(np.maximum(np.diag(cov), 0.0))
-    theta = np.asarray(res.theta)
-    camera = core.camera_from_theta(model, jnp.asarray(theta))
     n_views = len(names)
-    rvecs = np.asarray(_log_jit(res.R))[:n_views]
-    tvecs = np.asarray(res.t)[:n_views]
-    if not np.isfinite(rms):
-        status = "failed: non-finite result"
-    return Calibration(
-        model=model,
-        image_size=tuple(image_size),
-        camera=camera,
-        rms_px=rms,
-        per_view_rms_px=per_view,
-        view_names=tuple(names),
-        rvecs=rvecs,
-        tvecs=tvecs,
-        param_names=parameter_names(model),
-        std_dev=std,
-        covariance=cov,
-        residuals_px=np.where(use[..., None], r, 0.0),
-        mask=use,
-        rejected=tuple(rejected),
-        status=status,
-        iterations=iters,
-        n_points=n_pts,
-        extras={"time_s": elapsed, "sigma_px": float(np.sqrt(sigma2))},
+    return build_calibration(
+        model,
+        image_size,
+        names,
+        np.asarray(res.theta),
+        np.asarray(_log_jit(res.R))[:n_views],
+        np.asarray(res.t),
+        r,
+        use,
+        np.asarray(tie),
+        np.asarray(res.reduced),
+        lm.STATUS_NAMES.get(int(res.status), "failed"),
+        iters,
+        rejected=rejected,
+        config=config,
+        extras={"time_s": elapsed},
+        warn_singular=True,
     )

@@ -5,8 +5,10 @@ when present, by :func:`read_opencv_yaml`.
 """
 
 from jaxcal.io.calibration_files import (
+    read_calibration,
     read_calibration_json,
     read_opencv_yaml,
+    write_calibration,
     write_calibration_json,
     write_opencv_yaml,
 )
@@ -19,10 +21,12 @@ __all__ = [
     "board_points",
     "detect_corners",
     "expand_image_paths",
+    "read_calibration",
     "read_calibration_json",
     "read_corners",
     "read_opencv_yaml",
     "staged_output",
+    "write_calibration",
     "write_calibration_json",
     "write_corners",
     "write_opencv_yaml",

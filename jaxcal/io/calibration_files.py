@@ -11,21 +11,20 @@ evaluated. See ``docs/file_formats.md``.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
 import re
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
 from jaxcal._errors import InputError
+from jaxcal.calib.result import Calibration, camera_from_fields
 from jaxcal.io._json import dumps, to_json_value
-from jaxcal.models import MODEL_NAMES, Camera, LensModel, make_camera, model_from_name
-
-if TYPE_CHECKING:
-    from jaxcal.calib.result import Calibration
+from jaxcal.models import MODEL_NAMES, Camera, LensModel, model_from_config, model_from_name
 
 _ROS_MODEL_NAMES = {"plumb_bob": None, "rational_polynomial": "opencv8", "equidistant": "fisheye"}
 _OPENCV_BY_COUNT = {
@@ -51,42 +50,7 @@ def write_calibration_json(path: str | os.PathLike, calibration: Calibration) ->
     Path(path).write_text(calibration_to_json_text(calibration), encoding="utf-8")
 
 
-def model_from_config(name: str, config: dict[str, Any] | None = None) -> LensModel:
-    """The lens model of a ``model`` name plus its ``model_config`` (degrees of rational models)."""
-    config = config or {}
-    key = str(name).strip().lower()
-    if key.startswith(("rational", "polynomial")):
-        num = config.get("num_degree")
-        den = config.get("den_degree")
-        return model_from_name(key, num, None if key.startswith("polynomial") else den)
-    return model_from_name(key)
-
-
-def _camera_from_fields(where: str, model: LensModel, K: Any, coeffs: Any) -> Camera:
-    try:
-        K = np.asarray(K, dtype=np.float64)
-        coeffs = np.asarray([] if coeffs is None else coeffs, dtype=np.float64).ravel()
-    except (TypeError, ValueError) as exc:
-        raise InputError(f"{where}: camera matrix or distortion is not numeric ({exc})") from None
-    if model.n_coeffs == 0 and coeffs.size and np.all(coeffs == 0):
-        coeffs = np.zeros(0)
-    try:
-        return make_camera(model, K, coeffs)
-    except InputError as exc:
-        raise InputError(f"{where}: {exc}") from None
-
-
-def read_calibration_json(path: str | os.PathLike) -> tuple[dict[str, Any], Camera]:
-    """Read a ``calibration.json``.
-
-    Returns:
-      The parsed dict (as written) and the :class:`jaxcal.models.Camera` it describes
-      (model from ``model``/``model_config``, ``camera_matrix``, ``dist_coeffs``).
-
-    Raises:
-      InputError: unreadable file, not JSON, or missing/invalid fields (named).
-    """
-    p = Path(path)
+def _load_json(p: Path) -> dict[str, Any]:
     where = f"calibration file {p}"
     try:
         data = json.loads(p.read_text(encoding="utf-8"))
@@ -98,14 +62,61 @@ def read_calibration_json(path: str | os.PathLike) -> tuple[dict[str, Any], Came
         raise InputError(f"{where}: cannot be read ({exc})") from None
     if not isinstance(data, dict):
         raise InputError(f"{where}: expected a JSON object at the top level")
-    for key in ("model", "image_size", "camera_matrix", "dist_coeffs"):
-        if key not in data:
-            raise InputError(f"{where}: missing the field {key!r}")
+    return data
+
+
+def read_calibration_json(path: str | os.PathLike) -> tuple[dict[str, Any], Camera]:
+    """Read a ``calibration.json`` as written: the parsed dict and its camera.
+
+    Raises:
+      InputError: unreadable file, not JSON, or missing/invalid fields (named).
+    """
+    p = Path(path)
+    data = _load_json(p)
+    return data, Calibration.from_dict(data, f"calibration file {p}").camera
+
+
+def read_calibration(path: str | os.PathLike) -> Calibration:
+    """Read a calibration file into a :class:`jaxcal.calib.Calibration`.
+
+    ``.yaml``/``.yml``/``.xml``: OpenCV ``FileStorage`` (:func:`read_opencv_yaml`): camera and
+    image size only (``image_size`` is (0, 0) when the file has no ``image_width`` /
+    ``image_height``; no views, NaN statistics). Anything else: jaxcal's ``calibration.json``
+    (:meth:`Calibration.from_dict`: parameters, covariance, poses, fit configuration).
+
+    Raises:
+      InputError: unreadable or malformed file, named.
+    """
+    p = Path(path)
+    if p.suffix.lower() not in (".yaml", ".yml", ".xml"):
+        return Calibration.from_dict(_load_json(p), f"calibration file {p}")
+    fields, camera = read_opencv_yaml(p)
+    if camera is None:
+        raise InputError(f"OpenCV YAML {p}: no camera_matrix")
     try:
-        model = model_from_config(data["model"], data.get("model_config"))
-    except (InputError, TypeError, ValueError) as exc:
-        raise InputError(f"{where}: field 'model': {exc}") from None
-    return data, _camera_from_fields(where, model, data["camera_matrix"], data["dist_coeffs"])
+        size = (int(fields["image_width"]), int(fields["image_height"]))
+    except (KeyError, TypeError, ValueError):
+        size = (0, 0)
+    data = {
+        "model": camera.model.name,
+        "model_config": dataclasses.asdict(camera.model),
+        "image_size": list(size),
+        "camera_matrix": np.asarray(camera.K).tolist(),
+        "dist_coeffs": np.asarray(camera.coeffs).tolist(),
+        "status": str(fields.get("status", "unknown")),
+    }
+    if "avg_reprojection_error" in fields:
+        data["rms_px"] = float(fields["avg_reprojection_error"])
+    return Calibration.from_dict(data, f"OpenCV YAML {p}")
+
+
+def write_calibration(path: str | os.PathLike, calibration: Calibration) -> None:
+    """Write ``calibration`` in the format of the suffix: ``.yaml``/``.yml`` OpenCV
+    ``FileStorage`` (:func:`write_opencv_yaml`), anything else ``calibration.json``."""
+    if Path(path).suffix.lower() in (".yaml", ".yml"):
+        write_opencv_yaml(path, calibration)
+    else:
+        write_calibration_json(path, calibration)
 
 
 # ----------------------------------------------------------------------------- YAML writing
@@ -385,7 +396,7 @@ def read_opencv_yaml(
     d = fields.get("distortion_coefficients")
     d = np.zeros(0) if d is None else np.asarray(d, dtype=np.float64).ravel()
     model = _yaml_model(where, fields, d.size)
-    return fields, _camera_from_fields(where, model, fields["camera_matrix"], d)
+    return fields, camera_from_fields(where, model, fields["camera_matrix"], d)
 
 
 def _yaml_model(where: str, fields: dict[str, Any], n: int) -> LensModel:

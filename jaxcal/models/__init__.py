@@ -16,7 +16,7 @@ from jaxcal.models.camera import (
     unproject,
 )
 from jaxcal.models.lens import Division, Fisheye, LensModel, OpenCV, Pinhole, RationalRadial
-from jaxcal.models.registry import MODEL_NAMES, model_from_name
+from jaxcal.models.registry import MODEL_NAMES, model_from_config, model_from_name
 from jaxcal.models.undistort import UndistortResult, solve_inverse
 
 __all__ = [
@@ -32,6 +32,7 @@ __all__ = [
     "distort",
     "intrinsics_to_matrix",
     "make_camera",
+    "model_from_config",
     "model_from_name",
     "normalized_to_pixels",
     "pixels_to_normalized",

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 from jaxcal._errors import InputError
 from jaxcal.models.lens import Division, Fisheye, LensModel, OpenCV, Pinhole, RationalRadial
 
@@ -53,3 +55,15 @@ def model_from_name(
     if key == "division":
         return Division()
     return Fisheye()
+
+
+def model_from_config(name: str, config: dict[str, Any] | None = None) -> LensModel:
+    """The lens model of a ``model`` name plus its ``model_config`` (the dataclass fields a
+    ``calibration.json`` records; only the rational/polynomial degrees matter)."""
+    config = config or {}
+    key = str(name).strip().lower()
+    if key.startswith(("rational", "polynomial")):
+        num = config.get("num_degree")
+        den = config.get("den_degree")
+        return model_from_name(key, num, None if key.startswith("polynomial") else den)
+    return model_from_name(key)

@@ -35,9 +35,9 @@ import numpy as np
 from jaxcal._errors import InputError
 from jaxcal.calib import Calibration, calibrate, make_observations, tie_matrix
 from jaxcal.calib import lm as calib_lm
-from jaxcal.calib.calibrate import covariance_from_reduced, fit_statistics
+from jaxcal.calib.result import build_calibration
 from jaxcal.geometry import so3
-from jaxcal.models import Camera, LensModel, OpenCV, model_from_name
+from jaxcal.models import LensModel, OpenCV, model_from_name
 from jaxcal.stability.constraints import expand
 from jaxcal.stability.diagnose import Diagnosis, diagnose
 from jaxcal.stability.families import radial_family, radial_indices
@@ -110,31 +110,30 @@ def _calibration_from(
     status: str,
     iterations: int,
 ) -> Calibration:
-    """A :class:`Calibration` with the same fields as ``base`` at the refined parameters.
+    """A :class:`Calibration` like ``base`` (views, mask, outliers, configuration) at the refined
+    parameters.
 
     ``std_dev``/``covariance``: the Gauss–Newton covariance at the final parameters of the
     free parameters of ``tie``, the shape constraints ignored — exact where no constraint is
     active, an overstatement of the coefficients' uncertainty where one is.
     """
     V, N = use.shape
-    r = ref.residuals[:V, :N]
-    rms, per_view, sigma2 = fit_statistics(r, use, tie)
-    cov = covariance_from_reduced(np.asarray(ref.reduced), tie, sigma2)
-    std = np.sqrt(np.maximum(np.diag(cov), 0.0))
-    camera = Camera(jnp.asarray(theta[:5]), jnp.asarray(theta[5:]), model)
-    return dataclasses.replace(
-        base,
-        camera=camera,
-        rms_px=rms,
-        per_view_rms_px=per_view,
-        rvecs=np.asarray(so3.log(jnp.asarray(ref.R[:V]))),
-        tvecs=np.asarray(ref.t[:V]),
-        std_dev=std,
-        covariance=cov,
-        residuals_px=np.where(use[..., None], r, 0.0),
-        status=status,
-        iterations=int(iterations),
-        extras={**base.extras, "sigma_px": float(np.sqrt(sigma2))},
+    return build_calibration(
+        model,
+        base.image_size,
+        base.view_names,
+        theta,
+        np.asarray(so3.log(jnp.asarray(ref.R[:V]))),
+        ref.t,
+        ref.residuals[:V, :N],
+        use,
+        tie,
+        ref.reduced,
+        status,
+        iterations,
+        rejected=base.rejected,
+        config=base.config,
+        extras=base.extras,
     )
 
 
@@ -253,6 +252,8 @@ def calibrate_stable(
     cal = calibrate(object_points, image_points, size, model, view_names=view_names, fix=fix,
                     **calibrate_kwargs)
     t_unc = time.perf_counter() - t_start
+    config = dataclasses.replace(cal.config, stable=True, constraints=names, r_max=r_max,
+                                 fov_deg=fov_deg)
     obs = make_observations(object_points, image_points, cal.view_names)
     use = np.asarray(cal.mask)
     o, q = np.asarray(obs.object_points), np.asarray(obs.image_points)
@@ -290,7 +291,7 @@ def calibrate_stable(
             "refinement": None,
             "time_s": {"unconstrained": t_unc, "warm_start": 0.0, "refinement": 0.0},
         }
-        return dataclasses.replace(cal, extras={**cal.extras, "stability": info})
+        return dataclasses.replace(cal, extras={**cal.extras, "stability": info}, config=config)
 
     # ---- warm start (K and poses of the unconstrained fit fixed) → refinement of everything;
     # while the image corners press against the end of the interval, enlarge it and start
@@ -379,7 +380,7 @@ def calibrate_stable(
                             tie if method == METHOD_REFINED else _fixed_coeff_tie(tie),
                             status, iters)
     extras = {**out.extras, "stability": info, "time_s": time.perf_counter() - t_start}
-    return dataclasses.replace(out, extras=extras)
+    return dataclasses.replace(out, extras=extras, config=config)
 
 
 def _rms(ref: StableRefinement, use: np.ndarray) -> float:
