@@ -6,8 +6,8 @@ import json
 import numpy as np
 from test_batch import SIZE, make_item
 
-from jaxcal.batch.cli import SUMMARY, add_batch_arguments, expand_inputs, main_batch, output_names
 from jaxcal.calib import calibrate
+from jaxcal.cli.batch import SUMMARY, add_batch_arguments, expand_inputs, main_batch, output_names
 from jaxcal.io import CornerSet, read_calibration_json, write_corners
 
 EQ_REL = 1e-9
@@ -93,8 +93,8 @@ def test_batch_command_workers_option_is_checked(tmp_path):
     import pytest
 
     from jaxcal import InputError
-    from jaxcal.batch.cli import _suggest_workers
     from jaxcal.batch.workers import available_cores
+    from jaxcal.cli.batch import _suggest_workers
 
     many_cores = len(available_cores()) > 1
     assert _suggest_workers(None, None, 100) == many_cores

@@ -11,7 +11,9 @@ import numpy as np
 import pytest
 from conftest import BUNDLED_DATA, REPO
 
-from jaxcal import cli
+from jaxcal import InputError, cli
+from jaxcal.cli import _options
+from jaxcal.cli import calibrate as calibrate_cli
 from jaxcal.io import read_opencv_yaml
 
 SET = BUNDLED_DATA / "opencv_left_chessboard"
@@ -162,7 +164,7 @@ def test_demo(tmp_path, monkeypatch, capsys, no_cache):
 @pytest.fixture
 def no_cache(monkeypatch):
     """Keep in-process runs from turning on the persistent cache for the whole test session."""
-    monkeypatch.setattr(cli, "enable_compilation_cache", lambda *a, **k: None)
+    monkeypatch.setattr(calibrate_cli, "enable_compilation_cache", lambda *a, **k: None)
 
 
 def _fails(capsys, argv, status=2):
@@ -240,14 +242,15 @@ def test_usage_errors_exit_2(capsys):
 
 
 def test_demo_data_is_found_from_the_package():
-    assert cli.bundled_data_dir() == REPO / "data"
-    assert (cli.bundled_data_dir() / cli.DEMO_SET / "corners.json").is_file()
+    assert calibrate_cli.bundled_data_dir() == REPO / "data"
+    assert (calibrate_cli.bundled_data_dir() / calibrate_cli.DEMO_SET / "corners.json").is_file()
 
 
 def test_parse_helpers():
-    assert cli.parse_board("9x6") == (9, 6) and cli.parse_board("28X17") == (28, 17)
-    assert cli.parse_fix("k3, tangential", fit_skew=False) == ("skew", "k3", "tangential")
-    assert cli.parse_fix(None, fit_skew=True) == ()
+    assert calibrate_cli.parse_board("9x6") == (9, 6)
+    assert calibrate_cli.parse_board("28X17") == (28, 17)
+    assert _options.parse_fix("k3, tangential", fit_skew=False) == ("skew", "k3", "tangential")
+    assert _options.parse_fix(None, fit_skew=True) == ()
 
 
 def test_entry_point_declared():
@@ -262,9 +265,9 @@ def test_skipped_images_are_printed(tmp_path, capsys, monkeypatch, no_cache):
     (tmp_path / "broken.jpg").write_bytes(b"not an image")
 
     def stop(*args, **kwargs):  # the calibration itself is tested above
-        raise cli.InputError("stopped before calibrating")
+        raise InputError("stopped before calibrating")
 
-    monkeypatch.setattr(cli, "run_calibration", stop)
+    monkeypatch.setattr(calibrate_cli, "run_calibration", stop)
     assert cli.main(["calibrate", str(tmp_path), "--board", "9x6"]) == 2
     err = capsys.readouterr().err
     assert err.strip().splitlines()[-1] == "jaxcal: error: stopped before calibrating"
@@ -318,25 +321,17 @@ def test_diagnose_certifies_or_rejects(tmp_path, capsys):
     assert "constraint" in line
 
 
-def test_optional_subcommand_is_wired(tmp_path, monkeypatch, capsys):
-    (tmp_path / "fake_handeye_cli.py").write_text(
-        "def add_handeye_arguments(p):\n    p.add_argument('--poses')\n"
-        "def main_handeye(args):\n    print('poses', args.poses)\n    return 0\n"
-    )
-    monkeypatch.syspath_prepend(str(tmp_path))
-    monkeypatch.setattr(
-        cli,
-        "OPTIONAL_SUBCOMMANDS",
-        (
-            ("handeye", "fake_handeye_cli", "add_handeye_arguments", "main_handeye", "hand-eye"),
-            ("ghost", "no_such_module_here", "a", "b", "absent: left out"),
-            ("broken", "fake_handeye_cli", "missing_fn", "main_handeye", "broken"),
-        ),
-    )
-    assert cli.main(["handeye", "--poses", "p.csv"]) == 0
-    assert capsys.readouterr().out.strip() == "poses p.csv"
-    with pytest.raises(SystemExit):
-        cli.main(["ghost"])
-    capsys.readouterr()
-    line = _fails(capsys, ["broken"])
-    assert "not available" in line and "missing_fn" in line
+def test_parsing_calibrate_imports_no_other_command_library():
+    """The options of a command are declared when it is parsed: ``jaxcal calibrate`` (``--help``
+    too) imports neither hand-eye, stability nor optimistix."""
+    code = """if True:
+        import contextlib, sys
+        from jaxcal.cli import build_parser
+        build_parser().parse_args(["calibrate", "x.json"])
+        with contextlib.suppress(SystemExit):
+            build_parser().parse_args(["calibrate", "--help"])
+        heavy = ("jaxcal.handeye", "jaxcal.stability", "optimistix")
+        print(sorted(m for m in sys.modules if m.startswith(heavy)))"""
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip().splitlines()[-1] == "[]"

@@ -9,9 +9,9 @@ import pytest
 
 from jaxcal.calib import calibrate, synthetic
 from jaxcal.calib.observations import pad_observations
+from jaxcal.cli.plan_view import add_plan_view_arguments, main_plan_view
 from jaxcal.diff import default_tie
 from jaxcal.diff import next_view as nv
-from jaxcal.diff.cli import add_plan_view_arguments, main_plan_view
 from jaxcal.diff.implicit import make_data
 from jaxcal.geometry import so3
 from jaxcal.io import CornerSet, write_calibration_json, write_corners

@@ -550,7 +550,7 @@ def test_kuka_chain_reprojection_refinement(kuka):
 def test_cli_writes_handeye_json(kuka, tmp_path):
     import argparse
 
-    from jaxcal.handeye.cli import add_handeye_arguments, main_handeye
+    from jaxcal.cli.handeye import add_handeye_arguments, main_handeye
 
     d = kuka[0]
     parser = add_handeye_arguments(argparse.ArgumentParser())

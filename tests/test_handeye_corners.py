@@ -17,8 +17,8 @@ from scipy.spatial.transform import Rotation
 import jaxcal
 from jaxcal import handeye, models
 from jaxcal.calib.observations import make_observations
+from jaxcal.cli.handeye import add_handeye_arguments, main_handeye, read_intrinsics
 from jaxcal.handeye import corners, diagnostics, poses
-from jaxcal.handeye.cli import add_handeye_arguments, main_handeye
 from jaxcal.handeye.synthetic import _perturb
 from jaxcal.io import CornerSet, write_corners
 
@@ -233,7 +233,7 @@ def test_cli_corners_synthetic(exact, tmp_path):
         + "distortion_coefficients: "
         + mat.format(r=1, c=5, d=", ".join(repr(float(v)) for v in DIST))
     )
-    cam = handeye.cli.read_intrinsics(yaml)
+    cam = read_intrinsics(yaml)
     np.testing.assert_array_equal(np.asarray(cam.K), K)
     np.testing.assert_array_equal(np.asarray(cam.coeffs), DIST)
     assert _run_cli(argv[:5] + [str(yaml), "--method", "park", "--out", str(out)]) == 0
@@ -285,7 +285,7 @@ def test_kuka_corners_poses_and_chain_rms_match_reference(kuka_cli):
     d, tmp, out, ref, Tb, Tc = kuka_cli
     rc = corners.read_robot_corners(d / "robot_poses_T_base_gripper.csv", d / "corners.json")
     assert rc.robot_rows == tuple(range(30)) and rc.robot_keys[:2] == ("1", "2")
-    cam = handeye.cli.read_intrinsics(tmp / "calibration.json")
+    cam = read_intrinsics(tmp / "calibration.json")
     cp = corners.estimate_camera_poses(cam, rc.observations)
     # PnP with the calibration's intrinsics returns calibrateCamera's own poses
     np.testing.assert_allclose(cp.T_cam_target, Tc, atol=KUKA_POSE_TOL)

@@ -15,14 +15,9 @@ from conftest import BUNDLED_DATA, shared_set
 from numpy.polynomial import polynomial as npoly
 
 from jaxcal import InputError
+from jaxcal.cli._options import add_stable_arguments, stable_kwargs, stable_requested
+from jaxcal.cli.diagnose import add_diagnose_arguments, main_diagnose
 from jaxcal.stability import constraint_polynomial, radial_family, radial_polynomials
-from jaxcal.stability.cli import (
-    add_diagnose_arguments,
-    add_stable_arguments,
-    main_diagnose,
-    stable_kwargs,
-    stable_requested,
-)
 from jaxcal.stability.families import variable_polynomials
 from jaxcal.stability.gram import gram_polynomial, smat, svec_size
 from jaxcal.stability.pipeline import calibrate_stable

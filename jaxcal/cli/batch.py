@@ -30,17 +30,16 @@ from typing import Any
 
 import numpy as np
 
-from jaxcal._errors import InputError
+from jaxcal.cli._common import EXIT_FAILED, EXIT_OK, InputError, say
+from jaxcal.cli._options import add_max_iter, add_model_fix, add_out, comma_list, parse_fix
 
-EXIT_OK, EXIT_FAILED = 0, 1
 DEFAULT_OUT = "jaxcal_batch_out"
 SUMMARY = "summary.jsonl"
 
 
 def add_batch_arguments(p: argparse.ArgumentParser) -> None:
-    """Arguments of ``jaxcal batch`` (to be wired by ``jaxcal.cli``)."""
+    """Arguments of ``jaxcal batch``."""
     from jaxcal.batch.calibrate import ROUND_STEPS
-    from jaxcal.models import MODEL_NAMES
 
     p.add_argument(
         "inputs",
@@ -48,17 +47,13 @@ def add_batch_arguments(p: argparse.ArgumentParser) -> None:
         metavar="DIR | CORNERS.json",
         help="corners files, or folders of them (*.json and */corners.json)",
     )
-    p.add_argument(
-        "--model",
-        default="opencv5",
-        metavar="NAME",
-        help=f"lens model for every item: {', '.join(MODEL_NAMES)} (default opencv5)",
+    add_model_fix(
+        p,
+        model_help="lens model for every item",
+        fix_help="parameters to hold fixed (as jaxcal calibrate --fix)",
+        skew_help="fit the skew too (fixed by default)",
     )
-    p.add_argument(
-        "--fix", metavar="a,b,...", help="parameters to hold fixed (as jaxcal calibrate --fix)"
-    )
-    p.add_argument("--fit-skew", action="store_true", help="fit the skew too (fixed by default)")
-    p.add_argument("--max-iter", type=int, default=100, help="LM iteration cap (default 100)")
+    add_max_iter(p)
     p.add_argument(
         "--round-steps",
         type=int,
@@ -111,7 +106,7 @@ def add_batch_arguments(p: argparse.ArgumentParser) -> None:
         metavar="a,b,...",
         help="stability constraints for --stable (default: stable)",
     )
-    p.add_argument("--out", default=None, metavar="DIR", help=f"output folder ({DEFAULT_OUT})")
+    add_out(p, help=f"output folder ({DEFAULT_OUT})")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -175,11 +170,7 @@ def _stabilise(by_file, problems, kept, model, fix, args):
         from jaxcal.stability.pipeline import calibrate_stable
     except ImportError as exc:
         raise InputError(f"--stable: jaxcal.stability.pipeline is not available ({exc})") from None
-    constraints = (
-        None
-        if args.constraints is None
-        else [c.strip() for c in args.constraints.split(",") if c.strip()]
-    )
+    constraints = None if args.constraints is None else comma_list(args.constraints)
     out, certified = dict(by_file), {}
     for k, i in enumerate(kept):
         item = by_file[i]
@@ -194,7 +185,7 @@ def _stabilise(by_file, problems, kept, model, fix, args):
                 model,
                 constraints=constraints,
                 view_names=cs.names,
-                fix=tuple(fix),
+                fix=fix,
                 max_iter=args.max_iter,
             )
         except InputError as exc:
@@ -241,9 +232,7 @@ def main_batch(args: argparse.Namespace) -> int:
     import jax
 
     model = model_from_name(args.model)
-    names_fix = [t.strip() for t in (args.fix or "").split(",") if t.strip()]
-    if not args.fit_skew and "skew" not in names_fix:
-        names_fix.insert(0, "skew")
+    names_fix = parse_fix(args.fix, args.fit_skew)
     files = expand_inputs(list(args.inputs))
     names = output_names(files)
     enable_compilation_cache()
@@ -260,7 +249,7 @@ def main_batch(args: argparse.Namespace) -> int:
         problems,
         model,
         names=[names[i] for i in kept],
-        fix=tuple(names_fix),
+        fix=names_fix,
         max_iter=args.max_iter,
         round_steps=None if args.no_compaction else args.round_steps,
         chunk_size=args.chunk_size,
@@ -314,31 +303,28 @@ def main_batch(args: argparse.Namespace) -> int:
         counts[s] = counts.get(s, 0) + 1
     st = res.stats
     if writer:
-        print(
+        say(
             f"model: {model.name}; {len(files)} inputs: "
-            + ", ".join(f"{k} {v}" for k, v in sorted(counts.items())),
-            flush=True,
+            + ", ".join(f"{k} {v}" for k, v in sorted(counts.items()))
         )
-        print(
+        say(
             f"throughput: {len(files)} calibrations in {elapsed:.2f} s = "
             f"{len(files) / elapsed:.1f}/s (compilation included); LM steps median "
             f"{st['steps_median']:.0f}, max {st['steps_max']}; {len(st['rounds'])} round(s) on "
             f"{st['devices']} device(s), {st['processes']} process(es)"
-            + (f", {st['workers']} worker processes" if st.get("workers", 1) > 1 else ""),
-            flush=True,
+            + (f", {st['workers']} worker processes" if st.get("workers", 1) > 1 else "")
         )
-        print(f"files: {out / SUMMARY} and {out}/<name>/calibration.json", flush=True)
+        say(f"files: {out / SUMMARY} and {out}/<name>/calibration.json")
         if _suggest_workers(workers, mesh, len(files)):
-            print(
+            say(
                 "hint: --workers auto runs one worker process per CPU core (faster on a "
-                "multi-core CPU; see docs/batch.md)",
-                flush=True,
+                "multi-core CPU; see docs/batch.md)"
             )
         bad = [ln for ln in lines if ln["status"] != "converged"]
         for ln in bad[:10]:
-            print(f"  {ln['name']}: {ln['status']} {ln['message']}", file=sys.stderr, flush=True)
+            say(f"  {ln['name']}: {ln['status']} {ln['message']}", file=sys.stderr)
         if len(bad) > 10:
-            print(f"  ... and {len(bad) - 10} more (see {SUMMARY})", file=sys.stderr, flush=True)
+            say(f"  ... and {len(bad) - 10} more (see {SUMMARY})", file=sys.stderr)
     if multi:
         jax.distributed.shutdown()
     return EXIT_OK if all(s == "converged" for s in counts) else EXIT_FAILED

@@ -22,18 +22,17 @@ import json
 import pathlib
 import warnings
 
-from jaxcal._errors import InputError
-from jaxcal.handeye.calibrate import METHODS, calibrate, calibrate_corners
-from jaxcal.handeye.corners import read_robot_corners
-from jaxcal.handeye.io import read_robot_camera
-from jaxcal.handeye.poses import SETUPS
-from jaxcal.handeye.refine import ROTATION_LOSSES
+from jaxcal.cli._common import EXIT_OK, InputError, say
 
 __all__ = ["add_handeye_arguments", "main_handeye", "read_intrinsics"]
 
 
 def add_handeye_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     """Add the ``handeye`` options to ``parser`` (a sub-command parser)."""
+    from jaxcal.handeye.calibrate import METHODS
+    from jaxcal.handeye.poses import SETUPS
+    from jaxcal.handeye.refine import ROTATION_LOSSES
+
     parser.add_argument(
         "--robot",
         required=True,
@@ -110,6 +109,10 @@ def main_handeye(args: argparse.Namespace) -> int:
     Raises:
       jaxcal.InputError: unreadable or inconsistent input files, degenerate motion.
     """
+    from jaxcal.handeye.calibrate import calibrate, calibrate_corners
+    from jaxcal.handeye.corners import read_robot_corners
+    from jaxcal.handeye.io import read_robot_camera
+
     if args.corners is not None and args.intrinsics is None:
         raise InputError("--corners: expected --intrinsics CALIBRATION.json too")
     if args.corners is None and args.intrinsics is not None:
@@ -168,9 +171,9 @@ def main_handeye(args: argparse.Namespace) -> int:
         if result.corners is None
         else f"; chain reprojection RMS {result.corners.chain_rms_px:.3f} px"
     )
-    print(
+    say(
         f"{args.method} ({args.setup}{', refined' if args.refine else ''}): status "
         f"{result.status}, certified {result.certified}; consistency {c.rotation_deg:.4f} deg, "
         f"{c.translation_mm:.3f} mm{chain}; wrote {path} ({names[0]}, {names[1]})"
     )
-    return 0
+    return EXIT_OK

@@ -1,4 +1,4 @@
-"""The ``jaxcal plan-view`` command (host-side): the next best board pose for a calibration.
+"""``jaxcal plan-view``: the next best board pose for a calibration.
 
     jaxcal plan-view CALIBRATION.json [--corners CORNERS.json] [--distance MIN,MAX]
                      [--tilt-max DEG] [--region U0,U1,V0,V1] [--margin PX] [--starts N]
@@ -17,11 +17,10 @@ import argparse
 import math
 from pathlib import Path
 
-import jax.numpy as jnp
 import numpy as np
 
-from jaxcal._errors import InputError
-from jaxcal.calib.observations import pad_observations
+from jaxcal.cli._common import EXIT_OK, InputError, say
+from jaxcal.cli._options import comma_list
 
 __all__ = ["add_plan_view_arguments", "main_plan_view", "load_plan_inputs"]
 
@@ -53,7 +52,7 @@ def add_plan_view_arguments(parser: argparse.ArgumentParser) -> argparse.Argumen
 
 def _floats(text: str, n: int, what: str) -> tuple[float, ...]:
     try:
-        vals = tuple(float(x) for x in text.split(","))
+        vals = tuple(float(x) for x in comma_list(text, keep_empty=True))
     except ValueError:
         raise InputError(f"{what}: expected {n} comma-separated numbers, got {text!r}") from None
     if len(vals) != n or not all(math.isfinite(v) for v in vals):
@@ -72,7 +71,10 @@ def load_plan_inputs(calibration_path: str, corners_path: str | None):
       InputError: missing files or fields, views of the calibration not in the corners file,
         point counts that do not match.
     """
+    import jax.numpy as jnp
+
     from jaxcal.calib import tie_matrix
+    from jaxcal.calib.observations import pad_observations
     from jaxcal.diff.implicit import make_data, view_residual
     from jaxcal.geometry import so3
     from jaxcal.io import read_calibration_json, read_corners
@@ -159,45 +161,31 @@ def main_plan_view(args: argparse.Namespace) -> int:
     tie = np.asarray(state.tie)
     cov = inp["sigma2"] * tie @ np.linalg.inv(np.asarray(state.S)) @ tie.T
     now = uncertainty_summary(state.camera, cov, size)
-    print(f"calibration: {args.calibration} ({inp['model'].name}, {len(inp['names'])} views, "
-          f"σ = {math.sqrt(inp['sigma2']):.4f} px)")
-    print(f"projection uncertainty now (1σ, worst direction, px): centre {now['centre']:.4f}, "
-          "corners " + ", ".join(f"{c:.4f}" if c is not None else "n/a" for c in now["corners"]))
-    print(f"reachable: distance {distance[0]:.4g}..{distance[1]:.4g}, tilt <= "
-          f"{args.tilt_max:g} deg, region {reach.region}, margin {args.margin:g} px")
-    print("next best view (T_cam_board):")
-    print(f"  rvec = [{', '.join(f'{v:.6f}' for v in plan.rvec)}] rad")
-    print(f"  tvec = [{', '.join(f'{v:.6f}' for v in plan.tvec)}]")
-    print(f"  board centre at pixel ({plan.centre_px[0]:.1f}, {plan.centre_px[1]:.1f}), "
-          f"distance {plan.distance:.4g}, tilt {plan.tilt_deg:.1f} deg")
+    say(f"calibration: {args.calibration} ({inp['model'].name}, {len(inp['names'])} views, "
+        f"σ = {math.sqrt(inp['sigma2']):.4f} px)")
+    say(f"projection uncertainty now (1σ, worst direction, px): centre {now['centre']:.4f}, "
+        "corners " + ", ".join(f"{c:.4f}" if c is not None else "n/a" for c in now["corners"]))
+    say(f"reachable: distance {distance[0]:.4g}..{distance[1]:.4g}, tilt <= "
+        f"{args.tilt_max:g} deg, region {reach.region}, margin {args.margin:g} px")
+    say("next best view (T_cam_board):")
+    say(f"  rvec = [{', '.join(f'{v:.6f}' for v in plan.rvec)}] rad")
+    say(f"  tvec = [{', '.join(f'{v:.6f}' for v in plan.tvec)}]")
+    say(f"  board centre at pixel ({plan.centre_px[0]:.1f}, {plan.centre_px[1]:.1f}), "
+        f"distance {plan.distance:.4g}, tilt {plan.tilt_deg:.1f} deg")
     lo, hi = plan.corners_px.min(axis=0), plan.corners_px.max(axis=0)
-    print(f"  corners span u {lo[0]:.1f}..{hi[0]:.1f}, v {lo[1]:.1f}..{hi[1]:.1f} px")
-    print(f"worst uncertainty on the image grid: {plan.worst_before:.4f} px -> "
-          f"{plan.worst_after:.4f} px with this view")
+    say(f"  corners span u {lo[0]:.1f}..{hi[0]:.1f}, v {lo[1]:.1f}..{hi[1]:.1f} px")
+    say(f"worst uncertainty on the image grid: {plan.worst_before:.4f} px -> "
+        f"{plan.worst_after:.4f} px with this view")
     out = {"calibration": str(args.calibration), "reachable": reach._asdict(),
            "uncertainty_now": now, **plan.to_dict()}
     if args.compare_random > 0:
         rv, tv = nv.random_reachable_poses(state.camera, inp["board"], size, reach,
                                            args.compare_random, seed=args.seed + 1)
         worst, _ = nv.evaluate_views(state, inp["board"], size, rv, tv, reach)
-        print(f"best of {args.compare_random} random reachable poses: {worst.min():.4f} px")
+        say(f"best of {args.compare_random} random reachable poses: {worst.min():.4f} px")
         out["best_random_worst_uncertainty_px"] = float(worst.min())
     if args.json:
         Path(args.json).write_text(dumps(to_json_value(out)) + "\n", encoding="utf-8")
-        print(f"wrote {args.json}")
-    return 0
+        say(f"wrote {args.json}")
+    return EXIT_OK
 
-
-def _main(argv=None) -> int:  # python -m jaxcal.diff.cli, until the lead wires the subcommand
-    p = argparse.ArgumentParser(prog="jaxcal plan-view", description=__doc__.splitlines()[0])
-    add_plan_view_arguments(p)
-    args = p.parse_args(argv)
-    try:
-        return main_plan_view(args)
-    except InputError as exc:
-        print(f"jaxcal: error: {exc}")
-        return 2
-
-
-if __name__ == "__main__":  # pragma: no cover
-    raise SystemExit(_main())

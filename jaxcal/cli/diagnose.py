@@ -1,14 +1,7 @@
-"""Command-line pieces of :mod:`jaxcal.stability` (wired into ``jaxcal/cli.py``).
-
-- ``jaxcal calibrate ... --stable [--constraints a,b,...] [--r-max R | --fov DEG]``:
-  :func:`add_stable_arguments` adds the options to the calibrate sub-parser,
-  :func:`stable_requested` says whether any was given (each implies ``--stable``) and
-  :func:`stable_kwargs` turns them into keyword arguments of
-  :func:`jaxcal.stability.pipeline.calibrate_stable`.
-- ``jaxcal diagnose``: :func:`add_diagnose_arguments` and :func:`main_diagnose` certify a
-  distortion model read from a ``calibration.json``, an OpenCV YAML file, or the command line
-  (``--model NAME --coeffs ... [--camera-matrix ... --image-size W H | --r-max R | --fov DEG]``).
-  Exit status 0 when certified stable, 1 when not, so it can guard a pipeline.
+"""``jaxcal diagnose``: certify a distortion model read from a ``calibration.json``, an OpenCV
+YAML file, or the command line (``--model NAME --coeffs ... [--camera-matrix ... --image-size W H
+| --r-max R | --fov DEG]``) with :func:`jaxcal.stability.diagnose`. Exit status 0 when
+certified stable, 1 when not, so it can guard a pipeline.
 """
 
 from __future__ import annotations
@@ -21,102 +14,8 @@ from typing import Any
 
 import numpy as np
 
-from jaxcal._errors import InputError
-
-EXIT_STABLE, EXIT_UNSTABLE = 0, 1
-
-
-def _parse_constraints(text: str | None) -> list[str] | None:
-    if text is None:
-        return None
-    from jaxcal.stability.constraints import expand
-
-    names = [c.strip() for c in text.split(",") if c.strip()]
-    if not names:
-        raise InputError(f"--constraints: expected names separated by commas, got {text!r}")
-    try:
-        expand(names)
-    except InputError as exc:
-        raise InputError(f"--constraints: {exc}") from None
-    return names
-
-
-def _positive(name: str, value: float | None) -> float | None:
-    if value is None:
-        return None
-    if not (math.isfinite(value) and value > 0):
-        raise InputError(f"{name}: expected a positive number, got {value}")
-    return float(value)
-
-
-# ----------------------------------------------------------------------------- calibrate
-
-
-def add_stable_arguments(parser: argparse.ArgumentParser) -> None:
-    """Add ``--stable``, ``--constraints``, ``--r-max`` and ``--fov`` to a calibrate parser."""
-    g = parser.add_argument_group("certified-stable distortion (jaxcal.stability)")
-    g.add_argument(
-        "--stable",
-        action="store_true",
-        help="fit a distortion certified free of poles, zero crossings and fold-overs on the "
-        "whole image (unconstrained fit, diagnosis, warm start, constrained refinement)",
-    )
-    g.add_argument(
-        "--constraints",
-        default=None,
-        metavar="a,b,...",
-        help="shape constraints (implies --stable): no_pole, positive, injective, barrel, "
-        "pincushion, decreasing, increasing, f_ge_1, g_ge_1, f_le_1, or the aliases stable "
-        "(default: no_pole,positive,injective), seed (f_ge_1,g_ge_1), polynomial_barrel",
-    )
-    g.add_argument(
-        "--r-max",
-        type=float,
-        default=None,
-        metavar="R",
-        help="certify on [0, R] in the model's radial argument (r; θ in radians for fisheye) "
-        "instead of the image corners' radius (implies --stable)",
-    )
-    g.add_argument(
-        "--fov",
-        type=float,
-        default=None,
-        metavar="DEG",
-        help="certify up to this diagonal field of view in degrees (implies --stable)",
-    )
-
-
-def stable_requested(args: argparse.Namespace) -> bool:
-    """Whether the command line asks for a stable fit (``--stable`` or any of its options)."""
-    return bool(
-        getattr(args, "stable", False)
-        or getattr(args, "constraints", None) is not None
-        or getattr(args, "r_max", None) is not None
-        or getattr(args, "fov", None) is not None
-    )
-
-
-def stable_kwargs(args: argparse.Namespace) -> dict[str, Any]:
-    """Keyword arguments of :func:`jaxcal.stability.pipeline.calibrate_stable` from the
-    options of :func:`add_stable_arguments` (``constraints``, ``r_max``, ``fov_deg``).
-
-    Raises:
-      InputError: both ``--r-max`` and ``--fov``, a non-positive value, an unknown constraint.
-    """
-    r_max = _positive("--r-max", getattr(args, "r_max", None))
-    fov = _positive("--fov", getattr(args, "fov", None))
-    if r_max is not None and fov is not None:
-        raise InputError("--r-max and --fov: give one of them, not both")
-    if fov is not None and fov >= 360:
-        raise InputError(f"--fov: expected degrees below 360, got {fov}")
-    return {
-        "constraints": _parse_constraints(getattr(args, "constraints", None)),
-        "r_max": r_max,
-        "fov_deg": fov,
-    }
-
-
-# ----------------------------------------------------------------------------- diagnose
+from jaxcal.cli._common import EXIT_FAILED, EXIT_OK, InputError, say
+from jaxcal.cli._options import parse_constraints, positive
 
 
 def add_diagnose_arguments(parser: argparse.ArgumentParser) -> None:
@@ -199,8 +98,8 @@ def _camera_matrix(values) -> np.ndarray:
     )
 
 
-def _from_file(path: str):
-    """(model name, n, m, coefficients, K, image size) of a calibration file."""
+def read_distortion_file(path: str):
+    """(model name, n, m, coefficients, K, image size) of a calibration.json or OpenCV YAML."""
     from jaxcal.io import read_calibration_json, read_opencv_yaml
 
     if path.lower().endswith((".yaml", ".yml")):
@@ -250,7 +149,7 @@ def main_diagnose(args: argparse.Namespace) -> int:
     if args.calibration is not None:
         if args.model is not None or args.coeffs is not None:
             raise InputError("diagnose: give a calibration file or --model/--coeffs, not both")
-        name, n, m, coeffs, K, size = _from_file(args.calibration)
+        name, n, m, coeffs, K, size = read_distortion_file(args.calibration)
         if args.camera_matrix is not None:
             K = _camera_matrix(args.camera_matrix)
         if args.image_size is not None:
@@ -260,9 +159,9 @@ def main_diagnose(args: argparse.Namespace) -> int:
     if name.startswith("polynomial"):
         m = None
     radial_coefficients(name, coeffs, n, m)  # validates the coefficient count
-    names = _parse_constraints(args.constraints)
-    r_max = _positive("--r-max", args.r_max)
-    fov = _positive("--fov", args.fov)
+    names = parse_constraints(args.constraints)
+    r_max = positive("--r-max", args.r_max)
+    fov = positive("--fov", args.fov)
     if r_max is not None and fov is not None:
         raise InputError("--r-max and --fov: give one of them, not both")
     margin = float(args.margin)
@@ -291,7 +190,7 @@ def main_diagnose(args: argparse.Namespace) -> int:
     out = {**d.to_dict(), "interval": interval}
     text = _text(d, interval)
     _emit(args, text, out)
-    return EXIT_STABLE if d.stable else EXIT_UNSTABLE
+    return EXIT_OK if d.stable else EXIT_FAILED
 
 
 def _text(d, interval: dict[str, Any]) -> list[str]:
@@ -329,18 +228,18 @@ def _report_unreachable(args, name, rad, interval) -> int:
     out = {"model": name, "certified": False, "r_max": None, "roots": {}, "min_margin": {},
            "interval": interval, "reason": rad.message}
     _emit(args, text, out)
-    return EXIT_UNSTABLE
+    return EXIT_FAILED
 
 
 def _emit(args, text: list[str], out: dict[str, Any]) -> None:
     from jaxcal.io._json import dumps, to_json_value
 
     if args.json == "-":
-        print(dumps(to_json_value(out)), flush=True)
+        say(dumps(to_json_value(out)))
         return
     for line in text:
-        print(line, flush=True)
+        say(line)
     if args.json:
         Path(args.json).write_text(dumps(to_json_value(out)) + "\n", encoding="utf-8")
-        print(f"wrote {args.json}", file=sys.stderr, flush=True)
+        say(f"wrote {args.json}", file=sys.stderr)
 

@@ -1,0 +1,85 @@
+"""The ``jaxcal`` command (``python -m jaxcal`` too): :func:`main` and the sub-commands' wiring.
+
+One module per command: :mod:`~jaxcal.cli.calibrate` (``calibrate``, ``demo``),
+:mod:`~jaxcal.cli.handeye`, :mod:`~jaxcal.cli.diagnose` (certifies a fitted radial distortion:
+exit status 0 certified, 1 not), :mod:`~jaxcal.cli.batch`, :mod:`~jaxcal.cli.plan_view`; the
+options several of them take are declared once in :mod:`~jaxcal.cli._options`, the exit
+statuses and error handling live in :mod:`~jaxcal.cli._common`.
+
+A user error (bad input, unreadable file) prints one line ``jaxcal: error: ...`` and exits with
+status 2; a calibration that fails to converge to a finite result exits with status 1. In both
+cases nothing is written to ``--out``.
+
+A command's module imports the libraries it runs (jax solvers, hand-eye, stability, the
+report) inside its functions, and its options are declared only when that command is parsed:
+``jaxcal --help`` or ``jaxcal calibrate`` imports none of the other commands' libraries.
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Sequence
+
+import jaxcal
+from jaxcal.cli import _common, batch, calibrate, diagnose, handeye, plan_view
+
+
+class _CommandParser(argparse.ArgumentParser):
+    """A sub-command's parser that declares its options (``declare(parser)``) when first used."""
+
+    def __init__(self, *args, declare=None, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._declare = declare
+
+    def _declare_options(self) -> None:
+        declare, self._declare = self._declare, None
+        if declare is not None:
+            declare(self)
+
+    def parse_known_args(self, args=None, namespace=None):
+        self._declare_options()
+        return super().parse_known_args(args, namespace)
+
+    def format_help(self) -> str:
+        self._declare_options()
+        return super().format_help()
+
+
+# (name, help, description, declare the options, run): the sub-commands in their help order.
+COMMANDS = (
+    ("calibrate", "calibrate a camera from a corners file or images",
+     "Calibrate a camera from views of a chessboard.",
+     calibrate.add_calibrate_arguments, calibrate.cmd_calibrate),
+    ("demo", "calibrate the bundled OpenCV sample",
+     f"Calibrate the bundled sample data/{calibrate.DEMO_SET}/corners.json.",
+     lambda p: calibrate.add_calibrate_arguments(p, with_inputs=False), calibrate.cmd_demo),
+    ("handeye", "hand-eye calibration (robot poses + camera)", None,
+     handeye.add_handeye_arguments, handeye.main_handeye),
+    ("diagnose", "stability diagnosis of a fitted distortion model", None,
+     diagnose.add_diagnose_arguments, diagnose.main_diagnose),
+    ("batch", "calibrate many cameras in one call (one calibration.json each, summary.jsonl)",
+     None, batch.add_batch_arguments, batch.main_batch),
+    ("plan-view", "the next board pose that most reduces the projection uncertainty", None,
+     plan_view.add_plan_view_arguments, plan_view.main_plan_view),
+)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``jaxcal`` parser with every sub-command of :data:`COMMANDS`."""
+    parser = argparse.ArgumentParser(
+        prog="jaxcal", description="Camera calibration in JAX (float64)."
+    )
+    parser.add_argument("--version", action="version", version=f"jaxcal {jaxcal.__version__}")
+    sub = parser.add_subparsers(
+        dest="command", metavar="COMMAND", required=True, parser_class=_CommandParser
+    )
+    for name, help_text, description, declare, run in COMMANDS:
+        p = sub.add_parser(name, help=help_text, description=description, declare=declare)
+        p.set_defaults(func=run)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the command line; returns the exit status (0 ok, 1 failed run, 2 user error)."""
+    args = build_parser().parse_args(argv)
+    return _common.run(args.func, args)

@@ -1,0 +1,44 @@
+"""What every ``jaxcal`` command shares: exit statuses, the two error kinds, printing.
+
+A user error (:class:`jaxcal.InputError`, or an unreadable file) prints one line
+``jaxcal: error: ...`` on stderr and exits with status 2; a run that computed but gave no usable
+result (:class:`RunFailed`) exits with status 1.
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Callable
+from typing import Any
+
+from jaxcal._errors import InputError
+
+EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
+
+__all__ = ["EXIT_FAILED", "EXIT_OK", "EXIT_USAGE", "InputError", "RunFailed", "run", "say"]
+
+
+class RunFailed(Exception):
+    """The computation ran but did not give a usable result (exit status 1)."""
+
+
+def say(*parts: Any, file=None) -> None:
+    """``print`` to stdout (or ``file``), flushed so that a long run shows its progress."""
+    print(*parts, file=file or sys.stdout, flush=True)
+
+
+def run(command: Callable[[Any], int | None], args: Any) -> int:
+    """``command(args)`` as an exit status, its errors as one line ``jaxcal: error: ...``."""
+    try:
+        status = command(args)
+    except InputError as exc:
+        say(f"jaxcal: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except OSError as exc:
+        where = f" {exc.filename}" if getattr(exc, "filename", None) else ""
+        say(f"jaxcal: error:{where} {exc.strerror or exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except RunFailed as exc:
+        say(f"jaxcal: error: {exc}", file=sys.stderr)
+        return EXIT_FAILED
+    return EXIT_OK if status is None else int(status)

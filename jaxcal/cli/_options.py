@@ -1,0 +1,171 @@
+"""The options several ``jaxcal`` commands take, each declared once (``add_*``), and the parsers
+of their values: one comma-list parser (:func:`comma_list`) for every comma-separated option.
+:func:`stable_requested` says whether any option of :func:`add_stable_arguments` was given (each
+implies ``--stable``); :func:`stable_kwargs` turns them into keyword arguments of
+:func:`jaxcal.stability.pipeline.calibrate_stable`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from typing import Any
+
+from jaxcal._errors import InputError
+
+LOSSES = ("linear", "huber", "cauchy")
+FIX_HELP = (
+    "parameters to hold fixed: fx fy cx cy skew, coefficient names, or groups "
+    "principal_point, focal_length, aspect_ratio, tangential, prism, tilt"
+)
+
+
+def comma_list(text: str | None, keep_empty: bool = False) -> list[str]:
+    """``"a, b,,c"`` → ``["a", "b", "c"]`` (``None`` → ``[]``); with ``keep_empty`` the empty
+    items stay (``["a", "b", "", "c"]``) for a caller that rejects them."""
+    items = [t.strip() for t in (text or "").split(",")]
+    return items if keep_empty else [t for t in items if t]
+
+
+def parse_fix(text: str | None, fit_skew: bool) -> tuple[str, ...]:
+    """``"k3,tangential"`` → the names for ``calibrate(fix=...)`` (skew added unless fitted)."""
+    names = comma_list(text)
+    if not fit_skew and "skew" not in names:
+        names.insert(0, "skew")
+    return tuple(names)
+
+
+def parse_constraints(text: str | None) -> list[str] | None:
+    """``--constraints a,b,...`` → the names, checked against the catalogue (``None`` passes)."""
+    if text is None:
+        return None
+    from jaxcal.stability.constraints import expand
+
+    names = comma_list(text)
+    if not names:
+        raise InputError(f"--constraints: expected names separated by commas, got {text!r}")
+    try:
+        expand(names)
+    except InputError as exc:
+        raise InputError(f"--constraints: {exc}") from None
+    return names
+
+
+def positive(name: str, value: float | None) -> float | None:
+    """``value`` as a float when finite and > 0 (``None`` passes); else an :class:`InputError`."""
+    if value is None:
+        return None
+    if not (math.isfinite(value) and value > 0):
+        raise InputError(f"{name}: expected a positive number, got {value}")
+    return float(value)
+
+
+def add_model_fix(p: argparse.ArgumentParser, model_help: str = "lens model",
+                  fix_help: str = FIX_HELP,
+                  skew_help: str = "fit the skew too (fixed at 0 by default)") -> None:
+    """``--model NAME`` (default opencv5), ``--fix a,b,...`` and ``--fit-skew``."""
+    from jaxcal.models import MODEL_NAMES
+
+    p.add_argument(
+        "--model",
+        default="opencv5",
+        metavar="NAME",
+        help=f"{model_help}: {', '.join(MODEL_NAMES)} (default opencv5)",
+    )
+    p.add_argument("--fix", metavar="a,b,...", help=fix_help)
+    p.add_argument("--fit-skew", action="store_true", help=skew_help)
+
+
+def add_loss(p: argparse.ArgumentParser) -> None:
+    """``--loss``, ``--loss-scale PX`` and ``--reject-outliers K``."""
+    p.add_argument("--loss", choices=LOSSES, default="linear", help="robust loss (default linear)")
+    p.add_argument(
+        "--loss-scale",
+        type=float,
+        default=1.0,
+        metavar="PX",
+        help="scale of the robust loss in pixels (default 1)",
+    )
+    p.add_argument(
+        "--reject-outliers",
+        type=float,
+        default=None,
+        metavar="K",
+        help="reject points beyond K robust standard deviations, and refit",
+    )
+
+
+def add_max_iter(p: argparse.ArgumentParser) -> None:
+    """``--max-iter`` (default 100)."""
+    p.add_argument("--max-iter", type=int, default=100, help="LM iteration cap (default 100)")
+
+
+def add_out(p: argparse.ArgumentParser, help: str = "output folder", report: bool = False) -> None:
+    """``--out DIR`` (default ``None``: the command's own folder), and ``--no-report``."""
+    p.add_argument("--out", default=None, metavar="DIR", help=help)
+    if report:
+        p.add_argument("--no-report", action="store_true", help="do not draw the report")
+
+
+def add_stable_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add ``--stable``, ``--constraints``, ``--r-max`` and ``--fov`` to a calibrate parser."""
+    g = parser.add_argument_group("certified-stable distortion (jaxcal.stability)")
+    g.add_argument(
+        "--stable",
+        action="store_true",
+        help="fit a distortion certified free of poles, zero crossings and fold-overs on the "
+        "whole image (unconstrained fit, diagnosis, warm start, constrained refinement)",
+    )
+    g.add_argument(
+        "--constraints",
+        default=None,
+        metavar="a,b,...",
+        help="shape constraints (implies --stable): no_pole, positive, injective, barrel, "
+        "pincushion, decreasing, increasing, f_ge_1, g_ge_1, f_le_1, or the aliases stable "
+        "(default: no_pole,positive,injective), seed (f_ge_1,g_ge_1), polynomial_barrel",
+    )
+    g.add_argument(
+        "--r-max",
+        type=float,
+        default=None,
+        metavar="R",
+        help="certify on [0, R] in the model's radial argument (r; θ in radians for fisheye) "
+        "instead of the image corners' radius (implies --stable)",
+    )
+    g.add_argument(
+        "--fov",
+        type=float,
+        default=None,
+        metavar="DEG",
+        help="certify up to this diagonal field of view in degrees (implies --stable)",
+    )
+
+
+def stable_requested(args: argparse.Namespace) -> bool:
+    """Whether the command line asks for a stable fit (``--stable`` or any of its options)."""
+    return bool(
+        getattr(args, "stable", False)
+        or getattr(args, "constraints", None) is not None
+        or getattr(args, "r_max", None) is not None
+        or getattr(args, "fov", None) is not None
+    )
+
+
+def stable_kwargs(args: argparse.Namespace) -> dict[str, Any]:
+    """Keyword arguments of :func:`jaxcal.stability.pipeline.calibrate_stable` from the
+    options of :func:`add_stable_arguments` (``constraints``, ``r_max``, ``fov_deg``).
+
+    Raises:
+      InputError: both ``--r-max`` and ``--fov``, a non-positive value, an unknown constraint.
+    """
+    r_max = positive("--r-max", getattr(args, "r_max", None))
+    fov = positive("--fov", getattr(args, "fov", None))
+    if r_max is not None and fov is not None:
+        raise InputError("--r-max and --fov: give one of them, not both")
+    if fov is not None and fov >= 360:
+        raise InputError(f"--fov: expected degrees below 360, got {fov}")
+    return {
+        "constraints": parse_constraints(getattr(args, "constraints", None)),
+        "r_max": r_max,
+        "fov_deg": fov,
+    }

@@ -1,0 +1,252 @@
+"""``jaxcal calibrate`` and ``jaxcal demo``.
+
+- ``jaxcal calibrate (CORNERS.json | IMAGES...) [--board COLSxROWS --square SIZE] [--model NAME]
+  [--fix a,b,...] [--loss linear|huber|cauchy] [--reject-outliers K] [--out DIR] [--no-report]``
+  writes ``DIR/calibration.json``, ``DIR/calibration.yaml`` (OpenCV ``FileStorage``),
+  ``DIR/corners.json`` (when corners were detected from images) and ``DIR/report/``, and prints
+  the RMS, K, distortion, per-view RMS and where the files are.
+- ``jaxcal demo [--out DIR]`` does the same on the bundled OpenCV sample
+  ``data/opencv_left_chessboard/corners.json``.
+
+A calibration that fails to converge to a finite result exits with status 1; nothing is
+written to ``--out`` then, nor after a user error (status 2).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+import jaxcal
+from jaxcal._config import enable_compilation_cache
+from jaxcal.cli._common import EXIT_OK, InputError, RunFailed, say
+from jaxcal.cli._options import (
+    add_loss,
+    add_max_iter,
+    add_model_fix,
+    add_out,
+    add_stable_arguments,
+    parse_fix,
+    stable_kwargs,
+    stable_requested,
+)
+
+DEFAULT_OUT = "jaxcal_out"
+DEMO_OUT = "demo_out"
+DEMO_SET = "opencv_left_chessboard"
+
+
+def bundled_data_dir() -> Path:
+    """The repository's ``data/`` folder (``Path(jaxcal.__file__).parents[1] / "data"``)."""
+    return Path(jaxcal.__file__).resolve().parents[1] / "data"
+
+
+def parse_board(text: str) -> tuple[int, int]:
+    """``"9x6"`` → ``(9, 6)`` (inner corners, cols × rows)."""
+    parts = text.lower().replace("×", "x").split("x")
+    try:
+        cols, rows = (int(p) for p in parts)
+    except ValueError:
+        raise InputError(
+            f"--board: expected COLSxROWS of inner corners (e.g. 9x6), got {text!r}"
+        ) from None
+    if cols < 2 or rows < 2:
+        raise InputError(f"--board: expected at least 2x2 inner corners, got {text!r}")
+    return cols, rows
+
+
+def add_calibrate_arguments(p: argparse.ArgumentParser, with_inputs: bool = True) -> None:
+    """Arguments of ``jaxcal calibrate`` (of ``jaxcal demo`` without the inputs)."""
+    if with_inputs:
+        p.add_argument(
+            "inputs",
+            nargs="+",
+            metavar="CORNERS.json | IMAGES",
+            help="a corners JSON file, or images / folders / glob patterns",
+        )
+        p.add_argument(
+            "--board",
+            metavar="COLSxROWS",
+            help="inner corners of the chessboard, e.g. 9x6 (needed with images)",
+        )
+        p.add_argument(
+            "--square",
+            type=float,
+            default=1.0,
+            metavar="SIZE",
+            help="square size in your unit (default 1: lengths in squares)",
+        )
+    add_model_fix(p)
+    add_loss(p)
+    add_max_iter(p)
+    add_out(p, report=True)
+    add_stable_arguments(p)
+
+
+def load_corner_set(inputs: Sequence[str], board: str | None, square: float):
+    """The corner set of the command line: a corners JSON file, or detection in images."""
+    from jaxcal.io import detect_corners, read_corners
+
+    if len(inputs) == 1 and inputs[0].lower().endswith(".json"):
+        if board is not None:
+            say(f"note: --board is ignored with a corners file ({inputs[0]})")
+        return read_corners(inputs[0])
+    if board is None:
+        raise InputError(
+            "--board COLSxROWS is needed to detect corners in images (or give a corners .json file)"
+        )
+    return detect_corners(list(inputs), parse_board(board), square)
+
+
+def run_calibration(corner_set, args: argparse.Namespace, out: Path, detected: bool) -> dict:
+    """Calibrate, then write every output into a staging folder moved to ``out`` at the end."""
+    from jaxcal.calib import calibrate
+    from jaxcal.io import staged_output, write_calibration_json, write_corners, write_opencv_yaml
+    from jaxcal.models import model_from_name
+
+    model = model_from_name(args.model)
+    fix = parse_fix(args.fix, args.fit_skew)
+    if args.max_iter < 1:
+        raise InputError(f"--max-iter: expected a positive integer, got {args.max_iter}")
+    if args.reject_outliers is not None and not args.reject_outliers > 0:
+        raise InputError(
+            f"--reject-outliers: expected a positive number, got {args.reject_outliers}"
+        )
+    if not args.loss_scale > 0:
+        raise InputError(f"--loss-scale: expected a positive number, got {args.loss_scale}")
+    enable_compilation_cache()
+    fit_fn, extra = calibrate, {}
+    if stable_requested(args):
+        from jaxcal.stability.pipeline import calibrate_stable
+
+        fit_fn, extra = calibrate_stable, stable_kwargs(args)
+    with staged_output(out) as tmp:
+        cal = fit_fn(
+            list(corner_set.object_points),
+            list(corner_set.image_points),
+            corner_set.image_size,
+            model,
+            view_names=corner_set.names,
+            fix=fix,
+            loss=args.loss,
+            loss_scale_px=args.loss_scale,
+            reject_outliers=args.reject_outliers,
+            max_iter=args.max_iter,
+            **extra,
+        )
+        if str(cal.status).startswith("failed") or not np.isfinite(cal.rms_px):
+            raise RunFailed(f"calibration failed ({cal.status}); nothing written to {out}")
+        from jaxcal.diff import calibration_uncertainty
+
+        cal.extras["projection_uncertainty_px"] = calibration_uncertainty(cal)
+        write_calibration_json(tmp / "calibration.json", cal)
+        write_opencv_yaml(tmp / "calibration.yaml", cal)
+        if detected:
+            write_corners(tmp / "corners.json", corner_set)
+        report = None
+        if not args.no_report:
+            from jaxcal.report import write_report
+
+            report = write_report(tmp / "report", cal, corner_set)
+    return {"calibration": cal, "report": report}
+
+
+def _fmt_matrix(K: np.ndarray) -> list[str]:
+    return ["  [" + ", ".join(f"{v:12.6f}" for v in row) + "]" for row in np.asarray(K)]
+
+
+def print_summary(cal, corner_set, out: Path, report, detected: bool) -> None:
+    std = dict(zip(cal.param_names, np.asarray(cal.std_dev, dtype=float), strict=True))
+    model = cal.model
+    say(f"model: {model.name} ({' '.join(model.coeff_names) or 'no distortion'})")
+    say(
+        f"views: {len(cal.view_names)}, points: {cal.n_points}, "
+        f"image: {cal.image_size[0]}x{cal.image_size[1]} px"
+    )
+    say(f"status: {cal.status} ({cal.iterations} iterations)")
+    say(f"RMS: {cal.rms_px:.10f} px")
+    say("K:")
+    for line in _fmt_matrix(cal.K):
+        say(line)
+    K = cal.K
+    for n, v in zip(("fx", "fy", "cx", "cy"), (K[0, 0], K[1, 1], K[0, 2], K[1, 2]), strict=True):
+        say(f"  {n:>6} = {v:14.6f} ± {std.get(n, float('nan')):.3g}")
+    say("distortion:" + ("" if model.n_coeffs else " none"))
+    for n, v in zip(model.coeff_names, np.asarray(cal.dist_coeffs), strict=True):
+        say(f"  {n:>6} = {v: .8g} ± {std.get(n, float('nan')):.3g}")
+    stab = cal.extras.get("stability")
+    if stab:
+        nan = float("nan")
+        say(
+            f"stability: {'certified' if stab.get('certified') else 'NOT certified'} on "
+            f"[0, {stab.get('r_max', nan):.4g}] ({', '.join(stab.get('constraints', []))}); "
+            f"{stab.get('method')}; unconstrained RMS "
+            f"{stab.get('unconstrained_rms_px', nan):.6f} px"
+        )
+    unc = cal.extras.get("projection_uncertainty_px")
+    if unc:
+        say(
+            f"projection uncertainty (1σ, px): centre {unc['centre']:.3g}, "
+            f"corners {', '.join(f'{c:.3g}' for c in unc['corners'])}"
+        )
+    say("per-view RMS (px):")
+    width = max(len(n) for n in cal.view_names)
+    for n, v in zip(cal.view_names, cal.per_view_rms_px, strict=True):
+        say(f"  {n:<{width}}  {v:.4f}")
+    if cal.rejected:
+        say(f"rejected outliers: {len(cal.rejected)} points")
+        for v, i in cal.rejected[:20]:
+            say(f"  {v} point {i}")
+        if len(cal.rejected) > 20:
+            say(f"  ... and {len(cal.rejected) - 20} more (see calibration.json)")
+    say("files:")
+    say(f"  {out / 'calibration.json'}")
+    say(f"  {out / 'calibration.yaml'}  (cv2.FileStorage)")
+    if detected:
+        say(f"  {out / 'corners.json'}  (detected corners)")
+    if report is not None:
+        if report.skipped:
+            say(f"report skipped: {report.skipped}")
+        else:
+            say(f"  {out / 'report' / 'index.html'}  (report)")
+            for f in report.figures:
+                say(f"  {out / 'report' / f.name}")
+            for name, err in report.failed_panels:
+                say(f"warning: report panel {name} failed: {err}", file=sys.stderr)
+
+
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    corner_set = load_corner_set(args.inputs, args.board, args.square)
+    detected = not (len(args.inputs) == 1 and args.inputs[0].lower().endswith(".json"))
+    return _calibrate_and_report(corner_set, args, Path(args.out or DEFAULT_OUT), detected)
+
+
+def _calibrate_and_report(corner_set, args, out: Path, detected: bool) -> int:
+    for name, reason in corner_set.skipped:
+        say(f"skipped {name}: {reason}", file=sys.stderr)
+    if corner_set.skipped:
+        say(
+            f"{len(corner_set.skipped)} image(s) skipped; {corner_set.n_views} used",
+            file=sys.stderr,
+        )
+    result = run_calibration(corner_set, args, out, detected)
+    print_summary(result["calibration"], corner_set, out, result["report"], detected)
+    return EXIT_OK
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from jaxcal.io import read_corners
+
+    path = bundled_data_dir() / DEMO_SET / "corners.json"
+    if not path.is_file():
+        raise InputError(
+            f"demo: the bundled sample is missing ({path}); it ships with the "
+            "jaxcal repository's data/ folder"
+        )
+    say(f"demo: calibrating the bundled OpenCV sample {path}")
+    corner_set = read_corners(path)
+    return _calibrate_and_report(corner_set, args, Path(args.out or DEMO_OUT), False)
