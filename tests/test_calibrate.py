@@ -8,6 +8,7 @@ import pytest
 from conftest import BUNDLED_DATA, shared_set
 
 from jaxcal import InputError
+from jaxcal._status import Status
 from jaxcal.calib import calibrate, core, lm, tie_matrix
 from jaxcal.calib.observations import pad_observations
 from jaxcal.calib.synthetic import synthetic_problem
@@ -163,7 +164,7 @@ def test_batch_equals_separate_and_isolates_bad_items():
     single = core.jitted_fit(model)
     for k in range(8):
         if k == 3:
-            assert int(batch.status[k]) == lm.NON_FINITE
+            assert int(batch.status[k]) == Status.non_finite
             continue
         one = single(
             jnp.asarray(O[k]),
@@ -174,7 +175,7 @@ def test_batch_equals_separate_and_isolates_bad_items():
             1.0,
             opts,
         )
-        assert int(batch.status[k]) == lm.CONVERGED
+        assert int(batch.status[k]) == Status.converged
         np.testing.assert_allclose(batch.theta[k], one.theta, rtol=1e-9, atol=1e-9)
     # padding does not change the answer: item 0 without padding, through the public API
     cal = calibrate(*items[0], SIZE, "opencv5")
@@ -295,13 +296,13 @@ def test_resumed_solve_repeats_the_uninterrupted_one():
     size = jnp.asarray(SIZE, float)
     fit = core.jitted_fit(model)
     full = fit(O, Q, W, size, tie, 1.0, lm.LMOptions())
-    assert int(full.status) == lm.CONVERGED and int(full.iterations) >= 4
+    assert int(full.status) == Status.converged and int(full.iterations) >= 4
     k = int(full.iterations) // 2
     part = fit(O, Q, W, size, tie, 1.0, lm.LMOptions(max_iter=k))
-    assert int(part.status) == lm.MAX_STEPS and int(part.iterations) == k
+    assert int(part.status) == Status.max_steps and int(part.iterations) == k
     rest = core.jitted_refine(model)(part.theta, part.R, part.t, O, Q, W, tie, lm.LMOptions(),
                                      part.resume)
-    assert int(rest.status) == lm.CONVERGED
+    assert int(rest.status) == Status.converged
     assert k + int(rest.iterations) == int(full.iterations)
     np.testing.assert_allclose(rest.theta, full.theta, rtol=1e-10, atol=1e-12)
     # restarting without the damping state takes a different path (and more steps)
@@ -319,7 +320,7 @@ def test_geodesic_acceleration_reaches_the_same_minimum():
     for geo in (False, True):
         out[geo] = lm.solve(core.make_residual(model), th0, R0, t0, data, tie, vmask,
                             lm.LMOptions(max_iter=300, dtol=0.0), geodesic=geo)
-        assert int(out[geo].status) == lm.CONVERGED
+        assert int(out[geo].status) == Status.converged
     np.testing.assert_allclose(out[True].cost, out[False].cost, rtol=1e-9)
     # the coefficients lie in a flat valley (numerator and denominator nearly cancel): only
     # the cost and the intrinsics are determined to this precision, and only when both solves

@@ -6,7 +6,7 @@ near ``B × median(steps)``:
 
 1. round 0 initialises and refines every item with a step cap ``round_steps``
    (:func:`jaxcal.calib.core.fit_arrays` with ``LMOptions(max_iter=round_steps)``);
-2. the items that stopped on the cap (status ``MAX_STEPS``) are gathered into a new, smaller
+2. the items that stopped on the cap (status ``max_steps``) are gathered into a new, smaller
    batch (*compaction*) and continued from their current θ, R, t and damping state
    (:class:`jaxcal.calib.lm.LMResume`) by :func:`jaxcal.calib.core.refine` for another
    ``round_steps``: a continued item takes the steps an uninterrupted solve would have taken;
@@ -41,6 +41,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from jaxcal._small_linalg import has_lapack_calls, lapack_free_tracing
+from jaxcal._status import Status
 from jaxcal.batch._prepare import Padded, next_pow2
 from jaxcal.calib import core, lm
 from jaxcal.models import LensModel
@@ -153,7 +154,7 @@ class State:
             np.full((n, V, 3), nan),
             np.full(n, nan),
             np.zeros(n, np.int64),
-            np.full(n, lm.MAX_STEPS, np.int64),
+            np.full(n, Status.max_steps, np.int64),
             np.full((n, P, P), nan),
             np.full((n, V, N, 2), nan),
             np.zeros(n, np.int64),
@@ -364,7 +365,7 @@ def _run(
             max_steps = max(max_steps, steps)
             if on_done is not None:
                 st = host[FIELDS.index("status")]
-                on_done(int(np.sum(st != lm.MAX_STEPS)))
+                on_done(int(np.sum(st != Status.max_steps)))
 
         # on an accelerator, one batch in flight while the previous one is copied back (JAX
         # dispatches asynchronously); on CPU the host work would compete for the same cores,
@@ -392,7 +393,7 @@ def _run(
                 time.perf_counter() - t0,
             )
         )
-        maxed = state.status[todo] == lm.MAX_STEPS
+        maxed = state.status[todo] == Status.max_steps
         more = maxed & (state.iterations[todo] < max_iter) & (round_steps is not None)
         if on_done is not None and np.any(maxed & ~more):
             on_done(int(np.sum(maxed & ~more)))

@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
+from jaxcal._status import Status
 from jaxcal.calib import lm, zhang
 from jaxcal.geometry import apply_homography, find_homography
 from jaxcal.models import Camera, Fisheye, LensModel
@@ -225,7 +226,7 @@ def fit_arrays(
     n_views = jnp.sum(jnp.sum(weights > 0, axis=-1) >= 4)
     finite_in = jnp.all(jnp.isfinite(obs_q)) & jnp.all(jnp.isfinite(obs_o))
     status = jnp.where(
-        ~finite_in, lm.NON_FINITE, jnp.where(n_views < 3, lm.DEGENERATE, res.status)
+        ~finite_in, Status.non_finite, jnp.where(n_views < 3, Status.degenerate, res.status)
     ).astype(res.status.dtype)
     return FitResult(
         res.theta,

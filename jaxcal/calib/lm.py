@@ -28,23 +28,14 @@ import jax.numpy as jnp
 from jax import Array
 
 from jaxcal._small_linalg import solve_spd
+from jaxcal._status import Status
 from jaxcal.geometry import so3
 
-# status codes
-CONVERGED = 0
-MAX_STEPS = 1
-NON_FINITE = 2
-STALLED = 3
-DEGENERATE = 4
 N_POLISH = 2
 GEODESIC_ALPHA = 0.75
-STATUS_NAMES = {
-    CONVERGED: "converged",
-    MAX_STEPS: "max_steps",
-    NON_FINITE: "non_finite",
-    STALLED: "stalled",
-    DEGENERATE: "degenerate",
-}
+# code → name of every Status (the solver reports converged, max_steps, non_finite or stalled;
+# the calibration adds degenerate); kept for callers that look names up by code
+STATUS_NAMES = {int(s): s.name for s in Status}
 
 ResidualFn = Callable[[Array, Array, Array, Any], Array]
 """``res(theta (P,), R (3,3), t (3,), view_data) -> (M,)`` residuals of one view."""
@@ -101,7 +92,7 @@ class LMResult(NamedTuple):
     t: Array
     cost: Array  # ½ Σ r² (including global residuals)
     iterations: Array
-    status: Array
+    status: Array  # Status code: converged, max_steps, non_finite or stalled
     reduced: Array  # (P, P) undamped Schur complement at the solution (fixed directions = I)
     residuals: Array  # (V, M) per-view residuals at the solution
     resume: LMResume  # damping state to continue from (theta, R, t)
@@ -295,7 +286,7 @@ def solve(
         nu=nu0,
         it=jnp.asarray(0, jnp.int32),
         done=jnp.asarray(False),
-        status=jnp.asarray(MAX_STEPS),
+        status=jnp.asarray(Status.max_steps),
         pol=jnp.asarray(0, jnp.int32),
         **jac0,
     )
@@ -420,8 +411,9 @@ def solve(
         nonfinite = ~jnp.isfinite(s["cost"])
         status = jnp.where(
             nonfinite,
-            NON_FINITE,
-            jnp.where(converged, CONVERGED, jnp.where(stalled, STALLED, MAX_STEPS)),
+            Status.non_finite,
+            jnp.where(converged, Status.converged,
+                      jnp.where(stalled, Status.stalled, Status.max_steps)),
         )
         pol_new = jnp.where(polishing, s["pol"] + 1, jnp.where(converged, 1, 0))
         done = jnp.where(polishing, pol_new > N_POLISH, stalled | nonfinite)
@@ -431,7 +423,7 @@ def solve(
         return new
 
     out = jax.lax.while_loop(cond, body, init)
-    status = jnp.where(jnp.isfinite(out["cost"]), out["status"], NON_FINITE)
+    status = jnp.where(jnp.isfinite(out["cost"]), out["status"], Status.non_finite)
     S = reduced_matrix(out["U"], out["W"], out["V"], free)
     resume_out = LMResume(out["lam"], out["nu"], out["dU"], out["dV"])
     return LMResult(

@@ -37,6 +37,7 @@ import optimistix as optx
 from jax import Array
 
 from jaxcal._errors import InputError
+from jaxcal._status import Status, from_optimistix
 from jaxcal.geometry import se3
 from jaxcal.handeye.poses import SETUPS
 from jaxcal.handeye.refine import geometric_residuals
@@ -102,6 +103,9 @@ class DiffHandEye(NamedTuple):
       cost: () ``Σ r²`` of the weighted residuals (as ``RefineResult.cost``).
       covariance: (12, 12) ``s² (JᵀJ)⁻¹`` of ``(ξ_X, ξ_Z)``, ``s² = Σr²/(6n − 12)``.
       converged: () bool, the LM reported success; gradients are meaningful only then.
+      status: () int32 :class:`jaxcal._status.Status` code of the LM (optimistix's result
+        mapped by :func:`jaxcal._status.from_optimistix`); ``converged`` is
+        ``status == Status.converged``.
     """
 
     X: Array
@@ -109,6 +113,7 @@ class DiffHandEye(NamedTuple):
     cost: Array
     covariance: Array
     converged: Array
+    status: Array
 
 
 class DiffReprojection(NamedTuple):
@@ -118,12 +123,15 @@ class DiffReprojection(NamedTuple):
       X, Z: (4, 4) refined transforms (names as :class:`DiffHandEye`).
       rms_px: () RMS chain reprojection error over the used corners, pixels.
       converged: () bool, the LM reported success.
+      status: () int32 :class:`jaxcal._status.Status` code of the LM (as
+        :class:`DiffHandEye`).
     """
 
     X: Array
     Z: Array
     rms_px: Array
     converged: Array
+    status: Array
 
 
 # ----------------------------------------------------------------------------- implicit rule
@@ -179,7 +187,7 @@ def _perturbed(base, xi):
 def _lm_solve(residuals, args, tol, max_steps):
     sol = optx.least_squares(residuals, optx.LevenbergMarquardt(rtol=tol, atol=tol),
                              jnp.zeros(12), args=args, max_steps=max_steps, throw=False)
-    return sol.value, sol.result == optx.RESULTS.successful
+    return sol.value, from_optimistix(sol.result)
 
 
 def refine_geometric_arrays(X0: Array, Z0: Array, data: GeometricData,
@@ -189,8 +197,8 @@ def refine_geometric_arrays(X0: Array, Z0: Array, data: GeometricData,
     sg = jax.lax.stop_gradient
     X0, Z0 = sg(jnp.asarray(X0, jnp.float64)), sg(jnp.asarray(Z0, jnp.float64))
     d0 = jax.tree_util.tree_map(sg, data)
-    xi, ok = _lm_solve(geometric_residuals, (X0, Z0, d0.A, d0.B, d0.sigma), GEOMETRIC_TOL,
-                       max_steps)
+    xi, status = _lm_solve(geometric_residuals, (X0, Z0, d0.A, d0.B, d0.sigma), GEOMETRIC_TOL,
+                           max_steps)
     base = tuple(sg(T) for T in _perturbed((X0, Z0), xi))
     xi = _stationary_point(_geometric_cost, base, data)
     X, Z = _perturbed(base, xi)
@@ -200,7 +208,8 @@ def refine_geometric_arrays(X0: Array, Z0: Array, data: GeometricData,
     J = jax.jacfwd(geometric_residuals)(z12, args)
     cost = jnp.sum(r * r)
     s2 = cost / jnp.maximum(r.shape[0] - 12, 1)
-    return DiffHandEye(X, Z, cost, s2 * jnp.linalg.inv(J.T @ J), ok)
+    return DiffHandEye(X, Z, cost, s2 * jnp.linalg.inv(J.T @ J), status == Status.converged,
+                       status)
 
 
 def _check_transforms(name: str, T, n: int | None = None) -> tuple[int, ...]:
@@ -305,13 +314,14 @@ def refine_reprojection_arrays(X0: Array, Z0: Array, data: ChainData, setup: str
     sg = jax.lax.stop_gradient
     X0, Z0 = sg(jnp.asarray(X0, jnp.float64)), sg(jnp.asarray(Z0, jnp.float64))
     d0 = jax.tree_util.tree_map(sg, data)
-    xi, ok = _lm_solve(chain_residuals, _chain_args((X0, Z0), d0, setup), CHAIN_TOL, max_steps)
+    xi, status = _lm_solve(chain_residuals, _chain_args((X0, Z0), d0, setup), CHAIN_TOL,
+                           max_steps)
     base = tuple(sg(T) for T in _perturbed((X0, Z0), xi))
     xi = _stationary_point(_CHAIN_COST[setup], base, data)
     X, Z = _perturbed(base, xi)
     r = chain_residuals(jnp.zeros((12,), jnp.float64), _chain_args((X, Z), data, setup))
     rms = jnp.sqrt(jnp.sum(r * r) / jnp.sum(data.mask))
-    return DiffReprojection(X, Z, rms, ok)
+    return DiffReprojection(X, Z, rms, status == Status.converged, status)
 
 
 def differentiable_reprojection(

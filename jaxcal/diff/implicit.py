@@ -36,6 +36,7 @@ import numpy as np
 from jax import Array
 
 from jaxcal._errors import InputError
+from jaxcal._status import Status
 from jaxcal.calib import core, lm
 from jaxcal.geometry import so3
 from jaxcal.models import LensModel
@@ -73,7 +74,7 @@ class DiffCalibration(NamedTuple):
         (2·n_points − P_free − 6·n_views)), as :func:`jaxcal.calib.calibrate`; zero rows/columns
         for fixed parameters; NaN-free only for an observable problem. Empty (0, 0) when not
         asked for.
-      status: () LM status (:data:`jaxcal.calib.lm.STATUS_NAMES`); gradients are meaningful only
+      status: () LM status (a :class:`jaxcal._status.Status` code); gradients are meaningful only
         for ``converged``.
       sigma2: () the noise variance estimate ``σ̂² = Σ w|e|² / (2·n_points − P_free − 6·n_views)``,
         px² (``sigma_px²`` of :func:`jaxcal.calib.calibrate`).
@@ -238,8 +239,9 @@ def _forward_solve(model, data: CalibData, image_size, tie, aspect, options, the
                    tie, view_mask, options, global_res_fn=prior)
     n_views = jnp.sum(jnp.sum(mask, axis=-1) >= 4)
     finite_in = jnp.all(jnp.isfinite(data.image_points)) & jnp.all(jnp.isfinite(data.object_points))
-    status = jnp.where(~finite_in, lm.NON_FINITE,
-                       jnp.where(n_views < 3, lm.DEGENERATE, sol.status)).astype(sol.status.dtype)
+    status = jnp.where(~finite_in, Status.non_finite,
+                       jnp.where(n_views < 3, Status.degenerate, sol.status))
+    status = status.astype(sol.status.dtype)
     return sol.theta, sol.R, sol.t, status, view_mask
 
 

@@ -31,6 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxcal._errors import InputError
+from jaxcal._status import Status, status_name
 from jaxcal.calib import core, lm, zhang
 from jaxcal.calib.observations import Observations, make_observations
 from jaxcal.geometry import find_homography, se3
@@ -55,7 +56,8 @@ class CameraPoses:
     Attributes:
       T_cam_target: ``(V, 4, 4)`` board → camera, in the board unit (metres for hand-eye).
       rms_px: ``(V,)`` reprojection RMS of each view at its pose, pixels.
-      status: the LM status (``"converged"``, ``"max_steps"``, ...).
+      status: the LM status, a :class:`jaxcal._status.Status` name (``"converged"``,
+        ``"max_steps"``, ...).
     """
 
     T_cam_target: np.ndarray
@@ -125,10 +127,10 @@ def estimate_camera_poses(
         options,
     )
     rms = np.asarray(rms)
-    status = int(status)
-    if status == lm.STALLED and rms.max() < EXACT_RMS_PX:  # no step lowers a zero residual
-        status = lm.CONVERGED
-    return CameraPoses(np.asarray(T), rms, lm.STATUS_NAMES[status])
+    status = Status(int(status))
+    if status is Status.stalled and rms.max() < EXACT_RMS_PX:  # no step lowers a zero residual
+        status = Status.converged
+    return CameraPoses(np.asarray(T), rms, status_name(status))
 
 
 def _integer_key(text: str) -> int | None:

@@ -38,6 +38,7 @@ import numpy as np
 import optimistix as optx
 
 from jaxcal._errors import InputError
+from jaxcal._status import Status, from_optimistix, status_name
 from jaxcal.geometry import se3, so3
 
 __all__ = [
@@ -102,13 +103,16 @@ def _translation_residuals(t: jax.Array, args) -> jax.Array:
 
 @dataclass(frozen=True)
 class RefineResult:
-    """Refined ``X``, ``Z`` (4×4), final cost ``Σ r²``, success flag, covariance of the twists.
+    """Refined ``X``, ``Z`` (4×4), final cost ``Σ r²``, solver status, covariance of the twists.
 
     Attributes:
       X, Z: refined transforms.
       cost: sum of squared weighted residuals of the Gaussian model at ``sigma`` (the
         covariance's; for the L1 loss not the cost that was minimised).
-      converged: the solver reported success.
+      converged: the solver reported success (``status == "converged"``).
+      status: how the (last) least-squares solve stopped, a :class:`jaxcal._status.Status`
+        name (optimistix's result mapped by :func:`jaxcal._status.from_optimistix`; decoupled:
+        the rotation solve's unless it converged, then the translation solve's).
       covariance: ``(12, 12)`` of ``(ξ_X, ξ_Z)`` (``rho`` in length units, ``omega`` in radians)
         at the solution, scaled by the residual variance.
       sigma: ``(σ_rot [rad], σ_trans)`` weights used (decoupled: the RMS residuals per axis,
@@ -121,6 +125,7 @@ class RefineResult:
     Z: np.ndarray
     cost: float
     converged: bool
+    status: str
     covariance: np.ndarray
     sigma: tuple[float, float]
     rotation_loss: str = "l2"
@@ -132,29 +137,30 @@ _SOLVER = optx.LevenbergMarquardt(rtol=1e-12, atol=1e-12)
 
 def _lm(fn, y0, args, max_steps):
     sol = optx.least_squares(fn, _SOLVER, y0, args=args, max_steps=max_steps, throw=False)
-    return sol.value, sol.result == optx.RESULTS.successful
+    return sol.value, from_optimistix(sol.result)
 
 
 @partial(jax.jit, static_argnames=("max_steps",))
 def _refine(X0, Z0, A, B, sigma, max_steps=200):
-    xi, ok = _lm(geometric_residuals, jnp.zeros(12), (X0, Z0, A, B, sigma), max_steps)
-    return X0 @ se3.exp(xi[:6]), Z0 @ se3.exp(xi[6:]), ok
+    xi, status = _lm(geometric_residuals, jnp.zeros(12), (X0, Z0, A, B, sigma), max_steps)
+    return X0 @ se3.exp(xi[:6]), Z0 @ se3.exp(xi[6:]), status
 
 
 @partial(jax.jit, static_argnames=("max_steps",))
 def _refine_l1(X0, Z0, A, B, scale, eps, max_steps=500):
-    xi, ok = _lm(_l1_residuals, jnp.zeros(12), (X0, Z0, A, B, scale, eps), max_steps)
-    return X0 @ se3.exp(xi[:6]), Z0 @ se3.exp(xi[6:]), ok
+    xi, status = _lm(_l1_residuals, jnp.zeros(12), (X0, Z0, A, B, scale, eps), max_steps)
+    return X0 @ se3.exp(xi[:6]), Z0 @ se3.exp(xi[6:]), status
 
 
 @partial(jax.jit, static_argnames=("max_steps",))
 def _refine_decoupled(X0, Z0, A, B, eps, l1, max_steps=500):
     args = (X0[:3, :3], Z0[:3, :3], A[:, :3, :3], B[:, :3, :3], l1, eps)
-    p, ok_r = _lm(_rotation_residuals, jnp.zeros(6), args, max_steps)
+    p, st_r = _lm(_rotation_residuals, jnp.zeros(6), args, max_steps)
     X = X0.at[:3, :3].set(X0[:3, :3] @ so3.exp(p[:3]))
     Z = Z0.at[:3, :3].set(Z0[:3, :3] @ so3.exp(p[3:]))
-    t, ok_t = _lm(_translation_residuals, jnp.zeros(6), (X, Z, A, B), max_steps)
-    return X.at[:3, 3].add(t[:3]), Z.at[:3, 3].add(t[3:]), ok_r & ok_t
+    t, st_t = _lm(_translation_residuals, jnp.zeros(6), (X, Z, A, B), max_steps)
+    status = jnp.where(st_r == Status.converged, st_t, st_r)
+    return X.at[:3, 3].add(t[:3]), Z.at[:3, 3].add(t[3:]), status
 
 
 @jax.jit
@@ -254,7 +260,7 @@ def refine_geometric(
     l1 = rotation_loss == "l1"
     eps = _smoothing(X, Z, A, B)
     if decoupled:
-        X, Z, ok = _refine_decoupled(X, Z, A, B, eps, jnp.asarray(l1))
+        X, Z, status = _refine_decoupled(X, Z, A, B, eps, jnp.asarray(l1))
         s = _residual_sigmas(X, Z, A, B) if sigma is None else jnp.asarray(sigma, float)
     elif l1:
         fixed = sigma is not None
@@ -262,22 +268,23 @@ def refine_geometric(
         for _ in range(1 if fixed else AUTO_SIGMA_ROUNDS):
             if not fixed:
                 scale = _l1_scales(X, Z, A, B)
-            X, Z, ok = _refine_l1(X, Z, A, B, scale, eps)
+            X, Z, status = _refine_l1(X, Z, A, B, scale, eps)
         s = jnp.array([2.0 * scale[0], scale[1]])
     elif sigma is None:
         s = jnp.array([np.radians(0.1), 1e-3])
         for _ in range(AUTO_SIGMA_ROUNDS):
-            X, Z, ok = _refine(X, Z, A, B, s)
+            X, Z, status = _refine(X, Z, A, B, s)
             s = _residual_sigmas(X, Z, A, B)
     else:
         s = jnp.array([float(sigma[0]), float(sigma[1])])
-        X, Z, ok = _refine(X, Z, A, B, s)
+        X, Z, status = _refine(X, Z, A, B, s)
     C, cost = covariance(X, Z, A, B, float(s[0]), float(s[1]))
     return RefineResult(
         np.asarray(X),
         np.asarray(Z),
         cost,
-        bool(ok),
+        int(status) == Status.converged,
+        status_name(status),
         C,
         (float(s[0]), float(s[1])),
         rotation_loss,

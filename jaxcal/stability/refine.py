@@ -51,6 +51,7 @@ import numpy as np
 from jax import Array
 
 from jaxcal._errors import InputError
+from jaxcal._status import Status, status_name
 from jaxcal.calib import core, lm
 from jaxcal.models import LensModel, RationalRadial
 from jaxcal.stability._forms import (
@@ -80,17 +81,6 @@ __all__ = [
     "refine_stable",
     "strictly_inside",
 ]
-
-
-# status codes of the refinement
-REFINE_CONVERGED = 0  # |violation|∞ ≤ tol
-REFINE_MAX_OUTER = 1
-REFINE_NON_FINITE = 2
-REFINE_STATUS_NAMES = {
-    REFINE_CONVERGED: "converged",
-    REFINE_MAX_OUTER: "max_outer",
-    REFINE_NON_FINITE: "non_finite",
-}
 
 
 # --------------------------------------------------------------------------- traced part
@@ -149,7 +139,7 @@ class ALResult(NamedTuple):
     mu: Array
     outer_iterations: Array
     lm_iterations: Array
-    status: Array
+    status: Array  # Status code: converged (|v|∞ ≤ tol), max_outer or non_finite
     reduced: Array  # (5 + n_coeffs,)² undamped Schur complement of the reprojection cost alone
     residuals: Array  # (V, M) per-view reprojection residuals (weighted), px
     start_cost: Array  # ½ Σ r² at theta0
@@ -303,8 +293,8 @@ def al_refine_arrays(
     S = lm.reduced_matrix(U, W, V, jnp.any(tie_cam != 0, axis=0))[:n_cam, :n_cam]
     resid = jax.vmap(lambda Ri, ti, di: res_fn(out["theta"], Ri, ti, di))(out["R"], out["t"], data)
     status = jnp.where(
-        out["bad"] | ~jnp.isfinite(cost), REFINE_NON_FINITE,
-        jnp.where(out["viol"] <= opts["tol"], REFINE_CONVERGED, REFINE_MAX_OUTER),
+        out["bad"] | ~jnp.isfinite(cost), Status.non_finite,
+        jnp.where(out["viol"] <= opts["tol"], Status.converged, Status.max_outer),
     )
     return ALResult(out["theta"], out["R"], out["t"], cost, out["viol"], out["lam"], out["rho"],
                     out["mu"], out["it"], out["lm_it"], status, S, resid,
@@ -348,7 +338,8 @@ class StableRefinement:
       R, t: (V, 3, 3), (V, 3) refined poses ``T_cam_board``.
       reprojection_cost: ½ Σ |e|² in px².
       violation: final ``|v|∞`` of the Gram equalities.
-      status: ``"converged"``, ``"max_outer"`` or ``"non_finite"``.
+      status: ``"converged"``, ``"max_outer"`` or ``"non_finite"`` (names of
+        :class:`jaxcal._status.Status`).
       outer_iterations, lm_iterations: work done.
       forms: the constraint forms used; gram: (n_svec,) final stacked Gram svecs.
       min_gram_eigenvalue: smallest eigenvalue over the final Gram matrices.
@@ -496,7 +487,7 @@ def refine_stable(
         t=np.asarray(out.t),
         reprojection_cost=float(out.reprojection_cost),
         violation=float(out.violation),
-        status=REFINE_STATUS_NAMES[int(out.status)],
+        status=status_name(out.status),
         outer_iterations=int(out.outer_iterations),
         lm_iterations=int(out.lm_iterations),
         forms=forms,
