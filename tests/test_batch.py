@@ -18,8 +18,8 @@ import pytest
 
 from jaxcal import InputError
 from jaxcal.batch import STATUSES, calibrate_batch
-from jaxcal.batch._prepare import bucket, next_pow2, screen_item, screen_items
 from jaxcal.calib import calibrate
+from jaxcal.calib.problem import bucket, next_pow2, screen_many, screen_views
 from jaxcal.calib.synthetic import board_points
 from jaxcal.models import make_camera, model_from_name, project
 
@@ -176,12 +176,12 @@ def test_step_cap_reports_max_steps():
 
 def test_screening_and_buckets():
     objs, imgs = make_item(3, 4)
-    short = screen_item(([objs[0][:3]] + objs, [imgs[0][:3]] + imgs, SIZE), "x")
+    short = screen_views(([objs[0][:3]] + objs, [imgs[0][:3]] + imgs, SIZE), "x")
     assert short.status is None and short.dropped_views[0][0] == "view 0"
-    collinear = screen_item((objs[:2] + [objs[2][:10]], imgs[:2] + [imgs[2][:10]], SIZE), "y")
+    collinear = screen_views((objs[:2] + [objs[2][:10]], imgs[:2] + [imgs[2][:10]], SIZE), "y")
     assert collinear.status == "degenerate"
     lifted = [o + np.array([0.0, 0.0, 0.01]) for o in objs]
-    assert screen_item((lifted, imgs, SIZE), "z").status == "degenerate"
+    assert screen_views((lifted, imgs, SIZE), "z").status == "degenerate"
     with pytest.raises(InputError, match="item 1"):
         calibrate_batch([(objs, imgs, SIZE), (objs, imgs[:2], SIZE)], MODEL)
     with pytest.raises(InputError, match="round_steps"):
@@ -194,7 +194,7 @@ def test_screening_and_buckets():
 
 
 def test_batched_screening_equals_item_by_item(goods):
-    """screen_items (parallel-planes test batched over items) = screen_item one by one."""
+    """screen_many (parallel-planes test batched over items) = screen_views one by one."""
     objs, imgs = goods[0]
     bads = bad_items(objs, imgs)
     third_parallel = ([objs[0], objs[0], objs[1]], [imgs[0], imgs[0] + 0.01, imgs[1]], SIZE)
@@ -203,8 +203,8 @@ def test_batched_screening_equals_item_by_item(goods):
     problems = [(o, q, SIZE) for o, q in goods] + list(bads.values())
     problems += [third_parallel, uneven, uneven_parallel]
     names = [f"p{k}" for k in range(len(problems))]
-    batched = screen_items(problems, names)
-    single = [screen_item(p, n) for p, n in zip(problems, names, strict=True)]
+    batched = screen_many(problems, names)
+    single = [screen_views(p, n) for p, n in zip(problems, names, strict=True)]
     assert [(b.status, b.message) for b in batched] == [(s.status, s.message) for s in single]
     assert [b.status for b in batched[-3:]] == [None, None, "degenerate"]
     parallel = batched[len(goods) + list(bads).index("degenerate_parallel")]

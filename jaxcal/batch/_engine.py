@@ -42,8 +42,8 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from jaxcal._small_linalg import has_lapack_calls, lapack_free_tracing
 from jaxcal._status import Status
-from jaxcal.batch._prepare import Padded, next_pow2
 from jaxcal.calib import core, lm
+from jaxcal.calib.problem import Padded, next_pow2
 from jaxcal.models import LensModel
 
 FIELDS = (

@@ -21,8 +21,8 @@ def _worker_main(conn: Connection, core: int | None, cache_dir: str | None) -> N
     if core is not None and hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {core})
     import jaxcal  # noqa: F401  (float64, BLAS threads)
-    from jaxcal.batch import calibrate as cb
-    from jaxcal.batch._prepare import screen_items
+    from jaxcal.batch.fit import fit_prepared, padded_size
+    from jaxcal.calib.problem import screen_many
 
     if cache_dir:
         jaxcal.enable_compilation_cache(cache_dir)
@@ -38,16 +38,16 @@ def _worker_main(conn: Connection, core: int | None, cache_dir: str | None) -> N
         try:
             if kind == "screen":
                 _, problems, names, padding = msg
-                prepared = screen_items(problems, names)
+                prepared = screen_many(problems, names)
                 ok = [p for p in prepared if p.status is None]
-                conn.send(("screened", cb.padded_size(prepared, padding), len(ok)))
+                conn.send(("screened", padded_size(prepared, padding), len(ok)))
             elif kind == "fit":
                 _, model, tie, V, N, kw = msg
 
                 def tick(n: int) -> None:
                     conn.send(("progress", int(n)))
 
-                result = cb.fit_prepared(model, prepared, tie, V, N, mesh=None, tick=tick, **kw)
+                result = fit_prepared(model, prepared, tie, V, N, mesh=None, tick=tick, **kw)
                 prepared = []
                 conn.send(("result", result))
             else:

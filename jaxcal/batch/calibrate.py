@@ -2,9 +2,8 @@
 
 from __future__ import annotations
 
-import contextlib
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from typing import Any
 
 import jax
@@ -12,12 +11,12 @@ import numpy as np
 from jax.sharding import Mesh
 
 from jaxcal._errors import InputError
-from jaxcal.batch import _engine
-from jaxcal.batch._prepare import PreparedItem, bucket, pad_items, screen_items
-from jaxcal.batch.result import BatchResult, assemble
-from jaxcal.calib import lm
+from jaxcal.batch.fit import finish, fit_prepared, padded_size, progress_bar
+from jaxcal.batch.result import BatchResult
+from jaxcal.batch.workers import calibrate_in_workers
 from jaxcal.calib.calibrate import tie_matrix
 from jaxcal.calib.config import FitConfig
+from jaxcal.calib.problem import screen_many
 from jaxcal.models import LensModel, model_from_name
 
 ROUND_STEPS = 20  # LM steps per round: most items of a well-posed problem converge in one
@@ -31,23 +30,6 @@ def device_mesh(devices: Sequence[jax.Device] | None = None, axis: str = "batch"
     if not devs:
         raise InputError("devices: expected at least one device, got none")
     return Mesh(np.array(devs), (axis,))
-
-
-@contextlib.contextmanager
-def _progress(total: int, enabled: bool) -> Iterator[Any]:
-    bar = None
-    if enabled and jax.process_index() == 0:
-        try:
-            from tqdm.auto import tqdm
-        except ImportError:  # optional: no bar without tqdm
-            tqdm = None
-        if tqdm is not None:
-            bar = tqdm(total=total, unit="cal", desc="calibrating", leave=False)
-    try:
-        yield (lambda n: bar.update(n)) if bar is not None else None
-    finally:
-        if bar is not None:
-            bar.close()
 
 
 def calibrate_batch(
@@ -66,7 +48,7 @@ def calibrate_batch(
 ) -> BatchResult:
     """Calibrate many cameras (one lens model) at once: padded, masked, vmapped, sharded.
 
-    Each item is screened on the host first (:mod:`jaxcal.batch._prepare`): items with NaN/inf,
+    Each item is screened on the host first (:mod:`jaxcal.calib.problem`): items with NaN/inf,
     no points, fewer than 3 usable views or parallel board planes get their status and never
     enter the batch. The others are padded to one (V, N) and fitted by the traced core
     (:func:`jaxcal.calib.core.fit_arrays`: Zhang start + structured LM), in chunks, in rounds of
@@ -137,9 +119,7 @@ def calibrate_batch(
     if workers is not None and workers > 1 and mesh is not None:
         raise InputError("workers and mesh: choose one (worker processes use one CPU each)")
     if workers is not None and workers > 1 and len(problems) > 1:
-        from jaxcal.batch import workers as _workers
-
-        return _workers.calibrate_in_workers(
+        return calibrate_in_workers(
             int(workers),
             problems,
             model,
@@ -152,87 +132,11 @@ def calibrate_batch(
             progress,
             t_start,
         )
-    prepared = screen_items(problems, names)
+    prepared = screen_many(problems, names)
     V, N = padded_size(prepared, padding)
-    with _progress(len(problems), progress) as tick:
+    with progress_bar(len(problems), progress) as tick:
         result = fit_prepared(
             model, prepared, tie, V, N, max_iter=max_iter, round_steps=round_steps,
             chunk_size=chunk_size, mesh=mesh, tick=tick, config=config,
         )
     return finish(result, t_start)
-
-
-def padded_size(prepared: Sequence[PreparedItem], padding: str) -> tuple[int, int]:
-    """(V, N) the fit-ready items of ``prepared`` are padded to."""
-    ok = [p for p in prepared if p.status is None]
-    V = max((p.n_views for p in ok), default=1)
-    N = max((p.n_points_max for p in ok), default=1)
-    if padding == "bucket":
-        V, N = bucket(V), bucket(N)
-    return int(V), int(N)
-
-
-def fit_prepared(
-    model: LensModel,
-    prepared: Sequence[PreparedItem],
-    tie: np.ndarray,
-    V: int,
-    N: int,
-    *,
-    max_iter: int,
-    round_steps: int | None,
-    chunk_size: int | None,
-    mesh: Mesh | None,
-    tick: Any = None,
-    config: FitConfig | None = None,
-) -> BatchResult:
-    """Fit the fit-ready items of ``prepared`` padded to (V, N); the screened ones keep their
-    status. ``stats`` holds the run's counts; :func:`finish` adds the timings."""
-    fitted = np.array([i for i, p in enumerate(prepared) if p.status is None], dtype=np.int64)
-    ok = [prepared[i] for i in fitted]
-    chunk = chunk_size or _engine.default_chunk_size(mesh)
-    if tick is not None and len(prepared) > len(ok):
-        tick(len(prepared) - len(ok))
-    if ok:
-        state, rounds = _engine.run(
-            model,
-            pad_items(ok, V, N),
-            tie,
-            max_iter=max_iter,
-            round_steps=round_steps,
-            chunk_size=chunk,
-            mesh=mesh,
-            on_done=tick,
-        )
-    else:
-        state, rounds = _engine.State.empty(0, tie.shape[0], V, N), []
-    steps = state.iterations
-    paid = sum(r.paid_item_steps for r in rounds)
-    useful = int(np.sum(steps)) + lm.N_POLISH * len(ok)
-    stats = {
-        "n_items": len(prepared),
-        "n_fitted": len(ok),
-        "padded": [int(V), int(N)],
-        "chunk_size": int(chunk),
-        "devices": 1 if mesh is None else int(mesh.size),
-        "processes": int(jax.process_count()),
-        "workers": 1,
-        "round_steps": round_steps,
-        "max_iter": int(max_iter),
-        "rounds": [r.__dict__.copy() for r in rounds],
-        "steps_median": float(np.median(steps)) if len(ok) else 0.0,
-        "steps_max": int(np.max(steps)) if len(ok) else 0,
-        "paid_item_steps": int(paid),
-        "useful_item_steps": int(useful),
-    }
-    return assemble(model, prepared, fitted, state, tie, stats, config)
-
-
-def finish(result: BatchResult, t_start: float) -> BatchResult:
-    """``result`` with the call's wall time and rate in its ``stats``."""
-    elapsed = time.perf_counter() - t_start
-    result.stats["time_s"] = elapsed
-    result.stats["calibrations_per_s"] = (
-        result.stats["n_items"] / elapsed if elapsed > 0 else float("inf")
-    )
-    return result

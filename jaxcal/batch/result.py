@@ -11,9 +11,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxcal.batch._engine import State
-from jaxcal.batch._prepare import PreparedItem
 from jaxcal.calib import lm
 from jaxcal.calib.config import FitConfig
+from jaxcal.calib.problem import ScreenedViews
 from jaxcal.calib.result import Calibration, build_calibration
 from jaxcal.geometry import so3
 from jaxcal.models import LensModel
@@ -109,7 +109,7 @@ class BatchResult:
 
 def calibration_of(
     model: LensModel,
-    item: PreparedItem,
+    item: ScreenedViews,
     st: State,
     k: int,
     rvecs: np.ndarray,
@@ -145,7 +145,7 @@ def calibration_of(
 
 def assemble(
     model: LensModel,
-    prepared: Sequence[PreparedItem],
+    prepared: Sequence[ScreenedViews],
     fitted: np.ndarray,
     st: State,
     tie: np.ndarray,

@@ -2,10 +2,9 @@
 
 XLA:CPU runs these programs of many small ops best on one core: one device spread over every
 core, or several (fake) devices in one process, share an intra-op thread pool and lose much of
-the extra cores. Measured on the 2-core development machine: two processes pinned to a core
-each ran 14.3 and 14.6 ms per camera at once (one alone: 15.0), and ``benchmarks/bench_batch.py``
-(opencv5, 2000 cameras) gives 303 /s with two workers against 213 /s with two devices in one
-process (``docs/batch.md``).
+the extra cores: two processes pinned to a core each keep their one-process speed, and
+worker processes beat several devices in one process (measured in ``docs/batch.md``, "Worker
+processes on a multi-core CPU", with ``benchmarks/bench_batch.py``).
 
 :func:`calibrate_in_workers` splits the items over ``n`` worker processes (item ``i`` to worker
 ``i mod n``, which spreads slow and fast items evenly), in two exchanges:
@@ -23,8 +22,8 @@ does not re-import the caller's ``__main__``), connected by a socket pair. Each 
 one core (``os.sched_setaffinity``, where the platform has it) before JAX starts its CPU client,
 uses the parent's persistent compilation cache folder when the parent has one, and stays alive
 for later calls with the same count (a pool per count; :func:`shutdown` or the end of the
-program stops them). The first call pays each worker's start (~3 s) and compilation (in
-parallel, one core each, or loaded from the cache).
+program stops them). The first call pays each worker's start (an interpreter and JAX) and
+compilation (in parallel, one core each, or loaded from the cache; times in ``docs/batch.md``).
 """
 
 from __future__ import annotations
@@ -203,7 +202,7 @@ def calibrate_in_workers(
     """:func:`jaxcal.batch.calibrate_batch` on ``n`` worker processes (module docstring);
     ``tie``: the parameter tie matrix; ``options``: ``max_iter, round_steps, chunk_size,
     padding, config``."""
-    from jaxcal.batch import calibrate as cb
+    from jaxcal.batch.fit import finish, progress_bar
     from jaxcal.batch.result import BatchResult
 
     n = min(n, max(len(problems), 1))
@@ -218,7 +217,7 @@ def calibrate_in_workers(
         V = max((s[0] for (s, m) in screened if m), default=1)
         N = max((s[1] for (s, m) in screened if m), default=1)
         kw = {k: options[k] for k in ("max_iter", "round_steps", "chunk_size", "config")}
-        with cb._progress(len(problems), progress) as tick:
+        with progress_bar(len(problems), progress) as tick:
             for c in pool.conns:
                 c.send(("fit", model, np.asarray(tie), V, N, kw))
             results = [a[0] for a in _gather(pool, "result", tick)]
@@ -254,7 +253,7 @@ def calibrate_in_workers(
         "paid_item_steps": int(sum(r.stats["paid_item_steps"] for r in results)),
         "useful_item_steps": int(sum(r.stats["useful_item_steps"] for r in results)),
     }
-    return cb.finish(BatchResult(results[0].model, tuple(items), stats), t_start)
+    return finish(BatchResult(results[0].model, tuple(items), stats), t_start)
 
 
 def worker_count(text: str | int | None) -> int | None:

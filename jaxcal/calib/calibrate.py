@@ -10,9 +10,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxcal._errors import InputError
-from jaxcal.calib import core, lm, zhang
+from jaxcal.calib import core, lm
 from jaxcal.calib.config import FitConfig
-from jaxcal.calib.observations import Observations, make_observations
+from jaxcal.calib.observations import Observations
+from jaxcal.calib.problem import build_views, coarse_size, pad_views
 from jaxcal.calib.result import Calibration, build_calibration, parameter_names
 from jaxcal.geometry import so3
 from jaxcal.models import LensModel, model_from_name
@@ -24,7 +25,6 @@ GROUPS = {
     "prism": ("s1", "s2", "s3", "s4"),
     "tilt": ("tx", "ty"),
 }
-PARALLEL_PLANES_DEG = 3.0  # plane orientations (in conditioned pixels) all within this angle
 
 
 def tie_matrix(model: LensModel, fix: Sequence[str]) -> tuple[np.ndarray, bool]:
@@ -62,36 +62,6 @@ def tie_matrix(model: LensModel, fix: Sequence[str]) -> tuple[np.ndarray, bool]:
     return tie, aspect
 
 
-_homographies = jax.jit(zhang.homographies)
-
-
-def _check_views(obs: Observations, names: Sequence[str], image_size) -> None:
-    n_views = obs.n_views
-    if n_views < 3:
-        raise InputError(f"calibration needs at least 3 usable views, got {n_views}")
-    w, h = image_size
-    if not (w > 0 and h > 0):
-        raise InputError(f"image_size: expected positive (width, height), got {image_size}")
-    # For views of parallel planes the first two homography columns span the same plane
-    # (K·span(r1, r2)), whatever K is: compare the normals of those spans.
-    A = np.asarray(zhang._conditioner(jnp.array([float(w), float(h)])))
-    Hs = np.asarray(_homographies(obs.object_points, obs.image_points, obs.mask))
-    normals = []
-    for i in range(n_views):
-        H = A @ Hs[i]
-        if not np.all(np.isfinite(H)):
-            raise InputError(f"{names[i]}: no homography from board to image (degenerate points)")
-        n = np.cross(H[:, 0], H[:, 1])
-        normals.append(n / np.linalg.norm(n))
-    normals = np.array(normals)
-    cosines = np.abs(normals @ normals[0])
-    if np.all(cosines > np.cos(np.radians(PARALLEL_PLANES_DEG))):
-        raise InputError(
-            f"all {n_views} board planes are parallel (normals within {PARALLEL_PLANES_DEG}°): "
-            "Zhang's method needs views of the board at different orientations"
-        )
-
-
 def _robust_weights(res_px: np.ndarray, mask: np.ndarray, loss: str, scale: float) -> np.ndarray:
     e = np.linalg.norm(res_px, axis=-1)
     if loss == "huber":
@@ -116,11 +86,13 @@ def calibrate(
     reject_outliers: float | None = None,
     max_iter: int = 100,
     irls_rounds: int = 5,
+    on_bad_view: str = "raise",
 ) -> Calibration:
     """Calibrate a camera from views of a planar target.
 
     Args:
-      object_points: V arrays (N_i, 3) of board points (z = 0), or an :class:`Observations`.
+      object_points: V arrays (N_i, 3) of board points (z = 0), or an :class:`Observations`
+        (its masked-out points are left out).
       image_points: V arrays (N_i, 2) of detected corners, pixels (OpenCV's pixel centres).
       image_size: (width, height) in pixels.
       model: a model name (:data:`jaxcal.models.MODEL_NAMES`) or a :class:`LensModel`.
@@ -135,14 +107,18 @@ def calibrate(
       reject_outliers: if given, points whose error exceeds this many robust standard
         deviations are removed and the fit repeated until none is; they are reported.
       max_iter: LM iteration cap per solve.
+      irls_rounds: reweighting rounds of a robust loss.
+      on_bad_view: ``"raise"`` (default): a view with fewer than 4 points or with collinear
+        board or image points is an :class:`InputError` naming it; ``"drop"``: such views are
+        left out and listed in ``extras["dropped_views"]`` (:mod:`jaxcal.calib.problem`).
 
     Returns:
-      A :class:`Calibration`.
+      A :class:`Calibration` (its ``config`` records the fit configuration).
 
     Raises:
       InputError: naming the view or argument: fewer than 3 views, fewer than 4 points in a
-        view, collinear board points, NaN/inf, mismatched counts, all board planes parallel,
-        unknown model or parameter names.
+        view, collinear board or image points, NaN/inf, mismatched counts, all board planes
+        parallel, unknown model or parameter names.
     """
     t_start = time.perf_counter()
     if isinstance(model, str):
@@ -158,26 +134,25 @@ def calibrate(
         irls_rounds=irls_rounds,
     )
     if isinstance(object_points, Observations):
-        obs = object_points
-        names = tuple(view_names or [f"view {i}" for i in range(obs.n_views)])
-    else:
-        if image_points is None:
-            raise InputError("image_points: required with per-view object_points")
-        names = tuple(view_names or [f"view {i}" for i in range(len(object_points))])
-        obs = make_observations(object_points, image_points, names)
-    try:
-        w_img, h_img = (int(image_size[0]), int(image_size[1]))
-    except (TypeError, ValueError, IndexError):
-        raise InputError(f"image_size: expected (width, height), got {image_size!r}") from None
-    _check_views(obs, names, (w_img, h_img))
+        m = np.asarray(object_points.mask)
+        image_points = [np.asarray(object_points.image_points)[v][m[v]] for v in range(len(m))]
+        object_points = [np.asarray(object_points.object_points)[v][m[v]] for v in range(len(m))]
+    elif image_points is None:
+        raise InputError("image_points: required with per-view object_points")
+    views = build_views(object_points, image_points, image_size, view_names,
+                        on_bad_view=on_bad_view)
+    names = views.view_names
+    w_img, h_img = views.image_size
 
     tie, aspect = tie_matrix(model, config.fix)
     options = lm.LMOptions(max_iter=max_iter)
     size = jnp.array([float(w_img), float(h_img)])
-    n_views, n_max = obs.mask.shape
-    obs = _pad_to_bucket(obs)
-    mask = np.asarray(obs.mask)
-    base_w = mask.astype(np.float64)
+    n_views, n_max = views.n_views, views.n_points_max
+    padded = pad_views([views], *coarse_size(n_views, n_max))
+    obs = Observations(jnp.asarray(padded.o[0]), jnp.asarray(padded.q[0]),
+                       jnp.asarray(padded.w[0] > 0))
+    mask = padded.w[0] > 0
+    base_w = padded.w[0]
 
     fit = core.jitted_fit(model)
     res = fit(
@@ -237,65 +212,29 @@ def calibrate(
         total_iters += int(res.iterations)
 
     r = residuals(res, weights)[:n_views, :n_max]
-    return _result(
-        model,
-        (w_img, h_img),
-        names,
-        res,
-        r,
-        tie,
-        use[:n_views, :n_max],
-        rejected,
-        total_iters,
-        time.perf_counter() - t_start,
-        config,
-    )
-
-
-VIEW_BUCKET = 8
-POINT_BUCKET = 32
-
-
-def _pad_to_bucket(obs: Observations) -> Observations:
-    """Pad views and points up to multiples of the buckets (masked), so that calibrations of
-    similar sizes share one compiled program."""
-    V, N = obs.mask.shape
-    Vb = -(-V // VIEW_BUCKET) * VIEW_BUCKET
-    Nb = -(-N // POINT_BUCKET) * POINT_BUCKET
-    if (Vb, Nb) == (V, N):
-        return obs
-    O = np.zeros((Vb, Nb, 3))
-    Q = np.zeros((Vb, Nb, 2))
-    M = np.zeros((Vb, Nb), bool)
-    O[:V, :N], Q[:V, :N], M[:V, :N] = obs.object_points, obs.image_points, obs.mask
-    # finite filler: copies of each view's first point, and of view 0 for the padded views
-    O[:V, N:], Q[:V, N:] = O[:V, :1], Q[:V, :1]
-    O[V:], Q[V:] = O[0, 0], Q[0, 0]
-    return Observations(jnp.asarray(O), jnp.asarray(Q), jnp.asarray(M))
-
-
-_log_jit = jax.jit(so3.log)
-
-
-def _result(model, image_size, names, res, r, tie, use, rejected, iters, elapsed, config):
+    extras: dict = {"time_s": time.perf_counter() - t_start}
+    if views.dropped_views:
+        extras["dropped_views"] = [{"view": v, "reason": why} for v, why in views.dropped_views]
     # covariance from the (weighted) normal matrix of the last solve: for a robust loss this is
     # the usual IRLS approximation
-    n_views = len(names)
     return build_calibration(
         model,
-        image_size,
+        (w_img, h_img),
         names,
         np.asarray(res.theta),
         np.asarray(_log_jit(res.R))[:n_views],
         np.asarray(res.t),
         r,
-        use,
+        use[:n_views, :n_max],
         np.asarray(tie),
         np.asarray(res.reduced),
         lm.STATUS_NAMES.get(int(res.status), "failed"),
-        iters,
+        total_iters,
         rejected=rejected,
         config=config,
-        extras={"time_s": elapsed},
+        extras=extras,
         warn_singular=True,
     )
+
+
+_log_jit = jax.jit(so3.log)

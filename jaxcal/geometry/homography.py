@@ -9,6 +9,8 @@ Hartley & Zisserman, *Multiple View Geometry*, 2nd ed., algorithm 4.2 (normalise
 
 from __future__ import annotations
 
+import math
+
 import jax.numpy as jnp
 import numpy as np
 from jax import Array
@@ -17,7 +19,12 @@ from jax.typing import ArrayLike
 from jaxcal._errors import InputError
 from jaxcal._small_linalg import null_vector, solve3
 
-__all__ = ["find_homography", "apply_homography", "validate_homography_input"]
+__all__ = [
+    "find_homography",
+    "find_homographies_host",
+    "apply_homography",
+    "validate_homography_input",
+]
 
 # Ratio of the smallest to the largest singular value of the centred points below which a point
 # set is treated as collinear.
@@ -128,3 +135,41 @@ def validate_homography_input(
             raise InputError(
                 f"{name}: expected points in general position, received collinear points"
             )
+
+
+def _hartley_host(p: np.ndarray) -> np.ndarray:
+    """Hartley similarities (V, 3, 3) taking each of the (V, N, 2) point sets to centroid 0 and
+    mean distance √2."""
+    c = p.mean(axis=1)
+    d = np.linalg.norm(p - c[:, None], axis=2).mean(axis=1)
+    s = np.where(d > 0, math.sqrt(2.0) / np.where(d > 0, d, 1.0), 1.0)
+    T = np.zeros((p.shape[0], 3, 3))
+    T[:, 0, 0] = T[:, 1, 1] = s
+    T[:, 0, 2], T[:, 1, 2] = -s * c[:, 0], -s * c[:, 1]
+    T[:, 2, 2] = 1.0
+    return T
+
+
+def find_homographies_host(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """:func:`find_homography` of a stack of point sets, in NumPy on the host (never traced):
+    ``src``, ``dst`` (V, N, 2) → ``H`` (V, 3, 3), ``H[2, 2] = 1``, every point used.
+
+    The same normalised DLT, for screening the data before anything is compiled (the parallel
+    board planes test of :mod:`jaxcal.calib.problem`).
+    """
+    Ts, Td = _hartley_host(src), _hartley_host(dst)
+    x = src[..., 0] * Ts[:, 0, 0, None] + Ts[:, 0, 2, None]
+    y = src[..., 1] * Ts[:, 1, 1, None] + Ts[:, 1, 2, None]
+    u = dst[..., 0] * Td[:, 0, 0, None] + Td[:, 0, 2, None]
+    v = dst[..., 1] * Td[:, 1, 1, None] + Td[:, 1, 2, None]
+    z, o = np.zeros_like(x), np.ones_like(x)
+    A = np.concatenate(
+        [
+            np.stack([z, z, z, -x, -y, -o, v * x, v * y, v], -1),
+            np.stack([x, y, o, z, z, z, -u * x, -u * y, -u], -1),
+        ],
+        axis=1,
+    )
+    _, _, vt = np.linalg.svd(A, full_matrices=False)
+    H = np.linalg.solve(Td, vt[:, -1].reshape(-1, 3, 3) @ Ts)
+    return H / H[:, 2:, 2:]

@@ -1,0 +1,444 @@
+"""Building a calibration problem: validate, screen and pad the views (host-side, NumPy only).
+
+Every fit path (:func:`jaxcal.calib.calibrate`, :func:`jaxcal.batch.calibrate_batch`,
+:func:`jaxcal.stability.calibrate_stable`, the hand-eye corner path) takes its data through
+:func:`screen_views`, so bad data never reaches a traced program and is reported the same way:
+
+- ``empty``: no views, or no view with any point;
+- ``non_finite``: a NaN or inf coordinate anywhere;
+- ``degenerate``: board points off the plane z = 0, fewer than :data:`MIN_VIEWS` usable views,
+  or every board plane parallel to the first one (Zhang's degenerate configuration: views of
+  parallel planes give homographies whose first two columns span the same plane, whatever K is;
+  Zhang 2000, "A flexible new technique for camera calibration", IEEE TPAMI 22(11), §3.3).
+
+A view with fewer than :data:`MIN_POINTS` points, or with collinear board or image points, is a
+bad view: ``on_bad_view="raise"`` names it in an :class:`InputError`, ``"drop"`` leaves it out
+and records it in ``dropped_views``. Fit-ready views are padded to a size bucket (:func:`bucket`,
+:func:`coarse_size`) with finite filler of weight 0, so problems of similar sizes share one
+compiled program.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from jaxcal._errors import InputError
+from jaxcal.geometry.homography import COLLINEAR_RTOL, find_homographies_host
+
+MIN_POINTS = 4
+MIN_VIEWS = 3
+PLANE_RTOL = 1e-9  # |z| of board points relative to their extent
+PARALLEL_PLANES_DEG = 3.0  # board normals all within this angle of the first: degenerate
+ON_BAD_VIEW = ("raise", "drop")
+VIEW_BUCKET = 8  # coarse padding of single calibrations: views to a multiple of this
+POINT_BUCKET = 32  # and points per view to a multiple of this
+
+
+@dataclasses.dataclass(frozen=True)
+class ScreenedViews:
+    """The views of one camera after screening.
+
+    Attributes:
+      name: the problem's name ('' for a single calibration; a batch item's name otherwise).
+      status: ``None`` when the views are fit-ready, else ``empty``/``non_finite``/``degenerate``.
+      message: why the problem was screened out ('' otherwise).
+      image_size: (width, height), pixels.
+      view_names: names of the views kept.
+      object_points, image_points: the kept views, (N_i, 3) board units and (N_i, 2) pixels.
+      dropped_views: (view name, reason) of the bad views left out.
+    """
+
+    name: str
+    status: str | None
+    message: str
+    image_size: tuple[int, int]
+    view_names: tuple[str, ...]
+    object_points: tuple[np.ndarray, ...]
+    image_points: tuple[np.ndarray, ...]
+    dropped_views: tuple[tuple[str, str], ...] = ()
+
+    @property
+    def n_views(self) -> int:
+        return len(self.view_names)
+
+    @property
+    def n_points_max(self) -> int:
+        return max((o.shape[0] for o in self.object_points), default=0)
+
+    def raise_if_bad(self, on_bad_view: str = "raise") -> ScreenedViews:
+        """``self`` if fit-ready (and, for ``"raise"``, without dropped views), else an
+        :class:`InputError` naming the first bad view or the reason."""
+        if on_bad_view not in ON_BAD_VIEW:
+            raise InputError(f"on_bad_view: expected one of {ON_BAD_VIEW}, got {on_bad_view!r}")
+        if on_bad_view == "raise" and self.dropped_views:
+            view, reason = self.dropped_views[0]
+            raise InputError(_named(self.name, f"{view}: {reason}"))
+        if self.status is not None:
+            raise InputError(_named(self.name, self.message))
+        return self
+
+
+def _named(name: str, message: str) -> str:
+    return f"{name}: {message}" if name else message
+
+
+def _as_array(where: str, what: str, a: Any, width: int) -> np.ndarray:
+    try:
+        x = np.asarray(a, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise InputError(_named(where, f"{what} is not a numeric array ({exc})")) from None
+    if x.size == 0:
+        return np.zeros((0, width))
+    if x.ndim == 2 and width == 3 and x.shape[1] == 2:  # board points given without z
+        x = np.concatenate([x, np.zeros((x.shape[0], 1))], axis=1)
+    if x.ndim != 2 or x.shape[1] != width:
+        raise InputError(_named(where, f"{what}: expected shape (N, {width}), got {x.shape}"))
+    return x
+
+
+def image_size_of(where: str, size: Any) -> tuple[int, int]:
+    """``(width, height)`` as two positive ints.
+
+    Raises:
+      InputError: anything else, prefixed with ``where``.
+    """
+    try:
+        w, h = (float(size[0]), float(size[1]))
+        if len(size) != 2:
+            raise ValueError
+    except (TypeError, ValueError, IndexError):
+        raise InputError(
+            _named(where, f"image_size: expected (width, height), got {size!r}")
+        ) from None
+    if not (
+        math.isfinite(w) and math.isfinite(h) and w > 0 and h > 0 and w == int(w) and h == int(h)
+    ):
+        raise InputError(
+            _named(where, f"image_size: expected two positive integers, got {size!r}")
+        )
+    return int(w), int(h)
+
+
+def normalise_views(
+    problem: Any, name: str = ""
+) -> tuple[list[np.ndarray], list[np.ndarray], tuple[int, int], list[str]]:
+    """``(object_points, image_points, image_size[, view_names])`` or a ``CornerSet`` → lists of
+    float64 arrays (N_i, 3) and (N_i, 2), the image size and the view names.
+
+    Raises:
+      InputError: naming the problem and view, for a malformed problem (not a tuple of 3 or 4,
+        counts that do not match, arrays of the wrong shape, a bad image size).
+    """
+    if (
+        hasattr(problem, "object_points")
+        and hasattr(problem, "image_points")
+        and hasattr(problem, "image_size")
+    ):
+        objs, imgs, size = problem.object_points, problem.image_points, problem.image_size
+        names = getattr(problem, "names", None)
+    elif isinstance(problem, (tuple, list)) and len(problem) in (3, 4):
+        objs, imgs, size = problem[0], problem[1], problem[2]
+        names = problem[3] if len(problem) == 4 else None
+    else:
+        raise InputError(
+            _named(name, "expected (object_points, image_points, image_size[, view_names]) or "
+                   f"a CornerSet, got {type(problem).__name__}")
+        )
+    objs, imgs = list(objs), list(imgs)
+    if len(objs) != len(imgs):
+        raise InputError(
+            _named(name, f"{len(objs)} views of board points but {len(imgs)} views of image "
+                   "points")
+        )
+    names = [f"view {i}" for i in range(len(objs))] if names is None else [str(n) for n in names]
+    if len(names) != len(objs):
+        raise InputError(_named(name, f"{len(names)} view names for {len(objs)} views"))
+    o_list, q_list = [], []
+    for vn, o, q in zip(names, objs, imgs, strict=True):
+        o = _as_array(name, f"object_points of {vn}", o, 3)
+        q = _as_array(name, f"image_points of {vn}", q, 2)
+        if o.shape[0] != q.shape[0]:
+            raise InputError(
+                _named(name, f"{vn}: {o.shape[0]} board points but {q.shape[0]} image points")
+            )
+        o_list.append(o)
+        q_list.append(q)
+    return o_list, q_list, image_size_of(name, size), names
+
+
+def _collinear_views(views: Sequence[np.ndarray]) -> np.ndarray:
+    """Whether each (N_v, 2) point set (N_v ≥ 1) is collinear, ``σ_min < COLLINEAR_RTOL·σ_max``
+    for the singular values of the centred points, in one pass over all points: the
+    eigenvalues of each 2×2 scatter matrix in closed form (``λ_min = det/λ_max``)."""
+    counts = np.array([v.shape[0] for v in views])
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    p = np.concatenate(views, axis=0)
+    mean = np.add.reduceat(p, starts, axis=0) / counts[:, None]
+    c = p - np.repeat(mean, counts, axis=0)
+    a = np.add.reduceat(c[:, 0] * c[:, 0], starts)
+    b = np.add.reduceat(c[:, 0] * c[:, 1], starts)
+    d = np.add.reduceat(c[:, 1] * c[:, 1], starts)
+    half_tr = 0.5 * (a + d)
+    det = a * d - b * b
+    lam_max = half_tr + np.sqrt(np.maximum(half_tr * half_tr - det, 0.0))
+    lam_min = np.maximum(det, 0.0) / np.where(lam_max > 0, lam_max, 1.0)
+    return (lam_max == 0.0) | (lam_min < COLLINEAR_RTOL**2 * lam_max)
+
+
+def _start_matrix(image_size: tuple[int, int]) -> np.ndarray:
+    """The camera matrix the parallel-planes test assumes: f = max(w, h), centred."""
+    w, h = image_size
+    f0 = max(w, h)
+    return np.array([[f0, 0, (w - 1) / 2], [0, f0, (h - 1) / 2], [0, 0, 1.0]])
+
+
+def _board_normals(K: np.ndarray, Hs: np.ndarray) -> np.ndarray:
+    """Unit board normals (V, 3) in the camera frame from homographies (V, 3, 3) and camera
+    matrices K (V or 1, 3, 3): the cross product of the first two columns of K⁻¹H."""
+    M = np.linalg.solve(K, Hs)
+    n = np.cross(M[:, :, 0], M[:, :, 1])
+    return n / np.linalg.norm(n, axis=1, keepdims=True)
+
+
+def planes_parallel(
+    objs: Sequence[np.ndarray], imgs: Sequence[np.ndarray], image_size: tuple[int, int]
+) -> bool:
+    """Every board normal (from the homography, with f = max(w, h)) within
+    :data:`PARALLEL_PLANES_DEG` of the first view's."""
+    K = _start_matrix(image_size)
+    cos_max = math.cos(math.radians(PARALLEL_PLANES_DEG))
+
+    def normals(idx):
+        """Board normals of views ``idx``: stacked where their point counts agree."""
+        sizes = {objs[i].shape[0] for i in idx}
+        if len(sizes) == 1:
+            Hs = find_homographies_host(np.stack([objs[i][:, :2] for i in idx]),
+                                        np.stack([imgs[i] for i in idx]))
+        else:
+            Hs = np.concatenate(
+                [find_homographies_host(objs[i][None, :, :2], imgs[i][None]) for i in idx]
+            )
+        return _board_normals(K[None], Hs)
+
+    if len(objs) < 2:
+        return True
+    # the second view is nearly always off the first one's orientation: test it alone first
+    n = normals([0, 1])
+    if abs(n[1] @ n[0]) <= cos_max:
+        return False
+    if len(objs) > 2:
+        rest = normals(list(range(2, len(objs))))
+        if np.any(np.abs(rest @ n[0]) <= cos_max):
+            return False
+    return True
+
+
+def _parallel(views: ScreenedViews) -> ScreenedViews:
+    return dataclasses.replace(
+        views,
+        status="degenerate",
+        message=f"all {views.n_views} board planes are parallel (normals within "
+        f"{PARALLEL_PLANES_DEG}°): Zhang's method needs views of the board at different "
+        "orientations",
+    )
+
+
+def _bad_views(objs, imgs, names) -> tuple[list[int], list[tuple[str, str]], str | None]:
+    """(kept view indices, dropped (name, reason), the name of a view off the plane z = 0)."""
+    keep, dropped = [], []
+    enough = [i for i, o in enumerate(objs) if o.shape[0] >= MIN_POINTS]
+    if enough:
+        # every usable view's checks in one pass over its points
+        o_all = np.concatenate([objs[i] for i in enough])
+        starts = np.concatenate([[0], np.cumsum([objs[i].shape[0] for i in enough])[:-1]])
+        z_max = np.maximum.reduceat(np.abs(o_all[:, 2]), starts)
+        xy_max = np.maximum.reduceat(np.max(np.abs(o_all[:, :2]), axis=1), starts)
+        off_plane = z_max > PLANE_RTOL * np.maximum(1.0, xy_max)
+        flat_board = _collinear_views([objs[i][:, :2] for i in enough])
+        flat_image = _collinear_views([imgs[i] for i in enough])
+    usable = {i: k for k, i in enumerate(enough)}
+    for i, vn in enumerate(names):
+        if i not in usable:
+            dropped.append((vn, f"needs at least {MIN_POINTS} points, got {objs[i].shape[0]}"))
+            continue
+        k = usable[i]
+        if off_plane[k]:
+            return keep, dropped, vn
+        if flat_board[k] or flat_image[k]:
+            dropped.append((vn, f"{'board' if flat_board[k] else 'image'} points are collinear"))
+            continue
+        keep.append(i)
+    return keep, dropped, None
+
+
+def screen_views(problem: Any, name: str = "", check_planes: bool = True) -> ScreenedViews:
+    """Normalise (:func:`normalise_views`) and screen one camera's views (module docstring).
+
+    ``check_planes=False`` leaves out the parallel-planes test (:func:`screen_many` runs it for
+    many problems at once). Malformed input raises; bad data gives a status (see
+    :meth:`ScreenedViews.raise_if_bad`).
+    """
+    objs, imgs, size, names = normalise_views(problem, name)
+
+    def out(status, message, keep=(), dropped=()):
+        keep = list(keep)
+        return ScreenedViews(
+            name,
+            status,
+            message,
+            size,
+            tuple(names[i] for i in keep),
+            tuple(objs[i] for i in keep),
+            tuple(imgs[i] for i in keep),
+            tuple(dropped),
+        )
+
+    if not objs or all(o.shape[0] == 0 for o in objs):
+        return out("empty", "no views with points")
+    if not (np.isfinite(np.concatenate(objs)).all() and np.isfinite(np.concatenate(imgs)).all()):
+        finite = [
+            bool(np.all(np.isfinite(o)) and np.all(np.isfinite(q)))
+            for o, q in zip(objs, imgs, strict=True)
+        ]
+        v = finite.index(False)
+        o, q = objs[v], imgs[v]
+        bad = np.flatnonzero(~(np.all(np.isfinite(o), 1) & np.all(np.isfinite(q), 1)))
+        return out("non_finite",
+                   f"{names[v]}: NaN or inf coordinates at point(s) {bad[:10].tolist()}")
+    keep, dropped, off_plane = _bad_views(objs, imgs, names)
+    if off_plane is not None:
+        return out("degenerate", f"{off_plane}: board points must lie on the plane z = 0",
+                   keep, dropped)
+    if len(keep) < MIN_VIEWS:
+        return out(
+            "degenerate",
+            f"calibration needs at least {MIN_VIEWS} usable views ({MIN_POINTS}+ points in "
+            f"general position), got {len(keep)}",
+            keep,
+            dropped,
+        )
+    views = out(None, "", keep, dropped)
+    if check_planes and planes_parallel(views.object_points, views.image_points, size):
+        return _parallel(views)
+    return views
+
+
+def _first_pair_may_be_parallel(items: Sequence[ScreenedViews]) -> np.ndarray:
+    """Per problem, whether its first two board normals are within the parallel threshold (so
+    that :func:`planes_parallel` must look at the others): all problems whose two views have
+    the same point count in one batched homography computation."""
+    out = np.ones(len(items), bool)
+    cos_max = math.cos(math.radians(PARALLEL_PLANES_DEG))
+    groups: dict[int, list[int]] = {}
+    for k, it in enumerate(items):
+        n0, n1 = it.object_points[0].shape[0], it.object_points[1].shape[0]
+        if n0 == n1:
+            groups.setdefault(n0, []).append(k)
+    for ks in groups.values():
+        src = np.stack([items[k].object_points[v][:, :2] for k in ks for v in (0, 1)])
+        dst = np.stack([items[k].image_points[v] for k in ks for v in (0, 1)])
+        K = np.repeat(np.stack([_start_matrix(items[k].image_size) for k in ks]), 2, axis=0)
+        n = _board_normals(K, find_homographies_host(src, dst)).reshape(len(ks), 2, 3)
+        out[ks] = ~(np.abs(np.sum(n[:, 0] * n[:, 1], axis=1)) <= cos_max)
+    return out
+
+
+def screen_many(problems: Sequence[Any], names: Sequence[str]) -> list[ScreenedViews]:
+    """:func:`screen_views` of every problem, the common case of the parallel-planes test (the
+    first two views already differ) batched over the problems."""
+    screened = [screen_views(p, n, check_planes=False) for p, n in zip(problems, names,
+                                                                       strict=True)]
+    ok = [k for k, p in enumerate(screened) if p.status is None]
+    maybe = _first_pair_may_be_parallel([screened[k] for k in ok])
+    for k in np.asarray(ok, dtype=np.int64)[maybe]:
+        it = screened[k]
+        if planes_parallel(it.object_points, it.image_points, it.image_size):
+            screened[k] = _parallel(it)
+    return screened
+
+
+# ----------------------------------------------------------------------------- padding
+
+
+def bucket(n: int) -> int:
+    """Round ``n`` up to the grid 1…16, then eight sizes per octave (16, 18, …, 32, 36, …, 64,
+    72, …): padding costs at most 12.5 % and batches whose sizes differ a little share one
+    shape."""
+    if n <= 16:
+        return max(int(n), 1)
+    e = 2 ** (math.floor(math.log2(n)) - 3)
+    return int(math.ceil(n / e) * e)
+
+
+def coarse_size(n_views: int, n_points: int) -> tuple[int, int]:
+    """The padded (V, N) of a single calibration: multiples of :data:`VIEW_BUCKET` and
+    :data:`POINT_BUCKET`, so that calibrations of most sizes share a few compiled programs."""
+    return (-(-n_views // VIEW_BUCKET) * VIEW_BUCKET, -(-n_points // POINT_BUCKET) * POINT_BUCKET)
+
+
+def next_pow2(n: int) -> int:
+    """The smallest power of two ≥ ``n`` (1 for n ≤ 1)."""
+    return 1 << max(int(n) - 1, 0).bit_length()
+
+
+@dataclasses.dataclass(frozen=True)
+class Padded:
+    """Problems stacked to a common shape: o (B, V, N, 3), q (B, V, N, 2), w (B, V, N) point
+    weights (1 real, 0 filler), size (B, 2)."""
+
+    o: np.ndarray
+    q: np.ndarray
+    w: np.ndarray
+    size: np.ndarray
+
+
+def pad_views(items: Sequence[ScreenedViews], V: int, N: int) -> Padded:
+    """Stack fit-ready problems into (B, V, N) arrays; padding copies real data with weight 0.
+
+    Padded points repeat the view's first point and padded views repeat the problem's first
+    view, so every entry is finite and well-conditioned, and weight 0 keeps it out of the fit.
+    """
+    B = len(items)
+    o = np.zeros((B, V, N, 3))
+    q = np.zeros((B, V, N, 2))
+    w = np.zeros((B, V, N))
+    size = np.zeros((B, 2))
+    for b, it in enumerate(items):
+        size[b] = it.image_size
+        for v, (ov, qv) in enumerate(zip(it.object_points, it.image_points, strict=True)):
+            n = ov.shape[0]
+            o[b, v, :n], q[b, v, :n], w[b, v, :n] = ov, qv, 1.0
+            o[b, v, n:], q[b, v, n:] = ov[0], qv[0]
+        nv = it.n_views
+        o[b, nv:], q[b, nv:] = o[b, 0], q[b, 0]
+    return Padded(o, q, w, size)
+
+
+def build_views(
+    object_points: Sequence,
+    image_points: Sequence,
+    image_size: Any,
+    view_names: Sequence[str] | None = None,
+    *,
+    on_bad_view: str = "raise",
+    name: str = "",
+) -> ScreenedViews:
+    """Screened, fit-ready views of one camera, or an :class:`InputError` (the single-camera
+    entry point of the builder; :func:`screen_views` for the status form).
+
+    Args:
+      object_points: V arrays (N_i, 3) (or (N_i, 2), z = 0 implied), board units.
+      image_points: V arrays (N_i, 2), pixels (OpenCV's pixel centres).
+      image_size: (width, height), pixels.
+      view_names: V names used in messages and results (default ``view 0``, ``view 1``, …).
+      on_bad_view: ``"raise"`` (an :class:`InputError` naming the first bad view) or ``"drop"``
+        (bad views are left out and listed in ``dropped_views``).
+      name: prefix of the messages ('' for none).
+    """
+    problem = (object_points, image_points, image_size, view_names)
+    return screen_views(problem, name).raise_if_bad(on_bad_view)
