@@ -47,7 +47,9 @@ import jaxcal  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 BUNDLED = REPO / "data" / "opencv_left_chessboard" / "corners.json"
-SHARED_DATA = Path(os.environ.get("JAXCAL_SHARED_DATA", "/work/shared/data"))
+# The real sets live beside the repository (<repo>/../shared/data, docs/file_formats.md);
+# the environment variable JAXCAL_SHARED_DATA overrides.
+SHARED_DATA = Path(os.environ.get("JAXCAL_SHARED_DATA", REPO.parent / "shared" / "data"))
 SHARED_SETS = ("fisheye_gmsl_mono", "handeye_kuka_1")
 FISHEYE_SETS = ("fisheye_gmsl_mono",)
 
@@ -462,7 +464,7 @@ def main() -> None:
                     help="cProfile steady-state calibrate() on the bundled set")
     ap.add_argument("--data-dir", type=Path, default=SHARED_DATA,
                     help="folder holding the shared real sets (default $JAXCAL_SHARED_DATA or "
-                         "/work/shared/data)")
+                         "../shared/data beside the repository)")
     ap.add_argument("--_cache-child", dest="cache_child", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.cache_child:

@@ -7,7 +7,7 @@ Tables:
    order δ: build (problem → sparse conic data), Clarabel solve, certificate; the peer is the
    same relaxation written in cvxpy and solved by Clarabel through cvxpy (small sizes only).
    ``--large`` adds the 14-variable order-2 case (3060 moments, 120×120 moment matrix: the
-   robot-world size of DESIGN.md §7; about a minute).
+   robot-world AX = ZB size of docs/handeye.md; about a minute).
 2. the hand-eye shapes (quartic even in each unit quaternion, ‖q‖ = 1): 4 variables (AX = XB
    reduced) and 8 variables (AX = ZB reduced), order 2, with and without sign symmetry.
 3. parametric re-solve (jitted coefficient fill into the fixed pattern) against rebuilding

@@ -4,8 +4,11 @@ Rows:
 - warm start (Clarabel QP with PSD cones, residual lifted, our formulation) vs the same convex
   problem modelled in cvxpy (solved by Clarabel through cvxpy) and vs the Schur-complement
   epigraph form (``min τ`` s.t. ``[[I, Ak − c], [(Ak − c)ᵀ, τ]] ⪰ 0``: one (2N+1)² LMI block,
-  the habilitation summary's formulation), 140 residuals, rational-r 3/3, convex constraints
-  (``no_pole``, ``positive``, ``barrel``) on data from the slides' unstable ``L_l``;
+  the formulation of Pajdla, "Global Optimization in Camera and Robot Calibration", habilitation
+  lecture summary, CTU Prague), 140 residuals, rational-r 3/3, convex constraints (``no_pole``,
+  ``positive``, ``barrel``) on data from the unstable ``L_l`` of Heller, Henrion & Pajdla 2014,
+  "Stable radial distortion calibration by polynomial matrix inequalities programming",
+  ACCV/arXiv:1409.5753 (docs/stability.md, "Checked against");
 - the full ``stable`` warm start (bilinear injectivity by sequential convex steps);
 - ``diagnose`` (exact Sturm certificate) on OpenCV's rational fit;
 - the stable pipeline (``jaxcal.stability.pipeline.calibrate_stable``): the seeded synthetic
@@ -45,7 +48,8 @@ from jaxcal.stability import (  # noqa: E402
     warm_start,
 )
 
-SLIDES_L_L = [-0.218, -0.145, -0.048, -0.227, 0.191, -0.244]
+# The unstable rational L_l of Heller, Henrion & Pajdla 2014 (docs/stability.md).
+HHP2014_L_L = [-0.218, -0.145, -0.048, -0.227, 0.191, -0.244]
 CONVEX = ("no_pole", "positive", "barrel")
 
 
@@ -54,7 +58,7 @@ def _data(n_points: int, seed: int = 0):
     r = 1.4 * np.sqrt(rng.uniform(0, 1, n_points))
     phi = rng.uniform(0, 2 * np.pi, n_points)
     p = np.stack([r * np.cos(phi), r * np.sin(phi)], 1)
-    f, g = radial_polynomials("rational-r", SLIDES_L_L)
+    f, g = radial_polynomials("rational-r", HHP2014_L_L)
     u = p * (npoly.polyval(r, f) / npoly.polyval(r, g))[:, None]
     return p, u + 1e-4 * rng.normal(size=u.shape)
 

@@ -1,10 +1,10 @@
 """Reading hand-eye pose files (host-side).
 
-CSV format of ``../shared/data/handeye_kuka_1``: optional ``#`` comment lines, a header, one row
-per pose with columns ``x_m, y_m, z_m, qx, qy, qz, qw`` (metres; Hamilton unit quaternion, scalar
-last) plus optional key columns (``pose_row``, ``image``). Robot files hold ``T_base_gripper``,
-camera files ``T_cam_target``; rows are matched by ``pose_row`` when both files have it, else
-by order.
+CSV format of the KUKA hand-eye data set (``docs/file_formats.md``, "Reference data sets"):
+optional ``#`` comment lines, a header, one row per pose with columns ``x_m, y_m, z_m, qx, qy,
+qz, qw`` (metres; Hamilton unit quaternion, scalar last) plus optional key columns
+(``pose_row``, ``image``). Robot files hold ``T_base_gripper``, camera files ``T_cam_target``;
+rows are matched by ``pose_row`` when both files have it, else by order.
 """
 
 from __future__ import annotations

@@ -17,7 +17,8 @@ them in closed form (``t* = −(CᵀC)⁻¹ Cᵀ G_t m``) leaves the reduced cos
 ``Q = G_rᵀG_r + w²(G_tᵀG_t − G_tᵀC (CᵀC)⁻¹ CᵀG_t)``: a quartic in 4 variables (AX = XB) or 8
 (AX = ZB, ``m = (m(q_X), m(q_Z))``), exact on the unit spheres. The translation weight ``w``
 (1/length unit) balances the two parts; ``w = 1`` with metres is the plain Frobenius cost
-``Σ‖A X − X B‖²_F`` of the seed (summary §4).
+``Σ‖A X − X B‖²_F`` of Heller, Henrion & Pajdla, "Hand-eye and robot-world calibration by
+global polynomial optimization", ICRA 2014.
 
 Everything here is pure ``jnp`` (jits and vmaps); :func:`quadratic_form_to_polynomial` is the
 host-side conversion to the ``{exponent tuple: coefficient}`` dictionaries of

@@ -1,4 +1,4 @@
-"""Corners files: the JSON schema of ``../shared/data/*/corners.json`` (read, validate, write).
+"""Corners files: the JSON schema of the data sets' ``corners.json`` (read, validate, write).
 
 The schema (``docs/file_formats.md``)::
 
@@ -132,6 +132,30 @@ def _skipped_entry(path, entry) -> tuple[str, str]:
     )
 
 
+def _square_size(path, s) -> float:
+    if isinstance(s, bool) or not isinstance(s, (int, float)) or not math.isfinite(s) or s <= 0:
+        raise _fail(path, f"'square_size' must be a positive number, got {s!r}")
+    return float(s)
+
+
+def _view(path, i: int, view) -> tuple[str, np.ndarray, np.ndarray, dict]:
+    """One entry of ``images``: (file name, (N, 3) board points, (N, 2) corners, other keys)."""
+    label = f"images[{i}]"
+    if not isinstance(view, dict):
+        raise _fail(path, f"{label} must be an object, got {type(view).__name__}")
+    for key in _KNOWN_VIEW:
+        if key not in view:
+            raise _fail(path, f"{label}: missing the field {key!r}")
+    if not isinstance(view["file"], str) or not view["file"]:
+        raise _fail(path, f"{label}: 'file' must be a non-empty string, got {view['file']!r}")
+    label = f"images[{i}] ({view['file']})"
+    o = _points(path, label, "object_points", view["object_points"], 3)
+    q = _points(path, label, "image_points", view["image_points"], 2)
+    if o.shape[0] != q.shape[0]:
+        raise _fail(path, f"{label}: {o.shape[0]} object points but {q.shape[0]} image points")
+    return view["file"], o, q, {k: v for k, v in view.items() if k not in _KNOWN_VIEW}
+
+
 def corner_set_from_dict(data: Any, path: str | os.PathLike = "<dict>") -> CornerSet:
     """Validate the parsed JSON of a corners file (``path`` is used in messages only)."""
     if not isinstance(data, dict):
@@ -145,32 +169,17 @@ def corner_set_from_dict(data: Any, path: str | os.PathLike = "<dict>") -> Corne
         pattern_size = _positive_pair(path, "pattern_size", data["pattern_size"], integer=True)
     square_size = None
     if data.get("square_size") is not None:
-        s = data["square_size"]
-        if isinstance(s, bool) or not isinstance(s, (int, float)) or not math.isfinite(s) or s <= 0:
-            raise _fail(path, f"'square_size' must be a positive number, got {s!r}")
-        square_size = float(s)
+        square_size = _square_size(path, data["square_size"])
     images = data["images"]
     if not isinstance(images, list) or not images:
         raise _fail(path, "'images' must be a non-empty list")
     names, objs, imgs, extras = [], [], [], []
     for i, view in enumerate(images):
-        label = f"images[{i}]"
-        if not isinstance(view, dict):
-            raise _fail(path, f"{label} must be an object, got {type(view).__name__}")
-        for key in _KNOWN_VIEW:
-            if key not in view:
-                raise _fail(path, f"{label}: missing the field {key!r}")
-        if not isinstance(view["file"], str) or not view["file"]:
-            raise _fail(path, f"{label}: 'file' must be a non-empty string, got {view['file']!r}")
-        label = f"images[{i}] ({view['file']})"
-        o = _points(path, label, "object_points", view["object_points"], 3)
-        q = _points(path, label, "image_points", view["image_points"], 2)
-        if o.shape[0] != q.shape[0]:
-            raise _fail(path, f"{label}: {o.shape[0]} object points but {q.shape[0]} image points")
-        names.append(view["file"])
+        name, o, q, extra = _view(path, i, view)
+        names.append(name)
         objs.append(o)
         imgs.append(q)
-        extras.append({k: v for k, v in view.items() if k not in _KNOWN_VIEW})
+        extras.append(extra)
     if len(set(names)) != len(names):
         dup = sorted({n for n in names if names.count(n) > 1})
         raise _fail(path, f"image names must be unique, repeated: {dup}")

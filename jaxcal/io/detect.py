@@ -1,6 +1,6 @@
 """Chessboard corner detection with OpenCV (optional extra ``jaxcal[io]``).
 
-The recipe is that of the references in ``../shared/data`` (see its README):
+The recipe is that of OpenCV's references in the real data sets (``docs/file_formats.md``):
 ``cv2.findChessboardCorners(gray, (cols, rows), CALIB_CB_ADAPTIVE_THRESH |
 CALIB_CB_NORMALIZE_IMAGE)``, then ``cv2.cornerSubPix`` with window ``(w, w)``,
 ``w = clip(round(0.4 · min corner spacing in px), 3, 11)``, zero zone ``(-1, -1)`` and criteria

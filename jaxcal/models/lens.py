@@ -243,9 +243,9 @@ def _tilt(tau_x: Array, tau_y: Array, xd: Array, yd: Array) -> Array:
 class RationalRadial(LensModel):
     """Radial model ``L = f/g``, ``f = 1 + Σ aᵢ sⁱ`` (i ≤ n), ``g = 1 + Σ bⱼ sʲ`` (j ≤ m).
 
-    ``s = r`` (``variable="r"``, the seed's form, odd powers allowed) or ``s = r²``
-    (``variable="r2"``, OpenCV's). ``p_d = L(r)·p``. Coefficients ``(a1..an, b1..bm)``. The
-    polynomial model is ``m = 0``.
+    ``s = r`` (``variable="r"``, the form of Heller, Henrion & Pajdla, ACCV 2014, odd powers
+    allowed) or ``s = r²`` (``variable="r2"``, OpenCV's). ``p_d = L(r)·p``. Coefficients
+    ``(a1..an, b1..bm)``. The polynomial model is ``m = 0``.
     """
 
     num_degree: int = 3

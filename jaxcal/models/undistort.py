@@ -12,10 +12,10 @@ would cross a fold-over is refused like one that raises the residual. Without th
 ``p_d`` near a fold converges to the preimage beyond the fold (flagged, but the valid preimage
 on this side existed).
 
-A point is ``converged`` when the residual is below ``tol·max(1, |p_d|)`` *and* the Jacobian of ``D``
-at the solution has a positive determinant, i.e. the solution is on the orientation-preserving
-branch of the lens and not beyond a fold-over. OpenCV's ``undistortPoints`` reports nothing of the
-kind.
+A point is ``converged`` when the residual is below ``tol·max(1, |p_d|)`` *and* the Jacobian of
+``D`` at the solution has a positive determinant, i.e. the solution is on the
+orientation-preserving branch of the lens and not beyond a fold-over. OpenCV's
+``undistortPoints`` reports nothing of the kind.
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """The order-δ moment (Lasserre) relaxation as a sparse conic program for Clarabel.
 
-Moments ``y_α``, ``|α| ≤ 2δ``, ``y_0 = 1``. The relaxation (DESIGN.md §6; Lasserre 2001,
+Moments ``y_α``, ``|α| ≤ 2δ``, ``y_0 = 1``. The relaxation (``docs/polyopt.md``; Lasserre 2001,
 Henrion & Lasserre 2006 for matrix inequalities) is
 
     minimise   L_y(p0)

@@ -1,4 +1,4 @@
-"""Certified-stable radial distortion (DESIGN.md §5; Heller, Henrion, Pajdla, ACCV 2014).
+"""Certified-stable radial distortion (Heller, Henrion, Pajdla, ACCV 2014; ``docs/stability.md``).
 
 - :mod:`~jaxcal.stability.gram`: Markov–Lukács map from Gram matrices (Clarabel svec) to
   polynomials non-negative on an interval.

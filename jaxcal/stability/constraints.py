@@ -9,8 +9,8 @@ and ``'`` the derivative in ``t``:
 |---|---|---|---|
 | ``no_pole`` | g > 0 | g | affine |
 | ``positive`` | L > 0 (given g > 0) | f | affine |
-| ``f_ge_1`` | f ≥ 1 (seed) | f − 1 | affine, forced root at 0 |
-| ``g_ge_1`` | g ≥ 1 (seed) | g − 1 | affine, forced root at 0 |
+| ``f_ge_1`` | f ≥ 1 (Heller 2014) | f − 1 | affine, forced root at 0 |
+| ``g_ge_1`` | g ≥ 1 (Heller 2014) | g − 1 | affine, forced root at 0 |
 | ``f_le_1`` | f ≤ 1 (polynomial barrel) | 1 − f | affine, forced root at 0 |
 | ``barrel`` | L ≤ 1 | g − f | affine, forced root at 0 |
 | ``pincushion`` | L ≥ 1 | f − g | affine, forced root at 0 |
@@ -20,7 +20,8 @@ and ``'`` the derivative in ``t``:
 
 ``g² · d(xL)/dx = f g + p t (f′g − f g′)`` and ``g² dL/dt = f′g − fg′``, so with ``g > 0`` these
 have the signs of the derivatives (for p = 2 and ``t > 0``, ``dL/dx = 2x dL/dt``).
-Aliases: ``seed`` = (f_ge_1, g_ge_1), ``polynomial_barrel`` = (positive, f_le_1),
+Aliases: ``seed`` = (f_ge_1, g_ge_1) (the constraints of Heller, Henrion & Pajdla, ACCV 2014),
+``polynomial_barrel`` = (positive, f_le_1),
 ``stable`` = (no_pole, positive, injective).
 
 Everything here is numpy on the host.

@@ -262,9 +262,9 @@ def diagnose(
         strictly positive).
 
     Returns:
-      A frozen :class:`Diagnosis`; ``stable`` is the verdict. Example: the slides' ``L_l``,
-      ``diagnose("rational-r", [-0.218, -0.145, -0.048, -0.227, 0.191, -0.244], 3.0)``, finds
-      the numerator root at 1.6772 and the pole at 1.6805 and is not stable.
+      A frozen :class:`Diagnosis`; ``stable`` is the verdict. Example: the ``L_l`` of Heller et
+      al. 2014, ``diagnose("rational-r", [-0.218, -0.145, -0.048, -0.227, 0.191, -0.244],
+      3.0)``, finds the numerator root at 1.6772 and the pole at 1.6805 and is not stable.
     """
     family, k = radial_coefficients(model, coeffs, n, m)
     r = _validate_r_max(r_max, family)

@@ -1,7 +1,7 @@
 """Markov–Lukács parameterisation of polynomials non-negative on an interval.
 
 A univariate polynomial ``p`` of degree ``d`` is non-negative on ``[a, b]`` (``a < b``) if and
-only if (Markov–Lukács theorem; Heller, Henrion, Pajdla, ACCV 2014, and DESIGN.md §5)
+only if (Markov–Lukács theorem; Heller, Henrion, Pajdla, ACCV 2014; ``docs/stability.md``)
 
 - ``d = 2n``:   ``p = s + (x - a)(b - x) t``,  ``s = v_nᵀ S v_n``,  ``t = v_{n-1}ᵀ T v_{n-1}``;
 - ``d = 2n+1``: ``p = (x - a) s + (b - x) t``, ``s = v_nᵀ S v_n``,  ``t = v_nᵀ T v_n``;

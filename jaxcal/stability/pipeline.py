@@ -1,6 +1,7 @@
 """Certified-stable calibration: unconstrained fit, diagnosis, warm start, refinement, certificate.
 
-:func:`calibrate_stable` runs the pipeline of DESIGN.md §5 ("final breakdown" of the seed):
+:func:`calibrate_stable` runs the pipeline of ``docs/stability.md`` ("Pipeline"), after the
+calibration procedure of Heller, Henrion & Pajdla, ACCV 2014:
 
 1. :func:`jaxcal.calib.calibrate` without constraints;
 2. :func:`jaxcal.stability.diagnose` on ``[0, r̄]``: ``r̄`` is the undistorted radius of the image
@@ -192,14 +193,15 @@ def calibrate_stable(
 
     Args:
       object_points, image_points, image_size, view_names, fix: as :func:`jaxcal.calib.calibrate`.
-      model: one of :data:`SUPPORTED_MODELS` (default ``rational-r``, the seed's 3/3 form).
+      model: one of :data:`SUPPORTED_MODELS` (default ``rational-r``, the 3/3 form of Heller
+        et al. 2014).
         OpenCV models: the radial part ``k1 k2 k3 (k4 k5 k6)`` is constrained; the tangential
         ``p1 p2`` are free in the refinement and held fixed (as an offset) in the warm start.
       constraints: catalogue names or aliases (:mod:`jaxcal.stability.constraints`). Default
         ``stable`` = no pole, ``L > 0``, injective radial map: what "the undistortion is
         well-defined on the whole image" means, for any lens (barrel or pincushion). Add
         ``barrel`` / ``decreasing`` (or ``pincushion`` / ``increasing``) when the lens type
-        is known; the seed's ``f ≥ 1, g ≥ 1`` is the alias ``seed``.
+        is known; the ``f ≥ 1, g ≥ 1`` of Heller et al. 2014 is the alias ``seed``.
       r_max: certify on ``[0, r_max]`` (radial argument: r, or θ for fisheye) instead of the
         image corners' radius; the result says whether it covers the image.
       fov_deg: certify up to this diagonal field of view instead (``r = tan(fov/2)``; θ for

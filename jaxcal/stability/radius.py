@@ -1,7 +1,7 @@
 """Choosing the certified interval ``[0, r̄]``.
 
 The guarantee of a certificate holds on ``[0, r̄]`` only, so ``r̄`` must cover the whole sensor,
-not only the data (DESIGN.md §5). Three ways to get it:
+not only the data (``docs/stability.md``, "Choosing r̄"). Three ways to get it:
 
 - :func:`radius_from_image`: the image corners → normalised distorted radius ``|K⁻¹ q|`` →
   the radial argument whose image under the monotone (increasing) branch of the model's

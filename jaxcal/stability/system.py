@@ -8,7 +8,7 @@ family's variable) and a constraint ``P(t; k) ≥ 0`` whose coefficients are aff
     ĥ − margin = ML_d(svec S, svec T),  S, T ⪰ 0          (Markov–Lukács on [0, 1])
 
 ``μ`` is the forced-root order at 0 (rows of ``P`` that vanish for every ``k``, e.g. ``f − 1``),
-divided out so that the Gram blocks have interior (DESIGN.md §5); ``s > 0`` normalises the
+divided out so that the Gram blocks have interior (``docs/stability.md``); ``s > 0`` normalises the
 largest coefficient of ``(e, E)`` to 1, so ``margin`` is relative. Rescaling to ``[0, 1]``
 keeps the monomial Gram bases well conditioned. A constraint whose polynomial is the same
 constant for every ``k`` is dropped when that constant exceeds the margin, and makes the

@@ -2,7 +2,7 @@
 
 With the intrinsics and poses fixed, let ``p_i`` be the undistorted normalised points (from the
 poses) and ``û_i`` the observed normalised distorted points (``K⁻¹ q_i``). The radial model
-``û = L(x) p`` with ``L = f/g`` gives the residual (DESIGN.md §5, pipeline step 3)
+``û = L(x) p`` with ``L = f/g`` gives the residual (``docs/stability.md``, "Warm start")
 
     ρ_i = w_i · ( g(x_i) (û_i − o_i) − f(x_i) p_i ) ∈ ℝ²,
 
@@ -507,9 +507,9 @@ def warm_start_covering_image(
     corners: str = "extent",
     **kwargs,
 ) -> CoveringWarmStart:
-    """Warm start whose certified interval covers the image corners (DESIGN.md §5, "Choosing
-    r̄"): fit on ``[0, r̄]``, undistort the corners with the result, and if they need a larger
-    radius set ``r̄ ← grow · r_corners`` and refit, until covered or ``max_rounds``.
+    """Warm start whose certified interval covers the image corners (``docs/stability.md``,
+    "Choosing r̄"): fit on ``[0, r̄]``, undistort the corners with the result, and if they need a
+    larger radius set ``r̄ ← grow · r_corners`` and refit, until covered or ``max_rounds``.
 
     Args:
       model, p, u_hat, constraints, kwargs: as :func:`warm_start`.
