@@ -150,8 +150,8 @@ def test_report_panel(study, tmp_path):
     """The heat-map panel draws through the report writer and shows the summary's numbers."""
     pytest.importorskip("matplotlib")
     from jaxcal.calib import calibrate
-    from jaxcal.diff.panel import uncertainty_panel
     from jaxcal.report import write_report
+    from jaxcal.report.uncertainty import uncertainty_panel
 
     prob = study[0]
     noisy = [q + NOISE_PX * np.random.default_rng(1).normal(size=q.shape)

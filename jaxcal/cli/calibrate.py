@@ -149,9 +149,11 @@ def run_calibration(corner_set, args: argparse.Namespace, out: Path, detected: b
             write_corners(tmp / "corners.json", corner_set)
         report = None
         if not args.no_report:
-            from jaxcal.report import write_report
+            from jaxcal.report import DEFAULT_PANELS, write_report
+            from jaxcal.report.uncertainty import uncertainty_panel
 
-            report = write_report(tmp / "report", cal, corner_set)
+            panels = (*DEFAULT_PANELS, uncertainty_panel)
+            report = write_report(tmp / "report", cal, corner_set, panels=panels)
     return {"calibration": cal, "report": report}
 
 

@@ -9,7 +9,7 @@
   solve polished to its exact KKT point with the active constraints, differentiated there.
 - :mod:`jaxcal.diff.uncertainty`: the parameter covariance propagated through ``project``.
 - :mod:`jaxcal.diff.next_view`: the board pose that most lowers the worst uncertainty.
-- :func:`jaxcal.diff.panel.uncertainty_panel`: the report heat map (not registered on import).
+- :func:`jaxcal.report.uncertainty.uncertainty_panel` (in the report package): its heat map.
 See ``docs/differentiable.md``.
 """
 

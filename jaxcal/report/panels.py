@@ -1,9 +1,10 @@
 """Report panels: each is a function ``ReportData -> Panel | None`` drawing one figure.
 
 A panel function returns a :class:`Panel` (a matplotlib ``Figure`` plus its key numbers) or
-None when it does not apply. :func:`register_panel` adds one to :data:`DEFAULT_PANELS`, the
-list :func:`jaxcal.report.write_report` draws; other modules (projection uncertainty,
-stability) add theirs that way. Figures are made with ``matplotlib.figure.Figure`` directly, so
+None when it does not apply. :func:`jaxcal.report.write_report` draws the panels it is given,
+by default :data:`DEFAULT_PANELS` (this module's residual, coverage and distortion panels); a
+caller adds others by passing them (e.g. :func:`jaxcal.report.uncertainty.uncertainty_panel`).
+Figures are made with ``matplotlib.figure.Figure`` directly, so
 no pyplot state or global backend is touched.
 """
 
@@ -50,14 +51,6 @@ class Panel:
 
 
 PanelFn = Callable[[ReportData], "Panel | None"]
-DEFAULT_PANELS: list[PanelFn] = []
-
-
-def register_panel(fn: PanelFn) -> PanelFn:
-    """Add ``fn`` to :data:`DEFAULT_PANELS` (usable as a decorator)."""
-    if fn not in DEFAULT_PANELS:
-        DEFAULT_PANELS.append(fn)
-    return fn
 
 
 def _figure(width: float, height: float):
@@ -73,7 +66,6 @@ def _colors(n: int):
     return [cmap(i % cmap.N) for i in range(n)]
 
 
-@register_panel
 def residuals_panel(data: ReportData) -> Panel | None:
     """Residual scatter (x/y, px, coloured by view) and per-view RMS bars."""
     cal = data.calibration
@@ -122,7 +114,6 @@ def residuals_panel(data: ReportData) -> Panel | None:
     )
 
 
-@register_panel
 def coverage_panel(data: ReportData) -> Panel:
     """All corners over the image rectangle, with each view's board outline."""
     w, h = data.image_size
@@ -171,7 +162,6 @@ def _index(r: np.ndarray, at: float | None) -> int:
     return r.size if at is None else max(int(np.searchsorted(r, at)) + 1, 2)
 
 
-@register_panel
 def distortion_panel(data: ReportData) -> Panel:
     """``L(r)`` and ``r_d(r) = r·L(r)`` with the data's radius range and the image corners."""
     cal = data.calibration
@@ -261,3 +251,6 @@ def distortion_panel(data: ReportData) -> Panel:
         "undistorted radius of the 4 image corners (missing where the undistortion fails, "
         "listed in red). Beyond the green band the curve is an extrapolation.",
     )
+
+
+DEFAULT_PANELS: tuple[PanelFn, ...] = (residuals_panel, coverage_panel, distortion_panel)

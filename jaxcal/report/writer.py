@@ -13,10 +13,10 @@ import numpy as np
 
 from jaxcal.io._json import dumps, to_json_value
 from jaxcal.report.data import ReportData, make_report_data
+from jaxcal.report.panels import DEFAULT_PANELS, PanelFn
 
 if TYPE_CHECKING:
     from jaxcal.calib.result import Calibration
-    from jaxcal.report.panels import PanelFn
 
 PNG_DPI = 100
 MATPLOTLIB_MISSING = "the report needs matplotlib, which is not installed: pip install jaxcal[plot]"
@@ -55,7 +55,7 @@ def write_report(
     out_dir: str | os.PathLike,
     calibration: Calibration,
     observations_or_corner_set: Any,
-    panels: Sequence[PanelFn] | None = None,
+    panels: Sequence[PanelFn] = DEFAULT_PANELS,
 ) -> ReportResult:
     """Write the calibration report: one PNG per panel, ``index.html`` and ``summary.json``.
 
@@ -63,8 +63,10 @@ def write_report(
       out_dir: folder to write into (created).
       calibration: the result.
       observations_or_corner_set: the data it was fitted to (``Observations`` or ``CornerSet``).
-      panels: panel functions (default :data:`jaxcal.report.panels.DEFAULT_PANELS`: residual
-        scatter and per-view RMS, coverage, distortion curve).
+      panels: the panel functions to draw, in order (default
+        :data:`jaxcal.report.panels.DEFAULT_PANELS`: residual scatter and per-view RMS,
+        coverage, distortion curve; add e.g.
+        :func:`jaxcal.report.uncertainty.uncertainty_panel`).
 
     Returns:
       A :class:`ReportResult`. If matplotlib is not installed nothing is written and
@@ -74,11 +76,9 @@ def write_report(
     out = Path(out_dir)
     if not _have_matplotlib():
         return ReportResult(out, None, (), {}, skipped=MATPLOTLIB_MISSING)
-    from jaxcal.report.panels import DEFAULT_PANELS
-
     data = make_report_data(calibration, observations_or_corner_set)
     out.mkdir(parents=True, exist_ok=True)
-    panel_fns = list(DEFAULT_PANELS if panels is None else panels)
+    panel_fns = list(panels)
     written, numbers, failed, shown = [], {}, [], []
     for fn in panel_fns:
         try:

@@ -1,7 +1,9 @@
-"""Report panel: the projection-uncertainty heat map (for :func:`jaxcal.report.register_panel`).
+"""Report panel: the projection-uncertainty heat map (:mod:`jaxcal.diff.uncertainty`).
 
-Not registered on import: the report owner adds it with
-``jaxcal.report.register_panel(jaxcal.diff.panel.uncertainty_panel)``.
+Not among :data:`jaxcal.report.DEFAULT_PANELS`: importing :mod:`jaxcal.diff` loads its
+hand-eye and stability parts and optimistix, which the rest of the report does not need. A
+caller that wants the panel passes it,
+``write_report(out_dir, cal, data, panels=(*DEFAULT_PANELS, uncertainty_panel))``.
 """
 
 from __future__ import annotations
@@ -14,22 +16,23 @@ from jaxcal.diff.uncertainty import (
     image_corners,
     uncertainty_map,
 )
+from jaxcal.report.data import ReportData
+from jaxcal.report.panels import Panel
 
 MAP_COLUMNS = 64  # heat-map samples across the image width
 
 
-def uncertainty_panel(data):
+def uncertainty_panel(data: ReportData) -> Panel | None:
     """Heat map of the 1σ reprojection uncertainty (px, worst direction, camera frame fixed).
 
     Args:
-      data: a :class:`jaxcal.report.ReportData`.
+      data: the report's :class:`~jaxcal.report.data.ReportData`.
 
     Returns:
-      A :class:`jaxcal.report.Panel`, or None when the calibration has no finite covariance.
+      A :class:`~jaxcal.report.panels.Panel`, or None when the calibration has no finite
+      covariance.
     """
     from matplotlib.figure import Figure
-
-    from jaxcal.report import Panel
 
     cal = data.calibration
     summary = calibration_uncertainty(cal)
@@ -52,13 +55,20 @@ def uncertainty_panel(data):
     ax.set_aspect("equal")
     ax.set_xlabel("u (px)")
     ax.set_ylabel("v (px)")
-    ax.set_title(f"projection uncertainty: centre {summary['centre']:.3g} px, worst "
-                 f"{summary['worst_on_grid']:.3g} px")
+    ax.set_title(
+        f"projection uncertainty: centre {summary['centre']:.3g} px, worst "
+        f"{summary['worst_on_grid']:.3g} px"
+    )
     for (x, y), val in zip(image_corners((w, h)), summary["corners"], strict=True):
         if val is not None:
-            ax.annotate(f"{val:.3g}", (min(max(x, 0), w - 1), min(max(y, 0), h - 1)),
-                        color="w", fontsize=9, ha="left" if x < w / 2 else "right",
-                        va="top" if y < h / 2 else "bottom")
+            ax.annotate(
+                f"{val:.3g}",
+                (min(max(x, 0), w - 1), min(max(y, 0), h - 1)),
+                color="w",
+                fontsize=9,
+                ha="left" if x < w / 2 else "right",
+                va="top" if y < h / 2 else "bottom",
+            )
     return Panel(
         name="uncertainty",
         title="Projection uncertainty",
