@@ -34,8 +34,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxcal._errors import InputError
-from jaxcal.calib import Calibration, calibrate, make_observations, tie_matrix
+from jaxcal.calib import Calibration, calibrate, tie_matrix
 from jaxcal.calib import lm as calib_lm
+from jaxcal.calib.problem import build_views, coarse_size, pad_views
 from jaxcal.calib.result import build_calibration
 from jaxcal.geometry import so3
 from jaxcal.models import LensModel, OpenCV, model_from_name
@@ -138,24 +139,6 @@ def _calibration_from(
     )
 
 
-def _pad(o, q, use, R, t, view_bucket: int = 8, point_bucket: int = 32):
-    """Pad views and points to bucket multiples (zero weight), so that problems of similar
-    sizes share one compiled refinement."""
-    V, N = use.shape
-    Vb = -(-V // view_bucket) * view_bucket
-    Nb = -(-N // point_bucket) * point_bucket
-    O = np.zeros((Vb, Nb, 3))
-    Q = np.zeros((Vb, Nb, 2))
-    W = np.zeros((Vb, Nb))
-    O[:V, :N], Q[:V, :N], W[:V, :N] = o, q, use
-    O[:V, N:], Q[:V, N:] = o[:, :1], q[:, :1]
-    O[V:], Q[V:] = o[0, 0], q[0, 0]
-    Rp = np.tile(np.eye(3), (Vb, 1, 1))
-    tp = np.tile(np.array([0.0, 0.0, 1.0]), (Vb, 1))
-    Rp[:V], tp[:V] = R, t
-    return O, Q, W, Rp, tp
-
-
 def _roots_by_constraint(d: Diagnosis) -> dict[str, list[float]]:
     return {c.name: [float(v) for v in c.roots] for c in d.checks}
 
@@ -256,9 +239,13 @@ def calibrate_stable(
     t_unc = time.perf_counter() - t_start
     config = dataclasses.replace(cal.config, stable=True, constraints=names, r_max=r_max,
                                  fov_deg=fov_deg)
-    obs = make_observations(object_points, image_points, cal.view_names)
+    # the views calibrate() kept, padded once to the bucket size the refinement compiles for
+    views = build_views(object_points, image_points, size, view_names,
+                        on_bad_view=calibrate_kwargs.get("on_bad_view", "raise"))
     use = np.asarray(cal.mask)
-    o, q = np.asarray(obs.object_points), np.asarray(obs.image_points)
+    V, N = use.shape
+    padded = pad_views([views], *coarse_size(V, N))
+    o, q = padded.o[0, :V, :N], padded.q[0, :V, :N]
     R0 = np.asarray(so3.exp(jnp.asarray(cal.rvecs)))
     t0 = np.asarray(cal.tvecs)
     p_cam = np.einsum("vij,vnj->vni", R0, o) + t0[:, None, :]
@@ -299,7 +286,12 @@ def calibrate_stable(
     # while the image corners press against the end of the interval, enlarge it and start
     # again from the unconstrained fit. The certified round with the lowest RMS is kept.
     tie, _ = tie_matrix(model, fix)
-    Op, Qp, Wp, Rp, tp = _pad(o, q, use, R0, t0)
+    Op, Qp = padded.o[0], padded.q[0]
+    Wp = np.zeros(Op.shape[:2])
+    Wp[:V, :N] = use
+    Rp = np.tile(np.eye(3), (Op.shape[0], 1, 1))
+    tp = np.tile(np.array([0.0, 0.0, 1.0]), (Op.shape[0], 1))
+    Rp[:V], tp[:V] = R0, t0
     theta_unc = np.concatenate([np.asarray(cal.camera.intrinsics), coeffs_unc])
     corners = image_corners(size) if user_r is None else None
     r_start = user_r
