@@ -11,6 +11,7 @@ reprojection error through the chain (:mod:`.reprojection`).
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import warnings
 from dataclasses import dataclass, field
 
@@ -209,6 +210,7 @@ class _Solved:
     certified: bool | None
     status: str
     covariance: np.ndarray
+    sigma: tuple[float, float] | None  # the given (σ_rot rad, σ_trans m), None: estimated
 
 
 def _solve(
@@ -217,12 +219,17 @@ def _solve(
     setup,
     method,
     refine_result,
-    translation_weight,
-    sigma,
-    polyopt_options,
-    rotation_loss="l2",
-    decoupled=False,
+    *,
+    translation_weight: float | None = None,
+    rotation_sigma_deg: float | None = None,
+    translation_sigma_mm: float | None = None,
+    rotation_loss: str = "l2",
+    decoupled: bool = False,
+    polyopt_options=None,
 ) -> _Solved:
+    """Solve from robot and camera poses; its keyword-only arguments are the options of both
+    :func:`calibrate` and :func:`calibrate_corners` (the one place they are listed)."""
+    sigma = _sigma(rotation_sigma_deg, translation_sigma_mm)
     if method not in METHODS:
         raise InputError(f"method: expected one of {METHODS}, received {method!r}")
     refine.check_rotation_loss(rotation_loss)  # before the global solve
@@ -288,7 +295,17 @@ def _solve(
             status = "refine_not_converged"
     else:
         cov = _covariance(X, Z, A_p, B_p, sigma)
-    return _Solved(np.asarray(X), np.asarray(Z), A_p, B_p, motion, g, certified, status, cov)
+    return _Solved(np.asarray(X), np.asarray(Z), A_p, B_p, motion, g, certified, status, cov, sigma)
+
+
+def _with_solve_options(fn):
+    """Give ``fn`` (whose ``**options`` go to :func:`_solve`) the signature with those options
+    spelled out, for ``help`` and ``inspect.signature``."""
+    sig = inspect.signature(fn)
+    own = [p for p in sig.parameters.values() if p.kind is not p.VAR_KEYWORD]
+    opts = inspect.signature(_solve).parameters.values()
+    fn.__signature__ = sig.replace(parameters=own + [p for p in opts if p.kind is p.KEYWORD_ONLY])
+    return fn
 
 
 def _covariance(X, Z, A_p, B_p, sigma):
@@ -322,19 +339,14 @@ def _assemble(setup, method, refined, s: _Solved, corner_fit=None) -> HandEyeRes
     )
 
 
+@_with_solve_options
 def calibrate(
     T_base_gripper,
     T_cam_target,
     setup: str = "eye-in-hand",
     method: str = "global",
     refine_result: bool = False,
-    *,
-    translation_weight: float | None = None,
-    rotation_sigma_deg: float | None = None,
-    translation_sigma_mm: float | None = None,
-    rotation_loss: str = "l2",
-    decoupled: bool = False,
-    polyopt_options=None,
+    **options,
 ) -> HandEyeResult:
     """Hand-eye (eye-in-hand) or robot-world (eye-to-hand) calibration.
 
@@ -378,22 +390,11 @@ def calibrate(
       jaxcal.JaxcalWarning: fewer than three independent rotation axes, few informative motion
       pairs, outlier poses, a global solve that was not certified.
     """
-    sigma = _sigma(rotation_sigma_deg, translation_sigma_mm)
-    s = _solve(
-        T_base_gripper,
-        T_cam_target,
-        setup,
-        method,
-        refine_result,
-        translation_weight,
-        sigma,
-        polyopt_options,
-        rotation_loss,
-        decoupled,
-    )
+    s = _solve(T_base_gripper, T_cam_target, setup, method, refine_result, **options)
     return _assemble(setup, method, refine_result, s)
 
 
+@_with_solve_options
 def calibrate_corners(
     T_base_gripper,
     camera,
@@ -401,13 +402,7 @@ def calibrate_corners(
     setup: str = "eye-in-hand",
     method: str = "global",
     refine_result: bool = False,
-    *,
-    translation_weight: float | None = None,
-    rotation_sigma_deg: float | None = None,
-    translation_sigma_mm: float | None = None,
-    rotation_loss: str = "l2",
-    decoupled: bool = False,
-    polyopt_options=None,
+    **options,
 ) -> HandEyeResult:
     """Hand-eye calibration from board corners seen by a calibrated camera.
 
@@ -443,20 +438,8 @@ def calibrate_corners(
             f"T_base_gripper, observations: expected one robot pose per view, received "
             f"{Tb.shape[0] if Tb.ndim == 3 else Tb.shape} poses and {observations.n_views} views"
         )
-    sigma = _sigma(rotation_sigma_deg, translation_sigma_mm)
     cp = corners.estimate_camera_poses(camera, observations)
-    s = _solve(
-        Tb,
-        cp.T_cam_target,
-        setup,
-        method,
-        refine_result,
-        translation_weight,
-        sigma,
-        polyopt_options,
-        rotation_loss,
-        decoupled,
-    )
+    s = _solve(Tb, cp.T_cam_target, setup, method, refine_result, **options)
     obj = np.asarray(observations.object_points)
     img = np.asarray(observations.image_points)
     mask = np.asarray(observations.mask)
@@ -465,7 +448,7 @@ def calibrate_corners(
         rr = reprojection.refine_reprojection(s.X, s.Z, Tb, camera, obj, img, mask, setup)
         converged = rr.converged
         status = s.status if rr.converged else "refine_not_converged"
-        cov = _covariance(rr.X, rr.Z, s.A_p, s.B_p, sigma)
+        cov = _covariance(rr.X, rr.Z, s.A_p, s.B_p, s.sigma)
         s = dataclasses.replace(s, X=rr.X, Z=rr.Z, status=status, covariance=cov)
         rms0, rms, per_view = rr.rms_px_initial, rr.rms_px, rr.per_view_rms_px
     else:

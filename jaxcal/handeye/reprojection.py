@@ -4,9 +4,9 @@ The chain predicts each camera pose from the robot: eye-in-hand
 ``T_cam_target_i = X⁻¹ T_base_gripper_i⁻¹ Z`` (``X = T_gripper_cam``, ``Z = T_base_target``),
 eye-to-hand ``T_cam_target_i = Z⁻¹ T_base_gripper_i X`` (``X = T_gripper_target``,
 ``Z = T_base_cam``). The board corners are projected with :func:`jaxcal.models.project`, and
-Levenberg–Marquardt minimises the pixel residuals over right perturbations of ``X`` and ``Z``
-(12 unknowns; the intrinsics stay fixed). The camera's own pose estimates are not used: this is
-the "chain reprojection error" of ``opencv_handeye_reference.json``.
+Levenberg–Marquardt (``optimistix.LevenbergMarquardt``, as in :mod:`.refine`) minimises the
+pixel residuals over right perturbations of ``X`` and ``Z`` (12 unknowns; the intrinsics stay
+fixed). The camera's own pose estimates are not used: this is the "chain reprojection error".
 """
 
 from __future__ import annotations
@@ -16,8 +16,10 @@ from dataclasses import dataclass
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optimistix as optx
 
 from jaxcal._errors import InputError
+from jaxcal._status import Status, from_optimistix, status_name
 from jaxcal.geometry import se3
 from jaxcal.models import project
 
@@ -59,7 +61,10 @@ def chain_residuals(xi, args):
 
 @dataclass(frozen=True)
 class ReprojectionResult:
-    """Refined ``X``, ``Z``; RMS pixel error before and after; per-view RMS; success flag."""
+    """Refined ``X``, ``Z`` (4×4); RMS pixel error before and after; per-view RMS ``(n,)``;
+    ``converged`` (``status == "converged"``) and ``status``, how the solve stopped (a
+    :class:`jaxcal._status.Status` name, optimistix's result mapped by
+    :func:`jaxcal._status.from_optimistix`)."""
 
     X: np.ndarray
     Z: np.ndarray
@@ -67,63 +72,26 @@ class ReprojectionResult:
     rms_px: float
     per_view_rms_px: np.ndarray
     converged: bool
+    status: str
 
 
+# Levenberg–Marquardt from ξ = 0, at most MAX_STEPS steps; converged when a step changes
+# every component of ξ by less than TOL·(1 + |ξ_k|) and every residual by less than
+# TOL·(1 + |r_j|) (optimistix's Cauchy criterion).
 MAX_STEPS = 100
-FTOL = 1e-14  # converged: an accepted step lowers the cost by less than FTOL·cost
-XTOL = 1e-12  # ... or a step shorter than XTOL·(|ξ| + XTOL)
-
-
-def _levenberg_marquardt(fun, args, n: int):
-    """Minimise ``|fun(ξ, args)|²`` over ``ξ`` (n,) from 0: Marquardt-scaled damping, dense
-    forward-mode Jacobian (n is 12 here). Returns ``(ξ, converged)``; ``converged`` is False
-    when ``MAX_STEPS`` ran out or the damping blew up without a step being accepted."""
-
-    def linearise(x):
-        return fun(x, args), jax.jacfwd(fun)(x, args)
-
-    x0 = jnp.zeros(n)
-    r0, J0 = linearise(x0)
-    init = dict(x=x0, r=r0, J=J0, c=r0 @ r0, lam=jnp.asarray(1e-3), it=0, done=False, ok=False)
-    init = {k: jnp.asarray(v) for k, v in init.items()}
-
-    def body(s):
-        H = s["J"].T @ s["J"]
-        g = s["J"].T @ s["r"]
-        damp = s["lam"] * jnp.diag(jnp.maximum(jnp.diag(H), 1e-300))
-        dx = -jnp.linalg.solve(H + damp, g)
-        xn = s["x"] + dx
-        rn, Jn = linearise(xn)
-        cn = rn @ rn
-        accept = jnp.isfinite(cn) & (cn < s["c"])
-        converged = (
-            (accept & (s["c"] - cn <= FTOL * s["c"]))
-            | (jnp.linalg.norm(dx) <= XTOL * (jnp.linalg.norm(s["x"]) + XTOL))
-            | (s["c"] <= 1e-30)
-        )
-        stalled = (~accept) & (s["lam"] > 1e16)
-        return dict(
-            x=jnp.where(accept, xn, s["x"]),
-            r=jnp.where(accept, rn, s["r"]),
-            J=jnp.where(accept, Jn, s["J"]),
-            c=jnp.where(accept, cn, s["c"]),
-            lam=jnp.where(accept, jnp.maximum(s["lam"] / 3.0, 1e-12), s["lam"] * 4.0),
-            it=s["it"] + 1,
-            done=converged | stalled,
-            ok=converged,
-        )
-
-    out = jax.lax.while_loop(lambda s: (~s["done"]) & (s["it"] < MAX_STEPS), body, init)
-    return out["x"], out["ok"]
+TOL = 1e-10
+_SOLVER = optx.LevenbergMarquardt(rtol=TOL, atol=TOL)
 
 
 @jax.jit
 def _run(X0, Z0, Tb, camera, obj, img, mask, setup):
     args = (X0, Z0, Tb, camera, obj, img, mask, setup)
-    xi, ok = _levenberg_marquardt(chain_residuals, args, 12)
+    sol = optx.least_squares(
+        chain_residuals, _SOLVER, jnp.zeros(12), args=args, max_steps=MAX_STEPS, throw=False
+    )
     r0 = chain_residuals(jnp.zeros(12), args)
-    r = chain_residuals(xi, args)
-    return xi, r0, r, ok
+    r = chain_residuals(sol.value, args)
+    return sol.value, r0, r, from_optimistix(sol.result)
 
 
 def _flag(setup: str) -> jax.Array:
@@ -211,7 +179,7 @@ def refine_reprojection(
       :class:`ReprojectionResult`.
     """
     Tb, obj, img, m = _prepare(T_base_gripper, object_points, image_points, mask)
-    xi, r0, r, ok = _run(
+    xi, r0, r, status = _run(
         jnp.asarray(X0),
         jnp.asarray(Z0),
         jnp.asarray(Tb),
@@ -225,4 +193,5 @@ def refine_reprojection(
     Z = np.asarray(jnp.asarray(Z0) @ se3.exp(xi[6:]))
     rms0, _ = _rms(r0, m, img.shape)
     rms, per_view = _rms(r, m, img.shape)
-    return ReprojectionResult(X, Z, rms0, rms, per_view, bool(ok))
+    converged = int(status) == Status.converged
+    return ReprojectionResult(X, Z, rms0, rms, per_view, converged, status_name(status))
