@@ -276,6 +276,23 @@ def _bad_views(objs, imgs, names) -> tuple[list[int], list[tuple[str, str]], str
     return keep, dropped, None
 
 
+def check_views(
+    objs: Sequence[np.ndarray], imgs: Sequence[np.ndarray], names: Sequence[str]
+) -> None:
+    """Raise an :class:`InputError` naming the first view that is not usable on its own
+    (NaN/inf, fewer than :data:`MIN_POINTS` points, board points off z = 0, collinear board or
+    image points); normalised input as :func:`normalise_views` returns it."""
+    for vn, o, q in zip(names, objs, imgs, strict=True):
+        bad = np.flatnonzero(~(np.all(np.isfinite(o), 1) & np.all(np.isfinite(q), 1)))
+        if bad.size:
+            raise InputError(f"{vn}: NaN or inf coordinates at point(s) {bad[:10].tolist()}")
+    _, dropped, off_plane = _bad_views(objs, imgs, names)
+    if off_plane is not None:
+        raise InputError(f"{off_plane}: board points must lie on the plane z = 0")
+    if dropped:
+        raise InputError(f"{dropped[0][0]}: {dropped[0][1]}")
+
+
 def screen_views(problem: Any, name: str = "", check_planes: bool = True) -> ScreenedViews:
     """Normalise (:func:`normalise_views`) and screen one camera's views (module docstring).
 
