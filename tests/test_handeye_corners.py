@@ -20,7 +20,7 @@ from jaxcal.calib.observations import make_observations
 from jaxcal.cli.handeye import add_handeye_arguments, main_handeye, read_intrinsics
 from jaxcal.handeye import corners, diagnostics, poses
 from jaxcal.handeye.synthetic import _perturb
-from jaxcal.io import CornerSet, write_corners
+from jaxcal.io import CornerSet, read_corners, write_corners
 
 N_VIEWS = 15  # as N_POSES of test_handeye.py: the global and SE(3) kernels are shared
 BOARD = (8, 6)
@@ -283,7 +283,8 @@ def kuka_cli(tmp_path_factory):
 
 def test_kuka_corners_poses_and_chain_rms_match_reference(kuka_cli):
     d, tmp, out, ref, Tb, Tc = kuka_cli
-    rc = corners.read_robot_corners(d / "robot_poses_T_base_gripper.csv", d / "corners.json")
+    Tb_all, robot_columns = handeye.read_pose_csv(d / "robot_poses_T_base_gripper.csv")
+    rc = corners.match_robot_corners(Tb_all, robot_columns, read_corners(d / "corners.json"))
     assert rc.robot_rows == tuple(range(30)) and rc.robot_keys[:2] == ("1", "2")
     cam = read_intrinsics(tmp / "calibration.json")
     cp = corners.estimate_camera_poses(cam, rc.observations)

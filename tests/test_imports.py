@@ -22,6 +22,17 @@ from pathlib import Path
 import jaxcal
 
 HEAVY_FOR_REPORT = ("jaxcal.handeye", "jaxcal.stability", "optimistix")
+# The layers, lowest first: a module imports only from its own layer or lower ones. The
+# package root and its private top-level modules (``jaxcal._*``) are the bottom layer.
+LAYERS = (
+    ("jaxcal",),
+    ("jaxcal.geometry",),
+    ("jaxcal.models",),
+    ("jaxcal.calib",),
+    ("jaxcal.stability", "jaxcal.polyopt", "jaxcal.handeye", "jaxcal.diff", "jaxcal.batch"),
+    ("jaxcal.report", "jaxcal.io"),
+    ("jaxcal.cli", "jaxcal.__main__"),
+)
 
 
 def package_modules() -> dict[str, Path]:
@@ -168,6 +179,30 @@ def test_no_import_cycles_through_deferred_imports():
     graph = {m: e["module"] | e["function"] for m, e in edges.items()}
     cycles = find_cycles(graph)
     assert not cycles, "import cycles: " + "; ".join(" -> ".join(c) for c in cycles)
+
+
+def layer(module: str) -> int:
+    """Index in :data:`LAYERS` of the module's package (``jaxcal`` and ``jaxcal._*``: 0)."""
+    parts = module.split(".")
+    if len(parts) == 1 or (len(parts) == 2 and parts[1].startswith("_") and parts[1] != "__main__"):
+        return 0
+    top = ".".join(parts[:2])
+    for i, names in enumerate(LAYERS):
+        if top in names:
+            return i
+    raise AssertionError(f"{module}: its package {top} is in no layer of LAYERS")
+
+
+def test_no_module_imports_a_higher_layer():
+    """Deferred (in-function) imports count too: they are dependencies all the same."""
+    edges = import_edges(package_modules())
+    up = [
+        f"{m} -> {t}"
+        for m, e in sorted(edges.items())
+        for t in sorted(e["module"] | e["function"])
+        if layer(t) > layer(m)
+    ]
+    assert not up, "imports of a higher layer: " + "; ".join(up)
 
 
 def test_importing_the_report_loads_no_handeye_stability_or_optimistix():

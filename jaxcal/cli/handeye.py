@@ -93,14 +93,9 @@ def add_handeye_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentP
 
 def read_intrinsics(path):
     """The :class:`jaxcal.models.Camera` of a ``calibration.json`` or an OpenCV YAML file."""
-    from jaxcal.io import read_calibration_json, read_opencv_yaml
+    from jaxcal.io import read_calibration
 
-    if str(path).lower().endswith((".yaml", ".yml")):
-        _, camera = read_opencv_yaml(path)
-        if camera is None:
-            raise InputError(f"--intrinsics {path}: no camera_matrix in the file")
-        return camera
-    return read_calibration_json(path)[1]
+    return read_calibration(path).camera
 
 
 def main_handeye(args: argparse.Namespace) -> int:
@@ -110,8 +105,9 @@ def main_handeye(args: argparse.Namespace) -> int:
       jaxcal.InputError: unreadable or inconsistent input files, degenerate motion.
     """
     from jaxcal.handeye.calibrate import calibrate, calibrate_corners
-    from jaxcal.handeye.corners import read_robot_corners
-    from jaxcal.handeye.io import read_robot_camera
+    from jaxcal.handeye.corners import match_robot_corners
+    from jaxcal.handeye.io import read_pose_csv, read_robot_camera
+    from jaxcal.io import read_corners
 
     if args.corners is not None and args.intrinsics is None:
         raise InputError("--corners: expected --intrinsics CALIBRATION.json too")
@@ -132,7 +128,8 @@ def main_handeye(args: argparse.Namespace) -> int:
             inputs = {"robot": str(args.robot), "camera": str(args.camera), "n_poses": len(keys)}
         else:
             camera = read_intrinsics(args.intrinsics)
-            rc = read_robot_corners(args.robot, args.corners)
+            Tb, robot_columns = read_pose_csv(args.robot)
+            rc = match_robot_corners(Tb, robot_columns, read_corners(args.corners))
             keys = list(rc.names)
             result = calibrate_corners(
                 rc.T_base_gripper,

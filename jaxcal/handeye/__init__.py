@@ -32,7 +32,7 @@ from jaxcal.handeye.calibrate import (
     calibrate_corners,
     transform_names,
 )
-from jaxcal.handeye.corners import CameraPoses, estimate_camera_poses, read_robot_corners
+from jaxcal.handeye.corners import CameraPoses, estimate_camera_poses, match_robot_corners
 from jaxcal.handeye.globalopt import GlobalSolution, solve_axxb, solve_axzb
 from jaxcal.handeye.io import read_pose_csv, read_robot_camera
 from jaxcal.handeye.poses import validate_poses
@@ -55,11 +55,11 @@ __all__ = [
     "globalopt",
     "io",
     "make_scene",
+    "match_robot_corners",
     "polynomial",
     "poses",
     "read_pose_csv",
     "read_robot_camera",
-    "read_robot_corners",
     "refine",
     "refine_reprojection",
     "reprojection",

@@ -15,7 +15,9 @@ respect to each pose vanishes, so with the same intrinsics step 3 returns that c
 per-view poses.
 
 ``match_views`` pairs the views of a corners file with the rows of a robot CSV (see its
-docstring); ``read_robot_corners`` does both reads and the matching.
+docstring); ``match_robot_corners`` applies it to the read files (a robot CSV from
+:func:`jaxcal.handeye.io.read_pose_csv`, a :class:`jaxcal.io.CornerSet`; the reading is the
+caller's, so this module stays below :mod:`jaxcal.io`).
 """
 
 from __future__ import annotations
@@ -40,8 +42,8 @@ from jaxcal.models import Camera, unproject
 __all__ = [
     "CameraPoses",
     "estimate_camera_poses",
+    "match_robot_corners",
     "match_views",
-    "read_robot_corners",
     "RobotCorners",
 ]
 
@@ -220,20 +222,23 @@ class RobotCorners:
     n_robot: int
 
 
-def read_robot_corners(robot_csv, corners_json) -> RobotCorners:
-    """Read a robot pose CSV and a corners file and match them (:func:`match_views`).
+def match_robot_corners(T_base_gripper, robot_columns, corner_set) -> RobotCorners:
+    """Match the views of a corners file to the rows of a robot pose CSV (:func:`match_views`).
 
     Board points are taken in the corners file's unit (``square_size``), which must be the
     robot's (metres).
 
-    Raises:
-      jaxcal.InputError: unreadable files, unmatched views (see :func:`match_views`).
-    """
-    from jaxcal.handeye.io import read_pose_csv
-    from jaxcal.io import read_corners
+    Args:
+      T_base_gripper, robot_columns: the robot CSV's ``(n_robot, 4, 4)`` poses and its other
+        columns (``{name: n_robot strings}``), as :func:`jaxcal.handeye.io.read_pose_csv`
+        returns them.
+      corner_set: the corners (:class:`jaxcal.io.CornerSet`, e.g. from
+        :func:`jaxcal.io.read_corners`).
 
-    Tb, extra = read_pose_csv(robot_csv)
-    cs = read_corners(corners_json)
+    Raises:
+      jaxcal.InputError: unmatched views (see :func:`match_views`).
+    """
+    Tb, extra, cs = np.asarray(T_base_gripper, dtype=np.float64), robot_columns, corner_set
     extras = cs.view_extras or [{} for _ in cs.names]
     pose_rows = [e.get("pose_row") for e in extras]
     idx = match_views(cs.names, extra, Tb.shape[0], pose_rows)
