@@ -1,18 +1,11 @@
 """The ``jaxcal`` command (``python -m jaxcal`` too): :func:`main` and the sub-commands' wiring.
 
-One module per command: :mod:`~jaxcal.cli.calibrate` (``calibrate``, ``demo``),
-:mod:`~jaxcal.cli.handeye`, :mod:`~jaxcal.cli.diagnose` (certifies a fitted radial distortion:
-exit status 0 certified, 1 not), :mod:`~jaxcal.cli.batch`, :mod:`~jaxcal.cli.plan_view`; the
-options several of them take are declared once in :mod:`~jaxcal.cli._options`, the exit
-statuses and error handling live in :mod:`~jaxcal.cli._common`.
-
-A user error (bad input, unreadable file) prints one line ``jaxcal: error: ...`` and exits with
-status 2; a calibration that fails to converge to a finite result exits with status 1. In both
-cases nothing is written to ``--out``.
-
-A command's module imports the libraries it runs (jax solvers, hand-eye, stability, the
-report) inside its functions, and its options are declared only when that command is parsed:
-``jaxcal --help`` or ``jaxcal calibrate`` imports none of the other commands' libraries.
+One module per command (:mod:`~jaxcal.cli.calibrate` with ``demo``, ``handeye``, ``diagnose``,
+``batch``, ``plan_view``), the options several take declared once in :mod:`~jaxcal.cli._options`,
+exit statuses and errors in :mod:`~jaxcal.cli._common` (a user error: one line
+``jaxcal: error: ...``, status 2; a failed run: status 1; nothing written to ``--out`` then).
+A command's module imports the libraries it runs inside its functions, and its options are
+declared only when that command is parsed: parsing one command imports no other's library.
 """
 
 from __future__ import annotations

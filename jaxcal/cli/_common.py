@@ -15,9 +15,6 @@ from jaxcal._errors import InputError
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
 
-__all__ = ["EXIT_FAILED", "EXIT_OK", "EXIT_USAGE", "InputError", "RunFailed", "run", "say"]
-
-
 class RunFailed(Exception):
     """The computation ran but did not give a usable result (exit status 1)."""
 
@@ -31,14 +28,11 @@ def run(command: Callable[[Any], int | None], args: Any) -> int:
     """``command(args)`` as an exit status, its errors as one line ``jaxcal: error: ...``."""
     try:
         status = command(args)
-    except InputError as exc:
+    except (InputError, RunFailed) as exc:
         say(f"jaxcal: error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
+        return EXIT_FAILED if isinstance(exc, RunFailed) else EXIT_USAGE
     except OSError as exc:
         where = f" {exc.filename}" if getattr(exc, "filename", None) else ""
         say(f"jaxcal: error:{where} {exc.strerror or exc}", file=sys.stderr)
         return EXIT_USAGE
-    except RunFailed as exc:
-        say(f"jaxcal: error: {exc}", file=sys.stderr)
-        return EXIT_FAILED
     return EXIT_OK if status is None else int(status)
