@@ -1,14 +1,14 @@
 """The package's import structure: no import cycles (among the modules' top-level imports, and
-also counting the imports inside functions), and ``import jaxcal.report`` stays light (no
-hand-eye, stability or optimistix).
+also counting the imports inside functions), no module importing a higher layer (:data:`LAYERS`),
+and ``import jaxcal.report`` stays light (no hand-eye, stability or optimistix).
 
-The imports are read from the source with :mod:`ast` (nothing is imported): ``import jaxcal.a.b``,
-``from jaxcal.a import b`` (``b`` a submodule of ``jaxcal.a``, or a name in it) and relative
-forms. An import counts as module-level when it runs on import of
-the module: outside every function body and outside ``if TYPE_CHECKING:``. ``from jaxcal.a
-import b`` is an edge to ``jaxcal.a.b`` when that is a module, else to ``jaxcal.a``; the
-implicit import of parent packages is not an edge (a package's ``__init__`` importing its own
-submodules, which import each other, is the ordinary layout).
+The imports are read from the source with :mod:`ast` (nothing is imported):
+``import jaxcal.a.b``, ``from jaxcal.a import b`` (``b`` a submodule of ``jaxcal.a``, or a name
+in it) and relative forms. An import is module-level when it runs on import of the module:
+outside every function body and outside ``if TYPE_CHECKING:`` (those count as deferred).
+``from jaxcal.a import b`` is an edge to ``jaxcal.a.b`` when that is a module, else to
+``jaxcal.a``; the implicit import of parent packages is not an edge (a package's ``__init__``
+importing its own submodules, which import each other, is the ordinary layout).
 """
 
 from __future__ import annotations
