@@ -93,3 +93,25 @@ def test_file_without_fit_config_reads_with_the_default(cal, tmp_path):
     with pytest.raises(InputError, match="fit_config"):
         Calibration.from_dict(bad)
     assert dataclasses.replace(back, config=cal.config).config == cal.config
+
+
+def test_plan_view_uses_the_fits_fixes(tmp_path):
+    """`jaxcal calibrate --fix aspect_ratio,k3` then plan-view's loader: the tie matrix is the
+    fit's (fx tied to fy, k3 and skew fixed), not one guessed from zero standard deviations."""
+    from jaxcal.calib import tie_matrix
+    from jaxcal.cli import main
+    from jaxcal.cli.plan_view import load_plan_inputs
+
+    out = tmp_path / "out"
+    corners = SET / "corners.json"
+    assert main(["calibrate", str(corners), "--model", "opencv5", "--fix", "aspect_ratio,k3",
+                 "--no-report", "--out", str(out)]) == 0
+    cal = read_calibration(out / "calibration.json")
+    assert cal.config.fix == FIX
+    inputs = load_plan_inputs(str(out / "calibration.json"), str(corners))
+    expected, aspect = tie_matrix(cal.model, FIX)
+    assert aspect
+    np.testing.assert_array_equal(np.asarray(inputs["tie"]), expected)
+    # the guess from std_dev == 0 would have left fx free of fy
+    guessed = [n for n, s in zip(cal.param_names, cal.std_dev, strict=True) if s == 0.0]
+    assert not np.array_equal(tie_matrix(cal.model, guessed)[0], expected)

@@ -100,19 +100,10 @@ def _camera_matrix(values) -> np.ndarray:
 
 def read_distortion_file(path: str):
     """(model name, n, m, coefficients, K, image size) of a calibration.json or OpenCV YAML."""
-    from jaxcal.io import read_calibration_json, read_opencv_yaml
+    from jaxcal.io import read_calibration
 
-    if path.lower().endswith((".yaml", ".yml")):
-        fields, camera = read_opencv_yaml(path)
-        if camera is None:
-            raise InputError(f"{path}: no camera_matrix")
-        try:
-            size = (int(fields["image_width"]), int(fields["image_height"]))
-        except (KeyError, TypeError, ValueError):
-            size = None
-    else:
-        data, camera = read_calibration_json(path)
-        size = tuple(int(v) for v in data["image_size"])
+    cal = read_calibration(path)
+    camera, size = cal.camera, (cal.image_size if min(cal.image_size) > 0 else None)
     model = camera.model
     return (model.name, getattr(model, "num_degree", None), getattr(model, "den_degree", None),
             np.asarray(camera.coeffs), np.asarray(camera.K), size)

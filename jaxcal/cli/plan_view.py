@@ -75,20 +75,21 @@ def load_plan_inputs(calibration_path: str, corners_path: str | None):
 
     from jaxcal.calib import tie_matrix
     from jaxcal.calib.observations import pad_observations
+    from jaxcal.calib.result import residual_dof
     from jaxcal.diff.implicit import make_data, view_residual
     from jaxcal.geometry import so3
-    from jaxcal.io import read_calibration_json, read_corners
+    from jaxcal.io import read_calibration, read_corners
 
-    data, camera = read_calibration_json(calibration_path)
+    cal = read_calibration(calibration_path)
     cpath = Path(corners_path) if corners_path else Path(calibration_path).with_name("corners.json")
     if not cpath.is_file():
         raise InputError(f"--corners: the calibration file lacks the observations; give the "
                          f"corners file it was fitted to (looked for {cpath})")
     cs = read_corners(cpath)
-    for key in ("rvecs", "tvecs"):
-        if not isinstance(data.get(key), dict) or not data[key]:
-            raise InputError(f"calibration file {calibration_path}: missing the per-view {key!r}")
-    names = list(data["rvecs"])
+    if not cal.view_names:
+        raise InputError(f"calibration file {calibration_path}: missing the per-view poses "
+                         "('rvecs', 'tvecs')")
+    names = list(cal.view_names)
     by_name = dict(zip(cs.names, zip(cs.object_points, cs.image_points, strict=True), strict=True))
     missing = [n for n in names if n not in by_name]
     if missing:
@@ -98,35 +99,30 @@ def load_plan_inputs(calibration_path: str, corners_path: str | None):
     imgs = [np.asarray(by_name[n][1]) for n in names]
     obs = pad_observations(objs, imgs)
     mask = np.asarray(obs.mask).copy()
-    for item in data.get("rejected", []):
-        v, i = names.index(item["view"]), int(item["point"])
+    for view, i in cal.rejected:
         if i >= mask.shape[1]:
-            raise InputError(f"calibration file: rejected point {i} of {item['view']} does not "
+            raise InputError(f"calibration file: rejected point {i} of {view} does not "
                              "exist in the corners file")
-        mask[v, i] = False
-    model = camera.model
-    std = data.get("std_dev", {})
-    fixed = [n for n in ("fx", "fy", "cx", "cy", "skew") + model.coeff_names
-             if n in std and float(std[n]) == 0.0]
-    tie, _ = tie_matrix(model, fixed)
-    theta = jnp.concatenate([camera.intrinsics, camera.coeffs])
-    R = so3.exp(jnp.asarray([data["rvecs"][n] for n in names], jnp.float64))
-    t = jnp.asarray([data["tvecs"][n] for n in names], jnp.float64)
+        mask[names.index(view), i] = False
+    model, camera = cal.model, cal.camera
+    tie, _ = tie_matrix(model, cal.config.fix)  # exactly the fit's fixes (fit_config)
+    theta = jnp.asarray(cal.theta)
+    R = so3.exp(jnp.asarray(cal.rvecs))
+    t = jnp.asarray(cal.tvecs)
     cdata = make_data(obs.object_points, obs.image_points, mask.astype(np.float64),
                       n_params=theta.shape[0])
-    if "sigma_px" in data and data["sigma_px"] is not None:
-        sigma2 = float(data["sigma_px"]) ** 2
+    if cal.extras.get("sigma_px") is not None:
+        sigma2 = float(cal.extras["sigma_px"]) ** 2
     else:
         import jax
 
         res = jax.vmap(lambda Rv, tv, o, q, w: view_residual(model)(theta, Rv, tv, o, q, w))(
             R, t, cdata.object_points, cdata.image_points, cdata.weights)
-        dof = 2 * mask.sum() - int(np.any(tie != 0, axis=0).sum()) - 6 * len(names)
+        dof = residual_dof(int(mask.sum()), int(np.any(tie != 0, axis=0).sum()), len(names))
         sigma2 = float(jnp.sum(res**2)) / max(dof, 1)
     board = objs[int(np.argmax([o.shape[0] for o in objs]))]
-    size = tuple(int(v) for v in data["image_size"])
-    return dict(model=model, camera=camera, image_size=size, theta=theta, R=R, t=t, data=cdata,
-                tie=tie, sigma2=sigma2, board=board, names=names)
+    return dict(model=model, camera=camera, image_size=cal.image_size, theta=theta, R=R, t=t,
+                data=cdata, tie=tie, sigma2=sigma2, board=board, names=names)
 
 
 def main_plan_view(args: argparse.Namespace) -> int:

@@ -51,7 +51,8 @@ import numpy as np
 from jax import Array
 
 from jaxcal._errors import InputError
-from jaxcal.calib import Calibration, make_observations, tie_matrix
+from jaxcal.calib import Calibration, tie_matrix
+from jaxcal.calib.problem import build_views, pad_views
 from jaxcal.diff.implicit import view_residual
 from jaxcal.geometry import so3
 from jaxcal.models import LensModel
@@ -493,7 +494,7 @@ def polish_stable(
     object_points: Sequence,
     image_points: Sequence,
     *,
-    fix: Sequence[str] = ("skew",),
+    fix: Sequence[str] | None = None,
     margin: float = DEFAULT_MARGIN,
     active_tol: float = ACTIVE_TOL,
     max_iter: int = NEWTON_ITERS,
@@ -505,7 +506,8 @@ def polish_stable(
       cal: the stable calibration (its ``extras["stability"]`` gives the interval and the
         constraints; its mask the points used).
       object_points, image_points: the per-view lists it was fitted to.
-      fix: the parameters it held fixed (``calibrate_stable``'s ``fix``).
+      fix: the parameters it held fixed; default: those its fit configuration records
+        (``cal.config.fix``).
       margin, active_tol: see :func:`prepare_kkt`.
       max_iter: most Newton steps.
 
@@ -518,16 +520,17 @@ def polish_stable(
     if not info:
         raise InputError("cal: expected a calibrate_stable result (extras['stability'] missing)")
     model = cal.model
-    obs = make_observations(object_points, image_points, cal.view_names)
     use = np.asarray(cal.mask)
-    data = KKTData(jnp.asarray(obs.object_points, float), jnp.asarray(obs.image_points, float),
-                   jnp.asarray(use, float))
-    if data.weights.shape != data.image_points.shape[:2]:
+    views = build_views(object_points, image_points, cal.image_size, cal.view_names,
+                        on_bad_view="drop")
+    if (views.n_views, views.n_points_max) != use.shape:
         raise InputError(f"object_points/image_points: expected the calibration's "
-                         f"{use.shape} views × points, got {data.image_points.shape[:2]}")
+                         f"{use.shape} views × points, got {(views.n_views, views.n_points_max)}")
+    padded = pad_views([views], *use.shape)
+    data = KKTData(jnp.asarray(padded.o[0]), jnp.asarray(padded.q[0]), jnp.asarray(use, float))
     theta = np.concatenate([np.asarray(cal.camera.intrinsics), np.asarray(cal.camera.coeffs)])
     R = np.asarray(so3.exp(jnp.asarray(cal.rvecs)))
-    tie, _ = tie_matrix(model, fix)
+    tie, _ = tie_matrix(model, cal.config.fix if fix is None else fix)
     x_max = float(info["r_max"])
     prob, active = prepare_kkt(model, theta, R, np.asarray(cal.tvecs), tie, x_max,
                                info["constraints"], margin=margin, active_tol=active_tol)
