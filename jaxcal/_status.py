@@ -15,7 +15,9 @@ Which solver reports what:
 - the augmented-Lagrangian refinement (``jaxcal.stability.refine``): ``converged``,
   ``max_outer``, ``non_finite``;
 - the conic solver Clarabel (``jaxcal._conic``, through :func:`from_clarabel`): ``optimal``,
-  ``optimal_inaccurate``, ``infeasible``, ``unbounded``, ``numerical_trouble``.
+  ``optimal_inaccurate``, ``infeasible``, ``unbounded``, ``numerical_trouble``;
+- the screening of the data before a fit (``jaxcal.calib.problem``): ``empty``,
+  ``non_finite``, ``degenerate``.
 
 Imports nothing from jaxcal (and JAX, optimistix only inside the functions that need them), so
 every layer of the package can use it.
@@ -61,6 +63,8 @@ class Status(enum.IntEnum):
     down, an iteration or time cap of the conic solver)."""
     diverged = 11
     """A nonlinear iteration diverged."""
+    empty = 12
+    """Screening found no data to fit (no views, or no view with any point)."""
 
 
 def status_name(code: Any) -> str:

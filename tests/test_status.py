@@ -33,7 +33,6 @@ def test_names_and_codes():
     assert {"max_outer"} | CONIC <= {s.name for s in Status}
     assert status_name(np.int64(2)) == "non_finite"
     assert status_name(jnp.asarray(Status.max_outer, jnp.int32)) == "max_outer"
-    assert lm.STATUS_NAMES == {int(s): s.name for s in Status}
     with pytest.raises(ValueError):
         status_name(len(Status))
 

@@ -10,15 +10,18 @@ from typing import Any
 import jax.numpy as jnp
 import numpy as np
 
+from jaxcal._status import Status, status_name
 from jaxcal.batch._engine import State
-from jaxcal.calib import lm
 from jaxcal.calib.config import FitConfig
 from jaxcal.calib.problem import ScreenedViews
 from jaxcal.calib.result import Calibration, build_calibration
 from jaxcal.geometry import so3
 from jaxcal.models import LensModel
 
-STATUSES = ("converged", "max_steps", "stalled", "non_finite", "degenerate", "empty")
+STATUSES = tuple(
+    s.name for s in (Status.converged, Status.max_steps, Status.stalled, Status.non_finite,
+                     Status.degenerate, Status.empty)
+)
 """Item statuses: the solver's (``converged``: a convergence test passed; ``max_steps``: the
 ``max_iter`` cap was reached first; ``stalled``: no step lowered the cost at any damping;
 ``non_finite``: NaN/inf in the data or the iterates) and the host's screening
@@ -136,7 +139,7 @@ def calibration_of(
         use,
         tie,
         st.reduced[k],
-        lm.STATUS_NAMES.get(int(st.status[k]), "failed"),
+        status_name(st.status[k]),
         int(st.iterations[k]),
         config=config,
         extras=extras,
@@ -163,7 +166,7 @@ def assemble(
             continue
         k = row[i]
         code = int(st.status[k])
-        status = lm.STATUS_NAMES.get(code, "non_finite")
+        status = status_name(code)
         cal = None
         message = ""
         if np.all(np.isfinite(st.theta[k])) and np.isfinite(st.cost[k]):

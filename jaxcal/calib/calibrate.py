@@ -10,6 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxcal._errors import InputError
+from jaxcal._status import status_name
 from jaxcal.calib import core, lm
 from jaxcal.calib.config import FitConfig
 from jaxcal.calib.observations import Observations
@@ -228,7 +229,7 @@ def calibrate(
         use[:n_views, :n_max],
         np.asarray(tie),
         np.asarray(res.reduced),
-        lm.STATUS_NAMES.get(int(res.status), "failed"),
+        status_name(res.status),
         total_iters,
         rejected=rejected,
         config=config,

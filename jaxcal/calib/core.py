@@ -45,16 +45,26 @@ def camera_from_theta(model: LensModel, theta: Array) -> Camera:
     return Camera(theta[:5], theta[5:], model)
 
 
+def _pixels(theta: Array, p_d: Array) -> Array:
+    """``K·[p_d, 1]`` for distorted normalised points (N, 2): fx fy cx cy skew = theta[:5]."""
+    fx, fy, cx, cy, s = (theta[i] for i in range(5))
+    return jnp.stack([fx * p_d[:, 0] + s * p_d[:, 1] + cx, fy * p_d[:, 1] + cy], axis=-1)
+
+
+def _sqrt_weights(w: Array) -> Array:
+    """``√w`` where ``w > 0``, else 0, with finite derivatives at ``w = 0`` (no ``0·∞``)."""
+    used = w > 0
+    return jnp.where(used, jnp.sqrt(jnp.where(used, w, 1.0)), 0.0)
+
+
 def make_residual(model: LensModel):
-    """Residual of one view in pixels, ``√w·(projected − observed)``, (2N,), zero where w = 0."""
+    """Residual of one view in pixels, ``√w·(projected − observed)``, (2N,), zero where w = 0
+    (derivatives with respect to a weight of 0 are finite: 0)."""
 
     def res(theta, R, t, d: ViewData):
-        cam = camera_from_theta(model, theta)
         p_cam = d.object_points @ R.T + t[None, :]
-        p_d = model.distort_ray(cam.coeffs, p_cam)
-        fx, fy, cx, cy, s = (theta[i] for i in range(5))
-        q = jnp.stack([fx * p_d[:, 0] + s * p_d[:, 1] + cx, fy * p_d[:, 1] + cy], axis=-1)
-        e = (q - d.image_points) * jnp.sqrt(d.weights)[:, None]
+        p_d = model.distort_ray(theta[5:], p_cam)
+        e = (_pixels(theta, p_d) - d.image_points) * _sqrt_weights(d.weights)[:, None]
         return jnp.where(d.weights[:, None] > 0, e, 0.0).reshape(-1)
 
     return res
@@ -76,10 +86,9 @@ def make_view_jacobian(model: LensModel):
         p_cam = rx + t[None, :]
         p_d, J_p, J_c = model.ray_jacobian(theta[5:], p_cam)
         Jl = jnp.concatenate([J_p, J_c], axis=-1)  # (N, 2, 3 + nc)
-        fx, fy, cx, cy, s = (theta[i] for i in range(5))
-        q = jnp.stack([fx * p_d[:, 0] + s * p_d[:, 1] + cx, fy * p_d[:, 1] + cy], axis=-1)
-        sw = jnp.where(d.weights > 0, jnp.sqrt(d.weights), 0.0)
-        e = (q - d.image_points) * sw[:, None]
+        fx, fy, s = theta[0], theta[1], theta[4]
+        sw = _sqrt_weights(d.weights)
+        e = (_pixels(theta, p_d) - d.image_points) * sw[:, None]
         # ∂q/∂p_d = [[fx, s], [0, fy]]
         Jq = jnp.stack([fx * Jl[:, 0] + s * Jl[:, 1], fy * Jl[:, 1]], axis=1)  # (N, 2, 3 + nc)
         zero, one = jnp.zeros_like(p_d[:, 0]), jnp.ones_like(p_d[:, 0])
@@ -171,8 +180,11 @@ def initialise(model: LensModel, obs_o, obs_q, mask, image_size):
 
 
 def refine(
-    model, theta0, R0, t0, obs_o, obs_q, weights, tie, options: lm.LMOptions, resume=None
+    model, theta0, R0, t0, obs_o, obs_q, weights, tie, options: lm.LMOptions, resume=None,
+    prior=None,
 ):
+    """The structured LM from (theta0, R0, t0); ``prior``: optional ``(mean, weight)`` (P,)
+    adding the residuals ``weight·(θ − mean)`` (pixels) to the cost."""
     view_mask = jnp.any(weights > 0, axis=-1)
     data = ViewData(obs_o, obs_q, weights)
     theta0 = theta0 @ jnp.eye(theta0.shape[0])  # copy
@@ -185,6 +197,7 @@ def refine(
         tie,
         view_mask,
         options,
+        global_res_fn=None if prior is None else (lambda th: prior[1] * (th - prior[0])),
         view_jacobian=make_view_jacobian(model),
         resume=resume,
     )
@@ -206,6 +219,7 @@ def fit_arrays(
     aspect: Array,
     options: lm.LMOptions = lm.LMOptions(),
     theta0: Array | None = None,
+    prior: tuple[Array, Array] | None = None,
 ) -> FitResult:
     """Initialise and refine one calibration (pure, jittable, vmappable).
 
@@ -216,13 +230,14 @@ def fit_arrays(
       tie: (P, P) tie matrix of the shared parameters (see :mod:`jaxcal.calib.lm`).
       aspect: fx/fy imposed when the tie matrix ties fx to fy.
       theta0: optional start for the intrinsics and coefficients (poses are re-initialised).
+      prior: optional ``(mean, weight)`` (P,): prior residuals ``weight·(θ − mean)``, pixels.
     """
     mask = weights > 0
     th_init, R0, t0 = initialise(model, obs_o, obs_q, mask, image_size)
     if theta0 is not None:
         th_init = theta0
     th_init = tie_initial(th_init, tie, aspect)
-    res = refine(model, th_init, R0, t0, obs_o, obs_q, weights, tie, options)
+    res = refine(model, th_init, R0, t0, obs_o, obs_q, weights, tie, options, prior=prior)
     n_views = jnp.sum(jnp.sum(weights > 0, axis=-1) >= 4)
     finite_in = jnp.all(jnp.isfinite(obs_q)) & jnp.all(jnp.isfinite(obs_o))
     status = jnp.where(

@@ -35,7 +35,6 @@ N_POLISH = 2
 GEODESIC_ALPHA = 0.75
 # code → name of every Status (the solver reports converged, max_steps, non_finite or stalled;
 # the calibration adds degenerate); kept for callers that look names up by code
-STATUS_NAMES = {int(s): s.name for s in Status}
 
 ResidualFn = Callable[[Array, Array, Array, Any], Array]
 """``res(theta (P,), R (3,3), t (3,), view_data) -> (M,)`` residuals of one view."""

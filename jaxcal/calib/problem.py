@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from jaxcal._errors import InputError
+from jaxcal._status import Status
 from jaxcal.geometry.homography import COLLINEAR_RTOL, find_homographies_host
 
 MIN_POINTS = 4
@@ -45,7 +46,8 @@ class ScreenedViews:
 
     Attributes:
       name: the problem's name ('' for a single calibration; a batch item's name otherwise).
-      status: ``None`` when the views are fit-ready, else ``empty``/``non_finite``/``degenerate``.
+      status: ``None`` when the views are fit-ready, else the name of a screening
+        :class:`jaxcal._status.Status` (``empty``, ``non_finite`` or ``degenerate``).
       message: why the problem was screened out ('' otherwise).
       image_size: (width, height), pixels.
       view_names: names of the views kept.
@@ -241,7 +243,7 @@ def planes_parallel(
 def _parallel(views: ScreenedViews) -> ScreenedViews:
     return dataclasses.replace(
         views,
-        status="degenerate",
+        status=Status.degenerate.name,
         message=f"all {views.n_views} board planes are parallel (normals within "
         f"{PARALLEL_PLANES_DEG}°): Zhang's method needs views of the board at different "
         "orientations",
@@ -316,7 +318,7 @@ def screen_views(problem: Any, name: str = "", check_planes: bool = True) -> Scr
         )
 
     if not objs or all(o.shape[0] == 0 for o in objs):
-        return out("empty", "no views with points")
+        return out(Status.empty.name, "no views with points")
     if not (np.isfinite(np.concatenate(objs)).all() and np.isfinite(np.concatenate(imgs)).all()):
         finite = [
             bool(np.all(np.isfinite(o)) and np.all(np.isfinite(q)))
@@ -325,15 +327,15 @@ def screen_views(problem: Any, name: str = "", check_planes: bool = True) -> Scr
         v = finite.index(False)
         o, q = objs[v], imgs[v]
         bad = np.flatnonzero(~(np.all(np.isfinite(o), 1) & np.all(np.isfinite(q), 1)))
-        return out("non_finite",
+        return out(Status.non_finite.name,
                    f"{names[v]}: NaN or inf coordinates at point(s) {bad[:10].tolist()}")
     keep, dropped, off_plane = _bad_views(objs, imgs, names)
     if off_plane is not None:
-        return out("degenerate", f"{off_plane}: board points must lie on the plane z = 0",
-                   keep, dropped)
+        return out(Status.degenerate.name,
+                   f"{off_plane}: board points must lie on the plane z = 0", keep, dropped)
     if len(keep) < MIN_VIEWS:
         return out(
-            "degenerate",
+            Status.degenerate.name,
             f"calibration needs at least {MIN_VIEWS} usable views ({MIN_POINTS}+ points in "
             f"general position), got {len(keep)}",
             keep,

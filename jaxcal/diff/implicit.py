@@ -36,8 +36,8 @@ import numpy as np
 from jax import Array
 
 from jaxcal._errors import InputError
-from jaxcal._status import Status
 from jaxcal.calib import core, lm
+from jaxcal.calib.result import residual_dof
 from jaxcal.geometry import so3
 from jaxcal.models import LensModel
 
@@ -101,24 +101,10 @@ class _Base(NamedTuple):
 
 
 def view_residual(model: LensModel):
-    """``res(θ, R, t, o (N,3), q (N,2), w (N,)) -> (2N,)``: ``√w·(projected − observed)``.
-
-    Same values as :func:`jaxcal.calib.core.make_residual`, written so that derivatives with
-    respect to a weight of 0 are finite (0) instead of ``0·∞``.
-    """
-
-    def res(theta, R, t, o, q, w):
-        cam = core.camera_from_theta(model, theta)
-        p_cam = o @ R.T + t[None, :]
-        p_d = model.distort_ray(cam.coeffs, p_cam)
-        fx, fy, cx, cy, s = (theta[i] for i in range(5))
-        proj = jnp.stack([fx * p_d[:, 0] + s * p_d[:, 1] + cx, fy * p_d[:, 1] + cy], axis=-1)
-        used = w > 0
-        sw = jnp.sqrt(jnp.where(used, w, 1.0))
-        e = (proj - q) * sw[:, None]
-        return jnp.where(used[:, None], e, 0.0).reshape(-1)
-
-    return res
+    """``res(θ, R, t, o (N,3), q (N,2), w (N,)) -> (2N,)``: ``√w·(projected − observed)``,
+    :func:`jaxcal.calib.core.make_residual` with the view's arrays as arguments."""
+    res = core.make_residual(model)
+    return lambda theta, R, t, o, q, w: res(theta, R, t, core.ViewData(o, q, w))
 
 
 def _prior_residual(theta, data: CalibData):
@@ -222,27 +208,10 @@ def _local_solution_jvp(model, primals, tangents):
 
 
 def _forward_solve(model, data: CalibData, image_size, tie, aspect, options, theta0):
-    mask = data.weights > 0
-    th0, R0, t0 = core.initialise(model, data.object_points, data.image_points, mask, image_size)
-    if theta0 is not None:
-        th0 = theta0
-    th0 = core.tie_initial(th0, tie, aspect)
-    view_mask = jnp.any(mask, axis=-1)
-    res_fn = core.make_residual(model)
-    has_prior = jnp.any(data.prior_weight != 0)
-
-    def prior(theta):
-        return jnp.where(has_prior, _prior_residual(theta, data), 0.0)
-
-    sol = lm.solve(res_fn, th0, R0, t0, core.ViewData(data.object_points, data.image_points,
-                                                      data.weights),
-                   tie, view_mask, options, global_res_fn=prior)
-    n_views = jnp.sum(jnp.sum(mask, axis=-1) >= 4)
-    finite_in = jnp.all(jnp.isfinite(data.image_points)) & jnp.all(jnp.isfinite(data.object_points))
-    status = jnp.where(~finite_in, Status.non_finite,
-                       jnp.where(n_views < 3, Status.degenerate, sol.status))
-    status = status.astype(sol.status.dtype)
-    return sol.theta, sol.R, sol.t, status, view_mask
+    """The structured fit (:func:`jaxcal.calib.core.fit_arrays`) with the data's prior."""
+    fit = core.fit_arrays(model, data.object_points, data.image_points, data.weights, image_size,
+                          tie, aspect, options, theta0, prior=(data.prior_mean, data.prior_weight))
+    return fit.theta, fit.R, fit.t, fit.status, jnp.any(data.weights > 0, axis=-1)
 
 
 def reduced_information(
@@ -280,8 +249,7 @@ def _sigma2(data: CalibData, tie, ssr):
     free = jnp.any(tie != 0, axis=0)
     n_pts = jnp.sum(data.weights > 0)
     n_views = jnp.sum(jnp.any(data.weights > 0, axis=-1))
-    dof = 2 * n_pts - jnp.sum(free) - 6 * n_views
-    return ssr / jnp.maximum(dof, 1)
+    return ssr / jnp.maximum(residual_dof(n_pts, jnp.sum(free), n_views), 1)
 
 
 def _covariance(model, theta, R, t, data: CalibData, tie, sigma2):
