@@ -1,6 +1,7 @@
-# Two commands on a fresh machine (Python >= 3.11 and pip):
+# Commands on a fresh machine (Python >= 3.11 and pip):
 #   make demo   set up a virtual environment and calibrate the bundled sample images
 #   make test   set up the same environment and run the test suite
+#   make lint   ruff: style, imports, McCabe complexity (limit in pyproject.toml); .ci/run runs it first
 PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
