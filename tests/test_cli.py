@@ -19,7 +19,7 @@ from jaxcal.io import read_opencv_yaml
 SET = BUNDLED_DATA / "opencv_left_chessboard"
 CORNERS = SET / "corners.json"
 REF = json.loads((SET / "opencv_reference.json").read_text())["calibrations"]["pinhole_default"]
-RMS_REL = 1e-3  # the bar: our RMS <= OpenCV's * 1.001 on the same corners
+RMS_REL = 1e-3  # acceptance bar: our RMS <= OpenCV's * 1.001 on the same corners
 F_REL = 2e-3  # fx, fy within 0.2 % of OpenCV's
 C_ABS_PX = 0.5  # cx, cy within 0.5 px
 DETECT_TOL_PX = 1e-3  # detection reproduces the corners file (see test_io_detect)
@@ -92,6 +92,7 @@ def test_images_path_detects_and_writes_corners(tmp_path, monkeypatch, capsys, n
     from _io_helpers import opencv_calibration
 
     import jaxcal.calib
+    import jaxcal.stability.pipeline  # noqa: F401  (binds the real calibrate before it is replaced)
     from jaxcal.io import CornerSet, read_corners
 
     seen = {}
@@ -142,6 +143,7 @@ def test_demo(tmp_path, monkeypatch, capsys, no_cache):
     from _io_helpers import opencv_calibration
 
     import jaxcal.calib
+    import jaxcal.stability.pipeline  # noqa: F401  (binds the real calibrate before it is replaced)
     from jaxcal.io import CornerSet
 
     def fake_calibrate(obj, img, size, model, *, view_names, **kwargs):

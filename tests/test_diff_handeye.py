@@ -17,7 +17,7 @@ from jaxcal.geometry import se3
 from jaxcal.handeye import poses, refine
 from jaxcal.models import make_camera, model_from_name, project
 
-RTOL = 1e-4  # the tolerance, gradient vs central differences
+RTOL = 1e-4  # tolerance: gradient vs central differences
 # entries below this fraction of the largest entry of their column are compared absolutely
 # (the solve's precision, ~1e-11 in the transforms, divided by the step)
 COL_FLOOR = 1e-3

@@ -14,7 +14,7 @@ from jaxcal.calib.observations import pad_observations
 from jaxcal.diff import default_tie, differentiable_calibrate
 from jaxcal.models import make_camera, model_from_name
 
-RTOL = 1e-4  # the tolerance, gradient vs central differences
+RTOL = 1e-4  # tolerance: gradient vs central differences
 # Central differences carry the solve's own precision (~1e-10 in θ) divided by the step:
 # entries below this fraction of the largest entry of their row are compared absolutely.
 ROW_FLOOR = 1e-3

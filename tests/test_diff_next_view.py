@@ -21,7 +21,7 @@ MODEL = model_from_name("opencv4")
 SIZE = (640, 480)
 CAMERA = make_camera(MODEL, intrinsics=[800.0, 790.0, 322.0, 236.0, 0.0],
                      coeffs=[-0.2, 0.08, 0.001, -0.0005])
-N_RANDOM = 20  # the random reachable poses
+N_RANDOM = 20  # random reachable poses to beat
 N_STARTS, N_STEPS = 16, 300  # planner settings (one compilation for the API and the CLI test)
 REACH = nv.Reachable(distance=(0.3, 1.0), tilt_max_deg=50.0)
 INFO_TOL = 1e-8  # planner's predicted worst case vs recomputing S with the view appended

@@ -29,7 +29,7 @@ from jaxcal.stability.pipeline import calibrate_stable
 
 SIZE = (640, 480)
 MODEL = "opencv5"
-RTOL = 1e-4  # the tolerance, gradient vs central differences
+RTOL = 1e-4  # tolerance: gradient vs central differences
 COL_FLOOR = 1e-3  # entries below this fraction of the largest are compared absolutely
 H_DIRECTION = 1e-3  # px, step along a random direction of all corners (truncation ~5e-6)
 H_CORNER = 1e-2  # px, step on one corner

@@ -18,8 +18,8 @@ from jaxcal.diff.implicit import make_data
 from jaxcal.geometry import so3
 from jaxcal.models import make_camera, model_from_name, project, unproject
 
-MC_TOL = 0.10  # the 10 %: predicted vs Monte-Carlo 1σ spread
-N_MC = 200  # refits for the check (sampling error of a std ≈ 1/√(2·200) = 5 %)
+MC_TOL = 0.10  # 10 %: predicted vs Monte-Carlo 1σ spread
+N_MC = 200  # Monte-Carlo refits (sampling error of a std ≈ 1/√(2·200) = 5 %)
 N_MC_CHUNKS = 5  # the board-frame check uses 5 × 200 refits (sampling error ≈ 2 %)
 NOISE_PX = 0.1
 MODEL = model_from_name("opencv4")

@@ -82,5 +82,5 @@ def test_notebook_executes(path, tmp_path, monkeypatch):
         if out.output_type == "error"
     ]
     assert not errors
-    # times are not asserted (shared CI machines); the budget is < 30 s, see -s output
+    # times are not asserted (shared CI machines); the budget is < 30 s, see -s output
     print(f"{path.name}: executed in {elapsed:.1f} s (kernel start-up included)")

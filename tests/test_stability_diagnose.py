@@ -1,5 +1,5 @@
-"""Diagnosis / certificate and the choice of r̄, against the seed's example and OpenCV's
-reference checks of the shared real data sets."""
+"""Diagnosis / certificate and the choice of r̄, against the example of Heller, Henrion & Pajdla
+(2014) and OpenCV's reference checks of the shared real data sets."""
 
 import json
 import math
@@ -22,7 +22,7 @@ from jaxcal.stability import (
 # OpenCV's reference scanned r on a 1e-5 grid (distortion_checks["radius_grid"])
 REF_GRID_TOL = 2e-5
 ROOT_TOL = 1e-9  # exact isolation vs companion eigenvalues on well-conditioned roots
-SLIDES_L_L = [-0.218, -0.145, -0.048, -0.227, 0.191, -0.244]
+HHP2014_L_L = [-0.218, -0.145, -0.048, -0.227, 0.191, -0.244]
 
 
 def _reference(name):
@@ -33,25 +33,25 @@ def _model(dist):
     return {4: "fisheye", 5: "opencv5"}.get(len(dist), "opencv8")
 
 
-def test_slides_example_is_unstable():
-    d = diagnose("rational-r", SLIDES_L_L, 3.0)
+def test_hhp2014_example_is_unstable():
+    d = diagnose("rational-r", HHP2014_L_L, 3.0)
     assert not d.stable
     assert d.roots["f"] == pytest.approx([1.677], abs=1e-3)
     assert d.roots["g"] == pytest.approx([1.680], abs=1e-3)
     assert d.first_pole == pytest.approx(1.680, abs=1e-3)
     # independent: companion eigenvalues of the cubic numerator and denominator
     np.testing.assert_allclose(
-        d.roots["f"], _roots.companion_roots_in([1, *SLIDES_L_L[:3]], 0, 3), atol=ROOT_TOL
+        d.roots["f"], _roots.companion_roots_in([1, *HHP2014_L_L[:3]], 0, 3), atol=ROOT_TOL
     )
     np.testing.assert_allclose(
-        d.roots["g"], _roots.companion_roots_in([1, *SLIDES_L_L[3:]], 0, 3), atol=ROOT_TOL
+        d.roots["g"], _roots.companion_roots_in([1, *HHP2014_L_L[3:]], 0, 3), atol=ROOT_TOL
     )
     assert not d.check("no_pole").satisfied and not d.check("positive").satisfied
     assert d.check("no_pole").min_value < 0
     out = json.loads(json.dumps(d.to_dict()))
     assert out["certified"] is False and out["roots"]["g"] == list(d.roots["g"])
     # on [0, 1.5], before both roots, the same model is certified
-    assert diagnose("rational-r", SLIDES_L_L, 1.5).stable
+    assert diagnose("rational-r", HHP2014_L_L, 1.5).stable
 
 
 def test_opencv_left_rational_agrees_with_reference():

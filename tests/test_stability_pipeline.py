@@ -3,7 +3,8 @@ real image sets and input errors.
 
 References: the constraint polynomials of the catalogue evaluated directly (numpy), the
 Markov–Lukács map rebuilt by polynomial products (``gram_polynomial``), numpy's roots of the
-slides' numerator and denominator, dense evaluation of f, g and the injectivity polynomial.
+numerator and denominator of Heller, Henrion & Pajdla (2014), dense evaluation of f, g and the
+injectivity polynomial.
 """
 
 import argparse
@@ -23,7 +24,7 @@ from jaxcal.stability.gram import gram_polynomial, smat, svec_size
 from jaxcal.stability.pipeline import calibrate_stable
 from jaxcal.stability.refine import constraint_forms, interior_gram
 
-SLIDES_L_L = [-0.218, -0.145, -0.048, -0.227, 0.191, -0.244]
+HHP2014_L_L = [-0.218, -0.145, -0.048, -0.227, 0.191, -0.244]
 FORM_TOL = 1e-12  # quadratic forms vs direct evaluation (relative)
 GRAM_TOL = 1e-7  # Clarabel's equality tolerance on normalised coefficients
 ROOT_TOL = 1e-9  # exact roots vs numpy's
@@ -99,15 +100,15 @@ def _diagnose_parser():
     return p
 
 
-def test_diagnose_finds_the_slides_root_and_pole(capsys):
+def test_diagnose_finds_the_hhp2014_root_and_pole(capsys):
     args = _diagnose_parser().parse_args(
-        ["--model", "rational-r", "--coeffs", *map(str, SLIDES_L_L), "--r-max", "3", "--json"]
+        ["--model", "rational-r", "--coeffs", *map(str, HHP2014_L_L), "--r-max", "3", "--json"]
     )
     assert main_diagnose(args) == 1
     out = json.loads(capsys.readouterr().out)
     assert out["certified"] is False
-    num = [1.0, *SLIDES_L_L[:3]]
-    den = [1.0, *SLIDES_L_L[3:]]
+    num = [1.0, *HHP2014_L_L[:3]]
+    den = [1.0, *HHP2014_L_L[3:]]
 
     def real_in(p):
         r = npoly.polyroots(p)
@@ -120,12 +121,12 @@ def test_diagnose_finds_the_slides_root_and_pole(capsys):
 
 def test_diagnose_text_output_and_restricted_interval(capsys):
     p = _diagnose_parser()
-    args = p.parse_args(["--model", "rational-r", "--coeffs", *map(str, SLIDES_L_L),
+    args = p.parse_args(["--model", "rational-r", "--coeffs", *map(str, HHP2014_L_L),
                          "--r-max", "1.5"])
     assert main_diagnose(args) == 0  # stable before the cancelling pair
     text = capsys.readouterr().out
     assert "certified stable" in text
-    gmin, fmin, qmin = _dense_positive("rational-r", SLIDES_L_L, 1.5)
+    gmin, fmin, qmin = _dense_positive("rational-r", HHP2014_L_L, 1.5)
     assert min(gmin, fmin, qmin) > 0
 
 
@@ -139,7 +140,7 @@ def test_diagnose_reads_opencv_yaml_and_calibration_json(tmp_path, capsys):
     assert 0 < out["r_max"] < 1.5
     K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
     cal = {"model": "rational-r", "model_config": {"num_degree": 3, "den_degree": 3},
-           "image_size": [640, 480], "camera_matrix": K.tolist(), "dist_coeffs": SLIDES_L_L}
+           "image_size": [640, 480], "camera_matrix": K.tolist(), "dist_coeffs": HHP2014_L_L}
     path = tmp_path / "calibration.json"
     path.write_text(json.dumps(cal))
     # corners at |K⁻¹q| = 0.8: reached below the fold-over, so certified on the image
@@ -156,7 +157,7 @@ def test_diagnose_input_errors():
     with pytest.raises(InputError, match="--model"):
         main_diagnose(p.parse_args([]))
     with pytest.raises(InputError, match="interval must be known"):
-        main_diagnose(p.parse_args(["--model", "rational-r", "--coeffs", *map(str, SLIDES_L_L)]))
+        main_diagnose(p.parse_args(["--model", "rational-r", "--coeffs", *map(str, HHP2014_L_L)]))
     with pytest.raises(InputError, match="coeffs"):
         main_diagnose(p.parse_args(["--model", "rational-r", "--coeffs", "0.1", "--r-max", "1"]))
     with pytest.raises(InputError, match="constraints"):

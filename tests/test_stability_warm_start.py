@@ -18,7 +18,7 @@ from jaxcal.stability import (
 RECOVER_TOL = 1e-8  # noise-free recovery of coefficients (well-conditioned designs)
 L_TOL = 1e-8  # noise-free recovery of L on the data range
 CVXPY_REL_TOL = 1e-5  # objective vs cvxpy's model (two interior-point runs, 1e-8 gaps)
-SLIDES_L_L = [-0.218, -0.145, -0.048, -0.227, 0.191, -0.244]
+HHP2014_L_L = [-0.218, -0.145, -0.048, -0.227, 0.191, -0.244]
 
 
 def _points(rng, n, r_max):
@@ -90,11 +90,12 @@ def test_recovers_fisheye_past_90_degrees_and_division():
 
 
 def test_unstable_data_gives_certified_fit():
-    # data from the slides' L_l (pole at 1.680) seen only for r ≤ 1.4, certified on [0, 3]
+    # data from Heller, Henrion & Pajdla's (2014) L_l (pole at 1.680) seen only for r ≤ 1.4,
+    # certified on [0, 3]
     rng = np.random.default_rng(3)
     p = _points(rng, 70, 1.4)
-    u = _distort("rational-r", SLIDES_L_L, p)
-    assert not diagnose("rational-r", SLIDES_L_L, 3.0).stable
+    u = _distort("rational-r", HHP2014_L_L, p)
+    assert not diagnose("rational-r", HHP2014_L_L, 3.0).stable
     ws = warm_start("rational-r", p, u, 3.0)
     assert ws.solved and ws.certified
     d = ws.diagnosis

@@ -118,8 +118,8 @@ def test_property_undistort_inverts_distort_in_the_field_of_view(k1, k2, p1, p2,
     seed=st.integers(0, 2**31 - 1),
 )
 def test_property_rational_r_undistort_inverts_distort(coeffs, seed):
-    """The seed's rational model in r with small coefficients: |L − 1| ≤ 0.2 and monotone r_d
-    on r ≤ 0.8."""
+    """The rational model in r of Heller, Henrion & Pajdla (2014) with small coefficients:
+    |L − 1| ≤ 0.2 and monotone r_d on r ≤ 0.8."""
     cam = make_camera(RationalRadial(3, 3, "r"), K, coeffs)
     rng = np.random.default_rng(seed)
     p = rng.uniform(-0.55, 0.55, (N, 2))
