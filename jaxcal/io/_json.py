@@ -4,9 +4,12 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from jaxcal._errors import InputError
 
 _SCALARS = (str, int, float, bool, type(None))
 
@@ -53,3 +56,22 @@ def to_json_value(x: Any) -> Any:
     if hasattr(x, "__array__"):  # jax arrays
         return to_json_value(np.asarray(x))
     return x
+
+
+def read_json_file(path: Path, where: str) -> Any:
+    """The parsed JSON of the file ``path``; ``where`` (e.g. ``"corners file x.json"``) starts the
+    message of the :class:`jaxcal.InputError` raised when it is missing, a folder, unreadable or
+    not JSON."""
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise InputError(f"{where}: no such file") from None
+    except IsADirectoryError:
+        raise InputError(f"{where}: is a directory, expected a JSON file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"{where}: cannot be read ({exc})") from None
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as exc:
+        msg = f"not valid JSON ({exc.msg} at line {exc.lineno}, column {exc.colno})"
+        raise InputError(f"{where}: {msg}") from None

@@ -12,7 +12,6 @@ evaluated. See ``docs/file_formats.md``.
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import os
 import re
@@ -23,43 +22,26 @@ import numpy as np
 
 from jaxcal._errors import InputError
 from jaxcal.calib.result import Calibration, camera_from_fields
-from jaxcal.io._json import dumps, to_json_value
-from jaxcal.models import MODEL_NAMES, Camera, LensModel, model_from_config, model_from_name
+from jaxcal.io._json import dumps, read_json_file, to_json_value
+from jaxcal.io.detect import import_cv2
+from jaxcal.models import MODEL_NAMES, Camera, LensModel, OpenCV, model_from_config, model_from_name
 
 _ROS_MODEL_NAMES = {"plumb_bob": None, "rational_polynomial": "opencv8", "equidistant": "fisheye"}
-_OPENCV_BY_COUNT = {
-    0: "pinhole",
-    4: "opencv4",
-    5: "opencv5",
-    8: "opencv8",
-    12: "opencv12",
-    14: "opencv14",
-}
+_OPENCV_BY_COUNT = {0: "pinhole"} | {n: f"opencv{n}" for n in OpenCV.SIZES}
 
 
 # ----------------------------------------------------------------------------- JSON
 
 
-def calibration_to_json_text(calibration: Calibration) -> str:
-    """The text of ``calibration.json``."""
-    return dumps(to_json_value(calibration.to_dict())) + "\n"
-
-
 def write_calibration_json(path: str | os.PathLike, calibration: Calibration) -> None:
     """Write ``calibration.to_dict()`` to ``path`` as strict JSON (``docs/file_formats.md``)."""
-    Path(path).write_text(calibration_to_json_text(calibration), encoding="utf-8")
+    text = dumps(to_json_value(calibration.to_dict())) + "\n"
+    Path(path).write_text(text, encoding="utf-8")
 
 
 def _load_json(p: Path) -> dict[str, Any]:
     where = f"calibration file {p}"
-    try:
-        data = json.loads(p.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise InputError(f"{where}: no such file") from None
-    except json.JSONDecodeError as exc:
-        raise InputError(f"{where}: not valid JSON ({exc.msg} at line {exc.lineno})") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"{where}: cannot be read ({exc})") from None
+    data = read_json_file(p, where)
     if not isinstance(data, dict):
         raise InputError(f"{where}: expected a JSON object at the top level")
     return data
@@ -135,10 +117,8 @@ def _matrix(name: str, a: np.ndarray) -> str:
     values = [_num(v) for v in a.ravel()]
     lines = [", ".join(values[i : i + 4]) for i in range(0, len(values), 4)]
     data = ",\n       ".join(lines)
-    return (
-        f"{name}: !!opencv-matrix\n   rows: {rows}\n   cols: {cols}\n   dt: d\n"
-        f"   data: [ {data} ]\n"
-    )
+    header = f"{name}: !!opencv-matrix\n   rows: {rows}\n   cols: {cols}\n   dt: d"
+    return f"{header}\n   data: [ {data} ]"
 
 
 def _string(s: str) -> str:
@@ -147,10 +127,17 @@ def _string(s: str) -> str:
     return f'"{s}"'
 
 
-def opencv_yaml_text(calibration: Calibration) -> str:
-    """The text of ``calibration.yaml`` (``cv2.FileStorage`` YAML)."""
-    cal = calibration
-    model = cal.model
+def write_opencv_yaml(path: str | os.PathLike, calibration: Calibration) -> None:
+    """Write ``calibration`` as an OpenCV ``FileStorage`` YAML file (no OpenCV needed).
+
+    Fields: ``image_width``, ``image_height`` (ints), ``camera_matrix`` (3×3) and
+    ``distortion_coefficients`` (1×n, the model's order: OpenCV's for OpenCV models,
+    ``cv2.fisheye``'s k1..k4 for ``fisheye``; five zeros for ``pinhole``) as ``!!opencv-matrix``
+    with ``dt: d``; ``distortion_model`` (jaxcal model name), ``distortion_names``,
+    ``avg_reprojection_error`` (RMS, px), ``nframes``, ``n_points``, ``status``; and
+    ``num_degree``/``den_degree`` for the rational and polynomial families.
+    """
+    cal, model = calibration, calibration.model
     coeffs = np.asarray(cal.dist_coeffs, dtype=np.float64)
     if model.n_coeffs == 0:  # pinhole: OpenCV's zero 5-vector means "no distortion"
         coeffs = np.zeros(5)
@@ -169,44 +156,23 @@ def opencv_yaml_text(calibration: Calibration) -> str:
         f"distortion_model: {_string(model.name)}",
         f"distortion_names: {_string(' '.join(model.coeff_names))}",
     ]
-    cfg = getattr(model, "num_degree", None)
-    if cfg is not None:
+    if getattr(model, "num_degree", None) is not None:
         out += [f"num_degree: {int(model.num_degree)}", f"den_degree: {int(model.den_degree)}"]
-    out.append(_matrix("camera_matrix", np.asarray(cal.K)).rstrip("\n"))
-    out.append(_matrix("distortion_coefficients", coeffs[None, :]).rstrip("\n"))
     out += [
+        _matrix("camera_matrix", np.asarray(cal.K)),
+        _matrix("distortion_coefficients", coeffs[None, :]),
         f"avg_reprojection_error: {_num(cal.rms_px)}",
         f"nframes: {len(cal.view_names)}",
         f"n_points: {int(cal.n_points)}",
         f"status: {_string(str(cal.status))}",
     ]
-    return "\n".join(out) + "\n"
-
-
-def write_opencv_yaml(path: str | os.PathLike, calibration: Calibration) -> None:
-    """Write ``calibration`` as an OpenCV ``FileStorage`` YAML file (no OpenCV needed).
-
-    Fields: ``image_width``, ``image_height`` (ints), ``camera_matrix`` (3×3) and
-    ``distortion_coefficients`` (1×n, the model's order: OpenCV's for OpenCV models,
-    ``cv2.fisheye``'s k1..k4 for ``fisheye``; five zeros for ``pinhole``) as ``!!opencv-matrix``
-    with ``dt: d``; ``distortion_model`` (jaxcal model name), ``distortion_names``,
-    ``avg_reprojection_error`` (RMS, px), ``nframes``, ``n_points``, ``status``; and
-    ``num_degree``/``den_degree`` for the rational and polynomial families.
-    """
-    Path(path).write_text(opencv_yaml_text(calibration), encoding="utf-8")
+    Path(path).write_text("\n".join(out) + "\n", encoding="utf-8")
 
 
 # ----------------------------------------------------------------------------- YAML reading
 
-_DT = {
-    "u": np.uint8,
-    "c": np.int8,
-    "w": np.uint16,
-    "s": np.int16,
-    "i": np.int32,
-    "f": np.float32,
-    "d": np.float64,
-}
+# the ``dt`` codes of cv::FileStorage (u8, s8, u16, s16, s32, f32, f64)
+_DT = dict(u=np.uint8, c=np.int8, w=np.uint16, s=np.int16, i=np.int32, f=np.float32, d=np.float64)
 _INT_RE = re.compile(r"^[+-]?\d+$")
 _FLOAT_RE = re.compile(r"^[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?$")
 _SPECIAL = {".nan": math.nan, ".inf": math.inf, "-.inf": -math.inf, "+.inf": math.inf}
@@ -225,23 +191,21 @@ def _scalar(token: str) -> Any:
     return t
 
 
-def _flow_list(where: str, text: str) -> list[Any]:
-    inner = text.strip()
-    if not (inner.startswith("[") and inner.endswith("]")):
-        raise InputError(f"{where}: expected a [ ... ] list, got {text[:60]!r}")
-    inner = inner[1:-1].strip()
-    return [_scalar(t) for t in inner.split(",")] if inner else []
-
-
-def _take_flow(where: str, first: str, lines: list[str], i: int) -> tuple[str, int]:
-    """Join a ``[ ... ]`` value that may continue over the following lines."""
-    text = first
+def _value(where: str, text: str, lines: list[str], i: int) -> tuple[Any, int]:
+    """The scalar or ``[ ... ]`` list ``text`` (a list may continue over ``lines[i:]``), and the
+    index of the line after it."""
+    if not text.startswith("["):
+        return _scalar(text), i
     while "]" not in text:
         if i >= len(lines):
             raise InputError(f"{where}: unterminated [ ... ] list")
         text += " " + lines[i].strip()
         i += 1
-    return text, i
+    inner = text.strip()
+    if not inner.endswith("]"):
+        raise InputError(f"{where}: expected a [ ... ] list, got {text[:60]!r}")
+    inner = inner[1:-1].strip()
+    return ([_scalar(t) for t in inner.split(",")] if inner else []), i
 
 
 def _parse_matrix(where: str, fields: dict[str, Any]) -> np.ndarray:
@@ -291,20 +255,12 @@ def parse_opencv_yaml(text: str, where: str = "<text>") -> dict[str, Any]:
                 sub = lines[i].strip()
                 i += 1
                 k, _, v = sub.partition(":")
-                k, v = k.strip(), v.strip()
-                if v.startswith("["):
-                    v, i = _take_flow(loc, v, lines, i)
-                    fields[k] = _flow_list(loc, v)
-                else:
-                    fields[k] = _scalar(v)
+                fields[k.strip()], i = _value(loc, v.strip(), lines, i)
             out[key] = _parse_matrix(f"{loc} ({key})", fields)
-        elif value.startswith("["):
-            value, i = _take_flow(loc, value, lines, i)
-            out[key] = _flow_list(loc, value)
         elif value == "" or value.startswith(("{", "!!")):
             raise InputError(f"{loc}: {key!r}: nested or tagged values are not supported")
         else:
-            out[key] = _scalar(value)
+            out[key], i = _value(loc, value, lines, i)
     return out
 
 
@@ -325,16 +281,10 @@ def _read_with_cv2(cv2, p: Path) -> dict[str, Any]:
                 if m is None:
                     raise InputError(f"OpenCV YAML {p}: {key!r}: nested mappings are not supported")
                 out[key] = np.asarray(m, dtype=np.float64).reshape(m.shape[0], -1)
-            elif node.isInt():
-                out[key] = int(node.real())
-            elif node.isReal():
-                out[key] = float(node.real())
-            elif node.isString():
-                out[key] = node.string()
             elif node.isSeq():
                 out[key] = [_node_scalar(node.at(j)) for j in range(node.size())]
             else:
-                out[key] = None
+                out[key] = _node_scalar(node)
         return out
     finally:
         fs.release()
@@ -373,15 +323,7 @@ def read_opencv_yaml(
     p = Path(path)
     if not p.is_file():
         raise InputError(f"OpenCV YAML {p}: no such file")
-    cv2 = None
-    if use_cv2 is not False:
-        try:
-            import cv2
-        except ImportError:
-            if use_cv2:
-                from jaxcal.io.detect import import_cv2
-
-                import_cv2()
+    cv2 = None if use_cv2 is False else import_cv2(required=bool(use_cv2))
     if cv2 is not None:
         fields = _read_with_cv2(cv2, p)
     else:

@@ -25,7 +25,6 @@ Point ``i`` of ``object_points`` matches point ``i`` of ``image_points``. Files 
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import os
 from collections.abc import Sequence
@@ -35,7 +34,7 @@ from typing import Any
 import numpy as np
 
 from jaxcal._errors import InputError
-from jaxcal.io._json import dumps, to_json_value
+from jaxcal.io._json import dumps, read_json_file, to_json_value
 
 _KNOWN_TOP = ("image_size", "pattern_size", "square_size", "images", "not_detected")
 _KNOWN_VIEW = ("file", "object_points", "image_points")
@@ -92,17 +91,19 @@ def _fail(path: str | os.PathLike, what: str) -> InputError:
     return InputError(f"corners file {os.fspath(path)}: {what}")
 
 
-def _positive_pair(path, key: str, value, integer: bool) -> tuple:
+def _is_positive(v) -> bool:
+    return not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v) and v > 0
+
+
+def _positive_pair(path, key: str, value) -> tuple[int, int]:
     if not isinstance(value, (list, tuple)) or len(value) != 2:
         raise _fail(path, f"{key!r} must be a list of 2 numbers, got {value!r}")
-    out = []
     for v in value:
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+        if not _is_positive(v):
             raise _fail(path, f"{key!r} must hold 2 positive numbers, got {value!r}")
-        if integer and float(v) != int(v):
+        if float(v) != int(v):
             raise _fail(path, f"{key!r} must hold 2 positive integers, got {value!r}")
-        out.append(int(v) if integer else float(v))
-    return tuple(out)
+    return int(value[0]), int(value[1])
 
 
 def _points(path, label: str, key: str, value, width: int) -> np.ndarray:
@@ -132,12 +133,6 @@ def _skipped_entry(path, entry) -> tuple[str, str]:
     )
 
 
-def _square_size(path, s) -> float:
-    if isinstance(s, bool) or not isinstance(s, (int, float)) or not math.isfinite(s) or s <= 0:
-        raise _fail(path, f"'square_size' must be a positive number, got {s!r}")
-    return float(s)
-
-
 def _view(path, i: int, view) -> tuple[str, np.ndarray, np.ndarray, dict]:
     """One entry of ``images``: (file name, (N, 3) board points, (N, 2) corners, other keys)."""
     label = f"images[{i}]"
@@ -163,23 +158,18 @@ def corner_set_from_dict(data: Any, path: str | os.PathLike = "<dict>") -> Corne
     for key in ("image_size", "images"):
         if key not in data:
             raise _fail(path, f"missing the field {key!r}")
-    image_size = _positive_pair(path, "image_size", data["image_size"], integer=True)
-    pattern_size = None
-    if data.get("pattern_size") is not None:
-        pattern_size = _positive_pair(path, "pattern_size", data["pattern_size"], integer=True)
-    square_size = None
-    if data.get("square_size") is not None:
-        square_size = _square_size(path, data["square_size"])
+    image_size = _positive_pair(path, "image_size", data["image_size"])
+    pattern_size, square_size = data.get("pattern_size"), data.get("square_size")
+    if pattern_size is not None:
+        pattern_size = _positive_pair(path, "pattern_size", pattern_size)
+    if square_size is not None:
+        if not _is_positive(square_size):
+            raise _fail(path, f"'square_size' must be a positive number, got {square_size!r}")
+        square_size = float(square_size)
     images = data["images"]
     if not isinstance(images, list) or not images:
         raise _fail(path, "'images' must be a non-empty list")
-    names, objs, imgs, extras = [], [], [], []
-    for i, view in enumerate(images):
-        name, o, q, extra = _view(path, i, view)
-        names.append(name)
-        objs.append(o)
-        imgs.append(q)
-        extras.append(extra)
+    names, objs, imgs, extras = zip(*(_view(path, i, v) for i, v in enumerate(images)), strict=True)
     if len(set(names)) != len(names):
         dup = sorted({n for n in names if names.count(n) > 1})
         raise _fail(path, f"image names must be unique, repeated: {dup}")
@@ -188,13 +178,13 @@ def corner_set_from_dict(data: Any, path: str | os.PathLike = "<dict>") -> Corne
         raise _fail(path, f"'not_detected' must be a list, got {type(skipped_raw).__name__}")
     return CornerSet(
         image_size=image_size,
-        names=tuple(names),
-        object_points=tuple(objs),
-        image_points=tuple(imgs),
+        names=names,
+        object_points=objs,
+        image_points=imgs,
         pattern_size=pattern_size,
         square_size=square_size,
         skipped=tuple(_skipped_entry(path, e) for e in skipped_raw),
-        view_extras=tuple(extras),
+        view_extras=extras,
         extras={k: v for k, v in data.items() if k not in _KNOWN_TOP},
     )
 
@@ -207,21 +197,7 @@ def read_corners(path: str | os.PathLike) -> CornerSet:
         the message names the file and, where it applies, the image.
     """
     p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise _fail(p, "no such file") from None
-    except IsADirectoryError:
-        raise _fail(p, "is a directory, expected a JSON file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise _fail(p, f"cannot be read ({exc})") from None
-    try:
-        data = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise _fail(
-            p, f"not valid JSON ({exc.msg} at line {exc.lineno}, column {exc.colno})"
-        ) from None
-    return corner_set_from_dict(data, p)
+    return corner_set_from_dict(read_json_file(p, f"corners file {p}"), p)
 
 
 def corner_set_to_dict(corner_set: CornerSet) -> dict[str, Any]:

@@ -14,7 +14,6 @@ import glob
 import os
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
@@ -26,11 +25,14 @@ SUBPIX_MIN, SUBPIX_MAX, SUBPIX_SCALE = 3, 11, 0.4
 SUBPIX_MAX_ITER, SUBPIX_EPS = 100, 1e-4
 
 
-def import_cv2():
-    """``cv2``, or an :class:`InputError` telling how to install it."""
+def import_cv2(required: bool = True):
+    """``cv2``; if it is not installed, None or (``required``) an :class:`InputError` telling how
+    to install it."""
     try:
         import cv2
     except ImportError as exc:
+        if not required:
+            return None
         raise InputError(
             "corner detection and OpenCV files need OpenCV, which is not installed "
             f"({exc}); install it with: pip install jaxcal[io]"
@@ -146,7 +148,8 @@ def detect_corners(
         q = corners.reshape(-1, 2).astype(np.float64)
         kept_names.append(name)
         kept_q.append(q)
-        extras.append(_view_extra(q, cols, win))
+        flipped = bool(q[cols - 1, 0] < q[0, 0])
+        extras.append({"subpix_win": win, "row0_points_towards_minus_x": flipped})
     if size is None:
         raise InputError(f"images: none of the {len(files)} images could be read")
     if not kept_names:
@@ -164,10 +167,6 @@ def detect_corners(
         view_extras=tuple(extras),
         extras={"description": _DESCRIPTION},
     )
-
-
-def _view_extra(q: np.ndarray, cols: int, win: int) -> dict[str, Any]:
-    return {"subpix_win": win, "row0_points_towards_minus_x": bool(q[cols - 1, 0] < q[0, 0])}
 
 
 _DESCRIPTION = (

@@ -15,6 +15,7 @@ import numpy as np
 from jax import Array
 
 from jaxcal._errors import InputError
+from jaxcal.models._safe import safe_norm
 from jaxcal.models.lens import Fisheye, LensModel
 from jaxcal.models.undistort import DEFAULT_MAX_ITER, DEFAULT_TOL, UndistortResult, solve_inverse
 
@@ -47,10 +48,6 @@ def intrinsics_to_matrix(intrinsics: Array) -> Array:
     return jnp.stack(
         [jnp.stack([fx, s, cx], -1), jnp.stack([z, fy, cy], -1), jnp.stack([z, z, o], -1)], -2
     )
-
-
-def _is_concrete(x) -> bool:
-    return not isinstance(x, jax.core.Tracer)
 
 
 def make_camera(
@@ -113,7 +110,7 @@ def _check_points(name: str, x: Array, last: int) -> Array:
         raise InputError(f"{name}: expected shape (..., {last}), got {tuple(x.shape)}")
     if not jnp.issubdtype(x.dtype, jnp.floating):
         x = x.astype(jnp.float64)
-    if _is_concrete(x):
+    if not isinstance(x, jax.core.Tracer):
         finite = np.isfinite(np.asarray(x))
         if not finite.all():
             first = tuple(int(i) for i in np.argwhere(~finite)[0])
@@ -194,13 +191,7 @@ def _undistort_flat(camera: Camera, p_d: Array, max_iter: int, tol: float) -> Un
             return _undistort_fisheye_point(coeffs, target, max_iter, tol)
         return solve_inverse(lambda x: model.distort(coeffs, x), target, None, max_iter, tol)
 
-    res = jax.vmap(one)(flat)
-    return UndistortResult(
-        res.p.reshape(shape + (2,)),
-        res.converged.reshape(shape),
-        res.residual.reshape(shape),
-        res.iterations.reshape(shape),
-    )
+    return jax.tree.map(lambda a: a.reshape(shape + a.shape[1:]), jax.vmap(one)(flat))
 
 
 def _fisheye_theta(coeffs: Array, theta_d: Array, max_iter: int, tol: float) -> UndistortResult:
@@ -215,14 +206,12 @@ def _fisheye_theta(coeffs: Array, theta_d: Array, max_iter: int, tol: float) -> 
 
 
 def _undistort_fisheye_point(coeffs: Array, p_d: Array, max_iter: int, tol: float):
-    sq = jnp.sum(p_d * p_d)
-    nz = sq > 0
-    rd = jnp.where(nz, jnp.sqrt(jnp.where(nz, sq, 1.0)), 0.0)
+    rd = safe_norm(p_d)
+    nz = rd > 0
     sol = _fisheye_theta(coeffs, rd, max_iter, tol)
     theta = sol.p[0]
     ok = sol.converged & (theta < 0.5 * jnp.pi)
-    safe_rd = jnp.where(nz, rd, 1.0)
-    scale = jnp.where(nz, jnp.tan(theta) / safe_rd, 1.0)
+    scale = jnp.where(nz, jnp.tan(theta) / jnp.where(nz, rd, 1.0), 1.0)
     return UndistortResult(p_d * scale, ok, sol.residual, sol.iterations)
 
 
@@ -262,9 +251,8 @@ def _unproject_fisheye_flat(
     coeffs: Array, p_d: Array, max_iter: int, tol: float
 ) -> tuple[Array, Array]:
     def one(pd):
-        sq = jnp.sum(pd * pd)
-        nz = sq > 0
-        rd = jnp.where(nz, jnp.sqrt(jnp.where(nz, sq, 1.0)), 0.0)
+        rd = safe_norm(pd)
+        nz = rd > 0
         sol = _fisheye_theta(coeffs, rd, max_iter, tol)
         theta = sol.p[0]
         direction = jnp.where(nz, pd / jnp.where(nz, rd, 1.0), 0.0)

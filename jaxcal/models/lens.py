@@ -111,9 +111,10 @@ class OpenCV(LensModel):
 
     n: int = 5
     family: ClassVar[str] = "opencv"
+    SIZES: ClassVar[tuple[int, ...]] = (4, 5, 8, 12, 14)  # the coefficient counts OpenCV has
 
     def __post_init__(self) -> None:
-        if self.n not in (4, 5, 8, 12, 14):
+        if self.n not in self.SIZES:
             raise ValueError(f"OpenCV model: n must be 4, 5, 8, 12 or 14, got {self.n!r}")
 
     @property
@@ -220,8 +221,9 @@ class OpenCV(LensModel):
         return jnp.stack([xd, yd], axis=-1), J_p, J_c
 
 
-def tilt_matrix(tau_x: Array, tau_y: Array) -> Array:
-    """OpenCV's tilted-sensor projection matrix (``computeTiltProjectionMatrix``), (3, 3)."""
+def _tilt(tau_x: Array, tau_y: Array, xd: Array, yd: Array) -> Array:
+    """``(xd, yd)`` through OpenCV's tilted-sensor projection matrix
+    (``computeTiltProjectionMatrix``, (3, 3)), dehomogenised."""
     cx, sx = jnp.cos(tau_x), jnp.sin(tau_x)
     cy, sy = jnp.cos(tau_y), jnp.sin(tau_y)
     rot_x = jnp.array([[1.0, 0.0, 0.0], [0.0, cx, sx], [0.0, -sx, cx]])
@@ -230,11 +232,7 @@ def tilt_matrix(tau_x: Array, tau_y: Array) -> Array:
     proj_z = jnp.array(
         [[rot[2, 2], 0.0, -rot[0, 2]], [0.0, rot[2, 2], -rot[1, 2]], [0.0, 0.0, 1.0]]
     )
-    return proj_z @ rot
-
-
-def _tilt(tau_x: Array, tau_y: Array, xd: Array, yd: Array) -> Array:
-    m = tilt_matrix(tau_x, tau_y)
+    m = proj_z @ rot
     h = jnp.stack([xd, yd, jnp.ones_like(xd)], axis=-1) @ m.T
     return h[..., :2] / h[..., 2:3]
 
@@ -280,17 +278,17 @@ class RationalRadial(LensModel):
     def denominator(self, coeffs: Array) -> Array:
         return jnp.concatenate([jnp.ones((1,), coeffs.dtype), coeffs[self.num_degree :]])
 
-    def radial_factor(self, coeffs: Array, r: Array) -> Array:
-        s = r if self.variable == "r" else r * r
+    def _ratio(self, coeffs: Array, s: Array) -> Array:
+        """``f(s) / g(s)`` at the radial variable ``s``."""
         f = jnp.polyval(self.numerator(coeffs)[::-1], s)
-        g = jnp.polyval(self.denominator(coeffs)[::-1], s)
-        return f / g
+        return f / jnp.polyval(self.denominator(coeffs)[::-1], s)
+
+    def radial_factor(self, coeffs: Array, r: Array) -> Array:
+        return self._ratio(coeffs, r if self.variable == "r" else r * r)
 
     def distort(self, coeffs: Array, p: Array) -> Array:
         s = safe_norm(p) if self.variable == "r" else jnp.sum(p * p, axis=-1)
-        f = jnp.polyval(self.numerator(coeffs)[::-1], s)
-        g = jnp.polyval(self.denominator(coeffs)[::-1], s)
-        return p * (f / g)[..., None]
+        return p * self._ratio(coeffs, s)[..., None]
 
 
 @dataclasses.dataclass(frozen=True)

@@ -9,15 +9,8 @@ from jaxcal.models.lens import Division, Fisheye, LensModel, OpenCV, Pinhole, Ra
 
 MODEL_NAMES = (
     "pinhole",
-    "opencv4",
-    "opencv5",
-    "opencv8",
-    "opencv12",
-    "opencv14",
-    "rational-r",
-    "rational-r2",
-    "polynomial-r",
-    "polynomial-r2",
+    *(f"opencv{n}" for n in OpenCV.SIZES),
+    *(f"{family}-{variable}" for family in ("rational", "polynomial") for variable in ("r", "r2")),
     "division",
     "fisheye",
 )
