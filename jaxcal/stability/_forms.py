@@ -10,12 +10,13 @@ import dataclasses
 from collections.abc import Sequence
 
 import numpy as np
+from scipy.linalg import block_diag
 
 from jaxcal import _conic
 from jaxcal._errors import InputError
 from jaxcal.stability.constraints import constraint_polynomial, expand
 from jaxcal.stability.families import RadialFamily, variable_polynomials
-from jaxcal.stability.gram import markov_lukacs, smat, svec, svec_size
+from jaxcal.stability.gram import markov_lukacs, psd_cones, svec, svec_size, unstack
 
 FORM_CHECK_TOL = 1e-9  # quadratic form vs catalogue at a random point (relative)
 GRAM_FLOOR = 1e-9  # eigenvalue floor of a start Gram matrix (relative): strictly inside
@@ -63,8 +64,12 @@ class ConstraintForms:
 
     def values(self, k) -> np.ndarray:
         """``c(k) = e + E k + ½ kᵀ H k`` (C,), numpy."""
-        k = np.asarray(k, float)
-        return self.e + self.E @ k + 0.5 * np.einsum("cij,i,j->c", self.H, k, k)
+        return _quadratic(self.e, self.E, self.H, np.asarray(k, float))
+
+
+def _quadratic(e, E, H, k) -> np.ndarray:
+    """``e + E k + ½ kᵀ H k``."""
+    return e + E @ k + 0.5 * np.einsum("cij,i,j->c", H, k, k)
 
 
 def _probe_quadratic(fn, nk: int):
@@ -121,78 +126,49 @@ def constraint_forms(
     nk = family.n_radial
     t_max = x_max**family.power
     k_ref = np.zeros(nk) if k_ref is None else np.asarray(k_ref, float)
-    rng = np.random.default_rng(0)
-    k_test = rng.normal(size=nk) * 0.3
-    blocks, sides, rows, mus, scales = [], [], [], [], []
-    es, Es, Hs, MLs, dropped = [], [], [], [], []
+    k_test = np.random.default_rng(0).normal(size=nk) * 0.3
+    length = 1 + 2 * (family.n + family.m) + 2
+    blocks, dropped = [], []  # blocks: (name, Markov–Lukács map, μ, s, e, E, H)
     for name in names:
-        length = 1 + 2 * (family.n + family.m) + 2
 
-        def P(k, name=name, length=length):
-            F, G = variable_polynomials(family, k)
-            p = constraint_polynomial(name, F, G, family.power)
-            out = np.zeros(length)
-            out[: p.size] = p
-            return out
+        def P(k, name=name):
+            p = constraint_polynomial(name, *variable_polynomials(family, k), family.power)
+            return np.pad(p, (0, length - p.size))
 
         e, E, H = _probe_quadratic(P, nk)
         ref = P(k_test)
-        got = e + E @ k_test + 0.5 * np.einsum("cij,i,j->c", H, k_test, k_test)
-        if np.max(np.abs(got - ref)) > FORM_CHECK_TOL * max(1.0, np.max(np.abs(ref))):
+        err = np.max(np.abs(_quadratic(e, E, H, k_test) - ref))
+        if err > FORM_CHECK_TOL * max(1.0, np.max(np.abs(ref))):
             raise AssertionError(f"constraint {name!r} is not quadratic in the coefficients")
         nz = np.flatnonzero((e != 0) | np.any(E != 0, axis=1) | np.any(H != 0, axis=(1, 2)))
         if nz.size == 0:
             raise InputError(f"constraint {name!r} is identically zero for {family.name}")
         mu, top = int(nz[0]), int(nz[-1])
-        sc = t_max ** np.arange(0, top - mu + 1, dtype=float)
-        e, E, H = e[mu : top + 1] * sc, E[mu : top + 1] * sc[:, None], H[mu : top + 1] * sc[
-            :, None, None
-        ]
+        sc, keep = t_max ** np.arange(0, top - mu + 1, dtype=float), slice(mu, top + 1)
+        e, E, H = e[keep] * sc, E[keep] * sc[:, None], H[keep] * sc[:, None, None]
         if not np.any(E) and not np.any(H):  # the same polynomial for every k
             if np.all(e[1:] == 0) and e[0] > margin * max(abs(e[0]), 1.0):
                 dropped.append(name)
                 continue
             raise InputError(f"constraint {name!r} cannot hold for any coefficients")
-        h_ref = e + E @ k_ref + 0.5 * np.einsum("cij,i,j->c", H, k_ref, k_ref)
+        h_ref = _quadratic(e, E, H, k_ref)
         s = float(max(np.max(np.abs(h_ref)), np.max(np.abs(e)), 1e-300))
         e, E, H = e / s, E / s, H / s
-        e = e.copy()
         e[0] -= margin
-        d = top - mu
-        ml = markov_lukacs(d, 0.0, 1.0)
-        blocks.append(name)
-        sides.append(tuple(int(v) for v in ml.sizes))
-        rows.append(d + 1)
-        mus.append(mu)
-        scales.append(s)
-        es.append(e)
-        Es.append(E)
-        Hs.append(H)
-        MLs.append(ml.matrix)
-    if not blocks:
-        C, ns = 0, 0
-        ML = np.zeros((0, 0))
-    else:
-        C = sum(rows)
-        ns = sum(m.shape[1] for m in MLs)
-        ML = np.zeros((C, ns))
-        r0 = c0 = 0
-        for m in MLs:
-            ML[r0 : r0 + m.shape[0], c0 : c0 + m.shape[1]] = m
-            r0 += m.shape[0]
-            c0 += m.shape[1]
+        blocks.append((name, markov_lukacs(top - mu, 0.0, 1.0), mu, s, e, E, H))
+    block_names, mls, mus, scales, es, Es, Hs = zip(*blocks, strict=True) if blocks else ((),) * 7
     return ConstraintForms(
         family=family,
         names=names,
-        blocks=tuple(blocks),
-        sides=tuple(sides),
-        rows=tuple(rows),
-        mu=tuple(mus),
+        blocks=block_names,
+        sides=tuple(tuple(int(v) for v in ml.sizes) for ml in mls),
+        rows=tuple(ml.degree + 1 for ml in mls),
+        mu=mus,
         scale=np.array(scales),
         e=np.concatenate(es) if es else np.zeros(0),
         E=np.concatenate(Es) if Es else np.zeros((0, nk)),
         H=np.concatenate(Hs) if Hs else np.zeros((0, nk, nk)),
-        ML=ML,
+        ML=block_diag(*(ml.matrix for ml in mls)) if mls else np.zeros((0, 0)),
         x_max=x_max,
         t_max=float(t_max),
         margin=float(margin),
@@ -202,12 +178,7 @@ def constraint_forms(
 
 def _gram_layout(sides: tuple[tuple[int, int], ...]) -> tuple[int, ...]:
     """Sides of every Gram matrix in svec order (S then T of each block; T omitted when 0)."""
-    out = []
-    for s, t in sides:
-        out.append(s)
-        if t:
-            out.append(t)
-    return tuple(out)
+    return tuple(side for pair in sides for side in pair if side)
 
 
 def interior_gram(forms: ConstraintForms, k) -> tuple[np.ndarray, float]:
@@ -236,11 +207,7 @@ def interior_gram(forms: ConstraintForms, k) -> tuple[np.ndarray, float]:
         b = np.concatenate([c[r0 : r0 + nr], np.zeros(ng)])
         q = np.zeros(nx)
         q[2 * ng] = -1.0
-        psd, off = [], ng
-        for s in lay:
-            psd.append((off, s))
-            off += svec_size(s)
-        sol = _conic.solve_qp(None, q, A, b, psd)
+        sol = _conic.solve_qp(None, q, A, b, psd_cones(lay, ng))
         if sol.solved:
             out[c0 : c0 + ng] = sol.x[:ng]
             tau_min = min(tau_min, float(sol.x[2 * ng]))
@@ -254,13 +221,9 @@ def interior_gram(forms: ConstraintForms, k) -> tuple[np.ndarray, float]:
 def strictly_inside(forms: ConstraintForms, gram, floor: float = GRAM_FLOOR) -> np.ndarray:
     """Stacked Gram svecs moved strictly inside the PSD cone: each matrix's eigenvalues are
     floored at ``floor`` × max(1, its largest |eigenvalue|) (a start for the barrier)."""
-    gram = np.asarray(gram, float)
-    out, off = [], 0
-    for s in _gram_layout(forms.sides):
-        ln = svec_size(s)
-        G = smat(gram[off : off + ln])
+    out = []
+    for G in unstack(_gram_layout(forms.sides), np.asarray(gram, float)):
         w, V = np.linalg.eigh(0.5 * (G + G.T))
         w = np.maximum(w, floor * max(1.0, float(np.max(np.abs(w)))))
         out.append(svec((V * w) @ V.T))
-        off += ln
     return np.concatenate(out) if out else np.zeros(0)

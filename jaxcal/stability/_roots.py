@@ -41,9 +41,7 @@ def _trim(p: IntPoly) -> IntPoly:
 
 
 def _primitive(p: IntPoly) -> IntPoly:
-    g = 0
-    for v in p:
-        g = math.gcd(g, v)
+    g = math.gcd(*p)
     return [v // g for v in p] if g > 1 else list(p)
 
 
@@ -74,31 +72,14 @@ def _pseudo_divmod(a: IntPoly, b: IntPoly) -> tuple[IntPoly, IntPoly]:
     return _trim(q), _trim(r[:db] if db > 0 else [])
 
 
-def _value(p: IntPoly, x: Fraction) -> Fraction:
-    """Exact ``p(x)``."""
-    acc = Fraction(0)
-    for c in reversed(p):
-        acc = acc * x + c
-    return acc
-
-
-def _dyadic(x: float) -> tuple[int, int]:
-    return float(x).as_integer_ratio()
-
-
 def sign(p: IntPoly, x: float) -> int:
     """Exact sign of ``p`` at the float ``x``."""
-    num, den = _dyadic(x)
-    # Σ_i c_i num^i den^(d−i) = den^d p(x): positive factor, same sign.
-    acc = 0
-    d = len(p) - 1
-    pw_den = [1] * (d + 1)
-    for i in range(1, d + 1):
-        pw_den[i] = pw_den[i - 1] * den
-    pw_num = 1
-    for i, c in enumerate(p):
-        acc += c * pw_num * pw_den[d - i]
-        pw_num *= num
+    num, den = float(x).as_integer_ratio()
+    # homogenised Horner: Σ_i c_i num^i den^(d−i) = den^d p(x), a positive factor, same sign.
+    acc, den_pow = 0, 1
+    for c in reversed(p):
+        acc = acc * num + c * den_pow
+        den_pow *= den
     return (acc > 0) - (acc < 0)
 
 
@@ -188,9 +169,10 @@ def isolate_roots(
 
 def evaluate(coeffs: Sequence[float], x: float) -> float:
     """``p(x)`` computed exactly, then rounded to float."""
-    ratios = [float(c).as_integer_ratio() for c in coeffs]
-    val = _value([Fraction(n, d) for n, d in ratios], Fraction(float(x)))
-    return float(val)
+    acc, fx = Fraction(0), Fraction(float(x))
+    for c in reversed(coeffs):
+        acc = acc * fx + Fraction(float(c))
+    return float(acc)
 
 
 def positive_root_bound(coeffs: Sequence[float]) -> float:

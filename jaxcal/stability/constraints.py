@@ -150,22 +150,14 @@ def affine_form(
         return np.atleast_1d(fn(F, G, p))
 
     p0 = P(base)
-    cols = []
-    for i in range(nk):
-        if free[i]:
-            ki = base.copy()
-            ki[i] = 1.0
-            cols.append(P(ki))
-        else:
-            cols.append(None)
-    D = max([len(p0)] + [len(c) for c in cols if c is not None])
+    cols = {i: P(np.where(np.arange(nk) == i, 1.0, base)) for i in np.flatnonzero(free)}
+    D = max([len(p0)] + [len(c) for c in cols.values()])
     e = np.zeros(D)
     e[: len(p0)] = p0
     E = np.zeros((D, nk))
-    for i, c in enumerate(cols):
-        if c is not None:
-            E[: len(c), i] = c
-            E[: len(p0), i] -= p0
+    for i, c in cols.items():
+        E[: len(c), i] = c
+        E[: len(p0), i] -= p0
     return e, E
 
 

@@ -30,12 +30,7 @@ import numpy as np
 from jaxcal._errors import InputError
 from jaxcal.stability import _roots
 from jaxcal.stability.constraints import constraint_polynomial, describe, expand
-from jaxcal.stability.families import (
-    RadialFamily,
-    radial_coefficients,
-    to_argument,
-    variable_polynomials,
-)
+from jaxcal.stability.families import RadialFamily, radial_coefficients, radial_polynomials
 
 GRID_POINTS = 4097
 
@@ -145,7 +140,7 @@ def _exact_min(p: Sequence[float], r_max: float) -> tuple[float, float]:
     p = np.trim_zeros(np.asarray(p, float), "b")
     if p.size <= 1:
         return (float(p[0]) if p.size else 0.0), 0.0
-    dp = np.polynomial.polynomial.polyder(np.asarray(p, float))
+    dp = np.polynomial.polynomial.polyder(p)
     cand = [0.0, float(r_max)]
     if np.any(dp != 0):
         cand += _roots.isolate_roots(dp, 0.0, r_max)
@@ -160,11 +155,6 @@ def _reduce(p: np.ndarray) -> tuple[int, np.ndarray]:
     if nz.size == 0:
         return 0, np.zeros(1)
     return int(nz[0]), p[int(nz[0]) :]
-
-
-def _roots_reduced(p: np.ndarray, r_max: float) -> tuple[float, ...]:
-    mu, h = _reduce(p)
-    return tuple(_roots.isolate_roots(h, 0.0, r_max)) if np.any(h != 0) else ()
 
 
 def _grid_crosscheck(h: np.ndarray, r_max: float, n_roots: int, satisfied: bool, margin: float):
@@ -185,26 +175,11 @@ def check_constraint(name: str, f, g, r_max: float, margin: float = 0.0) -> Cons
     P = constraint_polynomial(name, f, g, 1)
     mu, h = _reduce(P)
     if not np.any(P != 0):  # identically zero: a non-strict constraint holding with equality
-        return ConstraintCheck(
-            name,
-            describe(name),
-            tuple(P.tolist()),
-            0,
-            (),
-            0.0,
-            0.0,
-            0.0,
-            0.0,
-            margin <= 0.0,
-            0.0,
-            True,
-        )
+        return ConstraintCheck(name, describe(name), tuple(P.tolist()), 0, (), 0.0, 0.0, 0.0, 0.0,
+                               margin <= 0.0, 0.0, True)
     shifted = h.copy()
     shifted[0] -= margin
-    if np.any(shifted != 0):
-        roots = tuple(_roots.isolate_roots(shifted, 0.0, r_max))
-    else:
-        roots = (0.0,)
+    roots = tuple(_roots.isolate_roots(shifted, 0.0, r_max)) if np.any(shifted != 0) else (0.0,)
     satisfied = Fraction(float(h[0])) > Fraction(float(margin)) and not roots
     min_h, arg_h = _exact_min(h, r_max)
     min_p, arg_p = (min_h, arg_h) if mu == 0 else _exact_min(P, r_max)
@@ -269,8 +244,7 @@ def diagnose(
     family, k = radial_coefficients(model, coeffs, n, m)
     r = _validate_r_max(r_max, family)
     names = expand(constraints)
-    F, G = variable_polynomials(family, k)
-    f, g = to_argument(F, family.power), to_argument(G, family.power)
+    f, g = radial_polynomials(model, coeffs, n, m)
     checks = tuple(check_constraint(nm, f, g, r, margin) for nm in names)
 
     by_name = {c.name: c for c in checks} if margin == 0 else {}
@@ -278,7 +252,8 @@ def diagnose(
     def reduced_roots(name: str) -> tuple[float, ...]:
         if name in by_name:
             return by_name[name].roots
-        return _roots_reduced(constraint_polynomial(name, f, g, 1), r)
+        h = _reduce(constraint_polynomial(name, f, g, 1))[1]
+        return tuple(_roots.isolate_roots(h, 0.0, r)) if np.any(h != 0) else ()
 
     roots = {
         "f": reduced_roots("positive"),
@@ -286,9 +261,6 @@ def diagnose(
         "injectivity": reduced_roots("injective"),
         "monotonicity": reduced_roots("increasing"),
     }
-
-    def first(v):
-        return v[0] if v else None
 
     return Diagnosis(
         model=model,
@@ -301,8 +273,8 @@ def diagnose(
         stable=all(c.satisfied for c in checks),
         checks=checks,
         roots=roots,
-        first_pole=first(roots["g"]),
-        first_zero=first(roots["f"]),
-        fold_over=first(roots["injectivity"]),
+        first_pole=next(iter(roots["g"]), None),
+        first_zero=next(iter(roots["f"]), None),
+        fold_over=next(iter(roots["injectivity"]), None),
         margin=float(margin),
     )

@@ -42,14 +42,17 @@ Argument = Literal["r", "r_d", "theta"]
 _OPENCV_NUM = (0, 1, 4)  # k1 k2 k3 in k1 k2 p1 p2 k3 k4 k5 k6 …
 _OPENCV_DEN = (5, 6, 7)  # k4 k5 k6
 _OPENCV_LEN = {"opencv4": 4, "opencv5": 5, "opencv8": 8, "opencv12": 12, "opencv14": 14}
-_PINHOLE_MODELS = (
-    "rational-r",
-    "rational-r2",
-    "polynomial-r",
-    "polynomial-r2",
-    *_OPENCV_LEN,
-)
-MODEL_NAMES = ("pinhole", *_PINHOLE_MODELS, "division", "fisheye")
+_FREE_DEGREES = ("rational-r", "rational-r2", "polynomial-r", "polynomial-r2")
+_FIXED = {  # model: (n, m, variable, argument) of the families with fixed degrees
+    "pinhole": (0, 0, "r", "r"),
+    **{  # OpenCV: k1 k2 (k3 from 5 entries), k4 k5 k6 from 8 entries
+        name: (2 if ln == 4 else 3, 3 if ln >= 8 else 0, "r2", "r")
+        for name, ln in _OPENCV_LEN.items()
+    },
+    "division": (0, 1, "r2", "r_d"),
+    "fisheye": (4, 0, "r2", "theta"),
+}
+MODEL_NAMES = ("pinhole", *_FREE_DEGREES, *_OPENCV_LEN, "division", "fisheye")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -82,11 +85,6 @@ class RadialFamily:
         return self.n + self.m
 
     @property
-    def rational(self) -> bool:
-        """Whether the denominator ``g`` is free (m > 0)."""
-        return self.m > 0
-
-    @property
     def pinhole(self) -> bool:
         """Whether the argument is the pinhole-plane radius (bounded by tan 90° = ∞)."""
         return self.argument == "r"
@@ -100,44 +98,24 @@ def radial_family(model: str, n: int | None = None, m: int | None = None) -> Rad
       n, m: degrees for ``rational-*`` (default 3, 3) and ``polynomial-*`` (n, default 3;
         m must be 0 or None); ignored-if-None for the fixed families, which reject other values.
     """
-    if model == "pinhole":
-        fam = RadialFamily(model, 0, 0, "r", "r")
-        _check_fixed(model, fam, n, m)
+    if model in _FIXED:
+        fam = RadialFamily(model, *_FIXED[model])
+        if (n is not None and n != fam.n) or (m is not None and m != fam.m):
+            raise InputError(f"{model} has fixed degrees n={fam.n}, m={fam.m}; got n={n}, m={m}")
         return fam
-    if model in ("rational-r", "rational-r2"):
-        n = 3 if n is None else n
-        m = 3 if m is None else m
-        var: Variable = "r" if model == "rational-r" else "r2"
-        fam = RadialFamily(model, int(n), int(m), var, "r")
-    elif model in ("polynomial-r", "polynomial-r2"):
+    if model not in _FREE_DEGREES:
+        raise InputError(f"model must be one of {MODEL_NAMES}, got {model!r}")
+    if model.startswith("polynomial"):
         if m not in (None, 0):
             raise InputError(f"m must be 0 for {model}, got {m}")
-        n = 3 if n is None else n
-        var = "r" if model == "polynomial-r" else "r2"
-        fam = RadialFamily(model, int(n), 0, var, "r")
-    elif model in _OPENCV_LEN:
-        nn = 2 if model == "opencv4" else 3
-        mm = 3 if _OPENCV_LEN[model] >= 8 else 0
-        fam = RadialFamily(model, nn, mm, "r2", "r")
-        _check_fixed(model, fam, n, m)
-    elif model == "division":
-        fam = RadialFamily(model, 0, 1, "r2", "r_d")
-        _check_fixed(model, fam, n, m)
-    elif model == "fisheye":
-        fam = RadialFamily(model, 4, 0, "r2", "theta")
-        _check_fixed(model, fam, n, m)
-    else:
-        raise InputError(f"model must be one of {MODEL_NAMES}, got {model!r}")
-    if fam.n < 0 or fam.m < 0 or fam.n + fam.m == 0 and model.startswith(("rational", "poly")):
+        m = 0
+    var: Variable = "r2" if model.endswith("r2") else "r"
+    fam = RadialFamily(model, int(3 if n is None else n), int(3 if m is None else m), var, "r")
+    if fam.n < 0 or fam.m < 0 or fam.n + fam.m == 0:
         raise InputError(
             f"degrees of {model} must be non-negative and not both 0, got n={fam.n}, m={fam.m}"
         )
     return fam
-
-
-def _check_fixed(model: str, fam: RadialFamily, n: int | None, m: int | None) -> None:
-    if (n is not None and n != fam.n) or (m is not None and m != fam.m):
-        raise InputError(f"{model} has fixed degrees n={fam.n}, m={fam.m}; got n={n}, m={m}")
 
 
 def model_length(model: str, family: RadialFamily) -> int:

@@ -22,6 +22,7 @@ import dataclasses
 import math
 
 import numpy as np
+from numpy.polynomial import polynomial as npoly
 
 from jaxcal._errors import InputError
 
@@ -41,16 +42,27 @@ def svec_side(length: int) -> int:
     return n
 
 
+def psd_cones(sides, start: int = 0) -> list[tuple[int, int]]:
+    """``(offset, side)`` of each matrix in stacked svecs of symmetric matrices with the given
+    sides (0: no matrix), the first at ``start``: the PSD cones of
+    :func:`jaxcal._conic.solve_qp`."""
+    out = []
+    for s in sides:
+        if s:
+            out.append((start, s))
+            start += svec_size(s)
+    return out
+
+
+def unstack(sides, v) -> list:
+    """The symmetric matrices of stacked svecs ``v`` (numpy or jax), sides as :func:`psd_cones`."""
+    return [smat(v[off : off + svec_size(s)]) for off, s in psd_cones(sides)]
+
+
 def _svec_index(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Row index, column index (row ≤ col) and scale of each svec entry, in Clarabel order."""
-    rows, cols = [], []
-    for j in range(n):
-        for i in range(j + 1):
-            rows.append(i)
-            cols.append(j)
-    rows_a, cols_a = np.array(rows, dtype=int), np.array(cols, dtype=int)
-    scale = np.where(rows_a == cols_a, 1.0, SQRT2)
-    return rows_a, cols_a, scale
+    cols, rows = np.tril_indices(n)  # (j, i) with i ≤ j, by j then i
+    return rows, cols, np.where(rows == cols, 1.0, SQRT2)
 
 
 def svec(X):
@@ -67,9 +79,8 @@ def smat(v):
     rows, cols, scale = _svec_index(n)
     # Build with a fixed linear map so that the same code serves numpy and jax arrays.
     lift = np.zeros((n * n, v.shape[-1]))
-    for k, (i, j, s) in enumerate(zip(rows, cols, scale, strict=True)):
-        lift[i * n + j, k] = 1.0 / s
-        lift[j * n + i, k] = 1.0 / s
+    k = np.arange(v.shape[-1])
+    lift[rows * n + cols, k] = lift[cols * n + rows, k] = 1.0 / scale
     flat = v @ lift.T
     return flat.reshape(*v.shape[:-1], n, n)
 
@@ -82,9 +93,8 @@ def gram_coefficient_map(n: int) -> np.ndarray:
     """
     rows, cols, scale = _svec_index(n)
     G = np.zeros((max(2 * n - 1, 1), svec_size(n)))
-    for k, (i, j, s) in enumerate(zip(rows, cols, scale, strict=True)):
-        # diagonal entry contributes once; an off-diagonal pair contributes 2·X_ij = √2·svec.
-        G[i + j, k] = 1.0 if i == j else 2.0 / s
+    # diagonal entry contributes once; an off-diagonal pair contributes 2·X_ij = √2·svec.
+    G[rows + cols, np.arange(rows.size)] = np.where(rows == cols, 1.0, 2.0 / scale)
     return G
 
 
@@ -175,11 +185,9 @@ def gram_polynomial(S: np.ndarray, T: np.ndarray, a: float, b: float) -> np.ndar
     S, T = np.asarray(S, float), np.asarray(T, float)
 
     def quad(X):
-        n = X.shape[0]
-        c = np.zeros(max(2 * n - 1, 1))
-        for i in range(n):
-            for j in range(n):
-                c[i + j] += X[i, j]
+        i = np.arange(X.shape[0])
+        c = np.zeros(max(2 * i.size - 1, 1))
+        np.add.at(c, i[:, None] + i, X)
         return c
 
     s = quad(S)
@@ -187,12 +195,7 @@ def gram_polynomial(S: np.ndarray, T: np.ndarray, a: float, b: float) -> np.ndar
         return s
     t = quad(T)
     if T.shape[0] == S.shape[0] - 1:
-        return np.polynomial.polynomial.polyadd(
-            s, np.polynomial.polynomial.polymul([-a * b, a + b, -1.0], t)
-        )
+        return npoly.polyadd(s, npoly.polymul([-a * b, a + b, -1.0], t))
     if T.shape[0] == S.shape[0]:
-        return np.polynomial.polynomial.polyadd(
-            np.polynomial.polynomial.polymul([-a, 1.0], s),
-            np.polynomial.polynomial.polymul([b, -1.0], t),
-        )
+        return npoly.polyadd(npoly.polymul([-a, 1.0], s), npoly.polymul([b, -1.0], t))
     raise InputError(f"T must have side {S.shape[0]} or {S.shape[0] - 1}, got {T.shape[0]}")

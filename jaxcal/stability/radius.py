@@ -25,11 +25,12 @@ import math
 from typing import Literal
 
 import numpy as np
+from numpy.polynomial import polynomial as npoly
 
 from jaxcal._errors import InputError
 from jaxcal.stability import _roots
 from jaxcal.stability.constraints import constraint_polynomial
-from jaxcal.stability.families import radial_coefficients, to_argument, variable_polynomials
+from jaxcal.stability.families import radial_coefficients, radial_family, radial_polynomials
 
 BRANCH_SEARCH_LIMIT = 1e8
 PINHOLE_WARN_ANGLE_DEG = 80.0
@@ -72,12 +73,9 @@ class RadiusResult:
 
 def _camera_matrix(K) -> np.ndarray:
     K = np.asarray(K, dtype=float)
-    if K.shape == (5,):
-        fx, fy, cx, cy, s = K
+    if K.shape in ((4,), (5,)):
+        fx, fy, cx, cy, s = (*K, 0.0)[:5]
         K = np.array([[fx, s, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
-    elif K.shape == (4,):
-        fx, fy, cx, cy = K
-        K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
     if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
         raise InputError(
             "K must be a 3×3 camera matrix or (fx, fy, cx, cy[, s]) with fx, fy > 0, "
@@ -105,13 +103,6 @@ def image_corners(image_size, corners: Literal["extent", "pixel_centres"] = "ext
     else:
         raise InputError(f"corners must be 'extent' or 'pixel_centres', got {corners!r}")
     return np.array([[lo, lo], [hx, lo], [lo, hy], [hx, hy]])
-
-
-def _radial_map(f: np.ndarray, g: np.ndarray):
-    def phi(x):
-        return x * np.polynomial.polynomial.polyval(x, f) / np.polynomial.polynomial.polyval(x, g)
-
-    return phi
 
 
 def _first_positive_root(p: np.ndarray) -> float | None:
@@ -146,7 +137,10 @@ def invert_radial_map(f, g, target: float) -> tuple[float | None, float | None, 
       the supremum of ``φ`` on the branch.
     """
     f, g = np.asarray(f, float), np.asarray(g, float)
-    phi = _radial_map(f, g)
+
+    def phi(x):
+        return x * npoly.polyval(x, f) / npoly.polyval(x, g)
+
     q = constraint_polynomial("injective", f, g, 1)
     ends = [x for x in (_first_positive_root(q), _first_positive_root(g)) if x is not None]
     end = min(ends) if ends else None
@@ -200,27 +194,17 @@ def radius_from_image(
     Returns:
       :class:`RadiusResult`; ``.require()`` gives ``r_max`` or raises with the reason.
     """
-    family, k = radial_coefficients(model, coeffs, n, m)
+    family = radial_coefficients(model, coeffs, n, m)[0]
     Kmat = _camera_matrix(K)
     q = image_corners(image_size, corners)
     pts = np.linalg.solve(Kmat, np.concatenate([q, np.ones((4, 1))], axis=1).T).T
     radii = np.hypot(pts[:, 0] / pts[:, 2], pts[:, 1] / pts[:, 2])
     target = float(np.max(radii))
-    F, G = variable_polynomials(family, k)
-    f, g = to_argument(F, family.power), to_argument(G, family.power)
     if family.argument == "r_d":
-        return RadiusResult(
-            target,
-            "r_d",
-            target,
-            tuple(radii.tolist()),
-            None,
-            math.inf,
-            True,
-            None,
-            f"division model: certified in the distorted radius, r_d ≤ {target:.6g}",
-        )
-    x, end, sup = invert_radial_map(f, g, target)
+        msg = f"division model: certified in the distorted radius, r_d ≤ {target:.6g}"
+        return RadiusResult(target, "r_d", target, tuple(radii.tolist()), None, math.inf, True,
+                            None, msg)
+    x, end, sup = invert_radial_map(*radial_polynomials(model, coeffs, n, m), target)
     if x is None:
         where = (
             f"folds over at {family.argument} = {end:.6g}" if end is not None else "stays bounded"
@@ -256,11 +240,10 @@ def radius_from_fov(
     ``fisheye``: ``θ_max = fov/2`` (``fov ≤ 2π``). ``division``: the distorted radius of
     ``r = tan(fov/2)`` under the forward map ``r_d = 2r/(1 + √(1 − 4λr²))`` (``coeffs`` needed).
     """
-    fam = radial_coefficients(model, coeffs, n, m)[0] if coeffs is not None else None
-    if fam is None:
-        from jaxcal.stability.families import radial_family
-
+    if coeffs is None:
         fam = radial_family(model, n, m)
+    else:
+        fam = radial_coefficients(model, coeffs, n, m)[0]
     fov = float(fov)
     if not (math.isfinite(fov) and fov > 0):
         raise InputError(f"fov must be a positive angle in radians, got {fov!r}")
