@@ -150,24 +150,12 @@ def calibrate(
     size = jnp.array([float(w_img), float(h_img)])
     n_views, n_max = views.n_views, views.n_points_max
     padded = pad_views([views], *coarse_size(n_views, n_max))
-    obs = Observations(jnp.asarray(padded.o[0]), jnp.asarray(padded.q[0]),
-                       jnp.asarray(padded.w[0] > 0))
-    mask = padded.w[0] > 0
-    base_w = padded.w[0]
-
-    fit = core.jitted_fit(model)
-    res = fit(
-        obs.object_points,
-        obs.image_points,
-        jnp.asarray(base_w),
-        size,
-        jnp.asarray(tie),
-        jnp.asarray(1.0),
-        options,
+    O, Q, mask = jnp.asarray(padded.o[0]), jnp.asarray(padded.q[0]), padded.w[0] > 0
+    res = core.jitted_fit(model)(
+        O, Q, jnp.asarray(padded.w[0]), size, jnp.asarray(tie), jnp.asarray(1.0), options
     )
     refine = core.jitted_refine(model)
     total_iters = int(res.iterations)
-    weights = base_w
 
     def residuals(r, w):
         # unweighted residuals of the points in use (every weight in use is > 0)
@@ -175,16 +163,7 @@ def calibrate(
         return np.where(w[..., None] > 0, rr / np.sqrt(np.where(w > 0, w, 1.0))[..., None], 0.0)
 
     def resume(r, w):
-        return refine(
-            r.theta,
-            r.R,
-            r.t,
-            obs.object_points,
-            obs.image_points,
-            jnp.asarray(w),
-            jnp.asarray(tie),
-            options,
-        )
+        return refine(r.theta, r.R, r.t, O, Q, jnp.asarray(w), jnp.asarray(tie), options)
 
     rejected: list[tuple[str, int]] = []
     use = mask.copy()
