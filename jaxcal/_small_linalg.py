@@ -23,25 +23,6 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
-__all__ = [
-    "UNROLL_MAX",
-    "LOOP_MAX",
-    "cholesky",
-    "cho_solve",
-    "spd_solve",
-    "det3",
-    "inv3",
-    "smallest_eigvec_psd",
-    "nearest_rotation",
-    "has_lapack_calls",
-    "lapack_free_tracing",
-    "solve_spd",
-    "solve3",
-    "null_vector",
-    "lstsq",
-    "rotation_from",
-]
-
 UNROLL_MAX = 9  # sizes up to this are unrolled (9: the DLT's 9×9): fast, the program grows as n²
 LOOP_MAX = 24  # up to this a fori_loop over the columns; above, jnp.linalg (LAPACK)
 
@@ -133,11 +114,14 @@ def cho_solve(L: Array, b: Array) -> Array:
 
 def spd_solve(A: Array, b: Array) -> Array:
     """``A⁻¹ b`` for SPD ``A`` (..., n, n), ``b`` (..., n) or (..., n, k)."""
-    if A.shape[-1] > LOOP_MAX:
-        if b.ndim == A.ndim - 1:
-            return jnp.linalg.solve(A, b[..., None])[..., 0]
-        return jnp.linalg.solve(A, b)
-    return cho_solve(cholesky(A), b)
+    return _lapack_solve(A, b) if A.shape[-1] > LOOP_MAX else cho_solve(cholesky(A), b)
+
+
+def _lapack_solve(A: Array, b: Array) -> Array:
+    """``jnp.linalg.solve`` for ``b`` (..., n) or (..., n, k)."""
+    if b.ndim == A.ndim - 1:
+        return jnp.linalg.solve(A, b[..., None])[..., 0]
+    return jnp.linalg.solve(A, b)
 
 
 def _cofactor3(A: Array) -> Array:
@@ -215,11 +199,7 @@ def lapack_free_tracing(on: bool = True):
 
 def solve_spd(A: Array, b: Array) -> Array:
     """``A⁻¹ b`` for symmetric positive definite ``A``; ``b`` (..., n) or (..., n, k)."""
-    if _LAPACK_FREE.get():
-        return spd_solve(A, b)
-    if b.ndim == A.ndim - 1:
-        return jnp.linalg.solve(A, b[..., None])[..., 0]
-    return jnp.linalg.solve(A, b)
+    return spd_solve(A, b) if _LAPACK_FREE.get() else _lapack_solve(A, b)
 
 
 def solve3(A: Array, B: Array) -> Array:

@@ -44,6 +44,14 @@ def _normalisation(p: Array, w: Array) -> Array:
     return jnp.array([[s, 0.0, -s * c[0]], [0.0, s, -s * c[1]], [0.0, 0.0, 1.0]])
 
 
+def _dlt_rows(xp, x, y, u, v):
+    """The two DLT rows (..., 9) of each correspondence ``(x, y) -> (u, v)``, ``xp`` = jnp or np
+    (Hartley & Zisserman, eq. 4.3, third row dropped)."""
+    z, o = xp.zeros_like(x), xp.ones_like(x)
+    r1 = xp.stack([z, z, z, -x, -y, -o, v * x, v * y, v], axis=-1)
+    return r1, xp.stack([x, y, o, z, z, z, -u * x, -u * y, -u], axis=-1)
+
+
 def find_homography(src: ArrayLike, dst: ArrayLike, mask: ArrayLike | None = None) -> Array:
     """Homography ``H`` with ``dst ~ H @ [src, 1]`` by the normalised DLT.
 
@@ -75,12 +83,7 @@ def find_homography(src: ArrayLike, dst: ArrayLike, mask: ArrayLike | None = Non
     ones = jnp.ones((n, 1))
     xs = jnp.concatenate([src, ones], axis=1) @ Ts.T
     xd = jnp.concatenate([dst, ones], axis=1) @ Td.T
-    x, y = xs[:, 0], xs[:, 1]
-    u, v = xd[:, 0], xd[:, 1]
-    z = jnp.zeros_like(x)
-    o = jnp.ones_like(x)
-    r1 = jnp.stack([z, z, z, -x, -y, -o, v * x, v * y, v], axis=1)
-    r2 = jnp.stack([x, y, o, z, z, z, -u * x, -u * y, -u], axis=1)
+    r1, r2 = _dlt_rows(jnp, xs[:, 0], xs[:, 1], xd[:, 0], xd[:, 1])
     A = jnp.concatenate([r1 * w[:, None], r2 * w[:, None], jnp.zeros((1, 9))], axis=0)
     Hn = null_vector(A).reshape(3, 3)
     H = solve3(Td, Hn @ Ts)
@@ -162,14 +165,7 @@ def find_homographies_host(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     y = src[..., 1] * Ts[:, 1, 1, None] + Ts[:, 1, 2, None]
     u = dst[..., 0] * Td[:, 0, 0, None] + Td[:, 0, 2, None]
     v = dst[..., 1] * Td[:, 1, 1, None] + Td[:, 1, 2, None]
-    z, o = np.zeros_like(x), np.ones_like(x)
-    A = np.concatenate(
-        [
-            np.stack([z, z, z, -x, -y, -o, v * x, v * y, v], -1),
-            np.stack([x, y, o, z, z, z, -u * x, -u * y, -u], -1),
-        ],
-        axis=1,
-    )
+    A = np.concatenate(_dlt_rows(np, x, y, u, v), axis=1)
     _, _, vt = np.linalg.svd(A, full_matrices=False)
     H = np.linalg.solve(Td, vt[:, -1].reshape(-1, 3, 3) @ Ts)
     return H / H[:, 2:, 2:]

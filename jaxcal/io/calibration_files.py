@@ -40,10 +40,9 @@ def write_calibration_json(path: str | os.PathLike, calibration: Calibration) ->
 
 
 def _load_json(p: Path) -> dict[str, Any]:
-    where = f"calibration file {p}"
-    data = read_json_file(p, where)
+    data = read_json_file(p, f"calibration file {p}")
     if not isinstance(data, dict):
-        raise InputError(f"{where}: expected a JSON object at the top level")
+        raise InputError(f"calibration file {p}: expected a JSON object at the top level")
     return data
 
 
@@ -201,10 +200,9 @@ def _value(where: str, text: str, lines: list[str], i: int) -> tuple[Any, int]:
             raise InputError(f"{where}: unterminated [ ... ] list")
         text += " " + lines[i].strip()
         i += 1
-    inner = text.strip()
-    if not inner.endswith("]"):
+    if not text.endswith("]"):
         raise InputError(f"{where}: expected a [ ... ] list, got {text[:60]!r}")
-    inner = inner[1:-1].strip()
+    inner = text[1:-1].strip()
     return ([_scalar(t) for t in inner.split(",")] if inner else []), i
 
 

@@ -82,14 +82,8 @@ class Pinhole(LensModel):
     """No distortion: ``p_d = p``."""
 
     family: ClassVar[str] = "pinhole"
-
-    @property
-    def name(self) -> str:
-        return "pinhole"
-
-    @property
-    def coeff_names(self) -> tuple[str, ...]:
-        return ()
+    name: ClassVar[str] = "pinhole"
+    coeff_names: ClassVar[tuple[str, ...]] = ()
 
     def distort(self, coeffs: Array, p: Array) -> Array:
         return p
@@ -300,14 +294,8 @@ class Division(LensModel):
     """
 
     family: ClassVar[str] = "division"
-
-    @property
-    def name(self) -> str:
-        return "division"
-
-    @property
-    def coeff_names(self) -> tuple[str, ...]:
-        return ("lambda",)
+    name: ClassVar[str] = "division"
+    coeff_names: ClassVar[tuple[str, ...]] = ("lambda",)
 
     def radial_factor(self, coeffs: Array, r: Array) -> Array:
         return 2.0 / (1.0 + jnp.sqrt(1.0 - 4.0 * coeffs[0] * r * r))
@@ -326,14 +314,8 @@ class Fisheye(LensModel):
     """
 
     family: ClassVar[str] = "fisheye"
-
-    @property
-    def name(self) -> str:
-        return "fisheye"
-
-    @property
-    def coeff_names(self) -> tuple[str, ...]:
-        return ("k1", "k2", "k3", "k4")
+    name: ClassVar[str] = "fisheye"
+    coeff_names: ClassVar[tuple[str, ...]] = ("k1", "k2", "k3", "k4")
 
     @staticmethod
     def theta_d(coeffs: Array, theta: Array) -> Array:

@@ -41,13 +41,9 @@ def model_from_name(
         return RationalRadial(num_degree=n, den_degree=m, variable=variable)
     if num_degree is not None or den_degree is not None:
         raise InputError(f"num_degree/den_degree: model {name!r} has no configurable degrees")
-    if key == "pinhole":
-        return Pinhole()
     if key.startswith("opencv"):
         return OpenCV(n=int(key[len("opencv") :]))
-    if key == "division":
-        return Division()
-    return Fisheye()
+    return {"pinhole": Pinhole, "division": Division, "fisheye": Fisheye}[key]()
 
 
 def model_from_config(name: str, config: dict[str, Any] | None = None) -> LensModel:

@@ -117,17 +117,15 @@ def _convex_hull(points: np.ndarray) -> np.ndarray:
     def cross(o, a, b):
         return (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
 
-    lower: list[np.ndarray] = []
-    for p in pts:
-        while len(lower) >= 2 and cross(lower[-2], lower[-1], p) <= 0:
-            lower.pop()
-        lower.append(p)
-    upper: list[np.ndarray] = []
-    for p in pts[::-1]:
-        while len(upper) >= 2 and cross(upper[-2], upper[-1], p) <= 0:
-            upper.pop()
-        upper.append(p)
-    return np.array(lower[:-1] + upper[:-1])
+    def chain(points) -> list[np.ndarray]:
+        out: list[np.ndarray] = []
+        for p in points:
+            while len(out) >= 2 and cross(out[-2], out[-1], p) <= 0:
+                out.pop()
+            out.append(p)
+        return out[:-1]
+
+    return np.array(chain(pts) + chain(pts[::-1]))
 
 
 def view_hulls(data: ReportData) -> list[np.ndarray]:
@@ -168,8 +166,7 @@ def cells_with_data(data: ReportData, n: int = 3) -> np.ndarray:
     """(n, n) counts of observed corners in an n×n split of the image (row = image row band)."""
     w, h = data.image_size
     q = np.concatenate(data.image_points, axis=0)
-    ix = np.clip(((q[:, 0] + 0.5) / w * n).astype(int), 0, n - 1)
-    iy = np.clip(((q[:, 1] + 0.5) / h * n).astype(int), 0, n - 1)
+    ix, iy = np.clip(((q + 0.5) / np.array([w, h]) * n).astype(int), 0, n - 1).T
     counts = np.zeros((n, n), int)
     np.add.at(counts, (iy, ix), 1)
     return counts

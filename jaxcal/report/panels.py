@@ -186,39 +186,20 @@ def distortion_panel(data: ReportData) -> Panel:
         ax.axvspan(r_data_min, r_data_max, color="C2", alpha=0.15, label="radius range of the data")
         if fold is not None:
             ax.axvline(fold, color="red", lw=1.5, label=f"fold-over r = {fold:.3f}")
-        for k in range(4):
-            if rs.corner_ok[k]:
-                ax.axvline(
-                    rs.corner_r[k],
-                    color="C1",
-                    ls=":",
-                    lw=1.2,
-                    label="image corners" if k == int(np.argmax(rs.corner_ok)) else None,
-                )
+        for j, r_k in enumerate(ok_r):
+            ax.axvline(r_k, color="C1", ls=":", lw=1.2, label=None if j else "image corners")
         ax.set_xlabel("undistorted normalised radius r")
         ax.set_xlim(0, r_hi)
         ax.grid(alpha=0.3)
     ax_l.set_ylabel("L(r)")
     ax_l.set_title(f"radial distortion factor ({model.name})")
     ax_d.plot(r, r, color="0.6", ls="--", lw=1, label="no distortion")
-    for k in range(4):
-        ax_d.axhline(
-            rs.corner_r_d[k],
-            color="C1" if rs.corner_ok[k] else "red",
-            lw=0.8,
-            ls="-." if rs.corner_ok[k] else "-",
-        )
+    for r_d_k, ok in zip(rs.corner_r_d, rs.corner_ok, strict=True):
+        ax_d.axhline(r_d_k, color="C1" if ok else "red", lw=0.8, ls="-." if ok else "-")
     failed = [CORNER_LABELS[k] for k in range(4) if not rs.corner_ok[k]]
     if failed:
-        ax_d.text(
-            0.02,
-            0.97,
-            "no undistortion for: " + ", ".join(failed),
-            transform=ax_d.transAxes,
-            va="top",
-            color="red",
-            fontsize=9,
-        )
+        msg = "no undistortion for: " + ", ".join(failed)
+        ax_d.text(0.02, 0.97, msg, transform=ax_d.transAxes, va="top", color="red", fontsize=9)
     # past a fold-over r_d may plunge: keep the axis on the part that matters
     top = max(float(np.nanmax(rs.corner_r_d)), float(np.nanmax(r_d[: _index(r, fold)])))
     ax_d.set_ylim(-0.05 * top, 1.2 * top)

@@ -17,7 +17,7 @@ from jaxcal.diff.uncertainty import (
     uncertainty_map,
 )
 from jaxcal.report.data import ReportData
-from jaxcal.report.panels import Panel
+from jaxcal.report.panels import Panel, _figure
 
 MAP_COLUMNS = 64  # heat-map samples across the image width
 
@@ -32,15 +32,13 @@ def uncertainty_panel(data: ReportData) -> Panel | None:
       A :class:`~jaxcal.report.panels.Panel`, or None when the calibration has no finite
       covariance.
     """
-    from matplotlib.figure import Figure
-
     cal = data.calibration
     summary = calibration_uncertainty(cal)
     if summary is None:
         return None
     w, h = data.image_size
     u, v, m = uncertainty_map(cal.camera, np.asarray(cal.covariance), (w, h), MAP_COLUMNS)
-    fig = Figure(figsize=(8, 8 * h / w + 0.8), dpi=100, layout="constrained")
+    fig = _figure(8, 8 * h / w + 0.8)
     ax = fig.subplots()
     im = ax.pcolormesh(u, v, m, shading="auto", cmap="viridis")
     fig.colorbar(im, ax=ax, label="1σ reprojection uncertainty (px)")

@@ -12,7 +12,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from jaxcal.io._json import dumps, to_json_value
-from jaxcal.report.data import ReportData, make_report_data
+from jaxcal.report.data import make_report_data
 from jaxcal.report.panels import DEFAULT_PANELS, PanelFn
 
 if TYPE_CHECKING:
@@ -78,9 +78,8 @@ def write_report(
         return ReportResult(out, None, (), {}, skipped=MATPLOTLIB_MISSING)
     data = make_report_data(calibration, observations_or_corner_set)
     out.mkdir(parents=True, exist_ok=True)
-    panel_fns = list(panels)
     written, numbers, failed, shown = [], {}, [], []
-    for fn in panel_fns:
+    for fn in panels:
         try:
             panel = fn(data)
         except Exception as exc:  # noqa: BLE001 - one broken panel must not lose the others
@@ -102,12 +101,11 @@ def write_report(
     }
     (out / "summary.json").write_text(dumps(summary) + "\n")
     index = out / "index.html"
-    index.write_text(_html(calibration, data, shown, numbers, failed), encoding="utf-8")
+    index.write_text(_html(calibration, shown, numbers, failed), encoding="utf-8")
     return ReportResult(out, index, tuple(written), numbers, None, tuple(failed))
 
 
 def _key_numbers(cal: Calibration) -> dict[str, Any]:
-    std = dict(zip(cal.param_names, np.asarray(cal.std_dev).tolist(), strict=True))
     return to_json_value(
         {
             "model": cal.model.name,
@@ -120,7 +118,7 @@ def _key_numbers(cal: Calibration) -> dict[str, Any]:
             "dist_coeffs": dict(
                 zip(cal.model.coeff_names, np.asarray(cal.dist_coeffs).tolist(), strict=True)
             ),
-            "std_dev": std,
+            "std_dev": dict(zip(cal.param_names, np.asarray(cal.std_dev).tolist(), strict=True)),
             "rejected": len(cal.rejected),
         }
     )
@@ -143,21 +141,18 @@ def _table(rows: Sequence[tuple[str, Any]]) -> str:
     return f"<table>{body}</table>"
 
 
-def _html(cal, data: ReportData, panels, numbers, failed) -> str:
+def _html(cal, panels, numbers, failed) -> str:
     K = np.asarray(cal.K)
     std = dict(zip(cal.param_names, np.asarray(cal.std_dev, dtype=float), strict=True))
-    intr = [
-        (n, f"{v:.6g} ± {std.get(n, float('nan')):.2g}")
-        for n, v in zip(
-            ("fx", "fy", "cx", "cy", "skew"),
-            (K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]),
-            strict=True,
-        )
-    ]
-    dist = [
-        (n, f"{v:.6g} ± {std.get(n, float('nan')):.2g}")
-        for n, v in zip(cal.model.coeff_names, np.asarray(cal.dist_coeffs), strict=True)
-    ]
+
+    def with_std(names, values) -> list[tuple[str, str]]:
+        return [
+            (n, f"{v:.6g} ± {std.get(n, float('nan')):.2g}")
+            for n, v in zip(names, values, strict=True)
+        ]
+
+    intr = with_std(("fx", "fy", "cx", "cy", "skew"), (K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]))
+    dist = with_std(cal.model.coeff_names, np.asarray(cal.dist_coeffs))
     head = [
         ("model", cal.model.name),
         ("status", cal.status),
