@@ -108,9 +108,9 @@ def import_edges(mods: dict[str, Path]) -> dict[str, dict[str, set[str]]]:
     return edges
 
 
-def find_cycles(graph: dict[str, set[str]]) -> list[list[str]]:
-    """One cycle ``[a, b, ..., a]`` through each strongly connected component that has one
-    (Tarjan, 1972, "Depth-first search and linear graph algorithms")."""
+def strong_components(graph: dict[str, set[str]]) -> list[set[str]]:
+    """The strongly connected components of more than one node (Tarjan, 1972, "Depth-first
+    search and linear graph algorithms")."""
     index, low, stack, on_stack, comps = {}, {}, [], set(), []
 
     def strong(v):
@@ -125,38 +125,42 @@ def find_cycles(graph: dict[str, set[str]]) -> list[list[str]]:
                 low[v] = min(low[v], index[w])
         if low[v] == index[v]:
             comp = set()
-            while True:
+            while not comp or w != v:
                 w = stack.pop()
                 on_stack.discard(w)
                 comp.add(w)
-                if w == v:
-                    break
             if len(comp) > 1:
                 comps.append(comp)
 
     for v in sorted(graph):
         if v not in index:
             strong(v)
-    cycles = []
-    for comp in comps:
-        start = min(comp)
-        # shortest path back to start inside the component (breadth first)
-        prev, frontier = {start: None}, [start]
-        while frontier and start not in [w for v in frontier for w in graph[v]]:
-            nxt = []
-            for v in frontier:
-                for w in sorted(graph[v] & comp):
-                    if w not in prev:
-                        prev[w] = v
-                        nxt.append(w)
-            frontier = nxt
-        last = next(v for v in frontier if start in graph[v])
-        path = [start]
-        while last is not None:
-            path.append(last)
-            last = prev[last]
-        cycles.append(path[::-1])
-    return cycles
+    return comps
+
+
+def shortest_cycle(graph: dict[str, set[str]], comp: set[str]) -> list[str]:
+    """``[a, ..., a]`` from the smallest node of a component back to itself, breadth first."""
+    start = min(comp)
+    prev, frontier = {start: None}, [start]
+    while frontier and start not in [w for v in frontier for w in graph[v]]:
+        nxt = []
+        for v in frontier:
+            for w in sorted(graph[v] & comp):
+                if w not in prev:
+                    prev[w] = v
+                    nxt.append(w)
+        frontier = nxt
+    last = next(v for v in frontier if start in graph[v])
+    path = [start]
+    while last is not None:
+        path.append(last)
+        last = prev[last]
+    return path[::-1]
+
+
+def find_cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """One cycle through each strongly connected component that has one."""
+    return [shortest_cycle(graph, comp) for comp in strong_components(graph)]
 
 
 def test_cycle_finder_names_a_cycle():

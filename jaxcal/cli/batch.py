@@ -217,6 +217,56 @@ def _finite_or_none(x: float) -> float | None:
     return float(x) if np.isfinite(x) else None
 
 
+def _summary_lines(files, names, unreadable, by_file, certified) -> list[dict[str, Any]]:
+    """One ``summary.jsonl`` line per input (``certified`` only with ``--stable``)."""
+    lines = []
+    for i, (f, name) in enumerate(zip(files, names, strict=True)):
+        line: dict[str, Any] = {"file": str(f), "name": name}
+        if i in unreadable:
+            line.update(status="unreadable", rms_px=None, iterations=0, message=unreadable[i],
+                        calibration=None)
+        else:
+            item = by_file[i]
+            if certified is not None:
+                line["certified"] = certified.get(i, False)
+            line.update(
+                status=item.status,
+                rms_px=_finite_or_none(item.rms_px),
+                iterations=item.iterations,
+                message=item.message,
+                calibration=None if item.calibration is None else f"{name}/calibration.json",
+            )
+        lines.append(line)
+    return lines
+
+
+def _print_summary(model, lines, st, elapsed, out, hint_workers: bool) -> None:
+    counts: dict[str, int] = {}
+    for ln in lines:
+        counts[ln["status"]] = counts.get(ln["status"], 0) + 1
+    n = len(lines)
+    say(f"model: {model.name}; {n} inputs: "
+        + ", ".join(f"{k} {v}" for k, v in sorted(counts.items())))
+    say(
+        f"throughput: {n} calibrations in {elapsed:.2f} s = "
+        f"{n / elapsed:.1f}/s (compilation included); LM steps median "
+        f"{st['steps_median']:.0f}, max {st['steps_max']}; {len(st['rounds'])} round(s) on "
+        f"{st['devices']} device(s), {st['processes']} process(es)"
+        + (f", {st['workers']} worker processes" if st.get("workers", 1) > 1 else "")
+    )
+    say(f"files: {out / SUMMARY} and {out}/<name>/calibration.json")
+    if hint_workers:
+        say(
+            "hint: --workers auto runs one worker process per CPU core (faster on a "
+            "multi-core CPU; see docs/batch.md)"
+        )
+    bad = [ln for ln in lines if ln["status"] != "converged"]
+    for ln in bad[:10]:
+        say(f"  {ln['name']}: {ln['status']} {ln['message']}", file=sys.stderr)
+    if len(bad) > 10:
+        say(f"  ... and {len(bad) - 10} more (see {SUMMARY})", file=sys.stderr)
+
+
 def main_batch(args: argparse.Namespace) -> int:
     """Run ``jaxcal batch``; returns the exit status (see the module docstring)."""
     from jaxcal._config import enable_compilation_cache
@@ -262,69 +312,21 @@ def main_batch(args: argparse.Namespace) -> int:
     if args.stable:
         by_file, certified = _stabilise(by_file, problems, kept, model, names_fix, args)
     elapsed = time.perf_counter() - t0
-    lines: list[dict[str, Any]] = []
     out = Path(args.out or DEFAULT_OUT)
     writer = jax.process_index() == 0
+    lines = _summary_lines(files, names, unreadable, by_file, certified if args.stable else None)
     if writer:
         with staged_output(out) as tmp:
-            for i, (f, name) in enumerate(zip(files, names, strict=True)):
-                line: dict[str, Any] = {"file": str(f), "name": name}
-                if i in unreadable:
-                    line.update(
-                        status="unreadable",
-                        rms_px=None,
-                        iterations=0,
-                        message=unreadable[i],
-                        calibration=None,
-                    )
-                else:
-                    item = by_file[i]
-                    rel = None
-                    if item.calibration is not None:
-                        rel = f"{name}/calibration.json"
-                        (tmp / name).mkdir()
-                        write_calibration_json(tmp / rel, item.calibration)
-                    if args.stable:
-                        line["certified"] = certified.get(i, False)
-                    line.update(
-                        status=item.status,
-                        rms_px=_finite_or_none(item.rms_px),
-                        iterations=item.iterations,
-                        message=item.message,
-                        calibration=rel,
-                    )
-                lines.append(line)
+            for line, item in zip(lines, (by_file.get(i) for i in range(len(files))),
+                                  strict=True):
+                if line["calibration"] is not None:
+                    (tmp / line["name"]).mkdir()
+                    write_calibration_json(tmp / line["calibration"], item.calibration)
             with open(tmp / SUMMARY, "w", encoding="utf-8") as fh:
                 for line in lines:
                     fh.write(json.dumps(line) + "\n")
-    counts: dict[str, int] = {}
-    for i in range(len(files)):
-        s = "unreadable" if i in unreadable else by_file[i].status
-        counts[s] = counts.get(s, 0) + 1
-    st = res.stats
-    if writer:
-        say(
-            f"model: {model.name}; {len(files)} inputs: "
-            + ", ".join(f"{k} {v}" for k, v in sorted(counts.items()))
-        )
-        say(
-            f"throughput: {len(files)} calibrations in {elapsed:.2f} s = "
-            f"{len(files) / elapsed:.1f}/s (compilation included); LM steps median "
-            f"{st['steps_median']:.0f}, max {st['steps_max']}; {len(st['rounds'])} round(s) on "
-            f"{st['devices']} device(s), {st['processes']} process(es)"
-            + (f", {st['workers']} worker processes" if st.get("workers", 1) > 1 else "")
-        )
-        say(f"files: {out / SUMMARY} and {out}/<name>/calibration.json")
-        if _suggest_workers(workers, mesh, len(files)):
-            say(
-                "hint: --workers auto runs one worker process per CPU core (faster on a "
-                "multi-core CPU; see docs/batch.md)"
-            )
-        bad = [ln for ln in lines if ln["status"] != "converged"]
-        for ln in bad[:10]:
-            say(f"  {ln['name']}: {ln['status']} {ln['message']}", file=sys.stderr)
-        if len(bad) > 10:
-            say(f"  ... and {len(bad) - 10} more (see {SUMMARY})", file=sys.stderr)
+        _print_summary(model, lines, res.stats, elapsed, out, _suggest_workers(workers, mesh,
+                                                                             len(files)))
     if multi:
         jax.distributed.shutdown()
-    return EXIT_OK if all(s == "converged" for s in counts) else EXIT_FAILED
+    return EXIT_OK if all(ln["status"] == "converged" for ln in lines) else EXIT_FAILED
