@@ -337,3 +337,18 @@ def test_parsing_calibrate_imports_no_other_command_library():
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.strip().splitlines()[-1] == "[]"
+
+
+def test_summary_prints_corners_the_model_cannot_unproject(tmp_path, capsys):
+    """A corner whose uncertainty is None (not invertible under the fitted model) is printed as
+    such instead of crashing the command after the files are written."""
+    from _io_helpers import opencv_calibration
+
+    from jaxcal.io import read_corners
+
+    cs = read_corners(BUNDLED_DATA / "opencv_left_chessboard" / "corners.json")
+    cal = opencv_calibration(cs)
+    cal.extras["projection_uncertainty_px"] = {"centre": 0.5, "corners": [1.0, None, 2.0, None]}
+    calibrate_cli.print_summary(cal, cs, tmp_path, None, False)
+    out = capsys.readouterr().out
+    assert "corners 1, n/a (not invertible), 2, n/a (not invertible)" in out

@@ -161,6 +161,11 @@ def _fmt_matrix(K: np.ndarray) -> list[str]:
     return ["  [" + ", ".join(f"{v:12.6f}" for v in row) + "]" for row in np.asarray(K)]
 
 
+def _fmt_px(v: float | None) -> str:
+    """A pixel figure, or why there is none (a corner the model cannot unproject)."""
+    return "n/a (not invertible)" if v is None else f"{v:.3g}"
+
+
 def print_summary(cal, corner_set, out: Path, report, detected: bool) -> None:
     std = dict(zip(cal.param_names, np.asarray(cal.std_dev, dtype=float), strict=True))
     model = cal.model
@@ -192,8 +197,8 @@ def print_summary(cal, corner_set, out: Path, report, detected: bool) -> None:
     unc = cal.extras.get("projection_uncertainty_px")
     if unc:
         say(
-            f"projection uncertainty (1σ, px): centre {unc['centre']:.3g}, "
-            f"corners {', '.join(f'{c:.3g}' for c in unc['corners'])}"
+            f"projection uncertainty (1σ, px): centre {_fmt_px(unc['centre'])}, "
+            f"corners {', '.join(_fmt_px(c) for c in unc['corners'])}"
         )
     say("per-view RMS (px):")
     width = max(len(n) for n in cal.view_names)
