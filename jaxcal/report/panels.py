@@ -59,6 +59,15 @@ def _figure(width: float, height: float):
     return Figure(figsize=(width, height), dpi=100, layout="constrained")
 
 
+def _image_axes(ax, w: int, h: int, margin: float = 0.0) -> None:
+    """Pixel axes over a ``w × h`` image (rows growing downwards), ``margin`` (fraction) around."""
+    ax.set_xlim(-0.5 - margin * w, w - 0.5 + margin * w)
+    ax.set_ylim(h - 0.5 + margin * h, -0.5 - margin * h)
+    ax.set_aspect("equal")
+    ax.set_xlabel("u (px)")
+    ax.set_ylabel("v (px)")
+
+
 def _colors(n: int):
     from matplotlib import colormaps
 
@@ -94,8 +103,7 @@ def residuals_panel(data: ReportData) -> Panel | None:
     ax_b.set_ylabel("RMS (px)")
     ax_b.set_title("per-view RMS")
     ax_b.legend(fontsize=8)
-    all_r = np.concatenate(data.residuals)
-    err = np.linalg.norm(all_r, axis=1)
+    err = np.linalg.norm(np.concatenate(data.residuals), axis=1)
     worst = int(np.argmax(per_view))
     return Panel(
         name="residuals",
@@ -132,11 +140,7 @@ def coverage_panel(data: ReportData) -> Panel:
         ax.scatter(q[u, 0], q[u, 1], s=4, color=colors[v], linewidths=0)
         if np.any(~u):
             ax.scatter(q[~u, 0], q[~u, 1], s=30, marker="x", color="red", linewidths=1)
-    ax.set_xlim(-0.5 - 0.02 * w, w - 0.5 + 0.02 * w)
-    ax.set_ylim(h - 0.5 + 0.02 * h, -0.5 - 0.02 * h)  # image rows grow downwards
-    ax.set_aspect("equal")
-    ax.set_xlabel("u (px)")
-    ax.set_ylabel("v (px)")
+    _image_axes(ax, w, h, margin=0.02)
     frac = coverage_fraction(data)
     cells = cells_with_data(data)
     ax.set_title(f"coverage: {100 * frac:.1f}% of the image inside a board outline")

@@ -17,7 +17,7 @@ from jaxcal.diff.uncertainty import (
     uncertainty_map,
 )
 from jaxcal.report.data import ReportData
-from jaxcal.report.panels import Panel, _figure
+from jaxcal.report.panels import Panel, _figure, _image_axes
 
 MAP_COLUMNS = 64  # heat-map samples across the image width
 
@@ -48,11 +48,7 @@ def uncertainty_panel(data: ReportData) -> Panel | None:
         ax.clabel(cs, fmt="%.3g", fontsize=8)
     for q in data.image_points:
         ax.scatter(q[:, 0], q[:, 1], s=2, color="k", alpha=0.4, linewidths=0)
-    ax.set_xlim(-0.5, w - 0.5)
-    ax.set_ylim(h - 0.5, -0.5)
-    ax.set_aspect("equal")
-    ax.set_xlabel("u (px)")
-    ax.set_ylabel("v (px)")
+    _image_axes(ax, w, h)
     ax.set_title(
         f"projection uncertainty: centre {summary['centre']:.3g} px, worst "
         f"{summary['worst_on_grid']:.3g} px"
