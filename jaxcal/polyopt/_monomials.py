@@ -103,12 +103,10 @@ def sign_symmetries(supports: list[np.ndarray], n: int, groups=None) -> np.ndarr
     if groups is None or groups is False:
         return np.zeros((0, n), np.int64)
     parity = np.concatenate([s % 2 for s in supports if s.shape[0]] or [np.zeros((0, n))])
-    if isinstance(groups, str):
-        if groups != "auto":
-            raise InputError(f"sign_symmetry: expected None, 'auto' or variable groups, "
-                             f"got {groups!r}")
-        return _gf2_nullspace(parity) if parity.shape[0] else np.eye(n, dtype=np.int64)
-    if groups is True:
+    if isinstance(groups, str) and groups != "auto":
+        raise InputError(f"sign_symmetry: expected None, 'auto' or variable groups, "
+                         f"got {groups!r}")
+    if isinstance(groups, str) or groups is True:  # "auto"
         return _gf2_nullspace(parity) if parity.shape[0] else np.eye(n, dtype=np.int64)
     rows = []
     for g in groups:

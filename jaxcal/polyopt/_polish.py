@@ -10,6 +10,14 @@ import scipy.optimize
 from jaxcal.polyopt.problem import Problem
 
 
+def _scalar(kind, g):
+    """SLSQP's ``{type, fun, jac}`` of the polynomial ``g`` (``kind`` "ineq", "eq" or, for the
+    objective, any)."""
+    dg = [g.derivative(i) for i in range(g.nvars)]
+    return {"type": kind, "fun": lambda x: float(g.evaluate(x)),
+            "jac": lambda x: np.array([float(p.evaluate(x)) for p in dg])}
+
+
 def _eig_constraint(G):
     def fun(x):
         return np.linalg.eigvalsh(G.evaluate(x))
@@ -37,27 +45,17 @@ def polish(problem: Problem, x0: np.ndarray, feas_tol: float = 1e-7,
     and, if x0 was feasible, not worse on the objective.
     """
     f = problem.objective
-    grads = [f.derivative(i) for i in range(problem.nvars)]
-    cons = []
-    for g in problem.inequalities:
-        dg = [g.derivative(i) for i in range(problem.nvars)]
-        cons.append({"type": "ineq", "fun": (lambda x, g=g: float(g.evaluate(x))),
-                     "jac": (lambda x, dg=dg: np.array([float(p.evaluate(x)) for p in dg]))})
-    for h in problem.equalities:
-        dh = [h.derivative(i) for i in range(problem.nvars)]
-        cons.append({"type": "eq", "fun": (lambda x, h=h: float(h.evaluate(x))),
-                     "jac": (lambda x, dh=dh: np.array([float(p.evaluate(x)) for p in dh]))})
-    cons += [_eig_constraint(G) for G in problem.matrix_inequalities]
+    obj = _scalar("objective", f)
+    cons = ([_scalar("ineq", g) for g in problem.inequalities]
+            + [_scalar("eq", h) for h in problem.equalities]
+            + [_eig_constraint(G) for G in problem.matrix_inequalities])
     x0 = np.asarray(x0, np.float64)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         try:
-            res = scipy.optimize.minimize(
-                lambda x: float(f.evaluate(x)), x0,
-                jac=lambda x: np.array([float(p.evaluate(x)) for p in grads]),
-                constraints=cons, method="SLSQP",
-                options={"ftol": 1e-15, "maxiter": max_iter},
-            )
+            res = scipy.optimize.minimize(obj["fun"], x0, jac=obj["jac"], constraints=cons,
+                                          method="SLSQP",
+                                          options={"ftol": 1e-15, "maxiter": max_iter})
         except (ValueError, np.linalg.LinAlgError):
             return x0
     x1 = np.asarray(res.x, np.float64)

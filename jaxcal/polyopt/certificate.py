@@ -77,14 +77,9 @@ def rank_test(relax, y: np.ndarray, d: int, t_min: int, rank_tol: float = RANK_T
     """Flat-extension test on the moment matrices of ``y`` (see module docstring)."""
     ranks, gaps, evs = {}, {}, {}
     for t in range(relax.order + 1):
-        r, g, ev = numerical_rank(relax.moment_matrix(y, t), rank_tol)
-        ranks[t], gaps[t], evs[t] = r, g, ev
-    flat = None
-    for t in range(max(t_min, d), relax.order + 1):
-        clear = gaps[t] >= min_gap and gaps[t - d] >= min_gap
-        if ranks[t] == ranks[t - d] and clear:
-            flat = t
-            break
+        ranks[t], gaps[t], evs[t] = numerical_rank(relax.moment_matrix(y, t), rank_tol)
+    flat = next((t for t in range(max(t_min, d), relax.order + 1) if ranks[t] == ranks[t - d]
+                 and gaps[t] >= min_gap and gaps[t - d] >= min_gap), None)
     return RankTest(ranks, gaps, evs, d, flat)
 
 
@@ -130,25 +125,19 @@ def extract(relax, y: np.ndarray, t: int, r: int, seed: int = 0) -> Extraction |
         return None
     U = np.linalg.solve(V[w].T, V.T).T  # U[w] = I
     pos = {tuple(e): i for i, e in enumerate(basis)}
-    Ns = []
-    for i in range(n):
-        e = np.zeros(n, np.int64)
-        e[i] = 1
-        rows = [pos.get(tuple(basis[j] + e)) for j in w]
-        if any(k is None for k in rows):
-            return None
-        Ns.append(U[rows])
+    rows = [[pos.get(tuple(basis[j] + e)) for j in w] for e in np.eye(n, dtype=np.int64)]
+    if any(k is None for r in rows for k in r):
+        return None
+    Ns = [U[r] for r in rows]
     rng = np.random.default_rng(seed)
     lam_mix = rng.uniform(0.1, 1.0, n)
     lam_mix /= lam_mix.sum()
     N = sum(li * Ni for li, Ni in zip(lam_mix, Ns, strict=False))
     _, Q = scipy.linalg.schur(N, output="real")
     pts = np.stack([np.einsum("ik,ij,jk->k", Q, Ni, Q) for Ni in Ns], axis=1)  # (r, n)
-    comm = 0.0
-    for i in range(n):
-        for j in range(i + 1, n):
-            den = np.linalg.norm(Ns[i]) * np.linalg.norm(Ns[j]) + 1e-300
-            comm = max(comm, np.linalg.norm(Ns[i] @ Ns[j] - Ns[j] @ Ns[i]) / den)
+    norm = np.linalg.norm
+    comm = max([0.0] + [norm(Ns[i] @ Ns[j] - Ns[j] @ Ns[i]) / (norm(Ns[i]) * norm(Ns[j]) + 1e-300)
+                        for i in range(n) for j in range(i + 1, n)])
     Bv = np.prod(pts[None, :, :] ** basis[:, None, :], axis=2)  # (N_t, r)
     wts = np.linalg.lstsq(Bv, M[:, 0], rcond=None)[0]
     fit = (Bv * wts[None, :]) @ Bv.T

@@ -43,12 +43,9 @@ def _combine(exps: np.ndarray, coefs: Any) -> tuple[np.ndarray, Any]:
     uniq, inv = np.unique(exps, axis=0, return_inverse=True)
     inv = inv.reshape(-1)
     if _is_jax(coefs):
-        import jax.numpy as jnp
-
-        if uniq.shape[0] == exps.shape[0] and np.array_equal(inv, np.arange(inv.size)):
+        if np.array_equal(inv, np.arange(inv.size)):  # distinct rows, already sorted
             return uniq, coefs
-        out = jnp.zeros(uniq.shape[0], dtype=coefs.dtype).at[inv].add(coefs)
-        return uniq, out
+        return uniq, _xp(coefs).zeros(uniq.shape[0], dtype=coefs.dtype).at[inv].add(coefs)
     out = np.zeros(uniq.shape[0], dtype=np.float64)
     np.add.at(out, inv, coefs)
     keep = out != 0.0
@@ -92,14 +89,9 @@ class Polynomial:
         exps = exps.astype(np.int64)
         if exps.size and exps.min() < 0:
             raise InputError(f"exponents: expected non-negative integers, got {exps.min()}")
-        if _is_jax(coefficients):
-            import jax.numpy as jnp
-
-            coefs = jnp.asarray(coefficients, dtype=jnp.float64).reshape(-1)
-        else:
-            coefs = np.asarray(coefficients, dtype=np.float64).reshape(-1)
-            if not np.all(np.isfinite(coefs)):
-                raise InputError("coefficients: expected finite numbers, got inf or nan")
+        coefs = _xp(coefficients).asarray(coefficients, dtype=np.float64).reshape(-1)
+        if not _is_jax(coefs) and not np.all(np.isfinite(coefs)):
+            raise InputError("coefficients: expected finite numbers, got inf or nan")
         if coefs.shape[0] != exps.shape[0]:
             raise InputError(
                 f"coefficients: expected {exps.shape[0]} values (one per exponent row), "
@@ -134,10 +126,8 @@ class Polynomial:
                 raise InputError(f"terms: exponent tuple {k} must hold non-negative integers")
         vals = list(terms.values())
         if any(_is_jax(v) for v in vals):
-            import jax.numpy as jnp
-
-            coefs = jnp.stack([jnp.asarray(v, dtype=jnp.float64).reshape(()) for v in vals]) \
-                if vals else jnp.zeros(0)
+            xp = _xp(*vals)
+            coefs = xp.stack([xp.asarray(v, dtype=np.float64).reshape(()) for v in vals])
         else:
             coefs = np.array([float(v) for v in vals], dtype=np.float64)
         exps = np.array(keys, dtype=np.int64).reshape(len(keys), nvars)
@@ -146,12 +136,7 @@ class Polynomial:
     @classmethod
     def constant(cls, value: Any, nvars: int) -> Polynomial:
         """The constant polynomial ``value`` in ``nvars`` variables."""
-        if _is_jax(value):
-            import jax.numpy as jnp
-
-            c = jnp.reshape(jnp.asarray(value, dtype=jnp.float64), (1,))
-        else:
-            c = np.array([float(value)])
+        c = _xp(value).reshape(value, (1,)) if _is_jax(value) else np.array([float(value)])
         return cls(np.zeros((1, nvars), np.int64), c, nvars)
 
     def to_dict(self) -> dict[tuple[int, ...], float]:
@@ -208,15 +193,11 @@ class Polynomial:
 
     def __sub__(self, other: Any) -> Polynomial:
         o = self._coerce(other)
-        if o is None:
-            return NotImplemented
-        return self + (-o)
+        return NotImplemented if o is None else self + (-o)
 
     def __rsub__(self, other: Any) -> Polynomial:
         o = self._coerce(other)
-        if o is None:
-            return NotImplemented
-        return o + (-self)
+        return NotImplemented if o is None else o + (-self)
 
     def __mul__(self, other: Any) -> Polynomial:
         o = self._coerce(other)

@@ -5,14 +5,14 @@
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from jaxcal._errors import InputError
-from jaxcal.polyopt.polynomial import Polynomial, PolynomialMatrix, _is_jax, as_polynomial
+from jaxcal.polyopt.polynomial import Polynomial, PolynomialMatrix, _xp, as_polynomial
 from jaxcal.polyopt.polynomial import variables as variables_like
 
 __all__ = ["Problem", "make_problem"]
@@ -46,33 +46,23 @@ class Problem:
     def coefficient_vector(self) -> Any:
         """Coefficients of :meth:`polynomials`, concatenated (NumPy, or JAX when traced)."""
         cs = [p.coefficients for p in self.polynomials()]
-        if any(_is_jax(c) for c in cs):
-            import jax.numpy as jnp
-
-            return jnp.concatenate([jnp.asarray(c, dtype=jnp.float64) for c in cs])
-        return np.concatenate([np.asarray(c, np.float64) for c in cs])
+        xp = _xp(*cs)
+        return xp.concatenate([xp.asarray(c, dtype=np.float64) for c in cs])
 
     def with_coefficients(self, c: np.ndarray) -> Problem:
         """The same supports with coefficients taken from the slot vector ``c`` (NumPy)."""
         c = np.asarray(c, np.float64)
-        it = iter(self.polynomials())
-        pos = 0
-
-        def nxt() -> Polynomial:
-            nonlocal pos
-            p = next(it)
-            k = p.nterms
-            q = Polynomial(p.exponents, c[pos : pos + k], self.nvars)
-            pos += k
-            return q
-
-        obj = nxt()
-        ineq = tuple(nxt() for _ in self.inequalities)
-        eq = tuple(nxt() for _ in self.equalities)
+        polys = self.polynomials()
+        ends = np.cumsum([p.nterms for p in polys], dtype=np.int64)
+        it = (Polynomial(p.exponents, c[e - p.nterms : e], self.nvars)
+              for p, e in zip(polys, ends, strict=True))
+        obj = next(it)
+        ineq = tuple(next(it) for _ in self.inequalities)
+        eq = tuple(next(it) for _ in self.equalities)
         mats = []
         for G in self.matrix_inequalities:
             m = G.size
-            upper = {(a, b): nxt() for a in range(m) for b in range(a, m)}
+            upper = {(a, b): next(it) for a in range(m) for b in range(a, m)}
             rows = [[upper[min(a, b), max(a, b)] for b in range(m)] for a in range(m)]
             mats.append(PolynomialMatrix(rows, self.nvars))
         return Problem(obj, ineq, eq, tuple(mats), self.nvars)
@@ -185,23 +175,10 @@ class Problem:
     def violation(self, x: np.ndarray) -> float:
         """Largest constraint violation at x (n,): max(−g, |h|, −λ_min(G), 0)."""
         x = np.asarray(x, np.float64)
-        v = 0.0
-        for g in self.inequalities:
-            v = max(v, -float(g.evaluate(x)))
-        for h in self.equalities:
-            v = max(v, abs(float(h.evaluate(x))))
-        for G in self.matrix_inequalities:
-            v = max(v, -float(np.linalg.eigvalsh(G.evaluate(x))[0]))
-        return v
-
-
-def _nvars_of(p: Any) -> int | None:
-    if isinstance(p, Polynomial):
-        return p.nvars
-    if isinstance(p, Mapping) and p:
-        k = next(iter(p))
-        return len(k) if isinstance(k, Sequence) else 1
-    return None
+        return max([0.0] + [-float(g.evaluate(x)) for g in self.inequalities]
+                   + [abs(float(h.evaluate(x))) for h in self.equalities]
+                   + [-float(np.linalg.eigvalsh(G.evaluate(x))[0])
+                      for G in self.matrix_inequalities])
 
 
 def _as_tuple(x: Any, name: str) -> tuple:
@@ -220,8 +197,7 @@ def make_problem(objective: Any, inequalities: Any = (), equalities: Any = (),
     matrix inequality is a :class:`PolynomialMatrix` or a square symmetric nested list.
     Raises :class:`jaxcal.InputError` naming the offending argument.
     """
-    n = _nvars_of(objective)
-    if n is None:
+    if not isinstance(objective, Polynomial) and not (isinstance(objective, Mapping) and objective):
         raise InputError(
             "objective: expected a Polynomial or a non-empty mapping {exponent tuple: "
             f"coefficient}}, got {type(objective).__name__}"

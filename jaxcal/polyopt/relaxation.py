@@ -161,15 +161,12 @@ class MomentRelaxation:
         starts = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
         self.n_slots = int(starts[-1]) + 1
         one = self.n_slots - 1
-        polys = list(zip(self.problem_supports, starts[:-1], strict=False))
-        it = iter(polys)
+        it = zip(self.problem_supports, starts[:-1], strict=False)
         obj = next(it)
         ineq = [next(it) for _ in problem.inequalities]
         eq = [next(it) for _ in problem.equalities]
-        mats = []
-        for G in problem.matrix_inequalities:
-            m = G.size
-            mats.append((m, {(a, b): next(it) for a in range(m) for b in range(a, m)}))
+        mats = [{(a, b): next(it) for a in range(G.size) for b in range(a, G.size)}
+                for G in problem.matrix_inequalities]
         const = (np.zeros((1, n), np.int64), one)
 
         self.leading = _coprime_leading_monomials(problem) if reduce_equalities else None
@@ -183,12 +180,12 @@ class MomentRelaxation:
 
         blocks: list[_Block] = []
         blocks += self._psd_blocks(basis(order), {(0, 0): const}, 1)
-        for (E, o), g in zip(ineq, problem.inequalities, strict=False):
-            t = order - (-(-g.degree // 2))
-            blocks += self._psd_blocks(basis(t), {(0, 0): (E, o)}, 1)
-        for (m, entries), G in zip(mats, problem.matrix_inequalities, strict=False):
-            t = order - (-(-G.degree // 2))
-            blocks += self._psd_blocks(basis(t), entries, m)
+        # localising matrices: a scalar inequality is a 1×1 matrix inequality
+        loc = [({(0, 0): e}, 1, g.degree) for e, g in zip(ineq, problem.inequalities, strict=True)]
+        loc += [(ent, G.size, G.degree) for ent, G in zip(mats, problem.matrix_inequalities,
+                                                          strict=True)]
+        for entries, m, deg in loc:
+            blocks += self._psd_blocks(basis(order - (-(-deg // 2))), entries, m)
         for (E, o), h in zip(eq, problem.equalities, strict=False):
             gam = self.moments[: comb(n + 2 * order - h.degree, n)]
             gam = gam[symmetry_class(gam, self.sym) == 0]
@@ -351,10 +348,7 @@ def _coprime_leading_monomials(problem: Problem) -> np.ndarray | None:
     if not lead:
         return None
     lead = np.array(lead)
-    support = lead > 0
-    if np.any(support.sum(axis=0) > 1):
-        return None
-    return lead
+    return None if np.any((lead > 0).sum(axis=0) > 1) else lead  # a variable shared: not coprime
 
 
 def _why_order(problem: Problem) -> str:

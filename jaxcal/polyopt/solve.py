@@ -199,11 +199,6 @@ def _scaling(problem: Problem, scaling: Any) -> tuple[np.ndarray, np.ndarray] | 
     return center, half
 
 
-def _scale(problem: Problem, bound: float) -> float:
-    c = float(np.max(np.abs(np.asarray(problem.objective.coefficients)), initial=0.0))
-    return max(1.0, abs(bound) if np.isfinite(bound) else 0.0, c)
-
-
 def finish(problem: Problem, relax: MomentRelaxation, conic: Conic,
            sol: _conic.ConicSolution, opts: SolveOptions, build_time: float,
            transform: tuple[np.ndarray, np.ndarray] | None = None,
@@ -252,7 +247,9 @@ def finish(problem: Problem, relax: MomentRelaxation, conic: Conic,
     # alone does not prove exactness, the attained bound below does
     d = problem.constraint_half_degree
     rt = rank_test(relax, y, d, d, opts.rank_tol, opts.min_gap)
-    scale = _scale(problem, bound)
+    # the solver's accuracy is relative to the data (SolveOptions.optimality_tol)
+    c_max = float(np.max(np.abs(np.asarray(problem.objective.coefficients)), initial=0.0))
+    scale = max(1.0, abs(bound) if np.isfinite(bound) else 0.0, c_max)
     f = problem.objective
 
     def refine(x: np.ndarray) -> np.ndarray:
