@@ -78,15 +78,12 @@ def _probe_quadratic(fn, nk: int):
     f0 = fn(zero)
     E = np.zeros((f0.size, nk))
     H = np.zeros((f0.size, nk, nk))
-    plus, minus = [], []
     for i in range(nk):
         u = np.zeros(nk)
         u[i] = 1.0
         fp, fm = fn(u), fn(-u)
-        plus.append(fp)
         E[:, i] = 0.5 * (fp - fm)
         H[:, i, i] = fp + fm - 2.0 * f0
-        minus.append(fm)
     for i in range(nk):
         for j in range(i + 1, nk):
             u = np.zeros(nk)

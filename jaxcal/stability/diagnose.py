@@ -105,10 +105,7 @@ class Diagnosis:
 
     def check(self, name: str) -> ConstraintCheck:
         """The check of constraint ``name``."""
-        for c in self.checks:
-            if c.name == name:
-                return c
-        raise KeyError(name)
+        return {c.name: c for c in self.checks}[name]
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-serialisable form (``json.dumps`` works on it)."""

@@ -168,8 +168,6 @@ def variable_polynomials(family: RadialFamily, k) -> tuple[np.ndarray, np.ndarra
 def to_argument(coeffs_t: np.ndarray, power: int) -> np.ndarray:
     """Coefficients in ``x`` of a polynomial given in ``t = x^power`` (ascending)."""
     coeffs_t = np.asarray(coeffs_t, dtype=float)
-    if power == 1:
-        return coeffs_t.copy()
     out = np.zeros(power * (len(coeffs_t) - 1) + 1)
     out[::power] = coeffs_t
     return out

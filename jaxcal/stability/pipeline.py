@@ -42,7 +42,7 @@ from jaxcal.geometry import so3
 from jaxcal.models import LensModel, OpenCV, model_from_name
 from jaxcal.stability.constraints import expand
 from jaxcal.stability.diagnose import Diagnosis, diagnose
-from jaxcal.stability.families import radial_family, radial_indices
+from jaxcal.stability.families import _FREE_DEGREES, radial_family, radial_indices
 from jaxcal.stability.radius import (
     PINHOLE_WARN_ANGLE_DEG,
     image_corners,
@@ -55,19 +55,9 @@ from jaxcal.stability.refine import (
     model_degrees,
     refine_stable,
 )
-from jaxcal.stability.warm_start import warm_start, warm_start_covering_image
+from jaxcal.stability.warm_start import data_radius, warm_start, warm_start_covering_image
 
-SUPPORTED_MODELS = (
-    "pinhole",
-    "rational-r",
-    "rational-r2",
-    "polynomial-r",
-    "polynomial-r2",
-    "opencv4",
-    "opencv5",
-    "opencv8",
-    "fisheye",
-)
+SUPPORTED_MODELS = ("pinhole", *_FREE_DEGREES, "opencv4", "opencv5", "opencv8", "fisheye")
 MAX_PINHOLE_ANGLE_DEG = 85.0  # a pinhole model's certified interval may reach atan(r̄) ≤ this
 CORNER_SLACK = 1e-6  # r̄ = (1 + slack) × the corners' radius when the fit is checked as it is
 COVER_GROW = 1.15  # r̄ ← grow × r_corners in the covering warm start
@@ -78,17 +68,11 @@ ENLARGE_ROUNDS = 4  # refinements with r̄ enlarged while the corners press agai
 PRESSING_RATIO = 1.02  # the corners press when their radius × this exceeds r̄
 FALLBACK_OUTER = 3  # outer iterations of the K/pose refinement at fixed distortion
 
+REFINEMENT_KEYS = ("status", "violation", "outer_iterations", "lm_iterations", "certified",
+                   "min_gram_eigenvalue")  # of StableRefinement, in extras["stability"]
 METHOD_UNCONSTRAINED = "unconstrained already stable"
 METHOD_REFINED = "warm start + AL refinement"
 METHOD_WARM = "warm start only"
-
-
-def _argument_radius(model: LensModel, p_cam: np.ndarray) -> np.ndarray:
-    """The radial argument (r or θ) of camera-frame points (N, 3)."""
-    rho = np.hypot(p_cam[:, 0], p_cam[:, 1])
-    if model.name == "fisheye":
-        return np.arctan2(rho, p_cam[:, 2])
-    return rho / p_cam[:, 2]
 
 
 def _offset(model: LensModel, coeffs: np.ndarray, p_cam: np.ndarray) -> np.ndarray | None:
@@ -102,45 +86,15 @@ def _offset(model: LensModel, coeffs: np.ndarray, p_cam: np.ndarray) -> np.ndarr
     return np.asarray(model.distort(jnp.asarray(c), jnp.asarray(p))) - p
 
 
-def _calibration_from(
-    base: Calibration,
-    model: LensModel,
-    ref: StableRefinement,
-    theta: np.ndarray,
-    use: np.ndarray,
-    tie: np.ndarray,
-    status: str,
-    iterations: int,
-) -> Calibration:
-    """A :class:`Calibration` like ``base`` (views, mask, outliers, configuration) at the refined
-    parameters.
-
-    ``std_dev``/``covariance``: the Gauss–Newton covariance at the final parameters of the
-    free parameters of ``tie``, the shape constraints ignored — exact where no constraint is
-    active, an overstatement of the coefficients' uncertainty where one is.
-    """
-    V, N = use.shape
-    return build_calibration(
-        model,
-        base.image_size,
-        base.view_names,
-        theta,
-        np.asarray(so3.log(jnp.asarray(ref.R[:V]))),
-        ref.t,
-        ref.residuals[:V, :N],
-        use,
-        tie,
-        ref.reduced,
-        status,
-        iterations,
-        rejected=base.rejected,
-        config=base.config,
-        extras=base.extras,
-    )
-
-
 def _roots_by_constraint(d: Diagnosis) -> dict[str, list[float]]:
     return {c.name: [float(v) for v in c.roots] for c in d.checks}
+
+
+def _verdict(d: Diagnosis, family, r_bar, covers, corner_r, method, reason) -> dict[str, Any]:
+    """The certificate's entries of ``extras["stability"]`` (see :func:`calibrate_stable`)."""
+    return {"certified": bool(d.stable), "r_max": float(r_bar), "roots": _roots_by_constraint(d),
+            "min_margin": d.min_margin, "covers_image": bool(covers), "corner_radius": corner_r,
+            "method": method, "fallback_reason": reason, "warning": _angle_warning(family, r_bar)}
 
 
 def _unconstrained_interval(model, cal, user_r, size, data_r):
@@ -249,7 +203,7 @@ def calibrate_stable(
     R0 = np.asarray(so3.exp(jnp.asarray(cal.rvecs)))
     t0 = np.asarray(cal.tvecs)
     p_cam = np.einsum("vij,vnj->vni", R0, o) + t0[:, None, :]
-    data_r = float(np.max(_argument_radius(model, p_cam[use])))
+    data_r = float(np.max(data_radius(family, p_cam[use])))
 
     r_unc, covers_unc, corner_unc = _unconstrained_interval(model, cal, user_r, size, data_r)
     if user_r is None and covers_unc:
@@ -268,15 +222,7 @@ def calibrate_stable(
     if unc_ok or model.name == "pinhole":
         info = {
             **base_info,
-            "certified": bool(d_unc.stable),
-            "r_max": float(r_unc),
-            "roots": _roots_by_constraint(d_unc),
-            "min_margin": d_unc.min_margin,
-            "covers_image": bool(covers_unc),
-            "corner_radius": corner_unc,
-            "method": METHOD_UNCONSTRAINED,
-            "fallback_reason": None,
-            "warning": _angle_warning(family, r_unc),
+            **_verdict(d_unc, family, r_unc, covers_unc, corner_unc, METHOD_UNCONSTRAINED, None),
             "refinement": None,
             "time_s": {"unconstrained": t_unc, "warm_start": 0.0, "refinement": 0.0},
         }
@@ -354,27 +300,21 @@ def calibrate_stable(
     covers, corner_r = _coverage(model, final.theta, size, r_bar)
     info = {
         **base_info,
-        "certified": bool(d_fin.stable),
-        "r_max": float(r_bar),
-        "roots": _roots_by_constraint(d_fin),
-        "min_margin": d_fin.min_margin,
-        "covers_image": bool(covers),
-        "corner_radius": corner_r,
-        "method": method,
-        "fallback_reason": reason,
-        "warning": _angle_warning(family, r_bar),
-        "refinement": {**_refinement_info(final), "rounds": rounds},
+        **_verdict(d_fin, family, r_bar, covers, corner_r, method, reason),
+        "refinement": {**{k: getattr(final, k) for k in REFINEMENT_KEYS}, "rounds": rounds},
         "warm_start": {"status": ws.status, "objective": ws.objective,
                        "unconstrained_objective": ws.unconstrained_objective},
         "time_s": {"unconstrained": t_unc, "warm_start": t_ws, "refinement": t_ref},
     }
     status = "converged" if final.status == "converged" else f"constrained: {final.status}"
-    iters = cal.iterations + final.lm_iterations
-    out = _calibration_from(cal, model, final, final.theta, use,
-                            tie if method == METHOD_REFINED else _fixed_coeff_tie(tie),
-                            status, iters)
-    extras = {**out.extras, "stability": info, "time_s": time.perf_counter() - t_start}
-    return dataclasses.replace(out, extras=extras, config=config)
+    # views, mask and outliers of the unconstrained fit; std_dev/covariance: Gauss–Newton of the
+    # free parameters of the tie at the final parameters, the shape constraints ignored
+    return build_calibration(
+        model, cal.image_size, cal.view_names, final.theta,
+        np.asarray(so3.log(jnp.asarray(final.R[:V]))), final.t, final.residuals[:V, :N], use,
+        tie if method == METHOD_REFINED else _fixed_coeff_tie(tie), final.reduced, status,
+        cal.iterations + final.lm_iterations, rejected=cal.rejected, config=config,
+        extras={**cal.extras, "stability": info, "time_s": time.perf_counter() - t_start})
 
 
 def _rms(ref: StableRefinement, use: np.ndarray) -> float:
@@ -413,17 +353,6 @@ def _fixed_coeff_tie(tie: np.ndarray) -> np.ndarray:
     out = tie.copy()
     out[:, 5:] = 0.0
     return out
-
-
-def _refinement_info(ref: StableRefinement) -> dict[str, Any]:
-    return {
-        "status": ref.status,
-        "violation": ref.violation,
-        "outer_iterations": ref.outer_iterations,
-        "lm_iterations": ref.lm_iterations,
-        "certified": ref.certified,
-        "min_gram_eigenvalue": ref.min_gram_eigenvalue,
-    }
 
 
 def _coverage(model: LensModel, theta: np.ndarray, size, r_bar: float):

@@ -142,9 +142,9 @@ def invert_radial_map(f, g, target: float) -> tuple[float | None, float | None, 
         return x * npoly.polyval(x, f) / npoly.polyval(x, g)
 
     q = constraint_polynomial("injective", f, g, 1)
-    ends = [x for x in (_first_positive_root(q), _first_positive_root(g)) if x is not None]
-    end = min(ends) if ends else None
-    pole = end is not None and _first_positive_root(g) == end
+    fold, pole_at = _first_positive_root(q), _first_positive_root(g)
+    end = min((x for x in (fold, pole_at) if x is not None), default=None)
+    pole = end is not None and pole_at == end
     if end is None:
         sup = _limit_at_infinity(f, g)
         hi = 1.0

@@ -63,7 +63,7 @@ from jaxcal.stability._forms import (
 )
 from jaxcal.stability.diagnose import Diagnosis, diagnose
 from jaxcal.stability.families import radial_family, radial_indices
-from jaxcal.stability.gram import smat, svec_size
+from jaxcal.stability.gram import unstack
 
 __all__ = [
     "ALOptions",
@@ -90,15 +90,12 @@ def inverse_barrier_residuals(sides: tuple[tuple[int, int], ...], gram: Array) -
     """``vec(L⁻¹)`` (lower triangles) of every Gram block ``G = L Lᵀ``: its squared norm is the
     inverse barrier ``Σ tr(G⁻¹)``, which grows without bound at the boundary of the PSD cone;
     NaN when a block is not positive definite (Cholesky fails)."""
-    parts, off = [], 0
-    for s in _gram_layout(sides):
-        ln = svec_size(s)
-        G = smat(gram[off : off + ln])
+    parts = []
+    for G in unstack(_gram_layout(sides), gram):
+        s = G.shape[0]
         L = jnp.linalg.cholesky(G)
         Linv = jax.scipy.linalg.solve_triangular(L, jnp.eye(s, dtype=gram.dtype), lower=True)
-        rows, cols = np.tril_indices(s)
-        parts.append(Linv[rows, cols])
-        off += ln
+        parts.append(Linv[np.tril_indices(s)])
     return jnp.concatenate(parts) if parts else jnp.zeros((0,), gram.dtype)
 
 
@@ -305,24 +302,15 @@ def al_refine_arrays(
 def jitted_refine(st: _Structure):
     """Jitted :func:`al_refine_arrays` for one static structure (cached: compiles once per
     model, constraint structure and array shapes)."""
-
-    def f(theta0, R0, t0, data, tie, ca, rho_scale, lm_options, al_options):
-        return al_refine_arrays(st, theta0, R0, t0, data, tie, ca, rho_scale, lm_options,
-                                al_options)
-
-    return jax.jit(f)
+    return jax.jit(functools.partial(al_refine_arrays, st))
 
 
 @functools.cache
 def jitted_refine_batch(st: _Structure):
     """Jitted, vmapped :func:`al_refine_arrays` over a leading batch axis of
     ``(theta0, R0, t0, data, ca (except ML), rho_scale)`` (tie, ML and the options shared)."""
-
-    def f(theta0, R0, t0, data, tie, ca, rho_scale, lm_options, al_options):
-        return al_refine_arrays(st, theta0, R0, t0, data, tie, ca, rho_scale, lm_options,
-                                al_options)
-
     ca_axes = ConstraintArrays(None, 0, 0, 0, 0, 0)
+    f = functools.partial(al_refine_arrays, st)
     return jax.jit(jax.vmap(f, in_axes=(0, 0, 0, 0, None, ca_axes, 0, None, None)))
 
 
@@ -401,12 +389,8 @@ def prepare_start(
 
 
 def _min_eig(forms: ConstraintForms, gram: np.ndarray) -> float:
-    out, off = np.inf, 0
-    for s in _gram_layout(forms.sides):
-        ln = svec_size(s)
-        out = min(out, float(np.linalg.eigvalsh(smat(gram[off : off + ln]))[0]))
-        off += ln
-    return out
+    Gs = unstack(_gram_layout(forms.sides), gram)
+    return min((float(np.linalg.eigvalsh(G)[0]) for G in Gs), default=np.inf)
 
 
 def refine_stable(
@@ -492,7 +476,7 @@ def refine_stable(
         lm_iterations=int(out.lm_iterations),
         forms=forms,
         gram=gram,
-        min_gram_eigenvalue=_min_eig(forms, gram) if ng else np.inf,
+        min_gram_eigenvalue=_min_eig(forms, gram),
         diagnosis=diag,
         certified=bool(diag.stable),
         rho=float(out.rho),

@@ -52,10 +52,6 @@ class GramConstraint:
     ml: MarkovLukacs
     t_max: float
 
-    def reduced(self, k) -> np.ndarray:
-        """``ĥ(x)`` coefficients for radial coefficients ``k``."""
-        return self.e + self.E @ np.asarray(k, float)
-
 
 @dataclasses.dataclass(frozen=True)
 class ConstraintSystem:
@@ -126,14 +122,12 @@ def build_system(
         if top < mu:  # identically zero: holds with equality (non-strict), no margin possible
             (dropped if margin <= 0 else infeasible).append(name)
             continue
-        powers = np.arange(mu, top + 1)
-        sc = t_max ** powers.astype(float)
+        sc = t_max ** np.arange(mu, top + 1, dtype=float)
         e = e_t[mu : top + 1] * sc / t_max**mu
         E = E_t[mu : top + 1] * (sc / t_max**mu)[:, None]
-        if not np.any(E):
-            if np.all(e[1:] == 0) and e[0] >= margin * max(abs(e[0]), 1.0):
-                dropped.append(name)
-                continue
+        if not np.any(E) and np.all(e[1:] == 0) and e[0] >= margin * max(abs(e[0]), 1.0):
+            dropped.append(name)
+            continue
         s = float(max(np.max(np.abs(e)), np.max(np.abs(E))))
         e, E = e / s, E / s
         d = top - mu

@@ -53,7 +53,7 @@ from jaxcal.stability.families import (
     radial_family,
     radial_indices,
 )
-from jaxcal.stability.gram import markov_lukacs, smat, svec_size
+from jaxcal.stability.gram import markov_lukacs, psd_cones
 from jaxcal.stability.system import ConstraintSystem, build_system
 
 HEALTHY_DENOMINATOR = 0.05  # min of g on [0, r̄] (g(0) = 1) to start the bilinear fit from it
@@ -158,10 +158,8 @@ def design_matrix(
     pw_f = t[:, None] ** np.arange(1, family.n + 1)[None, :]
     pw_g = t[:, None] ** np.arange(1, family.m + 1)[None, :]
     # ρ = (g·dst − f·src) w = (dst − src) w + Σ b_j t^j dst w − Σ a_i t^i src w
-    blocks = []
-    for c in range(2):
-        blocks.append(np.concatenate([-pw_f * src[:, c : c + 1], pw_g * dst[:, c : c + 1]], axis=1))
-    A = np.stack(blocks, axis=1).reshape(2 * N, family.n_radial) * np.repeat(w, 2)[:, None]
+    A = np.concatenate([-pw_f[:, None, :] * src[:, :, None], pw_g[:, None, :] * dst[:, :, None]],
+                       axis=2).reshape(2 * N, family.n_radial) * np.repeat(w, 2)[:, None]
     c = -((dst - src) * w[:, None]).reshape(2 * N)
     return A, c
 
@@ -216,9 +214,7 @@ class _Problem:
             r[0] += system.margin
             rows.append(R)
             rhs.append(r)
-            psd.append((off, blk.ml.sizes[0]))
-            if blk.ml.sizes[1]:
-                psd.append((off + svec_size(blk.ml.sizes[0]), blk.ml.sizes[1]))
+            psd += psd_cones(blk.ml.sizes, off)
             off += blk.ml.n_gram
         fixed = np.flatnonzero(~np.asarray(free, bool))
         if fixed.size:
@@ -234,12 +230,8 @@ class _Problem:
         grams = []
         off = 2 * nk
         for blk in system.blocks:
-            g = sol.x[off : off + blk.ml.n_gram]
-            ns = svec_size(blk.ml.sizes[0])
-            S = smat(g[:ns])
-            T = smat(g[ns:]) if blk.ml.sizes[1] else np.zeros((0, 0))
-            lam = min(np.linalg.eigvalsh(S)[0], np.linalg.eigvalsh(T)[0] if T.size else np.inf)
-            grams.append(GramBlocks(blk.name, S, T, float(lam)))
+            S, T = blk.ml.split(sol.x[off : off + blk.ml.n_gram])
+            grams.append(GramBlocks(blk.name, S, T, _min_eigenvalue(S, T)))
             off += blk.ml.n_gram
         return k, tuple(grams), sol
 
@@ -343,20 +335,8 @@ def warm_start(
                 grams = g_fixed
             else:
                 k, grams, status, ok, bilinear_steps = _bilinear_fit(
-                    prob,
-                    model,
-                    family,
-                    names,
-                    k,
-                    coeffs0,
-                    r_max,
-                    margin,
-                    max_bilinear_steps,
-                    rel_tol,
-                    n,
-                    m,
-                    feasible_at,
-                )
+                    prob, model, family, names, k, coeffs0, r_max, margin, max_bilinear_steps,
+                    rel_tol, n, m, feasible_at)
     full = _full(model, family, coeffs0, k)
     diag = diagnose(model, full, r_max, names, n=n, m=m)
     return WarmStart(
@@ -433,6 +413,21 @@ def _full(model: str, family: RadialFamily, coeffs0: np.ndarray, k: np.ndarray) 
     return out
 
 
+def _min_eigenvalue(S: np.ndarray, T: np.ndarray) -> float:
+    """Smallest eigenvalue of the Gram matrices ``S`` and ``T`` (T may be 0×0)."""
+    return float(min(np.linalg.eigvalsh(S)[0], np.linalg.eigvalsh(T)[0] if T.size else np.inf))
+
+
+def data_radius(family: RadialFamily, pts) -> np.ndarray:
+    """(N,) radial argument of points: (N, 3) camera-frame points (``ρ/Z``, or ``θ`` for
+    fisheye) or (N, 2) normalised ones (``|p|``, or ``atan |p|`` for fisheye)."""
+    pts = np.asarray(pts, float)
+    rho = np.hypot(pts[:, 0], pts[:, 1])
+    if pts.shape[-1] == 3:
+        return np.arctan2(rho, pts[:, 2]) if family.argument == "theta" else rho / pts[:, 2]
+    return np.arctan(rho) if family.argument == "theta" else rho
+
+
 @dataclasses.dataclass(frozen=True)
 class NonnegativityCertificate:
     """Result of :func:`nonnegativity_certificate`: Clarabel's status name, feasibility
@@ -464,20 +459,11 @@ def nonnegativity_certificate(
     if p.size == 0 or not np.all(np.isfinite(p)):
         raise InputError(f"p must be a non-empty finite coefficient vector, got {p!r}")
     ml = markov_lukacs(p.size - 1, a, b)
-    ns = svec_size(ml.sizes[0])
-    psd = [(0, ml.sizes[0])] + ([(ns, ml.sizes[1])] if ml.sizes[1] else [])
     opts = _conic.settings(solver_settings, argument="solver_settings")
-    sol = _conic.solve_qp(None, np.zeros(ml.n_gram), ml.matrix, p, psd, opts)
+    sol = _conic.solve_qp(None, np.zeros(ml.n_gram), ml.matrix, p, psd_cones(ml.sizes), opts)
     S, T = ml.split(sol.x)
-    lam = min(np.linalg.eigvalsh(S)[0], np.linalg.eigvalsh(T)[0] if T.size else np.inf)
-    return NonnegativityCertificate(
-        status=sol.clarabel_status,
-        feasible=sol.status is Status.optimal,
-        infeasible=sol.status is Status.infeasible,
-        S=S,
-        T=T,
-        min_eigenvalue=float(lam),
-    )
+    return NonnegativityCertificate(sol.clarabel_status, sol.status is Status.optimal,
+                                    sol.status is Status.infeasible, S, T, _min_eigenvalue(S, T))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -521,30 +507,15 @@ def warm_start_covering_image(
 
     family = radial_family(model, kwargs.get("n"), kwargs.get("m"))
     if r_max0 is None:
-        src = np.asarray(u_hat if family.argument == "r_d" else p, float)
-        if src.shape[-1] == 3:
-            rho = np.hypot(src[:, 0], src[:, 1])
-            x = np.arctan2(rho, src[:, 2]) if family.argument == "theta" else rho / src[:, 2]
-        else:
-            x = np.hypot(src[:, 0], src[:, 1])
-            if family.argument == "theta":
-                x = np.arctan(x)
-        r_max0 = grow * float(np.max(x))
+        r_max0 = grow * float(np.max(data_radius(family, u_hat if family.argument == "r_d" else p)))
     r_bar = float(r_max0)
     tried: list[float] = []
     ws, rc = None, None
     for _ in range(max_rounds):
         tried.append(r_bar)
         ws = warm_start(model, p, u_hat, r_bar, constraints, **kwargs)
-        rad = radius_from_image(
-            model,
-            ws.model_coefficients,
-            K,
-            image_size,
-            n=kwargs.get("n"),
-            m=kwargs.get("m"),
-            corners=corners,
-        )
+        rad = radius_from_image(model, ws.model_coefficients, K, image_size, n=kwargs.get("n"),
+                                m=kwargs.get("m"), corners=corners)
         rc = rad.r_max
         if rc is not None and rc <= r_bar:
             return CoveringWarmStart(ws, r_bar, rc, True, tuple(tried))
