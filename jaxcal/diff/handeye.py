@@ -38,7 +38,9 @@ from jax import Array
 
 from jaxcal._errors import InputError
 from jaxcal._status import Status, from_optimistix
+from jaxcal.diff.implicit import implicit_root
 from jaxcal.geometry import se3
+from jaxcal.handeye import poses
 from jaxcal.handeye.poses import SETUPS
 from jaxcal.handeye.refine import geometric_residuals
 from jaxcal.handeye.reprojection import chain_residuals
@@ -137,43 +139,13 @@ class DiffReprojection(NamedTuple):
 # ----------------------------------------------------------------------------- implicit rule
 
 
-def _geometric_cost(xi, base, data: GeometricData):
-    X, Z = base
-    r = geometric_residuals(xi, (X, Z, data.A, data.B, data.sigma))
-    return 0.5 * jnp.sum(r * r)
+def _geometric_args(base, data: GeometricData):
+    return (*base, data.A, data.B, data.sigma)
 
 
-def _chain_args(xi_base, data: ChainData, setup: str):
-    X, Z = xi_base
-    return (X, Z, data.T_base_gripper, data.camera, data.object_points, data.image_points,
+def _chain_args(base, data: ChainData, setup: str):
+    return (*base, data.T_base_gripper, data.camera, data.object_points, data.image_points,
             data.mask, setup)
-
-
-def _chain_cost(setup: str, xi, base, data: ChainData):
-    r = chain_residuals(xi, _chain_args(base, data, setup))
-    return 0.5 * jnp.sum(r * r)
-
-
-# module-level callables: hashable, so the custom_jvp rule is traced once per set-up
-_CHAIN_COST = {s: functools.partial(_chain_cost, s) for s in SETUPS}
-
-
-@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
-def _stationary_point(cost, base, data):
-    """The minimiser of ``cost(ξ, base, data)`` in local coordinates around ``base``: zero,
-    with the implicit tangent ``−H⁻¹ ∂(∇_ξ cost)/∂data · d(data)``."""
-    return jnp.zeros((12,), jnp.float64)
-
-
-@_stationary_point.defjvp
-def _stationary_point_jvp(cost, primals, tangents):
-    base, data = primals
-    _, ddata = tangents
-    x0 = _stationary_point(cost, base, data)
-    grad = jax.grad(cost)
-    _, dg = jax.jvp(lambda d: grad(x0, base, d), (data,), (ddata,))
-    H = jax.hessian(cost)(x0, base, data)
-    return x0, -jnp.linalg.solve(H, dg)
 
 
 def _perturbed(base, xi):
@@ -181,28 +153,38 @@ def _perturbed(base, xi):
     return X @ se3.exp(xi[:6]), Z @ se3.exp(xi[6:])
 
 
-# ----------------------------------------------------------------------------- geometric
-
-
-def _lm_solve(residuals, args, tol, max_steps):
+def _refine(residuals, args_of, X0, Z0, data, tol, max_steps):
+    """LM (optimistix) on ``residuals(ξ, args_of((X, Z), data))`` from ``(X0, Z0)`` on
+    stop-gradient inputs, then the implicit stationary point ``ξ`` of ``C = ½|r|²`` (exact
+    12×12 Hessian, module docstring): ``(X, Z, status)``."""
+    sg = jax.lax.stop_gradient
+    X0, Z0 = sg(jnp.asarray(X0, jnp.float64)), sg(jnp.asarray(Z0, jnp.float64))
+    args0 = args_of((X0, Z0), jax.tree_util.tree_map(sg, data))
     sol = optx.least_squares(residuals, optx.LevenbergMarquardt(rtol=tol, atol=tol),
-                             jnp.zeros(12), args=args, max_steps=max_steps, throw=False)
-    return sol.value, from_optimistix(sol.result)
+                             jnp.zeros(12), args=args0, max_steps=max_steps, throw=False)
+    base = tuple(sg(T) for T in _perturbed((X0, Z0), sol.value))
+
+    def cost(xi, base, data):
+        r = residuals(xi, args_of(base, data))
+        return 0.5 * jnp.sum(r * r)
+
+    def newton(xi, base, data, dg):
+        return jnp.linalg.solve(jax.hessian(cost)(xi, base, data), dg)
+
+    xi = implicit_root(jax.grad(cost), newton, jnp.zeros((12,), jnp.float64), base, data)
+    return (*_perturbed(base, xi), from_optimistix(sol.result))
+
+
+# ----------------------------------------------------------------------------- geometric
 
 
 def refine_geometric_arrays(X0: Array, Z0: Array, data: GeometricData,
                             max_steps: int = GEOMETRIC_MAX_STEPS) -> DiffHandEye:
     """:func:`differentiable_refine_geometric` on a :class:`GeometricData` (pure, jittable,
     vmappable; no input checks)."""
-    sg = jax.lax.stop_gradient
-    X0, Z0 = sg(jnp.asarray(X0, jnp.float64)), sg(jnp.asarray(Z0, jnp.float64))
-    d0 = jax.tree_util.tree_map(sg, data)
-    xi, status = _lm_solve(geometric_residuals, (X0, Z0, d0.A, d0.B, d0.sigma), GEOMETRIC_TOL,
+    X, Z, status = _refine(geometric_residuals, _geometric_args, X0, Z0, data, GEOMETRIC_TOL,
                            max_steps)
-    base = tuple(sg(T) for T in _perturbed((X0, Z0), xi))
-    xi = _stationary_point(_geometric_cost, base, data)
-    X, Z = _perturbed(base, xi)
-    args = (X, Z, data.A, data.B, data.sigma)
+    args = _geometric_args((X, Z), data)
     z12 = jnp.zeros((12,), jnp.float64)
     r = geometric_residuals(z12, args)
     J = jax.jacfwd(geometric_residuals)(z12, args)
@@ -243,12 +225,10 @@ def _check_setup(setup: str) -> None:
 
 def robot_world_sides(T_base_gripper: Array, T_cam_target: Array, setup: str = "eye-in-hand"
                       ) -> tuple[Array, Array]:
-    """``(A', B')`` of ``A'_i X = Z B'_i`` (as :func:`jaxcal.handeye.poses.robot_world_sides`,
-    differentiable and unjitted so that it composes with outer transformations)."""
+    """``(A', B')`` of ``A'_i X = Z B'_i``: :func:`jaxcal.handeye.poses.robot_world_sides`
+    (differentiable, unjitted) with the set-up checked."""
     _check_setup(setup)
-    A = jnp.asarray(T_base_gripper, jnp.float64)
-    Tc = jnp.asarray(T_cam_target, jnp.float64)
-    return A, (se3.inverse(Tc) if setup == "eye-in-hand" else Tc)
+    return poses.robot_world_sides(T_base_gripper, T_cam_target, setup)
 
 
 def differentiable_refine_geometric(
@@ -311,14 +291,8 @@ def refine_reprojection_arrays(X0: Array, Z0: Array, data: ChainData, setup: str
                                max_steps: int = CHAIN_MAX_STEPS) -> DiffReprojection:
     """:func:`differentiable_reprojection` on a :class:`ChainData` (pure, jittable, vmappable;
     no input checks; ``setup`` static)."""
-    sg = jax.lax.stop_gradient
-    X0, Z0 = sg(jnp.asarray(X0, jnp.float64)), sg(jnp.asarray(Z0, jnp.float64))
-    d0 = jax.tree_util.tree_map(sg, data)
-    xi, status = _lm_solve(chain_residuals, _chain_args((X0, Z0), d0, setup), CHAIN_TOL,
-                           max_steps)
-    base = tuple(sg(T) for T in _perturbed((X0, Z0), xi))
-    xi = _stationary_point(_CHAIN_COST[setup], base, data)
-    X, Z = _perturbed(base, xi)
+    X, Z, status = _refine(chain_residuals, functools.partial(_chain_args, setup=setup), X0, Z0,
+                           data, CHAIN_TOL, max_steps)
     r = chain_residuals(jnp.zeros((12,), jnp.float64), _chain_args((X, Z), data, setup))
     rms = jnp.sqrt(jnp.sum(r * r) / jnp.sum(data.mask))
     return DiffReprojection(X, Z, rms, status == Status.converged, status)

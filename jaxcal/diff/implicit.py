@@ -36,7 +36,7 @@ import numpy as np
 from jax import Array
 
 from jaxcal._errors import InputError
-from jaxcal.calib import core, lm
+from jaxcal.calib import core, lm, tie_matrix
 from jaxcal.calib.result import residual_dof
 from jaxcal.geometry import so3
 from jaxcal.models import LensModel
@@ -70,10 +70,9 @@ class DiffCalibration(NamedTuple):
       tvecs: (V, 3) ``T_cam_board`` translations (board units).
       rms: () weighted RMS reprojection error ``sqrt(Σ w|e|² / Σ w)``, pixels (for 0/1 weights
         ``cv2.calibrateCamera``'s return value).
-      covariance: (P, P) ``σ²·tie·S⁻¹·tieᵀ`` (S the Gauss–Newton Schur complement, σ² = Σw|e|² /
-        (2·n_points − P_free − 6·n_views)), as :func:`jaxcal.calib.calibrate`; zero rows/columns
-        for fixed parameters; NaN-free only for an observable problem. Empty (0, 0) when not
-        asked for.
+      covariance: (P, P) ``σ²·tie·S⁻¹·tieᵀ`` (S the Gauss–Newton Schur complement, σ² below),
+        as :func:`jaxcal.calib.calibrate`; zero rows/columns for fixed parameters; NaN-free only
+        for an observable problem. Empty (0, 0) when not asked for.
       status: () LM status (a :class:`jaxcal._status.Status` code); gradients are meaningful only
         for ``converged``.
       sigma2: () the noise variance estimate ``σ̂² = Σ w|e|² / (2·n_points − P_free − 6·n_views)``,
@@ -107,64 +106,71 @@ def view_residual(model: LensModel):
     return lambda theta, R, t, o, q, w: res(theta, R, t, core.ViewData(o, q, w))
 
 
-def _prior_residual(theta, data: CalibData):
-    return data.prior_weight * (theta - data.prior_mean)
-
-
-def _local_pose(R, t, xi):
+def local_pose(R, t, xi):
+    """``(exp(ξ[:3])·R, t + ξ[3:])``: the pose at local coordinates ξ (6,) around (R, t)."""
     return so3.exp(xi[:3]) @ R, t + xi[3:]
 
 
-def _view_cost(model, base: _Base, z, xi, Rv, tv, o, q, w):
-    theta = base.theta + base.tie @ z
-    R, t = _local_pose(Rv, tv, xi)
-    r = view_residual(model)(theta, R, t, o, q, w)
+def residual_ssr(model: LensModel, theta, R, t, data) -> Array:
+    """``Σ_v |r_v|²`` (px²) of all views, poses R (V, 3, 3), t (V, 3); ``data`` any tuple with
+    ``object_points``, ``image_points`` and ``weights`` (:class:`CalibData`, ``KKTData``)."""
+    res = view_residual(model)
+    r = jax.vmap(lambda Rv, tv, o, q, w: res(theta, Rv, tv, o, q, w))(
+        R, t, data.object_points, data.image_points, data.weights)
+    return jnp.sum(r * r)
+
+
+def _local_residual(model, theta, tie, x, Rv, tv, o, q, w):
+    """``r_v`` of one view at local coordinates ``x = (z (P,), ξ_v (6,))``, θ = theta + tie·z."""
+    R, t = local_pose(Rv, tv, x[theta.shape[0]:])
+    return view_residual(model)(theta + tie @ x[: theta.shape[0]], R, t, o, q, w)
+
+
+def _view_cost(model, base: _Base, x, Rv, tv, o, q, w):
+    r = _local_residual(model, base.theta, base.tie, x, Rv, tv, o, q, w)
     return 0.5 * jnp.sum(r * r)
 
 
-def _conditions(model, base: _Base, z, xi, data: CalibData):
-    """``F = ∇ₓ C`` in local coordinates, masked: (P,), (V, 6)."""
+def _conditions(model, x, base: _Base, data: CalibData):
+    """``F = ∇ₓ C`` at ``x = (z (P,), ξ (V, 6))`` in local coordinates, masked."""
     free = jnp.any(base.tie != 0, axis=0)
 
     def total(z, xi):
         per_view = jax.vmap(
-            lambda x, Rv, tv, o, q, w: _view_cost(model, base, z, x, Rv, tv, o, q, w)
+            lambda x, Rv, tv, o, q, w: _view_cost(model, base, jnp.concatenate([z, x]), Rv, tv,
+                                                  o, q, w)
         )(xi, base.R, base.t, data.object_points, data.image_points, data.weights)
-        rp = _prior_residual(base.theta + base.tie @ z, data)
+        rp = data.prior_weight * (base.theta + base.tie @ z - data.prior_mean)
         return jnp.sum(per_view) + 0.5 * jnp.sum(rp * rp)
 
-    gz, gxi = jax.grad(total, argnums=(0, 1))(z, xi)
-    gz = jnp.where(free, gz, z)
-    gxi = jnp.where(base.view_mask[:, None], gxi, xi)
-    return gz, gxi
+    gz, gxi = jax.grad(total, argnums=(0, 1))(*x)
+    return jnp.where(free, gz, x[0]), jnp.where(base.view_mask[:, None], gxi, x[1])
 
 
 def _hessian_blocks(model, base: _Base, data: CalibData):
     """Exact Hessian of C at x = 0 in block-arrow form: U (P,P), W (V,P,6), Vb (V,6,6)."""
     P = base.theta.shape[0]
     free = jnp.any(base.tie != 0, axis=0)
-    z0 = jnp.zeros((P,), base.theta.dtype)
 
     def per_view(Rv, tv, o, q, w):
-        def f(x):
-            return _view_cost(model, base, x[:P], x[P:], Rv, tv, o, q, w)
-
-        H = jax.hessian(f)(jnp.zeros((P + 6,), base.theta.dtype))
+        H = jax.hessian(lambda x: _view_cost(model, base, x, Rv, tv, o, q, w))(
+            jnp.zeros((P + 6,), base.theta.dtype))
         return H[:P, :P], H[:P, P:], H[P:, P:]
 
     Uv, W, Vb = jax.vmap(per_view)(base.R, base.t, data.object_points, data.image_points,
                                    data.weights)
-    def prior_cost(z):
-        return 0.5 * jnp.sum(_prior_residual(base.theta + base.tie @ z, data) ** 2)
-
-    Up = jax.hessian(prior_cost)(z0)
-    U = jnp.sum(Uv, axis=0) + Up
-    ff = free[:, None] & free[None, :]
-    U = jnp.where(ff, U, jnp.diag(jnp.where(free, 0.0, 1.0)))
+    Jp = data.prior_weight[:, None] * base.tie  # the prior's residual is linear: JᵀJ exactly
+    U = jnp.sum(Uv, axis=0) + Jp.T @ Jp
+    U = jnp.where(free[:, None] & free[None, :], U, jnp.diag(jnp.where(free, 0.0, 1.0)))
     vm = base.view_mask
     W = jnp.where(free[None, :, None] & vm[:, None, None], W, 0.0)
     Vb = jnp.where(vm[:, None, None], Vb, jnp.eye(6, dtype=Vb.dtype))
     return U, W, Vb
+
+
+def _newton_solve(model, x, base: _Base, data: CalibData, dF):
+    """``(∂F/∂x)⁻¹ dF`` at the solution, by :func:`schur_solve` on the exact Hessian."""
+    return schur_solve(*_hessian_blocks(model, base, data), *dF)
 
 
 def schur_solve(U: Array, W: Array, Vb: Array, bz: Array, bxi: Array) -> tuple[Array, Array]:
@@ -184,34 +190,25 @@ def schur_solve(U: Array, W: Array, Vb: Array, bz: Array, bxi: Array) -> tuple[A
     return xz, xxi
 
 
-@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
-def _local_solution(model, base: _Base, data: CalibData):
-    """The minimiser in local coordinates around ``base``: zero, with the implicit tangent."""
-    P = base.theta.shape[0]
-    V = base.R.shape[0]
-    return jnp.zeros((P,), base.theta.dtype), jnp.zeros((V, 6), base.theta.dtype)
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1))
+def implicit_root(conditions, solve, y, aux, data):
+    """``y``, a root of ``F = conditions(y, aux, data)`` found outside (on stop-gradient data),
+    with the implicit tangent ``dy = −(∂F/∂y)⁻¹ (∂F/∂data)·d(data)``, the inverse applied by
+    ``solve(y, aux, data, dF)`` (implicit function theorem; Blondel et al. 2022). ``y`` and
+    ``aux`` (the expansion point, a Jacobian) carry no derivative. The rule of every implicit
+    gradient of this package: calibration, stable KKT point (:mod:`jaxcal.diff.stable`),
+    hand-eye (:mod:`jaxcal.diff.handeye`)."""
+    return y
 
 
-@_local_solution.defjvp
-def _local_solution_jvp(model, primals, tangents):
-    base, data = primals
-    _, ddata = tangents
-    out = _local_solution(model, base, data)
-    z0, xi0 = out
-    _, (dgz, dgxi) = jax.jvp(lambda d: _conditions(model, base, z0, xi0, d), (data,), (ddata,))
-    U, W, Vb = _hessian_blocks(model, base, data)
-    dz, dxi = schur_solve(U, W, Vb, dgz, dgxi)
-    return out, (-dz, -dxi)
+@implicit_root.defjvp
+def _implicit_root_jvp(conditions, solve, primals, tangents):
+    y, aux, data = primals
+    _, dF = jax.jvp(lambda d: conditions(y, aux, d), (data,), (tangents[2],))
+    return y, jax.tree_util.tree_map(jnp.negative, solve(y, aux, data, dF))
 
 
 # ----------------------------------------------------------------------------- the solve
-
-
-def _forward_solve(model, data: CalibData, image_size, tie, aspect, options, theta0):
-    """The structured fit (:func:`jaxcal.calib.core.fit_arrays`) with the data's prior."""
-    fit = core.fit_arrays(model, data.object_points, data.image_points, data.weights, image_size,
-                          tie, aspect, options, theta0, prior=(data.prior_mean, data.prior_weight))
-    return fit.theta, fit.R, fit.t, fit.status, jnp.any(data.weights > 0, axis=-1)
 
 
 def reduced_information(
@@ -223,15 +220,11 @@ def reduced_information(
     the prior's ``JᵀJ`` is included in U. Differentiable in every argument.
     """
     free = jnp.any(tie != 0, axis=0)
-    res = view_residual(model)
     P = theta.shape[0]
 
     def per_view(Rv, tv, o, q, w):
-        def f(x):
-            Rn, tn = _local_pose(Rv, tv, x[P:])
-            return res(theta + tie @ x[:P], Rn, tn, o, q, w)
-
-        J = jax.jacfwd(f)(jnp.zeros((P + 6,), theta.dtype))
+        J = jax.jacfwd(lambda x: _local_residual(model, theta, tie, x, Rv, tv, o, q, w))(
+            jnp.zeros((P + 6,), theta.dtype))
         return J[:, :P], J[:, P:]
 
     Jz, Jx = jax.vmap(per_view)(R, t, data.object_points, data.image_points, data.weights)
@@ -243,20 +236,6 @@ def reduced_information(
     Vb = jnp.where(view_mask[:, None, None], Vb, jnp.eye(6, dtype=Vb.dtype))
     S = lm.reduced_matrix(U, W, Vb, free)
     return U, W, Vb, S
-
-
-def _sigma2(data: CalibData, tie, ssr):
-    free = jnp.any(tie != 0, axis=0)
-    n_pts = jnp.sum(data.weights > 0)
-    n_views = jnp.sum(jnp.any(data.weights > 0, axis=-1))
-    return ssr / jnp.maximum(residual_dof(n_pts, jnp.sum(free), n_views), 1)
-
-
-def _covariance(model, theta, R, t, data: CalibData, tie, sigma2):
-    _, _, _, S = reduced_information(model, theta, R, t, data, tie)
-    cov = sigma2 * tie @ jnp.linalg.inv(S) @ tie.T
-    moves = jnp.any(tie != 0, axis=1)
-    return jnp.where(moves[:, None] & moves[None, :], cov, 0.0)
 
 
 def calibrate_from_data(
@@ -271,39 +250,43 @@ def calibrate_from_data(
 ) -> DiffCalibration:
     """:func:`differentiable_calibrate` on a :class:`CalibData` (pure, jittable, vmappable)."""
     sg = jax.lax.stop_gradient
-    th, R, t, status, view_mask = _forward_solve(
-        model, jax.tree_util.tree_map(sg, data), sg(image_size), sg(tie), sg(aspect), options,
-        None if theta0 is None else sg(theta0))
-    base = _Base(sg(th), sg(R), sg(t), sg(tie), sg(view_mask))
-    z, xi = _local_solution(model, base, data)
+    d0 = jax.tree_util.tree_map(sg, data)
+    view_mask = jnp.any(d0.weights > 0, axis=-1)
+    # the forward solve: the structured fit with the data's prior, not differentiated
+    fit = core.fit_arrays(model, d0.object_points, d0.image_points, d0.weights, sg(image_size),
+                          sg(tie), sg(aspect), options, None if theta0 is None else sg(theta0),
+                          prior=(d0.prior_mean, d0.prior_weight))
+    base = _Base(sg(fit.theta), sg(fit.R), sg(fit.t), sg(tie), view_mask)
+    x0 = (jnp.zeros_like(base.theta), jnp.zeros((base.t.shape[0], 6), base.t.dtype))
+    z, xi = implicit_root(functools.partial(_conditions, model),
+                          functools.partial(_newton_solve, model), x0, base, data)
     theta = base.theta + base.tie @ z
-    Rn, tn = jax.vmap(_local_pose)(base.R, base.t, xi)
+    Rn, tn = jax.vmap(local_pose)(base.R, base.t, xi)
     rvecs = so3.log(Rn)
-    r = jax.vmap(lambda Rv, tv, o, q, w: view_residual(model)(theta, Rv, tv, o, q, w))(
-        Rn, tn, data.object_points, data.image_points, data.weights)
-    ssr = jnp.sum(r * r)
+    ssr = residual_ssr(model, theta, Rn, tn, data)
     rms = jnp.sqrt(ssr / jnp.sum(data.weights))
-    sigma2 = _sigma2(data, tie, ssr)
+    dof = residual_dof(jnp.sum(d0.weights > 0), jnp.sum(jnp.any(tie != 0, axis=0)),
+                       jnp.sum(view_mask))
+    sigma2 = ssr / jnp.maximum(dof, 1)
+    cov = jnp.zeros((0, 0), theta.dtype)
     if with_covariance:
-        cov = _covariance(model, theta, Rn, tn, data, tie, sigma2)
-    else:
-        cov = jnp.zeros((0, 0), theta.dtype)
-    return DiffCalibration(theta, rvecs, tn, rms, cov, status, sigma2)
+        S = reduced_information(model, theta, Rn, tn, data, tie)[3]
+        moves = jnp.any(tie != 0, axis=1)
+        cov = jnp.where(moves[:, None] & moves[None, :],
+                        sigma2 * tie @ jnp.linalg.inv(S) @ tie.T, 0.0)
+    return DiffCalibration(theta, rvecs, tn, rms, cov, fit.status, sigma2)
 
 
 def make_data(
     obs_o, obs_q, weights, prior_mean=None, prior_weight=None, n_params=None
 ) -> CalibData:
     """Assemble a :class:`CalibData` (priors default to "none")."""
-    obs_o = jnp.asarray(obs_o, jnp.float64)
-    obs_q = jnp.asarray(obs_q, jnp.float64)
-    weights = jnp.asarray(weights, jnp.float64)
     if prior_mean is None:
-        prior_mean = jnp.zeros((n_params,), jnp.float64)
+        prior_mean = np.zeros((n_params,))
     if prior_weight is None:
-        prior_weight = jnp.zeros_like(jnp.asarray(prior_mean, jnp.float64))
-    return CalibData(obs_o, obs_q, weights, jnp.asarray(prior_mean, jnp.float64),
-                     jnp.asarray(prior_weight, jnp.float64))
+        prior_weight = np.zeros(np.shape(prior_mean))
+    return CalibData(*(jnp.asarray(a, jnp.float64)
+                       for a in (obs_o, obs_q, weights, prior_mean, prior_weight)))
 
 
 def _validate(model, obs_o, obs_q, weights, tie, prior_mean, prior_weight) -> int:
@@ -378,6 +361,4 @@ def differentiable_calibrate(
 
 def default_tie(model: LensModel) -> np.ndarray:
     """Everything free except the skew (:func:`jaxcal.calib.calibrate`'s default)."""
-    from jaxcal.calib import tie_matrix
-
     return tie_matrix(model, ("skew",))[0]

@@ -32,8 +32,9 @@ from jax import Array
 
 from jaxcal._errors import InputError
 from jaxcal.calib import core
-from jaxcal.diff.uncertainty import projection_jacobian, spread
-from jaxcal.geometry import so3
+from jaxcal.diff.implicit import reduced_information
+from jaxcal.diff.uncertainty import pixel_grid, projection_jacobians, spread
+from jaxcal.geometry import se3, so3
 from jaxcal.models import Camera, project, unproject
 
 PENALTY = 0.05  # weight of the visibility penalty per px of violation (objective: log px)
@@ -99,24 +100,15 @@ class ViewPlan(NamedTuple):
     def to_dict(self) -> dict:
         return {
             "rvec": self.rvec.tolist(), "tvec": self.tvec.tolist(),
-            "T_cam_board": _matrix(self.rvec, self.tvec).tolist(),
+            "T_cam_board": np.asarray(se3.from_rvec_tvec(self.rvec, self.tvec)).tolist(),
             "centre_px": self.centre_px.tolist(), "distance": self.distance,
             "tilt_deg": self.tilt_deg, "worst_uncertainty_before_px": self.worst_before,
             "worst_uncertainty_after_px": self.worst_after, "visible": self.visible,
         }
 
 
-def _matrix(rvec, tvec) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, :3] = np.asarray(so3.exp(jnp.asarray(rvec)))
-    T[:3, 3] = tvec
-    return T
-
-
 def plan_state(model, theta, R, t, data, tie, sigma2) -> PlanState:
     """:class:`PlanState` from a solution and its data (:class:`jaxcal.diff.CalibData`)."""
-    from jaxcal.diff.implicit import reduced_information
-
     _, _, _, S = reduced_information(model, jnp.asarray(theta), jnp.asarray(R), jnp.asarray(t),
                                      data, jnp.asarray(tie))
     return PlanState(core.camera_from_theta(model, jnp.asarray(theta)), S,
@@ -125,10 +117,7 @@ def plan_state(model, theta, R, t, data, tie, sigma2) -> PlanState:
 
 def grid_points(image_size, grid: tuple[int, int] = (9, 7)) -> np.ndarray:
     """(G, 2) pixels of a ``grid`` (cols, rows) spanning the image corner to corner."""
-    w, h = float(image_size[0]), float(image_size[1])
-    u = np.linspace(-0.5, w - 0.5, grid[0])
-    v = np.linspace(-0.5, h - 0.5, grid[1])
-    return np.stack(np.meshgrid(u, v), axis=-1).reshape(-1, 2)
+    return pixel_grid(image_size, *grid)[2].reshape(-1, 2)
 
 
 # ----------------------------------------------------------------------------- traced pieces
@@ -150,8 +139,10 @@ def _view_information(camera: Camera, tie, board, R, t):
     return Jz.T @ Jz - Jz.T @ Jx @ jnp.linalg.solve(Jx.T @ Jx, Jx.T @ Jz)
 
 
-def _uncertainties(state: PlanState, Jg, S_total, statistic):
-    cov = state.sigma2 * state.tie @ jnp.linalg.inv(S_total) @ state.tie.T
+def _uncertainties(state: PlanState, Jg, statistic, S_view=0.0):
+    """Uncertainties (G,) px at the grid points (Jacobians Jg (G, 2, P)), with the information
+    ``S_view`` of a new view added."""
+    cov = state.sigma2 * state.tie @ jnp.linalg.inv(state.S + S_view) @ state.tie.T
     cq = jnp.einsum("gai,ij,gbj->gab", Jg, cov, Jg)
     return spread(cq, statistic)
 
@@ -194,8 +185,8 @@ def _visibility_violation(camera, image_size, margin, board, R, t):
 def _planner(statistic: str, n_steps: int):
     def objective(state, Jg, board, centre, image_size, reach, margin, beta, u):
         R, t, _, _, _ = _pose(state.camera, image_size, reach, centre, u)
-        S_total = state.S + _view_information(state.camera, state.tie, board, R, t)
-        unc = _uncertainties(state, Jg, S_total, statistic)
+        unc = _uncertainties(state, Jg, statistic,
+                             _view_information(state.camera, state.tie, board, R, t))
         smooth = jax.nn.logsumexp(beta * jnp.log(unc)) / beta
         viol, _ = _visibility_violation(state.camera, image_size, margin + PLAN_MARGIN_PX,
                                         board, R, t)
@@ -231,13 +222,13 @@ def _planner(statistic: str, n_steps: int):
 @functools.cache
 def _evaluator(statistic: str):
     def worst_after(state, Jg, board, image_size, margin, R, t):
-        S_total = state.S + _view_information(state.camera, state.tie, board, R, t)
-        unc = _uncertainties(state, Jg, S_total, statistic)
+        unc = _uncertainties(state, Jg, statistic,
+                             _view_information(state.camera, state.tie, board, R, t))
         viol, q = _visibility_violation(state.camera, image_size, margin, board, R, t)
         return jnp.max(unc), viol, q
 
     def worst_now(state, Jg):
-        return jnp.max(_uncertainties(state, Jg, state.S, statistic))
+        return jnp.max(_uncertainties(state, Jg, statistic))
 
     return (jax.jit(jax.vmap(worst_after, in_axes=(None,) * 5 + (0, 0))), jax.jit(worst_now))
 
@@ -250,9 +241,7 @@ def _grid_jacobians(camera: Camera, pts: np.ndarray) -> Array:
     return _grid_jac_jit(camera, ray)
 
 
-@jax.jit
-def _grid_jac_jit(camera, ray):
-    return jax.vmap(lambda v: projection_jacobian(camera, v))(ray)
+_grid_jac_jit = jax.jit(projection_jacobians)
 
 
 @jax.jit
@@ -282,11 +271,13 @@ def _reach_vector(reachable: Reachable) -> Array:
     return jnp.array([u0, u1, v0, v1, d0, d1, math.radians(reachable.tilt_max_deg)])
 
 
-def _check_board(board) -> np.ndarray:
-    b = np.asarray(board, dtype=np.float64)
+def _inputs(board_points, image_size, margin_px):
+    """Checked board (N, 3), image size (2,), board centre (3,) and margin, JAX arrays."""
+    b = np.asarray(board_points, dtype=np.float64)
     if b.ndim != 2 or b.shape[1] != 3 or b.shape[0] < 4:
         raise InputError(f"board_points: expected (N >= 4, 3) board points, got {b.shape}")
-    return b
+    return (jnp.asarray(b), jnp.asarray(image_size, jnp.float64), jnp.asarray(b.mean(axis=0)),
+            jnp.asarray(float(margin_px)))
 
 
 def evaluate_views(state: PlanState, board_points, image_size, rvecs, tvecs,
@@ -297,14 +288,12 @@ def evaluate_views(state: PlanState, board_points, image_size, rvecs, tvecs,
     Args:
       rvecs, tvecs: (K, 3) candidate ``T_cam_board``.
     """
-    board = jnp.asarray(_check_board(board_points))
-    size = jnp.asarray(image_size, jnp.float64)
-    margin = 0.0 if reachable is None else float(reachable.margin_px)
+    board, size, _, margin = _inputs(board_points, image_size,
+                                     0.0 if reachable is None else reachable.margin_px)
     Jg = _grid_jacobians(state.camera, grid_points(image_size, grid))
     after, _ = _evaluator(statistic)
     R = so3.exp(jnp.asarray(rvecs, jnp.float64))
-    worst, viol, _ = after(state, Jg, board, size, jnp.asarray(margin), R,
-                           jnp.asarray(tvecs, jnp.float64))
+    worst, viol, _ = after(state, Jg, board, size, margin, R, jnp.asarray(tvecs, jnp.float64))
     return np.asarray(worst), np.asarray(viol) <= 0
 
 
@@ -323,23 +312,18 @@ def random_reachable_poses(camera: Camera, board_points, image_size, reachable: 
     Returns:
       rvecs (n, 3), tvecs (n, 3) ``T_cam_board``.
     """
-    board = _check_board(board_points)
+    board, size, centre, margin = _inputs(board_points, image_size, reachable.margin_px)
     reach = _reach_vector(reachable)
-    size = jnp.asarray(image_size, jnp.float64)
-    centre = jnp.asarray(board.mean(axis=0))
     rng = np.random.default_rng(seed)
-
-    def logit(x):
-        return np.log(x) - np.log1p(-x)
-
     out_r, out_t = [], []
     batch = max(4 * n, 16)
     for _ in range(max_tries):
-        # uniform in the box and in tilt magnitude; angles uniform
+        # uniform in the box and in tilt magnitude (logits: _pose's sigmoids); angles uniform
         x = rng.uniform(1e-6, 1 - 1e-6, size=(batch, 4))
-        u = np.concatenate([logit(x), rng.uniform(-np.pi, np.pi, size=(batch, 2))], axis=1)
-        R, t, _, _, _, viol = _poses_jit(camera, size, reach, centre, jnp.asarray(board),
-                                         jnp.asarray(float(reachable.margin_px)), jnp.asarray(u))
+        u = np.concatenate([np.log(x) - np.log1p(-x), rng.uniform(-np.pi, np.pi, size=(batch, 2))],
+                           axis=1)
+        R, t, _, _, _, viol = _poses_jit(camera, size, reach, centre, board, margin,
+                                         jnp.asarray(u))
         for k in np.nonzero(np.asarray(viol) <= 0)[0]:
             out_r.append(np.asarray(so3.log(R[k])))
             out_t.append(np.asarray(t[k]))
@@ -379,25 +363,19 @@ def plan_next_view(
     Raises:
       InputError: invalid reachable set or board; no start ended fully visible.
     """
-    board = _check_board(board_points)
+    board, size, centre, margin = _inputs(board_points, image_size, reachable.margin_px)
     reach = _reach_vector(reachable)
-    size = jnp.asarray(image_size, jnp.float64)
-    centre = jnp.asarray(board.mean(axis=0))
-    pts = grid_points(image_size, grid)
-    Jg = _grid_jacobians(state.camera, pts)
+    Jg = _grid_jacobians(state.camera, grid_points(image_size, grid))
     rng = np.random.default_rng(seed)
     u0 = np.concatenate([rng.normal(scale=1.0, size=(n_starts, 4)),
                          rng.uniform(-np.pi, np.pi, size=(n_starts, 2))], axis=1)
     run = _planner(statistic, int(n_steps))
-    u, _, _ = run(state, Jg, jnp.asarray(board), centre, size, reach,
-                  jnp.asarray(float(reachable.margin_px)), jnp.asarray(float(beta)),
+    u, _, _ = run(state, Jg, board, centre, size, reach, margin, jnp.asarray(float(beta)),
                   jnp.asarray(float(learning_rate)), jnp.asarray(u0))
 
-    R, t, qc, d, tilt, _ = _poses_jit(state.camera, size, reach, centre, jnp.asarray(board),
-                                      jnp.asarray(float(reachable.margin_px)), u)
+    R, t, qc, d, tilt, _ = _poses_jit(state.camera, size, reach, centre, board, margin, u)
     after, now = _evaluator(statistic)
-    worst, viol, q = after(state, Jg, jnp.asarray(board), size,
-                           jnp.asarray(float(reachable.margin_px)), R, t)
+    worst, viol, q = after(state, Jg, board, size, margin, R, t)
     worst, viol = np.asarray(worst), np.asarray(viol)
     ok = viol <= 0
     if not ok.any():

@@ -53,7 +53,7 @@ from jax import Array
 from jaxcal._errors import InputError
 from jaxcal.calib import Calibration, tie_matrix
 from jaxcal.calib.problem import build_views, pad_views
-from jaxcal.diff.implicit import view_residual
+from jaxcal.diff.implicit import implicit_root, local_pose, residual_ssr
 from jaxcal.geometry import so3
 from jaxcal.models import LensModel
 from jaxcal.stability.diagnose import Diagnosis, diagnose
@@ -186,18 +186,6 @@ class ActivePoint:
 # ----------------------------------------------------------------------------- traced part
 
 
-def _split(st: _Structure, y: Array):
-    F, V, K = st.n_free, st.n_views, len(st.active)
-    z = y[:F]
-    xi = y[F : F + 6 * V].reshape(V, 6)
-    return z, xi, y[F + 6 * V : F + 6 * V + K], y[F + 6 * V + K :]
-
-
-def _poses(prob: KKTProblem, xi: Array):
-    R = jax.vmap(lambda w, R0: so3.exp(w) @ R0)(xi[:, :3], prob.R0)
-    return R, prob.t0 + xi[:, 3:]
-
-
 def _constraint_values(prob: KKTProblem, theta: Array, s: Array) -> Array:
     """``ĥ_{j(a)}(s_a; k(θ))`` (K,)."""
     st = prob.structure
@@ -211,22 +199,17 @@ def _constraint_values(prob: KKTProblem, theta: Array, s: Array) -> Array:
 
 
 def _unpack(prob: KKTProblem, y: Array):
-    z, xi, s, mu = _split(prob.structure, y)
-    theta = prob.theta0 + prob.T @ z
-    R, t = _poses(prob, xi)
-    return theta, R, t, s, mu
-
-
-def _cost(prob: KKTProblem, theta, R, t, data: KKTData):
-    res = view_residual(prob.structure.model)
-    r = jax.vmap(lambda Rv, tv, o, q, w: res(theta, Rv, tv, o, q, w))(
-        R, t, data.object_points, data.image_points, data.weights)
-    return 0.5 * jnp.sum(r * r)
+    """``y = (z, ξ, s, μ)`` → θ (P,), R (V, 3, 3), t (V, 3), s (K,), μ (K,)."""
+    st = prob.structure
+    F, V, K = st.n_free, st.n_views, len(st.active)
+    R, t = jax.vmap(local_pose)(prob.R0, prob.t0, y[F : F + 6 * V].reshape(V, 6))
+    return prob.theta0 + prob.T @ y[:F], R, t, y[F + 6 * V : F + 6 * V + K], y[F + 6 * V + K :]
 
 
 def _lagrangian(prob: KKTProblem, y: Array, data: KKTData) -> Array:
     theta, R, t, s, mu = _unpack(prob, y)
-    return _cost(prob, theta, R, t, data) - jnp.sum(mu * _constraint_values(prob, theta, s))
+    cost = 0.5 * residual_ssr(prob.structure.model, theta, R, t, data)
+    return cost - jnp.sum(mu * _constraint_values(prob, theta, s))
 
 
 def _conditions(prob: KKTProblem, y: Array, data: KKTData) -> Array:
@@ -234,9 +217,8 @@ def _conditions(prob: KKTProblem, y: Array, data: KKTData) -> Array:
     st = prob.structure
     g = jax.grad(_lagrangian, argnums=1)(prob, y, data)
     i0 = st.n_free + 6 * st.n_views
-    K = len(st.active)
-    s = y[i0 : i0 + K]
-    return g.at[i0 : i0 + K].set(jnp.where(prob.interior > 0, g[i0 : i0 + K], s - prob.s0))
+    s = slice(i0, i0 + len(st.active))
+    return g.at[s].set(jnp.where(prob.interior > 0, g[s], y[s] - prob.s0))
 
 
 def _solve_equilibrated(J: Array, b: Array) -> Array:
@@ -245,22 +227,6 @@ def _solve_equilibrated(J: Array, b: Array) -> Array:
     d = 1.0 / jnp.sqrt(jnp.maximum(jnp.max(jnp.abs(J), axis=1), jnp.finfo(J.dtype).tiny))
     u = jnp.linalg.solve(J * d[:, None] * d[None, :], b * d)
     return u * d
-
-
-@jax.custom_jvp
-def _kkt_point(prob: KKTProblem, y: Array, J: Array, data: KKTData) -> Array:
-    """The KKT point ``y`` (computed outside, on stop-gradient data), with the implicit
-    tangent ``−(∂F/∂y)⁻¹ ∂F/∂data · d(data)``; ``J = ∂F/∂y`` at ``y`` (from the last Newton
-    linearisation, so that it is not traced twice)."""
-    return y
-
-
-@_kkt_point.defjvp
-def _kkt_point_jvp(primals, tangents):
-    prob, y, J, data = primals
-    ddata = tangents[3]
-    _, dF = jax.jvp(lambda d: _conditions(prob, y, d), (data,), (ddata,))
-    return y, -_solve_equilibrated(J, dF)
 
 
 def _start(prob: KKTProblem, data: KKTData) -> Array:
@@ -324,10 +290,12 @@ def stable_kkt(prob: KKTProblem, data: KKTData, max_iter: int = NEWTON_ITERS) ->
     sg = jax.lax.stop_gradient
     d0 = jax.tree_util.tree_map(sg, data)
     y, it, J, res = _newton(prob, d0, max_iter)
-    y = _kkt_point(prob, sg(y), sg(J), data)
+    # the implicit tangent with J = ∂F/∂y of the last Newton linearisation (not traced twice)
+    y = implicit_root(lambda y, aux, d: _conditions(aux[0], y, d),
+                      lambda y, aux, d, dF: _solve_equilibrated(aux[1], dF), sg(y), (prob, sg(J)),
+                      data)
     theta, R, t, s, mu = _unpack(prob, y)
-    cost = _cost(prob, theta, R, t, data)
-    rms = jnp.sqrt(2.0 * cost / jnp.sum(data.weights))
+    rms = jnp.sqrt(residual_ssr(prob.structure.model, theta, R, t, data) / jnp.sum(data.weights))
     pos = s > 0
     x = jnp.where(pos, prob.x_max * jnp.where(pos, s, 1.0) ** (1.0 / prob.power), 0.0)
     return StableKKT(theta, so3.log(R), t, s, x, mu, rms, _constraint_values(prob, theta, s),
@@ -338,11 +306,9 @@ def stable_kkt(prob: KKTProblem, data: KKTData, max_iter: int = NEWTON_ITERS) ->
 
 
 def _block_layout(forms) -> tuple[tuple[int, int], ...]:
-    out, r0 = [], 0
-    for nr in forms.rows:
-        out.append((r0, int(nr)))
-        r0 += int(nr)
-    return tuple(out)
+    """(first row, rows) of each constraint block of the stacked forms."""
+    rows = [int(nr) for nr in forms.rows]
+    return tuple(zip(np.cumsum([0] + rows)[:-1].tolist(), rows, strict=True))
 
 
 def find_active_points(forms, k, active_tol: float = ACTIVE_TOL) -> tuple[ActivePoint, ...]:
@@ -532,8 +498,9 @@ def polish_stable(
     R = np.asarray(so3.exp(jnp.asarray(cal.rvecs)))
     tie, _ = tie_matrix(model, cal.config.fix if fix is None else fix)
     x_max = float(info["r_max"])
-    prob, active = prepare_kkt(model, theta, R, np.asarray(cal.tvecs), tie, x_max,
-                               info["constraints"], margin=margin, active_tol=active_tol)
+    prepare = functools.partial(prepare_kkt, model, theta, R, np.asarray(cal.tvecs), tie, x_max,
+                                info["constraints"], margin=margin)
+    prob, active = prepare(active_tol=active_tol)
     solve = jitted_stable_kkt(int(max_iter))
     dropped: list[ActivePoint] = []
     for _ in range(MAX_DROP_ROUNDS + 1):
@@ -544,8 +511,7 @@ def polish_stable(
         worst = int(np.argmin(mu))
         dropped.append(active[worst])
         active = active[:worst] + active[worst + 1 :]
-        prob, active = prepare_kkt(model, theta, R, np.asarray(cal.tvecs), tie, x_max,
-                                   info["constraints"], active, margin=margin)
+        prob, active = prepare(active)
     n, m = model_degrees(model)
     coeffs = sol.theta[5:]
     d = diagnose(model.name, coeffs, x_max, info["constraints"], n=n, m=m)

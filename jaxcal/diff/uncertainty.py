@@ -29,6 +29,7 @@ Reference: mrcal, "Projection uncertainty" (https://mrcal.secretsauce.net/uncert
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Any, NamedTuple
 
@@ -39,7 +40,7 @@ from jax import Array
 
 from jaxcal._errors import InputError
 from jaxcal.calib import core
-from jaxcal.geometry import so3
+from jaxcal.diff.implicit import local_pose, reduced_information
 from jaxcal.models import Camera, project, unproject
 
 STATISTICS = ("worst", "rms")
@@ -70,25 +71,20 @@ def image_centre(image_size) -> np.ndarray:
     return np.array([(float(image_size[0]) - 1) / 2, (float(image_size[1]) - 1) / 2])
 
 
-def rays(camera: Camera, q: Array) -> tuple[Array, Array]:
-    """Unit rays (..., 3) of pixels (..., 2) with the calibrated camera, and ``converged``."""
-    return unproject(camera, q)
-
-
 def _project_theta(model, theta, p):
     return project(core.camera_from_theta(model, theta), p)
 
 
-def projection_jacobian(camera: Camera, ray: Array) -> Array:
-    """``∂q/∂θ`` (2, P) of the projection of a point on ``ray`` (3,) (camera frame fixed)."""
+def projection_jacobians(camera: Camera, rays: Array) -> Array:
+    """``∂q/∂θ`` (N, 2, P) of the projections of points on ``rays`` (N, 3) (camera frame fixed)."""
     theta = jnp.concatenate([camera.intrinsics, camera.coeffs])
-    return jax.jacfwd(lambda th: _project_theta(camera.model, th, ray))(theta)
+    return jax.vmap(lambda v: jax.jacfwd(lambda th: _project_theta(camera.model, th, v))(theta))(
+        rays)
 
 
 def covariance_from_rays(camera: Camera, cov_theta: Array, ray: Array) -> Array:
     """``J Σ_θ Jᵀ`` (..., 2, 2) for rays (..., 3) (``frame="camera"``, pure and jittable)."""
-    flat = ray.reshape(-1, 3)
-    J = jax.vmap(lambda v: projection_jacobian(camera, v))(flat)
+    J = projection_jacobians(camera, ray.reshape(-1, 3))
     cov = jnp.einsum("npi,ij,nqj->npq", J, cov_theta, J)
     return cov.reshape(ray.shape[:-1] + (2, 2))
 
@@ -117,7 +113,7 @@ def projection_covariance(camera: Camera, cov_theta: Array, q: Array) -> tuple[A
       unprojected: its covariance is then meaningless).
     """
     cov = _check_cov(camera, cov_theta)
-    ray, ok = rays(camera, jnp.asarray(q, jnp.float64))
+    ray, ok = unproject(camera, jnp.asarray(q, jnp.float64))
     return _cov_rays_jit(camera, cov, ray), ok
 
 
@@ -139,12 +135,17 @@ def uncertainty_map(camera: Camera, cov_theta: Array, image_size, n_cols: int = 
       ``n_rows`` keeping the aspect ratio) and the map (n_rows, n_cols), pixels, NaN where
       the pixel could not be unprojected.
     """
-    w, h = float(image_size[0]), float(image_size[1])
-    n_rows = max(2, int(round(n_cols * h / w)))
-    u = np.linspace(-0.5, w - 0.5, n_cols)
-    v = np.linspace(-0.5, h - 0.5, n_rows)
-    grid = np.stack(np.meshgrid(u, v), axis=-1)
+    n_rows = max(2, int(round(n_cols * float(image_size[1]) / float(image_size[0]))))
+    u, v, grid = pixel_grid(image_size, n_cols, n_rows)
     return u, v, np.asarray(projection_uncertainty(camera, cov_theta, grid, statistic))
+
+
+def pixel_grid(image_size, n_cols: int, n_rows: int) -> tuple[np.ndarray, ...]:
+    """``u`` (n_cols,), ``v`` (n_rows,) and the pixels (n_rows, n_cols, 2) of a grid spanning
+    the image corner to corner (outer pixel edges, ``-0.5 … size − 0.5``)."""
+    w, h = float(image_size[0]), float(image_size[1])
+    u, v = np.linspace(-0.5, w - 0.5, n_cols), np.linspace(-0.5, h - 0.5, n_rows)
+    return u, v, np.stack(np.meshgrid(u, v), axis=-1)
 
 
 def uncertainty_summary(camera: Camera, cov_theta: Array, image_size,
@@ -209,8 +210,6 @@ class Information(NamedTuple):
 
 def information(model, theta, R, t, data, tie, sigma2) -> Information:
     """:class:`Information` at a solution (``data`` a :class:`jaxcal.diff.CalibData`)."""
-    from jaxcal.diff.implicit import reduced_information
-
     _, W, Vb, S = reduced_information(model, theta, R, t, data, tie)
     return Information(theta, R, t, tie, W, Vb, S, jnp.asarray(sigma2),
                        jnp.any(data.weights > 0, axis=-1))
@@ -225,20 +224,16 @@ def covariance_boards(model, info: Information, ray: Array, distance: Array) -> 
     p = d * ray
     # at infinity the point is a direction: translations drop out (p' / d as d → ∞)
     t_scale = jnp.where(far, 0.0, 1.0)
-    P = info.theta.shape[0]
-    V = info.R.shape[0]
 
     def q_of(z, xi):
         theta = info.theta + info.tie @ z
-        Rn = jax.vmap(lambda x, Rv: so3.exp(x[:3]) @ Rv)(xi, info.R)
-        tn = info.t + xi[:, 3:]
+        Rn, tn = jax.vmap(local_pose)(info.R, info.t, xi)
         back = jnp.einsum("vji,vj->vi", info.R, p[None, :] - t_scale * info.t)  # R_vᵀ(p − t_v)
         moved = jnp.einsum("vij,vj->vi", Rn, back) + t_scale * tn
         return _project_theta(model, theta, jnp.sum(wv[:, None] * moved, axis=0))
 
-    z0 = jnp.zeros((P,), info.theta.dtype)
-    xi0 = jnp.zeros((V, 6), info.theta.dtype)
-    Jz, Jxi = jax.jacfwd(q_of, argnums=(0, 1))(z0, xi0)  # (2, P), (2, V, 6)
+    xi0 = jnp.zeros((info.R.shape[0], 6), info.theta.dtype)
+    Jz, Jxi = jax.jacfwd(q_of, argnums=(0, 1))(jnp.zeros_like(info.theta), xi0)  # (2,P), (2,V,6)
     Vinv_Wt = jnp.linalg.solve(info.Vb, jnp.swapaxes(info.W, -1, -2))  # (V, 6, P)
     A = Jz - jnp.einsum("avk,vkp->ap", Jxi, Vinv_Wt)
     free = jnp.any(info.tie != 0, axis=0)
@@ -251,15 +246,13 @@ def covariance_boards(model, info: Information, ray: Array, distance: Array) -> 
 def projection_covariance_boards(model, info: Information, rays_: Array, distance: float) -> Array:
     """:func:`covariance_boards` over rays (..., 3) (jitted per model)."""
     flat = jnp.asarray(rays_, jnp.float64).reshape(-1, 3)
-    out = _boards_jit(model, info, flat, jnp.asarray(distance, jnp.float64))
+    out = _boards_batch(model, info, flat, jnp.asarray(distance, jnp.float64))
     return out.reshape(rays_.shape[:-1] + (2, 2))
 
 
+@functools.partial(jax.jit, static_argnums=0)
 def _boards_batch(model, info, flat, distance):
     return jax.vmap(lambda v: covariance_boards(model, info, v, distance))(flat)
-
-
-_boards_jit = jax.jit(_boards_batch, static_argnums=0)
 
 
 def typical_distance(tvecs: Array) -> float:
