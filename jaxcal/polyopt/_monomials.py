@@ -78,15 +78,12 @@ def _gf2_nullspace(parity: np.ndarray) -> np.ndarray:
         a[others] ^= a[row]
         pivots.append(col)
         row += 1
+    # one vector per free column f: s_f = 1, s_pivot(r) = a[r, f] (a in reduced echelon form)
     free = [c for c in range(n) if c not in pivots]
-    basis = []
-    for f in free:
-        s = np.zeros(n, np.uint8)
-        s[f] = 1
-        for r, pc in enumerate(pivots):
-            s[pc] = a[r, f]
-        basis.append(s)
-    return np.array(basis, dtype=np.int64).reshape(len(basis), n)
+    basis = np.zeros((len(free), n), np.int64)
+    basis[np.arange(len(free)), free] = 1
+    basis[:, pivots] = a[: len(pivots)][:, free].T
+    return basis
 
 
 def sign_symmetries(supports: list[np.ndarray], n: int, groups=None) -> np.ndarray:

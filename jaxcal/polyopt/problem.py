@@ -149,27 +149,21 @@ class Problem:
         return Problem(sub(self.objective), tuple(sub(g) for g in self.inequalities),
                        tuple(sub(h) for h in self.equalities), mats, n)
 
-    def normalised(self, objective: bool = False,
-                   constraints: bool = True) -> tuple[Problem, float]:
-        """Each polynomial divided by its largest |coefficient| (same minimisers and feasible
-        set); returns the problem and the objective's divisor (NumPy coefficients only)."""
+    def normalised(self) -> Problem:
+        """Each constraint divided by its largest |coefficient| (a matrix inequality by that of
+        all its entries): same feasible set and minimisers (NumPy coefficients only)."""
 
-        def unit(p: Polynomial) -> tuple[Polynomial, float]:
-            m = float(np.max(np.abs(np.asarray(p.coefficients)), initial=0.0))
-            return (p, 1.0) if m == 0.0 else (p * (1.0 / m), m)
+        def size(p: Polynomial) -> float:  # largest |coefficient|; 1 for the zero polynomial
+            return float(np.max(np.abs(np.asarray(p.coefficients)), initial=0.0)) or 1.0
 
-        obj, scale = (unit(self.objective) if objective else (self.objective, 1.0))
-        if not constraints:
-            return Problem(obj, self.inequalities, self.equalities, self.matrix_inequalities,
-                           self.nvars), scale
         mats = []
         for G in self.matrix_inequalities:
-            m = max(unit(q)[1] for row in G.entries for q in row)
+            m = max(size(q) for row in G.entries for q in row)
             mats.append(PolynomialMatrix([[q * (1.0 / m) for q in row] for row in G.entries],
                                          self.nvars))
-        return Problem(obj, tuple(unit(g)[0] for g in self.inequalities),
-                       tuple(unit(h)[0] for h in self.equalities), tuple(mats),
-                       self.nvars), scale
+        return Problem(self.objective, tuple(g * (1.0 / size(g)) for g in self.inequalities),
+                       tuple(h * (1.0 / size(h)) for h in self.equalities), tuple(mats),
+                       self.nvars)
 
     # ---------------------------------------------------------------- feasibility
     def violation(self, x: np.ndarray) -> float:

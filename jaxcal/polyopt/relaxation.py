@@ -231,7 +231,8 @@ class MomentRelaxation:
             vi, a = np.divmod(ii, m)
             vj, b = np.divmod(jj, m)
             lo, hi = np.minimum(a, b), np.maximum(a, b)
-            rows, moms, slots, weights = [], [], [], []
+            rows, moms, slots = ([np.zeros(0, np.int64)] for _ in range(3))
+            weights = [np.zeros(0)]
             for (ea, eb), (E, o) in entries.items():
                 sel = (lo == ea) & (hi == eb)
                 if not np.any(sel) or E.shape[0] == 0:
@@ -244,11 +245,8 @@ class MomentRelaxation:
                 moms.append(self.index(exps))
                 slots.append(np.tile(o + np.arange(k), int(sel.sum())))
                 weights.append(np.repeat(w, k))
-            def cat(xs, dt):
-                return (np.concatenate(xs) if xs else np.zeros(0, dt))
             kind = "nonneg" if s == 1 else "psd"
-            out.append(_Block(kind, ii.size, s, cat(rows, np.int64), cat(moms, np.int64),
-                              cat(slots, np.int64), cat(weights, np.float64)))
+            out.append(_Block(kind, ii.size, s, *map(np.concatenate, (rows, moms, slots, weights))))
         return out
 
     def _finish(self, blocks: list[_Block]) -> None:

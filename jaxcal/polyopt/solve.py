@@ -162,7 +162,7 @@ def solve(objective: Any, inequalities: Any = (), equalities: Any = (),
     problem = problem.with_coefficients(np.asarray(problem.coefficient_vector()))
     transform = _scaling(problem, scaling)
     scaled = problem if transform is None else problem.substitute(*transform)
-    scaled, fscale = scaled.normalised(objective=False, constraints=True)
+    scaled = scaled.normalised()
     relax = MomentRelaxation(scaled, order, sign_symmetry)
     conic = relax.assemble(np.asarray(scaled.coefficient_vector()))
     build_time = time.perf_counter() - t0
@@ -171,8 +171,7 @@ def solve(objective: Any, inequalities: Any = (), equalities: Any = (),
     opts = options or SolveOptions()
     s = _conic.settings(opts.solver_options, psd_sides=relax.size.psd_blocks)
     solver = _conic.make_solver(conic.q, conic.A, conic.b, conic.cones, s)
-    return finish(problem, relax, conic, _conic.run(solver), opts, build_time, transform,
-                  fscale)
+    return finish(problem, relax, conic, _conic.run(solver), opts, build_time, transform)
 
 
 def _scaling(problem: Problem, scaling: Any) -> tuple[np.ndarray, np.ndarray] | None:
@@ -201,12 +200,11 @@ def _scaling(problem: Problem, scaling: Any) -> tuple[np.ndarray, np.ndarray] | 
 
 def finish(problem: Problem, relax: MomentRelaxation, conic: Conic,
            sol: _conic.ConicSolution, opts: SolveOptions, build_time: float,
-           transform: tuple[np.ndarray, np.ndarray] | None = None,
-           objective_scale: float = 1.0) -> PolyoptResult:
+           transform: tuple[np.ndarray, np.ndarray] | None = None) -> PolyoptResult:
     """Certificate, extraction and polishing after a Clarabel solve (shared with parametric).
 
     ``problem`` is in the user's variables x; the relaxation may be in u, x = c + w ∘ u
-    (``transform = (c, w)``), with its objective divided by ``objective_scale``.
+    (``transform = (c, w)``), its constraints normalised (:meth:`Problem.normalised`).
     """
     t0 = time.perf_counter()
     n, order = problem.nvars, relax.order
@@ -242,7 +240,7 @@ def finish(problem: Problem, relax: MomentRelaxation, conic: Conic,
                              certify_time=time.perf_counter() - t0,
                              moments=np.full(len(relax.moments), np.nan), **common)
 
-    bound = objective_scale * (min(sol.objective, sol.dual_objective) + conic.offset)
+    bound = min(sol.objective, sol.dual_objective) + conic.offset
     # flatness is tested from t = d up; for t below the objective's half-degree the rank test
     # alone does not prove exactness, the attained bound below does
     d = problem.constraint_half_degree
