@@ -127,9 +127,7 @@ def isolate_roots(
     dh = _derivative(h)
     seq = sturm_sequence(h)
     fa, fb = float(a), float(b)
-    roots: list[float] = []
-    if sign(h, fa) == 0:
-        roots.append(fa)
+    found = [fa] if sign(h, fa) == 0 else []
 
     def refine(lo: float, hi: float) -> float:
         # exactly one simple root in (lo, hi]
@@ -149,7 +147,6 @@ def isolate_roots(
                 hi = mid
 
     stack = [(fa, fb, _variations(seq, fa) - _variations(seq, fb))]
-    found: list[float] = []
     while stack:
         lo, hi, n = stack.pop()
         if n == 0:
@@ -164,7 +161,7 @@ def isolate_roots(
         v_mid = _variations(seq, mid)
         stack.append((lo, mid, _variations(seq, lo) - v_mid))
         stack.append((mid, hi, v_mid - _variations(seq, hi)))
-    return sorted(set(roots + found))
+    return sorted(set(found))
 
 
 def evaluate(coeffs: Sequence[float], x: float) -> float:

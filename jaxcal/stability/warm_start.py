@@ -292,9 +292,8 @@ def warm_start(
 
     family = radial_family(model, n, m)
     nk = family.n_radial
-    full_len = model_length(model, family)
     if coeffs0 is None:
-        coeffs0 = np.zeros(full_len)
+        coeffs0 = np.zeros(model_length(model, family))
     radial_coefficients(model, coeffs0, n, m)
     coeffs0 = np.asarray(coeffs0, float).reshape(-1)
     r_max = float(r_max)
