@@ -323,18 +323,21 @@ def test_diagnose_certifies_or_rejects(tmp_path, capsys):
     assert "constraint" in line
 
 
-def test_parsing_calibrate_imports_no_other_command_library():
-    """The options of a command are declared when it is parsed: ``jaxcal calibrate`` (``--help``
-    too) imports neither hand-eye, stability nor optimistix."""
-    code = """if True:
+def test_calibrate_imports_no_other_command_library(tmp_path):
+    """The options of a command are declared when it is parsed and its libraries imported when
+    it runs: ``jaxcal calibrate`` (``--help`` too, and a whole calibration with its projection
+    uncertainty) imports neither hand-eye, stability, optimistix nor matplotlib."""
+    corners = BUNDLED_DATA / "opencv_left_chessboard" / "corners.json"
+    code = f"""if True:
         import contextlib, sys
-        from jaxcal.cli import build_parser
-        build_parser().parse_args(["calibrate", "x.json"])
+        from jaxcal.cli import build_parser, main
         with contextlib.suppress(SystemExit):
             build_parser().parse_args(["calibrate", "--help"])
-        heavy = ("jaxcal.handeye", "jaxcal.stability", "optimistix")
+        assert main(["calibrate", {str(corners)!r}, "--no-report", "--out",
+                     {str(tmp_path / "out")!r}]) == 0
+        heavy = ("jaxcal.handeye", "jaxcal.stability", "optimistix", "matplotlib")
         print(sorted(m for m in sys.modules if m.startswith(heavy)))"""
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.strip().splitlines()[-1] == "[]"
 

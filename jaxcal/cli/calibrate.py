@@ -140,7 +140,7 @@ def run_calibration(corner_set, args: argparse.Namespace, out: Path, detected: b
         )
         if str(cal.status).startswith("failed") or not np.isfinite(cal.rms_px):
             raise RunFailed(f"calibration failed ({cal.status}); nothing written to {out}")
-        from jaxcal.diff import calibration_uncertainty
+        from jaxcal.diff.uncertainty import calibration_uncertainty
 
         cal.extras["projection_uncertainty_px"] = calibration_uncertainty(cal)
         write_calibration_json(tmp / "calibration.json", cal)

@@ -11,84 +11,38 @@
 - :mod:`jaxcal.diff.next_view`: the board pose that most lowers the worst uncertainty.
 - :func:`jaxcal.report.uncertainty.uncertainty_panel` (in the report package): its heat map.
 See ``docs/differentiable.md``.
+
+The names are loaded on first use (PEP 562): ``from jaxcal.diff import calibration_uncertainty``
+imports the uncertainty module alone, not the hand-eye and stability machinery the other
+modules build on, so a plain calibration does not pay for them.
 """
 
-from jaxcal.diff.handeye import (
-    DiffHandEye,
-    DiffReprojection,
-    differentiable_handeye,
-    differentiable_refine_geometric,
-    differentiable_reprojection,
-)
-from jaxcal.diff.implicit import (
-    CalibData,
-    DiffCalibration,
-    calibrate_from_data,
-    default_tie,
-    differentiable_calibrate,
-    make_data,
-    reduced_information,
-    schur_solve,
-)
-from jaxcal.diff.next_view import (
-    PlanState,
-    Reachable,
-    ViewPlan,
-    evaluate_views,
-    plan_next_view,
-    plan_state,
-    random_reachable_poses,
-    worst_uncertainty,
-)
-from jaxcal.diff.stable import (
-    KKTData,
-    StableKKT,
-    StablePolish,
-    polish_stable,
-    prepare_kkt,
-    stable_kkt,
-)
-from jaxcal.diff.uncertainty import (
-    calibration_uncertainty,
-    projection_covariance,
-    projection_covariance_boards,
-    projection_uncertainty,
-    uncertainty_map,
-    uncertainty_summary,
-)
+import importlib
 
-__all__ = [
-    "CalibData",
-    "DiffCalibration",
-    "DiffHandEye",
-    "DiffReprojection",
-    "KKTData",
-    "PlanState",
-    "Reachable",
-    "StableKKT",
-    "StablePolish",
-    "ViewPlan",
-    "calibrate_from_data",
-    "calibration_uncertainty",
-    "default_tie",
-    "differentiable_calibrate",
-    "differentiable_handeye",
-    "differentiable_refine_geometric",
-    "differentiable_reprojection",
-    "evaluate_views",
-    "make_data",
-    "plan_next_view",
-    "plan_state",
-    "polish_stable",
-    "prepare_kkt",
-    "projection_covariance",
-    "projection_covariance_boards",
-    "projection_uncertainty",
-    "random_reachable_poses",
-    "reduced_information",
-    "schur_solve",
-    "stable_kkt",
-    "uncertainty_map",
-    "uncertainty_summary",
-    "worst_uncertainty",
-]
+_EXPORTS = {
+    "handeye": ("DiffHandEye", "DiffReprojection", "differentiable_handeye",
+                "differentiable_refine_geometric", "differentiable_reprojection"),
+    "implicit": ("CalibData", "DiffCalibration", "calibrate_from_data", "default_tie",
+                 "differentiable_calibrate", "make_data", "reduced_information", "schur_solve"),
+    "next_view": ("PlanState", "Reachable", "ViewPlan", "evaluate_views", "plan_next_view",
+                  "plan_state", "random_reachable_poses", "worst_uncertainty"),
+    "stable": ("KKTData", "StableKKT", "StablePolish", "polish_stable", "prepare_kkt",
+               "stable_kkt"),
+    "uncertainty": ("calibration_uncertainty", "projection_covariance",
+                    "projection_covariance_boards", "projection_uncertainty", "uncertainty_map",
+                    "uncertainty_summary"),
+}
+_MODULE_OF = {name: module for module, names in _EXPORTS.items() for name in names}
+__all__ = sorted(_MODULE_OF)
+
+
+def __getattr__(name: str):
+    if name in _MODULE_OF:
+        value = getattr(importlib.import_module(f"jaxcal.diff.{_MODULE_OF[name]}"), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'jaxcal.diff' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return __all__
