@@ -14,7 +14,7 @@ from jaxcal._status import status_name
 from jaxcal.calib import core, lm
 from jaxcal.calib.config import FitConfig
 from jaxcal.calib.observations import Observations
-from jaxcal.calib.problem import build_views, coarse_size, pad_views
+from jaxcal.calib.problem import build_problem, coarse_size
 from jaxcal.calib.result import Calibration, build_calibration, parameter_names
 from jaxcal.geometry import so3
 from jaxcal.models import LensModel, model_from_name
@@ -140,8 +140,9 @@ def calibrate(
         object_points = [np.asarray(object_points.object_points)[v][m[v]] for v in range(len(m))]
     elif image_points is None:
         raise InputError("image_points: required with per-view object_points")
-    views = build_views(object_points, image_points, image_size, view_names,
-                        on_bad_view=on_bad_view)
+    problem = build_problem([(object_points, image_points, image_size, view_names)],
+                            on_bad_view=on_bad_view)
+    views = problem.cameras[0]
     names = views.view_names
     w_img, h_img = views.image_size
 
@@ -149,7 +150,7 @@ def calibrate(
     options = lm.LMOptions(max_iter=max_iter)
     size = jnp.array([float(w_img), float(h_img)])
     n_views, n_max = views.n_views, views.n_points_max
-    padded = pad_views([views], *coarse_size(n_views, n_max))
+    padded = problem.padded(*coarse_size(n_views, n_max))
     O, Q, mask = jnp.asarray(padded.o[0]), jnp.asarray(padded.q[0]), padded.w[0] > 0
     res = core.jitted_fit(model)(
         O, Q, jnp.asarray(padded.w[0]), size, jnp.asarray(tie), jnp.asarray(1.0), options

@@ -447,8 +447,8 @@ def build_views(
     on_bad_view: str = "raise",
     name: str = "",
 ) -> ScreenedViews:
-    """Screened, fit-ready views of one camera, or an :class:`InputError` (the single-camera
-    entry point of the builder; :func:`screen_views` for the status form).
+    """Screened, fit-ready views of one camera, or an :class:`InputError`: the camera of a
+    one-camera :func:`build_problem` (:func:`screen_views` for the status form).
 
     Args:
       object_points: V arrays (N_i, 3) (or (N_i, 2), z = 0 implied), board units.
@@ -459,5 +459,87 @@ def build_views(
         (bad views are left out and listed in ``dropped_views``).
       name: prefix of the messages ('' for none).
     """
-    problem = (object_points, image_points, image_size, view_names)
-    return screen_views(problem, name).raise_if_bad(on_bad_view)
+    views = (object_points, image_points, image_size, view_names)
+    return build_problem([views], [name], on_bad_view=on_bad_view).cameras[0]
+
+
+# ----------------------------------------------------------------------------- N cameras
+
+
+@dataclasses.dataclass(frozen=True)
+class Problem:
+    """The screened observations of N cameras × F frames (a mono calibration is N = 1).
+
+    A frame is one placement of the board; each camera sees any subset of the frames. Camera
+    ``c``'s kept views are ``cameras[c]`` (a view's name is its frame's name) and
+    ``frame_index[c]`` (V_c,) says which frame each one is.
+
+    Attributes:
+      cameras: N :class:`ScreenedViews`, fit-ready.
+      frame_names: F names, the union of the cameras' view names in order of first appearance.
+      frame_index: N int arrays, the frame of each kept view.
+    """
+
+    cameras: tuple[ScreenedViews, ...]
+    frame_names: tuple[str, ...]
+    frame_index: tuple[np.ndarray, ...]
+
+    @property
+    def seen(self) -> np.ndarray:
+        """(N, F) bool: camera c saw frame f."""
+        out = np.zeros((len(self.cameras), len(self.frame_names)), bool)
+        for c, idx in enumerate(self.frame_index):
+            out[c, idx] = True
+        return out
+
+    def padded(self, F: int, N: int) -> Padded:
+        """(N cameras, F ≥ frames, N ≥ points) arrays: camera c's view of frame f at ``[c, f]``;
+        a frame a camera did not see (and every padding entry) holds finite filler of weight 0.
+        """
+        P = pad_views(self.cameras, F, N)
+        for c, idx in enumerate(self.frame_index):
+            order = np.zeros(F, np.int64)  # filler rows: copies of the first kept view
+            order[idx] = np.arange(len(idx))
+            w = np.zeros((F, N))
+            w[idx] = P.w[c, : len(idx)]
+            P.o[c], P.q[c], P.w[c] = P.o[c][order], P.q[c][order], w
+        return P
+
+
+def build_problem(
+    cameras: Sequence[Any], names: Sequence[str] | None = None, *, on_bad_view: str = "raise"
+) -> Problem:
+    """Screen every camera's views and match them into frames by view name.
+
+    Args:
+      cameras: per camera ``(object_points, image_points, image_size[, view_names])`` or a
+        ``CornerSet`` (:func:`normalise_views`); views of the same frame share their name.
+      names: camera names for messages (default ``camera 0``, … ; '' for a single camera).
+      on_bad_view: as :func:`build_views`, per camera.
+
+    Raises:
+      InputError: a camera's views (named, see :meth:`ScreenedViews.raise_if_bad`), or cameras
+        that share no frame with camera 0, directly or through other cameras (the relative
+        poses of a rig cannot be linked).
+    """
+    if not cameras:
+        raise InputError("cameras: expected at least one camera, got none")
+    if names is None:
+        names = [""] if len(cameras) == 1 else [f"camera {c}" for c in range(len(cameras))]
+    if len(names) != len(cameras):
+        raise InputError(f"names: {len(names)} names for {len(cameras)} cameras")
+    views = tuple(screen_views(cam, str(n)).raise_if_bad(on_bad_view)
+                  for cam, n in zip(cameras, names, strict=True))
+    frames = list(dict.fromkeys(v for cam in views for v in cam.view_names))
+    where = {f: k for k, f in enumerate(frames)}
+    index = tuple(np.array([where[v] for v in cam.view_names], np.int64) for cam in views)
+    problem = Problem(views, tuple(frames), index)
+    linked = np.zeros(len(views), bool)
+    linked[0], seen = True, problem.seen
+    for _ in range(len(views)):  # grow camera 0's component over shared frames
+        linked |= (seen & seen[linked].any(axis=0)).any(axis=1)
+    if not linked.all():
+        lost = [str(names[c]) for c in np.flatnonzero(~linked)]
+        raise InputError(f"cameras {lost} share no frame with {names[0]!r}, directly or through "
+                         "other cameras: their poses cannot be linked to it")
+    return problem
