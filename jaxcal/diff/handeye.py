@@ -40,7 +40,7 @@ from jaxcal._errors import InputError
 from jaxcal._status import Status, from_optimistix
 from jaxcal.diff.implicit import implicit_root
 from jaxcal.geometry import se3
-from jaxcal.handeye import poses
+from jaxcal.handeye import poses, refine, reprojection
 from jaxcal.handeye.poses import SETUPS
 from jaxcal.handeye.refine import geometric_residuals
 from jaxcal.handeye.reprojection import chain_residuals
@@ -57,11 +57,6 @@ __all__ = [
     "robot_world_sides",
 ]
 
-# The solver settings of jaxcal.handeye.refine and jaxcal.handeye.reprojection.
-GEOMETRIC_TOL = 1e-12
-GEOMETRIC_MAX_STEPS = 200
-CHAIN_TOL = 1e-10
-CHAIN_MAX_STEPS = 100
 
 
 class GeometricData(NamedTuple):
@@ -179,10 +174,10 @@ def _refine(residuals, args_of, X0, Z0, data, tol, max_steps):
 
 
 def refine_geometric_arrays(X0: Array, Z0: Array, data: GeometricData,
-                            max_steps: int = GEOMETRIC_MAX_STEPS) -> DiffHandEye:
+                            max_steps: int = refine.MAX_STEPS) -> DiffHandEye:
     """:func:`differentiable_refine_geometric` on a :class:`GeometricData` (pure, jittable,
     vmappable; no input checks)."""
-    X, Z, status = _refine(geometric_residuals, _geometric_args, X0, Z0, data, GEOMETRIC_TOL,
+    X, Z, status = _refine(geometric_residuals, _geometric_args, X0, Z0, data, refine.TOL,
                            max_steps)
     args = _geometric_args((X, Z), data)
     z12 = jnp.zeros((12,), jnp.float64)
@@ -233,7 +228,7 @@ def robot_world_sides(T_base_gripper: Array, T_cam_target: Array, setup: str = "
 
 def differentiable_refine_geometric(
     X0: Array, Z0: Array, A_prime: Array, B_prime: Array, sigma: Array,
-    *, max_steps: int = GEOMETRIC_MAX_STEPS,
+    *, max_steps: int = refine.MAX_STEPS,
 ) -> DiffHandEye:
     """:func:`jaxcal.handeye.refine.refine_geometric` with fixed ``sigma``, differentiably.
 
@@ -256,7 +251,7 @@ def differentiable_refine_geometric(
 
 def differentiable_handeye(
     T_base_gripper: Array, T_cam_target: Array, X0: Array, Z0: Array, sigma: Array,
-    setup: str = "eye-in-hand", *, max_steps: int = GEOMETRIC_MAX_STEPS,
+    setup: str = "eye-in-hand", *, max_steps: int = refine.MAX_STEPS,
 ) -> DiffHandEye:
     """Geometric hand-eye refinement from robot and camera poses, with implicit gradients.
 
@@ -288,11 +283,11 @@ def differentiable_handeye(
 
 
 def refine_reprojection_arrays(X0: Array, Z0: Array, data: ChainData, setup: str,
-                               max_steps: int = CHAIN_MAX_STEPS) -> DiffReprojection:
+                               max_steps: int = reprojection.MAX_STEPS) -> DiffReprojection:
     """:func:`differentiable_reprojection` on a :class:`ChainData` (pure, jittable, vmappable;
     no input checks; ``setup`` static)."""
     X, Z, status = _refine(chain_residuals, functools.partial(_chain_args, setup=setup), X0, Z0,
-                           data, CHAIN_TOL, max_steps)
+                           data, reprojection.TOL, max_steps)
     r = chain_residuals(jnp.zeros((12,), jnp.float64), _chain_args((X, Z), data, setup))
     rms = jnp.sqrt(jnp.sum(r * r) / jnp.sum(data.mask))
     return DiffReprojection(X, Z, rms, status == Status.converged, status)
@@ -301,7 +296,7 @@ def refine_reprojection_arrays(X0: Array, Z0: Array, data: ChainData, setup: str
 def differentiable_reprojection(
     X0: Array, Z0: Array, T_base_gripper: Array, camera: Camera, object_points: Array,
     image_points: Array, mask: Array | None = None, setup: str = "eye-in-hand",
-    *, max_steps: int = CHAIN_MAX_STEPS,
+    *, max_steps: int = reprojection.MAX_STEPS,
 ) -> DiffReprojection:
     """:func:`jaxcal.handeye.refine_reprojection`, differentiably (implicit gradients).
 

@@ -132,7 +132,9 @@ class RefineResult:
     decoupled: bool = False
 
 
-_SOLVER = optx.LevenbergMarquardt(rtol=1e-12, atol=1e-12)
+TOL = 1e-12  # relative and absolute tolerance of the LM
+MAX_STEPS = 200
+_SOLVER = optx.LevenbergMarquardt(rtol=TOL, atol=TOL)
 
 
 def _lm(fn, y0, args, max_steps):
@@ -141,7 +143,7 @@ def _lm(fn, y0, args, max_steps):
 
 
 @partial(jax.jit, static_argnames=("max_steps",))
-def _refine(X0, Z0, A, B, sigma, max_steps=200):
+def _refine(X0, Z0, A, B, sigma, max_steps=MAX_STEPS):
     xi, status = _lm(geometric_residuals, jnp.zeros(12), (X0, Z0, A, B, sigma), max_steps)
     return X0 @ se3.exp(xi[:6]), Z0 @ se3.exp(xi[6:]), status
 
