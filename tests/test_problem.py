@@ -69,3 +69,47 @@ def test_bad_views_raise_or_drop_per_camera():
     assert p.cameras[1].view_names == ("f2", "f3", "f5")
     assert p.cameras[1].dropped_views == (("f4", "needs at least 4 points, got 3"),)
     assert "f4" not in p.frame_names
+
+
+def _views(frames=FRAMES[:5]):
+    objs, imgs, _, names = _camera(frames)
+    return [o.copy() for o in objs], [q.copy() for q in imgs], names
+
+
+def test_image_points_must_fit_the_image_size():
+    objs, imgs, names = _views()
+    with pytest.raises(InputError, match=r"outside the 480x640 image \(width and height swapped"):
+        build_problem([(objs, imgs, (480, 640), names)])
+    with pytest.raises(InputError, match=r"outside the 320x240 image \(wrong image_size"):
+        build_problem([(objs, imgs, (320, 240), names)])
+    imgs[2][5] = 1e12  # one wild point
+    with pytest.raises(InputError, match="outside the 640x480 image"):
+        build_problem([(objs, imgs, SIZE, names)])
+
+
+@pytest.mark.parametrize(
+    "mutate,reason",
+    [
+        (lambda o, q: (o.__setitem__(3, o[2]), q), "a board point is listed twice"),
+        (lambda o, q: (o, q.__setitem__(3, q[2])), "two corners coincide"),
+        (lambda o, q: (o, q.__setitem__(slice(None), q[0])), "image points are collinear"),
+    ],
+)
+def test_coincident_points_make_a_bad_view(mutate, reason):
+    objs, imgs, names = _views()
+    mutate(objs[1], imgs[1])
+    with pytest.raises(InputError, match=f"f1: {reason}"):
+        build_problem([(objs, imgs, SIZE, names)])
+    p = build_problem([(objs, imgs, SIZE, names)], on_bad_view="drop")
+    assert p.cameras[0].view_names == ("f0", "f2", "f3", "f4")
+
+
+def test_a_duplicated_view_is_a_bad_view():
+    objs, imgs, names = _views()
+    objs.append(objs[2].copy())
+    imgs.append(imgs[2].copy())
+    names.append("f2 again")
+    with pytest.raises(InputError, match="f2 again: the same image points as f2"):
+        build_problem([(objs, imgs, SIZE, names)])
+    assert "f2 again" not in build_problem([(objs, imgs, SIZE, names)],
+                                           on_bad_view="drop").frame_names

@@ -6,13 +6,15 @@ Every fit path (:func:`jaxcal.calib.calibrate`, :func:`jaxcal.batch.calibrate_ba
 
 - ``empty``: no views, or no view with any point;
 - ``non_finite``: a NaN or inf coordinate anywhere;
-- ``degenerate``: board points off the plane z = 0, fewer than :data:`MIN_VIEWS` usable views,
+- ``degenerate``: image points outside the image (the image size does not fit the data), board
+  points off the plane z = 0, fewer than :data:`MIN_VIEWS` usable views,
   or every board plane parallel to the first one (Zhang's degenerate configuration: views of
   parallel planes give homographies whose first two columns span the same plane, whatever K is;
   Zhang 2000, "A flexible new technique for camera calibration", IEEE TPAMI 22(11), §3.3).
 
-A view with fewer than :data:`MIN_POINTS` points, or with collinear board or image points, is a
-bad view: ``on_bad_view="raise"`` names it in an :class:`InputError`, ``"drop"`` leaves it out
+A view with fewer than :data:`MIN_POINTS` points, with collinear board or image points, with a
+point listed twice, or with the image points of an earlier view (a duplicated view) is a bad
+view: ``on_bad_view="raise"`` names it in an :class:`InputError`, ``"drop"`` leaves it out
 and records it in ``dropped_views``. Fit-ready views are padded to a size bucket (:func:`bucket`,
 :func:`coarse_size`) with finite filler of weight 0, so problems of similar sizes share one
 compiled program.
@@ -36,6 +38,7 @@ MIN_VIEWS = 3
 PLANE_RTOL = 1e-9  # |z| of board points relative to their extent
 PARALLEL_PLANES_DEG = 3.0  # board normals all within this angle of the first: degenerate
 ON_BAD_VIEW = ("raise", "drop")
+IMAGE_MARGIN = 0.01  # image points may lie this fraction of the larger side outside the image
 VIEW_BUCKET = 8  # coarse padding of single calibrations: views to a multiple of this
 POINT_BUCKET = 32  # and points per view to a multiple of this
 
@@ -263,7 +266,10 @@ def _bad_views(objs, imgs, names) -> tuple[list[int], list[tuple[str, str]], str
         off_plane = z_max > PLANE_RTOL * np.maximum(1.0, xy_max)
         flat_board = _collinear_views([objs[i][:, :2] for i in enough])
         flat_image = _collinear_views([imgs[i] for i in enough])
+        twice_board = _repeated_points([objs[i][:, :2] for i in enough])
+        twice_image = _repeated_points([imgs[i] for i in enough])
     usable = {i: k for k, i in enumerate(enough)}
+    first_seen: dict[bytes, str] = {}
     for i, vn in enumerate(names):
         if i not in usable:
             dropped.append((vn, f"needs at least {MIN_POINTS} points, got {objs[i].shape[0]}"))
@@ -274,8 +280,43 @@ def _bad_views(objs, imgs, names) -> tuple[list[int], list[tuple[str, str]], str
         if flat_board[k] or flat_image[k]:
             dropped.append((vn, f"{'board' if flat_board[k] else 'image'} points are collinear"))
             continue
+        if twice_board[k] or twice_image[k]:
+            what = "a board point is listed twice" if twice_board[k] else "two corners coincide"
+            dropped.append((vn, f"{what} (duplicated points)"))
+            continue
+        same = first_seen.setdefault(imgs[i].tobytes(), vn)
+        if same != vn:
+            dropped.append((vn, f"the same image points as {same} (a duplicated view)"))
+            continue
         keep.append(i)
     return keep, dropped, None
+
+
+def _repeated_points(views: Sequence[np.ndarray]) -> np.ndarray:
+    """Whether each (N_v, 2) point set holds the same point twice, in one sort of all points."""
+    counts = np.array([v.shape[0] for v in views])
+    rows = np.concatenate([np.repeat(np.arange(len(views)), counts)[:, None],
+                           np.concatenate(views)], axis=1)
+    uniq = np.unique(rows, axis=0)
+    return np.bincount(uniq[:, 0].astype(np.int64), minlength=len(views)) < counts
+
+
+def _outside_image(imgs: Sequence[np.ndarray], size: tuple[int, int]) -> str | None:
+    """Why the image points do not fit the image size (None when they do): a detected corner
+    lies inside the image, up to :data:`IMAGE_MARGIN` of its larger side."""
+    q = np.concatenate(imgs)
+    lo, hi = q.min(axis=0), q.max(axis=0)
+    w, h = size
+    tol = IMAGE_MARGIN * max(w, h)
+
+    def fits(w, h):
+        return bool(np.all(lo >= -0.5 - tol) and hi[0] <= w - 0.5 + tol and hi[1] <= h - 0.5 + tol)
+
+    if fits(w, h):
+        return None
+    hint = " (width and height swapped?)" if fits(h, w) else " (wrong image_size?)"
+    return (f"image points span x {lo[0]:.1f}…{hi[0]:.1f}, y {lo[1]:.1f}…{hi[1]:.1f} px, "
+            f"outside the {w}x{h} image{hint}")
 
 
 def check_views(
@@ -329,6 +370,9 @@ def screen_views(problem: Any, name: str = "", check_planes: bool = True) -> Scr
         bad = np.flatnonzero(~(np.all(np.isfinite(o), 1) & np.all(np.isfinite(q), 1)))
         return out(Status.non_finite.name,
                    f"{names[v]}: NaN or inf coordinates at point(s) {bad[:10].tolist()}")
+    outside = _outside_image([q for q in imgs if q.size], size)
+    if outside is not None:
+        return out(Status.degenerate.name, outside)
     keep, dropped, off_plane = _bad_views(objs, imgs, names)
     if off_plane is not None:
         return out(Status.degenerate.name,
