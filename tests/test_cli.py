@@ -355,3 +355,14 @@ def test_summary_prints_corners_the_model_cannot_unproject(tmp_path, capsys):
     calibrate_cli.print_summary(cal, cs, tmp_path, None, False)
     out = capsys.readouterr().out
     assert "corners 1, n/a (not invertible), 2, n/a (not invertible)" in out
+
+
+def test_not_converged_exits_1_with_the_files_written(tmp_path, capsys, cache):
+    """Exit status 1 means the command ran but the result is not trustworthy: a solver stopped
+    by its iteration cap writes its files, says why, and exits 1 (as jaxcal batch does)."""
+    out = tmp_path / "out"
+    corners = str(BUNDLED_DATA / "opencv_left_chessboard" / "corners.json")
+    assert cli.main(["calibrate", corners, "--model", "opencv8", "--max-iter", "3",
+                     "--no-report", "--out", str(out)]) == 1
+    assert "status 'max_steps'" in capsys.readouterr().err
+    assert json.loads((out / "calibration.json").read_text())["status"] == "max_steps"

@@ -8,8 +8,10 @@
 - ``jaxcal demo [--out DIR]`` does the same on the bundled OpenCV sample
   ``data/opencv_left_chessboard/corners.json``.
 
-A calibration that fails to converge to a finite result exits with status 1; nothing is
-written to ``--out`` then, nor after a user error (status 2).
+Exit status: 0 for a converged calibration (certified, with ``--stable``); 1 when it ran but
+the result is not trustworthy — no finite result (nothing is written to ``--out``), or a
+solver that stopped without converging, or ``--stable`` not certified (the files are written
+and a warning says why); 2 for a user error (nothing written).
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ import numpy as np
 
 import jaxcal
 from jaxcal._config import enable_compilation_cache
-from jaxcal.cli._common import EXIT_OK, InputError, RunFailed, say
+from jaxcal.cli._common import EXIT_FAILED, EXIT_OK, InputError, RunFailed, say
 from jaxcal.cli._options import (
     add_loss,
     add_max_iter,
@@ -241,7 +243,16 @@ def _calibrate_and_report(corner_set, args, out: Path, detected: bool) -> int:
             file=sys.stderr,
         )
     result = run_calibration(corner_set, args, out, detected)
-    print_summary(result["calibration"], corner_set, out, result["report"], detected)
+    cal = result["calibration"]
+    print_summary(cal, corner_set, out, result["report"], detected)
+    stab = cal.extras.get("stability")
+    doubt = (f"the solver stopped with status {cal.status!r}" if cal.status != "converged"
+             else "the distortion is not certified stable" if stab and not stab.get("certified")
+             else None)
+    if doubt:
+        say(f"warning: {doubt}; the files are written but the result is not trustworthy "
+            "(exit status 1)", file=sys.stderr)
+        return EXIT_FAILED
     return EXIT_OK
 
 
