@@ -239,6 +239,7 @@ def _solve(
     unknown = "X" if setup == "eye-in-hand" else "Z"
     A, B = poses.motion_pairs(A_p, B_p, unknown)
     motion = poses.check_motion(np.asarray(A))
+    poses.check_pairing(np.asarray(A), np.asarray(B))
     A_p, B_p = np.asarray(A_p), np.asarray(B_p)
 
     def complete(Y):

@@ -37,6 +37,7 @@ from jaxcal._status import Status, status_name
 from jaxcal.calib import core, lm, zhang
 from jaxcal.calib.observations import Observations, make_observations
 from jaxcal.geometry import find_homography, se3
+from jaxcal.handeye.io import unique_index
 from jaxcal.models import Camera, unproject
 
 __all__ = [
@@ -180,11 +181,12 @@ def match_views(
         return out
 
     if "image" in robot_columns:
-        lookup = {pathlib.PurePath(v.strip()).name: i for i, v in enumerate(robot_columns["image"])}
+        lookup = unique_index([pathlib.PurePath(v.strip()).name for v in robot_columns["image"]],
+                              "robot poses: image")
         return by_key([pathlib.PurePath(n).name for n in names], lookup, "by image name")
     rows = robot_columns.get("pose_row")
     row_lookup = (
-        {_integer_key(v): i for i, v in enumerate(rows)}
+        unique_index([_integer_key(v) for v in rows], "robot poses: pose_row")
         if rows is not None
         else {i + 1: i for i in range(n_robot)}
     )

@@ -78,6 +78,21 @@ def read_pose_csv(path) -> tuple[np.ndarray, dict[str, list[str]]]:
     return T, extra
 
 
+def unique_index(keys, where: str) -> dict:
+    """``{key: position}`` of a column of keys (``None``, a key that could not be read, left
+    out), or an :class:`InputError` naming the keys that appear more than once (a later row
+    must not silently replace an earlier one)."""
+    index: dict = {}
+    for i, k in enumerate(keys):
+        if k is not None:
+            index.setdefault(k, i)
+    present = [k for k in keys if k is not None]
+    if len(index) != len(present):
+        dup = sorted({str(k) for k in present if present.count(k) > 1})
+        raise InputError(f"{where}: duplicate keys {dup[:10]}")
+    return index
+
+
 def read_robot_camera(robot_csv, camera_csv) -> tuple[np.ndarray, np.ndarray, list[str]]:
     """``T_base_gripper`` and ``T_cam_target`` from the two CSV files, matched row by row.
 
@@ -93,7 +108,8 @@ def read_robot_camera(robot_csv, camera_csv) -> tuple[np.ndarray, np.ndarray, li
     Tc, ec = read_pose_csv(camera_csv)
     if "pose_row" in eb and "pose_row" in ec:
         kb, kc = [k.strip() for k in eb["pose_row"]], [k.strip() for k in ec["pose_row"]]
-        index_b = {k: i for i, k in enumerate(kb)}
+        index_b = unique_index(kb, f"{robot_csv}: pose_row")
+        unique_index(kc, f"{camera_csv}: pose_row")
         missing = [k for k in kc if k not in index_b]
         if missing:
             raise InputError(

@@ -39,7 +39,9 @@ __all__ = [
     "all_pairs",
     "motion_pairs",
     "check_motion",
+    "check_pairing",
     "MotionReport",
+    "PairingReport",
 ]
 
 Setup = Literal["eye-in-hand", "eye-to-hand"]
@@ -54,6 +56,12 @@ MIN_PAIR_ANGLE_DEG = 2.0
 # below AXIS_WEAK_RTOL fewer than 3 independent axes (warning).
 AXIS_DEGENERATE_RTOL = 1e-3
 AXIS_WEAK_RTOL = 0.05
+# Screw invariants of paired motions: the median rotation-angle disagreement above which the
+# robot and camera poses do not pair up (measurement noise gives a fraction of a degree) ...
+MISPAIRED_DEG = 2.0
+# ... and the factor between the translations along the screw axes above which their units
+# differ (mm against m gives 1000).
+UNIT_FACTOR = 30.0
 
 
 def _as_transforms(name: str, T) -> np.ndarray:
@@ -209,6 +217,64 @@ def check_motion(A_pairs, *, name: str = "T_base_gripper") -> MotionReport:
         warnings.warn(
             f"{name}: only {rep.n_informative} of {rep.pair_angles_deg.size} motion pairs rotate "
             f"by ≥ {MIN_PAIR_ANGLE_DEG}°: the rotation is poorly determined",
+            JaxcalWarning,
+            stacklevel=3,
+        )
+    return rep
+
+
+class PairingReport:
+    """Screw invariants of the motion pairs ``A_k X = X B_k`` (host-side, numpy).
+
+    ``A_k`` and ``B_k = X⁻¹ A_k X`` are conjugate, so their rotation angles θ and their
+    translations along the screw axis ``d = t·a`` are equal whatever X is (Chen 1991, "A screw
+    motion approach to uniqueness analysis of head-eye geometry", CVPR): poses paired wrongly
+    break the angles, translations in other units scale ``d``.
+
+    Attributes:
+      angle_diff_deg: ``(K,)`` ``|θ_A − θ_B|`` per pair, degrees.
+      median_angle_diff_deg: their median.
+      translation_factor: median ``|d_A| / |d_B|`` over the pairs that rotate by at least
+        ``MIN_PAIR_ANGLE_DEG`` and translate along their axis (NaN when none does).
+      mispaired: ``median_angle_diff_deg > MISPAIRED_DEG``.
+      unit_mismatch: the factor is beyond ``UNIT_FACTOR`` either way.
+    """
+
+    def __init__(self, A_pairs: np.ndarray, B_pairs: np.ndarray):
+        rv = [np.asarray(_log(np.asarray(P)[:, :3, :3])) for P in (A_pairs, B_pairs)]
+        ang = [np.linalg.norm(r, axis=1) for r in rv]
+        self.angle_diff_deg = np.degrees(np.abs(ang[0] - ang[1]))
+        self.median_angle_diff_deg = float(np.median(self.angle_diff_deg))
+        d = [np.abs(np.einsum("ki,ki->k", r, np.asarray(P)[:, :3, 3])) / np.maximum(a, 1e-300)
+             for r, P, a in zip(rv, (A_pairs, B_pairs), ang, strict=True)]
+        use = (np.degrees(np.minimum(ang[0], ang[1])) >= MIN_PAIR_ANGLE_DEG) & (d[1] > 0)
+        use &= d[0] > 0
+        self.translation_factor = (float(np.median(d[0][use] / d[1][use])) if use.any()
+                                   else float("nan"))
+        self.mispaired = self.median_angle_diff_deg > MISPAIRED_DEG
+        f = self.translation_factor
+        self.unit_mismatch = bool(np.isfinite(f) and not 1 / UNIT_FACTOR <= f <= UNIT_FACTOR)
+
+
+def check_pairing(A_pairs, B_pairs, names=("T_base_gripper", "T_cam_target")) -> PairingReport:
+    """Warn (:class:`jaxcal.JaxcalWarning`) when the robot and camera motions cannot be the same
+    motions seen from two frames (:class:`PairingReport`): poses paired in the wrong order, or
+    translations in different units. A certificate of global optimality of the fit says nothing
+    about this."""
+    rep = PairingReport(np.asarray(A_pairs), np.asarray(B_pairs))
+    if rep.mispaired:
+        warnings.warn(
+            f"{names[0]}, {names[1]}: the motions' rotation angles disagree by a median of "
+            f"{rep.median_angle_diff_deg:.3g}° (paired poses agree to the noise): the poses are "
+            "probably not paired correctly (rows in a different order?)",
+            JaxcalWarning,
+            stacklevel=3,
+        )
+    if rep.unit_mismatch:
+        warnings.warn(
+            f"{names[0]}, {names[1]}: the translations along the motions' screw axes differ by a "
+            f"factor of {rep.translation_factor:.4g}: the two files use different length units "
+            "(mm and m?)",
             JaxcalWarning,
             stacklevel=3,
         )
