@@ -319,16 +319,28 @@ def _outside_image(imgs: Sequence[np.ndarray], size: tuple[int, int]) -> str | N
             f"outside the {w}x{h} image{hint}")
 
 
+def _non_finite(objs, imgs, names) -> str | None:
+    """The first view with a NaN or inf coordinate and its points, or None (one pass when
+    everything is finite)."""
+    if not objs or (np.isfinite(np.concatenate(objs)).all()
+                    and np.isfinite(np.concatenate(imgs)).all()):
+        return None
+    for vn, o, q in zip(names, objs, imgs, strict=True):
+        bad = np.flatnonzero(~(np.all(np.isfinite(o), 1) & np.all(np.isfinite(q), 1)))
+        if bad.size:
+            return f"{vn}: NaN or inf coordinates at point(s) {bad[:10].tolist()}"
+    return None
+
+
 def check_views(
     objs: Sequence[np.ndarray], imgs: Sequence[np.ndarray], names: Sequence[str]
 ) -> None:
     """Raise an :class:`InputError` naming the first view that is not usable on its own
     (NaN/inf, fewer than :data:`MIN_POINTS` points, board points off z = 0, collinear board or
     image points); normalised input as :func:`normalise_views` returns it."""
-    for vn, o, q in zip(names, objs, imgs, strict=True):
-        bad = np.flatnonzero(~(np.all(np.isfinite(o), 1) & np.all(np.isfinite(q), 1)))
-        if bad.size:
-            raise InputError(f"{vn}: NaN or inf coordinates at point(s) {bad[:10].tolist()}")
+    non_finite = _non_finite(objs, imgs, names)
+    if non_finite is not None:
+        raise InputError(non_finite)
     _, dropped, off_plane = _bad_views(objs, imgs, names)
     if off_plane is not None:
         raise InputError(f"{off_plane}: board points must lie on the plane z = 0")
@@ -360,16 +372,9 @@ def screen_views(problem: Any, name: str = "", check_planes: bool = True) -> Scr
 
     if not objs or all(o.shape[0] == 0 for o in objs):
         return out(Status.empty.name, "no views with points")
-    if not (np.isfinite(np.concatenate(objs)).all() and np.isfinite(np.concatenate(imgs)).all()):
-        finite = [
-            bool(np.all(np.isfinite(o)) and np.all(np.isfinite(q)))
-            for o, q in zip(objs, imgs, strict=True)
-        ]
-        v = finite.index(False)
-        o, q = objs[v], imgs[v]
-        bad = np.flatnonzero(~(np.all(np.isfinite(o), 1) & np.all(np.isfinite(q), 1)))
-        return out(Status.non_finite.name,
-                   f"{names[v]}: NaN or inf coordinates at point(s) {bad[:10].tolist()}")
+    non_finite = _non_finite(objs, imgs, names)
+    if non_finite is not None:
+        return out(Status.non_finite.name, non_finite)
     outside = _outside_image([q for q in imgs if q.size], size)
     if outside is not None:
         return out(Status.degenerate.name, outside)
