@@ -80,6 +80,12 @@ class CornerFit:
         }
 
 
+# The fields of a GlobalSolution in HandEyeResult.to_json's "global" entry.
+_GLOBAL_JSON = (
+    "bound", "cost", "certificate", "status", "message", "translation_weight", "weight_rounds"
+)
+
+
 @dataclass(frozen=True)
 class HandEyeResult:
     """A hand-eye solution and its diagnostics (host-side, numpy; metres, degrees in names).
@@ -139,32 +145,21 @@ class HandEyeResult:
 
     def to_json(self) -> dict:
         """JSON-ready dictionary (4×4 lists in metres)."""
-        out = {"setup": self.setup, "method": self.method}
-        out.update({k: v.tolist() for k, v in self.transforms.items()})
         g = self.global_solution
-        out.update(
-            {
-                "certified": self.certified,
-                "refined": self.refined,
-                "status": self.status,
-                "residuals": self.residuals.to_json(),
-                "consistency": self.consistency.to_json(),
-                "std_rotation_deg": self.std_rotation_deg.tolist(),
-                "std_translation_mm": self.std_translation_mm.tolist(),
-                "outliers": self.outliers.tolist(),
-                "global": None
-                if g is None
-                else {
-                    "bound": g.bound,
-                    "cost": g.cost,
-                    "certificate": g.certificate,
-                    "status": g.status,
-                    "message": g.message,
-                    "translation_weight": g.translation_weight,
-                    "weight_rounds": g.weight_rounds,
-                },
-            }
-        )
+        out = {
+            "setup": self.setup,
+            "method": self.method,
+            **{k: v.tolist() for k, v in self.transforms.items()},
+            "certified": self.certified,
+            "refined": self.refined,
+            "status": self.status,
+            "residuals": self.residuals.to_json(),
+            "consistency": self.consistency.to_json(),
+            "std_rotation_deg": self.std_rotation_deg.tolist(),
+            "std_translation_mm": self.std_translation_mm.tolist(),
+            "outliers": self.outliers.tolist(),
+            "global": None if g is None else {k: getattr(g, k) for k in _GLOBAL_JSON},
+        }
         if self.corners is not None:
             out.update(self.corners.to_json())
         return out
@@ -177,13 +172,10 @@ _to_quaternion = jax.jit(so3.to_quaternion)
 def _shah_li(name: str, setup: str, T_base_gripper, T_cam_target):
     """Shah/Li through OpenCV's form ``A X_cv = Z_cv B`` (see classical.shah)."""
     B_cv = _inv(T_base_gripper) if setup == "eye-in-hand" else np.asarray(T_base_gripper)
-    Xc, Zc = _AXZB[name](jnp.asarray(T_cam_target), jnp.asarray(B_cv))
+    Xc, Zc = (_inv(np.asarray(T)) for T in _AXZB[name](jnp.asarray(T_cam_target), B_cv))
     # eye-in-hand: X_cv = T_target_base, Z_cv = T_cam_gripper
     # eye-to-hand: X_cv = T_target_gripper, Z_cv = T_cam_base
-    Xc, Zc = np.asarray(Xc), np.asarray(Zc)
-    return _inv(Zc) if setup == "eye-in-hand" else _inv(Xc), (
-        _inv(Xc) if setup == "eye-in-hand" else _inv(Zc)
-    )
+    return (Zc, Xc) if setup == "eye-in-hand" else (Xc, Zc)
 
 
 def _sigma(rotation_sigma_deg, translation_sigma_mm):
@@ -267,9 +259,7 @@ def _solve(
         X, Z = _shah_li(method, setup, Tb, Tc)
     elif method == "global":
         X0, Z0 = _shah_li("shah", setup, Tb, Tc)
-        guess = np.concatenate(
-            [np.asarray(_to_quaternion(X0[:3, :3])), np.asarray(_to_quaternion(Z0[:3, :3]))]
-        )
+        guess = np.asarray(_to_quaternion(np.stack([X0[:3, :3], Z0[:3, :3]]))).reshape(8)
         g = global_solve("axzb", A_p, B_p, guess)
         X, Z = g.X, g.Z
     else:  # global-axxb
@@ -278,8 +268,7 @@ def _solve(
         g = global_solve("axxb", A, B, guess)
         X, Z = complete(g.X)
     if g is not None:
-        certified = g.certified
-        status = g.status
+        certified, status = g.certified, g.status
         if not certified:
             warnings.warn(
                 f"method {method!r}: global optimality not certified ({g.message}); the result "
@@ -311,7 +300,7 @@ def _with_solve_options(fn):
 
 def _covariance(X, Z, A_p, B_p, sigma):
     if sigma is None:
-        sigma = tuple(float(v) for v in refine._residual_sigmas(X, Z, A_p, B_p))
+        sigma = tuple(float(v) for v in refine._residual_scales(X, Z, A_p, B_p)[0])
     cov, _ = refine.covariance(X, Z, A_p, B_p, *sigma)
     return cov
 
@@ -441,21 +430,17 @@ def calibrate_corners(
         )
     cp = corners.estimate_camera_poses(camera, observations)
     s = _solve(Tb, cp.T_cam_target, setup, method, refine_result, **options)
-    obj = np.asarray(observations.object_points)
-    img = np.asarray(observations.image_points)
-    mask = np.asarray(observations.mask)
-    converged = None
+    o = observations
+    chain = (Tb, camera, o.object_points, o.image_points, np.asarray(o.mask), setup)
     if refine_result:
-        rr = reprojection.refine_reprojection(s.X, s.Z, Tb, camera, obj, img, mask, setup)
+        rr = reprojection.refine_reprojection(s.X, s.Z, *chain)
         converged = rr.converged
         status = s.status if rr.converged else "refine_not_converged"
         cov = _covariance(rr.X, rr.Z, s.A_p, s.B_p, s.sigma)
         s = dataclasses.replace(s, X=rr.X, Z=rr.Z, status=status, covariance=cov)
         rms0, rms, per_view = rr.rms_px_initial, rr.rms_px, rr.per_view_rms_px
     else:
-        rms0, per_view = reprojection.chain_reprojection_rms(
-            s.X, s.Z, Tb, camera, obj, img, mask, setup
-        )
-        rms = rms0
+        rms0, per_view = reprojection.chain_reprojection_rms(s.X, s.Z, *chain)
+        rms, converged = rms0, None
     fit = CornerFit(cp, rms, per_view, rms0, bool(refine_result), converged)
     return _assemble(setup, method, refine_result, s, fit)

@@ -56,32 +56,21 @@ def nearest_rotation(M: Array) -> Array:
     return U @ jnp.diag(jnp.array([1.0, 1.0, 1.0]).at[2].set(d)) @ Vt
 
 
+def _stack_rows(rows) -> Array:
+    """``(..., 4, 4)`` from four rows of four ``(...)`` arrays."""
+    return jnp.stack([jnp.stack(r, -1) for r in rows], -2)
+
+
 def quaternion_left(q: Array) -> Array:
     """``L(q)`` with ``q ⊗ p = L(q) p`` (wxyz). ``(..., 4) -> (..., 4, 4)``."""
     w, x, y, z = (q[..., i] for i in range(4))
-    return jnp.stack(
-        [
-            jnp.stack([w, -x, -y, -z], -1),
-            jnp.stack([x, w, -z, y], -1),
-            jnp.stack([y, z, w, -x], -1),
-            jnp.stack([z, -y, x, w], -1),
-        ],
-        -2,
-    )
+    return _stack_rows([[w, -x, -y, -z], [x, w, -z, y], [y, z, w, -x], [z, -y, x, w]])
 
 
 def quaternion_right(q: Array) -> Array:
     """``R(q)`` with ``p ⊗ q = R(q) p`` (wxyz). ``(..., 4) -> (..., 4, 4)``."""
     w, x, y, z = (q[..., i] for i in range(4))
-    return jnp.stack(
-        [
-            jnp.stack([w, -x, -y, -z], -1),
-            jnp.stack([x, w, z, -y], -1),
-            jnp.stack([y, -z, w, x], -1),
-            jnp.stack([z, y, -x, w], -1),
-        ],
-        -2,
-    )
+    return _stack_rows([[w, -x, -y, -z], [x, w, z, -y], [y, -z, w, x], [z, y, -x, w]])
 
 
 def translation_least_squares(
@@ -108,10 +97,8 @@ TSAI_MAX_P = 1.7
 
 def tsai_pair_mask(A: Array, B: Array) -> Array:
     """``(K,)`` 1.0 for the pairs Tsai uses (``TSAI_MIN_P ≤ 2 sin(θ/2) ≤ TSAI_MAX_P``), else 0."""
-    Pa = 2.0 * jnp.linalg.norm(so3.to_quaternion(se3.rotation(A))[:, 1:], axis=-1)
-    Pb = 2.0 * jnp.linalg.norm(so3.to_quaternion(se3.rotation(B))[:, 1:], axis=-1)
-    keep = (Pa >= TSAI_MIN_P) & (Pb >= TSAI_MIN_P) & (Pa <= TSAI_MAX_P) & (Pb <= TSAI_MAX_P)
-    return keep.astype(jnp.float64)
+    P = 2.0 * jnp.linalg.norm(so3.to_quaternion(se3.rotation(jnp.stack([A, B])))[..., 1:], axis=-1)
+    return jnp.all((P >= TSAI_MIN_P) & (P <= TSAI_MAX_P), axis=0).astype(jnp.float64)
 
 
 def tsai(A: Array, B: Array) -> Array:
@@ -122,9 +109,7 @@ def tsai(A: Array, B: Array) -> Array:
     then ``(R_A − I) t_X = R_X t_B − t_A``. Both solves use only the pairs of
     :func:`tsai_pair_mask` (at least two are needed; :func:`jaxcal.handeye.calibrate` checks).
     """
-    qa = so3.to_quaternion(se3.rotation(A))
-    qb = so3.to_quaternion(se3.rotation(B))
-    Pa, Pb = 2.0 * qa[:, 1:], 2.0 * qb[:, 1:]
+    Pa, Pb = (2.0 * so3.to_quaternion(se3.rotation(T))[:, 1:] for T in (A, B))
     w = tsai_pair_mask(A, B)
     K = A.shape[0]
     M = (so3.hat(Pa + Pb) * w[:, None, None]).reshape(3 * K, 3)
@@ -275,18 +260,10 @@ def li(A: Array, B: Array) -> tuple[Array, Array]:
     M = jnp.concatenate([top, bottom], axis=1).reshape(12 * n, 24)
     rhs = jnp.concatenate([jnp.zeros((n, 9)), -t_A], axis=1).reshape(12 * n)
     sol = jnp.linalg.lstsq(M, rhs)[0]
-    R_X = nearest_rotation(_unvec_colmajor(sol[:9]))
-    R_Z = nearest_rotation(_unvec_colmajor(sol[9:18]))
-    return se3.from_rotation_translation(R_X, sol[18:21]), se3.from_rotation_translation(
-        R_Z, sol[21:24]
-    )
+    X = se3.from_rotation_translation(nearest_rotation(_unvec_colmajor(sol[:9])), sol[18:21])
+    Z = se3.from_rotation_translation(nearest_rotation(_unvec_colmajor(sol[9:18])), sol[21:24])
+    return X, Z
 
 
-AXXB_METHODS = {
-    "tsai": tsai,
-    "park": park,
-    "horaud": horaud,
-    "andreff": andreff,
-    "daniilidis": daniilidis,
-}
-AXZB_METHODS = {"shah": shah, "li": li}
+AXXB_METHODS = {f.__name__: f for f in (tsai, park, horaud, andreff, daniilidis)}
+AXZB_METHODS = {f.__name__: f for f in (shah, li)}

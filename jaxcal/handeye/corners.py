@@ -68,7 +68,11 @@ class CameraPoses:
     status: str
 
 
+@functools.cache
 def _pose_kernel(model):
+    """The jitted PnP of all views for a camera model (one compilation per model)."""
+
+    @jax.jit
     def run(theta, obj, img, mask, options):
         w = mask.astype(jnp.float64)
         rays, _ = unproject(Camera(theta[:5], theta[5:], model), img)
@@ -88,11 +92,6 @@ def _pose_kernel(model):
         return T, rms, out.status
 
     return run
-
-
-@functools.cache
-def _jitted_pose_kernel(model):
-    return jax.jit(_pose_kernel(model))
 
 
 def estimate_camera_poses(
@@ -122,13 +121,9 @@ def estimate_camera_poses(
             f"{np.flatnonzero(counts < 4).tolist()} have fewer"
         )
     theta = jnp.concatenate([jnp.asarray(camera.intrinsics), jnp.asarray(camera.coeffs)])
-    T, rms, status = _jitted_pose_kernel(camera.model)(
-        theta,
-        jnp.asarray(observations.object_points),
-        jnp.asarray(observations.image_points),
-        jnp.asarray(observations.mask),
-        options,
-    )
+    o = observations
+    data = (jnp.asarray(a) for a in (o.object_points, o.image_points, o.mask))
+    T, rms, status = _pose_kernel(camera.model)(theta, *data, options)
     rms = np.asarray(rms)
     status = Status(int(status))
     if status is Status.stalled and rms.max() < EXACT_RMS_PX:  # no step lowers a zero residual

@@ -11,6 +11,7 @@ translation.
 
 from __future__ import annotations
 
+import dataclasses
 import warnings
 from dataclasses import dataclass
 
@@ -102,12 +103,7 @@ class Consistency:
     translation_mm_max: float
 
     def to_json(self) -> dict:
-        return {
-            "rotation_deg": self.rotation_deg,
-            "rotation_deg_max": self.rotation_deg_max,
-            "translation_mm": self.translation_mm,
-            "translation_mm_max": self.translation_mm_max,
-        }
+        return dataclasses.asdict(self)
 
 
 def pose_residuals(A_prime, B_prime, X, Z) -> PoseResiduals:

@@ -139,14 +139,13 @@ def _transform(q, t):
 
 
 def _sign_fix(q: np.ndarray) -> np.ndarray:
-    q = np.array(q, dtype=np.float64)
-    for k in range(len(q) // 4):
-        if q[4 * k] < 0:
-            q[4 * k : 4 * k + 4] *= -1.0
-    return q
+    """Each stacked quaternion of ``q`` with the sign that makes its ``w ≥ 0``."""
+    q = np.asarray(q, dtype=np.float64).reshape(-1, 4)
+    return (q * np.where(q[:, :1] < 0, -1.0, 1.0)).reshape(-1)
 
 
-def _solve(Q, T, nq, initial_guesses, options):
+def _solve(Q, T, nq, initial_guesses, options, translation_weight) -> GlobalSolution:
+    """Relax, polish and certify ``min mᵀ Q m`` over ``nq`` unit quaternions; ``t = T m``."""
     Q = np.asarray(Q)
     scale = float(np.abs(Q).max())
     scale = scale if scale > 0 else 1.0
@@ -160,9 +159,7 @@ def _solve(Q, T, nq, initial_guesses, options):
     starts.append(np.tile([1.0, 0.0, 0.0, 0.0], nq))  # last resort: identity rotation(s)
     best_q, best_val = None, np.inf
     for s in starts:
-        if not np.all(np.isfinite(s)) or any(
-            np.linalg.norm(s[4 * k : 4 * k + 4]) < 1e-6 for k in range(nq)
-        ):
+        if not np.all(np.isfinite(s)) or np.linalg.norm(s.reshape(nq, 4), axis=1).min() < 1e-6:
             continue
         q, val = _POLISH[nq](jnp.asarray(s), jnp.asarray(Qs))
         if float(val) < best_val:
@@ -181,7 +178,12 @@ def _solve(Q, T, nq, initial_guesses, options):
     status = (
         "certified" if ok else ("not_certified" if res.status.startswith("optimal") else res.status)
     )
-    return q, t, best_val * scale, bound * scale, ok, certificate, status, res
+    X = np.asarray(_transform(q[:4], t[:3]))
+    Z = np.asarray(_transform(q[4:], t[3:])) if nq == 2 else None
+    return GlobalSolution(
+        X, Z, q, best_val * scale, bound * scale, ok, certificate, status, res.message, res,
+        float(translation_weight),
+    )
 
 
 def solve_axxb(
@@ -201,11 +203,7 @@ def solve_axxb(
       :class:`GlobalSolution` (``Z`` is None).
     """
     Q, T = hp.axxb_reduced(jnp.asarray(A), jnp.asarray(B), translation_weight)
-    q, t, val, bound, ok, cert, status, res = _solve(Q, T, 1, initial_guesses, options)
-    X = np.asarray(_transform(q, t))
-    return GlobalSolution(
-        X, None, q, val, bound, ok, cert, status, res.message, res, float(translation_weight)
-    )
+    return _solve(Q, T, 1, initial_guesses, options, translation_weight)
 
 
 def solve_axzb(
@@ -223,12 +221,7 @@ def solve_axzb(
       :class:`GlobalSolution`.
     """
     Q, T = hp.axzb_reduced(jnp.asarray(A), jnp.asarray(B), translation_weight)
-    q, t, val, bound, ok, cert, status, res = _solve(Q, T, 2, initial_guesses, options)
-    X = np.asarray(_transform(q[:4], t[:3]))
-    Z = np.asarray(_transform(q[4:], t[3:]))
-    return GlobalSolution(
-        X, Z, q, val, bound, ok, cert, status, res.message, res, float(translation_weight)
-    )
+    return _solve(Q, T, 2, initial_guesses, options, translation_weight)
 
 
 def cost_parts(kind: str, A, B, X, Z=None) -> tuple[float, float]:

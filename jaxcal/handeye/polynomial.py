@@ -38,7 +38,6 @@ from jaxcal.geometry import se3
 
 __all__ = [
     "MONOMIALS",
-    "rotation_monomial_matrix",
     "quadratic_monomials",
     "axxb_reduced",
     "axzb_reduced",
@@ -73,11 +72,6 @@ def _rotation_monomial_matrix() -> np.ndarray:
 
 _M = _rotation_monomial_matrix()
 _E = np.array([1.0 if a == b else 0.0 for a, b in MONOMIALS])  # m(q)·_E = |q|²
-
-
-def rotation_monomial_matrix() -> np.ndarray:
-    """``M`` (9×10) with ``vec_rowmajor(R(q)) = M m(q)`` for unit ``q``."""
-    return _M.copy()
 
 
 def quadratic_monomials(q: Array) -> Array:
@@ -162,10 +156,7 @@ def quadratic_form_to_polynomial(Q: np.ndarray, n_quaternions: int) -> dict[tupl
     out: dict[tuple, float] = {}
     for i, (a, b) in enumerate(mons):
         for j, (c, d) in enumerate(mons):
-            e = [0] * nv
-            for v in (a, b, c, d):
-                e[v] += 1
-            key = tuple(e)
+            key = tuple(sum(v == u for u in (a, b, c, d)) for v in range(nv))
             out[key] = out.get(key, 0.0) + float(Q[i, j])
     return {k: v for k, v in out.items() if v != 0.0}
 
@@ -173,12 +164,8 @@ def quadratic_form_to_polynomial(Q: np.ndarray, n_quaternions: int) -> dict[tupl
 def unit_norm_equalities(n_quaternions: int) -> list[dict[tuple, float]]:
     """``|q_k|² − 1 = 0`` for each quaternion, as polynomial dictionaries."""
     nv = 4 * n_quaternions
-    eqs = []
-    for k in range(n_quaternions):
-        h: dict[tuple, float] = {tuple([0] * nv): -1.0}
-        for a in range(4):
-            e = [0] * nv
-            e[4 * k + a] = 2
-            h[tuple(e)] = 1.0
-        eqs.append(h)
-    return eqs
+    squares = [tuple(2 * (v == u) for v in range(nv)) for u in range(nv)]  # the monomials x_u²
+    return [
+        {(0,) * nv: -1.0, **dict.fromkeys(squares[4 * k : 4 * k + 4], 1.0)}
+        for k in range(n_quaternions)
+    ]

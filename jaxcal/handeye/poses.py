@@ -128,8 +128,7 @@ def robot_world_sides(T_base_gripper, T_cam_target, setup: str = "eye-in-hand"):
 
 def all_pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
     """Indices ``(i, j)`` of all pairs ``i < j`` in OpenCV's order (i outer, j inner)."""
-    i, j = np.triu_indices(n, k=1)
-    return i, j
+    return np.triu_indices(n, k=1)
 
 
 @partial(jax.jit, static_argnames=("unknown",))
@@ -247,8 +246,7 @@ class PairingReport:
         self.median_angle_diff_deg = float(np.median(self.angle_diff_deg))
         d = [np.abs(np.einsum("ki,ki->k", r, np.asarray(P)[:, :3, 3])) / np.maximum(a, 1e-300)
              for r, P, a in zip(rv, (A_pairs, B_pairs), ang, strict=True)]
-        use = (np.degrees(np.minimum(ang[0], ang[1])) >= MIN_PAIR_ANGLE_DEG) & (d[1] > 0)
-        use &= d[0] > 0
+        use = (np.degrees(np.minimum(*ang)) >= MIN_PAIR_ANGLE_DEG) & (d[0] > 0) & (d[1] > 0)
         self.translation_factor = (float(np.median(d[0][use] / d[1][use])) if use.any()
                                    else float("nan"))
         self.mispaired = self.median_angle_diff_deg > MISPAIRED_DEG

@@ -75,12 +75,8 @@ def _l1_rotation(omega: jax.Array, b: jax.Array, eps: jax.Array) -> jax.Array:
 def _l1_residuals(xi: jax.Array, args) -> jax.Array:
     """Joint residuals ``(6n,)``: translation over ``σ_trans``, rotation with the L1 loss."""
     X0, Z0, A, B, scale, eps = args
-    X = X0 @ se3.exp(xi[:6])
-    Z = Z0 @ se3.exp(xi[6:])
-    D = se3.inverse(Z)[None] @ A @ X[None] @ se3.inverse(B)
-    r_rot = _l1_rotation(so3.log(se3.rotation(D)), scale[0], eps)
-    r_t = se3.translation(D) / scale[1]
-    return jnp.concatenate([r_t, r_rot], axis=1).reshape(-1)
+    r = geometric_residuals(xi, (X0, Z0, A, B, jnp.array([1.0, scale[1]]))).reshape(-1, 6)
+    return jnp.concatenate([r[:, :3], _l1_rotation(r[:, 3:], scale[0], eps)], axis=1).reshape(-1)
 
 
 def _rotation_residuals(p: jax.Array, args) -> jax.Array:
@@ -142,15 +138,10 @@ def _lm(fn, y0, args, max_steps):
     return sol.value, from_optimistix(sol.result)
 
 
-@partial(jax.jit, static_argnames=("max_steps",))
-def _refine(X0, Z0, A, B, sigma, max_steps=MAX_STEPS):
-    xi, status = _lm(geometric_residuals, jnp.zeros(12), (X0, Z0, A, B, sigma), max_steps)
-    return X0 @ se3.exp(xi[:6]), Z0 @ se3.exp(xi[6:]), status
-
-
-@partial(jax.jit, static_argnames=("max_steps",))
-def _refine_l1(X0, Z0, A, B, scale, eps, max_steps=500):
-    xi, status = _lm(_l1_residuals, jnp.zeros(12), (X0, Z0, A, B, scale, eps), max_steps)
+@partial(jax.jit, static_argnames=("fn", "max_steps"))
+def _refine(fn, X0, Z0, args, max_steps):
+    """LM on ``fn`` (residuals at ``(ξ_X, ξ_Z)``, arguments ``(X0, Z0, *args)``) from ξ = 0."""
+    xi, status = _lm(fn, jnp.zeros(12), (X0, Z0, *args), max_steps)
     return X0 @ se3.exp(xi[:6]), Z0 @ se3.exp(xi[6:]), status
 
 
@@ -178,46 +169,26 @@ def _cov(X, Z, A, B, sigma):
 def covariance(X, Z, A_prime, B_prime, sigma_rot_rad: float, sigma_trans: float):
     """``(12, 12)`` covariance of ``(ξ_X, ξ_Z)`` at ``(X, Z)`` and the cost ``Σ r²``."""
     sigma = jnp.array([sigma_rot_rad, sigma_trans])
-    C, cost = _cov(
-        jnp.asarray(X), jnp.asarray(Z), jnp.asarray(A_prime), jnp.asarray(B_prime), sigma
-    )
+    C, cost = _cov(*(jnp.asarray(a) for a in (X, Z, A_prime, B_prime)), sigma)
     return np.asarray(C), float(cost)
 
 
 AUTO_SIGMA_ROUNDS = 3
+_SIGMA_FLOOR = 1e-12
 
 
 @jax.jit
-def _residual_sigmas(X, Z, A, B):
+def _residual_scales(X, Z, A, B):
+    """Scales of the unweighted residuals at ``(X, Z)``: the Gaussian ``(σ_rot, σ_trans)`` (RMS
+    per axis), the ML ``(b, σ_trans)`` of the L1-rotation / Gaussian-translation model, and
+    ``ε`` of the Charbonnier-smoothed L1 loss (``L1_SMOOTHING`` × the RMS angle)."""
     r = geometric_residuals(jnp.zeros(12), (X, Z, A, B, jnp.ones(2))).reshape(-1, 6)
-    floor = 1e-12
-    return jnp.array(
-        [
-            jnp.maximum(jnp.sqrt(jnp.mean(r[:, 3:] ** 2)), floor),
-            jnp.maximum(jnp.sqrt(jnp.mean(r[:, :3] ** 2)), floor),
-        ]
-    )
-
-
-@jax.jit
-def _l1_scales(X, Z, A, B):
-    """ML scales ``(b, σ_trans)`` of the L1-rotation / Gaussian-translation model."""
-    r = geometric_residuals(jnp.zeros(12), (X, Z, A, B, jnp.ones(2))).reshape(-1, 6)
-    floor = 1e-12
-    return jnp.array(
-        [
-            jnp.maximum(jnp.mean(jnp.linalg.norm(r[:, 3:], axis=1)) / 3.0, floor),
-            jnp.maximum(jnp.sqrt(jnp.mean(r[:, :3] ** 2)), floor),
-        ]
-    )
-
-
-@jax.jit
-def _smoothing(X, Z, A, B):
-    """``ε`` of the Charbonnier-smoothed L1 loss: ``L1_SMOOTHING`` × the RMS angle."""
-    r = geometric_residuals(jnp.zeros(12), (X, Z, A, B, jnp.ones(2))).reshape(-1, 6)
-    rms = jnp.sqrt(jnp.mean(jnp.sum(r[:, 3:] ** 2, axis=1)))
-    return jnp.maximum(L1_SMOOTHING * rms, _ANGLE_FLOOR)
+    s_t = jnp.maximum(jnp.sqrt(jnp.mean(r[:, :3] ** 2)), _SIGMA_FLOOR)
+    s_rot = jnp.maximum(jnp.sqrt(jnp.mean(r[:, 3:] ** 2)), _SIGMA_FLOOR)
+    b = jnp.maximum(jnp.mean(jnp.linalg.norm(r[:, 3:], axis=1)) / 3.0, _SIGMA_FLOOR)
+    rms_angle = jnp.sqrt(jnp.mean(jnp.sum(r[:, 3:] ** 2, axis=1)))
+    eps = jnp.maximum(L1_SMOOTHING * rms_angle, _ANGLE_FLOOR)
+    return jnp.array([s_rot, s_t]), jnp.array([b, s_t]), eps
 
 
 def check_rotation_loss(rotation_loss: str) -> None:
@@ -257,29 +228,28 @@ def refine_geometric(
       jaxcal.InputError: an unknown ``rotation_loss``.
     """
     check_rotation_loss(rotation_loss)
-    A, B = jnp.asarray(A_prime), jnp.asarray(B_prime)
-    X, Z = jnp.asarray(X0), jnp.asarray(Z0)
+    X, Z, A, B = (jnp.asarray(a) for a in (X0, Z0, A_prime, B_prime))
     l1 = rotation_loss == "l1"
-    eps = _smoothing(X, Z, A, B)
+    eps = _residual_scales(X, Z, A, B)[2]
     if decoupled:
         X, Z, status = _refine_decoupled(X, Z, A, B, eps, jnp.asarray(l1))
-        s = _residual_sigmas(X, Z, A, B) if sigma is None else jnp.asarray(sigma, float)
+        s = _residual_scales(X, Z, A, B)[0] if sigma is None else jnp.asarray(sigma, float)
     elif l1:
         fixed = sigma is not None
         scale = jnp.array([0.5 * float(sigma[0]), float(sigma[1])]) if fixed else None
         for _ in range(1 if fixed else AUTO_SIGMA_ROUNDS):
             if not fixed:
-                scale = _l1_scales(X, Z, A, B)
-            X, Z, status = _refine_l1(X, Z, A, B, scale, eps)
+                scale = _residual_scales(X, Z, A, B)[1]
+            X, Z, status = _refine(_l1_residuals, X, Z, (A, B, scale, eps), 500)
         s = jnp.array([2.0 * scale[0], scale[1]])
     elif sigma is None:
         s = jnp.array([np.radians(0.1), 1e-3])
         for _ in range(AUTO_SIGMA_ROUNDS):
-            X, Z, status = _refine(X, Z, A, B, s)
-            s = _residual_sigmas(X, Z, A, B)
+            X, Z, status = _refine(geometric_residuals, X, Z, (A, B, s), MAX_STEPS)
+            s = _residual_scales(X, Z, A, B)[0]
     else:
         s = jnp.array([float(sigma[0]), float(sigma[1])])
-        X, Z, status = _refine(X, Z, A, B, s)
+        X, Z, status = _refine(geometric_residuals, X, Z, (A, B, s), MAX_STEPS)
     C, cost = covariance(X, Z, A, B, float(s[0]), float(s[1]))
     return RefineResult(
         np.asarray(X),

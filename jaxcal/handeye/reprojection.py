@@ -40,9 +40,7 @@ def chain_camera_poses(X, Z, T_base_gripper, setup="eye-in-hand"):
     """
     Tb = jnp.asarray(T_base_gripper)
     if isinstance(setup, str):
-        if setup == "eye-in-hand":
-            return se3.inverse(X)[None] @ se3.inverse(Tb) @ Z[None]
-        return se3.inverse(Z)[None] @ Tb @ X[None]
+        setup = setup == "eye-to-hand"
     eye_in_hand = se3.inverse(X)[None] @ se3.inverse(Tb) @ Z[None]
     eye_to_hand = se3.inverse(Z)[None] @ Tb @ X[None]
     return jnp.where(setup, eye_to_hand, eye_in_hand)
@@ -84,8 +82,7 @@ _SOLVER = optx.LevenbergMarquardt(rtol=TOL, atol=TOL)
 
 
 @jax.jit
-def _run(X0, Z0, Tb, camera, obj, img, mask, setup):
-    args = (X0, Z0, Tb, camera, obj, img, mask, setup)
+def _run(*args):
     sol = optx.least_squares(
         chain_residuals, _SOLVER, jnp.zeros(12), args=args, max_steps=MAX_STEPS, throw=False
     )
@@ -100,7 +97,9 @@ def _flag(setup: str) -> jax.Array:
     return jnp.asarray(setup == "eye-to-hand")
 
 
-def _prepare(T_base_gripper, object_points, image_points, mask):
+def _prepare(X, Z, T_base_gripper, camera, object_points, image_points, mask, setup):
+    """The checked arguments of :func:`chain_residuals` (device arrays), the mask and the
+    image points' shape (host-side)."""
     Tb = np.asarray(T_base_gripper, dtype=np.float64)
     img = np.asarray(image_points, dtype=np.float64)
     obj = np.asarray(object_points, dtype=np.float64)
@@ -112,7 +111,8 @@ def _prepare(T_base_gripper, object_points, image_points, mask):
             f"{Tb.shape[0]} robot poses, received {obj.shape} and {img.shape}"
         )
     m = np.ones(img.shape[:2]) if mask is None else np.asarray(mask, dtype=np.float64)
-    return Tb, obj, img, m
+    X, Z, Tb, obj, img_d, m_d = (jnp.asarray(a) for a in (X, Z, Tb, obj, img, m))
+    return (X, Z, Tb, camera, obj, img_d, m_d, _flag(setup)), m, img.shape
 
 
 def _rms(r, m, shape):
@@ -122,8 +122,8 @@ def _rms(r, m, shape):
 
 
 @jax.jit
-def _residuals_at(X, Z, Tb, camera, obj, img, mask, setup):
-    return chain_residuals(jnp.zeros(12), (X, Z, Tb, camera, obj, img, mask, setup))
+def _residuals_at(*args):
+    return chain_residuals(jnp.zeros(12), args)
 
 
 def chain_reprojection_rms(
@@ -140,18 +140,10 @@ def chain_reprojection_rms(
 
     Arguments as :func:`refine_reprojection`. Returns ``(rms_px, per_view_rms_px (n,))``.
     """
-    Tb, obj, img, m = _prepare(T_base_gripper, object_points, image_points, mask)
-    r = _residuals_at(
-        jnp.asarray(X),
-        jnp.asarray(Z),
-        jnp.asarray(Tb),
-        camera,
-        jnp.asarray(obj),
-        jnp.asarray(img),
-        jnp.asarray(m),
-        _flag(setup),
+    args, m, shape = _prepare(
+        X, Z, T_base_gripper, camera, object_points, image_points, mask, setup
     )
-    return _rms(r, m, img.shape)
+    return _rms(_residuals_at(*args), m, shape)
 
 
 def refine_reprojection(
@@ -178,20 +170,13 @@ def refine_reprojection(
     Returns:
       :class:`ReprojectionResult`.
     """
-    Tb, obj, img, m = _prepare(T_base_gripper, object_points, image_points, mask)
-    xi, r0, r, status = _run(
-        jnp.asarray(X0),
-        jnp.asarray(Z0),
-        jnp.asarray(Tb),
-        camera,
-        jnp.asarray(obj),
-        jnp.asarray(img),
-        jnp.asarray(m),
-        _flag(setup),
+    args, m, shape = _prepare(
+        X0, Z0, T_base_gripper, camera, object_points, image_points, mask, setup
     )
-    X = np.asarray(jnp.asarray(X0) @ se3.exp(xi[:6]))
-    Z = np.asarray(jnp.asarray(Z0) @ se3.exp(xi[6:]))
-    rms0, _ = _rms(r0, m, img.shape)
-    rms, per_view = _rms(r, m, img.shape)
+    xi, r0, r, status = _run(*args)
+    X = np.asarray(args[0] @ se3.exp(xi[:6]))
+    Z = np.asarray(args[1] @ se3.exp(xi[6:]))
+    rms0, _ = _rms(r0, m, shape)
+    rms, per_view = _rms(r, m, shape)
     converged = int(status) == Status.converged
     return ReprojectionResult(X, Z, rms0, rms, per_view, converged, status_name(status))

@@ -16,6 +16,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from jaxcal.handeye.diagnostics import _inv
+
 __all__ = ["HandEyeScene", "make_scene"]
 
 
@@ -44,12 +46,6 @@ def _transform(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     T[..., :3, 3] = t
     T[..., 3, 3] = 1.0
     return T
-
-
-def _inv(T: np.ndarray) -> np.ndarray:
-    R, t = T[..., :3, :3], T[..., :3, 3]
-    Rt = np.swapaxes(R, -1, -2)
-    return _transform(Rt, -np.einsum("...ij,...j->...i", Rt, t))
 
 
 def _perturb(rng: np.random.Generator, T: np.ndarray, rot_deg: float, trans_m: float) -> np.ndarray:
@@ -83,6 +79,8 @@ def make_scene(
     Relative rotations between poses stay below ``2·(cone_deg + roll_deg)``, below 120° with the
     defaults, the range where every classical method's quaternion sign convention agrees.
     """
+    if setup not in ("eye-in-hand", "eye-to-hand"):
+        raise ValueError(f"setup: expected 'eye-in-hand' or 'eye-to-hand', received {setup!r}")
     rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
     # Camera poses about the target: optical axis (+z) towards the target centre.
     dirs = []
@@ -107,16 +105,10 @@ def make_scene(
         T_target_cam[k] = _transform(R_look @ roll.as_matrix(), centres[k])
     # The transform between the gripper and what it carries: any rotation, ~10 cm offset.
     X = _transform(Rotation.random(random_state=rng).as_matrix(), rng.uniform(-0.15, 0.15, 3))
-    if setup == "eye-in-hand":
-        Z = _transform(Rotation.random(random_state=rng).as_matrix(), rng.uniform(-1.0, 1.0, 3))
-        T_base_gripper = Z @ T_target_cam @ _inv(X)
-        T_cam_target = _inv(T_target_cam)
-    elif setup == "eye-to-hand":
-        Z = _transform(Rotation.random(random_state=rng).as_matrix(), rng.uniform(-1.0, 1.0, 3))
-        T_cam_target = _inv(T_target_cam)
-        T_base_gripper = Z @ T_cam_target @ _inv(X)
-    else:
-        raise ValueError(f"setup: expected 'eye-in-hand' or 'eye-to-hand', received {setup!r}")
+    Z = _transform(Rotation.random(random_state=rng).as_matrix(), rng.uniform(-1.0, 1.0, 3))
+    T_cam_target = _inv(T_target_cam)
+    T_carried = T_target_cam if setup == "eye-in-hand" else T_cam_target
+    T_base_gripper = Z @ T_carried @ _inv(X)
     T_base_gripper = _perturb(rng, T_base_gripper, rot_noise_deg, trans_noise_mm * 1e-3)
     T_cam_target = _perturb(rng, T_cam_target, rot_noise_deg, trans_noise_mm * 1e-3)
     return HandEyeScene(setup, T_base_gripper, T_cam_target, X, Z)
