@@ -15,6 +15,7 @@ from jaxcal._errors import InputError
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
 
+
 class RunFailed(Exception):
     """The computation ran but did not give a usable result (exit status 1)."""
 
