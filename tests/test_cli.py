@@ -366,3 +366,28 @@ def test_not_converged_exits_1_with_the_files_written(tmp_path, capsys, cache):
                      "--no-report", "--out", str(out)]) == 1
     assert "status 'max_steps'" in capsys.readouterr().err
     assert json.loads((out / "calibration.json").read_text())["status"] == "max_steps"
+
+
+def test_no_traceback_reaches_the_user(capsys):
+    """An unexpected error is one line with a hint (status 1), --debug lets it through, Ctrl-C
+    is one line (status 130)."""
+    import argparse
+
+    from jaxcal.cli import _common
+
+    def broken(args):
+        raise ValueError("something inside")
+
+    def interrupted(args):
+        raise KeyboardInterrupt
+
+    assert _common.run(broken, argparse.Namespace(debug=False)) == 1
+    err = capsys.readouterr().err
+    assert err.strip().splitlines() == [
+        "jaxcal: error: unexpected ValueError: something inside (rerun with --debug for the "
+        "traceback)"]
+    with pytest.raises(ValueError, match="something inside"):
+        _common.run(broken, argparse.Namespace(debug=True))
+    assert _common.run(interrupted, argparse.Namespace(debug=False)) == 130
+    assert capsys.readouterr().err.strip() == "jaxcal: interrupted"
+    assert cli.build_parser().parse_args(["--debug", "demo"]).debug

@@ -63,6 +63,8 @@ def build_parser() -> argparse.ArgumentParser:
         prog="jaxcal", description="Camera calibration in JAX (float64)."
     )
     parser.add_argument("--version", action="version", version=f"jaxcal {jaxcal.__version__}")
+    parser.add_argument("--debug", action="store_true",
+                        help="let an unexpected error show its traceback")
     sub = parser.add_subparsers(
         dest="command", metavar="COMMAND", required=True, parser_class=_CommandParser
     )

@@ -14,6 +14,7 @@ from typing import Any
 from jaxcal._errors import InputError
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
+EXIT_INTERRUPTED = 130  # 128 + SIGINT
 
 
 class RunFailed(Exception):
@@ -26,7 +27,12 @@ def say(*parts: Any, file=None) -> None:
 
 
 def run(command: Callable[[Any], int | None], args: Any) -> int:
-    """``command(args)`` as an exit status, its errors as one line ``jaxcal: error: ...``."""
+    """``command(args)`` as an exit status, its errors as one line ``jaxcal: error: ...``.
+
+    No traceback reaches the user: Ctrl-C prints one line (status 130, as a shell reports
+    SIGINT), and an unexpected exception prints its type and message with a hint to rerun with
+    ``--debug``, which lets it propagate with its traceback (status 1).
+    """
     try:
         status = command(args)
     except (InputError, RunFailed) as exc:
@@ -36,4 +42,13 @@ def run(command: Callable[[Any], int | None], args: Any) -> int:
         where = f" {exc.filename}" if getattr(exc, "filename", None) else ""
         say(f"jaxcal: error:{where} {exc.strerror or exc}", file=sys.stderr)
         return EXIT_USAGE
+    except KeyboardInterrupt:
+        say("jaxcal: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except Exception as exc:
+        if getattr(args, "debug", False):
+            raise
+        say(f"jaxcal: error: unexpected {type(exc).__name__}: {exc} (rerun with --debug for the "
+            "traceback)", file=sys.stderr)
+        return EXIT_FAILED
     return EXIT_OK if status is None else int(status)
