@@ -1,0 +1,1 @@
+"""Multi-camera rig calibration and stereo products."""
