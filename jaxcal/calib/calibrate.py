@@ -14,8 +14,9 @@ from jaxcal._status import status_name
 from jaxcal.calib import core, lm
 from jaxcal.calib.config import FitConfig
 from jaxcal.calib.observations import Observations
-from jaxcal.calib.problem import build_problem, coarse_size
+from jaxcal.calib.problem import ScreenedViews, build_problem, coarse_size, pad_views
 from jaxcal.calib.result import Calibration, build_calibration, parameter_names
+from jaxcal.calib.robust import robust_refit, unweighted
 from jaxcal.geometry import so3
 from jaxcal.models import LensModel, model_from_name
 
@@ -61,17 +62,6 @@ def tie_matrix(model: LensModel, fix: Sequence[str]) -> tuple[np.ndarray, bool]:
         tie[:, 0] = 0.0
         tie[0, 1] = 1.0  # fx moves with fy (scaled by the aspect ratio below)
     return tie, aspect
-
-
-def _robust_weights(res_px: np.ndarray, mask: np.ndarray, loss: str, scale: float) -> np.ndarray:
-    e = np.linalg.norm(res_px, axis=-1)
-    if loss == "huber":
-        w = np.where(e <= scale, 1.0, scale / np.maximum(e, 1e-300))
-    elif loss == "cauchy":
-        w = 1.0 / (1.0 + (e / scale) ** 2)
-    else:
-        w = np.ones_like(e)
-    return np.where(mask, w, 0.0)
 
 
 def calibrate(
@@ -142,57 +132,51 @@ def calibrate(
         raise InputError("image_points: required with per-view object_points")
     problem = build_problem([(object_points, image_points, image_size, view_names)],
                             on_bad_view=on_bad_view)
-    views = problem.cameras[0]
+    return fit_views(problem.cameras[0], model, config, t_start=t_start)
+
+
+def fit_views(
+    views: ScreenedViews,
+    model: LensModel,
+    config: FitConfig,
+    *,
+    t_start: float | None = None,
+    theta0: np.ndarray | None = None,
+) -> Calibration:
+    """Calibrate one camera from screened views (:func:`jaxcal.calib.problem.build_problem`).
+
+    The traced fit (:func:`jaxcal.calib.core.fit_arrays`) on the coarse padded size, then the
+    robust loss and outlier rejection of ``config`` (:mod:`jaxcal.calib.robust`), then the
+    result (:func:`jaxcal.calib.result.build_calibration`). :func:`calibrate` is this after
+    validation; a rig (:mod:`jaxcal.rig`) starts from it per camera. ``theta0`` (P,) replaces
+    the Zhang start of the intrinsics and coefficients (the poses still start from Zhang's).
+    """
+    t_start = time.perf_counter() if t_start is None else t_start
     names = views.view_names
     w_img, h_img = views.image_size
-
     tie, aspect = tie_matrix(model, config.fix)
-    options = lm.LMOptions(max_iter=max_iter)
+    options = lm.LMOptions(max_iter=config.max_iter)
     size = jnp.array([float(w_img), float(h_img)])
     n_views, n_max = views.n_views, views.n_points_max
-    padded = problem.padded(*coarse_size(n_views, n_max))
+    padded = pad_views([views], *coarse_size(n_views, n_max))
     O, Q, mask = jnp.asarray(padded.o[0]), jnp.asarray(padded.q[0]), padded.w[0] > 0
-    res = core.jitted_fit(model)(
-        O, Q, jnp.asarray(padded.w[0]), size, jnp.asarray(tie), jnp.asarray(1.0), options
-    )
+    args = (O, Q, jnp.asarray(padded.w[0]), size, jnp.asarray(tie), jnp.asarray(1.0), options)
+    if theta0 is None:
+        res = core.jitted_fit(model)(*args)
+    else:
+        res = core.jitted_fit(model, True)(*args, jnp.asarray(theta0, jnp.float64))
     refine = core.jitted_refine(model)
-    total_iters = int(res.iterations)
-
-    def residuals(r, w):
-        # unweighted residuals of the points in use (every weight in use is > 0)
-        rr = np.asarray(r.residuals).reshape(w.shape + (2,))
-        return np.where(w[..., None] > 0, rr / np.sqrt(np.where(w > 0, w, 1.0))[..., None], 0.0)
 
     def resume(r, w):
         return refine(r.theta, r.R, r.t, O, Q, jnp.asarray(w), jnp.asarray(tie), options)
 
-    rejected: list[tuple[str, int]] = []
-    use = mask.copy()
-    for _round in range(10):
-        weights = use.astype(np.float64)
-        if loss != "linear":
-            for _ in range(irls_rounds):
-                weights = _robust_weights(residuals(res, weights), use, loss, loss_scale_px)
-                res = resume(res, weights)
-                total_iters += int(res.iterations)
-        if reject_outliers is None:
-            break
-        e = np.linalg.norm(residuals(res, weights), axis=-1)
-        sigma = np.median(e[use]) / np.sqrt(2 * np.log(2))  # Rayleigh median → σ
-        bad = use & (e > reject_outliers * sigma)
-        if not bad.any():
-            break
-        for v, i in zip(*np.nonzero(bad), strict=True):
-            rejected.append((names[v], int(i)))
-        use = use & ~bad
-        if np.any(use[:n_views].sum(axis=1) < 4):
-            v = int(np.argmin(use[:n_views].sum(axis=1)))
-            raise InputError(f"{names[v]}: fewer than 4 points left after outlier rejection")
-        weights = use.astype(np.float64)
-        res = resume(res, weights)
-        total_iters += int(res.iterations)
-
-    r = residuals(res, weights)[:n_views, :n_max]
+    first_iters = int(res.iterations)
+    res, weights, use, rejected, iters = robust_refit(
+        res, np.asarray(mask), resume, lambda idx: (names[idx[0]], idx[1]),
+        lambda idx: names[idx[0]], loss=config.loss, loss_scale_px=config.loss_scale_px,
+        reject_outliers=config.reject_outliers, irls_rounds=config.irls_rounds,
+    )
+    r = unweighted(res.residuals, weights)[:n_views, :n_max]
     extras: dict = {"time_s": time.perf_counter() - t_start}
     if views.dropped_views:
         extras["dropped_views"] = [{"view": v, "reason": why} for v, why in views.dropped_views]
@@ -210,7 +194,7 @@ def calibrate(
         np.asarray(tie),
         np.asarray(res.reduced),
         status_name(res.status),
-        total_iters,
+        first_iters + iters,
         rejected=rejected,
         config=config,
         extras=extras,

@@ -279,6 +279,8 @@ def build_calibration(
     config: FitConfig | None = None,
     extras: dict[str, Any] | None = None,
     warn_singular: bool = False,
+    covariance: np.ndarray | None = None,
+    sigma2: float | None = None,
 ) -> Calibration:
     """The :class:`Calibration` of a solution (every fit path builds its result here).
 
@@ -297,13 +299,20 @@ def build_calibration(
       rejected, config: outliers removed, fit configuration.
       extras: kept, with ``sigma_px`` (the residual standard deviation, pixels) set.
       warn_singular: warn (:class:`JaxcalWarning`) when the covariance is singular.
+      covariance, sigma2: given, they replace the covariance of ``reduced`` and the residual
+        variance of this camera's points (a camera of a rig: the block of the joint
+        covariance and the rig's σ², :mod:`jaxcal.rig`); ``reduced`` is then not used.
     """
     V = len(view_names)
     tie = np.asarray(tie, np.float64)
     use = np.asarray(use, bool)
     r = np.where(use[..., None], np.asarray(residuals, np.float64), 0.0)
-    rms, per_view, sigma2 = fit_statistics(r, use, tie)
-    cov = covariance_from_reduced(np.asarray(reduced, np.float64), tie, sigma2)
+    rms, per_view, own_sigma2 = fit_statistics(r, use, tie)
+    sigma2 = own_sigma2 if sigma2 is None else float(sigma2)
+    if covariance is None:
+        cov = covariance_from_reduced(np.asarray(reduced, np.float64), tie, sigma2)
+    else:
+        cov = np.asarray(covariance, np.float64)
     if warn_singular and np.all(np.isnan(cov)):
         warnings.warn(
             "covariance: the normal matrix is singular (unobservable parameters)",

@@ -1,0 +1,125 @@
+"""The traced joint fit of a rig: one residual per frame over every camera that saw it.
+
+Unknowns: the shared vector θ = every camera's intrinsics and coefficients (camera c's block
+``fx fy cx cy skew`` then its model's coefficients, cameras in order), then for cameras
+1 … C−1 the extrinsic correction ``(ω_c, t_c)`` (6 each); and one pose per frame, the board in
+the reference frame (camera 0), ``T_ref_board_f = (R_f, t_f)``. Camera c's extrinsics are
+``R_cam_ref = exp(ω_c)·R̂_c``, ``t_cam_ref = t_c`` with ``R̂_c`` the start (a constant of the
+solve, so ω stays near zero and no rotation parameterisation is singular). A board point X of
+frame f is seen by camera c at ``R_cam_ref (R_f X + t_f) + t_cam_ref``, projected by camera c's
+own lens model (:func:`jaxcal.calib.core.make_residual`, the same residual as one camera's fit).
+
+Each frame's residuals depend only on θ and that frame's pose, so the problem has the structure
+the block LM of :mod:`jaxcal.calib.lm` exploits: frames play the part of views, their poses are
+eliminated by the Schur complement and a step costs time linear in the number of frames. A
+camera that did not see a frame has weight 0 there: its residuals are 0 and carry no
+derivative. A rig of one camera is exactly the mono fit.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import Array
+
+from jaxcal.calib import lm
+from jaxcal.calib.core import ViewData, make_residual
+from jaxcal.geometry import so3
+from jaxcal.models import LensModel
+
+
+class FrameData(NamedTuple):
+    """One frame's observations by every camera: board points (C, N, 3), pixels (C, N, 2),
+    weights (C, N) (0 where the camera did not see the point or the frame)."""
+
+    object_points: Array
+    image_points: Array
+    weights: Array
+
+
+class Layout(NamedTuple):
+    """Where each camera's parameters are in θ: intrinsics ``[intr[c], intr[c] + size[c])``,
+    extrinsics ``[ext[c], ext[c] + 6)`` (camera 0 has none: ``ext[0] = -1``)."""
+
+    intr: tuple[int, ...]
+    size: tuple[int, ...]
+    ext: tuple[int, ...]
+    n: int
+
+
+def layout(models: tuple[LensModel, ...]) -> Layout:
+    """The θ layout of a rig of cameras with these lens models."""
+    sizes = tuple(5 + m.n_coeffs for m in models)
+    intr = tuple(int(sum(sizes[:c])) for c in range(len(models)))
+    n_intr = int(sum(sizes))
+    ext = (-1,) + tuple(n_intr + 6 * (c - 1) for c in range(1, len(models)))
+    return Layout(intr, sizes, ext, n_intr + 6 * (len(models) - 1))
+
+
+def camera_pose(theta: Array, R_base: Array, lay: Layout, c: int) -> tuple[Array, Array]:
+    """``(R_cam_ref, t_cam_ref)`` of camera c from θ and the start rotations (C, 3, 3)."""
+    if c == 0:
+        return jnp.eye(3, dtype=theta.dtype), jnp.zeros((3,), theta.dtype)
+    e = lay.ext[c]
+    return so3.exp(theta[e : e + 3]) @ R_base[c], theta[e + 3 : e + 6]
+
+
+def make_rig_residual(models: tuple[LensModel, ...], R_base: Array):
+    """``res(theta, R_f, t_f, FrameData) -> (C·2N,)``: residuals of one frame in pixels,
+    ``√w·(projected − observed)`` per camera, cameras in order (zero where w = 0)."""
+    lay = layout(models)
+    mono = tuple(make_residual(m) for m in models)
+
+    def res(theta, R, t, d: FrameData):
+        out = []
+        for c, f in enumerate(mono):
+            Rc, tc = camera_pose(theta, R_base, lay, c)
+            th = theta[lay.intr[c] : lay.intr[c] + lay.size[c]]
+            view = ViewData(d.object_points[c], d.image_points[c], d.weights[c])
+            out.append(f(th, Rc @ R, Rc @ t + tc, view))
+        return jnp.concatenate(out)
+
+    return res
+
+
+def refine_rig(
+    models: tuple[LensModel, ...],
+    theta0: Array,
+    R_base: Array,
+    R0: Array,
+    t0: Array,
+    data: FrameData,
+    tie: Array,
+    options: lm.LMOptions,
+    resume: lm.LMResume | None = None,
+) -> lm.LMResult:
+    """The block LM of a rig from ``theta0`` and frame poses ``R0 (F, 3, 3)``, ``t0 (F, 3)``
+    (``T_ref_board``); ``data`` holds (F, C, N, …) arrays. Frames without any point (padding)
+    are left out of the solve."""
+    frame_mask = jnp.any(data.weights > 0, axis=(1, 2))
+    return lm.solve(
+        make_rig_residual(models, R_base), theta0, R0, t0, data, tie, frame_mask, options,
+        resume=resume,
+    )
+
+
+@functools.cache
+def jitted_refine_rig(models: tuple[LensModel, ...]):
+    """:func:`refine_rig` jitted for a tuple of lens models (compiled once per models and
+    padded size in a process)."""
+    return jax.jit(functools.partial(refine_rig, models))
+
+
+@functools.cache
+def jitted_camera_poses(models: tuple[LensModel, ...]):
+    """θ, start rotations → (C, 3, 3) ``R_cam_ref`` and (C, 3) ``t_cam_ref`` (jitted)."""
+    lay = layout(models)
+
+    def poses(theta, R_base):
+        Rt = [camera_pose(theta, R_base, lay, c) for c in range(len(models))]
+        return jnp.stack([r for r, _ in Rt]), jnp.stack([t for _, t in Rt])
+
+    return jax.jit(poses)
