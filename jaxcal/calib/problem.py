@@ -13,7 +13,10 @@ Every fit path (:func:`jaxcal.calib.calibrate`, :func:`jaxcal.batch.calibrate_ba
   Zhang 2000, "A flexible new technique for camera calibration", IEEE TPAMI 22(11), §3.3).
 
 A view with fewer than :data:`MIN_POINTS` points, with collinear board or image points, with a
-point listed twice, or with the image points of an earlier view (a duplicated view) is a bad
+point listed twice, with the image points of an earlier view (a duplicated view), with image
+points that no homography of the board explains (shuffled or mis-ordered points: a triangle of
+the board's grid folds over in the image, :func:`_grid_consistency`), or mirrored against the
+other views (a one-sided board seen from behind) is a bad
 view: ``on_bad_view="raise"`` names it in an :class:`InputError`, ``"drop"`` leaves it out
 and records it in ``dropped_views``. Fit-ready views are padded to a size bucket (:func:`bucket`,
 :func:`coarse_size`) with finite filler of weight 0, so problems of similar sizes share one
@@ -23,6 +26,7 @@ compiled program.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from collections.abc import Sequence
 from typing import Any
@@ -39,6 +43,7 @@ PLANE_RTOL = 1e-9  # |z| of board points relative to their extent
 PARALLEL_PLANES_DEG = 3.0  # board normals all within this angle of the first: degenerate
 ON_BAD_VIEW = ("raise", "drop")
 IMAGE_MARGIN = 0.01  # image points may lie this fraction of the larger side outside the image
+HOMOGRAPHY_RTOL = 0.25  # median DLT transfer error / image extent of a board without a grid
 VIEW_BUCKET = 8  # coarse padding of single calibrations: views to a multiple of this
 POINT_BUCKET = 32  # and points per view to a multiple of this
 
@@ -253,6 +258,135 @@ def _parallel(views: ScreenedViews) -> ScreenedViews:
     )
 
 
+@functools.lru_cache(maxsize=64)
+def _grid_triangles_of(key: bytes) -> np.ndarray | None:
+    """:func:`_grid_triangles` of the board points (N, 2) whose float64 bytes are ``key`` (a
+    batch of cameras with one board finds its triangles once)."""
+    return _grid_triangles(np.frombuffer(key, np.float64).reshape(-1, 2))
+
+
+def _grid_triangles(board: np.ndarray) -> np.ndarray | None:
+    """The triangles (T, 3) of point indices that split every cell of a board's grid in two,
+    each counter-clockwise in board coordinates (x, y); None when the board points (N, 2) are
+    not on an axis-aligned lattice (a circle grid, a rotated board: no local grid to test).
+
+    The lattice steps are the smallest gaps between the points' distinct x and y values; a
+    cell is a unit square of the lattice whose four corners are all board points.
+    """
+    lo = board.min(axis=0)
+    d = board - lo
+    ext = float(np.max(d)) if d.size else 0.0
+    steps = []
+    for k in (0, 1):
+        gaps = np.diff(np.unique(d[:, k]))
+        gaps = gaps[gaps > 1e-9 * ext]
+        if gaps.size == 0:
+            return None
+        steps.append(gaps.min())
+    fidx = d / np.array(steps)
+    idx = np.rint(fidx)
+    if np.max(np.abs(fidx - idx)) > 1e-6:
+        return None
+    idx = idx.astype(np.int64)
+    nx, ny = idx.max(axis=0) + 1
+    if nx * ny > 4 * board.shape[0] + 16:  # a sparse "lattice": not a grid board
+        return None
+    grid = np.full((nx, ny), -1, np.int64)
+    grid[idx[:, 0], idx[:, 1]] = np.arange(board.shape[0])
+    a, b, c, e = grid[:-1, :-1], grid[1:, :-1], grid[:-1, 1:], grid[1:, 1:]
+    cell = (a >= 0) & (b >= 0) & (c >= 0) & (e >= 0)
+    if not cell.any():
+        return None
+    return np.concatenate([np.stack([a[cell], b[cell], c[cell]], 1),
+                           np.stack([e[cell], c[cell], b[cell]], 1)])
+
+
+def _cross(p: np.ndarray, tri: np.ndarray) -> np.ndarray:
+    """Twice the signed areas (..., T) of the triangles ``tri`` (T, 3) of points p (..., N, 2)."""
+    a, b, c = p[..., tri[:, 0], :], p[..., tri[:, 1], :], p[..., tri[:, 2], :]
+    u, v = b - a, c - a
+    return u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]
+
+
+def _homography_error(objs: Sequence[np.ndarray], imgs: Sequence[np.ndarray]
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """Per view, the median transfer error (px) of the DLT homography board → image fitted to
+    all its points, and the orientation (±1) of that homography at the board's centroid (the
+    sign of the determinant of its Jacobian there, ``det H · (h₃ᵀ c)``)."""
+    med, sign = np.zeros(len(objs)), np.ones(len(objs))
+    for v, (o, q) in enumerate(zip(objs, imgs, strict=True)):
+        H = find_homographies_host(o[None, :, :2], q[None])[0]
+        ph = np.concatenate([o[:, :2], np.ones((o.shape[0], 1))], axis=1) @ H.T
+        with np.errstate(divide="ignore", invalid="ignore"):
+            err = np.linalg.norm(ph[:, :2] / ph[:, 2:] - q, axis=1)
+        med[v] = np.median(np.where(np.isfinite(err), err, np.inf))
+        w = H[2] @ np.append(o[:, :2].mean(axis=0), 1.0)
+        sign[v] = 1.0 if np.linalg.det(H) * w >= 0 else -1.0
+    return med, sign
+
+
+def _grid_consistency(objs: Sequence[np.ndarray], imgs: Sequence[np.ndarray]
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Whether each view's image points are consistent with a homography of its board points,
+    in a test that lens distortion cannot fail: ``(folded, n_tri, orientation)`` per view.
+
+    A homography of a plane seen from one side, and any lens distortion that does not fold the
+    image over, keep the orientation of every small triangle of the board: the triangles of
+    the board's grid cells (:func:`_grid_triangles`) must all turn the same way in the image.
+    ``folded`` counts the triangles that turn against the view's majority (a shuffled view,
+    rows or points swapped); a triangle whose image area is below 1 % of the median is not
+    counted (noise on a grazing view). ``orientation`` is the majority's sign (+1 for a board
+    seen from its −z side, OpenCV's convention; −1 for a mirrored view). For a board without a
+    grid (``n_tri`` 0), the DLT homography's median transfer error above
+    :data:`HOMOGRAPHY_RTOL` of the image points' extent counts as folded (``folded`` −1) and
+    its orientation is the homography's. The triangles are found once per distinct board and
+    the areas computed for all views of that board at once (NumPy, no fit).
+    """
+    V = len(objs)
+    folded, n_tri, orient = np.zeros(V, np.int64), np.zeros(V, np.int64), np.ones(V)
+    groups: dict[bytes, list[int]] = {}
+    for v, o in enumerate(objs):
+        groups.setdefault(np.ascontiguousarray(o[:, :2]).tobytes(), []).append(v)
+    no_grid = []
+    for vs in groups.values():
+        tri = _grid_triangles_of(np.ascontiguousarray(objs[vs[0]][:, :2]).tobytes())
+        if tri is None:
+            no_grid.extend(vs)
+            continue
+        cq = _cross(np.stack([imgs[v] for v in vs]), tri)  # (G, T)
+        big = np.abs(cq) >= 0.01 * np.median(np.abs(cq), axis=1, keepdims=True)
+        pos, neg = np.sum(big & (cq > 0), axis=1), np.sum(big & (cq < 0), axis=1)
+        folded[vs], n_tri[vs] = np.minimum(pos, neg), tri.shape[0]
+        orient[vs] = np.where(neg > pos, -1.0, 1.0)
+    if no_grid:
+        med, sign = _homography_error([objs[v] for v in no_grid], [imgs[v] for v in no_grid])
+        ext = np.array([np.sqrt(np.prod(np.ptp(imgs[v], axis=0))) for v in no_grid])
+        folded[no_grid] = np.where(med > HOMOGRAPHY_RTOL * ext, -1, 0)
+        orient[no_grid] = sign
+    return folded, n_tri, orient
+
+
+def _not_a_homography(o: np.ndarray, q: np.ndarray, folded: int, n_tri: int) -> str:
+    med = _homography_error([o], [q])[0][0]
+    grid = f"; {folded} of {n_tri} grid triangles fold over" if folded > 0 else ""
+    return (f"its points do not fit a homography of the board (median error {med:.3g} px"
+            f"{grid}): points shuffled or mis-ordered?")
+
+
+def _mirrored(keep: list[int], orient: np.ndarray, names: Sequence[str]
+              ) -> tuple[list[int], list[tuple[str, str]]]:
+    """Views whose orientation differs from the majority's of the kept views (ties: OpenCV's
+    +1) are mirrored: a one-sided board cannot be seen from behind."""
+    if not keep:
+        return keep, []
+    s = orient[keep]
+    major = -1.0 if np.sum(s < 0) > np.sum(s > 0) else 1.0
+    odd = [i for i in keep if orient[i] != major]
+    reason = (f"its points run the other way round from those of the other {len(keep) - len(odd)} "
+              "views (mirrored: a flipped image, or the board seen from behind?)")
+    return [i for i in keep if orient[i] == major], [(names[i], reason) for i in odd]
+
+
 def _bad_views(objs, imgs, names) -> tuple[list[int], list[tuple[str, str]], str | None]:
     """(kept view indices, dropped (name, reason), the name of a view off the plane z = 0)."""
     keep, dropped = [], []
@@ -289,16 +423,30 @@ def _bad_views(objs, imgs, names) -> tuple[list[int], list[tuple[str, str]], str
             dropped.append((vn, f"the same image points as {same} (a duplicated view)"))
             continue
         keep.append(i)
-    return keep, dropped, None
+    if not keep:
+        return keep, dropped, None
+    folded, n_tri, orient = _grid_consistency([objs[i] for i in keep], [imgs[i] for i in keep])
+    bad = {i: k for k, i in enumerate(keep) if folded[k] != 0}
+    for i, k in bad.items():
+        dropped.append((names[i], _not_a_homography(objs[i], imgs[i], folded[k], n_tri[k])))
+    keep_k = [k for k, i in enumerate(keep) if i not in bad]
+    kept, mirrored = _mirrored(keep_k, orient, [names[i] for i in keep])
+    dropped.extend(mirrored)
+    order = {vn: j for j, vn in enumerate(names)}
+    dropped.sort(key=lambda d: order.get(d[0], len(names)))
+    return [keep[k] for k in kept], dropped, None
 
 
 def _repeated_points(views: Sequence[np.ndarray]) -> np.ndarray:
-    """Whether each (N_v, 2) point set holds the same point twice, in one sort of all points."""
+    """Whether each (N_v, 2) point set holds the same point twice, in one sort of all points
+    (by view, then x, then y: equal points become neighbours)."""
     counts = np.array([v.shape[0] for v in views])
-    rows = np.concatenate([np.repeat(np.arange(len(views)), counts)[:, None],
-                           np.concatenate(views)], axis=1)
-    uniq = np.unique(rows, axis=0)
-    return np.bincount(uniq[:, 0].astype(np.int64), minlength=len(views)) < counts
+    vid = np.repeat(np.arange(len(views)), counts)
+    p = np.concatenate(views)
+    order = np.lexsort((p[:, 1], p[:, 0], vid))
+    sv, sp = vid[order], p[order]
+    same = (sv[1:] == sv[:-1]) & (sp[1:, 0] == sp[:-1, 0]) & (sp[1:, 1] == sp[:-1, 1])
+    return np.bincount(sv[1:][same], minlength=len(views)) > 0
 
 
 def _outside_image(imgs: Sequence[np.ndarray], size: tuple[int, int]) -> str | None:
