@@ -22,7 +22,7 @@ writes the files.
 from __future__ import annotations
 
 import argparse
-import json
+import contextlib
 import sys
 import time
 from pathlib import Path
@@ -32,9 +32,10 @@ import numpy as np
 
 from jaxcal.cli._common import EXIT_FAILED, EXIT_OK, InputError, say
 from jaxcal.cli._options import add_max_iter, add_model_fix, add_out, comma_list, parse_fix
+from jaxcal.io.batch_folder import SUMMARY, output_names
 
 DEFAULT_OUT = "jaxcal_batch_out"
-SUMMARY = "summary.jsonl"
+SAVE_EVERY_MIN = 64  # items per written chunk at least (fewer, larger calls: throughput)
 
 
 def add_batch_arguments(p: argparse.ArgumentParser) -> None:
@@ -107,6 +108,21 @@ def add_batch_arguments(p: argparse.ArgumentParser) -> None:
         help="stability constraints for --stable (default: stable)",
     )
     add_out(p, help=f"output folder ({DEFAULT_OUT})")
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="write into OUT in place and skip the inputs it already holds (summary line and "
+        "file present): continues an interrupted --resume run (without it, OUT is replaced "
+        "as a whole at the end)",
+    )
+    p.add_argument(
+        "--save-every",
+        type=int,
+        default=None,
+        metavar="N",
+        help="calibrate and write the items N at a time (default: four engine batches per "
+        f"device and worker, at least {SAVE_EVERY_MIN})",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -132,19 +148,6 @@ def expand_inputs(inputs: list[str]) -> list[Path]:
             seen.add(key)
             out.append(f)
     return out
-
-
-def output_names(files: list[Path]) -> list[str]:
-    """A unique folder name per input: ``X`` for ``X/corners.json``, else the file's stem."""
-    names: list[str] = []
-    used: dict[str, int] = {}
-    for f in files:
-        base = f.parent.name if f.name == "corners.json" and f.parent.name else f.stem
-        base = base or "item"
-        n = used.get(base, 0) + 1
-        used[base] = n
-        names.append(base if n == 1 else f"{base}_{n}")
-    return names
 
 
 def _distributed(args: argparse.Namespace) -> bool:
@@ -217,40 +220,37 @@ def _finite_or_none(x: float) -> float | None:
     return float(x) if np.isfinite(x) else None
 
 
-def _summary_lines(files, names, unreadable, by_file, certified) -> list[dict[str, Any]]:
-    """One ``summary.jsonl`` line per input (``certified`` only with ``--stable``)."""
-    lines = []
-    for i, (f, name) in enumerate(zip(files, names, strict=True)):
-        line: dict[str, Any] = {"file": str(f), "name": name}
-        if i in unreadable:
-            line.update(status="unreadable", rms_px=None, iterations=0, message=unreadable[i],
-                        calibration=None)
-        else:
-            item = by_file[i]
-            if certified is not None:
-                line["certified"] = certified.get(i, False)
-            line.update(
-                status=item.status,
-                rms_px=_finite_or_none(item.rms_px),
-                iterations=item.iterations,
-                message=item.message,
-                calibration=None if item.calibration is None else f"{name}/calibration.json",
-            )
-        lines.append(line)
-    return lines
+def _summary_line(f: Path, name: str, unreadable: str | None, item, certified) -> dict[str, Any]:
+    """The ``summary.jsonl`` line of one input (``certified`` only with ``--stable``)."""
+    line: dict[str, Any] = {"file": str(f), "name": name}
+    if unreadable is not None:
+        line.update(status="unreadable", rms_px=None, iterations=0, message=unreadable,
+                    calibration=None)
+        return line
+    if certified is not None:
+        line["certified"] = certified
+    line.update(
+        status=item.status,
+        rms_px=_finite_or_none(item.rms_px),
+        iterations=item.iterations,
+        message=item.message,
+        calibration=None if item.calibration is None else f"{name}/calibration.json",
+    )
+    return line
 
 
-def _print_summary(model, lines, st, elapsed, out, hint_workers: bool) -> None:
+def _print_summary(model, lines, st, elapsed, out, hint_workers: bool, resumed: int) -> None:
     counts: dict[str, int] = {}
     for ln in lines:
         counts[ln["status"]] = counts.get(ln["status"], 0) + 1
-    n = len(lines)
-    say(f"model: {model.name}; {n} inputs: "
-        + ", ".join(f"{k} {v}" for k, v in sorted(counts.items())))
+    n = len(lines) - resumed
+    say(f"model: {model.name}; {len(lines)} inputs: "
+        + ", ".join(f"{k} {v}" for k, v in sorted(counts.items()))
+        + (f" ({resumed} done before, resumed)" if resumed else ""))
     say(
         f"throughput: {n} calibrations in {elapsed:.2f} s = "
-        f"{n / elapsed:.1f}/s (compilation included); LM steps median "
-        f"{st['steps_median']:.0f}, max {st['steps_max']}; {len(st['rounds'])} round(s) on "
+        f"{n / max(elapsed, 1e-9):.1f}/s (compilation included); LM steps median "
+        f"{st['steps_median']:.0f}, max {st['steps_max']}; {st['rounds']} round(s) on "
         f"{st['devices']} device(s), {st['processes']} process(es)"
         + (f", {st['workers']} worker processes" if st.get("workers", 1) > 1 else "")
     )
@@ -267,66 +267,151 @@ def _print_summary(model, lines, st, elapsed, out, hint_workers: bool) -> None:
         say(f"  ... and {len(bad) - 10} more (see {SUMMARY})", file=sys.stderr)
 
 
+def _run_options(args: argparse.Namespace, model, fix) -> dict[str, Any]:
+    """The options that change results (``OUT/batch_options.json``, checked by ``--resume``)."""
+    return {
+        "model": model.name,
+        "fix": sorted(fix),
+        "max_iter": args.max_iter,
+        "round_steps": None if args.no_compaction else args.round_steps,
+        "stable": bool(args.stable),
+        "constraints": args.constraints if args.stable else None,
+    }
+
+
+@contextlib.contextmanager
+def _results_folder(out: Path, options: dict, resume: bool, writer: bool):
+    """Where the items go as they finish: nowhere off process 0; ``out`` itself with
+    ``--resume``; else a staging folder swapped in at the end (old batch products dropped)."""
+    from jaxcal.io import staged_output
+    from jaxcal.io.batch_folder import ResultsFolder, products
+
+    if not writer:
+        yield None
+        return
+    if resume:
+        folder = ResultsFolder(out, options)
+        try:
+            yield folder
+        finally:
+            folder.close()
+        return
+    with staged_output(out, drop=products(out)) as tmp:
+        folder = ResultsFolder(tmp, options)
+        try:
+            yield folder
+        finally:
+            folder.close()
+
+
+def save_every(args: argparse.Namespace, mesh: Any, workers: int | None) -> int:
+    """Items per written chunk: ``--save-every``, else four engine batches of every device and
+    worker (at least :data:`SAVE_EVERY_MIN`), so that each call keeps the engine's batches full."""
+    from jaxcal.batch import _engine
+
+    if args.save_every is not None:
+        if args.save_every < 1:
+            raise InputError(f"--save-every: expected a positive integer, got {args.save_every}")
+        return int(args.save_every)
+    per_device = args.chunk_size or _engine.default_chunk_size(mesh)
+    parallel = (1 if mesh is None else int(mesh.size)) * max(workers or 1, 1)
+    return max(SAVE_EVERY_MIN, 4 * per_device * parallel)
+
+
+def _chunks(todo: list[int], step: int) -> list[list[int]]:
+    """``todo`` in ceil(len / step) chunks of nearly equal sizes (no small last chunk)."""
+    n = -(-len(todo) // step) if todo else 0
+    return [list(c) for c in np.array_split(np.asarray(todo, dtype=int), n)] if n else []
+
+
+def _compute(files, names, todo, model, fix, args, mesh, workers, folder):
+    """Calibrate the inputs ``todo`` chunk after chunk, each chunk's items written (``folder``)
+    before the next starts; returns their summary lines and the merged run statistics."""
+    from jaxcal.batch import calibrate_batch
+    from jaxcal.batch.fit import progress_bar
+    from jaxcal.io import read_corners
+
+    lines: dict[int, dict[str, Any]] = {}
+    stats: dict[str, Any] = {"rounds": 0, "devices": 1, "processes": 1, "workers": 1}
+    steps: list[int] = []
+    with progress_bar(len(todo), not args.no_progress) as tick:
+        for chunk in _chunks(todo, save_every(args, mesh, workers)):
+            problems, kept, unreadable = [], [], {}
+            for i in chunk:
+                try:
+                    problems.append(read_corners(files[i]))
+                    kept.append(i)
+                except InputError as exc:
+                    unreadable[i] = str(exc)
+            res = calibrate_batch(
+                problems, model, names=[names[i] for i in kept], fix=fix,
+                max_iter=args.max_iter,
+                round_steps=None if args.no_compaction else args.round_steps,
+                chunk_size=args.chunk_size, progress=False, mesh=mesh, workers=workers,
+            )
+            by_file = dict(zip(kept, res.items, strict=True))
+            certified = None
+            if args.stable:
+                by_file, certified = _stabilise(by_file, problems, kept, model, fix, args)
+            for i in chunk:
+                item = by_file.get(i)
+                cert = None if certified is None else certified.get(i, False)
+                lines[i] = _summary_line(files[i], names[i], unreadable.get(i), item, cert)
+                if folder is not None:
+                    folder.add(lines[i], None if item is None else item.calibration)
+            steps += [it.iterations for it in res.items if it.rounds > 0]
+            stats["rounds"] += len(res.stats["rounds"])
+            stats.update({k: res.stats.get(k, 1) for k in ("devices", "processes", "workers")})
+            if tick is not None:
+                tick(len(chunk))
+    stats["steps_median"] = float(np.median(steps)) if steps else 0.0
+    stats["steps_max"] = int(max(steps, default=0))
+    return lines, stats
+
+
 def main_batch(args: argparse.Namespace) -> int:
     """Run ``jaxcal batch``; returns the exit status (see the module docstring)."""
     from jaxcal._config import enable_compilation_cache
-    from jaxcal.batch import calibrate_batch, device_mesh
+    from jaxcal.batch import device_mesh
     from jaxcal.batch.workers import worker_count
-    from jaxcal.io import read_corners, staged_output, write_calibration_json
+    from jaxcal.io.batch_folder import check_options, finished
+    from jaxcal.io.staging import recover
     from jaxcal.models import model_from_name
 
     workers = worker_count(args.workers)
     if workers is not None and workers > 1 and (args.devices == "all" or args.coordinator):
         raise InputError("--workers: not with --devices all or --coordinator (choose one)")
+    if args.resume and args.coordinator:
+        raise InputError("--resume: not with --coordinator (each process would have to see "
+                         "the same output folder)")
     multi = _distributed(args)
     import jax
 
     model = model_from_name(args.model)
     names_fix = parse_fix(args.fix, args.fit_skew)
     files = expand_inputs(list(args.inputs))
-    names = output_names(files)
-    enable_compilation_cache()
-    t0 = time.perf_counter()
-    problems, kept, unreadable = [], [], {}
-    for i, f in enumerate(files):
-        try:
-            problems.append(read_corners(f))
-            kept.append(i)
-        except InputError as exc:
-            unreadable[i] = str(exc)
-    mesh = device_mesh() if (multi or args.devices == "all") else None
-    res = calibrate_batch(
-        problems,
-        model,
-        names=[names[i] for i in kept],
-        fix=names_fix,
-        max_iter=args.max_iter,
-        round_steps=None if args.no_compaction else args.round_steps,
-        chunk_size=args.chunk_size,
-        progress=not args.no_progress,
-        mesh=mesh,
-        workers=workers,
-    )
-    by_file = dict(zip(kept, res.items, strict=True))
-    certified: dict[int, bool] = {}
-    if args.stable:
-        by_file, certified = _stabilise(by_file, problems, kept, model, names_fix, args)
-    elapsed = time.perf_counter() - t0
     out = Path(args.out or DEFAULT_OUT)
+    options = _run_options(args, model, names_fix)
+    done: dict[int, dict[str, Any]] = {}
+    if args.resume:
+        recover(out)
+        check_options(out, options)
+        done = finished(out, files)
+    names = output_names(files, {i: str(ln["name"]) for i, ln in done.items()})
+    enable_compilation_cache()
+    mesh = device_mesh() if (multi or args.devices == "all") else None
     writer = jax.process_index() == 0
-    lines = _summary_lines(files, names, unreadable, by_file, certified if args.stable else None)
+    t0 = time.perf_counter()
+    todo = [i for i in range(len(files)) if i not in done]
+    with _results_folder(out, options, args.resume, writer) as folder:
+        lines, stats = _compute(files, names, todo, model, names_fix, args, mesh, workers,
+                                folder)
+    elapsed = time.perf_counter() - t0
+    lines.update(done)
+    ordered = [lines[i] for i in range(len(files))]
     if writer:
-        with staged_output(out) as tmp:
-            for line, item in zip(lines, (by_file.get(i) for i in range(len(files))),
-                                  strict=True):
-                if line["calibration"] is not None:
-                    (tmp / line["name"]).mkdir()
-                    write_calibration_json(tmp / line["calibration"], item.calibration)
-            with open(tmp / SUMMARY, "w", encoding="utf-8") as fh:
-                for line in lines:
-                    fh.write(json.dumps(line) + "\n")
-        _print_summary(model, lines, res.stats, elapsed, out, _suggest_workers(workers, mesh,
-                                                                             len(files)))
+        _print_summary(model, ordered, stats, elapsed, out,
+                       _suggest_workers(workers, mesh, len(files)), len(done))
     if multi:
         jax.distributed.shutdown()
-    return EXIT_OK if all(ln["status"] == "converged" for ln in lines) else EXIT_FAILED
+    return EXIT_OK if all(ln["status"] == "converged" for ln in ordered) else EXIT_FAILED

@@ -17,7 +17,10 @@ and a warning says why); 2 for a user error (nothing written).
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import math
 import sys
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -25,6 +28,7 @@ import numpy as np
 
 import jaxcal
 from jaxcal._config import enable_compilation_cache
+from jaxcal._errors import JaxcalWarning
 from jaxcal.cli._common import EXIT_FAILED, EXIT_OK, InputError, RunFailed, say
 from jaxcal.cli._options import (
     add_loss,
@@ -35,11 +39,15 @@ from jaxcal.cli._options import (
     parse_fix,
     stable_kwargs,
     stable_requested,
+    strict_check,
 )
 
 DEFAULT_OUT = "jaxcal_out"
 DEMO_OUT = "demo_out"
 DEMO_SET = "opencv_left_chessboard"
+PRODUCTS = ("calibration.json", "calibration.yaml", "corners.json", "report")
+"""What ``calibrate`` writes in ``--out``: replaced as a set (one left from an earlier run that
+this run does not write, e.g. ``report`` with ``--no-report``, is removed; other files stay)."""
 
 
 def bundled_data_dir() -> Path:
@@ -78,9 +86,10 @@ def add_calibrate_arguments(p: argparse.ArgumentParser, with_inputs: bool = True
         p.add_argument(
             "--square",
             type=float,
-            default=1.0,
+            default=None,
             metavar="SIZE",
-            help="square size in your unit (default 1: lengths in squares)",
+            help="square size in your unit (default 1: lengths in squares); with images only "
+            "(a corners file defines its board)",
         )
     add_model_fix(p)
     add_loss(p)
@@ -89,19 +98,28 @@ def add_calibrate_arguments(p: argparse.ArgumentParser, with_inputs: bool = True
     add_stable_arguments(p)
 
 
-def load_corner_set(inputs: Sequence[str], board: str | None, square: float):
-    """The corner set of the command line: a corners JSON file, or detection in images."""
+def load_corner_set(inputs: Sequence[str], board: str | None, square: float | None):
+    """The corner set of the command line: a corners JSON file, or detection in images.
+
+    ``--board``/``--square`` with a corners file are ignored with a
+    :class:`jaxcal.JaxcalWarning` (the file defines the board; a failure with ``--strict``);
+    ``--square`` must be a positive number either way.
+    """
     from jaxcal.io import detect_corners, read_corners
 
+    if square is not None and not (math.isfinite(square) and square > 0):
+        raise InputError(f"--square: expected a positive length, got {square}")
     if len(inputs) == 1 and inputs[0].lower().endswith(".json"):
-        if board is not None:
-            say(f"note: --board is ignored with a corners file ({inputs[0]})")
+        given = [o for o, v in (("--board", board), ("--square", square)) if v is not None]
+        if given:
+            warnings.warn(f"{', '.join(given)}: ignored with a corners file ({inputs[0]} defines "
+                          "the board and its square size)", JaxcalWarning, stacklevel=2)
         return read_corners(inputs[0])
     if board is None:
         raise InputError(
             "--board COLSxROWS is needed to detect corners in images (or give a corners .json file)"
         )
-    return detect_corners(list(inputs), parse_board(board), square)
+    return detect_corners(list(inputs), parse_board(board), 1.0 if square is None else square)
 
 
 def run_calibration(corner_set, args: argparse.Namespace, out: Path, detected: bool) -> dict:
@@ -126,7 +144,7 @@ def run_calibration(corner_set, args: argparse.Namespace, out: Path, detected: b
         from jaxcal.stability.pipeline import calibrate_stable
 
         fit_fn, extra = calibrate_stable, stable_kwargs(args)
-    with staged_output(out) as tmp:
+    with staged_output(out, drop=PRODUCTS) as tmp:
         cal = fit_fn(
             list(corner_set.object_points),
             list(corner_set.image_points),
@@ -156,6 +174,9 @@ def run_calibration(corner_set, args: argparse.Namespace, out: Path, detected: b
 
             panels = (*DEFAULT_PANELS, uncertainty_panel)
             report = write_report(tmp / "report", cal, corner_set, panels=panels)
+            # a panel's error names the file where it will be, not the staging folder
+            report = dataclasses.replace(report, failed_panels=tuple(
+                (n, e.replace(str(tmp), str(out))) for n, e in report.failed_panels))
     return {"calibration": cal, "report": report}
 
 
@@ -242,6 +263,7 @@ def _calibrate_and_report(corner_set, args, out: Path, detected: bool) -> int:
             f"{len(corner_set.skipped)} image(s) skipped; {corner_set.n_views} used",
             file=sys.stderr,
         )
+    strict_check(args, [f"image {n} skipped: {why}" for n, why in corner_set.skipped])
     result = run_calibration(corner_set, args, out, detected)
     cal = result["calibration"]
     print_summary(cal, corner_set, out, result["report"], detected)
