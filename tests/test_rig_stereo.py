@@ -14,6 +14,7 @@ from jaxcal.models import Fisheye, OpenCV, make_camera, model_from_name
 from jaxcal.rig.stereo import (
     ZERO_DISPARITY,
     essential_fundamental,
+    fisheye_stereo_rectify,
     read_stereo_yaml,
     rectification_maps,
     rectify_pair,
@@ -133,6 +134,39 @@ def test_stereo_rectify_other_coefficient_counts_and_rvec_input():
             assert _rel(a, b) < TOL
 
 
+def _random_fisheye_rig(seed: int):
+    rng = np.random.default_rng(100 + seed)
+    size = [(640, 480), (1280, 800), (753, 481)][seed % 3]
+    Ks, Ds = [], []
+    for _ in range(2):
+        f = rng.uniform(250, 450)
+        c = np.array(size) / 2 + rng.uniform(-10, 10, 2)
+        Ks.append(np.array([[f, 0, c[0]], [0, f * rng.uniform(0.99, 1.01), c[1]], [0, 0, 1]]))
+        Ds.append(
+            [rng.uniform(-0.05, 0.1), rng.uniform(-0.02, 0.02), *rng.uniform(-1, 1, 2) * 1e-3]
+        )
+    R = np.asarray(so3.exp(rng.normal(0, 0.03, 3)))
+    T = np.array([rng.choice([-1.0, 1.0]) * rng.uniform(0.05, 0.3), *rng.normal(0, 0.003, 2)])
+    flags = (0, ZERO_DISPARITY)[seed % 2]
+    balance, fov_scale = (0.0, 0.5, 1.0, 0.3)[seed % 4], (1.0, 1.3, 0.8)[seed % 3]
+    new_size = ((0, 0), (800, 600))[(seed // 2) % 2]
+    D1, D2 = np.array(Ds[0]), np.array(Ds[1])
+    return Ks[0], D1, Ks[1], D2, size, R, T, flags, new_size, balance, fov_scale
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_fisheye_stereo_rectify_equals_cv2_fisheye(seed):
+    cv2 = pytest.importorskip("cv2")
+    K1, D1, K2, D2, size, R, T, flags, new_size, balance, fov_scale = _random_fisheye_rig(seed)
+    want = cv2.fisheye.stereoRectify(
+        K1, D1, K2, D2, size, R, T.reshape(3, 1), flags, newImageSize=new_size,
+        balance=balance, fov_scale=fov_scale,
+    )  # fmt: skip
+    got = fisheye_stereo_rectify(K1, D1, K2, D2, size, R, T, flags, new_size, balance, fov_scale)
+    for name, a, b in zip(("R1", "R2", "P1", "P2", "Q"), got[:5], want[:5], strict=True):
+        assert _rel(a, b) < TOL, (name, _rel(a, b))
+
+
 def test_fixed_point_undistortion_is_opencvs():
     cv2 = pytest.importorskip("cv2")
     K1, D1, *_ = _random_rig(1)
@@ -178,8 +212,17 @@ def test_rectify_pair_of_cameras_and_calibrations():
     with pytest.raises(InputError, match="image_size"):
         rectify_pair(cal1, cal2, R, T, image_size=(800, 600))
     fish = make_camera(Fisheye(), fit["K_left"], [0.01, 0.0, 0.0, 0.0])
-    with pytest.raises(InputError, match="fisheye.stereoRectify"):
+    with pytest.raises(InputError, match="not one of each"):
         rectify_pair(fish, cam2, R, T, image_size=SIZE)
+    fish2 = make_camera(Fisheye(), fit["K_right"], [0.02, 0.0, 0.0, 0.0])
+    got = rectify_pair(fish, fish2, R, T, image_size=SIZE, balance=0.5, zero_disparity=False)
+    want = fisheye_stereo_rectify(
+        fit["K_left"], [0.01, 0, 0, 0], fit["K_right"], [0.02, 0, 0, 0], SIZE, R, T, 0,
+        balance=0.5,
+    )  # fmt: skip
+    for a, b in zip(got[:5], want[:5], strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert got.roi1 is None and got.roi2 is None
     rational = make_camera(model_from_name("rational-r2"), fit["K_left"])
     with pytest.raises(InputError, match="rational-r2"):
         rectify_pair(cam1, rational, R, T, image_size=SIZE)

@@ -20,7 +20,9 @@ What is here (see ``docs/rig_stereo.md``):
   Trucco & Verri (2000) "A compact algorithm for rectification of stereo pairs"). It reproduces
   OpenCV 5.1's numbers, including OpenCV's five-step fixed-point undistortion of the image
   corners (:func:`undistort_points_fixed_point`), which is not jaxcal's exact undistortion.
-  :func:`rectify_pair` does the same from two jaxcal calibrations or cameras.
+  :func:`fisheye_stereo_rectify` does the same for fisheye pairs as
+  ``cv2.fisheye.stereoRectify``, and :func:`rectify_pair` picks one of the two for two jaxcal
+  calibrations or cameras.
 - :func:`rectification_maps`: the ``map_x``, ``map_y`` of ``cv2.initUndistortRectifyMap`` for any
   jaxcal lens model (fisheye included), and :func:`rectify_points` / :func:`vertical_disparity`
   to measure how well a rectification aligns corresponding points (exact undistortion).
@@ -50,6 +52,7 @@ __all__ = [
     "ZERO_DISPARITY",
     "StereoRectification",
     "essential_fundamental",
+    "fisheye_stereo_rectify",
     "read_stereo_yaml",
     "rectification_maps",
     "rectify_pair",
@@ -89,7 +92,8 @@ class StereoRectification(NamedTuple):
       Q: (4, 4) disparity-to-depth matrix: ``[X Y Z W]ᵀ = Q [u v d 1]ᵀ`` (``d`` = disparity in
         pixels) gives the point ``(X, Y, Z)/W`` in the rectified frame of camera 1.
       roi1, roi2: ``(x, y, width, height)`` of the region of each rectified image in which
-        every pixel comes from inside the source image (ints, pixels).
+        every pixel comes from inside the source image (ints, pixels); None from
+        :func:`fisheye_stereo_rectify`.
     """
 
     R1: np.ndarray
@@ -97,8 +101,8 @@ class StereoRectification(NamedTuple):
     P1: np.ndarray
     P2: np.ndarray
     Q: np.ndarray
-    roi1: tuple[int, int, int, int]
-    roi2: tuple[int, int, int, int]
+    roi1: tuple[int, int, int, int] | None
+    roi2: tuple[int, int, int, int] | None
 
 
 # ----------------------------------------------------------------------------- checks
@@ -321,16 +325,19 @@ def _roi(inner, c0, c, s: float, new_size) -> tuple[int, int, int, int]:
     return (ax, ay, bx - ax, by - ay)
 
 
-def _rotations(R: np.ndarray, T: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+def _rotations(
+    R: np.ndarray, T: np.ndarray, x_only: bool = False
+) -> tuple[np.ndarray, np.ndarray, int]:
     """``R1``, ``R2`` and the baseline axis (0 = x, 1 = y).
 
     Each camera turns by half of the relative rotation (``R1 = W·r_halfᵀ``, ``R2 = W·r_half``
     with ``r_half = Rodrigues(−rvec(R)/2)``), so that both look the same way; then ``W`` turns
-    the baseline ``r_half·T`` onto the x axis, or onto the y axis when ``|t_x| ≤ |t_y|``.
+    the baseline ``r_half·T`` onto the x axis, or onto the y axis when ``|t_x| ≤ |t_y|``
+    (unless ``x_only``, the rule of ``cv2.fisheye.stereoRectify``).
     """
     r_half = np.asarray(so3.exp(-0.5 * np.asarray(so3.log(R))))
     t = r_half @ T
-    idx = 0 if abs(t[0]) > abs(t[1]) else 1
+    idx = 0 if x_only or abs(t[0]) > abs(t[1]) else 1
     c, nt = t[idx], float(np.linalg.norm(t))
     if not nt > 0:
         raise InputError("T: the baseline is zero; a stereo pair needs distinct camera centres")
@@ -342,6 +349,49 @@ def _rotations(R: np.ndarray, T: np.ndarray) -> tuple[np.ndarray, np.ndarray, in
         w = w * (math.acos(min(abs(c) / nt, 1.0)) / nw)
     W = np.asarray(so3.exp(w))
     return W @ r_half.T, W @ r_half, idx
+
+
+def _pair_inputs(K1, K2, image_size, R, T, new_image_size):
+    """Checked ``K1``, ``K2``, image size, new image size ((0, 0) → the image size), ``R``
+    (a rotation vector becomes its matrix) and ``T``."""
+    K1, K2 = _camera_matrix("K1", K1), _camera_matrix("K2", K2)
+    size = _size("image_size", image_size)
+    new = _size("new_image_size", new_image_size, allow_zero=True)
+    new = new if new[0] * new[1] != 0 else size
+    R = _array("R", R, (3,)) if np.size(R) == 3 else _array("R", R, (3, 3))
+    R = np.asarray(so3.exp(R)) if R.shape == (3,) else R
+    return K1, K2, size, new, R, _array("T", T, (3,))
+
+
+def _share_centres(cc: list[np.ndarray], flags: int, idx: int) -> list[np.ndarray]:
+    """``ZERO_DISPARITY``: both principal points become their mean; otherwise only the
+    coordinate across the baseline (y for a horizontal rig) is shared."""
+    cc = [np.array(c, dtype=np.float64) for c in cc]
+    if int(flags) & ZERO_DISPARITY:
+        mean = 0.5 * (cc[0] + cc[1])
+        return [mean, mean.copy()]
+    j = 1 - idx
+    cc[0][j] = cc[1][j] = 0.5 * (cc[0][j] + cc[1][j])
+    return cc
+
+
+def _projection(f: float, c: np.ndarray, idx: int, shift: float) -> np.ndarray:
+    """``[[f, 0, cx, ·], [0, f, cy, ·], [0, 0, 1, 0]]`` with ``shift`` at ``[idx, 3]``."""
+    P = np.array([[f, 0.0, c[0], 0.0], [0.0, f, c[1], 0.0], [0.0, 0.0, 1.0, 0.0]])
+    P[idx, 3] = shift
+    return P
+
+
+def _disparity_to_depth(f: float, c1, c2, t: float, idx: int) -> np.ndarray:
+    """OpenCV's ``Q``: ``[[1, 0, 0, −c1x], [0, 1, 0, −c1y], [0, 0, 0, f],
+    [0, 0, −1/t, (c1 − c2)[idx]/t]]`` with ``t`` the rectified baseline (``P2[idx, 3]/f``)."""
+    Q = np.zeros((4, 4))
+    Q[0, 0] = Q[1, 1] = 1.0
+    Q[0, 3], Q[1, 3] = -c1[0], -c1[1]
+    Q[2, 3] = f
+    Q[3, 2] = -1.0 / t
+    Q[3, 3] = (c1[idx] - c2[idx]) / t
+    return Q
 
 
 def stereo_rectify(
@@ -390,14 +440,8 @@ def stereo_rectify(
     Raises:
       InputError: bad shapes or values, tilted-sensor coefficients, zero baseline.
     """
-    K1, K2 = _camera_matrix("K1", K1), _camera_matrix("K2", K2)
+    K1, K2, size, new, R, T = _pair_inputs(K1, K2, image_size, R, T, new_image_size)
     D1, D2 = _opencv_coeffs("D1", D1), _opencv_coeffs("D2", D2)
-    size = _size("image_size", image_size)
-    new = _size("new_image_size", new_image_size, allow_zero=True)
-    new = new if new[0] * new[1] != 0 else size
-    R = _array("R", R, (3,)) if np.size(R) == 3 else _array("R", R, (3, 3))
-    R = np.asarray(so3.exp(R)) if R.shape == (3,) else R
-    T = _array("T", T, (3,))
     alpha = float(alpha)
 
     R1, R2, idx = _rotations(R, T)
@@ -405,16 +449,10 @@ def stereo_rectify(
     ratio = (new[0] / size[0] if idx == 1 else new[1] / size[1]) / 2
     fc = (K1[1 - idx, 1 - idx] + K2[1 - idx, 1 - idx]) * ratio
     cc = [_rectified_centre(K, D, Rk, fc, *size) for K, D, Rk in ((K1, D1, R1), (K2, D2, R2))]
-    if int(flags) & ZERO_DISPARITY:
-        cc[0] = cc[1] = 0.5 * (cc[0] + cc[1])
-    else:  # share the coordinate across the baseline
-        j = 1 - idx
-        cc[0][j] = cc[1][j] = 0.5 * (cc[0][j] + cc[1][j])
+    cc = _share_centres(cc, flags, idx)
 
     def projection(f: float, c: np.ndarray, shift: float) -> np.ndarray:
-        P = np.array([[f, 0.0, c[0], 0.0], [0.0, f, c[1], 0.0], [0.0, 0.0, 1.0, 0.0]])
-        P[idx, 3] = shift
-        return P
+        return _projection(f, c, idx, shift)
 
     P1, P2 = projection(fc, cc[0], 0.0), projection(fc, cc[1], t[idx] * fc)
     rects = [
@@ -428,13 +466,121 @@ def stereo_rectify(
     P1, P2 = projection(fc, cc_new[0], 0.0), projection(fc, cc_new[1], t[idx] * fc)
     roi1 = _roi(rects[0][0], cc[0], cc_new[0], s, new)
     roi2 = _roi(rects[1][0], cc[1], cc_new[1], s, new)
-    Q = np.zeros((4, 4))
-    Q[0, 0] = Q[1, 1] = 1.0
-    Q[0, 3], Q[1, 3] = -cc_new[0][0], -cc_new[0][1]
-    Q[2, 3] = fc
-    Q[3, 2] = -1.0 / t[idx]
-    Q[3, 3] = (cc_new[0][idx] - cc_new[1][idx]) / t[idx]
+    Q = _disparity_to_depth(fc, cc_new[0], cc_new[1], t[idx], idx)
     return StereoRectification(R1, R2, P1, P2, Q, roi1, roi2)
+
+
+# OpenCV's default criteria of cv2.fisheye.undistortPoints: Newton, 10 steps or |step| < 1e-8
+_FISHEYE_ITERATIONS, _FISHEYE_EPS = 10, 1e-8
+
+
+def _fisheye_coeffs(name: str, D: Any) -> np.ndarray:
+    try:
+        d = np.zeros(4) if D is None else np.asarray(D, dtype=np.float64).ravel()
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"{name}: expected 4 fisheye coefficients k1..k4 ({exc})") from None
+    d = np.zeros(4) if d.size == 0 else d
+    if d.size != 4 or not np.all(np.isfinite(d)):
+        raise InputError(f"{name}: expected 4 finite fisheye coefficients k1..k4, got {d.tolist()}")
+    return d
+
+
+def _fisheye_undistort(q: np.ndarray, K: np.ndarray, k: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """``cv2.fisheye.undistortPoints(q, K, D, R)`` with its default criteria: Newton on
+    ``θ_d(θ) = r_d`` (``docs/conventions.md``), ``r_d`` clipped to π/2, then the ray
+    ``(tan θ/r_d · p_d, 1)`` turned by ``R`` and dehomogenised; a point whose Newton iteration
+    does not converge, or converges to a θ of the wrong sign, becomes (−1e6, −1e6), as in OpenCV.
+    """
+    pw = np.stack([(q[..., 0] - K[0, 2]) / K[0, 0], (q[..., 1] - K[1, 2]) / K[1, 1]], axis=-1)
+    theta_d = np.clip(np.hypot(pw[..., 0], pw[..., 1]), -np.pi / 2, np.pi / 2)
+    theta = theta_d.copy()
+    iterate = np.abs(theta_d) > _FISHEYE_EPS
+    active, converged = iterate.copy(), ~iterate
+    for _ in range(_FISHEYE_ITERATIONS):
+        t2 = theta * theta
+        a, b, c, d = k[0] * t2, k[1] * t2**2, k[2] * t2**3, k[3] * t2**4
+        fix = (theta * (1 + a + b + c + d) - theta_d) / (1 + 3 * a + 5 * b + 7 * c + 9 * d)
+        theta = np.where(active, theta - fix, theta)
+        done = active & (np.abs(fix) < _FISHEYE_EPS)
+        converged, active = converged | done, active & ~done
+    scale = np.where(iterate, np.tan(theta) / np.where(iterate, theta_d, 1.0), 0.0)
+    ok = converged & ~(((theta_d < 0) & (theta > 0)) | ((theta_d > 0) & (theta < 0)))
+    h = np.concatenate([pw * scale[..., None], np.ones(theta.shape + (1,))], axis=-1) @ R.T
+    out = h[..., :2] / h[..., 2:3]
+    return np.where(ok[..., None], out, -1e6)
+
+
+def _fisheye_new_camera(K, k, size, R, balance: float, new, fov_scale: float) -> np.ndarray:
+    """``cv2.fisheye.estimateNewCameraMatrixForUndistortRectify``: the focal length that fits
+    the undistorted, rotated mid-points of the four image edges into the image, between the
+    largest (balance 0) and the smallest (balance 1) fit, divided by ``fov_scale``; the
+    principal point centres their mean; ``fy`` keeps the aspect ratio ``fx/fy`` of ``K``."""
+    w, h = size
+    balance = min(max(balance, 0.0), 1.0)
+    edges = np.array([[w // 2, 0], [w, h // 2], [w // 2, h], [0, h // 2]], dtype=np.float64)
+    p = _fisheye_undistort(edges, K, k, R)
+    cn = p.mean(axis=0)
+    aspect = K[0, 0] / K[1, 1]
+    cn[1] *= aspect
+    p[:, 1] *= aspect
+    lo, hi = p.min(axis=0), p.max(axis=0)
+    fits = (w * 0.5 / (cn[0] - lo[0]), w * 0.5 / (hi[0] - cn[0]),
+            h * 0.5 * aspect / (cn[1] - lo[1]), h * 0.5 * aspect / (hi[1] - cn[1]))  # fmt: skip
+    f = balance * min(fits) + (1.0 - balance) * max(fits)
+    f *= 1.0 / fov_scale if fov_scale > 0 else 1.0
+    c = -cn * f + np.array([w, h * aspect]) * 0.5
+    fxy = np.array([f, f / aspect]) * (new[0] / w, new[1] / h)
+    c = np.array([c[0], c[1] / aspect]) * (new[0] / w, new[1] / h)
+    return np.array([[fxy[0], 0.0, c[0]], [0.0, fxy[1], c[1]], [0.0, 0.0, 1.0]])
+
+
+def fisheye_stereo_rectify(
+    K1: Any,
+    D1: Any,
+    K2: Any,
+    D2: Any,
+    image_size: tuple[int, int],
+    R: Any,
+    T: Any,
+    flags: int = ZERO_DISPARITY,
+    new_image_size: tuple[int, int] = (0, 0),
+    balance: float = 0.0,
+    fov_scale: float = 1.0,
+) -> StereoRectification:
+    """Rectification of a calibrated fisheye pair, by the algorithm of
+    ``cv2.fisheye.stereoRectify``.
+
+    The rotations are those of :func:`stereo_rectify` (the baseline always goes to the x
+    axis); each view's new camera matrix is OpenCV's
+    ``fisheye.estimateNewCameraMatrixForUndistortRectify`` (the mid-points of the image edges,
+    undistorted with OpenCV's converged Newton iteration and rotated, fitted into the image:
+    ``balance`` 0 keeps the largest focal length, 1 the smallest; ``fov_scale`` divides it).
+    The rectified focal length is the smaller of the two ``fy``; principal points as in
+    :func:`stereo_rectify`. Rectified images of a wide lens are perspective images, so only
+    the central part of a fisheye's field of view can be kept.
+
+    Args:
+      K1, D1, K2, D2: the cameras: (3, 3) matrices (skew ignored) and ``cv2.fisheye``'s
+        ``k1..k4``.
+      image_size, R, T, flags, new_image_size: as :func:`stereo_rectify`.
+      balance: in [0, 1]; fov_scale: > 0 (others act as 1).
+
+    Returns:
+      :class:`StereoRectification` with ``roi1 = roi2 = None`` (OpenCV computes none).
+    """
+    K1, K2, size, new, R, T = _pair_inputs(K1, K2, image_size, R, T, new_image_size)
+    D1, D2 = _fisheye_coeffs("D1", D1), _fisheye_coeffs("D2", D2)
+    R1, R2, _ = _rotations(R, T, x_only=True)
+    t = R2 @ T
+    news = [
+        _fisheye_new_camera(K, D, size, Rk, float(balance), new, float(fov_scale))
+        for K, D, Rk in ((K1, D1, R1), (K2, D2, R2))
+    ]
+    fc = min(news[0][1, 1], news[1][1, 1])
+    cc = _share_centres([news[0][:2, 2], news[1][:2, 2]], flags, 0)
+    P1, P2 = _projection(fc, cc[0], 0, 0.0), _projection(fc, cc[1], 0, t[0] * fc)
+    Q = _disparity_to_depth(fc, cc[0], cc[1], t[0], 0)
+    return StereoRectification(R1, R2, P1, P2, Q, None, None)
 
 
 def _camera_and_size(name: str, cal: Any, image_size: Any) -> tuple[Camera, tuple[int, int] | None]:
@@ -448,25 +594,19 @@ def _camera_and_size(name: str, cal: Any, image_size: Any) -> tuple[Camera, tupl
     return camera, _size(f"{name}.image_size", cal.image_size)
 
 
-def _opencv_camera(name: str, camera: Camera) -> tuple[np.ndarray, np.ndarray]:
+def _family(name: str, camera: Camera) -> str:
+    """``"opencv"`` (pinhole, opencvN) or ``"fisheye"``; other models and skew are refused."""
     model = camera.model
-    if isinstance(model, Fisheye):
+    if not isinstance(model, (OpenCV, Pinhole, Fisheye)):
         raise InputError(
-            f"{name}: model 'fisheye': OpenCV rectifies fisheye pairs with "
-            "cv2.fisheye.stereoRectify, which jaxcal does not provide; rectification_maps "
-            "accepts fisheye cameras given R_rect and P_rect"
+            f"{name}: model {model.name!r}: stereo rectification is defined (as in OpenCV) for "
+            "the pinhole, opencvN and fisheye models only; rectification_maps accepts every "
+            "model given R_rect and P_rect"
         )
-    if not isinstance(model, (OpenCV, Pinhole)):
-        raise InputError(
-            f"{name}: model {model.name!r}: stereo rectification (cv2.stereoRectify) is "
-            "defined for the pinhole and opencvN models only"
-        )
-    intr = np.asarray(camera.intrinsics, dtype=np.float64)
-    if intr[4] != 0:
-        raise InputError(
-            f"{name}: skew {intr[4]} px: OpenCV's stereo rectification assumes zero skew"
-        )
-    return np.asarray(camera.K, dtype=np.float64), np.asarray(camera.coeffs, dtype=np.float64)
+    skew = float(np.asarray(camera.intrinsics)[4])
+    if skew != 0:
+        raise InputError(f"{name}: skew {skew} px: OpenCV's stereo rectification assumes none")
+    return "fisheye" if isinstance(model, Fisheye) else "opencv"
 
 
 def rectify_pair(
@@ -479,22 +619,28 @@ def rectify_pair(
     alpha: float = -1.0,
     zero_disparity: bool = True,
     new_image_size: tuple[int, int] = (0, 0),
+    balance: float = 0.0,
+    fov_scale: float = 1.0,
 ) -> StereoRectification:
-    """:func:`stereo_rectify` of two jaxcal calibrations (or cameras) of the OpenCV family.
+    """Rectification of two jaxcal calibrations (or cameras): :func:`stereo_rectify` for the
+    ``pinhole`` and ``opencvN`` models, :func:`fisheye_stereo_rectify` for two ``fisheye``
+    cameras (OpenCV's ``cv2.fisheye.stereoRectify``).
 
     Args:
       cal1, cal2: :class:`jaxcal.calib.result.Calibration` or :class:`jaxcal.models.Camera` of
-        camera 1 (left, reference) and camera 2 (right); models ``pinhole`` or ``opencvN``
-        (zero tilt), zero skew.
+        camera 1 (left, reference) and camera 2 (right); both of the OpenCV family (zero
+        tilt) or both fisheye; zero skew.
       R, T: ``R_right_left`` (3, 3), ``t_right_left`` (3,): ``x_2 = R x_1 + T``.
       image_size: (width, height); required when both are cameras, otherwise it must agree
         with the calibrations' image size.
-      alpha, new_image_size: as :func:`stereo_rectify`.
+      alpha: as :func:`stereo_rectify` (OpenCV family only).
       zero_disparity: ``flags = ZERO_DISPARITY`` (True) or 0.
+      new_image_size: as :func:`stereo_rectify`.
+      balance, fov_scale: as :func:`fisheye_stereo_rectify` (fisheye only).
 
     Raises:
-      InputError: another model (``fisheye``: OpenCV uses ``cv2.fisheye.stereoRectify``, not
-        provided here), non-zero skew, missing or inconsistent image sizes.
+      InputError: another model, a fisheye camera paired with a non-fisheye one, non-zero
+        skew, missing or inconsistent image sizes.
     """
     cam1, size1 = _camera_and_size("cal1", cal1, None)
     cam2, size2 = _camera_and_size("cal2", cal2, None)
@@ -506,9 +652,19 @@ def rectify_pair(
             "image_size: expected one (width, height) for both cameras (give image_size= "
             f"with two cameras), got {sorted(sizes) if sizes else 'none'}"
         )
-    K1, D1 = _opencv_camera("cal1", cam1)
-    K2, D2 = _opencv_camera("cal2", cam2)
+    families = (_family("cal1", cam1), _family("cal2", cam2))
+    if families[0] != families[1]:
+        raise InputError(
+            f"cal1, cal2: models {cam1.model.name!r} and {cam2.model.name!r}: OpenCV rectifies "
+            "a pair of fisheye cameras or a pair of pinhole/opencvN cameras, not one of each"
+        )
+    K1, D1 = np.asarray(cam1.K), np.asarray(cam1.coeffs)
+    K2, D2 = np.asarray(cam2.K), np.asarray(cam2.coeffs)
     flags = ZERO_DISPARITY if zero_disparity else 0
+    if families[0] == "fisheye":
+        return fisheye_stereo_rectify(
+            K1, D1, K2, D2, sizes.pop(), R, T, flags, new_image_size, balance, fov_scale
+        )
     return stereo_rectify(K1, D1, K2, D2, sizes.pop(), R, T, alpha, flags, new_image_size)
 
 
