@@ -31,6 +31,7 @@ LAYERS = (
     ("jaxcal.calib",),
     ("jaxcal.stability", "jaxcal.polyopt", "jaxcal.handeye", "jaxcal.diff", "jaxcal.batch"),
     ("jaxcal.report", "jaxcal.io"),
+    ("jaxcal.rig",),
     ("jaxcal.cli", "jaxcal.__main__"),
 )
 

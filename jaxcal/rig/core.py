@@ -26,7 +26,7 @@ import jax.numpy as jnp
 from jax import Array
 
 from jaxcal.calib import lm
-from jaxcal.calib.core import ViewData, make_residual
+from jaxcal.calib.core import ViewData, make_residual, make_view_jacobian
 from jaxcal.geometry import so3
 from jaxcal.models import LensModel
 
@@ -85,6 +85,52 @@ def make_rig_residual(models: tuple[LensModel, ...], R_base: Array):
     return res
 
 
+def _left_jacobian(w: Array) -> Array:
+    """``J_l(w)`` of SO(3): ``exp(w + δ) = exp(J_l(w)·δ)·exp(w)`` to first order (3, 3);
+    series below θ = 1e-4."""
+    th2 = jnp.sum(w * w)
+    small = th2 < 1e-8
+    t2 = jnp.where(small, 1.0, th2)
+    t = jnp.sqrt(t2)
+    a = jnp.where(small, 0.5 - th2 / 24.0, (1.0 - jnp.cos(t)) / t2)
+    b = jnp.where(small, 1.0 / 6.0 - th2 / 120.0, (t - jnp.sin(t)) / (t2 * t))
+    K = so3.hat(w)
+    return jnp.eye(3, dtype=w.dtype) + a * K + b * (K @ K)
+
+
+def make_rig_jacobian(models: tuple[LensModel, ...], R_base: Array):
+    """Residuals of one frame (as :func:`make_rig_residual`) and their Jacobians by the chain
+    rule from each camera's own (:func:`jaxcal.calib.core.make_view_jacobian`).
+
+    Camera c's view has the composed pose ``(R_c R_f, R_c t_f + t_c)``; its Jacobian ``[J_α,
+    J_δ]`` is for the left perturbation of that pose. The frame's perturbation ``(ω, δt)`` maps
+    to ``α = R_c ω``, ``δ = R_c δt``; the extrinsic rotation's, ``δw``, to ``α = J_l(w) δw`` and
+    ``δ = −[R_c t_f]× α``; the extrinsic translation's to ``δ``.
+    """
+    lay = layout(models)
+    mono = tuple(make_view_jacobian(m) for m in models)
+
+    def jac(theta, R, t, d: FrameData):
+        rs, Jts, Jxs = [], [], []
+        for c, f in enumerate(mono):
+            Rc, tc = camera_pose(theta, R_base, lay, c)
+            i, n = lay.intr[c], lay.size[c]
+            view = ViewData(d.object_points[c], d.image_points[c], d.weights[c])
+            r, Jt_c, Jx_c = f(theta[i : i + n], Rc @ R, Rc @ t + tc, view)
+            Ja, Jd = Jx_c[:, :3], Jx_c[:, 3:]
+            Jt = jnp.zeros((r.shape[0], lay.n), r.dtype).at[:, i : i + n].set(Jt_c)
+            if c:
+                e = lay.ext[c]
+                Jw = (Ja - Jd @ so3.hat(Rc @ t)) @ _left_jacobian(theta[e : e + 3])
+                Jt = Jt.at[:, e : e + 3].set(Jw).at[:, e + 3 : e + 6].set(Jd)
+            rs.append(r)
+            Jts.append(Jt)
+            Jxs.append(jnp.concatenate([Ja @ Rc, Jd @ Rc], axis=1))
+        return jnp.concatenate(rs), jnp.concatenate(Jts), jnp.concatenate(Jxs)
+
+    return jac
+
+
 def refine_rig(
     models: tuple[LensModel, ...],
     theta0: Array,
@@ -102,7 +148,7 @@ def refine_rig(
     frame_mask = jnp.any(data.weights > 0, axis=(1, 2))
     return lm.solve(
         make_rig_residual(models, R_base), theta0, R0, t0, data, tie, frame_mask, options,
-        resume=resume,
+        view_jacobian=make_rig_jacobian(models, R_base), resume=resume,
     )
 
 
