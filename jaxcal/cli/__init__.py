@@ -14,7 +14,7 @@ import argparse
 from collections.abc import Sequence
 
 import jaxcal
-from jaxcal.cli import _common, batch, calibrate, diagnose, handeye, plan_view
+from jaxcal.cli import _common, batch, calibrate, calibrate_rig, diagnose, handeye, plan_view
 
 
 class _CommandParser(argparse.ArgumentParser):
@@ -43,6 +43,9 @@ COMMANDS = (
     ("calibrate", "calibrate a camera from a corners file or images",
      "Calibrate a camera from views of a chessboard.",
      calibrate.add_calibrate_arguments, calibrate.cmd_calibrate),
+    ("calibrate-rig", "calibrate the cameras of a rig jointly (stereo pairs, N cameras)",
+     "Calibrate N cameras jointly from views of one chessboard (frames matched by file number).",
+     calibrate_rig.add_calibrate_rig_arguments, calibrate_rig.cmd_calibrate_rig),
     ("demo", "calibrate the bundled OpenCV sample",
      f"Calibrate the bundled sample data/{calibrate.DEMO_SET}/corners.json.",
      lambda p: calibrate.add_calibrate_arguments(p, with_inputs=False), calibrate.cmd_demo),

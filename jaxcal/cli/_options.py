@@ -62,17 +62,22 @@ def positive(name: str, value: float | None) -> float | None:
 
 def add_model_fix(p: argparse.ArgumentParser, model_help: str = "lens model",
                   fix_help: str = FIX_HELP,
-                  skew_help: str = "fit the skew too (fixed at 0 by default)") -> None:
-    """``--model NAME`` (default opencv5), ``--fix a,b,...`` and ``--fit-skew``."""
+                  skew_help: str = "fit the skew too (fixed at 0 by default)",
+                  per_camera: bool = False) -> None:
+    """``--model NAME`` (default opencv5), ``--fix a,b,...`` and ``--fit-skew``; with
+    ``per_camera`` (``jaxcal calibrate-rig``) ``--model`` and ``--fix`` may be repeated, each
+    ``VALUE`` or ``CAMERA=VALUE`` (lists, default None)."""
     from jaxcal.models import MODEL_NAMES
 
+    each = dict(action="append", default=None) if per_camera else dict(default=None)
+    pre = "[CAMERA=]" if per_camera else ""
     p.add_argument(
         "--model",
-        default="opencv5",
-        metavar="NAME",
+        **(each if per_camera else dict(default="opencv5")),
+        metavar=f"{pre}NAME",
         help=f"{model_help}: {', '.join(MODEL_NAMES)} (default opencv5)",
     )
-    p.add_argument("--fix", metavar="a,b,...", help=fix_help)
+    p.add_argument("--fix", **each, metavar=f"{pre}a,b,...", help=fix_help)
     p.add_argument("--fit-skew", action="store_true", help=skew_help)
 
 
