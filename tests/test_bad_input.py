@@ -10,6 +10,7 @@ cases marked as needing one: the data are refused before any program is traced.
 
 from __future__ import annotations
 
+import json
 import math
 import re
 
@@ -17,8 +18,9 @@ import numpy as np
 import pytest
 from conftest import BUNDLED_DATA, SHARED_DATA
 
-from jaxcal import InputError
+from jaxcal import InputError, cli
 from jaxcal.calib.problem import screen_views
+from jaxcal.cli import calibrate as calibrate_cli
 from jaxcal.io import read_corners
 
 LEFT = BUNDLED_DATA / "opencv_left_chessboard" / "corners.json"
@@ -110,3 +112,443 @@ def test_a_mirrored_set_is_consistent():
     objs, imgs, size, names = _views(LEFT)
     imgs = [_mirror(o, q, None) for o, q in zip(objs, imgs, strict=True)]
     assert screen_views((objs, imgs, size, names)).dropped_views == ()
+
+
+# ----------------------------------------------------------------------------- the harness
+
+SENTINEL = "sentinel.txt"
+STAGING = re.compile(r"^\..+\.(new|old|tmp)-")
+
+
+@pytest.fixture
+def out(tmp_path):
+    """An existing ``--out`` folder holding one sentinel file, which no failed run may touch."""
+    d = tmp_path / "out"
+    d.mkdir()
+    (d / SENTINEL).write_text("keep me")
+    return d
+
+
+def _untouched(out):
+    assert sorted(p.name for p in out.iterdir()) == [SENTINEL]
+    assert (out / SENTINEL).read_text() == "keep me"
+    assert not [p.name for p in out.parent.iterdir() if STAGING.match(p.name)]
+
+
+def _run(capsys, argv):
+    """``jaxcal ARGV`` in-process: (status, the last line of stderr), with no traceback."""
+    try:
+        code = cli.main([str(a) for a in argv])
+    except SystemExit as exc:  # argparse's usage errors
+        code = exc.code
+    printed, err = capsys.readouterr()
+    assert "Traceback" not in printed + err
+    lines = err.strip().splitlines()
+    return code, (lines[-1] if lines else "")
+
+
+def _fails(capsys, argv, out, status, *patterns):
+    code, line = _run(capsys, argv)
+    assert code == status, line
+    assert re.match(r"jaxcal( [\w-]+)?: error: ", line), line
+    for p in patterns:
+        assert re.search(p, line), (p, line)
+    _untouched(out)
+    return line
+
+
+@pytest.fixture(autouse=True)
+def _no_cache(monkeypatch):
+    """In-process runs must not turn the persistent compilation cache on for the session."""
+    monkeypatch.setattr(calibrate_cli, "enable_compilation_cache", lambda *a, **k: None)
+
+
+BASE = json.loads(LEFT.read_text())
+
+
+def _doc(mutate):
+    d = json.loads(json.dumps(BASE))
+    return mutate(d)
+
+
+def _img(d, k, key="image_points"):
+    return d["images"][k][key]
+
+
+def _set(d, path, value):
+    *head, last = path
+    x = d
+    for p in head:
+        x = x[p]
+    x[last] = value
+    return d
+
+
+def _permuted(d, k, perm):
+    q = _img(d, k)
+    d["images"][k]["image_points"] = [q[i] for i in perm]
+    return d
+
+
+def _rows_swapped(d, k):
+    q, c = _img(d, k), 9
+    d["images"][k]["image_points"] = q[c:2 * c] + q[:c] + q[2 * c:]
+    return d
+
+
+def _mirrored(d, k):
+    q = np.asarray(_img(d, k))
+    q[:, 0] = 639 - q[:, 0]
+    d["images"][k]["image_points"] = q.tolist()
+    return d
+
+
+def _collinear(d, k):
+    q = np.asarray(_img(d, k))
+    q[:, 1] = 100 + 0.5 * q[:, 0]
+    d["images"][k]["image_points"] = q.tolist()
+    return d
+
+
+def _board_collinear(d, k):
+    o = np.asarray(_img(d, k, "object_points"))
+    o[:, 1] = 0.0
+    d["images"][k]["object_points"] = o.tolist()
+    return d
+
+
+def _scaled(d, s):
+    for im in d["images"]:
+        im["image_points"] = (np.asarray(im["image_points"]) * s).tolist()
+    return d
+
+
+# (id, the file's text from BASE, the message's patterns); status 2, file named as bad.json
+CORNER_FILES = [
+    ("truncated JSON", lambda: LEFT.read_text()[:500], ["bad.json", "not valid JSON"]),
+    ("empty file", lambda: "", ["bad.json"]),
+    ("binary junk", lambda: "\x00\x01\x02", ["bad.json"]),
+    ("a JSON list", lambda: "[1, 2, 3]", ["bad.json", "object"]),
+    ("a JSON number", lambda: "42", ["bad.json"]),
+    ("no image_size", lambda: json.dumps(_doc(lambda d: (d.pop("image_size"), d)[1])),
+     ["bad.json", "image_size"]),
+    ("no images", lambda: json.dumps(_doc(lambda d: (d.pop("images"), d)[1])),
+     ["bad.json", "images"]),
+    ("images empty", lambda: json.dumps(_doc(lambda d: _set(d, ["images"], []))),
+     ["bad.json", "images"]),
+    ("images not a list", lambda: json.dumps(_doc(lambda d: _set(d, ["images"], {"a": 1}))),
+     ["bad.json", "images"]),
+    ("image_size one number", lambda: json.dumps(_doc(lambda d: _set(d, ["image_size"], [640]))),
+     ["bad.json", "image_size"]),
+    ("image_size three numbers",
+     lambda: json.dumps(_doc(lambda d: _set(d, ["image_size"], [640, 480, 3]))),
+     ["bad.json", "image_size"]),
+    ("image_size negative",
+     lambda: json.dumps(_doc(lambda d: _set(d, ["image_size"], [-640, 480]))),
+     ["bad.json", "image_size"]),
+    ("image_size zero", lambda: json.dumps(_doc(lambda d: _set(d, ["image_size"], [0, 0]))),
+     ["bad.json", "image_size"]),
+    ("image_size fractional",
+     lambda: json.dumps(_doc(lambda d: _set(d, ["image_size"], [640.5, 480]))),
+     ["bad.json", "image_size"]),
+    ("image_size text", lambda: json.dumps(_doc(lambda d: _set(d, ["image_size"], "640x480"))),
+     ["bad.json", "image_size"]),
+    ("image_size NaN", lambda: json.dumps(_doc(lambda d: _set(d, ["image_size"], [math.nan, 480]))),
+     ["bad.json", "image_size"]),
+    ("a view without object_points",
+     lambda: json.dumps(_doc(lambda d: (d["images"][1].pop("object_points"), d)[1])),
+     ["bad.json", "object_points"]),
+    ("a view without image_points",
+     lambda: json.dumps(_doc(lambda d: (d["images"][1].pop("image_points"), d)[1])),
+     ["bad.json", "image_points"]),
+    ("a view without a file name",
+     lambda: json.dumps(_doc(lambda d: (d["images"][1].pop("file"), d)[1])),
+     ["bad.json", "file"]),
+    ("two views with one file name",
+     lambda: json.dumps(_doc(lambda d: _set(d, ["images", 1, "file"], d["images"][0]["file"]))),
+     ["bad.json", "left01.jpg"]),
+    ("a view not an object", lambda: json.dumps(_doc(lambda d: _set(d, ["images", 1], [1, 2]))),
+     ["bad.json"]),
+    ("object points N x 4",
+     lambda: json.dumps(_doc(lambda d: _set(d, ["images", 1, "object_points"],
+                                            [p + [0] for p in _img(d, 1, "object_points")]))),
+     ["bad.json", "left02.jpg", "object_points"]),
+    ("image points N x 3",
+     lambda: json.dumps(_doc(lambda d: _set(d, ["images", 1, "image_points"],
+                                            [p + [1] for p in _img(d, 1)]))),
+     ["bad.json", "left02.jpg", "image_points"]),
+    ("image points flat",
+     lambda: json.dumps(_doc(lambda d: _set(d, ["images", 1, "image_points"],
+                                            sum(_img(d, 1), [])))),
+     ["bad.json", "left02.jpg", "image_points"]),
+    ("ragged image points",
+     lambda: json.dumps(_doc(lambda d: _set(d, ["images", 1, "image_points", 3], [1.0]))),
+     ["bad.json", "left02.jpg"]),
+    ("one image point fewer",
+     lambda: json.dumps(_doc(lambda d: _set(d, ["images", 1, "image_points"], _img(d, 1)[:-1]))),
+     ["bad.json", "left02.jpg", "54|53"]),
+    ("a NaN image point",
+     lambda: json.dumps(_doc(lambda d: _set(d, ["images", 1, "image_points", 5], [math.nan, 1]))),
+     ["bad.json", "left02.jpg", "NaN|finite"]),
+    ("an infinite board point",
+     lambda: json.dumps(_doc(lambda d: _set(d, ["images", 2, "object_points", 0],
+                                            [math.inf, 0, 0]))),
+     ["bad.json", "left03.jpg", "inf|finite"]),
+    ("a text coordinate",
+     lambda: json.dumps(_doc(lambda d: _set(d, ["images", 1, "image_points", 5], ["x", 1]))),
+     ["bad.json", "left02.jpg"]),
+    ("a null coordinate",
+     lambda: json.dumps(_doc(lambda d: _set(d, ["images", 1, "image_points", 5], [None, 1]))),
+     ["bad.json", "left02.jpg"]),
+    ("a boolean coordinate",
+     lambda: json.dumps(_doc(lambda d: _set(d, ["images", 1, "image_points", 5], [True, 1]))),
+     ["bad.json", "left02.jpg"]),
+    ("image points a number",
+     lambda: json.dumps(_doc(lambda d: _set(d, ["images", 1, "image_points"], 3))),
+     ["bad.json", "left02.jpg", "image_points"]),
+    ("points nested too deep",
+     lambda: json.dumps(_doc(lambda d: _set(d, ["images", 1, "image_points"],
+                                            [[p] for p in _img(d, 1)]))),
+     ["bad.json", "left02.jpg", "image_points"]),
+    ("square_size negative", lambda: json.dumps(_doc(lambda d: _set(d, ["square_size"], -1))),
+     ["bad.json", "square_size"]),
+    ("pattern_size nonsense",
+     lambda: json.dumps(_doc(lambda d: _set(d, ["pattern_size"], "nine by six"))),
+     ["bad.json", "pattern_size"]),
+    ("not_detected not a list",
+     lambda: json.dumps(_doc(lambda d: _set(d, ["not_detected"], 7))),
+     ["bad.json", "not_detected"]),
+]
+
+# data that parse but lie: refused by the builder before anything is compiled (status 2)
+LYING_DATA = [
+    ("shuffled view", lambda d: _permuted(d, 2, np.random.default_rng(0).permutation(54)),
+     ["left03.jpg", "do not fit a homography", "shuffled"]),
+    ("reversed view order", lambda d: _permuted(d, 2, list(range(53, -1, -1))[:27]
+                                                + list(range(27))),
+     ["left03.jpg", "homography"]),
+    ("two rows swapped", lambda d: _rows_swapped(d, 4), ["left05.jpg", "fold over"]),
+    ("two points swapped", lambda d: _permuted(d, 3, [1, 0] + list(range(2, 54))),
+     ["left04.jpg", "1 of 80 grid triangles fold over"]),
+    ("mirrored view", lambda d: _mirrored(d, 5), ["left06.jpg", "mirrored"]),
+    ("identical image points",
+     lambda d: _set(d, ["images", 1, "image_points"], [[100.0, 100.0]] * 54),
+     ["left02.jpg", "collinear|coincide"]),
+    ("collinear image points", lambda d: _collinear(d, 1), ["left02.jpg", "collinear"]),
+    ("collinear board points", lambda d: _board_collinear(d, 1),
+     ["left02.jpg", "board points are collinear|listed twice"]),
+    ("duplicated view",
+     lambda d: _set(d, ["images", 3, "image_points"], d["images"][2]["image_points"]),
+     ["left04.jpg", "same image points as left03.jpg"]),
+    ("a duplicated corner",
+     lambda d: _set(d, ["images", 1, "image_points", 7], d["images"][1]["image_points"][6]),
+     ["left02.jpg", "coincide"]),
+    ("a board point listed twice",
+     lambda d: _set(d, ["images", 1, "object_points", 7], d["images"][1]["object_points"][6]),
+     ["left02.jpg", "listed twice"]),
+    ("every point listed twice",
+     lambda d: [_set(d, ["images", k, key], _img(d, k, key) * 2) for k in range(len(d["images"]))
+                for key in ("image_points", "object_points")][0],
+     ["left01.jpg", "listed twice|coincide"]),
+    ("a view with 3 points",
+     lambda d: [_set(d, ["images", 1, key], _img(d, 1, key)[:3])
+                for key in ("image_points", "object_points")][0],
+     ["left02.jpg", "at least 4 points, got 3"]),
+    ("a point at 1e12", lambda d: _set(d, ["images", 1, "image_points", 0], [1e12, 5.0]),
+     ["outside the 640x480 image"]),
+    ("image size far too small", lambda d: _set(d, ["image_size"], [64, 48]),
+     ["outside the 64x48 image", "wrong image_size"]),
+    ("width and height swapped", lambda d: _set(d, ["image_size"], [480, 640]),
+     ["outside the 480x640 image", "swapped"]),
+    ("points in another unit (x10)", lambda d: _scaled(d, 10.0), ["outside the 640x480 image"]),
+    ("negative image points", lambda d: _scaled(d, -1.0), ["outside the 640x480 image"]),
+    ("board off the plane",
+     lambda d: _set(d, ["images", 1, "object_points", 3], [3.0, 0.0, 0.5]),
+     ["left02.jpg", "plane z = 0"]),
+    ("only two views", lambda d: _set(d, ["images"], d["images"][:2]), ["at least 3"]),
+    ("every view but two bad",
+     lambda d: [_collinear(d, k) for k in range(2, len(d["images"]))][0],
+     ["left03.jpg", "collinear"]),
+]
+
+
+@pytest.mark.parametrize("text, patterns", [c[1:] for c in CORNER_FILES],
+                         ids=[c[0] for c in CORNER_FILES])
+def test_broken_corner_files(text, patterns, tmp_path, out, capsys):
+    bad = tmp_path / "bad.json"
+    bad.write_text(text())
+    _fails(capsys, ["calibrate", bad, "--out", out, "--no-report"], out, 2, *patterns)
+
+
+@pytest.mark.parametrize("mutate, patterns", [c[1:] for c in LYING_DATA],
+                         ids=[c[0] for c in LYING_DATA])
+def test_data_that_parse_but_lie(mutate, patterns, tmp_path, out, capsys):
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps(_doc(mutate)))
+    _fails(capsys, ["calibrate", bad, "--out", out, "--no-report"], out, 2, "bad.json",
+           *patterns)
+
+
+# ----------------------------------------------------------------------------- calibrate options
+
+IMAGES = BUNDLED_DATA / "opencv_left_chessboard" / "images"
+
+CALIBRATE_OPTIONS = [
+    ("unknown model", [LEFT, "--model", "opencv7"], 2, ["opencv7"]),
+    ("empty model", [LEFT, "--model", ""], 2, ["model"]),
+    ("unknown --fix name", [LEFT, "--fix", "k9"], 2, ["k9"]),
+    ("--fix of another model", [LEFT, "--fix", "k6"], 2, ["k6"]),
+    ("negative --square", [IMAGES, "--board", "9x6", "--square", "-1"], 2, ["--square", "-1"]),
+    ("zero --square", [IMAGES, "--board", "9x6", "--square", "0"], 2, ["--square"]),
+    ("NaN --square", [IMAGES, "--board", "9x6", "--square", "nan"], 2, ["--square"]),
+    ("--square not a number", [LEFT, "--square", "big"], 2, ["--square"]),
+    ("--board 9by6", [IMAGES, "--board", "9by6"], 2, ["--board", "9by6"]),
+    ("--board 1x6", [IMAGES, "--board", "1x6"], 2, ["--board", "at least 2x2"]),
+    ("--board 9x6x2", [IMAGES, "--board", "9x6x2"], 2, ["--board"]),
+    ("images without --board", [IMAGES], 2, ["--board"]),
+    ("no such corners file", ["nope.json"], 2, ["nope.json"]),
+    ("no such images", ["nothing/*.png", "--board", "9x6"], 2, ["matches no file"]),
+    ("--max-iter 0", [LEFT, "--max-iter", "0"], 2, ["--max-iter"]),
+    ("--max-iter text", [LEFT, "--max-iter", "many"], 2, ["--max-iter"]),
+    ("--loss tukey", [LEFT, "--loss", "tukey"], 2, ["--loss"]),
+    ("--loss-scale 0", [LEFT, "--loss", "huber", "--loss-scale", "0"], 2, ["--loss-scale"]),
+    ("--loss-scale -1", [LEFT, "--loss-scale", "-1"], 2, ["--loss-scale"]),
+    ("--reject-outliers 0", [LEFT, "--reject-outliers", "0"], 2, ["--reject-outliers"]),
+    ("--r-max -1", [LEFT, "--r-max", "-1"], 2, ["--r-max"]),
+    ("--fov 400", [LEFT, "--fov", "400"], 2, ["--fov"]),
+    ("--r-max with --fov", [LEFT, "--r-max", "1", "--fov", "60"], 2, ["--r-max and --fov"]),
+    ("unknown constraint", [LEFT, "--constraints", "smooth"], 2, ["--constraints", "smooth"]),
+    ("--board ignored, --strict", [LEFT, "--board", "9x6", "--strict"], 1,
+     ["--board: ignored with a corners file", "--strict"]),
+    ("--square ignored, --strict", [LEFT, "--square", "0.025", "--strict"], 1,
+     ["--square: ignored with a corners file", "defines the board"]),
+]
+
+
+@pytest.mark.parametrize("argv, status, patterns", [c[1:] for c in CALIBRATE_OPTIONS],
+                         ids=[c[0] for c in CALIBRATE_OPTIONS])
+def test_calibrate_options(argv, status, patterns, out, capsys, monkeypatch, tmp_path):
+    monkeypatch.chdir(tmp_path)
+    _fails(capsys, ["calibrate", *argv, "--out", out, "--no-report"], out, status, *patterns)
+
+
+@pytest.mark.filterwarnings("default::jaxcal.JaxcalWarning")
+def test_ignored_board_options_warn(capsys, monkeypatch):
+    def stop(*args, **kwargs):
+        raise InputError("stopped before calibrating")
+
+    monkeypatch.setattr(calibrate_cli, "run_calibration", stop)
+    assert cli.main(["calibrate", str(LEFT), "--board", "9x6", "--square", "2"]) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert err[0] == (f"jaxcal: warning: --board, --square: ignored with a corners file ({LEFT} "
+                      "defines the board and its square size)")
+    assert err[-1] == "jaxcal: error: stopped before calibrating"
+
+
+# ----------------------------------------------------------------------------- batch options
+
+
+def _batch_inputs(tmp_path):
+    d = tmp_path / "in"
+    d.mkdir()
+    (d / "cam.json").write_text(LEFT.read_text())
+    return d
+
+
+BATCH_OPTIONS = [
+    ("no such input", lambda d: [d / "nope.json"], 2, ["nope.json", "no such file"]),
+    ("empty folder", lambda d: [d.parent / "empty"], 2, ["empty", "no \\*\\.json"]),
+    ("unknown model", lambda d: [d, "--model", "pinhole3"], 2, ["pinhole3"]),
+    ("--workers bogus", lambda d: [d, "--workers", "lots"], 2, ["--workers"]),
+    ("--workers with --devices all", lambda d: [d, "--workers", "2", "--devices", "all"], 2,
+     ["--workers"]),
+    ("--num-processes without --coordinator", lambda d: [d, "--num-processes", "2"], 2,
+     ["--coordinator"]),
+    ("--coordinator without --process-id", lambda d: [d, "--coordinator", "h:1",
+                                                      "--num-processes", "2"], 2,
+     ["--process-id"]),
+    ("--devices bogus", lambda d: [d, "--devices", "some"], 2, ["--devices"]),
+    ("--max-iter text", lambda d: [d, "--max-iter", "x"], 2, ["--max-iter"]),
+]
+
+
+@pytest.mark.parametrize("argv, status, patterns", [c[1:] for c in BATCH_OPTIONS],
+                         ids=[c[0] for c in BATCH_OPTIONS])
+def test_batch_options(argv, status, patterns, out, capsys, tmp_path):
+    (tmp_path / "empty").mkdir()
+    _fails(capsys, ["batch", *argv(_batch_inputs(tmp_path)), "--out", out, "--no-progress"], out,
+           status, *patterns)
+
+
+# ----------------------------------------------------------------------------- diagnose
+
+YAML = BUNDLED_DATA / "opencv_left_chessboard" / "upstream_left_intrinsics.yml"
+CAL_DICT = {"model": "opencv5", "image_size": [640, 480],
+            "camera_matrix": [[536.0, 0, 342.3], [0, 536.0, 235.6], [0, 0, 1]],
+            "dist_coeffs": [-0.266, -0.0466, 0.00183, -0.00031, 0.252]}
+
+
+def _cal_file(tmp_path, text):
+    p = tmp_path / "cal.json"
+    p.write_text(text if isinstance(text, str) else json.dumps(text))
+    return p
+
+
+DIAGNOSE = [
+    ("corrupt calibration", lambda t: [_cal_file(t, '{"model": "opencv5", ')], 2,
+     ["cal.json", "JSON"]),
+    ("no such calibration", lambda t: [t / "none.json"], 2, ["none.json"]),
+    ("unknown model in the file", lambda t: [_cal_file(t, {**CAL_DICT, "model": "zoom9"})], 2,
+     ["cal.json", "model", "zoom9"]),
+    ("too few coefficients", lambda t: [_cal_file(t, {**CAL_DICT, "dist_coeffs": [0.1, 0.2]})],
+     2, ["cal.json", "coefficient|dist_coeffs|5"]),
+    ("no camera matrix", lambda t: [_cal_file(t, {k: v for k, v in CAL_DICT.items()
+                                                  if k != "camera_matrix"})], 2,
+     ["cal.json", "camera_matrix"]),
+    ("camera matrix of text", lambda t: [_cal_file(t, {**CAL_DICT, "camera_matrix": "K"})], 2,
+     ["cal.json"]),
+    ("a JSON list", lambda t: [_cal_file(t, "[]")], 2, ["cal.json", "object"]),
+    ("unknown --model", lambda t: ["--model", "opencv7", "--coeffs", "0", "--r-max", "1"], 2,
+     ["opencv7"]),
+    ("wrong --coeffs count", lambda t: ["--model", "opencv5", "--coeffs", "0.1", "--r-max", "1"],
+     2, ["coefficient|5"]),
+    ("--coeffs without --model", lambda t: ["--coeffs", "0.1", "--r-max", "1"], 2, ["--model"]),
+    ("nothing to diagnose", lambda t: [], 2, ["calibration file|--model"]),
+    ("file and --model", lambda t: [YAML, "--model", "opencv5"], 2, ["not both"]),
+    ("--r-max NaN", lambda t: [YAML, "--r-max", "nan"], 2, ["--r-max", "positive"]),
+    ("--r-max -1", lambda t: [YAML, "--r-max", "-1"], 2, ["--r-max", "positive"]),
+    ("--r-max 0", lambda t: [YAML, "--r-max", "0"], 2, ["--r-max"]),
+    ("--r-max inf", lambda t: [YAML, "--r-max", "inf"], 2, ["--r-max"]),
+    ("--r-max 1e200", lambda t: ["--model", "opencv5", "--coeffs", "-0.1", "0.02", "0", "0", "0",
+                                 "--r-max", "1e200"], 2, ["--r-max", "at most 1000"]),
+    ("--r-max beyond 180 deg (fisheye)", lambda t: ["--model", "fisheye", "--coeffs", "0", "0",
+                                                    "0", "0", "--r-max", "4"], 2,
+     ["--r-max", "π"]),
+    ("--r-max far beyond the image", lambda t: [YAML, "--r-max", "500"], 2,
+     ["--r-max", "100 times the image corners' radius", "640x480"]),
+    ("--r-max with --fov", lambda t: [YAML, "--r-max", "1", "--fov", "60"], 2,
+     ["--r-max and --fov"]),
+    ("--fov -10", lambda t: [YAML, "--fov", "-10"], 2, ["--fov"]),
+    ("--margin -1", lambda t: [YAML, "--margin", "-1"], 2, ["--margin"]),
+    ("--camera-matrix of 7", lambda t: [YAML, "--camera-matrix", *"1234567"], 2,
+     ["--camera-matrix", "7"]),
+    ("--constraints unknown", lambda t: [YAML, "--constraints", "round"], 2, ["round"]),
+    ("--json into a missing folder", lambda t: [YAML, "--json", t / "no" / "d.json"], 2,
+     ["--json", "does not exist"]),
+    ("--image-size of text", lambda t: [YAML, "--image-size", "w", "h"], 2, ["--image-size"]),
+    ("not certified", lambda t: ["--model", "opencv5", "--coeffs", "0", "-1", "0", "0", "0",
+                                 "--r-max", "2"], 1, None),
+]
+
+
+@pytest.mark.parametrize("argv, status, patterns", [c[1:] for c in DIAGNOSE],
+                         ids=[c[0] for c in DIAGNOSE])
+def test_diagnose(argv, status, patterns, out, capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(out)  # a diagnosis writes nothing unless --json
+    argv = ["diagnose", *argv(tmp_path)]
+    if patterns is None:  # ran: the verdict says why the status is 1
+        code, _ = _run(capsys, argv)
+        assert code == status
+        _untouched(out)
+        return
+    _fails(capsys, argv, out, status, *patterns)

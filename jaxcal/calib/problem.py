@@ -39,6 +39,7 @@ from jaxcal.geometry.homography import COLLINEAR_RTOL, find_homographies_host
 
 MIN_POINTS = 4
 MIN_VIEWS = 3
+SCATTER_RTOL = 1e-14  # λ_min/λ_max of a 2x2 scatter matrix below this: rounding, collinear
 PLANE_RTOL = 1e-9  # |z| of board points relative to their extent
 PARALLEL_PLANES_DEG = 3.0  # board normals all within this angle of the first: degenerate
 ON_BAD_VIEW = ("raise", "drop")
@@ -183,8 +184,9 @@ def normalise_views(
 
 def _collinear_views(views: Sequence[np.ndarray]) -> np.ndarray:
     """Whether each (N_v, 2) point set (N_v ≥ 1) is collinear, ``σ_min < COLLINEAR_RTOL·σ_max``
-    for the singular values of the centred points, in one pass over all points: the
-    eigenvalues of each 2×2 scatter matrix in closed form (``λ_min = det/λ_max``)."""
+    for the singular values of the centred points (``σ_min² < SCATTER_RTOL·σ_max²`` at least:
+    the rounding floor of the scatter matrix), in one pass over all points: the eigenvalues of
+    each 2×2 scatter matrix in closed form (``λ_min = det/λ_max``)."""
     counts = np.array([v.shape[0] for v in views])
     starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
     p = np.concatenate(views, axis=0)
@@ -197,7 +199,8 @@ def _collinear_views(views: Sequence[np.ndarray]) -> np.ndarray:
     det = a * d - b * b
     lam_max = half_tr + np.sqrt(np.maximum(half_tr * half_tr - det, 0.0))
     lam_min = np.maximum(det, 0.0) / np.where(lam_max > 0, lam_max, 1.0)
-    return (lam_max == 0.0) | (lam_min < COLLINEAR_RTOL**2 * lam_max)
+    # det = a·d − b² loses about eps·a·d to rounding: a ratio below ~1e-14 cannot be told from 0
+    return (lam_max == 0.0) | (lam_min < max(COLLINEAR_RTOL**2, SCATTER_RTOL) * lam_max)
 
 
 def _start_matrix(image_size: tuple[int, int]) -> np.ndarray:

@@ -14,7 +14,16 @@ import argparse
 from collections.abc import Sequence
 
 import jaxcal
-from jaxcal.cli import _common, batch, calibrate, calibrate_rig, diagnose, handeye, plan_view
+from jaxcal.cli import (
+    _common,
+    _options,
+    batch,
+    calibrate,
+    calibrate_rig,
+    diagnose,
+    handeye,
+    plan_view,
+)
 
 
 class _CommandParser(argparse.ArgumentParser):
@@ -73,6 +82,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     for name, help_text, description, declare, run in COMMANDS:
         p = sub.add_parser(name, help=help_text, description=description, declare=declare)
+        _options.add_strict(p)
         p.set_defaults(func=run)
     return parser
 

@@ -2,16 +2,19 @@
 of their values: one comma-list parser (:func:`comma_list`) for every comma-separated option.
 :func:`stable_requested` says whether any option of :func:`add_stable_arguments` was given (each
 implies ``--stable``); :func:`stable_kwargs` turns them into keyword arguments of
-:func:`jaxcal.stability.pipeline.calibrate_stable`.
+:func:`jaxcal.stability.pipeline.calibrate_stable`. :func:`add_strict` is the ``--strict`` of
+every command (added to each by :func:`jaxcal.cli.build_parser`), :func:`strict_check` the
+failure of a data warning a command found itself.
 """
 
 from __future__ import annotations
 
 import argparse
 import math
+from collections.abc import Sequence
 from typing import Any
 
-from jaxcal._errors import InputError
+from jaxcal._errors import InputError, JaxcalWarning
 
 LOSSES = ("linear", "huber", "cauchy")
 FIX_HELP = (
@@ -49,6 +52,25 @@ def parse_constraints(text: str | None) -> list[str] | None:
     except InputError as exc:
         raise InputError(f"--constraints: {exc}") from None
     return names
+
+
+def add_strict(p: argparse.ArgumentParser) -> None:
+    """``--strict``: data warnings fail the run (every command has it; ``docs/cli.md``)."""
+    p.add_argument(
+        "--strict",
+        action="store_true",
+        help="treat data warnings (jaxcal.JaxcalWarning, dropped views, skipped images, "
+        "ignored options) as failures: exit status 1 with the warning, nothing written",
+    )
+
+
+def strict_check(args: argparse.Namespace, problems: Sequence[str]) -> None:
+    """With ``--strict``, raise :class:`jaxcal.JaxcalWarning` for the first of ``problems`` (data
+    warnings a command found itself: dropped views, skipped images); without, do nothing. The
+    command line turns it into exit status 1 (``jaxcal.cli._common.run``)."""
+    if getattr(args, "strict", False) and problems:
+        more = f" (and {len(problems) - 1} more)" if len(problems) > 1 else ""
+        raise JaxcalWarning(f"{problems[0]}{more}")
 
 
 def positive(name: str, value: float | None) -> float | None:

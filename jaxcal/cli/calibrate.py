@@ -122,9 +122,14 @@ def load_corner_set(inputs: Sequence[str], board: str | None, square: float | No
     return detect_corners(list(inputs), parse_board(board), 1.0 if square is None else square)
 
 
-def run_calibration(corner_set, args: argparse.Namespace, out: Path, detected: bool) -> dict:
-    """Calibrate, then write every output into a staging folder moved to ``out`` at the end."""
+def run_calibration(corner_set, args: argparse.Namespace, out: Path, detected: bool,
+                    source: str = "") -> dict:
+    """Calibrate, then write every output into a staging folder moved to ``out`` at the end.
+
+    The views are screened first (:func:`jaxcal.calib.problem.screen_views`), so that a bad
+    view is named with its file (``source``) before anything is compiled."""
     from jaxcal.calib import calibrate
+    from jaxcal.calib.problem import screen_views
     from jaxcal.io import staged_output, write_calibration_json, write_corners, write_opencv_yaml
     from jaxcal.models import model_from_name
 
@@ -145,6 +150,7 @@ def run_calibration(corner_set, args: argparse.Namespace, out: Path, detected: b
 
         fit_fn, extra = calibrate_stable, stable_kwargs(args)
     with staged_output(out, drop=PRODUCTS) as tmp:
+        screen_views(corner_set, source).raise_if_bad("raise")
         cal = fit_fn(
             list(corner_set.object_points),
             list(corner_set.image_points),
@@ -252,10 +258,12 @@ def print_summary(cal, corner_set, out: Path, report, detected: bool) -> None:
 def cmd_calibrate(args: argparse.Namespace) -> int:
     corner_set = load_corner_set(args.inputs, args.board, args.square)
     detected = not (len(args.inputs) == 1 and args.inputs[0].lower().endswith(".json"))
-    return _calibrate_and_report(corner_set, args, Path(args.out or DEFAULT_OUT), detected)
+    source = "the detected corners" if detected else args.inputs[0]
+    return _calibrate_and_report(corner_set, args, Path(args.out or DEFAULT_OUT), detected,
+                                 source)
 
 
-def _calibrate_and_report(corner_set, args, out: Path, detected: bool) -> int:
+def _calibrate_and_report(corner_set, args, out: Path, detected: bool, source: str) -> int:
     for name, reason in corner_set.skipped:
         say(f"skipped {name}: {reason}", file=sys.stderr)
     if corner_set.skipped:
@@ -264,7 +272,7 @@ def _calibrate_and_report(corner_set, args, out: Path, detected: bool) -> int:
             file=sys.stderr,
         )
     strict_check(args, [f"image {n} skipped: {why}" for n, why in corner_set.skipped])
-    result = run_calibration(corner_set, args, out, detected)
+    result = run_calibration(corner_set, args, out, detected, source=source)
     cal = result["calibration"]
     print_summary(cal, corner_set, out, result["report"], detected)
     stab = cal.extras.get("stability")
@@ -289,4 +297,4 @@ def cmd_demo(args: argparse.Namespace) -> int:
         )
     say(f"demo: calibrating the bundled OpenCV sample {path}")
     corner_set = read_corners(path)
-    return _calibrate_and_report(corner_set, args, Path(args.out or DEMO_OUT), False)
+    return _calibrate_and_report(corner_set, args, Path(args.out or DEMO_OUT), False, str(path))

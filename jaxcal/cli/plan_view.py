@@ -138,6 +138,9 @@ def main_plan_view(args: argparse.Namespace) -> int:
     if args.starts < 1 or args.steps < 1:
         raise InputError(f"--starts/--steps: expected positive integers, got {args.starts}, "
                          f"{args.steps}")
+    if args.json and not Path(args.json).parent.is_dir():
+        raise InputError(f"--json {args.json}: the folder {Path(args.json).parent} does not exist "
+                         "(checked before planning)")
     inp = load_plan_inputs(args.calibration, args.corners)
     t = np.asarray(inp["t"])
     centre = np.asarray(inp["board"]).mean(axis=0)

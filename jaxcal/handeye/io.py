@@ -51,6 +51,9 @@ def read_pose_csv(path) -> tuple[np.ndarray, dict[str, list[str]]]:
         raise InputError(f"{path}: expected columns {list(POSE_COLUMNS)}, missing {missing}")
     vals = np.zeros((len(rows), 7))
     for i, row in enumerate(rows):
+        if None in row:  # csv.DictReader puts the fields beyond the header under None
+            raise InputError(f"{path}: row {i + 1}: {len(row[None])} more field(s) than the "
+                             f"{len(header)} columns of the header")
         row = {k.strip(): v for k, v in row.items()}
         try:
             vals[i] = [float(row[c]) for c in POSE_COLUMNS]

@@ -25,6 +25,7 @@ Point ``i`` of ``object_points`` matches point ``i`` of ``image_points``. Files 
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 import os
 from collections.abc import Sequence
@@ -106,7 +107,20 @@ def _positive_pair(path, key: str, value) -> tuple[int, int]:
     return int(value[0]), int(value[1])
 
 
+def _has_bool(value) -> bool:
+    """Whether a JSON array of points (a list of lists) holds ``true``/``false``, which NumPy
+    would read as 1 and 0 (the types of all entries collected in one C-level pass)."""
+    if not isinstance(value, list):
+        return isinstance(value, bool)
+    try:
+        return bool in set(map(type, itertools.chain.from_iterable(value)))
+    except TypeError:  # not a list of lists
+        return any(_has_bool(v) for v in value)
+
+
 def _points(path, label: str, key: str, value, width: int) -> np.ndarray:
+    if _has_bool(value):
+        raise _fail(path, f"{label}: {key!r} holds true/false, not numbers")
     try:
         a = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError):

@@ -100,9 +100,9 @@ def detect_corners(
 
     Returns:
       The detected views (names are the file names), with ``skipped`` listing by name every
-      image that was unreadable, had a different size from the first readable image, or where
-      the board was not found; ``view_extras`` records each view's ``subpix_win`` and
-      ``row0_points_towards_minus_x``.
+      image that was unreadable, had a size other than the majority's of the readable images
+      (with both sizes), or where the board was not found; ``view_extras`` records each
+      view's ``subpix_win`` and ``row0_points_towards_minus_x``.
 
     Raises:
       InputError: OpenCV missing, bad ``pattern_size``/``square_size``, no image, or the
@@ -125,8 +125,7 @@ def detect_corners(
     flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
     criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, SUBPIX_MAX_ITER, SUBPIX_EPS)
     obj = board_points((cols, rows), float(square_size))
-    size: tuple[int, int] | None = None
-    kept_names, kept_q, extras = [], [], []
+    found_in: list[tuple[str, tuple[int, int], np.ndarray | None, dict]] = []
     skipped: list[tuple[str, str]] = []
     for name, f in zip(names, files, strict=True):
         gray = cv2.imread(str(f), cv2.IMREAD_GRAYSCALE)
@@ -134,24 +133,36 @@ def detect_corners(
             skipped.append((name, "unreadable image"))
             continue
         h, w = gray.shape[:2]
-        if size is None:
-            size = (w, h)
-        elif (w, h) != size:
-            skipped.append((name, f"image size {w}x{h} differs from {size[0]}x{size[1]}"))
-            continue
         found, corners = cv2.findChessboardCorners(gray, (cols, rows), flags=flags)
         if not found or corners is None or corners.shape[0] != cols * rows:
-            skipped.append((name, f"{cols}x{rows} chessboard not found"))
+            found_in.append((name, (w, h), None, {}))
             continue
         win = subpix_window(corners.reshape(-1, 2).astype(np.float64), (cols, rows))
         corners = cv2.cornerSubPix(gray, corners, (win, win), (-1, -1), criteria)
         q = corners.reshape(-1, 2).astype(np.float64)
-        kept_names.append(name)
-        kept_q.append(q)
         flipped = bool(q[cols - 1, 0] < q[0, 0])
-        extras.append({"subpix_win": win, "row0_points_towards_minus_x": flipped})
-    if size is None:
+        extra = {"subpix_win": win, "row0_points_towards_minus_x": flipped}
+        found_in.append((name, (w, h), q, extra))
+    if not found_in:
         raise InputError(f"images: none of the {len(files)} images could be read")
+    # the image size is the majority's (a thumbnail sorting first must not make every other
+    # image "the wrong size"); ties go to the first image's size
+    sizes = [s for _, s, _, _ in found_in]
+    size = max(dict.fromkeys(sizes), key=sizes.count)
+    n_size = sizes.count(size)
+    kept_names, kept_q, extras = [], [], []
+    for name, wh, q, extra in found_in:
+        if wh != size:
+            skipped.append((name, f"image size {wh[0]}x{wh[1]} differs from {size[0]}x{size[1]}, "
+                                  f"the size of {n_size} of the {len(sizes)} images"))
+        elif q is None:
+            skipped.append((name, f"{cols}x{rows} chessboard not found"))
+        else:
+            kept_names.append(name)
+            kept_q.append(q)
+            extras.append(extra)
+    order = {n: k for k, n in enumerate(names)}
+    skipped.sort(key=lambda item: order.get(item[0], len(names)))
     if not kept_names:
         raise InputError(
             f"images: the {cols}x{rows} chessboard was found in none of the {len(files)} images"
