@@ -108,6 +108,18 @@ def test_summary_is_printed(tmp_path, capsys, no_cache):
     assert not (tmp_path / "o" / "report.html").exists()
 
 
+def test_pair_outside_the_opencv_family_gets_a_note(tmp_path, capsys, no_cache):
+    out = tmp_path / "out"
+    argv = ["calibrate-rig", *_cams(), "--model", "right=division", "--no-report", "--out",
+            str(out)]
+    assert cli.main(argv) == 0
+    text = capsys.readouterr().out
+    assert "note: stereo_left_right.yaml not written: cal2: model 'division'" in text
+    assert sorted(p.name for p in out.iterdir()) == ["left.yaml", "rig.json", "right.yaml"]
+    rig = read_rig_json(out / "rig.json")
+    assert [c.model.name for c in rig.cameras] == ["opencv5", "division"]
+
+
 def test_bumblebee_images(tmp_path, capsys, no_cache):
     """Detection in the images (two folders), then the same fit: the canonical order makes the
     detected corners those of the bundled files."""
