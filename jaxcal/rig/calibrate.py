@@ -33,7 +33,6 @@ from jaxcal.calib.result import (
     residual_dof,
 )
 from jaxcal.calib.robust import robust_refit, unweighted
-from jaxcal.geometry import so3
 from jaxcal.models import LensModel, model_from_name
 from jaxcal.rig import core, init
 from jaxcal.rig.result import EXTRINSIC_NAMES, RigCalibration, transform
@@ -217,7 +216,7 @@ def _result(problem, names, models, configs, lay, tie, res, R_base, r, use, mono
             rejected, t_start) -> RigCalibration:
     C, F = len(names), len(problem.frame_names)
     theta = np.asarray(res.theta)
-    R_cam, t_cam = (np.asarray(x) for x in core.jitted_camera_poses(models)(res.theta, R_base))
+    R_cam, t_cam = init.camera_poses(theta, np.asarray(R_base), lay)
     T_cr = transform(R_cam, t_cam)
     T_rb = transform(np.asarray(res.R)[:F], np.asarray(res.t)[:F])
     used = use[:F]
@@ -228,8 +227,7 @@ def _result(problem, names, models, configs, lay, tie, res, R_base, r, use, mono
     sigma2 = float(sq.sum()) / max(dof, 1)
     cov = covariance_from_reduced(np.asarray(res.reduced), tie, sigma2)
     status = status_name(res.status)
-    rvecs = so3.log(jnp.asarray(np.einsum("cij,fjk->cfik", R_cam, T_rb[:, :3, :3])))
-    rvecs = np.asarray(rvecs)
+    rvecs = init.matrix_to_rotvec(np.einsum("cij,fjk->cfik", R_cam, T_rb[:, :3, :3]))
     cals = []
     for c in range(C):
         idx = problem.frame_index[c]

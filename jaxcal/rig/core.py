@@ -131,6 +131,65 @@ def make_rig_jacobian(models: tuple[LensModel, ...], R_base: Array):
     return jac
 
 
+def _uniform_poses(theta: Array, R_base: Array, lay: Layout) -> tuple[Array, Array, Array]:
+    """Every camera's ``(R_cam_ref, t_cam_ref)`` (C, 3, 3), (C, 3) and extrinsic rotation
+    vectors (C, 3) (camera 0's: zero, with ``R_base[0] = I``)."""
+    C = len(lay.intr)
+    n_intr = lay.intr[-1] + lay.size[-1]
+    ext = jnp.concatenate([jnp.zeros((1, 6), theta.dtype), theta[n_intr:].reshape(C - 1, 6)])
+    R = jax.vmap(so3.exp)(ext[:, :3]) @ R_base
+    return R, ext[:, 3:], ext[:, :3]
+
+
+def make_uniform_rig_jacobian(model: LensModel, n_cameras: int, R_base: Array):
+    """:func:`make_rig_jacobian` for cameras that all have the same lens model: one camera's
+    Jacobian mapped over the cameras (a compiled program of one camera's size)."""
+    lay = layout((model,) * n_cameras)
+    C, Pc = n_cameras, lay.size[0]
+    mono = jax.vmap(make_view_jacobian(model))
+    onehot_ext = jnp.eye(C)[:, 1:]  # (C, C − 1): camera c ≥ 1 owns extrinsic block c − 1
+
+    def jac(theta, R, t, d: FrameData):
+        Rc, tc, w = _uniform_poses(theta, R_base, lay)
+        th = theta[: C * Pc].reshape(C, Pc)
+        r, Jt_c, Jx_c = mono(th, Rc @ R, Rc @ t + tc, ViewData(*d))
+        Ja, Jd = Jx_c[..., :3], Jx_c[..., 3:]
+        Rt = jnp.einsum("cij,j->ci", Rc, t)
+        Jl = jax.vmap(_left_jacobian)(w)
+        Jw = (Ja - jnp.einsum("cmi,cij->cmj", Jd, jax.vmap(so3.hat)(Rt))) @ Jl
+        M = r.shape[1]
+        J_int = (Jt_c[:, :, None, :] * jnp.eye(C)[:, None, :, None]).reshape(C, M, C * Pc)
+        Je = jnp.concatenate([Jw, Jd], axis=-1)
+        J_ext = (Je[:, :, None, :] * onehot_ext[:, None, :, None]).reshape(C, M, 6 * (C - 1))
+        Jt = jnp.concatenate([J_int, J_ext], axis=-1).reshape(C * M, lay.n)
+        Jx = jnp.concatenate([Ja @ Rc, Jd @ Rc], axis=-1).reshape(C * M, 6)
+        return r.reshape(-1), Jt, Jx
+
+    return jac
+
+
+def make_uniform_rig_residual(model: LensModel, n_cameras: int, R_base: Array):
+    """:func:`make_rig_residual` for cameras that all have the same lens model (mapped)."""
+    lay = layout((model,) * n_cameras)
+    C, Pc = n_cameras, lay.size[0]
+    mono = jax.vmap(make_residual(model))
+
+    def res(theta, R, t, d: FrameData):
+        Rc, tc, _ = _uniform_poses(theta, R_base, lay)
+        return mono(theta[: C * Pc].reshape(C, Pc), Rc @ R, Rc @ t + tc, ViewData(*d)).reshape(-1)
+
+    return res
+
+
+def rig_functions(models: tuple[LensModel, ...], R_base: Array):
+    """The residual and Jacobian functions of a rig's frame: mapped over the cameras when they
+    share one lens model (and there are several), unrolled per camera otherwise."""
+    if len(models) > 1 and all(m == models[0] for m in models):
+        return (make_uniform_rig_residual(models[0], len(models), R_base),
+                make_uniform_rig_jacobian(models[0], len(models), R_base))
+    return make_rig_residual(models, R_base), make_rig_jacobian(models, R_base)
+
+
 def refine_rig(
     models: tuple[LensModel, ...],
     theta0: Array,
@@ -146,9 +205,10 @@ def refine_rig(
     (``T_ref_board``); ``data`` holds (F, C, N, …) arrays. Frames without any point (padding)
     are left out of the solve."""
     frame_mask = jnp.any(data.weights > 0, axis=(1, 2))
+    res_fn, jac_fn = rig_functions(models, R_base)
     return lm.solve(
-        make_rig_residual(models, R_base), theta0, R0, t0, data, tie, frame_mask, options,
-        view_jacobian=make_rig_jacobian(models, R_base), resume=resume,
+        res_fn, theta0, R0, t0, data, tie, frame_mask, options, view_jacobian=jac_fn,
+        resume=resume,
     )
 
 
@@ -157,15 +217,3 @@ def jitted_refine_rig(models: tuple[LensModel, ...]):
     """:func:`refine_rig` jitted for a tuple of lens models (compiled once per models and
     padded size in a process)."""
     return jax.jit(functools.partial(refine_rig, models))
-
-
-@functools.cache
-def jitted_camera_poses(models: tuple[LensModel, ...]):
-    """θ, start rotations → (C, 3, 3) ``R_cam_ref`` and (C, 3) ``t_cam_ref`` (jitted)."""
-    lay = layout(models)
-
-    def poses(theta, R_base):
-        Rt = [camera_pose(theta, R_base, lay, c) for c in range(len(models))]
-        return jnp.stack([r for r, _ in Rt]), jnp.stack([t for _, t in Rt])
-
-    return jax.jit(poses)

@@ -56,6 +56,18 @@ def matrix_to_rotvec(R: np.ndarray) -> np.ndarray:
     return out
 
 
+def camera_poses(theta: np.ndarray, R_base: np.ndarray, lay) -> tuple[np.ndarray, np.ndarray]:
+    """(C, 3, 3) ``R_cam_ref`` and (C, 3) ``t_cam_ref`` from a rig's θ and start rotations
+    (the host twin of :func:`jaxcal.rig.core.camera_pose`, ``lay`` its :class:`Layout`)."""
+    C = len(lay.intr)
+    R, t = np.tile(np.eye(3), (C, 1, 1)), np.zeros((C, 3))
+    for c in range(1, C):
+        e = lay.ext[c]
+        R[c] = rotvec_to_matrix(theta[e : e + 3]) @ R_base[c]
+        t[c] = theta[e + 3 : e + 6]
+    return R, t
+
+
 def _project_to_rotation(M: np.ndarray) -> np.ndarray:
     U, _, Vt = np.linalg.svd(M)
     D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
