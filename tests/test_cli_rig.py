@@ -123,16 +123,18 @@ def test_pair_outside_the_opencv_family_gets_a_note(tmp_path, capsys, no_cache):
 def test_bumblebee_images(tmp_path, capsys, no_cache):
     """Detection in the images (two folders), then the same fit: the canonical order makes the
     detected corners those of the bundled files."""
-    pytest.importorskip("cv2")
+    cv2 = pytest.importorskip("cv2")
     for side in ("left", "right"):
         (tmp_path / side).mkdir()
         for f in sorted((SET / "images").glob(f"{side}*.jpg")):
             shutil.copy(f, tmp_path / side / f.name)
+    cv2.imwrite(str(tmp_path / "left" / "left12.png"), np.full((480, 640), 128, np.uint8))
     out = tmp_path / "out"
     argv = ["calibrate-rig", "--camera", f"left={tmp_path / 'left'}",
             "--camera", f"right={SET / 'images' / 'right*.jpg'}", "--board", "6x4",
             "--square", "0.03", "--no-report", "--out", str(out)]
     assert cli.main(argv) == 0
+    assert "camera left: skipped left12.png: 6x4 chessboard not found" in capsys.readouterr().err
     for side, path in (("left", LEFT), ("right", RIGHT)):
         got, want = read_corners(out / f"corners_{side}.json"), read_corners(path)
         assert got.names == want.names
@@ -142,6 +144,18 @@ def test_bumblebee_images(tmp_path, capsys, no_cache):
             e["reordered_180"] for e in want.view_extras]
     _, T = read_rig_json(out / "rig.json").stereo(0, 1)
     assert np.linalg.norm(T) * 1e3 == pytest.approx(REF["baseline_m"] * 1e3, abs=BASELINE_MM_TOL)
+    strict = [*argv[:-1], str(tmp_path / "strict"), "--strict"]
+    line = _fails(capsys, strict, status=1)
+    assert "camera left: image left12.png skipped" in line
+    assert not (tmp_path / "strict").exists()
+
+
+def test_board_with_corners_files_warns(tmp_path, capsys, no_cache):
+    out = tmp_path / "out"
+    line = _fails(capsys, ["calibrate-rig", *_cams(), "--board", "6x4", "--strict", "--out",
+                           str(out)], status=1)
+    assert "--board: ignored, every camera is a corners file" in line
+    assert not out.exists()
 
 
 def _edited(tmp_path, path, name, edit):

@@ -24,13 +24,14 @@ from __future__ import annotations
 import argparse
 import re
 import sys
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
 from jaxcal._config import enable_compilation_cache
-from jaxcal._errors import InputError
+from jaxcal._errors import InputError, JaxcalWarning
 from jaxcal.cli._common import EXIT_FAILED, EXIT_OK, RunFailed, say
 from jaxcal.cli._options import (
     add_loss,
@@ -42,6 +43,7 @@ from jaxcal.cli._options import (
     positive,
     stable_kwargs,
     stable_requested,
+    strict_check,
 )
 
 DEFAULT_OUT = "jaxcal_rig_out"
@@ -64,8 +66,8 @@ def add_calibrate_rig_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--board", metavar="COLSxROWS",
                    help="inner corners of the chessboard, e.g. 6x4 (needed with images)")
-    p.add_argument("--square", type=float, default=1.0, metavar="SIZE",
-                   help="square size in your unit (default 1: lengths in squares)")
+    p.add_argument("--square", type=float, default=None, metavar="SIZE",
+                   help="square size in your unit, with images (default 1: lengths in squares)")
     p.add_argument("--unit", choices=(*UNITS_MM, "other"), default="m",
                    help="the unit of the square size, for the printed baselines in mm "
                    "(default m)")
@@ -129,7 +131,7 @@ def per_camera(option: str, items: Sequence[str] | None, names: Sequence[str]) -
     return out
 
 
-def load_camera(name: str, source: str, board: str | None, square: float):
+def load_camera(name: str, source: str, board: str | None, square: float | None):
     """The corner set of one camera and whether its corners were detected here.
 
     Raises:
@@ -147,7 +149,7 @@ def load_camera(name: str, source: str, board: str | None, square: float):
                 raise InputError(f"no board detected in any image (corners file {source}: no "
                                  f"images{f', {n} not detected' if n else ''})")
             return corner_set_from_dict(data, source), False
-        return load_corner_set([source], board, square), True
+        return load_corner_set([source], board, 1.0 if square is None else square), True
     except InputError as exc:
         text = str(exc)
         if "found in none of" in text:  # jaxcal.io.detect_corners: no image with the board
@@ -183,6 +185,12 @@ def prepare(args: argparse.Namespace):
     fix_of = [parse_fix(fixes.get(n, fixes.get("*")), args.fit_skew) for n in names]
     loaded = [load_camera(n, s, args.board, args.square) for n, s in cameras]
     sets = [cs for cs, _ in loaded]
+    given = [o for o, v in (("--board", args.board), ("--square", args.square)) if v is not None]
+    if given and not any(d for _, d in loaded):
+        warnings.warn(f"{', '.join(given)}: ignored, every camera is a corners file (the files "
+                      "define the board and its square size)", JaxcalWarning, stacklevel=2)
+    strict_check(args, [f"camera {n}: image {f} skipped: {why}"
+                        for n, cs in zip(names, sets, strict=True) for f, why in cs.skipped])
     check_cameras(sets, names)
     if not args.keep_order:
         sets = [canonical(cs) for cs in sets]
