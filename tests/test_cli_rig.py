@@ -72,7 +72,7 @@ def test_bumblebee_corners(corners_run, capsys):
     assert np.linalg.norm(np.asarray(REF["T_right_left"]) - T) * 1e3 < BASELINE_MM_TOL
     for name in ("left.yaml", "right.yaml", "stereo_left_right.yaml", "report.html",
                  "report/rig_geometry.png", "report/left/index.html",
-                 "report/right/residuals.png"):
+                 "report/right/residuals.png", "report/right/uncertainty.png"):
         assert (out / name).is_file(), name
     assert not list(out.glob("corners_*.json"))  # corners given, none detected
     assert "rig_geometry.png" in (out / "report.html").read_text()

@@ -4,7 +4,7 @@
 frustum (apex at its centre, opening along its optical axis z) and every frame's board as its
 outline, in the reference camera's frame (``docs/conventions.md``: x right, y down, z forward),
 seen from above (x–z) and from the side (z–y). :func:`write_rig_report` writes one
-:func:`jaxcal.report.write_report` per camera (residual, coverage and distortion panels) into
+:func:`jaxcal.report.write_report` per camera (the panels it is given) into
 ``report/<camera>/`` and a ``report.html`` beside the folder with the rig's key numbers, the
 geometry figure and links to the per-camera reports. matplotlib is imported only when drawing;
 without it nothing is written and ``skipped`` says why.
@@ -287,8 +287,8 @@ def _html(rig, pairs, unit, panel, numbers, names, notes, failed) -> str:
         parts.append(f"<p>{html.escape(panel.caption)}</p>")
         parts.append(_table(list(numbers.items())))
     parts.append("<h2>Per-camera reports</h2><ul>")
-    parts.extend(f"<li><a href='report/{html.escape(n)}/index.html'>{html.escape(n)}</a> "
-                 "(residuals, coverage, distortion)</li>" for n in names)
+    parts.extend(f"<li><a href='report/{html.escape(n)}/index.html'>{html.escape(n)}</a></li>"
+                 for n in names)
     parts.append("</ul>")
     if failed:
         parts.append("<h2>Panels that failed</h2>" + _table(failed))
