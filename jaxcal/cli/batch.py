@@ -31,7 +31,14 @@ from typing import Any
 import numpy as np
 
 from jaxcal.cli._common import EXIT_FAILED, EXIT_OK, InputError, say
-from jaxcal.cli._options import add_max_iter, add_model_fix, add_out, comma_list, parse_fix
+from jaxcal.cli._options import (
+    add_max_iter,
+    add_model_fix,
+    add_out,
+    comma_list,
+    parse_fix,
+    strict_check,
+)
 from jaxcal.io.batch_folder import SUMMARY, output_names
 
 DEFAULT_OUT = "jaxcal_batch_out"
@@ -324,6 +331,20 @@ def _chunks(todo: list[int], step: int) -> list[list[int]]:
     return [list(c) for c in np.array_split(np.asarray(todo, dtype=int), n)] if n else []
 
 
+def _check_and_annotate(args: argparse.Namespace, items: list[tuple[str, Any]]) -> None:
+    """Before a chunk is written: ``--strict`` fails on a dropped view
+    (:func:`jaxcal.cli._options.strict_check`), and every calibration gets the
+    ``projection_uncertainty_px`` that ``jaxcal calibrate`` writes (the same function)."""
+    from jaxcal.diff.uncertainty import calibration_uncertainty
+
+    cals = [(name, item.calibration) for name, item in items
+            if item is not None and item.calibration is not None]
+    strict_check(args, [f"{name}: view {d['view']} dropped: {d['reason']}" for name, cal in cals
+                        for d in cal.extras.get("dropped_views", ())])
+    for _, cal in cals:
+        cal.extras["projection_uncertainty_px"] = calibration_uncertainty(cal)
+
+
 def _compute(files, names, todo, model, fix, args, mesh, workers, folder):
     """Calibrate the inputs ``todo`` chunk after chunk, each chunk's items written (``folder``)
     before the next starts; returns their summary lines and the merged run statistics."""
@@ -353,6 +374,7 @@ def _compute(files, names, todo, model, fix, args, mesh, workers, folder):
             certified = None
             if args.stable:
                 by_file, certified = _stabilise(by_file, problems, kept, model, fix, args)
+            _check_and_annotate(args, [(names[i], by_file.get(i)) for i in chunk])
             for i in chunk:
                 item = by_file.get(i)
                 cert = None if certified is None else certified.get(i, False)
