@@ -17,6 +17,8 @@ import re
 import numpy as np
 import pytest
 from conftest import BUNDLED_DATA, SHARED_DATA
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from jaxcal import InputError, cli
 from jaxcal.calib.problem import screen_views
@@ -552,3 +554,277 @@ def test_diagnose(argv, status, patterns, out, capsys, tmp_path, monkeypatch):
         _untouched(out)
         return
     _fails(capsys, argv, out, status, *patterns)
+
+
+# ----------------------------------------------------------------------------- plan-view
+
+
+@pytest.fixture(scope="module")
+def fitted(tmp_path_factory):
+    """calibration.json of the bundled chessboard (one fit, opencv5) beside its corners."""
+    from jaxcal.calib import calibrate
+    from jaxcal.io import write_calibration_json
+
+    d = tmp_path_factory.mktemp("fitted")
+    cs = read_corners(LEFT)
+    cal = calibrate(list(cs.object_points), list(cs.image_points), cs.image_size, "opencv5",
+                    view_names=cs.names)
+    write_calibration_json(d / "calibration.json", cal)
+    (d / "corners.json").write_text(LEFT.read_text())
+    return d
+
+
+def _cal_variant(fitted, tmp_path, change, corners=True):
+    d = json.loads((fitted / "calibration.json").read_text())
+    p = tmp_path / "variant" / "calibration.json"
+    p.parent.mkdir()
+    p.write_text(change(d) if callable(change) else change)
+    if corners:
+        (p.parent / "corners.json").write_text(LEFT.read_text())
+    return p
+
+
+def _without(d, *keys):
+    return json.dumps({k: v for k, v in d.items() if k not in keys})
+
+
+PLAN_VIEW = [
+    ("corrupt calibration", lambda f, t: [_cal_variant(f, t, "{")], ["calibration.json", "JSON"]),
+    ("no such calibration", lambda f, t: [t / "none.json"], ["none.json"]),
+    ("no corners beside it", lambda f, t: [_cal_variant(f, t, json.dumps, corners=False)],
+     ["--corners", "corners file"]),
+    ("corners of other views",
+     lambda f, t: [f / "calibration.json", "--corners",
+                   _write(t / "c.json", json.dumps(_doc(lambda d: _set(
+                       d, ["images"], [{**im, "file": "x" + im["file"]} for im in d["images"]]))))],
+     ["c.json", "not in the corners file"]),
+    ("no per-view poses", lambda f, t: [_cal_variant(f, t, lambda d: _without(d, "rvecs",
+                                                                            "tvecs"))],
+     ["calibration.json", "poses|rvecs"]),
+    ("unknown model", lambda f, t: [_cal_variant(f, t, lambda d: json.dumps({**d,
+                                                                             "model": "zoom"}))],
+     ["calibration.json", "model"]),
+    ("wrong coefficient count",
+     lambda f, t: [_cal_variant(f, t, lambda d: json.dumps({**d, "dist_coeffs": [0.1]}))],
+     ["calibration.json"]),
+    ("--json into a missing folder",
+     lambda f, t: [f / "calibration.json", "--json", t / "no" / "plan.json"],
+     ["--json", "does not exist", "before planning"]),
+    ("--starts 0", lambda f, t: [f / "calibration.json", "--starts", "0"], ["--starts"]),
+    ("--region of 3", lambda f, t: [f / "calibration.json", "--region", "0,1,0"], ["--region"]),
+    ("--distance of text", lambda f, t: [f / "calibration.json", "--distance", "near,far"],
+     ["--distance"]),
+    ("--steps text", lambda f, t: [f / "calibration.json", "--steps", "x"], ["--steps"]),
+]
+
+
+def _write(p, text):
+    p.write_text(text)
+    return p
+
+
+@pytest.mark.parametrize("argv, patterns", [c[1:] for c in PLAN_VIEW],
+                         ids=[c[0] for c in PLAN_VIEW])
+def test_plan_view(argv, patterns, fitted, out, capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(out)
+    _fails(capsys, ["plan-view", *argv(fitted, tmp_path)], out, 2, *patterns)
+
+
+# ----------------------------------------------------------------------------- hand-eye
+
+
+@pytest.fixture(scope="module")
+def scene():
+    from jaxcal.handeye.synthetic import make_scene
+
+    return make_scene(seed=4, n_poses=12)
+
+
+def _pose_rows(T, keys=None):
+    from scipy.spatial.transform import Rotation
+
+    q = Rotation.from_matrix(T[:, :3, :3]).as_quat()  # x y z w
+    rows = ["pose_row,x_m,y_m,z_m,qx,qy,qz,qw"]
+    for i, (t, qi) in enumerate(zip(T[:, :3, 3], q, strict=True)):
+        key = i + 1 if keys is None else keys[i]
+        rows.append(",".join([str(key), *(repr(float(v)) for v in (*t, *qi))]))
+    return rows
+
+
+def _csvs(tmp_path, scene, robot=lambda r: r, camera=lambda r: r, Tb=None, Tc=None):
+    Tb = scene.T_base_gripper if Tb is None else Tb
+    Tc = scene.T_cam_target if Tc is None else Tc
+    rb, rc = tmp_path / "robot.csv", tmp_path / "camera.csv"
+    rb.write_text("\n".join(robot(_pose_rows(Tb))) + "\n")
+    rc.write_text("\n".join(camera(_pose_rows(Tc))) + "\n")
+    return ["--robot", rb, "--camera", rc]
+
+
+def _edit(k, f):
+    def go(rows):
+        rows = list(rows)
+        rows[k] = f(rows[k])
+        return rows
+    return go
+
+
+HANDEYE = [
+    ("a row with an extra field", dict(robot=_edit(3, lambda r: r + ",0.5")), 2,
+     ["robot.csv", "row 3", "more field"]),
+    ("a row with a field missing", dict(camera=_edit(2, lambda r: r.rsplit(",", 1)[0])), 2,
+     ["camera.csv", "row 2"]),
+    ("a missing column", dict(robot=lambda rows: [",".join(r.split(",")[:-1]) for r in rows]), 2,
+     ["robot.csv", "missing \\['qw'\\]"]),
+    ("duplicate robot keys", dict(robot=_edit(3, lambda r: "1" + r[r.index(","):])), 2,
+     ["robot.csv", "duplicate keys \\['1'\\]"]),
+    ("duplicate camera keys", dict(camera=_edit(5, lambda r: "2" + r[r.index(","):])), 2,
+     ["camera.csv", "duplicate keys \\['2'\\]"]),
+    ("a camera key without robot pose", dict(camera=_edit(5, lambda r: "99" + r[r.index(","):])),
+     2, ["camera.csv", "99", "no robot pose"]),
+    ("a text value", dict(robot=_edit(2, lambda r: r.replace(r.split(",")[1], "one", 1))), 2,
+     ["robot.csv", "row 2", "numbers"]),
+    ("a NaN value", dict(robot=_edit(4, lambda r: r.replace(r.split(",")[2], "nan", 1))), 2,
+     ["robot.csv", "finite", "\\[4\\]"]),
+    ("a quaternion not of norm 1", dict(camera=_edit(1, lambda r: r.rsplit(",", 1)[0] + ",2.0")), 2,
+     ["camera.csv", "unit quaternions"]),
+    ("a header only", dict(robot=lambda rows: rows[:1]), 2, ["robot.csv", "at least one pose"]),
+    ("an empty file", dict(camera=lambda rows: []), 2, ["camera.csv"]),
+    ("different row counts without keys",
+     dict(robot=lambda rows: [r.split(",", 1)[1] for r in rows][:-1],
+          camera=lambda rows: [r.split(",", 1)[1] for r in rows]), 2,
+     ["expected the same number of poses"]),
+]
+
+
+@pytest.mark.parametrize("files, status, patterns", [c[1:] for c in HANDEYE],
+                         ids=[c[0] for c in HANDEYE])
+def test_handeye_files(files, status, patterns, scene, out, capsys, tmp_path):
+    _fails(capsys, ["handeye", *_csvs(tmp_path, scene, **files), "--out", out], out, status,
+           *patterns)
+
+
+HANDEYE_OPTIONS = [
+    ("--corners without --intrinsics", ["--corners", LEFT], ["--intrinsics"]),
+    ("--intrinsics with --camera", ["--intrinsics", YAML], ["--intrinsics"]),
+    ("--rotation-loss without --refine", ["--rotation-loss", "l1"], ["--refine"]),
+    ("unknown --method", ["--method", "magic"], ["--method"]),
+    ("unknown --setup", ["--setup", "eye-on-wall"], ["--setup"]),
+]
+
+
+@pytest.mark.parametrize("argv, patterns", [c[1:] for c in HANDEYE_OPTIONS],
+                         ids=[c[0] for c in HANDEYE_OPTIONS])
+def test_handeye_options(argv, patterns, scene, out, capsys, tmp_path):
+    files = _csvs(tmp_path, scene)
+    if argv[0] == "--corners":
+        files = files[:2]
+    _fails(capsys, ["handeye", *files, *argv, "--out", out], out, 2, *patterns)
+
+
+@pytest.mark.parametrize("what", ["shuffled rows", "robot in millimetres"])
+def test_handeye_data_that_lie_fail_with_strict(what, scene, out, capsys, tmp_path):
+    Tb, Tc = scene.T_base_gripper.copy(), scene.T_cam_target.copy()
+    if what == "shuffled rows":
+        Tc = Tc[np.random.default_rng(0).permutation(len(Tc))]
+        pattern = "not paired correctly"
+    else:
+        Tb[:, :3, 3] *= 1000.0
+        pattern = "different length units"
+    files = _csvs(tmp_path, scene, Tb=Tb, Tc=Tc)
+    _fails(capsys, ["handeye", *files, "--out", out, "--strict"], out, 1, pattern, "--strict")
+
+
+# ----------------------------------------------------------------------------- batch (one fit)
+
+
+def test_batch_drops_a_shuffled_view_and_strict_fails_on_it(tmp_path, out, capsys):
+    inputs = tmp_path / "in"
+    inputs.mkdir()
+    shuffled = _doc(lambda d: _permuted(d, 2, np.random.default_rng(0).permutation(54)))
+    (inputs / "cam.json").write_text(json.dumps(shuffled))
+    _fails(capsys, ["batch", inputs, "--out", out, "--no-progress", "--strict"], out, 1,
+           "cam: view left03.jpg dropped: its points do not fit a homography", "--strict")
+    fresh = tmp_path / "fresh"
+    code, _ = _run(capsys, ["batch", inputs, "--out", fresh, "--no-progress"])
+    assert code == 0
+    cal = json.loads((fresh / "cam" / "calibration.json").read_text())
+    assert [d["view"] for d in cal["dropped_views"]] == ["left03.jpg"]
+    unc = cal["projection_uncertainty_px"]  # as jaxcal calibrate writes it
+    assert unc["frame"] == "camera" and len(unc["corners"]) == 4 and unc["centre"] > 0
+
+
+# ----------------------------------------------------------------------------- detection
+
+
+def test_a_thumbnail_sorting_first_does_not_make_the_good_images_the_wrong_size(tmp_path, out,
+                                                                              capsys):
+    cv2 = pytest.importorskip("cv2")
+    from jaxcal.io import detect_corners
+
+    for name in ("left01.jpg", "left02.jpg", "left03.jpg"):
+        (tmp_path / name).write_bytes((IMAGES / name).read_bytes())
+    small = cv2.resize(cv2.imread(str(IMAGES / "left04.jpg")), (320, 240))
+    cv2.imwrite(str(tmp_path / "a_thumb.jpg"), small)
+    cs = detect_corners(tmp_path, (9, 6))
+    assert cs.image_size == (640, 480) and cs.names == ("left01.jpg", "left02.jpg", "left03.jpg")
+    assert cs.skipped == (("a_thumb.jpg", "image size 320x240 differs from 640x480, the size of "
+                                          "3 of the 4 images"),)
+    _fails(capsys, ["calibrate", tmp_path, "--board", "9x6", "--out", out, "--strict"], out, 1,
+           "image a_thumb.jpg skipped: image size 320x240 differs from 640x480", "--strict")
+
+
+# ----------------------------------------------------------------------------- generated files
+
+SMALL = {"image_size": [640, 480], "pattern_size": [3, 2], "images": [
+    {"file": f"v{k}.png",
+     "object_points": [[i, j, 0] for j in range(2) for i in range(3)],
+     "image_points": [[100 + 40 * i + 7 * k, 100 + 40 * j + 3 * k * i] for j in range(2)
+                      for i in range(3)]} for k in range(4)]}
+
+JSON_LEAF = st.one_of(st.none(), st.booleans(), st.integers(-10**15, 10**15),
+                      st.floats(allow_nan=True, allow_infinity=True), st.text(max_size=5))
+JSON_VALUE = st.recursive(JSON_LEAF, lambda inner: st.one_of(
+    st.lists(inner, max_size=4), st.dictionaries(st.text(max_size=5), inner, max_size=3)),
+    max_leaves=12)
+
+
+def _paths(d, prefix=()):
+    """Every path into a JSON document (dict keys, list indices)."""
+    yield prefix
+    items = d.items() if isinstance(d, dict) else enumerate(d) if isinstance(d, list) else ()
+    for k, v in items:
+        yield from _paths(v, (*prefix, k))
+
+
+PATHS = [p for p in _paths(SMALL) if p]
+
+
+@settings(max_examples=300, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.too_slow])
+@given(st.lists(st.tuples(st.sampled_from(PATHS), st.one_of(JSON_VALUE, st.just("DELETE"))),
+                min_size=1, max_size=3))
+def test_the_corner_reader_never_breaks(edits):
+    """Any mutation of a valid corners document is read and screened, or refused with an
+    InputError naming the file: no other exception."""
+    from jaxcal.io.corners import corner_set_from_dict
+
+    d = json.loads(json.dumps(SMALL))
+    for path, value in edits:
+        try:
+            parent = d
+            for k in path[:-1]:
+                parent = parent[k]
+            if value == "DELETE":
+                del parent[path[-1]]
+            else:
+                parent[path[-1]] = value
+        except (KeyError, IndexError, TypeError):
+            continue  # an earlier edit removed the place
+    try:
+        cs = corner_set_from_dict(d, "gen.json")
+    except InputError as exc:
+        assert "gen.json" in str(exc)
+        return
+    sv = screen_views(cs)
+    if sv.status is None:
+        assert all(np.isfinite(q).all() for q in sv.image_points)
