@@ -168,6 +168,51 @@ def add_stable_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
+R_MAX_ABSURD = 1e3  # r = tan(89.94°): beyond it a pinhole-plane radius is no real lens's
+IMAGE_FACTOR_ABSURD = 100.0  # --r-max beyond this multiple of the image corners' radius
+
+
+def check_r_max(r_max: float | None, name: str, n, m, K, size) -> float | None:
+    """``--r-max`` when it is a sensible end of the interval, else an :class:`InputError`.
+
+    It must be finite and positive, at most π for an angle (fisheye: θ in radians), at most
+    :data:`R_MAX_ABSURD` for a radius, and, when the camera matrix and image size are known, at
+    most :data:`IMAGE_FACTOR_ABSURD` times the image corners' distorted radius (``K⁻¹`` of the
+    farthest corner; about θ for fisheye): a bound far beyond the image certifies nothing about
+    it.
+    """
+    import numpy as np
+
+    from jaxcal.stability.families import radial_family
+
+    r_max = positive("--r-max", r_max)
+    if r_max is None:
+        return None
+    try:
+        angle = radial_family(name, n, m).argument == "theta"
+    except InputError:  # not a radial family: the stable fit names the model itself
+        angle = False
+    limit, what = ((math.pi, "an angle θ of at most π (180°), in radians") if angle else (
+        R_MAX_ABSURD, f"a normalised radius r of at most {R_MAX_ABSURD:g} (tan 89.94°)"))
+    if r_max > limit:
+        raise InputError(f"--r-max: expected {what}, got {r_max:g}")
+    if K is not None and size is not None:
+        w, h = size
+        corners = np.array([[-0.5, -0.5, 1], [w - 0.5, -0.5, 1], [-0.5, h - 0.5, 1],
+                            [w - 0.5, h - 0.5, 1]])
+        try:
+            xy = np.linalg.solve(np.asarray(K, float), corners.T).T
+        except np.linalg.LinAlgError:
+            return r_max
+        r_img = float(np.max(np.hypot(xy[:, 0] / xy[:, 2], xy[:, 1] / xy[:, 2])))
+        if math.isfinite(r_img) and r_img > 0 and r_max > IMAGE_FACTOR_ABSURD * r_img:
+            raise InputError(
+                f"--r-max: {r_max:g} is more than {IMAGE_FACTOR_ABSURD:g} times the image "
+                f"corners' radius ({r_img:.4g} for the {w}x{h} image and its camera matrix): "
+                "give a bound on the image")
+    return r_max
+
+
 def stable_requested(args: argparse.Namespace) -> bool:
     """Whether the command line asks for a stable fit (``--stable`` or any of its options)."""
     return bool(
@@ -185,7 +230,9 @@ def stable_kwargs(args: argparse.Namespace) -> dict[str, Any]:
     Raises:
       InputError: both ``--r-max`` and ``--fov``, a non-positive value, an unknown constraint.
     """
-    r_max = positive("--r-max", getattr(args, "r_max", None))
+    r_max = getattr(args, "r_max", None)
+    if r_max is not None:
+        r_max = check_r_max(r_max, getattr(args, "model", "opencv5"), None, None, None, None)
     fov = positive("--fov", getattr(args, "fov", None))
     if r_max is not None and fov is not None:
         raise InputError("--r-max and --fov: give one of them, not both")

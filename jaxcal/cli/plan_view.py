@@ -69,7 +69,7 @@ def load_plan_inputs(calibration_path: str, corners_path: str | None):
 
     Raises:
       InputError: missing files or fields, views of the calibration not in the corners file,
-        point counts that do not match.
+        point counts or image sizes that do not match.
     """
     import jax.numpy as jnp
 
@@ -86,6 +86,10 @@ def load_plan_inputs(calibration_path: str, corners_path: str | None):
         raise InputError(f"--corners: the calibration file lacks the observations; give the "
                          f"corners file it was fitted to (looked for {cpath})")
     cs = read_corners(cpath)
+    if tuple(cs.image_size) != tuple(cal.image_size):
+        raise InputError(f"--corners {cpath}: a {cs.image_size[0]}x{cs.image_size[1]} image, but "
+                         f"the calibration {calibration_path} is of a {cal.image_size[0]}x"
+                         f"{cal.image_size[1]} image (not the corners it was fitted to?)")
     if not cal.view_names:
         raise InputError(f"calibration file {calibration_path}: missing the per-view poses "
                          "('rvecs', 'tvecs')")
