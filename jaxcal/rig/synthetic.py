@@ -81,23 +81,20 @@ def _candidates(rng, cameras, image_sizes, T_cam_ref, obj, distance, max_tilt_de
     k = rng.integers(C, size=batch)
     centre = obj.mean(axis=0)
     T = np.zeros((batch, 4, 4))
-    for c in range(C):
+    uv01 = rng.uniform(0.3, 0.7, (batch, 2))
+    axis = rng.normal(size=(batch, 3))
+    tilt = np.radians(rng.uniform(0, max_tilt_deg, batch))
+    axis *= (tilt / np.linalg.norm(axis, axis=1))[:, None]
+    spin = np.zeros((batch, 3))
+    spin[:, 2] = rng.uniform(-0.3, 0.3, batch)
+    R = rotvec_to_matrix(axis) @ rotvec_to_matrix(spin)
+    d = rng.uniform(*distance, batch)
+    for c in range(C):  # every camera unprojects the whole batch: one compiled shape
         idx = np.flatnonzero(k == c)
-        if not len(idx):
-            continue
-        w, h = image_sizes[c]
-        uv = np.stack([rng.uniform(0.3, 0.7, len(idx)) * w, rng.uniform(0.3, 0.7, len(idx)) * h],
-                      axis=1)
-        ray = np.asarray(_unproject(cameras[c], jnp.asarray(uv))[0])
-        axis = rng.normal(size=(len(idx), 3))
-        axis *= (np.radians(rng.uniform(0, max_tilt_deg, len(idx)))
-                 / np.linalg.norm(axis, axis=1))[:, None]
-        spin = np.zeros((len(idx), 3))
-        spin[:, 2] = rng.uniform(-0.3, 0.3, len(idx))
-        R = rotvec_to_matrix(axis) @ rotvec_to_matrix(spin)
-        d = rng.uniform(*distance, len(idx))
-        t = ray / np.linalg.norm(ray, axis=1, keepdims=True) * d[:, None] - R @ centre
-        T[idx] = invert(T_cam_ref[c]) @ transform(R, t)
+        ray = np.asarray(_unproject(cameras[c], jnp.asarray(uv01 * np.asarray(image_sizes[c])))[0])
+        ray = ray[idx] / np.linalg.norm(ray[idx], axis=1, keepdims=True)
+        t = ray * d[idx, None] - R[idx] @ centre
+        T[idx] = invert(T_cam_ref[c]) @ transform(R[idx], t)
     return T, k
 
 
