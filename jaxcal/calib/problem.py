@@ -337,7 +337,7 @@ def _grid_consistency(objs: Sequence[np.ndarray], imgs: Sequence[np.ndarray]
     image over, keep the orientation of every small triangle of the board: the triangles of
     the board's grid cells (:func:`_grid_triangles`) must all turn the same way in the image.
     ``folded`` counts the triangles that turn against the view's majority (a shuffled view,
-    rows or points swapped); a triangle whose image area is below 1 % of the median is not
+    rows or points swapped); a triangle whose image area is below 1 % of the mean is not
     counted (noise on a grazing view). ``orientation`` is the majority's sign (+1 for a board
     seen from its −z side, OpenCV's convention; −1 for a mirrored view). For a board without a
     grid (``n_tri`` 0), the DLT homography's median transfer error above
@@ -357,7 +357,7 @@ def _grid_consistency(objs: Sequence[np.ndarray], imgs: Sequence[np.ndarray]
             no_grid.extend(vs)
             continue
         cq = _cross(np.stack([imgs[v] for v in vs]), tri)  # (G, T)
-        big = np.abs(cq) >= 0.01 * np.median(np.abs(cq), axis=1, keepdims=True)
+        big = np.abs(cq) >= 0.01 * np.mean(np.abs(cq), axis=1, keepdims=True)
         pos, neg = np.sum(big & (cq > 0), axis=1), np.sum(big & (cq < 0), axis=1)
         folded[vs], n_tri[vs] = np.minimum(pos, neg), tri.shape[0]
         orient[vs] = np.where(neg > pos, -1.0, 1.0)
