@@ -836,3 +836,13 @@ def test_the_corner_reader_never_breaks(edits):
     sv = screen_views(cs)
     if sv.status is None:
         assert all(np.isfinite(q).all() for q in sv.image_points)
+
+
+def test_errors_never_name_the_staging_folder(tmp_path, out, capsys, monkeypatch):
+    def disk_full(corner_set, args, out_dir, detected, source=""):
+        staged = out_dir.with_name(f".{out_dir.name}.new-123-0badf00d")
+        raise OSError(28, "No space left on device", str(staged / "calibration.json"))
+
+    monkeypatch.setattr(calibrate_cli, "run_calibration", disk_full)
+    line = _fails(capsys, ["calibrate", LEFT, "--out", out], out, 2, "No space left on device")
+    assert f"{out}/calibration.json" in line and ".new-" not in line

@@ -7,6 +7,7 @@ result (:class:`RunFailed`) exits with status 1.
 
 from __future__ import annotations
 
+import re
 import sys
 import warnings
 from collections.abc import Callable
@@ -20,6 +21,16 @@ EXIT_INTERRUPTED = 130  # 128 + SIGINT
 
 class RunFailed(Exception):
     """The computation ran but did not give a usable result (exit status 1)."""
+
+
+_STAGED = re.compile(r"\.([^/\\\s]+?)\.(?:new|old|tmp)-\d+-[0-9a-f]+")
+
+
+def unstaged(text: str) -> str:
+    """``text`` with every staging or temporary name of :mod:`jaxcal.io.staging`
+    (``.OUT.new-<pid>-<token>``, ``.NAME.tmp-…``) replaced by the name it stands for: a message
+    names the output where it will be, never the internal staging folder."""
+    return _STAGED.sub(r"\1", text)
 
 
 def say(*parts: Any, file=None) -> None:
@@ -61,11 +72,11 @@ def run(command: Callable[[Any], int | None], args: Any) -> int:
         say(f"jaxcal: error: {exc}{why}", file=sys.stderr)
         return EXIT_FAILED
     except (InputError, RunFailed) as exc:
-        say(f"jaxcal: error: {exc}", file=sys.stderr)
+        say(f"jaxcal: error: {unstaged(str(exc))}", file=sys.stderr)
         return EXIT_FAILED if isinstance(exc, RunFailed) else EXIT_USAGE
     except OSError as exc:
         where = f" {exc.filename}" if getattr(exc, "filename", None) else ""
-        say(f"jaxcal: error:{where} {exc.strerror or exc}", file=sys.stderr)
+        say(unstaged(f"jaxcal: error:{where} {exc.strerror or exc}"), file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:
         say("jaxcal: interrupted", file=sys.stderr)
@@ -73,7 +84,7 @@ def run(command: Callable[[Any], int | None], args: Any) -> int:
     except Exception as exc:
         if getattr(args, "debug", False):
             raise
-        say(f"jaxcal: error: unexpected {type(exc).__name__}: {exc} (rerun with --debug for the "
-            "traceback)", file=sys.stderr)
+        say(unstaged(f"jaxcal: error: unexpected {type(exc).__name__}: {exc} (rerun with --debug "
+                     "for the traceback)"), file=sys.stderr)
         return EXIT_FAILED
     return EXIT_OK if status is None else int(status)
