@@ -182,3 +182,19 @@ def test_bad_arguments_are_named(bumblebee):
         calibrate_rig(cams, names=["a", "a"])
     with pytest.raises(InputError, match="unknown parameter"):
         calibrate_rig(cams, fix=[("skew",), ("k9",)])
+
+
+def test_stable_rig_certifies_each_camera(bumblebee):
+    """``stable=True``: each camera's certified-stable fit, held fixed in the joint fit, so its
+    certificate is the one in the output; the poses are those of OpenCV's fixed-intrinsics
+    stereo calibration to within its own spread (a few tenths of a millimetre)."""
+    cams, ref = bumblebee
+    rig = calibrate_rig(cams, "opencv5", stable=True)
+    assert rig.status == "converged"
+    for cal in rig.cameras:
+        assert cal.extras["stability"]["certified"] is True
+        assert np.all(cal.std_dev == 0)  # held fixed
+    _, T = rig.stereo(0, 1)
+    T_ref = np.ravel(ref["pinhole_default_fix_intrinsic"]["T_right_left"])
+    assert np.linalg.norm(T - T_ref) < 1e-3
+    assert rig.rms_px < 0.1
