@@ -198,3 +198,29 @@ def test_stable_rig_certifies_each_camera(bumblebee):
     T_ref = np.ravel(ref["pinhole_default_fix_intrinsic"]["T_right_left"])
     assert np.linalg.norm(T - T_ref) < 1e-3
     assert rig.rms_px < 0.1
+
+
+def test_rectified_vertical_disparity_no_worse_than_opencv(bumblebee):
+    """The joint fit's rectification aligns the corner pairs at least as well as OpenCV's
+    calibration of the same pairs (both rectified by ``stereo_rectify``, corners by exact
+    undistortion)."""
+    from jaxcal.models import Camera as Cam
+    from jaxcal.rig.stereo import rectify_pair, rectify_points, stereo_rectify, vertical_disparity
+
+    cams, ref = bumblebee
+    q1, q2 = (np.stack(c[1]) for c in cams)
+    rig = calibrate_rig(cams, "opencv5")
+    R, T = rig.stereo(0, 1)
+    ours = rectify_pair(rig.cameras[0], rig.cameras[1], R, T)
+    dy = vertical_disparity(rectify_points(rig.cameras[0].camera, q1, ours.R1, ours.P1)[0],
+                            rectify_points(rig.cameras[1].camera, q2, ours.R2, ours.P2)[0])
+    s = ref["pinhole_default_joint"]
+    m5 = model_from_name("opencv5")
+    cv = [Cam(np.array([K[0][0], K[1][1], K[0][2], K[1][2], 0.0]), np.ravel(D), m5)
+          for K, D in ((s["K_left"], s["dist_left"]), (s["K_right"], s["dist_right"]))]
+    theirs = stereo_rectify(s["K_left"], s["dist_left"], s["K_right"], s["dist_right"],
+                            (640, 480), s["R_right_left"], s["T_right_left"])
+    dy_cv = vertical_disparity(rectify_points(cv[0], q1, theirs.R1, theirs.P1)[0],
+                               rectify_points(cv[1], q2, theirs.R2, theirs.P2)[0])
+    assert np.median(np.abs(dy)) <= np.median(np.abs(dy_cv)) * 1.01
+    assert np.max(np.abs(dy)) <= np.max(np.abs(dy_cv)) * 1.01
