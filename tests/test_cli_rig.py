@@ -108,16 +108,62 @@ def test_summary_is_printed(tmp_path, capsys, no_cache):
     assert not (tmp_path / "o" / "report.html").exists()
 
 
-def test_pair_outside_the_opencv_family_gets_a_note(tmp_path, capsys, no_cache):
+def test_pair_outside_the_opencv_family_gets_a_note(corners_run, tmp_path):
+    """A pair with a model cv2.stereoRectify does not define gets no stereo file, a note."""
+    from types import SimpleNamespace
+
+    from jaxcal.models import Camera, model_from_name
+
+    rig = read_rig_json(corners_run[1] / "rig.json")
+    left = rig.cameras[0]
+    division = Camera(np.array([525.0, 527.0, 318.0, 246.0, 0.0]), np.array([-0.37]),
+                      model_from_name("division"))
+    fake = SimpleNamespace(camera=division, image_size=(640, 480), K=division.K,
+                           dist_coeffs=division.coeffs)
+    mixed = SimpleNamespace(cameras=(left, fake), stereo=rig.stereo)
+    path = tmp_path / "stereo_left_right.yaml"
+    note = rig_cli.write_stereo(path, mixed, 0, 1)
+    assert note.startswith("stereo_left_right.yaml not written: cal2: model 'division'")
+    assert not path.exists()
+    assert rig_cli.write_stereo(path, rig, 0, 1) is None and path.is_file()
+
+
+def test_chain_rig_with_detections_from_either_end(tmp_path, capsys, no_cache):
+    """Three cameras on a line, diverging (0 and 2 share no frame); every other view of each
+    camera listed from the far end, as a detector may list a symmetric 8x6 board: the canonical
+    order restores them, the poses come out within 4σ of the truth, and only the pairs that
+    share frames get a stereo file."""
+    from jaxcal.models import Camera, model_from_name
+    from jaxcal.rig.init import matrix_to_rotvec
+    from jaxcal.rig.synthetic import line_rig, synthetic_rig
+
+    coeffs = ([-0.2, 0.05, 1e-3, -1e-3, 0.0], [-0.1, 0.02, 0.0, 0.0, 0.0],
+              [-0.15, 0.03, 0.0, 0.0, 0.0])
+    cams = [Camera(np.array([500.0, 505.0, 317.0, 242.0, 0.0]), np.array(c),
+                   model_from_name("opencv5")) for c in coeffs]
+    T = line_rig(3, spacing=0.2, yaw_step_deg=35.0)
+    syn = synthetic_rig(cams, [(640, 480)] * 3, T, 16, seed=1)
+    assert syn.seen[0].any() and not np.any(syn.seen[0] & syn.seen[2])
+    argv = ["calibrate-rig"]
+    for c, (obj, img, size, frames) in enumerate(syn.views):
+        images = [{"file": f"cam{c}_{int(f):03d}.png", "object_points": np.asarray(o).tolist(),
+                   "image_points": np.asarray(q)[::-1 if v % 2 else 1].tolist()}
+                  for v, (o, q, f) in enumerate(zip(obj, img, frames, strict=True))]
+        path = tmp_path / f"cam{c}.json"
+        path.write_text(json.dumps({"image_size": list(size), "pattern_size": [8, 6],
+                                    "square_size": 0.04, "images": images}))
+        argv += ["--camera", f"cam{c}={path}"]
     out = tmp_path / "out"
-    argv = ["calibrate-rig", *_cams(), "--model", "right=division", "--no-report", "--out",
-            str(out)]
-    assert cli.main(argv) == 0
-    text = capsys.readouterr().out
-    assert "note: stereo_left_right.yaml not written: cal2: model 'division'" in text
-    assert sorted(p.name for p in out.iterdir()) == ["left.yaml", "rig.json", "right.yaml"]
+    assert cli.main([*argv, "--no-report", "--out", str(out)]) == 0
     rig = read_rig_json(out / "rig.json")
-    assert [c.model.name for c in rig.cameras] == ["opencv5", "division"]
+    assert rig.rms_px < 1.1 * 0.3 * np.sqrt(2)  # the noise: 0.3 px per coordinate
+    for c in range(3):
+        w = matrix_to_rotvec(rig.T_cam_ref[c][:3, :3] @ T[c][:3, :3].T)
+        e = np.concatenate([w, rig.T_cam_ref[c][:3, 3] - T[c][:3, 3]])
+        assert np.all(np.abs(e) <= 4 * rig.extrinsics_std[c] + 1e-12), (c, e)
+    assert sorted(p.name for p in out.glob("stereo_*.yaml")) == [
+        "stereo_cam0_cam1.yaml", "stereo_cam1_cam2.yaml"]
+    assert "pair cam0-cam2" not in capsys.readouterr().out
 
 
 def test_bumblebee_images(tmp_path, capsys, no_cache):
