@@ -224,3 +224,22 @@ def test_rectified_vertical_disparity_no_worse_than_opencv(bumblebee):
                                rectify_points(cv[1], q2, theirs.R2, theirs.P2)[0])
     assert np.median(np.abs(dy)) <= np.median(np.abs(dy_cv)) * 1.01
     assert np.max(np.abs(dy)) <= np.max(np.abs(dy_cv)) * 1.01
+
+
+def test_given_intrinsics_held_fixed(bumblebee):
+    """OpenCV's own mono intrinsics given and held (CALIB_FIX_INTRINSIC on its values): the
+    same stereo extrinsics as its stereoCalibrate."""
+    cams, ref = bumblebee
+    s = ref["pinhole_default_fix_intrinsic"]
+    m5 = model_from_name("opencv5")
+    given = [Camera(np.array([K[0][0], K[1][1], K[0][2], K[1][2], 0.0]), np.ravel(D), m5)
+             for K, D in ((s["K_left"], s["dist_left"]), (s["K_right"], s["dist_right"]))]
+    rig = calibrate_rig(cams, "opencv5", intrinsics=given, fix=("skew", "intrinsics"))
+    np.testing.assert_allclose(rig.cameras[1].theta[:4], given[1].intrinsics[:4], rtol=1e-15)
+    # OpenCV stops 1e-5 (relative) above this minimum
+    assert s["rms_px"] * (1 - 1e-4) <= rig.rms_px <= s["rms_px"]
+    R, T = rig.stereo(0, 1)
+    assert np.linalg.norm(T - np.ravel(s["T_right_left"])) < 5e-5
+    assert _angle_deg(R, s["R_right_left"]) < 0.005
+    with pytest.raises(InputError, match="model 'opencv5', but the rig fits 'opencv8'"):
+        calibrate_rig(cams, "opencv8", intrinsics=given)

@@ -33,7 +33,7 @@ from jaxcal.calib.result import (
     residual_dof,
 )
 from jaxcal.calib.robust import robust_refit, unweighted
-from jaxcal.models import LensModel, model_from_name
+from jaxcal.models import Camera, LensModel, model_from_name
 from jaxcal.rig import core, init
 from jaxcal.rig.result import EXTRINSIC_NAMES, RigCalibration, transform
 
@@ -73,10 +73,30 @@ def _fix_list(v: str | Sequence[str]) -> tuple[str, ...]:
     return tuple(x.strip() for x in v.split(",")) if isinstance(v, str) else tuple(v)
 
 
+def _given_theta(name: str, given: Any, model: LensModel) -> np.ndarray:
+    """θ (P,) of given intrinsics: a :class:`Calibration` or a :class:`Camera` of ``model``."""
+    camera = given.camera if isinstance(given, Calibration) else given
+    if not isinstance(camera, Camera):
+        raise InputError(f"intrinsics of camera {name!r}: expected a Calibration or a Camera, "
+                         f"got {type(given).__name__}")
+    if camera.model != model:
+        raise InputError(f"intrinsics of camera {name!r}: model {camera.model.name!r}, but the "
+                         f"rig fits {model.name!r} for it")
+    theta = np.concatenate([np.asarray(camera.intrinsics), np.asarray(camera.coeffs)])
+    if not np.all(np.isfinite(theta)):
+        raise InputError(f"intrinsics of camera {name!r}: not finite")
+    return theta
+
+
 def _mono(problem: Problem, c: int, model: LensModel, config: FitConfig, stable: bool,
-          stable_options: dict) -> Calibration:
-    """Camera c calibrated alone (its start, and its intrinsics when they are fixed)."""
+          stable_options: dict, given: Any = None) -> Calibration:
+    """Camera c calibrated alone (its start, and its intrinsics when they are fixed); with
+    ``given`` intrinsics only its board poses are fitted, from them."""
     views = problem.cameras[c]
+    if given is not None:
+        theta = _given_theta(problem.cameras[c].name, given, model)
+        every = FitConfig(fix=parameter_names(model), max_iter=config.max_iter)
+        return fit_views(views, model, every, theta0=theta)
     if not stable:
         return fit_views(views, model, config)
     from jaxcal.stability import calibrate_stable  # lazy: a plain rig fit does not load it
@@ -113,6 +133,7 @@ def calibrate_rig(
     on_bad_view: str = "raise",
     stable: bool = False,
     stable_options: dict | None = None,
+    intrinsics: Sequence | Mapping | None = None,
 ) -> RigCalibration:
     """Calibrate N cameras jointly from views of a planar target.
 
@@ -160,7 +181,12 @@ def calibrate_rig(
     for m, f in zip(models, fixes, strict=True):
         tie_matrix(m, f)  # unknown names fail before any work
     problem = build_problem(list(cameras), list(names), on_bad_view=on_bad_view)
-    mono = [_mono(problem, c, models[c], configs[c], stable, dict(stable_options or {}))
+    given = [None] * C if intrinsics is None else _per_camera(
+        "intrinsics", intrinsics, names, lambda v: v is None or isinstance(v, Calibration | Camera),
+        None)
+    if stable and any(g is not None for g in given):
+        raise InputError("intrinsics: given intrinsics cannot be combined with stable=True")
+    mono = [_mono(problem, c, models[c], configs[c], stable, dict(stable_options or {}), given[c])
             for c in range(C)]
     if stable:
         fix_intr = [True] * C
