@@ -166,6 +166,15 @@ def test_chain_rig_with_detections_from_either_end(tmp_path, capsys, no_cache):
     assert "pair cam0-cam2" not in capsys.readouterr().out
 
 
+def test_not_converged_exits_1_with_the_files_written(tmp_path, capsys, no_cache):
+    out = tmp_path / "out"
+    assert cli.main(["calibrate-rig", *_cams(), "--max-iter", "2", "--no-report", "--out",
+                     str(out)]) == 1
+    assert "the solver stopped with status 'max_steps'" in capsys.readouterr().err
+    assert read_rig_json(out / "rig.json").status == "max_steps"
+    assert (out / "stereo_left_right.yaml").is_file()
+
+
 def test_bumblebee_images(tmp_path, capsys, no_cache):
     """Detection in the images (two folders), then the same fit: the canonical order makes the
     detected corners those of the bundled files."""
