@@ -292,19 +292,21 @@ def _results_folder(out: Path, options: dict, resume: bool, writer: bool):
     ``--resume``; else a staging folder swapped in at the end (old batch products dropped)."""
     from jaxcal.io import staged_output
     from jaxcal.io.batch_folder import ResultsFolder, products
+    from jaxcal.io.staging import sigterm_exits
 
     if not writer:
         yield None
         return
     if resume:
-        folder = ResultsFolder(out, options)
-        try:
-            yield folder
-        finally:
-            folder.close()
+        with sigterm_exits():
+            folder = ResultsFolder(out, options)
+            try:
+                yield folder
+            finally:
+                folder.close()
         return
-    with staged_output(out, drop=products(out)) as tmp:
-        folder = ResultsFolder(tmp, options)
+    with staged_output(out, drop=products) as tmp:
+        folder = ResultsFolder(tmp, options, durable=False)
         try:
             yield folder
         finally:

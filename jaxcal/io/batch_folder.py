@@ -135,11 +135,15 @@ class ResultsFolder:
     ``--resume``): calibration file first, then its summary line.
 
     Opening it removes the temporary files of dead processes, cuts a torn last summary line,
-    and writes the options file.
+    and writes the options file. ``durable``: each file and line is ``fsync``-ed before the
+    next is written (a folder written in place, so that a line names a file on disk even after
+    a power loss); a staging folder needs none of it (:func:`jaxcal.io.staged_output` syncs
+    every file once, before the swap).
     """
 
-    def __init__(self, root: str | os.PathLike, options: Mapping[str, Any]):
+    def __init__(self, root: str | os.PathLike, options: Mapping[str, Any], durable: bool = True):
         self.root = Path(root)
+        self.durable = durable
         self.root.mkdir(parents=True, exist_ok=True)
         remove_stray_files(self.root)
         summary = self.root / SUMMARY
@@ -160,8 +164,9 @@ class ResultsFolder:
             path = self.root / str(line["calibration"])
             path.parent.mkdir(parents=True, exist_ok=True)
             remove_stray_files(path.parent)
-            replace_file(path, lambda p: write_calibration_json(p, calibration))
-        append_line(self._fh, json.dumps(dict(line)))
+            replace_file(path, lambda p: write_calibration_json(p, calibration),
+                         durable=self.durable)
+        append_line(self._fh, json.dumps(dict(line)), durable=self.durable)
 
     def close(self) -> None:
         self._fh.close()

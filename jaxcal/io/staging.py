@@ -105,9 +105,10 @@ def _exit_on_sigterm(sig: int, _frame) -> None:
 
 
 @contextlib.contextmanager
-def _sigterm_raises() -> Iterator[None]:
-    """SIGTERM raises ``SystemExit(143)`` in the block (when it had its default action), so that
-    ``finally`` clauses run; the previous handler is restored after."""
+def sigterm_exits() -> Iterator[None]:
+    """SIGTERM raises ``SystemExit(143)`` in the block (when it had its default action: killed
+    at once), so that ``finally`` clauses run as on Ctrl-C; the previous handler is restored
+    after. Off the main thread, a no-op."""
     if (
         threading.current_thread() is not threading.main_thread()
         or signal.getsignal(signal.SIGTERM) is not signal.SIG_DFL
@@ -285,7 +286,11 @@ def _name_the_output(exc: OSError, new: Path, out: Path) -> None:
 
 
 @contextlib.contextmanager
-def staged_output(out_dir: str | os.PathLike, *, drop: Iterable[str] = ()) -> Iterator[Path]:
+def staged_output(
+    out_dir: str | os.PathLike,
+    *,
+    drop: Iterable[str] | Callable[[Path], Iterable[str]] = (),
+) -> Iterator[Path]:
     """Yield an empty staging folder; when the block succeeds it becomes ``out_dir`` at once.
 
     If the block raises (or is interrupted: Ctrl-C, SIGTERM), the staging folder is removed and
@@ -298,7 +303,8 @@ def staged_output(out_dir: str | os.PathLike, *, drop: Iterable[str] = ()) -> It
       out_dir: the output folder (created with its parents; a symbolic link to a folder has
         its target replaced).
       drop: names of entries of an existing ``out_dir`` not to carry over: the command's own
-        products, which this run replaces as a whole (e.g. ``report`` when it writes none).
+        products, which this run replaces as a whole (e.g. ``report`` when it writes none); or
+        a function of the folder (recovered first) that returns them, called before the swap.
 
     Raises:
       NotADirectoryError: ``out_dir`` is a file.
@@ -306,7 +312,7 @@ def staged_output(out_dir: str | os.PathLike, *, drop: Iterable[str] = ()) -> It
     """
     out = _out_path(out_dir)
     out.parent.mkdir(parents=True, exist_ok=True)
-    with _sigterm_raises():
+    with sigterm_exits():
         recover(out)
         with _signals_held():
             new = _staging_folder(out)
@@ -316,7 +322,7 @@ def staged_output(out_dir: str | os.PathLike, *, drop: Iterable[str] = ()) -> It
             except OSError as exc:
                 _name_the_output(exc, new, out)
                 raise
-            _carry_over(out, new, set(drop))
+            _carry_over(out, new, set(drop(out) if callable(drop) else drop))
             _fsync_tree(new)
             _swap(out, new)
         finally:
@@ -324,8 +330,11 @@ def staged_output(out_dir: str | os.PathLike, *, drop: Iterable[str] = ()) -> It
                 _rmtree(new)
 
 
-def replace_file(path: str | os.PathLike, write: Callable[[Path], object]) -> None:
-    """``write(tmp)`` to a temporary file next to ``path``, ``fsync``, rename it to ``path``.
+def replace_file(
+    path: str | os.PathLike, write: Callable[[Path], object], durable: bool = True
+) -> None:
+    """``write(tmp)`` to a temporary file next to ``path``, ``fsync`` it (when ``durable``),
+    rename it to ``path``.
 
     A reader sees the old file or the whole new one; an interruption removes the temporary
     file (or leaves it to :func:`remove_stray_files` if the process is killed outright).
@@ -335,7 +344,8 @@ def replace_file(path: str | os.PathLike, write: Callable[[Path], object]) -> No
     _LIVE.add(tmp)
     try:
         write(tmp)
-        _fsync_file(tmp)
+        if durable:
+            _fsync_file(tmp)
         os.replace(tmp, path)
         _LIVE.discard(tmp)
     finally:
@@ -343,11 +353,13 @@ def replace_file(path: str | os.PathLike, write: Callable[[Path], object]) -> No
             _rmtree(tmp)
 
 
-def append_line(fh, text: str) -> None:
-    """Append ``text`` and a newline to the open text file ``fh``, flushed and on disk."""
+def append_line(fh, text: str, durable: bool = True) -> None:
+    """Append ``text`` and a newline to the open text file ``fh``, flushed (and on disk, when
+    ``durable``)."""
     fh.write(text + "\n")
     fh.flush()
-    os.fsync(fh.fileno())
+    if durable:
+        os.fsync(fh.fileno())
 
 
 _TMP_FILE = re.compile(r"^\..+\.tmp-(\d+)-[0-9a-f]+$")
@@ -379,5 +391,6 @@ __all__ = [
     "recover",
     "remove_stray_files",
     "replace_file",
+    "sigterm_exits",
     "staged_output",
 ]
