@@ -175,6 +175,23 @@ def test_not_converged_exits_1_with_the_files_written(tmp_path, capsys, no_cache
     assert (out / "stereo_left_right.yaml").is_file()
 
 
+@pytest.mark.filterwarnings("default::jaxcal.JaxcalWarning")
+def test_corners_from_opposite_ends_are_restored_or_warned(tmp_path, capsys, no_cache):
+    """One right view listed from the far end: the canonical order restores it (the fit of the
+    bundled files); with --keep-order the cameras disagree and a warning names the frame."""
+    flipped = _edited(tmp_path, RIGHT, "right.json", lambda d: d["images"][3].update(
+        image_points=d["images"][3]["image_points"][::-1]))
+    out = tmp_path / "out"
+    assert cli.main(["calibrate-rig", *_cams(right=flipped), "--no-report", "--out",
+                     str(out)]) == 0
+    assert read_rig_json(out / "rig.json").rms_px < 0.1
+    assert cli.main(["calibrate-rig", *_cams(right=flipped), "--keep-order", "--max-iter", "2",
+                     "--no-report", "--out", str(tmp_path / "kept")]) == 1
+    err = capsys.readouterr().err
+    assert "jaxcal: warning: the cameras do not agree on one rig" in err
+    assert "worst frames 4 (" in err and "--keep-order kept them as given" in err
+
+
 def test_bumblebee_images(tmp_path, capsys, no_cache):
     """Detection in the images (two folders), then the same fit: the canonical order makes the
     detected corners those of the bundled files."""

@@ -49,6 +49,8 @@ from jaxcal.cli._options import (
 DEFAULT_OUT = "jaxcal_rig_out"
 CAMERA_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")
 UNITS_MM = {"m": 1000.0, "cm": 10.0, "mm": 1.0, "in": 25.4}
+DISAGREE_FACTOR = 3.0  # a camera's joint RMS above this many times its RMS alone, and
+DISAGREE_PX = 0.25  # by more than this, means the cameras do not agree on one rig
 PRODUCTS = ("rig.json", "report.html", "report")
 """What ``calibrate-rig`` always writes in ``--out`` (with ``<camera>.yaml``, ``stereo_*.yaml``
 and ``corners_*.json``): replaced as a set by each run (:func:`products`)."""
@@ -242,6 +244,28 @@ def products(out: Path) -> list[str]:
     return names
 
 
+def disagreement(rig, keep_order: bool = False) -> str | None:
+    """A warning when some camera fits far worse jointly than alone (its RMS above
+    :data:`DISAGREE_FACTOR` times its single-camera RMS and by :data:`DISAGREE_PX`), naming the
+    worst frames: the mark of frame keys that pair different board placements, or of corners
+    listed from opposite ends of a symmetric board in different cameras."""
+    bad = []
+    for name, cal, joint in zip(rig.camera_names, rig.cameras, rig.per_camera_rms_px,
+                                strict=True):
+        alone = cal.extras.get("single_camera_rms_px")
+        if alone is not None and joint > max(DISAGREE_FACTOR * alone, alone + DISAGREE_PX):
+            bad.append(f"{name} {joint:.3g} px (alone {alone:.3g} px)")
+    if not bad:
+        return None
+    rms = np.asarray(rig.per_frame_rms_px, dtype=np.float64)
+    worst = ", ".join(f"{rig.frame_names[f]} ({rms[f]:.3g} px)" for f in np.argsort(-rms)[:3])
+    order = ("--keep-order kept them as given" if keep_order else
+             "the canonical order cannot settle it for cameras rolled far apart, docs/rig.md")
+    return (f"the cameras do not agree on one rig: joint RMS of {'; '.join(bad)}; worst frames "
+            f"{worst}: their views may not be of one board placement (frame keys), or list the "
+            f"corners from opposite ends of a symmetric board in different cameras ({order})")
+
+
 def run_rig(args: argparse.Namespace, out: Path) -> dict:
     """Load, calibrate, and write every output into a staging folder moved to ``out``."""
     from jaxcal.io import staged_output, write_calibration, write_corners
@@ -259,6 +283,9 @@ def run_rig(args: argparse.Namespace, out: Path) -> dict:
                         max_iter=args.max_iter, **extra)
     if str(rig.status).startswith("failed") or not np.isfinite(rig.rms_px):
         raise RunFailed(f"rig calibration failed ({rig.status}); nothing written to {out}")
+    doubt = disagreement(rig, args.keep_order)
+    if doubt:
+        warnings.warn(doubt, JaxcalWarning, stacklevel=2)
     pairs = stereo_pairs(rig)
     notes: list[str] = []
     with staged_output(out, drop=products(out)) as tmp:
