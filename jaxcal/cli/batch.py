@@ -11,6 +11,14 @@ fitted item after the batch, one item after the other (it is not batched). The c
 the status counts and the throughput. Exit status: 0 when every item converged, 1 when some did
 not (their lines say why), 2 for a usage error (no inputs).
 
+The inputs are calibrated in chunks (``--save-every``) and each chunk's items are written as
+soon as it is done (:class:`jaxcal.io.batch_folder.ResultsFolder`: the file, then its summary
+line). Without ``--resume`` they go into a staging folder that replaces ``OUT`` at the end
+(:func:`jaxcal.io.staged_output`); with ``--resume`` into ``OUT`` itself, skipping the inputs
+it already holds (:func:`jaxcal.io.batch_folder.finished`). Output names are unique by
+construction (:func:`jaxcal.io.batch_folder.output_names`). ``docs/cli.md``, "Writing
+``--out``".
+
 ``--workers N`` (or ``auto``: one per core) runs the batch in N local worker processes, one CPU
 core each (:mod:`jaxcal.batch.workers`): on a multi-core CPU the fastest way.
 

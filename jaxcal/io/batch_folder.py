@@ -1,6 +1,6 @@
 """A batch's output folder, written item by item: names, ``summary.jsonl``, resuming.
 
-Layout of ``OUT`` (``docs/cli.md``, "Writing the output folder"):
+Layout of ``OUT`` (``docs/cli.md``, "Writing `--out`"):
 
 - ``OUT/<name>/calibration.json`` for every item with a result, each written under a temporary
   name and renamed into place (:func:`jaxcal.io.staging.replace_file`) as soon as its chunk of

@@ -26,7 +26,7 @@ in place (``jaxcal batch --resume``): a file is written under a temporary name
 ``fsync``-ed. :func:`remove_stray_files` removes the temporary files of dead processes.
 
 Concurrent runs into one ``OUT`` are not supported: each swap is whole, the last one wins.
-The layout is described in ``docs/cli.md`` ("Writing the output folder").
+The layout is described in ``docs/cli.md`` ("Writing `--out`").
 """
 
 from __future__ import annotations
