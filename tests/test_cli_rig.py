@@ -99,7 +99,12 @@ def test_stereo_yaml_reads_in_opencv_and_matches_stereo_rectify(corners_run):
 
 
 def test_summary_is_printed(tmp_path, capsys, no_cache):
+    (tmp_path / "o" / "report").mkdir(parents=True)  # an earlier run's products, and a user file
+    for name in ("stereo_old_x.yaml", "report.html", "notes.txt"):
+        (tmp_path / "o" / name).write_text("x")
     assert cli.main(["calibrate-rig", *_cams(), "--no-report", "--out", str(tmp_path / "o")]) == 0
+    assert sorted(p.name for p in (tmp_path / "o").iterdir()) == [
+        "left.yaml", "notes.txt", "rig.json", "right.yaml", "stereo_left_right.yaml"]
     text = capsys.readouterr().out
     assert "status: converged" in text
     assert "camera left (opencv5" in text and "camera right (opencv5" in text

@@ -288,7 +288,7 @@ def run_rig(args: argparse.Namespace, out: Path) -> dict:
         warnings.warn(doubt, JaxcalWarning, stacklevel=2)
     pairs = stereo_pairs(rig)
     notes: list[str] = []
-    with staged_output(out, drop=products(out)) as tmp:
+    with staged_output(out, drop=products) as tmp:
         write_rig_json(tmp / "rig.json", rig)
         for name, cal in zip(names, rig.cameras, strict=True):
             write_calibration(tmp / f"{name}.yaml", cal)
