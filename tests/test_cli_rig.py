@@ -197,6 +197,24 @@ def test_corners_from_opposite_ends_are_restored_or_warned(tmp_path, capsys, no_
     assert "worst frames 4 (" in err and "--keep-order kept them as given" in err
 
 
+def test_fix_intrinsics_is_opencvs_calib_fix_intrinsic(tmp_path, no_cache):
+    """``--fix intrinsics``: each camera's intrinsics held at its own fit, only the poses move,
+    as ``cv2.stereoCalibrate(..., CALIB_FIX_INTRINSIC)`` after ``calibrateCamera``."""
+    from jaxcal.rig.init import matrix_to_rotvec
+
+    ref = json.loads((SET / "opencv_reference.json").read_text())["stereo"][
+        "pinhole_default_fix_intrinsic"]
+    out = tmp_path / "out"
+    assert cli.main(["calibrate-rig", *_cams(), "--fix", "intrinsics", "--no-report", "--out",
+                     str(out)]) == 0
+    rig = read_rig_json(out / "rig.json")
+    R, T = rig.stereo(0, 1)
+    assert rig.rms_px <= ref["rms_px"] * 1.001
+    assert np.abs(T - np.asarray(ref["T_right_left"])).max() < 0.05e-3  # 0.05 mm
+    dR = np.degrees(np.linalg.norm(matrix_to_rotvec(R @ np.asarray(ref["R_right_left"]).T)))
+    assert dR < 0.005
+
+
 def test_bumblebee_images(tmp_path, capsys, no_cache):
     """Detection in the images (two folders), then the same fit: the canonical order makes the
     detected corners those of the bundled files."""

@@ -191,9 +191,9 @@ def prepare(args: argparse.Namespace):
     if given and not any(d for _, d in loaded):
         warnings.warn(f"{', '.join(given)}: ignored, every camera is a corners file (the files "
                       "define the board and its square size)", JaxcalWarning, stacklevel=2)
+    check_cameras(sets, names)
     strict_check(args, [f"camera {n}: image {f} skipped: {why}"
                         for n, cs in zip(names, sets, strict=True) for f, why in cs.skipped])
-    check_cameras(sets, names)
     if not args.keep_order:
         sets = [canonical(cs) for cs in sets]
     keyed_sets = [keyed(cs, n) for cs, n in zip(sets, names, strict=True)]
