@@ -67,6 +67,10 @@ def test_bumblebee_corners(corners_run, capsys):
     rig = read_rig_json(out / "rig.json")
     assert rig.camera_names == ("left", "right")
     assert rig.frame_names == tuple(str(k) for k in range(1, 12))
+    inputs = rig.extras["inputs"]
+    assert inputs["canonical_order"] is True
+    assert inputs["cameras"]["right"]["source"] == str(RIGHT)
+    assert inputs["cameras"]["right"]["frames"]["7"] == "right07.jpg"
     _, T = rig.stereo("left", "right")
     assert np.linalg.norm(T) * 1e3 == pytest.approx(REF["baseline_m"] * 1e3, abs=BASELINE_MM_TOL)
     assert np.linalg.norm(np.asarray(REF["T_right_left"]) - T) * 1e3 < BASELINE_MM_TOL

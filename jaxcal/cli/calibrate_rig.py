@@ -22,6 +22,7 @@ says why) or no finite result came out (nothing written); 2 for bad input (nothi
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import re
 import sys
 import warnings
@@ -266,23 +267,41 @@ def disagreement(rig, keep_order: bool = False) -> str | None:
             f"corners from opposite ends of a symmetric board in different cameras ({order})")
 
 
+def inputs_record(args: argparse.Namespace, names: Sequence[str], keyed_sets) -> dict:
+    """What ``rig.json`` records of the command's inputs (its ``inputs`` field): per camera the
+    ``--camera`` source and the image file of each frame key; whether the canonical order was
+    applied."""
+    from jaxcal.rig.frames import SOURCE_FIELD
+
+    sources = dict(parse_cameras(args.camera))
+    return {
+        "canonical_order": not args.keep_order,
+        "cameras": {n: {"source": sources[n],
+                        "frames": {k: e.get(SOURCE_FIELD, k)
+                                   for k, e in zip(cs.names, cs.view_extras, strict=True)}}
+                    for n, cs in zip(names, keyed_sets, strict=True)},
+    }
+
+
 def run_rig(args: argparse.Namespace, out: Path) -> dict:
     """Load, calibrate, and write every output into a staging folder moved to ``out``."""
     from jaxcal.io import staged_output, write_calibration, write_corners
     from jaxcal.rig import calibrate_rig, write_rig_json
 
+    stable = stable_requested(args)
+    extra = {"stable": True, "stable_options": stable_kwargs(args)} if stable else {}
     names, keyed_sets, sets, detected, models, fixes = prepare(args)
     for name, cs in zip(names, sets, strict=True):
         for file, reason in cs.skipped:
             say(f"camera {name}: skipped {file}: {reason}", file=sys.stderr)
-    stable = stable_requested(args)
-    extra = {"stable": True, "stable_options": stable_kwargs(args)} if stable else {}
     enable_compilation_cache()
     rig = calibrate_rig(keyed_sets, models, names=names, fix=fixes, loss=args.loss,
                         loss_scale_px=args.loss_scale, reject_outliers=args.reject_outliers,
                         max_iter=args.max_iter, **extra)
     if str(rig.status).startswith("failed") or not np.isfinite(rig.rms_px):
         raise RunFailed(f"rig calibration failed ({rig.status}); nothing written to {out}")
+    rig = dataclasses.replace(rig, extras={**rig.extras, "inputs": inputs_record(
+        args, names, keyed_sets)})
     doubt = disagreement(rig, args.keep_order)
     if doubt:
         warnings.warn(doubt, JaxcalWarning, stacklevel=2)
