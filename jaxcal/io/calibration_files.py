@@ -57,20 +57,31 @@ def read_calibration_json(path: str | os.PathLike) -> tuple[dict[str, Any], Came
     return data, Calibration.from_dict(data, f"calibration file {p}").camera
 
 
-def read_calibration(path: str | os.PathLike) -> Calibration:
+def read_calibration(
+    path: str | os.PathLike, format: str | None = None, camera: int | str | None = None
+) -> Calibration:
     """Read a calibration file into a :class:`jaxcal.calib.Calibration`.
 
-    ``.yaml``/``.yml``/``.xml``: OpenCV ``FileStorage`` (:func:`read_opencv_yaml`): camera and
-    image size only (``image_size`` is (0, 0) when the file has no ``image_width`` /
-    ``image_height``; no views, NaN statistics). Anything else: jaxcal's ``calibration.json``
-    (:meth:`Calibration.from_dict`: parameters, covariance, poses, fit configuration).
+    The format is ``format`` (``jaxcal``, ``opencv``, ``ros``, ``mrcal``, ``kalibr``,
+    ``colmap``) or follows from the file (:func:`jaxcal.io.formats.detect_format`):
+    ``.yaml``/``.yml`` starting with ``%YAML`` and ``.xml``: OpenCV ``FileStorage``
+    (:func:`read_opencv_yaml`): camera and image size only (``image_size`` is (0, 0) when the
+    file has no ``image_width`` / ``image_height``; no views, NaN statistics); other YAML:
+    a Kalibr ``camchain`` (``cam0:``) or a ROS ``camera_info``; ``.cameramodel``: mrcal;
+    ``.txt``: COLMAP ``cameras.txt``; anything else: jaxcal's ``calibration.json``
+    (:meth:`Calibration.from_dict`: parameters, covariance, poses, fit configuration) or one
+    camera of a ``rig.json``. ``camera`` (name or index) picks one camera of a file that holds
+    several (:mod:`jaxcal.io.formats`, ``docs/file_formats.md``).
 
     Raises:
-      InputError: unreadable or malformed file, named.
+      InputError: unreadable or malformed file, named with the format expected and where it
+        broke; several cameras and no ``camera``.
     """
+    from jaxcal.io.formats import dispatch
+
     p = Path(path)
-    if p.suffix.lower() not in (".yaml", ".yml", ".xml"):
-        return Calibration.from_dict(_load_json(p), f"calibration file {p}")
+    if dispatch.detect_format(p, format) != "opencv":
+        return dispatch.read_calibration(p, format, camera)
     fields, camera = read_opencv_yaml(p)
     if camera is None:
         raise InputError(f"OpenCV YAML {p}: no camera_matrix")
@@ -91,13 +102,29 @@ def read_calibration(path: str | os.PathLike) -> Calibration:
     return Calibration.from_dict(data, f"OpenCV YAML {p}")
 
 
-def write_calibration(path: str | os.PathLike, calibration: Calibration) -> None:
-    """Write ``calibration`` in the format of the suffix: ``.yaml``/``.yml`` OpenCV
-    ``FileStorage`` (:func:`write_opencv_yaml`), anything else ``calibration.json``."""
-    if Path(path).suffix.lower() in (".yaml", ".yml"):
+def write_calibration(
+    path: str | os.PathLike, calibration: Calibration, format: str | None = None
+) -> None:
+    """Write ``calibration`` in ``format`` or the format of the name
+    (:func:`jaxcal.io.formats.detect_format`): ``.yaml``/``.yml`` OpenCV ``FileStorage``
+    (:func:`write_opencv_yaml`; Kalibr for a ``camchain*`` name, ROS for a ``*camera_info*``
+    name), ``.cameramodel`` mrcal, ``.txt`` COLMAP, anything else ``calibration.json``.
+
+    Raises:
+      InputError: a model, skew or missing image size the format cannot hold (nothing
+        written), or ``.xml`` (jaxcal writes OpenCV's YAML form only).
+    """
+    from jaxcal.io.formats import dispatch
+
+    fmt = dispatch.detect_format(path, format, writing=True)
+    if fmt == "opencv":
+        if Path(path).suffix.lower() == ".xml":
+            raise InputError(f"{path}: jaxcal writes OpenCV FileStorage as YAML, not XML")
         write_opencv_yaml(path, calibration)
-    else:
+    elif fmt == "jaxcal":
         write_calibration_json(path, calibration)
+    else:
+        dispatch.write_calibration(path, calibration, fmt)
 
 
 # ----------------------------------------------------------------------------- YAML writing
