@@ -219,6 +219,25 @@ def test_fix_intrinsics_is_opencvs_calib_fix_intrinsic(tmp_path, no_cache):
     assert dR < 0.005
 
 
+def test_given_intrinsics_from_files(corners_run, tmp_path, capsys, no_cache):
+    """``--intrinsics CAMERA=FILE``: the joint run's own camera files given back and held
+    reproduce its result (the OpenCV YAML keeps enough digits); a file without a camera name
+    is a usage error."""
+    _, src = corners_run
+    ref = read_rig_json(src / "rig.json")
+    out = tmp_path / "out"
+    argv = ["calibrate-rig", *_cams(), "--no-report", "--out", str(out)]
+    for cam in ("left", "right"):
+        argv += ["--intrinsics", f"{cam}={src / (cam + '.yaml')}", "--fix", f"{cam}=intrinsics"]
+    assert cli.main(argv) == 0
+    rig = read_rig_json(out / "rig.json")
+    assert rig.rms_px == pytest.approx(ref.rms_px, rel=1e-7)
+    np.testing.assert_allclose(rig.T_cam_ref, ref.T_cam_ref, atol=1e-8)
+    msg = _fails(capsys, ["calibrate-rig", *_cams(), "--out", str(tmp_path / "o2"),
+                          "--intrinsics", str(src / "left.yaml")])
+    assert "name the camera" in msg and not (tmp_path / "o2").exists()
+
+
 def test_bumblebee_images(tmp_path, capsys, no_cache):
     """Detection in the images (two folders), then the same fit: the canonical order makes the
     detected corners those of the bundled files."""

@@ -86,6 +86,10 @@ def add_calibrate_rig_arguments(p: argparse.ArgumentParser) -> None:
         "fit: OpenCV's CALIB_FIX_INTRINSIC)",
         per_camera=True,
     )
+    p.add_argument("--intrinsics", action="append", metavar="CAMERA=FILE",
+                   help="a camera's intrinsics from a calibration file (calibration.json or "
+                   "OpenCV YAML) instead of its own fit: the start of the joint fit, held with "
+                   "--fix CAMERA=intrinsics (repeatable)")
     add_loss(p)
     add_max_iter(p)
     add_out(p, help=f"output folder (default {DEFAULT_OUT})", report=True)
@@ -283,6 +287,20 @@ def inputs_record(args: argparse.Namespace, names: Sequence[str], keyed_sets) ->
     }
 
 
+def given_intrinsics(args: argparse.Namespace, names: Sequence[str]) -> dict:
+    """``--intrinsics CAMERA=FILE`` → ``{camera: Calibration}`` (read before any fit)."""
+    from jaxcal.io import read_calibration
+
+    given = {}
+    for key, path in per_camera("--intrinsics", args.intrinsics, names).items():
+        if key == "*":
+            raise InputError(f"--intrinsics {path!r}: name the camera (CAMERA=FILE)")
+        given[key] = read_calibration(path)
+    if given and stable_requested(args):
+        raise InputError("--intrinsics cannot be combined with --stable")
+    return given
+
+
 def run_rig(args: argparse.Namespace, out: Path) -> dict:
     """Load, calibrate, and write every output into a staging folder moved to ``out``."""
     from jaxcal.io import staged_output, write_calibration, write_corners
@@ -294,6 +312,12 @@ def run_rig(args: argparse.Namespace, out: Path) -> dict:
     for name, cs in zip(names, sets, strict=True):
         for file, reason in cs.skipped:
             say(f"camera {name}: skipped {file}: {reason}", file=sys.stderr)
+    given = given_intrinsics(args, names)
+    if given:
+        extra["intrinsics"] = given
+        explicit = per_camera("--model", args.model, names)
+        models = [given[n].model if n in given and n not in explicit and "*" not in explicit
+                  else m for n, m in zip(names, models, strict=True)]  # the file's model
     enable_compilation_cache()
     rig = calibrate_rig(keyed_sets, models, names=names, fix=fixes, loss=args.loss,
                         loss_scale_px=args.loss_scale, reject_outliers=args.reject_outliers,
