@@ -356,8 +356,8 @@ def timing_table(rows) -> str:
 def bumblebee_table(rows) -> str:
     headers = ["case", "RMS ours", "RMS cv", "ours<=cv*1.001", "|dT| mm", "dR deg",
                "baseline ours mm", "baseline cv mm", "iters", "status"]
-    body = [[r["case"], _fmt(r["ours"]["rms_px"], ".5f"), _fmt(r["opencv"]["rms_px"], ".5f"),
-             "yes" if r["rms_ok"] else "NO", _fmt(r["dT_mm"], ".4f"), _fmt(r["dR_deg"], ".5f"),
+    body = [[r["case"], _fmt(r["ours"]["rms_px"], ".7f"), _fmt(r["opencv"]["rms_px"], ".7f"),
+             "yes" if r["rms_ok"] else "NO", _fmt(r["dT_mm"], ".2e"), _fmt(r["dR_deg"], ".2e"),
              _fmt(r["baseline_mm_ours"], ".3f"), _fmt(r["baseline_mm_opencv"], ".3f"),
              str(r["ours"]["iterations"]), r["ours"]["status"]] for r in rows]
     return _table(headers, body)
@@ -414,7 +414,7 @@ def main() -> None:
     print(f"\n== 3-sigma coverage: {cov['inside']}/{cov['poses']} camera poses "
           f"({100 * cov['fraction']:.1f} %) have all 6 components within 3 sigma of the truth; "
           "per component (wx wy wz tx ty tz): "
-          + " ".join(f"{100 * f:.0f}%" for f in cov["per_component_fraction"])
+          + " ".join(f"{100 * f:.1f}%" for f in cov["per_component_fraction"])
           + f"; {cov['time_s']:.0f} s ==")
     total = time.perf_counter() - t_all
     print(f"\ntotal benchmark time {total:.0f} s")
