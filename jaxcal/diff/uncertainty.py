@@ -126,6 +126,12 @@ def projection_uncertainty(camera: Camera, cov_theta: Array, q: Array, statistic
     return jnp.where(ok, spread(cov, statistic), jnp.nan)
 
 
+# one compiled program per model and number of pixels (unprojection, Jacobians and spread
+# fused), instead of one small program per operation: a command computes its summary with a
+# single trace and a single compilation-cache look-up
+_projection_uncertainty_jit = jax.jit(projection_uncertainty, static_argnames=("statistic",))
+
+
 def uncertainty_map(camera: Camera, cov_theta: Array, image_size, n_cols: int = 64,
                     statistic: str = "worst") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Heat map of :func:`projection_uncertainty` over the image.
@@ -135,9 +141,13 @@ def uncertainty_map(camera: Camera, cov_theta: Array, image_size, n_cols: int = 
       ``n_rows`` keeping the aspect ratio) and the map (n_rows, n_cols), pixels, NaN where
       the pixel could not be unprojected.
     """
-    n_rows = max(2, int(round(n_cols * float(image_size[1]) / float(image_size[0]))))
-    u, v, grid = pixel_grid(image_size, n_cols, n_rows)
-    return u, v, np.asarray(projection_uncertainty(camera, cov_theta, grid, statistic))
+    u, v, grid = pixel_grid(image_size, n_cols, _n_rows(image_size, n_cols))
+    return u, v, np.asarray(_projection_uncertainty_jit(camera, cov_theta, grid,
+                                                        statistic=statistic))
+
+
+def _n_rows(image_size, n_cols: int) -> int:
+    return max(2, int(round(n_cols * float(image_size[1]) / float(image_size[0]))))
 
 
 def pixel_grid(image_size, n_cols: int, n_rows: int) -> tuple[np.ndarray, ...]:
@@ -159,8 +169,11 @@ def uncertainty_summary(camera: Camera, cov_theta: Array, image_size,
       same at every distance).
     """
     pts = np.vstack([image_centre(image_size)[None, :], image_corners(image_size)])
-    vals = np.asarray(projection_uncertainty(camera, cov_theta, pts, statistic))
-    _, _, grid = uncertainty_map(camera, cov_theta, image_size, 32, statistic)
+    _, _, grid_px = pixel_grid(image_size, 32, _n_rows(image_size, 32))
+    both = np.vstack([pts, grid_px.reshape(-1, 2)])  # one program for every pixel
+    out = np.asarray(_projection_uncertainty_jit(camera, _check_cov(camera, cov_theta), both,
+                                                 statistic=statistic))
+    vals, grid = out[: len(pts)], out[len(pts) :]
 
     def num(x):
         return None if not np.isfinite(x) else float(x)
