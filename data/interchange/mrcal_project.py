@@ -5,9 +5,10 @@ plus ``numpysane`` and ``numpy``):
 
     python mrcal_project.py OUT.json MODEL.cameramodel [MODEL.cameramodel ...]
 
-For each model: the pixels of a 9 x 7 grid spanning the whole image (corners included) are
-unprojected with ``mrcal.unproject`` to directions ``v`` (camera frame), and ``q =
-mrcal.project(v, *model.intrinsics())`` is recorded with them, as
+For each model: the directions ``v`` (camera frame) through the pixels of a 9 x 7 grid spanning
+the whole image (corners included) for the pinhole camera of the model's fx, fy, cx, cy
+(no undistortion needed, which a strongly distorted model may not have at the corners), and
+``q = mrcal.project(v, *model.intrinsics())`` are recorded, as
 ``{file name: {"lensmodel", "v": [[x, y, z], ...], "q": [[u, v], ...], "rt_cam_ref",
 "Rt_cam_ref"}}`` (``Rt_cam_ref``: mrcal's 4 x 3 form, the rotation's rows then the translation). jaxcal's
 ``tests/test_io_formats.py`` projects the same ``v`` through the model as jaxcal reads it.
@@ -29,7 +30,8 @@ def main(out: str, models: list[str]) -> None:
         w, h = (int(x) for x in m.imagersize())
         u, v = np.meshgrid(np.linspace(0, w - 1, 9), np.linspace(0, h - 1, 7))
         q0 = np.stack([u.ravel(), v.ravel()], axis=-1)
-        rays = mrcal.unproject(q0, lensmodel, intrinsics)
+        fx, fy, cx, cy = intrinsics[:4]
+        rays = np.stack([(q0[:, 0] - cx) / fx, (q0[:, 1] - cy) / fy, np.ones(len(q0))], -1)
         q = mrcal.project(rays, lensmodel, intrinsics)
         result[Path(path).name] = {"lensmodel": lensmodel, "v": rays.tolist(), "q": q.tolist(),
                                    "rt_cam_ref": m.rt_cam_ref().tolist(),

@@ -187,7 +187,8 @@ def write_opencv_yaml(path: str | os.PathLike, calibration: Calibration) -> None
     out += [
         _matrix("camera_matrix", np.asarray(cal.K)),
         _matrix("distortion_coefficients", coeffs[None, :]),
-        f"avg_reprojection_error: {_num(cal.rms_px)}",
+        # a calibration read from another tool's file has no RMS: the field is left out
+        *([f"avg_reprojection_error: {_num(cal.rms_px)}"] if math.isfinite(cal.rms_px) else []),
         f"nframes: {len(cal.view_names)}",
         f"n_points: {int(cal.n_points)}",
         f"status: {_string(str(cal.status))}",
