@@ -615,6 +615,11 @@ PLAN_VIEW = [
                    _write(t / "c.json", json.dumps(_doc(lambda d: _set(d, ["image_size"],
                                                                        [1280, 960]))))],
      ["c.json", "1280x960 image", "640x480"]),
+    ("a view of the corners shuffled after the fit",
+     lambda f, t: [f / "calibration.json", "--corners",
+                   _write(t / "c.json", json.dumps(_doc(lambda d: _permuted(
+                       d, 4, np.random.default_rng(1).permutation(54)))))],
+     ["--corners .*c.json", "left05.jpg", "homography"]),
     ("--json into a missing folder",
      lambda f, t: [f / "calibration.json", "--json", t / "no" / "plan.json"],
      ["--json", "does not exist", "before planning"]),

@@ -6,8 +6,9 @@
 
 ``calibration.json`` alone lacks the observations: the corners file it was fitted to is needed
 too (default: ``corners.json`` beside the calibration, which ``jaxcal calibrate`` writes when it
-detected the corners). Views are matched by name; points listed as rejected are left out; the
-parameters whose standard deviation is 0 are taken as fixed. The linearisation is at the
+detected the corners). Views are matched by name and screened as a fit screens them
+(:mod:`jaxcal.calib.problem`); points listed as rejected are left out; the fit's fixes come from
+the calibration's ``fit_config``. The linearisation is at the
 calibration's own solution (no refit).
 """
 
@@ -75,6 +76,7 @@ def load_plan_inputs(calibration_path: str, corners_path: str | None):
 
     from jaxcal.calib import tie_matrix
     from jaxcal.calib.observations import pad_observations
+    from jaxcal.calib.problem import screen_views
     from jaxcal.calib.result import residual_dof
     from jaxcal.diff.implicit import make_data, view_residual
     from jaxcal.geometry import so3
@@ -101,6 +103,9 @@ def load_plan_inputs(calibration_path: str, corners_path: str | None):
                          "the corners file")
     objs = [np.asarray(by_name[n][0]) for n in names]
     imgs = [np.asarray(by_name[n][1]) for n in names]
+    # the builder's checks on the views the calibration used (a corners file edited after the
+    # fit, points outside the calibration's image): refused before anything is planned
+    screen_views((objs, imgs, cal.image_size, names), f"--corners {cpath}").raise_if_bad()
     obs = pad_observations(objs, imgs)
     mask = np.asarray(obs.mask).copy()
     for view, i in cal.rejected:
