@@ -851,3 +851,12 @@ def test_errors_never_name_the_staging_folder(tmp_path, out, capsys, monkeypatch
     monkeypatch.setattr(calibrate_cli, "run_calibration", disk_full)
     line = _fails(capsys, ["calibrate", LEFT, "--out", out], out, 2, "No space left on device")
     assert f"{out}/calibration.json" in line and ".new-" not in line
+
+
+def test_every_command_takes_strict():
+    from jaxcal.cli import COMMANDS, build_parser
+
+    parser = build_parser()
+    for name, *_ in COMMANDS:
+        sub = parser._subparsers._group_actions[0].choices[name]
+        assert "--strict" in sub._option_string_actions, name
