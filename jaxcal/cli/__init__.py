@@ -1,11 +1,12 @@
 """The ``jaxcal`` command (``python -m jaxcal`` too): :func:`main` and the sub-commands' wiring.
 
 One module per command (:mod:`~jaxcal.cli.calibrate` with ``demo``, ``handeye``, ``diagnose``,
-``batch``, ``plan_view``), the options several take declared once in :mod:`~jaxcal.cli._options`,
-exit statuses and errors in :mod:`~jaxcal.cli._common` (a user error: one line
-``jaxcal: error: ...``, status 2; a failed run: status 1; nothing written to ``--out`` then).
-A command's module imports the libraries it runs inside its functions, and its options are
-declared only when that command is parsed: parsing one command imports no other's library.
+``batch``, ``plan_view``, ``convert``), the options several take declared once in
+:mod:`~jaxcal.cli._options`, exit statuses and errors in :mod:`~jaxcal.cli._common` (a user
+error: one line ``jaxcal: error: ...``, status 2; a failed run: status 1; nothing written to
+``--out`` then). A command's module imports the libraries it runs inside its functions, and its
+options are declared only when that command is parsed: parsing one command imports no other's
+library.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from jaxcal.cli import (
     batch,
     calibrate,
     calibrate_rig,
+    convert,
     diagnose,
     handeye,
     plan_view,
@@ -66,6 +68,8 @@ COMMANDS = (
      None, batch.add_batch_arguments, batch.main_batch),
     ("plan-view", "the next board pose that most reduces the projection uncertainty", None,
      plan_view.add_plan_view_arguments, plan_view.main_plan_view),
+    ("convert", "convert a calibration between jaxcal, OpenCV, ROS, mrcal, Kalibr and COLMAP "
+     "files", None, convert.add_convert_arguments, convert.main_convert),
 )
 
 

@@ -1,6 +1,7 @@
 """``jaxcal diagnose``: certify a distortion model read from a ``calibration.json``, an OpenCV
-YAML file, or the command line (``--model NAME --coeffs ... [--camera-matrix ... --image-size W H
-| --r-max R | --fov DEG]``) with :func:`jaxcal.stability.diagnose`. Exit status 0 when
+YAML file, a file of mrcal, Kalibr, COLMAP or ROS (:mod:`jaxcal.io.formats`), or the command
+line (``--model NAME --coeffs ... [--camera-matrix ... --image-size W H | --r-max R | --fov
+DEG]``) with :func:`jaxcal.stability.diagnose`. Exit status 0 when
 certified stable, 1 when not, so it can guard a pipeline.
 """
 
@@ -29,9 +30,13 @@ def add_diagnose_arguments(parser: argparse.ArgumentParser) -> None:
         "calibration",
         nargs="?",
         metavar="CALIBRATION",
-        help="calibration.json (jaxcal), or an OpenCV YAML file (camera_matrix, "
-        "distortion_coefficients, image_width, image_height); or give --model and --coeffs",
+        help="calibration.json (jaxcal), an OpenCV YAML file (camera_matrix, "
+        "distortion_coefficients, image_width, image_height), or a file of another tool "
+        "(mrcal .cameramodel, Kalibr camchain.yaml, COLMAP cameras.txt, ROS camera_info, "
+        "rig.json: docs/file_formats.md); or give --model and --coeffs",
     )
+    parser.add_argument("--camera", default=None, metavar="NAME|ID",
+                        help="the camera to diagnose in a file that holds several")
     parser.add_argument("--model", default=None, metavar="NAME", help="model name (without a file)")
     parser.add_argument(
         "--coeffs",
@@ -98,11 +103,12 @@ def _camera_matrix(values) -> np.ndarray:
     )
 
 
-def read_distortion_file(path: str):
-    """(model name, n, m, coefficients, K, image size) of a calibration.json or OpenCV YAML."""
+def read_distortion_file(path: str, camera: str | None = None):
+    """(model name, n, m, coefficients, K, image size) of a calibration file of any format
+    :func:`jaxcal.io.read_calibration` reads (``camera``: one of a file that holds several)."""
     from jaxcal.io import read_calibration
 
-    cal = read_calibration(path)
+    cal = read_calibration(path, camera=camera)
     camera, size = cal.camera, (cal.image_size if min(cal.image_size) > 0 else None)
     model = camera.model
     return (model.name, getattr(model, "num_degree", None), getattr(model, "den_degree", None),
@@ -140,7 +146,7 @@ def main_diagnose(args: argparse.Namespace) -> int:
     if args.calibration is not None:
         if args.model is not None or args.coeffs is not None:
             raise InputError("diagnose: give a calibration file or --model/--coeffs, not both")
-        name, n, m, coeffs, K, size = read_distortion_file(args.calibration)
+        name, n, m, coeffs, K, size = read_distortion_file(args.calibration, args.camera)
         if args.camera_matrix is not None:
             K = _camera_matrix(args.camera_matrix)
         if args.image_size is not None:
