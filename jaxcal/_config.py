@@ -31,11 +31,14 @@ def _limit_blas_threads() -> None:
 _limit_blas_threads()
 
 
-def enable_compilation_cache(path: str | None = None) -> str:
+def enable_compilation_cache(path: str | None = None, exported_programs: bool = False) -> str:
     """Turn on JAX's persistent compilation cache so a second process does not recompile.
 
     Args:
       path: cache folder; default ``$JAXCAL_CACHE_DIR`` or ``~/.cache/jaxcal/jax``.
+      exported_programs: also keep the traced programs (``jaxcal._programs``, in
+        ``<path>/exported``), so a second process does not trace them either (the command
+        line's fast start; a long-lived process gains nothing from it).
 
     Returns:
       The folder used.
@@ -47,4 +50,8 @@ def enable_compilation_cache(path: str | None = None) -> str:
     jax.config.update("jax_compilation_cache_dir", path)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    if exported_programs:
+        from jaxcal import _programs
+
+        _programs.enable(os.path.join(path, "exported"))
     return path

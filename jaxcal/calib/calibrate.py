@@ -9,6 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxcal import _programs
 from jaxcal._errors import InputError
 from jaxcal._status import status_name
 from jaxcal.calib import core, lm
@@ -161,14 +162,16 @@ def fit_views(
     padded = pad_views([views], *coarse_size(n_views, n_max))
     O, Q, mask = jnp.asarray(padded.o[0]), jnp.asarray(padded.q[0]), padded.w[0] > 0
     args = (O, Q, jnp.asarray(padded.w[0]), size, jnp.asarray(tie), jnp.asarray(1.0), options)
+    types = (lm.LMOptions, lm.LMResume, lm.LMResult, core.FitResult)
     if theta0 is None:
-        res = core.jitted_fit(model)(*args)
+        res = _programs.call(f"fit {model!r}", core.jitted_fit(model), *args, namedtuples=types)
     else:
         res = core.jitted_fit(model, True)(*args, jnp.asarray(theta0, jnp.float64))
     refine = core.jitted_refine(model)
 
     def resume(r, w):
-        return refine(r.theta, r.R, r.t, O, Q, jnp.asarray(w), jnp.asarray(tie), options)
+        return _programs.call(f"refine {model!r}", refine, r.theta, r.R, r.t, O, Q,
+                              jnp.asarray(w), jnp.asarray(tie), options, namedtuples=types)
 
     first_iters = int(res.iterations)
     res, weights, use, rejected, iters = robust_refit(

@@ -143,7 +143,7 @@ def run_calibration(corner_set, args: argparse.Namespace, out: Path, detected: b
         )
     if not args.loss_scale > 0:
         raise InputError(f"--loss-scale: expected a positive number, got {args.loss_scale}")
-    enable_compilation_cache()
+    enable_compilation_cache(exported_programs=True)
     fit_fn, extra = calibrate, {}
     if stable_requested(args):
         from jaxcal.stability.pipeline import calibrate_stable

@@ -38,6 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
+from jaxcal import _programs
 from jaxcal._errors import InputError
 from jaxcal.calib import core
 from jaxcal.diff.implicit import local_pose, reduced_information
@@ -132,6 +133,13 @@ def projection_uncertainty(camera: Camera, cov_theta: Array, q: Array, statistic
 _projection_uncertainty_jit = jax.jit(projection_uncertainty, static_argnames=("statistic",))
 
 
+@functools.cache
+def _summary_jit(model, statistic: str):
+    """:func:`projection_uncertainty` of arrays only (the exported program's arguments)."""
+    return jax.jit(lambda intr, coeffs, cov, q: projection_uncertainty(
+        Camera(intr, coeffs, model), cov, q, statistic))
+
+
 def uncertainty_map(camera: Camera, cov_theta: Array, image_size, n_cols: int = 64,
                     statistic: str = "worst") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Heat map of :func:`projection_uncertainty` over the image.
@@ -171,8 +179,10 @@ def uncertainty_summary(camera: Camera, cov_theta: Array, image_size,
     pts = np.vstack([image_centre(image_size)[None, :], image_corners(image_size)])
     _, _, grid_px = pixel_grid(image_size, 32, _n_rows(image_size, 32))
     both = np.vstack([pts, grid_px.reshape(-1, 2)])  # one program for every pixel
-    out = np.asarray(_projection_uncertainty_jit(camera, _check_cov(camera, cov_theta), both,
-                                                 statistic=statistic))
+    cov = _check_cov(camera, cov_theta)
+    fn = _summary_jit(camera.model, statistic)
+    out = np.asarray(_programs.call(f"projection uncertainty {camera.model!r} {statistic}", fn,
+                                    camera.intrinsics, camera.coeffs, cov, both))
     vals, grid = out[: len(pts)], out[len(pts) :]
 
     def num(x):
