@@ -136,6 +136,8 @@ def test_bad_input_writes_nothing(tmp_path, capsys):
     assert main(["convert", str(cut), str(out / "rig.json")]) == 2
     assert "Kalibr camchain" in capsys.readouterr().err
     assert main(["convert", str(EUROC), str(out / "x.json"), "--to", "nonsense"]) == 2
+    assert main(["convert", str(EUROC), str(out / "x.xml")]) == 2
+    assert "YAML, not XML" in capsys.readouterr().err
     assert main(["convert", str(tmp_path / "missing.json"), str(out / "x.json")]) == 2
     assert main(["convert", str(EUROC), str(out)]) == 2  # a folder needs --to
     assert list(out.iterdir()) == []

@@ -236,6 +236,8 @@ def _write_all(tmp: Path, out: Path, fmt: str, cams, rig) -> list[Path]:
             write_rig_json(target, rig_of(cams, rig))
         return [target]
     if fmt == "opencv":
+        if out.suffix.lower() == ".xml":
+            raise InputError(f"{out}: jaxcal writes OpenCV FileStorage as YAML, not XML")
         if C == 2 and cams.T_cam_ref is not None:
             _stereo_opencv(target, cams)
             return [target]
