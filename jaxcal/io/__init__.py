@@ -1,4 +1,5 @@
-"""Files in and out: corners files, corner detection, calibration files (JSON, OpenCV YAML).
+"""Files in and out: corners files, corner detection, calibration files (JSON, OpenCV YAML;
+mrcal, Kalibr, COLMAP and ROS files through :mod:`jaxcal.io.formats`).
 
 OpenCV is optional (``pip install jaxcal[io]``): it is imported only by corner detection and,
 when present, by :func:`read_opencv_yaml`.
