@@ -144,3 +144,21 @@ def test_bad_input_writes_nothing(tmp_path, capsys):
     assert main(["convert", str(EUROC), str(out), "--to", "kalibr"]) == 0
     assert [p.name for p in out.iterdir()] == ["camchain.yaml"]
     assert read_mrcal(DATA / "jaxcal_written_opencv8.cameramodel")[0].model.name == "opencv8"
+
+
+def test_a_rig_calibration_writes_to_kalibr_with_its_overlaps(tmp_path):
+    import dataclasses
+
+    from jaxcal.cli.convert import rig_of
+    from jaxcal.io.formats import CameraSet, write_kalibr
+
+    cams = read_kalibr(EUROC)
+    three = CameraSet(("a", "b", "c"), cams.calibrations + cams.calibrations[:1],
+                      np.stack([*cams.T_cam_ref, cams.T_cam_ref[1] @ cams.T_cam_ref[1]]))
+    seen = np.array([[1, 1, 0], [1, 0, 1], [0, 0, 1]], bool)  # c shares a frame with b only
+    rig = dataclasses.replace(rig_of(three), seen=seen, frame_names=("f1", "f2", "f3"),
+                              T_ref_board=np.stack([np.eye(4)] * 3))
+    write_kalibr(tmp_path / "camchain.yaml", CameraSet.from_rig(rig))
+    back = read_kalibr(tmp_path / "camchain.yaml")
+    assert back.overlaps == ((1,), (0, 2), (1,))
+    np.testing.assert_allclose(back.T_cam_ref, rig.T_cam_ref, rtol=0, atol=1e-12)

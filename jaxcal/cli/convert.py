@@ -154,14 +154,6 @@ def _select(cams, rig, camera: str | None, where: str):
 # ----------------------------------------------------------------------------- writing
 
 
-def _overlaps(rig) -> tuple[tuple[int, ...], ...] | None:
-    if rig is None or rig.seen.shape[1] == 0:
-        return None
-    shared = (rig.seen.astype(int) @ rig.seen.T.astype(int)) > 0
-    return tuple(tuple(j for j in range(len(shared)) if j != i and shared[i, j])
-                 for i in range(len(shared)))
-
-
 def rig_of(cams, rig=None):
     """The :class:`jaxcal.rig.RigCalibration` of a camera set (``rig`` itself when given):
     poses re-expressed with camera 0's frame as the reference (``docs/conventions.md``), no
@@ -253,9 +245,9 @@ def _write_all(tmp: Path, out: Path, fmt: str, cams, rig) -> list[Path]:
             "not written", file=sys.stderr)
     rect = _ros_rectification(cams) if fmt == "ros" and cams.T_cam_ref is not None else None
     if fmt == "kalibr" and rig is not None:
-        import dataclasses
+        from jaxcal.io.formats import CameraSet
 
-        cams = dataclasses.replace(cams, overlaps=_overlaps(rig))
+        cams = CameraSet.from_rig(rig)
     return write_cameras(target, cams, fmt, rect)
 
 

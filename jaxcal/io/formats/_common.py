@@ -54,6 +54,19 @@ class CameraSet:
                 f"{len(self.names)} cameras (expected ({len(self.names)}, 4, 4))"
             )
 
+    @classmethod
+    def from_rig(cls, rig: Any) -> CameraSet:
+        """The cameras of a :class:`jaxcal.rig.RigCalibration` (its names, calibrations and
+        ``T_cam_ref``; ``overlaps``: the cameras that saw a frame in common)."""
+        seen = np.asarray(rig.seen, bool)
+        overlaps = None
+        if seen.ndim == 2 and seen.shape[1] > 0:
+            shared = (seen.astype(int) @ seen.T.astype(int)) > 0
+            overlaps = tuple(tuple(j for j in range(len(shared)) if j != i and shared[i, j])
+                             for i in range(len(shared)))
+        return cls(tuple(rig.camera_names), tuple(rig.cameras),
+                   np.asarray(rig.T_cam_ref, np.float64), overlaps, "jaxcal")
+
     def select(self, camera: int | str | None, where: str) -> tuple[int, Calibration]:
         """``(index, calibration)`` of the camera given by name or index, or of the only one.
 
