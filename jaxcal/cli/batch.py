@@ -51,6 +51,7 @@ from jaxcal.io.batch_folder import SUMMARY, output_names
 
 DEFAULT_OUT = "jaxcal_batch_out"
 SAVE_EVERY_MIN = 64  # items per written chunk at least (fewer, larger calls: throughput)
+SAVE_EVERY_BATCHES = 8  # engine batches per written chunk by default (CPU: 8 x 16 = 128 items)
 
 
 def add_batch_arguments(p: argparse.ArgumentParser) -> None:
@@ -135,8 +136,8 @@ def add_batch_arguments(p: argparse.ArgumentParser) -> None:
         type=int,
         default=None,
         metavar="N",
-        help="calibrate and write the items N at a time (default: four engine batches per "
-        f"device and worker, at least {SAVE_EVERY_MIN})",
+        help=f"calibrate and write the items N at a time (default: {SAVE_EVERY_BATCHES} engine "
+        f"batches per device and worker, at least {SAVE_EVERY_MIN}; 128 on a CPU)",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -322,8 +323,9 @@ def _results_folder(out: Path, options: dict, resume: bool, writer: bool):
 
 
 def save_every(args: argparse.Namespace, mesh: Any, workers: int | None) -> int:
-    """Items per written chunk: ``--save-every``, else four engine batches of every device and
-    worker (at least :data:`SAVE_EVERY_MIN`), so that each call keeps the engine's batches full."""
+    """Items per written chunk: ``--save-every``, else :data:`SAVE_EVERY_BATCHES` engine batches
+    of every device and worker (at least :data:`SAVE_EVERY_MIN`): each call keeps the engine's
+    batches full, and its last, partly filled compaction rounds are a small part of it."""
     from jaxcal.batch import _engine
 
     if args.save_every is not None:
@@ -332,7 +334,7 @@ def save_every(args: argparse.Namespace, mesh: Any, workers: int | None) -> int:
         return int(args.save_every)
     per_device = args.chunk_size or _engine.default_chunk_size(mesh)
     parallel = (1 if mesh is None else int(mesh.size)) * max(workers or 1, 1)
-    return max(SAVE_EVERY_MIN, 4 * per_device * parallel)
+    return max(SAVE_EVERY_MIN, SAVE_EVERY_BATCHES * per_device * parallel)
 
 
 def _chunks(todo: list[int], step: int) -> list[list[int]]:
