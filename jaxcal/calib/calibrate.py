@@ -5,7 +5,6 @@ from __future__ import annotations
 import time
 from collections.abc import Sequence
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -157,11 +156,11 @@ def fit_views(
     w_img, h_img = views.image_size
     tie, aspect = tie_matrix(model, config.fix)
     options = lm.LMOptions(max_iter=config.max_iter)
-    size = jnp.array([float(w_img), float(h_img)])
+    size = np.array([float(w_img), float(h_img)])
     n_views, n_max = views.n_views, views.n_points_max
     padded = pad_views([views], *coarse_size(n_views, n_max))
     O, Q, mask = jnp.asarray(padded.o[0]), jnp.asarray(padded.q[0]), padded.w[0] > 0
-    args = (O, Q, jnp.asarray(padded.w[0]), size, jnp.asarray(tie), jnp.asarray(1.0), options)
+    args = (O, Q, jnp.asarray(padded.w[0]), size, jnp.asarray(tie), np.asarray(1.0), options)
     types = (lm.LMOptions, lm.LMResume, lm.LMResult, core.FitResult)
     if theta0 is None:
         res = _programs.call(f"fit {model!r}", core.jitted_fit(model), *args, namedtuples=types)
@@ -190,7 +189,7 @@ def fit_views(
         (w_img, h_img),
         names,
         np.asarray(res.theta),
-        np.asarray(_log_jit(res.R))[:n_views],
+        so3.log_host(np.asarray(res.R)[:n_views]),
         np.asarray(res.t),
         r,
         use[:n_views, :n_max],
@@ -204,5 +203,3 @@ def fit_views(
         warn_singular=True,
     )
 
-
-_log_jit = jax.jit(so3.log)

@@ -17,6 +17,7 @@ zero angle.
 from __future__ import annotations
 
 import jax.numpy as jnp
+import numpy as np
 from jax import Array
 from jax.typing import ArrayLike
 
@@ -31,6 +32,8 @@ __all__ = [
     "quaternion_conjugate",
     "rotate",
     "angle_between",
+    "exp_host",
+    "log_host",
 ]
 
 # θ² below which exp uses its Taylor series (θ < 1e-4: the dropped θ⁶ term is below 1e-27).
@@ -257,3 +260,44 @@ def angle_between(R1: ArrayLike, R2: ArrayLike) -> Array:
     s = jnp.sqrt(jnp.where(s2 > 0.0, s2, 1.0))
     s = jnp.where(s2 > 0.0, s, 0.0)
     return jnp.arctan2(s, c)
+
+
+# ----------------------------------------------------------------------------- host (NumPy)
+
+
+def exp_host(r: np.ndarray) -> np.ndarray:
+    """NumPy :func:`exp` for host-side code (no JAX dispatch): rotation vectors (…, 3),
+    radians → (…, 3, 3)."""
+    r = np.asarray(r, np.float64)
+    th = np.linalg.norm(r, axis=-1)[..., None, None]
+    K = np.zeros(r.shape[:-1] + (3, 3))
+    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -r[..., 2], r[..., 1], -r[..., 0]
+    K = K - np.swapaxes(K, -1, -2)
+    small = th < 1e-8
+    a = np.where(small, 1.0, np.sin(th) / np.where(small, 1.0, th))
+    b = np.where(small, 0.5, (1 - np.cos(th)) / np.where(small, 1.0, th) ** 2)
+    return np.eye(3) + a * K + b * (K @ K)
+
+
+def log_host(R: np.ndarray) -> np.ndarray:
+    """NumPy :func:`log` for host-side code: (…, 3, 3) → rotation vectors, angles in [0, π].
+
+    ``θ = atan2(|w|/2, (tr R − 1)/2)`` with ``w`` the vector of ``R − Rᵀ`` (accurate at small
+    angles, unlike ``arccos``); near π the axis comes from the symmetric part of R, its sign
+    from ``w``."""
+    R = np.asarray(R, np.float64)
+    w = np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0],
+                  R[..., 1, 0] - R[..., 0, 1]], axis=-1)
+    c = (np.trace(R, axis1=-2, axis2=-1) - 1) / 2
+    s = np.linalg.norm(w, axis=-1) / 2
+    th = np.arctan2(s, c)
+    small = s < 1e-8
+    scale = np.where(small, 0.5 * (1 + s * s / 6), th / np.where(small, 1.0, 2 * s))
+    out = w * scale[..., None]
+    flat, Rf, wf, thf = out.reshape(-1, 3), R.reshape(-1, 3, 3), w.reshape(-1, 3), th.ravel()
+    for i in np.flatnonzero(np.ravel(c) < -0.9):  # θ > ~154°: w is small and inaccurate
+        S = (Rf[i] + Rf[i].T) / 2 - np.ravel(c)[i] * np.eye(3)  # ∝ a·aᵀ
+        a = S[:, np.argmax(np.diag(S))]
+        a = a / np.linalg.norm(a)
+        flat[i] = thf[i] * (a if a @ wf[i] >= 0 else -a)
+    return out

@@ -41,12 +41,14 @@ class Camera(eqx.Module):
 
 
 def intrinsics_to_matrix(intrinsics: Array) -> Array:
-    """``(fx, fy, cx, cy, s)`` → the 3×3 matrix ``[[fx, s, cx], [0, fy, cy], [0, 0, 1]]``."""
-    intrinsics = jnp.asarray(intrinsics, jnp.float64)
+    """``(fx, fy, cx, cy, s)`` → the 3×3 matrix ``[[fx, s, cx], [0, fy, cy], [0, 0, 1]]``
+    (NumPy in, NumPy out: host code builds it without a JAX dispatch)."""
+    xp = np if isinstance(intrinsics, np.ndarray) else jnp
+    intrinsics = xp.asarray(intrinsics, xp.float64)
     fx, fy, cx, cy, s = (intrinsics[..., i] for i in range(5))
-    z, o = jnp.zeros_like(fx), jnp.ones_like(fx)
-    return jnp.stack(
-        [jnp.stack([fx, s, cx], -1), jnp.stack([z, fy, cy], -1), jnp.stack([z, z, o], -1)], -2
+    z, o = xp.zeros_like(fx), xp.ones_like(fx)
+    return xp.stack(
+        [xp.stack([fx, s, cx], -1), xp.stack([z, fy, cy], -1), xp.stack([z, z, o], -1)], -2
     )
 
 

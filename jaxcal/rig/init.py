@@ -19,41 +19,10 @@ from collections.abc import Sequence
 import numpy as np
 
 from jaxcal._errors import InputError
+from jaxcal.geometry.so3 import exp_host as rotvec_to_matrix
+from jaxcal.geometry.so3 import log_host as matrix_to_rotvec
 
 WEISZFELD_ITERATIONS = 50
-
-
-def rotvec_to_matrix(r: np.ndarray) -> np.ndarray:
-    """Rodrigues' formula for rotation vectors (…, 3) → (…, 3, 3), radians."""
-    r = np.asarray(r, np.float64)
-    th = np.linalg.norm(r, axis=-1)[..., None, None]
-    K = np.zeros(r.shape[:-1] + (3, 3))
-    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -r[..., 2], r[..., 1], -r[..., 0]
-    K = K - np.swapaxes(K, -1, -2)
-    small = th < 1e-8
-    a = np.where(small, 1.0, np.sin(th) / np.where(small, 1.0, th))
-    b = np.where(small, 0.5, (1 - np.cos(th)) / np.where(small, 1.0, th) ** 2)
-    return np.eye(3) + a * K + b * (K @ K)
-
-
-def matrix_to_rotvec(R: np.ndarray) -> np.ndarray:
-    """The inverse of :func:`rotvec_to_matrix` for (…, 3, 3), angles in [0, π]."""
-    R = np.asarray(R, np.float64)
-    w = np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0],
-                  R[..., 1, 0] - R[..., 0, 1]], axis=-1)
-    c = np.clip((np.trace(R, axis1=-2, axis2=-1) - 1) / 2, -1.0, 1.0)
-    th = np.arccos(c)
-    s = np.linalg.norm(w, axis=-1) / 2
-    out = w * np.where(th < 1e-8, 0.5, th / np.maximum(2 * s, 1e-300))[..., None]
-    near_pi = (th > np.pi - 1e-6)
-    if np.any(near_pi):  # axis from the symmetric part: R = 2aaᵀ − I at θ = π
-        for i in np.argwhere(np.atleast_1d(near_pi)).ravel():
-            Ri = R.reshape(-1, 3, 3)[i]
-            S = (Ri + np.eye(3)) / 2
-            a = S[:, np.argmax(np.diag(S))]
-            a = a / np.linalg.norm(a)
-            out.reshape(-1, 3)[i] = np.pi * a
-    return out
 
 
 def camera_poses(theta: np.ndarray, R_base: np.ndarray, lay) -> tuple[np.ndarray, np.ndarray]:
