@@ -318,7 +318,7 @@ def run_rig(args: argparse.Namespace, out: Path) -> dict:
         explicit = per_camera("--model", args.model, names)
         models = [given[n].model if n in given and n not in explicit and "*" not in explicit
                   else m for n, m in zip(names, models, strict=True)]  # the file's model
-    enable_compilation_cache()
+    enable_compilation_cache(exported_programs=True)
     rig = calibrate_rig(keyed_sets, models, names=names, fix=fixes, loss=args.loss,
                         loss_scale_px=args.loss_scale, reject_outliers=args.reject_outliers,
                         max_iter=args.max_iter, **extra)

@@ -19,6 +19,7 @@ from typing import Any
 import jax.numpy as jnp
 import numpy as np
 
+from jaxcal import _programs
 from jaxcal._errors import InputError
 from jaxcal._status import status_name
 from jaxcal.calib import lm
@@ -219,8 +220,12 @@ def _joint(problem, names, models, configs, fixes, fix_intr, mono, t_start) -> R
     refine = core.jitted_refine_rig(models)
     R_base, tie_j = jnp.asarray(R_cr), jnp.asarray(tie)
 
+    types = (core.FrameData, lm.LMOptions, lm.LMResult, lm.LMResume)
+
     def solve(th, R, t, w):
-        return refine(th, R_base, R, t, core.FrameData(O, Q, jnp.asarray(w)), tie_j, options)
+        data = core.FrameData(O, Q, jnp.asarray(w))
+        return _programs.call(f"rig {models!r}", refine, th, R_base, R, t, data, tie_j, options,
+                              namedtuples=types)
 
     res = solve(jnp.asarray(theta0), jnp.asarray(Rf), jnp.asarray(tf), mask.astype(np.float64))
     first = int(res.iterations)
