@@ -177,6 +177,9 @@ def test_replace_file_and_stray_files(tmp_path):
     with pytest.raises(RuntimeError):
         replace_file(path, lambda p: (p.write_text("2"), (_ for _ in ()).throw(RuntimeError())))
     assert path.read_text() == "1" and sorted(os.listdir(tmp_path)) == ["f.json"]
+    with pytest.raises(FileNotFoundError) as info:  # the error names the file, not its tmp
+        replace_file(tmp_path / "no" / "g.json", lambda p: p.write_text("x"))
+    assert info.value.filename == str(tmp_path / "no" / "g.json")
     (tmp_path / f".f.json.tmp-{_dead_pid()}-0a0a").write_text("x")
     (tmp_path / f".f.json.tmp-{os.getppid()}-0b0b").write_text("live")
     assert remove_stray_files(tmp_path) == 1

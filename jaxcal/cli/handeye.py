@@ -157,10 +157,13 @@ def main_handeye(args: argparse.Namespace) -> int:
         out.update(options)
     out["warnings"] = [str(w.message) for w in caught]
     out["inputs"] = inputs
+    from jaxcal.io.staging import replace_file
+
     folder = pathlib.Path(args.out)
     folder.mkdir(parents=True, exist_ok=True)
     path = folder / "handeye.json"
-    path.write_text(json.dumps(out, indent=2))
+    text = json.dumps(out, indent=2)
+    replace_file(path, lambda p: p.write_text(text))  # the old file or the whole new one
     c = result.consistency
     names = list(result.transforms)
     chain = (

@@ -193,7 +193,10 @@ def main_plan_view(args: argparse.Namespace) -> int:
         say(f"best of {args.compare_random} random reachable poses: {worst.min():.4f} px")
         out["best_random_worst_uncertainty_px"] = float(worst.min())
     if args.json:
-        Path(args.json).write_text(dumps(to_json_value(out)) + "\n", encoding="utf-8")
+        from jaxcal.io.staging import replace_file
+
+        text = dumps(to_json_value(out)) + "\n"
+        replace_file(args.json, lambda p: p.write_text(text, encoding="utf-8"))
         say(f"wrote {args.json}")
     return EXIT_OK
 

@@ -341,16 +341,20 @@ def replace_file(
     """
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp-{_token()}")
-    _LIVE.add(tmp)
-    try:
-        write(tmp)
-        if durable:
-            _fsync_file(tmp)
-        os.replace(tmp, path)
-        _LIVE.discard(tmp)
-    finally:
-        with _signals_held():
-            _rmtree(tmp)
+    with sigterm_exits():
+        _LIVE.add(tmp)
+        try:
+            write(tmp)
+            if durable:
+                _fsync_file(tmp)
+            os.replace(tmp, path)
+            _LIVE.discard(tmp)
+        except OSError as exc:
+            _name_the_output(exc, tmp, path)
+            raise
+        finally:
+            with _signals_held():
+                _rmtree(tmp)
 
 
 def append_line(fh, text: str, durable: bool = True) -> None:
