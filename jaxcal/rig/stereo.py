@@ -46,7 +46,8 @@ import numpy as np
 from jaxcal._errors import InputError
 from jaxcal.geometry import so3
 from jaxcal.io.calibration_files import _matrix, read_opencv_yaml
-from jaxcal.models import Camera, Fisheye, OpenCV, Pinhole, project, unproject
+from jaxcal.models import Camera, Fisheye, OpenCV, Pinhole, unproject
+from jaxcal.models.undistort_map import map_sources
 
 __all__ = [
     "ZERO_DISPARITY",
@@ -691,22 +692,15 @@ def rectification_maps(
       size: (width, height) of the new view, pixels.
 
     Returns:
-      ``map_x``, ``map_y``: (height, width) float32 source pixel coordinates.
+      ``map_x``, ``map_y``: (height, width) float32 source pixel coordinates (built by
+      :func:`jaxcal.models.undistort_map.map_sources`; ``undistortion_map`` there gives them
+      with the mask of the pixels that have a preimage).
     """
     R = _array("R_rect", R_rect, (3, 3))
     P = np.asarray(P_rect, dtype=np.float64)
     if P.shape not in ((3, 3), (3, 4)) or not np.all(np.isfinite(P)):
         raise InputError(f"P_rect: expected a finite (3, 3) or (3, 4) matrix, got {P.shape}")
-    w, h = _size("size", size)
-    iR = jnp.asarray(np.linalg.inv(P[:, :3] @ R))
-    u = jnp.arange(w, dtype=jnp.float64)
-    v = jnp.arange(h, dtype=jnp.float64)
-    rays = (
-        iR[None, None, :, 0] * u[None, :, None]
-        + iR[None, None, :, 1] * v[:, None, None]
-        + iR[None, None, :, 2]
-    )
-    q = np.asarray(project(camera, rays))
+    q, _ = map_sources(camera, R, P[:, :3], _size("size", size))
     return q[..., 0].astype(np.float32), q[..., 1].astype(np.float32)
 
 
