@@ -77,8 +77,8 @@ class CameraSet:
         if camera is None:
             if len(self.names) > 1:
                 raise InputError(
-                    f"{where}: holds {len(self.names)} cameras ({listed}); choose one "
-                    "(--camera NAME or camera=)"
+                    f"{where}: holds {len(self.names)} cameras ({listed}); choose one by name "
+                    "or index (jaxcal convert and diagnose: --camera)"
                 )
             return 0, self.calibrations[0]
         key = str(camera)
