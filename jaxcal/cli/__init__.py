@@ -25,6 +25,7 @@ from jaxcal.cli import (
     diagnose,
     handeye,
     plan_view,
+    undistort,
 )
 
 
@@ -70,6 +71,8 @@ COMMANDS = (
      plan_view.add_plan_view_arguments, plan_view.main_plan_view),
     ("convert", "convert a calibration between jaxcal, OpenCV, ROS, mrcal, Kalibr and COLMAP "
      "files", None, convert.add_convert_arguments, convert.main_convert),
+    ("undistort", "undistorted images of a calibrated camera, with the mask of valid pixels",
+     None, undistort.add_undistort_arguments, undistort.main_undistort),
 )
 
 
