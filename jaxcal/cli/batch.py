@@ -437,9 +437,17 @@ def main_batch(args: argparse.Namespace) -> int:
     writer = jax.process_index() == 0
     t0 = time.perf_counter()
     todo = [i for i in range(len(files)) if i not in done]
-    with _results_folder(out, options, args.resume, writer) as folder:
-        lines, stats = _compute(files, names, todo, model, names_fix, args, mesh, workers,
-                                folder)
+    try:
+        with _results_folder(out, options, args.resume, writer) as folder:
+            lines, stats = _compute(files, names, todo, model, names_fix, args, mesh, workers,
+                                    folder)
+    except (KeyboardInterrupt, SystemExit):
+        if writer:
+            say(f"jaxcal batch: interrupted; {out} is " + (
+                "kept with the chunks finished so far (the same command continues)"
+                if args.resume else "as it was (--resume writes each chunk into it as it is "
+                "done, and continues an interrupted run)"), file=sys.stderr)
+        raise
     elapsed = time.perf_counter() - t0
     lines.update(done)
     ordered = [lines[i] for i in range(len(files))]

@@ -70,9 +70,10 @@ def output_names(files: Sequence[Path], fixed: Mapping[int, str] | None = None) 
     return [str(n) for n in names]
 
 
-def read_summary(out: str | os.PathLike) -> list[dict[str, Any]]:
+def read_summary(out: str | os.PathLike, strict: bool = True) -> list[dict[str, Any]]:
     """The complete lines of ``OUT/summary.jsonl`` (none if it is missing; a torn last line,
-    of a process killed while appending, is left out)."""
+    of a process killed while appending, is left out). A line that is not JSON is an
+    ``InputError`` (``strict``) or skipped."""
     path = Path(out) / SUMMARY
     if not path.is_file():
         return []
@@ -81,6 +82,8 @@ def read_summary(out: str | os.PathLike) -> list[dict[str, Any]]:
         try:
             line = json.loads(text)
         except json.JSONDecodeError:
+            if not strict:
+                continue
             raise InputError(f"{path}: line {k} is not valid JSON; not a jaxcal batch summary "
                              "(or it was edited)") from None
         if isinstance(line, dict) and "file" in line and "name" in line:
@@ -91,7 +94,7 @@ def read_summary(out: str | os.PathLike) -> list[dict[str, Any]]:
 def products(out: str | os.PathLike) -> set[str]:
     """The entries of an existing batch folder ``OUT`` that a batch wrote: its summary, its
     options and the item folders its summary names (a new run replaces them as a whole)."""
-    return set(_RESERVED) | {str(ln["name"]) for ln in read_summary(out)}
+    return set(_RESERVED) | {str(ln["name"]) for ln in read_summary(out, strict=False)}
 
 
 def finished(out: str | os.PathLike, files: Sequence[Path]) -> dict[int, dict[str, Any]]:

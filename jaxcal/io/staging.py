@@ -62,6 +62,8 @@ def _pid_alive(pid: int) -> bool:
     its pid was reused)."""
     if pid == os.getpid():
         return False
+    if os.name != "posix":  # os.kill would end the process there: assume it lives
+        return True
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
