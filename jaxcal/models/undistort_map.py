@@ -78,7 +78,8 @@ OPENCV_UNDISTORT_ITERATIONS = 5
 _GRID = 9
 
 # the fold-over scan: samples in atan(r) and bisection steps
-_SCAN_SAMPLES = 1024
+_SCAN_SAMPLES = 1024  # one direction (radial models)
+_SCAN_SAMPLES_PER_DIRECTION = 512  # each of _DIRECTIONS (other models)
 _BISECTIONS = 44
 _DIRECTIONS = 256
 
@@ -134,15 +135,22 @@ def map_sources(
       a ray is behind a non-fisheye camera), and ``rays`` (height, width, 3) float64, the rays
       ``(new_K R)⁻¹ [u, v, 1]ᵀ`` in the camera frame (not normalised).
     """
+    q, rays, _ = _map_sources(camera, R, new_K, new_size)
+    return q, rays
+
+
+def _map_sources(camera: Camera, R: Any, new_K: Any, new_size: tuple[int, int]):
+    """:func:`map_sources` and the ray's radial variable (h, w): the normalised radius ``r``
+    (``inf`` behind the camera), or for the fisheye model the angle θ off the axis."""
     R = _matrix("R", R)
     K = _matrix("new_K", new_K)
     w, h = _size("new_size", new_size)
-    q, rays = _sources(camera, jnp.asarray(np.linalg.inv(K @ R)), w, h)
-    return np.asarray(q), np.asarray(rays)
+    q, rays, rad = _sources(camera, jnp.asarray(np.linalg.inv(K @ R)), w, h)
+    return np.asarray(q), np.asarray(rays), np.asarray(rad)
 
 
 @functools.partial(jax.jit, static_argnums=(2, 3))
-def _sources(camera: Camera, iR: Array, w: int, h: int) -> tuple[Array, Array]:
+def _sources(camera: Camera, iR: Array, w: int, h: int) -> tuple[Array, Array, Array]:
     u = jnp.arange(w, dtype=jnp.float64)
     v = jnp.arange(h, dtype=jnp.float64)
     rays = (
@@ -150,7 +158,14 @@ def _sources(camera: Camera, iR: Array, w: int, h: int) -> tuple[Array, Array]:
         + iR[None, None, :, 1] * v[:, None, None]
         + iR[None, None, :, 2]
     )
-    return project(camera, rays), rays
+    X, Y, Z = rays[..., 0], rays[..., 1], rays[..., 2]
+    if isinstance(camera.model, Fisheye):
+        rad = jnp.arctan2(jnp.hypot(X, Y), Z)
+    else:
+        front = Z > 0
+        safe = jnp.where(front, Z, 1.0)
+        rad = jnp.where(front, jnp.hypot(X / safe, Y / safe), jnp.inf)
+    return project(camera, rays), rays, rad
 
 
 def is_radial(camera: Camera) -> bool:
@@ -184,8 +199,9 @@ def injective_radius(
 
     Along the direction ``φ`` from the optical axis, the first normalised undistorted radius
     ``r ≤ r_max`` at which ``det D′(r cos φ, r sin φ) ≤ 0`` (or is not finite: a pole, the
-    division model's domain), found on a grid uniform in ``atan r`` (1024 samples) and refined
-    by bisection (to ~1e-16); ``inf`` where there is none up to ``r_max``.
+    division model's domain), found on a grid uniform in ``atan r`` (1024 samples for one
+    direction, 512 each for more; a band of ``det D′ ≤ 0`` narrower than a step can be missed)
+    and refined by bisection (to ~1e-16); ``inf`` where there is none up to ``r_max``.
 
     Args:
       camera: a camera whose model is not fisheye (use :func:`injective_angle`).
@@ -206,7 +222,8 @@ def injective_radius(
         d = np.asarray(_jacobian_det(camera, jnp.asarray(p)))
         return np.isfinite(d) & (d > 0)
 
-    t = np.tan(np.linspace(0.0, math.atan(float(r_max)), _SCAN_SAMPLES + 1)[1:])
+    samples = _SCAN_SAMPLES if n == 1 else _SCAN_SAMPLES_PER_DIRECTION
+    t = np.tan(np.linspace(0.0, math.atan(float(r_max)), samples + 1)[1:])
     return phi, _bisect(ok(t[:, None, None] * u[None]), t, lambda r: ok(r[:, None] * u))
 
 
@@ -215,6 +232,8 @@ def _bisect(ok: np.ndarray, t: np.ndarray, ok_at) -> np.ndarray:
     ``ok_at(r (n,)) -> (n,)``; ``inf`` where every sample is ok."""
     bad = ~ok
     any_bad = bad.any(axis=0)
+    if not any_bad.any():
+        return np.full(ok.shape[1], np.inf)
     k = np.argmax(bad, axis=0)
     lo = np.where(k > 0, t[np.maximum(k - 1, 0)], 0.0)
     hi = t[k]
@@ -238,28 +257,25 @@ def injective_angle(camera: Camera) -> float:
     return float(real.min()) if real.size else float(np.pi)
 
 
-def _on_branch(camera: Camera, rays: np.ndarray) -> np.ndarray:
-    """``(...,)`` bool: the ray is in front of the lens's injective branch (``Z > 0`` and inside
-    the fold-over radius; for fisheye, θ below the fold-over angle)."""
-    X, Y, Z = rays[..., 0], rays[..., 1], rays[..., 2]
+def _on_branch(camera: Camera, rays: np.ndarray, rad: np.ndarray) -> np.ndarray:
+    """``(...,)`` bool: the ray is on the lens's injective branch (in front of the camera and
+    inside the fold-over radius; for fisheye, θ below the fold-over angle). ``rad`` is the
+    radial variable of :func:`_map_sources`."""
     if isinstance(camera.model, Fisheye):
-        return np.arctan2(np.hypot(X, Y), Z) < injective_angle(camera)
-    front = Z > 0
-    safe = np.where(front, Z, 1.0)
-    x, y = X / safe, Y / safe
-    r = np.hypot(x, y)
-    r_max = float(np.max(np.where(front, r, 0.0), initial=0.0))
+        return rad < injective_angle(camera)
+    front = np.isfinite(rad)
+    r_max = float(np.max(np.where(front, rad, 0.0), initial=0.0))
     if not r_max > 0:
         return front
     phi, r_fold = injective_radius(camera, min(r_max, 1e3))
+    if not np.isfinite(r_fold).any():
+        return front
     if phi.size == 1:
-        limit = r_fold[0]
-    else:
-        big = 4.0 * r_max + 1.0  # "no fold up to r_max": any value above r_max will do
-        limit = np.interp(
-            np.arctan2(y, x) % (2 * np.pi), phi, np.minimum(r_fold, big), period=2 * np.pi
-        )
-    return front & (r < limit)
+        return rad < r_fold[0]
+    big = 4.0 * r_max + 1.0  # "no fold up to r_max": any value above r_max will do
+    angle = np.arctan2(rays[..., 1], rays[..., 0]) % (2 * np.pi)  # of (x, y) when Z > 0
+    limit = np.interp(angle, phi, np.minimum(r_fold, big), period=2 * np.pi)
+    return front & (rad < limit)
 
 
 def undistortion_map(
@@ -304,12 +320,12 @@ def undistortion_map(
     if new_K is None:
         new_K, _ = optimal_new_camera_matrix(camera, (w, h), alpha, (nw, nh))
     R = np.eye(3) if R is None else R
-    q, rays = map_sources(camera, R, new_K, (nw, nh))
+    q, rays, rad = _map_sources(camera, R, new_K, (nw, nh))
     finite = np.all(np.isfinite(q), axis=-1)
     inside = (
         finite & (q[..., 0] >= 0) & (q[..., 0] <= w - 1) & (q[..., 1] >= 0) & (q[..., 1] <= h - 1)
     )
-    valid = inside & _on_branch(camera, rays)
+    valid = inside & _on_branch(camera, rays, rad)
     q = np.where(finite[..., None], q, -1.0)
     return q[..., 0].astype(dtype), q[..., 1].astype(dtype), valid
 
