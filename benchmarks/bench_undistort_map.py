@@ -52,7 +52,8 @@ def cameras():
 
     ref = json.loads((DATA / "opencv_reference.json").read_text())["calibrations"]
     out = []
-    for key, name in (("pinhole_default", "bundled opencv5"), ("pinhole_rational", "bundled opencv8")):
+    bundled = (("pinhole_default", "bundled opencv5"), ("pinhole_rational", "bundled opencv8"))
+    for key, name in bundled:
         K, D = np.array(ref[key]["K"]), np.array(ref[key]["dist"])
         D = D[:8] if D.size == 14 else D
         out.append((name, make_camera(OpenCV(D.size), K, D), K, D, None, "opencv"))
@@ -71,61 +72,65 @@ def cameras():
     return out
 
 
-def run(repeat: int) -> list[dict]:
+def camera_row(name, cam, K, D, new_K, family, image, repeat: int) -> dict:
+    """The measurements of one camera (module docstring)."""
     import cv2
 
     from jaxcal.models import undistort_map as um
 
-    rows = []
+    row: dict = {"camera": name, "model": cam.model.name}
+    if new_K is None:  # the optimal new camera matrix, alpha = 1 (every source pixel)
+        first, ours, (new_K, roi) = _timed(
+            lambda: um.optimal_new_camera_matrix(cam, SIZE, 1.0), repeat
+        )
+        _, peer, (Kc, roic) = _timed(lambda: cv2.getOptimalNewCameraMatrix(K, D, SIZE, 1.0), repeat)
+        rel = np.abs(new_K - Kc) / np.abs(Kc).clip(1e-300) * (Kc != 0)
+        row["new_K"] = dict(ours_s=ours, first_s=first, opencv_s=peer, ratio=ours / peer,
+                            max_rel_diff=float(rel.max()),
+                            roi_equal=tuple(roi) == tuple(roic))  # fmt: skip
+    first, ours, (mx, my, valid) = _timed(
+        lambda: um.undistortion_map(cam, SIZE, new_K=new_K, dtype=np.float64), repeat
+    )
+    if family == "fisheye":
+        def cvmap():
+            return cv2.fisheye.initUndistortRectifyMap(K, D, np.eye(3), new_K, SIZE, cv2.CV_32FC1)
+    else:
+        def cvmap():
+            return cv2.initUndistortRectifyMap(K, D, None, new_K, SIZE, cv2.CV_32FC1)
+    _, peer, (cx, cy) = _timed(cvmap, repeat)
+    row["map"] = dict(ours_s=ours, first_s=first, opencv_s=peer, ratio=ours / peer,
+                      valid_fraction=float(valid.mean()))  # fmt: skip
+    e64, ok = um.map_inverse_error(cam, mx, my, new_K)
+    e32, _ = um.map_inverse_error(cam, mx.astype(np.float32), my.astype(np.float32), new_K)
+    ecv, _ = um.map_inverse_error(cam, cx, cy, new_K)
+    inside = (cx >= 0) & (cx <= SIZE[0] - 1) & (cy >= 0) & (cy <= SIZE[1] - 1)
+    wrong = inside & ~valid
+    row["accuracy_px"] = dict(
+        ours_f64_max=float(e64[valid].max()), ours_f32_max=float(e32[valid].max()),
+        opencv_max_on_valid=float(ecv[valid].max()), all_valid_converged=bool(ok[valid].all()),
+        opencv_inside_but_no_preimage=int(wrong.sum()),
+        opencv_error_there_median=float(np.median(ecv[wrong])) if wrong.any() else None,
+        opencv_error_there_max=float(ecv[wrong].max()) if wrong.any() else None,
+        max_abs_map_diff_vs_opencv=float(max(np.abs(mx - cx)[valid].max(),
+                                             np.abs(my - cy)[valid].max())),
+    )  # fmt: skip
+    fx, fy = mx.astype(np.float32), my.astype(np.float32)
+    first, ours, img_ours = _timed(lambda: um.remap_bilinear(image, fx, fy), repeat)
+    _, peer, img_cv = _timed(
+        lambda: cv2.remap(image, fx, fy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT),
+        repeat,
+    )
+    diff = np.abs(img_ours.astype(int) - img_cv.astype(int))
+    row["remap"] = dict(ours_s=ours, first_s=first, opencv_s=peer, ratio=ours / peer,
+                        max_grey_diff_valid=int(diff[valid].max()))  # fmt: skip
+    return row
+
+
+def run(repeat: int) -> list[dict]:
+    import cv2
+
     image = cv2.imread(str(DATA / "images" / "left01.jpg"), cv2.IMREAD_GRAYSCALE)
-    for name, cam, K, D, new_K, family in cameras():
-        row: dict = {"camera": name, "model": cam.model.name}
-        if new_K is None:  # the optimal new camera matrix, alpha = 1 (every source pixel)
-            first, ours, (new_K, roi) = _timed(
-                lambda: um.optimal_new_camera_matrix(cam, SIZE, 1.0), repeat
-            )
-            _, peer, (Kc, roic) = _timed(
-                lambda: cv2.getOptimalNewCameraMatrix(K, D, SIZE, 1.0), repeat
-            )
-            row["new_K"] = dict(ours_s=ours, first_s=first, opencv_s=peer, ratio=ours / peer,
-                                max_rel_diff=float(np.max(np.abs(new_K - Kc) / np.abs(Kc).clip(1e-300) * (Kc != 0))),
-                                roi_equal=tuple(roi) == tuple(roic))  # fmt: skip
-        first, ours, (mx, my, valid) = _timed(
-            lambda: um.undistortion_map(cam, SIZE, new_K=new_K, dtype=np.float64), repeat
-        )
-        if family == "fisheye":
-            cvmap = lambda: cv2.fisheye.initUndistortRectifyMap(  # noqa: E731
-                K, D, np.eye(3), new_K, SIZE, cv2.CV_32FC1)
-        else:
-            cvmap = lambda: cv2.initUndistortRectifyMap(K, D, None, new_K, SIZE, cv2.CV_32FC1)  # noqa: E731
-        _, peer, (cx, cy) = _timed(cvmap, repeat)
-        row["map"] = dict(ours_s=ours, first_s=first, opencv_s=peer, ratio=ours / peer,
-                          valid_fraction=float(valid.mean()))  # fmt: skip
-        e64, ok = um.map_inverse_error(cam, mx, my, new_K)
-        e32, _ = um.map_inverse_error(cam, mx.astype(np.float32), my.astype(np.float32), new_K)
-        ecv, _ = um.map_inverse_error(cam, cx, cy, new_K)
-        inside = (cx >= 0) & (cx <= SIZE[0] - 1) & (cy >= 0) & (cy <= SIZE[1] - 1)
-        wrong = inside & ~valid
-        row["accuracy_px"] = dict(
-            ours_f64_max=float(e64[valid].max()), ours_f32_max=float(e32[valid].max()),
-            opencv_max_on_valid=float(ecv[valid].max()), all_valid_converged=bool(ok[valid].all()),
-            opencv_inside_but_no_preimage=int(wrong.sum()),
-            opencv_error_there_median=float(np.median(ecv[wrong])) if wrong.any() else None,
-            opencv_error_there_max=float(ecv[wrong].max()) if wrong.any() else None,
-            max_abs_map_diff_vs_opencv=float(max(np.abs(mx - cx)[valid].max(),
-                                                 np.abs(my - cy)[valid].max())),
-        )  # fmt: skip
-        fx, fy = mx.astype(np.float32), my.astype(np.float32)
-        first, ours, img_ours = _timed(lambda: um.remap_bilinear(image, fx, fy), repeat)
-        _, peer, img_cv = _timed(
-            lambda: cv2.remap(image, fx, fy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT),
-            repeat,
-        )
-        diff = np.abs(img_ours.astype(int) - img_cv.astype(int))
-        row["remap"] = dict(ours_s=ours, first_s=first, opencv_s=peer, ratio=ours / peer,
-                            max_grey_diff_valid=int(diff[valid].max()))  # fmt: skip
-        rows.append(row)
-    return rows
+    return [camera_row(*c, image, repeat) for c in cameras()]
 
 
 def main(argv=None) -> int:
