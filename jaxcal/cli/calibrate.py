@@ -175,11 +175,11 @@ def run_calibration(corner_set, args: argparse.Namespace, out: Path, detected: b
             write_corners(tmp / "corners.json", corner_set)
         report = None
         if not args.no_report:
-            from jaxcal.report import DEFAULT_PANELS, write_report
-            from jaxcal.report.uncertainty import uncertainty_panel
+            from jaxcal.report import write_report
+            from jaxcal.report.catalogue import calibration_panels
 
-            panels = (*DEFAULT_PANELS, uncertainty_panel)
-            report = write_report(tmp / "report", cal, corner_set, panels=panels)
+            report = write_report(tmp / "report", cal, corner_set, panels=calibration_panels(),
+                                  embed=True)
             # a panel's error names the file where it will be, not the staging folder
             report = dataclasses.replace(report, failed_panels=tuple(
                 (n, e.replace(str(tmp), str(out))) for n, e in report.failed_panels))

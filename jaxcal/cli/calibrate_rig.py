@@ -344,12 +344,11 @@ def run_rig(args: argparse.Namespace, out: Path) -> dict:
                 notes.append(note)
         report = None
         if not args.no_report:
-            from jaxcal.report import DEFAULT_PANELS
+            from jaxcal.report.catalogue import calibration_panels
             from jaxcal.report.rig import write_rig_report
-            from jaxcal.report.uncertainty import uncertainty_panel
 
             report = write_rig_report(tmp, rig, keyed_sets, pairs=pairs,
-                                      panels=(*DEFAULT_PANELS, uncertainty_panel),
+                                      panels=calibration_panels(),
                                       unit="" if args.unit == "other" else args.unit,
                                       notes=notes)
     return {"rig": rig, "pairs": pairs, "notes": notes, "report": report, "names": names,

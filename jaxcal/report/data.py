@@ -34,7 +34,9 @@ class ReportData:
       image_points: V arrays (N_i, 2), all observed corners, pixels.
       used: V bool arrays (N_i,), the points used in the final fit (false: rejected).
       residuals: V arrays (M_i, 2) of the used points' residuals (observed − projected), px.
-      extra: anything a custom panel needs (free for other panels to use).
+      extra: anything a custom panel needs (free for other panels to use);
+        :func:`make_report_data` puts the board points there, ``extra["object_points"]``: V
+        arrays (N_i, 3) aligned with ``image_points`` (board unit).
     """
 
     calibration: Calibration
@@ -79,6 +81,8 @@ def make_report_data(calibration: Calibration, observations_or_corner_set: Any) 
                 f"the calibration {len(names)}"
             )
         pts = [q_all[v][m_all[v]] for v in range(len(names))]
+        o_all = np.asarray(data.object_points) if hasattr(data, "object_points") else None
+        obj = None if o_all is None else [o_all[v][m_all[v]] for v in range(len(names))]
     elif hasattr(data, "names") and hasattr(data, "image_points"):
         by_name = dict(zip(data.names, data.image_points, strict=True))
         missing = [n for n in names if n not in by_name]
@@ -87,6 +91,10 @@ def make_report_data(calibration: Calibration, observations_or_corner_set: Any) 
                 f"report: views {missing[:5]} of the calibration are not in the corner set"
             )
         pts = [np.asarray(by_name[n], dtype=np.float64) for n in names]
+        obj_by_name = (dict(zip(data.names, data.object_points, strict=True))
+                       if hasattr(data, "object_points") else None)
+        obj = (None if obj_by_name is None
+               else [np.asarray(obj_by_name[n], dtype=np.float64) for n in names])
     else:
         raise TypeError("report: expected Observations or a CornerSet, got " + type(data).__name__)
     used, resid = [], []
@@ -98,7 +106,8 @@ def make_report_data(calibration: Calibration, observations_or_corner_set: Any) 
             )
         used.append(mask[v, :n].copy())
         resid.append(res[v, :n][mask[v, :n]])
-    return ReportData(cal, tuple(pts), tuple(used), tuple(resid))
+    extra = {} if obj is None else {"object_points": tuple(obj)}
+    return ReportData(cal, tuple(pts), tuple(used), tuple(resid), extra)
 
 
 def image_corners_px(image_size: tuple[int, int]) -> np.ndarray:

@@ -1,9 +1,18 @@
-"""``write_report``: draw the panels to PNGs and an ``index.html`` with the key numbers."""
+"""``write_report``: draw the panels to PNGs and an ``index.html`` with the key numbers.
+
+With ``embed=True`` every figure is also written into ``index.html`` itself, as a base64 PNG
+``data:`` URI (RFC 2397), so that the one file shows the whole report wherever it is copied;
+the PNGs beside it are written either way. :func:`page`, :func:`image_tag` and
+:func:`panel_section` are the HTML pieces the other reports (:mod:`jaxcal.report.rig`,
+:mod:`jaxcal.report.handeye`) share.
+"""
 
 from __future__ import annotations
 
+import base64
 import dataclasses
 import html
+import io
 import os
 from collections.abc import Sequence
 from pathlib import Path
@@ -51,11 +60,56 @@ def _have_matplotlib() -> bool:
     return True
 
 
+def save_png(figure: Any, path: Path, embed: bool = False) -> str:
+    """Save ``figure`` as ``path`` (PNG, :data:`PNG_DPI`); return the ``src`` of its ``<img>``:
+    a ``data:image/png;base64,…`` URI with ``embed``, else the file name (relative path)."""
+    buf = io.BytesIO()
+    figure.savefig(buf, format="png", dpi=PNG_DPI)
+    png = buf.getvalue()
+    path.write_bytes(png)
+    if embed:
+        return "data:image/png;base64," + base64.b64encode(png).decode("ascii")
+    return path.name
+
+
+STYLE = (
+    "<style>body{font-family:sans-serif;max-width:1250px;margin:auto}"
+    "table{border-collapse:collapse;margin:0.5em 0}th,td{border:1px solid #ccc;"
+    "padding:2px 8px;text-align:left}img{max-width:100%}.cols{display:flex;gap:2em;"
+    "flex-wrap:wrap}</style>"
+)
+
+
+def page(title: str, parts: Sequence[str]) -> str:
+    """A whole HTML page: ``title`` as ``<title>`` and ``<h1>``, then ``parts`` (HTML)."""
+    t = html.escape(title)
+    head = (f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>{t}</title>"
+            "<link rel='icon' href='data:,'>" + STYLE + f"</head><body><h1>{t}</h1>")
+    return "\n".join([head, *parts, "</body></html>\n"])
+
+
+def image_tag(src: str, alt: str) -> str:
+    """``<img>`` with ``src`` (a relative path or a ``data:`` URI; quoted, not escaped)."""
+    return f"<img src='{html.escape(src, quote=True)}' alt='{html.escape(alt)}'>"
+
+
+def panel_section(panel: Any, src: str, numbers: dict[str, Any]) -> str:
+    """A panel's heading, image, caption and key-number table."""
+    parts = [f"<section id='{html.escape(panel.name)}'><h2>{html.escape(panel.title)}</h2>",
+             image_tag(src, panel.title)]
+    if panel.caption:
+        parts.append(f"<p>{html.escape(panel.caption)}</p>")
+    parts.append(_table(list(numbers.items())) + "</section>")
+    return "\n".join(parts)
+
+
 def write_report(
     out_dir: str | os.PathLike,
     calibration: Calibration,
     observations_or_corner_set: Any,
     panels: Sequence[PanelFn] = DEFAULT_PANELS,
+    *,
+    embed: bool = False,
 ) -> ReportResult:
     """Write the calibration report: one PNG per panel, ``index.html`` and ``summary.json``.
 
@@ -66,7 +120,10 @@ def write_report(
       panels: the panel functions to draw, in order (default
         :data:`jaxcal.report.panels.DEFAULT_PANELS`: residual scatter and per-view RMS,
         coverage, distortion curve; add e.g.
-        :func:`jaxcal.report.uncertainty.uncertainty_panel`).
+        :func:`jaxcal.report.uncertainty.uncertainty_panel`, or all of
+        :func:`jaxcal.report.catalogue.calibration_panels`).
+      embed: also put the figures into ``index.html`` as ``data:`` URIs (a self-contained
+        page); otherwise it refers to the PNGs beside it by relative path.
 
     Returns:
       A :class:`ReportResult`. If matplotlib is not installed nothing is written and
@@ -78,7 +135,7 @@ def write_report(
         return ReportResult(out, None, (), {}, skipped=MATPLOTLIB_MISSING)
     data = make_report_data(calibration, observations_or_corner_set)
     out.mkdir(parents=True, exist_ok=True)
-    written, numbers, failed, shown = [], {}, [], []
+    written, numbers, failed, shown, sources = [], {}, [], [], {}
     for fn in panels:
         try:
             panel = fn(data)
@@ -90,7 +147,7 @@ def write_report(
         if panel.name in numbers:
             raise ValueError(f"report: two panels are named {panel.name!r}")
         path = out / f"{panel.name}.png"
-        panel.figure.savefig(path, dpi=PNG_DPI)
+        sources[panel.name] = save_png(panel.figure, path, embed)
         written.append(path)
         numbers[panel.name] = to_json_value(panel.numbers)
         shown.append(panel)
@@ -101,7 +158,7 @@ def write_report(
     }
     (out / "summary.json").write_text(dumps(summary) + "\n")
     index = out / "index.html"
-    index.write_text(_html(calibration, shown, numbers, failed), encoding="utf-8")
+    index.write_text(_html(calibration, shown, numbers, failed, sources), encoding="utf-8")
     return ReportResult(out, index, tuple(written), numbers, None, tuple(failed))
 
 
@@ -141,7 +198,7 @@ def _table(rows: Sequence[tuple[str, Any]]) -> str:
     return f"<table>{body}</table>"
 
 
-def _html(cal, panels, numbers, failed) -> str:
+def _html(cal, panels, numbers, failed, sources) -> str:
     K = np.asarray(cal.K)
     std = dict(zip(cal.param_names, np.asarray(cal.std_dev, dtype=float), strict=True))
 
@@ -165,24 +222,13 @@ def _html(cal, panels, numbers, failed) -> str:
     ]
     views = [(n, f"{v:.4f}") for n, v in zip(cal.view_names, cal.per_view_rms_px, strict=True)]
     parts = [
-        "<!DOCTYPE html><html><head><meta charset='utf-8'><title>jaxcal calibration report</title>",
-        "<style>body{font-family:sans-serif;max-width:1250px;margin:auto}"
-        "table{border-collapse:collapse;margin:0.5em 0}th,td{border:1px solid #ccc;"
-        "padding:2px 8px;text-align:left}img{max-width:100%}.cols{display:flex;gap:2em;"
-        "flex-wrap:wrap}</style></head><body>",
-        "<h1>jaxcal calibration report</h1><div class='cols'>",
+        "<div class='cols'>",
         "<div><h3>Result</h3>" + _table(head) + "</div>",
         "<div><h3>Intrinsics (± 1σ)</h3>" + _table(intr) + "</div>",
         "<div><h3>Distortion (± 1σ)</h3>" + _table(dist) + "</div>",
         "<div><h3>Per-view RMS (px)</h3>" + _table(views) + "</div></div>",
     ]
-    for p in panels:
-        parts.append(f"<h2>{html.escape(p.title)}</h2>")
-        parts.append(f"<img src='{html.escape(p.name)}.png' alt='{html.escape(p.title)}'>")
-        if p.caption:
-            parts.append(f"<p>{html.escape(p.caption)}</p>")
-        parts.append(_table(list(numbers[p.name].items())))
+    parts.extend(panel_section(p, sources[p.name], numbers[p.name]) for p in panels)
     if failed:
         parts.append("<h2>Panels that failed</h2>" + _table(failed))
-    parts.append("</body></html>\n")
-    return "\n".join(parts)
+    return page("jaxcal calibration report", parts)
