@@ -21,6 +21,7 @@ from jaxcal.cli import (
     batch,
     calibrate,
     calibrate_rig,
+    compare,
     convert,
     diagnose,
     handeye,
@@ -73,6 +74,8 @@ COMMANDS = (
      "files", None, convert.add_convert_arguments, convert.main_convert),
     ("undistort", "undistorted images of a calibrated camera, with the mask of valid pixels",
      None, undistort.add_undistort_arguments, undistort.main_undistort),
+    ("compare", "projection difference of two calibrations of one camera, against their "
+     "uncertainty", None, compare.add_compare_arguments, compare.main_compare),
 )
 
 
