@@ -92,3 +92,55 @@ def test_undistort_bad_input_writes_nothing(calibration, tmp_path, capsys):
     assert main(["undistort", str(tmp_path / "none.png"), "--calibration", str(path),
                  "--out", str(out)]) == 2  # fmt: skip
     assert not out.exists()
+
+
+BUMBLEBEE = DATA.parent / "stereo_bumblebee2_chess"
+
+
+def test_undistort_rig_pair_rectified_as_opencv(tmp_path, capsys):
+    ref = json.loads((BUMBLEBEE / "opencv_reference.json").read_text())
+    st = ref["stereo"]["pinhole_default_joint"]
+    size = tuple(ref["mono"]["left"]["image_size_wh"])
+    K1, D1, K2, D2 = (np.array(st[k]) for k in ("K_left", "dist_left", "K_right", "dist_right"))
+    R, T = np.array(st["R_right_left"]), np.array(st["T_right_left"]).ravel()
+
+    def camera(name, K, D, pose):
+        cal = {"model": "opencv5", "model_config": {"n": 5}, "image_size": list(size),
+               "camera_matrix": K.tolist(), "dist_coeffs": D.ravel().tolist(),
+               "status": "unknown"}  # fmt: skip
+        return {"name": name, "T_cam_ref": pose.tolist(), "calibration": cal}
+
+    pose = np.eye(4)
+    pose[:3, :3], pose[:3, 3] = R, T
+    rig = {"kind": "rig", "cameras": [camera("left", K1, D1, np.eye(4)),
+                                      camera("right", K2, D2, pose)]}  # fmt: skip
+    (tmp_path / "rig.json").write_text(json.dumps(rig))
+    out = tmp_path / "out"
+    left = BUMBLEBEE / "images" / "left01.jpg"
+    right = BUMBLEBEE / "images" / "right01.jpg"
+    argv = ["undistort", f"left={left}", f"right={right}", "--rig", str(tmp_path / "rig.json"),
+            "--pair", "left,right", "--out", str(out)]  # fmt: skip
+    assert main(argv) == 0
+    assert sorted(p.name for p in out.iterdir()) == [
+        "left01.png", "rectification.json", "right01.png", "stereo_left_right.yaml",
+        "valid_mask_left.png", "valid_mask_right.png"]
+    R1, R2, P1, P2, *_ = cv2.stereoRectify(K1, D1, K2, D2, size, R, T.reshape(3, 1),
+                                           flags=cv2.CALIB_ZERO_DISPARITY, alpha=0.0)
+    fs = cv2.FileStorage(str(out / "stereo_left_right.yaml"), cv2.FILE_STORAGE_READ)
+    for name, want in (("R1", R1), ("R2", R2), ("P1", P1), ("P2", P2)):
+        np.testing.assert_allclose(fs.getNode(name).mat(), want, rtol=1e-6, atol=1e-8)
+    views = ((left, K1, D1, R1, P1, "left"), (right, K2, D2, R2, P2, "right"))
+    for src, K, D, Ri, Pi, cam in views:
+        mx, my = cv2.initUndistortRectifyMap(K, D, Ri, Pi, size, cv2.CV_32FC1)
+        ref_img = cv2.remap(cv2.imread(str(src), cv2.IMREAD_UNCHANGED), mx, my, cv2.INTER_LINEAR)
+        ours = cv2.imread(str(out / f"{src.stem}.png"), cv2.IMREAD_UNCHANGED)
+        mask = cv2.imread(str(out / f"valid_mask_{cam}.png"), cv2.IMREAD_UNCHANGED) == 255
+        assert 0.9 < mask.mean() <= 1.0
+        assert np.abs(ours.astype(int) - ref_img)[mask].max() <= 1
+    # errors: --pair without --rig, an unknown camera, a plain IMAGE in rig mode
+    assert main(["undistort", str(left), "--pair", "left,right", "--out", str(out)]) == 2
+    assert main(["undistort", f"middle={left}", "--rig", str(tmp_path / "rig.json"),
+                 "--pair", "left,right", "--out", str(tmp_path / "o2")]) == 2  # fmt: skip
+    assert main(["undistort", str(left), "--rig", str(tmp_path / "rig.json"),
+                 "--pair", "left,right", "--out", str(tmp_path / "o2")]) == 2  # fmt: skip
+    assert not (tmp_path / "o2").exists()

@@ -2,6 +2,7 @@
 
     jaxcal undistort IMAGE... --calibration CAL [--camera NAME] [--alpha A] [--new-size WxH]
                      [--center-principal-point] [--remap auto|opencv|jax] --out DIR
+    jaxcal undistort A=FILES B=FILES --rig RIG.json --pair A,B [--alpha A] ... --out DIR
 
 ``CAL`` is any calibration file :func:`jaxcal.io.read_calibration` reads (jaxcal's JSON, OpenCV
 YAML, ``rig.json`` with ``--camera``, mrcal, Kalibr, ROS, COLMAP); its image size is required.
@@ -20,6 +21,14 @@ calibration of the undistorted pinhole view, with the source, ``alpha``, the val
 OpenCV's FileStorage form). Exit status 0; 1 when no output pixel has a preimage (nothing
 written); 2 for bad input (a bad calibration file, an image that cannot be read or has another
 size than the calibration's), nothing written.
+
+With ``--rig RIG.json --pair A,B`` (a ``rig.json`` of ``jaxcal calibrate-rig``) the images of
+cameras A (left) and B (right), given as ``A=FILES B=FILES`` (files, folders or glob patterns,
+comma-separated), are rectified: :func:`jaxcal.rig.stereo.rectify_pair` (``cv2.stereoRectify``'s
+algorithm, ``--alpha`` its free scaling, zero disparity) gives ``R1 R2 P1 P2``, and each camera's
+map is :func:`~jaxcal.models.undistort_map.undistortion_map` with ``new_K = P_i``, ``R = R_i``.
+``DIR`` receives ``<name>.png`` per image, ``valid_mask_<A>.png``, ``valid_mask_<B>.png``,
+``stereo_<A>_<B>.yaml`` (``M1 D1 M2 D2 R T E F R1 R2 P1 P2 Q``) and ``rectification.json``.
 """
 
 from __future__ import annotations
@@ -45,8 +54,13 @@ def add_undistort_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the ``undistort`` options to ``parser`` (a sub-command parser)."""
     parser.add_argument("images", nargs="+", metavar="IMAGE",
                         help="image files, folders (their images) or glob patterns")
-    parser.add_argument("--calibration", required=True, metavar="CAL",
+    parser.add_argument("--calibration", default=None, metavar="CAL",
                         help="calibration file (jaxcal JSON, OpenCV YAML, rig.json, ...)")
+    parser.add_argument("--rig", default=None, metavar="RIG.json",
+                        help="rectify a stereo pair of this rig (with --pair; each IMAGE is "
+                             "then CAMERA=FILES)")
+    parser.add_argument("--pair", default=None, metavar="A,B",
+                        help="the rig's left and right cameras (with --rig)")
     parser.add_argument("--camera", default=None, metavar="NAME",
                         help="the camera of a calibration file that holds several")
     parser.add_argument("--alpha", type=float, default=0.0, metavar="A",
@@ -160,6 +174,51 @@ def _new_camera(K: np.ndarray, size: tuple[int, int], info: dict[str, Any]):
     return cal
 
 
+def _remap_all(tmp: Path, jobs, names, size, source, io) -> float:
+    """Read, remap and write every image of ``jobs`` (``(files, map_x, map_y)``) into ``tmp``
+    under ``names``; returns the seconds spent remapping."""
+    read, write, remap, _ = io
+    t_remap, k = 0.0, 0
+    for files, map_x, map_y in jobs:
+        for f in files:
+            image = read(f)
+            if image is None:
+                raise InputError(f"image {f}: cannot be read as an image")
+            h, w = image.shape[:2]
+            if (w, h) != tuple(size):
+                raise InputError(f"image {f}: {w}x{h}, but the calibration {source} is of a "
+                                 f"{size[0]}x{size[1]} image")
+            t1 = time.perf_counter()
+            out = remap(image, map_x, map_y)
+            t_remap += time.perf_counter() - t1
+            write(tmp / names[k], np.asarray(out))
+            k += 1
+    return t_remap
+
+
+def _common_checks(args: argparse.Namespace) -> tuple[int, int] | None:
+    if args.out is None:
+        raise InputError("--out: give the output folder (jaxcal undistort ... --out DIR)")
+    if not (math.isfinite(args.alpha) and 0.0 <= args.alpha <= 1.0):
+        raise InputError(f"--alpha: expected a number from 0 to 1, got {args.alpha}")
+    if (args.calibration is None) == (args.rig is None):
+        raise InputError("give --calibration CAL (one camera) or --rig RIG.json --pair A,B "
+                         "(a stereo pair), not both")
+    if args.rig is not None and args.pair is None:
+        raise InputError("--rig: give the pair to rectify with --pair A,B (camera names)")
+    if args.pair is not None and args.rig is None:
+        raise InputError("--pair: give the rig with --rig RIG.json")
+    return parse_size(args.new_size)
+
+
+def _image_size(cal, source: str) -> tuple[int, int]:
+    size = tuple(int(v) for v in cal.image_size)
+    if size[0] <= 0 or size[1] <= 0:
+        raise InputError(f"calibration {source}: the file gives no image size (image_width, "
+                         "image_height), which the undistortion needs")
+    return size
+
+
 def main_undistort(args: argparse.Namespace) -> int:
     """Run ``undistort`` for parsed ``args``; returns the exit status.
 
@@ -171,19 +230,14 @@ def main_undistort(args: argparse.Namespace) -> int:
     from jaxcal.io.detect import expand_image_paths
     from jaxcal.models.undistort_map import optimal_new_camera_matrix, undistortion_map
 
-    if args.out is None:
-        raise InputError("--out: give the output folder (jaxcal undistort ... --out DIR)")
-    if not (math.isfinite(args.alpha) and 0.0 <= args.alpha <= 1.0):
-        raise InputError(f"--alpha: expected a number from 0 to 1, got {args.alpha}")
-    new_size = parse_size(args.new_size)
+    new_size = _common_checks(args)
+    if args.rig is not None:
+        return _main_rig(args, new_size)
     files = expand_image_paths(args.images)
     cal = read_calibration(args.calibration, camera=args.camera)
-    size = tuple(int(v) for v in cal.image_size)
-    if size[0] <= 0 or size[1] <= 0:
-        raise InputError(f"--calibration {args.calibration}: the file gives no image size "
-                         "(image_width, image_height), which the undistortion needs")
+    size = _image_size(cal, args.calibration)
     new_size = new_size or size
-    read, write, remap, remap_name = _image_io(args.remap)
+    io = _image_io(args.remap)
     camera = cal.camera
     t0 = time.perf_counter()
     new_K, roi = optimal_new_camera_matrix(camera, size, args.alpha, new_size,
@@ -205,24 +259,12 @@ def main_undistort(args: argparse.Namespace) -> int:
         "center_principal_point": bool(args.center_principal_point),
         "roi": list(roi),
         "valid_fraction": n_valid / valid.size,
-        "remap": remap_name,
+        "remap": io[3],
         "images": {str(f): n for f, n in zip(files, names, strict=True)},
     }
-    t_remap = 0.0
     with staged_output(args.out, drop=_previous_products) as tmp:
-        for f, name in zip(files, names, strict=True):
-            image = read(f)
-            if image is None:
-                raise InputError(f"image {f}: cannot be read as an image")
-            h, w = image.shape[:2]
-            if (w, h) != size:
-                raise InputError(f"image {f}: {w}x{h}, but the calibration "
-                                 f"{args.calibration} is of a {size[0]}x{size[1]} image")
-            t1 = time.perf_counter()
-            out = remap(image, map_x, map_y)
-            t_remap += time.perf_counter() - t1
-            write(tmp / name, np.asarray(out))
-        write(tmp / MASK, valid.astype(np.uint8) * 255)
+        t_remap = _remap_all(tmp, [(files, map_x, map_y)], names, size, args.calibration, io)
+        io[1](tmp / MASK, valid.astype(np.uint8) * 255)
         new_cal = _new_camera(new_K, new_size, info)
         write_calibration_json(tmp / NEW_CAMERA_JSON, new_cal)
         write_opencv_yaml(tmp / NEW_CAMERA_YAML, new_cal)
@@ -231,7 +273,92 @@ def main_undistort(args: argparse.Namespace) -> int:
     say(f"new camera: fx {fx:.3f} fy {fy:.3f} cx {cx:.3f} cy {cy:.3f} ({new_size[0]}x"
         f"{new_size[1]}, alpha {args.alpha:g}); valid {100 * n_valid / valid.size:.2f} % of "
         f"the pixels, valid rectangle x {roi[0]} y {roi[1]} w {roi[2]} h {roi[3]}")
-    say(f"map built in {t_map:.3f} s; {len(files)} image(s) remapped with {remap_name} in "
+    say(f"map built in {t_map:.3f} s; {len(files)} image(s) remapped with {io[3]} in "
         f"{t_remap:.3f} s")
     say(f"wrote {len(files)} image(s), {MASK}, {NEW_CAMERA_JSON}, {NEW_CAMERA_YAML} to {args.out}")
+    return EXIT_OK
+
+
+def _main_rig(args: argparse.Namespace, new_size: tuple[int, int] | None) -> int:
+    """``--rig RIG.json --pair A,B``: rectified images of cameras A and B
+    (:func:`jaxcal.rig.stereo.rectify_pair`, then one map per camera)."""
+    import json
+
+    from jaxcal.cli._options import comma_list
+    from jaxcal.cli.calibrate_rig import parse_cameras
+    from jaxcal.io import staged_output
+    from jaxcal.io.detect import expand_image_paths
+    from jaxcal.models.undistort_map import undistortion_map
+    from jaxcal.rig import read_rig_json
+    from jaxcal.rig.stereo import essential_fundamental, rectify_pair, write_stereo_yaml
+
+    pair = comma_list(args.pair, keep_empty=True)
+    if len(pair) != 2 or not all(pair) or pair[0] == pair[1]:
+        raise InputError(f"--pair: expected two different camera names A,B, got {args.pair!r}")
+    try:
+        sources = dict(parse_cameras(args.images))
+    except InputError as exc:
+        raise InputError(f"IMAGE (with --rig): each item is CAMERA=FILES ({exc})") from None
+    unknown = sorted(set(sources) - set(pair))
+    if unknown:
+        raise InputError(f"IMAGE: cameras {unknown} are not in --pair {args.pair}")
+    rig = read_rig_json(args.rig)
+    a, b = (rig.index(n) for n in pair)
+    cal_a, cal_b = rig.cameras[a], rig.cameras[b]
+    size = _image_size(cal_a, args.rig)
+    R, T = rig.stereo(a, b)
+    rect = rectify_pair(cal_a, cal_b, R, T, alpha=args.alpha, new_image_size=new_size or (0, 0))
+    new_size = new_size or size
+    io = _image_io(args.remap)
+    t0 = time.perf_counter()
+    maps = {
+        pair[0]: undistortion_map(cal_a.camera, size, new_K=rect.P1, R=rect.R1, new_size=new_size),
+        pair[1]: undistortion_map(cal_b.camera, size, new_K=rect.P2, R=rect.R2, new_size=new_size),
+    }
+    t_map = time.perf_counter() - t0
+    for name, (_, _, valid) in maps.items():
+        if not valid.any():
+            raise RunFailed(f"camera {name}: no pixel of the rectified view has a preimage in "
+                            f"the image; nothing written to {args.out}")
+    cams = [n for n in pair if n in sources]
+    files = {n: expand_image_paths(comma_list(sources[n]) or [sources[n]]) for n in cams}
+    all_files = [f for n in cams for f in files[n]]
+    names = _output_names(all_files)
+    masks = {n: f"valid_mask_{n}.png" for n in pair}
+    stereo_name = f"stereo_{pair[0]}_{pair[1]}.yaml"
+    info = {
+        "rig": str(args.rig), "pair": pair, "alpha": float(args.alpha), "remap": io[3],
+        "roi": {pair[0]: rect.roi1 and list(rect.roi1), pair[1]: rect.roi2 and list(rect.roi2)},
+        "valid_fraction": {n: float(m[2].mean()) for n, m in maps.items()},
+        "images": {str(f): n for f, n in zip(all_files, names, strict=True)},
+        "masks": list(masks.values()), "stereo": stereo_name,
+    }  # fmt: skip
+
+    def previous(folder: Path) -> list[str]:
+        old = []
+        try:
+            data = json.loads((folder / "rectification.json").read_text(encoding="utf-8"))
+            old = [*data.get("images", {}).values(), *data.get("masks", []), data.get("stereo")]
+        except (OSError, ValueError, AttributeError, TypeError):
+            pass
+        return [str(n) for n in old if n and "/" not in str(n)] + ["rectification.json"]
+
+    with staged_output(args.out, drop=previous) as tmp:
+        jobs = [(files[n], *maps[n][:2]) for n in cams]
+        t_remap = _remap_all(tmp, jobs, names, size, args.rig, io)
+        for n in pair:
+            io[1](tmp / masks[n], maps[n][2].astype(np.uint8) * 255)
+        E, F = essential_fundamental(cal_a.K, cal_b.K, R, T)
+        write_stereo_yaml(tmp / stereo_name, cal_a.K, cal_a.dist_coeffs, cal_b.K,
+                          cal_b.dist_coeffs, R, T, E, F, rect.R1, rect.R2, rect.P1, rect.P2,
+                          rect.Q, size)  # fmt: skip
+        (tmp / "rectification.json").write_text(json.dumps(info, indent=2) + "\n",
+                                                encoding="utf-8")
+    say(f"rig: {args.rig}, pair {pair[0]} (left), {pair[1]} (right), {size[0]}x{size[1]} -> "
+        f"{new_size[0]}x{new_size[1]}, alpha {args.alpha:g}; valid "
+        + ", ".join(f"{n} {100 * m[2].mean():.2f} %" for n, m in maps.items()))
+    say(f"maps built in {t_map:.3f} s; {len(all_files)} image(s) remapped with {io[3]} in "
+        f"{t_remap:.3f} s")
+    say(f"wrote {len(all_files)} image(s), {', '.join(masks.values())}, {stereo_name}, "
+        f"rectification.json to {args.out}")
     return EXIT_OK
