@@ -3,7 +3,7 @@
     jaxcal handeye --robot ROBOT.csv (--camera CAMERA.csv | --corners CORNERS.json
                    --intrinsics CALIBRATION.json) [--setup eye-in-hand|eye-to-hand]
                    [--method global|global-axxb|tsai|park|horaud|andreff|daniilidis|shah|li]
-                   [--refine [--rotation-loss l2|l1] [--decoupled]] [--out DIR]
+                   [--refine [--rotation-loss l2|l1] [--decoupled]] [--out DIR] [--report]
 
 Reads the pose CSVs (:mod:`jaxcal.handeye.io`), or the robot CSV, a corners file and a
 calibration file (``calibration.json`` of ``jaxcal calibrate``, or an OpenCV ``FileStorage``
@@ -12,7 +12,8 @@ and writes ``DIR/handeye.json``: ``setup``, ``method``, the two transforms as 4Ã
 (``T_gripper_cam`` and ``T_base_target``, or ``T_gripper_target`` and ``T_base_cam``),
 ``certified``, ``residuals`` (per pose), ``consistency`` (``rotation_deg``, ``translation_mm``
 spread), ``status``, standard deviations, outliers, warnings and the inputs; from corners also
-``chain_reprojection_rms_px`` (per view too) and the PnP RMS per view.
+``chain_reprojection_rms_px`` (per view too) and the PnP RMS per view. With ``--report`` also
+``DIR/handeye_report/`` (:func:`jaxcal.report.handeye.write_handeye_report`).
 """
 
 from __future__ import annotations
@@ -25,6 +26,8 @@ import warnings
 from jaxcal.cli._common import EXIT_OK, InputError, say
 
 __all__ = ["add_handeye_arguments", "main_handeye", "read_intrinsics"]
+
+REPORT_DIR = "handeye_report"  # with --report: DIR/handeye_report/index.html
 
 
 def add_handeye_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
@@ -88,6 +91,12 @@ def add_handeye_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentP
         "translations by least squares with the rotations fixed",
     )
     parser.add_argument("--out", default=".", metavar="DIR", help="output folder")
+    parser.add_argument(
+        "--report",
+        action="store_true",
+        help="also write DIR/handeye_report/index.html: per-pose residuals, consistency "
+        "spread, motion diversity (needs matplotlib)",
+    )
     return parser
 
 
@@ -164,6 +173,15 @@ def main_handeye(args: argparse.Namespace) -> int:
     path = folder / "handeye.json"
     text = json.dumps(out, indent=2)
     replace_file(path, lambda p: p.write_text(text))  # the old file or the whole new one
+    report = None
+    if getattr(args, "report", False):
+        from jaxcal.report.handeye import write_handeye_report
+
+        if args.corners is None:  # the camera poses of the CSV
+            report = write_handeye_report(folder / REPORT_DIR, result, Tb, Tc, keys)
+        else:  # the matched robot rows, the PnP poses held by the result
+            report = write_handeye_report(folder / REPORT_DIR, result, rc.T_base_gripper,
+                                          None, keys)
     c = result.consistency
     names = list(result.transforms)
     chain = (
@@ -176,4 +194,11 @@ def main_handeye(args: argparse.Namespace) -> int:
         f"{result.status}, certified {result.certified}; consistency {c.rotation_deg:.4f} deg, "
         f"{c.translation_mm:.3f} mm{chain}; wrote {path} ({names[0]}, {names[1]})"
     )
+    if report is not None:
+        if report.skipped:
+            say(f"report skipped: {report.skipped}")
+        else:
+            say(f"report: {report.index}")
+            for name, err in report.failed_panels:
+                say(f"warning: report panel {name} failed: {err}")
     return EXIT_OK
