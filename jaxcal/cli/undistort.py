@@ -226,11 +226,13 @@ def main_undistort(args: argparse.Namespace) -> int:
       InputError: bad files or options (the ``jaxcal`` command prints them, exits with 2).
       RunFailed: no output pixel has a preimage (exit 1).
     """
+    from jaxcal._config import enable_compilation_cache
     from jaxcal.io import read_calibration, staged_output, write_calibration_json, write_opencv_yaml
     from jaxcal.io.detect import expand_image_paths
     from jaxcal.models.undistort_map import optimal_new_camera_matrix, undistortion_map
 
     new_size = _common_checks(args)
+    enable_compilation_cache()
     if args.rig is not None:
         return _main_rig(args, new_size)
     files = expand_image_paths(args.images)
