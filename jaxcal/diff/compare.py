@@ -240,7 +240,7 @@ def fit_rotation(v_a: np.ndarray, v_b: np.ndarray, prior: np.ndarray | None = No
     Iteratively reweighted :func:`wahba_rotation`: each round the normalised residuals
     ``rᵢ = θᵢ·sqrt(priorᵢ)`` (``θ`` the angle between ``v_b`` and ``R v_a``) get Huber weights
     ``min(1, k s / rᵢ)``, ``k`` = :data:`HUBER_K`, ``s`` = 1.4826 × their median (the robust
-    scale), until the rotation changes by less than 1e-15 rad (at most 50 rounds).
+    scale), until the rotation changes by less than 1e-14 rad (at most 50 rounds).
 
     Returns:
       ``R`` (3, 3), the final weights (N,) (prior × Huber), the number of rounds.
@@ -259,7 +259,7 @@ def fit_rotation(v_a: np.ndarray, v_b: np.ndarray, prior: np.ndarray | None = No
         R_new = wahba_rotation(v_a, v_b, w)
         step = rotation_angle(R_new @ R.T)
         R = R_new
-        if step < 1e-15:
+        if step < 1e-14:
             break
     return R, w, rounds
 
