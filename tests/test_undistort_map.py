@@ -112,6 +112,15 @@ def test_fold_over_camera_opencv_map_samples_other_rays_jaxcal_masks_them():
     assert np.median(err_cv[wrong]) > 50 and err_cv[wrong].max() > 500
     # and where jaxcal's mask is valid, OpenCV's float32 map is as good as jaxcal's float32 map
     assert np.array_equal(mx.astype(np.float32)[valid], cx[valid])
+    # OpenCV's new camera matrix is reproduced here too (its fixed point freezes beyond the
+    # fold); the exact rule refuses: the left and right sides of the image have no preimage
+    for alpha in (0.0, 1.0):
+        M, roi = um.optimal_new_camera_matrix(cam, SIZE, alpha)
+        Mc, roic = cv2.getOptimalNewCameraMatrix(FOLD_K, FOLD_D, SIZE, alpha)
+        np.testing.assert_allclose(M, Mc, rtol=1e-6)
+        assert roi == tuple(roic)
+    with pytest.raises(InputError, match="no point with a preimage"):
+        um.optimal_new_camera_matrix(cam, SIZE, 0.0, undistortion="exact")
 
 
 def test_fisheye_fold_angle_and_cv2_fisheye_map():
