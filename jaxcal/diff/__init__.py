@@ -9,6 +9,8 @@
   solve polished to its exact KKT point with the active constraints, differentiated there.
 - :mod:`jaxcal.diff.uncertainty`: the parameter covariance propagated through ``project``.
 - :mod:`jaxcal.diff.next_view`: the board pose that most lowers the worst uncertainty.
+- :func:`projection_difference` (:mod:`jaxcal.diff.compare`): two calibrations of one camera
+  compared in projection after the best rotation, against their uncertainty (``docs/compare.md``).
 - :func:`jaxcal.report.uncertainty.uncertainty_panel` (in the report package): its heat map.
 See ``docs/differentiable.md``.
 
@@ -20,6 +22,7 @@ modules build on, so a plain calibration does not pay for them.
 import importlib
 
 _EXPORTS = {
+    "compare": ("ProjectionDifference", "projection_difference"),
     "handeye": ("DiffHandEye", "DiffReprojection", "differentiable_handeye",
                 "differentiable_refine_geometric", "differentiable_reprojection"),
     "implicit": ("CalibData", "DiffCalibration", "calibrate_from_data", "default_tie",
