@@ -395,15 +395,13 @@ def undistort_fixed_point(
     """
     if isinstance(camera.model, Fisheye):
         raise InputError("undistort_fixed_point: not defined for the fisheye model")
-    q = jnp.asarray(q, jnp.float64)
-    return np.asarray(
-        _fixed_point(camera, pixels_to_normalized(camera.intrinsics, q), int(iterations))
-    )
+    return np.asarray(_fixed_point(camera, np.asarray(q, np.float64), int(iterations)))
 
 
 @functools.partial(jax.jit, static_argnums=2)
-def _fixed_point(camera: Camera, p_d: Array, iterations: int) -> Array:
+def _fixed_point(camera: Camera, q: Array, iterations: int) -> Array:
     model, coeffs = camera.model, camera.coeffs
+    p_d = pixels_to_normalized(camera.intrinsics, q)
     p = p_d
     active = jnp.ones(p_d.shape[:-1], dtype=bool)
     for _ in range(iterations):
