@@ -144,3 +144,21 @@ def test_undistort_rig_pair_rectified_as_opencv(tmp_path, capsys):
     assert main(["undistort", str(left), "--rig", str(tmp_path / "rig.json"),
                  "--pair", "left,right", "--out", str(tmp_path / "o2")]) == 2  # fmt: skip
     assert not (tmp_path / "o2").exists()
+
+
+def test_undistort_without_opencv_uses_pillow_and_jax(calibration, tmp_path, monkeypatch):
+    import jaxcal.io.detect
+
+    pil = pytest.importorskip("PIL.Image")
+    path, K, D = calibration
+    monkeypatch.setattr(jaxcal.io.detect, "import_cv2", lambda required=True: None)
+    out = tmp_path / "out"
+    assert main(["undistort", str(IMAGES[0]), "--calibration", str(path), "--out", str(out)]) == 0
+    info = json.loads((out / "new_camera.json").read_text())["undistortion"]
+    assert info["remap"] == "jaxcal's JAX bilinear gather"
+    ours = np.asarray(pil.open(out / "left01.png"))
+    mask = np.asarray(pil.open(out / "valid_mask.png")) == 255
+    newK, _ = cv2.getOptimalNewCameraMatrix(K, D, (640, 480), 0.0)
+    mx, my = cv2.initUndistortRectifyMap(K, D, None, newK, (640, 480), cv2.CV_32FC1)
+    ref = cv2.remap(cv2.imread(str(IMAGES[0]), cv2.IMREAD_UNCHANGED), mx, my, cv2.INTER_LINEAR)
+    assert ours.shape == ref.shape and np.abs(ours.astype(int) - ref)[mask].max() <= 2
