@@ -150,6 +150,21 @@ def test_jaxcal_against_opencv_on_the_bundled_chessboard(jaxcal_fit, opencv_fit)
     assert s["fit_weighted_by_uncertainty"] and s["rotation_deg"] < 1e-3
 
 
+def test_jaxcal_against_mrcal_calibrate_cameras(jaxcal_fit):
+    # mrcal-calibrate-cameras' OPENCV8 fit of the same corners (board warp, outlier rejection:
+    # another solver and another model): it agrees with jaxcal's opencv5 fit within the
+    # uncertainty everywhere (measured: median 0.11 px, max 0.65 px, rotation 0.068°)
+    mrcal = read_calibration(DATA.parent / "interchange"
+                             / "mrcal_calibrate_cameras_left.cameramodel")
+    r = projection_difference(jaxcal_fit, mrcal)
+    s = r.stats
+    assert s["models"] == ["opencv5", "opencv8"] and s["n_undefined"] == 0
+    assert 0.02 < s["median"] < 0.3 and s["max"] < 1.5 and s["frac_over_1sigma"] < 0.01
+    assert 0.01 < s["rotation_deg"] < 0.2
+    # the rotation is part of the difference: without it the median grows
+    assert projection_difference(jaxcal_fit, mrcal, fit="none").stats["median"] > s["median"]
+
+
 def test_bad_input():
     a = _cal("pinhole", _K(), [])
     with pytest.raises(InputError, match="different image sizes"):
