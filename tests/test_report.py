@@ -362,3 +362,31 @@ def test_handeye_report_numbers(tmp_path):
     np.testing.assert_allclose(pm["robot_deg"], res.motion.pair_angles_deg, atol=1e-9)
     assert np.max(np.abs(pm["robot_deg"] - pm["camera_deg"])) < 0.5
     assert "data:image/png;base64," in (folder / "index.html").read_text()
+
+
+def test_undistorted_image_panel_against_opencv(bundled, tmp_path):
+    """With the images known: the view with the most corners undistorted at alpha = 1; the new
+    camera matrix is cv2.getOptimalNewCameraMatrix's and, for this certified model, the pixels
+    with a preimage are those whose cv2.initUndistortRectifyMap sample is inside the image."""
+    from jaxcal.report.undistorted import undistorted_image_panel
+
+    cal, cs = bundled
+    images = SET / "images"
+    paths = {n: images / n for n in cs.names if (images / n).is_file()}
+    if not paths:
+        pytest.skip(f"no images in {images}")
+    data = make_report_data(cal, cs)
+    data.extra["image_paths"] = paths
+    n = undistorted_image_panel(data).numbers
+    counts = {v: int(u.sum()) for v, u in zip(data.names, data.used, strict=True) if v in paths}
+    assert n["image"] == max(counts, key=counts.get)
+    W, H = cal.image_size
+    K_cv, _ = cv2.getOptimalNewCameraMatrix(cal.K, cal.dist_coeffs, (W, H), 1.0)
+    np.testing.assert_allclose(n["new_camera_matrix"], K_cv, rtol=1e-7, atol=1e-7)
+    mx, my = cv2.initUndistortRectifyMap(cal.K, cal.dist_coeffs, None, K_cv, (W, H),
+                                         cv2.CV_32FC1)
+    inside = (mx >= 0) & (mx <= W - 1) & (my >= 0) & (my <= H - 1)
+    assert n["valid_fraction"] == pytest.approx(inside.mean(), abs=1e-4)
+    assert 0.9 < n["valid_fraction"] < 1.0
+    result = write_report(tmp_path, cal, cs, panels=[undistorted_image_panel])
+    assert result.numbers == {}  # without image paths the panel is left out

@@ -179,11 +179,22 @@ def run_calibration(corner_set, args: argparse.Namespace, out: Path, detected: b
             from jaxcal.report.catalogue import calibration_panels
 
             report = write_report(tmp / "report", cal, corner_set, panels=calibration_panels(),
-                                  embed=True)
+                                  embed=True, extra=_image_paths(args, corner_set, detected))
             # a panel's error names the file where it will be, not the staging folder
             report = dataclasses.replace(report, failed_panels=tuple(
                 (n, e.replace(str(tmp), str(out))) for n, e in report.failed_panels))
     return {"calibration": cal, "report": report}
+
+
+def _image_paths(args, corner_set, detected: bool) -> dict:
+    """``{"image_paths": {view name: file}}`` of the detected views, for the report."""
+    if not detected:
+        return {}
+    from jaxcal.io.detect import expand_image_paths
+
+    files = expand_image_paths(list(args.inputs))
+    by_name = {**{f.name: f for f in files}, **{str(f): f for f in files}}
+    return {"image_paths": {n: by_name[n] for n in corner_set.names if n in by_name}}
 
 
 def _fmt_matrix(K: np.ndarray) -> list[str]:

@@ -110,6 +110,7 @@ def write_report(
     panels: Sequence[PanelFn] = DEFAULT_PANELS,
     *,
     embed: bool = False,
+    extra: dict[str, Any] | None = None,
 ) -> ReportResult:
     """Write the calibration report: one PNG per panel, ``index.html`` and ``summary.json``.
 
@@ -124,6 +125,8 @@ def write_report(
         :func:`jaxcal.report.catalogue.calibration_panels`).
       embed: also put the figures into ``index.html`` as ``data:`` URIs (a self-contained
         page); otherwise it refers to the PNGs beside it by relative path.
+      extra: added to ``ReportData.extra`` for the panels (e.g. ``{"image_paths": {view name:
+        image file}}`` for :func:`jaxcal.report.undistorted.undistorted_image_panel`).
 
     Returns:
       A :class:`ReportResult`. If matplotlib is not installed nothing is written and
@@ -134,6 +137,7 @@ def write_report(
     if not _have_matplotlib():
         return ReportResult(out, None, (), {}, skipped=MATPLOTLIB_MISSING)
     data = make_report_data(calibration, observations_or_corner_set)
+    data.extra.update(extra or {})
     out.mkdir(parents=True, exist_ok=True)
     written, numbers, failed, shown, sources = [], {}, [], [], {}
     for fn in panels:
