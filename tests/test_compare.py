@@ -19,7 +19,13 @@ import pytest
 from jaxcal import InputError
 from jaxcal.calib.result import Calibration
 from jaxcal.cli import main
-from jaxcal.diff.compare import fit_rotation, projection_difference, rotation_angle, wahba_rotation
+from jaxcal.diff.compare import (
+    fit_rigid,
+    fit_rotation,
+    projection_difference,
+    rotation_angle,
+    wahba_rotation,
+)
 from jaxcal.geometry import so3
 from jaxcal.io import read_calibration, write_calibration
 
@@ -128,6 +134,35 @@ def test_wahba_recovers_a_known_rotation():
     assert w[:50].max() < w[50:].min() and rounds > 1
 
 
+def test_rigid_fit_recovers_a_known_transform():
+    rng = np.random.default_rng(5)
+    v = rng.normal(size=(800, 3))
+    v[:, 2] = np.abs(v[:, 2]) + 0.8
+    v /= np.linalg.norm(v, axis=1, keepdims=True)
+    d = 2.0
+    R, t = so3.exp_host(np.array([0.01, -0.02, 0.003])), np.array([0.01, -0.005, 0.02])
+    u = d * v @ R.T + t
+    R_fit, t_fit, _, _ = fit_rigid(d * v, u / np.linalg.norm(u, axis=1, keepdims=True), None, d)
+    assert rotation_angle(R_fit @ R.T) < 1e-12
+    np.testing.assert_allclose(t_fit, t, atol=1e-12)
+
+
+def test_rigid_comparison(jaxcal_fit):
+    r = projection_difference(jaxcal_fit, jaxcal_fit, fit="rigid", distance=0.35)
+    assert np.nanmax(r.diff_px) < 1e-9 and np.abs(r.t_b_a).max() < 1e-12
+    mrcal = read_calibration(DATA.parent / "interchange"
+                             / "mrcal_calibrate_cameras_left.cameramodel")
+    rot = projection_difference(jaxcal_fit, mrcal)
+    near, far = (projection_difference(jaxcal_fit, mrcal, fit="rigid", distance=d)
+                 for d in (0.35, 3.5))
+    # the translation absorbs part of the difference; points at one distance: t ∝ distance
+    assert near.stats["median"] < rot.stats["median"]
+    np.testing.assert_allclose(far.t_b_a, 10 * near.t_b_a, rtol=1e-4, atol=1e-9)
+    np.testing.assert_allclose(far.diff_px, near.diff_px, atol=1e-6)
+    with pytest.raises(InputError, match="distance"):
+        projection_difference(jaxcal_fit, mrcal, fit="rigid")
+
+
 def test_undefined_pixels_are_nan_and_counted():
     # strong barrel distortion: beyond r = sqrt(1/(3·0.5)) the lens folds over, so the image
     # corners (r_d > 0.544) have no preimage
@@ -172,7 +207,7 @@ def test_bad_input():
     with pytest.raises(InputError, match="no image size"):
         projection_difference(a, _cal("pinhole", _K(), [], size=(0, 0)))
     with pytest.raises(InputError, match="fit"):
-        projection_difference(a, a, fit="rigid")
+        projection_difference(a, a, fit="affine")
     with pytest.raises(InputError, match="grid"):
         projection_difference(a, a, grid=(1, 5))
 
@@ -204,9 +239,11 @@ def test_cli_compare_writes_figure_and_numbers(files, tmp_path, capsys):
     assert (out / "compare.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert main(["compare", str(files["opencv"]), str(files["opencv"]), "--no-fit"]) == 0
     assert "neither calibration has a covariance" in capsys.readouterr().out
+    assert main([*argv, "--distance", "0.35"]) == 0
+    assert "translation B<-A" in capsys.readouterr().out
 
 
-@pytest.mark.parametrize("case", ["sizes", "missing", "garbage", "grid", "radius"])
+@pytest.mark.parametrize("case", ["sizes", "missing", "garbage", "grid", "radius", "distance"])
 def test_cli_compare_bad_input_writes_nothing(case, files, tmp_path, capsys):
     garbage = tmp_path / "garbage.json"
     garbage.write_text("{not json")
@@ -219,8 +256,10 @@ def test_cli_compare_bad_input_writes_nothing(case, files, tmp_path, capsys):
         b = str(garbage)
     elif case == "grid":
         extra = ["--grid", "60by40"]
-    else:
+    elif case == "radius":
         extra = ["--no-fit", "--fit-radius", "0.2"]
+    else:
+        extra = ["--distance", "-1"]
     out, js = tmp_path / "out", tmp_path / "c.json"
     assert main(["compare", a, b, *extra, "--out", str(out), "--json", str(js)]) == 2
     err = capsys.readouterr().err

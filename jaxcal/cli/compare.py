@@ -1,13 +1,14 @@
 """``jaxcal compare A B``: how far two calibrations of one camera disagree in projection.
 
     jaxcal compare A B [--camera-a NAME] [--camera-b NAME] [--no-fit] [--fit-radius F]
-                   [--grid COLSxROWS] [--out DIR] [--json FILE]
+                   [--distance D] [--grid COLSxROWS] [--out DIR] [--json FILE]
 
 ``A`` and ``B`` are any calibration files :func:`jaxcal.io.read_calibration` reads (jaxcal's
 JSON, ``rig.json`` with ``--camera-a``/``--camera-b``, OpenCV YAML, mrcal, Kalibr, COLMAP, ROS).
 The difference is :func:`jaxcal.diff.compare.projection_difference`: A's grid of pixels
 unprojected to rays, the best rotation of A's rays onto B's (mrcal's ``projection_diff``;
-``--no-fit``: none), projected by B; it is printed (median, p95, max px, the rotation) with the
+``--no-fit``: none; ``--distance D``: a rotation and a translation for points at ``D`` along
+A's rays), projected by B; it is printed (median, p95, max px, the rotation) with the
 fraction of the image where it exceeds the combined 1σ projection uncertainty, when either file
 has a covariance (jaxcal's ``calibration.json`` has one; the other formats do not, and the
 command says so).
@@ -55,6 +56,10 @@ def add_compare_arguments(parser: argparse.ArgumentParser) -> None:
                         help="fit the rotation on the pixels within F x the image diagonal of "
                              "the centre (0.5 reaches the corners; default: every pixel "
                              "defined in both)")
+    parser.add_argument("--distance", type=float, default=None, metavar="D",
+                        help="compare points at this distance (the calibration's length "
+                             "unit) and fit a rotation and a translation (default: at "
+                             "infinity, a rotation)")
     parser.add_argument("--grid", default="60x40", metavar="COLSxROWS",
                         help="pixel grid over the image (default 60x40)")
     add_out(parser, help=f"output folder for {PNG} and {JSON}")
@@ -113,13 +118,16 @@ def main_compare(args: argparse.Namespace) -> int:
     grid = parse_grid(args.grid)
     if args.fit_radius is not None and args.no_fit:
         raise InputError("--fit-radius: no rotation is fitted with --no-fit")
+    if args.distance is not None and args.no_fit:
+        raise InputError("--distance: with --no-fit the difference is the same at every "
+                         "distance (every jaxcal model is central)")
     if args.json is not None and Path(args.json).is_dir():
         raise InputError(f"--json {args.json}: is a folder; give a file name")
     cal_a = _read(args.a, args.camera_a, "A")
     cal_b = _read(args.b, args.camera_b, "B")
-    result = projection_difference(cal_a, cal_b, grid=grid,
-                                   fit="none" if args.no_fit else "rotation",
-                                   fit_radius=args.fit_radius)
+    fit = "none" if args.no_fit else ("rotation" if args.distance is None else "rigid")
+    result = projection_difference(cal_a, cal_b, grid=grid, fit=fit,
+                                   fit_radius=args.fit_radius, distance=args.distance)
     s = result.stats
     text = dumps(to_json_value(report_json(result, args, cal_a, cal_b))) + "\n"
     draw = args.out is not None
@@ -155,6 +163,9 @@ def main_compare(args: argparse.Namespace) -> int:
         weights = "weighted by 1/σ²" if s["fit_weighted_by_uncertainty"] else "equal weights"
         say(f"rotation B<-A: {s['rotation_deg']:.4g} deg (fitted on {s['n_fit']} of "
             f"{s['n_pixels']} grid pixels, {weights}, Huber)")
+        if s["fit"] == "rigid":
+            t = ", ".join(f"{x:.4g}" for x in s["translation"])
+            say(f"translation B<-A: [{t}] for points at distance {s['distance']:g}")
     say(f"projection difference over a {grid[0]}x{grid[1]} grid: median {_fmt(s['median'])}, "
         f"p95 {_fmt(s['p95'])}, max {_fmt(s['max'])}")
     if s["n_undefined"]:

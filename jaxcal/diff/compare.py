@@ -20,11 +20,17 @@ and points at infinity:
    mrcal's robust fit does. ``wᵢ = 1/σᵢ²`` with the combined projection uncertainty when a
    covariance is known (regions the data determine dominate, mrcal's ``use_uncertainties``),
    else 1; only pixels inside ``fit_radius`` and defined in both models take part.
-   ``fit="none"`` keeps ``R = I`` (mrcal's ``intrinsics_only``).
-3. The difference is ``project_b(R v_a) − q`` (pixels of B), its length ``diff_px``.
+   ``fit="none"`` keeps ``R = I`` (mrcal's ``intrinsics_only``). ``fit="rigid"`` fits a
+   rotation and a translation ``t`` for the points ``p = distance · v_a`` (mrcal's fit at a
+   finite ``--distance``; :func:`fit_rigid`).
+3. The difference is ``project_b(R p + t) − q`` (pixels of B; ``p = v_a``, ``t = 0`` at
+   infinity), its length ``diff_px``.
 
 At infinity only a rotation is implied (a translation moves no direction); every jaxcal model is
-central, so the result is the one at any distance for a rotation-only fit.
+central, so a rotation-only result is the same at every distance. With all the points at one
+distance the rigid fit is the same at every distance up to scale (``t ∝ distance``): its
+translation along the axis acts as a small change of scale (of focal length) that the rotation
+alone cannot absorb.
 
 A pixel is undefined (NaN, counted in ``stats["n_undefined"]``) where A cannot unproject it
 (the undistortion does not converge, does not reproject to the pixel within ``1e-6`` px, or the
@@ -56,7 +62,7 @@ from jaxcal._errors import InputError
 from jaxcal.diff.uncertainty import covariance_from_rays, pixel_grid, spread
 from jaxcal.models import Camera, project, unproject
 
-FITS = ("rotation", "none")
+FITS = ("rotation", "rigid", "none")
 REPROJECTION_TOL_PX = 1e-6  # an unprojection must reproject to its pixel within this
 HUBER_K = 1.345  # Huber's constant: 95 % efficiency for Gaussian residuals
 _MAD_TO_SIGMA = 1.4826  # median absolute deviation → standard deviation (Gaussian)
@@ -72,6 +78,7 @@ class ProjectionDifference:
       diff_px: (rows, cols) ``|project_b(R_b_a v_a) − q|`` px, NaN where undefined.
       diff_xy: (rows, cols, 2) the difference vectors (B's pixel − A's pixel), NaN likewise.
       R_b_a: (3, 3) the rotation from A's camera frame to B's (identity for ``fit="none"``).
+      t_b_a: (3,) the translation (``fit="rigid"`` only; zeros otherwise), ``p_b = R p_a + t``.
       sigma_a, sigma_b: (rows, cols) 1σ projection uncertainty of each model, px (worst
         direction), or None when that calibration has no covariance.
       fit_mask: (rows, cols) bool, the pixels the rotation was fitted on (after the radius
@@ -82,7 +89,8 @@ class ProjectionDifference:
         (``"both"``, ``"a"``, ``"b"`` or ``"none"``: whose covariance enters σ),
         ``median_sigma`` px, ``n_pixels``, ``n_undefined``, ``n_not_unprojected_a``,
         ``n_outside_b``, ``n_fit``, ``rotation_deg``, ``rotation_axis``, ``fit``,
-        ``fit_radius``, ``fit_rounds``, ``image_size``, ``models``.
+        ``fit_radius``, ``distance``, ``translation``, ``fit_rounds``,
+        ``fit_weighted_by_uncertainty``, ``grid``, ``image_size``, ``models``.
     """
 
     u: np.ndarray
@@ -95,6 +103,7 @@ class ProjectionDifference:
     fit_mask: np.ndarray
     fit_weight: np.ndarray
     stats: dict[str, Any]
+    t_b_a: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(3))
 
     @property
     def sigma(self) -> np.ndarray | None:
@@ -111,6 +120,7 @@ class ProjectionDifference:
         return {
             **self.stats,
             "R_b_a": np.asarray(self.R_b_a).tolist(),
+            "t_b_a": np.asarray(self.t_b_a).tolist(),
             "u": np.asarray(self.u).tolist(),
             "v": np.asarray(self.v).tolist(),
             "diff_px": grid(self.diff_px),
@@ -264,6 +274,85 @@ def fit_rotation(v_a: np.ndarray, v_b: np.ndarray, prior: np.ndarray | None = No
     return R, w, rounds
 
 
+def _skew(a: np.ndarray) -> np.ndarray:
+    """(..., 3) → (..., 3, 3) with ``_skew(a) @ b = a × b``."""
+    z = np.zeros(a.shape[:-1])
+    x, y, w = a[..., 0], a[..., 1], a[..., 2]
+    return np.stack([np.stack([z, -w, y], -1), np.stack([w, z, -x], -1),
+                     np.stack([-y, x, z], -1)], -2)
+
+
+def _rigid_solve(p_a, v_b, w, R, t, scale):
+    """Levenberg–Marquardt on ``Σ wᵢ |unit(R pᵢ + t) − v_bᵢ|²`` with fixed weights, from
+    ``(R, t)``; steps ``R ← exp(ω) R``, ``t ← t + scale·τ`` (``τ`` dimensionless)."""
+    from jaxcal.geometry import so3
+
+    def cost_of(R, t):
+        u = p_a @ R.T + t
+        e = u / np.linalg.norm(u, axis=-1, keepdims=True) - v_b
+        return float(np.sum(w * np.sum(e * e, axis=-1)))
+
+    cost, lam = cost_of(R, t), 1e-6
+    for _ in range(100):
+        Rp = p_a @ R.T
+        u = Rp + t
+        nrm = np.linalg.norm(u, axis=-1, keepdims=True)
+        uh = u / nrm
+        e = uh - v_b
+        P = (np.eye(3) - uh[:, :, None] * uh[:, None, :]) / nrm[..., None]  # d unit(u) / du
+        J = np.concatenate([-P @ _skew(Rp), scale * P], axis=-1)  # (N, 3, 6)
+        H = np.einsum("n,nki,nkj->ij", w, J, J)
+        g = np.einsum("n,nki,nk->i", w, J, e)
+        while True:
+            step = np.linalg.solve(H + lam * np.diag(np.maximum(np.diag(H), 1e-300)), -g)
+            R_new, t_new = so3.exp_host(step[:3]) @ R, t + scale * step[3:]
+            new = cost_of(R_new, t_new)
+            if new <= cost:
+                break
+            lam *= 10.0
+            if lam > 1e12:
+                return R, t
+        done = cost - new <= 1e-15 * max(cost, 1e-300) or np.linalg.norm(step) < 1e-15
+        R, t, cost, lam = R_new, t_new, new, max(lam / 10.0, 1e-12)
+        if done:
+            break
+    return R, t
+
+
+def fit_rigid(p_a: np.ndarray, v_b: np.ndarray, prior: np.ndarray | None = None,
+              distance: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """Robust rigid transform ``(R, t)`` from points ``p_a`` (N, 3) of A's frame onto the unit
+    rays ``v_b`` (N, 3) of B's: maximises the agreement of ``unit(R p + t)`` with ``v_b``
+    (mrcal's implied transformation at a finite distance), from the rotation of
+    :func:`fit_rotation`, by Levenberg–Marquardt on ``Σ wᵢ |unit(R pᵢ + t) − v_bᵢ|²`` (≈ the
+    squared angles) inside the same Huber reweighting.
+
+    Returns:
+      ``R`` (3, 3), ``t`` (3,) (the units of ``p_a``), the final weights (N,), the rounds.
+    """
+    prior = np.ones(len(p_a)) if prior is None else np.asarray(prior, dtype=np.float64)
+    rays = p_a / np.linalg.norm(p_a, axis=-1, keepdims=True)
+    R, _, _ = fit_rotation(rays, v_b, prior)
+    t = np.zeros(3)
+    w = prior.copy()
+    rounds = 0
+    while rounds < _MAX_ROUNDS:
+        rounds += 1
+        R_old, t_old = R, t
+        R, t = _rigid_solve(p_a, v_b, w, R, t, distance)
+        u = p_a @ R.T + t
+        r = np.arctan2(np.linalg.norm(np.cross(v_b, u), axis=-1), np.sum(v_b * u, axis=-1))
+        r = r * np.sqrt(prior)
+        s = _MAD_TO_SIGMA * float(np.median(r))
+        if not s > 0:
+            break
+        w = prior * np.minimum(1.0, HUBER_K * s / np.maximum(r, 1e-300))
+        if (rotation_angle(R @ R_old.T) < 1e-14
+                and np.linalg.norm(t - t_old) < 1e-14 * distance and rounds > 1):
+            break
+    return R, t, w, rounds
+
+
 @jax.jit
 def _sigma_of_rays(camera: Camera, cov: jax.Array, rays: jax.Array) -> jax.Array:
     return spread(covariance_from_rays(camera, cov, rays), "worst")
@@ -294,6 +383,7 @@ def projection_difference(
     grid: tuple[int, int] = (60, 40),
     fit: str = "rotation",
     fit_radius: float | None = None,
+    distance: float | None = None,
     use_uncertainty: bool = True,
 ) -> ProjectionDifference:
     """The projection difference of two calibrations of one camera over its image.
@@ -306,11 +396,16 @@ def projection_difference(
       cal_a, cal_b: :class:`jaxcal.calib.Calibration` (``camera``, ``image_size``,
         ``covariance``; the covariance is used when finite).
       grid: (columns, rows) of the pixel grid, corner to corner over the image.
-      fit: ``"rotation"`` (fit ``R_b_a``, the default) or ``"none"`` (``R = I``: the models'
-        own frames taken as the same).
+      fit: ``"rotation"`` (fit ``R_b_a``, the default), ``"rigid"`` (fit ``R_b_a`` and
+        ``t_b_a`` for the points at ``distance``: :func:`fit_rigid`; needs ``distance``) or
+        ``"none"`` (``R = I``: the models' own frames taken as the same).
       fit_radius: the fit uses pixels within ``fit_radius × image diagonal`` of the image
         centre (``0.5`` reaches the corners); None (default): every pixel defined in both
         models.
+      distance: where the compared points are, along A's rays (the calibration's length
+        unit, e.g. the board's); None (default): at infinity. It changes the result only with
+        ``fit="rigid"`` (a rotation moves directions alike at every distance, and every
+        jaxcal model is central).
       use_uncertainty: weight the fit by ``1/σ²`` of the combined uncertainty when a
         covariance is known (default True); False: equal weights.
 
@@ -323,6 +418,11 @@ def projection_difference(
     """
     if fit not in FITS:
         raise InputError(f"fit: expected one of {FITS}, got {fit!r}")
+    if distance is not None and not (math.isfinite(distance) and distance > 0):
+        raise InputError(f"distance: expected a positive finite distance, got {distance}")
+    if fit == "rigid" and distance is None:
+        raise InputError("fit='rigid': give the distance of the points (at infinity only a "
+                         "rotation is implied: use fit='rotation')")
     if fit_radius is not None and not (math.isfinite(fit_radius) and fit_radius > 0):
         raise InputError(f"fit_radius: expected a positive fraction of the image diagonal, "
                          f"got {fit_radius}")
@@ -339,8 +439,9 @@ def projection_difference(
 
     fit_mask = np.zeros((rows, cols), bool)
     fit_weight = np.zeros((rows, cols))
-    R, rounds = np.eye(3), 0
-    if fit == "rotation":
+    R, t, rounds = np.eye(3), np.zeros(3), 0
+    d = 1.0 if distance is None else float(distance)
+    if fit != "none":
         v_b, ok_b = _unproject_checked(cam_b, q)
         fit_mask = ok_a & ok_b
         if fit_radius is not None:
@@ -358,10 +459,13 @@ def projection_difference(
             raise InputError(f"only {int(fit_mask.sum())} pixels of the grid are defined in "
                              "both models inside the fit radius; the rotation needs at least 3 "
                              "(widen fit_radius or use fit='none')")
-        R, w, rounds = fit_rotation(v_a[fit_mask], v_b[fit_mask], prior[fit_mask])
+        if fit == "rigid":
+            R, t, w, rounds = fit_rigid(d * v_a[fit_mask], v_b[fit_mask], prior[fit_mask], d)
+        else:
+            R, w, rounds = fit_rotation(v_a[fit_mask], v_b[fit_mask], prior[fit_mask])
         fit_weight[fit_mask] = w
 
-    rays_b = np.where(ok_a[..., None], v_a, np.array([0.0, 0.0, 1.0])) @ R.T
+    rays_b = d * np.where(ok_a[..., None], v_a, np.array([0.0, 0.0, 1.0])) @ R.T + t
     ok_b_proj = ok_a & on_branch(cam_b, rays_b)
     q_b = np.asarray(project(cam_b, jnp.asarray(rays_b)))
     ok = ok_b_proj & np.all(np.isfinite(q_b), axis=-1)
@@ -388,15 +492,17 @@ def projection_difference(
         "rotation_axis": (axis / n_axis).tolist() if angle > 0 and n_axis > 0 else None,
         "fit": fit,
         "fit_radius": fit_radius,
+        "distance": distance,
+        "translation": t.tolist(),
         "fit_rounds": rounds,
-        "fit_weighted_by_uncertainty": bool(use_uncertainty and fit == "rotation"
+        "fit_weighted_by_uncertainty": bool(use_uncertainty and fit != "none"
                                             and stats["uncertainty"] != "none"),
         "grid": [cols, rows],
         "image_size": list(size),
         "models": [cam_a.model.name, cam_b.model.name],
     })
     return ProjectionDifference(u, v, diff_px, diff_xy, R, sigma_a, sigma_b, fit_mask,
-                                fit_weight, stats)
+                                fit_weight, stats, t)
 
 
 def _stats(diff_px: np.ndarray, sigma_a, sigma_b) -> dict[str, Any]:
