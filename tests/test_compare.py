@@ -241,6 +241,12 @@ def test_cli_compare_writes_figure_and_numbers(files, tmp_path, capsys):
     assert "neither calibration has a covariance" in capsys.readouterr().out
     assert main([*argv, "--distance", "0.35"]) == 0
     assert "translation B<-A" in capsys.readouterr().out
+    kalibr = str(DATA.parent / "interchange" / "kalibr_euroc_camchain.yaml")
+    assert main(["compare", kalibr, kalibr, "--camera-a", "cam1", "--camera-b", "cam1",
+                 "--out", str(tmp_path / "k")]) == 0  # fmt: skip
+    assert json.loads((tmp_path / "k" / "compare.json").read_text())["max"] < 1e-9
+    assert main(["compare", kalibr, kalibr, "--out", str(tmp_path / "k2")]) == 2
+    assert "camera" in capsys.readouterr().err and not (tmp_path / "k2").exists()
 
 
 @pytest.mark.parametrize("case", ["sizes", "missing", "garbage", "grid", "radius", "distance"])

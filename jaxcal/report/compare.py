@@ -77,8 +77,13 @@ def compare_figure(result: ProjectionDifference, name_a: str = "A", name_b: str 
                         hatches=["///"])
             ax.contour(result.u, result.v, over, levels=[0.5], colors="c", linewidths=1.0)
     _image_axes(ax, w, h)
-    fit = ("no rotation fitted" if stats["fit"] == "none"
-           else f"after the best rotation ({stats['rotation_deg']:.3g}°)")
+    if stats["fit"] == "none":
+        fit = "no rotation fitted"
+    elif stats["fit"] == "rigid":
+        fit = (f"after the best rigid motion at distance {stats['distance']:g} "
+               f"({stats['rotation_deg']:.3g}°)")
+    else:
+        fit = f"after the best rotation ({stats['rotation_deg']:.3g}°)"
     med, mx = stats["median"], stats["max"]
     line2 = f"median {med:.3g} px, max {mx:.3g} px, p95 {stats['p95']:.3g} px"
     if stats["frac_over_1sigma"] is not None:
