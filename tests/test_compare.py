@@ -246,7 +246,7 @@ def test_cli_compare_writes_figure_and_numbers(files, tmp_path, capsys):
                  "--out", str(tmp_path / "k")]) == 0  # fmt: skip
     assert json.loads((tmp_path / "k" / "compare.json").read_text())["max"] < 1e-9
     assert main(["compare", kalibr, kalibr, "--out", str(tmp_path / "k2")]) == 2
-    assert "camera" in capsys.readouterr().err and not (tmp_path / "k2").exists()
+    assert "--camera-a" in capsys.readouterr().err and not (tmp_path / "k2").exists()
 
 
 @pytest.mark.parametrize("case", ["sizes", "missing", "garbage", "grid", "radius", "distance"])

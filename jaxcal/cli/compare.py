@@ -23,6 +23,7 @@ different image sizes, a bad option), with nothing written.
 from __future__ import annotations
 
 import argparse
+import re
 import sys
 from pathlib import Path
 from typing import Any
@@ -87,7 +88,10 @@ def _read(path: str, camera: str | None, which: str):
     try:
         return read_calibration(path, camera=camera)
     except InputError as exc:
-        raise InputError(f"{which}: {exc}") from None
+        # a file of several cameras: name this command's option, not convert's and diagnose's
+        text = re.sub(r"\(jaxcal convert and diagnose: --camera\)",
+                      f"with --camera-{which.lower()}", str(exc))
+        raise InputError(f"{which}: {text}") from None
 
 
 def _fmt(x: float | None, unit: str = " px") -> str:
