@@ -5,8 +5,13 @@ the panel functions it is given; :data:`DEFAULT_PANELS` are this package's resid
 and distortion curve. The projection-uncertainty heat map
 (:func:`jaxcal.report.uncertainty.uncertainty_panel`) is passed by callers that want it; it is
 not imported here, so ``import jaxcal.report`` loads neither :mod:`jaxcal.diff` nor what that
-loads. matplotlib is imported only when a report is drawn; without it the report is skipped
-with a message (``ReportResult.skipped``).
+loads. :func:`jaxcal.report.catalogue.calibration_panels` is the full set ``jaxcal calibrate``
+draws (adding :mod:`~jaxcal.report.residual_maps`, :mod:`~jaxcal.report.stability`,
+:mod:`~jaxcal.report.uncertainty`, :mod:`~jaxcal.report.undistorted`); ``embed=True`` makes
+``index.html`` self-contained (figures as ``data:`` URIs). :mod:`jaxcal.report.handeye` is the
+hand-eye report, :mod:`jaxcal.report.rig` the rig's; how to read every panel:
+``docs/report.md``. matplotlib is imported only when a report is drawn; without it the report is
+skipped with a message (``ReportResult.skipped``).
 """
 
 from jaxcal.report.data import ReportData, make_report_data

@@ -34,7 +34,7 @@ import numpy as np
 
 from jaxcal.geometry import so3
 from jaxcal.models import pixels_to_normalized, unproject
-from jaxcal.report.data import ReportData
+from jaxcal.report.data import ReportData, radius_summary
 from jaxcal.report.panels import Panel, _figure
 from jaxcal.stability import diagnose, radial_family, radial_polynomials, radius_from_image
 from jaxcal.stability.families import MODEL_NAMES
@@ -63,11 +63,12 @@ def data_radii(data: ReportData, argument: str) -> dict[str, Any]:
     if argument == "r_d":
         p_d = np.asarray(pixels_to_normalized(cal.camera.intrinsics, q))
         undist, failed = np.hypot(p_d[:, 0], p_d[:, 1]), 0
+    elif argument == "r":  # the distortion panel's undistortion (same compiled function)
+        rs = radius_summary(data)
+        undist, failed = rs.data_r, rs.data_failed
     else:
         rays, ok = (np.asarray(a) for a in _unproject(cal.camera, q))
-        ok = ok & (rays[:, 2] > 0 if argument == "r" else True)
-        rho = np.hypot(rays[:, 0], rays[:, 1])
-        x = np.arctan2(rho, rays[:, 2]) if argument == "theta" else rho / rays[:, 2]
+        x = np.arctan2(np.hypot(rays[:, 0], rays[:, 1]), rays[:, 2])  # θ, valid past 90°
         undist, failed = x[ok], int(np.sum(~ok))
     poses = None
     obj = data.extra.get("object_points")
