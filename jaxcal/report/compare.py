@@ -41,6 +41,11 @@ def _levels(m: np.ndarray, n: int = 6) -> np.ndarray:
     return nice[-n:]
 
 
+def _short(name: str, n: int = 36) -> str:
+    """``name`` cut to ``n`` characters (its end kept) for a title."""
+    return name if len(name) <= n else "…" + name[-(n - 1):]
+
+
 def _heat(fig, ax, u, v, m, label: str, cmap: str):
     im = ax.pcolormesh(u, v, m, shading="auto", cmap=cmap)
     fig.colorbar(im, ax=ax, label=label, shrink=0.9)
@@ -90,13 +95,14 @@ def compare_figure(result: ProjectionDifference, name_a: str = "A", name_b: str 
         line2 += f"; > 1σ on {100 * stats['frac_over_1sigma']:.1f} % (hatched)"
     else:
         line2 += "; no covariance: no 1σ"
-    ax.set_title(f"{name_b} − {name_a}, {fit}\n{line2}", fontsize=9)
+    ax.set_title(f"B − A, {fit}\nA: {_short(name_a)}   B: {_short(name_b)}\n{line2}",
+                 fontsize=9)
     for ax_s, (title, s) in zip(axes[1:], sides, strict=True):
         _heat(fig, ax_s, result.u, result.v, s, "1σ projection uncertainty (px)", "viridis")
         _image_axes(ax_s, w, h)
         finite = s[np.isfinite(s)]
         med_s = f", median {np.median(finite):.3g} px" if finite.size else ""
-        ax_s.set_title(f"{title}\nuncertainty (worst direction){med_s}", fontsize=9)
+        ax_s.set_title(f"{_short(title)}\nuncertainty (worst direction){med_s}", fontsize=9)
     return fig
 
 
