@@ -129,7 +129,8 @@ def _bar_axis(ax, names, values, bad, ylabel, title, median_label):
     ax.axhline(med, color="k", ls="--", lw=1, label=f"median {med:.3g} {median_label}")
     if len(names) <= MAX_BAR_LABELS:
         ax.set_xticks(x, names, rotation=60, ha="right", fontsize=7)
-    ax.set_xlabel("pose")
+    if ax.get_subplotspec() is None or ax.get_subplotspec().is_last_row():
+        ax.set_xlabel("pose")
     ax.set_ylabel(ylabel)
     ax.set_title(title, loc="left")
     ax.legend(fontsize=8)
