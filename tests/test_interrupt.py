@@ -38,10 +38,18 @@ def _env(**extra):
     return dict(os.environ, JAXCAL_CACHE_DIR=cache, OPENBLAS_NUM_THREADS="1", **extra)
 
 
+def _default_signals():
+    """In the child: SIGINT and SIGTERM at their defaults, as in a user's shell. A pytest-xdist
+    worker ignores SIGINT, a child inherits that, and Python then installs no KeyboardInterrupt
+    handler (a command started with SIGINT ignored, e.g. by nohup, rightly keeps ignoring it)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
 def _start(args, cwd, **env):
     return subprocess.Popen(
         [sys.executable, "-m", "jaxcal", *args], cwd=cwd, env=_env(**env),
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=_default_signals,
     )
 
 

@@ -141,13 +141,23 @@ def test_recovery_leaves_live_processes_alone(old_out, tmp_path):
         live.wait()
 
 
+@pytest.fixture
+def python_sigint():
+    """Python's own SIGINT handler (KeyboardInterrupt), which a pytest-xdist worker, ignoring
+    SIGINT, does not have."""
+    old = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, old)
+
+
 def _signal_soon(sig, delay=0.3):
     timer = threading.Timer(delay, os.kill, (os.getpid(), sig))
     timer.start()
     return timer
 
 
-def test_a_signal_in_the_swap_window_waits_for_the_swap(old_out, tmp_path, monkeypatch):
+def test_a_signal_in_the_swap_window_waits_for_the_swap(old_out, tmp_path, monkeypatch,
+                                                        python_sigint):
     monkeypatch.setenv(staging.PAUSE_IN_SWAP_ENV, "1.0")
     timer = _signal_soon(signal.SIGINT)
     with pytest.raises(KeyboardInterrupt), staged_output(old_out) as tmp:
@@ -158,7 +168,7 @@ def test_a_signal_in_the_swap_window_waits_for_the_swap(old_out, tmp_path, monke
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
-def test_a_signal_while_staging_removes_the_staging(old_out, tmp_path, sig):
+def test_a_signal_while_staging_removes_the_staging(old_out, tmp_path, sig, python_sigint):
     before = _listing(old_out)
     timer = _signal_soon(sig, 0.2)
     with pytest.raises((KeyboardInterrupt, SystemExit)) as info, staged_output(old_out) as tmp:
