@@ -8,6 +8,7 @@ import re
 
 import numpy as np
 import pytest
+from conftest import BUNDLED_DATA
 
 from jaxcal import InputError
 from jaxcal.calib import calibrate
@@ -16,8 +17,6 @@ from jaxcal.models import Camera, model_from_name
 from jaxcal.rig import RigCalibration, calibrate_rig, read_rig_json, write_rig_json
 from jaxcal.rig.init import matrix_to_rotvec, rotation_median, rotvec_to_matrix
 from jaxcal.rig.synthetic import line_rig, synthetic_rig
-
-from conftest import BUNDLED_DATA
 
 BB = BUNDLED_DATA / "stereo_bumblebee2_chess"
 
