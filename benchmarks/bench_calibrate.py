@@ -160,7 +160,9 @@ def run_ours(obj, img, size, model_name, repeat):
     cal = call()
     first = time.perf_counter() - t0
     cal, med, best, n = _steady(call, repeat)
-    _, core_med, core_best, _ = _steady(_core_call(obj, img, size, model_name), repeat)
+    core_fn = _core_call(obj, img, size, model_name)
+    core_fn()  # its inputs are padded as make_observations pads them: compile before timing
+    _, core_med, core_best, _ = _steady(core_fn, repeat)
     return {
         "first_call_s": first, "ms": 1e3 * med, "core_ms": 1e3 * core_med, "n_timed": n,
         "min_ms": 1e3 * best, "core_min_ms": 1e3 * core_best,
