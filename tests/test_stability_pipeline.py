@@ -233,3 +233,25 @@ def test_bundled_chessboard_certified(tmp_path, capsys):
 @pytest.mark.slow
 def test_shared_kuka_set_certified():
     _check_real(shared_set("handeye_kuka_1"))
+
+
+def test_certificate_needs_the_image_corners():
+    """A model certified on [0, r̄] whose map folds back before the image corners (so that
+    they have no undistorted radius) is not certified on the image: r_d = r − 0.3 r³ peaks at
+    r = 1.054, r_d = 0.703, while the 640×480 image's corners sit at r_d = 1.33 (f = 300 px)."""
+    import jaxcal.models
+    from jaxcal.stability import pipeline
+
+    model = jaxcal.models.model_from_name("opencv5")
+    theta = np.array([300.0, 300.0, 319.5, 239.5, 0.0, -0.3, 0.0, 0.0, 0.0, 0.0])
+    r_bar = 0.9  # before the fold: no pole, L > 0, increasing
+    covers, corner_r = pipeline._coverage(model, theta, (640, 480), r_bar)
+    assert not covers and corner_r is None
+    n, m = pipeline.model_degrees(model)
+    d = pipeline.diagnose(model.name, theta[5:], r_bar, pipeline.expand(None), n=n, m=m)
+    assert d.stable  # the interval itself is clean …
+    family = pipeline.radial_family(model.name, n, m)
+    whole = pipeline._verdict(d, family, r_bar, covers, corner_r, "m", None, whole_image=True)
+    chosen = pipeline._verdict(d, family, r_bar, covers, corner_r, "m", None, whole_image=False)
+    assert whole["certified"] is False and whole["covers_image"] is False  # … the image is not
+    assert chosen["certified"] is True  # a user-chosen interval: certified there, as asked

@@ -90,9 +90,17 @@ def _roots_by_constraint(d: Diagnosis) -> dict[str, list[float]]:
     return {c.name: [float(v) for v in c.roots] for c in d.checks}
 
 
-def _verdict(d: Diagnosis, family, r_bar, covers, corner_r, method, reason) -> dict[str, Any]:
-    """The certificate's entries of ``extras["stability"]`` (see :func:`calibrate_stable`)."""
-    return {"certified": bool(d.stable), "r_max": float(r_bar), "roots": _roots_by_constraint(d),
+def _verdict(d: Diagnosis, family, r_bar, covers, corner_r, method, reason,
+             whole_image: bool = True) -> dict[str, Any]:
+    """The certificate's entries of ``extras["stability"]`` (see :func:`calibrate_stable`).
+
+    ``certified`` needs the exact diagnosis on ``[0, r̄]`` *and*, unless the user chose the
+    interval (``whole_image`` False), that interval reaching the undistorted radius of every
+    image corner under the fitted model itself (``covers``): a model whose map folds back
+    before the corners, so that they have no undistorted radius at all, is not certified,
+    whatever the Gram matrices of the optimiser said."""
+    certified = bool(d.stable) and (bool(covers) or not whole_image)
+    return {"certified": certified, "r_max": float(r_bar), "roots": _roots_by_constraint(d),
             "min_margin": d.min_margin, "covers_image": bool(covers), "corner_radius": corner_r,
             "method": method, "fallback_reason": reason, "warning": _angle_warning(family, r_bar)}
 
@@ -151,7 +159,9 @@ def calibrate_stable(
 
     Returns:
       A :class:`Calibration` (RMS, per-view RMS, residuals, std_dev and status at the final
-      parameters) with ``extras["stability"]``: ``certified``, ``r_max``, ``argument``,
+      parameters) with ``extras["stability"]``: ``certified`` (the exact diagnosis on
+      ``[0, r_max]`` and, without ``r_max``/``fov_deg``, the image corners inside that interval
+      under the fitted model), ``r_max``, ``argument``,
       ``constraints``, ``roots`` (per constraint, in ``[0, r_max]``; empty when certified),
       ``min_margin``, ``covers_image``, ``corner_radius``, ``unconstrained_rms_px``,
       ``unconstrained_certified``, ``unconstrained_roots``, ``method``
@@ -222,7 +232,8 @@ def calibrate_stable(
     if unc_ok or model.name == "pinhole":
         info = {
             **base_info,
-            **_verdict(d_unc, family, r_unc, covers_unc, corner_unc, METHOD_UNCONSTRAINED, None),
+            **_verdict(d_unc, family, r_unc, covers_unc, corner_unc, METHOD_UNCONSTRAINED, None,
+                       user_r is None),
             "refinement": None,
             "time_s": {"unconstrained": t_unc, "warm_start": 0.0, "refinement": 0.0},
         }
@@ -300,7 +311,7 @@ def calibrate_stable(
     covers, corner_r = _coverage(model, final.theta, size, r_bar)
     info = {
         **base_info,
-        **_verdict(d_fin, family, r_bar, covers, corner_r, method, reason),
+        **_verdict(d_fin, family, r_bar, covers, corner_r, method, reason, user_r is None),
         "refinement": {**{k: getattr(final, k) for k in REFINEMENT_KEYS}, "rounds": rounds},
         "warm_start": {"status": ws.status, "objective": ws.objective,
                        "unconstrained_objective": ws.unconstrained_objective},
