@@ -129,7 +129,10 @@ def call(name: str, fn: Callable, *args: Any, namedtuples: Iterable[type] = ()) 
         path = _version_folder(folder) / f"{stem}-{key[:24]}.jaxexport"
         exp = _loaded.get(path)
         if exp is None and path.exists():
-            exp = export.deserialize(bytearray(path.read_bytes()))
+            try:
+                exp = export.deserialize(bytearray(path.read_bytes()))
+            except Exception:  # noqa: BLE001 - a corrupt or foreign file: written again below
+                path.unlink(missing_ok=True)
         if exp is None:
             exp = export.export(fn)(*args)
             tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")

@@ -51,3 +51,5 @@ def test_corrupt_store_falls_back(exported):
     _programs._loaded.clear()
     cal, _ = _fit()
     np.testing.assert_array_equal(cal.theta, ref.theta)
+    stored = list(exported.rglob("*.jaxexport"))
+    assert stored and all(p.read_bytes() != b"not a program" for p in stored)  # written again
