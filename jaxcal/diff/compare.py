@@ -61,6 +61,7 @@ import numpy as np
 from jaxcal._errors import InputError
 from jaxcal.diff.uncertainty import covariance_from_rays, pixel_grid, spread
 from jaxcal.models import Camera, project, unproject
+from jaxcal.models.undistort_map import on_branch
 
 FITS = ("rotation", "rigid", "none")
 REPROJECTION_TOL_PX = 1e-6  # an unprojection must reproject to its pixel within this
@@ -169,34 +170,6 @@ def image_size_of(cal_a, cal_b) -> tuple[int, int]:
                          f"B {sb[0]}x{sb[1]} px; compare calibrations of one imager (a scaled "
                          "image needs its calibration scaled first)")
     return sa
-
-
-def on_branch(camera: Camera, rays: np.ndarray) -> np.ndarray:
-    """(...,) bool: the rays (..., 3) are on the lens's injective branch: in front of the camera
-    and inside its fold-over radius (:func:`jaxcal.models.undistort_map.injective_radius`, per
-    direction, interpolated in the azimuth); for fisheye, off-axis angle below
-    :func:`~jaxcal.models.undistort_map.injective_angle`."""
-    from jaxcal.models import Fisheye
-    from jaxcal.models.undistort_map import injective_angle, injective_radius
-
-    X, Y, Z = rays[..., 0], rays[..., 1], rays[..., 2]
-    if isinstance(camera.model, Fisheye):
-        return np.arctan2(np.hypot(X, Y), Z) < injective_angle(camera)
-    front = Z > 0
-    safe = np.where(front, Z, 1.0)
-    r = np.where(front, np.hypot(X / safe, Y / safe), np.inf)
-    r_max = float(np.max(np.where(front, r, 0.0), initial=0.0))
-    if not r_max > 0:
-        return front
-    phi, r_fold = injective_radius(camera, min(r_max, 1e3))
-    if not np.isfinite(r_fold).any():
-        return front
-    if phi.size == 1:
-        return front & (r < r_fold[0])
-    big = 4.0 * r_max + 1.0  # "no fold up to r_max": any radius above r_max will do
-    limit = np.interp(np.arctan2(Y, X) % (2 * np.pi), phi, np.minimum(r_fold, big),
-                      period=2 * np.pi)
-    return front & (r < limit)
 
 
 def _unproject_checked(camera: Camera, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -135,22 +135,15 @@ def map_sources(
       a ray is behind a non-fisheye camera), and ``rays`` (height, width, 3) float64, the rays
       ``(new_K R)⁻¹ [u, v, 1]ᵀ`` in the camera frame (not normalised).
     """
-    q, rays, _ = _map_sources(camera, R, new_K, new_size)
-    return q, rays
-
-
-def _map_sources(camera: Camera, R: Any, new_K: Any, new_size: tuple[int, int]):
-    """:func:`map_sources` and the ray's radial variable (h, w): the normalised radius ``r``
-    (``inf`` behind the camera), or for the fisheye model the angle θ off the axis."""
     R = _matrix("R", R)
     K = _matrix("new_K", new_K)
     w, h = _size("new_size", new_size)
-    q, rays, rad = _sources(camera, jnp.asarray(np.linalg.inv(K @ R)), w, h)
-    return np.asarray(q), np.asarray(rays), np.asarray(rad)
+    q, rays = _sources(camera, jnp.asarray(np.linalg.inv(K @ R)), w, h)
+    return np.asarray(q), np.asarray(rays)
 
 
 @functools.partial(jax.jit, static_argnums=(2, 3))
-def _sources(camera: Camera, iR: Array, w: int, h: int) -> tuple[Array, Array, Array]:
+def _sources(camera: Camera, iR: Array, w: int, h: int) -> tuple[Array, Array]:
     u = jnp.arange(w, dtype=jnp.float64)
     v = jnp.arange(h, dtype=jnp.float64)
     rays = (
@@ -158,14 +151,7 @@ def _sources(camera: Camera, iR: Array, w: int, h: int) -> tuple[Array, Array, A
         + iR[None, None, :, 1] * v[:, None, None]
         + iR[None, None, :, 2]
     )
-    X, Y, Z = rays[..., 0], rays[..., 1], rays[..., 2]
-    if isinstance(camera.model, Fisheye):
-        rad = jnp.arctan2(jnp.hypot(X, Y), Z)
-    else:
-        front = Z > 0
-        safe = jnp.where(front, Z, 1.0)
-        rad = jnp.where(front, jnp.hypot(X / safe, Y / safe), jnp.inf)
-    return project(camera, rays), rays, rad
+    return project(camera, rays), rays
 
 
 def is_radial(camera: Camera) -> bool:
@@ -257,13 +243,18 @@ def injective_angle(camera: Camera) -> float:
     return float(real.min()) if real.size else float(np.pi)
 
 
-def _on_branch(camera: Camera, rays: np.ndarray, rad: np.ndarray) -> np.ndarray:
-    """``(...,)`` bool: the ray is on the lens's injective branch (in front of the camera and
-    inside the fold-over radius; for fisheye, θ below the fold-over angle). ``rad`` is the
-    radial variable of :func:`_map_sources`."""
+def on_branch(camera: Camera, rays: np.ndarray) -> np.ndarray:
+    """``(...,)`` bool: the rays (..., 3) are on the lens's injective branch: in front of the
+    camera and inside its fold-over radius (:func:`injective_radius`, per direction,
+    interpolated in the azimuth); for fisheye, the off-axis angle below
+    :func:`injective_angle`."""
+    rays = np.asarray(rays, np.float64)
+    X, Y, Z = rays[..., 0], rays[..., 1], rays[..., 2]
     if isinstance(camera.model, Fisheye):
-        return rad < injective_angle(camera)
-    front = np.isfinite(rad)
+        return np.arctan2(np.hypot(X, Y), Z) < injective_angle(camera)
+    front = Z > 0
+    safe = np.where(front, Z, 1.0)
+    rad = np.where(front, np.hypot(X / safe, Y / safe), np.inf)
     r_max = float(np.max(np.where(front, rad, 0.0), initial=0.0))
     if not r_max > 0:
         return front
@@ -273,7 +264,7 @@ def _on_branch(camera: Camera, rays: np.ndarray, rad: np.ndarray) -> np.ndarray:
     if phi.size == 1:
         return rad < r_fold[0]
     big = 4.0 * r_max + 1.0  # "no fold up to r_max": any value above r_max will do
-    angle = np.arctan2(rays[..., 1], rays[..., 0]) % (2 * np.pi)  # of (x, y) when Z > 0
+    angle = np.arctan2(Y, X) % (2 * np.pi)
     limit = np.interp(angle, phi, np.minimum(r_fold, big), period=2 * np.pi)
     return front & (rad < limit)
 
@@ -320,12 +311,12 @@ def undistortion_map(
     if new_K is None:
         new_K, _ = optimal_new_camera_matrix(camera, (w, h), alpha, (nw, nh))
     R = np.eye(3) if R is None else R
-    q, rays, rad = _map_sources(camera, R, new_K, (nw, nh))
+    q, rays = map_sources(camera, R, new_K, (nw, nh))
     finite = np.all(np.isfinite(q), axis=-1)
     inside = (
         finite & (q[..., 0] >= 0) & (q[..., 0] <= w - 1) & (q[..., 1] >= 0) & (q[..., 1] <= h - 1)
     )
-    valid = inside & _on_branch(camera, rays, rad)
+    valid = inside & on_branch(camera, rays)
     q = np.where(finite[..., None], q, -1.0)
     return q[..., 0].astype(dtype), q[..., 1].astype(dtype), valid
 
