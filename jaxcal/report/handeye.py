@@ -42,11 +42,12 @@ from jaxcal.io._json import dumps, to_json_value
 from jaxcal.report.panels import Panel, _figure
 from jaxcal.report.writer import (
     MATPLOTLIB_MISSING,
+    ReportResult,
     _have_matplotlib,
     _table,
+    draw_panels,
     page,
     panel_section,
-    save_png,
 )
 
 MAX_BAR_LABELS = 40  # pose names on the bar charts' axis up to this many poses
@@ -290,23 +291,10 @@ def motion_panel(data: HandEyeData) -> Panel:
 HANDEYE_PANELS = (residuals_panel, consistency_panel, motion_panel)
 
 
-@dataclasses.dataclass(frozen=True)
-class HandEyeReportResult:
-    """What :func:`write_handeye_report` wrote: ``index`` (None when skipped), the PNGs, the
-    key numbers per panel, ``skipped`` (matplotlib missing) and ``failed_panels``."""
-
-    out_dir: Path
-    index: Path | None
-    figures: tuple[Path, ...]
-    numbers: dict[str, dict[str, Any]]
-    skipped: str | None = None
-    failed_panels: tuple[tuple[str, str], ...] = ()
-
-
 def write_handeye_report(out_dir: str | os.PathLike, result: Any, T_base_gripper: Any,
                          T_cam_target: Any | None = None, names: Sequence[str] | None = None,
                          *, embed: bool = True,
-                         panels: Sequence[Any] = HANDEYE_PANELS) -> HandEyeReportResult:
+                         panels: Sequence[Any] = HANDEYE_PANELS) -> ReportResult:
     """Write the hand-eye report (``index.html``, a PNG per panel, ``summary.json``).
 
     Args:
@@ -317,21 +305,11 @@ def write_handeye_report(out_dir: str | os.PathLike, result: Any, T_base_gripper
     """
     out = Path(out_dir)
     if not _have_matplotlib():
-        return HandEyeReportResult(out, None, (), {}, skipped=MATPLOTLIB_MISSING)
+        return ReportResult(out, None, (), {}, skipped=MATPLOTLIB_MISSING)
     data = make_handeye_data(result, T_base_gripper, T_cam_target, names)
     out.mkdir(parents=True, exist_ok=True)
-    figures, numbers, failed, sections = [], {}, [], []
-    for fn in panels:
-        try:
-            panel = fn(data)
-        except Exception as exc:  # noqa: BLE001 - one broken panel must not lose the others
-            failed.append((getattr(fn, "__name__", repr(fn)), f"{type(exc).__name__}: {exc}"))
-            continue
-        path = out / f"{panel.name}.png"
-        src = save_png(panel.figure, path, embed)
-        figures.append(path)
-        numbers[panel.name] = to_json_value(panel.numbers)
-        sections.append(panel_section(panel, src, numbers[panel.name]))
+    figures, numbers, failed, shown, sources = draw_panels(panels, data, out, embed)
+    sections = [panel_section(p, sources[p.name], numbers[p.name]) for p in shown]
     head = [("set-up", result.setup), ("method", result.method), ("status", result.status),
             ("certified", result.certified), ("refined", result.refined),
             ("poses", len(data.names))]
@@ -350,4 +328,4 @@ def write_handeye_report(out_dir: str | os.PathLike, result: Any, T_base_gripper
     (out / "summary.json").write_text(dumps(to_json_value(summary)) + "\n")
     index = out / "index.html"
     index.write_text(page("jaxcal hand-eye report", parts), encoding="utf-8")
-    return HandEyeReportResult(out, index, tuple(figures), numbers, None, tuple(failed))
+    return ReportResult(out, index, tuple(figures), numbers, None, tuple(failed))

@@ -103,6 +103,35 @@ def panel_section(panel: Any, src: str, numbers: dict[str, Any]) -> str:
     return "\n".join(parts)
 
 
+def draw_panels(panels: Sequence[Any], data: Any, out: Path, embed: bool):
+    """Draw every panel of ``data`` and save its PNG in ``out`` (every report's loop).
+
+    A panel function returns a ``Panel`` or None (nothing to show); one that raises is left
+    out and listed. Returns ``(PNG paths, {name: key numbers}, [(function, error)], the
+    panels drawn, {name: image source for the page})``.
+
+    Raises:
+      ValueError: two panels with the same name.
+    """
+    written, numbers, failed, shown, sources = [], {}, [], [], {}
+    for fn in panels:
+        try:
+            panel = fn(data)
+        except Exception as exc:  # noqa: BLE001 - one broken panel must not lose the others
+            failed.append((getattr(fn, "__name__", repr(fn)), f"{type(exc).__name__}: {exc}"))
+            continue
+        if panel is None:
+            continue
+        if panel.name in numbers:
+            raise ValueError(f"report: two panels are named {panel.name!r}")
+        path = out / f"{panel.name}.png"
+        sources[panel.name] = save_png(panel.figure, path, embed)
+        written.append(path)
+        numbers[panel.name] = to_json_value(panel.numbers)
+        shown.append(panel)
+    return written, numbers, failed, shown, sources
+
+
 def write_report(
     out_dir: str | os.PathLike,
     calibration: Calibration,
@@ -139,22 +168,7 @@ def write_report(
     data = make_report_data(calibration, observations_or_corner_set)
     data.extra.update(extra or {})
     out.mkdir(parents=True, exist_ok=True)
-    written, numbers, failed, shown, sources = [], {}, [], [], {}
-    for fn in panels:
-        try:
-            panel = fn(data)
-        except Exception as exc:  # noqa: BLE001 - one broken panel must not lose the others
-            failed.append((getattr(fn, "__name__", repr(fn)), f"{type(exc).__name__}: {exc}"))
-            continue
-        if panel is None:
-            continue
-        if panel.name in numbers:
-            raise ValueError(f"report: two panels are named {panel.name!r}")
-        path = out / f"{panel.name}.png"
-        sources[panel.name] = save_png(panel.figure, path, embed)
-        written.append(path)
-        numbers[panel.name] = to_json_value(panel.numbers)
-        shown.append(panel)
+    written, numbers, failed, shown, sources = draw_panels(panels, data, out, embed)
     summary = {
         "calibration": _key_numbers(calibration),
         "panels": numbers,
