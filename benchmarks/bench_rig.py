@@ -36,17 +36,12 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import argparse  # noqa: E402
 import json  # noqa: E402
-import platform  # noqa: E402
 import re  # noqa: E402
-import statistics  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-
-import jaxcal  # noqa: E402
+from bench_calibrate import _steady, header  # noqa: E402  (same folder: run as a script)
 
 REPO = Path(__file__).resolve().parents[1]
 BUMBLEBEE = REPO / "data" / "stereo_bumblebee2_chess"
@@ -74,42 +69,6 @@ def _stereo_criteria():
             float(np.finfo(np.float64).eps))
 
 
-def header() -> dict:
-    cv2 = _cv2()
-    cpu = platform.processor()
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    try:
-        usable = len(os.sched_getaffinity(0))
-    except AttributeError:
-        usable = os.cpu_count()
-    return {
-        "platform": platform.platform(), "cpu": cpu, "cpu_count": os.cpu_count(),
-        "cpus_usable": usable, "python": platform.python_version(), "jax": jax.__version__,
-        "jax_backend": jax.default_backend(), "jaxcal": jaxcal.__version__,
-        "numpy": np.__version__, "opencv": cv2.__version__,
-        "opencv_threads": cv2.getNumThreads(), "dtype": str(jnp.zeros(()).dtype),
-        "OPENBLAS_NUM_THREADS": os.environ.get("OPENBLAS_NUM_THREADS"),
-    }
-
-
-def _steady(fn, repeat: int, budget_s: float = BUDGET_S):
-    """Median wall time of up to ``repeat`` calls (fewer once ``budget_s`` is spent)."""
-    times = []
-    out = None
-    stop = time.perf_counter() + budget_s
-    while len(times) < repeat:
-        t0 = time.perf_counter()
-        out = fn()
-        times.append(time.perf_counter() - t0)
-        if time.perf_counter() > stop:
-            break
-    return out, statistics.median(times), len(times)
-
-
 def _angle_deg(R1, R2) -> float:
     from jaxcal.rig.init import matrix_to_rotvec
 
@@ -135,7 +94,7 @@ def run_ours(views, repeat, **kw) -> tuple[dict, object]:
     t0 = time.perf_counter()
     call()
     first = time.perf_counter() - t0
-    rig, med, n = _steady(call, repeat)
+    rig, med, _, n = _steady(call, repeat, BUDGET_S)
     return {"first_call_s": first, "ms": 1e3 * med, "n_timed": n, "rms_px": float(rig.rms_px),
             "status": rig.status, "iterations": int(rig.iterations),
             "T_cam_ref": rig.T_cam_ref.tolist()}, rig
@@ -162,7 +121,7 @@ def run_cv_stereo(left, right, size, repeat, fix_intrinsic: bool) -> dict:
         return cv2.stereoCalibrate(o, ql, qr, K1, D1, K2, D2, tuple(size), flags=flags,
                                    criteria=_stereo_criteria())
 
-    out, med, n = _steady(call, repeat)
+    out, med, _, n = _steady(call, repeat, BUDGET_S)
     rms, R, T = out[0], np.asarray(out[5]), np.ravel(out[6])
     return {"ms": 1e3 * med, "n_timed": n, "rms_px": float(rms), "R": R.tolist(),
             "T": T.tolist()}
@@ -194,7 +153,7 @@ def run_cv_multiview(syn, frames, repeat) -> dict:
                                       None, None, flagsForIntrinsics=np.zeros(C, np.int32))
 
     try:
-        out, med, n = _steady(call, repeat)
+        out, med, _, n = _steady(call, repeat, BUDGET_S)
     except cv2.error as e:
         return {"error": str(e).strip().splitlines()[-1]}
     rms, _, _, Rs, Ts = out
