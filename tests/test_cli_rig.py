@@ -10,6 +10,7 @@ import shutil
 import numpy as np
 import pytest
 from conftest import BUNDLED_DATA
+from test_cli import _fails
 
 from jaxcal import InputError, cli
 from jaxcal.cli import calibrate_rig as rig_cli
@@ -37,14 +38,6 @@ DETECT_TOL_PX = 0.5  # corners detected here vs the bundled ones (a different co
 def no_cache(monkeypatch):
     """Keep in-process runs from turning on the persistent cache for the whole session."""
     monkeypatch.setattr(rig_cli, "enable_compilation_cache", lambda *a, **k: None)
-
-
-def _fails(capsys, argv, status=2):
-    assert cli.main(argv) == status
-    err = capsys.readouterr().err.strip().splitlines()
-    assert err and err[-1].startswith("jaxcal: error: ")
-    assert "Traceback" not in "\n".join(err)
-    return err[-1]
 
 
 def _cams(left=LEFT, right=RIGHT):
