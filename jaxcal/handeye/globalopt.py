@@ -29,11 +29,21 @@ them is asymptotically as efficient as iterating to the fixed point (where the t
 contribute equally; more ``rounds`` iterate towards it, the alternating maximisation of the
 likelihood over the transforms and the two variances). Each solve is a certified global solve
 of its weighted cost.
+
+Model once, solve many (Heller & Pajdla, "GpoSolver: a Matlab/C++ toolbox for global polynomial
+optimization", Optim. Methods Softw. 31 (2016)): the support of ``mᵀ Q m`` does not depend on
+the data, so the relaxation of each shape (one or two unit quaternions) is analysed once per
+process as a :class:`jaxcal.polyopt.ParametricProblem` (:func:`parametric_problem`, cached by
+shape and options) and each data set only fills its coefficients into the fixed pattern. The
+fill sums the entries of ``Q`` into each monomial's coefficient in the order of
+:func:`jaxcal.handeye.polynomial.quadratic_form_to_polynomial`, so the conic program given to
+Clarabel is bitwise the one a fresh build of that polynomial gives, and so is the solution.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 from dataclasses import dataclass
 
 import jax
@@ -42,12 +52,17 @@ import numpy as np
 import optimistix as optx
 
 from jaxcal import polyopt
+from jaxcal._errors import InputError
 from jaxcal.geometry import se3, so3
 from jaxcal.handeye import polynomial as hp
 
 __all__ = [
+    "KINDS",
     "GlobalSolution",
     "cost_parts",
+    "global_minimum",
+    "parametric_problem",
+    "quartic_support",
     "reduced_cost",
     "solve_auto_weight",
     "solve_axxb",
@@ -61,6 +76,9 @@ AUTO_WEIGHT_ROUNDS = 1  # re-solves: two-step feasible GLS (module docstring)
 AUTO_WEIGHT_RTOL = 0.05
 AUTO_WEIGHT_RANGE = (1e-4, 1e4)  # 1/length unit: clamp of the estimated weight
 _TINY = 1e-24  # squared residual sums below this: noise-free data, keep the weight
+# The library's quartic problems on unit quaternions: name → number of quaternions. "axxb" and
+# "worldbase" (jaxcal.handeye.worldbase) share the shape, hence the parametric problem.
+KINDS = {"axxb": 1, "axzb": 2, "worldbase": 1}
 
 
 @dataclass(frozen=True)
@@ -144,14 +162,137 @@ def _sign_fix(q: np.ndarray) -> np.ndarray:
     return (q * np.where(q[:, :1] < 0, -1.0, 1.0)).reshape(-1)
 
 
+@functools.cache
+def quartic_support(n_quaternions: int) -> tuple[np.ndarray, np.ndarray]:
+    """The fixed support of ``m ↦ mᵀ Q m`` and where each coefficient comes from in ``Q``.
+
+    Returns:
+      ``(exponents, sources)``: ``exponents`` ``(K, 4·n_quaternions)``, sorted
+      lexicographically (the order of :class:`jaxcal.polyopt.Polynomial`); ``sources``
+      ``(K, L)`` indices into ``Q.ravel()`` (``Q`` is ``10·n_quaternions`` square) of the
+      entries that sum to each coefficient, in the order of
+      :func:`jaxcal.handeye.polynomial.quadratic_form_to_polynomial`, padded with ``Q.size``
+      (an appended zero). Read-only arrays.
+    """
+    nv, nm = 4 * n_quaternions, 10 * n_quaternions
+    mons = [(4 * k + a, 4 * k + b) for k in range(n_quaternions) for a, b in hp.MONOMIALS]
+    terms: dict[tuple, list[int]] = {}
+    for i, (a, b) in enumerate(mons):
+        for j, (c, d) in enumerate(mons):
+            key = tuple(sum(v == u for u in (a, b, c, d)) for v in range(nv))
+            terms.setdefault(key, []).append(i * nm + j)
+    keys = sorted(terms)
+    width = max(len(v) for v in terms.values())
+    exps = np.array(keys, dtype=np.int64)
+    src = np.full((len(keys), width), nm * nm, dtype=np.int64)
+    for r, k in enumerate(keys):
+        src[r, : len(terms[k])] = terms[k]
+    exps.setflags(write=False)
+    src.setflags(write=False)
+    return exps, src
+
+
+def _quartic_build(n_quaternions: int):
+    """``build(Q)`` of the parametric problem: ``min mᵀ Q m`` on the unit spheres."""
+    exps, src = quartic_support(n_quaternions)
+    nv = 4 * n_quaternions
+    equalities = [polyopt.Polynomial.from_dict(h, nv)
+                  for h in hp.unit_norm_equalities(n_quaternions)]
+
+    def build(Q):
+        flat = jnp.concatenate([jnp.reshape(Q, (-1,)), jnp.zeros(1)])
+        terms = flat[src]
+        c = terms[:, 0]
+        for k in range(1, src.shape[1]):  # left to right, as the host-side sum: same bits
+            c = c + terms[:, k]
+        return dict(objective=polyopt.Polynomial(exps, c, nv), equalities=equalities)
+
+    return build
+
+
+def _options_key(options) -> tuple | None:
+    """A hashable key of :class:`jaxcal.polyopt.SolveOptions` (None: cannot be cached)."""
+    o = options or polyopt.SolveOptions()
+    extra = tuple(sorted((o.solver_options or {}).items()))
+    key = dataclasses.replace(o, solver_options=None), extra
+    try:
+        hash(key)
+    except TypeError:
+        return None
+    return key
+
+
+@functools.lru_cache(maxsize=32)
+def _cached_parametric(n_quaternions: int, key: tuple) -> polyopt.ParametricProblem:
+    base, extra = key
+    options = dataclasses.replace(base, solver_options=dict(extra) if extra else None)
+    return _new_parametric(n_quaternions, options)
+
+
+def _new_parametric(n_quaternions: int, options) -> polyopt.ParametricProblem:
+    example = np.zeros((10 * n_quaternions, 10 * n_quaternions))
+    # A fresh Clarabel solver per data set, with the settings of jaxcal.polyopt.solve (updating
+    # one solver in place needs presolve and chordal decomposition off: other iterates).
+    return polyopt.ParametricProblem(_quartic_build(n_quaternions), example, order=2,
+                                     options=options, reuse_solver=False)
+
+
+def parametric_problem(kind: str, options=None) -> polyopt.ParametricProblem:
+    """The order-2 relaxation of ``min mᵀ Q m`` on the unit quaternion sphere(s), built once.
+
+    Args:
+      kind: a key of :data:`KINDS` ("axxb", "axzb", "worldbase"); kinds of the same shape
+        share one problem.
+      options: :class:`jaxcal.polyopt.SolveOptions` (None: the defaults).
+
+    Returns:
+      the :class:`jaxcal.polyopt.ParametricProblem` whose data is ``Q`` (``10·nq`` square,
+      ``nq`` quaternions; its coefficients are those of
+      :func:`jaxcal.handeye.polynomial.quadratic_form_to_polynomial`), cached per shape and
+      options for the process (options whose Clarabel settings cannot be hashed are built
+      anew on each call).
+    """
+    if kind not in KINDS:
+        raise InputError(f"kind: expected one of {sorted(KINDS)}, received {kind!r}")
+    nq = KINDS[kind]
+    key = _options_key(options)
+    return _new_parametric(nq, options) if key is None else _cached_parametric(nq, key)
+
+
 def _solve(Q, T, nq, initial_guesses, options, translation_weight) -> GlobalSolution:
     """Relax, polish and certify ``min mᵀ Q m`` over ``nq`` unit quaternions; ``t = T m``."""
+    q, val, res, ok, certificate, status, scale = global_minimum(Q, nq, initial_guesses, options)
+    m = np.asarray(_monomials(jnp.asarray(q), nq))
+    t = np.asarray(T) @ m
+    X = np.asarray(_transform(q[:4], t[:3]))
+    Z = np.asarray(_transform(q[4:], t[3:])) if nq == 2 else None
+    return GlobalSolution(
+        X, Z, q, val * scale, res.bound * scale, ok, certificate, status, res.message, res,
+        float(translation_weight),
+    )
+
+
+def global_minimum(Q, nq, initial_guesses=(), options=None, kind=None):
+    """Certified minimum of ``mᵀ Q m`` over ``nq`` unit quaternions (host-side).
+
+    ``Q`` is scaled to unit largest entry, the cached parametric relaxation of ``kind``
+    (:func:`parametric_problem`; default "axxb" or "axzb" by ``nq``) gives the bound and
+    candidate points, each candidate (and each
+    of ``initial_guesses``, and the identity) is polished by LM and the best is kept.
+
+    Returns:
+      ``(q, value, relaxation, certified, certificate, status, scale)``: ``q`` ``(4·nq,)``
+      with ``w ≥ 0`` per quaternion, ``value`` its cost and ``relaxation.bound`` the bound,
+      both of the scaled cost (multiply by ``scale`` for ``Q``'s units).
+    """
     Q = np.asarray(Q)
     scale = float(np.abs(Q).max())
     scale = scale if scale > 0 else 1.0
     Qs = Q / scale
-    obj = hp.quadratic_form_to_polynomial(Qs, nq)
-    res = polyopt.solve(obj, equalities=hp.unit_norm_equalities(nq), order=2, options=options)
+    kind = kind or ("axxb" if nq == 1 else "axzb")
+    if KINDS.get(kind) != nq:
+        raise InputError(f"kind: expected a kind of {nq} quaternion(s), received {kind!r}")
+    res = parametric_problem(kind, options).solve(Qs)
     starts = [np.asarray(p) for p in res.minimizers]
     if res.best_point is not None:
         starts.append(np.asarray(res.best_point))
@@ -172,18 +313,10 @@ def _solve(Q, T, nq, initial_guesses, options, translation_weight) -> GlobalSolu
         and best_val - bound <= OPTIMALITY_TOL * max(1.0, abs(bound))
     )
     certificate = ("flat_extension" if res.certified else "bound_attained") if ok else None
-    q = _sign_fix(best_q)
-    m = np.asarray(_monomials(jnp.asarray(q), nq))
-    t = np.asarray(T) @ m
     status = (
         "certified" if ok else ("not_certified" if res.status.startswith("optimal") else res.status)
     )
-    X = np.asarray(_transform(q[:4], t[:3]))
-    Z = np.asarray(_transform(q[4:], t[3:])) if nq == 2 else None
-    return GlobalSolution(
-        X, Z, q, best_val * scale, bound * scale, ok, certificate, status, res.message, res,
-        float(translation_weight),
-    )
+    return _sign_fix(best_q), best_val, res, ok, certificate, status, scale
 
 
 def solve_axxb(

@@ -116,21 +116,34 @@ class ParametricProblem:
         c, a, b, q, off = jax.block_until_ready(self._fill(data))
         return (np.asarray(c), np.asarray(a), np.asarray(b), np.asarray(q), float(off))
 
-    def solve(self, data: Any) -> PolyoptResult:
-        """Fill the coefficients for ``data`` and solve; see :func:`jaxcal.polyopt.solve`."""
-        t0 = time.perf_counter()
+    def _instance(self, data: Any) -> tuple[np.ndarray, Conic]:
         c, a, b, q, off = self.coefficients(data)
         if not (np.all(np.isfinite(c))):
             raise InputError("data: the problem's coefficients are not finite for this data")
         relax = self.relaxation
         A = sp.csc_matrix((a, relax.a_indices, relax.a_indptr),
                           shape=(relax.n_rows, relax.free.size))
+        return c, Conic(q, A, b, off, self._cones)
+
+    def conic(self, data: Any) -> Conic:
+        """The conic program of one instance (what :meth:`solve` hands to Clarabel).
+
+        Equal to ``MomentRelaxation(problem, order, sign_symmetry).assemble(c)`` for the problem
+        ``build(data)`` with its coefficient slots ``c`` (the first element of
+        :meth:`coefficients`), without building that relaxation again.
+        """
+        return self._instance(data)[1]
+
+    def solve(self, data: Any) -> PolyoptResult:
+        """Fill the coefficients for ``data`` and solve; see :func:`jaxcal.polyopt.solve`."""
+        t0 = time.perf_counter()
+        c, conic = self._instance(data)
         if self._solver is None or not self.reuse_solver:
-            self._solver = _conic.make_solver(q, A, b, self._cones, self._settings)
+            self._solver = _conic.make_solver(conic.q, conic.A, conic.b, self._cones,
+                                              self._settings)
         else:
-            self._solver.update(q=q, A=a, b=b)
+            self._solver.update(q=conic.q, A=conic.A.data, b=conic.b)
         fill_time = time.perf_counter() - t0
         sol = _conic.run(self._solver)
         problem = self._skeleton.with_coefficients(c)
-        conic = Conic(q, A, b, off, self._cones)
-        return finish(problem, relax, conic, sol, self.options, fill_time)
+        return finish(problem, self.relaxation, conic, sol, self.options, fill_time)
