@@ -59,6 +59,8 @@ class RelaxationSize:
       n_equalities: linear moment equalities.
       n_rows: rows of A; nnz: nonzeros of A.
       n_symmetries: sign symmetries used.
+      sparsity: "none" (dense), "correlative" or "term" (:mod:`jaxcal.polyopt.sparsity`).
+      cliques: sizes of the correlative cliques (one per clique; ``(n,)`` when dense).
     """
 
     nvars: int
@@ -72,6 +74,8 @@ class RelaxationSize:
     n_rows: int
     nnz: int
     n_symmetries: int
+    sparsity: str = "none"
+    cliques: tuple[int, ...] = ()
 
     def __str__(self) -> str:
         blocks = sorted(self.psd_blocks, reverse=True)
@@ -83,6 +87,8 @@ class RelaxationSize:
             f"{self.n_nonneg} scalar inequalities, {self.n_equalities} equalities, "
             f"A {self.n_rows}×{self.n_unknowns} with {self.nnz} nonzeros"
             + (f", {self.n_symmetries} sign symmetries" if self.n_symmetries else "")
+            + (f", {self.sparsity} sparsity, cliques of {list(self.cliques)} variables"
+               if self.sparsity != "none" else "")
         )
 
 
@@ -134,15 +140,7 @@ class MomentRelaxation:
     def __init__(self, problem: Problem, order: int | None = None, sign_symmetry: Any = None,
                  reduce_equalities: bool = True):
         n = problem.nvars
-        dmin = problem.min_order
-        if order is None:
-            order = dmin
-        if not isinstance(order, (int, np.integer)) or isinstance(order, bool):
-            raise InputError(f"order: expected a positive integer, got {order!r}")
-        if order < dmin:
-            raise InputError(f"order: expected at least {dmin} (the half-degree of the "
-                             f"objective and constraints, {_why_order(problem)}), got {order}")
-        order = int(order)
+        order = check_order(problem, order)
         self.problem_supports = [s.copy() for s in problem.supports()]
         self.nvars, self.order = n, order
         self.sym = sign_symmetries(self.problem_supports, n, sign_symmetry)
@@ -215,16 +213,25 @@ class MomentRelaxation:
             n_nonneg=sum(b.rows for b in blocks if b.kind == "nonneg"),
             n_equalities=sum(b.rows for b in blocks if b.kind == "zero"),
             n_rows=self.n_rows, nnz=self.nnz, n_symmetries=int(self.sym.shape[0]),
+            cliques=(n,),
         )
 
     # ------------------------------------------------------------------ structure
-    def _psd_blocks(self, basis: np.ndarray, entries: dict, m: int) -> list[_Block]:
-        """L_y((v vᵀ) ⊗ G) split by symmetry class of v; G given by its upper entries."""
+    def _psd_blocks(self, basis: np.ndarray, entries: dict, m: int,
+                    split: Any = None) -> list[_Block]:
+        """L_y((v vᵀ) ⊗ G) split by symmetry class of v; G given by its upper entries.
+
+        ``split`` (optional) maps the basis of one symmetry class to a list of index subsets:
+        one principal block per subset (term sparsity, :mod:`jaxcal.polyopt.sparsity`).
+        """
         n = self.nvars
         cls = symmetry_class(basis, self.sym)
-        out = []
+        vs = []
         for c in np.unique(cls):
             v = basis[cls == c]
+            vs += [v] if split is None else [v[np.asarray(k)] for k in split(v)]
+        out = []
+        for v in vs:
             s = v.shape[0] * m
             ii, jj = _upper_pairs(s)
             pos = np.arange(ii.size)
@@ -323,6 +330,19 @@ class MomentRelaxation:
         v = self.basis[: comb(self.nvars + t, self.nvars)]
         idx = self.index(v[:, None, :] + v[None, :, :])
         return y[idx]
+
+
+def check_order(problem: Problem, order: Any) -> int:
+    """The relaxation order δ (None: the smallest valid one), validated."""
+    dmin = problem.min_order
+    if order is None:
+        order = dmin
+    if not isinstance(order, (int, np.integer)) or isinstance(order, bool):
+        raise InputError(f"order: expected a positive integer, got {order!r}")
+    if order < dmin:
+        raise InputError(f"order: expected at least {dmin} (the half-degree of the "
+                         f"objective and constraints, {_why_order(problem)}), got {order}")
+    return int(order)
 
 
 def _coprime_leading_monomials(problem: Problem) -> np.ndarray | None:
