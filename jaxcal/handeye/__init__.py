@@ -9,7 +9,9 @@ polynomial formulation in :mod:`.polynomial`, the certified global solve in :mod
 LM refinement in :mod:`.refine` (SE(3) residuals) and :mod:`.reprojection` (board corners
 through the chain). ``calibrate_corners(T_base_gripper, camera, observations, ...)`` starts from
 board corners and a calibrated camera: PnP per view (:mod:`.corners`), then as ``calibrate``,
-then the reprojection refinement. See ``docs/handeye.md``.
+then the reprojection refinement. :func:`solve_worldbase` (:mod:`.worldbase`) finds ``Z`` with
+``X`` known from the object-space error of board corners, certified (World-Base calibration).
+See ``docs/handeye.md``.
 """
 
 from jaxcal.handeye import (
@@ -23,6 +25,7 @@ from jaxcal.handeye import (
     refine,
     reprojection,
     synthetic,
+    worldbase,
 )
 from jaxcal.handeye.calibrate import (
     METHODS,
@@ -38,6 +41,7 @@ from jaxcal.handeye.io import read_pose_csv, read_robot_camera
 from jaxcal.handeye.poses import validate_poses
 from jaxcal.handeye.reprojection import refine_reprojection
 from jaxcal.handeye.synthetic import HandEyeScene, make_scene
+from jaxcal.handeye.worldbase import WorldBaseSolution, solve_worldbase
 
 __all__ = [
     "METHODS",
@@ -46,6 +50,7 @@ __all__ = [
     "GlobalSolution",
     "HandEyeResult",
     "HandEyeScene",
+    "WorldBaseSolution",
     "calibrate",
     "calibrate_corners",
     "classical",
@@ -65,7 +70,9 @@ __all__ = [
     "reprojection",
     "solve_axxb",
     "solve_axzb",
+    "solve_worldbase",
     "synthetic",
     "transform_names",
     "validate_poses",
+    "worldbase",
 ]

@@ -91,7 +91,8 @@ class WorldBaseSolution:
 def _projector_complement(rays: Array) -> Array:
     """``I − v vᵀ/(vᵀv)`` for ``(..., 3)`` rays (not necessarily unit)."""
     v = rays / jnp.linalg.norm(rays, axis=-1, keepdims=True)
-    return jnp.eye(3) - v[..., :, None] * v[..., None, :]
+    vv = v[..., :, None] * v[..., None, :]
+    return jnp.broadcast_to(jnp.eye(3), vv.shape) - vv
 
 
 def _residual_blocks(T_base_gripper, X, object_points, rays, weights, setup):
@@ -139,7 +140,8 @@ def reduced(
     M = jnp.asarray(hp._M)
     E = jnp.asarray(hp._E)
     # F R u = F (I ⊗ uᵀ) vec R = F (I ⊗ uᵀ) M m;  g = g |q|² = g Eᵀ m
-    G = F @ (jnp.einsum("ij,kb->kijb", jnp.eye(3), u).reshape(-1, 3, 9) @ M) + g[:, :, None] * E
+    Iu = jnp.einsum("ij,kb->kijb", jnp.eye(3), u).reshape(-1, 3, 9)  # (I ⊗ uᵀ)
+    G = F @ (Iu @ M) + g[:, :, None] * E[None, None, :]
     CtC = jnp.einsum("kai,kaj->ij", F, F)
     CtG = jnp.einsum("kai,kaj->ij", F, G)
     T = -jnp.linalg.solve(CtC, CtG)

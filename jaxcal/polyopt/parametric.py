@@ -10,6 +10,7 @@ precomputed CSC pattern (a gather and a segment sum), and Clarabel solves.
 
 from __future__ import annotations
 
+import inspect
 import time
 from collections.abc import Callable, Mapping
 from typing import Any
@@ -26,6 +27,10 @@ from jaxcal.polyopt.relaxation import Conic, MomentRelaxation, RelaxationSize
 from jaxcal.polyopt.solve import PolyoptResult, SolveOptions, finish
 
 __all__ = ["ParametricProblem"]
+
+# finish() verifies the bound from the exact coefficient slots when it is given them (as solve
+# does); older finish() signatures take no such argument.
+_FINISH_TAKES_COEFFICIENTS = "coefficients" in inspect.signature(finish).parameters
 
 
 def _as_problem(out: Any) -> Problem:
@@ -146,4 +151,5 @@ class ParametricProblem:
         fill_time = time.perf_counter() - t0
         sol = _conic.run(self._solver)
         problem = self._skeleton.with_coefficients(c)
-        return finish(problem, self.relaxation, conic, sol, self.options, fill_time)
+        extra = {"coefficients": c} if _FINISH_TAKES_COEFFICIENTS else {}
+        return finish(problem, self.relaxation, conic, sol, self.options, fill_time, **extra)
