@@ -1,8 +1,10 @@
 """``jaxcal diagnose``: certify a distortion model read from a ``calibration.json``, an OpenCV
 YAML file, a file of mrcal, Kalibr, COLMAP or ROS (:mod:`jaxcal.io.formats`), or the command
 line (``--model NAME --coeffs ... [--camera-matrix ... --image-size W H | --r-max R | --fov
-DEG]``) with :func:`jaxcal.stability.diagnose`. Exit status 0 when
-certified stable, 1 when not, so it can guard a pipeline.
+DEG]``) with :func:`jaxcal.stability.diagnose`, the radial certificate and the 2-D map's
+(:mod:`jaxcal.stability.map2d`: no fold, injective, the image covered, with the tangential,
+thin-prism and tilt terms). Exit status 0 when certified stable, 1 when not, so it can guard
+a pipeline.
 """
 
 from __future__ import annotations
@@ -23,7 +25,9 @@ def add_diagnose_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``jaxcal diagnose``."""
     parser.description = (
         "Certify a radial distortion model: isolate every real root of the numerator f, the "
-        "denominator g and the injectivity polynomial on [0, r̄] (exact Sturm sequences). "
+        "denominator g and the injectivity polynomial on [0, r̄] (exact Sturm sequences), "
+        "and certify the 2-D map with its tangential, prism and tilt terms (det J > 0, "
+        "injective, covering the image; Bernstein subdivision). "
         "Exit status 0 when certified stable, 1 when not."
     )
     parser.add_argument(
@@ -185,11 +189,13 @@ def main_diagnose(args: argparse.Namespace) -> int:
         if not rad.reached:
             return _report_unreachable(args, name, rad, interval)
         r_max = rad.r_max
-    d = diagnose(name, coeffs, r_max, names, n=n, m=m, margin=margin)
+    whole = interval.get("source") == "image corners"
+    d = diagnose(name, coeffs, r_max, names, n=n, m=m, margin=margin,
+                 map2d="image" if whole else "disk", camera_matrix=K, image_size=size)
     out = {**d.to_dict(), "interval": interval}
     text = _text(d, interval)
     _emit(args, text, out)
-    return EXIT_OK if d.stable else EXIT_FAILED
+    return EXIT_OK if d.certified else EXIT_FAILED
 
 
 def _text(d, interval: dict[str, Any]) -> list[str]:
@@ -209,11 +215,14 @@ def _text(d, interval: dict[str, Any]) -> list[str]:
     for key, label in labels.items():
         vals = ", ".join(f"{v:.6g}" for v in d.roots.get(key, ())) or "none"
         lines.append(f"  {label:<26} {vals}")
+    if d.map2d is not None and d.map2d.status != "radial":
+        lines.append(d.map2d.message)
     lines.append(
-        f"verdict: {'certified stable' if d.stable else 'NOT certified'} on "
+        f"verdict: {'certified stable' if d.certified else 'NOT certified'} on "
         f"[0, {d.r_max:.6g}]"
         + ("" if d.stable else f" (first pole {_fmt(d.first_pole)}, first zero "
            f"{_fmt(d.first_zero)}, fold-over {_fmt(d.fold_over)})")
+        + ("" if d.certified or not d.stable else f" (2-D map: {d.map2d.status})")
     )
     return lines
 

@@ -15,6 +15,10 @@ and a dense-grid evaluation cross-checks the result.
 Also reported, whatever the constraints: the roots in ``[0, r̄]`` of ``f``, ``g``, of the
 injectivity polynomial ``q = (x f)′ g − x f g′ = g² d(xL)/dx`` and of the monotonicity
 polynomial ``w = f′ g − f g′ = g² dL/dx``.
+
+On request (``map2d``), the certificate of the whole 2-D map with its tangential, thin-prism
+and tilt terms (:mod:`jaxcal.stability.map2d`): no pole, ``det J > 0``, injective on a disk,
+and (``map2d="image"``) that disk covering the image.
 """
 
 from __future__ import annotations
@@ -31,6 +35,7 @@ from jaxcal._errors import InputError
 from jaxcal.stability import _roots
 from jaxcal.stability.constraints import constraint_polynomial, describe, expand
 from jaxcal.stability.families import RadialFamily, radial_coefficients, radial_polynomials
+from jaxcal.stability.map2d import MapCertificate, certify_map, certify_map_on_image
 
 GRID_POINTS = 4097
 
@@ -81,6 +86,8 @@ class Diagnosis:
         ``"monotonicity"`` (w, forced roots at 0 divided out).
       first_pole, first_zero, fold_over: smallest root of g, f, q in ``[0, r_max]`` or None.
       margin: the margin the constraints were checked with.
+      map2d: the 2-D certificate (:class:`jaxcal.stability.map2d.MapCertificate`) when asked
+        for, else None.
     """
 
     model: str
@@ -97,6 +104,13 @@ class Diagnosis:
     first_zero: float | None
     fold_over: float | None
     margin: float
+    map2d: MapCertificate | None = None
+
+    @property
+    def certified(self) -> bool:
+        """``stable`` and, when the 2-D map was examined, not failing it (a radial map's 2-D
+        verdict is the radial one)."""
+        return bool(self.stable) and (self.map2d is None or self.map2d.certified is not False)
 
     @property
     def min_margin(self) -> dict[str, float]:
@@ -115,7 +129,9 @@ class Diagnosis:
             "coefficients": list(self.coefficients),
             "argument": self.argument,
             "r_max": self.r_max,
-            "certified": self.stable,
+            "certified": self.certified,
+            "radial_certified": self.stable,
+            "map2d": None if self.map2d is None else self.map2d.to_dict(),
             "constraints": [c.name for c in self.checks],
             "f": list(self.f),
             "g": list(self.g),
@@ -218,6 +234,9 @@ def diagnose(
     n: int | None = None,
     m: int | None = None,
     margin: float = 0.0,
+    map2d: str | None = None,
+    camera_matrix=None,
+    image_size=None,
 ) -> Diagnosis:
     """Certify (or not) a radial distortion model on ``[0, r_max]``.
 
@@ -232,6 +251,11 @@ def diagnose(
       n, m: degrees for ``rational-*`` / ``polynomial-*`` (defaults 3, 3).
       margin: a constraint holds when its reduced polynomial exceeds ``margin`` (default 0:
         strictly positive).
+      map2d: also certify the 2-D map (:mod:`jaxcal.stability.map2d`): ``"disk"`` on
+        ``|p| ≤ r_max`` (pinhole-plane models), ``"image"`` on the disk whose image covers the
+        image of ``camera_matrix`` (3×3 or ``fx fy cx cy [s]``) and ``image_size`` ``(W, H)``;
+        None (default): radial only. ``camera_matrix`` and ``image_size`` also place a fold's
+        witness in pixels.
 
     Returns:
       A frozen :class:`Diagnosis`; ``stable`` is the verdict. Example: the ``L_l`` of Heller et
@@ -259,6 +283,17 @@ def diagnose(
         "monotonicity": reduced_roots("increasing"),
     }
 
+    m2 = None
+    if map2d == "image":
+        if camera_matrix is None or image_size is None:
+            raise InputError("diagnose: map2d='image' needs camera_matrix and image_size")
+        m2 = certify_map_on_image(model, coeffs, camera_matrix, image_size, n=n, m=m)
+    elif map2d == "disk":
+        m2 = certify_map(model, coeffs, r, n=n, m=m, camera_matrix=camera_matrix,
+                         image_size=image_size)
+    elif map2d is not None:
+        raise InputError(f"map2d must be None, 'disk' or 'image', got {map2d!r}")
+
     return Diagnosis(
         model=model,
         family=family,
@@ -274,4 +309,5 @@ def diagnose(
         first_zero=next(iter(roots["f"]), None),
         fold_over=next(iter(roots["injectivity"]), None),
         margin=float(margin),
+        map2d=m2,
     )
