@@ -29,9 +29,17 @@ are not convex in ``k``. They are handled by a local method that keeps every ite
    (with half the margin, checked by a Gram feasibility solve). The objective is convex, so
    every accepted step decreases it.
 
-The result is feasible and locally improved, not a global optimum of the non-convex problem
-(a moment relaxation through ``jaxcal.polyopt`` would be the route to a global answer; it is
-not used here). The constrained refinement on the true reprojection error comes after.
+The result is feasible and locally improved, not a global optimum of the non-convex problem.
+4. the global step (``global_step=True``, the default): the same problem posed as a polynomial
+   problem and solved by the moment relaxations of :mod:`jaxcal.polyopt`, as Heller, Henrion &
+   Pajdla (ACCV 2014) initialise with a polynomial matrix inequality programme
+   (:mod:`jaxcal.stability.global_warm`). Its result is kept when the relaxation is certified
+   (rank test, extraction, the exact diagnosis) and not worse than step 3's (``method =
+   "polyopt"``, ``certified_global``); when it is not tight but its point is feasible and
+   better, step 3 is run again from there; otherwise step 3's result stays
+   (``method = "sequential-convex"``).
+
+The constrained refinement on the true reprojection error comes after.
 """
 
 from __future__ import annotations
@@ -53,9 +61,14 @@ from jaxcal.stability.families import (
     radial_family,
     radial_indices,
 )
+from jaxcal.stability.global_warm import GlobalFit, global_fit
 from jaxcal.stability.gram import markov_lukacs, psd_cones
 from jaxcal.stability.system import ConstraintSystem, build_system
 
+METHOD_UNCONSTRAINED = "unconstrained"
+METHOD_CONVEX = "convex"
+METHOD_LOCAL = "sequential-convex"
+METHOD_GLOBAL = "polyopt"
 HEALTHY_DENOMINATOR = 0.05  # min of g on [0, r̄] (g(0) = 1) to start the bilinear fit from it
 MAX_BACKTRACK = 12
 
@@ -89,7 +102,23 @@ class WarmStart:
       bilinear_steps: conic solves spent on bilinear constraints (0: none was needed).
       certified: the independent :func:`diagnose` passes on ``[0, r_max]``.
       diagnosis: that diagnosis.
-      solve_time_s: total Clarabel solve time (its own clock).
+      solve_time_s: total Clarabel solve time of the convex subproblems (its own clock).
+      method: which fit the coefficients come from: ``"unconstrained"`` (the least-squares
+        fit satisfies every constraint), ``"convex"`` (the fit under the affine constraints,
+        which satisfies the bilinear ones too, or no bilinear constraint), ``"polyopt"`` (the
+        moment relaxation of :mod:`jaxcal.stability.global_warm`, certified) or
+        ``"sequential-convex"`` (the local method: the relaxation was not run, not tight, or
+        not better).
+      certified_global: the coefficients are certified globally optimal: the least-squares
+        minimum, a convex problem solved to optimality, or the certified relaxation
+        (:mod:`jaxcal.stability.global_warm` says for which feasible set); and the exact
+        diagnosis passes. False for the local method.
+      objective_local, objective_polyopt: the objectives of the local method's and of the
+        relaxation's results when they ran (None otherwise).
+      global_fit: the :class:`jaxcal.stability.global_warm.GlobalFit` when it ran.
+      local_from_polyopt: the relaxation was not tight but its point was feasible and better
+        than the local result; the local method was run again from it and its result kept
+        (``method`` stays ``"sequential-convex"``; ``objective_local`` is the first run's).
     """
 
     coefficients: np.ndarray
@@ -103,6 +132,30 @@ class WarmStart:
     certified: bool
     diagnosis: Diagnosis
     solve_time_s: float
+    method: str = "unconstrained"
+    certified_global: bool = False
+    objective_local: float | None = None
+    objective_polyopt: float | None = None
+    global_fit: GlobalFit | None = None
+    local_from_polyopt: bool = False
+
+    def summary(self) -> dict:
+        """JSON-ready summary (the ``warm_start`` entry of ``extras["stability"]``)."""
+        g = self.global_fit
+        return {
+            "status": self.status,
+            "objective": self.objective,
+            "unconstrained_objective": self.unconstrained_objective,
+            "method": self.method,
+            "certified_global": self.certified_global,
+            "objective_local": self.objective_local,
+            "objective_polyopt": self.objective_polyopt,
+            "local_from_polyopt": self.local_from_polyopt,
+            "polyopt": None if g is None else {
+                "certified": g.certified, "bound": g.bound, "order": g.order,
+                "rounds": g.rounds, "samples": g.samples, "status": g.status,
+                "message": g.message, "time_s": g.time_s},
+        }
 
 
 def design_matrix(
@@ -265,6 +318,8 @@ def warm_start(
     max_bilinear_steps: int = 20,
     rel_tol: float = 1e-6,
     solver_settings: dict | None = None,
+    global_step: bool = True,
+    polyopt_options=None,
 ) -> WarmStart:
     """Linearised, Gram-constrained distortion fit with K and poses fixed.
 
@@ -284,6 +339,10 @@ def warm_start(
       max_bilinear_steps, rel_tol: budget of sequential convex steps and their stopping rule
         (relative objective decrease) for bilinear constraints.
       solver_settings: Clarabel settings overrides (e.g. ``{"tol_gap_rel": 1e-10}``).
+      global_step: when bilinear constraints are active, also solve the problem globally by
+        moment relaxation (:func:`jaxcal.stability.global_warm.global_fit`) after the local
+        method, and keep its result when it is certified and not worse.
+      polyopt_options: :class:`jaxcal.polyopt.SolveOptions` of that relaxation.
 
     Returns:
       :class:`WarmStart`. ``certified`` comes from :func:`diagnose` on the result, not from
@@ -325,19 +384,39 @@ def warm_start(
     k, bilinear_steps = prob.k_ls, 0
     grams = feasible_at(k)  # the unconstrained fit may already satisfy everything
     status, ok = "Solved", grams is not None
+    method, glob, obj_local, local_from_polyopt = METHOD_UNCONSTRAINED, None, None, False
     if grams is None:
         k, grams, sol = prob.solve_scaled(system, k, all_free)
         status, ok = sol.clarabel_status, sol.solved
+        method = METHOD_CONVEX
         if bilinear and ok:
             g_fixed = feasible_at(k)
             if g_fixed is not None:
                 grams = g_fixed
             else:
+                k_aff = k
                 k, grams, status, ok, bilinear_steps = _bilinear_fit(
                     prob, model, family, names, k, coeffs0, r_max, margin, max_bilinear_steps,
                     rel_tol, n, m, feasible_at)
+                method, obj_local = METHOD_LOCAL, prob.objective(k)
+                if global_step and ok:
+                    glob = global_fit(
+                        prob, family, names, r_max, margin, k, feasible_at,
+                        lambda kk: diagnose(model, _full(model, family, coeffs0, kk), r_max,
+                                            names, n=n, m=m).stable,
+                        k_hint=k_aff, options=polyopt_options)
+                    k, grams, method, local_from_polyopt, steps = _choose(
+                        prob, family, names, r_max, margin, k, grams, glob, max_bilinear_steps,
+                        rel_tol, feasible_at)
+                    bilinear_steps += steps
     full = _full(model, family, coeffs0, k)
     diag = diagnose(model, full, r_max, names, n=n, m=m)
+    if method == METHOD_LOCAL:
+        certified_global = False
+    elif method == METHOD_GLOBAL:
+        certified_global = glob.certified
+    else:  # the least-squares minimum, or a convex problem solved to optimality
+        certified_global = bool(ok)
     return WarmStart(
         coefficients=k,
         model_coefficients=full,
@@ -350,7 +429,30 @@ def warm_start(
         certified=bool(diag.stable),
         diagnosis=diag,
         solve_time_s=prob.solve_time,
+        method=method,
+        certified_global=bool(certified_global) and bool(diag.stable),
+        objective_local=obj_local,
+        objective_polyopt=(glob.objective if glob is not None and glob.coefficients is not None
+                           else None),
+        global_fit=glob,
+        local_from_polyopt=local_from_polyopt,
     )
+
+
+def _choose(prob, family, names, r_max, margin, k, grams, glob, max_iter, rel_tol, feasible_at):
+    """The relaxation's result if certified and not worse than the local ``k``; else, if its
+    point is feasible and better, the local method restarted from it; else ``k``. Returns
+    ``(k, grams, method, local_from_polyopt, extra conic solves)``."""
+    obj_local = prob.objective(k)
+    if glob.certified and glob.objective <= obj_local:
+        return glob.coefficients, glob.gram, METHOD_GLOBAL, False, 0
+    if glob.feasible and glob.objective < obj_local:
+        kg, gg, steps = _sequential_convex(prob, family, names, r_max, margin, glob.coefficients,
+                                           glob.gram, max_iter, rel_tol, feasible_at)
+        if prob.objective(kg) < obj_local:
+            return kg, gg, METHOD_LOCAL, True, steps
+        return k, grams, METHOD_LOCAL, False, steps
+    return k, grams, METHOD_LOCAL, False, 0
 
 
 def _bilinear_fit(
@@ -379,9 +481,18 @@ def _bilinear_fit(
             break
     else:
         return k, (), status, False, 0
+    k0, grams, steps = _sequential_convex(prob, family, names, r_max, margin, k0, grams,
+                                          max_iter, rel_tol, feasible_at)
+    return k0, grams, "Solved", True, steps + 1
+
+
+def _sequential_convex(prob, family, names, r_max, margin, k0, grams, max_iter, rel_tol,
+                       feasible_at):
+    """Sequential convex steps with backtracking from the feasible ``k0`` (module docstring,
+    step 3). Returns ``(k, grams, conic solves)``."""
     obj0 = prob.objective(k0)
-    all_free = np.ones(nk, bool)
-    steps = 1
+    all_free = np.ones(family.n_radial, bool)
+    steps = 0
     for _ in range(max_iter):
         sysl = build_system(family, names, r_max, margin=margin, linearize_at=k0)
         kt, _, sol = prob.solve_scaled(sysl, k0, all_free)
@@ -403,7 +514,7 @@ def _bilinear_fit(
         obj0 = obj
         if done:
             break
-    return k0, grams, "Solved", True, steps
+    return k0, grams, steps
 
 
 def _full(model: str, family: RadialFamily, coeffs0: np.ndarray, k: np.ndarray) -> np.ndarray:
@@ -499,6 +610,8 @@ def warm_start_covering_image(
     Args:
       model, p, u_hat, constraints, kwargs: as :func:`warm_start`.
       K, image_size, corners: as :func:`jaxcal.stability.radius_from_image`.
+      The enlarging rounds run the local method only; the global step (``global_step``,
+      default True) runs on the final interval and is kept if its corners are covered too.
       r_max0: first radius (default: ``grow`` × the largest radius of the data, i.e. of ``p``
         for pinhole models, ``θ`` for fisheye, ``|û|`` for division).
     """
@@ -510,13 +623,30 @@ def warm_start_covering_image(
     r_bar = float(r_max0)
     tried: list[float] = []
     ws, rc = None, None
+    glob = kwargs.pop("global_step", True)
+
+    def corner_radius(w):
+        return radius_from_image(model, w.model_coefficients, K, image_size, n=kwargs.get("n"),
+                                 m=kwargs.get("m"), corners=corners)
+
     for _ in range(max_rounds):
         tried.append(r_bar)
-        ws = warm_start(model, p, u_hat, r_bar, constraints, **kwargs)
-        rad = radius_from_image(model, ws.model_coefficients, K, image_size, n=kwargs.get("n"),
-                                m=kwargs.get("m"), corners=corners)
+        ws = warm_start(model, p, u_hat, r_bar, constraints, global_step=False, **kwargs)
+        rad = corner_radius(ws)
         rc = rad.r_max
         if rc is not None and rc <= r_bar:
+            if glob and ws.method == METHOD_LOCAL:  # the global step on the final interval
+                wg = warm_start(model, p, u_hat, r_bar, constraints, global_step=True, **kwargs)
+                rg = corner_radius(wg).r_max
+                if rg is not None and rg <= r_bar:
+                    return CoveringWarmStart(wg, r_bar, rg, True, tuple(tried))
+                # its corners fall outside the interval: keep the local result, say why
+                why = "; its result's corners fall outside the interval: not used"
+                g = wg.global_fit
+                ws = dataclasses.replace(
+                    ws, objective_polyopt=wg.objective_polyopt,
+                    global_fit=None if g is None else dataclasses.replace(
+                        g, message=g.message + why))
             return CoveringWarmStart(ws, r_bar, rc, True, tuple(tried))
         # not reached: the branch folds inside; certify further out so the fold is pushed away
         r_bar = grow * (rc if rc is not None else max(r_bar, rad.branch_end or r_bar))

@@ -1,0 +1,289 @@
+"""Global warm start for bilinear constraints: a polynomial problem solved by moment relaxation.
+
+The warm start of :mod:`jaxcal.stability.warm_start` minimises the linear design-matrix fit
+``½|A k − c|²`` over the radial coefficients ``k = (a1 … an, b1 … bm)`` subject to shape
+constraints "``P_j(x; k) ≥ 0`` on ``[0, x̄]``". For rational models ``injective``,
+``increasing`` and ``decreasing`` are bilinear in ``(f, g)``: the problem is non-convex and the
+sequential convex method there is local. Heller, Henrion & Pajdla (ACCV 2014, "Stable Radial
+Distortion Calibration by Polynomial Matrix Inequalities Programming") initialise with a global
+polynomial (PMI) programme instead; this module does that with :func:`jaxcal.polyopt.solve`
+(Lasserre's moment relaxations, flat-extension rank test, extraction of the minimisers).
+
+Formulation (``docs/stability.md``, "Global warm start"):
+
+- **variables**: whitened coefficients ``z = w R (κ − κ_ls)``, ``k = D κ`` (``D = diag(t̄^−deg)``,
+  ``A D = Q R``, ``κ_ls`` the unconstrained least-squares solution), so the objective is
+  ``obj(k) = obj_ls + ½|z|²/w²``; ``w`` makes ``½|z|² = 1`` at the local method's result
+  ``k_loc``. A ball ``|z|² ≤ 2 (1 + BALL_SLACK)`` holds every point at least as good as
+  ``k_loc``, so it removes no candidate for the minimum and makes the relaxation compact;
+- **constraints**: each constraint polynomial, forced roots at 0 divided out and rescaled to
+  ``x = t/t̄ ∈ [0, 1]`` (:func:`jaxcal.stability._forms.constraint_forms`: its coefficients
+  are exact quadratic forms in ``k``), is imposed at sample points ``x_i``:
+  ``ĥ_j(x_i; k)/s_j ≥ τ`` — one scalar polynomial inequality of degree 2 in ``z`` per sample.
+  ``s_j`` is the largest coefficient of ``ĥ_j(·; k_loc)`` (the normalisation of the Gram
+  check) and ``τ = margin/2``, the margin the local method accepts its iterates at;
+- **exchange**: the sampled problem is a relaxation of the semi-infinite one, so its global
+  minimum is a lower bound for it. After each certified solve the minimum of every ``ĥ_j`` on
+  ``[0, 1]`` at the extracted ``k*`` is found; where it falls below ``τ/2`` its argmin joins
+  the samples and the problem is solved again (Hettich & Kortanek, "Semi-infinite
+  programming: theory, methods, and applications", SIAM Review 35 (1993)).
+
+**Certificate.** ``certified`` is true when the moment relaxation is certified (rank test,
+extracted minimiser feasible and attaining the bound: ``PolyoptResult.certified``) and ``k*``
+satisfies the constraints on the whole interval — the exact :func:`jaxcal.stability.diagnose`
+and a Gram feasibility solve with margin ``τ/2``. Then no coefficient vector meeting the
+constraints with margin ``τ`` has a lower objective than ``bound`` (the sampled set contains
+them all, the local result included), and ``k*`` attains it. Everything is host-side numpy and
+Clarabel.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable, Sequence
+
+import numpy as np
+
+from jaxcal import polyopt as po
+from jaxcal.stability._forms import constraint_forms
+from jaxcal.stability.families import RadialFamily
+
+BALL_SLACK = 0.01  # |z|² ≤ 2 (1 + slack): the ball around k_ls holding every point ≤ k_loc
+MIN_ORDER = 2  # lowest relaxation order tried (order 1, Shor's, is seldom tight here)
+MAX_ORDER = 2  # highest relaxation order tried
+MAX_ROUNDS = 8  # exchange rounds
+MIN_EXCESS = 1e-14  # relative: below this k_loc is the least-squares fit, nothing to do
+CERT_TOL = 1e-5  # relative optimality tolerance of the certificate, in units of ½|z|² (≈ 1)
+NEAR_ACTIVE = 1e-2  # first samples: local minima of ĥ(·; k_loc) below this (normalised)
+EXCHANGE_GRID = 2001  # grid of [0, 1] refined by the derivative's roots, for min ĥ
+
+
+@dataclasses.dataclass(frozen=True)
+class GlobalFit:
+    """Result of :func:`global_fit`.
+
+    Attributes:
+      coefficients: (n + m,) the extracted global minimiser ``k*`` of the last round, or None.
+      certified: certified globally optimal (module docstring); ``k*`` is then feasible.
+      feasible: ``k*`` passes the exact diagnosis and the Gram check (with margin ``τ/2``).
+      bound: lower bound on ``½|A k − c|²`` over the sampled set (nan if none).
+      objective: ``½|A k* − c|²`` (nan if no ``k*``).
+      order: relaxation order of the last solve; rounds: exchange rounds run;
+      samples: sample points in the last round (all constraints together).
+      status: the last :class:`jaxcal.polyopt.PolyoptResult` status ("not run" if none ran).
+      message: why it stopped.
+      gram: the Gram matrices of the final check (as :func:`warm_start` returns them) or ().
+      time_s: wall time.
+    """
+
+    coefficients: np.ndarray | None
+    certified: bool
+    feasible: bool
+    bound: float
+    objective: float
+    order: int
+    rounds: int
+    samples: int
+    status: str
+    message: str
+    gram: tuple
+    time_s: float
+
+
+def _quadratic_polynomial(c0: float, b: np.ndarray, Q: np.ndarray) -> po.Polynomial:
+    """``c0 + b·z + ½ zᵀ Q z`` as a :class:`jaxcal.polyopt.Polynomial` in ``len(b)`` variables."""
+    n = b.size
+    eye = np.eye(n, dtype=np.int64)
+    iu, ju = np.triu_indices(n)
+    exps = np.concatenate([np.zeros((1, n), np.int64), eye, eye[iu] + eye[ju]])
+    quad = np.where(iu == ju, 0.5, 1.0) * Q[iu, ju]
+    return po.Polynomial(exps, np.concatenate([[c0], b, quad]), n)
+
+
+def _min_on_unit(h: np.ndarray) -> tuple[float, float]:
+    """(min, argmin) of the ascending polynomial ``h`` on ``[0, 1]`` (float: grid + the
+    real roots of ``h′`` — for choosing exchange points; the certificate is exact elsewhere)."""
+    x = np.linspace(0.0, 1.0, EXCHANGE_GRID)
+    if h.size > 2:
+        r = np.polynomial.polynomial.polyroots(np.polynomial.polynomial.polyder(h))
+        r = r.real[(np.abs(r.imag) < 1e-9) & (r.real > 0) & (r.real < 1)]
+        x = np.concatenate([x, r])
+    v = np.polynomial.polynomial.polyval(x, h)
+    i = int(np.argmin(v))
+    return float(v[i]), float(x[i])
+
+
+def _merge(pts: list[float], tol: float = 1e-12) -> list[float]:
+    """Sorted points with near-duplicates (closer than ``tol``) removed."""
+    out: list[float] = []
+    for x in sorted(pts):
+        if not out or x - out[-1] > tol:
+            out.append(float(x))
+    return out
+
+
+def _local_minima(h: np.ndarray) -> list[float]:
+    """Points of ``[0, 1]`` where ``h`` has a local minimum (grid), endpoints included."""
+    x = np.linspace(0.0, 1.0, 257)
+    v = np.polynomial.polynomial.polyval(x, h)
+    left = np.concatenate([[np.inf], v[:-1]])
+    right = np.concatenate([v[1:], [np.inf]])
+    return [float(t) for t in x[(v <= left) & (v <= right)]]
+
+
+class _Sampled:
+    """The constraints of the sampled problem in the whitened variables ``z``.
+
+    ``blocks``: per constraint ``(name, e, E, H)`` with ``ĥ_j(x; k)/s_j`` = ``Σ_i x^i (e_i +
+    E_i k + ½ kᵀ H_i k)`` (ascending in ``x ∈ [0, 1]``); ``k = k0 + N z``.
+    """
+
+    def __init__(self, family, names, r_max, k_ref, k0, N, tau):
+        forms = constraint_forms(family, names, r_max, margin=0.0)
+        self.blocks = []
+        r0 = 0
+        for name, rows, s in zip(forms.blocks, forms.rows, forms.scale, strict=True):
+            rng = slice(r0, r0 + rows)
+            blk = (name, forms.e[rng] * s, forms.E[rng] * s, forms.H[rng] * s)
+            r0 += rows
+            s_j = float(np.max(np.abs(self._h(blk, k_ref))))
+            self.blocks.append((name, blk[1] / s_j, blk[2] / s_j, blk[3] / s_j))
+        self.k0, self.N, self.tau = k0, N, tau
+
+    @staticmethod
+    def _h(blk, k) -> np.ndarray:
+        _, e, E, H = blk
+        return e + E @ k + 0.5 * np.einsum("cij,i,j->c", H, k, k)
+
+    def h(self, k) -> list[np.ndarray]:
+        """Per constraint, the ascending coefficients of ``ĥ_j(·; k)/s_j`` in ``x``."""
+        return [self._h(blk, np.asarray(k, float)) for blk in self.blocks]
+
+    def initial(self, k_local, k_hint) -> list[list[float]]:
+        """First samples: the local minima of ``ĥ_j`` at ``k_local`` within ``NEAR_ACTIVE`` of
+        the bound, and those where ``k_hint`` violates it."""
+        out = [[] for _ in self.blocks]
+        for k, lim in ((k_local, NEAR_ACTIVE), (k_hint, self.tau)):
+            if k is None:
+                continue
+            for pts, h in zip(out, self.h(k), strict=True):
+                pts += [x for x in _local_minima(h)
+                        if np.polynomial.polynomial.polyval(x, h) < lim]
+        return [_merge(pts) for pts in out]
+
+    def polynomials(self, samples) -> list[po.Polynomial]:
+        """``ĥ_j(x_i; k0 + N z)/s_j − τ ≥ 0`` for every sample, as polynomials in ``z``."""
+        k0, N = self.k0, self.N
+        polys = []
+        for (name, e, E, H), xs in zip(self.blocks, samples, strict=True):
+            for x in xs:
+                v = x ** np.arange(e.size)
+                ex, Ex, Hx = v @ e, v @ E, np.einsum("c,cij->ij", v, H)
+                c = ex + Ex @ k0 + 0.5 * k0 @ Hx @ k0 - self.tau
+                b = (Ex + Hx @ k0) @ N
+                Q = N.T @ Hx @ N
+                if not (np.any(b) or np.any(Q)):  # e.g. ĥ(0) = 1 for every k
+                    if c < 0:
+                        raise AssertionError(f"constraint {name!r} fails for every k at x={x}")
+                    continue
+                polys.append(_quadratic_polynomial(c, b, Q))
+        return polys
+
+    def exchange(self, samples, k) -> bool:
+        """Add to ``samples`` the argmin of each ``ĥ_j(·; k)`` that falls below ``τ/2``;
+        whether any was added."""
+        added = False
+        for xs, h in zip(samples, self.h(k), strict=True):
+            v, x = _min_on_unit(h)
+            if v < 0.5 * self.tau and all(abs(x - t) > 1e-12 for t in xs):
+                xs.append(x)
+                added = True
+        return added
+
+
+def global_fit(
+    prob,
+    family: RadialFamily,
+    names: Sequence[str],
+    r_max: float,
+    margin: float,
+    k_local: np.ndarray,
+    feasible_at: Callable[[np.ndarray, float], tuple | None],
+    is_stable: Callable[[np.ndarray], bool],
+    *,
+    k_hint: np.ndarray | None = None,
+    max_order: int = MAX_ORDER,
+    max_rounds: int = MAX_ROUNDS,
+    options: po.SolveOptions | None = None,
+) -> GlobalFit:
+    """Globally optimal warm-start coefficients by moment relaxation (module docstring).
+
+    Args:
+      prob: the least-squares data of :func:`jaxcal.stability.warm_start` (attributes ``R``,
+        ``col_scale``, ``k_ls``, ``obj_ls`` and ``objective(k)``, with ``A D = Q R``).
+      family, names, r_max: radial family, constraint names, interval ``[0, r_max]``.
+      margin: the warm start's margin ``μ``; samples are imposed with ``τ = μ/2``.
+      k_local: (n + m,) a feasible point (the local method's result): sets ``w``, the ball and
+        the normalisations ``s_j``.
+      feasible_at: ``feasible_at(k, margin)`` → Gram matrices or None (the warm start's Gram
+        feasibility solve).
+      is_stable: ``is_stable(k)`` → the exact diagnosis passes.
+      k_hint: (n + m,) another point whose violated constraint minima seed the samples (e.g.
+        the fit under the affine constraints, which violates the bilinear ones).
+      max_order: highest relaxation order (from ``MIN_ORDER``); max_rounds: exchange rounds.
+      options: :class:`jaxcal.polyopt.SolveOptions` (default: ``optimality_tol = CERT_TOL``).
+    """
+    t0 = time.perf_counter()
+    options = options or po.SolveOptions(optimality_tol=CERT_TOL)
+    k_local = np.asarray(k_local, float)
+    tau = 0.5 * margin
+    excess = prob.objective(k_local) - prob.obj_ls
+
+    def out(k, cert, feas, bound, order, rounds, samples, status, msg, gram=()):
+        obj = prob.objective(k) if k is not None else np.nan
+        return GlobalFit(k, bool(cert), bool(feas), float(bound), float(obj), order, rounds,
+                         samples, status, msg, gram, time.perf_counter() - t0)
+
+    if not excess > MIN_EXCESS * max(prob.obj_ls, 1e-300):
+        return out(None, False, False, np.nan, 0, 0, 0, "not run",
+                   "the local result is the least-squares fit: nothing to improve")
+    w = 1.0 / np.sqrt(excess)
+    N = (prob.col_scale[:, None] * np.linalg.inv(prob.R)) / w  # k = k_ls + N z
+    sampled = _Sampled(family, names, r_max, k_local, prob.k_ls, N, tau)
+    samples = sampled.initial(k_local, k_hint)
+    z = po.variables(family.n_radial)
+    objective = sum(0.5 * zi * zi for zi in z)
+    ball = 2.0 * (1.0 + BALL_SLACK) - sum(zi * zi for zi in z)
+    res, order, k_star, added = None, MIN_ORDER, None, False
+    for rounds in range(1, max_rounds + 1):
+        ineq = [ball, *sampled.polynomials(samples)]
+        for order in range(min(MIN_ORDER, max_order), max_order + 1):
+            res = po.solve(objective, inequalities=ineq, order=order, options=options)
+            if res.certified or res.status not in ("optimal", "optimal_inaccurate"):
+                break
+        n_s = sum(len(s) for s in samples)
+        bound = prob.obj_ls + res.bound / w**2 if np.isfinite(res.bound) else np.nan
+        # the candidate: the extracted minimiser, or (not tight) the relaxation's best point
+        zs = res.minimizers[np.argmin(res.values)] if res.certified else res.best_point
+        if zs is None:
+            return out(None, False, False, bound, order, rounds, n_s, res.status,
+                       f"no point from the relaxation: {res.message}")
+        k_star = prob.k_ls + N @ zs
+        added = sampled.exchange(samples, k_star)
+        if not added:
+            break
+    gram = feasible_at(k_star, 0.5 * tau)
+    feas = gram is not None and is_stable(k_star)
+    cert = bool(res.certified and feas and not added)
+    if cert:
+        msg = ("certified: the sampled relaxation is tight and its minimiser satisfies the "
+               "constraints on the whole interval")
+    elif added:
+        msg = f"the exchange did not converge in {max_rounds} rounds"
+    elif not res.certified:
+        msg = (f"the relaxation is not certified at order ≤ {max_order} ({res.message}); its "
+               f"best point is {'' if feas else 'not '}feasible")
+    else:
+        msg = "the minimiser of the sampled problem fails the exact or the Gram check"
+    return out(k_star, cert, feas, bound, order, rounds, n_s, res.status, msg, gram or ())
