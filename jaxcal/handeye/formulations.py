@@ -39,7 +39,7 @@ from jaxcal import polyopt
 from jaxcal._errors import InputError
 from jaxcal.handeye import polynomial as hp
 
-__all__ = ["AXZBProblem", "axzb_problem", "axzb_transforms", "solve_axzb_full"]
+__all__ = ["AXZBProblem", "AXZBSolution", "axzb_problem", "axzb_transforms", "solve_axzb_full"]
 
 NVARS = 14
 _QX, _TX, _QZ, _TZ = slice(0, 4), slice(4, 7), slice(7, 11), slice(11, 14)
@@ -56,6 +56,9 @@ class AXZBProblem:
         ``hemisphere``).
       Q: (27, 27) PSD Gram matrix of ``f = zᵀ Q z``.
       radius_x, radius_z: ball radii (length unit of the data).
+      scale: ``objective = f / scale`` (``scale`` = largest |coefficient| of ``f``): the
+        relaxation's solver accuracy is relative to the objective's coefficients, and a cost
+        of O(1) coefficients keeps Clarabel from stalling at reduced accuracy.
     """
 
     objective: polyopt.Polynomial
@@ -64,6 +67,7 @@ class AXZBProblem:
     Q: np.ndarray
     radius_x: float
     radius_z: float
+    scale: float = 1.0
 
     def kwargs(self) -> dict[str, Any]:
         """``objective``, ``inequalities``, ``equalities`` for :func:`jaxcal.polyopt.solve`."""
@@ -145,6 +149,8 @@ def axzb_problem(A: Any, B: Any, radius_x: float | None = None, radius_z: float 
     Ez = _z_exponents()
     exps = (Ez[:, None, :] + Ez[None, :, :]).reshape(-1, NVARS)
     f = polyopt.Polynomial(exps, Q.reshape(-1), NVARS)
+    scale = float(np.max(np.abs(np.asarray(f.coefficients)))) or 1.0
+    f = f * (1.0 / scale)
     x = polyopt.variables(NVARS)
 
     def sq(sl: slice) -> polyopt.Polynomial:
@@ -155,7 +161,7 @@ def axzb_problem(A: Any, B: Any, radius_x: float | None = None, radius_z: float 
     ineqs = [rx**2 - sq(_TX), rz**2 - sq(_TZ)]
     if hemisphere:
         ineqs += [x[0] + 0.0, x[7] + 0.0]
-    return AXZBProblem(f, eqs, tuple(ineqs), Q, rx, rz)
+    return AXZBProblem(f, eqs, tuple(ineqs), Q, rx, rz, scale)
 
 
 def axzb_transforms(x: Any) -> tuple[np.ndarray, np.ndarray]:
@@ -175,22 +181,64 @@ def axzb_transforms(x: Any) -> tuple[np.ndarray, np.ndarray]:
     return out[0], out[1]
 
 
+@dataclass(frozen=True)
+class AXZBSolution:
+    """Outcome of :func:`solve_axzb_full` (costs in the data's units, ``f`` unscaled).
+
+    Attributes:
+      X, Z: ``(4, 4)`` from the certified minimiser, else from the best feasible point read
+        from the moments (None when there is none).
+      x: ``(14,)`` that point ``(q_X, t_X, q_Z, t_Z)``, or None.
+      cost: ``f(x)``; bound: the relaxation's lower bound on ``f`` (``result.bound · scale``);
+        bound_solver: Clarabel's bound (``result.bound_solver · scale``).
+      certified: flat extension and extraction (``result.certified``); bound_attained: the
+        point attains the bound (``result.bound_attained``): either proves ``x`` a global
+        minimiser.
+      result: the :class:`jaxcal.polyopt.PolyoptResult` of ``f / scale``.
+      problem: the :class:`AXZBProblem`.
+    """
+
+    X: np.ndarray | None
+    Z: np.ndarray | None
+    x: np.ndarray | None
+    cost: float
+    bound: float
+    bound_solver: float
+    certified: bool
+    bound_attained: bool
+    result: polyopt.PolyoptResult
+    problem: AXZBProblem
+
+
+# Clarabel's dynamic regularisation stalls these relaxations at reduced accuracy
+# (AlmostSolved, the bound a few per cent of the minimum off); without it they solve.
+DEFAULT_SOLVER_OPTIONS = {"dynamic_regularization_enable": False}
+
+
 def solve_axzb_full(A: Any, B: Any, radius_x: float | None = None,
                     radius_z: float | None = None, translation_weight: float = 1.0,
                     hemisphere: bool = False, order: int = 2, sparsity: str = "auto",
-                    options: polyopt.SolveOptions | None = None,
-                    ) -> tuple[np.ndarray | None, np.ndarray | None, polyopt.PolyoptResult]:
-    """Solve the 14-variable program by the moment relaxation.
+                    options: polyopt.SolveOptions | None = None) -> AXZBSolution:
+    """Solve the 14-variable program by the moment relaxation (:func:`jaxcal.polyopt.solve`).
 
-    Returns:
-      ``(X, Z, result)``: the transforms from the certified minimiser (else from
-      ``result.best_point``; None when there is none) and the
-      :class:`jaxcal.polyopt.PolyoptResult` (``bound`` is a lower bound on ``f``).
+    Args:
+      A, B, radius_x, radius_z, translation_weight, hemisphere: as :func:`axzb_problem`.
+      order: relaxation order δ.
+      sparsity: as :func:`jaxcal.polyopt.solve` ("auto" takes the two correlative cliques).
+      options: :class:`jaxcal.polyopt.SolveOptions`; None for the defaults with
+        ``DEFAULT_SOLVER_OPTIONS``.
     """
     prob = axzb_problem(A, B, radius_x, radius_z, translation_weight, hemisphere)
+    if options is None:
+        options = polyopt.SolveOptions(solver_options=dict(DEFAULT_SOLVER_OPTIONS))
     res = polyopt.solve(**prob.kwargs(), order=order, sparsity=sparsity, options=options)
     pt = res.minimizers[0] if res.certified else res.best_point
-    if pt is None:
-        return None, None, res
-    X, Z = axzb_transforms(pt)
-    return X, Z, res
+    X = Z = None
+    cost = np.nan
+    if pt is not None:
+        X, Z = axzb_transforms(pt)
+        cost = float(prob.objective.evaluate(np.asarray(pt))) * prob.scale
+    return AXZBSolution(X, Z, None if pt is None else np.asarray(pt), cost,
+                        float(res.bound) * prob.scale,
+                        float(getattr(res, "bound_solver", res.bound)) * prob.scale,
+                        bool(res.certified), bool(res.bound_attained), res, prob)
