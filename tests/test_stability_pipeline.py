@@ -15,6 +15,7 @@ import pytest
 from conftest import BUNDLED_DATA, shared_set
 from numpy.polynomial import polynomial as npoly
 
+import jaxcal.models
 from jaxcal import InputError
 from jaxcal.cli._options import add_stable_arguments, stable_kwargs, stable_requested
 from jaxcal.cli.diagnose import add_diagnose_arguments, main_diagnose
@@ -182,13 +183,21 @@ def test_stable_arguments():
         stable_kwargs(p.parse_args(["--r-max", "-1"]))
 
 
+class _UnknownLens(jaxcal.models.Pinhole):
+    """A lens model outside the pipeline's table (its name is not a radial family)."""
+
+    name = "unknown-lens"
+
+
 def test_pipeline_input_errors_before_calibrating():
     o = [np.zeros((4, 3))] * 3
     q = [np.zeros((4, 2))] * 3
     with pytest.raises(InputError, match="90°|fisheye"):
         calibrate_stable(o, q, (640, 480), "rational-r", fov_deg=190.0)
-    with pytest.raises(InputError, match="supports"):
-        calibrate_stable(o, q, (640, 480), "division")
+    with pytest.raises(InputError, match="supports"):  # a lens model the pipeline does not know
+        calibrate_stable(o, q, (640, 480), _UnknownLens())
+    with pytest.raises(InputError, match="division.*r_max"):
+        calibrate_stable(o, q, (640, 480), "division", fov_deg=100.0)
     with pytest.raises(InputError, match="not both"):
         calibrate_stable(o, q, (640, 480), "rational-r", r_max=1.0, fov_deg=100.0)
 

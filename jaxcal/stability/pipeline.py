@@ -39,7 +39,14 @@ from jaxcal.calib import lm as calib_lm
 from jaxcal.calib.problem import build_views, coarse_size, pad_views
 from jaxcal.calib.result import build_calibration
 from jaxcal.geometry import so3
-from jaxcal.models import LensModel, OpenCV, model_from_name
+from jaxcal.models import (
+    Division,
+    Fisheye,
+    LensModel,
+    OpenCV,
+    RationalRadial,
+    model_from_name,
+)
 from jaxcal.stability.constraints import expand
 from jaxcal.stability.diagnose import Diagnosis, diagnose
 from jaxcal.stability.families import _FREE_DEGREES, radial_family, radial_indices
@@ -57,7 +64,8 @@ from jaxcal.stability.refine import (
 )
 from jaxcal.stability.warm_start import data_radius, warm_start, warm_start_covering_image
 
-SUPPORTED_MODELS = ("pinhole", *_FREE_DEGREES, "opencv4", "opencv5", "opencv8", "fisheye")
+SUPPORTED_MODELS = ("pinhole", *_FREE_DEGREES, "opencv4", "opencv5", "opencv8", "division",
+                    "fisheye")
 MAX_PINHOLE_ANGLE_DEG = 85.0  # a pinhole model's certified interval may reach atan(r̄) ≤ this
 CORNER_SLACK = 1e-6  # r̄ = (1 + slack) × the corners' radius when the fit is checked as it is
 COVER_GROW = 1.15  # r̄ ← grow × r_corners in the covering warm start
@@ -73,6 +81,17 @@ REFINEMENT_KEYS = ("status", "violation", "outer_iterations", "lm_iterations", "
 METHOD_UNCONSTRAINED = "unconstrained already stable"
 METHOD_REFINED = "warm start + AL refinement"
 METHOD_WARM = "warm start only"
+
+
+class ConstraintsNotMet(InputError):
+    """The constraints cannot be met on the interval the image needs, for this model (the warm
+    start found no certified distortion, no interval covers the image corners, or the corners
+    lie past what a pinhole-based model can represent: ``past_pinhole_limit``). What
+    :func:`calibrate_stable` falls back from (``docs/stability.md``, "Fall-back order")."""
+
+    def __init__(self, message: str, past_pinhole_limit: bool = False):
+        super().__init__(message)
+        self.past_pinhole_limit = past_pinhole_limit
 
 
 def _offset(model: LensModel, coeffs: np.ndarray, p_cam: np.ndarray) -> np.ndarray | None:
@@ -102,7 +121,37 @@ def _verdict(d: Diagnosis, family, r_bar, covers, corner_r, method, reason,
     certified = bool(d.stable) and (bool(covers) or not whole_image)
     return {"certified": certified, "r_max": float(r_bar), "roots": _roots_by_constraint(d),
             "min_margin": d.min_margin, "covers_image": bool(covers), "corner_radius": corner_r,
-            "method": method, "fallback_reason": reason, "warning": _angle_warning(family, r_bar)}
+            "method": method, "fallback_reason": reason,
+            "warning": _angle_warning(family, r_bar, d.g)}
+
+
+def _request(model, constraints, r_max, fov_deg):
+    """``(model, constraint names, family, the user's interval or None)``, checked before
+    anything is fitted."""
+    if isinstance(model, str):
+        model = model_from_name(model)
+    if model.name not in SUPPORTED_MODELS:
+        raise InputError(
+            f"model: calibrate_stable supports {', '.join(SUPPORTED_MODELS)}; got {model.name!r}"
+        )
+    names = expand(constraints)
+    if r_max is not None and fov_deg is not None:
+        raise InputError("give r_max or fov_deg, not both")
+    n, m = model_degrees(model)
+    family = radial_family(model.name, n, m)
+    user_r = None
+    if r_max is not None:
+        user_r = float(r_max)
+        if not (math.isfinite(user_r) and user_r > 0):
+            raise InputError(f"r_max: expected a positive finite radius, got {r_max!r}")
+    elif fov_deg is not None:
+        if family.argument == "r_d":
+            raise InputError(
+                "fov_deg: the division model is certified in the distorted radius r_d, which a "
+                "field of view does not fix before λ is known; give r_max (r_d) or neither"
+            )
+        user_r = radius_from_fov(model.name, math.radians(float(fov_deg)), n=n, m=m)
+    return model, names, family, user_r
 
 
 def _unconstrained_interval(model, cal, user_r, size, data_r):
@@ -132,6 +181,7 @@ def calibrate_stable(
     fix: Sequence[str] = ("skew",),
     al_options: ALOptions = ALOptions(),
     lm_options: calib_lm.LMOptions = calib_lm.LMOptions(max_iter=200),
+    fallback: bool = True,
     **calibrate_kwargs,
 ) -> Calibration:
     """Calibrate with a radial distortion certified stable on the whole image (or ``[0, r_max]``).
@@ -178,25 +228,17 @@ def calibrate_stable(
         model can certify (about 90° off axis: use ``fisheye`` or give ``r_max``).
     """
     t_start = time.perf_counter()
-    if isinstance(model, str):
-        model = model_from_name(model)
-    if model.name not in SUPPORTED_MODELS:
-        raise InputError(
-            f"model: calibrate_stable supports {', '.join(SUPPORTED_MODELS)}; got {model.name!r}"
-        )
-    names = expand(constraints)
-    if r_max is not None and fov_deg is not None:
-        raise InputError("give r_max or fov_deg, not both")
+    model, names, family, user_r = _request(model, constraints, r_max, fov_deg)
     n, m = model_degrees(model)
-    family = radial_family(model.name, n, m)
-    user_r = None
-    if r_max is not None:
-        user_r = float(r_max)
-        if not (math.isfinite(user_r) and user_r > 0):
-            raise InputError(f"r_max: expected a positive finite radius, got {r_max!r}")
-    elif fov_deg is not None:
-        user_r = radius_from_fov(model.name, math.radians(float(fov_deg)), n=n, m=m)
     size = (int(image_size[0]), int(image_size[1]))
+    if fallback and user_r is None:
+        def fit(candidate: LensModel) -> Calibration:
+            return calibrate_stable(
+                object_points, image_points, size, candidate, constraints=names,
+                view_names=view_names, fix=fix, al_options=al_options, lm_options=lm_options,
+                fallback=False, **calibrate_kwargs)
+
+        return _with_fallback(model, fit)
 
     cal = calibrate(object_points, image_points, size, model, view_names=view_names, fix=fix,
                     **calibrate_kwargs)
@@ -220,6 +262,8 @@ def calibrate_stable(
         _check_reach(model, family, True, r_unc)
     coeffs_unc = np.asarray(cal.dist_coeffs)
     d_unc = diagnose(model.name, coeffs_unc, r_unc, names, n=n, m=m)
+    if user_r is None and covers_unc and d_unc.stable and family.argument == "r_d":
+        _check_reach(model, family, True, r_unc, _undistorted_end(family, d_unc.g, r_unc))
     unc_ok = bool(d_unc.stable and (covers_unc or user_r is not None))
     base_info: dict[str, Any] = {
         "constraints": list(names),
@@ -250,7 +294,9 @@ def calibrate_stable(
     tp = np.tile(np.array([0.0, 0.0, 1.0]), (Op.shape[0], 1))
     Rp[:V], tp[:V] = R0, t0
     theta_unc = np.concatenate([np.asarray(cal.camera.intrinsics), coeffs_unc])
-    corners = image_corners(size) if user_r is None else None
+    # the refinement's corner barrier reads the interval in the undistorted argument (r or θ);
+    # the division model's argument is r_d itself: its corners are checked after each round
+    corners = image_corners(size) if user_r is None and family.argument != "r_d" else None
     r_start = user_r
     t_ws = t_ref = 0.0
     rounds: list[dict[str, Any]] = []
@@ -275,14 +321,14 @@ def calibrate_stable(
         t_ref += time.perf_counter() - t_ref0
         covers, corner_r = _coverage(model, ref.theta, size, r_bar)
         # a refinement that ends above its start has failed, whatever its certificate
-        good = (ref.certified and ref.status != "non_finite" and (corners is None or covers)
+        good = (ref.certified and ref.status != "non_finite" and (user_r is not None or covers)
                 and ref.reprojection_cost <= ref.start_cost)
         rms = _rms(ref, use)
         rounds.append({"r_max": float(r_bar), "rms_px": rms, "certified": bool(good),
                        "corner_radius": corner_r, "status": ref.status})
         if good:
             candidates.append((rms, ws, r_bar, ref))
-        pressing = corners is not None and corner_r is not None and (
+        pressing = user_r is None and corner_r is not None and (
             corner_r * PRESSING_RATIO > r_bar)
         if not pressing:
             break
@@ -307,14 +353,13 @@ def calibrate_stable(
         t_ref += time.perf_counter() - t_ref0
         method = METHOD_WARM
 
-    d_fin = diagnose(model.name, final.theta[5:], r_bar, names, n=n, m=m)
-    covers, corner_r = _coverage(model, final.theta, size, r_bar)
+    d_fin, r_cert, covers, corner_r = image_certificate(model, final.theta, size, names, r_bar,
+                                                        whole_image=user_r is None)
     info = {
         **base_info,
-        **_verdict(d_fin, family, r_bar, covers, corner_r, method, reason, user_r is None),
+        **_verdict(d_fin, family, r_cert, covers, corner_r, method, reason, user_r is None),
         "refinement": {**{k: getattr(final, k) for k in REFINEMENT_KEYS}, "rounds": rounds},
-        "warm_start": {"status": ws.status, "objective": ws.objective,
-                       "unconstrained_objective": ws.unconstrained_objective},
+        "warm_start": ws.summary(),  # + method, certified_global, objectives of both fits
         "time_s": {"unconstrained": t_unc, "warm_start": t_ws, "refinement": t_ref},
     }
     status = "converged" if final.status == "converged" else f"constrained: {final.status}"
@@ -348,12 +393,13 @@ def _warm(model, family, names, theta, R, t, o, q, use, size, r_start, cover: bo
     if cover:
         res = warm_start_covering_image(model.name, pts, uh, K, size, names, r_max0=r_start,
                                         grow=COVER_GROW, max_rounds=COVER_ROUNDS, **kw)
-        _check_reach(model, family, res.covered, res.r_max)
+        _check_reach(model, family, res.covered, res.r_max,
+                     _undistorted_end(family, res.warm_start.diagnosis.g, res.r_max))
         ws, r_bar = res.warm_start, res.r_max
     else:
         ws, r_bar = warm_start(model.name, pts, uh, r_start, names, **kw), r_start
     if not ws.certified:
-        raise InputError(
+        raise ConstraintsNotMet(
             f"the warm start found no {model.name} distortion satisfying {list(names)} on "
             f"[0, {r_bar:.6g}] (Clarabel status {ws.status}); try fewer constraints"
         )
@@ -366,6 +412,37 @@ def _fixed_coeff_tie(tie: np.ndarray) -> np.ndarray:
     return out
 
 
+def image_certificate(model: LensModel, theta, image_size, constraints, r_bar: float, *,
+                      whole_image: bool = True) -> tuple[Diagnosis, float, bool, float | None]:
+    """The certificate of a fitted model, checked after the fit and independently of it.
+
+    The image corners' radius is found under the model itself (:func:`radius_from_image`:
+    the end of the increasing branch of the radial map by exact root isolation of ``q`` and
+    ``g``, then bisection on the branch); the exact :func:`diagnose` runs on ``[0, r̄]`` (the
+    optimiser's interval) and, when that fails or misses a corner, on ``[0, r_corner]``
+    (times ``1 + CORNER_SLACK``), so the verdict never rests on the optimiser's interval.
+
+    Args:
+      model: the lens model; theta: (5 + n_coeffs,) intrinsics ``fx fy cx cy s`` and
+        coefficients; image_size: (W, H); constraints: catalogue names; r_bar: the interval
+        the fit was made on (radial argument); whole_image: False when the user chose
+        ``r̄`` (only ``[0, r̄]`` is diagnosed).
+
+    Returns:
+      ``(diagnosis, interval end, covers, corner radius or None)``: ``covers`` is whether the
+      corners have a radius on the increasing branch inside the diagnosed interval; a map
+      that folds before the corners gives ``(diagnosis on [0, r̄], r̄, False, None)``.
+    """
+    n, m = model_degrees(model)
+    theta = np.asarray(theta, float)
+    d = diagnose(model.name, theta[5:], r_bar, constraints, n=n, m=m)
+    covers, corner_r = _coverage(model, theta, image_size, r_bar)
+    if whole_image and corner_r is not None and not (d.stable and covers):
+        r_img = corner_r * (1 + CORNER_SLACK)
+        return diagnose(model.name, theta[5:], r_img, constraints, n=n, m=m), r_img, True, corner_r
+    return d, float(r_bar), covers, corner_r
+
+
 def _coverage(model: LensModel, theta: np.ndarray, size, r_bar: float):
     """(whether the image corners undistort inside [0, r̄], their radius or None)."""
     n, m = model_degrees(model)
@@ -374,11 +451,26 @@ def _coverage(model: LensModel, theta: np.ndarray, size, r_bar: float):
     return bool(ok), (float(rad.r_max) if rad.r_max is not None else None)
 
 
-def _angle_warning(family, r_bar: float) -> str | None:
-    """A plain warning when a pinhole model's certified interval reaches far off axis."""
-    if not family.pinhole:
+def _undistorted_end(family, g, x: float) -> float | None:
+    """The undistorted normalised radius at the end ``x`` of the certified interval: ``x`` for
+    pinhole models, ``x / g(x)`` for the division model (whose argument is ``r_d``; ``inf``
+    at or past its pole), None for fisheye (not a pinhole-plane model)."""
+    if family.argument == "r":
+        return float(x)
+    if family.argument == "r_d":
+        den = float(np.polynomial.polynomial.polyval(x, np.asarray(g, float)))
+        return float(x) / den if den > 0 else math.inf
+    return None
+
+
+def _angle_warning(family, r_bar: float, g=None) -> str | None:
+    """A plain warning when a pinhole-based model's certified interval reaches far off axis
+    (for the division model, the undistorted radius ``r̄_d / g(r̄_d)``; ``g`` its
+    denominator in ``r_d``, ascending)."""
+    r_u = _undistorted_end(family, g, r_bar) if family.argument != "r_d" or g is not None else None
+    if r_u is None:
         return None
-    angle = math.degrees(math.atan(r_bar))
+    angle = math.degrees(math.atan(r_u))
     if angle <= PINHOLE_WARN_ANGLE_DEG:
         return None
     return (
@@ -388,17 +480,133 @@ def _angle_warning(family, r_bar: float) -> str | None:
     )
 
 
-def _check_reach(model: LensModel, family, covered: bool, r_bar: float) -> None:
-    if family.pinhole and (not covered or math.degrees(math.atan(r_bar)) > MAX_PINHOLE_ANGLE_DEG):
-        raise InputError(
+def _check_reach(model: LensModel, family, covered: bool, r_bar: float,
+                 r_undistorted: float | None = None) -> None:
+    """Raise :class:`ConstraintsNotMet` when the interval does not cover the image corners, or
+    when a pinhole-based model's interval ends past ``MAX_PINHOLE_ANGLE_DEG`` off axis
+    (``r_undistorted``: the undistorted radius at its end, default ``r_bar`` for pinhole
+    models; the division model passes ``r̄_d / g``)."""
+    r_u = r_bar if r_undistorted is None and family.pinhole else r_undistorted
+    angle = math.degrees(math.atan(r_u)) if r_u is not None else None
+    past = angle is not None and angle > MAX_PINHOLE_ANGLE_DEG
+    if angle is not None and (past or (family.pinhole and not covered)):
+        raise ConstraintsNotMet(
             f"{model.name}: no certified interval covers the image corners (tried up to "
-            f"r = {r_bar:.4g}, {math.degrees(math.atan(r_bar)):.3g}° off axis): a pinhole-based "
+            f"r = {r_u:.4g}, {angle:.3g}° off axis): a pinhole-based "
             f"model cannot represent rays at 90° or more off axis, and past "
             f"{MAX_PINHOLE_ANGLE_DEG:g}° it squeezes the field into the last pixels. Use "
-            "model='fisheye', or pass r_max (or fov_deg) to certify a stated radius only"
+            "model='fisheye', or pass r_max (or fov_deg) to certify a stated radius only",
+            past_pinhole_limit=past,
         )
     if not covered:
-        raise InputError(
+        raise ConstraintsNotMet(
             f"{model.name}: no certified interval covers the image corners (tried up to "
             f"{family.argument} = {r_bar:.4g}); pass r_max to certify a stated radius only"
         )
+
+
+# ----------------------------------------------------------------------------- fall-back order
+
+FALLBACK_STEPS = ("larger degree", "other radial variable", "fisheye family", "division family")
+
+
+def fallback_chain(model: LensModel) -> list[tuple[str, LensModel]]:
+    """The models tried after ``model`` when its constraints cannot be met on the image, in
+    order, each with its step name (``docs/stability.md``, "Fall-back order"):
+
+    1. ``"larger degree"``, same family and radial variable: ``opencv4 → opencv5 → opencv8``
+       (one step), ``rational-*`` ``(n, m) → (n+1, m+1)``, ``polynomial-*`` ``n → n+1``;
+    2. ``"other radial variable"``: ``rational-r ↔ rational-r2`` (same degrees),
+       ``polynomial-r ↔ polynomial-r2``, and for OpenCV's models (variable r²) the 3/3
+       ``rational-r`` of Heller et al. 2014;
+    3. ``"fisheye family"``: Kannala–Brandt ``θ_d(θ)`` (reaches past 90° off axis);
+    4. ``"division family"``: Fitzgibbon's one-parameter division model.
+
+    ``pinhole``, ``fisheye`` and ``division`` have no steps 1–2; a family is not repeated.
+    """
+    steps: list[tuple[str, LensModel]] = []
+    if isinstance(model, OpenCV):
+        bigger = {4: 5, 5: 8}.get(model.n)
+        if bigger is not None:
+            steps.append(("larger degree", OpenCV(n=bigger)))
+        steps.append(("other radial variable", RationalRadial(3, 3, "r")))
+    elif isinstance(model, RationalRadial):
+        n, m = model.num_degree, model.den_degree
+        steps.append(("larger degree", RationalRadial(n + 1, m + 1 if m else 0, model.variable)))
+        other = "r2" if model.variable == "r" else "r"
+        steps.append(("other radial variable", RationalRadial(n, m, other)))
+    if model.name != "fisheye":
+        steps.append(("fisheye family", Fisheye()))
+    if model.name not in ("division", "pinhole"):
+        steps.append(("division family", Division()))
+    return steps
+
+
+def model_label(model: LensModel) -> str:
+    """``opencv8``, ``rational-r 4/4``, ``polynomial-r2 4``: the name with its degrees."""
+    if isinstance(model, RationalRadial):
+        deg = f"{model.num_degree}" + (f"/{model.den_degree}" if model.den_degree else "")
+        return f"{model.name} {deg}"
+    return model.name
+
+
+def _with_fallback(model: LensModel, fit) -> Calibration:
+    """``fit(model)``, then the :func:`fallback_chain` until one is certified on the image.
+
+    A step whose constraints cannot be met (:class:`ConstraintsNotMet`) or whose result is not
+    certified is recorded and the next one tried. When a step finds the image corners past
+    what a pinhole-based model can represent (``past_pinhole_limit``), the remaining
+    pinhole-based steps (argument r or r_d) are skipped: only the fisheye family can reach
+    there. Nothing certified: the first uncertified result is returned, or, if every step
+    raised, the requested model's error with the steps tried."""
+    record: list[dict[str, Any]] = []
+    first_error: ConstraintsNotMet | None = None
+    uncertified = None
+    skip = None
+    for step, cand in (("requested", model), *fallback_chain(model)):
+        row = {"step": step, "model": model_label(cand)}
+        if skip is not None and radial_family(cand.name, *model_degrees(cand)).argument != "theta":
+            record.append({**row, "outcome": "skipped", "reason": skip})
+            continue
+        try:
+            cal = fit(cand)
+        except ConstraintsNotMet as exc:
+            record.append({**row, "outcome": "not met", "reason": str(exc)})
+            first_error = first_error or exc
+            if exc.past_pinhole_limit:
+                skip = (f"{model_label(cand)} found the image corners past "
+                        f"{MAX_PINHOLE_ANGLE_DEG:g}° off axis: no pinhole-based model reaches them")
+            continue
+        except InputError as exc:
+            if cand is model:
+                raise
+            record.append({**row, "outcome": "not applicable", "reason": str(exc)})
+            continue
+        stab = cal.extras["stability"]
+        if stab["certified"]:
+            record.append({**row, "outcome": "certified"})
+            return _note_fallback(cal, model, record)
+        record.append({**row, "outcome": "not certified", "reason": stab.get("fallback_reason")
+                       or f"not certified on the image (covers_image {stab['covers_image']})"})
+        if uncertified is None:
+            uncertified = cal
+    if uncertified is not None:
+        return _note_fallback(uncertified, model, record)
+    tried = "; ".join(f"{r['model']}: {r['outcome']}" for r in record)
+    raise ConstraintsNotMet(f"{first_error} [fall-backs tried: {tried}]")
+
+
+def _note_fallback(cal: Calibration, requested: LensModel, record) -> Calibration:
+    """``extras["stability"]["fallback"]``: what was requested, what was fitted, the steps."""
+    taken = model_label(cal.model) != model_label(requested)
+    note = None
+    if taken:
+        why = next(r for r in record if r["step"] == "requested")
+        step = next(r["step"] for r in record if r["model"] == model_label(cal.model))
+        note = (f"{model_label(requested)} could not be certified on the whole image "
+                f"({why['outcome']}: {why.get('reason')}); fitted {model_label(cal.model)} "
+                f"instead ({step})")
+    entry = {"taken": taken, "requested_model": model_label(requested),
+             "model": model_label(cal.model), "steps": record, "note": note}
+    return dataclasses.replace(
+        cal, extras={**cal.extras, "stability": {**cal.extras["stability"], "fallback": entry}})
