@@ -52,6 +52,7 @@ class ConicSolution:
       iterations: interior-point iterations.
       solve_time_s: Clarabel's own solve time, seconds.
       wall_time_s: host time around ``solver.solve()``, seconds.
+      z: (m,) dual solution (same cones as the rows of A; svec convention), or None.
     """
 
     x: np.ndarray
@@ -62,6 +63,7 @@ class ConicSolution:
     iterations: int
     solve_time_s: float
     wall_time_s: float
+    z: np.ndarray | None = None
 
     @property
     def solved(self) -> bool:
@@ -144,6 +146,7 @@ def run(solver: Any) -> ConicSolution:
         iterations=int(sol.iterations),
         solve_time_s=float(sol.solve_time),
         wall_time_s=elapsed,
+        z=np.asarray(sol.z, np.float64),
     )
 
 

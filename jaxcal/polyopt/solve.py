@@ -5,9 +5,11 @@ from __future__ import annotations
 import dataclasses
 import time
 from dataclasses import dataclass, field
+from functools import partial
 from typing import Any
 
 import numpy as np
+import scipy.sparse as sp
 
 from jaxcal import _conic
 from jaxcal._errors import InputError
@@ -17,12 +19,27 @@ from jaxcal.polyopt._polish import polish as _polish
 from jaxcal.polyopt.certificate import MIN_GAP, RANK_TOL, RankTest, extract, rank_test
 from jaxcal.polyopt.problem import Problem, make_problem
 from jaxcal.polyopt.relaxation import Conic, MomentRelaxation, RelaxationSize
+from jaxcal.polyopt.safe_bound import (
+    VerifiedBound,
+    cone_layout,
+    dropped_rows,
+    moment_bounds,
+    psd_diagonal_rows,
+    reduced_layout,
+    variable_box,
+    verified_bound,
+)
+from jaxcal.polyopt.sparsity import build_relaxation
 
 __all__ = ["PolyoptResult", "SolveOptions", "solve"]
 
 # Moments beyond this mean the relaxation is unbounded (Clarabel may still say Solved, e.g. on
 # the Motzkin polynomial) or the variables are badly scaled; no bound is reported then.
 MAX_MOMENT = 1e8
+# The verified bound may lie this fraction of the optimality tolerance below the solver's
+# before a second solve with a strictly feasible dual is tried (``_verify_shifted``).
+VERIFY_SLACK = 0.1
+SHIFT_TRIES = 3  # shifts ε, 10ε, 100ε
 
 
 @dataclass(frozen=True)
@@ -111,11 +128,13 @@ class PolyoptResult:
     moments: np.ndarray = field(repr=False)
     moment_exponents: np.ndarray = field(repr=False)
     scaling: tuple[np.ndarray, np.ndarray] | None = None
+    bound_solver: float = np.nan
+    verification: VerifiedBound | None = field(default=None, repr=False)
 
 
 def solve(objective: Any, inequalities: Any = (), equalities: Any = (),
           matrix_inequalities: Any = (), order: int | None = None, *,
-          sign_symmetry: Any = "auto", scaling: Any = "auto",
+          sign_symmetry: Any = "auto", sparsity: str = "auto", scaling: Any = "auto",
           options: SolveOptions | None = None, verbose: bool = False) -> PolyoptResult:
     """Globally minimise a polynomial by the order-δ moment relaxation, with a certificate.
 
@@ -133,6 +152,9 @@ def solve(objective: Any, inequalities: Any = (), equalities: Any = (),
       sign_symmetry: "auto" drops the moments that vanish by every sign symmetry
         ``x_S → −x_S`` of the (scaled) problem (exact: the bound is unchanged; the moment
         matrices split into blocks); None keeps them all; or a list of variable groups to use.
+      sparsity: "auto" (correlative sparsity when it shrinks the PSD blocks, else dense),
+        "none", "correlative" or "term" (:mod:`jaxcal.polyopt.sparsity`; Waki, Kim, Kojima &
+        Muramatsu 2006; Wang, Magron & Lasserre 2021).
       scaling: the relaxation is built in ``u`` with ``x = c + w ∘ u`` (exact change of
         variables; minimisers are reported in x). "auto" maps each variable with bounds
         implied by a single constraint (``a ± x_i ≥ 0``, ``r − x_i² ≥ 0``, a ball or sphere)
@@ -163,7 +185,7 @@ def solve(objective: Any, inequalities: Any = (), equalities: Any = (),
     transform = _scaling(problem, scaling)
     scaled = problem if transform is None else problem.substitute(*transform)
     scaled = scaled.normalised()
-    relax = MomentRelaxation(scaled, order, sign_symmetry)
+    relax = build_relaxation(scaled, order, sign_symmetry, sparsity)
     conic = relax.assemble(np.asarray(scaled.coefficient_vector()))
     build_time = time.perf_counter() - t0
     if verbose:
@@ -171,7 +193,8 @@ def solve(objective: Any, inequalities: Any = (), equalities: Any = (),
     opts = options or SolveOptions()
     s = _conic.settings(opts.solver_options, psd_sides=relax.size.psd_blocks)
     solver = _conic.make_solver(conic.q, conic.A, conic.b, conic.cones, s)
-    return finish(problem, relax, conic, _conic.run(solver), opts, build_time, transform)
+    return finish(problem, relax, conic, _conic.run(solver), opts, build_time, transform,
+                  coefficients=np.asarray(scaled.coefficient_vector()))
 
 
 def _scaling(problem: Problem, scaling: Any) -> tuple[np.ndarray, np.ndarray] | None:
@@ -182,6 +205,10 @@ def _scaling(problem: Problem, scaling: Any) -> tuple[np.ndarray, np.ndarray] | 
         if scaling != "auto":
             raise InputError(f"scaling: expected None, 'auto' or (lower, upper), got {scaling!r}")
         lo, hi = problem.variable_bounds()
+        # tightened by the box the constraints imply together (safe_bound.variable_box)
+        blo, bhi = variable_box(problem)
+        lo = np.maximum(lo, [float(v) if v is not None else -np.inf for v in blo])
+        hi = np.minimum(hi, [float(v) if v is not None else np.inf for v in bhi])
     else:
         try:
             lo, hi = (np.asarray(v, np.float64).reshape(n) for v in scaling)
@@ -200,11 +227,15 @@ def _scaling(problem: Problem, scaling: Any) -> tuple[np.ndarray, np.ndarray] | 
 
 def finish(problem: Problem, relax: MomentRelaxation, conic: Conic,
            sol: _conic.ConicSolution, opts: SolveOptions, build_time: float,
-           transform: tuple[np.ndarray, np.ndarray] | None = None) -> PolyoptResult:
-    """Certificate, extraction and polishing after a Clarabel solve (shared with parametric).
+           transform: tuple[np.ndarray, np.ndarray] | None = None,
+           coefficients: np.ndarray | None = None) -> PolyoptResult:
+    """Verified bound, certificate, extraction and polishing after a Clarabel solve (shared
+    with parametric).
 
     ``problem`` is in the user's variables x; the relaxation may be in u, x = c + w ∘ u
     (``transform = (c, w)``), its constraints normalised (:meth:`Problem.normalised`).
+    ``coefficients``: the coefficient slots the relaxation was assembled from (its data are
+    then known exactly, see :func:`verify`); None derives them from ``conic``.
     """
     t0 = time.perf_counter()
     n, order = problem.nvars, relax.order
@@ -232,7 +263,7 @@ def finish(problem: Problem, relax: MomentRelaxation, conic: Conic,
                            + (" (moments beyond 1e8 mean the relaxation is probably unbounded "
                               "or badly scaled: add a ball constraint or rescale)"
                               if big > MAX_MOMENT else "")))
-        return PolyoptResult(bound=bound, certified=False, minimizers=empty,
+        return PolyoptResult(bound=bound, bound_solver=bound, certified=False, minimizers=empty,
                              status=status_name(sol.status),
                              next_order=nxt, values=np.zeros(0), best_point=None,
                              best_value=np.nan, gap=np.nan, bound_attained=False,
@@ -240,14 +271,22 @@ def finish(problem: Problem, relax: MomentRelaxation, conic: Conic,
                              certify_time=time.perf_counter() - t0,
                              moments=np.full(len(relax.moments), np.nan), **common)
 
-    bound = min(sol.objective, sol.dual_objective) + conic.offset
+    bound_solver = min(sol.objective, sol.dual_objective) + conic.offset
+    c_max = float(np.max(np.abs(np.asarray(problem.objective.coefficients)), initial=0.0))
+    scale = max(1.0, abs(bound_solver) if np.isfinite(bound_solver) else 0.0, c_max)
+    tol = opts.optimality_tol * scale
+    vb = verify(problem, relax, conic, sol, transform, coefficients)
+    if sol.status == Status.optimal and not bound_solver - vb.bound <= VERIFY_SLACK * tol:
+        vb = max(vb, _verify_shifted(problem, relax, conic, sol, opts, transform, coefficients,
+                                     vb), key=lambda v: v.bound)
+    bound = vb.bound
     # flatness is tested from t = d up; for t below the objective's half-degree the rank test
     # alone does not prove exactness, the attained bound below does
     d = problem.constraint_half_degree
-    rt = rank_test(relax, y, d, d, opts.rank_tol, opts.min_gap)
+    sparse = getattr(relax, "is_sparse", False)  # per-clique certificate (polyopt.sparsity)
+    rt = (relax.rank_test if sparse else partial(rank_test, relax))(
+        y, d, d, opts.rank_tol, opts.min_gap)
     # the solver's accuracy is relative to the data (SolveOptions.optimality_tol)
-    c_max = float(np.max(np.abs(np.asarray(problem.objective.coefficients)), initial=0.0))
-    scale = max(1.0, abs(bound) if np.isfinite(bound) else 0.0, c_max)
     f = problem.objective
 
     def refine(x: np.ndarray) -> np.ndarray:
@@ -256,7 +295,8 @@ def finish(problem: Problem, relax: MomentRelaxation, conic: Conic,
     mins, vals, reason = empty, np.zeros(0), ""
     extracted_ok = False
     if rt.passed:
-        ex = extract(relax, y, rt.flat_order, rt.rank, opts.seed)
+        ex = (relax.extract(y, rt, opts.seed) if sparse
+              else extract(relax, y, rt.flat_order, rt.rank, opts.seed))
         if ex is None:
             reason = "the rank test passed but the extraction's linear algebra failed"
         else:
@@ -266,23 +306,29 @@ def finish(problem: Problem, relax: MomentRelaxation, conic: Conic,
             vals = np.asarray(f.evaluate(pts)).reshape(-1)
             viol = np.array([problem.violation(p) for p in pts])
             feasible = viol <= opts.feasibility_tol
-            attains = np.abs(vals - bound) <= opts.optimality_tol * scale
+            attains = np.abs(vals - bound_solver) <= tol
             close = moved <= opts.max_polish_move
             mins = pts
             extracted_ok = bool(np.all(feasible & attains & close))
             if not extracted_ok:
                 bad = int(np.argmin(feasible & attains & close))
                 reason = (f"extracted point {bad} does not certify: violation {viol[bad]:.2e}, "
-                          f"f − bound = {vals[bad] - bound:.2e}, polish moved it "
+                          f"f − bound = {vals[bad] - bound_solver:.2e}, polish moved it "
                           f"{moved[bad]:.2e}")
+            elif not np.max(vals) - bound <= tol:
+                extracted_ok = False
+                reason = (f"the extracted points are {np.max(vals) - bound:.2e} above the "
+                          f"verified bound ({vb.message})")
     else:
-        reason = (f"rank test failed (ranks {rt.ranks}, gaps "
-                  f"{ {t: float(f'{g:.3g}') for t, g in rt.gaps.items()} })")
+        reason = getattr(rt, "reason", "") or (
+            f"rank test failed (ranks {rt.ranks}, gaps "
+            f"{ {t: float(f'{g:.3g}') for t, g in rt.gaps.items()} })")
 
     # best feasible point: the extracted ones, else polished guesses read from the moments
     cands = list(mins)
     if not extracted_ok:
-        cands += [refine(c_ + w_ * u) for u in _guesses(relax, y)]
+        cands += [refine(c_ + w_ * u) for u in (relax.guesses(y) if sparse
+                                                 else _guesses(relax, y))]
     cvals = [float(f.evaluate(c)) for c in cands]
     feas = [problem.violation(c) <= opts.feasibility_tol for c in cands]
     best_point, best_value = None, np.nan
@@ -290,8 +336,9 @@ def finish(problem: Problem, relax: MomentRelaxation, conic: Conic,
         k = int(np.argmin([v if ok else np.inf for v, ok in zip(cvals, feas, strict=False)]))
         best_point, best_value = np.asarray(cands[k]), cvals[k]
     gap = best_value - bound
-    below = np.isfinite(gap) and gap < -10 * opts.optimality_tol * scale
-    attained = bool(np.isfinite(gap) and abs(gap) <= opts.optimality_tol * scale)
+    below = bool(np.isfinite(best_value) and np.isfinite(bound_solver)
+                 and best_value - bound_solver < -10 * tol)
+    attained = bool(np.isfinite(gap) and abs(gap) <= tol)
     certified = bool(rt.passed and extracted_ok and not below)
     if certified:
         msg = (f"global minimum certified at order {order}: rank {rt.rank} flat at t = "
@@ -304,12 +351,15 @@ def finish(problem: Problem, relax: MomentRelaxation, conic: Conic,
         mins, vals = empty, np.zeros(0)
     else:
         msg = f"not certified at order {order}: {reason}; try order {order + 1}"
+        if not np.isfinite(bound):
+            msg += f" ({vb.message})"
         if attained:
             msg += (" (but best_point is feasible and attains the bound: the bound is the "
                     "global minimum and best_point a global minimiser)")
         mins, vals = empty, np.zeros(0)
     return PolyoptResult(
-        bound=float(bound), certified=certified, minimizers=mins,
+        bound=float(bound), bound_solver=float(bound_solver), verification=vb,
+        certified=certified, minimizers=mins,
         status=status_name(sol.status),
         next_order=None if certified else order + 1, values=vals, best_point=best_point,
         best_value=float(best_value), gap=float(gap), bound_attained=attained and not below,
@@ -354,3 +404,146 @@ def _unique_rows(pts: np.ndarray, tol: float) -> np.ndarray:
         if all(np.linalg.norm(p - q) > tol * (1 + np.linalg.norm(q)) for q in out):
             out.append(p)
     return np.array(out).reshape(-1, pts.shape[1])
+
+
+def verify(problem: Problem, relax: MomentRelaxation, conic: Conic, sol: _conic.ConicSolution,
+           transform: tuple[np.ndarray, np.ndarray] | None = None,
+           coefficients: np.ndarray | None = None,
+           zero_diagonals: np.ndarray | None = None) -> VerifiedBound:
+    """The verified lower bound of a solved relaxation (``safe_bound.verified_bound``).
+
+    The columns are bounded by :func:`safe_bound.moment_bounds` on the box that the user's
+    constraints imply (read in the relaxation's variables u). With ``coefficients`` (the slot
+    vector the relaxation was assembled from) the svec-unscaled data are rebuilt exactly from
+    the relaxation's pattern, which lets unbounded columns be verified.
+    """
+    if sol.z is None or sol.z.shape != conic.b.shape:
+        return verified_bound_unavailable("the solver returned no dual solution")
+    exps = getattr(relax, "moments", None)
+    free = getattr(relax, "free", None)
+    if exps is not None and free is not None and free.size == conic.A.shape[1]:
+        m = moment_bounds(problem, exps[free], transform)
+    else:
+        m = np.full(conic.A.shape[1], np.inf)
+    A_u, b_u = _unscaled(relax, conic, coefficients)
+    layout = getattr(relax, "cone_layout", None) or cone_layout(conic.cones)
+    return verified_bound(conic.q, conic.A, conic.b, conic.offset, layout, sol.z, m, A_u, b_u,
+                          zero_diagonals)
+
+
+def verified_bound_unavailable(why: str) -> VerifiedBound:
+    return VerifiedBound(-np.inf, np.nan, np.nan, np.nan, np.nan, (), 0,
+                         "no verified bound: " + why)
+
+
+def _unscaled(relax: MomentRelaxation, conic: Conic, coefficients: np.ndarray | None):
+    """``A`` and ``b`` without the svec's √2, exactly, from the relaxation's pattern
+    (``Σ ±c[slot]`` per entry); (None, None) when the pattern is not the dense relaxation's or a
+    sum of several terms is not exact in floating point."""
+    names = ("a_pos", "a_slot", "a_w", "b_row", "b_slot", "b_w", "a_indices", "a_indptr", "nnz")
+    if coefficients is None or not all(hasattr(relax, k) for k in names):
+        return None, None
+    c = np.append(np.asarray(coefficients, np.float64), 1.0)
+    sq2 = np.sqrt(2.0)
+    out = []
+    for pos, slot, w, size in ((relax.a_pos, relax.a_slot, relax.a_w, relax.nnz),
+                               (relax.b_row, relax.b_slot, relax.b_w, conic.b.size)):
+        aw = np.abs(w)
+        if not np.all((aw == 1.0) | (aw == sq2)) or slot.size and slot.max() >= c.size:
+            return None, None
+        terms = np.sign(w) * c[slot]
+        vals = np.bincount(pos, weights=terms, minlength=size)
+        dup = np.nonzero(np.bincount(pos, minlength=size) > 1)[0]
+        for p in dup:  # a sum of several terms must be exact
+            from fractions import Fraction
+
+            if sum((Fraction(float(t)) for t in terms[pos == p]), Fraction(0)) != vals[p]:
+                return None, None
+        out.append(vals)
+    A = sp.csc_matrix((out[0], relax.a_indices, relax.a_indptr), shape=conic.A.shape)
+    return A, out[1]
+
+
+def _verify_shifted(problem: Problem, relax: MomentRelaxation, conic: Conic,
+                    sol: _conic.ConicSolution, opts: SolveOptions,
+                    transform: tuple[np.ndarray, np.ndarray] | None,
+                    coefficients: np.ndarray | None, first: VerifiedBound) -> VerifiedBound:
+    """A second solve whose dual is strictly inside the PSD cones, then :func:`verify`.
+
+    An interior-point dual at the optimum has singular ``Z_j`` (their kernels hold the
+    minimisers' monomial vectors), so rounding makes ``λ_min`` slightly negative; that costs
+    ``λ_min · tr S`` in the bound, and everything when ``tr S`` has no bound (unconstrained
+    problems). Solving ``min qᵀx − ε Σ_{r ∈ D} s_r(x)`` (``D``: the PSD diagonal rows) instead
+    gives a dual ``z_ε`` with ``z = z_ε + ε 1_D`` feasible for the original problem and
+    ``Z_j ⪰ εI`` (Jansson et al. 2007 perturb the same way). Unconstrained problems leave out
+    the basis monomials outside half the Newton polytope of the objective (a penalty there
+    would make the relaxation unbounded) and zero them in the certificate instead. The bound
+    loses about ``ε Σ_D s_r(x*)``; ``ε`` is ten times the first attempt's negativity.
+    """
+    from scipy.optimize import linprog
+
+    layout = getattr(relax, "cone_layout", None) or cone_layout(conic.cones)
+    diag = psd_diagonal_rows(layout)
+    zero = None
+    unconstrained = not (problem.inequalities or problem.equalities
+                         or problem.matrix_inequalities)
+    if unconstrained:
+        supp = relax.problem_supports[0].astype(np.float64)
+        col = conic.A.tocsr()
+        zero = np.zeros(diag.size, bool)
+        for r in np.nonzero(diag)[0]:
+            lo, hi = col.indptr[r], col.indptr[r + 1]
+            if hi - lo != 1:
+                continue  # the constant entry (no column) or a sum: kept
+            alpha = relax.moments[relax.free[col.indices[lo]]].astype(np.float64)
+            k = supp.shape[0]
+            lp = linprog(np.zeros(k), A_eq=np.vstack([supp.T, np.ones((1, k))]),
+                         b_eq=np.append(alpha, 1.0), bounds=(0, None), method="highs")
+            zero[r] = lp.status != 0  # 2β outside conv(supp f): β not in ½ N(f)
+        # a diagonal entry that alone carries a moment absent from f must vanish too
+        for _ in range(len(layout) * max((d for _, d in layout), default=1)):
+            keep = ~dropped_rows(layout, zero)
+            cnt = np.diff(col[np.nonzero(keep)[0]].tocsc().indptr)
+            nnz1 = diag & keep & ~zero & (np.diff(col.indptr) == 1)
+            cols = col.indices[col.indptr[:-1][nnz1]]
+            forced = (cnt[cols] == 1) & (conic.q[cols] == 0)
+            if not np.any(forced):
+                break
+            zero[np.nonzero(nnz1)[0][forced]] = True
+    lams = [v for v in first.min_eigenvalues if np.isfinite(v)]
+    eps = 10.0 * max([1e-9] + [-v for v in lams])
+    best = first
+    for _ in range(SHIFT_TRIES):
+        vb = _solve_shifted(problem, relax, conic, opts, transform, coefficients, layout, diag,
+                            zero, eps)
+        best = max(best, vb, key=lambda v: v.bound)
+        if np.isfinite(vb.bound) and min(vb.min_eigenvalues, default=0.0) >= 0:
+            break
+        eps *= 10.0
+    return best
+
+
+def _solve_shifted(problem, relax, conic, opts, transform, coefficients, layout, diag, zero,
+                   eps) -> VerifiedBound:
+    """One solve of :func:`_verify_shifted` with the shift ``eps``."""
+    first = verified_bound_unavailable(f"the shifted solve (ε = {eps:.1e}) failed")
+    keep = ~dropped_rows(layout, zero)
+    D = diag & keep
+    A = conic.A.tocsr()
+    q_eps = conic.q + eps * np.asarray(A[np.nonzero(D)[0]].sum(axis=0)).reshape(-1)
+    # the relaxation without the zeroed rows (columns left in no row dropped too)
+    A_red = A[np.nonzero(keep)[0]].tocsc()
+    used = np.diff(A_red.indptr) > 0
+    if np.any(~used & (q_eps != 0)):
+        return first
+    red_layout = reduced_layout(layout, keep)
+    s = _conic.settings(opts.solver_options, psd_sides=[d for k, d in red_layout if k == "psd"])
+    sol2 = _conic.run(_conic.make_solver(q_eps[used], A_red[:, np.nonzero(used)[0]],
+                                         conic.b[keep], _conic.cones(red_layout), s))
+    if not sol2.solved or sol2.z is None:
+        return first
+    z = np.zeros(conic.b.size)
+    z[keep] = sol2.z
+    z[D] += eps
+    return verify(problem, relax, conic, dataclasses.replace(sol2, z=z), transform,
+                  coefficients, zero)
