@@ -13,6 +13,18 @@ certification rate of the global methods, and the median steady-state time per c
 (first calls, which compile, are timed apart).
 
     OPENBLAS_NUM_THREADS=1 python benchmarks/bench_handeye.py [--trials 100] [--json out.json]
+
+``--mode parametric``: modelling once against rebuilding, per problem kind (AX = XB, reduced
+AX = ZB, World-Base), on ``--trials`` synthetic data sets (15 poses; World-Base: a 5×4 board,
+ray noise 1e-4). *rebuild*: what a solve did before Clarabel when the relaxation was built for
+each data set (the polynomial from ``Q``, then :func:`jaxcal.polyopt.solve`'s build:
+problem, relaxation pattern, assembly; its ``build_time``); *per-solve*: the same stage of the
+cached :func:`jaxcal.handeye.globalopt.parametric_problem` (the coefficient fill into the fixed
+pattern; the result's ``build_time``). Neither includes creating the Clarabel solver, done per
+data set on both paths (``setup ms``). Each data set is solved ``--repeats`` times both ways,
+interleaved, and its fastest time kept (the machine is shared); the table gives medians over the
+data sets, their ratio, the Clarabel and certificate times (the same work on both paths), and
+whether every conic program and bound was bitwise equal to the fresh build's.
 """
 
 from __future__ import annotations
@@ -81,11 +93,112 @@ def errors(T, T_true):
     return float(rot), float(1e3 * np.linalg.norm(T[:3, 3] - T_true[:3, 3]))
 
 
+def _kind_data(kind, seed):
+    """The scaled quartic form ``Q`` of one synthetic data set for a problem kind."""
+    from jaxcal.handeye import polynomial as hp
+    from jaxcal.handeye import poses, worldbase
+
+    if kind == "worldbase":
+        sc = handeye.make_scene(seed, 15, rot_noise_deg=0.0, trans_noise_mm=0.0)
+        g = np.stack(np.meshgrid(np.arange(5), np.arange(4), indexing="ij"), -1).reshape(-1, 2)
+        P = np.concatenate([(g - g.mean(0)) * 0.04, np.zeros((20, 1))], axis=1)
+        pc = np.einsum("vij,nj->vni", sc.T_cam_target[:, :3, :3], P)
+        pc = pc + sc.T_cam_target[:, None, :3, 3]
+        rays = pc + 1e-4 * np.linalg.norm(pc, axis=-1, keepdims=True) * np.random.default_rng(
+            seed).normal(size=pc.shape)
+        Q, _ = worldbase.reduced(sc.T_base_gripper, sc.X_true, np.broadcast_to(P, pc.shape),
+                                 rays, np.ones(pc.shape[:2]))
+    else:
+        sc = handeye.make_scene(seed, 15)
+        A_p, B_p = poses.robot_world_sides(sc.T_base_gripper, sc.T_cam_target, "eye-in-hand")
+        if kind == "axzb":
+            Q, _ = hp.axzb_reduced(A_p, B_p, 1.0)
+        else:
+            Q, _ = hp.axxb_reduced(*poses.motion_pairs(A_p, B_p, "X"), 1.0)
+    Q = np.asarray(Q)
+    return Q / np.abs(Q).max()
+
+
+def parametric_mode(args):
+    """Rebuild vs parametric per-solve time per kind (module docstring, ``--mode parametric``)."""
+    from jaxcal import _conic, polyopt
+    from jaxcal.handeye import globalopt
+    from jaxcal.handeye import polynomial as hp
+
+    header = (f"jaxcal {jaxcal.__version__}, jax {jax.__version__}, float64, "
+              f"{platform.machine()} {os.cpu_count()} CPUs; {args.trials} data sets per kind")
+    header += f", fastest of {args.repeats} runs each"
+    print(header)
+    print(f"{'kind':10s} {'vars':>4s} {'analyse s':>9s} {'rebuild ms':>10s} {'per-solve ms':>12s} "
+          f"{'ratio':>7s} {'setup ms':>8s} {'clarabel ms':>11s} {'certify ms':>10s} "
+          f"{'bitwise':>7s}")
+    rows = {}
+    for kind in ("axxb", "axzb", "worldbase"):
+        nq = globalopt.KINDS[kind]
+        globalopt._cached_parametric.cache_clear()
+        data = [_kind_data(kind, seed) for seed in range(args.trials)]
+        t0 = time.perf_counter()
+        pp = globalopt.parametric_problem(kind)
+        pp.solve(data[0])  # compiles the fill
+        analyse = time.perf_counter() - t0
+        eqs = hp.unit_norm_equalities(nq)
+        polyopt.solve(hp.quadratic_form_to_polynomial(data[0], nq), equalities=eqs, order=2)
+        rebuild, per_solve, setup, clarabel, certify, same = [], [], [], [], [], True
+        for Qs in data:
+            best = np.full(3, np.inf)
+            for _ in range(args.repeats):
+                t0 = time.perf_counter()
+                obj = hp.quadratic_form_to_polynomial(Qs, nq)
+                t_poly = time.perf_counter() - t0
+                ref = polyopt.solve(obj, equalities=eqs, order=2)
+                res = pp.solve(Qs)
+                c = pp.conic(Qs)
+                t0 = time.perf_counter()
+                _conic.make_solver(c.q, c.A, c.b, c.cones, pp._settings)
+                t_setup = time.perf_counter() - t0
+                best = np.minimum(best, [t_poly + ref.build_time, res.build_time, t_setup])
+            rebuild.append(best[0])
+            per_solve.append(best[1])
+            setup.append(best[2])
+            clarabel.append(res.solve_time)
+            certify.append(res.certify_time)
+            prob = polyopt.make_problem(obj, equalities=eqs).normalised()
+            fresh = polyopt.MomentRelaxation(prob, 2, sign_symmetry="auto").assemble(
+                np.asarray(prob.coefficient_vector()))
+            got = pp.conic(Qs)
+            same &= bool(np.array_equal(got.A.data, fresh.A.data)
+                         and np.array_equal(got.A.indices, fresh.A.indices)
+                         and np.array_equal(got.A.indptr, fresh.A.indptr)
+                         and np.array_equal(got.b, fresh.b) and np.array_equal(got.q, fresh.q)
+                         and got.offset == fresh.offset and res.bound == ref.bound)
+        row = dict(nvars=4 * nq, analyse_s=analyse, rebuild_ms=1e3 * float(np.median(rebuild)),
+                   per_solve_ms=1e3 * float(np.median(per_solve)),
+                   setup_ms=1e3 * float(np.median(setup)),
+                   clarabel_ms=1e3 * float(np.median(clarabel)),
+                   certify_ms=1e3 * float(np.median(certify)), bitwise_equal=same)
+        row["ratio"] = row["rebuild_ms"] / row["per_solve_ms"]
+        rows[kind] = row
+        print(f"{kind:10s} {4 * nq:4d} {analyse:9.3f} {row['rebuild_ms']:10.3f} "
+              f"{row['per_solve_ms']:12.3f} {row['ratio']:6.1f}x {row['setup_ms']:8.3f} "
+              f"{row['clarabel_ms']:11.2f} "
+              f"{row['certify_ms']:10.2f} {str(same):>7s}", flush=True)
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump({"header": header, "mode": "parametric", "trials": args.trials,
+                       "kinds": rows}, fh, indent=2)
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--trials", type=int, default=100)
     ap.add_argument("--json", default=None)
+    ap.add_argument("--repeats", type=int, default=3, help="parametric mode: runs per data set")
+    ap.add_argument("--mode", choices=("sweep", "parametric"), default="sweep",
+                    help="sweep: accuracy and time per method (default); parametric: rebuild "
+                         "vs parametric per-solve time per problem kind")
     args = ap.parse_args()
+    if args.mode == "parametric":
+        return parametric_mode(args)
 
     ours = list(handeye.METHODS) + [
         "global w=1",

@@ -140,15 +140,19 @@ class ParametricProblem:
         return self._instance(data)[1]
 
     def solve(self, data: Any) -> PolyoptResult:
-        """Fill the coefficients for ``data`` and solve; see :func:`jaxcal.polyopt.solve`."""
+        """Fill the coefficients for ``data`` and solve; see :func:`jaxcal.polyopt.solve`.
+
+        The result's ``build_time`` is the fill (coefficients and conic data), the stage that
+        :func:`jaxcal.polyopt.solve`'s ``build_time`` spends building the relaxation.
+        """
         t0 = time.perf_counter()
         c, conic = self._instance(data)
+        fill_time = time.perf_counter() - t0  # like solve's build_time: before the solver
         if self._solver is None or not self.reuse_solver:
             self._solver = _conic.make_solver(conic.q, conic.A, conic.b, self._cones,
                                               self._settings)
         else:
             self._solver.update(q=conic.q, A=conic.A.data, b=conic.b)
-        fill_time = time.perf_counter() - t0
         sol = _conic.run(self._solver)
         problem = self._skeleton.with_coefficients(c)
         extra = {"coefficients": c} if _FINISH_TAKES_COEFFICIENTS else {}
