@@ -79,17 +79,22 @@ class RelaxationSize:
 
     def __str__(self) -> str:
         blocks = sorted(self.psd_blocks, reverse=True)
-        shown = ", ".join(map(str, blocks[:8])) + (", …" if len(blocks) > 8 else "")
+        shown = _shown(blocks)
         return (
             f"order {self.order} relaxation in {self.nvars} variables: {self.n_moments} moments "
             f"({self.n_unknowns} unknowns), moment matrix {self.moment_matrix_side}×"
-            f"{self.moment_matrix_side}, {len(blocks)} PSD blocks [{shown}], "
+            f"{self.moment_matrix_side}, {len(blocks)} PSD blocks {shown}, "
             f"{self.n_nonneg} scalar inequalities, {self.n_equalities} equalities, "
             f"A {self.n_rows}×{self.n_unknowns} with {self.nnz} nonzeros"
             + (f", {self.n_symmetries} sign symmetries" if self.n_symmetries else "")
-            + (f", {self.sparsity} sparsity, cliques of {list(self.cliques)} variables"
+            + (f", {self.sparsity} sparsity, {len(self.cliques)} cliques of "
+               f"{_shown(sorted(self.cliques, reverse=True))} variables"
                if self.sparsity != "none" else "")
         )
+
+
+def _shown(values: list[int], k: int = 8) -> str:
+    return "[" + ", ".join(map(str, values[:k])) + (", …" if len(values) > k else "") + "]"
 
 
 @dataclass
