@@ -281,20 +281,9 @@ def verified_bound(q: np.ndarray, A: sp.spmatrix, b: np.ndarray, offset: float,
 
     r = q + AtT.T @ (mu * zeta)
     zeta[pivot[has]] -= r[has] / (mu[pivot[has]] * pv)  # floating correction
-    override: dict[int, Fraction] = {}
     unb = np.nonzero(~np.isfinite(mcol))[0]
-    if exact:
-        for k in unb[pivot[unb] >= 0]:
-            lo, hi = AtT.indptr[k], AtT.indptr[k + 1]
-            rk = Fraction(float(q[k])) + sum(
-                (Fraction(float(mu[p])) * Fraction(float(zeta[p])) * Fraction(float(a))
-                 for p, a in zip(AtT.indices[lo:hi], AtT.data[lo:hi], strict=True)),
-                Fraction(0))
-            p = int(pivot[k])
-            override[p] = Fraction(float(zeta[p])) - rk / (Fraction(float(mu[p]))
-                                                            * Fraction(float(value_of_row[p])))
-        for p, v in override.items():
-            zeta[p] = float(v)
+    override = (_exact_zero(unb[pivot[unb] >= 0], pivot, AtT, q, mu, zeta, value_of_row)
+                if exact else {})
     exact_cols = set(int(k) for k in unb[pivot[unb] >= 0]) if exact else set()
 
     # ------------------------------------------------------------ residual of the other columns
@@ -330,38 +319,21 @@ def verified_bound(q: np.ndarray, A: sp.spmatrix, b: np.ndarray, offset: float,
 
     # nonnegative rows
     nn = np.nonzero(rows.kind == 1)[0]
-    nonneg = Fraction(0)
     neg = nn[zeta[nn] < 0]
-    if neg.size:
-        ub = row_ub(neg)
-        if np.any(~np.isfinite(ub)):
-            return _none("a nonnegative cone's dual is negative on a row without a bound")
-        nonneg = sum((Fraction(float(zv)) * Fraction(float(u)) for zv, u in zip(zeta[neg], ub,
-                                                                                  strict=True)),
-                     Fraction(0))
+    ub = row_ub(neg) if neg.size else np.zeros(0)
+    if np.any(~np.isfinite(ub)):
+        return _none("a nonnegative cone's dual is negative on a row without a bound")
+    nonneg = sum((Fraction(float(zv)) * Fraction(float(u)) for zv, u in zip(zeta[neg], ub,
+                                                                              strict=True)),
+                 Fraction(0))
 
     # PSD blocks
     lams, psd = [], Fraction(0)
     for jb, (side, start) in enumerate(zip(rows.sides, rows.starts, strict=True)):
-        sl = np.arange(start, start + side * (side + 1) // 2)
-        Zm = np.zeros((side, side))
-        Zm[rows.i[sl], rows.j[sl]] = zeta[sl]
-        Zm[rows.j[sl], rows.i[sl]] = zeta[sl]
-        e2 = 0.0
-        for p in (p for p in override if start <= p < sl[-1] + 1):
-            e = abs(float(override[p] - Fraction(float(zeta[p]))))
-            e2 += (1 if rows.kind[p] == 2 else 2) * float(np.nextafter(e, np.inf)) ** 2
-        # tr(Z S) = tr(Z_KK S_KK) on the kept indices K (the others are zero rows of Z)
-        gone = np.isin(np.arange(side), rows.i[sl][dropped[sl] & (rows.kind[sl] == 2)])
-        keep = np.nonzero(~gone)[0]
-        if keep.size == 0:
-            lams.append(np.inf)
-            continue
-        e_norm = float(_up(np.sqrt(e2), 2)) if e2 else 0.0
-        lam = eig_lower_bound(Zm[np.ix_(keep, keep)], e_norm)
-        diag = sl[(rows.kind[sl] == 2) & ~dropped[sl]]
+        lam, diag, e_norm, Zm, keep = _block(side, start, rows, zeta, override, dropped)
         t = float(_up(np.sum(row_ub(diag)), side)) if lam < 0 else 0.0
         if lam < 0 and not np.isfinite(t):
+            sl = np.arange(start, start + side * (side + 1) // 2)
             lam = _lift(Zm, keep, sl, rows, row_nnz, bt, zeta, e_norm, lam)
         lams.append(lam)
         if lam >= 0:
@@ -388,6 +360,47 @@ def verified_bound(q: np.ndarray, A: sp.spmatrix, b: np.ndarray, offset: float,
                  f"{float(psd):.3g}, nonnegative term {float(nonneg):.3g}, residual term "
                  f"{-residual_term:.3g}, {len(exact_cols)} columns made exact"),
     )
+
+
+def _exact_zero(cols: np.ndarray, pivot: np.ndarray, AtT: sp.csc_matrix, q: np.ndarray,
+                mu: np.ndarray, zeta: np.ndarray, value_of_row: np.ndarray) -> dict:
+    """Make the residual of each column in ``cols`` exactly zero by its pivot row, in rational
+    arithmetic; returns {row: exact value} and stores the rounded values in ``zeta``."""
+    override: dict[int, Fraction] = {}
+    for k in cols:
+        lo, hi = AtT.indptr[k], AtT.indptr[k + 1]
+        rk = Fraction(float(q[k])) + sum(
+            (Fraction(float(mu[p])) * Fraction(float(zeta[p])) * Fraction(float(a))
+             for p, a in zip(AtT.indices[lo:hi], AtT.data[lo:hi], strict=True)), Fraction(0))
+        p = int(pivot[k])
+        override[p] = Fraction(float(zeta[p])) - rk / (Fraction(float(mu[p]))
+                                                        * Fraction(float(value_of_row[p])))
+    for p, v in override.items():
+        zeta[p] = float(v)
+    return override
+
+
+def _block(side: int, start: int, rows: _Rows, zeta: np.ndarray, override: dict,
+           dropped: np.ndarray):
+    """(λ lower bound, kept diagonal rows, ‖E‖ bound, Z, kept indices) of one PSD block.
+
+    ``tr(Z S) = tr(Z_KK S_KK)`` on the kept indices K (the dropped ones are zero rows of Z);
+    E is the rounding of the exactly corrected entries (``override``) to floats."""
+    sl = np.arange(start, start + side * (side + 1) // 2)
+    Zm = np.zeros((side, side))
+    Zm[rows.i[sl], rows.j[sl]] = zeta[sl]
+    Zm[rows.j[sl], rows.i[sl]] = zeta[sl]
+    e2 = 0.0
+    for p in (p for p in override if start <= p <= sl[-1]):
+        e = abs(float(override[p] - Fraction(float(zeta[p]))))
+        e2 += (1 if rows.kind[p] == 2 else 2) * float(np.nextafter(e, np.inf)) ** 2
+    gone = np.isin(np.arange(side), rows.i[sl][dropped[sl] & (rows.kind[sl] == 2)])
+    keep = np.nonzero(~gone)[0]
+    diag = sl[(rows.kind[sl] == 2) & ~dropped[sl]]
+    e_norm = float(_up(np.sqrt(e2), 2)) if e2 else 0.0
+    if keep.size == 0:
+        return np.inf, diag, e_norm, Zm, keep
+    return eig_lower_bound(Zm[np.ix_(keep, keep)], e_norm), diag, e_norm, Zm, keep
 
 
 def _lift(Zm: np.ndarray, keep: np.ndarray, sl: np.ndarray, rows: _Rows, row_nnz: np.ndarray,
@@ -477,28 +490,33 @@ def variable_box(problem) -> tuple[list, list]:
             lo[i] = max(lo[i], ctr - rad) if lo[i] is not None else ctr - rad
             hi[i] = min(hi[i], ctr + rad) if hi[i] is not None else ctr + rad
     for _ in range(3):
-        for e, c in linear:
-            const = sum((Fraction(float(v)) for v in c[e.sum(axis=1) == 0]), Fraction(0))
-            terms = [(int(np.argmax(r)), Fraction(float(v)))
-                     for r, v in zip(e, c, strict=True) if r.sum() == 1]
-            for i, a in terms:
-                rest = const  # c₀ + Σ_{j≠i} a_j x_j ≤ rest, then a_i x_i ≥ −rest
-                for j, aj in terms:
-                    if j == i:
-                        continue
-                    top = hi[j] if aj > 0 else lo[j]
-                    if top is None:
-                        rest = None
-                        break
-                    rest += aj * top
-                if rest is None:
-                    continue
-                v = -rest / a
-                if a > 0:
-                    lo[i] = v if lo[i] is None else max(lo[i], v)
-                else:
-                    hi[i] = v if hi[i] is None else min(hi[i], v)
+        _propagate(linear, lo, hi)
     return lo, hi
+
+
+def _propagate(linear: list, lo: list, hi: list) -> None:
+    """One round of interval propagation through ``c₀ + Σ a_i x_i ≥ 0`` (in place, exact)."""
+    for e, c in linear:
+        const = sum((Fraction(float(v)) for v in c[e.sum(axis=1) == 0]), Fraction(0))
+        terms = [(int(np.argmax(r)), Fraction(float(v)))
+                 for r, v in zip(e, c, strict=True) if r.sum() == 1]
+        for i, a in terms:
+            rest = const  # c₀ + Σ_{j≠i} a_j x_j ≤ rest, then a_i x_i ≥ −rest
+            for j, aj in terms:
+                if j == i:
+                    continue
+                top = hi[j] if aj > 0 else lo[j]
+                if top is None:
+                    rest = None
+                    break
+                rest += aj * top
+            if rest is None:
+                continue
+            v = -rest / a
+            if a > 0:
+                lo[i] = v if lo[i] is None else max(lo[i], v)
+            else:
+                hi[i] = v if hi[i] is None else min(hi[i], v)
 
 
 def moment_bounds(problem, exponents: np.ndarray,
