@@ -197,6 +197,8 @@ def _problem_fns(st: _Structure, ca: ConstraintArrays):
         yd = (ca.corners[:, 1] - cy) / fy
         xd = (ca.corners[:, 0] - cx - sk * yd) / fx
         rho = jnp.sqrt(xd * xd + yd * yd)
+        if st.model.family == "division":  # the argument is r_d itself: ρ_i ≤ x̄
+            return (ca.x_max - rho) / rho
         return (ca.x_max * num - rho * den) / rho
 
     def barrier(theta):
