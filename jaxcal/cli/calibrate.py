@@ -206,6 +206,23 @@ def _fmt_px(v: float | None) -> str:
     return "n/a (not invertible)" if v is None else f"{v:.3g}"
 
 
+def _say_stability(stab: dict | None) -> None:
+    """The ``--stable`` lines of the summary (the fall-back taken, if any)."""
+    if not stab:
+        return
+    def num(key: str, spec: str) -> str:  # None (or absent) printed as n/a, not a TypeError
+        v = stab.get(key)
+        return "n/a" if v is None else format(v, spec)
+
+    say(
+        f"stability: {'certified' if stab.get('certified') else 'NOT certified'} on "
+        f"[0, {num('r_max', '.4g')}] ({', '.join(stab.get('constraints', []))}); "
+        f"{stab.get('method')}; unconstrained RMS {num('unconstrained_rms_px', '.6f')} px"
+    )
+    if (stab.get("fallback") or {}).get("taken"):
+        say(f"stability fall-back: {stab['fallback']['note']}")
+
+
 def print_summary(cal, corner_set, out: Path, report, detected: bool) -> None:
     std = dict(zip(cal.param_names, np.asarray(cal.std_dev, dtype=float), strict=True))
     model = cal.model
@@ -225,15 +242,7 @@ def print_summary(cal, corner_set, out: Path, report, detected: bool) -> None:
     say("distortion:" + ("" if model.n_coeffs else " none"))
     for n, v in zip(model.coeff_names, np.asarray(cal.dist_coeffs), strict=True):
         say(f"  {n:>6} = {v: .8g} ± {std.get(n, float('nan')):.3g}")
-    stab = cal.extras.get("stability")
-    if stab:
-        nan = float("nan")
-        say(
-            f"stability: {'certified' if stab.get('certified') else 'NOT certified'} on "
-            f"[0, {stab.get('r_max', nan):.4g}] ({', '.join(stab.get('constraints', []))}); "
-            f"{stab.get('method')}; unconstrained RMS "
-            f"{stab.get('unconstrained_rms_px', nan):.6f} px"
-        )
+    _say_stability(cal.extras.get("stability"))
     unc = cal.extras.get("projection_uncertainty_px")
     if unc:
         say(

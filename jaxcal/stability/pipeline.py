@@ -16,7 +16,11 @@ calibration procedure of Heller, Henrion & Pajdla, ACCV 2014:
    corners inside the certified interval;
 5. the certificate: :func:`diagnose` on the final coefficients, independently of the Gram
    matrices. If the refinement does not pass it, the warm start's certified coefficients are kept
-   and only K and the poses are refined (``method = "warm start only"``).
+   and only K and the poses are refined (``method = "warm start only"``). On the whole image
+   the corners' radius is found under the final model (:func:`image_certificate`);
+6. when the constraints cannot be met on the image (:class:`ConstraintsNotMet`) or the result is
+   not certified, the fall-back order of :func:`fallback_chain` (larger degree, other radial
+   variable, fisheye, division), recorded in ``extras["stability"]["fallback"]``.
 
 Host-side orchestration; the traced parts are the calibration's and the refinement's jitted
 solvers.
@@ -50,6 +54,7 @@ from jaxcal.models import (
 from jaxcal.stability.constraints import expand
 from jaxcal.stability.diagnose import Diagnosis, diagnose
 from jaxcal.stability.families import _FREE_DEGREES, radial_family, radial_indices
+from jaxcal.stability.map2d import MapCertificate, certify_calibration
 from jaxcal.stability.radius import (
     PINHOLE_WARN_ANGLE_DEG,
     image_corners,
@@ -64,8 +69,8 @@ from jaxcal.stability.refine import (
 )
 from jaxcal.stability.warm_start import data_radius, warm_start, warm_start_covering_image
 
-SUPPORTED_MODELS = ("pinhole", *_FREE_DEGREES, "opencv4", "opencv5", "opencv8", "division",
-                    "fisheye")
+SUPPORTED_MODELS = ("pinhole", *_FREE_DEGREES, "opencv4", "opencv5", "opencv8", "opencv12",
+                    "opencv14", "division", "fisheye")
 MAX_PINHOLE_ANGLE_DEG = 85.0  # a pinhole model's certified interval may reach atan(r̄) ≤ this
 CORNER_SLACK = 1e-6  # r̄ = (1 + slack) × the corners' radius when the fit is checked as it is
 COVER_GROW = 1.15  # r̄ ← grow × r_corners in the covering warm start
@@ -110,16 +115,20 @@ def _roots_by_constraint(d: Diagnosis) -> dict[str, list[float]]:
 
 
 def _verdict(d: Diagnosis, family, r_bar, covers, corner_r, method, reason,
-             whole_image: bool = True) -> dict[str, Any]:
+             whole_image: bool = True, map2d: MapCertificate | None = None) -> dict[str, Any]:
     """The certificate's entries of ``extras["stability"]`` (see :func:`calibrate_stable`).
 
     ``certified`` needs the exact diagnosis on ``[0, r̄]`` *and*, unless the user chose the
     interval (``whole_image`` False), that interval reaching the undistorted radius of every
     image corner under the fitted model itself (``covers``): a model whose map folds back
     before the corners, so that they have no undistorted radius at all, is not certified,
-    whatever the Gram matrices of the optimiser said."""
-    certified = bool(d.stable) and (bool(covers) or not whole_image)
+    whatever the Gram matrices of the optimiser said. With non-radial terms (OpenCV's
+    tangential, prism, tilt) it also needs the 2-D map's certificate (``map2d``,
+    :mod:`jaxcal.stability.map2d`): no fold, injective, the image covered."""
+    certified = (bool(d.stable) and (bool(covers) or not whole_image)
+                 and (map2d is None or map2d.certified is not False))
     return {"certified": certified, "r_max": float(r_bar), "roots": _roots_by_constraint(d),
+            "map2d": None if map2d is None else map2d.to_dict(),
             "min_margin": d.min_margin, "covers_image": bool(covers), "corner_radius": corner_r,
             "method": method, "fallback_reason": reason,
             "warning": _angle_warning(family, r_bar, d.g)}
@@ -191,7 +200,12 @@ def calibrate_stable(
       model: one of :data:`SUPPORTED_MODELS` (default ``rational-r``, the 3/3 form of Heller
         et al. 2014).
         OpenCV models: the radial part ``k1 k2 k3 (k4 k5 k6)`` is constrained; the tangential
-        ``p1 p2`` are free in the refinement and held fixed (as an offset) in the warm start.
+        ``p1 p2`` (and ``opencv12/14``'s prism ``s1…s4`` and tilt ``τx τy``) are free in the
+        refinement and held fixed (as an offset) in the warm start; the 2-D certificate
+        (:mod:`jaxcal.stability.map2d`) covers them in ``certified``.
+        ``fisheye``: ``θ_d(θ)`` positive and increasing up to the corners' θ. ``division``
+        (Fitzgibbon 2001, ``r = r_d / (1 + λ r_d²)``): certified in the distorted radius on
+        ``[0, r̄_d]``, the corners' ``|K⁻¹q|`` inside it.
       constraints: catalogue names or aliases (:mod:`jaxcal.stability.constraints`). Default
         ``stable`` = no pole, ``L > 0``, injective radial map: what "the undistortion is
         well-defined on the whole image" means, for any lens (barrel or pincushion). Add
@@ -202,6 +216,10 @@ def calibrate_stable(
       fov_deg: certify up to this diagonal field of view instead (``r = tan(fov/2)``; θ for
         fisheye). Pinhole-based models refuse ``fov ≥ 180°``.
       al_options, lm_options: knobs of the constrained refinement (outer / inner loops).
+      fallback: on the whole image (no ``r_max`` / ``fov_deg``), when the constraints cannot
+        be met for ``model`` or its result is not certified, try the models of
+        :func:`fallback_chain` in order and return the first certified one (``cal.model``
+        then differs from ``model``; ``extras["stability"]["fallback"]`` says what was done).
       calibrate_kwargs: passed to :func:`jaxcal.calib.calibrate` (``loss``,
         ``reject_outliers``, ``max_iter``, ...). Robust losses and outlier rejection act on the
         unconstrained fit; its inlier mask is kept and the constrained refinement is least
@@ -211,21 +229,26 @@ def calibrate_stable(
       A :class:`Calibration` (RMS, per-view RMS, residuals, std_dev and status at the final
       parameters) with ``extras["stability"]``: ``certified`` (the exact diagnosis on
       ``[0, r_max]`` and, without ``r_max``/``fov_deg``, the image corners inside that interval
-      under the fitted model), ``r_max``, ``argument``,
+      under the fitted model; with non-radial terms also the 2-D map's certificate),
+      ``map2d`` (:meth:`jaxcal.stability.map2d.MapCertificate.to_dict`, None for radial
+      models), ``r_max``, ``argument``,
       ``constraints``, ``roots`` (per constraint, in ``[0, r_max]``; empty when certified),
       ``min_margin``, ``covers_image``, ``corner_radius``, ``unconstrained_rms_px``,
       ``unconstrained_certified``, ``unconstrained_roots``, ``method``
       (``"unconstrained already stable"``, ``"warm start + AL refinement"`` or
       ``"warm start only"``), ``fallback_reason``, ``warning`` (a pinhole interval past 80°
-      off axis), ``refinement`` (rounds, violation, iterations), ``warm_start`` and ``time_s``.
+      off axis), ``refinement`` (rounds, violation, iterations), ``warm_start``, ``time_s`` and,
+      with ``fallback``, ``fallback`` (``taken``, ``requested_model``, ``model``, ``steps``,
+      ``note``).
       ``std_dev``/``covariance``: Gauss–Newton at the final parameters, the shape constraints
       ignored (exact where none is active; an overstatement of the coefficients' uncertainty
       where one is); in ``warm start only`` the coefficients are fixed (0).
 
     Raises:
       InputError: unsupported model, both ``r_max`` and ``fov_deg``, a field of view a pinhole
-        model cannot represent, or a lens whose image corners lie beyond what a pinhole-based
-        model can certify (about 90° off axis: use ``fisheye`` or give ``r_max``).
+        model cannot represent, ``fov_deg`` with the division model.
+      ConstraintsNotMet: (an InputError) the constraints cannot be met on the interval: with
+        ``fallback``, only when every model of the fall-back order raised it.
     """
     t_start = time.perf_counter()
     model, names, family, user_r = _request(model, constraints, r_max, fov_deg)
@@ -264,7 +287,10 @@ def calibrate_stable(
     d_unc = diagnose(model.name, coeffs_unc, r_unc, names, n=n, m=m)
     if user_r is None and covers_unc and d_unc.stable and family.argument == "r_d":
         _check_reach(model, family, True, r_unc, _undistorted_end(family, d_unc.g, r_unc))
-    unc_ok = bool(d_unc.stable and (covers_unc or user_r is not None))
+    m2_unc = certify_calibration(model.name, np.asarray(cal.camera.intrinsics), coeffs_unc, size,
+                                 r_unc, whole_image=user_r is None, n=n, m=m)
+    unc_ok = bool(d_unc.stable and (covers_unc or user_r is not None)
+                  and m2_unc.certified is not False)
     base_info: dict[str, Any] = {
         "constraints": list(names),
         "argument": family.argument,
@@ -277,7 +303,7 @@ def calibrate_stable(
         info = {
             **base_info,
             **_verdict(d_unc, family, r_unc, covers_unc, corner_unc, METHOD_UNCONSTRAINED, None,
-                       user_r is None),
+                       user_r is None, m2_unc),
             "refinement": None,
             "time_s": {"unconstrained": t_unc, "warm_start": 0.0, "refinement": 0.0},
         }
@@ -294,9 +320,7 @@ def calibrate_stable(
     tp = np.tile(np.array([0.0, 0.0, 1.0]), (Op.shape[0], 1))
     Rp[:V], tp[:V] = R0, t0
     theta_unc = np.concatenate([np.asarray(cal.camera.intrinsics), coeffs_unc])
-    # the refinement's corner barrier reads the interval in the undistorted argument (r or θ);
-    # the division model's argument is r_d itself: its corners are checked after each round
-    corners = image_corners(size) if user_r is None and family.argument != "r_d" else None
+    corners = image_corners(size) if user_r is None else None
     r_start = user_r
     t_ws = t_ref = 0.0
     rounds: list[dict[str, Any]] = []
@@ -357,7 +381,9 @@ def calibrate_stable(
                                                         whole_image=user_r is None)
     info = {
         **base_info,
-        **_verdict(d_fin, family, r_cert, covers, corner_r, method, reason, user_r is None),
+        **_verdict(d_fin, family, r_cert, covers, corner_r, method, reason, user_r is None,
+                   certify_calibration(model.name, final.theta[:5], final.theta[5:], size, r_cert,
+                                       whole_image=user_r is None, n=n, m=m)),
         "refinement": {**{k: getattr(final, k) for k in REFINEMENT_KEYS}, "rounds": rounds},
         "warm_start": ws.summary(),  # + method, certified_global, objectives of both fits
         "time_s": {"unconstrained": t_unc, "warm_start": t_ws, "refinement": t_ref},
