@@ -73,7 +73,7 @@ from typing import Any, Literal, NamedTuple
 import numpy as np
 
 from jaxcal._errors import InputError
-from jaxcal.stability.families import _OPENCV_LEN, radial_coefficients
+from jaxcal.stability.families import _OPENCV_LEN, radial_coefficients, radial_family
 
 UNIT_ROUNDOFF = 2.0**-53
 MAX_DEPTH = 10  # quadtree levels (boxes of side R·2⁻¹⁰)
@@ -830,12 +830,37 @@ def certify_map_on_image(
                        image_size=image_size, max_depth=max_depth, force=force)
 
 
+def certify_calibration(
+    model: str,
+    intrinsics,
+    coeffs,
+    image_size,
+    r_max: float,
+    *,
+    whole_image: bool = True,
+    n: int | None = None,
+    m: int | None = None,
+) -> MapCertificate:
+    """The 2-D certificate of a calibrated camera, as :func:`jaxcal.stability.calibrate_stable`
+    records it: on the disk covering the image (``whole_image``, :func:`certify_map_on_image`)
+    or on the user's disk ``|p| ≤ r_max`` (:func:`certify_map`). ``intrinsics``: ``fx fy cx
+    cy [s]`` or a 3×3 ``K``. Models whose argument is not the undistorted radius (``fisheye``,
+    ``division``) and radial maps give ``status = "radial"``."""
+    if whole_image:
+        return certify_map_on_image(model, coeffs, intrinsics, image_size, n=n, m=m)
+    if radial_family(model, n, m).argument != "r":
+        return _radial(model)
+    return certify_map(model, coeffs, r_max, n=n, m=m, camera_matrix=intrinsics,
+                       image_size=image_size)
+
+
 __all__ = [
     "ConditionCheck",
     "IPoly",
     "MapCertificate",
     "MapSpec",
     "boundary_polynomials",
+    "certify_calibration",
     "certify_map",
     "certify_map_on_image",
     "covering_radius",

@@ -54,6 +54,7 @@ from jaxcal.models import (
 from jaxcal.stability.constraints import expand
 from jaxcal.stability.diagnose import Diagnosis, diagnose
 from jaxcal.stability.families import _FREE_DEGREES, radial_family, radial_indices
+from jaxcal.stability.map2d import MapCertificate, certify_calibration
 from jaxcal.stability.radius import (
     PINHOLE_WARN_ANGLE_DEG,
     image_corners,
@@ -68,8 +69,8 @@ from jaxcal.stability.refine import (
 )
 from jaxcal.stability.warm_start import data_radius, warm_start, warm_start_covering_image
 
-SUPPORTED_MODELS = ("pinhole", *_FREE_DEGREES, "opencv4", "opencv5", "opencv8", "division",
-                    "fisheye")
+SUPPORTED_MODELS = ("pinhole", *_FREE_DEGREES, "opencv4", "opencv5", "opencv8", "opencv12",
+                    "opencv14", "division", "fisheye")
 MAX_PINHOLE_ANGLE_DEG = 85.0  # a pinhole model's certified interval may reach atan(r̄) ≤ this
 CORNER_SLACK = 1e-6  # r̄ = (1 + slack) × the corners' radius when the fit is checked as it is
 COVER_GROW = 1.15  # r̄ ← grow × r_corners in the covering warm start
@@ -114,16 +115,20 @@ def _roots_by_constraint(d: Diagnosis) -> dict[str, list[float]]:
 
 
 def _verdict(d: Diagnosis, family, r_bar, covers, corner_r, method, reason,
-             whole_image: bool = True) -> dict[str, Any]:
+             whole_image: bool = True, map2d: MapCertificate | None = None) -> dict[str, Any]:
     """The certificate's entries of ``extras["stability"]`` (see :func:`calibrate_stable`).
 
     ``certified`` needs the exact diagnosis on ``[0, r̄]`` *and*, unless the user chose the
     interval (``whole_image`` False), that interval reaching the undistorted radius of every
     image corner under the fitted model itself (``covers``): a model whose map folds back
     before the corners, so that they have no undistorted radius at all, is not certified,
-    whatever the Gram matrices of the optimiser said."""
-    certified = bool(d.stable) and (bool(covers) or not whole_image)
+    whatever the Gram matrices of the optimiser said. With non-radial terms (OpenCV's
+    tangential, prism, tilt) it also needs the 2-D map's certificate (``map2d``,
+    :mod:`jaxcal.stability.map2d`): no fold, injective, the image covered."""
+    certified = (bool(d.stable) and (bool(covers) or not whole_image)
+                 and (map2d is None or map2d.certified is not False))
     return {"certified": certified, "r_max": float(r_bar), "roots": _roots_by_constraint(d),
+            "map2d": None if map2d is None else map2d.to_dict(),
             "min_margin": d.min_margin, "covers_image": bool(covers), "corner_radius": corner_r,
             "method": method, "fallback_reason": reason,
             "warning": _angle_warning(family, r_bar, d.g)}
@@ -282,7 +287,10 @@ def calibrate_stable(
     d_unc = diagnose(model.name, coeffs_unc, r_unc, names, n=n, m=m)
     if user_r is None and covers_unc and d_unc.stable and family.argument == "r_d":
         _check_reach(model, family, True, r_unc, _undistorted_end(family, d_unc.g, r_unc))
-    unc_ok = bool(d_unc.stable and (covers_unc or user_r is not None))
+    m2_unc = certify_calibration(model.name, np.asarray(cal.camera.intrinsics), coeffs_unc, size,
+                                 r_unc, whole_image=user_r is None, n=n, m=m)
+    unc_ok = bool(d_unc.stable and (covers_unc or user_r is not None)
+                  and m2_unc.certified is not False)
     base_info: dict[str, Any] = {
         "constraints": list(names),
         "argument": family.argument,
@@ -295,7 +303,7 @@ def calibrate_stable(
         info = {
             **base_info,
             **_verdict(d_unc, family, r_unc, covers_unc, corner_unc, METHOD_UNCONSTRAINED, None,
-                       user_r is None),
+                       user_r is None, m2_unc),
             "refinement": None,
             "time_s": {"unconstrained": t_unc, "warm_start": 0.0, "refinement": 0.0},
         }
@@ -373,7 +381,9 @@ def calibrate_stable(
                                                         whole_image=user_r is None)
     info = {
         **base_info,
-        **_verdict(d_fin, family, r_cert, covers, corner_r, method, reason, user_r is None),
+        **_verdict(d_fin, family, r_cert, covers, corner_r, method, reason, user_r is None,
+                   certify_calibration(model.name, final.theta[:5], final.theta[5:], size, r_cert,
+                                       whole_image=user_r is None, n=n, m=m)),
         "refinement": {**{k: getattr(final, k) for k in REFINEMENT_KEYS}, "rounds": rounds},
         "warm_start": ws.summary(),  # + method, certified_global, objectives of both fits
         "time_s": {"unconstrained": t_unc, "warm_start": t_ws, "refinement": t_ref},
