@@ -260,3 +260,22 @@ def test_radial_maps_are_left_to_the_radial_certificate():
                                         force=True)
     rad = radius_from_image("opencv8", radial_only, cal["K"], ref["image_size_wh"])
     assert forced.certified == diagnose("opencv8", radial_only, rad.r_max).stable is True
+
+
+def test_pipeline_verdict_needs_the_2d_certificate():
+    """calibrate_stable's verdict: a fit whose radial part passes on the image but whose
+    tangential terms fold the map inside it is not certified; opencv12/14 are accepted."""
+    from jaxcal.stability import pipeline
+
+    for name in ("opencv12", "opencv14"):
+        assert pipeline._request(name, None, None, None)[0].name == name
+    rad = radius_from_image("opencv5", FOLDING, K, SIZE)
+    family = pipeline.radial_family("opencv5")
+    intr = np.array([500.0, 500.0, 320.0, 240.0, 0.0])
+    for coeffs, ok in ((FOLDING, False), (MILD, True)):
+        d = diagnose("opencv5", coeffs, rad.r_max)
+        m2 = map2d.certify_calibration("opencv5", intr, coeffs, SIZE, rad.r_max)
+        v = pipeline._verdict(d, family, rad.r_max, True, rad.r_max, "m", None, True, m2)
+        assert d.stable and v["certified"] is ok
+        assert v["map2d"]["status"] == ("certified" if ok else "folds")
+        json.dumps(v)
