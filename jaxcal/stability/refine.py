@@ -51,8 +51,10 @@ import numpy as np
 from jax import Array
 
 from jaxcal._errors import InputError
+from jaxcal._small_linalg import solve_spd
 from jaxcal._status import Status, status_name
 from jaxcal.calib import core, lm
+from jaxcal.geometry import so3
 from jaxcal.models import LensModel, RationalRadial
 from jaxcal.stability._forms import (
     ConstraintForms,
@@ -83,6 +85,9 @@ __all__ = [
 ]
 
 
+BARRIERS = ("logdet", "inverse")
+_DEBUG = False
+
 # --------------------------------------------------------------------------- traced part
 
 
@@ -97,6 +102,17 @@ def inverse_barrier_residuals(sides: tuple[tuple[int, int], ...], gram: Array) -
         Linv = jax.scipy.linalg.solve_triangular(L, jnp.eye(s, dtype=gram.dtype), lower=True)
         parts.append(Linv[np.tril_indices(s)])
     return jnp.concatenate(parts) if parts else jnp.zeros((0,), gram.dtype)
+
+
+def logdet_barrier(sides: tuple[tuple[int, int], ...], gram: Array) -> Array:
+    """``−Σ log det G`` over the Gram blocks (``2 Σ log diag L``, ``G = L Lᵀ``): the
+    self-concordant barrier of the PSD cone (Nesterov & Nemirovskii 1994, *Interior-Point
+    Polynomial Algorithms in Convex Programming*); NaN when a block is not positive definite."""
+    total = jnp.zeros((), gram.dtype)
+    for G in unstack(_gram_layout(sides), gram):
+        L = jnp.linalg.cholesky(G)
+        total = total - 2.0 * jnp.sum(jnp.log(jnp.diagonal(L)))
+    return total
 
 
 class ALOptions(NamedTuple):
@@ -152,6 +168,7 @@ class _Structure:
     n: int  # numerator degree in the family's variable
     power: int  # t = x^power
     n_corners: int  # image corners whose coverage is kept (0: none)
+    barrier: str = "inverse"  # "inverse": LM on vec(L⁻¹); "logdet": Newton inner solver
 
 
 class ConstraintArrays(NamedTuple):
@@ -178,8 +195,16 @@ def _problem_fns(st: _Structure, ca: ConstraintArrays):
     base = core.make_residual(st.model)
     radial = np.asarray(st.radial, dtype=int)
 
+    base_jac = core.make_view_jacobian(st.model)
+
     def res_fn(theta, R, t, d):
         return base(theta[:n_cam], R, t, d)
+
+    def view_jac(theta, R, t, d):
+        """Residuals and Jacobians of one view: the reprojection error depends on the camera
+        parameters only, so the Gram columns of ``Jθ`` are zeros (no autodiff through them)."""
+        r, Jt, Jx = base_jac(theta[:n_cam], R, t, d)
+        return r, jnp.pad(Jt, ((0, 0), (0, theta.shape[0] - n_cam))), Jx
 
     def violation(theta):
         k = theta[5 + radial]
@@ -208,7 +233,112 @@ def _problem_fns(st: _Structure, ca: ConstraintArrays):
             parts.append(jnp.where(s > 0, 1.0 / jnp.sqrt(jnp.where(s > 0, s, 1.0)), jnp.nan))
         return jnp.concatenate(parts)
 
-    return res_fn, violation, barrier
+    def log_barrier(theta):
+        """``−Σ log det G − Σ log s_i`` (NaN outside the cone or past a corner)."""
+        out = logdet_barrier(st.sides, theta[n_cam:])
+        if st.n_corners:
+            s = reach(theta)
+            out = out - jnp.sum(jnp.where(s > 0, jnp.log(jnp.where(s > 0, s, 1.0)), jnp.nan))
+        return out
+
+    return res_fn, view_jac, violation, barrier, log_barrier
+
+
+class _Inner(NamedTuple):
+    theta: Array
+    R: Array
+    t: Array
+    cost: Array  # the inner objective
+    iterations: Array
+
+
+def _newton_solve(res_fn, view_jac, violation, log_barrier, theta0, R0, t0, data, tie,
+                  view_mask, lam_v, rho, mu, n_cam, options: lm.LMOptions, scale) -> _Inner:
+    """Damped structured Newton on ``½|r|² + ½ρ|v + λ/ρ|² + μ·(−log det G − Σ log s_i)``.
+
+    The normal matrix is the Gauss–Newton one of the reprojection error and of the penalty plus
+    the **exact** Hessian of the log-det barrier (``jax.hessian``, convex), in the block-arrow
+    form of :mod:`jaxcal.calib.lm` (poses eliminated by the Schur complement). The damping
+    ``λD`` uses Marquardt's scaling of the *reprojection* diagonal only for the camera
+    parameters (the barrier's and the penalty's curvature would otherwise damp the directions
+    along the constraint boundary) and the barrier's and penalty's own diagonal for the Gram
+    entries; Nielsen's update of λ. A step that leaves the cone (Cholesky NaN) is rejected:
+    every accepted iterate is strictly inside.
+    """
+    free = jnp.any(tie != 0, axis=0)
+    dtype = theta0.dtype
+    eps = jnp.finfo(dtype).eps
+    is_cam = jnp.arange(theta0.shape[0]) < n_cam
+
+    def phi(theta):
+        v = violation(theta)
+        return 0.5 * rho * jnp.sum((v + lam_v / rho) ** 2) + mu * log_barrier(theta)
+
+    def blocks(theta, R, t):
+        U, W, V, gt, gx, cost, _ = lm.normal_blocks(res_fn, theta, R, t, data, tie, view_mask,
+                                                     view_jacobian=view_jac)
+        Jv = jax.jacfwd(violation)(theta) @ tie
+        v = violation(theta)
+        hb = jax.hessian(log_barrier)(theta)
+        gb = jax.grad(log_barrier)(theta)
+        Hp = rho * Jv.T @ Jv + mu * tie.T @ hb @ tie
+        gp = Jv.T @ (rho * v + lam_v) + mu * tie.T @ gb
+        F = cost + phi(theta)
+        return dict(theta=theta, R=R, t=t, U=U, Hp=Hp, W=W, V=V, gt=gt + gp, gx=gx, F=F,
+                    dU=jnp.diag(U))
+
+    s0 = blocks(theta0, R0, t0)
+    init = dict(s0, lam=jnp.asarray(options.lambda0, dtype), nu=jnp.asarray(2.0, dtype),
+                it=jnp.asarray(0, jnp.int32), done=jnp.asarray(False),
+                dUmax=jnp.diag(s0["U"]))
+
+    def cond(s):
+        return (~s["done"]) & (s["it"] < options.max_iter)
+
+    def body(s):
+        lam = s["lam"]
+        dUmax = jnp.maximum(s["dUmax"], s["dU"])
+        D = jnp.where(is_cam, dUmax, jnp.diag(s["Hp"]))
+        D = jnp.where(free, jnp.maximum(D, eps * jnp.max(D)), 1.0)
+        dV = jnp.maximum(jnp.diagonal(s["V"], axis1=-2, axis2=-1), eps)
+        A = s["U"] + s["Hp"]
+        Ud = jnp.where(free[:, None] & free[None, :], A, 0.0) + jnp.diag(
+            jnp.where(free, lam * D, 1.0))
+        Vd = s["V"] + jax.vmap(jnp.diag)(lam * dV)
+        g = jnp.where(free, s["gt"], 0.0)
+        X = solve_spd(Vd, jnp.concatenate([jnp.swapaxes(s["W"], -1, -2), s["gx"][..., None]],
+                                          -1))
+        Vinv_Wt, Vinv_g = X[..., :-1], X[..., -1]
+        S = Ud - jnp.einsum("vpk,vkq->pq", s["W"], Vinv_Wt)
+        b = g - jnp.einsum("vpk,vk->p", s["W"], Vinv_g)
+        dz = jnp.where(free, -solve_spd(S, b), 0.0)
+        dxi = -(Vinv_g + jnp.einsum("vkp,p->vk", Vinv_Wt, dz))
+        dxi = jnp.where(view_mask[:, None], dxi, 0.0)
+        pred = 0.5 * (lam * (jnp.sum(D * dz * dz * free) + jnp.sum(dV * dxi * dxi))
+                      - jnp.dot(g, dz) - jnp.sum(s["gx"] * dxi))
+        th_n = s["theta"] + tie @ dz
+        R_n = so3.exp(dxi[:, :3]) @ s["R"]
+        t_n = s["t"] + dxi[:, 3:]
+        new = blocks(th_n, R_n, t_n)
+        finite = jnp.isfinite(new["F"]) & jnp.all(jnp.isfinite(new["gt"]))
+        gain = (s["F"] - new["F"]) / jnp.maximum(pred, 1e-300)
+        accept = finite & (new["F"] < s["F"]) & (pred > 0)
+        lam_new = jnp.where(accept, lam * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * gain - 1.0) ** 3),
+                            lam * s["nu"])
+        nu_new = jnp.where(accept, 2.0, 2.0 * s["nu"])
+        out = {k: jnp.where(accept, new[k], s[k]) for k in new}
+        small = accept & (s["F"] - new["F"] <= options.ftol * scale)
+        flat = (~accept) & finite & (pred <= 16 * eps * scale)
+        stalled = (~accept) & (lam_new > 1e16)
+        if _DEBUG:
+            jax.debug.print("it {i} F {F:.10e} Fn {Fn:.10e} pred {p:.3e} lam {l:.3e} acc {a}",
+                            i=s["it"], F=s["F"], Fn=new["F"], p=pred, l=lam, a=accept)
+        out.update(lam=lam_new, nu=nu_new, it=s["it"] + 1, dUmax=dUmax,
+                   done=small | flat | stalled | ~jnp.isfinite(s["F"]))
+        return out
+
+    out = jax.lax.while_loop(cond, body, init)
+    return _Inner(out["theta"], out["R"], out["t"], out["F"], out["it"])
 
 
 def al_refine_arrays(
@@ -237,12 +367,13 @@ def al_refine_arrays(
         penalty's curvature in the radial coefficients ``k`` is ``rho_scale`` times the
         reprojection cost's).
     """
-    res_fn, violation, barrier = _problem_fns(st, ca)
+    res_fn, view_jac, violation, barrier, log_barrier = _problem_fns(st, ca)
+    n_cam = 5 + st.model.n_coeffs
     view_mask = jnp.any(data.weights > 0, axis=-1)
     dtype = theta0.dtype
     opts = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), al_options._asdict())
     v0 = violation(theta0)
-    r0, Jt, _ = lm.linearize(res_fn, theta0, R0, t0, data)
+    r0, Jt, _ = lm.linearize(res_fn, theta0, R0, t0, data, view_jac)
     idx = 5 + np.asarray(st.radial, dtype=int)
     a = jnp.sum(Jt[..., idx] ** 2)
     b = jnp.sum(jax.jacfwd(violation)(theta0)[:, idx] ** 2)
@@ -267,8 +398,13 @@ def al_refine_arrays(
             return jnp.concatenate([jnp.sqrt(rho) * (violation(theta) + lam / rho),
                                     jnp.sqrt(mu) * barrier(theta)])
 
-        r = lm.solve(res_fn, s["theta"], s["R"], s["t"], data, tie, view_mask, lm_options,
-                     global_res_fn=penalty)
+        if st.barrier == "logdet":
+            r = _newton_solve(res_fn, view_jac, violation, log_barrier, s["theta"],
+                              s["R"], s["t"], data, tie, view_mask, lam, rho, mu, n_cam,
+                              lm_options, cost0)
+        else:
+            r = lm.solve(res_fn, s["theta"], s["R"], s["t"], data, tie, view_mask, lm_options,
+                         global_res_fn=penalty, view_jacobian=view_jac)
         ok = jnp.isfinite(r.cost) & jnp.all(jnp.isfinite(r.theta))
         theta = jnp.where(ok, r.theta, s["theta"])
         R = jnp.where(ok, r.R, s["R"])
@@ -284,10 +420,9 @@ def al_refine_arrays(
 
     out = jax.lax.while_loop(cond, body, init)
     # covariance data of the camera parameters from the reprojection cost alone
-    n_cam = 5 + st.model.n_coeffs
     tie_cam = tie.at[n_cam:, :].set(0.0).at[:, n_cam:].set(0.0)
     blocks = lm.normal_blocks(res_fn, out["theta"], out["R"], out["t"], data, tie_cam,
-                              view_mask)
+                              view_mask, view_jacobian=view_jac)
     U, W, V, cost = blocks[0], blocks[1], blocks[2], blocks[5]
     S = lm.reduced_matrix(U, W, V, jnp.any(tie_cam != 0, axis=0))[:n_cam, :n_cam]
     resid = jax.vmap(lambda Ri, ti, di: res_fn(out["theta"], Ri, ti, di))(out["R"], out["t"], data)
@@ -412,6 +547,7 @@ def refine_stable(
     al_options: ALOptions = ALOptions(),
     rho_scale: float = 1.0,
     corners=None,
+    barrier: str = "inverse",
 ) -> StableRefinement:
     """Refine intrinsics, poses and distortion on the reprojection error under the constraints.
 
@@ -450,7 +586,10 @@ def refine_stable(
     family = forms.family
     radial = tuple(int(i) for i in radial_indices(model.name, family))
     corners = np.zeros((0, 2)) if corners is None else np.asarray(corners, float).reshape(-1, 2)
-    st = _Structure(model, forms.sides, radial, family.n, family.power, int(corners.shape[0]))
+    if barrier not in BARRIERS:
+        raise InputError(f"barrier: expected one of {BARRIERS}, got {barrier!r}")
+    st = _Structure(model, forms.sides, radial, family.n, family.power, int(corners.shape[0]),
+                    barrier)
     ng = forms.n_svec
     tie_x = np.zeros((n_cam + ng, n_cam + ng))
     tie_x[:n_cam, :n_cam] = tie
