@@ -25,6 +25,15 @@ data set on both paths (``setup ms``). Each data set is solved ``--repeats`` tim
 interleaved, and its fastest time kept (the machine is shared); the table gives medians over the
 data sets, their ratio, the Clarabel and certificate times (the same work on both paths), and
 whether every conic program and bound was bitwise equal to the fresh build's.
+
+``--mode worldbase``: accuracy of ``Z = T_base_target`` (eye-in-hand) from board corners. Each
+trial: a noise-free scene (10–30 poses), robot poses perturbed (0.1°, 1 mm RMS), an 8×6 board
+(3 cm squares) projected through a 1000 px pinhole camera with 0.5 px Gaussian pixel noise; the
+camera poses by PnP (:func:`jaxcal.handeye.estimate_camera_poses`). Compared: ``global``
+(AX = ZB on the PnP poses), ``global-axxb`` (its ``Z`` the chordal mean of the per-pose
+predictions), World-Base (:func:`jaxcal.handeye.solve_worldbase` on the corners' rays) with
+``X`` from ``global-axxb`` and with the true ``X`` (an oracle bound on what a better ``X``
+gives). Medians of the rotation (deg) and translation (mm) errors, certification rates.
 """
 
 from __future__ import annotations
@@ -188,17 +197,80 @@ def parametric_mode(args):
                        "kinds": rows}, fh, indent=2)
 
 
+def worldbase_mode(args):
+    """World-Base against the pose-based global methods for ``Z`` (``--mode worldbase``)."""
+    from jaxcal.calib.observations import make_observations
+    from jaxcal.handeye import synthetic, worldbase
+    from jaxcal.models import Pinhole, make_camera, project
+
+    cam = make_camera(Pinhole(), K=[[1000.0, 0, 640], [0, 1000.0, 480], [0, 0, 1]])
+    g = np.stack(np.meshgrid(np.arange(8), np.arange(6), indexing="ij"), -1).reshape(-1, 2)
+    P = np.concatenate([(g - g.mean(0)) * 0.03, np.zeros((48, 1))], axis=1)
+    names = ("global", "global-axxb", "worldbase (X: global-axxb)", "worldbase (X true)")
+    rec = {m: {"r": [], "t": [], "cert": []} for m in names}
+    for trial in range(args.trials):
+        n = SIZES[trial % len(SIZES)]
+        sc = handeye.make_scene(trial, n, rot_noise_deg=0.0, trans_noise_mm=0.0)
+        rng = np.random.default_rng(10_000 + trial)
+        Tb = synthetic._perturb(rng, sc.T_base_gripper, 0.1, 1e-3)
+        pc = np.einsum("vij,nj->vni", sc.T_cam_target[:, :3, :3], P)
+        pc = pc + sc.T_cam_target[:, None, :3, 3]
+        px = np.asarray(project(cam, pc)) + 0.5 * rng.normal(size=pc.shape[:2] + (2,))
+        T_pnp = handeye.estimate_camera_poses(cam, make_observations([P] * n, list(px)))
+        rays = worldbase.rays_from_pixels(cam, px)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", jaxcal.JaxcalWarning)
+            r_zb = handeye.calibrate(Tb, T_pnp.T_cam_target, method="global")
+            r_xb = handeye.calibrate(Tb, T_pnp.T_cam_target, method="global-axxb")
+        w_x = worldbase.solve_worldbase(Tb, r_xb.X, P, rays)
+        w_t = worldbase.solve_worldbase(Tb, sc.X_true, P, rays)
+        for m, Z, cert in ((names[0], r_zb.Z, r_zb.certified), (names[1], r_xb.Z, r_xb.certified),
+                           (names[2], w_x.Z, w_x.certified), (names[3], w_t.Z, w_t.certified)):
+            e_r, e_t = errors(Z, sc.Z_true)
+            rec[m]["r"].append(e_r)
+            rec[m]["t"].append(e_t)
+            rec[m]["cert"].append(bool(cert))
+    header = (f"jaxcal {jaxcal.__version__}, float64; {args.trials} trials, n in {SIZES}, "
+              "robot noise 0.1 deg / 1 mm RMS, 0.5 px pixel noise, 8x6 board, PnP poses")
+    print(header)
+    print(f"{'Z = T_base_target from':28s} {'rot med':>8s} {'rot p90':>8s} {'tr med':>8s} "
+          f"{'tr p90':>8s} {'cert':>5s}")
+    table = {}
+    for m, d in rec.items():
+        row = dict(rot_deg_median=float(np.median(d["r"])),
+                   rot_deg_p90=float(np.percentile(d["r"], 90)),
+                   trans_mm_median=float(np.median(d["t"])),
+                   trans_mm_p90=float(np.percentile(d["t"], 90)),
+                   certified_rate=float(np.mean(d["cert"])))
+        table[m] = row
+        print(f"{m:28s} {row['rot_deg_median']:8.4f} {row['rot_deg_p90']:8.4f} "
+              f"{row['trans_mm_median']:8.3f} {row['trans_mm_p90']:8.3f} "
+              f"{row['certified_rate']:5.2f}", flush=True)
+    base = table["global"]
+    for m in names[1:]:
+        print(f"{m}: rotation median x{table[m]['rot_deg_median'] / base['rot_deg_median']:.2f}, "
+              f"translation median x{table[m]['trans_mm_median'] / base['trans_mm_median']:.2f}"
+              " of global's")
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump({"header": header, "mode": "worldbase", "trials": args.trials,
+                       "Z": table}, fh, indent=2)
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--trials", type=int, default=100)
     ap.add_argument("--json", default=None)
     ap.add_argument("--repeats", type=int, default=3, help="parametric mode: runs per data set")
-    ap.add_argument("--mode", choices=("sweep", "parametric"), default="sweep",
+    ap.add_argument("--mode", choices=("sweep", "parametric", "worldbase"), default="sweep",
                     help="sweep: accuracy and time per method (default); parametric: rebuild "
-                         "vs parametric per-solve time per problem kind")
+                         "vs parametric per-solve time per problem kind; worldbase: Z from "
+                         "board corners (World-Base) against the pose-based global methods")
     args = ap.parse_args()
     if args.mode == "parametric":
         return parametric_mode(args)
+    if args.mode == "worldbase":
+        return worldbase_mode(args)
 
     ours = list(handeye.METHODS) + [
         "global w=1",

@@ -10,7 +10,6 @@ precomputed CSC pattern (a gather and a segment sum), and Clarabel solves.
 
 from __future__ import annotations
 
-import inspect
 import time
 from collections.abc import Callable, Mapping
 from typing import Any
@@ -27,10 +26,6 @@ from jaxcal.polyopt.relaxation import Conic, MomentRelaxation, RelaxationSize
 from jaxcal.polyopt.solve import PolyoptResult, SolveOptions, finish
 
 __all__ = ["ParametricProblem"]
-
-# finish() verifies the bound from the exact coefficient slots when it is given them (as solve
-# does); older finish() signatures take no such argument.
-_FINISH_TAKES_COEFFICIENTS = "coefficients" in inspect.signature(finish).parameters
 
 
 def _as_problem(out: Any) -> Problem:
@@ -148,12 +143,16 @@ class ParametricProblem:
         t0 = time.perf_counter()
         c, conic = self._instance(data)
         fill_time = time.perf_counter() - t0  # like solve's build_time: before the solver
-        if self._solver is None or not self.reuse_solver:
-            self._solver = _conic.make_solver(conic.q, conic.A, conic.b, self._cones,
-                                              self._settings)
+        if not self.reuse_solver:  # a solver of its own: the problem may be shared (cached)
+            solver = _conic.make_solver(conic.q, conic.A, conic.b, self._cones, self._settings)
+        elif self._solver is None:
+            solver = self._solver = _conic.make_solver(conic.q, conic.A, conic.b, self._cones,
+                                                       self._settings)
         else:
-            self._solver.update(q=conic.q, A=conic.A.data, b=conic.b)
-        sol = _conic.run(self._solver)
+            solver = self._solver
+            solver.update(q=conic.q, A=conic.A.data, b=conic.b)
+        sol = _conic.run(solver)
         problem = self._skeleton.with_coefficients(c)
-        extra = {"coefficients": c} if _FINISH_TAKES_COEFFICIENTS else {}
-        return finish(problem, self.relaxation, conic, sol, self.options, fill_time, **extra)
+        # the exact coefficient slots: the bound is verified as solve verifies it
+        return finish(problem, self.relaxation, conic, sol, self.options, fill_time,
+                      coefficients=c)
