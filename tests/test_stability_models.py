@@ -89,6 +89,28 @@ def test_roots_just_outside_the_image_are_certified_on_the_image():
     assert not pipeline.diagnose("opencv5", theta[5:], 1.2 * r_f, names).stable
 
 
+@pytest.mark.parametrize("lam, reached", [(0.62, False), (-0.3, True), (-0.6, False)])
+def test_division_corner_radius_on_the_increasing_branch(lam, reached):
+    """``r = r_d/(1 + λ r_d²)`` folds at ``r_d = 1/√λ`` (λ > 0) and has its pole there too
+    (λ < 0): the corners (``r_d = ρ = 4/3``) are reached only before it."""
+    K = np.array([[F_PX, 0.0, 319.5], [0.0, F_PX, 239.5], [0.0, 0.0, 1.0]])
+    rad = pipeline.radius_from_image("division", [lam], K, SIZE)
+    assert rad.reached is reached and rad.target == pytest.approx(RHO, rel=1e-12)
+    assert rad.branch_end == pytest.approx(1 / math.sqrt(abs(lam)), rel=1e-9)
+    assert (rad.r_max is None) is (not reached)
+
+
+def test_fisheye_corner_past_pi_is_not_reached():
+    """θ_d = θ (equidistant) with the corners at θ_d = 4 rad: no ray has that angle."""
+    K = np.array([[100.0, 0.0, 319.5], [0.0, 100.0, 239.5], [0.0, 0.0, 1.0]])
+    rad = pipeline.radius_from_image("fisheye", np.zeros(4), K, SIZE)
+    assert rad.target == pytest.approx(4.0, rel=1e-12)
+    assert not rad.reached and rad.r_max is None and "past π" in rad.message
+    K[0, 0] = K[1, 1] = 150.0
+    ok = pipeline.radius_from_image("fisheye", np.zeros(4), K, SIZE)
+    assert ok.reached and ok.r_max == pytest.approx(4.0 / 1.5, rel=1e-9)
+
+
 # ----------------------------------------------------------------------------- fall-back order
 
 

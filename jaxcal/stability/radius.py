@@ -201,10 +201,15 @@ def radius_from_image(
     radii = np.hypot(pts[:, 0] / pts[:, 2], pts[:, 1] / pts[:, 2])
     target = float(np.max(radii))
     if family.argument == "r_d":
-        msg = f"division model: certified in the distorted radius, r_d ≤ {target:.6g}"
-        return RadiusResult(target, "r_d", target, tuple(radii.tolist()), None, math.inf, True,
-                            None, msg)
+        return _division_radius(model, coeffs, target, radii)
     x, end, sup = invert_radial_map(*radial_polynomials(model, coeffs, n, m), target)
+    if x is not None and family.argument == "theta" and x > math.pi:
+        # the off-axis angle stops at π: a corner θ_d beyond θ_d(π) is not the image of a ray
+        msg = (f"{model}: the image corners' θ_d = {target:.6g} is reached only at θ = {x:.6g} "
+               "rad, past π: the model cannot undistort the whole image")
+        f, _ = radial_polynomials(model, coeffs, n, m)
+        return RadiusResult(None, "theta", target, tuple(radii.tolist()), end,
+                            float(math.pi * npoly.polyval(math.pi, f)), False, None, msg)
     if x is None:
         where = (
             f"folds over at {family.argument} = {end:.6g}" if end is not None else "stays bounded"
@@ -229,6 +234,25 @@ def radius_from_image(
     return RadiusResult(
         x, family.argument, target, tuple(radii.tolist()), end, sup, True, angle, msg
     )
+
+
+def _division_radius(model: str, coeffs, target: float, radii) -> RadiusResult:
+    """The division model is certified in ``r_d`` itself: the corners are reached when the
+    undistortion ``r_d ↦ r_d / g(r_d)`` increases up to their ``r_d`` (no root of ``g`` or
+    of ``q = g − r_d g′`` in ``(0, target]``, exact root isolation)."""
+    f, g = radial_polynomials(model, coeffs)
+    q = constraint_polynomial("injective", f, g, 1)
+    fold, pole_at = _first_positive_root(q), _first_positive_root(g)
+    end = min((x for x in (fold, pole_at) if x is not None), default=None)
+    if end is not None and end <= target:
+        what = "has a pole" if end == pole_at else "folds over"
+        msg = (f"{model}: the undistortion r_d ↦ r {what} at r_d = {end:.6g}, inside the image "
+               f"corners' r_d = {target:.6g}: the model cannot undistort the whole image")
+        sup = math.inf if end == pole_at else float(end / npoly.polyval(end, g))
+        return RadiusResult(None, "r_d", target, tuple(radii.tolist()), end, sup, False, None, msg)
+    msg = f"division model: certified in the distorted radius, r_d ≤ {target:.6g}"
+    return RadiusResult(target, "r_d", target, tuple(radii.tolist()), end, math.inf, True, None,
+                        msg)
 
 
 def radius_from_fov(
