@@ -71,6 +71,7 @@ from fractions import Fraction
 from typing import Any, Literal, NamedTuple
 
 import numpy as np
+from scipy.signal import convolve2d
 
 from jaxcal._errors import InputError
 from jaxcal.stability.families import _OPENCV_LEN, radial_coefficients, radial_family
@@ -147,25 +148,15 @@ def _scale(a: IPoly, s: float, s_rad: float = 0.0) -> IPoly:
     return _trim(IPoly(mid, rad))
 
 
-def _conv(a: np.ndarray, b: np.ndarray, idx) -> np.ndarray:
-    out = np.zeros((a.shape[0] + b.shape[0] - 1, a.shape[1] + b.shape[1] - 1))
-    for i, j in idx:
-        out[i : i + b.shape[0], j : j + b.shape[1]] += a[i, j] * b
-    return out
-
-
 def _mul(a: IPoly, b: IPoly) -> IPoly:
-    nza = (a.mid != 0) | (a.rad != 0)
-    nzb = (b.mid != 0) | (b.rad != 0)
-    if nza.sum() > nzb.sum():
-        a, b, nza = b, a, nzb
-    idx = list(zip(*np.nonzero(nza), strict=True))
-    if not idx:
-        return _const(0.0)
-    k = len(idx)  # products summed into each output coefficient, at most
+    """Product (direct 2-D convolution). Each output coefficient is a sum of at most ``k``
+    non-zero products (zero terms add exactly), so its rounding is within ``γ_k Σ|terms|``."""
+    nza = ((a.mid != 0) | (a.rad != 0)).astype(float)
+    nzb = ((b.mid != 0) | (b.rad != 0)).astype(float)
+    k = max(1, int(np.max(convolve2d(nza, nzb))))
     am, bm = np.abs(a.mid), np.abs(b.mid)
-    mid = _conv(a.mid, b.mid, idx)
-    rad = _conv(am, b.rad, idx) + _conv(a.rad, bm + b.rad, idx) + _gamma(k) * _conv(am, bm, idx)
+    mid = convolve2d(a.mid, b.mid)
+    rad = convolve2d(am, b.rad) + convolve2d(a.rad, bm + b.rad) + _gamma(k) * convolve2d(am, bm)
     return _trim(IPoly(mid, _up(rad, 2 * k + 4)))
 
 
@@ -383,7 +374,8 @@ def _quadrant(p: IPoly, R: float, sx: int, sy: int) -> IPoly:
     ii, jj = np.meshgrid(np.arange(dx + 1), np.arange(dy + 1), indexing="ij")
     S = powers[ii + jj] * (float(sx) ** ii) * (float(sy) ** jj)
     mid = p.mid * S
-    g = np.vectorize(_gamma)(ii + jj + 2)
+    k = (ii + jj + 2) * UNIT_ROUNDOFF
+    g = k / (1.0 - k)  # γ_{i+j+2}
     return IPoly(mid, _up(p.rad * np.abs(S) * (1 + g) + g * np.abs(mid), 4))
 
 
@@ -397,16 +389,16 @@ def _to_bernstein(p: IPoly) -> tuple[np.ndarray, float]:
     return beta, float(np.max(_up(err, k)))
 
 
-def _split(b: np.ndarray, axis: int) -> tuple[np.ndarray, np.ndarray]:
-    """de Casteljau at the midpoint along ``axis`` (1 or 2) of a batch ``(B, n+1, m+1)``."""
-    w = np.moveaxis(b, axis, 1)
-    n = w.shape[1] - 1
-    left, right = np.empty_like(w), np.empty_like(w)
-    left[:, 0], right[:, n] = w[:, 0], w[:, n]
-    for r in range(1, n + 1):
-        w = (w[:, :-1] + w[:, 1:]) * 0.5
-        left[:, r], right[:, n - r] = w[:, 0], w[:, -1]
-    return np.moveaxis(left, 1, axis), np.moveaxis(right, 1, axis)
+@functools.lru_cache(maxsize=64)
+def _halves(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(S_L, S_R)``: Bernstein coefficients of degree ``n`` on ``[0, 1]`` → on its halves
+    (de Casteljau at 1/2 as matrices: ``S_L[k, j] = C(k, j)/2^k``, ``S_R = S_L`` flipped).
+    Every entry is exact in binary floating point (an integer below 2⁵³ over a power of 2)."""
+    SL = np.zeros((n + 1, n + 1))
+    for k in range(n + 1):
+        for j in range(k + 1):
+            SL[k, j] = math.comb(k, j) / 2.0**k
+    return SL, SL[::-1, ::-1].copy()
 
 
 class _Outcome(NamedTuple):
@@ -418,62 +410,76 @@ class _Outcome(NamedTuple):
     where: tuple[float, float] | None  # a point of the worst undecided box
 
 
+_QUADRANTS = np.array([(1, 1), (-1, 1), (-1, -1), (1, -1)], dtype=float)
+
+
 def prove_positive(p: IPoly, R: float, region: Literal["disk", "circle"] = "disk",
                    max_depth: int = MAX_DEPTH, max_frontier: int = MAX_FRONTIER) -> _Outcome:
     """Prove ``p > 0`` on the closed disk ``|(x, y)| ≤ R`` (or on the circle ``|(x, y)| = R``)
-    by Bernstein subdivision, or refute it with a point of the disk where ``p ≤ 0``."""
+    by Bernstein subdivision, or refute it with a point of the disk where ``p ≤ 0``.
+
+    The four quadrant boxes ``[0, 1]²`` (``x = ±R s``, ``y = ±R t``) are subdivided together
+    (a quadtree, all boxes of a level at once). Rounding: the Bernstein coefficients of a box
+    at depth ``d`` are within ``e0 + d · (γ_{dx+1} + γ_{dy+1}) · b_max`` of the exact ones
+    (``e0`` from the conversion, :func:`_to_bernstein`; each midpoint split is a convex
+    combination with exact weights, ``b_max`` bounds every coefficient)."""
     dx, dy = p.degree
-    boxes = deepest = 0
-    worst = (math.inf, None)
     flat = dy == 0  # a polynomial in x alone: positive on the disk iff on [−R, R]
-    for sx, sy in ((1, 1), (-1, 1)) if flat else ((1, 1), (-1, 1), (-1, -1), (1, -1)):
-        beta0, e0 = _to_bernstein(_quadrant(p, R, sx, sy))
-        bmax = 1.01 * (float(np.max(np.abs(beta0))) + e0)
-        per_level = 1.01 * (dx + dy) * UNIT_ROUNDOFF * bmax
-        beta, org, h = beta0[None], np.zeros((1, 2)), 1.0
-        for depth in range(max_depth + 1):
-            e = e0 + depth * per_level + _TINY
-            s0, t0 = org[:, 0], org[:, 1]
-            keep = s0 * s0 + t0 * t0 <= 1.0  # exact: dyadic with few bits
-            if flat:
-                keep &= t0 == 0
-            if region == "circle":
-                keep &= (s0 + h) ** 2 + (t0 + h) ** 2 >= 1.0
-            beta, org = beta[keep], org[keep]
-            boxes += beta.shape[0]
-            deepest = max(deepest, depth)
-            lo = beta.min(axis=(1, 2))
-            if region == "disk" and beta.shape[0]:
-                corners = [(beta[:, 0, 0], 0, 0), (beta[:, dx, 0], h, 0),
-                           (beta[:, 0, dy], 0, h), (beta[:, dx, dy], h, h)]
-                best = None
-                for val, ds, dt in corners:
-                    cs, ct = org[:, 0] + ds, org[:, 1] + dt
-                    bad = (val <= -e) & (cs * cs + ct * ct <= 1.0)
-                    if bad.any():
-                        i = int(np.argmin(np.where(bad, val, np.inf)))
-                        if best is None or val[i] < best[0]:
-                            best = (val[i], cs[i], ct[i])
-                if best is not None:
-                    w = (sx * R * float(best[1]), sy * R * float(best[2]))
-                    return _Outcome("refuted", w, boxes, depth, float(best[0]), w)
-            open_ = lo <= e
-            beta, org = beta[open_], org[open_]
-            if beta.shape[0] == 0:
-                break
-            if depth == max_depth or 4 * beta.shape[0] > max_frontier:
-                i = int(np.argmin(lo[open_]))
-                if lo[open_][i] - e < worst[0]:
-                    c = org[i] + h / 2
-                    worst = (float(lo[open_][i] - e), (sx * R * c[0], sy * R * c[1]))
-                return _Outcome("undecided", None, boxes, depth, worst[0], worst[1])
-            a, b = _split(beta, 1)
-            aa, ab = _split(a, 2)
-            ba, bb = _split(b, 2)
-            h2 = h / 2
-            beta = np.concatenate([aa, ab, ba, bb])
-            org = np.concatenate([org, org + (0, h2), org + (h2, 0), org + (h2, h2)])
-            h = h2
+    quads = _QUADRANTS[:2] if flat else _QUADRANTS
+    conv = [_to_bernstein(_quadrant(p, R, int(sx), int(sy))) for sx, sy in quads]
+    beta = np.stack([c[0] for c in conv])
+    e0 = np.array([c[1] for c in conv])
+    bmax = 1.01 * (np.max(np.abs(beta), axis=(1, 2)) + e0)
+    per_level = 1.01 * (_gamma(dx + 2) + _gamma(dy + 2)) * bmax
+    quad = np.arange(len(quads))
+    org, h = np.zeros((len(quads), 2)), 1.0
+    SLx, SRx = _halves(dx)
+    SLy, SRy = _halves(dy)
+    boxes = deepest = 0
+    for depth in range(max_depth + 1):
+        e = e0[quad] + depth * per_level[quad] + _TINY
+        s0, t0 = org[:, 0], org[:, 1]
+        keep = s0 * s0 + t0 * t0 <= 1.0  # exact: dyadic with few bits
+        if flat:
+            keep &= t0 == 0
+        if region == "circle":
+            keep &= (s0 + h) ** 2 + (t0 + h) ** 2 >= 1.0
+        beta, org, quad, e = beta[keep], org[keep], quad[keep], e[keep]
+        if beta.shape[0] == 0:
+            break
+        boxes += beta.shape[0]
+        deepest = depth
+        if region == "disk":
+            best = None
+            for val, ds, dt in ((beta[:, 0, 0], 0, 0), (beta[:, dx, 0], h, 0),
+                                (beta[:, 0, dy], 0, h), (beta[:, dx, dy], h, h)):
+                cs, ct = org[:, 0] + ds, org[:, 1] + dt
+                bad = (val <= -e) & (cs * cs + ct * ct <= 1.0)
+                if bad.any():
+                    i = int(np.argmin(np.where(bad, val, np.inf)))
+                    if best is None or val[i] < best[0]:
+                        best = (float(val[i]), cs[i], ct[i], quad[i])
+            if best is not None:
+                sx, sy = quads[best[3]]
+                w = (float(sx * R * best[1]), float(sy * R * best[2]))
+                return _Outcome("refuted", w, boxes, depth, best[0], w)
+        lo = beta.min(axis=(1, 2)) - e
+        open_ = lo <= 0
+        beta, org, quad, lo = beta[open_], org[open_], quad[open_], lo[open_]
+        if beta.shape[0] == 0:
+            return _Outcome("proved", None, boxes, deepest, math.nan, None)
+        if depth == max_depth or 4 * beta.shape[0] > max_frontier:
+            i = int(np.argmin(lo))
+            c = org[i] + h / 2
+            sx, sy = quads[quad[i]]
+            return _Outcome("undecided", None, boxes, depth, float(lo[i]),
+                            (float(sx * R * c[0]), float(sy * R * c[1])))
+        left, right = SLx @ beta, SRx @ beta
+        h2 = h / 2
+        beta = np.concatenate([left @ SLy.T, left @ SRy.T, right @ SLy.T, right @ SRy.T])
+        org = np.concatenate([org, org + (0, h2), org + (h2, 0), org + (h2, h2)])
+        quad = np.concatenate([quad, quad, quad, quad])
+        h = h2
     return _Outcome("proved", None, boxes, deepest, math.nan, None)
 
 
