@@ -680,7 +680,9 @@ def certify_map(
                 if run(name, poly, "circle").status != "proved":
                     status = "boundary"
                     break
-    refuted = {"folds": P, "pole": W}.get(status)
+    # the polynomial whose sign a grid witness may prove: an undecided det J (W > 0 proven)
+    # becomes a fold when some grid point has P ≤ 0, proven with the rounding bound
+    refuted = {"folds": P, "pole": W, "undecided": P}.get(status)
     return _finish(model, spec, status, R, image_radius, tuple(checks), witness, refuted,
                    camera_matrix, image_size)
 
@@ -711,16 +713,19 @@ def _finish(model, spec, status, R, image_radius, checks, witness, refuted, K, s
     ok = True
     if status == "certified":
         ok = bool(finite.all()) and grid_min > -scale
-    if refuted is not None and K is not None and size is not None:
-        # a witness inside the image if there is one: the grid point nearest the axis among
-        # those, kept when the exact polynomial is proven ≤ 0 there
+    if refuted is not None:
+        # a grid witness: the grid point nearest the axis where the polynomial is ≤ 0 (inside
+        # the image first, with K and the image size), kept when proven ≤ 0 with the bound
         with np.errstate(all="ignore"):
-            u, v = _pixels(K, *evaluate_map(spec, gx, gy))
-            bad = (det < 0) if status == "folds" else ~np.isfinite(det)
-        cand = np.flatnonzero(bad & _in_image(u, v, size))
-        for j in cand[np.argsort(gx[cand] ** 2 + gy[cand] ** 2)][:16]:
+            cand = np.flatnonzero(refuted(gx, gy) <= 0)
+            key = gx[cand] ** 2 + gy[cand] ** 2
+            if K is not None and size is not None:
+                u, v = _pixels(K, *evaluate_map(spec, gx[cand], gy[cand]))
+                key = key + np.where(_in_image(u, v, size), 0.0, 4 * R * R)
+        for j in cand[np.argsort(key)][:16]:
             if upper_value(refuted, float(gx[j]), float(gy[j])) <= 0:
                 witness = (float(gx[j]), float(gy[j]))
+                status = "folds" if status == "undecided" else status
                 break
     if witness is not None:
         with np.errstate(all="ignore"):
