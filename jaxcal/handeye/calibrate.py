@@ -6,6 +6,12 @@ solve; the global method calls the moment relaxation (host-side Clarabel) in bet
 :func:`calibrate_corners` starts from board corners and a calibrated camera instead of camera
 poses: it estimates the poses (:mod:`.corners`), calibrates, and refines on the corners'
 reprojection error through the chain (:mod:`.reprojection`).
+
+Weighting (``docs/handeye.md``, "Weighting each pose by its uncertainty"): given the
+covariance of each camera pose (``camera_covariance``; :func:`calibrate_corners` computes it
+from the PnP) and/or of the robot poses (``robot_covariance``, e.g. the repeatability), the
+refinement minimises ``Σ_i r_iᵀ Σ_r,i⁻¹ r_i`` with the residual covariances propagated to
+first order (:mod:`.weights`), and the result's covariance is that problem's.
 """
 
 from __future__ import annotations
@@ -21,7 +27,16 @@ import numpy as np
 
 from jaxcal._errors import InputError, JaxcalWarning
 from jaxcal.geometry import so3
-from jaxcal.handeye import classical, corners, diagnostics, globalopt, poses, refine, reprojection
+from jaxcal.handeye import (
+    classical,
+    corners,
+    diagnostics,
+    globalopt,
+    poses,
+    refine,
+    reprojection,
+    weights,
+)
 
 __all__ = [
     "METHODS",
@@ -59,6 +74,9 @@ class CornerFit:
         ``chain_rms_px`` when it did not run).
       reprojection_refined: whether the reprojection refinement ran.
       reprojection_converged: its LM reported success (None when it did not run).
+      camera_covariance: the PnP poses' covariances and the pixel noise
+        (:class:`~jaxcal.handeye.weights.CameraPoseCovariance`) when the poses were weighted
+        by them, else None.
     """
 
     camera_poses: corners.CameraPoses
@@ -67,6 +85,7 @@ class CornerFit:
     chain_rms_px_before: float
     reprojection_refined: bool
     reprojection_converged: bool | None
+    camera_covariance: weights.CameraPoseCovariance | None = None
 
     def to_json(self) -> dict:
         return {
@@ -77,6 +96,8 @@ class CornerFit:
             "reprojection_converged": self.reprojection_converged,
             "pnp_rms_px": self.camera_poses.rms_px.tolist(),
             "pnp_status": self.camera_poses.status,
+            "pnp_sigma_px": (None if self.camera_covariance is None
+                             else self.camera_covariance.sigma_px),
         }
 
 
@@ -108,6 +129,17 @@ class HandEyeResult:
       motion: the motion report (:class:`~jaxcal.handeye.poses.MotionReport`).
       global_solution: the :class:`~jaxcal.handeye.globalopt.GlobalSolution` for global methods.
       corners: the :class:`CornerFit` of a calibration from corners, else None.
+      weighting: "isotropic" (one ``(σ_rot, σ_trans)`` for every pose, estimated or given) or
+        "pose_covariance" (each pose by its propagated covariance, :mod:`.weights`).
+      chi2_per_dof: with "pose_covariance", ``Σ r_iᵀ Σ_r,i⁻¹ r_i / (6n − 12)`` at the result
+        (about 1 when the given covariances describe the noise), else None.
+
+    The covariance's tangent convention: ``X_true = X exp(ξ_X)``, ``Z_true = Z exp(ξ_Z)``
+    (right perturbations, :mod:`jaxcal.geometry.se3`), ``ξ = (rho, omega)``, metres and radians;
+    :attr:`covariance_X` and :attr:`covariance_Z` are its two diagonal ``(6, 6)`` blocks.
+    With "isotropic" it is ``s²(JᵀJ)⁻¹`` (scaled by the residuals, :mod:`.refine`); with
+    "pose_covariance" ``(J̃ᵀJ̃)⁻¹`` of the whitened residuals, taking the pose covariances as
+    absolute (:mod:`.weights`).
     """
 
     setup: str
@@ -126,6 +158,18 @@ class HandEyeResult:
     motion: poses.MotionReport = field(repr=False)
     global_solution: globalopt.GlobalSolution | None = field(default=None, repr=False)
     corners: CornerFit | None = field(default=None, repr=False)
+    weighting: str = "isotropic"
+    chi2_per_dof: float | None = None
+
+    @property
+    def covariance_X(self) -> np.ndarray:
+        """``(6, 6)`` covariance of ``ξ_X`` (``(rho, omega)``, metres and radians)."""
+        return self.covariance[:6, :6]
+
+    @property
+    def covariance_Z(self) -> np.ndarray:
+        """``(6, 6)`` covariance of ``ξ_Z`` (``(rho, omega)``, metres and radians)."""
+        return self.covariance[6:, 6:]
 
     @property
     def transforms(self) -> dict[str, np.ndarray]:
@@ -158,6 +202,10 @@ class HandEyeResult:
             "std_rotation_deg": self.std_rotation_deg.tolist(),
             "std_translation_mm": self.std_translation_mm.tolist(),
             "outliers": self.outliers.tolist(),
+            "weighting": self.weighting,
+            "chi2_per_dof": self.chi2_per_dof,
+            "covariance_X": self.covariance_X.tolist(),
+            "covariance_Z": self.covariance_Z.tolist(),
             "global": None if g is None else {k: getattr(g, k) for k in _GLOBAL_JSON},
         }
         if self.corners is not None:
@@ -203,6 +251,8 @@ class _Solved:
     status: str
     covariance: np.ndarray
     sigma: tuple[float, float] | None  # the given (σ_rot rad, σ_trans m), None: estimated
+    pose_covariances: tuple | None = None  # (camera, robot) covariances when weighting by them
+    chi2_per_dof: float | None = None
 
 
 def _solve(
@@ -217,6 +267,8 @@ def _solve(
     translation_sigma_mm: float | None = None,
     rotation_loss: str = "l2",
     decoupled: bool = False,
+    camera_covariance=None,
+    robot_covariance=None,
     polyopt_options=None,
 ) -> _Solved:
     """Solve from robot and camera poses; its keyword-only arguments are the options of both
@@ -226,6 +278,9 @@ def _solve(
         raise InputError(f"method: expected one of {METHODS}, received {method!r}")
     refine.check_rotation_loss(rotation_loss)  # before the global solve
     Tb, Tc = poses.validate_poses(T_base_gripper, T_cam_target, setup)
+    pose_cov = _pose_covariances(
+        camera_covariance, robot_covariance, Tb.shape[0], sigma, rotation_loss, decoupled
+    )
     A_p, B_p = poses.robot_world_sides(Tb, Tc, setup)
     # The camera-side unknown: X (T_gripper_cam) eye-in-hand, Z (T_base_cam) eye-to-hand.
     unknown = "X" if setup == "eye-in-hand" else "Z"
@@ -276,16 +331,58 @@ def _solve(
                 JaxcalWarning,
                 stacklevel=3,
             )
+    X, Z, cov, chi2, converged = _refine_and_covariance(
+        X, Z, A_p, B_p, setup, refine_result, sigma, pose_cov, rotation_loss, decoupled
+    )
+    if not converged:
+        status = "refine_not_converged"
+    return _Solved(
+        np.asarray(X), np.asarray(Z), A_p, B_p, motion, g, certified, status, cov, sigma,
+        pose_cov, chi2,
+    )
+
+
+def _refine_and_covariance(
+    X, Z, A_p, B_p, setup, refine_result, sigma, pose_cov, rotation_loss, decoupled
+):
+    """``(X, Z, covariance, chi2_per_dof or None, converged)``: the refinement if asked
+    (covariance-weighted with ``pose_cov``, else isotropic) and the covariance at the result."""
+    if pose_cov is not None and refine_result:
+        w = weights.refine_weighted(X, Z, A_p, B_p, setup, *pose_cov)
+        return w.X, w.Z, w.covariance, w.chi2_per_dof, w.converged
+    if pose_cov is not None:
+        return (X, Z, *_weighted_covariance(X, Z, A_p, B_p, setup, pose_cov), True)
     if refine_result:
         r = refine.refine_geometric(
             X, Z, A_p, B_p, sigma, rotation_loss=rotation_loss, decoupled=decoupled
         )
-        X, Z, cov = r.X, r.Z, r.covariance
-        if not r.converged:
-            status = "refine_not_converged"
-    else:
-        cov = _covariance(X, Z, A_p, B_p, sigma)
-    return _Solved(np.asarray(X), np.asarray(Z), A_p, B_p, motion, g, certified, status, cov, sigma)
+        return r.X, r.Z, r.covariance, None, r.converged
+    return X, Z, _covariance(X, Z, A_p, B_p, sigma), None, True
+
+
+def _pose_covariances(camera_covariance, robot_covariance, n, sigma, rotation_loss, decoupled):
+    """The checked ``(camera, robot)`` covariances ``(n, 6, 6)`` each (None for one not given),
+    or None when neither is given."""
+    if camera_covariance is None and robot_covariance is None:
+        return None
+    if sigma is not None or rotation_loss != "l2" or decoupled:
+        raise InputError(
+            "camera_covariance, robot_covariance: the covariance weighting replaces "
+            "rotation_sigma_deg, translation_sigma_mm, rotation_loss='l1' and decoupled; "
+            "give one or the other"
+        )
+    cam = (None if camera_covariance is None
+           else weights._as_covariances("camera_covariance", camera_covariance, n))
+    rob = (None if robot_covariance is None
+           else weights._as_covariances("robot_covariance", robot_covariance, n))
+    return cam, rob
+
+
+def _weighted_covariance(X, Z, A_p, B_p, setup, pose_cov):
+    """Covariance of the covariance-weighted problem at ``(X, Z)`` and its χ²/dof."""
+    S = weights.residual_covariances(X, Z, A_p, B_p, setup, *pose_cov)
+    cov, cost = refine.weighted_covariance(X, Z, A_p, B_p, weights.whitening(S))
+    return cov, cost / max(6 * A_p.shape[0] - 12, 1)
 
 
 def _with_solve_options(fn):
@@ -326,6 +423,8 @@ def _assemble(setup, method, refined, s: _Solved, corner_fit=None) -> HandEyeRes
         motion=s.motion,
         global_solution=s.g,
         corners=corner_fit,
+        weighting="isotropic" if s.pose_covariances is None else "pose_covariance",
+        chi2_per_dof=s.chi2_per_dof,
     )
 
 
@@ -366,6 +465,17 @@ def calibrate(
         angle, Gaussian) or "l1" (the angle: least absolute deviations, see :mod:`.refine`).
       decoupled: refine the rotations from the rotation residuals alone, then the
         translations by least squares with the rotations fixed (:mod:`.refine`).
+      camera_covariance: ``(n, 6, 6)`` (or one ``(6, 6)``) covariance of each camera pose's
+        right perturbation ``T_cam_target exp(ε)`` (target frame, ``(rho, omega)``, metres
+        and radians), e.g. :func:`jaxcal.handeye.weights.camera_pose_covariance`.
+      robot_covariance: ``(6, 6)`` or ``(n, 6, 6)`` covariance of each robot pose's right
+        perturbation ``T_base_gripper exp(η)`` (gripper frame), e.g.
+        :func:`jaxcal.handeye.weights.robot_covariance` from the repeatability. With either
+        covariance the refinement (``refine_result``) minimises ``Σ r_iᵀ Σ_r,i⁻¹ r_i`` with
+        the propagated residual covariances (:func:`jaxcal.handeye.weights.refine_weighted`)
+        and the result's covariance is that problem's (``weighting="pose_covariance"``); they
+        exclude ``rotation_sigma_deg``/``translation_sigma_mm``, ``rotation_loss="l1"`` and
+        ``decoupled``.
       polyopt_options: :class:`jaxcal.polyopt.SolveOptions` for the global methods.
 
     Returns:
@@ -392,21 +502,33 @@ def calibrate_corners(
     setup: str = "eye-in-hand",
     method: str = "global",
     refine_result: bool = False,
+    weighted: bool = True,
+    sigma_px: float | None = None,
     **options,
 ) -> HandEyeResult:
     """Hand-eye calibration from board corners seen by a calibrated camera.
 
     1. ``T_cam_target`` of each view by PnP with the camera fixed
-       (:func:`jaxcal.handeye.corners.estimate_camera_poses`);
-    2. :func:`calibrate` on the robot and camera poses (with ``refine_result``: the SE(3)
-       refinement);
-    3. with ``refine_result``: LM on the reprojection error of all corners through the chain
-       base → gripper → camera → pixels (:func:`jaxcal.handeye.refine_reprojection`), from the
-       result of step 2. This uses the corners themselves, not the camera poses.
+       (:func:`jaxcal.handeye.corners.estimate_camera_poses`) and, with ``weighted``, its
+       covariance from the corners (:func:`jaxcal.handeye.weights.camera_pose_covariance`:
+       Gauss–Newton, pixel noise pooled over the views unless ``sigma_px`` is given);
+    2. :func:`calibrate` on the robot and camera poses, with ``weighted`` given those
+       covariances (``camera_covariance``) and ``robot_covariance`` if any: with
+       ``refine_result`` the covariance-weighted SE(3) refinement
+       (:func:`jaxcal.handeye.weights.refine_weighted`), without ``weighted`` the isotropic one;
+    3. with ``refine_result``, unless a ``robot_covariance`` was given: LM on the reprojection
+       error of all corners through the chain base → gripper → camera → pixels
+       (:func:`jaxcal.handeye.refine_reprojection`), from the result of step 2. This uses the
+       corners themselves, not the camera poses: with exact robot poses it is the maximum
+       likelihood, which step 2 approximates to first order. With a ``robot_covariance`` the
+       chain (which takes the robot poses as exact) is not: the result is that of step 2,
+       which weighs both pose sets (``docs/handeye.md``).
 
-    The result's residuals, consistency and covariance (of the SE(3) cost, weights estimated
-    from the residuals unless given) are evaluated at the final ``(X, Z)``; its ``corners``
-    field (:class:`CornerFit`) holds the camera poses and the chain reprojection RMS.
+    The result's residuals, consistency and covariance are evaluated at the final ``(X, Z)``
+    (the covariance of the weighted problem with ``weighted``, else of the isotropic SE(3)
+    cost, weights estimated from the residuals unless given); its ``corners`` field
+    (:class:`CornerFit`) holds the camera poses, their covariances and the chain reprojection
+    RMS.
 
     Args:
       T_base_gripper: ``(n, 4, 4)`` robot pose of each view, metres.
@@ -414,7 +536,13 @@ def calibrate_corners(
         :func:`jaxcal.io.read_calibration_json`).
       observations: :class:`jaxcal.calib.Observations` of the n views; board points in metres.
       setup, method, refine_result, translation_weight, rotation_sigma_deg,
-        translation_sigma_mm, rotation_loss, decoupled, polyopt_options: as :func:`calibrate`.
+        translation_sigma_mm, rotation_loss, decoupled, robot_covariance, polyopt_options: as
+        :func:`calibrate` (with ``weighted``, the isotropic options ``rotation_sigma_deg``,
+        ``translation_sigma_mm``, ``rotation_loss="l1"`` and ``decoupled`` are refused).
+      weighted: weight each pose by its covariance (False: the isotropic weighting of
+        :func:`calibrate`, which ignores the PnP's uncertainty).
+      sigma_px: pixel standard deviation per coordinate of the corners; None estimates it.
+        A ``camera_covariance`` given in the options replaces the PnP's.
 
     Returns:
       :class:`HandEyeResult` with ``corners`` set.
@@ -429,18 +557,36 @@ def calibrate_corners(
             f"{Tb.shape[0] if Tb.ndim == 3 else Tb.shape} poses and {observations.n_views} views"
         )
     cp = corners.estimate_camera_poses(camera, observations)
+    pc = None
+    if weighted and options.get("camera_covariance") is None:
+        pc = weights.camera_pose_covariance(camera, observations, cp.T_cam_target, sigma_px)
+        options = {**options, "camera_covariance": pc.covariance}
+    elif not weighted and (
+        options.get("camera_covariance") is not None
+        or options.get("robot_covariance") is not None
+    ):
+        raise InputError(
+            "weighted=False: camera_covariance and robot_covariance weight the poses; "
+            "leave weighted=True to use them"
+        )
     s = _solve(Tb, cp.T_cam_target, setup, method, refine_result, **options)
     o = observations
     chain = (Tb, camera, o.object_points, o.image_points, np.asarray(o.mask), setup)
-    if refine_result:
+    chain_step = refine_result and options.get("robot_covariance") is None
+    if chain_step:
         rr = reprojection.refine_reprojection(s.X, s.Z, *chain)
         converged = rr.converged
         status = s.status if rr.converged else "refine_not_converged"
-        cov = _covariance(rr.X, rr.Z, s.A_p, s.B_p, s.sigma)
-        s = dataclasses.replace(s, X=rr.X, Z=rr.Z, status=status, covariance=cov)
+        if s.pose_covariances is None:
+            cov, chi2 = _covariance(rr.X, rr.Z, s.A_p, s.B_p, s.sigma), None
+        else:
+            cov, chi2 = _weighted_covariance(rr.X, rr.Z, s.A_p, s.B_p, setup, s.pose_covariances)
+        s = dataclasses.replace(
+            s, X=rr.X, Z=rr.Z, status=status, covariance=cov, chi2_per_dof=chi2
+        )
         rms0, rms, per_view = rr.rms_px_initial, rr.rms_px, rr.per_view_rms_px
     else:
         rms0, per_view = reprojection.chain_reprojection_rms(s.X, s.Z, *chain)
         rms, converged = rms0, None
-    fit = CornerFit(cp, rms, per_view, rms0, bool(refine_result), converged)
+    fit = CornerFit(cp, rms, per_view, rms0, bool(chain_step), converged, pc)
     return _assemble(setup, method, refine_result, s, fit)

@@ -47,6 +47,9 @@ __all__ = [
     "geometric_residuals",
     "refine_geometric",
     "covariance",
+    "discrepancy_residual",
+    "weighted_residuals",
+    "weighted_covariance",
 ]
 
 ROTATION_LOSSES = ("l2", "l1")
@@ -64,6 +67,38 @@ def geometric_residuals(xi: jax.Array, args) -> jax.Array:
     r_rot = so3.log(se3.rotation(D)) / sigma[0]
     r_t = se3.translation(D) / sigma[1]
     return jnp.concatenate([r_t, r_rot], axis=1).reshape(-1)
+
+
+def discrepancy_residual(D: jax.Array) -> jax.Array:
+    """Unweighted residual ``(..., 6)`` ``(t_D, log R_D)`` of discrepancies ``D (..., 4, 4)``
+    (metres, radians; the ``(rho, omega)`` order of the twists)."""
+    return jnp.concatenate([se3.translation(D), so3.log(se3.rotation(D))], axis=-1)
+
+
+def weighted_residuals(xi: jax.Array, args) -> jax.Array:
+    """Whitened residuals ``(6n,)`` ``W_i r_i`` at ``xi = (ξ_X, ξ_Z)``; ``args = (X0, Z0, A, B,
+    W)`` with ``W (n, 6, 6)`` (``W_iᵀW_i = Σ_r,i⁻¹``, :func:`jaxcal.handeye.weights.whitening`):
+    the generalised least squares of :mod:`jaxcal.handeye.weights`."""
+    X0, Z0, A, B, W = args
+    X = X0 @ se3.exp(xi[:6])
+    Z = Z0 @ se3.exp(xi[6:])
+    D = se3.inverse(Z)[None] @ A @ X[None] @ se3.inverse(B)
+    return jnp.einsum("nij,nj->ni", W, discrepancy_residual(D)).reshape(-1)
+
+
+@jax.jit
+def _weighted_cov(X, Z, A, B, W):
+    args = (X, Z, A, B, W)
+    r = weighted_residuals(jnp.zeros(12), args)
+    J = jax.jacfwd(weighted_residuals)(jnp.zeros(12), args)
+    return jnp.linalg.pinv(J.T @ J), jnp.sum(r * r)
+
+
+def weighted_covariance(X, Z, A_prime, B_prime, W):
+    """``(12, 12)`` covariance ``(J̃ᵀJ̃)⁻¹`` of ``(ξ_X, ξ_Z)`` of the whitened residuals
+    (:func:`weighted_residuals`) at ``(X, Z)``, not rescaled, and the cost ``Σ|W_i r_i|²``."""
+    C, cost = _weighted_cov(*(jnp.asarray(a) for a in (X, Z, A_prime, B_prime, W)))
+    return np.asarray(C), float(cost)
 
 
 def _l1_rotation(omega: jax.Array, b: jax.Array, eps: jax.Array) -> jax.Array:
