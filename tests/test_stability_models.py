@@ -14,7 +14,15 @@ import pytest
 from numpy.polynomial import polynomial as npoly
 
 from jaxcal.calib.synthetic import synthetic_problem
-from jaxcal.models import Division, Fisheye, OpenCV, RationalRadial, make_camera, model_from_name
+from jaxcal.models import (
+    Division,
+    Fisheye,
+    OpenCV,
+    Pinhole,
+    RationalRadial,
+    make_camera,
+    model_from_name,
+)
 from jaxcal.stability import pipeline
 from jaxcal.stability.constraints import expand
 from jaxcal.stability.pipeline import (
@@ -128,6 +136,7 @@ def test_fallback_chain_order():
         ("larger degree", "polynomial-r2 4"), ("other radial variable", "polynomial-r 3")]
     assert labels(Fisheye()) == [("division family", "division")]
     assert labels(Division()) == [("fisheye family", "fisheye")]
+    assert labels(Pinhole()) == [("fisheye family", "fisheye"), ("division family", "division")]
 
 
 def _fisheye_case(seed=0):

@@ -548,7 +548,8 @@ def fallback_chain(model: LensModel) -> list[tuple[str, LensModel]]:
     3. ``"fisheye family"``: Kannala–Brandt ``θ_d(θ)`` (reaches past 90° off axis);
     4. ``"division family"``: Fitzgibbon's one-parameter division model.
 
-    ``pinhole``, ``fisheye`` and ``division`` have no steps 1–2; a family is not repeated.
+    ``pinhole``, ``fisheye`` and ``division`` have no steps 1–2; a family is not repeated
+    (``pinhole`` → fisheye, division).
     """
     steps: list[tuple[str, LensModel]] = []
     if isinstance(model, OpenCV):
@@ -563,7 +564,7 @@ def fallback_chain(model: LensModel) -> list[tuple[str, LensModel]]:
         steps.append(("other radial variable", RationalRadial(n, m, other)))
     if model.name != "fisheye":
         steps.append(("fisheye family", Fisheye()))
-    if model.name not in ("division", "pinhole"):
+    if model.name != "division":
         steps.append(("division family", Division()))
     return steps
 
