@@ -204,3 +204,90 @@ def test_covering_image_enlarges_radius():
     rad = radius_from_image("rational-r2", res.warm_start.model_coefficients, K, (640, 480))
     assert rad.r_max == pytest.approx(res.corner_radius) and rad.r_max <= res.r_max
     assert diagnose("rational-r2", res.warm_start.model_coefficients, res.r_max).stable
+
+
+# ---- the global step (jaxcal.stability.global_warm): moment relaxation vs the local method
+
+GLOBAL_REL_TOL = 1e-9  # the global step's objective vs the local one's (both from one design)
+
+
+def _hhp_noisy(seed):
+    rng = np.random.default_rng(seed)
+    p = _points(rng, 70, 1.4)
+    return p, _distort("rational-r", HHP2014_L_L, p) + 1e-4 * rng.normal(size=p.shape)
+
+
+@pytest.fixture(scope="module")
+def hhp_warm_starts():
+    """(local, global) warm starts of the noisy L_l data (Heller et al. 2014) on [0, 3]."""
+    p, u = _hhp_noisy(0)
+    out = {}
+    for cons in (("stable",), ("stable", "barrel"), ("stable", "barrel", "decreasing")):
+        out[cons] = (warm_start("rational-r", p, u, 3.0, cons, global_step=False),
+                     warm_start("rational-r", p, u, 3.0, cons))
+    return p, u, out
+
+
+@pytest.mark.parametrize("cons", [("stable",), ("stable", "barrel")])
+def test_global_step_certified_on_rational_3_3(hhp_warm_starts, cons):
+    p, u, runs = hhp_warm_starts
+    loc, glo = runs[cons]
+    assert loc.method == "sequential-convex" and not loc.certified_global
+    assert loc.global_fit is None and loc.objective_polyopt is None
+    assert glo.method == "polyopt" and glo.certified_global and glo.global_fit.certified
+    # not worse than the local method, and the certificate's bound is attained
+    assert glo.objective_local == pytest.approx(loc.objective, rel=1e-12)
+    assert glo.objective <= loc.objective * (1 + GLOBAL_REL_TOL)
+    g = glo.global_fit
+    excess = loc.objective - loc.unconstrained_objective
+    assert g.bound <= glo.objective <= g.bound + 1e-4 * excess
+    # the bound is a lower bound: every feasible point we know lies above it (the local result,
+    # the identity k = 0, which satisfies stable and barrel)
+    A, c = design_matrix(radial_family("rational-r"), p, u)
+    for k in (loc.coefficients, np.zeros(6)):
+        assert diagnose("rational-r", k, 3.0, cons).stable
+        r = A @ k - c
+        assert 0.5 * float(r @ r) >= g.bound
+    # the extracted minimiser satisfies the constraints: exact root isolation (diagnose) and a
+    # dense grid, independently of the relaxation and of the Gram matrices
+    d = diagnose("rational-r", glo.coefficients, 3.0, cons)
+    assert d.stable and not any(d.roots[k] for k in ("f", "g", "injectivity"))
+    f, gg = radial_polynomials("rational-r", glo.coefficients)
+    r = np.linspace(0, 3.0, 30001)
+    L = npoly.polyval(r, f) / npoly.polyval(r, gg)
+    assert npoly.polyval(r, gg).min() > 0 and L.min() > 0 and np.all(np.diff(r * L) > 0)
+    if "barrel" in cons:
+        assert L.max() <= 1 + 1e-12
+    s = glo.summary()
+    assert s["method"] == "polyopt" and s["certified_global"] is True
+    assert s["objective_local"] == glo.objective_local and s["polyopt"]["certified"] is True
+    import json
+
+    json.dumps(s)
+
+
+def test_global_step_not_tight_falls_back_and_improves(hhp_warm_starts):
+    # stable + barrel + decreasing: the order-2 relaxation is not tight here; its point (feasible)
+    # restarts the local method, which then ends far below its first result
+    p, u, runs = hhp_warm_starts
+    loc, glo = runs[("stable", "barrel", "decreasing")]
+    assert glo.method == "sequential-convex" and not glo.certified_global
+    assert not glo.global_fit.certified and glo.local_from_polyopt
+    assert glo.objective < 0.1 * loc.objective
+    assert glo.global_fit.bound <= glo.objective
+    assert glo.certified and diagnose("rational-r", glo.coefficients, 3.0,
+                                      ("stable", "barrel", "decreasing")).stable
+    f, g = radial_polynomials("rational-r", glo.coefficients)
+    r = np.linspace(0, 3.0, 30001)
+    L = npoly.polyval(r, f) / npoly.polyval(r, g)
+    assert np.all(np.diff(L) <= 1e-15) and L.max() <= 1 + 1e-12
+
+
+def test_convex_warm_start_is_globally_optimal():
+    # no bilinear constraint: the convex QP's optimum is global, no relaxation runs
+    rng = np.random.default_rng(4)
+    p = _points(rng, 70, 0.7)
+    u = _distort("polynomial-r2", [-0.25, 0.35, -0.05, 0.08], p, n=4)
+    ws = warm_start("polynomial-r2", p, u + 2e-4 * rng.normal(size=u.shape), 1.2,
+                    "polynomial_barrel", n=4)
+    assert ws.method == "convex" and ws.certified_global and ws.global_fit is None

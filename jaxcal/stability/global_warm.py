@@ -49,13 +49,14 @@ from jaxcal import polyopt as po
 from jaxcal.stability._forms import constraint_forms
 from jaxcal.stability.families import RadialFamily
 
-BALL_SLACK = 0.01  # |z|² ≤ 2 (1 + slack): the ball around k_ls holding every point ≤ k_loc
+BALL_SLACK = 1e-3  # relative slack of the ball ½|z|² ≤ (that of the best known point)
 MIN_ORDER = 2  # lowest relaxation order tried (order 1, Shor's, is seldom tight here)
 MAX_ORDER = 2  # highest relaxation order tried
 MAX_ROUNDS = 8  # exchange rounds
 MIN_EXCESS = 1e-14  # relative: below this k_loc is the least-squares fit, nothing to do
 CERT_TOL = 1e-5  # relative optimality tolerance of the certificate, in units of ½|z|² (≈ 1)
 NEAR_ACTIVE = 1e-2  # first samples: local minima of ĥ(·; k_loc) below this (normalised)
+CONTAINS_TOL = 0.1  # relative, on τ: a point counts as meeting the sampled margin
 EXCHANGE_GRID = 2001  # grid of [0, 1] refined by the derivative's roots, for min ĥ
 
 
@@ -64,16 +65,22 @@ class GlobalFit:
     """Result of :func:`global_fit`.
 
     Attributes:
-      coefficients: (n + m,) the extracted global minimiser ``k*`` of the last round, or None.
+      coefficients: (n + m,) the certified global minimiser ``k*``; or, not certified, the
+        better feasible point found from the relaxation's (``improved``); else None.
       certified: certified globally optimal (module docstring); ``k*`` is then feasible.
-      feasible: ``k*`` passes the exact diagnosis and the Gram check (with margin ``τ/2``).
-      bound: lower bound on ``½|A k − c|²`` over the sampled set (nan if none).
-      objective: ``½|A k* − c|²`` (nan if no ``k*``).
-      order: relaxation order of the last solve; rounds: exchange rounds run;
+      feasible: ``coefficients`` pass the exact diagnosis and the Gram check.
+      bound: lower bound on ``½|A k − c|²`` over every ``k`` meeting the constraints with
+        margin ``τ`` (the largest over the rounds; −inf if none): the local result is within
+        ``objective_local − bound`` of the global minimum even when not certified.
+      objective: ``½|A k − c|²`` at ``coefficients`` (nan if None).
+      order: relaxation order of the last solve; rounds: rounds run (exchange, ball shrink);
       samples: sample points in the last round (all constraints together).
       status: the last :class:`jaxcal.polyopt.PolyoptResult` status ("not run" if none ran).
       message: why it stopped.
-      gram: the Gram matrices of the final check (as :func:`warm_start` returns them) or ().
+      gram: the Gram matrices of ``coefficients`` (as :func:`warm_start` returns them) or ().
+      improved: not certified, but the relaxation's point was feasible and better than the
+        local result, and the local method restarted from it (``improve``) gave
+        ``coefficients``.
       time_s: wall time.
     """
 
@@ -88,6 +95,7 @@ class GlobalFit:
     status: str
     message: str
     gram: tuple
+    improved: bool
     time_s: float
 
 
@@ -190,6 +198,11 @@ class _Sampled:
                 polys.append(_quadratic_polynomial(c, b, Q))
         return polys
 
+    def contains(self, k) -> bool:
+        """``ĥ_j(x; k)/s_j ≥ τ (1 − CONTAINS_TOL)`` on ``[0, 1]`` for every constraint (float
+        minimum: the local method's points sit on ``τ`` at their active constraints)."""
+        return all(_min_on_unit(h)[0] >= self.tau * (1.0 - CONTAINS_TOL) for h in self.h(k))
+
     def exchange(self, samples, k) -> bool:
         """Add to ``samples`` the argmin of each ``ĥ_j(·; k)`` that falls below ``τ/2``;
         whether any was added."""
@@ -213,6 +226,7 @@ def global_fit(
     is_stable: Callable[[np.ndarray], bool],
     *,
     k_hint: np.ndarray | None = None,
+    improve: Callable[[np.ndarray, tuple], tuple[np.ndarray, tuple]] | None = None,
     max_order: int = MAX_ORDER,
     max_rounds: int = MAX_ROUNDS,
     options: po.SolveOptions | None = None,
@@ -224,14 +238,19 @@ def global_fit(
         ``col_scale``, ``k_ls``, ``obj_ls`` and ``objective(k)``, with ``A D = Q R``).
       family, names, r_max: radial family, constraint names, interval ``[0, r_max]``.
       margin: the warm start's margin ``μ``; samples are imposed with ``τ = μ/2``.
-      k_local: (n + m,) a feasible point (the local method's result): sets ``w``, the ball and
-        the normalisations ``s_j``.
+      k_local: (n + m,) a feasible point (the local method's result): sets ``w``, the first
+        ball and the normalisations ``s_j``.
       feasible_at: ``feasible_at(k, margin)`` → Gram matrices or None (the warm start's Gram
         feasibility solve).
       is_stable: ``is_stable(k)`` → the exact diagnosis passes.
       k_hint: (n + m,) another point whose violated constraint minima seed the samples (e.g.
         the fit under the affine constraints, which violates the bilinear ones).
-      max_order: highest relaxation order (from ``MIN_ORDER``); max_rounds: exchange rounds.
+      improve: ``improve(k, gram)`` → ``(k', gram')``, a local method started from a feasible
+        ``k`` (the warm start's sequential convex steps). When the relaxation is not tight but
+        its point is feasible and better, it is improved this way and the ball shrunk to the
+        new objective before the next round.
+      max_order: highest relaxation order (from ``MIN_ORDER``); max_rounds: rounds (exchange
+        or ball shrinking).
       options: :class:`jaxcal.polyopt.SolveOptions` (default: ``optimality_tol = CERT_TOL``).
     """
     t0 = time.perf_counter()
@@ -239,51 +258,58 @@ def global_fit(
     k_local = np.asarray(k_local, float)
     tau = 0.5 * margin
     excess = prob.objective(k_local) - prob.obj_ls
-
-    def out(k, cert, feas, bound, order, rounds, samples, status, msg, gram=()):
-        obj = prob.objective(k) if k is not None else np.nan
-        return GlobalFit(k, bool(cert), bool(feas), float(bound), float(obj), order, rounds,
-                         samples, status, msg, gram, time.perf_counter() - t0)
-
     if not excess > MIN_EXCESS * max(prob.obj_ls, 1e-300):
-        return out(None, False, False, np.nan, 0, 0, 0, "not run",
-                   "the local result is the least-squares fit: nothing to improve")
+        return GlobalFit(None, False, False, np.nan, np.nan, 0, 0, 0, "not run",
+                         "the local result is the least-squares fit: nothing to improve", (),
+                         False, time.perf_counter() - t0)
     w = 1.0 / np.sqrt(excess)
     N = (prob.col_scale[:, None] * np.linalg.inv(prob.R)) / w  # k = k_ls + N z
     sampled = _Sampled(family, names, r_max, k_local, prob.k_ls, N, tau)
     samples = sampled.initial(k_local, k_hint)
     z = po.variables(family.n_radial)
     objective = sum(0.5 * zi * zi for zi in z)
-    ball = 2.0 * (1.0 + BALL_SLACK) - sum(zi * zi for zi in z)
-    res, order, k_star, added = None, MIN_ORDER, None, False
+    best, best_gram, improved = k_local, (), False  # the best point known to lie in T
+    bound, msg, res, order = -np.inf, "", None, MIN_ORDER
     for rounds in range(1, max_rounds + 1):
-        ineq = [ball, *sampled.polynomials(samples)]
+        # every k of T at least as good as `best` lies in this ball (½|z|² = w² excess)
+        r2 = 2.0 * w**2 * (prob.objective(best) - prob.obj_ls) * (1.0 + BALL_SLACK)
+        ineq = [r2 - sum(zi * zi for zi in z), *sampled.polynomials(samples)]
         for order in range(min(MIN_ORDER, max_order), max_order + 1):
             res = po.solve(objective, inequalities=ineq, order=order, options=options)
             if res.certified or res.status not in ("optimal", "optimal_inaccurate"):
                 break
-        n_s = sum(len(s) for s in samples)
-        bound = prob.obj_ls + res.bound / w**2 if np.isfinite(res.bound) else np.nan
-        # the candidate: the extracted minimiser, or (not tight) the relaxation's best point
+        if np.isfinite(res.bound):
+            bound = max(bound, prob.obj_ls + res.bound / w**2)  # each round's is a lower bound
         zs = res.minimizers[np.argmin(res.values)] if res.certified else res.best_point
         if zs is None:
-            return out(None, False, False, bound, order, rounds, n_s, res.status,
-                       f"no point from the relaxation: {res.message}")
-        k_star = prob.k_ls + N @ zs
-        added = sampled.exchange(samples, k_star)
-        if not added:
+            msg = f"no point from the relaxation: {res.message}"
             break
-    gram = feasible_at(k_star, 0.5 * tau)
-    feas = gram is not None and is_stable(k_star)
-    cert = bool(res.certified and feas and not added)
-    if cert:
-        msg = ("certified: the sampled relaxation is tight and its minimiser satisfies the "
-               "constraints on the whole interval")
-    elif added:
-        msg = f"the exchange did not converge in {max_rounds} rounds"
-    elif not res.certified:
-        msg = (f"the relaxation is not certified at order ≤ {max_order} ({res.message}); its "
-               f"best point is {'' if feas else 'not '}feasible")
-    else:
-        msg = "the minimiser of the sampled problem fails the exact or the Gram check"
-    return out(k_star, cert, feas, bound, order, rounds, n_s, res.status, msg, gram or ())
+        k_star = prob.k_ls + N @ zs
+        if sampled.exchange(samples, k_star):  # violates between samples: sample there
+            msg = f"the exchange did not converge in {max_rounds} rounds"
+            continue
+        gram = feasible_at(k_star, 0.5 * tau)
+        feas = gram is not None and is_stable(k_star)
+        if res.certified and feas:
+            return GlobalFit(k_star, True, True, bound, prob.objective(k_star), order, rounds,
+                             sum(map(len, samples)), res.status,
+                             "certified: the sampled relaxation is tight and its minimiser "
+                             "satisfies the constraints on the whole interval", gram, False,
+                             time.perf_counter() - t0)
+        if res.certified:
+            msg = "the minimiser of the sampled problem fails the exact or the Gram check"
+            break
+        msg = (f"the relaxation is not certified at order ≤ {max_order} ({res.message})")
+        if not (feas and prob.objective(k_star) < prob.objective(best) and improve):
+            break
+        k_new, g_new = improve(k_star, gram)
+        if not prob.objective(k_new) < prob.objective(best):
+            break
+        best, best_gram, improved = k_new, g_new, True
+        if not sampled.contains(k_new):  # the ball may only shrink to a point of T
+            break
+    k_out = best if improved else None
+    return GlobalFit(k_out, False, improved, bound,
+                     prob.objective(k_out) if improved else np.nan, order, rounds,
+                     sum(map(len, samples)), res.status if res is not None else "not run",
+                     msg, best_gram if improved else (), improved, time.perf_counter() - t0)

@@ -400,14 +400,9 @@ def warm_start(
                     rel_tol, n, m, feasible_at)
                 method, obj_local = METHOD_LOCAL, prob.objective(k)
                 if global_step and ok:
-                    glob = global_fit(
-                        prob, family, names, r_max, margin, k, feasible_at,
-                        lambda kk: diagnose(model, _full(model, family, coeffs0, kk), r_max,
-                                            names, n=n, m=m).stable,
-                        k_hint=k_aff, options=polyopt_options)
-                    k, grams, method, local_from_polyopt, steps = _choose(
-                        prob, family, names, r_max, margin, k, grams, glob, max_bilinear_steps,
-                        rel_tol, feasible_at)
+                    k, grams, method, local_from_polyopt, glob, steps = _global_step(
+                        prob, model, family, names, r_max, margin, k, grams, k_aff, coeffs0,
+                        n, m, max_bilinear_steps, rel_tol, feasible_at, polyopt_options)
                     bilinear_steps += steps
     full = _full(model, family, coeffs0, k)
     diag = diagnose(model, full, r_max, names, n=n, m=m)
@@ -439,20 +434,27 @@ def warm_start(
     )
 
 
-def _choose(prob, family, names, r_max, margin, k, grams, glob, max_iter, rel_tol, feasible_at):
-    """The relaxation's result if certified and not worse than the local ``k``; else, if its
-    point is feasible and better, the local method restarted from it; else ``k``. Returns
-    ``(k, grams, method, local_from_polyopt, extra conic solves)``."""
-    obj_local = prob.objective(k)
-    if glob.certified and glob.objective <= obj_local:
-        return glob.coefficients, glob.gram, METHOD_GLOBAL, False, 0
-    if glob.feasible and glob.objective < obj_local:
-        kg, gg, steps = _sequential_convex(prob, family, names, r_max, margin, glob.coefficients,
-                                           glob.gram, max_iter, rel_tol, feasible_at)
-        if prob.objective(kg) < obj_local:
-            return kg, gg, METHOD_LOCAL, True, steps
-        return k, grams, METHOD_LOCAL, False, steps
-    return k, grams, METHOD_LOCAL, False, 0
+def _global_step(prob, model, family, names, r_max, margin, k, grams, k_aff, coeffs0, n, m,
+                 max_iter, rel_tol, feasible_at, options):
+    """Step 4 of the module docstring after the local result ``k``. Returns ``(k, grams,
+    method, local_from_polyopt, GlobalFit, extra conic solves)``."""
+    steps = [0]
+
+    def improve(kk, gg):  # the local method from the relaxation's point
+        kn, gn, st = _sequential_convex(prob, family, names, r_max, margin, kk, gg, max_iter,
+                                        rel_tol, feasible_at)
+        steps[0] += st
+        return kn, gn
+
+    def is_stable(kk):
+        return diagnose(model, _full(model, family, coeffs0, kk), r_max, names, n=n, m=m).stable
+
+    glob = global_fit(prob, family, names, r_max, margin, k, feasible_at, is_stable,
+                      k_hint=k_aff, improve=improve, options=options)
+    if glob.feasible and glob.objective <= prob.objective(k):
+        method = METHOD_GLOBAL if glob.certified else METHOD_LOCAL
+        return glob.coefficients, glob.gram, method, glob.improved, glob, steps[0]
+    return k, grams, METHOD_LOCAL, False, glob, steps[0]
 
 
 def _bilinear_fit(
