@@ -48,9 +48,11 @@ from math import sqrt
 
 import numpy as np
 import scipy.sparse as sp
+import scipy.sparse.linalg  # noqa: F401  (sp.linalg.splu)
 
-__all__ = ["VerifiedBound", "cone_layout", "eig_lower_bound", "moment_bounds", "psd_diagonal_rows",
-           "dropped_rows", "reduced_layout", "variable_box", "verified_bound"]
+__all__ = ["VerifiedBound", "complementary_dual", "cone_layout", "dropped_rows",
+           "eig_lower_bound", "moment_bounds", "psd_diagonal_rows", "reduced_layout",
+           "refine_dual", "variable_box", "verified_bound"]
 
 _U = 2.0**-53  # unit roundoff of float64
 _SQRT2 = sqrt(2.0)
@@ -213,7 +215,8 @@ def verified_bound(q: np.ndarray, A: sp.spmatrix, b: np.ndarray, offset: float,
                    layout: list[tuple[str, int]], z: np.ndarray, column_bounds: np.ndarray,
                    A_unscaled: sp.spmatrix | None = None,
                    b_unscaled: np.ndarray | None = None,
-                   zero_diagonals: np.ndarray | None = None) -> VerifiedBound:
+                   zero_diagonals: np.ndarray | None = None,
+                   correct: bool = True) -> VerifiedBound:
     """Rigorous lower bound on ``qᵀx + offset`` over ``{x : b − A x ∈ K, |x_k| ≤ m_k}``.
 
     Args:
@@ -229,6 +232,9 @@ def verified_bound(q: np.ndarray, A: sp.spmatrix, b: np.ndarray, offset: float,
         outside half the Newton polytope of an unconstrained objective, which no Gram matrix
         can use: Reznick, "Extremal PSD forms with few terms", Duke Math. J. 45 (1978)). A
         choice of certificate only: the bound stays rigorous whatever is zeroed.
+      correct: remove the residual of the bounded columns through their pivot rows (better
+        when the residual is large against the dual's smallest eigenvalues; False leaves it
+        to the ``|r_k| m_k`` term).
 
     Returns:
       :class:`VerifiedBound`. The bound holds for every such x, whatever the accuracy of z.
@@ -243,12 +249,10 @@ def verified_bound(q: np.ndarray, A: sp.spmatrix, b: np.ndarray, offset: float,
     if exact:
         At = sp.csr_matrix(A_unscaled, dtype=np.float64)
         bt = np.asarray(b_unscaled, np.float64)
-        data_err = np.zeros(At.nnz)
         b_err = np.zeros(m_rows)
     else:  # Ã = A / √2 on off-diagonal rows, |fl − exact| ≤ u |fl|
         At = sp.csr_matrix(sp.diags(1.0 / d) @ sp.csr_matrix(A, dtype=np.float64))
         bt = np.asarray(b, np.float64) / d
-        data_err = 2 * _U * np.abs(At.data)
         b_err = 2 * _U * np.abs(bt)
     At.sum_duplicates()
     mu = np.where(rows.kind == 3, 2.0, 1.0)  # an off-diagonal entry appears twice in tr(ZS)
@@ -280,21 +284,15 @@ def verified_bound(q: np.ndarray, A: sp.spmatrix, b: np.ndarray, offset: float,
     pv = value_of_row[pivot[has]]
 
     r = q + AtT.T @ (mu * zeta)
-    zeta[pivot[has]] -= r[has] / (mu[pivot[has]] * pv)  # floating correction
+    if correct:  # floating correction (else only the exact one of unbounded columns)
+        zeta[pivot[has]] -= r[has] / (mu[pivot[has]] * pv)
     unb = np.nonzero(~np.isfinite(mcol))[0]
     override = (_exact_zero(unb[pivot[unb] >= 0], pivot, AtT, q, mu, zeta, value_of_row)
                 if exact else {})
     exact_cols = set(int(k) for k in unb[pivot[unb] >= 0]) if exact else set()
 
     # ------------------------------------------------------------ residual of the other columns
-    r = q + AtT.T @ (mu * zeta)
-    absz = mu * np.abs(zeta)
-    kmax = int(np.max(np.diff(AtT.indptr), initial=0)) + 2
-    absAt = abs(AtT)
-    r_err = _gamma(kmax) * (np.abs(q) + absAt.T @ absz) + _gamma(kmax) * np.abs(r)
-    if not exact:
-        r_err += sp.csc_matrix((data_err, AtT.indices, AtT.indptr), shape=AtT.shape).T @ absz \
-            * (1 + _gamma(kmax))
+    r, r_err = _residual(q, AtT, mu, zeta, exact)
     rb = _up(np.abs(r) + r_err, 2)
     ex = np.zeros(n, bool)
     ex[list(exact_cols)] = True
@@ -350,7 +348,7 @@ def verified_bound(q: np.ndarray, A: sp.spmatrix, b: np.ndarray, offset: float,
         zp = override.get(int(p), Fraction(float(zeta[p])))
         dual -= Fraction(float(mu[p])) * zp * Fraction(float(bt[p]))
     if not exact:  # b's rounding: |Δb̃| ≤ b_err
-        dual -= Fraction(float(_up(np.sum(absz * b_err), m_rows)))
+        dual -= Fraction(float(_up(np.sum(mu * np.abs(zeta) * b_err), m_rows)))
     total = dual + psd + nonneg - Fraction(residual_term)
     return VerifiedBound(
         bound=_down(total), dual_value=_down(dual), psd_term=_down(psd),
@@ -360,6 +358,20 @@ def verified_bound(q: np.ndarray, A: sp.spmatrix, b: np.ndarray, offset: float,
                  f"{float(psd):.3g}, nonnegative term {float(nonneg):.3g}, residual term "
                  f"{-residual_term:.3g}, {len(exact_cols)} columns made exact"),
     )
+
+
+def _residual(q: np.ndarray, AtT: sp.csc_matrix, mu: np.ndarray, zeta: np.ndarray,
+              exact: bool) -> tuple[np.ndarray, np.ndarray]:
+    """``r = q + Ãᵀ(μζ)`` in floating point and a bound on its error (Higham's γ_k for sums of
+    k products; inexact data add their own ``2u|Ã|`` relative error)."""
+    r = q + AtT.T @ (mu * zeta)
+    absz = mu * np.abs(zeta)
+    kmax = int(np.max(np.diff(AtT.indptr), initial=0)) + 2
+    mag = np.abs(q) + abs(AtT).T @ absz
+    r_err = _gamma(kmax) * (mag + np.abs(r))
+    if not exact:
+        r_err += 2 * _U * (1 + _gamma(kmax)) * mag
+    return r, r_err
 
 
 def _exact_zero(cols: np.ndarray, pivot: np.ndarray, AtT: sp.csc_matrix, q: np.ndarray,
@@ -547,3 +559,105 @@ def moment_bounds(problem, exponents: np.ndarray,
     unbounded = np.any((E > 0) & ~np.isfinite(B)[None, :], axis=1)
     out = np.where(unbounded, np.inf, val)
     return np.nextafter(out, np.inf)
+
+
+def refine_dual(q: np.ndarray, A: sp.spmatrix, layout: list[tuple[str, int]], z: np.ndarray,
+                iterations: int = 30, A_unscaled: sp.spmatrix | None = None) -> np.ndarray:
+    """Alternating projections of a dual ``z`` between the cones and ``{Aᵀz + q = 0}``.
+
+    Each round projects every PSD block of Z on the PSD cone (negative eigenvalues to zero)
+    and the nonnegative part on ``z ≥ 0``, then moves back to the affine set by the
+    least-change step (in the Frobenius norm of the blocks: ``δ = Ã λ``,
+    ``(Ãᵀ diag(μ) Ã) λ = −r``); the last step is the affine one, so the result has a small
+    residual and blocks within about that step of the cone. A heuristic that makes the
+    verified bound of a poor dual (Clarabel's AlmostSolved) tighter; its output goes through
+    :func:`verified_bound` like any dual (Henrion & Malick, "Projection methods in conic
+    optimization", 2012).
+    """
+    rows = _rows(layout)
+    d = np.where(rows.kind == 3, _SQRT2, 1.0)
+    mu = np.where(rows.kind == 3, 2.0, 1.0)
+    At = sp.csr_matrix(A_unscaled if A_unscaled is not None else sp.diags(1.0 / d) @ A)
+    zeta = np.asarray(z, np.float64) / d
+    N = sp.csc_matrix(At.T @ sp.diags(mu) @ At) + 1e-14 * sp.identity(At.shape[1], format="csc")
+    try:
+        lu = sp.linalg.splu(N)
+    except (RuntimeError, ValueError):
+        return np.asarray(z, np.float64)
+    blocks = [(np.arange(st, st + s * (s + 1) // 2), s) for s, st in zip(rows.sides, rows.starts,
+                                                                          strict=True)]
+    nn = rows.kind == 1
+    for _ in range(iterations):
+        for sl, s in blocks:
+            Z = np.zeros((s, s))
+            Z[rows.i[sl], rows.j[sl]] = zeta[sl]
+            Z[rows.j[sl], rows.i[sl]] = zeta[sl]
+            lam, V = np.linalg.eigh(Z)
+            if lam[0] >= 0:
+                continue
+            Zp = (V * np.maximum(lam, 0.0)) @ V.T
+            zeta[sl] = Zp[rows.i[sl], rows.j[sl]]
+        zeta[nn] = np.maximum(zeta[nn], 0.0)
+        r = q + At.T @ (mu * zeta)
+        zeta = zeta + At @ lu.solve(-r)
+    return zeta * d
+
+
+def complementary_dual(q: np.ndarray, A: sp.spmatrix, b: np.ndarray,
+                       layout: list[tuple[str, int]], z: np.ndarray, x: np.ndarray,
+                       rank_tol: float = 1e-6, min_gap: float = 1e3,
+                       A_unscaled: sp.spmatrix | None = None) -> np.ndarray:
+    """The least change of a dual ``z`` that makes it exactly feasible for ``Aᵀz + q = 0`` and
+    complementary to the primal ``x``: ``Z_j U_j = 0`` with ``U_j`` the range of
+    ``S_j = svec⁻¹(b − A x)`` (eigenvalues above ``rank_tol`` times the largest), and
+    ``z_i = 0`` where ``s_i > rank_tol``.
+
+    At an exact primal–dual optimum ``Z_j S_j = 0``, so the dual's kernel holds the primal's
+    range (for a moment matrix: the minimisers' monomial vectors). Interior-point duals miss
+    this by the solver's tolerance, which leaves ``λ_min(Z_j)`` slightly negative on those
+    directions; imposing it (a linear least-squares problem, LSQR) leaves ``Z_j`` positive on
+    the complement under strict complementarity. A heuristic: its output goes through
+    :func:`verified_bound` like any dual.
+    """
+    rows = _rows(layout)
+    d = np.where(rows.kind == 3, _SQRT2, 1.0)
+    mu = np.where(rows.kind == 3, 2.0, 1.0)
+    At = sp.csr_matrix(A_unscaled if A_unscaled is not None else sp.diags(1.0 / d) @ A)
+    zeta = np.asarray(z, np.float64) / d
+    s = (np.asarray(b, np.float64) - A @ np.asarray(x, np.float64)) / d
+    m = zeta.size
+    # kernel conditions K ζ = 0
+    kr, kc, kv = [], [], []
+    nk = 0
+    for side, st in zip(rows.sides, rows.starts, strict=True):
+        sl = np.arange(st, st + side * (side + 1) // 2)
+        S = np.zeros((side, side))
+        S[rows.i[sl], rows.j[sl]] = s[sl]
+        S[rows.j[sl], rows.i[sl]] = s[sl]
+        lam, V = np.linalg.eigh(S)
+        big = lam > rank_tol * max(lam[-1], 1e-300)
+        U = V[:, big]
+        if U.shape[1] == 0 or U.shape[1] == side:
+            continue
+        small = np.max(np.abs(lam[~big]))
+        if np.min(lam[big]) < min_gap * small:  # no clear rank: no condition on this block
+            continue
+        r = U.shape[1]
+        ii, jj = rows.i[sl], rows.j[sl]
+        for c in range(r):  # (Z U)[a, c] = Σ_b Z[a, b] U[b, c]
+            kr += [nk + c * side + ii, nk + c * side + jj[ii != jj]]
+            kc += [sl, sl[ii != jj]]
+            kv += [U[jj, c], U[ii[ii != jj], c]]
+        nk += side * r
+    nn = np.nonzero((rows.kind == 1) & (s > rank_tol))[0]
+    kr.append(nk + np.arange(nn.size))
+    kc.append(nn)
+    kv.append(np.ones(nn.size))
+    nk += nn.size
+    K = sp.csr_matrix((np.concatenate(kv), (np.concatenate(kr), np.concatenate(kc))),
+                      shape=(nk, m))
+    C = sp.vstack([sp.csr_matrix(At.T @ sp.diags(mu)), K]).tocsr()
+    rhs = -np.concatenate([q + At.T @ (mu * zeta), K @ zeta])
+    delta = sp.linalg.lsqr(C, rhs, atol=1e-16, btol=1e-16, conlim=1e12,
+                           iter_lim=20 * C.shape[1])[0]
+    return (zeta + delta) * d

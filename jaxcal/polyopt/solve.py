@@ -21,11 +21,13 @@ from jaxcal.polyopt.problem import Problem, make_problem
 from jaxcal.polyopt.relaxation import Conic, MomentRelaxation, RelaxationSize
 from jaxcal.polyopt.safe_bound import (
     VerifiedBound,
+    complementary_dual,
     cone_layout,
     dropped_rows,
     moment_bounds,
     psd_diagonal_rows,
     reduced_layout,
+    refine_dual,
     variable_box,
     verified_bound,
 )
@@ -275,10 +277,8 @@ def finish(problem: Problem, relax: MomentRelaxation, conic: Conic,
     c_max = float(np.max(np.abs(np.asarray(problem.objective.coefficients)), initial=0.0))
     scale = max(1.0, abs(bound_solver) if np.isfinite(bound_solver) else 0.0, c_max)
     tol = opts.optimality_tol * scale
-    vb = verify(problem, relax, conic, sol, transform, coefficients)
-    if sol.status == Status.optimal and not bound_solver - vb.bound <= VERIFY_SLACK * tol:
-        vb = max(vb, _verify_shifted(problem, relax, conic, sol, opts, transform, coefficients,
-                                     vb), key=lambda v: v.bound)
+    vb = _verified(problem, relax, conic, sol, opts, transform, coefficients,
+                   bound_solver - VERIFY_SLACK * tol)
     bound = vb.bound
     # flatness is tested from t = d up; for t below the objective's half-degree the rank test
     # alone does not prove exactness, the attained bound below does
@@ -306,19 +306,15 @@ def finish(problem: Problem, relax: MomentRelaxation, conic: Conic,
             vals = np.asarray(f.evaluate(pts)).reshape(-1)
             viol = np.array([problem.violation(p) for p in pts])
             feasible = viol <= opts.feasibility_tol
-            attains = np.abs(vals - bound_solver) <= tol
+            attains = np.abs(vals - bound) <= tol  # the verified bound (−inf: never)
             close = moved <= opts.max_polish_move
             mins = pts
             extracted_ok = bool(np.all(feasible & attains & close))
             if not extracted_ok:
                 bad = int(np.argmin(feasible & attains & close))
                 reason = (f"extracted point {bad} does not certify: violation {viol[bad]:.2e}, "
-                          f"f − bound = {vals[bad] - bound_solver:.2e}, polish moved it "
-                          f"{moved[bad]:.2e}")
-            elif not np.max(vals) - bound <= tol:
-                extracted_ok = False
-                reason = (f"the extracted points are {np.max(vals) - bound:.2e} above the "
-                          f"verified bound ({vb.message})")
+                          f"f − bound = {vals[bad] - bound:.2e} (bound verified: "
+                          f"{vb.message}), polish moved it {moved[bad]:.2e}")
     else:
         reason = getattr(rt, "reason", "") or (
             f"rank test failed (ranks {rt.ranks}, gaps "
@@ -406,16 +402,48 @@ def _unique_rows(pts: np.ndarray, tol: float) -> np.ndarray:
     return np.array(out).reshape(-1, pts.shape[1])
 
 
+def _verified(problem: Problem, relax: MomentRelaxation, conic: Conic,
+              sol: _conic.ConicSolution, opts: SolveOptions,
+              transform: tuple[np.ndarray, np.ndarray] | None,
+              coefficients: np.ndarray | None, good: float) -> VerifiedBound:
+    """The best verified bound, trying better duals until one reaches ``good``.
+
+    1. Clarabel's dual; 2. its least change complementary to the primal
+    (``safe_bound.complementary_dual``: exact at the optimum, it repairs AlmostSolved duals);
+    3. alternating projections (``safe_bound.refine_dual``); 4. a second solve with a strictly
+    feasible dual (:func:`_verify_shifted`, only after a full-accuracy solve).
+    """
+    vb = verify(problem, relax, conic, sol, transform, coefficients)
+    if vb.bound >= good or sol.z is None or sol.z.shape != conic.b.shape:
+        return vb
+    layout = getattr(relax, "cone_layout", None) or cone_layout(conic.cones)
+    A_u = _unscaled(relax, conic, coefficients)[0]
+    tries = (lambda: complementary_dual(conic.q, conic.A, conic.b, layout, sol.z, sol.x,
+                                        opts.rank_tol, A_unscaled=A_u),
+             lambda: refine_dual(conic.q, conic.A, layout, sol.z, A_unscaled=A_u))
+    for make in tries:
+        vb = max(vb, verify(problem, relax, conic, sol, transform, coefficients, duals=[make()]),
+                 key=lambda v: v.bound)
+        if vb.bound >= good:
+            return vb
+    if sol.status == Status.optimal:
+        vb = max(vb, _verify_shifted(problem, relax, conic, sol, opts, transform, coefficients,
+                                     vb), key=lambda v: v.bound)
+    return vb
+
+
 def verify(problem: Problem, relax: MomentRelaxation, conic: Conic, sol: _conic.ConicSolution,
            transform: tuple[np.ndarray, np.ndarray] | None = None,
            coefficients: np.ndarray | None = None,
-           zero_diagonals: np.ndarray | None = None) -> VerifiedBound:
+           zero_diagonals: np.ndarray | None = None,
+           duals: list | None = None) -> VerifiedBound:
     """The verified lower bound of a solved relaxation (``safe_bound.verified_bound``).
 
     The columns are bounded by :func:`safe_bound.moment_bounds` on the box that the user's
     constraints imply (read in the relaxation's variables u). With ``coefficients`` (the slot
     vector the relaxation was assembled from) the svec-unscaled data are rebuilt exactly from
-    the relaxation's pattern, which lets unbounded columns be verified.
+    the relaxation's pattern, which lets unbounded columns be verified. ``duals``: the dual
+    vectors to try (default Clarabel's); the best bound is returned.
     """
     if sol.z is None or sol.z.shape != conic.b.shape:
         return verified_bound_unavailable("the solver returned no dual solution")
@@ -427,8 +455,11 @@ def verify(problem: Problem, relax: MomentRelaxation, conic: Conic, sol: _conic.
         m = np.full(conic.A.shape[1], np.inf)
     A_u, b_u = _unscaled(relax, conic, coefficients)
     layout = getattr(relax, "cone_layout", None) or cone_layout(conic.cones)
-    return verified_bound(conic.q, conic.A, conic.b, conic.offset, layout, sol.z, m, A_u, b_u,
-                          zero_diagonals)
+    # with and without the floating correction of the bounded columns' residual: the better
+    return max((verified_bound(conic.q, conic.A, conic.b, conic.offset, layout, z, m, A_u,
+                               b_u, zero_diagonals, correct)
+                for z in (duals if duals is not None else [sol.z])
+                for correct in (True, False)), key=lambda v: v.bound)
 
 
 def verified_bound_unavailable(why: str) -> VerifiedBound:
