@@ -292,17 +292,19 @@ def jacobian_numerator(U: IPoly, V: IPoly, W: IPoly) -> IPoly:
 def _perturbation_polynomials(spec: MapSpec) -> dict[str, IPoly]:
     """The radial margins over the non-radial Jacobian, univariate in ``r`` (as ``x``).
 
-    OpenCV without tilt: ``J = J_rad + J_T``, ``J_rad = L I + 2L′ p pᵀ`` (symmetric, eigenvalues
-    ``L`` and ``(rL)′``), ``J_T`` the Jacobian of the tangential and prism terms. If both
-    eigenvalues exceed ``‖J_T‖₂`` then ``σ_min(J_rad + tJ_T) > 0`` for ``t ∈ [0, 1]``, so
-    ``det J`` keeps the sign of ``det J_rad > 0`` (with the tilt, ``det J`` is this times
-    ``det ∂H > 0``, given ``W > 0``). ``‖J_T‖₂`` is at most the sum of its entries' absolute
-    values, ``≤ r (A0 + A1 r²)``. The conditions ``f − g r (A0 + A1 r²) > 0`` and
-    ``q − g² r (A0 + A1 r²) > 0`` (``q = (rf)′g − rfg′ = g² (rL)′``) are checked on
-    ``[−R, R]``: for ``r < 0`` they are implied by ``f, q > 0`` (even in ``r``), so this is the
-    check on ``[0, R]``. Sufficient, not necessary: used when the full expansion ``P`` is too
-    ill-conditioned to be decided (a rational model whose numerator and denominator nearly
-    vanish together, where ``P = det J · W³`` is tiny).
+    OpenCV without tilt: ``J = J_rad + J_T``, ``J_rad = L I + 2L′ p pᵀ`` (symmetric,
+    eigenvalues ``L`` and ``(rL)′``), ``J_T`` the Jacobian of the tangential and prism terms.
+    If both eigenvalues exceed ``‖J_T‖₂`` then ``σ_min(J_rad + tJ_T) > 0`` for ``t ∈ [0, 1]``,
+    so ``det J`` keeps the sign of ``det J_rad > 0``. With the tilt ``H``, ``det J`` is this
+    times ``det ∂H = det(H) / w³ > 0``, ``w = W/g > 0`` given ``W > 0`` and ``g > 0`` (the
+    ``radial_denominator`` check; without a tilt ``W = g``). ``‖J_T‖₂`` is at most the sum of
+    its entries' absolute values, ``≤ r (A0 + A1 r²)``. The conditions
+    ``f − g r (A0 + A1 r²) > 0`` and ``q − g² r (A0 + A1 r²) > 0``
+    (``q = (rf)′g − rfg′ = g² (rL)′``) are checked on ``[−R, R]``: for ``r < 0`` they are
+    implied by ``f, q > 0`` (even in ``r``), so this is the check on ``[0, R]``. Sufficient,
+    not necessary, and cheap: tried before the full expansion ``P``, which is ill-conditioned
+    for rational models whose numerator and denominator nearly vanish together (there
+    ``P = det J · W³`` is tiny next to its coefficients).
     """
     p1, p2, s1, s2, s3, s4 = (abs(float(spec.opencv[i])) for i in (2, 3, 8, 9, 10, 11))
     a0 = 12 * p1 + 12 * p2 + 4 * s1 + 4 * s3  # rounded up below
@@ -528,7 +530,9 @@ class ConditionCheck:
     """One polynomial condition ``c > 0`` of the certificate.
 
     Attributes:
-      name: ``denominator`` (W), ``margin_L`` and ``margin_rL`` (the sufficient condition of
+      name: ``radial_denominator`` (``g(r)``, with a tilt: the map is evaluated as the
+        distortion, then the tilt), ``denominator`` (W), ``margin_L`` and ``margin_rL`` (the
+        sufficient condition of
         :func:`_perturbation_polynomials`, tried first for OpenCV models), ``jacobian`` (P,
         when the margins are not proven), ``outward``, ``star``, ``covers``.
       region: ``disk`` or ``circle`` (radius ``R``).
@@ -657,7 +661,12 @@ def certify_map(
         return out
 
     status, witness, P = "certified", None, None
-    first = run("denominator", W, "disk")
+    tilted = spec.opencv is not None and bool(np.any(spec.opencv[12:] != 0))
+    if tilted:  # the map as evaluated (distortion, then tilt) also needs g > 0 before the tilt
+        c = spec.opencv
+        first = run("radial_denominator", _polynomial_of(_mul(_X, _X), [1.0, *c[5:8]]), "disk")
+    if not tilted or first.status == "proved":
+        first = run("denominator", W, "disk")
     if first.status != "proved":
         status, witness = ("pole", first.witness) if first.status == "refuted" else (
             "undecided", None)
