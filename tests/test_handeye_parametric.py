@@ -76,6 +76,24 @@ def test_parametric_conic_bitwise_equals_fresh_build(kind):
         assert a.shape == b.shape and np.array_equal(a, b)
     assert got.offset == ref.offset
     assert [str(c) for c in got.cones] == [str(c) for c in ref.cones]
+    # the host-side fill is the traced build's, bit for bit (not only on the example data)
+    assert np.array_equal(np.asarray(pp._fill(Qs)[0]), pp.coefficients(Qs)[0])
+
+
+def test_host_fill_checked_against_build():
+    def build(d):
+        x, y = polyopt.variables(2)
+        return dict(objective=x**2 + d[0] * y**2, equalities=[x + y - 1])
+
+    def host(d):  # slots: objective (y², x²), equality (1, y, x), each sorted by exponent
+        return np.array([d[0], 1.0, -1.0, 1.0, 1.0])
+
+    d = np.array([3.0])
+    pp = polyopt.ParametricProblem(build, d, host_fill=host)
+    res = pp.solve(np.array([0.5]))  # min x² + y²/2 on x + y = 1: 1/3 at (1/3, 2/3)
+    assert abs(res.bound - 1.0 / 3.0) <= 1e-7
+    with pytest.raises(jaxcal.InputError, match="host_fill"):
+        polyopt.ParametricProblem(build, d, host_fill=lambda d: host(d) * 2.0)
 
 
 def test_parametric_solve_equals_fresh_solve_and_cache_keys():

@@ -34,8 +34,9 @@ Model once, solve many (Heller & Pajdla, "GpoSolver: a Matlab/C++ toolbox for gl
 optimization", Optim. Methods Softw. 31 (2016)): the support of ``mᵀ Q m`` does not depend on
 the data, so the relaxation of each shape (one or two unit quaternions) is analysed once per
 process as a :class:`jaxcal.polyopt.ParametricProblem` (:func:`parametric_problem`, cached by
-shape and options) and each data set only fills its coefficients into the fixed pattern. The
-fill sums the entries of ``Q`` into each monomial's coefficient in the order of
+shape and options) and each data set only fills its coefficients into the fixed pattern (on
+the host, NumPy). The fill sums the entries of ``Q`` into each monomial's coefficient in the
+order of
 :func:`jaxcal.handeye.polynomial.quadratic_form_to_polynomial`, so the conic program given to
 Clarabel is bitwise the one a fresh build of that polynomial gives, and so is the solution.
 """
@@ -193,7 +194,8 @@ def quartic_support(n_quaternions: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _quartic_build(n_quaternions: int):
-    """``build(Q)`` of the parametric problem: ``min mᵀ Q m`` on the unit spheres."""
+    """``build(Q)`` of the parametric problem (``min mᵀ Q m`` on the unit spheres) and its
+    host-side coefficient fill."""
     exps, src = quartic_support(n_quaternions)
     nv = 4 * n_quaternions
     equalities = [polyopt.Polynomial.from_dict(h, nv)
@@ -207,7 +209,16 @@ def _quartic_build(n_quaternions: int):
             c = c + terms[:, k]
         return dict(objective=polyopt.Polynomial(exps, c, nv), equalities=equalities)
 
-    return build
+    def host_fill(Q):  # the same sums on the host: build(Q)'s coefficient slots, bit for bit
+        flat = np.append(np.asarray(Q, dtype=np.float64).reshape(-1), 0.0)
+        terms = flat[src]
+        c = terms[:, 0].copy()
+        for k in range(1, src.shape[1]):
+            c += terms[:, k]
+        return np.concatenate([c, equality_slots])
+
+    equality_slots = np.concatenate([np.asarray(h.coefficients) for h in equalities])
+    return build, host_fill
 
 
 def _options_key(options) -> tuple | None:
@@ -230,11 +241,13 @@ def _cached_parametric(n_quaternions: int, key: tuple) -> polyopt.ParametricProb
 
 
 def _new_parametric(n_quaternions: int, options) -> polyopt.ParametricProblem:
-    example = np.zeros((10 * n_quaternions, 10 * n_quaternions))
+    nm = 10 * n_quaternions
+    example = np.cos(np.add.outer(np.arange(nm), 1.7 * np.arange(nm)))  # generic values
+    build, host_fill = _quartic_build(n_quaternions)
     # A fresh Clarabel solver per data set, with the settings of jaxcal.polyopt.solve (updating
     # one solver in place needs presolve and chordal decomposition off: other iterates).
-    return polyopt.ParametricProblem(_quartic_build(n_quaternions), example, order=2,
-                                     options=options, reuse_solver=False)
+    return polyopt.ParametricProblem(build, example, order=2, options=options,
+                                     reuse_solver=False, host_fill=host_fill)
 
 
 def parametric_problem(kind: str, options=None) -> polyopt.ParametricProblem:

@@ -62,6 +62,11 @@ class ParametricProblem:
       sign_symmetry, options: as in :func:`jaxcal.polyopt.solve`.
       reuse_solver: keep one Clarabel solver and update its q, A, b for each instance (with
         presolve and chordal decomposition off) instead of creating a new one.
+      host_fill: optional NumPy function ``data → coefficient slots`` returning exactly
+        ``build(data)``'s coefficient vector (checked bit for bit on ``example_data``, so give
+        an example with generic values). Instances are then filled on the host by
+        :meth:`MomentRelaxation.assemble`, without a JAX dispatch (which costs more than the
+        fill itself for small problems).
 
     Attributes:
       relaxation: the :class:`MomentRelaxation` (pattern); size: its :class:`RelaxationSize`;
@@ -70,7 +75,7 @@ class ParametricProblem:
 
     def __init__(self, build: Callable[[Any], Any], example_data: Any, order: int | None = None,
                  *, sign_symmetry: Any = "auto", options: SolveOptions | None = None,
-                 reuse_solver: bool = True):
+                 reuse_solver: bool = True, host_fill: Callable[[Any], Any] | None = None):
         t0 = time.perf_counter()
         self._build = build
         self.options = options or SolveOptions()
@@ -104,6 +109,14 @@ class ParametricProblem:
         self._settings = _conic.settings(self.options.solver_options,
                                          psd_sides=relax.size.psd_blocks, reusable=reuse_solver)
         self._solver = None
+        self._host_fill = host_fill
+        if host_fill is not None:
+            ref = np.asarray(jax.block_until_ready(self._fill(example_data))[0])
+            got = np.asarray(host_fill(example_data), np.float64)
+            if got.shape != ref.shape or not np.array_equal(got, ref):
+                raise InputError("host_fill: its coefficient slots differ from build's on "
+                                 "example_data (it must return build(data)'s coefficient "
+                                 "vector exactly)")
         self.analysis_time = time.perf_counter() - t0
 
     @property
@@ -113,14 +126,27 @@ class ParametricProblem:
     def coefficients(self, data: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray,
                                                float]:
         """(coefficient slots, A data (CSC order), b, q, offset) for one instance, NumPy."""
+        if self._host_fill is not None:
+            c, conic = self._instance(data)
+            return c, conic.A.data, conic.b, conic.q, conic.offset
         c, a, b, q, off = jax.block_until_ready(self._fill(data))
         return (np.asarray(c), np.asarray(a), np.asarray(b), np.asarray(q), float(off))
 
     def _instance(self, data: Any) -> tuple[np.ndarray, Conic]:
-        c, a, b, q, off = self.coefficients(data)
+        relax = self.relaxation
+        if self._host_fill is not None:
+            c = np.asarray(self._host_fill(data), np.float64)
+            if c.shape != (relax.n_slots - 1,):
+                raise InputError(f"host_fill: expected {relax.n_slots - 1} coefficient slots, "
+                                 f"got shape {c.shape}")
+        else:
+            c, a, b, q, off = self.coefficients(data)
         if not (np.all(np.isfinite(c))):
             raise InputError("data: the problem's coefficients are not finite for this data")
-        relax = self.relaxation
+        if self._host_fill is not None:
+            conic = relax.assemble(c)
+            conic.cones = self._cones
+            return c, conic
         A = sp.csc_matrix((a, relax.a_indices, relax.a_indptr),
                           shape=(relax.n_rows, relax.free.size))
         return c, Conic(q, A, b, off, self._cones)
