@@ -36,9 +36,9 @@ the data, so the relaxation of each shape (one or two unit quaternions) is analy
 process as a :class:`jaxcal.polyopt.ParametricProblem` (:func:`parametric_problem`, cached by
 shape and options) and each data set only fills its coefficients into the fixed pattern (on
 the host, NumPy). The fill sums the entries of ``Q`` into each monomial's coefficient in the
-order of
-:func:`jaxcal.handeye.polynomial.quadratic_form_to_polynomial`, so the conic program given to
-Clarabel is bitwise the one a fresh build of that polynomial gives, and so is the solution.
+order of :func:`jaxcal.handeye.polynomial.quadratic_form_to_polynomial`, so the conic program
+given to Clarabel is bitwise the one a fresh build of that polynomial gives, and so is the
+solution.
 """
 
 from __future__ import annotations
