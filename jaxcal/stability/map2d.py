@@ -91,9 +91,10 @@ def _gamma(k: int) -> float:
     return k * UNIT_ROUNDOFF / (1.0 - k * UNIT_ROUNDOFF)
 
 
-def _up(v, k: int):
-    """An upper bound of a non-negative quantity computed in floats by ``k`` operations."""
-    return v * (1.0 + 2.0 * _gamma(k + 2)) + _TINY
+def _up(v, k: int, support=None):
+    """An upper bound of a non-negative quantity computed in floats by ``k`` operations
+    (``support``: where it has any non-zero contribution; elsewhere it is an exact 0)."""
+    return v * (1.0 + 2.0 * _gamma(k + 2)) + (_TINY if support is None else _TINY * support)
 
 
 # --------------------------------------------------------------------------------------------
@@ -125,8 +126,12 @@ def _pad(a: np.ndarray, shape) -> np.ndarray:
     return out
 
 
+def _pattern(a: IPoly) -> np.ndarray:
+    return (a.mid != 0) | (a.rad != 0)
+
+
 def _trim(a: IPoly) -> IPoly:
-    nz = (a.mid != 0) | (a.rad != 0)
+    nz = _pattern(a)
     if not nz.any():
         return _const(0.0)
     i = int(np.max(np.nonzero(nz.any(axis=1)))) + 1
@@ -137,27 +142,29 @@ def _trim(a: IPoly) -> IPoly:
 def _add(a: IPoly, b: IPoly, sign: float = 1.0) -> IPoly:
     shape = (max(a.mid.shape[0], b.mid.shape[0]), max(a.mid.shape[1], b.mid.shape[1]))
     mid = _pad(a.mid, shape) + sign * _pad(b.mid, shape)
-    rad = _up(_pad(a.rad, shape) + _pad(b.rad, shape) + UNIT_ROUNDOFF * np.abs(mid), 3)
+    support = _pad(_pattern(a), shape) + _pad(_pattern(b), shape)
+    rad = _up(_pad(a.rad, shape) + _pad(b.rad, shape) + UNIT_ROUNDOFF * np.abs(mid), 3,
+              support > 0)
     return _trim(IPoly(mid, rad))
 
 
 def _scale(a: IPoly, s: float, s_rad: float = 0.0) -> IPoly:
     """``(s ± s_rad) · a``."""
     mid = s * a.mid
-    rad = _up(abs(s) * a.rad + s_rad * (np.abs(a.mid) + a.rad) + UNIT_ROUNDOFF * np.abs(mid), 4)
+    rad = _up(abs(s) * a.rad + s_rad * (np.abs(a.mid) + a.rad) + UNIT_ROUNDOFF * np.abs(mid), 4,
+              _pattern(a) & (s != 0 or s_rad != 0))
     return _trim(IPoly(mid, rad))
 
 
 def _mul(a: IPoly, b: IPoly) -> IPoly:
     """Product (direct 2-D convolution). Each output coefficient is a sum of at most ``k``
     non-zero products (zero terms add exactly), so its rounding is within ``γ_k Σ|terms|``."""
-    nza = ((a.mid != 0) | (a.rad != 0)).astype(float)
-    nzb = ((b.mid != 0) | (b.rad != 0)).astype(float)
-    k = max(1, int(np.max(convolve2d(nza, nzb))))
+    count = convolve2d(_pattern(a).astype(float), _pattern(b).astype(float))
+    k = max(1, int(np.max(count)))
     am, bm = np.abs(a.mid), np.abs(b.mid)
     mid = convolve2d(a.mid, b.mid)
     rad = convolve2d(am, b.rad) + convolve2d(a.rad, bm + b.rad) + _gamma(k) * convolve2d(am, bm)
-    return _trim(IPoly(mid, _up(rad, 2 * k + 4)))
+    return _trim(IPoly(mid, _up(rad, 2 * k + 4, count > 0)))
 
 
 def _derivative(a: IPoly, axis: int) -> IPoly:
@@ -167,7 +174,8 @@ def _derivative(a: IPoly, axis: int) -> IPoly:
     k = k[:, None] if axis == 0 else k[None, :]
     sl = (slice(1, None), slice(None)) if axis == 0 else (slice(None), slice(1, None))
     mid = a.mid[sl] * k
-    return _trim(IPoly(mid, _up(a.rad[sl] * k + UNIT_ROUNDOFF * np.abs(mid), 2)))
+    return _trim(IPoly(mid, _up(a.rad[sl] * k + UNIT_ROUNDOFF * np.abs(mid), 2,
+                                _pattern(a)[sl])))
 
 
 _X = IPoly(np.array([[0.0], [1.0]]), np.zeros((2, 1)))
