@@ -265,7 +265,7 @@ def verified_bound(q: np.ndarray, A: sp.spmatrix, b: np.ndarray, offset: float,
 
     # ------------------------------------------------------------ pivot rows and corrections
     row_nnz = np.diff(At.indptr)
-    single = np.nonzero((row_nnz == 1) & (rows.kind != 1) & ~dropped)[0]
+    single = np.nonzero((row_nnz == 1) & ~dropped)[0]
     piv_col = At.indices[At.indptr[single]]
     piv_val = At.data[At.indptr[single]]
     ok = piv_val != 0
@@ -287,12 +287,12 @@ def verified_bound(q: np.ndarray, A: sp.spmatrix, b: np.ndarray, offset: float,
     if correct:  # floating correction (else only the exact one of unbounded columns)
         zeta[pivot[has]] -= r[has] / (mu[pivot[has]] * pv)
     unb = np.nonzero(~np.isfinite(mcol))[0]
-    override = (_exact_zero(unb[pivot[unb] >= 0], pivot, AtT, q, mu, zeta, value_of_row)
-                if exact else {})
-    exact_cols = set(int(k) for k in unb[pivot[unb] >= 0]) if exact else set()
+    override, exact_cols = (_exact_zero(unb, At, AtT, q, mu, zeta, ~dropped, rows.kind)
+                            if exact else ({}, set()))
 
     # ------------------------------------------------------------ residual of the other columns
     r, r_err = _residual(q, AtT, mu, zeta, exact)
+    _add_override_rounding(r_err, override, At, mu, zeta)
     rb = _up(np.abs(r) + r_err, 2)
     ex = np.zeros(n, bool)
     ex[list(exact_cols)] = True
@@ -374,22 +374,57 @@ def _residual(q: np.ndarray, AtT: sp.csc_matrix, mu: np.ndarray, zeta: np.ndarra
     return r, r_err
 
 
-def _exact_zero(cols: np.ndarray, pivot: np.ndarray, AtT: sp.csc_matrix, q: np.ndarray,
-                mu: np.ndarray, zeta: np.ndarray, value_of_row: np.ndarray) -> dict:
-    """Make the residual of each column in ``cols`` exactly zero by its pivot row, in rational
-    arithmetic; returns {row: exact value} and stores the rounded values in ``zeta``."""
+def _add_override_rounding(r_err: np.ndarray, override: dict, At: sp.csr_matrix,
+                           mu: np.ndarray, zeta: np.ndarray) -> None:
+    """Add the rounding of the exact entries (``zeta`` holds them rounded) to the residual
+    bounds of the columns they touch (in place)."""
+    for p, v in override.items():
+        e = abs(float(v - Fraction(float(zeta[p]))))
+        lo, hi = At.indptr[p], At.indptr[p + 1]
+        r_err[At.indices[lo:hi]] += _up(mu[p] * np.nextafter(e, np.inf) * np.abs(At.data[lo:hi]),
+                                        2)
+
+
+def _exact_zero(cols: np.ndarray, At: sp.csr_matrix, AtT: sp.csc_matrix, q: np.ndarray,
+                mu: np.ndarray, zeta: np.ndarray, usable: np.ndarray,
+                kind: np.ndarray) -> tuple[dict, set]:
+    """Make the residual of the columns ``cols`` exactly zero, in rational arithmetic.
+
+    Columns are taken in order of their number of usable rows (zero-cone or PSD rows, not
+    dropped); each gets a row that touches it and no column already made exact (a row with
+    that one column first, then PSD and zero-cone before nonnegative rows), whose entry absorbs the
+    column's exact residual. Later rows leave earlier columns untouched, so all stay exact.
+    Returns ({row: exact value}, the columns made exact); the rounded values go into ``zeta``.
+    """
     override: dict[int, Fraction] = {}
-    for k in cols:
+    fixed: set[int] = set()
+    used: set[int] = set()
+
+    def value(p: int) -> Fraction:
+        return override.get(p, Fraction(float(zeta[p])))
+
+    cand = {int(k): [int(p) for p, a in zip(AtT.indices[AtT.indptr[k]:AtT.indptr[k + 1]],
+                                             AtT.data[AtT.indptr[k]:AtT.indptr[k + 1]],
+                                             strict=True) if usable[p] and a != 0]
+            for k in cols}
+    nnz = np.diff(At.indptr)
+    for k in sorted(cand, key=lambda k: len(cand[k])):
+        ok = [p for p in cand[k] if p not in used and not (
+            fixed & set(At.indices[At.indptr[p]:At.indptr[p + 1]].tolist()))]
+        if not ok:
+            continue
+        p = min(ok, key=lambda p: (nnz[p] != 1, int(kind[p] == 1), int(mu[p] != 1)))
         lo, hi = AtT.indptr[k], AtT.indptr[k + 1]
         rk = Fraction(float(q[k])) + sum(
-            (Fraction(float(mu[p])) * Fraction(float(zeta[p])) * Fraction(float(a))
-             for p, a in zip(AtT.indices[lo:hi], AtT.data[lo:hi], strict=True)), Fraction(0))
-        p = int(pivot[k])
-        override[p] = Fraction(float(zeta[p])) - rk / (Fraction(float(mu[p]))
-                                                        * Fraction(float(value_of_row[p])))
+            (Fraction(float(mu[pp])) * value(int(pp)) * Fraction(float(a))
+             for pp, a in zip(AtT.indices[lo:hi], AtT.data[lo:hi], strict=True)), Fraction(0))
+        a_pk = Fraction(float(At[p, k]))
+        override[p] = value(p) - rk / (Fraction(float(mu[p])) * a_pk)
+        used.add(p)
+        fixed.add(k)
     for p, v in override.items():
         zeta[p] = float(v)
-    return override
+    return override, fixed
 
 
 def _block(side: int, start: int, rows: _Rows, zeta: np.ndarray, override: dict,

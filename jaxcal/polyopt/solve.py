@@ -546,7 +546,7 @@ def _verify_shifted(problem: Problem, relax: MomentRelaxation, conic: Conic,
     best = first
     for _ in range(SHIFT_TRIES):
         vb = _solve_shifted(problem, relax, conic, opts, transform, coefficients, layout, diag,
-                            zero, eps)
+                            zero, eps, sol.z)
         best = max(best, vb, key=lambda v: v.bound)
         if np.isfinite(vb.bound) and min(vb.min_eigenvalues, default=0.0) >= 0:
             break
@@ -555,11 +555,24 @@ def _verify_shifted(problem: Problem, relax: MomentRelaxation, conic: Conic,
 
 
 def _solve_shifted(problem, relax, conic, opts, transform, coefficients, layout, diag, zero,
-                   eps) -> VerifiedBound:
-    """One solve of :func:`_verify_shifted` with the shift ``eps``."""
+                   eps, first_lams=None) -> VerifiedBound:
+    """One solve of :func:`_verify_shifted` with the shift ``eps`` (``first_lams``: the first
+    dual, svec; the blocks where it is PSD are not shifted)."""
     first = verified_bound_unavailable(f"the shifted solve (ε = {eps:.1e}) failed")
     keep = ~dropped_rows(layout, zero)
     D = diag & keep
+    if first_lams is not None:  # shift only the blocks whose dual is not PSD
+        block = np.cumsum(np.concatenate([[0], [d * (d + 1) // 2 if k == "psd" else d
+                                                for k, d in layout]])).astype(int)
+        neg = np.zeros(diag.size, bool)
+        for (k, d), lo, hi in zip(layout, block[:-1], block[1:], strict=True):
+            if k == "psd":
+                Z = np.zeros((d, d))
+                jj, ii = np.tril_indices(d)  # svec order: column jj, row ii ≤ jj
+                Z[ii, jj] = first_lams[lo:hi] / np.where(ii == jj, 1.0, np.sqrt(2.0))
+                Z = Z + np.triu(Z, 1).T
+                neg[lo:hi] = np.linalg.eigvalsh(Z)[0] < 0
+        D &= neg
     A = conic.A.tocsr()
     q_eps = conic.q + eps * np.asarray(A[np.nonzero(D)[0]].sum(axis=0)).reshape(-1)
     # the relaxation without the zeroed rows (columns left in no row dropped too)
