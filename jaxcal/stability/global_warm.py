@@ -13,28 +13,46 @@ Formulation (``docs/stability.md``, "Global warm start"):
 
 - **variables**: whitened coefficients ``z = w R (κ − κ_ls)``, ``k = D κ`` (``D = diag(t̄^−deg)``,
   ``A D = Q R``, ``κ_ls`` the unconstrained least-squares solution), so the objective is
-  ``obj(k) = obj_ls + ½|z|²/w²``; ``w`` makes ``½|z|² = 1`` at the local method's result
-  ``k_loc``. A ball ``|z|² ≤ 2 (1 + BALL_SLACK)`` holds every point at least as good as
-  ``k_loc``, so it removes no candidate for the minimum and makes the relaxation compact;
+  ``obj(k) = obj_ls + ½|z|²/w²`` (6 variables for the 3/3 rational model); ``w`` makes
+  ``½|z|² = 1`` at the best feasible point known (first the local method's result ``k_loc``;
+  re-whitened each round). Lifting the residual this way keeps the
+  conditioning of ``R`` (rational design matrices reach ~1e8) instead of ``RᵀR``;
+- **the ball**: ``|z|² ≤ 2 (1 + BALL_SLACK)``, the objective's sublevel set at the best
+  feasible point known: it holds every point at least as good, so it removes no candidate for
+  the minimum, and it makes the relaxation compact;
 - **constraints**: each constraint polynomial, forced roots at 0 divided out and rescaled to
   ``x = t/t̄ ∈ [0, 1]`` (:func:`jaxcal.stability._forms.constraint_forms`: its coefficients
   are exact quadratic forms in ``k``), is imposed at sample points ``x_i``:
-  ``ĥ_j(x_i; k)/s_j ≥ τ`` — one scalar polynomial inequality of degree 2 in ``z`` per sample.
-  ``s_j`` is the largest coefficient of ``ĥ_j(·; k_loc)`` (the normalisation of the Gram
-  check) and ``τ = margin/2``, the margin the local method accepts its iterates at;
-- **exchange**: the sampled problem is a relaxation of the semi-infinite one, so its global
-  minimum is a lower bound for it. After each certified solve the minimum of every ``ĥ_j`` on
-  ``[0, 1]`` at the extracted ``k*`` is found; where it falls below ``τ/2`` its argmin joins
-  the samples and the problem is solved again (Hettich & Kortanek, "Semi-infinite
-  programming: theory, methods, and applications", SIAM Review 35 (1993)).
+  ``ĥ_j(x_i; k)/s_j ≥ τ`` — one scalar polynomial inequality of degree ≤ 2 in ``z`` per sample
+  (the Gram matrices of the Markov–Lukács form would add ~20 variables, out of reach of an
+  order-2 relaxation). ``s_j`` is the largest coefficient of ``ĥ_j(·; k_loc)`` (the
+  normalisation of the Gram check) and ``τ = margin/2``, the margin the local method accepts
+  its iterates at. ``T`` below is the set of ``k`` with ``ĥ_j/s_j ≥ τ`` on the whole ``[0, 1]``;
+  the first samples are the near-active local minima of ``ĥ_j(·; k_loc)`` and the violated
+  ones of ``ĥ_j(·; k_hint)``;
+- **exchange**: the sampled problem is a relaxation of the semi-infinite one (its feasible set
+  contains ``T``), so its global minimum is a lower bound on the minimum over ``T``. After each
+  solve the minimum of every ``ĥ_j`` on ``[0, 1]`` at the candidate (extracted minimiser, or
+  the relaxation's best point) is found; where it falls below ``τ/2`` its argmin joins the
+  samples and the problem is solved again (Hettich & Kortanek, "Semi-infinite programming:
+  theory, methods, and applications", SIAM Review 35 (1993));
+- **not tight** (the rank test fails at order ``MAX_ORDER``): if the relaxation's best point
+  is feasible and better than the best known, the local method restarts from it
+  (``improve``), the ball shrinks to the new objective, and the relaxation is solved again —
+  a smaller ball often makes it tight. Otherwise the best point found is returned,
+  uncertified, with the bound.
 
 **Certificate.** ``certified`` is true when the moment relaxation is certified (rank test,
-extracted minimiser feasible and attaining the bound: ``PolyoptResult.certified``) and ``k*``
-satisfies the constraints on the whole interval — the exact :func:`jaxcal.stability.diagnose`
-and a Gram feasibility solve with margin ``τ/2``. Then no coefficient vector meeting the
-constraints with margin ``τ`` has a lower objective than ``bound`` (the sampled set contains
-them all, the local result included), and ``k*`` attains it. Everything is host-side numpy and
-Clarabel.
+extracted minimiser feasible and attaining the bound to ``CERT_TOL`` of ``½|z|²``:
+``PolyoptResult.certified``; or, the rank test failing, the relaxation's best point feasible
+and attaining it: ``PolyoptResult.bound_attained``) and ``k*`` satisfies the constraints on
+the whole interval — the exact :func:`jaxcal.stability.diagnose` and a Gram feasibility solve
+with margin ``τ/2``. Then no coefficient vector of ``T`` has an objective below ``bound`` (up
+to the relaxation's tolerance) and ``k*`` attains it. The ball shrinks only to points that
+meet the sampled margin to ``CONTAINS_TOL`` (the local method's points sit on ``τ`` in their
+own normalisation, a few % from ``s_j``): a margin short by 10 % of ``τ`` moves the minimum
+over ``T`` by about ``0.1 τ ≈ 5e-8`` of ``½|z|²``, far inside the ball's slack. Everything is
+host-side numpy and Clarabel.
 """
 
 from __future__ import annotations
@@ -144,7 +162,8 @@ class _Sampled:
     """The constraints of the sampled problem in the whitened variables ``z``.
 
     ``blocks``: per constraint ``(name, e, E, H)`` with ``ĥ_j(x; k)/s_j`` = ``Σ_i x^i (e_i +
-    E_i k + ½ kᵀ H_i k)`` (ascending in ``x ∈ [0, 1]``); ``k = k0 + N z``.
+    E_i k + ½ kᵀ H_i k)`` (ascending in ``x ∈ [0, 1]``); ``k = k0 + N z`` (``N`` is set for each
+    round's whitening).
     """
 
     def __init__(self, family, names, r_max, k_ref, k0, N, tau):
@@ -262,41 +281,46 @@ def global_fit(
         return GlobalFit(None, False, False, np.nan, np.nan, 0, 0, 0, "not run",
                          "the local result is the least-squares fit: nothing to improve", (),
                          False, time.perf_counter() - t0)
-    w = 1.0 / np.sqrt(excess)
-    N = (prob.col_scale[:, None] * np.linalg.inv(prob.R)) / w  # k = k_ls + N z
-    sampled = _Sampled(family, names, r_max, k_local, prob.k_ls, N, tau)
+    r_inv = prob.col_scale[:, None] * np.linalg.inv(prob.R)  # k = k_ls + r_inv · (z / w)
+    sampled = _Sampled(family, names, r_max, k_local, prob.k_ls, r_inv, tau)
     samples = sampled.initial(k_local, k_hint)
     z = po.variables(family.n_radial)
     objective = sum(0.5 * zi * zi for zi in z)
+    ball = 2.0 * (1.0 + BALL_SLACK) - sum(zi * zi for zi in z)
     best, best_gram, improved = k_local, (), False  # the best point known to lie in T
     bound, msg, res, order = -np.inf, "", None, MIN_ORDER
     for rounds in range(1, max_rounds + 1):
-        # every k of T at least as good as `best` lies in this ball (½|z|² = w² excess)
-        r2 = 2.0 * w**2 * (prob.objective(best) - prob.obj_ls) * (1.0 + BALL_SLACK)
-        ineq = [r2 - sum(zi * zi for zi in z), *sampled.polynomials(samples)]
+        # whitened at the best point: ½|z_best|² = 1, so every k of T at least as good lies in
+        # the ball, and the solver's tolerances are relative to the current excess
+        w = 1.0 / np.sqrt(prob.objective(best) - prob.obj_ls)
+        sampled.N = r_inv / w
+        ineq = [ball, *sampled.polynomials(samples)]
         for order in range(min(MIN_ORDER, max_order), max_order + 1):
             res = po.solve(objective, inequalities=ineq, order=order, options=options)
             if res.certified or res.status not in ("optimal", "optimal_inaccurate"):
                 break
         if np.isfinite(res.bound):
             bound = max(bound, prob.obj_ls + res.bound / w**2)  # each round's is a lower bound
+        # a certified minimiser, or (rank test failed) the best point, which may still attain
+        # the bound: that certifies the minimum too (PolyoptResult.bound_attained)
+        tight = bool(res.certified or res.bound_attained)
         zs = res.minimizers[np.argmin(res.values)] if res.certified else res.best_point
         if zs is None:
             msg = f"no point from the relaxation: {res.message}"
             break
-        k_star = prob.k_ls + N @ zs
+        k_star = prob.k_ls + sampled.N @ zs
         if sampled.exchange(samples, k_star):  # violates between samples: sample there
             msg = f"the exchange did not converge in {max_rounds} rounds"
             continue
         gram = feasible_at(k_star, 0.5 * tau)
         feas = gram is not None and is_stable(k_star)
-        if res.certified and feas:
+        if tight and feas:
             return GlobalFit(k_star, True, True, bound, prob.objective(k_star), order, rounds,
                              sum(map(len, samples)), res.status,
                              "certified: the sampled relaxation is tight and its minimiser "
                              "satisfies the constraints on the whole interval", gram, False,
                              time.perf_counter() - t0)
-        if res.certified:
+        if tight:
             msg = "the minimiser of the sampled problem fails the exact or the Gram check"
             break
         msg = (f"the relaxation is not certified at order ≤ {max_order} ({res.message})")
