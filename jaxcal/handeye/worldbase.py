@@ -129,7 +129,8 @@ def reduced(
       X: ``(4, 4)`` the known hand-eye transform (module docstring).
       object_points: ``(V, N, 3)`` board points (board frame).
       rays: ``(V, N, 3)`` lines of sight of their image points (camera frame, length > 0).
-      weights: ``(V, N)`` non-negative weights (0 for missing points).
+      weights: ``(V, N)`` non-negative weights (0 for missing points, whose rays and points
+        must still be finite fillers: :func:`solve_worldbase` puts them in).
       setup: "eye-in-hand" (``q``, ``t`` of ``Z = T_base_target``) or "eye-to-hand" (of
         ``Z⁻¹ = T_cam_base``).
 
