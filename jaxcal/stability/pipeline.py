@@ -298,6 +298,7 @@ def calibrate_stable(
         "unconstrained_certified": unc_ok,
         "unconstrained_r_max": float(r_unc),
         "unconstrained_roots": _roots_by_constraint(d_unc),
+        "data_radius": data_r,  # the observed points reach this radius (vs corner_radius)
     }
     if unc_ok or model.name == "pinhole":
         info = {
