@@ -106,13 +106,18 @@ def main(argv=None) -> int:
     models = [m.strip() for m in args.models.split(",") if m.strip()]
     out: dict = {"suite": {}, "fisheye_gmsl_mono": {}}
     cases = [suite_case(s) for s in range(args.suite)]
-    for model in models:
-        rows = [run_case(model, *c) for c in cases]
+    for model in models if cases else ():
+        rows = []
+        for i, c in enumerate(cases):
+            rows.append(run_case(model, *c))
+            print(f"{model} case {i}: {rows[-1]}", file=sys.stderr, flush=True)
         out["suite"][model] = {"summary": summarise(rows), "cases": rows}
     if SHARED.exists():
         shared = shared_case()
         for model in models:
             out["fisheye_gmsl_mono"][model] = run_case(model, *shared)
+            print(f"{model} fisheye_gmsl_mono: {out['fisheye_gmsl_mono'][model]}",
+                  file=sys.stderr, flush=True)
     else:
         print(f"(shared set absent at {SHARED}: skipped)", file=sys.stderr)
     print(f"# whole-image certificate, synthetic wide-angle suite ({args.suite} cases)")
