@@ -291,3 +291,21 @@ def test_convex_warm_start_is_globally_optimal():
     ws = warm_start("polynomial-r2", p, u + 2e-4 * rng.normal(size=u.shape), 1.2,
                     "polynomial_barrel", n=4)
     assert ws.method == "convex" and ws.certified_global and ws.global_fit is None
+
+
+def test_summary_says_coverage_and_warm_start(capsys):
+    # `jaxcal calibrate --stable` prints the warm start's method and, when the observed points
+    # do not reach the image corners, both radii and that the rest is extrapolated
+    from jaxcal.cli.calibrate import _say_stability
+
+    stab = {"certified": True, "r_max": 1.3, "constraints": ["no_pole"], "method": "m",
+            "unconstrained_rms_px": 0.2, "argument": "r", "data_radius": 0.6,
+            "corner_radius": 1.2, "warm_start": {"method": "polyopt", "certified_global": True}}
+    _say_stability(stab)
+    out = capsys.readouterr().out
+    assert "warm start: polyopt, certified globally optimal" in out
+    assert "observed points reach r = 0.6, the image corners 1.2 (50 %)" in out
+    assert "extrapolated" in out
+    _say_stability({**stab, "data_radius": 1.2, "warm_start": {"method": "sequential-convex"}})
+    out = capsys.readouterr().out
+    assert "(100 %)" in out and "extrapolated" not in out and "globally" not in out

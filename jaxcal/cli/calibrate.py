@@ -219,6 +219,16 @@ def _say_stability(stab: dict | None) -> None:
         f"[0, {num('r_max', '.4g')}] ({', '.join(stab.get('constraints', []))}); "
         f"{stab.get('method')}; unconstrained RMS {num('unconstrained_rms_px', '.6f')} px"
     )
+    ws = stab.get("warm_start") or {}
+    if ws.get("method"):
+        say(f"  warm start: {ws['method']}"
+            f"{', certified globally optimal' if ws.get('certified_global') else ''}")
+    dr, cr = stab.get("data_radius"), stab.get("corner_radius")
+    if dr is not None and cr:  # the observed points vs the image corners (undistorted radius)
+        say(f"  coverage: the observed points reach {stab.get('argument', 'r')} = {dr:.4g}, the "
+            f"image corners {cr:.4g} ({100 * dr / cr:.0f} %)"
+            + ("" if dr >= cr else "; beyond, the distortion is extrapolated (see the "
+               "projection uncertainty at the corners)"))
     if (stab.get("fallback") or {}).get("taken"):
         say(f"stability fall-back: {stab['fallback']['note']}")
 
