@@ -216,7 +216,8 @@ def verified_bound(q: np.ndarray, A: sp.spmatrix, b: np.ndarray, offset: float,
                    A_unscaled: sp.spmatrix | None = None,
                    b_unscaled: np.ndarray | None = None,
                    zero_diagonals: np.ndarray | None = None,
-                   correct: bool = True) -> VerifiedBound:
+                   correct: bool = True,
+                   nonnegative_columns: np.ndarray | None = None) -> VerifiedBound:
     """Rigorous lower bound on ``qᵀx + offset`` over ``{x : b − A x ∈ K, |x_k| ≤ m_k}``.
 
     Args:
@@ -232,6 +233,8 @@ def verified_bound(q: np.ndarray, A: sp.spmatrix, b: np.ndarray, offset: float,
         outside half the Newton polytope of an unconstrained objective, which no Gram matrix
         can use: Reznick, "Extremal PSD forms with few terms", Duke Math. J. 45 (1978)). A
         choice of certificate only: the bound stays rigorous whatever is zeroed.
+      nonnegative_columns: (n,) bool, columns known to be ≥ 0 on the points of interest
+        (moments of even monomials): they cost only one side of the residual and bound.
       correct: remove the residual of the bounded columns through their pivot rows (better
         when the residual is large against the dual's smallest eigenvalues; False leaves it
         to the ``|r_k| m_k`` term).
@@ -244,6 +247,8 @@ def verified_bound(q: np.ndarray, A: sp.spmatrix, b: np.ndarray, offset: float,
     if rows.kind.size != m_rows or z.shape != (m_rows,) or column_bounds.shape != (n,):
         raise ValueError("verified_bound: layout, z or column_bounds does not match A")
     mcol = np.asarray(column_bounds, np.float64)
+    pos = (np.zeros(n, bool) if nonnegative_columns is None
+           else np.asarray(nonnegative_columns, bool))
     exact = A_unscaled is not None and b_unscaled is not None
     d = np.where(rows.kind == 3, _SQRT2, 1.0)
     if exact:
@@ -293,27 +298,14 @@ def verified_bound(q: np.ndarray, A: sp.spmatrix, b: np.ndarray, offset: float,
     # ------------------------------------------------------------ residual of the other columns
     r, r_err = _residual(q, AtT, mu, zeta, exact)
     _add_override_rounding(r_err, override, At, mu, zeta)
-    rb = _up(np.abs(r) + r_err, 2)
-    ex = np.zeros(n, bool)
-    ex[list(exact_cols)] = True
-    rb[ex] = 0.0
-    need = rb > 0
-    if np.any(need & ~np.isfinite(mcol)):
-        k = int(np.nonzero(need & ~np.isfinite(mcol))[0][0])
-        return _none(f"column {k} is unbounded and its dual residual could not be made "
+    residual_term, bad = _residual_term(r, r_err, pos, mcol, exact_cols)
+    if bad is not None:
+        return _none(f"column {bad} is unbounded and its dual residual could not be made "
                      "exactly zero (no pivot row, or inexact data)")
-    residual_term = float(_up(np.sum(np.where(need, rb * np.where(need, mcol, 0.0), 0.0)), n))
 
     # ------------------------------------------------------------ ub(s) per row: b̃ + |Ã| m
-    def row_ub(sel: np.ndarray) -> np.ndarray:
-        """Upper bounds on s̃_r = b̃_r − Ã_r x over |x| ≤ m, rows ``sel``."""
-        sub = abs(At[sel])
-        fin = np.isfinite(mcol)
-        val = sub @ np.where(fin, mcol, 0.0)
-        inf = (sub @ (~fin).astype(np.float64)) > 0
-        nnz = int(np.max(np.diff(sub.indptr), initial=0)) + 1
-        out = _up(bt[sel] + b_err[sel] + val, nnz)
-        return np.where(inf, np.inf, out)
+    bounds = _Bounds(At, bt + b_err, mcol, pos)
+    row_ub, sum_ub = bounds.row_ub, bounds.sum_ub
 
     # nonnegative rows
     nn = np.nonzero(rows.kind == 1)[0]
@@ -329,7 +321,7 @@ def verified_bound(q: np.ndarray, A: sp.spmatrix, b: np.ndarray, offset: float,
     lams, psd = [], Fraction(0)
     for jb, (side, start) in enumerate(zip(rows.sides, rows.starts, strict=True)):
         lam, diag, e_norm, Zm, keep = _block(side, start, rows, zeta, override, dropped)
-        t = float(_up(np.sum(row_ub(diag)), side)) if lam < 0 else 0.0
+        t = sum_ub(diag) if lam < 0 else 0.0
         if lam < 0 and not np.isfinite(t):
             sl = np.arange(start, start + side * (side + 1) // 2)
             lam = _lift(Zm, keep, sl, rows, row_nnz, bt, zeta, e_norm, lam)
@@ -372,6 +364,54 @@ def _residual(q: np.ndarray, AtT: sp.csc_matrix, mu: np.ndarray, zeta: np.ndarra
     if not exact:
         r_err += 2 * _U * (1 + _gamma(kmax)) * mag
     return r, r_err
+
+
+@dataclass
+class _Bounds:
+    """Upper bounds on the slacks ``s̃ = b̃ − Ã x`` over ``|x| ≤ m`` (and ``x_k ≥ 0`` where
+    ``pos``), with ``b̃`` already rounded up (``base``)."""
+
+    At: sp.csr_matrix
+    base: np.ndarray
+    mcol: np.ndarray
+    pos: np.ndarray
+
+    def row_ub(self, sel: np.ndarray) -> np.ndarray:
+        """Per row of ``sel``: ``b̃_r + Σ_k w_k m_k``, ``w_k = max(0, −Ã_rk)`` for a column
+        ≥ 0, else ``|Ã_rk|``."""
+        sub = self.At[sel]
+        w = sp.csr_matrix((np.where(self.pos[sub.indices], np.maximum(-sub.data, 0.0),
+                                    np.abs(sub.data)), sub.indices, sub.indptr), shape=sub.shape)
+        return self._ub(w, self.base[sel])
+
+    def sum_ub(self, sel: np.ndarray) -> float:
+        """An upper bound on Σ_{r ∈ sel} s̃_r (the columns combined before the bound)."""
+        c = -np.asarray(self.At[sel].sum(axis=0)).reshape(-1)
+        c_err = _gamma(sel.size + 1) * np.asarray(abs(self.At[sel]).sum(axis=0)).reshape(-1)
+        w = np.where(self.pos, np.maximum(c + c_err, 0.0), np.abs(c) + c_err)
+        base = np.array([float(_up(np.sum(self.base[sel]), sel.size))])
+        return float(self._ub(sp.csr_matrix(w[None, :]), base)[0])
+
+    def _ub(self, w: sp.csr_matrix, base: np.ndarray) -> np.ndarray:
+        fin = np.isfinite(self.mcol)
+        w.eliminate_zeros()
+        val = w @ np.where(fin, self.mcol, 0.0)
+        inf = (w @ (~fin).astype(np.float64)) > 0
+        nnz = int(np.max(np.diff(w.indptr), initial=0)) + 1
+        return np.where(inf, np.inf, _up(base + val, nnz))
+
+
+def _residual_term(r: np.ndarray, r_err: np.ndarray, pos: np.ndarray, mcol: np.ndarray,
+                   exact_cols: set) -> tuple[float, int | None]:
+    """(an upper bound on −Σ_k r_k x_k over the points of interest, a column that would need a
+    bound it lacks or None). ``r_k x_k ≥ −rb_k m_k`` with ``rb = |r| + err``, or
+    ``max(0, err − r)`` for a column known ≥ 0; zero for the columns made exact."""
+    rb = _up(np.where(pos, np.maximum(r_err - r, 0.0), np.abs(r) + r_err), 2)
+    rb[list(exact_cols)] = 0.0
+    need = rb > 0
+    if np.any(need & ~np.isfinite(mcol)):
+        return np.inf, int(np.nonzero(need & ~np.isfinite(mcol))[0][0])
+    return float(_up(np.sum(np.where(need, rb * np.where(need, mcol, 0.0), 0.0)), r.size)), None
 
 
 def _add_override_rounding(r_err: np.ndarray, override: dict, At: sp.csr_matrix,

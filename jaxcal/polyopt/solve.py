@@ -451,13 +451,14 @@ def verify(problem: Problem, relax: MomentRelaxation, conic: Conic, sol: _conic.
     free = getattr(relax, "free", None)
     if exps is not None and free is not None and free.size == conic.A.shape[1]:
         m = moment_bounds(problem, exps[free], transform)
+        even = np.all(exps[free] % 2 == 0, axis=1)  # u^α ≥ 0
     else:
-        m = np.full(conic.A.shape[1], np.inf)
+        m, even = np.full(conic.A.shape[1], np.inf), None
     A_u, b_u = _unscaled(relax, conic, coefficients)
     layout = getattr(relax, "cone_layout", None) or cone_layout(conic.cones)
     # with and without the floating correction of the bounded columns' residual: the better
     return max((verified_bound(conic.q, conic.A, conic.b, conic.offset, layout, z, m, A_u,
-                               b_u, zero_diagonals, correct)
+                               b_u, zero_diagonals, correct, even)
                 for z in (duals if duals is not None else [sol.z])
                 for correct in (True, False)), key=lambda v: v.bound)
 
@@ -557,11 +558,11 @@ def _verify_shifted(problem: Problem, relax: MomentRelaxation, conic: Conic,
 def _solve_shifted(problem, relax, conic, opts, transform, coefficients, layout, diag, zero,
                    eps, first_lams=None) -> VerifiedBound:
     """One solve of :func:`_verify_shifted` with the shift ``eps`` (``first_lams``: the first
-    dual, svec; the blocks where it is PSD are not shifted)."""
+    dual, svec; the blocks where its λ_min exceeds ``eps`` are not shifted)."""
     first = verified_bound_unavailable(f"the shifted solve (ε = {eps:.1e}) failed")
     keep = ~dropped_rows(layout, zero)
     D = diag & keep
-    if first_lams is not None:  # shift only the blocks whose dual is not PSD
+    if first_lams is not None:  # shift only the blocks whose dual is not well inside the cone
         block = np.cumsum(np.concatenate([[0], [d * (d + 1) // 2 if k == "psd" else d
                                                 for k, d in layout]])).astype(int)
         neg = np.zeros(diag.size, bool)
@@ -571,7 +572,7 @@ def _solve_shifted(problem, relax, conic, opts, transform, coefficients, layout,
                 jj, ii = np.tril_indices(d)  # svec order: column jj, row ii ≤ jj
                 Z[ii, jj] = first_lams[lo:hi] / np.where(ii == jj, 1.0, np.sqrt(2.0))
                 Z = Z + np.triu(Z, 1).T
-                neg[lo:hi] = np.linalg.eigvalsh(Z)[0] < 0
+                neg[lo:hi] = np.linalg.eigvalsh(Z)[0] < eps  # not comfortably inside
         D &= neg
     A = conic.A.tocsr()
     q_eps = conic.q + eps * np.asarray(A[np.nonzero(D)[0]].sum(axis=0)).reshape(-1)
