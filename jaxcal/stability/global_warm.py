@@ -43,16 +43,16 @@ Formulation (``docs/stability.md``, "Global warm start"):
   uncertified, with the bound.
 
 **Certificate.** ``certified`` is true when the moment relaxation is certified (rank test,
-extracted minimiser feasible and attaining the bound to ``CERT_TOL`` of ``½|z|²``:
-``PolyoptResult.certified``; or, the rank test failing, the relaxation's best point feasible
-and attaining it: ``PolyoptResult.bound_attained``) and ``k*`` satisfies the constraints on
-the whole interval — the exact :func:`jaxcal.stability.diagnose` and a Gram feasibility solve
-with margin ``τ/2``. Then no coefficient vector of ``T`` has an objective below ``bound`` (up
-to the relaxation's tolerance) and ``k*`` attains it. The ball shrinks only to points that
-meet the sampled margin to ``CONTAINS_TOL`` (the local method's points sit on ``τ`` in their
-own normalisation, a few % from ``s_j``): a margin short by 10 % of ``τ`` moves the minimum
-over ``T`` by about ``0.1 τ ≈ 5e-8`` of ``½|z|²``, far inside the ball's slack. Everything is
-host-side numpy and Clarabel.
+extracted minimiser feasible and attaining the bound to ``CERT_TOL`` of the objective ``½|A k −
+c|²``: ``PolyoptResult.certified``; or, the rank test failing, the relaxation's best point
+feasible and attaining it: ``PolyoptResult.bound_attained``) and ``k*`` satisfies the
+constraints on the whole interval — the exact :func:`jaxcal.stability.diagnose` and a Gram
+feasibility solve with margin ``τ/2``. Then no coefficient vector of ``T`` has an objective
+below ``bound`` (up to the relaxation's tolerance) and ``k*`` attains it. The ball shrinks only
+to points that meet the sampled margin to ``CONTAINS_TOL`` (the local method's points sit on
+``τ`` in their own normalisation, a few % from ``s_j``): a margin short by 10 % of ``τ`` moves
+the minimum over ``T`` by about ``0.1 τ ≈ 5e-8`` of ``½|z|²``, far inside the ball's slack.
+Everything is host-side numpy and Clarabel.
 """
 
 from __future__ import annotations
@@ -72,7 +72,7 @@ MIN_ORDER = 2  # lowest relaxation order tried (order 1, Shor's, is seldom tight
 MAX_ORDER = 2  # highest relaxation order tried
 MAX_ROUNDS = 8  # exchange rounds
 MIN_EXCESS = 1e-14  # relative: below this k_loc is the least-squares fit, nothing to do
-CERT_TOL = 1e-5  # relative optimality tolerance of the certificate, in units of ½|z|² (≈ 1)
+CERT_TOL = 1e-4  # optimality tolerance of the certificate, relative to the objective
 NEAR_ACTIVE = 1e-2  # first samples: local minima of ĥ(·; k_loc) below this (normalised)
 CONTAINS_TOL = 0.1  # relative, on τ: a point counts as meeting the sampled margin
 EXCHANGE_GRID = 2001  # grid of [0, 1] refined by the derivative's roots, for min ĥ
@@ -270,7 +270,8 @@ def global_fit(
         new objective before the next round.
       max_order: highest relaxation order (from ``MIN_ORDER``); max_rounds: rounds (exchange
         or ball shrinking).
-      options: :class:`jaxcal.polyopt.SolveOptions` (default: ``optimality_tol = CERT_TOL``).
+      options: :class:`jaxcal.polyopt.SolveOptions` (default: ``optimality_tol = CERT_TOL``,
+        taken relative to the objective at the best point).
     """
     t0 = time.perf_counter()
     options = options or po.SolveOptions(optimality_tol=CERT_TOL)
@@ -291,12 +292,15 @@ def global_fit(
     bound, msg, res, order = -np.inf, "", None, MIN_ORDER
     for rounds in range(1, max_rounds + 1):
         # whitened at the best point: ½|z_best|² = 1, so every k of T at least as good lies in
-        # the ball, and the solver's tolerances are relative to the current excess
+        # the ball, and the solver's accuracy is relative to the current excess
         w = 1.0 / np.sqrt(prob.objective(best) - prob.obj_ls)
         sampled.N = r_inv / w
         ineq = [ball, *sampled.polynomials(samples)]
+        # the certificate's tolerance: CERT_TOL of the objective itself (not of ½|z|²)
+        opts = dataclasses.replace(options, optimality_tol=options.optimality_tol
+                                   * prob.objective(best) * w**2)
         for order in range(min(MIN_ORDER, max_order), max_order + 1):
-            res = po.solve(objective, inequalities=ineq, order=order, options=options)
+            res = po.solve(objective, inequalities=ineq, order=order, options=opts)
             if res.certified or res.status not in ("optimal", "optimal_inaccurate"):
                 break
         if np.isfinite(res.bound):
