@@ -190,8 +190,9 @@ def main_diagnose(args: argparse.Namespace) -> int:
             return _report_unreachable(args, name, rad, interval)
         r_max = rad.r_max
     whole = interval.get("source") == "image corners"
-    d = diagnose(name, coeffs, r_max, names, n=n, m=m, margin=margin,
-                 map2d="image" if whole else "disk", camera_matrix=K, image_size=size)
+    mode = "image" if whole else ("within" if K is not None and size is not None else "disk")
+    d = diagnose(name, coeffs, r_max, names, n=n, m=m, margin=margin, map2d=mode,
+                 camera_matrix=K, image_size=size)
     out = {**d.to_dict(), "interval": interval}
     text = _text(d, interval)
     _emit(args, text, out)

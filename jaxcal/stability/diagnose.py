@@ -35,7 +35,12 @@ from jaxcal._errors import InputError
 from jaxcal.stability import _roots
 from jaxcal.stability.constraints import constraint_polynomial, describe, expand
 from jaxcal.stability.families import RadialFamily, radial_coefficients, radial_polynomials
-from jaxcal.stability.map2d import MapCertificate, certify_map, certify_map_on_image
+from jaxcal.stability.map2d import (
+    MapCertificate,
+    certify_calibration,
+    certify_map,
+    certify_map_on_image,
+)
 
 GRID_POINTS = 4097
 
@@ -253,8 +258,10 @@ def diagnose(
         strictly positive).
       map2d: also certify the 2-D map (:mod:`jaxcal.stability.map2d`): ``"disk"`` on
         ``|p| ≤ r_max`` (pinhole-plane models), ``"image"`` on the disk whose image covers the
-        image of ``camera_matrix`` (3×3 or ``fx fy cx cy [s]``) and ``image_size`` ``(W, H)``;
-        None (default): radial only. ``camera_matrix`` and ``image_size`` also place a fold's
+        image of ``camera_matrix`` (3×3 or ``fx fy cx cy [s]``) and ``image_size`` ``(W, H)``,
+        ``"within"`` on the smaller of the two (the image's disk when it lies inside
+        ``|p| ≤ r_max``: :func:`jaxcal.stability.map2d.certify_calibration`); None (default):
+        radial only. ``camera_matrix`` and ``image_size`` also place a fold's
         witness in pixels.
 
     Returns:
@@ -291,8 +298,13 @@ def diagnose(
     elif map2d == "disk":
         m2 = certify_map(model, coeffs, r, n=n, m=m, camera_matrix=camera_matrix,
                          image_size=image_size)
+    elif map2d == "within":
+        if camera_matrix is None or image_size is None:
+            raise InputError("diagnose: map2d='within' needs camera_matrix and image_size")
+        m2 = certify_calibration(model, camera_matrix, coeffs, image_size, r, whole_image=False,
+                                 n=n, m=m)
     elif map2d is not None:
-        raise InputError(f"map2d must be None, 'disk' or 'image', got {map2d!r}")
+        raise InputError(f"map2d must be None, 'disk', 'image' or 'within', got {map2d!r}")
 
     return Diagnosis(
         model=model,

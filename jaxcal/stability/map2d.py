@@ -870,16 +870,25 @@ def certify_calibration(
     m: int | None = None,
 ) -> MapCertificate:
     """The 2-D certificate of a calibrated camera, as :func:`jaxcal.stability.calibrate_stable`
-    records it: on the disk covering the image (``whole_image``, :func:`certify_map_on_image`)
-    or on the user's disk ``|p| ≤ r_max`` (:func:`certify_map`). ``intrinsics``: ``fx fy cx
-    cy [s]`` or a 3×3 ``K``. Models whose argument is not the undistorted radius (``fisheye``,
-    ``division``) and radial maps give ``status = "radial"``."""
+    records it: on the disk covering the image (:func:`certify_map_on_image`). With a radius
+    the user chose (``whole_image`` False, ``r_max`` in the undistorted radius), on the smaller
+    of the two regions: the disk covering the image when it lies inside ``|p| ≤ r_max``,
+    else the user's disk ``|p| ≤ r_max`` (no coverage; as the radial certificate, which
+    certifies that radius only). ``intrinsics``: ``fx fy cx cy [s]`` or a 3×3 ``K``. Models
+    whose argument is not the undistorted radius (``fisheye``, ``division``) and radial maps
+    give ``status = "radial"``."""
     if whole_image:
         return certify_map_on_image(model, coeffs, intrinsics, image_size, n=n, m=m)
-    if radial_family(model, n, m).argument != "r":
+    spec = map_spec(model, coeffs, n, m)
+    if radial_family(model, n, m).argument != "r" or spec is None or not has_nonradial_terms(
+            model, coeffs):
         return _radial(model)
-    return certify_map(model, coeffs, r_max, n=n, m=m, camera_matrix=intrinsics,
-                       image_size=image_size)
+    rc = image_radius_of(intrinsics, image_size)
+    R, reached = covering_radius(spec, rc)
+    kw = dict(n=n, m=m, camera_matrix=intrinsics, image_size=image_size)
+    if reached and R <= r_max:
+        return certify_map(model, coeffs, R, image_radius=rc, **kw)
+    return certify_map(model, coeffs, r_max, **kw)
 
 
 __all__ = [
