@@ -197,6 +197,41 @@ def test_fallback_printed_by_the_command_line(fell_back, capsys):
     assert "NOT certified on [0, n/a]" in capsys.readouterr().out
 
 
+def test_uncertainty_panel_with_none_figures(fell_back, monkeypatch):
+    """A summary whose centre, worst value and two corners are None (pixels the fitted model
+    cannot unproject) draws its panel with n/a, not a TypeError."""
+    from jaxcal.report import uncertainty as panel_mod
+    from jaxcal.report.data import ReportData
+
+    cal = fell_back[0]
+    summary = {"centre": None, "corners": [1.0, None, 2.0, None], "worst_on_grid": None}
+    grid = (np.linspace(0, 639, 4), np.linspace(0, 479, 3), np.full((3, 4), np.nan))
+    monkeypatch.setattr(panel_mod, "calibration_uncertainty", lambda c: summary)
+    monkeypatch.setattr(panel_mod, "uncertainty_map", lambda *a, **k: grid)
+    panel = panel_mod.uncertainty_panel(ReportData(cal, (), (), ()))
+    assert "centre n/a, worst n/a" in panel.figure.axes[0].get_title()
+
+
+def test_warm_start_failure_falls_back_with_a_note(fell_back):
+    """The refusal "the warm start found no opencv8 distortion ..." becomes a fall-back: the
+    next steps are tried in order and the note names the reason (a stub stands for the fits
+    that fail; the fisheye fit is the real one of the fixture)."""
+    fisheye_cal = fell_back[0]
+    why = ("the warm start found no opencv8 distortion satisfying ['no_pole', 'positive', "
+           "'injective'] on [0, 6.43] (Clarabel status Solved); try fewer constraints")
+
+    def fit(model):
+        if model.name == "fisheye":
+            return fisheye_cal
+        raise ConstraintsNotMet(why if model.name == "opencv8" else f"{model.name}: not met")
+
+    cal = pipeline._with_fallback(OpenCV(n=8), fit)
+    fb = cal.extras["stability"]["fallback"]
+    assert [(r["model"], r["outcome"]) for r in fb["steps"]] == [
+        ("opencv8", "not met"), ("rational-r 3/3", "not met"), ("fisheye", "certified")]
+    assert fb["taken"] and why in fb["note"] and fb["steps"][0]["reason"] == why
+
+
 def test_fallback_off_or_nothing_certified_raises():
     def fail(model):
         raise ConstraintsNotMet(f"{model.name}: constructed failure")

@@ -22,6 +22,11 @@ from jaxcal.report.panels import Panel, _figure, _image_axes
 MAP_COLUMNS = 64  # heat-map samples across the image width
 
 
+def _px(v: float | None) -> str:
+    """A pixel figure of the summary, or n/a where the model could not unproject the pixel."""
+    return "n/a" if v is None else f"{v:.3g} px"
+
+
 def uncertainty_panel(data: ReportData) -> Panel | None:
     """Heat map of the 1σ reprojection uncertainty (px, worst direction, camera frame fixed).
 
@@ -50,8 +55,8 @@ def uncertainty_panel(data: ReportData) -> Panel | None:
         ax.scatter(q[:, 0], q[:, 1], s=2, color="k", alpha=0.4, linewidths=0)
     _image_axes(ax, w, h)
     ax.set_title(
-        f"projection uncertainty: centre {summary['centre']:.3g} px, worst "
-        f"{summary['worst_on_grid']:.3g} px"
+        f"projection uncertainty: centre {_px(summary['centre'])}, worst "
+        f"{_px(summary['worst_on_grid'])}"
     )
     for (x, y), val in zip(image_corners((w, h)), summary["corners"], strict=True):
         if val is not None:
