@@ -153,13 +153,20 @@ def _local_axzb(A, B, X0, Z0):
     return (*unpack(sol.x), 2 * sol.cost)
 
 
-def test_axzb_14_variables_sparse_bound_attains_the_minimum():
+@pytest.fixture(scope="module")
+def axzb_scene():
     sc = synthetic.make_scene(0, n_poses=10)
     A, B = (np.asarray(a) for a in poses.robot_world_sides(sc.T_base_gripper, sc.T_cam_target))
-    sol = fm.solve_axzb_full(A, B)  # sparsity "auto": the two cliques
+    return sc, A, B, _local_axzb(A, B, sc.X_true, sc.Z_true)
+
+
+@pytest.mark.parametrize("sparsity", ["auto", "term"])
+def test_axzb_14_variables_sparse_bound_attains_the_minimum(axzb_scene, sparsity):
+    sc, A, B, (X_ref, Z_ref, f_ref) = axzb_scene
+    sol = fm.solve_axzb_full(A, B, sparsity=sparsity)  # "auto": the two correlative cliques
     res = sol.result
-    assert res.size.sparsity == "correlative" and res.size.cliques == (10, 8)
-    X_ref, Z_ref, f_ref = _local_axzb(A, B, sc.X_true, sc.Z_true)
+    assert res.size.sparsity == ("correlative" if sparsity == "auto" else "term")
+    assert res.size.cliques == (10, 8)
     # the solver's bound matches the minimum to 1e-6 of the (unit) objective scale and the
     # point read from the moments attains it: the global minimum, a global minimiser
     assert abs(sol.bound_solver - f_ref) / sol.problem.scale < 1e-6
