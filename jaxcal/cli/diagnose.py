@@ -216,8 +216,9 @@ def _text(d, interval: dict[str, Any]) -> list[str]:
     for key, label in labels.items():
         vals = ", ".join(f"{v:.6g}" for v in d.roots.get(key, ())) or "none"
         lines.append(f"  {label:<26} {vals}")
-    if d.map2d is not None and d.map2d.status != "radial":
-        lines.append(d.map2d.message)
+    if d.map2d is not None:
+        lines.append(d.map2d.message if d.map2d.status != "radial"
+                     else "2-D map: radial, decided by the radial certificate above")
     lines.append(
         f"verdict: {'certified stable' if d.certified else 'NOT certified'} on "
         f"[0, {d.r_max:.6g}]"
