@@ -43,8 +43,8 @@ Formulation (``docs/stability.md``, "Global warm start"):
   uncertified, with the bound.
 
 **Certificate.** ``certified`` is true when the moment relaxation is certified (rank test,
-extracted minimiser feasible and attaining the bound to ``CERT_TOL`` of the objective ``½|A k −
-c|²``: ``PolyoptResult.certified``; or, the rank test failing, the relaxation's best point
+extracted minimiser feasible and attaining the bound to ``CERT_TOL`` of the objective
+``½|A k − c|²``: ``PolyoptResult.certified``; or, the rank test failing, the relaxation's best point
 feasible and attaining it: ``PolyoptResult.bound_attained``) and ``k*`` satisfies the
 constraints on the whole interval — the exact :func:`jaxcal.stability.diagnose` and a Gram
 feasibility solve with margin ``τ/2``. Then no coefficient vector of ``T`` has an objective
