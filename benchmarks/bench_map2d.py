@@ -71,13 +71,14 @@ def random_rows(n_models, seed):
     rows = []
     for n in (5, 8, 12, 14):
         counts: dict[str, int] = {}
-        t_cert, t_grid, disagree = [], [], 0
+        t_cert, t_cpu, t_grid, disagree = [], [], [], 0
         for _ in range(n_models):
             c = _random_model(rng, n)
             R = float(rng.uniform(0.3, 1.2))
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             cert = map2d.certify_map(f"opencv{n}", c[:n], R, force=True)
             t_cert.append(time.perf_counter() - t0)
+            t_cpu.append(time.process_time() - c0)
             t0 = time.perf_counter()
             d = np.asarray(det(jnp.asarray(c), jnp.asarray(unit * R)))
             t_grid.append(time.perf_counter() - t0)
@@ -93,6 +94,7 @@ def random_rows(n_models, seed):
             "disagreements": int(disagree),
             "certificate_ms_median": 1e3 * statistics.median(t_cert),
             "certificate_ms_max": 1e3 * max(t_cert),
+            "certificate_cpu_ms_median": 1e3 * statistics.median(t_cpu),
             "grid_ms_median": 1e3 * statistics.median(t_grid),
         })
     return rows
@@ -111,10 +113,11 @@ def real_rows():
             cal = ref["calibrations"][key]
             model = "opencv8" if key == "pinhole_rational" else "opencv5"
             map2d.certify_map_on_image(model, cal["dist"], cal["K"], ref["image_size_wh"])
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             c = map2d.certify_map_on_image(model, cal["dist"], cal["K"], ref["image_size_wh"])
             rows.append({"set": path.name, "fit": key, "status": c.status, "radius": c.radius,
-                         "ms": 1e3 * (time.perf_counter() - t0), "message": c.message})
+                         "ms": 1e3 * (time.perf_counter() - t0),
+                         "cpu_ms": 1e3 * (time.process_time() - c0), "message": c.message})
     return rows
 
 
@@ -127,18 +130,19 @@ def main():
     rand = random_rows(args.n, args.seed)
     print(f"random models, certificate vs a {GRID}x{GRID} jacfwd grid of the disk")
     print(f"{'family':<9} {'models':>6} {'statuses':<46} {'disagree':>8} {'cert ms med':>11} "
-          f"{'max':>7} {'grid ms':>8} {'ratio':>6}")
+          f"{'max':>7} {'cpu med':>7} {'grid ms':>8} {'ratio':>6}")
     for r in rand:
         st = ", ".join(f"{k} {v}" for k, v in sorted(r["statuses"].items()))
         print(f"{r['family']:<9} {r['models']:>6} {st:<46} {r['disagreements']:>8} "
               f"{r['certificate_ms_median']:>11.1f} {r['certificate_ms_max']:>7.1f} "
+              f"{r['certificate_cpu_ms_median']:>7.1f} "
               f"{r['grid_ms_median']:>8.1f} "
               f"{r['certificate_ms_median'] / r['grid_ms_median']:>6.2f}")
     real = real_rows()
     print("\nOpenCV reference fits, disk covering the image")
     for r in real:
         print(f"{r['set']:<24} {r['fit']:<17} {r['status']:<10} R {r['radius']:.4g} "
-              f"{r['ms']:7.1f} ms  {r['message']}")
+              f"{r['ms']:7.1f} ms ({r['cpu_ms']:.1f} CPU)  {r['message']}")
     if args.json:
         pathlib.Path(args.json).write_text(json.dumps(
             {"random": rand, "real": real, "machine": platform.platform(),
