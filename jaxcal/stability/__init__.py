@@ -6,6 +6,8 @@
 - :mod:`~jaxcal.stability.constraints`: the shape-constraint catalogue.
 - :mod:`~jaxcal.stability.system`: constraints as Gram equalities (forced roots divided out).
 - :mod:`~jaxcal.stability.diagnose`: the independent certificate (exact Sturm root counts).
+- :mod:`~jaxcal.stability.map2d`: the certificate of the whole 2-D map with tangential, prism
+  and tilt terms (no fold, injective, the image covered; Bernstein subdivision).
 - :mod:`~jaxcal.stability.radius`: choosing ``r̄`` (image corners, field of view).
 - :mod:`~jaxcal.stability.warm_start`: the Clarabel QP with PSD cones.
 - :mod:`~jaxcal.stability.refine`: the constrained refinement (augmented Lagrangian over the Gram
@@ -32,6 +34,7 @@ from jaxcal.stability.families import (
     radial_polynomials,
 )
 from jaxcal.stability.gram import MarkovLukacs, gram_polynomial, markov_lukacs, smat, svec
+from jaxcal.stability.map2d import MapCertificate, certify_map, certify_map_on_image
 from jaxcal.stability.radius import (
     RadiusResult,
     image_corners,
@@ -60,6 +63,7 @@ __all__ = [
     "Diagnosis",
     "GramBlocks",
     "GramConstraint",
+    "MapCertificate",
     "MarkovLukacs",
     "NonnegativityCertificate",
     "RadialFamily",
@@ -67,6 +71,8 @@ __all__ = [
     "CoveringWarmStart",
     "WarmStart",
     "build_system",
+    "certify_map",
+    "certify_map_on_image",
     "check_constraint",
     "constraint_polynomial",
     "design_matrix",
