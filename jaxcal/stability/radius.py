@@ -6,7 +6,8 @@ not only the data (``docs/stability.md``, "Choosing r̄"). Three ways to get it:
 - :func:`radius_from_image`: the image corners → normalised distorted radius ``|K⁻¹ q|`` →
   the radial argument whose image under the monotone (increasing) branch of the model's
   radial map ``x ↦ x f(x)/g(x)`` reaches it (``r`` for pinhole models, ``θ`` for
-  ``fisheye``; for ``division`` the certified argument is ``r_d`` itself). The branch starts at
+  ``fisheye``, at most π; for ``division`` the certified argument is ``r_d`` itself, reached
+  when the undistortion ``r_d ↦ r_d/g`` increases up to the corners). The branch starts at
   0 and ends at the first fold-over (root of ``q = (xf)′g − xfg′``) or pole (root of ``g``);
   if it never reaches the corners, the model cannot undistort the whole image and only a
   certificate restricted to the branch is possible — the result says so.
