@@ -734,5 +734,5 @@ def complementary_dual(q: np.ndarray, A: sp.spmatrix, b: np.ndarray,
     C = sp.vstack([sp.csr_matrix(At.T @ sp.diags(mu)), K]).tocsr()
     rhs = -np.concatenate([q + At.T @ (mu * zeta), K @ zeta])
     delta = sp.linalg.lsqr(C, rhs, atol=1e-16, btol=1e-16, conlim=1e12,
-                           iter_lim=20 * C.shape[1])[0]
+                           iter_lim=min(20 * C.shape[1], 5000))[0]
     return (zeta + delta) * d

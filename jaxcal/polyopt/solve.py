@@ -41,6 +41,8 @@ MAX_MOMENT = 1e8
 # The verified bound may lie this fraction of the optimality tolerance below the solver's
 # before a second solve with a strictly feasible dual is tried (``_verify_shifted``).
 VERIFY_SLACK = 0.1
+# Below this fraction the cheap repair (the complementary dual) is tried too.
+VERIFY_TARGET = 1e-3
 SHIFT_TRIES = 3  # shifts ε, 10ε, 100ε
 
 
@@ -278,7 +280,7 @@ def finish(problem: Problem, relax: MomentRelaxation, conic: Conic,
     scale = max(1.0, abs(bound_solver) if np.isfinite(bound_solver) else 0.0, c_max)
     tol = opts.optimality_tol * scale
     vb = _verified(problem, relax, conic, sol, opts, transform, coefficients,
-                   bound_solver - VERIFY_SLACK * tol)
+                   bound_solver - VERIFY_TARGET * tol, bound_solver - VERIFY_SLACK * tol)
     bound = vb.bound
     # flatness is tested from t = d up; for t below the objective's half-degree the rank test
     # alone does not prove exactness, the attained bound below does
@@ -405,28 +407,30 @@ def _unique_rows(pts: np.ndarray, tol: float) -> np.ndarray:
 def _verified(problem: Problem, relax: MomentRelaxation, conic: Conic,
               sol: _conic.ConicSolution, opts: SolveOptions,
               transform: tuple[np.ndarray, np.ndarray] | None,
-              coefficients: np.ndarray | None, good: float) -> VerifiedBound:
-    """The best verified bound, trying better duals until one reaches ``good``.
+              coefficients: np.ndarray | None, target: float,
+              good: float) -> VerifiedBound:
+    """The best verified bound, trying better duals until one reaches ``target`` (the cheap
+    repairs) or ``good`` (the second solve).
 
-    1. Clarabel's dual; 2. its least change complementary to the primal
-    (``safe_bound.complementary_dual``: exact at the optimum, it repairs AlmostSolved duals);
-    3. alternating projections (``safe_bound.refine_dual``); 4. a second solve with a strictly
-    feasible dual (:func:`_verify_shifted`, only after a full-accuracy solve).
+    1. Clarabel's dual; 2. alternating projections (``safe_bound.refine_dual``); 3. its least
+    change complementary to the primal (``safe_bound.complementary_dual``: exact at the
+    optimum, it repairs AlmostSolved duals); 4. a second solve with a strictly feasible dual
+    (:func:`_verify_shifted`, only after a full-accuracy solve and above ``good``).
     """
     vb = verify(problem, relax, conic, sol, transform, coefficients)
-    if vb.bound >= good or sol.z is None or sol.z.shape != conic.b.shape:
+    if vb.bound >= target or sol.z is None or sol.z.shape != conic.b.shape:
         return vb
     layout = getattr(relax, "cone_layout", None) or cone_layout(conic.cones)
     A_u = _unscaled(relax, conic, coefficients)[0]
-    tries = (lambda: complementary_dual(conic.q, conic.A, conic.b, layout, sol.z, sol.x,
-                                        opts.rank_tol, A_unscaled=A_u),
-             lambda: refine_dual(conic.q, conic.A, layout, sol.z, A_unscaled=A_u))
+    tries = (lambda: refine_dual(conic.q, conic.A, layout, sol.z, A_unscaled=A_u),
+             lambda: complementary_dual(conic.q, conic.A, conic.b, layout, sol.z, sol.x,
+                                        opts.rank_tol, A_unscaled=A_u))
     for make in tries:
         vb = max(vb, verify(problem, relax, conic, sol, transform, coefficients, duals=[make()]),
                  key=lambda v: v.bound)
-        if vb.bound >= good:
+        if vb.bound >= target:
             return vb
-    if sol.status == Status.optimal:
+    if sol.status == Status.optimal and vb.bound < good:
         vb = max(vb, _verify_shifted(problem, relax, conic, sol, opts, transform, coefficients,
                                      vb), key=lambda v: v.bound)
     return vb
@@ -499,7 +503,8 @@ def _unscaled(relax: MomentRelaxation, conic: Conic, coefficients: np.ndarray | 
 def _verify_shifted(problem: Problem, relax: MomentRelaxation, conic: Conic,
                     sol: _conic.ConicSolution, opts: SolveOptions,
                     transform: tuple[np.ndarray, np.ndarray] | None,
-                    coefficients: np.ndarray | None, first: VerifiedBound) -> VerifiedBound:
+                    coefficients: np.ndarray | None, first: VerifiedBound,
+                    tries: int = SHIFT_TRIES) -> VerifiedBound:
     """A second solve whose dual is strictly inside the PSD cones, then :func:`verify`.
 
     An interior-point dual at the optimum has singular ``Z_j`` (their kernels hold the
@@ -545,7 +550,7 @@ def _verify_shifted(problem: Problem, relax: MomentRelaxation, conic: Conic,
     lams = [v for v in first.min_eigenvalues if np.isfinite(v)]
     eps = 10.0 * max([1e-9] + [-v for v in lams])
     best = first
-    for _ in range(SHIFT_TRIES):
+    for _ in range(tries):
         vb = _solve_shifted(problem, relax, conic, opts, transform, coefficients, layout, diag,
                             zero, eps, sol.z)
         best = max(best, vb, key=lambda v: v.bound)
