@@ -17,7 +17,8 @@ Three seeded families (``instances``), the optimum known independently of the re
 For each instance: ``bound`` (verified) and ``bound_solver`` against the optimum (a
 *violation* is a value above it, beyond 1e-13 relative for the reference's own rounding), the
 gap ``bound_solver − bound``, the certificate, and the time of the verification
-(``certify_time`` includes it) against the solve. Prints a table per family and the totals.
+(``verify_time``) against Clarabel's solve (ratio = verification / solve). Prints a table per
+family and the totals.
 """
 
 from __future__ import annotations
@@ -136,7 +137,8 @@ def check(kw, fstar):
         violation=bool(r.bound > fstar + tol),
         solver_violation=bool(r.bound_solver > fstar + tol),
         gap=r.bound_solver - r.bound, certified=r.certified, status=r.status,
-        finite=bool(np.isfinite(r.bound)), solve=r.solve_time, certify=r.certify_time, wall=wall,
+        finite=bool(np.isfinite(r.bound)), solve=r.solve_time, certify=r.certify_time,
+        verify=r.verify_time, wall=wall,
     )
 
 
@@ -151,7 +153,7 @@ def main(argv=None):
     rows = {}
     print(f"{'family':16s} {'n':>5s} {'viol.':>6s} {'solver viol.':>12s} {'no bound':>8s} "
           f"{'certified':>9s} {'median gap':>11s} {'max gap':>9s} {'solve s':>8s} "
-          f"{'verify+certify s':>16s}")
+          f"{'verify s':>8s} {'ratio':>6s}")
     for kind, cnt in zip(kinds, counts, strict=True):
         out = [check(kw, fstar) for _, kw, fstar in instances(kind, cnt, a.seed)]
         rows[kind] = out
@@ -161,13 +163,15 @@ def main(argv=None):
               f"{sum(not o['finite'] for o in out):8d} {sum(o['certified'] for o in out):9d} "
               f"{np.median(gaps) if gaps.size else np.nan:11.2e} "
               f"{gaps.max() if gaps.size else np.nan:9.2e} "
-              f"{sum(o['solve'] for o in out):8.2f} {sum(o['certify'] for o in out):16.2f}")
+              f"{sum(o['solve'] for o in out):8.2f} {sum(o['verify'] for o in out):8.2f} "
+              f"{sum(o['verify'] for o in out) / sum(o['solve'] for o in out):6.2f}")
     allr = [o for v in rows.values() for o in v]
     print(f"total: {len(allr)} instances, {sum(o['violation'] for o in allr)} verified bounds "
           f"above the optimum (the solver's: {sum(o['solver_violation'] for o in allr)}), "
           f"{sum(not o['finite'] for o in allr)} without a verified bound; time solve "
-          f"{sum(o['solve'] for o in allr):.1f} s, verification + certificate "
-          f"{sum(o['certify'] for o in allr):.1f} s")
+          f"{sum(o['solve'] for o in allr):.1f} s, verification "
+          f"{sum(o['verify'] for o in allr):.1f} s, rank test + extraction + polish "
+          f"{sum(o['certify'] - o['verify'] for o in allr):.1f} s")
     if a.json:
         with open(a.json, "w") as fh:
             json.dump(rows, fh, indent=1, default=float)

@@ -82,11 +82,16 @@ class PolyoptResult:
     """Outcome of a moment relaxation.
 
     Attributes:
-      bound: lower bound on the minimum (``min`` of Clarabel's primal and dual objectives plus
-        the objective's constant); +inf when the relaxation (hence the problem) is infeasible,
-        −inf when it is unbounded, nan on numerical trouble.
+      bound: verified lower bound on the minimum (:mod:`jaxcal.polyopt.safe_bound`, Jansson,
+        Chaykin & Keil 2007; ``docs/polyopt.md``, "Verified bounds"); +inf when the solver finds
+        the relaxation (hence the problem) infeasible, −inf when it is unbounded or no bound
+        could be verified (see ``verification.message``), nan on numerical trouble.
+      bound_solver: ``min`` of Clarabel's primal and dual objectives plus the objective's
+        constant: the solver's value, only approximately a bound.
+      verification: the :class:`~jaxcal.polyopt.safe_bound.VerifiedBound` behind ``bound``
+        (None when the solve failed); verify_time: seconds spent on it (in certify_time).
       certified: True only when the flat-extension rank test passed, the minimisers were
-        extracted, and each is feasible and attains the bound within tolerance.
+        extracted, and each is feasible and attains the verified bound within tolerance.
       minimizers: (k, n) global minimisers (polished), empty unless extraction succeeded.
       order: relaxation order δ used.
       status: the name of the solver's :class:`jaxcal._status.Status`: "optimal",
@@ -134,6 +139,7 @@ class PolyoptResult:
     scaling: tuple[np.ndarray, np.ndarray] | None = None
     bound_solver: float = np.nan
     verification: VerifiedBound | None = field(default=None, repr=False)
+    verify_time: float = 0.0
 
 
 def solve(objective: Any, inequalities: Any = (), equalities: Any = (),
@@ -279,8 +285,10 @@ def finish(problem: Problem, relax: MomentRelaxation, conic: Conic,
     c_max = float(np.max(np.abs(np.asarray(problem.objective.coefficients)), initial=0.0))
     scale = max(1.0, abs(bound_solver) if np.isfinite(bound_solver) else 0.0, c_max)
     tol = opts.optimality_tol * scale
+    t_verify = time.perf_counter()
     vb = _verified(problem, relax, conic, sol, opts, transform, coefficients,
                    bound_solver - VERIFY_TARGET * tol, bound_solver - VERIFY_SLACK * tol)
+    t_verify = time.perf_counter() - t_verify
     bound = vb.bound
     # flatness is tested from t = d up; for t below the objective's half-degree the rank test
     # alone does not prove exactness, the attained bound below does
@@ -357,6 +365,7 @@ def finish(problem: Problem, relax: MomentRelaxation, conic: Conic,
         mins, vals = empty, np.zeros(0)
     return PolyoptResult(
         bound=float(bound), bound_solver=float(bound_solver), verification=vb,
+        verify_time=t_verify,
         certified=certified, minimizers=mins,
         status=status_name(sol.status),
         next_order=None if certified else order + 1, values=vals, best_point=best_point,
