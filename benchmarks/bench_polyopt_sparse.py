@@ -8,7 +8,8 @@ Tables:
    ``jaxcal.handeye.formulations``) on a synthetic scene (10 poses, 0.1°, 1 mm), order 2:
    correlative cliques {q_X, q_Z}, {q_Z, t_X, t_Z} against the dense relaxation, with the sign
    symmetries (no hemisphere constraints) and with the hemisphere constraints q_w ≥ 0 of the
-   ICRA 2014 formulation (no symmetry; the dense one takes minutes: ``--dense-hemisphere``).
+   ICRA 2014 formulation (no symmetry; the dense one takes minutes: ``--dense-hemisphere``);
+   and term sparsity (TSSOS, one and two steps, chordal) inside the cliques.
    Reference: the least-squares minimum from the truth (and the reduced 8-variable solve).
 2. Two of the test functions of Waki, Kim, Kojima & Muramatsu (2006), Section 6, in n = 20
    and 30 variables, on boxes (ours, for compactness), order 2: the generalised Rosenbrock
@@ -88,7 +89,9 @@ def table_axzb(dense_hemisphere):
     A, B = (np.asarray(a) for a in poses.robot_world_sides(sc.T_base_gripper, sc.T_cam_target))
     g = globalopt.solve_axzb(A, B)
     rows = []
-    cases = [(False, "correlative"), (False, "none"), (True, "correlative")]
+    term2 = {"kind": "term", "term_steps": 2}
+    cases = [(False, "correlative"), (False, "term"), (False, term2), (False, "none"),
+             (True, "correlative"), (True, term2)]
     if dense_hemisphere:
         cases.append((True, "none"))
     for hemi, sparsity in cases:
@@ -97,7 +100,8 @@ def table_axzb(dense_hemisphere):
         total = time.perf_counter() - t0
         r = s.result
         rows.append(dict(
-            formulation="hemisphere" if hemi else "symmetric", sparsity=sparsity,
+            formulation="hemisphere" if hemi else "symmetric",
+            sparsity=sparsity if isinstance(sparsity, str) else "term, 2 steps",
             blocks=str(sorted(r.size.psd_blocks, reverse=True)[:4]), build_s=r.build_time,
             solve_s=r.solve_time, certify_s=r.certify_time, total_s=total,
             status=r.status, bound_solver=s.bound_solver, bound=s.bound, cost=s.cost,
@@ -107,11 +111,11 @@ def table_axzb(dense_hemisphere):
         rw["bound_err_rel_scale"] = abs(rw["bound_solver"] - ref) / fm.axzb_problem(A, B).scale
     print("\n1. 14-variable A'X = ZB' (10 poses), order 2; reference minimum "
           f"{ref:.10g} (reduced 8-variable solve: cost {g.cost:.10g})")
-    print(f"{'formulation':<11} {'sparsity':<12} {'largest blocks':<18} {'build':>6} "
+    print(f"{'formulation':<11} {'sparsity':<13} {'largest blocks':<18} {'build':>6} "
           f"{'solve':>7} {'certify':>7} {'status':<19} {'bound (Clarabel)':>17} "
           f"{'|Δ|/scale':>9} {'verified bound':>15} attained")
     for rw in rows:
-        print(f"{rw['formulation']:<11} {rw['sparsity']:<12} {rw['blocks']:<18} "
+        print(f"{rw['formulation']:<11} {rw['sparsity']:<13} {rw['blocks']:<18} "
               f"{rw['build_s']:6.2f} {rw['solve_s']:7.2f} {rw['certify_s']:7.2f} "
               f"{rw['status']:<19} {rw['bound_solver']:17.10g} "
               f"{rw['bound_err_rel_scale']:9.1e} {rw['bound']:15.6e} {rw['attained']}")

@@ -160,7 +160,7 @@ def axzb_scene():
     return sc, A, B, _local_axzb(A, B, sc.X_true, sc.Z_true)
 
 
-@pytest.mark.parametrize("sparsity", ["auto", "term"])
+@pytest.mark.parametrize("sparsity", ["auto", {"kind": "term", "term_steps": 2}])
 def test_axzb_14_variables_sparse_bound_attains_the_minimum(axzb_scene, sparsity):
     sc, A, B, (X_ref, Z_ref, f_ref) = axzb_scene
     sol = fm.solve_axzb_full(A, B, sparsity=sparsity)  # "auto": the two correlative cliques
@@ -195,5 +195,7 @@ def test_auto_keeps_dense_problems_dense_and_bad_input():
     coupled = po.make_problem(x1 * x2 + x1**2, [1 - x1**2, 1 - x2**2])
     with pytest.raises(jaxcal.InputError, match="share no clique"):
         sp.SparseMomentRelaxation(coupled, 2, cliques=[[0], [1]])
+    with pytest.raises(jaxcal.InputError, match="kind 'term'"):
+        po.solve(f, K, order=2, sparsity={"kind": "term", "steps": 2})
     with pytest.raises(jaxcal.InputError, match="term_extension"):
         sp.SparseMomentRelaxation(prob, 2, term=True, term_extension="full")

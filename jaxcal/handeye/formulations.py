@@ -17,7 +17,8 @@ not change the minimum when the minimiser lies inside them.
 Each residual is linear in ``z = (m(q_X), m(q_Z), t_X, t_Z, 1)`` (27 entries, ``m`` the 10
 quadratic monomials of a quaternion): ``vec(R_A R_X − R_Z R_B)`` and ``R_A t_X + t_A −
 R_Z t_B − t_Z``, the translation rows times the weight ``w`` (1/length unit; ``w = 1`` with
-metres is the plain Frobenius cost). So ``f = zᵀ Q z``, a quartic with 209 monomials. No
+metres is the plain Frobenius cost). So ``f = zᵀ Q z``, a quartic (206 monomials on general
+data; the ICRA paper counts 209). No
 monomial couples ``q_X`` with a translation, so the correlation graph has the two cliques
 ``{q_X, q_Z}`` (8 variables) and ``{q_Z, t_X, t_Z}`` (10): the correlative-sparse relaxation
 (:mod:`jaxcal.polyopt.sparsity`) of order 2 has 45×45 and 66×66 moment matrices instead of
@@ -42,6 +43,7 @@ from jaxcal.handeye import polynomial as hp
 __all__ = ["AXZBProblem", "AXZBSolution", "axzb_problem", "axzb_transforms", "solve_axzb_full"]
 
 NVARS = 14
+ROUNDOFF = 1e-13  # coefficients below this (relative to the largest) are cancellation residue
 _QX, _TX, _QZ, _TZ = slice(0, 4), slice(4, 7), slice(7, 11), slice(11, 14)
 
 
@@ -149,8 +151,11 @@ def axzb_problem(A: Any, B: Any, radius_x: float | None = None, radius_z: float 
     Ez = _z_exponents()
     exps = (Ez[:, None, :] + Ez[None, :, :]).reshape(-1, NVARS)
     f = polyopt.Polynomial(exps, Q.reshape(-1), NVARS)
-    scale = float(np.max(np.abs(np.asarray(f.coefficients)))) or 1.0
-    f = f * (1.0 / scale)
+    coef = np.asarray(f.coefficients)
+    scale = float(np.max(np.abs(coef))) or 1.0
+    # terms that cancel exactly (e.g. ‖R_A R(q)‖²_F = 3‖q‖⁴ for any R_A) leave round-off
+    keep = np.abs(coef) > ROUNDOFF * scale
+    f = polyopt.Polynomial(f.exponents[keep], coef[keep] / scale, NVARS)
     x = polyopt.variables(NVARS)
 
     def sq(sl: slice) -> polyopt.Polynomial:

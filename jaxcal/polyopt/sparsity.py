@@ -31,7 +31,9 @@ replaced by its principal blocks on the maximal cliques of a chordal extension o
 (``term_extension="chordal"``, minimum-degree) or on its connected components (``"block"``,
 TSSOS's block closure); ``term_steps`` iterations enlarge ``𝒜`` by the supports of the
 blocks. A valid, weaker relaxation: bound only, no rank test (its blocks do not hold whole
-moment matrices).
+moment matrices). One step can be much weaker than the correlative relaxation (on the
+14-variable hand-eye program of ``jaxcal.handeye.formulations`` it is; two steps are exact
+there): pass ``sparsity={"kind": "term", "term_steps": 2}``.
 
 :func:`build_relaxation` picks the relaxation: ``sparsity="none"`` (dense), ``"correlative"``,
 ``"term"`` (term sparsity inside the correlative cliques) or ``"auto"`` (correlative when its
@@ -43,6 +45,7 @@ same cones) as the dense one, with sign-symmetry reduction applied on top.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from math import comb
 from typing import Any
@@ -179,12 +182,21 @@ def build_relaxation(problem: Problem, order: int | None = None, sign_symmetry: 
 
     Args:
       problem, order, sign_symmetry, reduce_equalities: as :class:`MomentRelaxation`.
-      sparsity: "none", "correlative", "term" or "auto".
+      sparsity: "none", "correlative", "term" or "auto"; or a mapping ``{"kind": "term",
+        "term_steps": k, "term_extension": "chordal" | "block"}`` (what ``solve`` passes on).
       term_options: ``term_extension``, ``term_steps`` of :class:`SparseMomentRelaxation`.
 
     Returns:
       a :class:`MomentRelaxation` (dense) or a :class:`SparseMomentRelaxation`.
     """
+    if isinstance(sparsity, Mapping):
+        opts = dict(sparsity)
+        sparsity = opts.pop("kind", None)
+        bad = set(opts) - {"term_steps", "term_extension"}
+        if bad or sparsity != "term":
+            raise InputError(f"sparsity: a mapping needs kind 'term' and only the keys "
+                             f"term_steps, term_extension; got {dict(sparsity=sparsity, **opts)}")
+        term_options = {**term_options, **opts}
     if not isinstance(sparsity, str) or sparsity not in SPARSITY:
         raise InputError(f"sparsity: expected one of {', '.join(map(repr, SPARSITY))}, got "
                          f"{sparsity!r}")
