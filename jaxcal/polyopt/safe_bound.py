@@ -386,8 +386,10 @@ class _Bounds:
 
     def sum_ub(self, sel: np.ndarray) -> float:
         """An upper bound on Σ_{r ∈ sel} s̃_r (the columns combined before the bound)."""
-        c = -np.asarray(self.At[sel].sum(axis=0)).reshape(-1)
-        c_err = _gamma(sel.size + 1) * np.asarray(abs(self.At[sel]).sum(axis=0)).reshape(-1)
+        ind = np.zeros(self.At.shape[0])
+        ind[sel] = 1.0
+        c = -(self.At.T @ ind)
+        c_err = _gamma(sel.size + 1) * (abs(self.At).T @ ind)
         w = np.where(self.pos, np.maximum(c + c_err, 0.0), np.abs(c) + c_err)
         base = np.array([float(_up(np.sum(self.base[sel]), sel.size))])
         return float(self._ub(sp.csr_matrix(w[None, :]), base)[0])
@@ -544,12 +546,12 @@ def variable_box(problem) -> tuple[list, list]:
     n = problem.nvars
     lo: list = [None] * n
     hi: list = [None] * n
-    cons = list(problem.inequalities)
-    cons += [s * h for h in problem.equalities for s in (1.0, -1.0)]
-    cons += [G.entries[a][a] for G in problem.matrix_inequalities for a in range(G.size)]
+    cons = [(g, 1.0) for g in problem.inequalities]
+    cons += [(h, s) for h in problem.equalities for s in (1.0, -1.0)]
+    cons += [(G.entries[a][a], 1.0) for G in problem.matrix_inequalities for a in range(G.size)]
     linear = []
-    for g in cons:
-        e, c = g.exponents, np.asarray(g.coefficients, np.float64)
+    for g, sign in cons:
+        e, c = g.exponents, sign * np.asarray(g.coefficients, np.float64)
         keep = c != 0
         e, c = e[keep], c[keep]
         deg = e.sum(axis=1)

@@ -429,8 +429,7 @@ def _verified(problem: Problem, relax: MomentRelaxation, conic: Conic,
     vb = verify(problem, relax, conic, sol, transform, coefficients)
     if vb.bound >= target or sol.z is None or sol.z.shape != conic.b.shape:
         return vb
-    layout = getattr(relax, "cone_layout", None) or cone_layout(conic.cones)
-    A_u = _unscaled(relax, conic, coefficients)[0]
+    _, _, A_u, _, layout = _verify_data(problem, relax, conic, transform, coefficients)
     tries = (lambda: refine_dual(conic.q, conic.A, layout, sol.z, A_unscaled=A_u),
              lambda: complementary_dual(conic.q, conic.A, conic.b, layout, sol.z, sol.x,
                                         opts.rank_tol, A_unscaled=A_u))
@@ -460,6 +459,22 @@ def verify(problem: Problem, relax: MomentRelaxation, conic: Conic, sol: _conic.
     """
     if sol.z is None or sol.z.shape != conic.b.shape:
         return verified_bound_unavailable("the solver returned no dual solution")
+    m, even, A_u, b_u, layout = _verify_data(problem, relax, conic, transform, coefficients)
+    # with and without the floating correction of the bounded columns' residual: the better
+    return max((verified_bound(conic.q, conic.A, conic.b, conic.offset, layout, z, m, A_u,
+                               b_u, zero_diagonals, correct, even)
+                for z in (duals if duals is not None else [sol.z])
+                for correct in (True, False)), key=lambda v: v.bound)
+
+
+def _verify_data(problem: Problem, relax: MomentRelaxation, conic: Conic,
+                 transform: tuple[np.ndarray, np.ndarray] | None,
+                 coefficients: np.ndarray | None) -> tuple:
+    """(column bounds, even columns, A_unscaled, b_unscaled, layout) for :func:`verify`,
+    computed once per conic (kept on it)."""
+    cached = getattr(conic, "_verify_data", None)
+    if cached is not None:
+        return cached
     exps = getattr(relax, "moments", None)
     free = getattr(relax, "free", None)
     if exps is not None and free is not None and free.size == conic.A.shape[1]:
@@ -469,11 +484,9 @@ def verify(problem: Problem, relax: MomentRelaxation, conic: Conic, sol: _conic.
         m, even = np.full(conic.A.shape[1], np.inf), None
     A_u, b_u = _unscaled(relax, conic, coefficients)
     layout = getattr(relax, "cone_layout", None) or cone_layout(conic.cones)
-    # with and without the floating correction of the bounded columns' residual: the better
-    return max((verified_bound(conic.q, conic.A, conic.b, conic.offset, layout, z, m, A_u,
-                               b_u, zero_diagonals, correct, even)
-                for z in (duals if duals is not None else [sol.z])
-                for correct in (True, False)), key=lambda v: v.bound)
+    out = (m, even, A_u, b_u, layout)
+    conic._verify_data = out
+    return out
 
 
 def verified_bound_unavailable(why: str) -> VerifiedBound:
