@@ -89,11 +89,12 @@ def test_eig_lower_bound_is_below_the_exact_minimum():
         lam = eig_lower_bound(Z)
         assert lam <= 0.0 or n == 1
         assert lam >= -1e-12 * np.abs(Z).max()
-    # exact reference: diag(1, 2, 3) rotated by an exactly orthogonal (rational) matrix
-    Q = np.array([[3, -4], [4, 3]]) / 5.0  # entries exactly representable? 0.6, 0.8 are not
-    Z = Q @ np.diag([1.0, 2.0]) @ Q.T
+    # exact reference: λ_min of [[a, c], [c, d]] in rational arithmetic, (a + d)/2 − √(...)
+    Z = np.array([[1.25, 0.5], [0.5, 2.75]])  # eigenvalues 2 ± √(0.5625 + 0.25) = 2 ± 0.9014
     lam = eig_lower_bound(Z)
-    assert 1.0 - 1e-14 <= lam + 1e-14 and lam <= 1.0
+    exact_sq = Fraction(13, 16)  # ((a − d)/2)² + c²
+    assert Fraction(2) - Fraction(lam) >= 0 and (Fraction(2) - Fraction(lam)) ** 2 >= exact_sq
+    assert lam >= 2 - np.sqrt(0.8125) - 1e-14
 
 
 def test_unbounded_column_with_residual_gives_no_bound():
@@ -109,9 +110,10 @@ def test_unbounded_column_with_residual_gives_no_bound():
     layout = [("psd", 2)]
     vb = verified_bound(q, A, b, 0.0, layout, z, np.array([np.inf, np.inf]))
     assert vb.bound == -np.inf and "unbounded" in vb.message
-    # with bounds |x| ≤ 1, |t| ≤ 1 the bound is finite and below the true value −1 (x = −1, t = 1)
+    # with bounds |x| ≤ 1, |t| ≤ 1 the bound is finite and at most the true minimum −1
+    # (x = −1, t = 1; x² ≤ t ≤ 1), though −bᵀz = −0.5 claims more
     vb = verified_bound(q, A, b, 0.0, layout, z, np.array([1.0, 1.0]))
-    assert np.isfinite(vb.bound) and vb.bound <= -1.0 + 1e-12 or vb.bound <= -0.5
+    assert np.isfinite(vb.bound) and vb.bound <= -1.0
 
 
 def test_variable_box_propagates_linear_constraints():
