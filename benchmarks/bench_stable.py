@@ -251,7 +251,18 @@ def _opencv_rational(prob):
     return rms, make_camera(OpenCV(8), np.asarray(K), dist), t
 
 
-def _suite(n_cases: int) -> dict:
+def _use_barrier(barrier: str | None) -> None:
+    """Make the pipeline's refinements use ``barrier`` (``jaxcal.stability.refine.BARRIERS``)."""
+    if barrier is None:
+        return
+    import functools
+
+    from jaxcal.stability import pipeline, refine
+
+    pipeline.refine_stable = functools.partial(refine.refine_stable, barrier=barrier)
+
+
+def _suite(n_cases: int, quick: bool = False) -> dict:
     from jaxcal.calib import calibrate
     from jaxcal.stability.pipeline import calibrate_stable
 
@@ -272,7 +283,7 @@ def _suite(n_cases: int) -> dict:
             m = {"unc_rms": unc.rms_px, "unc_time_s": t_unc,
                  "unc_certified": _image_certified(model, unc.dist_coeffs, unc.K, SUITE_SIZE),
                  "unc_corner_px": _corner_error(true_cam, unc.camera, SUITE_SIZE)}
-            for label, cons in (("stable", None), ("barrel", BARREL)):
+            for label, cons in (("stable", None), ("barrel", BARREL))[: 1 if quick else 2]:
                 t0 = time.perf_counter()
                 cal = calibrate_stable(prob.object_points, prob.image_points, SUITE_SIZE, model,
                                        constraints=cons)
@@ -298,10 +309,10 @@ def _suite(n_cases: int) -> dict:
                 "corner_px": _corner_error(true_cam, cam, SUITE_SIZE)}
         cases.append(row)
         print(f"  case {seed}: done", flush=True)
-    return {"cases": cases, "summary": _summarise(cases)}
+    return {"cases": cases, "summary": _summarise(cases, quick)}
 
 
-def _summarise(cases) -> dict:
+def _summarise(cases, quick: bool = False) -> dict:
     out = {}
     n = len(cases)
     for model in ("rational-r", "opencv8"):
@@ -313,7 +324,7 @@ def _summarise(cases) -> dict:
             "unc_corner_px_median": float(np.median([r["unc_corner_px"] for r in rows])),
             "unc_time_s_median": float(np.median([r["unc_time_s"] for r in later])),
         }
-        for label in ("stable", "barrel"):
+        for label in ("stable", "barrel")[: 1 if quick else 2]:
             rr = [r[label] for r in rows]
             repaired = [x for x in rr if not x["method"].startswith("unconstrained")]
             s[label] = {
@@ -327,6 +338,13 @@ def _summarise(cases) -> dict:
                 "refinement_s_median_repaired": float(np.median(
                     [x["refinement_s"] for x in repaired[1:] or repaired])) if repaired else 0.0,
                 "repaired": len(repaired),
+                # the whole calibrate_stable call against the unconstrained fit of the same case
+                "time_s_median": float(np.median([x["time_s"] for x in rr[1:] or rr])),
+                "time_ratio_median": float(np.median([
+                    x["time_s"] / r["unc_time_s"]
+                    for x, r in zip(rr[1:] or rr, later, strict=True)])),
+                "time_s_median_repaired": float(np.median(
+                    [x["time_s"] for x in repaired[1:] or repaired])) if repaired else 0.0,
             }
         out[model] = s
     if "opencv_rational" in cases[0]:
@@ -378,19 +396,21 @@ def _print_suite(res: dict) -> None:
     sm = res["summary"]
     print(f"\n# stable pipeline, synthetic wide-angle suite ({sm['rational-r']['cases']} cases)")
     print(f"{'fit':34s} {'not cert.':>9s} {'cert.':>6s} {'RMS ratio max':>13s} "
-          f"{'RMS ratio med*':>14s} {'corner px med':>13s} {'ws s*':>6s} {'refine s*':>9s}")
+          f"{'RMS ratio med*':>14s} {'corner px med':>13s} {'ws s*':>6s} {'refine s*':>9s} "
+          f"{'call s':>7s} {'call/unc':>8s} {'call s*':>7s}")
     for model in ("rational-r", "opencv8"):
         s = sm[model]
         print(f"{model + ' unconstrained (jaxcal)':34s} {s['unconstrained_not_certified']:>9d} "
               f"{'':>6s} {'':>13s} {'':>14s} {s['unc_corner_px_median']:13.1f}  "
               f"(fit {s['unc_time_s_median']:.2f} s)")
-        for label in ("stable", "barrel"):
+        for label in [lb for lb in ("stable", "barrel") if lb in s]:
             x = s[label]
             name = f"{model} {'stable' if label == 'stable' else 'stable+barrel+decreasing'}"
             print(f"{name:34s} {'':>9s} {x['certified']:>6d} {x['rms_ratio_max']:13.4f} "
                   f"{x['rms_ratio_median_repaired']:14.4f} {x['corner_px_median']:13.1f} "
                   f"{x['warm_start_s_median_repaired']:6.2f} "
-                  f"{x['refinement_s_median_repaired']:9.2f}")
+                  f"{x['refinement_s_median_repaired']:9.2f} {x['time_s_median']:7.2f} "
+                  f"{x['time_ratio_median']:8.1f} {x['time_s_median_repaired']:7.2f}")
     if "opencv_rational" in sm:
         s = sm["opencv_rational"]
         print(f"{'OpenCV calibrateCamera rational':34s} {s['not_certified']:>9d} {'':>6s} "
@@ -398,7 +418,41 @@ def _print_suite(res: dict) -> None:
               f"(fit {s['time_s_median']:.2f} s)")
     print("(* over the cases the pipeline had to repair, compile-carrying first case excluded "
           "from times; corner px: largest distance over the 4 image corners between the corner "
-          "and its true ray projected by the fit)")
+          "and its true ray projected by the fit; call s: median wall time of the whole "
+          "calibrate_stable call over all cases, call/unc: median of its ratio to the "
+          "unconstrained fit of the same case)")
+
+
+def _batch(n_items: int, model: str = "rational-r") -> dict:
+    """``jaxcal batch --stable``'s work on ``n_items`` synthetic wide-angle cameras (suite
+    seeds 1000…): the plain batch fit (:func:`jaxcal.calibrate_batch`) and ``calibrate_stable``
+    on every item (what ``--stable`` runs), timed after one warm-up item; certified/s."""
+    from jaxcal.batch import calibrate_batch
+    from jaxcal.stability.pipeline import calibrate_stable
+
+    probs = [_suite_case(1000 + i)[1] for i in range(n_items)]
+    items = [(p.object_points, p.image_points, SUITE_SIZE) for p in probs]
+    calibrate_batch(items[:2], model)  # compile the plain fit
+    calibrate_stable(probs[0].object_points, probs[0].image_points, SUITE_SIZE, model)
+    t0 = time.perf_counter()
+    calibrate_batch(items, model)
+    t_plain = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    certified, failed, repaired = 0, 0, 0
+    for p in probs:
+        try:
+            cal = calibrate_stable(p.object_points, p.image_points, SUITE_SIZE, model)
+        except jaxcal.InputError:
+            failed += 1
+            continue
+        st = cal.extras["stability"]
+        certified += bool(st["certified"])
+        repaired += not st["method"].startswith("unconstrained")
+    t_stable = time.perf_counter() - t0
+    return {"items": n_items, "model": model, "plain_s": t_plain,
+            "plain_per_s": n_items / t_plain, "stable_s": t_stable,
+            "certified": certified, "repaired": repaired, "refused": failed,
+            "certified_per_s": certified / t_stable}
 
 
 def main():
@@ -407,7 +461,14 @@ def main():
     ap.add_argument("--repeat", type=int, default=20)
     ap.add_argument("--points", type=int, default=70, help="points (2 residuals each)")
     ap.add_argument("--suite", type=int, default=20, help="synthetic suite cases (0: skip)")
+    ap.add_argument("--quick", action="store_true",
+                    help="suite: the stable constraint set only, no real sets, no warm-start rows")
+    ap.add_argument("--batch", type=int, default=0,
+                    help="batch throughput on this many synthetic cameras (0: skip)")
+    ap.add_argument("--barrier", default=None,
+                    help="refinement barrier (jaxcal.stability.refine.BARRIERS; default: its own)")
     args = ap.parse_args()
+    _use_barrier(args.barrier)
     import clarabel
     import jax
 
@@ -503,13 +564,15 @@ def main():
             )
         )
     print(f"(first call of the convex warm start: {1e3 * first:.2f} ms; all times median wall)")
-    out = {"header": header, "rows": rows}
+    out = {"header": header, "rows": rows, "barrier": args.barrier or "default"}
     if args.suite > 0:
-        print(f"\nstable pipeline: {args.suite} synthetic cases and the real sets ...")
-        out["suite"] = _suite(args.suite)
-        out["real_sets"] = _real_sets()
+        print(f"\nstable pipeline: {args.suite} synthetic cases"
+              f"{'' if args.quick else ' and the real sets'} ...")
+        out["suite"] = _suite(args.suite, args.quick)
+        out["real_sets"] = [] if args.quick else _real_sets()
         _print_suite(out["suite"])
-        print("\n# real sets")
+        if out["real_sets"]:
+            print("\n# real sets")
         for r in out["real_sets"]:
             if "error" in r:
                 print(f"{r['set']:24s} {r['model']:12s} refused: {r['error'][:110]}...")
@@ -517,6 +580,14 @@ def main():
                 print(f"{r['set']:24s} {r['model']:12s} RMS {r['rms']:.4f} (unconstrained "
                       f"{r['unc_rms']:.4f}, ratio {r['rms_ratio']:.4f}) certified {r['certified']} "
                       f"{r['method']}, {r['time_s']:.1f} s")
+    if args.batch > 0:
+        b = _batch(args.batch)
+        out["batch"] = b
+        print(f"\n# batch --stable work, {b['items']} synthetic wide-angle cameras, {b['model']}")
+        print(f"plain batch fit {b['plain_s']:.2f} s ({b['plain_per_s']:.1f}/s); stable "
+              f"{b['stable_s']:.2f} s: {b['certified']} certified ({b['repaired']} repaired, "
+              f"{b['refused']} refused), {b['certified_per_s']:.2f} certified/s; stable/plain "
+              f"time {b['stable_s'] / b['plain_s']:.1f}")
     if args.json:
         with open(args.json, "w") as fh:
             json.dump(out, fh, indent=2, default=float)

@@ -62,6 +62,7 @@ from jaxcal.stability.radius import (
     radius_from_image,
 )
 from jaxcal.stability.refine import (
+    INNER_OPTIONS,
     ALOptions,
     StableRefinement,
     model_degrees,
@@ -189,7 +190,7 @@ def calibrate_stable(
     view_names: Sequence[str] | None = None,
     fix: Sequence[str] = ("skew",),
     al_options: ALOptions = ALOptions(),
-    lm_options: calib_lm.LMOptions = calib_lm.LMOptions(max_iter=200),
+    lm_options: calib_lm.LMOptions = INNER_OPTIONS,
     fallback: bool = True,
     **calibrate_kwargs,
 ) -> Calibration:

@@ -50,6 +50,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
+from jaxcal import _programs
 from jaxcal._errors import InputError
 from jaxcal._small_linalg import solve_spd
 from jaxcal._status import Status, status_name
@@ -85,8 +86,12 @@ __all__ = [
 ]
 
 
-BARRIERS = ("logdet", "inverse")
-_DEBUG = False
+BARRIERS = ("inverse-newton", "logdet", "inverse")
+DEFAULT_BARRIER = "inverse-newton"
+HISTORY = 64  # outer iterations recorded in ALResult.history (later ones overwrite the last)
+LAMBDA_FLOOR = 1e-10  # of the Newton damping (relative to the scaled diagonal)
+N_BACKTRACK = 12  # step fractions tried to stay inside the cone (1 … 2⁻¹¹)
+BOUNDARY_FRACTION = 0.9  # of the largest inside fraction, when the full step leaves
 
 # --------------------------------------------------------------------------- traced part
 
@@ -138,7 +143,10 @@ class ALOptions(NamedTuple):
     rho_max: float = 1e16
     mu0: float = 1e-2
     mu_min: float = 1e-12
-    mu_decay: float = 0.3
+    mu_decay: float = 0.1
+
+
+INNER_OPTIONS = lm.LMOptions(max_iter=50, ftol=1e-10)  # inner solve per outer iteration
 
 
 class ALResult(NamedTuple):
@@ -156,6 +164,7 @@ class ALResult(NamedTuple):
     reduced: Array  # (5 + n_coeffs,)² undamped Schur complement of the reprojection cost alone
     residuals: Array  # (V, M) per-view reprojection residuals (weighted), px
     start_cost: Array  # ½ Σ r² at theta0
+    history: Array  # (4, HISTORY) per outer iteration: min Gram eigenvalue, |v|∞, μ, ρ (NaN: none)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -168,7 +177,13 @@ class _Structure:
     n: int  # numerator degree in the family's variable
     power: int  # t = x^power
     n_corners: int  # image corners whose coverage is kept (0: none)
-    barrier: str = "inverse"  # "inverse": LM on vec(L⁻¹); "logdet": Newton inner solver
+    barrier: str = DEFAULT_BARRIER  # one of BARRIERS
+
+
+def _min_gram_eig(sides: tuple[tuple[int, int], ...], gram: Array) -> Array:
+    """Smallest eigenvalue over the Gram blocks (traced; +inf without blocks)."""
+    eigs = [jnp.linalg.eigvalsh(G)[0] for G in unstack(_gram_layout(sides), gram)]
+    return jnp.min(jnp.stack(eigs)) if eigs else jnp.asarray(jnp.inf, gram.dtype)
 
 
 class ConstraintArrays(NamedTuple):
@@ -314,8 +329,16 @@ def _newton_solve(res_fn, view_jac, violation, log_barrier, theta0, R0, t0, data
         dz = jnp.where(free, -solve_spd(S, b), 0.0)
         dxi = -(Vinv_g + jnp.einsum("vkp,p->vk", Vinv_Wt, dz))
         dxi = jnp.where(view_mask[:, None], dxi, 0.0)
-        pred = 0.5 * (lam * (jnp.sum(D * dz * dz * free) + jnp.sum(dV * dxi * dxi))
-                      - jnp.dot(g, dz) - jnp.sum(s["gx"] * dxi))
+        # fraction to the boundary: the largest α in 1, ½, ¼, … whose point stays inside
+        alphas = 0.5 ** jnp.arange(N_BACKTRACK, dtype=dtype)
+        inside = jax.vmap(lambda a: jnp.isfinite(log_barrier(s["theta"] + a * (tie @ dz))))(
+            alphas)
+        alpha = jnp.where(jnp.any(inside), alphas[jnp.argmax(inside)], alphas[-1])
+        alpha = jnp.where(alpha < 1, BOUNDARY_FRACTION * alpha, alpha)
+        gd = jnp.dot(g, dz) + jnp.sum(s["gx"] * dxi)
+        dDd = jnp.sum(D * dz * dz * free) + jnp.sum(dV * dxi * dxi)
+        pred = -alpha * gd * (1 - 0.5 * alpha) + 0.5 * alpha**2 * lam * dDd
+        dz, dxi = alpha * dz, alpha * dxi
         th_n = s["theta"] + tie @ dz
         R_n = so3.exp(dxi[:, :3]) @ s["R"]
         t_n = s["t"] + dxi[:, 3:]
@@ -325,14 +348,12 @@ def _newton_solve(res_fn, view_jac, violation, log_barrier, theta0, R0, t0, data
         accept = finite & (new["F"] < s["F"]) & (pred > 0)
         lam_new = jnp.where(accept, lam * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * gain - 1.0) ** 3),
                             lam * s["nu"])
+        lam_new = jnp.maximum(lam_new, LAMBDA_FLOOR)
         nu_new = jnp.where(accept, 2.0, 2.0 * s["nu"])
         out = {k: jnp.where(accept, new[k], s[k]) for k in new}
         small = accept & (s["F"] - new["F"] <= options.ftol * scale)
-        flat = (~accept) & finite & (pred <= 16 * eps * scale)
+        flat = (~accept) & finite & (pred >= 0) & (pred <= 16 * eps * scale)
         stalled = (~accept) & (lam_new > 1e16)
-        if _DEBUG:
-            jax.debug.print("it {i} F {F:.10e} Fn {Fn:.10e} pred {p:.3e} lam {l:.3e} acc {a}",
-                            i=s["it"], F=s["F"], Fn=new["F"], p=pred, l=lam, a=accept)
         out.update(lam=lam_new, nu=nu_new, it=s["it"] + 1, dUmax=dUmax,
                    done=small | flat | stalled | ~jnp.isfinite(s["F"]))
         return out
@@ -369,6 +390,12 @@ def al_refine_arrays(
     """
     res_fn, view_jac, violation, barrier, log_barrier = _problem_fns(st, ca)
     n_cam = 5 + st.model.n_coeffs
+    if st.barrier == "logdet":
+        scalar_barrier = log_barrier
+    else:
+        def scalar_barrier(theta):
+            b = barrier(theta)
+            return jnp.sum(b * b)
     view_mask = jnp.any(data.weights > 0, axis=-1)
     dtype = theta0.dtype
     opts = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), al_options._asdict())
@@ -384,6 +411,7 @@ def al_refine_arrays(
         mu=opts["mu0"] * cost0, viol=jnp.max(jnp.abs(v0), initial=0.0),
         it=jnp.asarray(0, jnp.int32), lm_it=jnp.asarray(0, jnp.int32),
         bad=~jnp.all(jnp.isfinite(barrier(theta0))),
+        hist=jnp.full((4, HISTORY), jnp.nan, dtype),
     )
     mu_min = opts["mu_min"] * cost0
 
@@ -398,8 +426,8 @@ def al_refine_arrays(
             return jnp.concatenate([jnp.sqrt(rho) * (violation(theta) + lam / rho),
                                     jnp.sqrt(mu) * barrier(theta)])
 
-        if st.barrier == "logdet":
-            r = _newton_solve(res_fn, view_jac, violation, log_barrier, s["theta"],
+        if st.barrier in ("logdet", "inverse-newton"):
+            r = _newton_solve(res_fn, view_jac, violation, scalar_barrier, s["theta"],
                               s["R"], s["t"], data, tie, view_mask, lam, rho, mu, n_cam,
                               lm_options, cost0)
         else:
@@ -415,8 +443,10 @@ def al_refine_arrays(
         rho_n = jnp.where(vn > opts["shrink"] * s["viol"],
                           jnp.minimum(rho * opts["grow"], opts["rho_max"]), rho)
         mu_n = jnp.maximum(mu * opts["mu_decay"], mu_min)
+        row = jnp.stack([_min_gram_eig(st.sides, theta[n_cam:]), vn, mu, rho])
+        hist = s["hist"].at[:, jnp.minimum(s["it"], HISTORY - 1)].set(row)
         return dict(theta=theta, R=R, t=t, lam=lam_n, rho=rho_n, mu=mu_n, viol=vn,
-                    it=s["it"] + 1, lm_it=s["lm_it"] + r.iterations, bad=~ok)
+                    it=s["it"] + 1, lm_it=s["lm_it"] + r.iterations, bad=~ok, hist=hist)
 
     out = jax.lax.while_loop(cond, body, init)
     # covariance data of the camera parameters from the reprojection cost alone
@@ -432,7 +462,7 @@ def al_refine_arrays(
     )
     return ALResult(out["theta"], out["R"], out["t"], cost, out["viol"], out["lam"], out["rho"],
                     out["mu"], out["it"], out["lm_it"], status, S, resid,
-                    0.5 * jnp.sum(r0 * r0))
+                    0.5 * jnp.sum(r0 * r0), out["hist"])
 
 
 @functools.cache
@@ -475,6 +505,11 @@ class StableRefinement:
         eliminated; fixed directions = identity) at the result, for covariances.
       residuals: (V, N, 2) reprojection residuals ``projected − observed`` (weighted), px.
       start_cost: ½ Σ |e|² at the start (px²).
+      multipliers: (C,) final multipliers ``λ`` of the equalities ``v = 0`` (after the last
+        update ``λ ← λ + ρv``): ``−MLᵀλ`` is the svec of the PSD cone's multiplier, ``μ G⁻¹``
+        for the log-det barrier at the last inner solve.
+      history: per outer iteration, ``min_gram_eigenvalue`` (of the accepted iterate),
+        ``violation`` ``|v|∞``, and the ``mu`` and ``rho`` of its inner solve.
     """
 
     theta: np.ndarray
@@ -495,6 +530,8 @@ class StableRefinement:
     reduced: np.ndarray
     residuals: np.ndarray
     start_cost: float
+    multipliers: np.ndarray | None = None
+    history: dict | None = None
 
 
 def model_degrees(model: LensModel) -> tuple[int | None, int | None]:
@@ -525,6 +562,12 @@ def prepare_start(
     return forms, strictly_inside(forms, gram), tau
 
 
+def _history(out: ALResult) -> dict[str, np.ndarray]:
+    """The recorded outer iterations of ``out.history`` as named arrays (NaN rows dropped)."""
+    h = np.asarray(out.history)[:, : min(int(out.outer_iterations), HISTORY)]
+    return dict(zip(("min_gram_eigenvalue", "violation", "mu", "rho"), h, strict=True))
+
+
 def _min_eig(forms: ConstraintForms, gram: np.ndarray) -> float:
     Gs = unstack(_gram_layout(forms.sides), gram)
     return min((float(np.linalg.eigvalsh(G)[0]) for G in Gs), default=np.inf)
@@ -543,11 +586,11 @@ def refine_stable(
     constraints: str | Sequence[str] | None = None,
     *,
     margin: float = 1e-7,
-    lm_options: lm.LMOptions = lm.LMOptions(max_iter=200),
+    lm_options: lm.LMOptions = INNER_OPTIONS,
     al_options: ALOptions = ALOptions(),
     rho_scale: float = 1.0,
     corners=None,
-    barrier: str = "inverse",
+    barrier: str = DEFAULT_BARRIER,
 ) -> StableRefinement:
     """Refine intrinsics, poses and distortion on the reprojection error under the constraints.
 
@@ -600,8 +643,12 @@ def refine_stable(
     R0, t0 = jnp.asarray(R0, float), jnp.asarray(t0, float)
     ca = ConstraintArrays(*(jnp.asarray(a) for a in (forms.ML, forms.e, forms.E, forms.H)),
                           jnp.asarray(forms.x_max), jnp.asarray(corners))
-    out = jitted_refine(st)(th, R0, t0, data, jnp.asarray(tie_x), ca,
-                            jnp.asarray(float(rho_scale)), lm_options, al_options)
+    # through the stored exported programs when enabled (the command line): one program per
+    # structure and padded shape, read back in milliseconds by a later process
+    out = _programs.call(f"stable refine {st!r}", jitted_refine(st), th, R0, t0, data,
+                         jnp.asarray(tie_x), ca, jnp.asarray(float(rho_scale)), lm_options,
+                         al_options, namedtuples=(core.ViewData, ConstraintArrays, lm.LMOptions,
+                                                  ALOptions, ALResult))
     theta = np.asarray(out.theta)
     n, m = model_degrees(model)
     diag = diagnose(model.name, theta[5:n_cam], forms.x_max, forms.names, n=n, m=m)
@@ -625,4 +672,6 @@ def refine_stable(
         reduced=np.asarray(out.reduced),
         residuals=np.asarray(out.residuals).reshape(np.shape(image_points)),
         start_cost=float(out.start_cost),
+        multipliers=np.asarray(out.lam),
+        history=_history(out),
     )
