@@ -72,6 +72,7 @@ MIN_ORDER = 2  # lowest relaxation order tried (order 1, Shor's, is seldom tight
 MAX_ORDER = 2  # highest relaxation order tried
 MAX_ROUNDS = 8  # exchange rounds
 MIN_EXCESS = 1e-14  # relative: below this k_loc is the least-squares fit, nothing to do
+MAX_CONDITION = 1e13  # of R (A D = QR): beyond it the whitening k = k_ls + R⁻¹ z/w is unsafe
 CERT_TOL = 1e-4  # optimality tolerance of the certificate, relative to the objective
 NEAR_ACTIVE = 1e-2  # first samples: local minima of ĥ(·; k_loc) below this (normalised)
 CONTAINS_TOL = 0.1  # relative, on τ: a point counts as meeting the sampled margin
@@ -278,10 +279,13 @@ def global_fit(
     k_local = np.asarray(k_local, float)
     tau = 0.5 * margin
     excess = prob.objective(k_local) - prob.obj_ls
-    if not excess > MIN_EXCESS * max(prob.obj_ls, 1e-300):
-        return GlobalFit(None, False, False, np.nan, np.nan, 0, 0, 0, "not run",
-                         "the local result is the least-squares fit: nothing to improve", (),
-                         False, time.perf_counter() - t0)
+    why = ("the local result is the least-squares fit: nothing to improve"
+           if not excess > MIN_EXCESS * max(prob.obj_ls, 1e-300) else
+           "the design matrix is rank-deficient: the whitening is undefined"
+           if not np.linalg.cond(prob.R) < MAX_CONDITION else None)
+    if why:
+        return GlobalFit(None, False, False, np.nan, np.nan, 0, 0, 0, "not run", why, (), False,
+                         time.perf_counter() - t0)
     r_inv = prob.col_scale[:, None] * np.linalg.inv(prob.R)  # k = k_ls + r_inv · (z / w)
     sampled = _Sampled(family, names, r_max, k_local, prob.k_ls, r_inv, tau)
     samples = sampled.initial(k_local, k_hint)
