@@ -10,6 +10,8 @@
   and tilt terms (no fold, injective, the image covered; Bernstein subdivision).
 - :mod:`~jaxcal.stability.radius`: choosing ``r̄`` (image corners, field of view).
 - :mod:`~jaxcal.stability.warm_start`: the Clarabel QP with PSD cones.
+- :mod:`~jaxcal.stability.global_warm`: its bilinear case solved globally by moment relaxation
+  (:mod:`jaxcal.polyopt`), with the certificate.
 - :mod:`~jaxcal.stability.refine`: the constrained refinement (augmented Lagrangian over the Gram
   entries, inverse barrier, LM inner solves; jitted).
 - :mod:`~jaxcal.stability.pipeline`: :func:`calibrate_stable`, the whole pipeline.
