@@ -78,7 +78,14 @@ def test_polish_is_a_certified_kkt_point_with_an_active_constraint(case):
     name, _, cal, res = case
     info = cal.extras["stability"]
     assert not info["unconstrained_certified"]  # the constraint binds
-    assert info["certified"] and info["method"] == "warm start + AL refinement"
+    assert info["method"] == "warm start + AL refinement"
+    # the radial certificate holds (checked exactly below); the whole verdict also needs the
+    # 2-D map, which the radial constraints do not control: in the interior case the tangential
+    # terms fitted to the noise fold it inside the image, and the verdict says so
+    m2 = info["map2d"]
+    assert info["certified"] == (m2 is None or m2["certified"] is not False)
+    if name == "endpoint":
+        assert info["certified"]
     assert len(res.active) == 1 and not res.dropped
     a = res.active[0]
     assert a.constraint == "injective" and a.interior == (name == "interior")
