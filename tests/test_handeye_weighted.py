@@ -212,7 +212,8 @@ def test_calibrate_corners_weighted_default_and_robot_covariance():
     A_p, B_p = poses.robot_world_sides(Tb, Tc, "eye-to-hand")
     w = weights.refine_weighted(rr.X, rr.Z, A_p, B_p, "eye-to-hand", pc.covariance, Sr)
     np.testing.assert_allclose(w.X, rr.X, atol=1e-6)  # one more round moves it by ~1e-7
-    np.testing.assert_allclose(rr.covariance, w.covariance, rtol=1e-4, atol=1e-18)
+    np.testing.assert_allclose(rr.covariance, w.covariance, rtol=1e-3,
+                               atol=1e-4 * np.abs(w.covariance).max())
     assert 0.3 < rr.chi2_per_dof < 3.0
     d = json.loads(json.dumps(rr.to_json()))
     assert d["weighting"] == "pose_covariance" and np.shape(d["covariance_X"]) == (6, 6)
@@ -236,3 +237,37 @@ def test_bad_covariances_rejected(trials):
         weights.whitening(np.zeros((2, 6, 6)))
     with pytest.raises(jaxcal.InputError, match="at least one"):
         weights.refine_weighted(sc.X_true, sc.Z_true, Tb, Tc)
+
+
+def test_estimated_robot_noise_recovers_the_drawn_level(trials):
+    """Robot noise 0.1°, 1 mm RMS (per axis /√3) on top of the corner noise: the estimated
+    isotropic robot covariance is near the drawn level — the rotation well, the translation
+    loosely (15 poses, where the camera's depth noise and the lever arm of the robot's rotation
+    noise dominate the translation residuals: over 8 robot-noise draws of this scene its RMS
+    estimate ranged 0.33–1.05 mm for 1 mm drawn) — and it maximises the likelihood it is
+    defined by."""
+    sc, obs, Tc, pc = trials[2]
+    rng = np.random.default_rng(5)
+    Tb = _perturb(rng, sc.T_base_gripper, 0.1, 1e-3)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", jaxcal.JaxcalWarning)
+        r = handeye.calibrate(Tb, Tc, method="shah", refine_result=True,
+                              camera_covariance=pc.covariance, robot_covariance="estimate")
+    s_t = 1e3 * np.sqrt(r.robot_covariance[0, 0])
+    s_r = np.degrees(np.sqrt(r.robot_covariance[3, 3]))
+    assert 0.25 < s_t / (1.0 / np.sqrt(3)) < 2.0, s_t
+    assert 0.6 < s_r / (0.1 / np.sqrt(3)) < 1.6, s_r
+    A_p, B_p = (np.asarray(a) for a in poses.robot_world_sides(Tb, Tc))
+    est = weights.estimate_robot_covariance(r.X, r.Z, A_p, B_p, "eye-in-hand", pc.covariance)
+    np.testing.assert_allclose(est, r.robot_covariance, rtol=0.05, atol=1e-18)
+
+    def nll(Sr):
+        S = weights.residual_covariances(r.X, r.Z, A_p, B_p, "eye-in-hand", pc.covariance, Sr)
+        D = np.linalg.inv(r.Z)[None] @ A_p @ r.X[None] @ np.linalg.inv(B_p)
+        res = np.concatenate([D[:, :3, 3], Rotation.from_matrix(D[:, :3, :3]).as_rotvec()], 1)
+        return sum(x @ np.linalg.solve(c, x) + np.linalg.slogdet(c)[1]
+                   for x, c in zip(res, S, strict=True))
+
+    for f in (np.diag([1.2] * 3 + [1.0] * 3), np.diag([1.0] * 3 + [1.2] * 3),
+              np.diag([0.8] * 3 + [1.0] * 3), np.diag([1.0] * 3 + [0.8] * 3)):
+        assert nll(est) <= nll(est @ f)

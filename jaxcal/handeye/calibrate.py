@@ -133,6 +133,9 @@ class HandEyeResult:
         "pose_covariance" (each pose by its propagated covariance, :mod:`.weights`).
       chi2_per_dof: with "pose_covariance", ``Σ r_iᵀ Σ_r,i⁻¹ r_i / (6n − 12)`` at the result
         (about 1 when the given covariances describe the noise), else None.
+      robot_covariance: with "pose_covariance", the robot poses' ``(6, 6)`` covariance used
+        (given, or estimated with ``robot_covariance="estimate"``; an ``(n, 6, 6)`` given
+        stays so), None when only the camera's was weighted.
 
     The covariance's tangent convention: ``X_true = X exp(ξ_X)``, ``Z_true = Z exp(ξ_Z)``
     (right perturbations, :mod:`jaxcal.geometry.se3`), ``ξ = (rho, omega)``, metres and radians;
@@ -160,6 +163,7 @@ class HandEyeResult:
     corners: CornerFit | None = field(default=None, repr=False)
     weighting: str = "isotropic"
     chi2_per_dof: float | None = None
+    robot_covariance: np.ndarray | None = None
 
     @property
     def covariance_X(self) -> np.ndarray:
@@ -206,6 +210,8 @@ class HandEyeResult:
             "chi2_per_dof": self.chi2_per_dof,
             "covariance_X": self.covariance_X.tolist(),
             "covariance_Z": self.covariance_Z.tolist(),
+            "robot_covariance": (None if self.robot_covariance is None
+                                 else self.robot_covariance.tolist()),
             "global": None if g is None else {k: getattr(g, k) for k in _GLOBAL_JSON},
         }
         if self.corners is not None:
@@ -253,6 +259,7 @@ class _Solved:
     sigma: tuple[float, float] | None  # the given (σ_rot rad, σ_trans m), None: estimated
     pose_covariances: tuple | None = None  # (camera, robot) covariances when weighting by them
     chi2_per_dof: float | None = None
+    robot_covariance: np.ndarray | None = None  # given or estimated, of the weighting
 
 
 def _solve(
@@ -331,33 +338,34 @@ def _solve(
                 JaxcalWarning,
                 stacklevel=3,
             )
-    X, Z, cov, chi2, converged = _refine_and_covariance(
+    X, Z, cov, chi2, robot_cov, converged = _refine_and_covariance(
         X, Z, A_p, B_p, setup, refine_result, sigma, pose_cov, rotation_loss, decoupled
     )
     if not converged:
         status = "refine_not_converged"
     return _Solved(
         np.asarray(X), np.asarray(Z), A_p, B_p, motion, g, certified, status, cov, sigma,
-        pose_cov, chi2,
+        pose_cov, chi2, robot_cov,
     )
 
 
 def _refine_and_covariance(
     X, Z, A_p, B_p, setup, refine_result, sigma, pose_cov, rotation_loss, decoupled
 ):
-    """``(X, Z, covariance, chi2_per_dof or None, converged)``: the refinement if asked
-    (covariance-weighted with ``pose_cov``, else isotropic) and the covariance at the result."""
+    """``(X, Z, covariance, chi2_per_dof, robot covariance, converged)``: the refinement if
+    asked (covariance-weighted with ``pose_cov``, else isotropic) and the covariance at the
+    result (χ²/dof and the robot covariance None without ``pose_cov``)."""
     if pose_cov is not None and refine_result:
         w = weights.refine_weighted(X, Z, A_p, B_p, setup, *pose_cov)
-        return w.X, w.Z, w.covariance, w.chi2_per_dof, w.converged
+        return w.X, w.Z, w.covariance, w.chi2_per_dof, w.robot_covariance, w.converged
     if pose_cov is not None:
         return (X, Z, *_weighted_covariance(X, Z, A_p, B_p, setup, pose_cov), True)
     if refine_result:
         r = refine.refine_geometric(
             X, Z, A_p, B_p, sigma, rotation_loss=rotation_loss, decoupled=decoupled
         )
-        return r.X, r.Z, r.covariance, None, r.converged
-    return X, Z, _covariance(X, Z, A_p, B_p, sigma), None, True
+        return r.X, r.Z, r.covariance, None, None, r.converged
+    return X, Z, _covariance(X, Z, A_p, B_p, sigma), None, None, True
 
 
 def _pose_covariances(camera_covariance, robot_covariance, n, sigma, rotation_loss, decoupled):
@@ -373,16 +381,28 @@ def _pose_covariances(camera_covariance, robot_covariance, n, sigma, rotation_lo
         )
     cam = (None if camera_covariance is None
            else weights._as_covariances("camera_covariance", camera_covariance, n))
-    rob = (None if robot_covariance is None
-           else weights._as_covariances("robot_covariance", robot_covariance, n))
+    if isinstance(robot_covariance, str):
+        if robot_covariance != "estimate":
+            raise InputError(
+                f"robot_covariance: expected a (6, 6) or ({n}, 6, 6) covariance or 'estimate', "
+                f"received {robot_covariance!r}"
+            )
+        rob = robot_covariance
+    else:
+        rob = (None if robot_covariance is None
+               else weights._as_covariances("robot_covariance", robot_covariance, n))
     return cam, rob
 
 
 def _weighted_covariance(X, Z, A_p, B_p, setup, pose_cov):
-    """Covariance of the covariance-weighted problem at ``(X, Z)`` and its χ²/dof."""
-    S = weights.residual_covariances(X, Z, A_p, B_p, setup, *pose_cov)
+    """Covariance of the covariance-weighted problem at ``(X, Z)``, its χ²/dof and the robot
+    covariance used (estimated at ``(X, Z)`` for "estimate")."""
+    cam, rob = pose_cov
+    if isinstance(rob, str):
+        rob = weights.estimate_robot_covariance(X, Z, A_p, B_p, setup, cam)
+    S = weights.residual_covariances(X, Z, A_p, B_p, setup, cam, rob)
     cov, cost = refine.weighted_covariance(X, Z, A_p, B_p, weights.whitening(S))
-    return cov, cost / max(6 * A_p.shape[0] - 12, 1)
+    return cov, cost / max(6 * A_p.shape[0] - 12, 1), rob
 
 
 def _with_solve_options(fn):
@@ -425,6 +445,7 @@ def _assemble(setup, method, refined, s: _Solved, corner_fit=None) -> HandEyeRes
         corners=corner_fit,
         weighting="isotropic" if s.pose_covariances is None else "pose_covariance",
         chi2_per_dof=s.chi2_per_dof,
+        robot_covariance=None if s.robot_covariance is None else np.asarray(s.robot_covariance),
     )
 
 
@@ -470,7 +491,9 @@ def calibrate(
         and radians), e.g. :func:`jaxcal.handeye.weights.camera_pose_covariance`.
       robot_covariance: ``(6, 6)`` or ``(n, 6, 6)`` covariance of each robot pose's right
         perturbation ``T_base_gripper exp(η)`` (gripper frame), e.g.
-        :func:`jaxcal.handeye.weights.robot_covariance` from the repeatability. With either
+        :func:`jaxcal.handeye.weights.robot_covariance` from the repeatability, or
+        ``"estimate"``: an isotropic one estimated from the residuals by maximum likelihood
+        (:func:`jaxcal.handeye.weights.estimate_robot_covariance`). With either
         covariance the refinement (``refine_result``) minimises ``Σ r_iᵀ Σ_r,i⁻¹ r_i`` with
         the propagated residual covariances (:func:`jaxcal.handeye.weights.refine_weighted`)
         and the result's covariance is that problem's (``weighting="pose_covariance"``); they
@@ -580,7 +603,9 @@ def calibrate_corners(
         if s.pose_covariances is None:
             cov, chi2 = _covariance(rr.X, rr.Z, s.A_p, s.B_p, s.sigma), None
         else:
-            cov, chi2 = _weighted_covariance(rr.X, rr.Z, s.A_p, s.B_p, setup, s.pose_covariances)
+            cov, chi2, _ = _weighted_covariance(
+                rr.X, rr.Z, s.A_p, s.B_p, setup, s.pose_covariances
+            )
         s = dataclasses.replace(
             s, X=rr.X, Z=rr.Z, status=status, covariance=cov, chi2_per_dof=chi2
         )

@@ -28,6 +28,15 @@ fixed during each solve, their log-determinant is not differentiated). With came
 only (exact robot poses) it agrees to first order with the minimum of the chain reprojection
 error of the corners (:mod:`.reprojection`), which is the exact maximum likelihood there.
 
+The robot's noise can also be estimated from the data (``robot_covariance="estimate"``,
+:func:`estimate_robot_covariance`): with the camera covariances known (their scale comes from
+the PnP's pixel residuals), an isotropic ``Σ_robot = diag(s_t² I, s_r² I)`` is the maximum of
+the Gaussian likelihood ``−½ Σ_i (r_iᵀ Σ_r,i⁻¹ r_i + log det Σ_r,i)`` over ``(s_t, s_r)`` at the
+current ``(X, Z)`` (a variance-components estimate, as in Koch, "Parameter Estimation and
+Hypothesis Testing in Linear Models", 2nd ed. 1999, §3.6), alternated with the weighted
+refinement (``ESTIMATE_ROUNDS`` rounds). It is 0 when the camera's noise explains the
+residuals.
+
 The covariance of ``(ξ_X, ξ_Z)`` (right perturbations ``X exp(ξ_X)``, ``Z exp(ξ_Z)``, each
 ``(rho, omega)``, metres and radians) is the inverse Gauss–Newton Hessian ``(J̃ᵀJ̃)⁻¹`` of the
 whitened residuals ``r̃_i = L_i⁻¹ r_i`` (``Σ_r,i = L_i L_iᵀ``), not rescaled by the residuals:
@@ -55,6 +64,7 @@ __all__ = [
     "CameraPoseCovariance",
     "WeightedResult",
     "camera_pose_covariance",
+    "estimate_robot_covariance",
     "refine_weighted",
     "residual_covariances",
     "robot_covariance",
@@ -252,6 +262,53 @@ def residual_covariances(
     return np.asarray(out)
 
 
+_TRANSLATION_BLOCK = np.diag([1.0, 1.0, 1.0, 0.0, 0.0, 0.0])
+_ROTATION_BLOCK = np.diag([0.0, 0.0, 0.0, 1.0, 1.0, 1.0])
+
+
+def _neg_log_likelihood(u, r, S0, Gt, Gr):
+    """``Σ_i r_iᵀ Σ_i⁻¹ r_i + log det Σ_i`` with ``Σ_i = S0_i + e^{u0} Gt_i + e^{u1} Gr_i``."""
+    S = S0 + np.exp(u[0]) * Gt + np.exp(u[1]) * Gr
+    _, logdet = np.linalg.slogdet(S)
+    return float(np.sum(np.einsum("ni,ni->n", r, np.linalg.solve(S, r[..., None])[..., 0])
+                        + logdet))
+
+
+def estimate_robot_covariance(
+    X, Z, A_prime, B_prime, setup="eye-in-hand", camera_covariance=None
+) -> np.ndarray:
+    """``(6, 6)`` isotropic robot covariance ``diag(s_t² I, s_r² I)`` (gripper frame; metres,
+    radians) maximising the Gaussian likelihood of the residuals at ``(X, Z)`` with the camera
+    covariances fixed (module docstring). Arguments as :func:`residual_covariances`."""
+    import scipy.optimize
+
+    A, B = np.asarray(A_prime, np.float64), np.asarray(B_prime, np.float64)
+    X, Z = np.asarray(X, np.float64), np.asarray(Z, np.float64)
+    r = np.asarray(_residuals_at(*(jnp.asarray(a) for a in (X, Z, A, B))))
+    S0 = residual_covariances(X, Z, A, B, setup, camera_covariance, None)
+    Gt = residual_covariances(X, Z, A, B, setup, None, _TRANSLATION_BLOCK)
+    Gr = residual_covariances(X, Z, A, B, setup, None, _ROTATION_BLOCK)
+    # moment starts: the residual's mean square per axis, translation and rotation
+    st2 = max(float(np.mean(r[:, :3] ** 2)), 1e-30)
+    sr2 = max(float(np.mean(r[:, 3:] ** 2)), 1e-30)
+    u0 = np.log([st2, sr2])
+    if camera_covariance is None:
+        S0 = S0 + 1e-12 * np.diag(np.r_[np.full(3, st2), np.full(3, sr2)])  # keep Σ regular
+    lo = u0 - np.log(1e12)  # down to 1e-6 of the residuals' RMS: zero for the weights
+    res = scipy.optimize.minimize(
+        _neg_log_likelihood, u0, args=(r, S0, Gt, Gr), method="L-BFGS-B",
+        bounds=list(zip(lo, u0 + np.log(10.0), strict=True)),
+    )
+    u = np.where(res.x <= lo + 1e-6, -np.inf, res.x)  # at the lower bound: no robot noise
+    return np.exp(u[0]) * _TRANSLATION_BLOCK + np.exp(u[1]) * _ROTATION_BLOCK
+
+
+@jax.jit
+def _residuals_at(X, Z, A, B):
+    D = se3.inverse(Z)[None] @ A @ X[None] @ se3.inverse(B)
+    return refine.discrepancy_residual(D)
+
+
 def whitening(cov) -> np.ndarray:
     """``(n, 6, 6)`` matrices ``W_i = L_i⁻¹`` (``Σ_i = L_i L_iᵀ``, Cholesky), so that
     ``|W_i r|² = rᵀ Σ_i⁻¹ r``. Raises :class:`jaxcal.InputError` for a singular ``Σ_i`` (a pose
@@ -285,6 +342,8 @@ class WeightedResult:
         ``(rho, omega)`` each; metres, radians), not rescaled by ``chi2_per_dof``.
       residual_covariance: ``(n, 6, 6)`` the ``Σ_r,i`` of the last round.
       rounds: the number of refine-and-re-evaluate rounds run.
+      robot_covariance: ``(6, 6)`` the robot covariance of the last round (given or
+        estimated; None when only the camera's was given).
     """
 
     X: np.ndarray
@@ -296,9 +355,11 @@ class WeightedResult:
     covariance: np.ndarray
     residual_covariance: np.ndarray
     rounds: int
+    robot_covariance: np.ndarray | None = None
 
 
 WEIGHT_ROUNDS = 2  # evaluate Σ_r at the start, refine, re-evaluate at the solution, refine
+ESTIMATE_ROUNDS = 3  # rounds with the robot covariance estimated (estimate, refine)
 
 
 def refine_weighted(
@@ -320,8 +381,11 @@ def refine_weighted(
     Args:
       X0, Z0: ``(4, 4)`` the start (e.g. the global solution).
       A_prime, B_prime, setup, camera_covariance, robot_covariance: as
-        :func:`residual_covariances` (at least one covariance).
-      rounds: refine-and-re-evaluate rounds (≥ 1).
+        :func:`residual_covariances` (at least one covariance); ``robot_covariance="estimate"``
+        estimates an isotropic one from the residuals in each round
+        (:func:`estimate_robot_covariance`).
+      rounds: refine-and-re-evaluate rounds (≥ 1; at least ``ESTIMATE_ROUNDS`` when
+        estimating).
 
     Returns:
       :class:`WeightedResult`.
@@ -337,8 +401,18 @@ def refine_weighted(
         raise InputError(f"rounds: expected at least 1, received {rounds!r}")
     X, Z = np.asarray(X0, np.float64), np.asarray(Z0, np.float64)
     A, B = np.asarray(A_prime, np.float64), np.asarray(B_prime, np.float64)
-    for _ in range(int(rounds)):
-        S = residual_covariances(X, Z, A, B, setup, camera_covariance, robot_covariance)
+    estimate = isinstance(robot_covariance, str)
+    if estimate and robot_covariance != "estimate":
+        raise InputError(
+            f"robot_covariance: expected a (6, 6) covariance or 'estimate', received "
+            f"{robot_covariance!r}"
+        )
+    rounds = max(int(rounds), ESTIMATE_ROUNDS) if estimate else int(rounds)
+    Sr = robot_covariance
+    for _ in range(rounds):
+        if estimate:
+            Sr = estimate_robot_covariance(X, Z, A, B, setup, camera_covariance)
+        S = residual_covariances(X, Z, A, B, setup, camera_covariance, Sr)
         W = jnp.asarray(whitening(S))
         Xj, Zj, status = refine._refine(
             refine.weighted_residuals, jnp.asarray(X), jnp.asarray(Z),
@@ -349,5 +423,5 @@ def refine_weighted(
     dof = max(6 * A.shape[0] - 12, 1)
     return WeightedResult(
         X, Z, cost, cost / dof, int(status) == Status.converged, status_name(status), C,
-        S, int(rounds),
+        S, rounds, None if Sr is None else np.asarray(Sr),
     )
