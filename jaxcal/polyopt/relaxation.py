@@ -160,17 +160,8 @@ class MomentRelaxation:
         self._col[self.free] = np.arange(self.free.size)
 
         # coefficient slots: problem polynomials, then the constant 1
-        sizes = [s.shape[0] for s in self.problem_supports]
-        starts = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
-        self.n_slots = int(starts[-1]) + 1
-        one = self.n_slots - 1
-        it = zip(self.problem_supports, starts[:-1], strict=False)
-        obj = next(it)
-        ineq = [next(it) for _ in problem.inequalities]
-        eq = [next(it) for _ in problem.equalities]
-        mats = [{(a, b): next(it) for a in range(G.size) for b in range(a, G.size)}
-                for G in problem.matrix_inequalities]
-        const = (np.zeros((1, n), np.int64), one)
+        self.n_slots, obj, ineq, eq, mats, const = coefficient_slots(problem,
+                                                                     self.problem_supports)
 
         self.leading = _coprime_leading_monomials(problem) if reduce_equalities else None
 
@@ -348,6 +339,25 @@ def check_order(problem: Problem, order: Any) -> int:
         raise InputError(f"order: expected at least {dmin} (the half-degree of the "
                          f"objective and constraints, {_why_order(problem)}), got {order}")
     return int(order)
+
+
+def coefficient_slots(problem: Problem, supports: list[np.ndarray]):
+    """Where each problem polynomial's coefficients sit in the flat coefficient vector that
+    :meth:`MomentRelaxation.assemble` takes: the objective, the scalar inequalities, the
+    equalities, the upper-triangle entries of each matrix inequality, then one slot for the
+    constant 1. Returns ``(n_slots, objective, inequalities, equalities, matrices, constant)``,
+    each polynomial as ``(support (k, n), first slot)``, the matrices as ``{(a, b): ...}``."""
+    sizes = [s.shape[0] for s in supports]
+    starts = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+    n_slots = int(starts[-1]) + 1
+    it = zip(supports, starts[:-1], strict=False)
+    obj = next(it)
+    ineq = [next(it) for _ in problem.inequalities]
+    eq = [next(it) for _ in problem.equalities]
+    mats = [{(a, b): next(it) for a in range(G.size) for b in range(a, G.size)}
+            for G in problem.matrix_inequalities]
+    const = (np.zeros((1, problem.nvars), np.int64), n_slots - 1)
+    return n_slots, obj, ineq, eq, mats, const
 
 
 def _coprime_leading_monomials(problem: Problem) -> np.ndarray | None:

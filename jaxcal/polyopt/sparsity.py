@@ -62,6 +62,7 @@ from jaxcal.polyopt.relaxation import (
     _Block,
     _coprime_leading_monomials,
     check_order,
+    coefficient_slots,
 )
 
 __all__ = [
@@ -351,17 +352,8 @@ class SparseMomentRelaxation(MomentRelaxation):
                                for m, c in zip(local, cliques, strict=True)]
         self.basis = self.moments[self.moments.sum(axis=1) <= order]
 
-        sizes = [s.shape[0] for s in self.problem_supports]
-        starts = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
-        self.n_slots = int(starts[-1]) + 1
-        one = self.n_slots - 1
-        it = zip(self.problem_supports, starts[:-1], strict=False)
-        obj = next(it)
-        ineq = [next(it) for _ in problem.inequalities]
-        eq = [next(it) for _ in problem.equalities]
-        mats = [{(a, b): next(it) for a in range(G.size) for b in range(a, G.size)}
-                for G in problem.matrix_inequalities]
-        const = (np.zeros((1, n), np.int64), one)
+        self.n_slots, obj, ineq, eq, mats, const = coefficient_slots(problem,
+                                                                     self.problem_supports)
         cvars = _constraint_variables(problem)
         n_in, n_eq = len(problem.inequalities), len(problem.equalities)
         ineq_vars, eq_vars = cvars[:n_in], cvars[n_in:n_in + n_eq]
