@@ -146,7 +146,17 @@ def test_global_certified_and_no_worse_than_best_opencv_median(noisy_scenes):
             r = handeye.calibrate(Tb, Tc, method=m)
             assert r.certified and r.status == "certified"
             g = r.global_solution
-            assert g.cost - g.bound <= globalopt.OPTIMALITY_TOL * max(1.0, abs(g.bound)) * 10
+            # the gap in the units certification is defined in (the cost scaled to unit
+            # largest coefficient: globalopt.global_minimum) within the certificate's tolerance:
+            # the verified bound lies within 1e-6 of the polished minimum relative to the
+            # cost's largest coefficient (the verified bound is rigorous, hence below the
+            # solver's value; on these scenes the scaled gap reaches 1.1e-7; in Q's own units
+            # the AlmostSolved AX = ZB scene of seed 203 has 1.5e-5, docs/polyopt.md)
+            scale = g.bound / g.relaxation.bound  # globalopt scales Q by its largest entry
+            assert g.relaxation.bound > 0 and scale > 0
+            gap_scaled = (g.cost - g.bound) / scale
+            tol = globalopt.OPTIMALITY_TOL * max(1.0, abs(g.relaxation.bound))
+            assert gap_scaled <= tol, (gap_scaled, tol)
             errs[m][0].append(rot_err_deg(r.X, sc.X_true))
             errs[m][1].append(np.linalg.norm(r.X[:3, 3] - sc.X_true[:3, 3]))
         r = handeye.calibrate(Tb, Tc, method="global", refine_result=True)

@@ -126,3 +126,58 @@ def test_variable_box_propagates_linear_constraints():
     assert 1 - 1e-15 <= lo[2] < 1 and hi[2] == 3
     assert lo[1] == 0 and 3 < hi[1] <= 3 + 1e-15
     assert all(isinstance(v, Fraction) for v in lo[1:] + hi[1:])
+
+
+def _bareiss_minors_positive(Q):
+    """All leading principal minors of the rational matrix Q are > 0 (Sylvester's criterion),
+    by fraction-free Bareiss elimination: an exact reference independent of the LDLᵀ."""
+    M = [row[:] for row in Q]
+    prev = Fraction(1)
+    for k in range(len(M)):
+        if M[k][k] <= 0:  # M[k][k] is the (k+1)-th leading minor
+            return False
+        for i in range(k + 1, len(M)):
+            for j in range(k + 1, len(M)):
+                M[i][j] = (M[i][j] * M[k][k] - M[i][k] * M[k][j]) / prev
+        prev = M[k][k]
+    return True
+
+
+def test_exact_sos_certificate_of_chained_rosenbrock_expands_exactly():
+    # f − γ = pᵀ G' p with p = Wᵀ m: expanded in rational arithmetic it must equal f − γ
+    # coefficient by coefficient; G' ≻ 0 by Sylvester's criterion; γ ≤ f* = 0 (at x = 1)
+    from jaxcal.polyopt.exact_sos import exact_sos_bound
+
+    x = po.variables(4)
+    f = sum(100 * (x[i + 1] - x[i] ** 2) ** 2 + (1 - x[i]) ** 2 for i in range(3))
+    E, c = np.asarray(f.exponents), np.asarray(f.coefficients, np.float64)
+    es = exact_sos_bound(E, c, [1e-12, -1e-9, -1e-8, -1e-7])
+    assert np.isfinite(es.bound) and -1e-7 <= es.bound <= 0.0, es.message
+    W, G = es.W, es.gram
+    poly: dict = {}
+    N = es.basis.shape[0]
+    for a in range(N):  # Σ_ab (W G Wᵀ)_ab m_a m_b
+        for b in range(N):
+            v = sum((int(W[a, i]) * G[i][j] * int(W[b, j]) for i in range(W.shape[1])
+                     for j in range(W.shape[1])), Fraction(0))
+            key = tuple(es.basis[a] + es.basis[b])
+            poly[key] = poly.get(key, Fraction(0)) + v
+    target = {tuple(e): Fraction(float(v)) for e, v in zip(E, c, strict=True)}
+    zero = (0, 0, 0, 0)
+    target[zero] = target.get(zero, Fraction(0)) - Fraction(es.bound)
+    keys = set(poly) | set(target)
+    assert all(poly.get(k, 0) == target.get(k, 0) for k in keys)
+    assert _bareiss_minors_positive(G)
+    # the monomials outside half the Newton polytope (x4², x1x4, ...) are not in the basis
+    assert not any(b[3] == 2 or (b[3] == 1 and b[:3].sum()) for b in es.basis)
+
+
+def test_exact_sos_refuses_motzkin():
+    # the Motzkin polynomial x⁴y² + x²y⁴ − 3x²y² + 1 ≥ 0 is not a sum of squares, nor is it
+    # plus any constant (Motzkin 1967): no certificate may be found for any γ
+    from jaxcal.polyopt.exact_sos import exact_sos_bound
+
+    E = np.array([[4, 2], [2, 4], [2, 2], [0, 0]])
+    c = np.array([1.0, 1.0, -3.0, 1.0])
+    es = exact_sos_bound(E, c, [-1e-3, -1.0, -100.0])
+    assert es.bound == -np.inf, es.message

@@ -17,6 +17,7 @@ from jaxcal._status import Status, status_name
 from jaxcal.polyopt._monomials import symmetry_class
 from jaxcal.polyopt._polish import polish as _polish
 from jaxcal.polyopt.certificate import MIN_GAP, RANK_TOL, RankTest, extract, rank_test
+from jaxcal.polyopt.exact_sos import exact_sos_bound
 from jaxcal.polyopt.problem import Problem, make_problem
 from jaxcal.polyopt.relaxation import Conic, MomentRelaxation, RelaxationSize
 from jaxcal.polyopt.safe_bound import (
@@ -423,8 +424,11 @@ def _verified(problem: Problem, relax: MomentRelaxation, conic: Conic,
 
     1. Clarabel's dual; 2. alternating projections (``safe_bound.refine_dual``); 3. its least
     change complementary to the primal (``safe_bound.complementary_dual``: exact at the
-    optimum, it repairs AlmostSolved duals); 4. a second solve with a strictly feasible dual
-    (:func:`_verify_shifted`, only after a full-accuracy solve and above ``good``).
+    optimum, it repairs AlmostSolved duals); 4. for unconstrained objectives, an exact rational
+    SOS certificate below the solver's value (:func:`_exact_sos`, :mod:`jaxcal.polyopt.exact_sos`:
+    no dual of the relaxation is needed, so the unbounded moment traces do not matter); 5. a
+    second solve with a strictly feasible dual (:func:`_verify_shifted`, only after a
+    full-accuracy solve and above ``good``).
     """
     vb = verify(problem, relax, conic, sol, transform, coefficients)
     if vb.bound >= target or sol.z is None or sol.z.shape != conic.b.shape:
@@ -438,10 +442,33 @@ def _verified(problem: Problem, relax: MomentRelaxation, conic: Conic,
                  key=lambda v: v.bound)
         if vb.bound >= target:
             return vb
+    unconstrained = not (problem.inequalities or problem.equalities
+                         or problem.matrix_inequalities)
+    if unconstrained and vb.bound < good:
+        vb = max(vb, _exact_sos(problem, good, target), key=lambda v: v.bound)
+        if vb.bound >= target:
+            return vb
     if sol.status == Status.optimal and vb.bound < good:
         vb = max(vb, _verify_shifted(problem, relax, conic, sol, opts, transform, coefficients,
                                      vb), key=lambda v: v.bound)
     return vb
+
+
+def _exact_sos(problem: Problem, good: float, target: float) -> VerifiedBound:
+    """An exact rational SOS certificate of an unconstrained objective below the solver's value
+    (:mod:`jaxcal.polyopt.exact_sos`; Peyrl & Parrilo 2008): ``γ = bound_solver − δ`` with
+    ``δ`` = 1e-5, 1e-4, 1e-3, 1e-2 of the optimality tolerance (``target`` and ``good`` are
+    the solver's value less 1e-3 and 1e-1 of it). The objective is read in the user's
+    variables, so the bound needs no change of variables."""
+    f = problem.objective
+    tol = (target - good) / (VERIFY_SLACK - VERIFY_TARGET)
+    solver_value = target + VERIFY_TARGET * tol
+    gammas = [solver_value - tol * 10.0**k for k in range(-5, -1)]
+    es = exact_sos_bound(np.asarray(f.exponents), np.asarray(f.coefficients, np.float64), gammas)
+    if not np.isfinite(es.bound):
+        return verified_bound_unavailable(es.message.removeprefix("no exact SOS certificate: ")
+                                          + " (exact SOS)")
+    return VerifiedBound(es.bound, es.bound, 0.0, 0.0, 0.0, (es.margin,), 0, es.message)
 
 
 def verify(problem: Problem, relax: MomentRelaxation, conic: Conic, sol: _conic.ConicSolution,
