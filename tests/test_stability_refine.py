@@ -110,3 +110,42 @@ def test_multipliers_updated_and_cone_multiplier_nonnegative(refined):
             # the barrier's gradient: μ G⁻¹ (log-det) or μ G⁻² (inverse barrier tr G⁻¹)
             expect = mu_last * (Gi if DEFAULT_BARRIER == "logdet" else Gi @ Gi)
             assert np.max(np.abs(Z - expect)) <= STATIONARY_RTOL * scale, (Z, expect)
+
+
+def test_batch_stable_numerical_failure_is_the_items_own_status(tmp_path, monkeypatch):
+    """``jaxcal batch --stable``: an item whose stable fit fails numerically is reported not
+    certified, with the reason; the other items are not affected."""
+    import argparse
+    import json
+
+    from test_batch import SIZE as BATCH_SIZE
+    from test_batch import make_item
+
+    from jaxcal.cli.batch import SUMMARY, add_batch_arguments, main_batch
+    from jaxcal.io import CornerSet, write_corners
+
+    original = stable_pipeline.calibrate_stable
+
+    def flaky(object_points, *args, **kwargs):
+        if len(object_points) == 7:  # the bad item: 7 views
+            raise FloatingPointError("overflow in the warm start (test)")
+        return original(object_points, *args, **kwargs)
+
+    monkeypatch.setattr(stable_pipeline, "calibrate_stable", flaky)
+    data = tmp_path / "in"
+    data.mkdir()
+    for name, seed, views in (("cam_good", 504, 8), ("cam_bad", 505, 7)):
+        objs, imgs = make_item(seed, views)
+        names = tuple(f"img{i:02d}.png" for i in range(views))
+        write_corners(data / f"{name}.json", CornerSet(image_size=BATCH_SIZE, names=names,
+                                                       object_points=tuple(objs),
+                                                       image_points=tuple(imgs)))
+    p = argparse.ArgumentParser()
+    add_batch_arguments(p)
+    out = tmp_path / "out"
+    main_batch(p.parse_args([str(data), "--out", str(out), "--no-progress", "--stable"]))
+    lines = {ln["name"]: ln for ln in map(json.loads, (out / SUMMARY).read_text().splitlines())}
+    assert lines["cam_good"]["certified"] is True
+    assert lines["cam_bad"]["certified"] is False
+    assert "stable fit failed" in lines["cam_bad"]["message"]
+    assert "overflow" in lines["cam_bad"]["message"]

@@ -211,6 +211,11 @@ def _stabilise(by_file, problems, kept, model, fix, args):
             out[i] = dataclasses.replace(item, message=f"not certified: {exc}")
             certified[i] = False
             continue
+        except (ArithmeticError, ValueError, np.linalg.LinAlgError) as exc:
+            # a numerical failure of one item's stable fit is that item's status, not the run's
+            out[i] = dataclasses.replace(item, message=f"not certified: stable fit failed ({exc})")
+            certified[i] = False
+            continue
         certified[i] = bool(cal.extras.get("stability", {}).get("certified", False))
         status = cal.status if cal.status in ("converged", "max_steps") else "non_finite"
         out[i] = dataclasses.replace(item, calibration=cal, status=status)

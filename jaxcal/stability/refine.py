@@ -329,11 +329,15 @@ def _newton_solve(res_fn, view_jac, violation, log_barrier, theta0, R0, t0, data
         dz = jnp.where(free, -solve_spd(S, b), 0.0)
         dxi = -(Vinv_g + jnp.einsum("vkp,p->vk", Vinv_Wt, dz))
         dxi = jnp.where(view_mask[:, None], dxi, 0.0)
-        # fraction to the boundary: the largest α in 1, ½, ¼, … whose point stays inside
-        alphas = 0.5 ** jnp.arange(N_BACKTRACK, dtype=dtype)
-        inside = jax.vmap(lambda a: jnp.isfinite(log_barrier(s["theta"] + a * (tie @ dz))))(
-            alphas)
-        alpha = jnp.where(jnp.any(inside), alphas[jnp.argmax(inside)], alphas[-1])
+        # fraction to the boundary: the largest α in 1, ½, ¼, … (N_BACKTRACK of them) whose
+        # point stays inside; the barrier alone is evaluated, usually once
+        step = tie @ dz
+
+        def outside(c):
+            return (c[1] < N_BACKTRACK - 1) & ~jnp.isfinite(log_barrier(s["theta"] + c[0] * step))
+
+        alpha, _ = jax.lax.while_loop(outside, lambda c: (0.5 * c[0], c[1] + 1),
+                                      (jnp.ones((), dtype), jnp.zeros((), jnp.int32)))
         alpha = jnp.where(alpha < 1, BOUNDARY_FRACTION * alpha, alpha)
         gd = jnp.dot(g, dz) + jnp.sum(s["gx"] * dxi)
         dDd = jnp.sum(D * dz * dz * free) + jnp.sum(dV * dxi * dxi)
