@@ -17,7 +17,8 @@ from jax import Array
 from jaxcal._errors import InputError
 from jaxcal.models._safe import safe_norm
 from jaxcal.models.lens import Fisheye, LensModel
-from jaxcal.models.undistort import DEFAULT_MAX_ITER, DEFAULT_TOL, UndistortResult, solve_inverse
+from jaxcal.models.undistort import DEFAULT_MAX_ITER, DEFAULT_TOL, UndistortResult
+from jaxcal.models.undistort_batch import solve_distortion_batch, solve_theta_batch
 
 
 class Camera(eqx.Module):
@@ -181,40 +182,24 @@ def undistort(
 
 
 # Jitted (cached per lens model and shape; max_iter and tol are traced) so that an eager call
-# does not re-trace the Newton loop each time.
+# does not re-trace the solver each time. The batched solver (tabulated start, fixed Newton
+# steps, the safeguarded solver as fallback) is in jaxcal.models.undistort_batch.
 @jax.jit
 def _undistort_flat(camera: Camera, p_d: Array, max_iter: int, tol: float) -> UndistortResult:
     shape = p_d.shape[:-1]
     flat = p_d.reshape(-1, 2)
     model, coeffs = camera.model, camera.coeffs
-
-    def one(target):
-        if isinstance(model, Fisheye):
-            return _undistort_fisheye_point(coeffs, target, max_iter, tol)
-        return solve_inverse(lambda x: model.distort(coeffs, x), target, None, max_iter, tol)
-
-    return jax.tree.map(lambda a: a.reshape(shape + a.shape[1:]), jax.vmap(one)(flat))
-
-
-def _fisheye_theta(coeffs: Array, theta_d: Array, max_iter: int, tol: float) -> UndistortResult:
-    """Solve ``θ_d(θ) = theta_d`` for ``θ`` on the increasing branch (1-D, via the 2-D solver)."""
-    model = Fisheye()
-
-    def fun(x):
-        return jnp.stack([model.theta_d(coeffs, x[0]), x[1]])
-
-    target = jnp.stack([theta_d, jnp.zeros_like(theta_d)])
-    return solve_inverse(fun, target, None, max_iter, tol)
-
-
-def _undistort_fisheye_point(coeffs: Array, p_d: Array, max_iter: int, tol: float):
-    rd = safe_norm(p_d)
-    nz = rd > 0
-    sol = _fisheye_theta(coeffs, rd, max_iter, tol)
-    theta = sol.p[0]
-    ok = sol.converged & (theta < 0.5 * jnp.pi)
-    scale = jnp.where(nz, jnp.tan(theta) / jnp.where(nz, rd, 1.0), 1.0)
-    return UndistortResult(p_d * scale, ok, sol.residual, sol.iterations)
+    if isinstance(model, Fisheye):
+        rd = safe_norm(flat)
+        theta, conv, res, it = solve_theta_batch(model.theta_d, coeffs, rd, max_iter, tol)
+        nz = rd > 0
+        scale = jnp.where(nz, jnp.tan(theta) / jnp.where(nz, rd, 1.0), 1.0)
+        out = UndistortResult(flat * scale[:, None], conv & (theta < 0.5 * jnp.pi), res, it)
+    else:
+        out = UndistortResult(
+            *solve_distortion_batch(model.distort, model.radial_factor, coeffs, flat, max_iter, tol)
+        )
+    return jax.tree.map(lambda a: a.reshape(shape + a.shape[1:]), out)
 
 
 def undistort_pixels(
@@ -252,13 +237,9 @@ def unproject(
 def _unproject_fisheye_flat(
     coeffs: Array, p_d: Array, max_iter: int, tol: float
 ) -> tuple[Array, Array]:
-    def one(pd):
-        rd = safe_norm(pd)
-        nz = rd > 0
-        sol = _fisheye_theta(coeffs, rd, max_iter, tol)
-        theta = sol.p[0]
-        direction = jnp.where(nz, pd / jnp.where(nz, rd, 1.0), 0.0)
-        ray = jnp.concatenate([jnp.sin(theta) * direction, jnp.cos(theta)[None]])
-        return ray, sol.converged & (theta < jnp.pi)
-
-    return jax.vmap(one)(p_d)
+    rd = safe_norm(p_d)
+    nz = rd > 0
+    theta, conv, _, _ = solve_theta_batch(Fisheye.theta_d, coeffs, rd, max_iter, tol)
+    direction = jnp.where(nz[:, None], p_d / jnp.where(nz, rd, 1.0)[:, None], 0.0)
+    ray = jnp.concatenate([jnp.sin(theta)[:, None] * direction, jnp.cos(theta)[:, None]], -1)
+    return ray, conv & (theta < jnp.pi)
