@@ -212,8 +212,8 @@ def test_calibrate_corners_weighted_default_and_robot_covariance():
     A_p, B_p = poses.robot_world_sides(Tb, Tc, "eye-to-hand")
     w = weights.refine_weighted(rr.X, rr.Z, A_p, B_p, "eye-to-hand", pc.covariance, Sr)
     np.testing.assert_allclose(w.X, rr.X, atol=1e-6)  # one more round moves it by ~1e-7
-    np.testing.assert_allclose(rr.covariance, w.covariance, rtol=1e-3,
-                               atol=1e-4 * np.abs(w.covariance).max())
+    C = w.covariance * max(1.0, w.chi2_per_dof)  # inflated when χ²/dof > 1
+    np.testing.assert_allclose(rr.covariance, C, rtol=1e-3, atol=1e-4 * np.abs(C).max())
     assert 0.3 < rr.chi2_per_dof < 3.0
     d = json.loads(json.dumps(rr.to_json()))
     assert d["weighting"] == "pose_covariance" and np.shape(d["covariance_X"]) == (6, 6)

@@ -7,9 +7,10 @@ global methods, the certificate of global optimality. The classical closed forms
 Park–Martin, Horaud–Dornaika, Andreff, Daniilidis; Shah, Li) are in :mod:`.classical`, the
 polynomial formulation in :mod:`.polynomial`, the certified global solve in :mod:`.globalopt`,
 LM refinement in :mod:`.refine` (SE(3) residuals) and :mod:`.reprojection` (board corners
-through the chain). ``calibrate_corners(T_base_gripper, camera, observations, ...)`` starts from
-board corners and a calibrated camera: PnP per view (:mod:`.corners`), then as ``calibrate``,
-then the reprojection refinement. :func:`solve_worldbase` (:mod:`.worldbase`) finds ``Z`` with
+through the chain), each pose weighted by its covariance (PnP, robot) in :mod:`.weights`.
+``calibrate_corners(T_base_gripper, camera, observations, ...)`` starts from board corners
+and a calibrated camera: PnP per view (:mod:`.corners`), then as ``calibrate``, then the
+reprojection refinement. :func:`solve_worldbase` (:mod:`.worldbase`) finds ``Z`` with
 ``X`` known from the object-space error of board corners, certified (World-Base calibration).
 See ``docs/handeye.md``.
 """
@@ -25,6 +26,7 @@ from jaxcal.handeye import (
     refine,
     reprojection,
     synthetic,
+    weights,
     worldbase,
 )
 from jaxcal.handeye.calibrate import (
@@ -74,5 +76,6 @@ __all__ = [
     "synthetic",
     "transform_names",
     "validate_poses",
+    "weights",
     "worldbase",
 ]

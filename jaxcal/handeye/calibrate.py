@@ -141,8 +141,9 @@ class HandEyeResult:
     (right perturbations, :mod:`jaxcal.geometry.se3`), ``ξ = (rho, omega)``, metres and radians;
     :attr:`covariance_X` and :attr:`covariance_Z` are its two diagonal ``(6, 6)`` blocks.
     With "isotropic" it is ``s²(JᵀJ)⁻¹`` (scaled by the residuals, :mod:`.refine`); with
-    "pose_covariance" ``(J̃ᵀJ̃)⁻¹`` of the whitened residuals, taking the pose covariances as
-    absolute (:mod:`.weights`).
+    "pose_covariance" ``(J̃ᵀJ̃)⁻¹`` of the whitened residuals (:mod:`.weights`) times
+    ``max(1, chi2_per_dof)``: the pose covariances are taken as absolute unless the residuals
+    show more noise than they explain.
     """
 
     setup: str
@@ -357,7 +358,8 @@ def _refine_and_covariance(
     result (χ²/dof and the robot covariance None without ``pose_cov``)."""
     if pose_cov is not None and refine_result:
         w = weights.refine_weighted(X, Z, A_p, B_p, setup, *pose_cov)
-        return w.X, w.Z, w.covariance, w.chi2_per_dof, w.robot_covariance, w.converged
+        cov = _inflated(w.covariance, w.chi2_per_dof)
+        return w.X, w.Z, cov, w.chi2_per_dof, w.robot_covariance, w.converged
     if pose_cov is not None:
         return (X, Z, *_weighted_covariance(X, Z, A_p, B_p, setup, pose_cov), True)
     if refine_result:
@@ -402,7 +404,14 @@ def _weighted_covariance(X, Z, A_p, B_p, setup, pose_cov):
         rob = weights.estimate_robot_covariance(X, Z, A_p, B_p, setup, cam)
     S = weights.residual_covariances(X, Z, A_p, B_p, setup, cam, rob)
     cov, cost = refine.weighted_covariance(X, Z, A_p, B_p, weights.whitening(S))
-    return cov, cost / max(6 * A_p.shape[0] - 12, 1), rob
+    chi2 = cost / max(6 * A_p.shape[0] - 12, 1)
+    return _inflated(cov, chi2), chi2, rob
+
+
+def _inflated(cov, chi2_per_dof):
+    """The weighted problem's covariance scaled by ``max(1, χ²/dof)``: a noise model that
+    explains only part of the residuals does not claim the precision it would imply."""
+    return cov * max(1.0, float(chi2_per_dof))
 
 
 def _with_solve_options(fn):

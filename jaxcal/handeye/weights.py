@@ -315,9 +315,12 @@ def whitening(cov) -> np.ndarray:
     whose residual has no uncertainty in some direction: give the other pose set's covariance
     too)."""
     c = np.asarray(cov, np.float64)
-    scale = np.sqrt(np.einsum("nii->ni", c)).max(axis=1)
-    eig = np.linalg.eigvalsh(c / np.maximum(scale, 1e-300)[:, None, None] ** 2)
-    bad = np.flatnonzero(eig.min(axis=1) <= 1e-14)
+    scale = np.sqrt(np.abs(np.einsum("nii->ni", c))).max(axis=1)
+    scale = np.where(np.isfinite(scale) & (scale > 0), scale, 1.0)
+    c_unit = c / scale[:, None, None] ** 2
+    ok = np.all(np.isfinite(c_unit), axis=(1, 2))
+    eig = np.linalg.eigvalsh(np.where(ok[:, None, None], c_unit, 0.0))
+    bad = np.flatnonzero(~ok | (eig.min(axis=1) <= 1e-14))
     if bad.size:
         raise InputError(
             f"covariance: the residual covariance of pose(s) {bad.tolist()} is singular (a "
