@@ -52,7 +52,11 @@ from jaxcal.polyopt.safe_bound import eig_lower_bound
 
 __all__ = ["ExactSOS", "exact_sos_bound", "face", "gram_exact", "newton_basis", "rational_psd"]
 
-MAX_BASIS = 300  # larger bases are not attempted (the SDP and the projection grow as N⁴)
+# Larger bases are not attempted: the exact elimination of the projection is cubic in the number
+# of coefficients (up to N(N+1)/2) in rational arithmetic
+MAX_BASIS = 24
+MAX_COEFFICIENTS = 150  # distinct products of the basis (the rows of the exact elimination)
+MAX_CANDIDATES = 3000  # monomials tested against the Newton polytope (one LP each)
 EXACT_LDL_MAX = 40  # rational LDLᵀ up to this side, the rigorous eigenvalue bound above
 # Clarabel settings of the Gram SDPs: tight, so that the forced kernel stands out (its
 # eigenvalues fall to the solver's tolerance, the others do not) and snaps to rationals
@@ -106,6 +110,8 @@ def newton_basis(exponents: np.ndarray) -> np.ndarray:
     top = supp.max(axis=0) // 2
     cand = [np.array(b, np.int64) for d in range(half + 1)
             for b in _degree(n, d) if np.all(np.array(b) <= top)]
+    if len(cand) > MAX_CANDIDATES:
+        return np.zeros((len(cand), n), np.int64)  # too many to test: the caller refuses it
     pts = supp.astype(np.float64)
     basis = [b for b in cand if _in_hull(pts, 2.0 * b)]
     keys = {tuple(r) for r in supp}
@@ -264,9 +270,9 @@ def gram_exact(coef: dict, alphas: list, Acon: np.ndarray, idx: tuple,
         return None
     rho = [coef.get(a, Fraction(0)) - sum((x * y for x, y in zip(row, g, strict=True) if x),
                                           Fraction(0)) for a, row in zip(alphas, A, strict=True)]
-    # Δ = Aᵀλ with (A Aᵀ) λ = ρ: eliminate on [A Aᵀ | ρ]
-    AAt = [[sum((x * y for x, y in zip(r1, r2, strict=True) if x and y), Fraction(0))
-            for r2 in A] for r1 in A]
+    # Δ = Aᵀλ with (A Aᵀ) λ = ρ: eliminate on [A Aᵀ | ρ] (A Aᵀ in exact integers)
+    Ai = np.array([[int(v) for v in row] for row in Acon], dtype=object)  # Python integers
+    AAt = [[Fraction(v) for v in row] for row in Ai @ Ai.T]
     R, piv = _rref([row + [rv] for row, rv in zip(AAt, rho, strict=True)])
     if len(A) in piv:
         return None  # inconsistent
@@ -373,6 +379,8 @@ def exact_sos_bound(exponents: np.ndarray, coefficients: np.ndarray, gammas: lis
     if N == 0 or N > MAX_BASIS:
         return none(f"basis of {N} monomials", basis)
     groups, _ = _gram_structure(basis)
+    if len(groups) > MAX_COEFFICIENTS:
+        return none(f"{len(groups)} coefficients: too many for exact elimination", basis)
     f_coef: dict[tuple, Fraction] = {}
     for e, v in zip(E, c, strict=True):
         if v != 0:
