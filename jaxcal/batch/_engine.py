@@ -42,7 +42,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from jaxcal._small_linalg import has_lapack_calls, lapack_free_tracing
 from jaxcal._status import Status
-from jaxcal.calib import core, lm
+from jaxcal.calib import core, lm, prior
 from jaxcal.calib.problem import Padded, next_pow2
 from jaxcal.models import LensModel
 
@@ -55,16 +55,20 @@ ACCELERATOR_CHUNK_PER_DEVICE = 1024
 
 
 def _one_fit(model: LensModel):
-    def fit(o, q, w, s, tie, aspect, opts):
-        r = core.fit_arrays(model, o, q, w, s, tie, aspect, opts)
+    def fit(o, q, w, s, tie, aspect, opts, *scale):
+        # scale: the optional coefficient prior's prior_scale (P,) (jaxcal.calib.prior)
+        pr = prior.prior_term(scale[0], w) if scale else None
+        r = core.fit_arrays(model, o, q, w, s, tie, aspect, opts, prior=pr)
         return tuple(getattr(r, f) for f in FIELDS[:8]) + tuple(r.resume)
 
     return fit
 
 
 def _one_refine(model: LensModel):
-    def refine(theta, R, t, o, q, w, lam, nu, dU, dV, tie, opts):
-        r = core.refine(model, theta, R, t, o, q, w, tie, opts, lm.LMResume(lam, nu, dU, dV))
+    def refine(theta, R, t, o, q, w, lam, nu, dU, dV, tie, opts, *scale):
+        pr = prior.prior_term(scale[0], w) if scale else None
+        r = core.refine(model, theta, R, t, o, q, w, tie, opts, lm.LMResume(lam, nu, dU, dV),
+                        prior=pr)
         return (
             r.theta,
             r.R,
@@ -81,12 +85,14 @@ def _one_refine(model: LensModel):
 
 
 @functools.cache
-def jitted_batch(model: LensModel, kind: str, mesh: Mesh | None):
-    """Jitted vmapped fit (``kind='fit'``) or refine (``'refine'``), sharded over ``mesh``."""
+def jitted_batch(model: LensModel, kind: str, mesh: Mesh | None, with_prior: bool = False):
+    """Jitted vmapped fit (``kind='fit'``) or refine (``'refine'``), sharded over ``mesh``;
+    ``with_prior``: one more, unbatched argument, the coefficient prior's scale (P,)."""
     if kind == "fit":
         fn, in_axes = _one_fit(model), (0, 0, 0, 0, None, None, None)
     else:
         fn, in_axes = _one_refine(model), (0,) * 10 + (None, None)
+    in_axes = in_axes + ((None,) if with_prior else ())
     batched = jax.vmap(fn, in_axes=in_axes)
     if mesh is None:
         return jax.jit(batched)
@@ -286,11 +292,14 @@ def _run(
     chunk_size: int,
     mesh: Mesh | None,
     on_done: Callable[[int], None] | None = None,
+    prior_scale: np.ndarray | None = None,
 ) -> tuple[State, list[RoundStats]]:
     """Fit every item of ``data`` (see the module docstring); returns the state and round stats.
 
     ``round_steps=None`` turns compaction off: one round with the cap ``max_iter``.
+    ``prior_scale`` (P,): the coefficient prior of :mod:`jaxcal.calib.prior` (None: none).
     """
+    with_prior = prior_scale is not None
     n, V, N = data.w.shape
     P = tie.shape[0]
     state = State.empty(n, P, V, N)
@@ -310,12 +319,15 @@ def _run(
     if per_device:
         concurrent = spmd_safe(mesh, lapack_free(model, V, N, P))
         rep = None
-        fit = _per_device(jitted_batch(model, "fit", None), sharding, 4, concurrent)
-        refine = _per_device(jitted_batch(model, "refine", None), sharding, 10, concurrent)
+        fit = _per_device(jitted_batch(model, "fit", None, with_prior), sharding, 4, concurrent)
+        refine = _per_device(
+            jitted_batch(model, "refine", None, with_prior), sharding, 10, concurrent
+        )
     else:
-        fit = jitted_batch(model, "fit", mesh)
-        refine = jitted_batch(model, "refine", mesh)
+        fit = jitted_batch(model, "fit", mesh, with_prior)
+        refine = jitted_batch(model, "refine", mesh, with_prior)
     tie_d = _put(np.asarray(tie, np.float64), rep)
+    extra = (_put(np.asarray(prior_scale, np.float64), rep),) if with_prior else ()
     aspect_d = _put(np.asarray(1.0), rep)
     step_cap = max_iter if round_steps is None else min(round_steps, max_iter)
     todo = np.arange(n)
@@ -335,7 +347,8 @@ def _run(
             o, q = _put(data.o[rows], sharding), _put(data.q[rows], sharding)
             w = _put(data.w[rows] * wmask, sharding)
             if r == 0:
-                return fit(o, q, w, _put(data.size[rows], sharding), tie_d, aspect_d, opts)
+                return fit(o, q, w, _put(data.size[rows], sharding), tie_d, aspect_d, opts,
+                           *extra)
             return refine(
                 _put(state.theta[rows], sharding),
                 _put(state.R[rows], sharding),
@@ -349,6 +362,7 @@ def _run(
                 _put(state.dV[rows], sharding),
                 tie_d,
                 opts,
+                *extra,
             )
 
         def collect(idx, out, r=r):

@@ -16,6 +16,7 @@ from jaxcal.batch.result import BatchResult
 from jaxcal.batch.workers import calibrate_in_workers
 from jaxcal.calib.calibrate import tie_matrix
 from jaxcal.calib.config import FitConfig
+from jaxcal.calib.prior import resolve_strength
 from jaxcal.calib.problem import screen_many
 from jaxcal.models import LensModel, model_from_name
 
@@ -45,6 +46,7 @@ def calibrate_batch(
     progress: bool = False,
     mesh: Mesh | None = None,
     workers: int | None = None,
+    prior: bool | float | None = None,
 ) -> BatchResult:
     """Calibrate many cameras (one lens model) at once: padded, masked, vmapped, sharded.
 
@@ -81,6 +83,8 @@ def calibrate_batch(
         core with one CPU device (:mod:`jaxcal.batch.workers`; kept alive for later calls);
         on a CPU this is faster than several devices in one process. None or 1: in this
         process. Not with ``mesh``.
+      prior: the prior on the rational coefficients, as :func:`jaxcal.calib.calibrate`
+        (:mod:`jaxcal.calib.prior`; default none).
 
     Returns:
       A :class:`BatchResult` (items in input order, with statuses and run statistics).
@@ -110,7 +114,7 @@ def calibrate_batch(
         raise InputError(f"padding: expected one of {PADDING}, got {padding!r}")
     if mesh is not None and not isinstance(mesh, Mesh):
         raise InputError(f"mesh: expected a jax.sharding.Mesh or None, got {type(mesh).__name__}")
-    config = FitConfig(fix=fix, max_iter=max_iter)
+    config = FitConfig(fix=fix, max_iter=max_iter, prior=resolve_strength(model, prior))
     tie, _aspect = tie_matrix(model, config.fix)
     if workers is not None and (
         isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1

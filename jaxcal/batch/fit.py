@@ -15,7 +15,7 @@ from jax.sharding import Mesh
 
 from jaxcal.batch import _engine
 from jaxcal.batch.result import BatchResult, assemble
-from jaxcal.calib import lm
+from jaxcal.calib import lm, prior
 from jaxcal.calib.config import FitConfig
 from jaxcal.calib.problem import ScreenedViews, bucket, pad_views
 from jaxcal.models import LensModel
@@ -81,6 +81,10 @@ def fit_prepared(
             chunk_size=chunk,
             mesh=mesh,
             on_done=tick,
+            prior_scale=(
+                prior.prior_scale(model, config.prior)
+                if config is not None and config.prior > 0 else None
+            ),
         )
     else:
         state, rounds = _engine.State.empty(0, tie.shape[0], V, N), []

@@ -12,6 +12,7 @@ from jaxcal import _programs
 from jaxcal._errors import InputError
 from jaxcal._status import status_name
 from jaxcal.calib import core, lm
+from jaxcal.calib import prior as coeff_prior
 from jaxcal.calib.config import FitConfig
 from jaxcal.calib.observations import Observations
 from jaxcal.calib.problem import ScreenedViews, build_problem, coarse_size, pad_views
@@ -78,6 +79,7 @@ def calibrate(
     max_iter: int = 100,
     irls_rounds: int = 5,
     on_bad_view: str = "raise",
+    prior: bool | float | None = None,
 ) -> Calibration:
     """Calibrate a camera from views of a planar target.
 
@@ -102,6 +104,10 @@ def calibrate(
       on_bad_view: ``"raise"`` (default): a view with fewer than 4 points or with collinear
         board or image points is an :class:`InputError` naming it; ``"drop"``: such views are
         left out and listed in ``extras["dropped_views"]`` (:mod:`jaxcal.calib.problem`).
+      prior: the light prior on the rational coefficients of :mod:`jaxcal.calib.prior`
+        (well-posing the numerator/denominator valley of ``opencv8``…, ``rational-*``):
+        ``True`` at its default strength, a number λ ≥ 0 for that strength, ``None``/``False``
+        (default): none. Ignored for models without a rational term.
 
     Returns:
       A :class:`Calibration` (its ``config`` records the fit configuration).
@@ -123,6 +129,7 @@ def calibrate(
         reject_outliers=reject_outliers,
         max_iter=max_iter,
         irls_rounds=irls_rounds,
+        prior=coeff_prior.resolve_strength(model, prior),
     )
     if isinstance(object_points, Observations):
         m = np.asarray(object_points.mask)
@@ -162,13 +169,26 @@ def fit_views(
     O, Q, mask = jnp.asarray(padded.o[0]), jnp.asarray(padded.q[0]), padded.w[0] > 0
     args = (O, Q, jnp.asarray(padded.w[0]), size, jnp.asarray(tie), np.asarray(1.0), options)
     types = (lm.LMOptions, lm.LMResume, lm.LMResult, core.FitResult)
-    if theta0 is None:
-        res = _programs.call(f"fit {model!r}", core.jitted_fit(model), *args, namedtuples=types)
+    if config.prior > 0:  # the coefficient prior (jaxcal.calib.prior)
+        scale = (jnp.asarray(coeff_prior.prior_scale(model, config.prior)),)
+        fit, refine = coeff_prior.jitted_fit(model, theta0 is not None), coeff_prior.jitted_refine(
+            model
+        )
     else:
-        res = core.jitted_fit(model, True)(*args, jnp.asarray(theta0, jnp.float64))
-    refine = core.jitted_refine(model)
+        scale, fit, refine = (), core.jitted_fit(model, theta0 is not None), core.jitted_refine(
+            model
+        )
+    if theta0 is None and not scale:
+        res = _programs.call(f"fit {model!r}", fit, *args, namedtuples=types)
+    elif theta0 is None:
+        res = fit(*args, *scale)
+    else:
+        res = fit(*args, jnp.asarray(theta0, jnp.float64), *scale)
 
     def resume(r, w):
+        if scale:
+            return refine(r.theta, r.R, r.t, O, Q, jnp.asarray(w), jnp.asarray(tie), options,
+                          *scale)
         return _programs.call(f"refine {model!r}", refine, r.theta, r.R, r.t, O, Q,
                               jnp.asarray(w), jnp.asarray(tie), options, namedtuples=types)
 

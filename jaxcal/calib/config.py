@@ -53,6 +53,8 @@ class FitConfig:
       constraints: its shape constraints (catalogue names, expanded), empty otherwise.
       r_max: the interval asked for by the user (radial argument), None = the image corners.
       fov_deg: the diagonal field of view asked for instead of ``r_max``, None if not.
+      prior: the strength λ of the prior on the rational coefficients
+        (:mod:`jaxcal.calib.prior`), 0 = none.
     """
 
     fix: tuple[str, ...] = DEFAULT_FIX
@@ -65,6 +67,7 @@ class FitConfig:
     constraints: tuple[str, ...] = ()
     r_max: float | None = None
     fov_deg: float | None = None
+    prior: float = 0.0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "fix", _names(self.fix, "fix"))
@@ -80,12 +83,14 @@ class FitConfig:
                 f"reject_outliers: expected a positive number of standard deviations, "
                 f"got {self.reject_outliers}"
             )
+        if not (_finite(self.prior) and self.prior >= 0):
+            raise InputError(f"prior: expected a strength >= 0, got {self.prior!r}")
         for name in ("max_iter", "irls_rounds"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < 0:
                 raise InputError(f"{name}: expected a non-negative integer, got {v!r}")
             object.__setattr__(self, name, int(v))
-        for name in ("loss_scale_px", "reject_outliers", "r_max", "fov_deg"):
+        for name in ("loss_scale_px", "reject_outliers", "r_max", "fov_deg", "prior"):
             v = getattr(self, name)
             if v is not None:
                 object.__setattr__(self, name, float(v))
