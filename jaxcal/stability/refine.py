@@ -17,22 +17,28 @@ checked at a random point), so bilinear constraints need no linearisation.
 intrinsics, the coefficients and the poses, so the equalities
 ``v(θ) = c(k) − ML·g = 0`` are linear in ``g``. The blocks are kept positive definite by the
 **inverse barrier** ``μ Σ tr(G⁻¹) = μ |vec(L⁻¹)|²`` (``G = LLᵀ``), a barrier on the
-eigenvalues written as least-squares residuals ``√μ·vec(L⁻¹)`` so that the LM can carry it
-(a log-det barrier is not a sum of squares). **Fraction to the boundary**: a step that leaves
-the cone makes the Cholesky factor NaN; the LM rejects it and raises its damping, so every
-accepted iterate is strictly inside. Optionally (``corners``) the image corners are kept inside
-the interval by one barrier term per corner on ``x̄ f(t̄) − ρ_i g(t̄) > 0``, ``ρ_i = |K⁻¹q_i|``.
+eigenvalues bounded below by 0 (the log-det barrier, ``barrier="logdet"``, is unbounded below
+as the Gram matrices grow, and drifts along the near-common-factor valley of rational models;
+``docs/stability.md`` has the comparison). Optionally (``corners``) the image corners are kept
+inside the interval by one barrier term per corner on ``x̄ f(t̄) − ρ_i g(t̄) > 0``,
+``ρ_i = |K⁻¹q_i|``.
 
 **Augmented Lagrangian.** The inner problem
 
-    min ½ Σ_views |r_v(θ, T_v)|² + ½ ρ |v(θ) + λ/ρ|² + ½ μ |b(θ)|²
+    min ½ Σ_views |r_v(θ, T_v)|² + ½ ρ |v(θ) + λ/ρ|² + μ B(θ)
 
-is solved by the block-structured LM of :mod:`jaxcal.calib.lm` (the last two terms are its
-``global_res_fn``), then ``λ ← λ + ρ v``, ``ρ ← grow·ρ`` when ``|v|∞`` fell by less than
-``shrink``, and ``μ ← mu_decay·μ``; the loop stops when ``|v|∞ ≤ tol`` with ``μ`` at its floor.
-Outer and inner loops are ``lax`` loops: the whole refinement is one jitted pure function of
-arrays (cached per model and constraint structure) that also ``vmap``s over a batch of problems
-(:func:`jitted_refine_batch`).
+is solved approximately by a damped structured Newton method (:func:`_newton_solve`): the
+block-arrow normal matrix of :mod:`jaxcal.calib.lm` (poses eliminated by the Schur complement)
+with the Gauss–Newton curvature of the reprojection error and of the penalty and the exact
+Hessian of the barrier ``B``, Marquardt's damping scaled by the reprojection diagonal, and a
+**fraction-to-the-boundary** search (the largest of ``1, ½, ¼, …`` that keeps every block
+positive definite and every corner inside, × 0.9), so every accepted iterate is strictly inside.
+Then ``λ ← λ + ρ v``, ``ρ ← grow·ρ`` when ``|v|∞`` fell by less than ``shrink``, and
+``μ ← mu_decay·μ``; the loop stops when ``|v|∞ ≤ tol`` with ``μ`` at its floor. The earlier
+inner solver, the LM of :mod:`jaxcal.calib.lm` on the residuals ``√μ·vec(L⁻¹)`` (a step
+leaving the cone rejected), is ``barrier="inverse"``. Outer and inner loops are ``lax`` loops:
+the whole refinement is one jitted pure function of arrays (cached per model and constraint
+structure) that also ``vmap``s over a batch of problems (:func:`jitted_refine_batch`).
 
 The result's certificate never comes from the Gram matrices: :func:`refine_stable` re-runs
 :func:`jaxcal.stability.diagnose` on the final coefficients.
@@ -66,7 +72,7 @@ from jaxcal.stability._forms import (
 )
 from jaxcal.stability.diagnose import Diagnosis, diagnose
 from jaxcal.stability.families import radial_family, radial_indices
-from jaxcal.stability.gram import unstack
+from jaxcal.stability.gram import psd_cones, smat, svec_size, unstack
 
 __all__ = [
     "ALOptions",
@@ -86,6 +92,8 @@ __all__ = [
 ]
 
 
+# the refinement's barrier and inner solver: inverse barrier tr(G⁻¹) with the Newton inner
+# solve (default), log-det with the Newton inner solve, inverse barrier with the LM (earlier)
 BARRIERS = ("inverse-newton", "logdet", "inverse")
 DEFAULT_BARRIER = "inverse-newton"
 HISTORY = 64  # outer iterations recorded in ALResult.history (later ones overwrite the last)
@@ -256,7 +264,42 @@ def _problem_fns(st: _Structure, ca: ConstraintArrays):
             out = out - jnp.sum(jnp.where(s > 0, jnp.log(jnp.where(s > 0, s, 1.0)), jnp.nan))
         return out
 
-    return res_fn, view_jac, violation, barrier, log_barrier
+    derivatives = functools.partial(_barrier_derivatives, st, n_cam, reach)
+    return res_fn, view_jac, violation, barrier, log_barrier, derivatives
+
+
+def _barrier_derivatives(st: _Structure, n_cam: int, reach, theta: Array):
+    """Gradient (P,) and Hessian (P, P) of the scalar barrier of ``st.barrier`` (the
+    squared norm of :func:`barrier`'s residuals, or the log-det one), block by block: each
+    Gram block depends on its own svec entries only and the corner terms on the camera
+    parameters only, so each part is differentiated over its own few variables."""
+    P = theta.shape[0]
+    grad = jnp.zeros((P,), theta.dtype)
+    hess = jnp.zeros((P, P), theta.dtype)
+    logdet = st.barrier == "logdet"
+
+    def block(x, side):
+        L = jnp.linalg.cholesky(smat(x))
+        if logdet:
+            return -2.0 * jnp.sum(jnp.log(jnp.diagonal(L)))
+        Linv = jax.scipy.linalg.solve_triangular(L, jnp.eye(side, dtype=x.dtype), lower=True)
+        return jnp.sum(Linv * Linv)
+
+    for off, side in psd_cones(_gram_layout(st.sides), n_cam):
+        sl = slice(off, off + svec_size(side))
+        f = functools.partial(block, side=side)
+        grad = grad.at[sl].set(jax.grad(f)(theta[sl]))
+        hess = hess.at[sl, sl].set(jax.hessian(f)(theta[sl]))
+    if st.n_corners:
+        def corner(x):
+            s = reach(jnp.concatenate([x, theta[n_cam:]]))
+            ok = s > 0
+            s = jnp.where(ok, s, 1.0)
+            return jnp.sum(jnp.where(ok, -jnp.log(s) if logdet else 1.0 / s, jnp.nan))
+
+        grad = grad.at[:n_cam].add(jax.grad(corner)(theta[:n_cam]))
+        hess = hess.at[:n_cam, :n_cam].add(jax.hessian(corner)(theta[:n_cam]))
+    return grad, hess
 
 
 class _Inner(NamedTuple):
@@ -268,7 +311,8 @@ class _Inner(NamedTuple):
 
 
 def _newton_solve(res_fn, view_jac, violation, log_barrier, theta0, R0, t0, data, tie,
-                  view_mask, lam_v, rho, mu, n_cam, options: lm.LMOptions, scale) -> _Inner:
+                  view_mask, lam_v, rho, mu, n_cam, options: lm.LMOptions, scale,
+                  derivatives=None) -> _Inner:
     """Damped structured Newton on ``½|r|² + ½ρ|v + λ/ρ|² + μ·(−log det G − Σ log s_i)``.
 
     The normal matrix is the Gauss–Newton one of the reprojection error and of the penalty plus
@@ -294,8 +338,10 @@ def _newton_solve(res_fn, view_jac, violation, log_barrier, theta0, R0, t0, data
                                                      view_jacobian=view_jac)
         Jv = jax.jacfwd(violation)(theta) @ tie
         v = violation(theta)
-        hb = jax.hessian(log_barrier)(theta)
-        gb = jax.grad(log_barrier)(theta)
+        if derivatives is None:
+            hb, gb = jax.hessian(log_barrier)(theta), jax.grad(log_barrier)(theta)
+        else:
+            gb, hb = derivatives(theta)
         Hp = rho * Jv.T @ Jv + mu * tie.T @ hb @ tie
         gp = Jv.T @ (rho * v + lam_v) + mu * tie.T @ gb
         F = cost + phi(theta)
@@ -392,7 +438,7 @@ def al_refine_arrays(
         penalty's curvature in the radial coefficients ``k`` is ``rho_scale`` times the
         reprojection cost's).
     """
-    res_fn, view_jac, violation, barrier, log_barrier = _problem_fns(st, ca)
+    res_fn, view_jac, violation, barrier, log_barrier, derivatives = _problem_fns(st, ca)
     n_cam = 5 + st.model.n_coeffs
     if st.barrier == "logdet":
         scalar_barrier = log_barrier
@@ -433,7 +479,7 @@ def al_refine_arrays(
         if st.barrier in ("logdet", "inverse-newton"):
             r = _newton_solve(res_fn, view_jac, violation, scalar_barrier, s["theta"],
                               s["R"], s["t"], data, tie, view_mask, lam, rho, mu, n_cam,
-                              lm_options, cost0)
+                              lm_options, cost0, derivatives)
         else:
             r = lm.solve(res_fn, s["theta"], s["R"], s["t"], data, tie, view_mask, lm_options,
                          global_res_fn=penalty, view_jacobian=view_jac)
@@ -618,6 +664,7 @@ def refine_stable(
         kept below the radial map's value at ``x_max`` (a barrier term), so that the image
         undistorts inside ``[0, x_max]``. They must satisfy it at the start. None: no such
         constraint (a certificate on a user-given interval).
+      barrier: one of :data:`BARRIERS` (see the module docstring).
 
     Returns:
       :class:`StableRefinement`; ``certified`` from :func:`diagnose` on the result.
