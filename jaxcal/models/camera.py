@@ -196,9 +196,7 @@ def _undistort_flat(camera: Camera, p_d: Array, max_iter: int, tol: float) -> Un
         scale = jnp.where(nz, jnp.tan(theta) / jnp.where(nz, rd, 1.0), 1.0)
         out = UndistortResult(flat * scale[:, None], conv & (theta < 0.5 * jnp.pi), res, it)
     else:
-        out = UndistortResult(
-            *solve_distortion_batch(model.distort, model.radial_factor, coeffs, flat, max_iter, tol)
-        )
+        out = UndistortResult(*solve_distortion_batch(model, coeffs, flat, max_iter, tol))
     return jax.tree.map(lambda a: a.reshape(shape + a.shape[1:]), out)
 
 

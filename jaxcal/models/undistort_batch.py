@@ -35,11 +35,15 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
+from jaxcal.models.lens import LensModel, OpenCV
 from jaxcal.models.undistort import solve_inverse
 
 GRID_SIZE = 2048  # samples of r_d(r), uniform in atan r
 TABLE_SIZE = 2048  # nodes of the start table, uniform in r_d
-NEWTON_STEPS = 3  # after the tabulated start (start error ~1e-3 with tangential terms → 1e-12)
+NEWTON_STEPS = 3  # after the tabulated start when the lens has terms that are not radial
+# (tangential: start error ~1e-3 → 1e-6 → 1e-12 → rounding)
+RADIAL_NEWTON_STEPS = 2  # purely radial lenses: start error = table error ~1e-7 → 1e-14 → rounding
+DET_MARGIN = 1e-4  # det D' ≥ DET_MARGIN·|D'|_F² at the last Newton iterate to accept
 _T_MAX = 1.55  # atan r of the last sample (r ≈ 48)
 
 
@@ -84,113 +88,118 @@ def _lookup(table: Array, rd_max: Array, rd: Array) -> Array:
     return table[ki] * (1.0 - w) + table[ki + 1] * w
 
 
-def _with_fallback(x, ok, target, it, solve_one, capacity):
-    """Replace ``x[~ok]`` (and their iteration counts) by ``solve_one``'s (vmapped) solutions:
-    on a compacted subset when at most ``capacity`` fail, on all points otherwise."""
+def _with_fallback(state, ok, target, solve_one, capacity):
+    """Replace the entries ``~ok`` of ``state`` (a tuple of per-point arrays, leading axis N)
+    by ``solve_one``'s (vmapped over ``target``), ``capacity`` points at a time (compacted);
+    nothing is solved when no point fails."""
     n = target.shape[0]
-    n_bad = jnp.sum(~ok)
 
-    def none(_):
-        return x, it
+    def cond(carry):
+        return jnp.any(carry[1])
 
-    def some(_):
-        (idx,) = jnp.nonzero(~ok, size=capacity, fill_value=n)
-        sub = target.at[idx].get(mode="fill", fill_value=0.0)
-        xs, its = jax.vmap(solve_one)(sub)
-        return (
-            x.at[idx].set(xs.astype(x.dtype), mode="drop"),
-            it.at[idx].set(its.astype(it.dtype), mode="drop"),
-        )
+    def body(carry):
+        st, todo = carry
+        (idx,) = jnp.nonzero(todo, size=capacity, fill_value=n)
+        new = jax.vmap(solve_one)(target.at[idx].get(mode="fill", fill_value=0.0))
+        st = jax.tree.map(lambda a, b: a.at[idx].set(b.astype(a.dtype), mode="drop"), st, new)
+        return st, todo.at[idx].set(False, mode="drop")
 
-    def every(_):
-        xs, its = jax.vmap(solve_one)(target)
-        okx = ok.reshape(ok.shape + (1,) * (x.ndim - 1))
-        return jnp.where(okx, x, xs.astype(x.dtype)), jnp.where(ok, it, its.astype(it.dtype))
-
-    if capacity >= n:
-        return jax.lax.cond(n_bad == 0, none, every, None)
-    branch = jnp.where(n_bad == 0, 0, jnp.where(n_bad <= capacity, 1, 2))
-    return jax.lax.switch(branch, (none, some, every), None)
+    return jax.lax.while_loop(cond, body, (state, ~ok))[0]
 
 
-def _jac2(fun: Callable[[Array], Array], x: Array) -> tuple[Array, Array, Array, Array, Array]:
-    """``fun(x)`` (N, 2) and the four entries (N,) of its per-point Jacobian (a point's output
-    depends on that point only), by two forward-mode directions."""
-    ex = jnp.zeros_like(x).at[:, 0].set(1.0)
-    ey = jnp.zeros_like(x).at[:, 1].set(1.0)
-    f, jx = jax.jvp(fun, (x,), (ex,))
-    _, jy = jax.jvp(fun, (x,), (ey,))
-    return f, jx[:, 0], jy[:, 0], jx[:, 1], jy[:, 1]
+def _value_and_jac(model, coeffs: Array, x: Array, y: Array):
+    """``model.distort`` at the points ``(x, y)`` (N,) each, as ``(xd, yd)``, and the entries
+    ``∂xd/∂x, ∂xd/∂y, ∂yd/∂x, ∂yd/∂y`` (N,) of its per-point Jacobian, by forward mode with
+    one tangent per coordinate (a point's output depends on that point only). Coordinates are
+    kept as separate arrays so that the compiled loop reads and writes contiguous memory."""
+
+    def fun(x, y):
+        pd = model.distort(coeffs, jnp.stack([x, y], axis=-1))
+        return pd[..., 0], pd[..., 1]
+
+    one = jnp.ones_like(x)
+    (xd, yd), (a, c) = jax.jvp(lambda u: fun(u, y), (x,), (one,))
+    _, (b, d) = jax.jvp(lambda v: fun(x, v), (y,), (one,))
+    return xd, yd, a, b, c, d
+
+
+def _aux(it, conv, res):
+    """Per-point diagnostics as floats (``custom_root``'s auxiliary output carries no integer
+    or boolean tangents)."""
+    return jnp.stack([it.astype(res.dtype), conv.astype(res.dtype), res], axis=-1)
+
+
+def _unaux(aux):
+    aux = jax.lax.stop_gradient(aux)
+    return aux[:, 1] > 0.5, aux[:, 2], aux[:, 0].astype(jnp.int32)
 
 
 def solve_distortion_batch(
-    distort: Callable[[Array, Array], Array],
-    radial_factor: Callable[[Array, Array], Array],
+    model: LensModel,
     coeffs: Array,
     target: Array,
     max_iter,
     tol,
-    steps: int = NEWTON_STEPS,
+    steps: int | None = None,
 ):
-    """Solve ``distort(coeffs, p) = target`` for ``p`` (N, 2), with ``converged`` (N,),
-    ``residual`` (N,) and ``iterations`` (N,) as :func:`solve_inverse` defines them.
+    """Solve ``model.distort(coeffs, p) = target`` for ``p`` (N, 2); returns ``(p, converged,
+    residual, iterations)``, each (N,) but ``p``, as :func:`solve_inverse` defines them.
 
     Args:
-      distort: ``(coeffs, p (N, 2)) -> (N, 2)``, the lens's distortion.
-      radial_factor: ``(coeffs, r (M,)) -> L(r) (M,)``, its radial part.
+      model: the lens model (its ``distort``; its radial part ``radial_factor`` for the start).
       coeffs: the coefficients (traced; differentiable).
       target: (N, 2) normalised distorted points.
       max_iter, tol: those of ``solve_inverse`` (``tol`` also decides acceptance).
-      steps: fixed Newton steps after the start (static).
+      steps: fixed Newton steps after the start (static); default ``NEWTON_STEPS`` for the
+        OpenCV models, ``RADIAL_NEWTON_STEPS`` for the purely radial ones.
     """
+    if steps is None:
+        steps = NEWTON_STEPS if isinstance(model, OpenCV) else RADIAL_NEWTON_STEPS
     n = target.shape[0]
     c_ng = jax.lax.stop_gradient(coeffs)
     t_ng = jax.lax.stop_gradient(target)
+    tx, ty = t_ng[:, 0], t_ng[:, 1]
+    rdt = jnp.sqrt(tx * tx + ty * ty)
 
     def samples(r):
-        L = radial_factor(c_ng, r)
+        L = model.radial_factor(c_ng, r)
         rd = r * L
         return rd, jnp.isfinite(rd) & (L > 0)
 
     r = jnp.tan(jnp.linspace(0.0, _T_MAX, GRID_SIZE, dtype=target.dtype))
-    r_hi, r_fold = _table_range(r, *samples(r), jnp.max(jnp.linalg.norm(t_ng, axis=-1)))
+    r_hi, r_fold = _table_range(r, *samples(r), jnp.max(rdt))
     r = jnp.linspace(0.0, 1.0, GRID_SIZE, dtype=target.dtype) * r_hi
     table, rd_fold, _ = _ratio_table(r, *samples(r))
 
-    def fun_ng(p):
-        return distort(c_ng, p)
-
-    def verdict(x):
-        f, a, b, c, d = _jac2(fun_ng, x)
-        res = jnp.linalg.norm(f - t_ng, axis=-1)
-        det = a * d - b * c
-        scale = jnp.maximum(1.0, jnp.linalg.norm(t_ng, axis=-1))
-        return (res <= tol * scale) & (det > 0) & jnp.all(jnp.isfinite(x), axis=-1), res
-
     def solve(_g, _x0):
-        rdt = jnp.linalg.norm(t_ng, axis=-1)
-        inside = rdt < rd_fold
-        x = t_ng * _lookup(table, rd_fold, rdt)[:, None]
-        for _ in range(steps):
-            f, a, b, c, d = _jac2(fun_ng, x)
-            e = f - t_ng
-            det = a * d - b * c
-            x = x - jnp.stack([d * e[:, 0] - b * e[:, 1], a * e[:, 1] - c * e[:, 0]], -1) / det[
-                :, None
-            ]
-        conv, _ = verdict(x)
-        ok = conv & inside & (jnp.sum(x * x, axis=-1) < r_fold * r_fold)
-        x = jnp.where(ok[:, None], x, t_ng)
-        it = jnp.full((n,), float(steps), x.dtype)
+        s = _lookup(table, rd_fold, rdt)
+        x, y = tx * s, ty * s
+        for _ in range(steps):  # Newton steps
+            xd, yd, a, b, c, d = _value_and_jac(model, c_ng, x, y)
+            ex, ey, det = xd - tx, yd - ty, a * d - b * c
+            x, y = x - (d * ex - b * ey) / det, y - (a * ey - c * ex) / det
+        # the residual at the result
+        pd = model.distort(c_ng, jnp.stack([x, y], axis=-1))
+        ex, ey = pd[:, 0] - tx, pd[:, 1] - ty
+        res = jnp.sqrt(ex * ex + ey * ey)
+        finite = jnp.isfinite(x) & jnp.isfinite(y)
+        # det D' at the result is that at the last Newton iterate up to a relative change of
+        # its distance (~1e-6 or less when accepted): a margin keeps the sign certain
+        det_ok = det > DET_MARGIN * (a * a + b * b + c * c + d * d)
+        conv = (res <= tol * jnp.maximum(1.0, rdt)) & det_ok & finite
+        ok = conv & (rdt < rd_fold) & (x * x + y * y < r_fold * r_fold)
+        p = jnp.where(ok[:, None], jnp.stack([x, y], axis=-1), t_ng)
+        it = jnp.full((n,), steps, jnp.int32)
 
         def one(tg):
-            sol = solve_inverse(lambda z: distort(c_ng, z), tg, None, max_iter, tol)
-            return sol.p, sol.iterations
+            sol = solve_inverse(lambda z: model.distort(c_ng, z), tg, None, max_iter, tol)
+            return sol.p, sol.iterations, sol.converged, sol.residual
 
-        return _with_fallback(x, ok, t_ng, it, one, fallback_capacity(n))
+        p, it, conv, res = _with_fallback((p, it, conv, res), ok, t_ng, one, fallback_capacity(n))
+        return p, _aux(it, conv, res)
 
     def f_root(x):
-        return distort(coeffs, x) - target
+        return model.distort(coeffs, x) - target
 
     def tangent_solve(g, y):
         ex = jnp.zeros_like(y).at[:, 0].set(1.0)
@@ -200,9 +209,8 @@ def solve_distortion_batch(
         det = a * d - b * c
         return jnp.stack([d * y[:, 0] - b * y[:, 1], a * y[:, 1] - c * y[:, 0]], -1) / det[:, None]
 
-    x, it = jax.lax.custom_root(f_root, t_ng, solve, tangent_solve, has_aux=True)
-    conv, res = verdict(jax.lax.stop_gradient(x))
-    return x, conv, jax.lax.stop_gradient(res), jax.lax.stop_gradient(it).astype(jnp.int32)
+    p, aux = jax.lax.custom_root(f_root, t_ng, solve, tangent_solve, has_aux=True)
+    return (p, *_unaux(aux))
 
 
 def solve_theta_batch(
@@ -211,11 +219,11 @@ def solve_theta_batch(
     target: Array,
     max_iter,
     tol,
-    steps: int = NEWTON_STEPS,
+    steps: int = RADIAL_NEWTON_STEPS,
 ):
     """Solve the fisheye equation ``theta_d(coeffs, θ) = target`` (N,) for ``θ`` on its
-    increasing branch, with ``converged``, ``residual``, ``iterations`` (N,) as the 2-D solver
-    of ``jaxcal.models.camera`` defines them for this equation (``det = θ_d′(θ)``)."""
+    increasing branch; returns ``(θ, converged, residual, iterations)`` (N,) as the 2-D
+    solver of ``(θ_d(θ), 0)`` defines them (``det = θ_d′(θ)``)."""
     n = target.shape[0]
     c_ng = jax.lax.stop_gradient(coeffs)
     t_ng = jax.lax.stop_gradient(target)
@@ -226,34 +234,27 @@ def solve_theta_batch(
     td = theta_d(c_ng, th)
     table, td_fold, _ = _ratio_table(th, td, jnp.isfinite(td))
 
-    def val_der(t):
-        return jax.jvp(lambda s: theta_d(c_ng, s), (t,), (jnp.ones_like(t),))
-
-    def verdict(t):
-        f, der = val_der(t)
-        res = jnp.abs(f - t_ng)
-        scale = jnp.maximum(1.0, jnp.abs(t_ng))
-        return (res <= tol * scale) & (der > 0) & jnp.isfinite(t), res
-
     def solve(_g, _x0):
-        inside = t_ng < td_fold
         t = t_ng * _lookup(table, td_fold, t_ng)
+        one_t = jnp.ones_like(t)
         for _ in range(steps):
-            f, der = val_der(t)
+            f, der = jax.jvp(lambda s: theta_d(c_ng, s), (t,), (one_t,))
             t = t - (f - t_ng) / der
-        conv, _ = verdict(t)
-        ok = conv & inside & (t < th_fold)
+        res = jnp.abs(theta_d(c_ng, t) - t_ng)
+        conv = (res <= tol * jnp.maximum(1.0, jnp.abs(t_ng))) & (der > DET_MARGIN) & jnp.isfinite(t)
+        ok = conv & (t_ng < td_fold) & (t < th_fold)
         t = jnp.where(ok, t, t_ng)
-        it = jnp.full((n,), float(steps), t.dtype)
+        it = jnp.full((n,), steps, jnp.int32)
 
         def fun2(x):
             return jnp.stack([theta_d(c_ng, x[0]), x[1]])
 
         def one(tg):
             sol = solve_inverse(fun2, jnp.stack([tg, jnp.zeros_like(tg)]), None, max_iter, tol)
-            return sol.p[0], sol.iterations
+            return sol.p[0], sol.iterations, sol.converged, sol.residual
 
-        return _with_fallback(t, ok, t_ng, it, one, fallback_capacity(n))
+        t, it, conv, res = _with_fallback((t, it, conv, res), ok, t_ng, one, fallback_capacity(n))
+        return t, _aux(it, conv, res)
 
     def f_root(t):
         return theta_d(coeffs, t) - target
@@ -261,6 +262,5 @@ def solve_theta_batch(
     def tangent_solve(g, y):
         return y / g(jnp.ones_like(y))
 
-    t, it = jax.lax.custom_root(f_root, t_ng, solve, tangent_solve, has_aux=True)
-    conv, res = verdict(jax.lax.stop_gradient(t))
-    return t, conv, jax.lax.stop_gradient(res), jax.lax.stop_gradient(it).astype(jnp.int32)
+    t, aux = jax.lax.custom_root(f_root, t_ng, solve, tangent_solve, has_aux=True)
+    return (t, *_unaux(aux))
