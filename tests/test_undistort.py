@@ -5,20 +5,24 @@ All calls undistort 825 points (a 33×25 image grid) so that the compiled Newton
 model is shared with the other test files.
 """
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from jaxcal.models import (
+    Fisheye,
     OpenCV,
     RationalRadial,
     make_camera,
     normalized_to_pixels,
     pixels_to_normalized,
+    solve_inverse,
     undistort,
     undistort_pixels,
 )
+from jaxcal.models.undistort_batch import NEWTON_STEPS
 
 ROUNDTRIP_TOL_PX = 1e-9  # issue 2
 INVERSE_TOL = 1e-12  # normalised units, undistort∘distort on a mild lens
@@ -126,3 +130,65 @@ def test_property_rational_r_undistort_inverts_distort(coeffs, seed):
     res = undistort(cam, cam.model.distort(cam.coeffs, jnp.asarray(p)))
     assert bool(np.all(res.converged))
     assert np.abs(np.asarray(res.p) - p).max() < INVERSE_TOL
+
+
+def _reference(fun, targets):
+    """The safeguarded solver alone (``solve_inverse``, vmapped): the previous exact path."""
+    sol = jax.jit(jax.vmap(lambda t: solve_inverse(fun, t)))(jnp.asarray(targets))
+    return np.asarray(sol.p), np.asarray(sol.converged)
+
+
+def _random_pixels_with_border(seed):
+    """N pixels: half uniform over the image, half within 2 px of its border."""
+    rng = np.random.default_rng(seed)
+    q = np.column_stack([rng.uniform(-0.5, W - 0.5, N), rng.uniform(-0.5, H - 0.5, N)])
+    edge = rng.integers(0, 4, N // 2)
+    t = rng.uniform(0.0, 2.0, N // 2)
+    q[: N // 2, 0] = np.where(edge == 0, -0.5 + t, np.where(edge == 1, W - 0.5 - t, q[: N // 2, 0]))
+    q[: N // 2, 1] = np.where(edge == 2, -0.5 + t, np.where(edge == 3, H - 0.5 - t, q[: N // 2, 1]))
+    return q
+
+
+def test_batched_path_equals_the_safeguarded_solver():
+    """The batched solver (tabulated start, fixed Newton steps, jaxcal.models.undistort_batch)
+    against solve_inverse on random pixels, border included, of a rational lens with tangential
+    terms that folds inside the image (r* ≈ 1.02, the image corners at r_d ≈ 0.8 of a 500 px
+    focal length seen with f = 300 px): the same flags, the same points to 1e-9 px, every
+    converged point re-projecting to 1e-9 px, the flagged ones without a preimage on the
+    branch, and the fast path (no fallback iterations) taken by the points far from the fold."""
+    c = np.array([-0.3, 0.05, 0.0008, -0.0005, 0.0, -0.5, 0.0, 0.2])
+    cam = make_camera(OpenCV(8), [[300.0, 0, 319.5], [0, 300.0, 239.5], [0, 0, 1]], c)
+    q = _random_pixels_with_border(7)
+    res = undistort_pixels(cam, q)
+    conv = np.asarray(res.converged)
+    pd = np.asarray(pixels_to_normalized(cam.intrinsics, jnp.asarray(q)))
+    p_ref, conv_ref = _reference(lambda x: cam.model.distort(cam.coeffs, x), pd)
+    assert 0 < conv.sum() < N  # some pixels lie beyond the fold's image
+    np.testing.assert_array_equal(conv, conv_ref)
+    assert np.abs(np.asarray(res.p) - p_ref)[conv].max() * 300.0 < ROUNDTRIP_TOL_PX
+    assert miss_px(cam, res.p, q)[conv].max() < ROUNDTRIP_TOL_PX
+    assert np.all(np.asarray(res.residual)[~conv] > 1e-6)
+    fast = np.asarray(res.iterations) == NEWTON_STEPS
+    assert fast[conv].mean() > 0.9
+
+
+def test_batched_fisheye_equals_the_safeguarded_solver():
+    """The fisheye θ equation, batched, against solve_inverse on (θ_d(θ), 0): k1 = −0.3 folds at
+    θ* = 60.4°, inside this image with f = 250 px; pixels beyond θ_d(θ*) are flagged."""
+    k = np.array([-0.3, 0.0, 0.0, 0.0])
+    cam = make_camera(Fisheye(), [[250.0, 0, 319.5], [0, 250.0, 239.5], [0, 0, 1]], k)
+    q = _random_pixels_with_border(8)
+    res = undistort_pixels(cam, q)
+    conv = np.asarray(res.converged)
+    rd = np.linalg.norm(np.asarray(pixels_to_normalized(cam.intrinsics, jnp.asarray(q))), axis=-1)
+    theta_ref, conv_ref = _reference(
+        lambda x: jnp.stack([Fisheye.theta_d(cam.coeffs, x[0]), x[1]]),
+        np.column_stack([rd, np.zeros_like(rd)]),
+    )
+    conv_ref = conv_ref & (theta_ref[:, 0] < 0.5 * np.pi)
+    assert 0 < conv.sum() < N
+    np.testing.assert_array_equal(conv, conv_ref)
+    p_ref = np.asarray(pixels_to_normalized(cam.intrinsics, jnp.asarray(q)))
+    p_ref = p_ref * (np.tan(theta_ref[:, 0]) / np.where(rd > 0, rd, 1.0))[:, None]
+    assert np.abs(np.asarray(res.p) - p_ref)[conv].max() * 250.0 < ROUNDTRIP_TOL_PX
+    assert miss_px(cam, res.p, q)[conv].max() < ROUNDTRIP_TOL_PX
