@@ -24,6 +24,13 @@ RMS of ours over OpenCV's on the same cameras, and the median |fx − true fx|. 
 process's maximum resident set (cumulative, so read it per row in order) plus, for the worker
 rows, the workers' peak resident sets; and the OpenCV pool's.
 
+Mode ``--prior`` (the rational valley, ``docs/batch.md``): on the rational fleet (``opencv8``)
+only, compaction without the coefficient prior (``--prior-ref-iter`` steps allowed: the
+unregularised optimum) and with it at each strength of ``--prior-strengths`` (default
+:data:`jaxcal.calib.prior.DEFAULT_STRENGTH`): calibrations/s (one process, one device),
+LM steps median/max, and the RMS of each item over its unregularised RMS (median, max, count
+above 1.001); no OpenCV rows.
+
 Usage: ``python benchmarks/bench_batch.py [--sizes 256 1024] [--models opencv5 opencv8]
 [--views 20] [--round-steps 20] [--max-iter 100] [--chunk-size N] [--cv-items 64] [--pool 2]
 [--devices one|all] [--cpu-devices N] [--workers N ...] [--quick] [--json PATH]``. On a CPU,
@@ -157,9 +164,10 @@ def _workers_hwm_mb() -> float:
     return total
 
 
-def run_ours(model, problems, cams, round_steps, max_iter, chunk_size, mesh, repeat, workers=None):
+def run_ours(model, problems, cams, round_steps, max_iter, chunk_size, mesh, repeat, workers=None,
+             prior=None):
     kw = dict(fix=FIX, max_iter=max_iter, round_steps=round_steps, chunk_size=chunk_size, mesh=mesh,
-              workers=workers)
+              workers=workers, prior=prior)
     t0 = time.perf_counter()
     res = calibrate_batch(problems, model, **kw)
     first = time.perf_counter() - t0
@@ -190,6 +198,10 @@ def run_ours(model, problems, cams, round_steps, max_iter, chunk_size, mesh, rep
             for r in st["rounds"]
         ],
         "rms_px": res.rms_px.tolist(),
+        "coeff_abs_max": [
+            float(np.max(np.abs(it.calibration.camera.coeffs))) if it.calibration else np.nan
+            for it in res
+        ],
         "fx_err_median": float(np.median(fx_err)),
         "maxrss_mb": _maxrss_mb(),
         "workers_maxrss_mb": _workers_hwm_mb() if workers else 0.0,
@@ -258,12 +270,20 @@ def main() -> None:
         "--workers", type=int, nargs="*", default=[],
         help="also rows with that many worker processes (one CPU core each)",
     )
+    ap.add_argument("--prior", action="store_true",
+                    help="the rational-valley mode: opencv8 with/without the coefficient prior")
+    ap.add_argument("--prior-strengths", type=float, nargs="+", default=None)
+    ap.add_argument("--prior-ref-iter", type=int, default=2000,
+                    help="LM step cap of the unregularised reference fits")
+    ap.add_argument("--seed", type=int, default=1, help="the fleet's seed")
     ap.add_argument("--quick", action="store_true", help="sizes 32, 8 OpenCV items")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
     if args.quick:
         args.sizes, args.cv_items = [32], 8
     mesh = device_mesh() if args.devices == "all" else None
+    if args.prior:
+        return prior_mode(args)
     report = {"header": header(), "args": vars(args), "rows": []}
     print(json.dumps(report["header"]))
     print(
@@ -274,7 +294,7 @@ def main() -> None:
     for model in args.models:
         n_max = max(args.sizes)
         t0 = time.perf_counter()
-        cams, problems = make_fleet(model, n_max, args.views, seed=1)
+        cams, problems = make_fleet(model, n_max, args.views, seed=args.seed)
         gen_s = time.perf_counter() - t0
         n_cv = min(args.cv_items, n_max)
         cv = run_cv(model, problems[:n_cv], cams[:n_cv], args.pool)
@@ -322,6 +342,41 @@ def main() -> None:
                     flush=True,
                 )
                 print(f"{'':14} statuses {r['counts']}", flush=True)
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(report, f, indent=1)
+        print(f"wrote {args.json}")
+
+
+def prior_mode(args) -> None:
+    """The rational fleet with and without the coefficient prior (module docstring)."""
+    from jaxcal.calib.prior import DEFAULT_STRENGTH
+
+    strengths = args.prior_strengths or [DEFAULT_STRENGTH]
+    report = {"header": header(), "args": vars(args), "rows": []}
+    print(json.dumps(report["header"]))
+    print(f"{'B':>5} {'prior':>8} {'cal/s':>8} {'first s':>8} {'steps med/max':>13} "
+          f"{'|k| med':>8} {'rms/ref med':>11} {'max':>8} {'n>1.001':>7}")
+    for n in args.sizes:
+        cams, problems = make_fleet("opencv8", n, args.views, seed=args.seed)
+        ref = None
+        for lam in [0.0, *strengths]:
+            r = run_ours("opencv8", problems, cams, args.round_steps,
+                         args.prior_ref_iter if lam == 0 else args.max_iter, args.chunk_size,
+                         None, args.repeat, prior=lam if lam > 0 else None)
+            rms = np.array(r["rms_px"])
+            ref = rms if ref is None else ref
+            ratio = rms / ref
+            row = {"model": "opencv8", "B": n, "prior": lam, **r,
+                   "rms_ratio_median": float(np.median(ratio)),
+                   "rms_ratio_max": float(np.max(ratio)),
+                   "n_ratio_over_1.001": int(np.sum(ratio > 1.001))}
+            report["rows"].append(row)
+            print(f"{n:5d} {lam:8.0e} {r['cal_per_s']:8.1f} {r['first_call_s']:8.1f} "
+                  f"{r['steps_median']:6.0f}/{r['steps_max']:<6d} "
+                  f"{np.median(r['coeff_abs_max']):8.3g} {row['rms_ratio_median']:11.6f} "
+                  f"{row['rms_ratio_max']:8.5f} {row['n_ratio_over_1.001']:7d}", flush=True)
+            print(f"{'':14} statuses {r['counts']}", flush=True)
     if args.json:
         with open(args.json, "w") as f:
             json.dump(report, f, indent=1)
