@@ -1,17 +1,20 @@
 """Throughput of project and undistort, jaxcal (jitted) against OpenCV, on the same points.
 
-For each lens (opencv5, opencv8, fisheye) and N points (default 10⁶):
+For each lens (opencv5, opencv8, fisheye, rational-r) and N points (default 10⁶):
   project:   jaxcal ``project`` vs ``cv2.projectPoints`` / ``cv2.fisheye.projectPoints``;
   undistort: jaxcal ``undistort_pixels`` vs ``cv2.undistortPoints`` with its default criteria
              (5 fixed-point iterations, unchecked) and with tight criteria (COUNT+EPS, 100,
              1e-12; ``cv2.undistortPointsIter`` in OpenCV 4, the ``criteria`` argument in 5),
-             ``cv2.fisheye.undistortPoints`` for the fisheye.
+             ``cv2.fisheye.undistortPoints`` for the fisheye (OpenCV has no rational-r model:
+             its row has no peer);
+  --baseline adds the previous path, ``solve_inverse`` (the safeguarded Newton) vmapped over
+             the points alone, as ``jaxcal solve_inverse`` rows (ratio = batched / it).
 Points/s, best of ``--repeat`` runs; jaxcal's compile time is reported apart (first call minus a
 steady-state call), every jaxcal timing ends with ``block_until_ready``. The table also gives each
 undistortion's largest re-projection miss |K·D(p) − q| in pixels over the points (over jaxcal's
 converged points for jaxcal, with the share of converged points).
 
-Usage: python benchmarks/bench_models.py [--n 1000000] [--repeat 3] [--json out.json]
+Usage: python benchmarks/bench_models.py [--n 1000000] [--repeat 3] [--baseline] [--json out.json]
 """
 
 from __future__ import annotations
@@ -35,7 +38,9 @@ from jaxcal.models import (  # noqa: E402
     make_camera,
     model_from_name,
     normalized_to_pixels,
+    pixels_to_normalized,
     project,
+    solve_inverse,
     undistort_pixels,
 )
 
@@ -45,6 +50,7 @@ LENSES = {
     "opencv5": [-0.28, 0.07, 0.0008, -0.0005, 0.0],  # injective on the whole image
     "opencv8": [-0.3, 0.1, 0.0008, -0.0005, 0.01, -0.1, 0.05, 0.01],
     "fisheye": [-0.02, 0.003, -0.001, 0.0002],
+    "rational-r": [-0.05, 0.02, -0.01, 0.03, 0.01, -0.02],  # jaxcal only
 }
 TIGHT = None  # set in main() once cv2 is imported
 
@@ -76,7 +82,7 @@ def _miss_px(cam, p, q, mask=None):
     return float(miss[mask].max() if mask is not None else miss.max())
 
 
-def bench_lens(name, n, repeat, cv2, rng):
+def bench_lens(name, n, repeat, cv2, rng, baseline=False):
     model = model_from_name(name)
     cam = make_camera(model, K, LENSES[name])
     coeffs = np.asarray(LENSES[name])
@@ -88,11 +94,14 @@ def bench_lens(name, n, repeat, cv2, rng):
     )
     q = np.column_stack([rng.uniform(-0.5, W - 0.5, n), rng.uniform(-0.5, H - 0.5, n)])
     rows = []
+    no_peer = name not in ("opencv5", "opencv8", "fisheye")
 
     project_jit = jax.jit(project)
     p_cam_dev = jnp.asarray(p_cam)
     comp, steady, q_ours = _ours(lambda: project_jit(cam, p_cam_dev), repeat)
-    if fisheye:
+    if no_peer:
+        cv_t, q_cv = np.nan, np.asarray(q_ours)[:, None]
+    elif fisheye:
         cv_t, q_cv = _best(
             lambda: cv2.fisheye.projectPoints(p_cam[:, None], np.zeros(3), np.zeros(3), K, coeffs)[
                 0
@@ -108,7 +117,9 @@ def bench_lens(name, n, repeat, cv2, rng):
         dict(
             lens=name,
             op="project",
-            peer="cv2.fisheye.projectPoints" if fisheye else "cv2.projectPoints",
+            peer="(none)"
+            if no_peer
+            else ("cv2.fisheye.projectPoints" if fisheye else "cv2.projectPoints"),
             ours_pts_s=n / steady,
             peer_pts_s=n / cv_t,
             compile_s=comp,
@@ -122,7 +133,9 @@ def bench_lens(name, n, repeat, cv2, rng):
     conv = np.asarray(res.converged)
     ours_miss = _miss_px(cam, res.p, q, conv)
     peers = []
-    if fisheye:
+    if no_peer:
+        pass
+    elif fisheye:
         peers.append(
             (
                 "cv2.fisheye.undistortPoints (default)",
@@ -144,8 +157,22 @@ def bench_lens(name, n, repeat, cv2, rng):
         else:  # OpenCV 5: criteria argument of undistortPoints
             tight = lambda: cv2.undistortPoints(q[:, None], K, coeffs, None, None, None, TIGHT)  # noqa: E731
         peers.append(("cv2.undistortPoints (tight)", tight))
+    if no_peer:
+        peers.append(("(none: not an OpenCV model)", None))
+    if baseline and not fisheye:
+        solve_all = jax.jit(
+            jax.vmap(lambda t, c: solve_inverse(lambda x: model.distort(c, x), t), (0, None))
+        )
+        p_d = pixels_to_normalized(cam.intrinsics, q_dev)
+        _, base_t, base = _ours(lambda: solve_all(p_d, cam.coeffs), 1)
+        peers.append(("jaxcal solve_inverse alone (previous path)", (base_t, base)))
     for peer, fn in peers:
-        cv_t, p_cv = _best(fn, repeat)
+        if fn is None:
+            cv_t, p_cv = np.nan, np.asarray(res.p)[:, None]
+        elif isinstance(fn, tuple):
+            cv_t, p_cv = fn[0], np.asarray(fn[1].p)[:, None]
+        else:
+            cv_t, p_cv = _best(fn, repeat)
         rows.append(
             dict(
                 lens=name,
@@ -171,6 +198,9 @@ def main(argv=None):
     ap.add_argument("--repeat", type=int, default=3, help="steady-state runs, best kept")
     ap.add_argument("--json", metavar="PATH", help="write the results as JSON")
     ap.add_argument(
+        "--baseline", action="store_true", help="time the previous solver (solve_inverse) too"
+    )
+    ap.add_argument(
         "--lenses", default=",".join(LENSES), help="comma-separated subset of " + ",".join(LENSES)
     )
     args = ap.parse_args(argv)
@@ -194,7 +224,7 @@ def main(argv=None):
     print(" ".join(f"{k}={v}" for k, v in header.items()))
     rows = []
     for name in args.lenses.split(","):
-        rows += bench_lens(name.strip(), args.n, args.repeat, cv2, rng)
+        rows += bench_lens(name.strip(), args.n, args.repeat, cv2, rng, args.baseline)
 
     fmt = "{:<8} {:<10} {:<40} {:>12} {:>12} {:>7} {:>9}  {}"
     print(
