@@ -170,8 +170,10 @@ def undistort(
 ) -> UndistortResult:
     """Normalised distorted (..., 2) → normalised undistorted coordinates, with a verdict.
 
-    Solves ``D(p) = p_d`` per point (see :mod:`jaxcal.models.undistort`). Differentiable with
-    respect to ``p_d`` and the camera by implicit differentiation.
+    Solves ``D(p) = p_d`` per point: a few Newton steps from a tabulated inverse of the radial
+    part, the safeguarded solver of :mod:`jaxcal.models.undistort` for the points they do not
+    settle (:mod:`jaxcal.models.undistort_batch`, ``docs/undistortion.md``). Differentiable
+    with respect to ``p_d`` and the camera by implicit differentiation.
 
     Returns:
       :class:`UndistortResult` with ``p`` (..., 2), ``converged`` (...,), ``residual`` (...,)
