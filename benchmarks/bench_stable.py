@@ -251,15 +251,27 @@ def _opencv_rational(prob):
     return rms, make_camera(OpenCV(8), np.asarray(K), dist), t
 
 
+LEGACY = "legacy"  # the refinement before the Newton inner solve, for comparison
+
+
 def _use_barrier(barrier: str | None) -> None:
-    """Make the pipeline's refinements use ``barrier`` (``jaxcal.stability.refine.BARRIERS``)."""
+    """Make the pipeline's refinements use ``barrier`` (``jaxcal.stability.refine.BARRIERS``),
+    or, with ``legacy``, the earlier method: the LM on the inverse barrier's residuals with its
+    schedule (``mu0=1e-2``, ``mu_decay=0.3``, 200 inner LM iterations)."""
     if barrier is None:
         return
-    import functools
-
+    from jaxcal.calib import lm
     from jaxcal.stability import pipeline, refine
 
-    pipeline.refine_stable = functools.partial(refine.refine_stable, barrier=barrier)
+    def refine_stable(*args, **kwargs):
+        if barrier == LEGACY:
+            kwargs.update(barrier="inverse", al_options=refine.ALOptions(mu0=1e-2, mu_decay=0.3),
+                          lm_options=lm.LMOptions(max_iter=200))
+        else:
+            kwargs["barrier"] = barrier
+        return refine.refine_stable(*args, **kwargs)
+
+    pipeline.refine_stable = refine_stable
 
 
 def _suite(n_cases: int, quick: bool = False) -> dict:
@@ -466,7 +478,8 @@ def main():
     ap.add_argument("--batch", type=int, default=0,
                     help="batch throughput on this many synthetic cameras (0: skip)")
     ap.add_argument("--barrier", default=None,
-                    help="refinement barrier (jaxcal.stability.refine.BARRIERS; default: its own)")
+                    help="refinement barrier (jaxcal.stability.refine.BARRIERS, or 'legacy': the "
+                    "earlier LM method and schedule; default: the library's)")
     args = ap.parse_args()
     _use_barrier(args.barrier)
     import clarabel
