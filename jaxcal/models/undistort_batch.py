@@ -167,7 +167,7 @@ def solve_distortion_batch(
         return rd, jnp.isfinite(rd) & (L > 0)
 
     r = jnp.tan(jnp.linspace(0.0, _T_MAX, GRID_SIZE, dtype=target.dtype))
-    r_hi, r_fold = _table_range(r, *samples(r), jnp.max(rdt))
+    r_hi, r_fold = _table_range(r, *samples(r), jnp.max(rdt, initial=0.0))
     r = jnp.linspace(0.0, 1.0, GRID_SIZE, dtype=target.dtype) * r_hi
     table, rd_fold, _ = _ratio_table(r, *samples(r))
 
@@ -229,7 +229,7 @@ def solve_theta_batch(
     t_ng = jax.lax.stop_gradient(target)
     th = jnp.linspace(0.0, jnp.pi, GRID_SIZE, dtype=target.dtype)
     td = theta_d(c_ng, th)
-    th_hi, th_fold = _table_range(th, td, jnp.isfinite(td), jnp.max(t_ng))
+    th_hi, th_fold = _table_range(th, td, jnp.isfinite(td), jnp.max(t_ng, initial=0.0))
     th = jnp.linspace(0.0, 1.0, GRID_SIZE, dtype=target.dtype) * th_hi
     td = theta_d(c_ng, th)
     table, td_fold, _ = _ratio_table(th, td, jnp.isfinite(td))
