@@ -174,7 +174,9 @@ def test_stable_arguments():
     a = p.parse_args(["--constraints", "stable,barrel", "--fov", "130"])
     assert stable_requested(a)
     assert stable_kwargs(a) == {"constraints": ["stable", "barrel"], "r_max": None,
-                                "fov_deg": 130.0}
+                                "fov_deg": 130.0, "global_warm_start": False}
+    a = p.parse_args(["--global-warm-start"])
+    assert stable_requested(a) and stable_kwargs(a)["global_warm_start"] is True
     with pytest.raises(InputError, match="not both"):
         stable_kwargs(p.parse_args(["--r-max", "1", "--fov", "100"]))
     with pytest.raises(InputError, match="--constraints"):

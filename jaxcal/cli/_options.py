@@ -135,7 +135,8 @@ def add_out(p: argparse.ArgumentParser, help: str = "output folder", report: boo
 
 
 def add_stable_arguments(parser: argparse.ArgumentParser) -> None:
-    """Add ``--stable``, ``--constraints``, ``--r-max`` and ``--fov`` to a calibrate parser."""
+    """Add ``--stable``, ``--constraints``, ``--r-max``, ``--fov`` and ``--global-warm-start``
+    to a calibrate parser."""
     g = parser.add_argument_group("certified-stable distortion (jaxcal.stability)")
     g.add_argument(
         "--stable",
@@ -165,6 +166,12 @@ def add_stable_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         metavar="DEG",
         help="certify up to this diagonal field of view in degrees (implies --stable)",
+    )
+    g.add_argument(
+        "--global-warm-start",
+        action="store_true",
+        help="also solve the warm start globally by the moment relaxation (jaxcal.polyopt), "
+        "with a certificate of global optimality where it is tight (implies --stable; slower)",
     )
 
 
@@ -220,12 +227,14 @@ def stable_requested(args: argparse.Namespace) -> bool:
         or getattr(args, "constraints", None) is not None
         or getattr(args, "r_max", None) is not None
         or getattr(args, "fov", None) is not None
+        or getattr(args, "global_warm_start", False)
     )
 
 
 def stable_kwargs(args: argparse.Namespace) -> dict[str, Any]:
     """Keyword arguments of :func:`jaxcal.stability.pipeline.calibrate_stable` from the
-    options of :func:`add_stable_arguments` (``constraints``, ``r_max``, ``fov_deg``).
+    options of :func:`add_stable_arguments` (``constraints``, ``r_max``, ``fov_deg``,
+    ``global_warm_start``).
 
     Raises:
       InputError: both ``--r-max`` and ``--fov``, a non-positive value, an unknown constraint.
@@ -242,4 +251,5 @@ def stable_kwargs(args: argparse.Namespace) -> dict[str, Any]:
         "constraints": parse_constraints(getattr(args, "constraints", None)),
         "r_max": r_max,
         "fov_deg": fov,
+        "global_warm_start": bool(getattr(args, "global_warm_start", False)),
     }

@@ -192,6 +192,7 @@ def calibrate_stable(
     al_options: ALOptions = ALOptions(),
     lm_options: calib_lm.LMOptions = INNER_OPTIONS,
     fallback: bool = True,
+    global_warm_start: bool = False,
     **calibrate_kwargs,
 ) -> Calibration:
     """Calibrate with a radial distortion certified stable on the whole image (or ``[0, r_max]``).
@@ -221,6 +222,11 @@ def calibrate_stable(
         be met for ``model`` or its result is not certified, try the models of
         :func:`fallback_chain` in order and return the first certified one (``cal.model``
         then differs from ``model``; ``extras["stability"]["fallback"]`` says what was done).
+      global_warm_start: also solve the warm start's bilinear constraints globally by the
+        moment relaxation (:mod:`jaxcal.stability.global_warm`; ``docs/stability.md``, "Global
+        warm start"), with a certificate of global optimality where it is tight. Off by
+        default: it costs 0.5–10 s per repaired fit, as much as the refinement; the local
+        sequential-convex warm start runs either way.
       calibrate_kwargs: passed to :func:`jaxcal.calib.calibrate` (``loss``,
         ``reject_outliers``, ``max_iter``, ...). Robust losses and outlier rejection act on the
         unconstrained fit; its inlier mask is kept and the constrained refinement is least
@@ -260,7 +266,7 @@ def calibrate_stable(
             return calibrate_stable(
                 object_points, image_points, size, candidate, constraints=names,
                 view_names=view_names, fix=fix, al_options=al_options, lm_options=lm_options,
-                fallback=False, **calibrate_kwargs)
+                fallback=False, global_warm_start=global_warm_start, **calibrate_kwargs)
 
         return _with_fallback(model, fit)
 
@@ -332,7 +338,7 @@ def calibrate_stable(
         t_ws0 = time.perf_counter()
         try:
             ws, r_bar = _warm(model, family, names, theta_unc, R0, t0, o, q, use, size, r_start,
-                              user_r is None)
+                              user_r is None, global_warm_start)
         except InputError:
             if first_ws is None:
                 raise
@@ -407,9 +413,11 @@ def _rms(ref: StableRefinement, use: np.ndarray) -> float:
     return float(np.sqrt(np.sum(np.sum(r**2, axis=-1) * use) / use.sum()))
 
 
-def _warm(model, family, names, theta, R, t, o, q, use, size, r_start, cover: bool):
+def _warm(model, family, names, theta, R, t, o, q, use, size, r_start, cover: bool,
+          global_step: bool):
     """Warm start with K (from ``theta``) and the poses fixed; with ``cover`` the interval is
-    enlarged from ``r_start`` (default: the data) until it covers the image corners."""
+    enlarged from ``r_start`` (default: the data) until it covers the image corners; with
+    ``global_step`` the bilinear constraints are also solved by the moment relaxation."""
     n, m = model_degrees(model)
     coeffs = np.asarray(theta[5:], float)
     K = np.array([[theta[0], theta[4], theta[2]], [0.0, theta[1], theta[3]], [0.0, 0.0, 1.0]])
@@ -417,7 +425,8 @@ def _warm(model, family, names, theta, R, t, o, q, use, size, r_start, cover: bo
     qh = np.concatenate([q, np.ones(q.shape[:-1] + (1,))], axis=-1)
     u_hat = (qh @ np.linalg.inv(K).T)[..., :2]
     pts, uh = p_cam[use], u_hat[use]
-    kw = dict(n=n, m=m, coeffs0=coeffs, offset=_offset(model, coeffs, pts), margin=WARM_MARGIN)
+    kw = dict(n=n, m=m, coeffs0=coeffs, offset=_offset(model, coeffs, pts), margin=WARM_MARGIN,
+              global_step=global_step)
     if cover:
         res = warm_start_covering_image(model.name, pts, uh, K, size, names, r_max0=r_start,
                                         grow=COVER_GROW, max_rounds=COVER_ROUNDS, **kw)
