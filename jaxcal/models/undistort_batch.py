@@ -11,13 +11,14 @@ point's start is ``p_d·(r/r_d)(|p_d|)``, linearly interpolated: exact up to the
 and tilt terms and to the interpolation error, so that a few Newton steps (quadratic
 convergence) reach the tolerance. The steps are unguarded and fixed in number (one fused
 program, no loop); a point is *accepted* when the verdict of ``solve_inverse`` holds at the
-result (residual ``≤ tol·max(1, |p_d|)``, ``det D′ > 0``, finite) and, in addition, its start
-was inside the tabulated branch and its solution lies within the radius of the sampled fold, so
-that it is the branch's preimage (the one ``solve_inverse`` returns). Every other point is
-solved again by ``solve_inverse`` — compacted to at most ``fallback_capacity(n)`` points, or all
-of them when more fail — so results and flags are those of the safeguarded solver wherever the
-fast path does not reach the tolerance, and the fallback costs nothing when every point is
-accepted.
+result (residual ``≤ tol·max(1, |p_d|)``, ``det D′ > 0`` — taken at the last Newton iterate
+with a relative margin ``DET_MARGIN`` —, finite) and, in addition, its start was inside the
+tabulated branch and its solution within the radius of the sampled fold, so that it is the
+branch's preimage (the one ``solve_inverse`` returns), and its residual is below ``1e-3·tol``,
+where ``solve_inverse`` itself stops, so that it is as accurate. Every other point is solved
+again by ``solve_inverse``, in compacted chunks of ``fallback_capacity(n)`` points, so results
+and flags are those of the safeguarded solver wherever the fast path does not settle a point,
+and the fallback costs one reduction when every point is accepted.
 
 The fisheye model's θ equation ``θ_d(θ) = |p_d|`` is one-dimensional and is tabulated and solved
 the same way (:func:`solve_theta_batch`).
@@ -43,6 +44,7 @@ TABLE_SIZE = 2048  # nodes of the start table, uniform in r_d
 NEWTON_STEPS = 3  # after the tabulated start when the lens has terms that are not radial
 # (tangential: start error ~1e-3 → 1e-6 → 1e-12 → rounding)
 RADIAL_NEWTON_STEPS = 2  # purely radial lenses: start error = table error ~1e-7 → 1e-14 → rounding
+ACCEPT_TOL = 1e-3  # accepted where the residual is below 1e-3·tol (where solve_inverse stops)
 DET_MARGIN = 1e-4  # det D' ≥ DET_MARGIN·|D'|_F² at the last Newton iterate to accept
 _T_MAX = 1.55  # atan r of the last sample (r ≈ 48)
 
@@ -187,7 +189,8 @@ def solve_distortion_batch(
         # its distance (~1e-6 or less when accepted): a margin keeps the sign certain
         det_ok = det > DET_MARGIN * (a * a + b * b + c * c + d * d)
         conv = (res <= tol * jnp.maximum(1.0, rdt)) & det_ok & finite
-        ok = conv & (rdt < rd_fold) & (x * x + y * y < r_fold * r_fold)
+        settled = res <= ACCEPT_TOL * tol * jnp.maximum(1.0, rdt)
+        ok = conv & settled & (rdt < rd_fold) & (x * x + y * y < r_fold * r_fold)
         p = jnp.where(ok[:, None], jnp.stack([x, y], axis=-1), t_ng)
         it = jnp.full((n,), steps, jnp.int32)
 
@@ -242,7 +245,8 @@ def solve_theta_batch(
             t = t - (f - t_ng) / der
         res = jnp.abs(theta_d(c_ng, t) - t_ng)
         conv = (res <= tol * jnp.maximum(1.0, jnp.abs(t_ng))) & (der > DET_MARGIN) & jnp.isfinite(t)
-        ok = conv & (t_ng < td_fold) & (t < th_fold)
+        settled = res <= ACCEPT_TOL * tol * jnp.maximum(1.0, jnp.abs(t_ng))
+        ok = conv & settled & (t_ng < td_fold) & (t < th_fold)
         t = jnp.where(ok, t, t_ng)
         it = jnp.full((n,), steps, jnp.int32)
 
