@@ -193,23 +193,27 @@ class MomentRelaxation:
         blocks.sort(key=lambda b: order_kind[b.kind])
         self._finish(blocks)
 
-        # objective: q[col] += c[slot]; constant term → offset slot
         E, o = obj
-        mom = self.index(E)
+        self._objective_and_size(self.index(E), o, blocks, len(self.basis), cliques=(n,))
+
+    def _objective_and_size(self, mom: np.ndarray, o: int, blocks: list[_Block],
+                            moment_matrix_side: int, **size_fields) -> None:
+        """The objective's columns (``q[col] += c[slot]``, the constant term → the offset slot)
+        from its moments ``mom`` and first slot ``o``, and :attr:`size` (after
+        :meth:`_finish`); ``size_fields``: the sparse relaxation's extra entries."""
         col = self._col[mom]
         if np.any(col == -2):
             raise AssertionError("objective has a moment dropped by symmetry")  # pragma: no cover
         self.q_col, self.q_slot = col[col >= 0], o + np.nonzero(col >= 0)[0]
         self.offset_slot = o + np.nonzero(col == -1)[0]
-
         self.size = RelaxationSize(
-            nvars=n, order=order, n_moments=len(self.moments), n_unknowns=int(self.free.size),
-            moment_matrix_side=len(self.basis),
+            nvars=self.nvars, order=self.order, n_moments=len(self.moments),
+            n_unknowns=int(self.free.size), moment_matrix_side=moment_matrix_side,
             psd_blocks=tuple(b.side for b in blocks if b.kind == "psd"),
             n_nonneg=sum(b.rows for b in blocks if b.kind == "nonneg"),
             n_equalities=sum(b.rows for b in blocks if b.kind == "zero"),
             n_rows=self.n_rows, nnz=self.nnz, n_symmetries=int(self.sym.shape[0]),
-            cliques=(n,),
+            **size_fields,
         )
 
     # ------------------------------------------------------------------ structure

@@ -58,7 +58,6 @@ from jaxcal.polyopt.certificate import Extraction, RankTest, extract, rank_test
 from jaxcal.polyopt.problem import Problem
 from jaxcal.polyopt.relaxation import (
     MomentRelaxation,
-    RelaxationSize,
     _Block,
     _coprime_leading_monomials,
     check_order,
@@ -401,21 +400,9 @@ class SparseMomentRelaxation(MomentRelaxation):
         self._col[self.free] = np.arange(self.free.size)
         self._finish(blocks)
 
-        col = self._col[obj_mom]
-        if np.any(col == -2):
-            raise AssertionError("objective has a moment dropped by symmetry")  # pragma: no cover
-        self.q_col, self.q_slot = col[col >= 0], o + np.nonzero(col >= 0)[0]
-        self.offset_slot = o + np.nonzero(col == -1)[0]
-
-        self.size = RelaxationSize(
-            nvars=n, order=order, n_moments=len(self.moments), n_unknowns=int(self.free.size),
-            moment_matrix_side=max(comb(len(c) + order, order) for c in cliques),
-            psd_blocks=tuple(b.side for b in blocks if b.kind == "psd"),
-            n_nonneg=sum(b.rows for b in blocks if b.kind == "nonneg"),
-            n_equalities=sum(b.rows for b in blocks if b.kind == "zero"),
-            n_rows=self.n_rows, nnz=self.nnz, n_symmetries=int(self.sym.shape[0]),
-            sparsity=self.sparsity, cliques=tuple(len(c) for c in cliques),
-        )
+        self._objective_and_size(obj_mom, o, blocks,
+                                 max(comb(len(c) + order, order) for c in cliques),
+                                 sparsity=self.sparsity, cliques=tuple(len(c) for c in cliques))
 
     # ------------------------------------------------------------------ structure
     def _basis(self, k: int, t: int) -> np.ndarray:
