@@ -191,6 +191,8 @@ def calibrate_rig(
             for c in range(C)]
     if stable:
         fix_intr = [True] * C
+        # a certified fit may come back in another model (calibrate_stable's fall-back order)
+        models = tuple(m.model for m in mono)
     return _joint(problem, names, models, configs, fixes, fix_intr, mono, t_start)
 
 
