@@ -15,11 +15,11 @@ import pytest  # noqa: E402
 import jaxcal  # noqa: E402,F401
 
 REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
-# compiled programs persist across test runs and subprocesses (the CLI tests); the variable is
-# exported so that a command run in process (which enables the cache itself) keeps this folder
-# instead of switching the process to the user's cache mid-run
+# the CLI subprocesses keep their compiled programs in this folder (JAXCAL_CACHE_DIR, inherited);
+# the test processes themselves do not write JAX's persistent cache: late in a full run a worker
+# that had written many programs crashed (SIGSEGV) inside the cache write
+# (compilation_cache.put_executable_and_time), and within one process the in-memory cache serves
 os.environ.setdefault("JAXCAL_CACHE_DIR", str(REPO_ROOT / ".jax_cache"))
-jaxcal.enable_compilation_cache(os.environ["JAXCAL_CACHE_DIR"])
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 SHARED_DATA = REPO.parent / "shared" / "data"
