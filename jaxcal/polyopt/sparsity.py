@@ -551,23 +551,11 @@ class SparseMomentRelaxation(MomentRelaxation):
         first = y[self.index(eye)]
         if self.sym.shape[0] == 0:
             return [first]
+        from jaxcal.polyopt.solve import sign_block_guess  # solve imports this module
+
         pair = self.index(eye[:, None, :] + eye[None, :, :])
-        odd = symmetry_class(eye, self.sym) != 0
-        pair_class = symmetry_class((eye[:, None, :] + eye[None, :, :]).reshape(-1, n),
-                                    self.sym).reshape(n, n)
-        same = (pair_class == 0) & odd[:, None] & odd[None, :]
-        guess = first.copy()
-        seen = np.zeros(n, bool)
-        for i in np.nonzero(odd)[0]:
-            if seen[i]:
-                continue
-            block = np.nonzero(same[i])[0]
-            seen[block] = True
-            idx = pair[np.ix_(block, block)]
-            if np.any(idx < 0):
-                continue
-            lam, vec = np.linalg.eigh(y[idx])
-            guess[block] = vec[:, -1] * np.sqrt(max(lam[-1], 0.0))
+        second = np.where(pair >= 0, y[pair], np.nan)  # nan: the pair shares no clique
+        guess = sign_block_guess(first, second, self.sym)
         return [first, guess]
 
 
