@@ -1,7 +1,8 @@
 """Sparse moment relaxations (jaxcal.polyopt.sparsity) against the dense one and against cvxpy.
 
     OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/bench_polyopt_sparse.py \
-        [--dense-hemisphere] [--no-cvxpy] [--sizes 20 30] [--json PATH]
+        [--dense-hemisphere] [--no-cvxpy] [--sizes 20 30] [--skip-axzb] [--skip-literature]
+        [--json PATH]
 
 Tables:
 1. The 14-variable robot-world program A'X = ZB' (docs/polyopt.md, "Sparsity";
@@ -9,8 +10,13 @@ Tables:
    correlative cliques {q_X, q_Z}, {q_Z, t_X, t_Z} against the dense relaxation, with the sign
    symmetries (no hemisphere constraints) and with the hemisphere constraints q_w ≥ 0 of the
    ICRA 2014 formulation (no symmetry; the dense one takes minutes: ``--dense-hemisphere``);
-   and term sparsity (TSSOS, one and two steps, chordal) inside the cliques.
-   Reference: the least-squares minimum from the truth (and the reduced 8-variable solve).
+   and term sparsity (TSSOS, one and two steps, chordal) inside the cliques. The hemisphere
+   program is solved both ways (``solve_axzb_full(hemisphere_relaxation=...)``): "direct",
+   the relaxation with the constraints (before), and "symmetric", the sign-symmetric
+   relaxation with the point moved to the hemisphere (after; exact, see
+   ``jaxcal.handeye.formulations``); the summary lines compare their times and bounds in the
+   same run. Reference: the least-squares minimum from the truth (and the reduced 8-variable
+   solve).
 2. Two of the test functions of Waki, Kim, Kojima & Muramatsu (2006), Section 6, in n = 20
    and 30 variables, on boxes (ours, for compactness), order 2: the generalised Rosenbrock
    function on |x_i| ≤ 2 (objective / 1600) and the Broyden tridiagonal function on
@@ -90,41 +96,63 @@ def table_axzb(dense_hemisphere):
     g = globalopt.solve_axzb(A, B)
     rows = []
     term2 = {"kind": "term", "term_steps": 2}
-    cases = [(False, "correlative"), (False, "term"), (False, term2), (False, "none"),
-             (True, "correlative"), (True, term2)]
+    # (hemisphere, sparsity, hemisphere_relaxation): "direct" is the relaxation with q_w ≥ 0
+    cases = [(False, "correlative", "direct"), (False, "term", "direct"),
+             (False, term2, "direct"), (False, "none", "direct"),
+             (True, "correlative", "direct"), (True, term2, "direct"),
+             (True, "correlative", "symmetric"), (True, "none", "symmetric")]
     if dense_hemisphere:
-        cases.append((True, "none"))
-    for hemi, sparsity in cases:
+        cases.append((True, "none", "direct"))
+    scale = fm.axzb_problem(A, B).scale
+    for hemi, sparsity, route in cases:
         t0 = time.perf_counter()
-        s = fm.solve_axzb_full(A, B, hemisphere=hemi, sparsity=sparsity)
+        s = fm.solve_axzb_full(A, B, hemisphere=hemi, sparsity=sparsity,
+                               hemisphere_relaxation=route)
         total = time.perf_counter() - t0
         r = s.result
         rows.append(dict(
             formulation="hemisphere" if hemi else "symmetric",
+            relaxation=s.relaxation,
             sparsity=sparsity if isinstance(sparsity, str) else "term, 2 steps",
             blocks=str(sorted(r.size.psd_blocks, reverse=True)[:4]), build_s=r.build_time,
             solve_s=r.solve_time, certify_s=r.certify_time, total_s=total,
             status=r.status, bound_solver=s.bound_solver, bound=s.bound, cost=s.cost,
-            attained=s.bound_attained, certified=s.certified))
+            attained=s.bound_attained, certified=s.certified,
+            q_w=None if s.x is None else [float(s.x[0]), float(s.x[7])]))
     ref = min(rw["cost"] for rw in rows if np.isfinite(rw["cost"]))
     for rw in rows:
-        rw["bound_err_rel_scale"] = abs(rw["bound_solver"] - ref) / fm.axzb_problem(A, B).scale
+        rw["bound_err_rel_scale"] = abs(rw["bound_solver"] - ref) / scale
     print("\n1. 14-variable A'X = ZB' (10 poses), order 2; reference minimum "
-          f"{ref:.10g} (reduced 8-variable solve: cost {g.cost:.10g})")
-    print(f"{'formulation':<11} {'sparsity':<13} {'largest blocks':<18} {'build':>6} "
-          f"{'solve':>7} {'certify':>7} {'status':<19} {'bound (Clarabel)':>17} "
-          f"{'|Δ|/scale':>9} {'verified bound':>15} attained")
+          f"{ref:.10g} (reduced 8-variable solve: cost {g.cost:.10g}); cost scale {scale:.4g}")
+    print(f"{'formulation':<11} {'relaxation':<10} {'sparsity':<13} {'largest blocks':<18} "
+          f"{'build':>6} {'solve':>7} {'certify':>7} {'total':>7} {'status':<19} "
+          f"{'bound (Clarabel)':>17} {'|Δ|/scale':>9} {'verified bound':>15} attained certified")
     for rw in rows:
-        print(f"{rw['formulation']:<11} {rw['sparsity']:<13} {rw['blocks']:<18} "
-              f"{rw['build_s']:6.2f} {rw['solve_s']:7.2f} {rw['certify_s']:7.2f} "
-              f"{rw['status']:<19} {rw['bound_solver']:17.10g} "
-              f"{rw['bound_err_rel_scale']:9.1e} {rw['bound']:15.6e} {rw['attained']}")
-    by = {(rw["formulation"], rw["sparsity"]): rw for rw in rows}
+        print(f"{rw['formulation']:<11} {rw['relaxation']:<10} {rw['sparsity']:<13} "
+              f"{rw['blocks']:<18} {rw['build_s']:6.2f} {rw['solve_s']:7.2f} "
+              f"{rw['certify_s']:7.2f} {rw['total_s']:7.2f} {rw['status']:<19} "
+              f"{rw['bound_solver']:17.10g} {rw['bound_err_rel_scale']:9.1e} "
+              f"{rw['bound']:15.6e} {rw['attained']!s:<8} {rw['certified']}")
+    by = {(rw["formulation"], rw["relaxation"], rw["sparsity"]): rw for rw in rows}
     for form in ("symmetric", "hemisphere"):
-        if (form, "none") in by:
-            a, b = by[(form, "correlative")], by[(form, "none")]
+        if (form, "direct", "none") in by:
+            a, b = by[(form, "direct", "correlative")], by[(form, "direct", "none")]
             print(f"   {form}: dense/sparse solve time {b['solve_s'] / a['solve_s']:.1f}×, "
                   f"bounds differ by {abs(a['bound_solver'] - b['bound_solver']):.2e}")
+    after = by[("hemisphere", "symmetric", "correlative")]
+    for sp_ in ("correlative", "none"):
+        before = by.get(("hemisphere", "direct", sp_))
+        if before is None:
+            continue
+        dv = abs(after["bound"] - before["bound"])
+        ds = abs(after["bound_solver"] - before["bound_solver"])
+        print(f"   hemisphere program, before (direct, {sp_}) → after (symmetric, correlative): "
+              f"total {before['total_s']:.2f} s → {after['total_s']:.2f} s "
+              f"({before['total_s'] / after['total_s']:.1f}×); verified bounds differ by "
+              f"{dv:.2e} ({dv / scale:.1e} of the scale, {dv / abs(before['bound']):.1e} of "
+              f"the bound), Clarabel's by {ds:.2e} ({ds / scale:.1e} of the scale); costs "
+              f"{before['cost']:.10g} and {after['cost']:.10g}; certified "
+              f"{before['certified']} → {after['certified']}")
     return rows
 
 
@@ -197,6 +225,8 @@ def main(argv=None):
     ap.add_argument("--no-cvxpy", action="store_true", help="skip the cvxpy peers")
     ap.add_argument("--sizes", type=int, nargs="*", default=[20, 30])
     ap.add_argument("--skip-axzb", action="store_true")
+    ap.add_argument("--skip-literature", action="store_true",
+                    help="only the 14-variable hand-eye table")
     ap.add_argument("--dense-peer-max", type=int, default=20,
                     help="largest n for the dense cvxpy+SCS peer (n = 20: minutes)")
     ap.add_argument("--json", help="write the rows as JSON")
@@ -213,7 +243,8 @@ def main(argv=None):
     out = {}
     if not a.skip_axzb:
         out["axzb"] = table_axzb(a.dense_hemisphere)
-    out["literature"] = table_literature(a.sizes, cvx, a.dense_peer_max)
+    if not a.skip_literature:
+        out["literature"] = table_literature(a.sizes, cvx, a.dense_peer_max)
     if a.json:
         with open(a.json, "w") as fh:
             json.dump(out, fh, indent=1, default=str)

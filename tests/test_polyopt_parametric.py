@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.optimize import minimize
 
 import jaxcal
 from jaxcal import polyopt as po
+from jaxcal.polyopt.sparsity import build_relaxation
 
 # Clarabel answers AlmostSolved on these (minimum on a variety, low-rank optimum); its accuracy
 # is relative to the size of the data, so bounds from two code paths agree to this fraction of
@@ -102,3 +104,50 @@ def test_changing_supports_is_an_error():
     assert pp.solve(np.array([0.3])).certified
     with pytest.raises(jaxcal.InputError, match="supports"):
         pp.solve(np.array([0.3, 0.2]))
+
+
+_N = 6  # a chain x_0 — x_1 — … — x_5: correlative cliques {x_i, x_i+1}
+_E = np.eye(_N, dtype=np.int64)
+_CHAIN = np.concatenate([np.stack([4 * _E[i], 2 * (_E[i] + _E[i + 1]), _E[i] + _E[i + 1], _E[i],
+                                   2 * _E[i + 1]]) for i in range(_N - 1)])
+
+
+def chain_build(d):
+    """Σ_i d_i0 x_i⁴ + d_i1 x_i² x_i+1² + d_i2 x_i x_i+1 + d_i3 x_i + d_i4 x_i+1² on the box."""
+    x = po.variables(_N)
+    return dict(objective=po.Polynomial(_CHAIN, d.reshape(-1), _N),
+                inequalities=[1 - v * v for v in x])
+
+
+def _chain_data(rng):
+    d = rng.normal(size=(_N - 1, 5))
+    d[:, 0] = 1 + rng.uniform(size=_N - 1)
+    d[:, 1] = rng.uniform(size=_N - 1)
+    return d
+
+
+def test_parametric_sparse_equals_a_fresh_sparse_build():
+    rng = np.random.default_rng(3)
+    pp = po.ParametricProblem(chain_build, _chain_data(rng), order=2, sparsity="correlative")
+    assert pp.size.sparsity == "correlative" and pp.size.cliques == (2,) * (_N - 1)
+    d = _chain_data(rng)
+    prob = po.make_problem(**chain_build(d))
+    fresh_relax = build_relaxation(prob, 2, "auto", "correlative")
+    fresh = fresh_relax.assemble(prob.coefficient_vector())
+    got = pp.conic(d)
+    assert np.array_equal(pp.coefficients(d)[0], np.asarray(prob.coefficient_vector()))
+    for a, b in ((got.A.data, fresh.A.data), (got.A.indices, fresh.A.indices),
+                 (got.A.indptr, fresh.A.indptr), (got.b, fresh.b), (got.q, fresh.q)):
+        assert np.array_equal(a, b)
+    assert got.offset == fresh.offset and pp.relaxation.cone_layout == fresh_relax.cone_layout
+    res = pp.solve(d)
+    ref = po.solve(**chain_build(d), order=2, sparsity="correlative")
+    assert res.status == "optimal" and res.certified
+    assert abs(res.bound - ref.bound) <= 1e-9 * max(1.0, abs(ref.bound))
+    # independent reference: the best bounded local minimisation from random starts
+    f = prob.objective
+    local = min(minimize(lambda z: float(f.evaluate(z)), rng.uniform(-1, 1, _N),
+                         bounds=[(-1, 1)] * _N).fun for _ in range(20))
+    assert res.bound <= local + 1e-9 and res.values[0] == pytest.approx(local, abs=1e-6)
+    with pytest.raises(jaxcal.InputError, match="sparsity"):
+        po.ParametricProblem(chain_build, d, order=2, sparsity="chordal")

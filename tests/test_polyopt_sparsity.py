@@ -199,3 +199,42 @@ def test_auto_keeps_dense_problems_dense_and_bad_input():
         po.solve(f, K, order=2, sparsity={"kind": "term", "steps": 2})
     with pytest.raises(jaxcal.InputError, match="term_extension"):
         sp.SparseMomentRelaxation(prob, 2, term=True, term_extension="full")
+
+
+def test_axzb_hemisphere_program_through_the_sign_symmetries(axzb_scene):
+    """The hemisphere program (q_w ≥ 0) solved by the sign-symmetric relaxation: the same
+    minimum and minimiser as the least-squares reference, moved to the hemisphere, the bound
+    below the minimum, orbit certified (formulations docstring: a fundamental domain)."""
+    sc, A, B, (X_ref, Z_ref, f_ref) = axzb_scene
+    sol = fm.solve_axzb_full(A, B, hemisphere=True)
+    assert sol.relaxation == "symmetric" and len(sol.problem.inequalities) == 4
+    assert sol.result.size.n_symmetries == 2  # the relaxation without q_w ≥ 0
+    assert sol.x[0] >= 0 and sol.x[7] >= 0
+    prob = po.make_problem(**sol.problem.kwargs())
+    assert prob.violation(sol.x) <= 1e-7  # feasible for the hemisphere program
+    assert sol.bound <= f_ref * (1 + 1e-9) and sol.bound_attained and sol.certified
+    assert sol.result.orbit_certified and not sol.result.certified  # not flat at order 2
+    assert abs(sol.bound_solver - f_ref) / sol.problem.scale < 1e-6
+    assert sol.cost == pytest.approx(f_ref, rel=1e-7)
+    np.testing.assert_allclose(sol.X, X_ref, atol=1e-6)
+    np.testing.assert_allclose(sol.Z, Z_ref, atol=1e-6)
+    with pytest.raises(jaxcal.InputError, match="hemisphere_relaxation"):
+        fm.solve_axzb_full(A, B, hemisphere=True, hemisphere_relaxation="both")
+
+
+def test_orbit_rank_test_tells_one_orbit_from_two():
+    x1, x2 = po.variables(2)
+    ball = [1 - x1**2 - x2**2]
+    # one orbit (±a, ±b) of four minimisers: M_1 has rank 3, so not flat at order 2
+    f = (x1**2 - 0.25) ** 2 + (x2**2 - 0.5) ** 2 + 0.1 * x1**2 * x2**2
+    one = po.solve(f, ball, order=2)
+    rng = np.random.default_rng(1)
+    ref = min(minimize(lambda z: float(f.evaluate(z)), rng.uniform(-0.7, 0.7, 2),
+                       constraints=[{"type": "ineq", "fun": lambda z: 1 - z @ z}]).fun
+              for _ in range(20))
+    assert not one.certified and one.orbit_certified and one.orbit_test.passed
+    assert one.bound <= ref + 1e-9 and one.best_value == pytest.approx(ref, abs=1e-7)
+    # two orbits, (±1, 0) and (0, ±1): the invariant block has rank 2
+    two = po.solve(-(x1**2 - x2**2) ** 2, ball, order=2)
+    assert two.bound_attained and not two.orbit_certified
+    assert max(two.orbit_test.ranks[0]) == 2

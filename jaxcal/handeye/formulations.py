@@ -27,10 +27,51 @@ one 120×120.
 :func:`jaxcal.handeye.polynomial.axzb_reduced` eliminates the translations instead (an 8-variable
 quartic); on the same data, with the balls containing the minimiser, both have the same
 minimum.
+
+**The hemisphere constraints through the sign symmetries.** The hemisphere constraints break
+the sign symmetries the relaxation would otherwise use: their relaxation has one 65×65 and one
+43×43 block where the symmetric one has 37 and 28 (Clarabel's KKT holds a dense block per PSD
+cone, of its svec length squared; ``docs/polyopt.md``, "Sparsity", has the times). But they
+change neither the minimum nor the minimisers (up to sign), so :func:`solve_axzb_full` with
+``hemisphere=True`` solves the sign-symmetric relaxation and returns the hemisphere
+representative of its minimiser (``hemisphere_relaxation="symmetric"``, the default; the
+relaxation with the constraints is ``"direct"``). Why that is exact: let ``K`` be the feasible
+set without the hemisphere constraints, ``H = {q_X,w ≥ 0, q_Z,w ≥ 0}``, and ``G = {±1}²`` act by
+``(q_X, t_X, q_Z, t_Z) ↦ (s q_X, t_X, r q_Z, t_Z)``. ``f`` and ``K`` are ``G``-invariant
+(``R(−q) = R(q)``: every monomial of ``f`` is even in ``q_X`` and in ``q_Z``; the constraints
+hold ``‖q‖²`` and ``‖t‖²`` only). Every orbit meets ``K ∩ H`` (take ``s`` the sign of
+``q_X,w``, ``r`` that of ``q_Z,w``, +1 for 0): ``K ∩ H`` contains a fundamental domain of
+``G`` on ``K``, so ``min_{K∩H} f = min_K f`` and the minimisers in ``K ∩ H`` are the
+representatives of those in ``K``. Hence
+
+1. a lower bound on ``min_K f`` is one on ``min_{K∩H} f``: the verified bound of the symmetric
+   relaxation is a rigorous bound for the hemisphere program (its SOS certificate
+   ``f − L = σ_0 + Σ σ_i g_i + Σ λ_j h_j`` is one for the hemisphere program too, with zero
+   multipliers on ``q_w ≥ 0``);
+2. the order-δ relaxation of the hemisphere program has more constraints, so its value lies
+   between the symmetric relaxation's and the minimum (the symmetric relaxation's value is
+   that of the same relaxation without the reduction: averaging a moment vector over ``G``
+   keeps it feasible and its value, Riener et al. 2013); when the symmetric bound is
+   attained (``bound_attained``) the two relaxations, the two programs and the bound share
+   one value;
+3. the representative ``x̂ ∈ K ∩ H`` of a point ``x`` has ``f(x̂) = f(x)`` bit for bit (each
+   monomial is even in each quaternion) and satisfies the same constraints; it attains the
+   bound when ``x`` does.
+
+The certificate of that route is :attr:`jaxcal.polyopt.PolyoptResult.orbit_certified` (the
+symmetric relaxation cannot be flat at order 2: the four atoms ``(±q_X, ±q_Z)`` span a rank-3
+``M_1``): the point attains the verified bound and every symmetry block of the two clique
+moment matrices has rank one, i.e. the moments are those of the orbit of one point, whose
+hemisphere representative is then the hemisphere program's minimiser (unique unless a
+``q_w`` vanishes).
+
+C. Riener, T. Theobald, L. J. Andrén, J. B. Lasserre, "Exploiting symmetries in
+SDP-relaxations for polynomial optimization", Math. Oper. Res. 38 (2013).
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
@@ -196,11 +237,16 @@ class AXZBSolution:
       x: ``(14,)`` that point ``(q_X, t_X, q_Z, t_Z)``, or None.
       cost: ``f(x)``; bound: the relaxation's lower bound on ``f`` (``result.bound · scale``);
         bound_solver: Clarabel's bound (``result.bound_solver · scale``).
-      certified: flat extension and extraction (``result.certified``); bound_attained: the
-        point attains the bound (``result.bound_attained``): either proves ``x`` a global
-        minimiser.
-      result: the :class:`jaxcal.polyopt.PolyoptResult` of ``f / scale``.
-      problem: the :class:`AXZBProblem`.
+      certified: flat extension and extraction (``result.certified``) or, for the hemisphere
+        program solved through the sign symmetries, ``result.orbit_certified`` (module
+        docstring); bound_attained: the point attains the bound (``result.bound_attained``):
+        either proves ``x`` a global minimiser.
+      result: the :class:`jaxcal.polyopt.PolyoptResult` of ``f / scale`` (of the program
+        without the hemisphere constraints when ``relaxation`` is "symmetric"; its points are
+        not moved to the hemisphere).
+      problem: the :class:`AXZBProblem` (with the hemisphere constraints when asked for).
+      relaxation: "direct" (the relaxation of ``problem``) or "symmetric" (the hemisphere
+        program through the sign-symmetric relaxation).
     """
 
     X: np.ndarray | None
@@ -213,17 +259,30 @@ class AXZBSolution:
     bound_attained: bool
     result: polyopt.PolyoptResult
     problem: AXZBProblem
+    relaxation: str = "direct"
 
 
 # Clarabel's dynamic regularisation stalls these relaxations at reduced accuracy
 # (AlmostSolved, the bound a few per cent of the minimum off); without it they solve.
 DEFAULT_SOLVER_OPTIONS = {"dynamic_regularization_enable": False}
+HEMISPHERE_RELAXATIONS = ("symmetric", "direct")
+
+
+def hemisphere_representative(x: Any) -> np.ndarray:
+    """The point of the sign orbit ``(±q_X, t_X, ±q_Z, t_Z)`` of ``x`` (14,) with
+    ``q_X,w ≥ 0`` and ``q_Z,w ≥ 0`` (a quaternion with ``w = 0`` is kept)."""
+    x = np.array(x, np.float64).reshape(NVARS)
+    for qs in (_QX, _QZ):
+        if x[qs.start] < 0:
+            x[qs] = -x[qs]
+    return x
 
 
 def solve_axzb_full(A: Any, B: Any, radius_x: float | None = None,
                     radius_z: float | None = None, translation_weight: float = 1.0,
                     hemisphere: bool = False, order: int = 2, sparsity: str = "auto",
-                    options: polyopt.SolveOptions | None = None) -> AXZBSolution:
+                    options: polyopt.SolveOptions | None = None,
+                    hemisphere_relaxation: str = "symmetric") -> AXZBSolution:
     """Solve the 14-variable program by the moment relaxation (:func:`jaxcal.polyopt.solve`).
 
     Args:
@@ -232,18 +291,39 @@ def solve_axzb_full(A: Any, B: Any, radius_x: float | None = None,
       sparsity: as :func:`jaxcal.polyopt.solve` ("auto" takes the two correlative cliques).
       options: :class:`jaxcal.polyopt.SolveOptions`; None for the defaults with
         ``DEFAULT_SOLVER_OPTIONS``.
+      hemisphere_relaxation: with ``hemisphere``, "symmetric" solves the sign-symmetric
+        relaxation and moves its point to the hemisphere (same minimum and minimiser, a
+        rigorous bound for the hemisphere program: module docstring), "direct" the
+        relaxation with the hemisphere constraints (no symmetry: larger PSD blocks).
+
+    Raises:
+      jaxcal.InputError: as :func:`axzb_problem`, or an unknown ``hemisphere_relaxation``.
     """
+    if hemisphere_relaxation not in HEMISPHERE_RELAXATIONS:
+        raise InputError(f"hemisphere_relaxation: expected one of "
+                         f"{', '.join(map(repr, HEMISPHERE_RELAXATIONS))}, got "
+                         f"{hemisphere_relaxation!r}")
     prob = axzb_problem(A, B, radius_x, radius_z, translation_weight, hemisphere)
     if options is None:
         options = polyopt.SolveOptions(solver_options=dict(DEFAULT_SOLVER_OPTIONS))
-    res = polyopt.solve(**prob.kwargs(), order=order, sparsity=sparsity, options=options)
+    symmetric = hemisphere and hemisphere_relaxation == "symmetric"
+    # the program without q_w ≥ 0 (the two ball constraints come first): same objective
+    solved = dataclasses.replace(prob, inequalities=prob.inequalities[:2]) if symmetric else prob
+    res = polyopt.solve(**solved.kwargs(), order=order, sparsity=sparsity, options=options)
     pt = res.minimizers[0] if res.certified else res.best_point
     X = Z = None
     cost = np.nan
+    certified = bool(res.certified)
     if pt is not None:
+        if symmetric:
+            pt = hemisphere_representative(pt)
+            feasible = polyopt.make_problem(**prob.kwargs()).violation(pt) \
+                <= options.feasibility_tol
+            certified = bool((res.certified or res.orbit_certified) and feasible)
         X, Z = axzb_transforms(pt)
         cost = float(prob.objective.evaluate(np.asarray(pt))) * prob.scale
     return AXZBSolution(X, Z, None if pt is None else np.asarray(pt), cost,
                         float(res.bound) * prob.scale,
                         float(getattr(res, "bound_solver", res.bound)) * prob.scale,
-                        bool(res.certified), bool(res.bound_attained), res, prob)
+                        certified, bool(res.bound_attained), res, prob,
+                        "symmetric" if symmetric else "direct")

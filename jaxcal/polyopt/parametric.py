@@ -6,6 +6,12 @@ are functions of data but its supports are not, the monomial bases and the spars
 the SDP are computed once. Here the user's ``build(data)`` is traced by JAX once; the jitted
 function ``data → (coefficients, A data, b, q)`` then fills Clarabel's arrays in the
 precomputed CSC pattern (a gather and a segment sum), and Clarabel solves.
+
+With ``sparsity`` the pattern is that of a sparse relaxation (:mod:`jaxcal.polyopt.sparsity`:
+correlative cliques of Waki, Kim, Kojima & Muramatsu 2006, optionally term sparsity): the
+cliques depend on the supports only (the correlation graph joins the variables of each
+monomial and of each constraint), so they too are found once, and each instance fills the
+same :class:`~jaxcal.polyopt.relaxation.MomentRelaxation` slots as the dense relaxation does.
 """
 
 from __future__ import annotations
@@ -24,6 +30,7 @@ from jaxcal.polyopt.polynomial import Polynomial
 from jaxcal.polyopt.problem import Problem, make_problem
 from jaxcal.polyopt.relaxation import Conic, MomentRelaxation, RelaxationSize
 from jaxcal.polyopt.solve import PolyoptResult, SolveOptions, finish
+from jaxcal.polyopt.sparsity import build_relaxation, check_sparsity
 
 __all__ = ["ParametricProblem"]
 
@@ -60,6 +67,9 @@ class ParametricProblem:
       example_data: a data pytree of the shapes later instances will have.
       order: relaxation order (None: the smallest valid one).
       sign_symmetry, options: as in :func:`jaxcal.polyopt.solve`.
+      sparsity: "none" (default: the dense relaxation), "correlative", "term", "auto" or a
+        term-sparsity mapping, as in :func:`jaxcal.polyopt.solve`; the cliques (and term
+        blocks) are computed once, from the supports.
       reuse_solver: keep one Clarabel solver and update its q, A, b for each instance (with
         presolve and chordal decomposition off) instead of creating a new one.
       host_fill: optional NumPy function ``data → coefficient slots`` returning exactly
@@ -69,14 +79,18 @@ class ParametricProblem:
         fill itself for small problems).
 
     Attributes:
-      relaxation: the :class:`MomentRelaxation` (pattern); size: its :class:`RelaxationSize`;
+      relaxation: the :class:`MomentRelaxation` (pattern; a
+        :class:`~jaxcal.polyopt.sparsity.SparseMomentRelaxation` with ``sparsity``); size: its
+        :class:`RelaxationSize`;
       analysis_time: seconds spent tracing and analysing.
     """
 
     def __init__(self, build: Callable[[Any], Any], example_data: Any, order: int | None = None,
                  *, sign_symmetry: Any = "auto", options: SolveOptions | None = None,
-                 reuse_solver: bool = True, host_fill: Callable[[Any], Any] | None = None):
+                 reuse_solver: bool = True, host_fill: Callable[[Any], Any] | None = None,
+                 sparsity: Any = "none"):
         t0 = time.perf_counter()
+        check_sparsity(sparsity)  # a bad option fails here, before tracing
         self._build = build
         self.options = options or SolveOptions()
         self.reuse_solver = reuse_solver
@@ -84,7 +98,7 @@ class ParametricProblem:
 
         def analyse(data):
             prob = _as_problem(build(data))
-            state["relax"] = MomentRelaxation(prob, order, sign_symmetry)
+            state["relax"] = build_relaxation(prob, order, sign_symmetry, sparsity)
             state["signature"] = _signature(prob)
             state["skeleton"] = prob.with_coefficients(
                 np.ones(sum(p.nterms for p in prob.polynomials())))
@@ -154,7 +168,8 @@ class ParametricProblem:
     def conic(self, data: Any) -> Conic:
         """The conic program of one instance (what :meth:`solve` hands to Clarabel).
 
-        Equal to ``MomentRelaxation(problem, order, sign_symmetry).assemble(c)`` for the problem
+        Equal to ``build_relaxation(problem, order, sign_symmetry, sparsity).assemble(c)``
+        (``MomentRelaxation(problem, order, sign_symmetry)`` when dense) for the problem
         ``build(data)`` with its coefficient slots ``c`` (the first element of
         :meth:`coefficients`), without building that relaxation again.
         """

@@ -14,9 +14,16 @@ import scipy.sparse as sp
 from jaxcal import _conic
 from jaxcal._errors import InputError
 from jaxcal._status import Status, status_name
-from jaxcal.polyopt._monomials import symmetry_class
+from jaxcal.polyopt._monomials import monomial_basis, symmetry_class
 from jaxcal.polyopt._polish import polish as _polish
-from jaxcal.polyopt.certificate import MIN_GAP, RANK_TOL, RankTest, extract, rank_test
+from jaxcal.polyopt.certificate import (
+    MIN_GAP,
+    RANK_TOL,
+    RankTest,
+    extract,
+    numerical_rank,
+    rank_test,
+)
 from jaxcal.polyopt.exact_sos import exact_sos_bound
 from jaxcal.polyopt.problem import Problem, make_problem
 from jaxcal.polyopt.relaxation import Conic, MomentRelaxation, RelaxationSize
@@ -34,7 +41,7 @@ from jaxcal.polyopt.safe_bound import (
 )
 from jaxcal.polyopt.sparsity import build_relaxation
 
-__all__ = ["PolyoptResult", "SolveOptions", "solve"]
+__all__ = ["OrbitRankTest", "PolyoptResult", "SolveOptions", "orbit_rank_test", "solve"]
 
 # Moments beyond this mean the relaxation is unbounded (Clarabel may still say Solved, e.g. on
 # the Motzkin polynomial) or the variables are badly scaled; no bound is reported then.
@@ -114,6 +121,13 @@ class PolyoptResult:
       moments: (N,) the moment vector y; moment_exponents: (N, n) its exponents (moments of
         the scaled variables u when ``scaling`` is not None).
       scaling: (lower, upper) mapped to [−1, 1] by the change of variables, or None.
+      orbit_test: for sign-symmetric problems whose rank test failed, the
+        :class:`OrbitRankTest` of the moments (None otherwise).
+      orbit_certified: the orbit test passed and best_point attains the verified bound: the
+        bound is the global minimum, best_point a global minimiser, and the relaxation's
+        moments are those of the uniform measure on the sign orbit of one point (the
+        certificate of sign-symmetric problems at orders where the moment matrix cannot be
+        flat; ``docs/polyopt.md``, "Symmetry"). ``certified`` stays the flat-extension one.
     """
 
     bound: float
@@ -141,6 +155,75 @@ class PolyoptResult:
     bound_solver: float = np.nan
     verification: VerifiedBound | None = field(default=None, repr=False)
     verify_time: float = 0.0
+    orbit_test: OrbitRankTest | None = field(default=None, repr=False)
+    orbit_certified: bool = False
+
+
+@dataclass(frozen=True)
+class OrbitRankTest:
+    """Numerical ranks of the sign-symmetry blocks of the order-δ moment matrices.
+
+    Under sign symmetries the moment vector is that of a measure averaged over the sign group
+    (the odd moments vanish), and each moment matrix ``M_δ`` (one per clique for a sparse
+    relaxation) splits into blocks, one per symmetry class of its basis monomials. For the
+    uniform measure on the orbit of one point x* every block is rank one: the block of class
+    χ is the average over the group of ``v_χ(g x*) v_χ(g x*)ᵀ = v_χ(x*) v_χ(x*)ᵀ`` (each
+    monomial of the class changes sign the same way). A second orbit of minimisers adds a
+    second rank-one term to the invariant block, whose monomials (1, the squares and products
+    inside a symmetry block, the invariant variables) separate orbits; so, as for the rank
+    test, an interior-point solution (of maximal rank on the optimal face) with every block of
+    rank ≤ 1 shows one orbit. The full moment matrix of that measure has rank |orbit| > rank
+    ``M_{δ−1}``: it is not flat, which is why symmetric problems are not ``certified`` at low
+    orders.
+
+    Attributes:
+      ranks: per clique (one entry when dense), the rank of each class block (class order).
+      gaps: the ratio of each block's last kept to its first dropped eigenvalue (inf when
+        none is dropped or the rank is 0).
+      passed: every block has rank ≤ 1, with a gap of at least ``min_gap`` where it is 1.
+    """
+
+    ranks: tuple[tuple[int, ...], ...]
+    gaps: tuple[tuple[float, ...], ...]
+    passed: bool
+
+
+def orbit_rank_test(relax: MomentRelaxation, y: np.ndarray, rank_tol: float = RANK_TOL,
+                    min_gap: float = MIN_GAP) -> OrbitRankTest | None:
+    """The :class:`OrbitRankTest` of the moments ``y`` of a relaxation with sign symmetries
+    (None without symmetries, or for term sparsity, whose blocks hold no whole moment
+    matrix). A block's rank counts its eigenvalues above ``rank_tol`` times the largest
+    eigenvalue of its moment matrix (all blocks together, as ``certificate.numerical_rank``)."""
+    if relax.sym.shape[0] == 0 or getattr(relax, "sparsity", "none") == "term":
+        return None
+    n, order = relax.nvars, relax.order
+    bases = [relax.basis[relax.basis.sum(axis=1) <= order]]
+    if getattr(relax, "is_sparse", False):
+        bases = []
+        for c in relax.cliques:
+            local = monomial_basis(len(c), order)
+            v = np.zeros((local.shape[0], n), np.int64)
+            v[:, c] = local
+            bases.append(v)
+    ranks, gaps = [], []
+    for v in bases:
+        cls = symmetry_class(v, relax.sym)
+        evs = []
+        for k in np.unique(cls):
+            vc = v[cls == k]
+            idx = relax.index(vc[:, None, :] + vc[None, :, :])
+            if np.any(idx < 0):  # pragma: no cover - every clique moment is in the table
+                return None
+            evs.append(numerical_rank(y[idx], 1.0)[2])  # eigenvalues, descending
+        top = max(max(float(ev[0]) for ev in evs), np.finfo(float).tiny)
+        r = tuple(int(np.sum(ev > rank_tol * top)) for ev in evs)
+        g = tuple(float(ev[rk - 1] / max(ev[rk], top * 1e-16)) if 0 < rk < ev.size
+                  else np.inf for ev, rk in zip(evs, r, strict=True))
+        ranks.append(r)
+        gaps.append(g)
+    ok = all(rk == 0 or (rk == 1 and gp >= min_gap)
+             for r, g in zip(ranks, gaps, strict=True) for rk, gp in zip(r, g, strict=True))
+    return OrbitRankTest(tuple(ranks), tuple(gaps), ok)
 
 
 def solve(objective: Any, inequalities: Any = (), equalities: Any = (),
@@ -347,6 +430,8 @@ def finish(problem: Problem, relax: MomentRelaxation, conic: Conic,
                  and best_value - bound_solver < -10 * tol)
     attained = bool(np.isfinite(gap) and abs(gap) <= tol)
     certified = bool(rt.passed and extracted_ok and not below)
+    orbit = None if rt.passed else orbit_rank_test(relax, y, opts.rank_tol, opts.min_gap)
+    orbit_certified = bool(orbit is not None and orbit.passed and attained and not below)
     if certified:
         msg = (f"global minimum certified at order {order}: rank {rt.rank} flat at t = "
                f"{rt.flat_order}, {len(mins)} minimiser(s)")
@@ -360,13 +445,16 @@ def finish(problem: Problem, relax: MomentRelaxation, conic: Conic,
         msg = f"not certified at order {order}: {reason}; try order {order + 1}"
         if not np.isfinite(bound):
             msg += f" ({vb.message})"
-        if attained:
+        if orbit_certified:
+            msg += (" (the moments are those of the sign orbit of best_point, which attains "
+                    "the bound: orbit certified)")
+        elif attained:
             msg += (" (but best_point is feasible and attains the bound: the bound is the "
                     "global minimum and best_point a global minimiser)")
         mins, vals = empty, np.zeros(0)
     return PolyoptResult(
         bound=float(bound), bound_solver=float(bound_solver), verification=vb,
-        verify_time=t_verify,
+        verify_time=t_verify, orbit_test=orbit, orbit_certified=orbit_certified,
         certified=certified, minimizers=mins,
         status=status_name(sol.status),
         next_order=None if certified else order + 1, values=vals, best_point=best_point,

@@ -70,6 +70,7 @@ __all__ = [
     "SparseMomentRelaxation",
     "SparseRankTest",
     "build_relaxation",
+    "check_sparsity",
     "chordal_extension",
     "correlation_graph",
     "correlative_cliques",
@@ -175,6 +176,27 @@ def _svec_cost(sides: list[int]) -> int:
 
 
 # ------------------------------------------------------------------------------ factory
+def check_sparsity(sparsity: Any) -> tuple[str, dict[str, Any]]:
+    """``(kind, term options)`` of a ``sparsity`` argument (see :func:`build_relaxation`).
+
+    Raises:
+      jaxcal.InputError: an unknown kind, or a mapping other than ``{"kind": "term",
+        "term_steps": k, "term_extension": ...}``.
+    """
+    opts: dict[str, Any] = {}
+    if isinstance(sparsity, Mapping):
+        opts = dict(sparsity)
+        sparsity = opts.pop("kind", None)
+        bad = set(opts) - {"term_steps", "term_extension"}
+        if bad or sparsity != "term":
+            raise InputError(f"sparsity: a mapping needs kind 'term' and only the keys "
+                             f"term_steps, term_extension; got {dict(sparsity=sparsity, **opts)}")
+    if not isinstance(sparsity, str) or sparsity not in SPARSITY:
+        raise InputError(f"sparsity: expected one of {', '.join(map(repr, SPARSITY))}, got "
+                         f"{sparsity!r}")
+    return sparsity, opts
+
+
 def build_relaxation(problem: Problem, order: int | None = None, sign_symmetry: Any = None,
                      sparsity: str = "none", reduce_equalities: bool = True,
                      **term_options: Any) -> MomentRelaxation:
@@ -189,17 +211,8 @@ def build_relaxation(problem: Problem, order: int | None = None, sign_symmetry: 
     Returns:
       a :class:`MomentRelaxation` (dense) or a :class:`SparseMomentRelaxation`.
     """
-    if isinstance(sparsity, Mapping):
-        opts = dict(sparsity)
-        sparsity = opts.pop("kind", None)
-        bad = set(opts) - {"term_steps", "term_extension"}
-        if bad or sparsity != "term":
-            raise InputError(f"sparsity: a mapping needs kind 'term' and only the keys "
-                             f"term_steps, term_extension; got {dict(sparsity=sparsity, **opts)}")
-        term_options = {**term_options, **opts}
-    if not isinstance(sparsity, str) or sparsity not in SPARSITY:
-        raise InputError(f"sparsity: expected one of {', '.join(map(repr, SPARSITY))}, got "
-                         f"{sparsity!r}")
+    sparsity, opts = check_sparsity(sparsity)
+    term_options = {**term_options, **opts}
     order = check_order(problem, order)
     if sparsity == "none":
         return MomentRelaxation(problem, order, sign_symmetry, reduce_equalities)
