@@ -12,13 +12,16 @@ through the chain), each pose weighted by its covariance (PnP, robot) in :mod:`.
 and a calibrated camera: PnP per view (:mod:`.corners`), then as ``calibrate``, then the
 reprojection refinement. :func:`solve_worldbase` (:mod:`.worldbase`) finds ``Z`` with
 ``X`` known from the object-space error of board corners, certified (World-Base calibration).
-See ``docs/handeye.md``.
+:func:`calibrate_generalised` (:mod:`.generalised`) calibrates several cameras on the hand and
+several targets in the world jointly, optionally with an unknown scale, certified (Wise et al.
+2025). See ``docs/handeye.md``.
 """
 
 from jaxcal.handeye import (
     classical,
     corners,
     diagnostics,
+    generalised,
     globalopt,
     io,
     polynomial,
@@ -38,6 +41,12 @@ from jaxcal.handeye.calibrate import (
     transform_names,
 )
 from jaxcal.handeye.corners import CameraPoses, estimate_camera_poses, match_robot_corners
+from jaxcal.handeye.generalised import (
+    GeneralisedResult,
+    GeneralisedScene,
+    calibrate_generalised,
+    make_generalised_scene,
+)
 from jaxcal.handeye.globalopt import GlobalSolution, solve_axxb, solve_axzb
 from jaxcal.handeye.io import read_pose_csv, read_robot_camera
 from jaxcal.handeye.poses import validate_poses
@@ -49,18 +58,23 @@ __all__ = [
     "METHODS",
     "CameraPoses",
     "CornerFit",
+    "GeneralisedResult",
+    "GeneralisedScene",
     "GlobalSolution",
     "HandEyeResult",
     "HandEyeScene",
     "WorldBaseSolution",
     "calibrate",
     "calibrate_corners",
+    "calibrate_generalised",
     "classical",
     "corners",
     "diagnostics",
     "estimate_camera_poses",
+    "generalised",
     "globalopt",
     "io",
+    "make_generalised_scene",
     "make_scene",
     "match_robot_corners",
     "polynomial",
