@@ -34,6 +34,14 @@ camera poses by PnP (:func:`jaxcal.handeye.estimate_camera_poses`). Compared: ``
 predictions), World-Base (:func:`jaxcal.handeye.solve_worldbase` on the corners' rays) with
 ``X`` from ``global-axxb`` and with the true ``X`` (an oracle bound on what a better ``X``
 gives). Medians of the rotation (deg) and translation (mm) errors, certification rates.
+
+``--mode axzb14``: the 14-variable robot-world program with the hemisphere constraints
+(:func:`jaxcal.handeye.formulations.solve_axzb_full`, ``hemisphere=True``, correlative
+sparsity) on ``--scenes`` seeded scenes (10 poses, 0.1°, 1 mm), solved both ways in the same
+run: "direct" (the relaxation with ``q_w ≥ 0``: before) and "symmetric" (the sign-symmetric
+relaxation, point moved to the hemisphere: after). Per scene: wall and process CPU time,
+verified and Clarabel bounds, their differences (relative to the cost's scale and to the
+bound), costs and certificates; the median time ratio.
 """
 
 from __future__ import annotations
@@ -257,16 +265,67 @@ def worldbase_mode(args):
                        "Z": table}, fh, indent=2)
 
 
+def axzb14_mode(args):
+    """Hemisphere AX = ZB program: direct relaxation against the sign-symmetric one."""
+    from jaxcal.handeye import formulations as fm
+    from jaxcal.handeye import poses, synthetic
+
+    rows = []
+    print(f"load average {os.getloadavg()[0]:.1f}; 14-variable A'X = ZB' with q_w ≥ 0, order 2, "
+          "correlative sparsity")
+    print(f"{'scene':>5} {'relaxation':<10} {'wall s':>7} {'CPU s':>6} {'status':<19} "
+          f"{'verified bound':>15} {'Clarabel bound':>15} {'cost':>15} cert")
+    for seed in range(args.scenes):
+        sc = synthetic.make_scene(seed, n_poses=10)
+        A, B = (np.asarray(a) for a in poses.robot_world_sides(sc.T_base_gripper,
+                                                                 sc.T_cam_target))
+        got = {}
+        for route in ("direct", "symmetric"):
+            c0, t0 = time.process_time(), time.perf_counter()
+            s = fm.solve_axzb_full(A, B, hemisphere=True, hemisphere_relaxation=route)
+            got[route] = dict(wall=time.perf_counter() - t0, cpu=time.process_time() - c0,
+                              status=s.result.status, bound=s.bound, bound_solver=s.bound_solver,
+                              cost=s.cost, certified=s.certified, scale=s.problem.scale)
+            g = got[route]
+            print(f"{seed:5d} {route:<10} {g['wall']:7.2f} {g['cpu']:6.2f} {g['status']:<19} "
+                  f"{g['bound']:15.9e} {g['bound_solver']:15.9e} {g['cost']:15.9e} "
+                  f"{g['certified']}", flush=True)
+        d, y = got["direct"], got["symmetric"]
+        rows.append(dict(scene=seed, direct=d, symmetric=y,
+                         bound_diff_rel_scale=abs(d["bound"] - y["bound"]) / d["scale"],
+                         bound_diff_rel_bound=abs(d["bound"] - y["bound"]) / abs(d["bound"]),
+                         solver_diff_rel_scale=abs(d["bound_solver"] - y["bound_solver"])
+                         / d["scale"]))
+    med = float(np.median([r["direct"]["wall"] / r["symmetric"]["wall"] for r in rows]))
+    medc = float(np.median([r["direct"]["cpu"] / r["symmetric"]["cpu"] for r in rows]))
+    print(f"median time ratio direct / symmetric: wall {med:.1f}×, CPU {medc:.1f}×; largest "
+          f"symmetric wall {max(r['symmetric']['wall'] for r in rows):.2f} s; verified bounds "
+          f"differ by at most {max(r['bound_diff_rel_scale'] for r in rows):.1e} of the scale "
+          f"({max(r['bound_diff_rel_bound'] for r in rows):.1e} of the bound), Clarabel's by "
+          f"{max(r['solver_diff_rel_scale'] for r in rows):.1e} of the scale; certified: "
+          f"direct {sum(r['direct']['certified'] for r in rows)}/{len(rows)}, symmetric "
+          f"{sum(r['symmetric']['certified'] for r in rows)}/{len(rows)}")
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump({"mode": "axzb14", "rows": rows, "median_wall_ratio": med,
+                       "median_cpu_ratio": medc}, fh, indent=2, default=str)
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--trials", type=int, default=100)
     ap.add_argument("--json", default=None)
     ap.add_argument("--repeats", type=int, default=3, help="parametric mode: runs per data set")
-    ap.add_argument("--mode", choices=("sweep", "parametric", "worldbase"), default="sweep",
+    ap.add_argument("--mode", choices=("sweep", "parametric", "worldbase", "axzb14"),
+                    default="sweep",
                     help="sweep: accuracy and time per method (default); parametric: rebuild "
                          "vs parametric per-solve time per problem kind; worldbase: Z from "
-                         "board corners (World-Base) against the pose-based global methods")
+                         "board corners (World-Base) against the pose-based global methods; "
+                         "axzb14: the 14-variable hemisphere program, direct vs symmetric")
+    ap.add_argument("--scenes", type=int, default=5, help="axzb14 mode: seeded scenes")
     args = ap.parse_args()
+    if args.mode == "axzb14":
+        return axzb14_mode(args)
     if args.mode == "parametric":
         return parametric_mode(args)
     if args.mode == "worldbase":

@@ -16,7 +16,8 @@ Tables:
    relaxation with the point moved to the hemisphere (after; exact, see
    ``jaxcal.handeye.formulations``); the summary lines compare their times and bounds in the
    same run. Reference: the least-squares minimum from the truth (and the reduced 8-variable
-   solve).
+   solve). Times are wall-clock and process CPU (the machine is shared: wall times grow with
+   the load average, printed with each case).
 2. Two of the test functions of Waki, Kim, Kojima & Muramatsu (2006), Section 6, in n = 20
    and 30 variables, on boxes (ours, for compactness), order 2: the generalised Rosenbrock
    function on |x_i| ≤ 2 (objective / 1600) and the Broyden tridiagonal function on
@@ -104,18 +105,23 @@ def table_axzb(dense_hemisphere):
     if dense_hemisphere:
         cases.append((True, "none", "direct"))
     scale = fm.axzb_problem(A, B).scale
+    print(f"\n1. load average {os.getloadavg()[0]:.1f} at the start; each case as it ends:",
+          flush=True)
     for hemi, sparsity, route in cases:
-        t0 = time.perf_counter()
+        c0, t0 = time.process_time(), time.perf_counter()
         s = fm.solve_axzb_full(A, B, hemisphere=hemi, sparsity=sparsity,
                                hemisphere_relaxation=route)
-        total = time.perf_counter() - t0
+        total, cpu = time.perf_counter() - t0, time.process_time() - c0
         r = s.result
+        print(f"   {'hemisphere' if hemi else 'symmetric'} {s.relaxation} {sparsity}: "
+              f"{total:.2f} s ({cpu:.2f} s CPU), {r.status}, load {os.getloadavg()[0]:.1f}",
+              flush=True)
         rows.append(dict(
             formulation="hemisphere" if hemi else "symmetric",
             relaxation=s.relaxation,
             sparsity=sparsity if isinstance(sparsity, str) else "term, 2 steps",
             blocks=str(sorted(r.size.psd_blocks, reverse=True)[:4]), build_s=r.build_time,
-            solve_s=r.solve_time, certify_s=r.certify_time, total_s=total,
+            solve_s=r.solve_time, certify_s=r.certify_time, total_s=total, cpu_s=cpu,
             status=r.status, bound_solver=s.bound_solver, bound=s.bound, cost=s.cost,
             attained=s.bound_attained, certified=s.certified,
             q_w=None if s.x is None else [float(s.x[0]), float(s.x[7])]))
@@ -125,12 +131,12 @@ def table_axzb(dense_hemisphere):
     print("\n1. 14-variable A'X = ZB' (10 poses), order 2; reference minimum "
           f"{ref:.10g} (reduced 8-variable solve: cost {g.cost:.10g}); cost scale {scale:.4g}")
     print(f"{'formulation':<11} {'relaxation':<10} {'sparsity':<13} {'largest blocks':<18} "
-          f"{'build':>6} {'solve':>7} {'certify':>7} {'total':>7} {'status':<19} "
+          f"{'build':>6} {'solve':>7} {'certify':>7} {'total':>7} {'CPU':>7} {'status':<19} "
           f"{'bound (Clarabel)':>17} {'|Δ|/scale':>9} {'verified bound':>15} attained certified")
     for rw in rows:
         print(f"{rw['formulation']:<11} {rw['relaxation']:<10} {rw['sparsity']:<13} "
               f"{rw['blocks']:<18} {rw['build_s']:6.2f} {rw['solve_s']:7.2f} "
-              f"{rw['certify_s']:7.2f} {rw['total_s']:7.2f} {rw['status']:<19} "
+              f"{rw['certify_s']:7.2f} {rw['total_s']:7.2f} {rw['cpu_s']:7.2f} {rw['status']:<19} "
               f"{rw['bound_solver']:17.10g} {rw['bound_err_rel_scale']:9.1e} "
               f"{rw['bound']:15.6e} {rw['attained']!s:<8} {rw['certified']}")
     by = {(rw["formulation"], rw["relaxation"], rw["sparsity"]): rw for rw in rows}
@@ -148,7 +154,8 @@ def table_axzb(dense_hemisphere):
         ds = abs(after["bound_solver"] - before["bound_solver"])
         print(f"   hemisphere program, before (direct, {sp_}) → after (symmetric, correlative): "
               f"total {before['total_s']:.2f} s → {after['total_s']:.2f} s "
-              f"({before['total_s'] / after['total_s']:.1f}×); verified bounds differ by "
+              f"({before['total_s'] / after['total_s']:.1f}×; CPU {before['cpu_s']:.2f} s → "
+              f"{after['cpu_s']:.2f} s); verified bounds differ by "
               f"{dv:.2e} ({dv / scale:.1e} of the scale, {dv / abs(before['bound']):.1e} of "
               f"the bound), Clarabel's by {ds:.2e} ({ds / scale:.1e} of the scale); costs "
               f"{before['cost']:.10g} and {after['cost']:.10g}; certified "

@@ -277,7 +277,7 @@ def solve(objective: Any, inequalities: Any = (), equalities: Any = (),
                          "problems whose coefficients are functions of data")
     problem = problem.with_coefficients(np.asarray(problem.coefficient_vector()))
     transform = _scaling(problem, scaling)
-    scaled = problem if transform is None else problem.substitute(*transform)
+    scaled = problem if transform is None else _substitute(problem, *transform)
     scaled = scaled.normalised()
     relax = build_relaxation(scaled, order, sign_symmetry, sparsity)
     conic = relax.assemble(np.asarray(scaled.coefficient_vector()))
@@ -289,6 +289,29 @@ def solve(objective: Any, inequalities: Any = (), equalities: Any = (),
     solver = _conic.make_solver(conic.q, conic.A, conic.b, conic.cones, s)
     return finish(problem, relax, conic, _conic.run(solver), opts, build_time, transform,
                   coefficients=np.asarray(scaled.coefficient_vector()))
+
+
+def _substitute(problem: Problem, center: np.ndarray, halfwidth: np.ndarray) -> Problem:
+    """``problem.substitute(center, halfwidth)`` (x = center + halfwidth ∘ u), by one array
+    product when the centre is 0: each coefficient ``c_α`` becomes ``c_α · Π_i w_i^{α_i}``,
+    multiplied in the order ``Problem.substitute`` multiplies (``w_i^k`` by repeated products,
+    the variables in increasing order), so the result is the same bit for bit; otherwise, or
+    when a coefficient would underflow to 0 (``substitute`` drops it), ``substitute`` itself."""
+    center, halfwidth = np.asarray(center, float), np.asarray(halfwidth, float)
+    if np.any(center != 0.0):
+        return problem.substitute(center, halfwidth)
+    exps = np.concatenate([p.exponents for p in problem.polynomials()])
+    c = np.asarray(problem.coefficient_vector(), np.float64).copy()
+    top = int(exps.max(initial=0))
+    powers = np.ones((problem.nvars, top + 1))
+    for k in range(1, top + 1):
+        powers[:, k] = powers[:, k - 1] * halfwidth
+    for i in range(problem.nvars):
+        rows = np.nonzero(exps[:, i])[0]
+        c[rows] = c[rows] * powers[i, exps[rows, i]]
+    if np.any(c == 0.0) or not np.all(np.isfinite(c)):
+        return problem.substitute(center, halfwidth)
+    return problem.with_coefficients(c)
 
 
 def _scaling(problem: Problem, scaling: Any) -> tuple[np.ndarray, np.ndarray] | None:
@@ -445,12 +468,12 @@ def finish(problem: Problem, relax: MomentRelaxation, conic: Conic,
         msg = f"not certified at order {order}: {reason}; try order {order + 1}"
         if not np.isfinite(bound):
             msg += f" ({vb.message})"
-        if orbit_certified:
-            msg += (" (the moments are those of the sign orbit of best_point, which attains "
-                    "the bound: orbit certified)")
-        elif attained:
+        if attained:
             msg += (" (but best_point is feasible and attains the bound: the bound is the "
                     "global minimum and best_point a global minimiser)")
+        if orbit_certified:
+            msg += (" (orbit certified: the moments are those of the sign orbit of "
+                    "best_point)")
         mins, vals = empty, np.zeros(0)
     return PolyoptResult(
         bound=float(bound), bound_solver=float(bound_solver), verification=vb,
