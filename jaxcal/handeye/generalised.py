@@ -428,6 +428,14 @@ def _check_identifiable(A, B, ci, ti, C, Tn, estimate_scale):
     the rotations undetermined; returns the number of connected camera–target groups."""
     n = A.shape[0]
     eye = np.broadcast_to(np.eye(3), (n, 3, 3))
+    sv = np.sqrt(np.maximum(np.linalg.eigvalsh(_rotation_system(A, B, ci, ti, C, Tn)), 0.0))
+    k = _components(ci, ti, C)
+    if sv[k] < ROTATION_DEGENERATE_RTOL * sv[-1]:
+        raise InputError(
+            f"T_base_gripper, T_cam_target: the rotations are not determined by these "
+            f"{n} measurements (relative singular value {sv[k] / sv[-1]:.2g} of the linear "
+            "rotation system: too few poses per camera and target, or rotations about "
+            "parallel axes only)")
     M_uu = cost_matrices(A, B, ci, ti, C, Tn, np.ones(n), eye, estimate_scale,
                          normal_only=True)
     cond = np.linalg.cond(M_uu)
@@ -437,14 +445,6 @@ def _check_identifiable(A, B, ci, ti, C, Tn, estimate_scale):
             f"T_base_gripper, T_cam_target: the {what} are not determined by these "
             f"measurements (normal matrix condition {cond:.3g}); each camera and target "
             "needs poses with different rotations (and, for the scale, translations)")
-    sv = np.sqrt(np.maximum(np.linalg.eigvalsh(_rotation_system(A, B, ci, ti, C, Tn)), 0.0))
-    k = _components(ci, ti, C)
-    if sv[k] < ROTATION_DEGENERATE_RTOL * sv[-1]:
-        raise InputError(
-            f"T_base_gripper, T_cam_target: the rotations are not determined by these "
-            f"{n} measurements (relative singular value {sv[k] / sv[-1]:.2g} of the linear "
-            "rotation system: too few poses per camera and target, or rotations about "
-            "parallel axes only)")
     return k
 
 
