@@ -7,7 +7,8 @@ them together with :func:`jaxcal.batch.calibrate_batch`, and writes ``OUT/<name>
 one line per input: ``file``, ``name``, ``status``, ``rms_px``, ``iterations``, ``message``,
 ``calibration`` (the written file, relative to OUT, or null) and, with ``--stable``,
 ``certified``. ``--stable`` runs :func:`jaxcal.stability.pipeline.calibrate_stable` on every
-fitted item after the batch, one item after the other (it is not batched). The command prints
+fitted item after the batch, its constrained refinements vmapped over the items
+(:func:`jaxcal.stability.batch.calibrate_stable_batch`). The command prints
 the status counts and the throughput. Exit status: 0 when every item converged, 1 when some did
 not (their lines say why), 2 for a usage error (no inputs).
 
@@ -114,8 +115,9 @@ def add_batch_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--stable",
         action="store_true",
-        help="then certify each fitted item's radial distortion "
-        "(jaxcal.stability.pipeline.calibrate_stable, one item after the other)",
+        help="then certify each fitted item's distortion on the whole image "
+        "(jaxcal.stability.pipeline.calibrate_stable per item, the constrained refinements "
+        "batched: jaxcal.stability.batch)",
     )
     p.add_argument(
         "--constraints",
@@ -182,41 +184,33 @@ def _distributed(args: argparse.Namespace) -> bool:
 
 
 def _stabilise(by_file, problems, kept, model, fix, args):
-    """``--stable``: :func:`calibrate_stable` on every fitted item, one after the other."""
+    """``--stable``: :func:`calibrate_stable` on every fitted item, the constrained refinements
+    of all items vmapped together (:func:`jaxcal.stability.batch.calibrate_stable_batch`: the
+    same per-item results and ``stability`` records)."""
     import dataclasses
 
     try:
-        from jaxcal.stability.pipeline import calibrate_stable
+        from jaxcal.stability.batch import calibrate_stable_batch
     except ImportError as exc:
-        raise InputError(f"--stable: jaxcal.stability.pipeline is not available ({exc})") from None
+        raise InputError(f"--stable: jaxcal.stability.batch is not available ({exc})") from None
     constraints = None if args.constraints is None else comma_list(args.constraints)
     out, certified = dict(by_file), {}
-    for k, i in enumerate(kept):
+    todo = [(k, i) for k, i in enumerate(kept) if by_file[i].calibration is not None]
+    res = calibrate_stable_batch(
+        [problems[k] for k, _ in todo], model, names=[by_file[i].name for _, i in todo],
+        constraints=constraints, fix=fix, max_iter=args.max_iter,
+    )
+    for (_, i), st in zip(todo, res.items, strict=True):
         item = by_file[i]
-        if item.calibration is None:
+        certified[i] = bool(st.certified)
+        if st.calibration is None:
+            # the constraints cannot be met (InputError), or a numerical failure of this
+            # item's stable fit: that item's status, not the run's
+            why = st.message if st.status == "not certified" else (
+                f"stable fit failed ({st.message})")
+            out[i] = dataclasses.replace(item, message=f"not certified: {why}")
             continue
-        cs = problems[k]
-        try:
-            cal = calibrate_stable(
-                list(cs.object_points),
-                list(cs.image_points),
-                cs.image_size,
-                model,
-                constraints=constraints,
-                view_names=cs.names,
-                fix=fix,
-                max_iter=args.max_iter,
-            )
-        except InputError as exc:
-            out[i] = dataclasses.replace(item, message=f"not certified: {exc}")
-            certified[i] = False
-            continue
-        except (ArithmeticError, ValueError, np.linalg.LinAlgError) as exc:
-            # a numerical failure of one item's stable fit is that item's status, not the run's
-            out[i] = dataclasses.replace(item, message=f"not certified: stable fit failed ({exc})")
-            certified[i] = False
-            continue
-        certified[i] = bool(cal.extras.get("stability", {}).get("certified", False))
+        cal = st.calibration
         status = cal.status if cal.status in ("converged", "max_steps") else "non_finite"
         out[i] = dataclasses.replace(item, calibration=cal, status=status)
     return out, certified

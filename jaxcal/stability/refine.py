@@ -46,6 +46,7 @@ The result's certificate never comes from the Gram matrices: :func:`refine_stabl
 
 from __future__ import annotations
 
+import contextvars
 import dataclasses
 import functools
 from collections.abc import Sequence
@@ -100,6 +101,11 @@ HISTORY = 64  # outer iterations recorded in ALResult.history (later ones overwr
 LAMBDA_FLOOR = 1e-10  # of the Newton damping (relative to the scaled diagonal)
 N_BACKTRACK = 12  # step fractions tried to stay inside the cone (1 … 2⁻¹¹)
 BOUNDARY_FRACTION = 0.9  # of the largest inside fraction, when the full step leaves
+# who runs refine_stable's traced program: None = this call, through jaxcal._programs; a
+# callable runner(st, args) -> ALResult (args: the positional arguments of
+# al_refine_arrays after st) lets jaxcal.stability.batch gather the refinements of many
+# calibrate_stable calls, one per thread, into vmapped batches (set in those threads only)
+REFINE_RUNNER: contextvars.ContextVar = contextvars.ContextVar("REFINE_RUNNER", default=None)
 
 # --------------------------------------------------------------------------- traced part
 
@@ -696,10 +702,15 @@ def refine_stable(
                           jnp.asarray(forms.x_max), jnp.asarray(corners))
     # through the stored exported programs when enabled (the command line): one program per
     # structure and padded shape, read back in milliseconds by a later process
-    out = _programs.call(f"stable refine {st!r}", jitted_refine(st), th, R0, t0, data,
-                         jnp.asarray(tie_x), ca, jnp.asarray(float(rho_scale)), lm_options,
-                         al_options, namedtuples=(core.ViewData, ConstraintArrays, lm.LMOptions,
-                                                  ALOptions, ALResult))
+    runner = REFINE_RUNNER.get()
+    if runner is not None:  # batched by jaxcal.stability.batch (same program, vmapped)
+        out = runner(st, (th, R0, t0, data, jnp.asarray(tie_x), ca,
+                          jnp.asarray(float(rho_scale)), lm_options, al_options))
+    else:
+        out = _programs.call(f"stable refine {st!r}", jitted_refine(st), th, R0, t0, data,
+                             jnp.asarray(tie_x), ca, jnp.asarray(float(rho_scale)), lm_options,
+                             al_options, namedtuples=(core.ViewData, ConstraintArrays,
+                                                      lm.LMOptions, ALOptions, ALResult))
     theta = np.asarray(out.theta)
     n, m = model_degrees(model)
     diag = diagnose(model.name, theta[5:n_cam], forms.x_max, forms.names, n=n, m=m)

@@ -1,0 +1,375 @@
+"""Certified-stable calibration of many cameras: :func:`calibrate_stable` per item, the
+constrained refinements of all items vmapped together.
+
+:func:`calibrate_stable_batch` runs the pipeline of ``docs/stability.md`` ("Pipeline") on every
+item, each in its own host thread, exactly as :func:`jaxcal.stability.pipeline.calibrate_stable`
+does (unconstrained fit, diagnosis, warm start, enlargement rounds, ``warm start only``, image
+certificate, 2-D map certificate, fall-back order), with one difference in *where* the traced
+constrained refinement runs: every call of :func:`jaxcal.stability.refine.refine_stable` in an
+item's thread hands its arguments to a scheduler (:data:`jaxcal.stability.refine.REFINE_RUNNER`)
+and waits. When every item's thread is either waiting there or finished, the scheduler groups
+the waiting refinements by static structure (model, Gram sides, corner count, padded shapes,
+tie and options) and runs each group as vmapped batches of :func:`al_refine_arrays`
+(:func:`jaxcal.stability.refine.jitted_refine_batch`), then hands every item its own row back.
+So the host steps (Clarabel warm starts, exact root isolation, 2-D map checks) stay per item,
+and an item needing two refinements (an enlargement round, ``warm start only``, a fall-back
+model) simply joins a later batch.
+
+**Compaction.** A vmapped ``while_loop`` runs until its slowest item stops. The augmented
+Lagrangian loop takes 10–13 outer iterations on the wide-angle suite whatever the item (the
+barrier weight decays from ``mu0`` to ``mu_min`` by ``mu_decay`` per iteration), so the spread
+between items is in the inner steps, which the vmapped loop pays as the per-outer-iteration
+maximum; a group's items are sorted by their warm start's reprojection cost ratio only for
+determinism (input order), and batches are cut to powers of two (fewer shapes, fewer
+compilations, as :mod:`jaxcal.batch._engine`). What that costs is in ``stats``
+(``paid_item_steps`` vs ``useful_item_steps``, the same measure as ``jaxcal.batch``).
+
+**Same results.** Each item's refinement is the same traced program as the single call's,
+vmapped; XLA may order a batched reduction differently, so results agree to rounding at the
+first step, and the loops' tolerance tests can then stop at neighbouring iterations: the final
+RMS agrees to the refinement's own tolerance (measured in ``docs/stability.md``, "Batched").
+Certificates are the exact host-side ones, per item.
+
+**Isolation.** An item's error (an :class:`InputError` such as
+:class:`jaxcal.stability.pipeline.ConstraintsNotMet`, a numerical failure, anything else) is
+that item's status and message; a batch's non-finite row is that item's ``non_finite``
+refinement, which its own pipeline handles (``warm start only``, fall-back). No item's data
+enters another's computation (vmap rows are independent; filler rows repeat a real item and
+are discarded).
+
+Host-side orchestration (threads, numpy); the traced part is the refinement program.
+"""
+
+from __future__ import annotations
+
+import contextvars
+import dataclasses
+import threading
+import time
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxcal._errors import InputError
+from jaxcal.calib import Calibration
+from jaxcal.calib import lm as calib_lm
+from jaxcal.calib.problem import next_pow2
+from jaxcal.models import LensModel, model_from_name
+from jaxcal.stability import refine as _refine
+from jaxcal.stability.refine import INNER_OPTIONS, ALOptions, ALResult, ConstraintArrays
+
+CPU_CHUNK = 16  # items per vmapped refinement batch on CPU (as jaxcal.batch's engine)
+ACCELERATOR_CHUNK = 256
+HOST_THREADS = 1  # item threads running host work at once (see calibrate_stable_batch)
+ITEM_STATUSES = ("certified", "not certified", "failed")
+
+
+@dataclasses.dataclass(frozen=True)
+class StableItem:
+    """The certified-stable outcome of one item.
+
+    Attributes:
+      name: the item's name.
+      status: ``"certified"`` (``extras["stability"]["certified"]`` true), ``"not
+        certified"`` (a result that is not certified, or the constraints cannot be met:
+        :class:`InputError`, including :class:`ConstraintsNotMet`), or ``"failed"`` (a
+        numerical failure or any other error of this item's fit).
+      message: why, when not certified ('' otherwise).
+      calibration: the :class:`Calibration` of :func:`calibrate_stable` (None when it raised).
+      certified: ``status == "certified"``.
+      time_s: the item's wall time from its start to its end (waits for batches included).
+    """
+
+    name: str
+    status: str
+    message: str
+    calibration: Calibration | None
+    certified: bool
+    time_s: float
+
+
+@dataclasses.dataclass(frozen=True)
+class StableBatchResult:
+    """Per-item results in input order, and the run's statistics.
+
+    ``stats``: ``n_items``, ``n_certified``, ``time_s``, ``certified_per_s``, ``batches``
+    (per vmapped batch: ``round``, ``items``, ``batch_size``, ``outer_max``, ``steps_max``,
+    ``time_s``), ``refinements`` (rows computed), ``paid_item_steps`` (Σ batch size × its
+    longest item's inner steps) and ``useful_item_steps`` (Σ inner steps of the real rows),
+    ``refine_s`` (wall time in the batched programs, compilation included), ``host_s``
+    (the rest).
+    """
+
+    model: LensModel
+    items: tuple[StableItem, ...]
+    stats: dict[str, Any]
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def __iter__(self):
+        return iter(self.items)
+
+
+def _unpack(problem) -> tuple[list, list, tuple[int, int], Sequence[str] | None]:
+    """``(object_points, image_points, image_size, view_names)`` of an item: a tuple as
+    :func:`jaxcal.batch.calibrate_batch` takes, or a :class:`jaxcal.io.CornerSet`."""
+    if hasattr(problem, "object_points") and hasattr(problem, "image_points"):
+        return (list(problem.object_points), list(problem.image_points),
+                tuple(problem.image_size), getattr(problem, "names", None))
+    if not isinstance(problem, (tuple, list)) or len(problem) not in (3, 4):
+        raise InputError("expected (object_points, image_points, image_size[, view_names]) or "
+                         f"a CornerSet, got {type(problem).__name__}")
+    names = problem[3] if len(problem) == 4 else None
+    return list(problem[0]), list(problem[1]), tuple(problem[2]), names
+
+
+# ----------------------------------------------------------------------------- scheduler
+
+
+@dataclasses.dataclass
+class _Request:
+    st: Any
+    args: tuple
+    item: int
+    result: Any = None
+    error: BaseException | None = None
+    done: bool = False
+
+
+def _key(st, args) -> tuple:
+    """What must be equal for two refinements to share one vmapped program: the structure,
+    every array's shape, the shared arrays' values (tie, Markov–Lukács matrix) and the
+    options."""
+    th, R0, t0, data, tie, ca, rho, lm_options, al_options = args
+    shapes = tuple(np.shape(x) for x in (th, R0, data.object_points, data.image_points,
+                                         ca.e, ca.E, ca.H, ca.corners))
+    return (st, shapes, np.asarray(tie).tobytes(), np.asarray(ca.ML).tobytes(),
+            tuple(lm_options), tuple(al_options))
+
+
+class _Scheduler:
+    """Item threads submit refinements; the caller's thread runs them in vmapped batches once
+    every live item thread waits or has finished."""
+
+    def __init__(self, n_items: int, chunk: int, host_threads: int):
+        self.cv = threading.Condition()
+        self.running = n_items  # threads neither waiting for a refinement nor finished
+        self.pending: list[_Request] = []
+        self.chunk = chunk
+        self.host = threading.Semaphore(host_threads)
+        self.batches: list[dict[str, Any]] = []
+        self.refine_s = 0.0
+        self.round = 0
+        self.useful = 0
+        self.paid = 0
+
+    # -- item side
+    def submit(self, st, args) -> ALResult:
+        req = _Request(st, args, -1)
+        self.host.release()
+        with self.cv:
+            self.pending.append(req)
+            self.running -= 1
+            self.cv.notify_all()
+            self.cv.wait_for(lambda: req.done)
+        self.host.acquire()
+        if req.error is not None:
+            raise req.error
+        return req.result
+
+    def finished(self) -> None:
+        with self.cv:
+            self.running -= 1
+            self.cv.notify_all()
+
+    # -- scheduler side
+    def serve(self) -> None:
+        while True:
+            with self.cv:
+                self.cv.wait_for(lambda: self.running == 0)
+                if not self.pending:
+                    return
+                todo, self.pending = self.pending, []
+            t0 = time.perf_counter()
+            groups: dict[tuple, list[_Request]] = {}
+            for r in todo:
+                groups.setdefault(_key(r.st, r.args), []).append(r)
+            for reqs in groups.values():
+                self._run_group(reqs)
+            self.refine_s += time.perf_counter() - t0
+            self.round += 1
+            with self.cv:
+                for r in todo:
+                    r.done = True
+                self.running += len(todo)
+                self.cv.notify_all()
+
+    def _run_group(self, reqs: list[_Request]) -> None:
+        B = min(self.chunk, next_pow2(len(reqs)))
+        for i in range(0, len(reqs), B):
+            part = reqs[i : i + B]
+            t0 = time.perf_counter()
+            try:
+                outs = _run_batch(part[0].st, [r.args for r in part], B)
+            except Exception as exc:  # noqa: BLE001 - each item gets the batch's error
+                for r in part:
+                    r.error = exc
+                continue
+            for r, o in zip(part, outs, strict=True):
+                r.result = o
+            inner = [int(o.lm_iterations) for o in outs]
+            self.useful += sum(inner)
+            self.paid += B * max(inner)
+            self.batches.append({"round": self.round, "items": len(part), "batch_size": B,
+                                 "outer_max": max(int(o.outer_iterations) for o in outs),
+                                 "steps_max": max(inner),
+                                 "time_s": time.perf_counter() - t0})
+
+
+def _stack(rows: list, B: int):
+    """Stack the per-item pytrees (filler rows repeat the first) along a new leading axis."""
+    rows = rows + [rows[0]] * (B - len(rows))
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *rows)
+
+
+def _run_batch(st, args_list: list[tuple], B: int) -> list[ALResult]:
+    """One vmapped :func:`al_refine_arrays` call over the refinements ``args_list`` (≤ B, all
+    of one :func:`_key`), padded to ``B`` rows; returns one host-side :class:`ALResult` each."""
+    th = _stack([a[0] for a in args_list], B)
+    R0 = _stack([a[1] for a in args_list], B)
+    t0 = _stack([a[2] for a in args_list], B)
+    data = _stack([a[3] for a in args_list], B)
+    first = args_list[0]
+    tie, ca0, lm_options, al_options = first[4], first[5], first[7], first[8]
+    ca_rows = [a[5] for a in args_list]
+    ca = ConstraintArrays(jnp.asarray(ca0.ML), *(_stack([getattr(c, f) for c in ca_rows], B)
+                                                 for f in ConstraintArrays._fields[1:]))
+    rho = _stack([a[6] for a in args_list], B)
+    out = _refine.jitted_refine_batch(st)(th, R0, t0, data, tie, ca, rho, lm_options,
+                                          al_options)
+    host = jax.tree_util.tree_map(np.asarray, jax.block_until_ready(out))
+    return [ALResult(*(leaf[k] for leaf in host)) for k in range(len(args_list))]
+
+
+# ----------------------------------------------------------------------------- entry point
+
+
+def calibrate_stable_batch(
+    problems: Sequence[Any],
+    model: str | LensModel = "rational-r",
+    *,
+    names: Sequence[str] | None = None,
+    constraints: str | Sequence[str] | None = None,
+    fix: Sequence[str] = ("skew",),
+    al_options: ALOptions = ALOptions(),
+    lm_options: calib_lm.LMOptions = INNER_OPTIONS,
+    fallback: bool = True,
+    global_warm_start: bool = False,
+    chunk_size: int | None = None,
+    host_threads: int = HOST_THREADS,
+    on_done: Callable[[int, StableItem], None] | None = None,
+    **calibrate_kwargs,
+) -> StableBatchResult:
+    """:func:`jaxcal.stability.pipeline.calibrate_stable` on every item, refinements batched.
+
+    Args:
+      problems: items, each ``(object_points, image_points, image_size[, view_names])`` (V_i
+        arrays (N_ij, 3) board points, (N_ij, 2) pixels) or a :class:`jaxcal.io.CornerSet`.
+      model: shared lens model (a name or :class:`LensModel`; default ``rational-r``).
+      names: item names (default ``item 0``, ``item 1``, …).
+      constraints, fix, al_options, lm_options, fallback, global_warm_start,
+        calibrate_kwargs: as :func:`calibrate_stable`, the same for every item (whole image:
+        no ``r_max`` / ``fov_deg``).
+      chunk_size: most items per vmapped refinement batch (default 16 on CPU, 256 on an
+        accelerator).
+      host_threads: item threads running their host steps at once (≥ 1).
+      on_done: called as ``on_done(index, item)`` when an item finishes (from its thread).
+
+    Returns:
+      :class:`StableBatchResult`: items in input order, each with the :class:`Calibration`
+      that :func:`calibrate_stable` returns for it (``extras["stability"]`` the same record),
+      and the run's statistics.
+
+    Raises:
+      InputError: an unknown model, names of the wrong length, a bad ``chunk_size`` /
+        ``host_threads`` (before anything runs). An item's own errors are its status.
+    """
+    from jaxcal.stability.pipeline import calibrate_stable
+
+    t_start = time.perf_counter()
+    if isinstance(model, str):
+        model = model_from_name(model)
+    elif not isinstance(model, LensModel):
+        raise TypeError(f"model: expected a model name or LensModel, got {type(model).__name__}")
+    problems = list(problems)
+    names = [f"item {i}" for i in range(len(problems))] if names is None else [str(n)
+                                                                              for n in names]
+    if len(names) != len(problems):
+        raise InputError(f"names: expected {len(problems)} names, got {len(names)}")
+    for label, v in (("chunk_size", chunk_size), ("host_threads", host_threads)):
+        if v is not None and (isinstance(v, bool) or not isinstance(v, (int, np.integer))
+                              or v < 1):
+            raise InputError(f"{label}: expected a positive integer, got {v!r}")
+    if "r_max" in calibrate_kwargs or "fov_deg" in calibrate_kwargs:
+        raise InputError("calibrate_stable_batch certifies the whole image: no r_max / fov_deg")
+    if chunk_size is None:
+        chunk_size = CPU_CHUNK if jax.default_backend() == "cpu" else ACCELERATOR_CHUNK
+    sched = _Scheduler(len(problems), int(chunk_size), int(host_threads))
+    results: list[StableItem | None] = [None] * len(problems)
+
+    def work(i: int) -> None:
+        t0 = time.perf_counter()
+        sched.host.acquire()
+        try:
+            _refine.REFINE_RUNNER.set(sched.submit)
+            O, Q, size, view_names = _unpack(problems[i])
+            cal = calibrate_stable(O, Q, size, model, constraints=constraints,
+                                   view_names=view_names, fix=fix, al_options=al_options,
+                                   lm_options=lm_options, fallback=fallback,
+                                   global_warm_start=global_warm_start, **calibrate_kwargs)
+            ok = bool(cal.extras.get("stability", {}).get("certified", False))
+            why = "" if ok else (cal.extras["stability"].get("fallback_reason")
+                                 or "not certified on the whole image")
+            item = StableItem(names[i], "certified" if ok else "not certified", why, cal, ok,
+                              time.perf_counter() - t0)
+        except InputError as exc:
+            item = StableItem(names[i], "not certified", str(exc), None, False,
+                              time.perf_counter() - t0)
+        except Exception as exc:  # noqa: BLE001 - one item's failure is that item's status
+            item = StableItem(names[i], "failed", f"{type(exc).__name__}: {exc}", None, False,
+                              time.perf_counter() - t0)
+        finally:
+            sched.host.release()
+        results[i] = item
+        sched.finished()
+        if on_done is not None:
+            on_done(i, item)
+
+    threads = [threading.Thread(target=contextvars.Context().run, args=(work, i), daemon=True,
+                                name=f"jaxcal-stable-{i}") for i in range(len(problems))]
+    for th in threads:
+        th.start()
+    sched.serve()
+    for th in threads:
+        th.join()
+    elapsed = time.perf_counter() - t_start
+    items = tuple(r for r in results if r is not None)
+    n_cert = sum(it.certified for it in items)
+    stats = {
+        "n_items": len(problems),
+        "n_certified": int(n_cert),
+        "time_s": elapsed,
+        "certified_per_s": n_cert / elapsed if elapsed > 0 else float("inf"),
+        "chunk_size": int(chunk_size),
+        "batches": sched.batches,
+        "refinements": int(sum(b["items"] for b in sched.batches)),
+        "paid_item_steps": int(sched.paid),
+        "useful_item_steps": int(sched.useful),
+        "refine_s": sched.refine_s,
+        "host_s": elapsed - sched.refine_s,
+    }
+    return StableBatchResult(model, items, stats)
