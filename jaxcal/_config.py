@@ -36,9 +36,9 @@ def enable_compilation_cache(path: str | None = None, exported_programs: bool = 
 
     Args:
       path: cache folder; default ``$JAXCAL_CACHE_DIR`` or ``~/.cache/jaxcal/jax``.
-      exported_programs: also keep the traced programs (``jaxcal._programs``, in
-        ``<path>/exported``), so a second process does not trace them either (the command
-        line's fast start; a long-lived process gains nothing from it).
+      exported_programs: also keep the compiled programs themselves (``jaxcal._programs``,
+        in ``<path>/exported``), so a second process neither traces, lowers nor compiles them
+        (the command line's fast start; a long-lived process gains nothing from it).
 
     Returns:
       The folder used.

@@ -1,18 +1,27 @@
-"""Traced programs kept across processes: ``jax.export``-serialised, for fast command starts.
+"""Compiled programs kept across processes, for fast command starts.
 
 A command-line run calls each of its programs once. With JAX's persistent compilation cache
-warm, what is left of its start-up is tracing and lowering the Python functions — for the
-calibration's Levenberg–Marquardt loop most of a second of CPU. :func:`call` keeps the lowered
-program instead (``jax.export``: StableHLO, serialised with flatbuffers) in the cache folder,
-keyed by a name, the arguments' tree structure, shapes and dtypes, the source of jaxcal, the
-versions of JAX and jaxlib and the backend; a later process deserialises it in milliseconds
-and runs it, its compiled form coming from the persistent cache.
+warm, what is left of its start-up is tracing the Python function, lowering it to StableHLO
+and looking the result up in the cache — for the calibration's Levenberg–Marquardt loop most
+of a second of CPU, every process. :func:`call` keeps the compiled executable itself instead
+(``jax.experimental.serialize_executable``: XLA's serialised executable with its argument and
+result tree structures) in the cache folder, keyed by a name, the arguments' tree structure,
+shapes, dtypes and weak types, and a fingerprint of the code and the machine
+(:func:`_fingerprint`). A later process loads it in milliseconds and runs it: no tracing, no
+lowering, no compilation, and the same machine code, so the same results bit for bit as the
+jitted function.
 
 Off until :func:`enable` (``jaxcal.enable_compilation_cache(..., exported_programs=True)``,
 which the ``jaxcal`` command uses): a library caller that calibrates many times in one process
 is better served by the jitted functions themselves, traced once and kept in memory. Any
-failure to read or write a stored program (a missing ``flatbuffers``, a read-only or corrupt
-cache) falls back to the jitted function: the result is the same, only slower to start.
+failure to read or write a stored program (a read-only or corrupt cache, a program that cannot
+be serialised: host callbacks, effects, hoisted constants) falls back to compiling it in this
+process (or to the jitted function): the result is the same, only slower to start.
+
+A stored executable is machine code: it is used only by the same jaxcal source, JAX and jaxlib
+versions, backend and device kind, XLA flags and CPU features that wrote it, and it is loaded
+with :mod:`pickle`, so the cache folder must be the user's own (as JAX's persistent
+compilation cache must).
 """
 
 from __future__ import annotations
@@ -20,8 +29,10 @@ from __future__ import annotations
 import functools
 import hashlib
 import os
+import pickle
 import re
 import shutil
+import sys
 import time
 from collections.abc import Callable, Iterable
 from pathlib import Path
@@ -32,18 +43,26 @@ import numpy as np
 
 _state: dict[str, Any] = {"dir": None}
 _loaded: dict[Path, Any] = {}
-_registered: set[type] = set()
-
 
 STALE_S = 86400.0  # folders of other source versions unused for a day are removed
+SUFFIX = ".jaxexe"
+FORMAT = 1  # layout of a stored file: {"format", "in_tree", "out_tree", "payload", "lapack"}
 
 
 def enable(folder: str | os.PathLike) -> Path:
-    """Store and reuse exported programs in ``folder``: one sub-folder per source version
-    (:func:`_fingerprint`), created on first use; returns ``folder``."""
+    """Store and reuse compiled programs in ``folder``: one sub-folder per code and machine
+    version (:func:`_fingerprint`), created on first use; returns ``folder``."""
     path = Path(folder)
     _state["dir"] = path
     return path
+
+
+def disable() -> None:
+    _state["dir"] = None
+
+
+def enabled() -> bool:
+    return _state["dir"] is not None
 
 
 def _version_folder(root: Path) -> Path:
@@ -59,18 +78,26 @@ def _version_folder(root: Path) -> Path:
     return here
 
 
-def disable() -> None:
-    _state["dir"] = None
+def _cpu_flags() -> str:
+    """The CPU's feature flags (``/proc/cpuinfo``; the machine name elsewhere): XLA:CPU
+    compiles for the host's instruction set."""
+    import platform
 
-
-def enabled() -> bool:
-    return _state["dir"] is not None
+    try:
+        with open("/proc/cpuinfo", encoding="ascii", errors="replace") as f:
+            for line in f:
+                if line.startswith(("flags", "Features")):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.machine() + platform.processor()
 
 
 @functools.cache
 def _fingerprint() -> str:
-    """Hash of jaxcal's source, JAX's and jaxlib's versions and the backend: a stored program
-    is used only by the code that wrote it."""
+    """Hash of jaxcal's source, JAX's and jaxlib's versions, the backend and its devices, the
+    XLA flags, float64 and the CPU's features: a stored program is used only by the code and
+    the machine that wrote it."""
     import jaxlib
 
     root = Path(__file__).resolve().parent
@@ -78,8 +105,12 @@ def _fingerprint() -> str:
     for p in sorted(root.rglob("*.py")):
         h.update(p.relative_to(root).as_posix().encode())
         h.update(p.read_bytes())
-    h.update(f"{jax.__version__} {jaxlib.__version__} {jax.default_backend()}".encode())
-    h.update(str(jax.config.jax_enable_x64).encode())
+    dev = jax.devices()[0]
+    h.update(f"{jax.__version__} {jaxlib.__version__} {jax.default_backend()} "
+             f"{dev.device_kind} {dev.client.platform_version} {len(jax.devices())} "
+             f"{os.environ.get('XLA_FLAGS', '')} {jax.config.jax_enable_x64} "
+             f"{sys.version_info[:2]} {FORMAT}".encode())
+    h.update(_cpu_flags().encode())
     return h.hexdigest()
 
 
@@ -93,52 +124,115 @@ def _signature(args: tuple) -> str:
     return ";".join(parts)
 
 
-def _register(namedtuples: Iterable[type]) -> None:
-    from jax import export
+@functools.cache
+def _init_lapack() -> None:
+    """Make jaxlib's LAPACK kernels callable before a loaded executable calls them.
 
-    for nt in namedtuples:
-        if nt in _registered:
-            continue
-        try:
-            export.register_namedtuple_serialization(
-                nt, serialized_name=f"{nt.__module__}.{nt.__qualname__}")
-        except ValueError:  # registered already (e.g. by an earlier import of this module)
-            pass
-        _registered.add(nt)
+    jaxlib takes LAPACK's function pointers from SciPy's Cython modules
+    ``scipy.linalg.cython_blas`` and ``cython_lapack`` when it first lowers a linear-algebra
+    operation; a loaded executable is not lowered, so this does it. Importing the two modules
+    through ``scipy.linalg`` would import all of SciPy's linear algebra (most of this
+    function's cost), so they are loaded from their files by their full names first (a later
+    ``import scipy.linalg`` finds them in ``sys.modules``); any failure falls back to jaxlib's
+    own import.
+    """
+    try:
+        import importlib.machinery
+        import importlib.util
+
+        if "scipy.linalg" not in sys.modules:
+            spec = importlib.util.find_spec("scipy")
+            folder = Path(next(iter(spec.submodule_search_locations))) / "linalg"
+            for leaf in ("cython_blas", "cython_lapack"):
+                full = f"scipy.linalg.{leaf}"
+                if full in sys.modules:
+                    continue
+                path = next(str(folder / (leaf + s)) for s in importlib.machinery.EXTENSION_SUFFIXES
+                            if (folder / (leaf + s)).is_file())
+                loader = importlib.machinery.ExtensionFileLoader(full, path)
+                module = importlib.util.module_from_spec(
+                    importlib.util.spec_from_file_location(full, path, loader=loader))
+                sys.modules[full] = module
+                try:
+                    loader.exec_module(module)
+                except BaseException:
+                    del sys.modules[full]
+                    raise
+    except Exception:  # noqa: BLE001 - jaxlib imports them itself below
+        pass
+    from jax._src.lib import lapack
+
+    lapack._lapack.initialize()
+
+
+def _load(path: Path, args: tuple) -> Any:
+    """The :class:`jax.stages.Compiled` stored in ``path`` for arguments like ``args``, or
+    ``None`` when the file is of another layout or for other arguments."""
+    from jax.experimental import serialize_executable
+
+    stored = pickle.loads(path.read_bytes())
+    in_tree = jax.tree_util.tree_structure((args, {}))
+    if not isinstance(stored, dict) or stored.get("format") != FORMAT or \
+            stored["in_tree"] != in_tree:
+        return None
+    if stored["lapack"]:
+        _init_lapack()
+    return serialize_executable.deserialize_and_load(stored["payload"], in_tree,
+                                                     stored["out_tree"])
+
+
+def _store(path: Path, compiled: Any) -> None:
+    """Write ``compiled`` to ``path`` (through a temporary file: a reader never sees half of
+    it), unless it cannot be reloaded faithfully (host callbacks or effects)."""
+    from jax.experimental import serialize_executable
+
+    unloaded = getattr(compiled._executable, "_unloaded_executable", None)
+    if unloaded is None or unloaded.host_callbacks or unloaded.keepalive or \
+            unloaded.ordered_effects or unloaded.unordered_effects:
+        return
+    payload, in_tree, out_tree = serialize_executable.serialize(compiled)
+    text = compiled.as_text() or ""
+    data = pickle.dumps({"format": FORMAT, "in_tree": in_tree, "out_tree": out_tree,
+                         "payload": payload, "lapack": "lapack_" in text},
+                        protocol=pickle.HIGHEST_PROTOCOL)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_bytes(data)
+    os.replace(tmp, path)
 
 
 def call(name: str, fn: Callable, *args: Any, namedtuples: Iterable[type] = ()) -> Any:
-    """``fn(*args)`` through a stored exported program when enabled (see the module docstring).
+    """``fn(*args)`` through a stored compiled program when enabled (see the module docstring).
 
     Args:
       name: what the program is (with its static configuration, e.g. the lens model's repr).
-      fn: the jitted function.
-      args: its arguments (arrays, Python scalars, and pytrees of them).
-      namedtuples: the NamedTuple types in the arguments and results (registered for
-        serialisation).
+      fn: the jitted function (``jax.jit``; its ``lower`` is used).
+      args: its arguments (arrays, Python scalars, and pytrees of them), positional.
+      namedtuples: accepted for compatibility and unused (the result's tree structure is
+        stored with the program).
     """
+    del namedtuples
     folder = _state["dir"]
     if folder is None:
         return fn(*args)
     try:
-        from jax import export
-
-        _register(namedtuples)
         key = hashlib.sha256(f"{name}|{_signature(args)}".encode()).hexdigest()
         stem = re.sub(r"[^A-Za-z0-9_.-]+", "_", name)[:60]
-        path = _version_folder(folder) / f"{stem}-{key[:24]}.jaxexport"
-        exp = _loaded.get(path)
-        if exp is None and path.exists():
+        path = _version_folder(folder) / f"{stem}-{key[:24]}{SUFFIX}"
+        compiled = _loaded.get(path)
+        if compiled is None and path.exists():
             try:
-                exp = export.deserialize(bytearray(path.read_bytes()))
+                compiled = _load(path, args)
             except Exception:  # noqa: BLE001 - a corrupt or foreign file: written again below
+                compiled = None
+            if compiled is None:
                 path.unlink(missing_ok=True)
-        if exp is None:
-            exp = export.export(fn)(*args)
-            tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-            tmp.write_bytes(exp.serialize())
-            os.replace(tmp, path)
-        _loaded[path] = exp
+        if compiled is None:
+            compiled = fn.lower(*args).compile()
+            try:
+                _store(path, compiled)
+            except Exception:  # noqa: BLE001 - not storable (or a read-only cache): run it
+                pass
+        _loaded[path] = compiled
     except Exception:  # noqa: BLE001 - any storage problem: the plain jitted call
         return fn(*args)
-    return exp.call(*args)
+    return compiled(*args)

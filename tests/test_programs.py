@@ -1,6 +1,9 @@
-"""Exported programs (jaxcal._programs): the command line's stored programs give the results of
-the jitted functions bit for bit, survive a new process (deserialised), and a corrupt store
-falls back to the jitted call."""
+"""Stored programs (jaxcal._programs): the command line's stored executables give the results of
+the jitted functions bit for bit, survive a new process (loaded, LAPACK kernels made callable
+first), and a corrupt store falls back to compiling again."""
+
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -33,7 +36,7 @@ def test_exported_equals_jitted_and_reloads(exported):
     ref, ref_u = _fit("huber")
     _programs.enable(exported)
     first, first_u = _fit("huber")  # exports and stores
-    stored = sorted(exported.rglob("*.jaxexport"))
+    stored = sorted(exported.rglob("*.jaxexe"))
     assert {p.name.split("-")[0] for p in stored} >= {"fit_OpenCV_n_5_", "refine_OpenCV_n_5_"}
     _programs._loaded.clear()  # as a new process: read back from the files
     again, again_u = _fit("huber")
@@ -46,10 +49,46 @@ def test_exported_equals_jitted_and_reloads(exported):
 
 def test_corrupt_store_falls_back(exported):
     ref, _ = _fit()
-    for p in exported.rglob("*.jaxexport"):
+    for p in exported.rglob("*.jaxexe"):
         p.write_bytes(b"not a program")
     _programs._loaded.clear()
     cal, _ = _fit()
     np.testing.assert_array_equal(cal.theta, ref.theta)
-    stored = list(exported.rglob("*.jaxexport"))
+    stored = list(exported.rglob("*.jaxexe"))
     assert stored and all(p.read_bytes() != b"not a program" for p in stored)  # written again
+
+
+
+NEW_PROCESS = """
+import json, sys, numpy as np, jax, jax.numpy as jnp
+import jaxcal
+from jaxcal import _programs
+_programs.enable(sys.argv[1])
+f = jax.jit(lambda a, b: (jnp.linalg.solve(a, b), jnp.linalg.svd(a)[1]))
+a = np.array([[4.0, 1.0, 0.0], [1.0, 3.0, 1.0], [0.0, 1.0, 2.0]])
+x, s = _programs.call("solve svd", f, a, np.arange(3.0))
+loaded = "scipy.linalg" in sys.modules
+import scipy.linalg  # still importable after the two LAPACK modules were loaded by name
+print(json.dumps({"x": np.asarray(x).tolist(), "s": np.asarray(s).tolist(),
+                  "scipy_linalg": loaded, "scipy": scipy.linalg.solve(a, np.arange(3.0)).tolist()}))
+"""
+
+
+def test_new_process_loads_lapack_program(tmp_path):
+    """A second process runs the stored program (LAPACK custom calls: solve, SVD) with the
+    first process's results, without compiling it and without importing scipy.linalg."""
+    import json
+
+    run = [sys.executable, "-c", NEW_PROCESS, str(tmp_path / "exported")]
+    out = []
+    for _ in range(2):
+        p = subprocess.run(run, capture_output=True, text=True, timeout=300)
+        assert p.returncode == 0, p.stderr
+        out.append(json.loads(p.stdout.strip().splitlines()[-1]))
+        assert len(list((tmp_path / "exported").rglob("*.jaxexe"))) == 1
+    a = np.array([[4.0, 1.0, 0.0], [1.0, 3.0, 1.0], [0.0, 1.0, 2.0]])
+    np.testing.assert_allclose(out[1]["x"], np.linalg.solve(a, np.arange(3.0)), atol=1e-12)
+    np.testing.assert_allclose(out[1]["s"], np.linalg.svd(a)[1], rtol=1e-12)
+    np.testing.assert_allclose(out[1]["scipy"], out[1]["x"], atol=1e-12)
+    assert out[1]["x"] == out[0]["x"] and out[1]["s"] == out[0]["s"]
+    assert not out[1]["scipy_linalg"]
