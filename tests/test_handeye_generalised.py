@@ -116,10 +116,11 @@ def test_one_camera_one_target_agrees_with_the_axzb_global_solver():
     scene = synthetic.make_scene(3, 8)
     A, B = scene.T_base_gripper, _inv(scene.T_cam_target)
     zeros = np.zeros(8, dtype=np.int64)
-    for w, ref in ((1.0, globalopt.solve_axzb(A, B, 1.0)),
-                   (None, globalopt.solve_auto_weight("axzb", A, B))):
+    for w, ref, how in ((1.0, globalopt.solve_axzb(A, B, 1.0), "sdp"),
+                        (None, globalopt.solve_auto_weight("axzb", A, B), "dual")):
         r = gen.calibrate_generalised(A, scene.T_cam_target, zeros, zeros,
-                                      translation_weight=w, refine_result=False)
+                                      translation_weight=w, refine_result=False,
+                                      relaxation=how)
         assert r.certified and ref.certified
         np.testing.assert_allclose(r.T_gripper_cam[0], ref.X, atol=1e-8)
         np.testing.assert_allclose(r.T_base_target[0], ref.Z, atol=1e-8)
@@ -136,7 +137,8 @@ def test_covariance_weighting_is_certified(noisy):
     Sr = np.diag(np.r_[np.full(3, s_t**2), np.full(3, s_r**2)])
     Sc = np.diag(np.r_[np.full(3, (s_t / scene.scale) ** 2), np.full(3, s_r**2)])
     Sc = np.broadcast_to(Sc, (n, 6, 6))
-    r = _solve(scene, estimate_scale=True, camera_covariance=Sc, robot_covariance=Sr)
+    r = _solve(scene, estimate_scale=True, camera_covariance=Sc, robot_covariance=Sr,
+               relaxation="dual")
     assert r.certified and r.weight_rounds == 1
     assert _rot_err(r.T_gripper_cam, scene.X_true) < np.radians(0.5)
     assert abs(r.scale - scene.scale) < 0.01
@@ -238,3 +240,22 @@ def test_bad_input_is_a_clear_input_error(exact):
     with pytest.raises(InputError, match="rotations are not determined"):
         gen.calibrate_generalised(A_deg, _inv(T_target_cam), np.zeros(n, np.int64),
                                   np.zeros(n, np.int64))
+
+
+def test_dual_certificate_agrees_with_the_sdp_and_is_a_bound(noisy):
+    scene, r = noisy
+    d = _solve(scene, estimate_scale=True, relaxation="dual")
+    assert d.certified and d.certificate == "dual_psd" and d.relaxation is None
+    np.testing.assert_allclose(d.global_T_gripper_cam, r.global_T_gripper_cam, atol=1e-7)
+    np.testing.assert_allclose(d.global_T_base_target, r.global_T_base_target, atol=1e-7)
+    assert d.global_scale == pytest.approx(r.global_scale, rel=1e-7)
+    assert d.bound <= d.cost and d.cost == pytest.approx(r.cost, rel=1e-7)
+    # weak duality: the bound from the multipliers at any rotations is below the minimum
+    A, B = scene.T_base_gripper, _inv(scene.T_cam_target)
+    Q, _, _ = gen.cost_matrices(A, B, scene.camera_index, scene.target_index, 2, 2,
+                                d.rotation_precision, d.translation_precision, True)
+    rng = np.random.default_rng(11)
+    for _ in range(5):
+        R = Rotation.random(4, random_state=rng).as_matrix()
+        bound, lam_min = gen.dual_certificate(Q, R)
+        assert bound <= d.cost and lam_min < 0

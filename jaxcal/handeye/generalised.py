@@ -102,6 +102,9 @@ WEIGHT_ROUNDS = weights.WEIGHT_ROUNDS  # covariance-weighted refinement rounds
 # The relaxation's own polishing (SLSQP on the 21N equalities) is skipped: the extracted
 # rotations are polished on SO(3)^N here (_polish_rotations), then compared with the bound.
 DEFAULT_OPTIONS = polyopt.SolveOptions(polish=False)
+# Largest number of rotations (cameras + targets) solved by the SDP with relaxation="auto":
+# moment matrix side 9N + 1 = 55, svec size 1540, the dense block Clarabel factorises.
+SDP_MAX_ROTATIONS = 6
 
 
 # --------------------------------------------------------------------------- cost
@@ -333,8 +336,7 @@ def _polish_rotations(Q, R0, max_iter=50):
         improved = False
         for _ in range(20):
             step = -np.linalg.solve(H + mu * (np.diag(np.diag(H)) + 1e-12 * np.eye(3 * N)), g)
-            Rn = R @ np.stack([Rotation.from_rotvec(step[3 * k : 3 * k + 3]).as_matrix()
-                               for k in range(N)])
+            Rn = R @ so3.exp_host(step.reshape(N, 3))
             fn = reduced_cost(Q, Rn)
             if fn <= f:
                 R, improved = Rn, f - fn
@@ -347,18 +349,75 @@ def _polish_rotations(Q, R0, max_iter=50):
     return R, f
 
 
-def _global_rotations(Q, N, options, guesses=()):
+def dual_certificate(Q, R) -> tuple[float, float]:
+    """A verified lower bound on ``min ρᵀ Q ρ`` over ``SO(3)^N`` from the Lagrangian dual at
+    the rotations ``R`` ``(N, 3, 3)``, and the smallest eigenvalue of its certificate matrix.
+
+    With multipliers ``Λ_k = sym(R_kᵀ G_k)`` (``vec G_k`` the block ``k`` of ``Q ρ``) for
+    ``R_kᵀR_k = I`` and ``γ = (Q ρ)_last`` for the homogenising coordinate,
+    ``S = Q − blockdiag(Λ_k ⊗ I₃) − γ e eᵀ`` satisfies ``ρᵀ Q ρ = ρᵀ S ρ + d`` on every
+    feasible point, ``d = Σ tr Λ_k + γ``, and ``|ρ|² = 3N + 1``, so
+    ``ρᵀ Q ρ ≥ d + min(0, λ_min(S) − ε)(3N + 1)`` whatever the multipliers (weak duality; ``ε``
+    bounds the eigenvalue's rounding error). When ``R`` is the global minimiser and the Shor
+    relaxation of the orthogonality-constrained problem is tight, ``S ⪰ 0`` and the bound
+    equals the cost (the certificate of Rosen, Carlone, Bandeira & Leonard, "SE-Sync", IJRR
+    38 (2019), for these constraints; Wise et al. 2025 certify the same way with their
+    redundant set).
+    """
+    R = np.asarray(R, np.float64)
+    N = R.shape[0]
+    rho = np.append(_vec(R).reshape(-1), 1.0)
+    g = Q @ rho
+    G = _unvec(g[:-1].reshape(N, 9))
+    Lam = np.einsum("nji,njk->nik", R, G)
+    Lam = 0.5 * (Lam + np.swapaxes(Lam, 1, 2))
+    S = np.array(Q, np.float64, copy=True)
+    for k in range(N):
+        S[9 * k : 9 * k + 9, 9 * k : 9 * k + 9] -= np.kron(Lam[k], np.eye(3))
+    gamma = float(g[-1])
+    S[-1, -1] -= gamma
+    lam_min = float(np.linalg.eigvalsh(0.5 * (S + S.T))[0])
+    eps = 10 * S.shape[0] * np.finfo(float).eps * float(np.linalg.norm(S))
+    d = float(np.einsum("nii->", Lam)) + gamma
+    return d + min(0.0, lam_min - eps) * (3 * N + 1), lam_min
+
+
+def _linear_start(A, B, ci, ti, C, Tn):
+    """Rotations from the linear rotation system (orthogonality dropped): per connected
+    group its smallest eigenvector, signed to positive determinants, projected on SO(3)."""
+    Gram = _rotation_system(A, B, ci, ti, C, Tn)
+    labels = _component_labels(ci, ti, C, Tn)
+    R = np.zeros((C + Tn, 3, 3))
+    for k in range(int(labels.max()) + 1):
+        idx = np.flatnonzero(labels == k)
+        cols = (9 * idx[:, None] + np.arange(9)).reshape(-1)
+        v = np.linalg.eigh(Gram[np.ix_(cols, cols)])[1][:, 0]
+        M = _unvec(v.reshape(-1, 9))
+        if np.sum(np.linalg.det(M)) < 0:
+            M = -M
+        R[idx] = _project_so3(M)
+    return R
+
+
+def _global_rotations(Q, N, options, guesses=(), relaxation="sdp", start=None):
     """Certified minimum of ``ρᵀ Q ρ`` over N rotations: ``(R, value, res, ok, certificate,
-    status, scale)`` (value and bound of the scaled cost; multiply by ``scale``)."""
+    status, scale, bound)`` (value and bound of the scaled cost; multiply by ``scale``).
+    ``relaxation="sdp"``: the Shor relaxation solved by Clarabel (``res`` its
+    :class:`jaxcal.polyopt.PolyoptResult`); ``"dual"``: local minimisation from ``start`` and
+    the guesses, certified by :func:`dual_certificate` (``res`` None)."""
     scale = float(np.abs(Q).max()) or 1.0
     Qs = Q / scale
-    res = parametric_problem(N, DEFAULT_OPTIONS if options is None else options).solve(Qs)
-    starts = [np.asarray(p) for p in res.minimizers]
-    if res.best_point is not None:
-        starts.append(np.asarray(res.best_point))
-    if res.moments is not None and np.all(np.isfinite(res.moments)):
-        starts.append(np.asarray(res.moments[1 : 9 * N + 1]))
-    starts += [np.asarray(g) for g in guesses]
+    res = None
+    starts = [np.asarray(g) for g in guesses]
+    if relaxation == "sdp":
+        res = parametric_problem(N, DEFAULT_OPTIONS if options is None else options).solve(Qs)
+        starts += [np.asarray(p) for p in res.minimizers]
+        if res.best_point is not None:
+            starts.append(np.asarray(res.best_point))
+        if res.moments is not None and np.all(np.isfinite(res.moments)):
+            starts.append(np.asarray(res.moments[1 : 9 * N + 1]))
+    elif start is not None:
+        starts.append(_vec(start).reshape(-1))
     best_R, best_val = None, np.inf
     for s in starts:
         if s.size != 9 * N or not np.all(np.isfinite(s)):
@@ -369,15 +428,24 @@ def _global_rotations(Q, N, options, guesses=()):
     if best_R is None:
         best_R = np.broadcast_to(np.eye(3), (N, 3, 3)).copy()
         best_R, best_val = _polish_rotations(Qs, best_R)
-    bound = float(res.bound)
-    ok = bool(res.status in ("optimal", "optimal_inaccurate") and np.isfinite(bound)
+    if relaxation == "sdp":
+        bound = float(res.bound)
+        solved = res.status in ("optimal", "optimal_inaccurate")
+        rank_one = bool(res.rank_test is not None and res.rank_test.passed
+                        and res.rank_test.rank == 1)
+    else:
+        bound, _ = dual_certificate(Qs, best_R)
+        solved, rank_one = True, False
+    ok = bool(solved and np.isfinite(bound)
               and best_val - bound <= OPTIMALITY_TOL * max(1.0, abs(bound)))
-    rank_one = bool(res.rank_test is not None and res.rank_test.passed
-                    and res.rank_test.rank == 1)
-    certificate = ("rank_one" if rank_one else "bound_attained") if ok else None
+    if relaxation == "dual":
+        certificate = "dual_psd" if ok else None
+    else:
+        certificate = ("rank_one" if rank_one else "bound_attained") if ok else None
     status = "certified" if ok else (
-        "not_certified" if res.status.startswith("optimal") else res.status)
-    return best_R, best_val, res, ok, certificate, status, scale
+        "not_certified" if solved and res is None or res.status.startswith("optimal")
+        else res.status)
+    return best_R, best_val, res, ok, certificate, status, scale, bound
 
 
 # --------------------------------------------------------------------------- validation
@@ -398,8 +466,10 @@ def _as_index(name, idx, n, count):
     return a.astype(np.int64), count
 
 
-def _components(ci, ti, C):
-    parent = list(range(C + int(ti.max()) + 1))
+def _component_labels(ci, ti, C, Tn):
+    """Connected group of each rotation (cameras, then targets) in the camera–target graph
+    whose edges are the measurements."""
+    parent = list(range(C + Tn))
 
     def find(x):
         while parent[x] != x:
@@ -409,7 +479,8 @@ def _components(ci, ti, C):
 
     for c, t in zip(ci, ti, strict=True):
         parent[find(int(c))] = find(C + int(t))
-    return len({find(k) for k in range(len(parent))})
+    roots = [find(k) for k in range(C + Tn)]
+    return np.unique(roots, return_inverse=True)[1].reshape(-1)
 
 
 def _rotation_system(A, B, ci, ti, C, Tn):
@@ -429,7 +500,7 @@ def _check_identifiable(A, B, ci, ti, C, Tn, estimate_scale):
     n = A.shape[0]
     eye = np.broadcast_to(np.eye(3), (n, 3, 3))
     sv = np.sqrt(np.maximum(np.linalg.eigvalsh(_rotation_system(A, B, ci, ti, C, Tn)), 0.0))
-    k = _components(ci, ti, C)
+    k = int(_component_labels(ci, ti, C, Tn).max()) + 1
     if sv[k] < ROTATION_DEGENERATE_RTOL * sv[-1]:
         raise InputError(
             f"T_base_gripper, T_cam_target: the rotations are not determined by these "
@@ -481,7 +552,7 @@ class GeneralisedResult:
       T_base_target: ``(T, 4, 4)`` each target in the robot's base frame.
       scale: metres per target unit of the camera translations (1.0 when known).
       certified: the global step proved its rotations minimise the cost it solved.
-      certificate: "rank_one", "bound_attained" or None (module docstring).
+      certificate: "rank_one", "bound_attained", "dual_psd" or None (module docstring).
       status: "certified", "not_certified" or the relaxation's failure status.
       bound: the verified lower bound on that cost; cost: its value at the global solution.
       global_T_gripper_cam, global_T_base_target, global_scale: the certified global
@@ -495,7 +566,8 @@ class GeneralisedResult:
       covariance: ``(6(C + T) [+1], same)`` of the right perturbations ``(rho, omega)`` of
         every ``T_gripper_cam`` then every ``T_base_target``, then ``log scale`` when
         estimated (the refinement's inverse Gauss–Newton Hessian; None without refinement).
-      relaxation: the :class:`jaxcal.polyopt.PolyoptResult` of the last global solve.
+      relaxation: the :class:`jaxcal.polyopt.PolyoptResult` of the last global solve (None
+        with ``relaxation="dual"``).
       message: the relaxation's explanation.
       timings: seconds, ``{"global": …, "refine": …}``.
     """
@@ -519,7 +591,7 @@ class GeneralisedResult:
     refine_cost: float
     chi2_per_dof: float
     covariance: np.ndarray | None
-    relaxation: polyopt.PolyoptResult
+    relaxation: polyopt.PolyoptResult | None
     message: str
     timings: dict
 
@@ -708,18 +780,75 @@ def _transforms(R, t):
     return T
 
 
-def _global_solve(A, B, ci, ti, C, Tn, kappa, W, est, options, guesses):
+def _global_solve(A, B, ci, ti, C, Tn, kappa, W, est, options, guesses, relaxation):
     Q, Tm, _ = cost_matrices(A, B, ci, ti, C, Tn, kappa, W, est)
     N = C + Tn
-    R, val, res, ok, cert, status, scale = _global_rotations(Q, N, options, guesses)
+    start = _linear_start(A, B, ci, ti, C, Tn) if relaxation == "dual" else None
+    R, val, res, ok, cert, status, scale, bound = _global_rotations(
+        Q, N, options, guesses, relaxation, start)
     rho = np.append(_vec(R).reshape(-1), 1.0)
     u = Tm @ rho
     s = float(u[-1]) if est else 1.0
     t = u[: 3 * N].reshape(N, 3) / s
     X = _transforms(R[:C], t[:C])
     Z = _transforms(R[C:], t[C:])
-    return dict(X=X, Z=Z, alpha=1.0 / s, cost=val * scale, bound=float(res.bound) * scale,
-                certified=ok, certificate=cert, status=status, res=res, R=R)
+    message = res.message if res is not None else (
+        f"dual certificate: cost − verified bound = {val - bound:.3g} (scaled cost)")
+    return dict(X=X, Z=Z, alpha=1.0 / s, cost=val * scale, bound=bound * scale,
+                certified=ok, certificate=cert, status=status, res=res, R=R, message=message)
+
+
+def _check_weighting(translation_weight, rotation_precision, translation_precision,
+                     camera_covariance, robot_covariance):
+    given = rotation_precision is not None or translation_precision is not None
+    cov_given = camera_covariance is not None or robot_covariance is not None
+    if given and (rotation_precision is None or translation_precision is None):
+        raise InputError("rotation_precision, translation_precision: give both or neither")
+    if sum([given, cov_given, translation_weight is not None]) > 1:
+        raise InputError("translation_weight, rotation_precision/translation_precision, "
+                         "camera_covariance/robot_covariance: give at most one weighting")
+    if translation_weight is not None and not (np.isfinite(translation_weight)
+                                               and translation_weight > 0):
+        raise InputError(f"translation_weight: expected a positive number, received "
+                         f"{translation_weight!r}")
+    return given, cov_given
+
+
+def _weighted_global(A, B, ci, ti, C, Tn, est, options, relaxation, translation_weight,
+                     rotation_precision, translation_precision, given, cov_given, Sc, Sr):
+    """The global solve with the weights given, estimated (feasible GLS) or from the pose
+    covariances: ``(solution, κ, W, re-solves)``."""
+    n = A.shape[0]
+    eye = np.broadcast_to(np.eye(3), (n, 3, 3)).copy()
+    rounds = 0
+    if given:
+        kappa = _as_precision("rotation_precision", rotation_precision, n, False)
+        W = _as_precision("translation_precision", translation_precision, n, True)
+        g = _global_solve(A, B, ci, ti, C, Tn, kappa, W, est, options, (), relaxation)
+    else:
+        w = 1.0 if translation_weight is None else float(translation_weight)
+        kappa, W = np.ones(n), w * w * eye
+        g = _global_solve(A, B, ci, ti, C, Tn, kappa, W, est, options, (), relaxation)
+        if translation_weight is None and not cov_given:
+            for _ in range(globalopt.AUTO_WEIGHT_ROUNDS):
+                rot, tr = _cost_parts(A, B, g["X"], g["Z"], g["alpha"], ci, ti)
+                s_rot, s_tr = float(rot.sum()), float(tr.sum())
+                if not (s_rot > globalopt._TINY and s_tr > globalopt._TINY):
+                    break
+                w_new = float(np.clip(np.sqrt(s_rot / s_tr), *globalopt.AUTO_WEIGHT_RANGE))
+                if abs(w_new - w) <= globalopt.AUTO_WEIGHT_RTOL * w:
+                    break
+                w = w_new
+                kappa, W = np.ones(n), w * w * eye
+                g = _global_solve(A, B, ci, ti, C, Tn, kappa, W, est, options,
+                                  [_vec(g["R"]).reshape(-1)], relaxation)
+                rounds += 1
+        elif cov_given:
+            kappa, W = _covariance_precisions(A, B, ci, ti, g, Sc, Sr)
+            g = _global_solve(A, B, ci, ti, C, Tn, kappa, W, est, options,
+                              [_vec(g["R"]).reshape(-1)], relaxation)
+            rounds = 1
+    return g, kappa, W, rounds
 
 
 def calibrate_generalised(
@@ -737,6 +866,7 @@ def calibrate_generalised(
     camera_covariance=None,
     robot_covariance=None,
     refine_result: bool = True,
+    relaxation: str = "auto",
     options: polyopt.SolveOptions | None = None,
 ) -> GeneralisedResult:
     """Certified generalised robot-world/hand-eye calibration (module docstring).
@@ -762,6 +892,11 @@ def calibrate_generalised(
         frame, :func:`jaxcal.handeye.weights.robot_covariance`): the per-measurement weights
         follow from them (first order), for the global step and the refinement.
       refine_result: run the local maximum-likelihood refinement.
+      relaxation: "sdp" (the Shor relaxation solved by Clarabel through
+        :func:`parametric_problem`), "dual" (a local minimisation from the linear
+        initialisation, certified by :func:`dual_certificate`), or "auto": "sdp" up to
+        ``SDP_MAX_ROTATIONS`` rotations, "dual" beyond (Clarabel's interior point factorises
+        a dense block of the moment matrix's ``svec`` size, ``(9N + 1)(9N + 2)/2``).
       options: :class:`jaxcal.polyopt.SolveOptions` of the relaxation.
 
     Returns:
@@ -773,6 +908,9 @@ def calibrate_generalised(
         covariances, rotations or translations (and scale) the measurements do not determine.
     """
     t0 = time.perf_counter()
+    if relaxation not in ("auto", "sdp", "dual"):
+        raise InputError(f"relaxation: expected 'auto', 'sdp' or 'dual', received "
+                         f"{relaxation!r}")
     A = poses._as_transforms("T_base_gripper", T_base_gripper)
     Tc = poses._as_transforms("T_cam_target", T_cam_target)
     n = A.shape[0]
@@ -786,54 +924,21 @@ def calibrate_generalised(
     ti, Tn = _as_index("target_index", target_index, n, n_targets)
     est = bool(estimate_scale)
     B = _inv(Tc)
-    given = rotation_precision is not None or translation_precision is not None
-    cov_given = camera_covariance is not None or robot_covariance is not None
-    if given and (rotation_precision is None or translation_precision is None):
-        raise InputError("rotation_precision, translation_precision: give both or neither")
-    if sum([given, cov_given, translation_weight is not None]) > 1:
-        raise InputError("translation_weight, rotation_precision/translation_precision, "
-                         "camera_covariance/robot_covariance: give at most one weighting")
-    if translation_weight is not None and not (np.isfinite(translation_weight)
-                                               and translation_weight > 0):
-        raise InputError(f"translation_weight: expected a positive number, received "
-                         f"{translation_weight!r}")
+    given, cov_given = _check_weighting(translation_weight, rotation_precision,
+                                        translation_precision, camera_covariance,
+                                        robot_covariance)
     Sc = weights._as_covariances("camera_covariance", camera_covariance, n)
     Sr = weights._as_covariances("robot_covariance", robot_covariance, n)
     _check_identifiable(A, B, ci, ti, C, Tn, est)
-    eye = np.broadcast_to(np.eye(3), (n, 3, 3)).copy()
-
-    rounds = 0
-    if given:
-        kappa = _as_precision("rotation_precision", rotation_precision, n, False)
-        W = _as_precision("translation_precision", translation_precision, n, True)
-        g = _global_solve(A, B, ci, ti, C, Tn, kappa, W, est, options, ())
-    else:
-        w = 1.0 if translation_weight is None else float(translation_weight)
-        kappa, W = np.ones(n), w * w * eye
-        g = _global_solve(A, B, ci, ti, C, Tn, kappa, W, est, options, ())
-        if translation_weight is None and not cov_given:
-            for _ in range(globalopt.AUTO_WEIGHT_ROUNDS):
-                rot, tr = _cost_parts(A, B, g["X"], g["Z"], g["alpha"], ci, ti)
-                s_rot, s_tr = float(rot.sum()), float(tr.sum())
-                if not (s_rot > globalopt._TINY and s_tr > globalopt._TINY):
-                    break
-                w_new = float(np.clip(np.sqrt(s_rot / s_tr), *globalopt.AUTO_WEIGHT_RANGE))
-                if abs(w_new - w) <= globalopt.AUTO_WEIGHT_RTOL * w:
-                    break
-                w = w_new
-                kappa, W = np.ones(n), w * w * eye
-                g = _global_solve(A, B, ci, ti, C, Tn, kappa, W, est, options,
-                                  [_vec(g["R"]).reshape(-1)])
-                rounds += 1
-        elif cov_given:
-            kappa, W = _covariance_precisions(A, B, ci, ti, g, Sc, Sr)
-            g = _global_solve(A, B, ci, ti, C, Tn, kappa, W, est, options,
-                              [_vec(g["R"]).reshape(-1)])
-            rounds = 1
+    if relaxation == "auto":
+        relaxation = "sdp" if C + Tn <= SDP_MAX_ROTATIONS else "dual"
+    g, kappa, W, rounds = _weighted_global(
+        A, B, ci, ti, C, Tn, est, options, relaxation, translation_weight,
+        rotation_precision, translation_precision, given, cov_given, Sc, Sr)
     t_global = time.perf_counter() - t0
     if not g["certified"]:
         warnings.warn(f"calibrate_generalised: the global step is not certified "
-                      f"({g['status']}: {g['res'].message}); the result is the best local "
+                      f"({g['status']}: {g['message']}); the result is the best local "
                       "solution found", JaxcalWarning, stacklevel=2)
     if est and not g["alpha"] > 0:
         warnings.warn(f"calibrate_generalised: the estimated scale is not positive "
@@ -854,7 +959,7 @@ def calibrate_generalised(
         global_T_gripper_cam=g["X"], global_T_base_target=g["Z"], global_scale=g["alpha"],
         rotation_precision=kappa, translation_precision=W, weight_rounds=rounds,
         refined=refined, refine_status=rstatus, refine_cost=rcost, chi2_per_dof=chi2,
-        covariance=cov, relaxation=g["res"], message=g["res"].message,
+        covariance=cov, relaxation=g["res"], message=g["message"],
         timings={"global": t_global, "refine": time.perf_counter() - t1},
     )
 
