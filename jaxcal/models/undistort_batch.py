@@ -1,27 +1,36 @@
-"""Batched undistortion: a tabulated radial inverse as the start, a fixed number of Newton steps,
-the per-point verdict of :func:`jaxcal.models.undistort.solve_inverse`, and that safeguarded
-solver as the fallback for the points the fast path does not settle.
+"""Batched undistortion: a fitted polynomial inverse of the radial part as the start, a fixed
+number of Newton steps, the per-point verdict of :func:`jaxcal.models.undistort.solve_inverse`,
+and that safeguarded solver as the fallback for the points the fast path does not settle.
 
 The distortion ``D`` of every radial-tangential model is dominated by its radial part
 ``r ↦ r_d = r·L(r)``. Once per call (per camera, not per point) ``r_d`` is sampled on a grid
 uniform in ``atan r`` up to its first fold (the first sample where ``r_d`` stops increasing,
 ``L ≤ 0`` or a value is not finite: the end of the orientation-preserving branch,
-``docs/undistortion.md``), and resampled as the ratio ``r/r_d`` on a grid uniform in ``r_d``. A
-point's start is ``p_d·(r/r_d)(|p_d|)``, linearly interpolated: exact up to the tangential, prism
-and tilt terms and to the interpolation error, so that a few Newton steps (quadratic
-convergence) reach the tolerance. The steps are unguarded and fixed in number (one fused
-program, no loop); a point is *accepted* when the verdict of ``solve_inverse`` holds at the
-result (residual ``≤ tol·max(1, |p_d|)``, ``det D′ > 0`` — taken at the last Newton iterate
-with a relative margin ``DET_MARGIN`` —, finite) and, in addition, its start was inside the
-tabulated branch and its solution within the radius of the sampled fold, so that it is the
-branch's preimage (the one ``solve_inverse`` returns), and its residual is below ``1e-3·tol``,
-where ``solve_inverse`` itself stops, so that it is as accurate. Every other point is solved
-again by ``solve_inverse``, in compacted chunks of ``fallback_capacity(n)`` points, so results
-and flags are those of the safeguarded solver wherever the fast path does not settle a point,
-and the fallback costs one reduction when every point is accepted.
+``docs/undistortion.md``), resampled up to the largest ``|p_d|`` of the call, and the ratio
+``s = r/r_d`` is interpolated at ``START_DEGREE + 1`` Chebyshev points of the variable
+``v = r_d²`` (``v = r_d`` for radial factors with odd powers of ``r``, where ``s`` is not smooth
+in ``r_d²``), the radii of the nodes refined by Newton's method on ``r_d(r)``. A point's start
+is ``p_d·s(v)``, a polynomial in ``v`` (Horner; no table look-up, so no gather: the whole fast
+path is element-wise and vectorises). Chebyshev interpolation of a function analytic around the
+interval converges geometrically in the degree (Trefethen 2013, *Approximation Theory and
+Approximation Practice*, ch. 8): the start is exact up to the tangential, prism and tilt terms
+and to ~1e-8 or better of the radial inverse for a lens whose fold is outside the points' range.
 
-The fisheye model's θ equation ``θ_d(θ) = |p_d|`` is one-dimensional and is tabulated and solved
-the same way (:func:`solve_theta_batch`).
+A few unguarded Newton steps (quadratic convergence) follow, fixed in number (no loop); for the
+OpenCV models without tilt the distortion and its 2×2 Jacobian are written out in closed form
+(``_opencv_value_and_jac``), for the others they come from forward-mode autodiff. A point is
+*accepted* when the verdict of ``solve_inverse`` holds at the result (residual
+``≤ tol·max(1, |p_d|)``, ``det D′ > 0`` — taken at the last Newton iterate with a relative
+margin ``DET_MARGIN`` —, finite) and, in addition, its ``|p_d|`` is inside the fitted range
+below the sampled fold and its solution within the radius of the sampled fold, so that it is
+the branch's preimage (the one ``solve_inverse`` returns), and its residual is below
+``ACCEPT_TOL·tol``, where ``solve_inverse`` itself stops, so that it is as accurate. Every other
+point is solved again by ``solve_inverse``, in compacted chunks of ``fallback_capacity(n)``
+points, inside a ``lax.cond`` taken only when such a point exists, so results and flags are
+those of the safeguarded solver wherever the fast path does not settle a point.
+
+The fisheye model's θ equation ``θ_d(θ) = |p_d|`` is one-dimensional and is fitted (``θ/θ_d``
+in ``θ_d²``) and solved the same way (:func:`solve_theta_batch`).
 
 Gradients with respect to the targets and the coefficients come from the implicit function
 theorem (``jax.lax.custom_root``) with the per-point 2×2 (or 1×1) Jacobian, as in
@@ -34,19 +43,41 @@ from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import Array
 
-from jaxcal.models.lens import LensModel, OpenCV
+from jaxcal.models.lens import Division, LensModel, OpenCV, Pinhole, RationalRadial
 from jaxcal.models.undistort import solve_inverse
 
-GRID_SIZE = 2048  # samples of r_d(r), uniform in atan r
-TABLE_SIZE = 2048  # nodes of the start table, uniform in r_d
-NEWTON_STEPS = 3  # after the tabulated start when the lens has terms that are not radial
+GRID_SIZE = 2048  # samples of r_d(r): uniform in atan r to find the fold, then uniform in r
+START_DEGREE = 16  # degree of the Chebyshev interpolant of r/r_d (the start)
+NEWTON_STEPS = 3  # after the start when the lens has terms that are not radial
 # (tangential: start error ~1e-3 → 1e-6 → 1e-12 → rounding)
-RADIAL_NEWTON_STEPS = 2  # purely radial lenses: start error = table error ~1e-7 → 1e-14 → rounding
+RADIAL_NEWTON_STEPS = 2  # purely radial lenses and the fisheye θ: start error ≤ ~1e-6 → rounding
 ACCEPT_TOL = 1e-3  # accepted where the residual is below 1e-3·tol (where solve_inverse stops)
 DET_MARGIN = 1e-4  # det D' ≥ DET_MARGIN·|D'|_F² at the last Newton iterate to accept
-_T_MAX = 1.55  # atan r of the last sample (r ≈ 48)
+_T_MAX = 1.55  # atan r of the last coarse sample (r ≈ 48)
+_NODE_NEWTON = 3  # Newton steps refining the radius of each interpolation node
+
+
+def _chebyshev_fit_matrix(degree: int) -> tuple[np.ndarray, np.ndarray]:
+    """Chebyshev points of the first kind ``t_k = cos(π(k + ½)/(d + 1))`` on ``[−1, 1]`` and the
+    ``(d + 1, d + 1)`` matrix taking values at them to the monomial coefficients (ascending
+    powers of ``t``) of the interpolating polynomial (Trefethen 2013, ch. 3-4)."""
+    d = degree
+    k = np.arange(d + 1)
+    t = np.cos(np.pi * (k + 0.5) / (d + 1))
+    j = np.arange(d + 1)[:, None]
+    to_cheb = 2.0 / (d + 1) * np.cos(np.pi * j * (k[None, :] + 0.5) / (d + 1))
+    to_cheb[0] *= 0.5
+    cheb_to_mono = np.zeros((d + 1, d + 1))
+    for i in range(d + 1):
+        mono = np.polynomial.chebyshev.cheb2poly(np.eye(d + 1)[i])
+        cheb_to_mono[: mono.size, i] = mono
+    return t, cheb_to_mono @ to_cheb
+
+
+_NODES, _VALUES_TO_MONOMIALS = _chebyshev_fit_matrix(START_DEGREE)
 
 
 def fallback_capacity(n: int) -> int:
@@ -54,46 +85,76 @@ def fallback_capacity(n: int) -> int:
     return min(n, max(64, n // 32))
 
 
-def _ratio_table(r: Array, rd: Array, ok: Array) -> tuple[Array, Array, Array]:
-    """From samples ``rd = r_d(r)`` (increasing ``r``, ``ok`` where valid): the table of
-    ``r/r_d`` at ``TABLE_SIZE`` nodes uniform in ``[0, rd_fold]``, ``rd_fold`` and ``r_fold``
-    (the last sample before the first invalid or non-increasing one)."""
+def _branch(r: Array, rd: Array, ok: Array) -> tuple[Array, Array]:
+    """On samples ``rd = r_d(r)`` (increasing ``r``, ``ok`` where valid): the mask of the
+    samples before the first invalid or non-increasing one (the branch) and the index of the
+    last of them (at least 1)."""
     inc = jnp.concatenate([jnp.ones((1,), bool), rd[1:] > rd[:-1]])
     good = jnp.cumprod((ok & inc).astype(jnp.int32)).astype(bool)
-    last = jnp.maximum(jnp.sum(good) - 1, 1)
+    return good, jnp.maximum(jnp.sum(good) - 1, 1)
+
+
+class _Start:
+    """The start polynomial ``s(v)`` (monomial coefficients in ``t = 2v/v_hi − 1``), the upper
+    end ``v_hi`` of its range, the largest sampled ``r_d`` on the branch (the fold's, when the
+    samples reach it) and a radius below which the branch extends."""
+
+    def __init__(self, mono, v_hi, rd_fold, r_fold):
+        self.mono, self.v_hi, self.rd_fold, self.r_fold = mono, v_hi, rd_fold, r_fold
+
+    def __call__(self, v: Array) -> Array:
+        t = jnp.minimum(v * (2.0 / self.v_hi) - 1.0, 1.0)
+        acc = self.mono[-1]
+        for k in range(START_DEGREE - 1, -1, -1):
+            acc = acc * t + self.mono[k]
+        return acc
+
+
+def _fit_start(
+    fwd: Callable[[Array], Array],
+    valid: Callable[[Array, Array], Array],
+    coarse: Array,
+    v_need: Array,
+    even: bool,
+) -> _Start:
+    """Fit ``s = r/fwd(r)`` on the branch of ``fwd`` (``r ↦ r_d``, increasing from 0) as a
+    polynomial in ``v = r_d²`` (``even``) or ``v = r_d``, over ``[0, min(v_need, v_fold)]``.
+
+    ``coarse``: increasing radii where the fold is looked for (the range ends at the first
+    coarse sample reaching ``v_need`` or at the fold); ``valid(r, r_d)``: where a sample is on
+    the lens's domain (finite, positive radial factor)."""
+    rd = fwd(coarse)
+    good, last = _branch(coarse, rd, valid(coarse, rd))
+    r_fold_c = coarse[last]
+    rd_need = jnp.sqrt(v_need) if even else v_need
+    reach = jnp.argmax((rd >= rd_need) | (coarse >= r_fold_c))
+    r_hi = jnp.where(coarse[reach] > 0, coarse[reach], r_fold_c)
+    r = jnp.linspace(0.0, 1.0, GRID_SIZE, dtype=coarse.dtype) * r_hi
+    rd = fwd(r)
+    good, last = _branch(r, rd, valid(r, rd))
     r_fold, rd_fold = r[last], rd[last]
+    # solutions may lie beyond r_hi (tangential terms): the branch ends at the coarse fold
+    # unless the fine samples reach the fold
+    r_branch = jnp.where(last < GRID_SIZE - 1, r_fold, r_fold_c)
+    v_fold = rd_fold * rd_fold if even else rd_fold
+    v_hi = jnp.maximum(jnp.minimum(v_need, v_fold), 1e-12 * jnp.maximum(v_fold, 1e-300))
+    v_nodes = v_hi * (0.5 * (jnp.asarray(_NODES, coarse.dtype) + 1.0))
+    rd_nodes = jnp.sqrt(v_nodes) if even else v_nodes
     j = jnp.arange(r.shape[0], dtype=r.dtype)
     xp = jnp.where(good, rd, rd_fold + j + 1.0)  # increasing; the tail is never interpolated
-    u = jnp.linspace(0.0, 1.0, TABLE_SIZE, dtype=r.dtype) * rd_fold
-    r_u = jnp.interp(u, xp, jnp.where(good, r, r_fold))
-    ratio = jnp.where(u > 0, r_u / jnp.where(u > 0, u, 1.0), 1.0)
-    # the ratio at r_d = 0 is 1 / L(0) = 1 for every model here; extrapolate the first node
-    ratio = ratio.at[0].set(2 * ratio[1] - ratio[2])
-    return ratio, rd_fold, r_fold
-
-
-def _table_range(r: Array, rd: Array, ok: Array, rd_need: Array) -> tuple[Array, Array]:
-    """On coarse samples: the radius where the table ends (the first sample whose ``r_d``
-    reaches ``rd_need``, the points' largest, or the fold's sample) and the fold's radius (the
-    last valid sample before the first invalid or non-increasing one: on the branch)."""
-    _, _, r_fold = _ratio_table(r, rd, ok)
-    reach = jnp.argmax((rd >= rd_need) | (r >= r_fold))
-    return jnp.where(r[reach] > 0, r[reach], r_fold), r_fold
-
-
-def _lookup(table: Array, rd_max: Array, rd: Array) -> Array:
-    """Linear interpolation of ``table`` (nodes uniform on ``[0, rd_max]``) at ``rd``, clamped."""
-    u = rd * ((TABLE_SIZE - 1) / rd_max)
-    k = jnp.clip(jnp.floor(u), 0, TABLE_SIZE - 2)
-    w = jnp.clip(u - k, 0.0, 1.0)
-    ki = k.astype(jnp.int32)
-    return table[ki] * (1.0 - w) + table[ki + 1] * w
+    rn = jnp.interp(rd_nodes, xp, jnp.where(good, r, r_fold))
+    for _ in range(_NODE_NEWTON):
+        val, der = jax.jvp(fwd, (rn,), (jnp.ones_like(rn),))
+        rn = jnp.clip(rn - (val - rd_nodes) / der, 0.0, r_fold)
+    s = rn / fwd(rn)
+    mono = jnp.asarray(_VALUES_TO_MONOMIALS, coarse.dtype) @ s
+    return _Start(mono, v_hi, rd_fold, r_branch)
 
 
 def _with_fallback(state, ok, target, solve_one, capacity):
     """Replace the entries ``~ok`` of ``state`` (a tuple of per-point arrays, leading axis N)
     by ``solve_one``'s (vmapped over ``target``), ``capacity`` points at a time (compacted);
-    nothing is solved when no point fails."""
+    nothing is solved (one reduction, a ``lax.cond``) when no point fails."""
     n = target.shape[0]
 
     def cond(carry):
@@ -106,23 +167,86 @@ def _with_fallback(state, ok, target, solve_one, capacity):
         st = jax.tree.map(lambda a, b: a.at[idx].set(b.astype(a.dtype), mode="drop"), st, new)
         return st, todo.at[idx].set(False, mode="drop")
 
-    return jax.lax.while_loop(cond, body, (state, ~ok))[0]
+    def loop(st):
+        return jax.lax.while_loop(cond, body, (st, ~ok))[0]
+
+    return jax.lax.cond(jnp.any(~ok), loop, lambda st: st, state)
 
 
-def _value_and_jac(model, coeffs: Array, x: Array, y: Array):
-    """``model.distort`` at the points ``(x, y)`` (N,) each, as ``(xd, yd)``, and the entries
-    ``∂xd/∂x, ∂xd/∂y, ∂yd/∂x, ∂yd/∂y`` (N,) of its per-point Jacobian, by forward mode with
-    one tangent per coordinate (a point's output depends on that point only). Coordinates are
-    kept as separate arrays so that the compiled loop reads and writes contiguous memory."""
+def _autodiff_value_and_jac(model, coeffs: Array):
+    """``(x, y) ↦ (xd, yd, ∂xd/∂x, ∂xd/∂y, ∂yd/∂x, ∂yd/∂y)`` (each (N,)) of ``model.distort``
+    by forward mode with one tangent per coordinate (a point's output depends on that point
+    only). Coordinates are separate arrays so that the compiled loops read contiguous memory."""
 
     def fun(x, y):
         pd = model.distort(coeffs, jnp.stack([x, y], axis=-1))
         return pd[..., 0], pd[..., 1]
 
-    one = jnp.ones_like(x)
-    (xd, yd), (a, c) = jax.jvp(lambda u: fun(u, y), (x,), (one,))
-    _, (b, d) = jax.jvp(lambda v: fun(x, v), (y,), (one,))
-    return xd, yd, a, b, c, d
+    def value_and_jac(x, y):
+        one = jnp.ones_like(x)
+        (xd, yd), (a, c) = jax.jvp(lambda u: fun(u, y), (x,), (one,))
+        _, (b, d) = jax.jvp(lambda v: fun(x, v), (y,), (one,))
+        return xd, yd, a, b, c, d
+
+    return fun, value_and_jac
+
+
+def _opencv_value_and_jac(n: int, c: Array):
+    """Closed-form ``OpenCV(n).distort`` (``n ≤ 12``, no tilt) and its Jacobian on separate
+    coordinate arrays, the formula of ``docs/conventions.md`` (``cv2.projectPoints``): with
+    ``ρ = x² + y²``, ``L = (1 + k1ρ + k2ρ² + k3ρ³)/(1 + k4ρ + k5ρ² + k6ρ³)``,
+    ``xd = xL + 2p1xy + p2(ρ + 2x²) + s1ρ + s2ρ²`` and the like, ``∂xd/∂x = L + 2x²L′ + 2p1y +
+    6p2x + 2x(s1 + 2s2ρ)``, ``L′ = dL/dρ``. The same values as ``OpenCV.distort`` to rounding."""
+    k1, k2, p1, p2 = c[0], c[1], c[2], c[3]
+    k3 = c[4] if n >= 5 else 0.0
+
+    def radial(rho):
+        num = 1 + rho * (k1 + rho * (k2 + rho * k3))
+        dnum = k1 + rho * (2 * k2 + 3 * k3 * rho)
+        if n < 8:
+            return num, dnum
+        inv_den = 1 / (1 + rho * (c[5] + rho * (c[6] + rho * c[7])))
+        L = num * inv_den
+        return L, (dnum - L * (c[5] + rho * (2 * c[6] + 3 * c[7] * rho))) * inv_den
+
+    def extra(x, y, rho):
+        xy2 = 2 * x * y
+        dx = p1 * xy2 + p2 * (rho + 2 * x * x)
+        dy = p1 * (rho + 2 * y * y) + p2 * xy2
+        if n >= 12:
+            dx = dx + rho * (c[8] + c[9] * rho)
+            dy = dy + rho * (c[10] + c[11] * rho)
+        return dx, dy
+
+    def fun(x, y):
+        rho = x * x + y * y
+        L, _ = radial(rho)
+        dx, dy = extra(x, y, rho)
+        return x * L + dx, y * L + dy
+
+    def value_and_jac(x, y):
+        rho = x * x + y * y
+        L, dL = radial(rho)
+        dx, dy = extra(x, y, rho)
+        g = 2 * dL
+        a = L + x * x * g + 2 * p1 * y + 6 * p2 * x
+        b = x * y * g + 2 * p1 * x + 2 * p2 * y
+        cc, d = b, L + y * y * g + 6 * p1 * y + 2 * p2 * x
+        if n >= 12:
+            gx = 2 * (c[8] + 2 * c[9] * rho)
+            gy = 2 * (c[10] + 2 * c[11] * rho)
+            a, b, cc, d = a + gx * x, b + gx * y, cc + gy * x, d + gy * y
+        return x * L + dx, y * L + dy, a, b, cc, d
+
+    return fun, value_and_jac
+
+
+def _even_radial(model: LensModel) -> bool:
+    """Whether the model's radial factor is a function of ``r²`` (then ``r/r_d`` is smooth in
+    ``r_d²``)."""
+    if isinstance(model, RationalRadial):
+        return model.variable == "r2"
+    return isinstance(model, (OpenCV, Division, Pinhole))
 
 
 def _aux(it, conv, res):
@@ -158,47 +282,60 @@ def solve_distortion_batch(
     if steps is None:
         steps = NEWTON_STEPS if isinstance(model, OpenCV) else RADIAL_NEWTON_STEPS
     n = target.shape[0]
+    even = _even_radial(model)
     c_ng = jax.lax.stop_gradient(coeffs)
     t_ng = jax.lax.stop_gradient(target)
     tx, ty = t_ng[:, 0], t_ng[:, 1]
-    rdt = jnp.sqrt(tx * tx + ty * ty)
+    u = tx * tx + ty * ty
+    if isinstance(model, OpenCV) and model.n <= 12:
+        fun, value_and_jac = _opencv_value_and_jac(model.n, c_ng)
+    else:
+        fun, value_and_jac = _autodiff_value_and_jac(model, c_ng)
+    # the largest |p_d|² among the finite targets (NaN compares False)
+    u_max = jnp.max(jnp.where(u < jnp.inf, u, 0.0), initial=0.0)
 
-    def samples(r):
-        L = model.radial_factor(c_ng, r)
-        rd = r * L
-        return rd, jnp.isfinite(rd) & (L > 0)
+    def fwd(r):
+        return r * model.radial_factor(c_ng, r)
 
-    r = jnp.tan(jnp.linspace(0.0, _T_MAX, GRID_SIZE, dtype=target.dtype))
-    r_hi, r_fold = _table_range(r, *samples(r), jnp.max(rdt, initial=0.0))
-    r = jnp.linspace(0.0, 1.0, GRID_SIZE, dtype=target.dtype) * r_hi
-    table, rd_fold, _ = _ratio_table(r, *samples(r))
+    def valid(r, rd):
+        return jnp.isfinite(rd) & (rd > 0) | (r == 0)
+
+    coarse = jnp.tan(jnp.linspace(0.0, _T_MAX, GRID_SIZE, dtype=target.dtype))
+    start = _fit_start(fwd, valid, coarse, u_max if even else jnp.sqrt(u_max), even)
 
     def solve(_g, _x0):
-        s = _lookup(table, rd_fold, rdt)
+        v = u if even else jnp.sqrt(u)
+        s = start(v)
         x, y = tx * s, ty * s
         for _ in range(steps):  # Newton steps
-            xd, yd, a, b, c, d = _value_and_jac(model, c_ng, x, y)
-            ex, ey, det = xd - tx, yd - ty, a * d - b * c
-            x, y = x - (d * ex - b * ey) / det, y - (a * ey - c * ex) / det
-        # the residual at the result
-        pd = model.distort(c_ng, jnp.stack([x, y], axis=-1))
-        ex, ey = pd[:, 0] - tx, pd[:, 1] - ty
-        res = jnp.sqrt(ex * ex + ey * ey)
-        finite = jnp.isfinite(x) & jnp.isfinite(y)
+            xd, yd, a, b, c, d = value_and_jac(x, y)
+            ex, ey = xd - tx, yd - ty
+            inv_det = 1 / (a * d - b * c)
+            x, y = x - (d * ex - b * ey) * inv_det, y - (a * ey - c * ex) * inv_det
         # det D' at the result is that at the last Newton iterate up to a relative change of
         # its distance (~1e-6 or less when accepted): a margin keeps the sign certain
-        det_ok = det > DET_MARGIN * (a * a + b * b + c * c + d * d)
-        conv = (res <= tol * jnp.maximum(1.0, rdt)) & det_ok & finite
-        settled = res <= ACCEPT_TOL * tol * jnp.maximum(1.0, rdt)
-        ok = conv & settled & (rdt < rd_fold) & (x * x + y * y < r_fold * r_fold)
-        p = jnp.where(ok[:, None], jnp.stack([x, y], axis=-1), t_ng)
+        det_ok = a * d - b * c > DET_MARGIN * (a * a + b * b + c * c + d * d)
+        # materialise the iterate once: the verdict's consumers then do not recompute the steps
+        x, y, det_ok = jax.lax.optimization_barrier((x, y, det_ok))
+        xd, yd = fun(x, y)
+        ex, ey = xd - tx, yd - ty
+        res2 = ex * ex + ey * ey
+        scale2 = jnp.maximum(1.0, u)
+        finite = jnp.isfinite(x) & jnp.isfinite(y)
+        conv = (res2 <= tol * tol * scale2) & det_ok & finite
+        settled = res2 <= (ACCEPT_TOL * tol) ** 2 * scale2
+        rd_f = start.rd_fold
+        ok = conv & settled & (v < (rd_f * rd_f if even else rd_f))
+        ok = ok & (x * x + y * y < start.r_fold * start.r_fold)
+        p = jnp.stack([x, y], axis=-1)  # the points ~ok are all solved again below
         it = jnp.full((n,), steps, jnp.int32)
 
         def one(tg):
             sol = solve_inverse(lambda z: model.distort(c_ng, z), tg, None, max_iter, tol)
             return sol.p, sol.iterations, sol.converged, sol.residual
 
-        p, it, conv, res = _with_fallback((p, it, conv, res), ok, t_ng, one, fallback_capacity(n))
+        state = (p, it, conv, jnp.sqrt(res2))
+        p, it, conv, res = _with_fallback(state, ok, t_ng, one, fallback_capacity(n))
         return p, _aux(it, conv, res)
 
     def f_root(x):
@@ -226,28 +363,35 @@ def solve_theta_batch(
 ):
     """Solve the fisheye equation ``theta_d(coeffs, θ) = target`` (N,) for ``θ`` on its
     increasing branch; returns ``(θ, converged, residual, iterations)`` (N,) as the 2-D
-    solver of ``(θ_d(θ), 0)`` defines them (``det = θ_d′(θ)``)."""
+    solver of ``(θ_d(θ), 0)`` defines them (``det = θ_d′(θ)``). ``θ_d`` is odd in ``θ``, so
+    ``θ/θ_d`` is fitted in ``θ_d²``."""
     n = target.shape[0]
     c_ng = jax.lax.stop_gradient(coeffs)
     t_ng = jax.lax.stop_gradient(target)
-    th = jnp.linspace(0.0, jnp.pi, GRID_SIZE, dtype=target.dtype)
-    td = theta_d(c_ng, th)
-    th_hi, th_fold = _table_range(th, td, jnp.isfinite(td), jnp.max(t_ng, initial=0.0))
-    th = jnp.linspace(0.0, 1.0, GRID_SIZE, dtype=target.dtype) * th_hi
-    td = theta_d(c_ng, th)
-    table, td_fold, _ = _ratio_table(th, td, jnp.isfinite(td))
+    u = t_ng * t_ng
+    u_max = jnp.max(jnp.where(u < jnp.inf, u, 0.0), initial=0.0)
+
+    def fwd(th):
+        return theta_d(c_ng, th)
+
+    def valid(th, td):
+        return jnp.isfinite(td) & (td > 0) | (th == 0)
+
+    coarse = jnp.linspace(0.0, jnp.pi, GRID_SIZE, dtype=target.dtype)
+    start = _fit_start(fwd, valid, coarse, u_max, True)
 
     def solve(_g, _x0):
-        t = t_ng * _lookup(table, td_fold, t_ng)
+        t = t_ng * start(u)
         one_t = jnp.ones_like(t)
         for _ in range(steps):
-            f, der = jax.jvp(lambda s: theta_d(c_ng, s), (t,), (one_t,))
+            f, der = jax.jvp(fwd, (t,), (one_t,))
             t = t - (f - t_ng) / der
-        res = jnp.abs(theta_d(c_ng, t) - t_ng)
-        conv = (res <= tol * jnp.maximum(1.0, jnp.abs(t_ng))) & (der > DET_MARGIN) & jnp.isfinite(t)
-        settled = res <= ACCEPT_TOL * tol * jnp.maximum(1.0, jnp.abs(t_ng))
-        ok = conv & settled & (t_ng < td_fold) & (t < th_fold)
-        t = jnp.where(ok, t, t_ng)
+        t, der = jax.lax.optimization_barrier((t, der))
+        res = jnp.abs(fwd(t) - t_ng)
+        scale = jnp.maximum(1.0, jnp.abs(t_ng))
+        conv = (res <= tol * scale) & (der > DET_MARGIN) & jnp.isfinite(t)
+        settled = res <= ACCEPT_TOL * tol * scale
+        ok = conv & settled & (t_ng < start.rd_fold) & (t < start.r_fold)
         it = jnp.full((n,), steps, jnp.int32)
 
         def fun2(x):
