@@ -16,7 +16,9 @@ which the ``jaxcal`` command uses): a library caller that calibrates many times 
 is better served by the jitted functions themselves, traced once and kept in memory. Any
 failure to read or write a stored program (a read-only or corrupt cache, a program that cannot
 be serialised: host callbacks, effects, hoisted constants) falls back to compiling it in this
-process (or to the jitted function): the result is the same, only slower to start.
+process (or to the jitted function): the result is the same, only slower to start. A program
+compiled for storage bypasses JAX's persistent compilation cache (:func:`_compile_fresh`): the
+stored executable is the cache for it.
 
 A stored executable is machine code: it is used only by the same jaxcal source, JAX and jaxlib
 versions, backend and device kind, XLA flags and CPU features that wrote it, and it is loaded
@@ -181,6 +183,44 @@ def _load(path: Path, args: tuple) -> Any:
                                                      stored["out_tree"])
 
 
+_hits: list[str] = []
+
+
+def _count_hits(event: str, **_: Any) -> None:
+    if event == "/jax/compilation_cache/cache_hits":
+        _hits.append(event)
+
+
+def _compile_fresh(fn: Callable, args: tuple) -> tuple[Any, bool]:
+    """``fn.lower(*args).compile()`` bypassing JAX's persistent compilation cache, and whether
+    it was compiled here: an executable that the persistent cache loaded runs, but serialised
+    again it lacks some of its kernels (a later load fails with ``Function ... not found``), so
+    only a fresh compilation is stored. The bypass uses JAX's private switch
+    (``compilation_cache._cache_used``); a cache hit seen anyway (``jax.monitoring``) marks the
+    executable as not storable."""
+    import jax.monitoring
+
+    lowered = fn.lower(*args)
+    try:
+        from jax._src import compilation_cache
+
+        compilation_cache.is_cache_used(jax.devices()[0].client)  # settles the switch first
+        saved = compilation_cache._cache_used
+    except Exception:  # noqa: BLE001 - another JAX: compile through the cache, seen below
+        compilation_cache, saved = None, None
+    before = len(_hits)
+    jax.monitoring.register_event_listener(_count_hits)
+    try:
+        if compilation_cache is not None:
+            compilation_cache._cache_used = False
+        compiled = lowered.compile()
+    finally:
+        if compilation_cache is not None:
+            compilation_cache._cache_used = saved
+        jax.monitoring.unregister_event_listener(_count_hits)
+    return compiled, len(_hits) == before
+
+
 def _store(path: Path, compiled: Any) -> None:
     """Write ``compiled`` to ``path`` (through a temporary file: a reader never sees half of
     it), unless it cannot be reloaded faithfully (host callbacks or effects)."""
@@ -227,9 +267,10 @@ def call(name: str, fn: Callable, *args: Any, namedtuples: Iterable[type] = ()) 
             if compiled is None:
                 path.unlink(missing_ok=True)
         if compiled is None:
-            compiled = fn.lower(*args).compile()
+            compiled, fresh = _compile_fresh(fn, args)
             try:
-                _store(path, compiled)
+                if fresh:
+                    _store(path, compiled)
             except Exception:  # noqa: BLE001 - not storable (or a read-only cache): run it
                 pass
         _loaded[path] = compiled

@@ -59,14 +59,17 @@ def test_corrupt_store_falls_back(exported):
 
 
 
+
 NEW_PROCESS = """
 import json, sys, numpy as np, jax, jax.numpy as jnp
 import jaxcal
 from jaxcal import _programs
-_programs.enable(sys.argv[1])
-f = jax.jit(lambda a, b: (jnp.linalg.solve(a, b), jnp.linalg.svd(a)[1]))
+jaxcal.enable_compilation_cache(sys.argv[1], exported_programs=sys.argv[2] == "stored")
+f = jax.jit(lambda a, b: (jnp.linalg.solve(a, b) * 2.0 + jnp.sin(b),
+                          jnp.linalg.svd(a)[1] * jnp.sum(jnp.exp(a), 0)))
 a = np.array([[4.0, 1.0, 0.0], [1.0, 3.0, 1.0], [0.0, 1.0, 2.0]])
-x, s = _programs.call("solve svd", f, a, np.arange(3.0))
+run = f if sys.argv[2] == "plain" else lambda *z: _programs.call("solve svd", f, *z)
+x, s = run(a, np.arange(3.0))
 loaded = "scipy.linalg" in sys.modules
 import scipy.linalg  # still importable after the two LAPACK modules were loaded by name
 print(json.dumps({"x": np.asarray(x).tolist(), "s": np.asarray(s).tolist(),
@@ -75,20 +78,23 @@ print(json.dumps({"x": np.asarray(x).tolist(), "s": np.asarray(s).tolist(),
 
 
 def test_new_process_loads_lapack_program(tmp_path):
-    """A second process runs the stored program (LAPACK custom calls: solve, SVD) with the
-    first process's results, without compiling it and without importing scipy.linalg."""
+    """With JAX's persistent cache already holding the program (a plain first run), a second
+    process compiles and stores it, and a third runs the stored program (LAPACK custom calls:
+    solve, SVD) with the same results, without compiling it and without importing
+    scipy.linalg. (An executable loaded from the persistent cache and stored again would fail
+    in the third: ``Function ... not found``.)"""
     import json
 
-    run = [sys.executable, "-c", NEW_PROCESS, str(tmp_path / "exported")]
     out = []
-    for _ in range(2):
-        p = subprocess.run(run, capture_output=True, text=True, timeout=300)
-        assert p.returncode == 0, p.stderr
+    for mode in ("plain", "stored", "stored"):
+        p = subprocess.run([sys.executable, "-c", NEW_PROCESS, str(tmp_path), mode],
+                           capture_output=True, text=True, timeout=300)
+        assert p.returncode == 0, p.stderr[-2000:]
         out.append(json.loads(p.stdout.strip().splitlines()[-1]))
-        assert len(list((tmp_path / "exported").rglob("*.jaxexe"))) == 1
-    a = np.array([[4.0, 1.0, 0.0], [1.0, 3.0, 1.0], [0.0, 1.0, 2.0]])
-    np.testing.assert_allclose(out[1]["x"], np.linalg.solve(a, np.arange(3.0)), atol=1e-12)
-    np.testing.assert_allclose(out[1]["s"], np.linalg.svd(a)[1], rtol=1e-12)
-    np.testing.assert_allclose(out[1]["scipy"], out[1]["x"], atol=1e-12)
-    assert out[1]["x"] == out[0]["x"] and out[1]["s"] == out[0]["s"]
-    assert not out[1]["scipy_linalg"]
+    assert len(list((tmp_path / "exported").rglob("*.jaxexe"))) == 1
+    a, b = np.array([[4.0, 1.0, 0.0], [1.0, 3.0, 1.0], [0.0, 1.0, 2.0]]), np.arange(3.0)
+    np.testing.assert_allclose(out[2]["x"], 2 * np.linalg.solve(a, b) + np.sin(b), atol=1e-12)
+    np.testing.assert_allclose(out[2]["s"], np.linalg.svd(a)[1] * np.exp(a).sum(0), rtol=1e-12)
+    np.testing.assert_allclose(out[2]["scipy"], np.linalg.solve(a, b), atol=1e-12)
+    assert out[2]["x"] == out[1]["x"] == out[0]["x"] and out[2]["s"] == out[1]["s"] == out[0]["s"]
+    assert not out[2]["scipy_linalg"]
