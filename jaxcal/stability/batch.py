@@ -53,10 +53,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxcal import _programs
 from jaxcal._errors import InputError
-from jaxcal.calib import Calibration
+from jaxcal.calib import Calibration, core
 from jaxcal.calib import lm as calib_lm
-from jaxcal.calib.problem import next_pow2
 from jaxcal.models import LensModel, model_from_name
 from jaxcal.stability import refine as _refine
 from jaxcal.stability.refine import INNER_OPTIONS, ALOptions, ALResult, ConstraintArrays
@@ -209,9 +209,7 @@ class _Scheduler:
                 self.cv.notify_all()
 
     def _run_group(self, reqs: list[_Request]) -> None:
-        B = min(self.chunk, next_pow2(len(reqs)))
-        for i in range(0, len(reqs), B):
-            part = reqs[i : i + B]
+        for part, B in _cut(reqs, self.chunk):
             t0 = time.perf_counter()
             try:
                 outs = _run_batch(part[0].st, [r.args for r in part], B)
@@ -230,6 +228,19 @@ class _Scheduler:
                                  "time_s": time.perf_counter() - t0})
 
 
+def _cut(reqs: list, chunk: int) -> list[tuple[list, int]]:
+    """``reqs`` in batches: full ones of ``chunk`` rows, the rest in one batch of the smallest
+    power of 4 that holds it (at most three program shapes per structure: 1, 4 … chunk)."""
+    full = len(reqs) - len(reqs) % chunk
+    out = [(reqs[i : i + chunk], chunk) for i in range(0, full, chunk)]
+    if full < len(reqs):
+        B = 1
+        while B < len(reqs) - full:
+            B *= 4
+        out.append((reqs[full:], min(B, chunk)))
+    return out
+
+
 def _stack(rows: list, B: int):
     """Stack the per-item pytrees (filler rows repeat the first) along a new leading axis."""
     rows = rows + [rows[0]] * (B - len(rows))
@@ -238,7 +249,13 @@ def _stack(rows: list, B: int):
 
 def _run_batch(st, args_list: list[tuple], B: int) -> list[ALResult]:
     """One vmapped :func:`al_refine_arrays` call over the refinements ``args_list`` (≤ B, all
-    of one :func:`_key`), padded to ``B`` rows; returns one host-side :class:`ALResult` each."""
+    of one :func:`_key`), padded to ``B`` rows; returns one host-side :class:`ALResult` each.
+    A single row runs the unbatched program of :func:`refine_stable` itself."""
+    if B == 1:
+        out = _programs.call(f"stable refine {st!r}", _refine.jitted_refine(st), *args_list[0],
+                             namedtuples=(core.ViewData, ConstraintArrays, calib_lm.LMOptions,
+                                          ALOptions, ALResult))
+        return [jax.tree_util.tree_map(np.asarray, out)]
     th = _stack([a[0] for a in args_list], B)
     R0 = _stack([a[1] for a in args_list], B)
     t0 = _stack([a[2] for a in args_list], B)
