@@ -7,7 +7,9 @@ isotropic noise on both pose sets) and solves it with
 
 - ``joint``: :func:`jaxcal.handeye.calibrate_generalised` without refinement (the certified
   global minimum of Wise et al.'s cost, weights estimated), and ``joint+refine`` (with the
-  local maximum-likelihood refinement, the default);
+  local refinement, the default: isotropic residuals with the two variances estimated), and
+  ``joint+cov`` (given the generator's noise as pose covariances: per-measurement weights in
+  the global step and the covariance-weighted, maximum-likelihood refinement);
 - ``pairs-global``: every pair with at least 3 measurements solved alone by the library's
   certified AX = ZB solver (:func:`jaxcal.handeye.globalopt.solve_auto_weight`, the default
   ``method="global"``), each camera's (target's) estimates fused over its pairs (chordal mean
@@ -16,10 +18,12 @@ isotropic noise on both pose sets) and solves it with
 
 With an unknown scale (``--scale 0.5``: the camera translations are in units of half a metre)
 the joint solve estimates it; the pairwise baselines cannot and are given the true scale (an
-oracle advantage). Reported per method: medians over the trials of the largest rotation (deg)
-and translation (mm) error over the cameras and over the targets, the scale error, the median
-time per calibration (the first trial, which builds the relaxation, timed apart), and the ratio
-of each median to the best pairwise method's (below 1: the joint solve is better).
+oracle advantage). ``--relaxation`` picks the joint solve's global step (``auto``: the SDP up
+to 6 rotations, the dual certificate beyond). Reported per method: medians over the trials of
+the largest rotation (deg) and translation (mm) error over the cameras and over the targets,
+the scale error, the median time per calibration (the first trial, which builds the
+relaxation, timed apart; ``joint`` is the global step of the ``joint+refine`` call), and the
+ratio of each median to the best pairwise method's (below 1: the joint solve is better).
 
 Set-ups (``--setup``): ``small`` (2 cameras, 3 targets, 6 measurements per pair, 0.1° and
 1 mm RMS), ``sparse`` (3 cameras, 4 targets, a sparse view pattern in which some pairs have
@@ -163,6 +167,16 @@ def opencv(method):
     return solve
 
 
+def noise_covariances(args, scene):
+    """The generator's noise as covariances: per-axis σ = RMS/√3 on both poses (the camera's
+    translation in target units)."""
+    s_r = np.radians(args.rot_noise_deg) / np.sqrt(3)
+    s_t = 1e-3 * args.trans_noise_mm / np.sqrt(3)
+    Sr = np.diag(np.r_[np.full(3, s_t**2), np.full(3, s_r**2)])
+    Sc = np.diag(np.r_[np.full(3, (s_t / scene.scale) ** 2), np.full(3, s_r**2)])
+    return Sc, Sr
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--setup", choices=("small", "sparse", "replica"), default="small")
@@ -174,10 +188,11 @@ def main(argv=None):
     ap.add_argument("--trans-noise-mm", type=float, default=1.0)
     ap.add_argument("--replica-cameras", type=int, default=8)
     ap.add_argument("--replica-targets", type=int, default=16)
+    ap.add_argument("--relaxation", choices=("auto", "sdp", "dual"), default="auto")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     est = args.scale != 1.0
-    methods = ["joint", "joint+refine", "pairs-global"]
+    methods = ["joint", "joint+refine", "joint+cov", "pairs-global"]
     if cv2 is not None:
         methods += ["pairs-SHAH", "pairs-LI"]
     rows = {m: [] for m in methods}
@@ -188,31 +203,46 @@ def main(argv=None):
         scene = scene_for(args, args.seed + k)
         C, T = scene.X_true.shape[0], scene.Z_true.shape[0]
         for m in methods:
+            if m == "joint+refine":
+                continue  # from the same call as "joint"
+            if m == "joint+cov":
+                Sc, Sr = noise_covariances(args, scene)
             t0 = time.perf_counter()
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
-                if m.startswith("joint"):
+                if m == "joint":
                     r = gen.calibrate_generalised(
                         scene.T_base_gripper, scene.T_cam_target, scene.camera_index,
                         scene.target_index, n_cameras=C, n_targets=T, estimate_scale=est,
-                        refine_result=m == "joint+refine")
-                    X, Z, a = r.T_gripper_cam, r.T_base_target, r.scale
-                    if m == "joint":
-                        certified.append(bool(r.certified))
+                        relaxation=args.relaxation)
+                    certified.append(bool(r.certified))
+                    results = {
+                        "joint": (r.global_T_gripper_cam, r.global_T_base_target,
+                                  r.global_scale, r.timings["global"]),
+                        "joint+refine": (r.T_gripper_cam, r.T_base_target, r.scale,
+                                         r.timings["global"] + r.timings["refine"])}
+                elif m == "joint+cov":
+                    r = gen.calibrate_generalised(
+                        scene.T_base_gripper, scene.T_cam_target, scene.camera_index,
+                        scene.target_index, n_cameras=C, n_targets=T, estimate_scale=est,
+                        relaxation=args.relaxation, camera_covariance=Sc, robot_covariance=Sr)
+                    results = {m: (r.T_gripper_cam, r.T_base_target, r.scale,
+                                   r.timings["global"] + r.timings["refine"])}
                 else:
                     solver = {"pairs-global": solve_global}.get(m) or opencv(
                         {"pairs-SHAH": cv2.CALIB_ROBOT_WORLD_HAND_EYE_SHAH,
                          "pairs-LI": cv2.CALIB_ROBOT_WORLD_HAND_EYE_LI}[m])
                     X, Z = pairwise(scene, solver, C, T)
-                    a = scene.scale
-            dt = time.perf_counter() - t0
-            if k == 0 and m == "joint":
-                first = dt
-            if k > 0 or args.trials == 1:
-                times[m].append(dt)
-            rows[m].append((*errors(X, scene.X_true), *errors(Z, scene.Z_true),
-                            abs(a - scene.scale)))
+                    results = {m: (X, Z, scene.scale, time.perf_counter() - t0)}
+            for key, (X, Z, a, dt) in results.items():
+                if k == 0 and key == "joint":
+                    first = dt
+                if k > 0 or args.trials == 1:
+                    times[key].append(dt)
+                rows[key].append((*errors(X, scene.X_true), *errors(Z, scene.Z_true),
+                                  abs(a - scene.scale)))
     out = {"setup": args.setup, "trials": args.trials, "scale": args.scale,
+           "relaxation": args.relaxation,
            "rot_noise_deg": args.rot_noise_deg, "trans_noise_mm": args.trans_noise_mm,
            "n_measurements": int(scene.camera_index.size), "n_cameras": C, "n_targets": T,
            "certified_rate": float(np.mean(certified)), "first_joint_s": first,

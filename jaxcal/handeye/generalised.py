@@ -38,11 +38,22 @@ columns (Wise et al.; Briales & Gonzalez-Jimenez, "Convex global 3D registration
 duality", CVPR 2017). Its Shor relaxation is the order-1 moment relaxation of
 :mod:`jaxcal.polyopt` (moment matrix of side ``9(C + T) + 1``), solved by Clarabel and built
 once per number of rotations as a :class:`jaxcal.polyopt.ParametricProblem` (the support of
-``ρᵀ Q ρ`` is fixed; each data set fills ``Q``). ``certificate`` is ``"rank_one"`` when polyopt
-certified it (the moment matrix has rank 1, the extracted point is feasible and attains the
-*verified* bound, ``docs/polyopt.md``) and ``"bound_attained"`` when the polished rotations
-attain the verified bound within ``OPTIMALITY_TOL`` without the rank test; either proves that
-the returned rotations minimise ``J``.
+``ρᵀ Q ρ`` is fixed; each data set fills ``Q``). The extracted rotations are polished on ``SO(3)^N``
+and ``certified`` means that they attain polyopt's *verified* lower bound (``docs/polyopt.md``)
+within ``OPTIMALITY_TOL``; ``certificate`` is ``"rank_one"`` when the moment matrix also passed
+the rank test (rank 1) and ``"bound_attained"`` otherwise. Either proves that the returned
+rotations minimise ``J``.
+
+Clarabel's interior point factorises a dense block of the moment matrix's ``svec`` size,
+``(9N + 1)(9N + 2)/2`` (1540 for 6 rotations, 23 653 for 24), so beyond ``SDP_MAX_ROTATIONS``
+the default (``relaxation="auto"``) certifies by duality instead (``relaxation="dual"``): a
+local minimisation from the linear initialisation (the rotation equations without the
+orthogonality, one null vector per connected group of cameras and targets, projected on
+SO(3)), then the Lagrange multipliers of ``R_kᵀR_k = I`` at that point give the matrix ``S``
+of :func:`dual_certificate` and the verified bound ``d + min(0, λ_min(S) − ε)(3N + 1)``; the
+point is certified (``"dual_psd"``) when it attains it. This is the certificate of the Shor
+relaxation with the orthogonality constraints alone (Rosen et al., "SE-Sync", IJRR 2019),
+weaker than Wise et al.'s redundant set but a proof whenever it holds.
 
 Weights (``docs/handeye.md``, "Generalised calibration"): given precisions; or, by default,
 one ratio estimated from the residuals as :func:`jaxcal.handeye.globalopt.solve_auto_weight`
@@ -173,12 +184,16 @@ def cost_matrices(A_prime, B_prime, camera_index, target_index, n_cameras, n_tar
         H[:, :, -1] = t_A
     else:
         K[:, :, -1] = t_A
-    M_uu = np.einsum("nai,nab,nbj->ij", H, W, H)
+    WH = np.matmul(W, H).reshape(3 * n, nu)  # (BLAS products of the stacked rows)
+    H2 = H.reshape(3 * n, nu)
+    M_uu = H2.T @ WH
     if normal_only:
         return M_uu
-    M_ur = np.einsum("nai,nab,nbj->ij", H, W, K)
-    M_rr = (np.einsum("n,nai,naj->ij", kappa, G, G)
-            + np.einsum("nai,nab,nbj->ij", K, W, K))
+    K2 = K.reshape(3 * n, nr)
+    WK = np.matmul(W, K).reshape(3 * n, nr)
+    M_ur = WH.T @ K2
+    Gk = (np.sqrt(kappa)[:, None, None] * G).reshape(9 * n, nr)
+    M_rr = Gk.T @ Gk + K2.T @ WK
     T = -np.linalg.solve(M_uu, M_ur)
     Q = M_rr + M_ur.T @ T
     return 0.5 * (Q + Q.T), T, M_uu
@@ -491,7 +506,8 @@ def _rotation_system(A, B, ci, ti, C, Tn):
     rows, r9 = np.arange(n)[:, None, None], np.arange(9)[None, :, None]
     G[rows, r9, (9 * ci[:, None] + np.arange(9))[:, None, :]] = _kron_I_R(A[:, :3, :3])
     G[rows, r9, (9 * (C + ti)[:, None] + np.arange(9))[:, None, :]] -= _kron_Rt_I(B[:, :3, :3])
-    return np.einsum("nai,naj->ij", G, G)
+    G = G.reshape(9 * n, -1)
+    return G.T @ G
 
 
 def _check_identifiable(A, B, ci, ti, C, Tn, estimate_scale):
@@ -966,8 +982,10 @@ def calibrate_generalised(
 
 def _covariance_precisions(A, B, ci, ti, g, Sc, Sr):
     """Per-measurement ``κ_i`` and ``W_i`` at the solution ``g`` from the pose covariances:
-    ``κ_i = 3/(2 tr Σ_rot,i)`` (``Σ_rot`` of ``log R_D``) and ``W_i = s⁻²... `` the inverse
-    covariance of the algebraic translation residual, in the cost's units."""
+    ``κ_i = 3/(2 tr Σ_rot,i)`` (``Σ_rot,i`` the covariance of ``log R_D``, so that
+    ``κ_i‖ΔR‖²_F ≈ |δθ|²/σ²`` with ``σ² = tr Σ_rot,i/3``) and ``W_i`` the inverse covariance
+    of the algebraic translation residual ``t(A X − Z B)``, times ``α²`` (the cost's residual
+    is the metric one divided by ``α``)."""
     alpha = g["alpha"]
     S, St = _pose_covariances(g["X"][ci], g["Z"][ti], A, B, alpha,
                               _metric_camera_covariance(Sc, alpha), Sr)
