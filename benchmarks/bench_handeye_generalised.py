@@ -19,7 +19,7 @@ isotropic noise on both pose sets) and solves it with
 With an unknown scale (``--scale 0.5``: the camera translations are in units of half a metre)
 the joint solve estimates it; the pairwise baselines cannot and are given the true scale (an
 oracle advantage). ``--relaxation`` picks the joint solve's global step (``auto``: the SDP up
-to 6 rotations, the dual certificate beyond). Reported per method: medians over the trials of
+to 5 rotations, the dual certificate beyond). Reported per method: medians over the trials of
 the largest rotation (deg) and translation (mm) error over the cameras and over the targets,
 the scale error, the median time per calibration (the first trial, which builds the
 relaxation, timed apart; ``joint`` is the global step of the ``joint+refine`` call), and the

@@ -45,7 +45,7 @@ the rank test (rank 1) and ``"bound_attained"`` otherwise. Either proves that th
 rotations minimise ``J``.
 
 Clarabel's interior point factorises a dense block of the moment matrix's ``svec`` size,
-``(9N + 1)(9N + 2)/2`` (1540 for 6 rotations, 23 653 for 24), so beyond ``SDP_MAX_ROTATIONS``
+``(9N + 1)(9N + 2)/2`` (1081 for 5 rotations, 23 653 for 24), so beyond ``SDP_MAX_ROTATIONS``
 the default (``relaxation="auto"``) certifies by duality instead (``relaxation="dual"``): a
 local minimisation from the linear initialisation (the rotation equations without the
 orthogonality, one null vector per connected group of cameras and targets, projected on
@@ -114,8 +114,9 @@ WEIGHT_ROUNDS = weights.WEIGHT_ROUNDS  # covariance-weighted refinement rounds
 # rotations are polished on SO(3)^N here (_polish_rotations), then compared with the bound.
 DEFAULT_OPTIONS = polyopt.SolveOptions(polish=False)
 # Largest number of rotations (cameras + targets) solved by the SDP with relaxation="auto":
-# moment matrix side 9N + 1 = 55, svec size 1540, the dense block Clarabel factorises.
-SDP_MAX_ROTATIONS = 6
+# moment matrix side 9N + 1 = 46, svec size 1081, the dense block Clarabel factorises.
+SDP_MAX_ROTATIONS = 5
+DUAL_RESTARTS = 4  # random starts tried when the dual certificate fails at the first minimum
 
 
 # --------------------------------------------------------------------------- cost
@@ -450,6 +451,14 @@ def _global_rotations(Q, N, options, guesses=(), relaxation="sdp", start=None):
                         and res.rank_test.rank == 1)
     else:
         bound, _ = dual_certificate(Qs, best_R)
+        rng = np.random.default_rng(0)
+        for _ in range(DUAL_RESTARTS):  # not certified: other local minima from random starts
+            if best_val - bound <= OPTIMALITY_TOL * max(1.0, abs(bound)):
+                break
+            R, val = _polish_rotations(Qs, Rotation.random(N, random_state=rng).as_matrix())
+            if val < best_val:
+                best_R, best_val = R, val
+                bound, _ = dual_certificate(Qs, best_R)
         solved, rank_one = True, False
     ok = bool(solved and np.isfinite(bound)
               and best_val - bound <= OPTIMALITY_TOL * max(1.0, abs(bound)))
