@@ -58,7 +58,10 @@ def run_cli(folder: pathlib.Path, out: pathlib.Path, model: str, cache: pathlib.
     lines = [json.loads(s) for s in (out / "summary.jsonl").read_text().splitlines()]
     cert = sum(bool(ln.get("certified")) for ln in lines)
     return {"rc": proc.returncode, "wall_s": wall, "items": len(lines), "certified": cert,
-            "certified_per_s": cert / wall, "stdout_tail": proc.stdout[-400:],
+            "certified_per_s": cert / wall,
+            "stable_line": next((ln for ln in proc.stdout.splitlines()
+                                 if ln.startswith("stable:")), None),
+            "stdout_tail": proc.stdout[-600:],
             "stderr_tail": proc.stderr[-400:] if proc.returncode not in (0, 1) else ""}
 
 
@@ -105,6 +108,9 @@ def main(argv=None) -> int:
     ap.add_argument("--model", default="rational-r")
     ap.add_argument("--skip-cli", action="store_true", help="only the in-process rows")
     ap.add_argument("--skip-sequential", action="store_true")
+    ap.add_argument("--skip-inprocess", action="store_true")
+    ap.add_argument("--cli-runs", type=int, default=2, choices=(1, 2),
+                    help="1: the cold command only; 2: cold, then warm (default)")
     ap.add_argument("--json", help="write the results to this file")
     args = ap.parse_args(argv)
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
@@ -116,7 +122,7 @@ def main(argv=None) -> int:
         if not args.skip_cli:
             write_suite(tmp / "suite", args.n)
             cache = tmp / "cache"
-            for label in ("cold", "warm"):
+            for label in ("cold", "warm")[: args.cli_runs]:
                 out[f"cli_{label}"] = run_cli(tmp / "suite", tmp / f"out_{label}", args.model,
                                               cache)
                 print(f"cli {label}: {out[f'cli_{label}']}", file=sys.stderr, flush=True)
@@ -124,8 +130,9 @@ def main(argv=None) -> int:
         if not args.skip_sequential:
             out["sequential"] = run_sequential(cases, args.model)
             print(f"sequential: {out['sequential']}", file=sys.stderr, flush=True)
-        out["inprocess"] = run_inprocess(cases, args.model)
-        print(f"in-process: {out['inprocess']}", file=sys.stderr, flush=True)
+        if not args.skip_inprocess:
+            out["inprocess"] = run_inprocess(cases, args.model)
+            print(f"in-process: {out['inprocess']}", file=sys.stderr, flush=True)
     base = out.get("sequential", {}).get("certified_per_s")
     print(f"# certified calibrations per second, {args.model}, synthetic wide-angle suite, "
           f"{out['cores']} cores")
