@@ -81,6 +81,12 @@ REFINE_MARGIN = 1e-7  # margin of the refinement (relative, refine.py normalisat
 ENLARGE_ROUNDS = 4  # refinements with r̄ enlarged while the corners press against its end
 PRESSING_RATIO = 1.02  # the corners press when their radius × this exceeds r̄
 FALLBACK_OUTER = 3  # outer iterations of the K/pose refinement at fixed distortion
+# the warm start's budget for bilinear constraints: a feasible, roughly fitted start is all the
+# refinement needs (it keeps the bilinear constraints exactly); the warm start's own default
+# (20 sequential convex steps to a relative decrease of 1e-6) took most of a repaired fit's
+# time and gave no better refinement (docs/stability.md, "Where the time goes")
+WARM_BILINEAR_STEPS = 3
+WARM_REL_TOL = 1e-3
 
 REFINEMENT_KEYS = ("status", "violation", "outer_iterations", "lm_iterations", "certified",
                    "min_gram_eigenvalue")  # of StableRefinement, in extras["stability"]
@@ -426,7 +432,8 @@ def _warm(model, family, names, theta, R, t, o, q, use, size, r_start, cover: bo
     u_hat = (qh @ np.linalg.inv(K).T)[..., :2]
     pts, uh = p_cam[use], u_hat[use]
     kw = dict(n=n, m=m, coeffs0=coeffs, offset=_offset(model, coeffs, pts), margin=WARM_MARGIN,
-              global_step=global_step)
+              global_step=global_step, max_bilinear_steps=WARM_BILINEAR_STEPS,
+              rel_tol=WARM_REL_TOL)
     if cover:
         res = warm_start_covering_image(model.name, pts, uh, K, size, names, r_max0=r_start,
                                         grow=COVER_GROW, max_rounds=COVER_ROUNDS, **kw)
