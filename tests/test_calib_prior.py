@@ -85,15 +85,17 @@ def test_prior_fit_minimises_the_penalised_cost(fitted):
         data = jnp.sum(jax.vmap(view_cost, in_axes=(None, 0, 0, 0, 0))(th, rv, tv, O, Q))
         return data + 0.5 * lam * n * jnp.sum((mask * th) ** 2)
 
-    g = jax.grad(cost)(theta, rv, tv)
+    g = jax.jit(jax.grad(cost))(theta, rv, tv)  # one compiled program, not op by op
     g_prior = lam * n * mask * theta  # the prior's own pull: what must be balanced
     free = np.ones(theta.size, bool)
     free[4] = False  # skew fixed
     assert np.max(np.abs(g_prior[free])) > 1e-2
     np.testing.assert_array_less(np.abs(np.asarray(g)[free]), 1e-4 * np.max(np.abs(g_prior)))
-    # the RMS is that of the image residuals alone, above the unpenalised fit's
-    plain = calibrate(sp.object_points, sp.image_points, SIZE, model)
-    assert plain.config.prior == 0.0
+    # the RMS is that of the image residuals alone, above the unpenalised fit's: the same
+    # compiled program with a strength of no consequence (λ·N·|k|² ~ 1e-290 px²) is the
+    # unpenalised least-squares fit, without compiling the plain program in this file
+    plain = calibrate(sp.object_points, sp.image_points, SIZE, model, prior=1e-300)
+    assert plain.config.prior == 1e-300
     assert plain.rms_px <= cal.rms_px <= 1.01 * plain.rms_px
     assert np.sum(np.asarray(cal.camera.coeffs)[mask[5:] > 0] ** 2) < np.sum(
         np.asarray(plain.camera.coeffs)[mask[5:] > 0] ** 2
