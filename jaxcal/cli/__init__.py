@@ -4,30 +4,32 @@ One module per command (:mod:`~jaxcal.cli.calibrate` with ``demo``, ``handeye``,
 ``batch``, ``plan_view``, ``convert``), the options several take declared once in
 :mod:`~jaxcal.cli._options`, exit statuses and errors in :mod:`~jaxcal.cli._common` (a user
 error: one line ``jaxcal: error: ...``, status 2; a failed run: status 1; nothing written to
-``--out`` then). A command's module imports the libraries it runs inside its functions, and its
-options are declared only when that command is parsed: parsing one command imports no other's
-library.
+``--out`` then). A command's module is imported only when that command runs or is parsed, it
+imports the libraries it runs inside its functions, and its options are declared only when
+that command is parsed: running one command imports no other's module or library.
 """
 
 from __future__ import annotations
 
 import argparse
-from collections.abc import Sequence
+import importlib
+from collections.abc import Callable, Sequence
 
 import jaxcal
-from jaxcal.cli import (
-    _common,
-    _options,
-    batch,
-    calibrate,
-    calibrate_rig,
-    compare,
-    convert,
-    diagnose,
-    handeye,
-    plan_view,
-    undistort,
-)
+from jaxcal.cli import _common, _options
+from jaxcal.cli.calibrate import DEMO_SET
+
+
+def _lazy(module: str, name: str, **kwargs) -> Callable:
+    """``jaxcal.cli.<module>.<name>`` (called with ``kwargs`` too), its module imported on the
+    first call: running one command imports no other command's module (``jaxcal batch``'s
+    imports the whole calibration stack at its top)."""
+
+    def call(*args):
+        return getattr(importlib.import_module(f"jaxcal.cli.{module}"), name)(*args, **kwargs)
+
+    call.__name__ = call.__qualname__ = name
+    return call
 
 
 class _CommandParser(argparse.ArgumentParser):
@@ -55,27 +57,30 @@ class _CommandParser(argparse.ArgumentParser):
 COMMANDS = (
     ("calibrate", "calibrate a camera from a corners file or images",
      "Calibrate a camera from views of a chessboard.",
-     calibrate.add_calibrate_arguments, calibrate.cmd_calibrate),
+     _lazy("calibrate", "add_calibrate_arguments"), _lazy("calibrate", "cmd_calibrate")),
     ("calibrate-rig", "calibrate the cameras of a rig jointly (stereo pairs, N cameras)",
      "Calibrate N cameras jointly from views of one chessboard (frames matched by file number).",
-     calibrate_rig.add_calibrate_rig_arguments, calibrate_rig.cmd_calibrate_rig),
+     _lazy("calibrate_rig", "add_calibrate_rig_arguments"),
+     _lazy("calibrate_rig", "cmd_calibrate_rig")),
     ("demo", "calibrate the bundled OpenCV sample",
-     f"Calibrate the bundled sample data/{calibrate.DEMO_SET}/corners.json.",
-     lambda p: calibrate.add_calibrate_arguments(p, with_inputs=False), calibrate.cmd_demo),
+     f"Calibrate the bundled sample data/{DEMO_SET}/corners.json.",
+     _lazy("calibrate", "add_calibrate_arguments", with_inputs=False),
+     _lazy("calibrate", "cmd_demo")),
     ("handeye", "hand-eye calibration (robot poses + camera)", None,
-     handeye.add_handeye_arguments, handeye.main_handeye),
+     _lazy("handeye", "add_handeye_arguments"), _lazy("handeye", "main_handeye")),
     ("diagnose", "stability diagnosis of a fitted distortion model", None,
-     diagnose.add_diagnose_arguments, diagnose.main_diagnose),
+     _lazy("diagnose", "add_diagnose_arguments"), _lazy("diagnose", "main_diagnose")),
     ("batch", "calibrate many cameras in one call (one calibration.json each, summary.jsonl)",
-     None, batch.add_batch_arguments, batch.main_batch),
+     None, _lazy("batch", "add_batch_arguments"), _lazy("batch", "main_batch")),
     ("plan-view", "the next board pose that most reduces the projection uncertainty", None,
-     plan_view.add_plan_view_arguments, plan_view.main_plan_view),
+     _lazy("plan_view", "add_plan_view_arguments"), _lazy("plan_view", "main_plan_view")),
     ("convert", "convert a calibration between jaxcal, OpenCV, ROS, mrcal, Kalibr and COLMAP "
-     "files", None, convert.add_convert_arguments, convert.main_convert),
+     "files", None, _lazy("convert", "add_convert_arguments"), _lazy("convert", "main_convert")),
     ("undistort", "undistorted images of a calibrated camera, with the mask of valid pixels",
-     None, undistort.add_undistort_arguments, undistort.main_undistort),
+     None, _lazy("undistort", "add_undistort_arguments"), _lazy("undistort", "main_undistort")),
     ("compare", "projection difference of two calibrations of one camera, against their "
-     "uncertainty", None, compare.add_compare_arguments, compare.main_compare),
+     "uncertainty", None, _lazy("compare", "add_compare_arguments"),
+     _lazy("compare", "main_compare")),
 )
 
 
