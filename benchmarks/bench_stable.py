@@ -29,6 +29,7 @@ import os
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import argparse  # noqa: E402
+import functools  # noqa: E402
 import json  # noqa: E402
 import platform  # noqa: E402
 import statistics  # noqa: E402
@@ -274,7 +275,35 @@ def _use_barrier(barrier: str | None) -> None:
     pipeline.refine_stable = refine_stable
 
 
-def _suite(n_cases: int, quick: bool = False) -> dict:
+BEFORE = "before"  # the schedule before the issue-17 speed work, for a same-run comparison
+
+
+def _with_schedule(schedule: str | None, fn):
+    """Run ``fn()`` with the pipeline's current settings (None) or, with ``before``, the ones it
+    had before the speed work: the warm start's bilinear budget 20 steps to a relative decrease
+    of 1e-6, the refinement's first penalty ``rho_scale=1``, 50 inner Newton steps, barrier
+    weight ``μ ← 0.1μ``."""
+    if schedule is None:
+        return fn()
+    from jaxcal.stability import pipeline
+
+    saved = (pipeline.WARM_BILINEAR_STEPS, pipeline.WARM_REL_TOL, pipeline.refine_stable)
+
+    def refine_before(*args, **kwargs):
+        kwargs.update(rho_scale=1.0,
+                      lm_options=kwargs["lm_options"]._replace(max_iter=50),
+                      al_options=kwargs["al_options"]._replace(mu_decay=0.1))
+        return saved[2](*args, **kwargs)
+
+    pipeline.WARM_BILINEAR_STEPS, pipeline.WARM_REL_TOL = 20, 1e-6
+    pipeline.refine_stable = refine_before
+    try:
+        return fn()
+    finally:
+        pipeline.WARM_BILINEAR_STEPS, pipeline.WARM_REL_TOL, pipeline.refine_stable = saved
+
+
+def _suite(n_cases: int, quick: bool = False, compare: bool = False) -> dict:
     from jaxcal.calib import calibrate
     from jaxcal.stability.pipeline import calibrate_stable
 
@@ -295,10 +324,14 @@ def _suite(n_cases: int, quick: bool = False) -> dict:
             m = {"unc_rms": unc.rms_px, "unc_time_s": t_unc,
                  "unc_certified": _image_certified(model, unc.dist_coeffs, unc.K, SUITE_SIZE),
                  "unc_corner_px": _corner_error(true_cam, unc.camera, SUITE_SIZE)}
-            for label, cons in (("stable", None), ("barrel", BARREL))[: 1 if quick else 2]:
+            labels = [("stable", None, None), ("barrel", BARREL, None)][: 1 if quick else 2]
+            if compare:
+                labels.append(("stable_before", None, BEFORE))
+            for label, cons, schedule in labels:
                 t0 = time.perf_counter()
-                cal = calibrate_stable(prob.object_points, prob.image_points, SUITE_SIZE, model,
-                                       constraints=cons)
+                cal = _with_schedule(schedule, functools.partial(
+                    calibrate_stable, prob.object_points, prob.image_points, SUITE_SIZE, model,
+                    constraints=cons))
                 st = cal.extras["stability"]
                 m[label] = {
                     "rms": cal.rms_px,
@@ -324,6 +357,10 @@ def _suite(n_cases: int, quick: bool = False) -> dict:
     return {"cases": cases, "summary": _summarise(cases, quick)}
 
 
+def _labels(row: dict) -> list[str]:
+    return [lb for lb in ("stable", "barrel", "stable_before") if lb in row]
+
+
 def _summarise(cases, quick: bool = False) -> dict:
     out = {}
     n = len(cases)
@@ -336,7 +373,7 @@ def _summarise(cases, quick: bool = False) -> dict:
             "unc_corner_px_median": float(np.median([r["unc_corner_px"] for r in rows])),
             "unc_time_s_median": float(np.median([r["unc_time_s"] for r in later])),
         }
-        for label in ("stable", "barrel")[: 1 if quick else 2]:
+        for label in _labels(rows[0]):
             rr = [r[label] for r in rows]
             repaired = [x for x in rr if not x["method"].startswith("unconstrained")]
             s[label] = {
@@ -369,16 +406,15 @@ def _summarise(cases, quick: bool = False) -> dict:
     return out
 
 
-def _real_sets() -> list[dict]:
-    from jaxcal.stability.pipeline import calibrate_stable
-
+def _real_sets(compare: bool = False, repeat: int = 2, only: str | None = None) -> list[dict]:
     here = os.path.dirname(os.path.abspath(__file__))
     sets = [os.path.join(here, "..", "data", "opencv_left_chessboard"),
             os.path.join(here, "..", "..", "shared", "data", "handeye_kuka_1"),
             os.path.join(here, "..", "..", "shared", "data", "fisheye_gmsl_mono")]
     rows = []
     for path in sets:
-        if not os.path.exists(os.path.join(path, "corners.json")):
+        if not os.path.exists(os.path.join(path, "corners.json")) or (
+                only is not None and only not in path):
             continue
         d = json.load(open(os.path.join(path, "corners.json")))
         O = [np.array(v["object_points"], float) for v in d["images"]]
@@ -387,21 +423,39 @@ def _real_sets() -> list[dict]:
         for model in ("rational-r", "opencv8", "fisheye"):
             if model == "fisheye" and "fisheye" not in path:
                 continue
-            t0 = time.perf_counter()
-            try:
-                cal = calibrate_stable(O, Q, size, model)
-            except jaxcal.InputError as exc:
-                rows.append({"set": os.path.basename(path), "model": model, "error": str(exc)})
-                continue
-            st = cal.extras["stability"]
-            rows.append({"set": os.path.basename(path), "model": model, "rms": cal.rms_px,
-                         "unc_rms": st["unconstrained_rms_px"],
-                         "rms_ratio": cal.rms_px / st["unconstrained_rms_px"],
-                         "certified": bool(st["certified"] and st["covers_image"]),
-                         "method": st["method"], "r_max": st["r_max"],
-                         "time_s": time.perf_counter() - t0})
-            print(f"  {rows[-1]}", flush=True)
+            for schedule in (None, BEFORE) if compare else (None,):
+                rows.append(_real_row(os.path.basename(path), O, Q, size, model, schedule,
+                                      repeat))
+                print(f"  {rows[-1]}", flush=True)
     return rows
+
+
+def _real_row(name, O, Q, size, model, schedule, repeat: int) -> dict:
+    """One real set and model: the unconstrained fit and ``calibrate_stable`` called
+    ``repeat`` times each; the last call's times (compiled programs warm) and the first's."""
+    from jaxcal.calib import calibrate
+    from jaxcal.stability.pipeline import calibrate_stable, model_label
+
+    first = None
+    for _ in range(max(1, repeat)):
+        t0 = time.perf_counter()
+        calibrate(O, Q, size, model)
+        t_unc = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        try:
+            cal = _with_schedule(schedule, lambda: calibrate_stable(O, Q, size, model))
+        except jaxcal.InputError as exc:
+            return {"set": name, "model": model, "error": str(exc)}
+        t_call = time.perf_counter() - t0
+        first = t_call if first is None else first
+    st = cal.extras["stability"]
+    return {"set": name, "model": model, "schedule": schedule or "current",
+            "rms": cal.rms_px, "unc_rms": st["unconstrained_rms_px"],
+            "rms_ratio": cal.rms_px / st["unconstrained_rms_px"],
+            "certified": bool(st["certified"] and st["covers_image"]),
+            "method": st["method"], "fitted": model_label(cal.model), "r_max": st["r_max"],
+            "time_s": t_call, "time_s_first": first, "unc_time_s": t_unc,
+            "time_split_s": st.get("time_s")}
 
 
 def _print_suite(res: dict) -> None:
@@ -415,9 +469,10 @@ def _print_suite(res: dict) -> None:
         print(f"{model + ' unconstrained (jaxcal)':34s} {s['unconstrained_not_certified']:>9d} "
               f"{'':>6s} {'':>13s} {'':>14s} {s['unc_corner_px_median']:13.1f}  "
               f"(fit {s['unc_time_s_median']:.2f} s)")
-        for label in [lb for lb in ("stable", "barrel") if lb in s]:
+        for label in [lb for lb in ("stable", "barrel", "stable_before") if lb in s]:
             x = s[label]
-            name = f"{model} {'stable' if label == 'stable' else 'stable+barrel+decreasing'}"
+            name = f"{model} " + {"stable": "stable", "barrel": "stable+barrel+decreasing",
+                                  "stable_before": "stable (before)"}[label]
             print(f"{name:34s} {'':>9s} {x['certified']:>6d} {x['rms_ratio_max']:13.4f} "
                   f"{x['rms_ratio_median_repaired']:14.4f} {x['corner_px_median']:13.1f} "
                   f"{x['warm_start_s_median_repaired']:6.2f} "
@@ -433,6 +488,21 @@ def _print_suite(res: dict) -> None:
           "and its true ray projected by the fit; call s: median wall time of the whole "
           "calibrate_stable call over all cases, call/unc: median of its ratio to the "
           "unconstrained fit of the same case)")
+    print("\n# per case: unconstrained fit ms; stable call ms and its ratio to the fit "
+          "(method: u = certified as it is, r = repaired, w = warm start only)")
+    for model in ("rational-r", "opencv8"):
+        labels = _labels(res["cases"][0][model])
+        print(f"{model:10s} {'case':>4s} {'unc ms':>7s} " + " ".join(
+            f"{lb + ' ms':>17s} {'ratio':>6s} {'RMS×':>7s} {'m':>1s}" for lb in labels))
+        for c in res["cases"]:
+            m = c[model]
+            print(f"{'':10s} {c['seed']:4d} {1e3 * m['unc_time_s']:7.0f} " + " ".join(
+                f"{1e3 * m[lb]['time_s']:17.0f} {m[lb]['time_s'] / m['unc_time_s']:6.1f} "
+                f"{m[lb]['rms_ratio']:7.4f} {m[lb]['method'][0]:>1s}" for lb in labels))
+        print(f"{'':10s} {'med*':>4s} {'':>7s} " + " ".join(
+            f"{1e3 * sm[model][lb]['time_s_median']:17.0f} "
+            f"{sm[model][lb]['time_ratio_median']:6.1f} {'':>7s} {'':>1s}" for lb in labels))
+    print("(med*: medians over the cases after the first, which carries the compilations)")
 
 
 def _batch(n_items: int, model: str = "rational-r") -> dict:
@@ -475,6 +545,11 @@ def main():
     ap.add_argument("--suite", type=int, default=20, help="synthetic suite cases (0: skip)")
     ap.add_argument("--quick", action="store_true",
                     help="suite: the stable constraint set only, no real sets, no warm-start rows")
+    ap.add_argument("--compare", action="store_true",
+                    help="also run every stable fit with the settings before the issue-17 speed "
+                    "work (same process: before/after from the same run)")
+    ap.add_argument("--real", action="store_true", help="the real sets even with --quick")
+    ap.add_argument("--sets", default=None, help="only the real sets whose path contains this")
     ap.add_argument("--batch", type=int, default=0,
                     help="batch throughput on this many synthetic cameras (0: skip)")
     ap.add_argument("--barrier", default=None,
@@ -581,8 +656,9 @@ def main():
     if args.suite > 0:
         print(f"\nstable pipeline: {args.suite} synthetic cases"
               f"{'' if args.quick else ' and the real sets'} ...")
-        out["suite"] = _suite(args.suite, args.quick)
-        out["real_sets"] = [] if args.quick else _real_sets()
+        out["suite"] = _suite(args.suite, args.quick, args.compare)
+        out["real_sets"] = [] if args.quick and not args.real else _real_sets(args.compare,
+                                                                          only=args.sets)
         _print_suite(out["suite"])
         if out["real_sets"]:
             print("\n# real sets")
@@ -590,9 +666,11 @@ def main():
             if "error" in r:
                 print(f"{r['set']:24s} {r['model']:12s} refused: {r['error'][:110]}...")
             else:
-                print(f"{r['set']:24s} {r['model']:12s} RMS {r['rms']:.4f} (unconstrained "
-                      f"{r['unc_rms']:.4f}, ratio {r['rms_ratio']:.4f}) certified {r['certified']} "
-                      f"{r['method']}, {r['time_s']:.1f} s")
+                print(f"{r['set']:24s} {r['model']:12s} {r['schedule']:8s} RMS {r['rms']:.4f} "
+                      f"(unconstrained {r['unc_rms']:.4f}, ratio {r['rms_ratio']:.4f}) certified "
+                      f"{r['certified']} {r['method']} ({r['fitted']}), {r['time_s']:.2f} s "
+                      f"(first call {r['time_s_first']:.2f} s; unconstrained fit "
+                      f"{r['unc_time_s']:.3f} s)")
     if args.batch > 0:
         b = _batch(args.batch)
         out["batch"] = b
