@@ -5,11 +5,12 @@ Each trial draws a scene of :func:`jaxcal.handeye.make_generalised_scene` (camer
 gripper, targets in the world, a view pattern saying how many measurements each pair has,
 isotropic noise on both pose sets) and solves it with
 
-- ``joint``: :func:`jaxcal.handeye.calibrate_generalised` without refinement (the certified
-  global minimum of Wise et al.'s cost, weights estimated), and ``joint+refine`` (with the
-  local refinement, the default: isotropic residuals with the two variances estimated), and
-  ``joint+cov`` (given the generator's noise as pose covariances: per-measurement weights in
-  the global step and the covariance-weighted, maximum-likelihood refinement);
+- ``joint``: :func:`jaxcal.handeye.calibrate_generalised` with its defaults (the certified
+  global minimum of Wise et al.'s cost, weights estimated, no refinement), ``joint+refine``
+  (``refine_result=True``: isotropic discrepancy residuals with the two variances estimated),
+  and ``joint+cov`` (given the generator's noise as pose covariances, its default: the
+  per-measurement weights in the global step, then the covariance-weighted
+  maximum-likelihood refinement);
 - ``pairs-global``: every pair with at least 3 measurements solved alone by the library's
   certified AX = ZB solver (:func:`jaxcal.handeye.globalopt.solve_auto_weight`, the default
   ``method="global"``), each camera's (target's) estimates fused over its pairs (chordal mean
@@ -214,7 +215,7 @@ def main(argv=None):
                     r = gen.calibrate_generalised(
                         scene.T_base_gripper, scene.T_cam_target, scene.camera_index,
                         scene.target_index, n_cameras=C, n_targets=T, estimate_scale=est,
-                        relaxation=args.relaxation)
+                        relaxation=args.relaxation, refine_result=True)
                     certified.append(bool(r.certified))
                     results = {
                         "joint": (r.global_T_gripper_cam, r.global_T_base_target,
@@ -225,7 +226,8 @@ def main(argv=None):
                     r = gen.calibrate_generalised(
                         scene.T_base_gripper, scene.T_cam_target, scene.camera_index,
                         scene.target_index, n_cameras=C, n_targets=T, estimate_scale=est,
-                        relaxation=args.relaxation, camera_covariance=Sc, robot_covariance=Sr)
+                        relaxation=args.relaxation, camera_covariance=Sc, robot_covariance=Sr,
+                        refine_result=True)
                     results = {m: (r.T_gripper_cam, r.T_base_target, r.scale,
                                    r.timings["global"] + r.timings["refine"])}
                 else:

@@ -37,14 +37,14 @@ def _solve(scene, **kw):
 def exact():
     scene = gen.make_generalised_scene(0, 2, 2, 4, rot_noise_deg=0.0, trans_noise_mm=0.0,
                                        scale=0.6)
-    return scene, _solve(scene, estimate_scale=True)
+    return scene, _solve(scene, estimate_scale=True, refine_result=True)
 
 
 @pytest.fixture(scope="module")
 def noisy():
     scene = gen.make_generalised_scene(1, 2, 2, 5, rot_noise_deg=0.3, trans_noise_mm=3.0,
                                        scale=0.6)
-    return scene, _solve(scene, estimate_scale=True)
+    return scene, _solve(scene, estimate_scale=True, refine_result=True)
 
 
 def test_noise_free_recovers_the_truth_and_the_scale(exact):

@@ -51,7 +51,8 @@ local minimisation from the linear initialisation (the rotation equations withou
 orthogonality, one null vector per connected group of cameras and targets, projected on
 SO(3)), then the Lagrange multipliers of ``R_kᵀR_k = I`` at that point give the matrix ``S``
 of :func:`dual_certificate` and the verified bound ``d + min(0, λ_min(S) − ε)(3N + 1)``; the
-point is certified (``"dual_psd"``) when it attains it. This is the certificate of the Shor
+point is certified (``"dual_psd"``) when it attains it (else ``DUAL_RESTARTS`` random starts
+are tried and the lowest minimum kept). This is the certificate of the Shor
 relaxation with the orthogonality constraints alone (Rosen et al., "SE-Sync", IJRR 2019),
 weaker than Wise et al.'s redundant set but a proof whenever it holds.
 
@@ -61,7 +62,9 @@ does (``κ = 1``, ``τ = w²``, two-step feasible generalised least squares); or
 precisions from the pose covariances (PnP, robot), propagated to first order by the machinery
 of :mod:`jaxcal.handeye.weights` at a first global solution, then a second certified solve.
 
-Local maximum-likelihood refinement (``refine_result=True``): Levenberg–Marquardt on all
+Local maximum-likelihood refinement (by default when pose covariances are given;
+``refine_result=True`` forces it, with isotropic weights estimated without them):
+Levenberg–Marquardt on all
 unknowns (right perturbations of every ``X_c`` and ``Z_t``, and ``log α``) of
 ``Σ_i r_iᵀ Σ_i⁻¹ r_i``, ``r_i = (t_D, log R_D)`` of the discrepancy
 ``D_i = Z_t⁻¹ A'_i X_c B'_i(α)⁻¹`` (metres, radians; :mod:`jaxcal.handeye.refine`), with
@@ -890,7 +893,7 @@ def calibrate_generalised(
     translation_precision=None,
     camera_covariance=None,
     robot_covariance=None,
-    refine_result: bool = True,
+    refine_result: bool | None = None,
     relaxation: str = "auto",
     options: polyopt.SolveOptions | None = None,
 ) -> GeneralisedResult:
@@ -916,7 +919,10 @@ def calibrate_generalised(
         robot_covariance: ``(6, 6)`` or ``(n, 6, 6)`` of each ``T_base_gripper`` (gripper
         frame, :func:`jaxcal.handeye.weights.robot_covariance`): the per-measurement weights
         follow from them (first order), for the global step and the refinement.
-      refine_result: run the local maximum-likelihood refinement.
+      refine_result: run the local refinement; None (default): when pose covariances are
+        given (the maximum-likelihood refinement to first order); without them the certified
+        global minimum of ``J``, already the maximum-likelihood estimate of its noise model,
+        is the result.
       relaxation: "sdp" (the Shor relaxation solved by Clarabel through
         :func:`parametric_problem`), "dual" (a local minimisation from the linear
         initialisation, certified by :func:`dual_certificate`), or "auto": "sdp" up to
@@ -973,6 +979,8 @@ def calibrate_generalised(
     X, Z, alpha = g["X"], g["Z"], g["alpha"]
     refined, rstatus, rcost, chi2, cov = False, None, np.nan, np.nan, None
     t1 = time.perf_counter()
+    if refine_result is None:
+        refine_result = cov_given
     if refine_result:
         X, Z, alpha, rstatus, rcost, chi2, cov = _refine(
             A, B, ci, ti, X, Z, alpha, est, Sc if cov_given else None,
