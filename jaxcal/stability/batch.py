@@ -15,20 +15,24 @@ So the host steps (Clarabel warm starts, exact root isolation, 2-D map checks) s
 and an item needing two refinements (an enlargement round, ``warm start only``, a fall-back
 model) simply joins a later batch.
 
-**Compaction.** A vmapped ``while_loop`` runs until its slowest item stops. The augmented
-Lagrangian loop takes 10–13 outer iterations on the wide-angle suite whatever the item (the
-barrier weight decays from ``mu0`` to ``mu_min`` by ``mu_decay`` per iteration), so the spread
-between items is in the inner steps, which the vmapped loop pays as the per-outer-iteration
-maximum; a group's items are sorted by their warm start's reprojection cost ratio only for
-determinism (input order), and batches are cut to powers of two (fewer shapes, fewer
-compilations, as :mod:`jaxcal.batch._engine`). What that costs is in ``stats``
-(``paid_item_steps`` vs ``useful_item_steps``, the same measure as ``jaxcal.batch``).
+**Compaction.** An item takes a row only while its pipeline asks for a refinement: the
+pipeline's rounds (enlargement, ``warm start only``, fall-back) become rounds over the items,
+and an item that is done takes no further row. Inside one vmapped batch the ``while_loop``
+runs until its slowest row stops: the augmented-Lagrangian loop takes 10–14 outer iterations
+on the wide-angle suite whatever the item (the barrier weight decays from ``mu0`` to
+``mu_min`` by ``mu_decay`` per iteration), so what a batch pays over its rows' own work is
+the per-outer-iteration maximum of the inner steps (``stats``: ``paid_item_steps`` vs
+``useful_item_steps``, the measure of :mod:`jaxcal.batch`). Batches are full ones of
+``chunk_size`` rows and one of the smallest power of 4 holding the rest (at most three program
+shapes per structure, so few compilations), a lone row through the unbatched program.
 
 **Same results.** Each item's refinement is the same traced program as the single call's,
-vmapped; XLA may order a batched reduction differently, so results agree to rounding at the
-first step, and the loops' tolerance tests can then stop at neighbouring iterations: the final
-RMS agrees to the refinement's own tolerance (measured in ``docs/stability.md``, "Batched").
-Certificates are the exact host-side ones, per item.
+vmapped; XLA orders a batched reduction differently, so a row agrees with the single call to
+rounding at its first step. On well-conditioned refinements the loops stop at the same
+iterations and the RMS agrees to ~1e-9 relative; on ill-conditioned ones (the rational
+model's valley) rounding-level differences can grow to a different certified optimum, as
+they do for the single call under 1e-10 px perturbations of the data (``docs/stability.md``,
+"Batched"). Certificates are the exact host-side ones, per item.
 
 **Isolation.** An item's error (an :class:`InputError` such as
 :class:`jaxcal.stability.pipeline.ConstraintsNotMet`, a numerical failure, anything else) is
@@ -303,7 +307,9 @@ def calibrate_stable_batch(
         no ``r_max`` / ``fov_deg``).
       chunk_size: most items per vmapped refinement batch (default 16 on CPU, 256 on an
         accelerator).
-      host_threads: item threads running their host steps at once (≥ 1).
+      host_threads: item threads running their host steps at once (≥ 1). Default 1: the
+        host steps hold the GIL, and a run with 4 threads (each also calling JAX
+        programs: the unconstrained fit) stalled on XLA:CPU (not diagnosed further).
       on_done: called as ``on_done(index, item)`` when an item finishes (from its thread).
 
     Returns:
