@@ -1,20 +1,29 @@
-"""Whole-process start-up of the ``jaxcal`` command, against ``import jax`` and an OpenCV script.
+"""Whole-process start-up of the ``jaxcal`` command, against ``import jax``, mrcal and OpenCV.
 
-What a user meets: the wall time, CPU time and peak memory (``resource.getrusage`` of the
-child) of
+What a user meets: the wall time, CPU time (user + system) and peak memory (maximum resident
+set, ``os.wait4``'s ``ru_maxrss`` of each child alone) of
 
 - ``python -c "import jax"`` (the floor every JAX program pays),
-- ``jaxcal calibrate CORNERS --model opencv5 --no-report`` on the bundled chessboard corners,
-  with an empty cache folder (first run after install) and then warm (its persistent
-  compilation cache and stored exported programs, ``jaxcal._programs``),
-- ``jaxcal calibrate-rig`` on the bundled Bumblebee2 pair, empty and warm,
+- ``jaxcal calibrate CORNERS --model opencv5 --no-report`` on the bundled chessboard corners
+  (``data/opencv_left_chessboard/corners.json``), with an empty cache folder (first run after
+  install) and then warm (its stored compiled programs, ``jaxcal._programs``, and JAX's
+  persistent compilation cache),
+- ``jaxcal calibrate-rig`` on the bundled Bumblebee2 pair, empty and warm (``--rig``),
+- mrcal's ``mrcal-calibrate-cameras`` on the same corners (``LENSMODEL_OPENCV5``, its outlier
+  rejection and board-warp solve; a corners cache written from the JSON file, ``--imagersize``
+  so no image is read) when it is found: ``--mrcal PATH``, ``$MRCAL_CALIBRATE_CAMERAS``, the
+  ``PATH``, ``.mrcal-venv/bin`` of the repository, or ``/tmp/mrcal-venv/bin`` (mrcal 2.5 needs
+  Python 3.12: ``python3.12 -m venv .mrcal-venv && .mrcal-venv/bin/pip install numpy scipy
+  && .mrcal-venv/bin/pip install --no-deps mrcal numpysane``),
 - a short Python script calling ``cv2.calibrateCamera`` on the same corners (when cv2 is
   installed).
 
-Each command runs ``--repeat`` times (warm rows) in fresh processes; the table gives the median
-and the excess over ``import jax`` of the same run. ``--json PATH`` writes every measurement.
+Each warm row is the median of ``--repeat`` fresh processes, run one at a time; each empty row
+is one process with a new cache folder. ``over import jax`` is the row's wall time minus the
+``import jax`` row's (same run). On a shared machine wall times follow its load: the load
+average is printed, and CPU time is the steadier figure. ``--json PATH`` writes every run.
 
-Usage: ``python benchmarks/bench_cli.py [--repeat N] [--json PATH]``.
+Usage: ``python benchmarks/bench_cli.py [--repeat N] [--rig] [--mrcal PATH] [--json PATH]``.
 """
 
 import os
@@ -24,7 +33,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import argparse  # noqa: E402
 import json  # noqa: E402
 import platform  # noqa: E402
-import resource  # noqa: E402
+import shutil  # noqa: E402
 import statistics  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
@@ -45,92 +54,118 @@ print(rms)
 """
 
 
-def run(argv: list[str], env: dict) -> dict:
-    """One child process: wall s, CPU s (user + system), peak RSS MB, exit status."""
-    before = resource.getrusage(resource.RUSAGE_CHILDREN)
-    t = time.perf_counter()
-    p = subprocess.run(argv, env=env, capture_output=True, text=True)
-    wall = time.perf_counter() - t
-    after = resource.getrusage(resource.RUSAGE_CHILDREN)
-    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
-    # ru_maxrss of RUSAGE_CHILDREN is the largest child so far: run the largest last, or
-    # read it per child through /usr/bin/time when present
-    return {"wall_s": wall, "cpu_s": cpu, "peak_mb": after.ru_maxrss / 1024, "rc": p.returncode,
-            "stderr": p.stderr[-400:] if p.returncode else ""}
+def run(argv: list[str], env: dict, cwd: Path | None = None) -> dict:
+    """One child process: wall s, CPU s (user + system), peak RSS MB of that child, status."""
+    with tempfile.TemporaryFile() as err:
+        t = time.perf_counter()
+        p = subprocess.Popen(argv, env=env, cwd=cwd, stdout=subprocess.DEVNULL, stderr=err)
+        _, status, usage = os.wait4(p.pid, 0)
+        wall = time.perf_counter() - t
+        p.returncode = rc = os.waitstatus_to_exitcode(status)
+        err.seek(0)
+        tail = err.read().decode(errors="replace")[-400:] if rc else ""
+    return {"wall_s": wall, "cpu_s": usage.ru_utime + usage.ru_stime,
+            "peak_mb": usage.ru_maxrss / 1024, "rc": rc, "stderr": tail}
 
 
-def peak_mb(argv: list[str], env: dict) -> float | None:
-    """Peak RSS of one run by GNU time (None when /usr/bin/time is absent)."""
-    if not Path("/usr/bin/time").exists():
-        return None
-    p = subprocess.run(["/usr/bin/time", "-f", "%M", *argv], env=env, capture_output=True,
-                       text=True)
-    try:
-        return int(p.stderr.strip().splitlines()[-1]) / 1024
-    except (ValueError, IndexError):
-        return None
+def find_mrcal(given: str | None) -> str | None:
+    """``mrcal-calibrate-cameras``: ``given``, ``$MRCAL_CALIBRATE_CAMERAS``, the ``PATH``,
+    ``<repo>/.mrcal-venv/bin`` or ``/tmp/mrcal-venv/bin`` (None when none exists)."""
+    for c in (given, os.environ.get("MRCAL_CALIBRATE_CAMERAS"),
+              shutil.which("mrcal-calibrate-cameras"),
+              REPO / ".mrcal-venv" / "bin" / "mrcal-calibrate-cameras",
+              Path("/tmp/mrcal-venv/bin/mrcal-calibrate-cameras")):
+        if c and Path(c).is_file():
+            return str(c)
+    return None
 
 
-def rows(repeat: int) -> list[dict]:
+def mrcal_case(exe: str, folder: Path) -> tuple[list[str], Path]:
+    """The ``mrcal-calibrate-cameras`` command on the bundled corners (a corners cache written
+    from the JSON file, in ``folder``) and the folder to run it in."""
+    d = json.loads(CORNERS.read_text())
+    lines = ["# filename x y level"]
+    for v in d["images"]:
+        lines += [f"{v['file']} {x!r} {y!r} 0" for x, y in v["image_points"]]
+    (folder / "corners.vnl").write_text("\n".join(lines) + "\n")
+    cols, rows = d["pattern_size"]
+    stem = Path(d["images"][0]["file"]).suffix
+    argv = [exe, "--corners-cache", "corners.vnl", "--lensmodel", "LENSMODEL_OPENCV5",
+            "--focal", "530", "--object-spacing", str(d["square_size"]),
+            "--object-width-n", str(cols), "--object-height-n", str(rows),
+            "--imagersize", *(str(s) for s in d["image_size"]), "--outdir", str(folder),
+            f"*{stem}"]
+    return argv, folder
+
+
+def rows(repeat: int, rig: bool, mrcal: str | None) -> list[dict]:
     py = sys.executable
     jaxcal = [py, "-m", "jaxcal"]
     out_dir = Path(tempfile.mkdtemp(prefix="bench_cli_"))
     cases = [
-        ("import jax", [py, "-c", "import jax"], False),
+        ("import jax", [py, "-c", "import jax"], False, None),
         ("jaxcal calibrate opencv5", [*jaxcal, "calibrate", str(CORNERS), "--model", "opencv5",
-                                      "--no-report", "--out", str(out_dir / "cal")], True),
-        ("jaxcal calibrate-rig (2 cams)", [*jaxcal, "calibrate-rig", "--camera",
-                                           f"left={BB / 'corners_left.json'}", "--camera",
-                                           f"right={BB / 'corners_right.json'}", "--no-report",
-                                           "--out", str(out_dir / "rig")], True),
+                                      "--no-report", "--out", str(out_dir / "cal")], True, None),
     ]
+    if rig:
+        cases.append(("jaxcal calibrate-rig (2 cams)", [
+            *jaxcal, "calibrate-rig", "--camera", f"left={BB / 'corners_left.json'}",
+            "--camera", f"right={BB / 'corners_right.json'}", "--no-report",
+            "--out", str(out_dir / "rig")], True, None))
+    if mrcal:
+        (out_dir / "mrcal").mkdir()
+        argv, cwd = mrcal_case(mrcal, out_dir / "mrcal")
+        cases.append(("mrcal-calibrate-cameras OPENCV5", argv, False, cwd))
+    else:
+        print("mrcal-calibrate-cameras not found (see --mrcal): no mrcal row")
     try:
         import cv2  # noqa: F401
 
         script = out_dir / "cv2_calibrate.py"
         script.write_text(CV2_SCRIPT.format(path=str(CORNERS)))
-        cases.append(("python + cv2.calibrateCamera", [py, str(script)], False))
+        cases.append(("python + cv2.calibrateCamera", [py, str(script)], False, None))
     except ImportError:
         print("cv2 not installed: no OpenCV row")
     results = []
-    for name, argv, cached in cases:
+    for name, argv, cached, cwd in cases:
         env = dict(os.environ)
         if cached:
             env["JAXCAL_CACHE_DIR"] = str(out_dir / f"cache_{len(results)}")
-            cold = run(argv, env)
-            results.append({"case": name, "cache": "empty", **cold,
-                            "peak_mb": peak_mb(argv, {**env, "JAXCAL_CACHE_DIR":
-                                                      str(out_dir / f"cache_p{len(results)}")})})
-        warm = [run(argv, env) for _ in range(repeat)]
+            results.append({"case": name, "cache": "empty", **run(argv, env, cwd)})
+        warm = [run(argv, env, cwd) for _ in range(repeat)]
         results.append({
             "case": name, "cache": "warm" if cached else "-",
-            "wall_s": statistics.median(r["wall_s"] for r in warm),
-            "cpu_s": statistics.median(r["cpu_s"] for r in warm),
-            "peak_mb": peak_mb(argv, env), "rc": max(r["rc"] for r in warm),
+            **{k: statistics.median(r[k] for r in warm) for k in ("wall_s", "cpu_s", "peak_mb")},
+            "rc": max(r["rc"] for r in warm),
             "stderr": next((r["stderr"] for r in warm if r["rc"]), ""),
+            "runs": warm,
         })
+    shutil.rmtree(out_dir, ignore_errors=True)
     return results
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument("--repeat", type=int, default=5, help="fresh processes per warm row")
+    ap.add_argument("--rig", action="store_true", help="also time jaxcal calibrate-rig")
+    ap.add_argument("--mrcal", help="the mrcal-calibrate-cameras to time")
     ap.add_argument("--json", type=Path)
     a = ap.parse_args()
-    res = rows(a.repeat)
+    load0 = os.getloadavg()[0]
+    res = rows(a.repeat, a.rig, find_mrcal(a.mrcal))
     base = next(r for r in res if r["case"] == "import jax")
     print(f"{'case':32s} {'cache':6s} {'wall s':>7s} {'CPU s':>6s} {'peak MB':>8s} "
-          f"{'wall - import jax':>18s} {'rc':>3s}")
+          f"{'over import jax':>16s} {'rc':>3s}")
     for r in res:
-        pk = "-" if r["peak_mb"] is None else f"{r['peak_mb']:.0f}"
-        print(f"{r['case']:32s} {r['cache']:6s} {r['wall_s']:7.2f} {r['cpu_s']:6.2f} {pk:>8s} "
-              f"{r['wall_s'] - base['wall_s']:18.2f} {r['rc']:3d}")
+        print(f"{r['case']:32s} {r['cache']:6s} {r['wall_s']:7.2f} {r['cpu_s']:6.2f} "
+              f"{r['peak_mb']:8.0f} {r['wall_s'] - base['wall_s']:16.2f} {r['rc']:3d}")
         if r["stderr"]:
             print("   ", r["stderr"].strip().splitlines()[-1])
     print(f"({platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
-          f"load {os.getloadavg()[0]:.1f})")
+          f"load {load0:.1f} -> {os.getloadavg()[0]:.1f}; warm rows: median of {a.repeat})")
     if a.json:
-        a.json.write_text(json.dumps({"rows": res, "load": os.getloadavg()}, indent=2))
+        a.json.write_text(json.dumps({"rows": res, "load": [load0, os.getloadavg()[0]]},
+                                     indent=2))
 
 
 if __name__ == "__main__":
