@@ -23,8 +23,16 @@ The penalised coefficients (:func:`prior_mask`): OpenCV's radial ``k1…k6`` whe
 the rational denominator (tangential, thin-prism and tilt terms are free), all ``a``/``b``
 coefficients of a rational model with a denominator; none otherwise (polynomial models have no
 valley). The strength λ and the measurements that chose it are in ``docs/batch.md``
-("The rational valley"). The reported RMS and per-view errors are those of the image residuals
-alone; the covariance (from the reduced matrix) includes the prior's information.
+("The rational valley", ``benchmarks/bench_prior.py``). The reported RMS and per-view errors
+are those of the image residuals alone; the covariance (from the reduced matrix) includes the
+prior's information.
+
+What the prior gives up: on the benchmark's rational fleets the unregularised optimum of most
+cameras is a lens map with a pole–zero pair inside the field (the denominator's minimum over
+the covered radii ~1e-4, a near-root of the numerator at the same radius), 0.1–0.5 % lower in
+RMS than the prior's bounded solution for a third of the cameras; the prior keeps the
+denominator near 1 and the solve at ~14 steps instead of 50–1000. It is off by default because
+its fits are not OpenCV's ``calibrateCamera`` fits (``docs/batch.md``, "Why not on by default").
 """
 
 from __future__ import annotations
@@ -42,8 +50,9 @@ from jaxcal.calib import core
 from jaxcal.models import LensModel
 
 DEFAULT_STRENGTH = 1e-6  # λ of ``prior=True``: see docs/batch.md, "The rational valley"
-# Off unless asked for: results of rational fits stay those of the plain least-squares problem
-# (OpenCV's ``calibrateCamera``); docs/batch.md says what the prior costs and gains.
+# (the smallest strength of the measured sweep at which no camera of the fleets needs more than
+# ~80 LM steps). Off unless asked for: results of rational fits stay those of the plain
+# least-squares problem (OpenCV's ``calibrateCamera``); docs/batch.md says what it costs and gains.
 OPENCV_RATIONAL = ("k1", "k2", "k3", "k4", "k5", "k6")
 
 
