@@ -157,10 +157,15 @@ class ALOptions(NamedTuple):
     rho_max: float = 1e16
     mu0: float = 1e-2
     mu_min: float = 1e-12
-    mu_decay: float = 0.1
+    mu_decay: float = 0.03
 
 
-INNER_OPTIONS = lm.LMOptions(max_iter=50, ftol=1e-10)  # inner solve per outer iteration
+INNER_OPTIONS = lm.LMOptions(max_iter=20, ftol=1e-10)  # inner solve per outer iteration
+# the first penalty relative to the balance of curvatures (see al_refine_arrays): a soft one
+# lets the first inner solves move across the constraint manifold instead of along it; the
+# multipliers and ρ's growth reach the tolerance in as many outer iterations
+# (docs/stability.md, "Where the time goes")
+DEFAULT_RHO_SCALE = 1e-4
 
 
 class ALResult(NamedTuple):
@@ -644,7 +649,7 @@ def refine_stable(
     margin: float = 1e-7,
     lm_options: lm.LMOptions = INNER_OPTIONS,
     al_options: ALOptions = ALOptions(),
-    rho_scale: float = 1.0,
+    rho_scale: float = DEFAULT_RHO_SCALE,
     corners=None,
     barrier: str = DEFAULT_BARRIER,
 ) -> StableRefinement:
