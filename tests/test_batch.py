@@ -146,7 +146,8 @@ def test_mixed_batch_statuses_and_equality_with_one_at_a_time(mixed, separate):
 
 
 def test_noise_free_items_recover_the_truth():
-    problems = [(*make_item(7 + k, 8 + 2 * k, noise=0.0), SIZE) for k in range(3)]
+    # 8 items of at most 12 views and 70 points: the batch shape of `mixed` (no new compile)
+    problems = [(*make_item(7 + k, 8 + 2 * (k % 3), noise=0.0), SIZE) for k in range(8)]
     res = calibrate_batch(problems, MODEL, round_steps=ROUND_STEPS)
     truth = np.concatenate([[600.0, 605.0, 330.0, 245.0, 0.0], TRUE_COEFFS])
     for item in res:
@@ -169,9 +170,11 @@ def test_without_compaction_same_results(mixed):
 
 def test_step_cap_reports_max_steps():
     o, q = make_item(11, 12)
-    res = calibrate_batch([(o, q, SIZE)], MODEL, max_iter=3, round_steps=2)
-    assert res[0].status == "max_steps" and res[0].iterations == 3
-    assert res[0].calibration is not None  # the current (unconverged) estimate is kept
+    # 8 copies: the batch shape of `mixed` (no new compile)
+    res = calibrate_batch([(o, q, SIZE)] * 8, MODEL, max_iter=3, round_steps=2)
+    for item in res:
+        assert item.status == "max_steps" and item.iterations == 3
+        assert item.calibration is not None  # the current (unconverged) estimate is kept
 
 
 def test_screening_and_buckets():
@@ -375,7 +378,9 @@ def test_worker_processes_equal_the_in_process_batch(mixed):
                 malformed, MODEL, names=names[:3] + ["bad item"] + names[4:], workers=2
             )
         pids = workers.worker_pids()
-        res = calibrate_batch(problems, MODEL, names=names, round_steps=ROUND_STEPS, workers=2)
+        # pad_to below the natural size: the natural size; uncertainty: computed in the workers
+        res = calibrate_batch(problems, MODEL, names=names, round_steps=ROUND_STEPS, workers=2,
+                              pad_to=(1, 1), uncertainty=True)
         assert len(pids) == 2 and workers.worker_pids() == pids  # the same two processes
     finally:
         workers.shutdown()
@@ -390,6 +395,13 @@ def test_worker_processes_equal_the_in_process_batch(mixed):
             assert_same_calibration(a.calibration, b.calibration)
         else:
             assert a.calibration is None and a.message == b.message
+    from jaxcal.diff.uncertainty import calibration_uncertainty
+
+    a, b = next((a, b) for a, b in zip(res, ref, strict=True) if b.calibration is not None)
+    got, want = a.calibration.extras["projection_uncertainty_px"], calibration_uncertainty(
+        b.calibration)
+    np.testing.assert_allclose(got["corners"], want["corners"], rtol=1e-6)
+    assert abs(got["centre"] - want["centre"]) <= 1e-6 * want["centre"]
 
 
 def test_worker_options_are_checked(mixed):
@@ -402,6 +414,9 @@ def test_worker_options_are_checked(mixed):
             calibrate_batch(problems, MODEL, workers=bad)
     with pytest.raises(InputError, match="workers and mesh"):
         calibrate_batch(problems, MODEL, workers=2, mesh=device_mesh())
+    for bad in ((0, 5), (3,), "ab", None.__class__):
+        with pytest.raises(InputError, match="pad_to"):
+            calibrate_batch(problems, MODEL, pad_to=bad)
     assert worker_count("auto") >= 1 and worker_count("3") == 3 and worker_count(None) is None
     for bad in ("0", "two"):
         with pytest.raises(InputError, match="--workers"):

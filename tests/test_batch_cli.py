@@ -109,3 +109,35 @@ def test_batch_command_workers_option_is_checked(tmp_path):
     ):
         with pytest.raises(InputError, match=match):
             _run([str(tmp_path / "cam.json"), "--out", str(tmp_path / "out"), *argv])
+
+
+def test_execution_is_chosen_by_the_machine_unless_forced(monkeypatch):
+    import pytest
+
+    from jaxcal import InputError
+    from jaxcal.batch import workers as worker_pool
+    from jaxcal.cli import batch as cli_batch
+
+    p = argparse.ArgumentParser()
+    add_batch_arguments(p)
+
+    def choose(argv, n, cores=4, memory=64e9):
+        monkeypatch.setattr(worker_pool, "available_cores", lambda: list(range(cores)))
+        monkeypatch.setattr(cli_batch, "_available_memory_b", lambda: memory)
+        return cli_batch.choose_execution(p.parse_args(["x", *argv]), n)
+
+    # this test process runs on a CPU (the default backend): workers for many items
+    assert choose([], 400) == ("workers", 4)
+    assert choose([], 40) == ("workers", 2)  # at most one worker per 16 items
+    assert choose([], 400, memory=2.5e9) == ("workers", 2)  # one per GB available
+    assert choose([], 400, memory=0.5e9) == ("one", None)
+    assert choose([], 400, cores=1) == ("one", None)
+    assert choose([], cli_batch.AUTO_WORKERS_MIN_ITEMS - 1) == ("one", None)
+    # forced
+    assert choose(["--workers", "1"], 400) == ("one", None)
+    assert choose(["--devices", "one"], 400) == ("one", None)
+    assert choose(["--devices", "all"], 400) == ("mesh", None)
+    assert choose(["--workers", "3"], 10, cores=1) == ("workers", 3)
+    assert choose(["--workers", "auto"], 10, cores=2) == ("workers", 2)
+    with pytest.raises(InputError, match="not with --devices all"):
+        choose(["--workers", "2", "--devices", "all"], 400)

@@ -5,7 +5,9 @@ body still computes every item), so a batch costs ``B × max(steps)``. The sched
 near ``B × median(steps)``:
 
 1. round 0 initialises and refines every item with a step cap ``round_steps``
-   (:func:`jaxcal.calib.core.fit_arrays` with ``LMOptions(max_iter=round_steps)``);
+   (:func:`jaxcal.calib.core.fit_arrays` with ``LMOptions(max_iter=round_steps)``, run as
+   two programs: Zhang's start, then the refine program of step 2 from the default damping,
+   so that one LM program per model and size is traced and compiled);
 2. the items that stopped on the cap (status ``max_steps``) are gathered into a new, smaller
    batch (*compaction*) and continued from their current θ, R, t and damping state
    (:class:`jaxcal.calib.lm.LMResume`) by :func:`jaxcal.calib.core.refine` for another
@@ -13,9 +15,9 @@ near ``B × median(steps)``:
 3. until none is left or an item has used ``max_iter`` steps in all.
 
 Every batch of a call has the same shape: ``local × devices`` items, with ``local =
-min(chunk_size, next power of two ≥ items / devices)``, so a call compiles one fit and one refine
-program and every device always runs the same program. Filler rows repeat a real item with zero
-weights and are discarded.
+min(chunk_size, next power of two ≥ items / devices)``, so a call compiles one start and one
+refine program and every device always runs the same program. Filler rows repeat a real item
+with zero weights and are discarded.
 
 Sharding: with a :class:`jax.sharding.Mesh`, the batch axis is split over all its devices
 (``NamedSharding(mesh, PartitionSpec(axes))``) and the vmapped solver runs under
@@ -40,6 +42,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from jaxcal import _programs
 from jaxcal._small_linalg import has_lapack_calls, lapack_free_tracing
 from jaxcal._status import Status
 from jaxcal.calib import core, lm, prior
@@ -64,6 +67,22 @@ def _one_fit(model: LensModel):
     return fit
 
 
+def _one_init(model: LensModel):
+    """Zhang's start of one item (:func:`jaxcal.calib.core.fit_arrays` without its LM) and the
+    status it overrides the solver's with (``non_finite``/``degenerate``; -1: none)."""
+
+    def init(o, q, w, s, tie, aspect):
+        theta, R, t = core.initialise(model, o, q, w > 0, s)
+        theta = core.tie_initial(theta, tie, aspect)
+        n_views = jnp.sum(jnp.sum(w > 0, axis=-1) >= 4)
+        finite_in = jnp.all(jnp.isfinite(q)) & jnp.all(jnp.isfinite(o))
+        override = jnp.where(~finite_in, Status.non_finite,
+                             jnp.where(n_views < 3, Status.degenerate, -1))
+        return theta, R, t, override.astype(jnp.int32)
+
+    return init
+
+
 def _one_refine(model: LensModel):
     def refine(theta, R, t, o, q, w, lam, nu, dU, dV, tie, opts, *scale):
         pr = prior.prior_term(scale[0], w) if scale else None
@@ -86,10 +105,16 @@ def _one_refine(model: LensModel):
 
 @functools.cache
 def jitted_batch(model: LensModel, kind: str, mesh: Mesh | None, with_prior: bool = False):
-    """Jitted vmapped fit (``kind='fit'``) or refine (``'refine'``), sharded over ``mesh``;
-    ``with_prior``: one more, unbatched argument, the coefficient prior's scale (P,)."""
+    """Jitted vmapped fit (``kind='fit'``), start (``'init'``: :func:`_one_init`) or refine
+    (``'refine'``), sharded over ``mesh``; ``with_prior``: one more, unbatched argument, the
+    coefficient prior's scale (P,). The scheduler runs ``init`` then ``refine`` (a fit is the
+    two: one LM program per model and size to trace and compile, not two)."""
     if kind == "fit":
         fn, in_axes = _one_fit(model), (0, 0, 0, 0, None, None, None)
+    elif kind == "init":
+        if with_prior:
+            raise ValueError("the init program takes no prior")
+        fn, in_axes = _one_init(model), (0, 0, 0, 0, None, None)
     else:
         fn, in_axes = _one_refine(model), (0,) * 10 + (None, None)
     in_axes = in_axes + ((None,) if with_prior else ())
@@ -104,6 +129,20 @@ def jitted_batch(model: LensModel, kind: str, mesh: Mesh | None, with_prior: boo
     return jax.jit(
         jax.shard_map(batched, mesh=mesh, in_specs=in_specs, out_specs=spec, check_vma=False)
     )
+
+
+def _stored(model: LensModel, kind: str, with_prior: bool) -> Callable:
+    """The single-device program of :func:`jitted_batch` called through
+    :func:`jaxcal._programs.call`: with stored exported programs enabled (the ``jaxcal``
+    command), a later process loads it instead of tracing it (the same program, the same
+    results); otherwise the jitted function itself."""
+    fn = jitted_batch(model, kind, None, with_prior)
+    name = f"batch {kind} {model!r}" + (" prior" if with_prior else "")
+
+    def call(*args):
+        return _programs.call(name, fn, *args, namedtuples=(lm.LMOptions,))
+
+    return call
 
 
 def batch_sharding(mesh: Mesh) -> NamedSharding:
@@ -266,6 +305,37 @@ def _per_device(
     return run
 
 
+def _programs_for(model, mesh, sharding, size, with_prior):
+    """The start and refine programs of a run, and whether they run per device
+    (:func:`_per_device`: on a CPU mesh)."""
+    if mesh is None:
+        return _stored(model, "init", False), _stored(model, "refine", with_prior), False
+    if list(mesh.devices.flat)[0].platform == "cpu":
+        concurrent = spmd_safe(mesh, lapack_free(model, *size))
+        init = _per_device(jitted_batch(model, "init", None), sharding, 4, concurrent)
+        refine = _per_device(
+            jitted_batch(model, "refine", None, with_prior), sharding, 10, concurrent
+        )
+        return init, refine, True
+    return jitted_batch(model, "init", mesh), jitted_batch(model, "refine", mesh, with_prior), False
+
+
+def _fresh_damping(B: int, P: int, V: int) -> tuple[np.ndarray, ...]:
+    """The resume state (λ, ν, dU, dV) of a solve from the default damping: ``lambda0``,
+    ν = 2 and zero running maxima. Round 0 is :func:`jaxcal.calib.core.fit_arrays` run as
+    Zhang's start and then the refine program from this state (the same steps)."""
+    lam0 = float(lm.LMOptions().lambda0)
+    return np.full(B, lam0), np.full(B, 2.0), np.zeros((B, P)), np.zeros((B, V, 6))
+
+
+def _override_status(host: list[np.ndarray], override: np.ndarray) -> list[np.ndarray]:
+    """``fit_arrays``' status: non-finite data or fewer than 3 views override the solver's."""
+    k = FIELDS.index("status")
+    host = list(host)
+    host[k] = np.where(override >= 0, override, host[k]).astype(host[k].dtype)
+    return host
+
+
 def _options(k: int) -> lm.LMOptions:
     d = lm.LMOptions(max_iter=int(k))._asdict()
     return lm.LMOptions(**{f: np.asarray(v) for f, v in d.items()})
@@ -307,7 +377,6 @@ def _run(
     devices = [jax.devices()[0]] if mesh is None else list(mesh.devices.flat)
     pipelined = devices[0].platform != "cpu"
     sharding = None if mesh is None else batch_sharding(mesh)
-    rep = None if mesh is None else NamedSharding(mesh, PartitionSpec())
     # one batch shape for the whole call: every device always runs the same program on
     # `local` items, so an item's result does not depend on the device count or its neighbours
     local = min(chunk_size, next_pow2(math.ceil(n / ndev)))
@@ -315,17 +384,8 @@ def _run(
     # on CPU meshes (fake devices of one host) each device runs the single-device program on
     # its shard: results are then bitwise those of one device; at once when the program has no
     # LAPACK call (see spmd_safe), otherwise in turn
-    per_device = mesh is not None and devices[0].platform == "cpu"
-    if per_device:
-        concurrent = spmd_safe(mesh, lapack_free(model, V, N, P))
-        rep = None
-        fit = _per_device(jitted_batch(model, "fit", None, with_prior), sharding, 4, concurrent)
-        refine = _per_device(
-            jitted_batch(model, "refine", None, with_prior), sharding, 10, concurrent
-        )
-    else:
-        fit = jitted_batch(model, "fit", mesh, with_prior)
-        refine = jitted_batch(model, "refine", mesh, with_prior)
+    init, refine, per_device = _programs_for(model, mesh, sharding, (V, N, P), with_prior)
+    rep = None if (mesh is None or per_device) else NamedSharding(mesh, PartitionSpec())
     tie_d = _put(np.asarray(tie, np.float64), rep)
     extra = (_put(np.asarray(prior_scale, np.float64), rep),) if with_prior else ()
     aspect_d = _put(np.asarray(1.0), rep)
@@ -347,9 +407,13 @@ def _run(
             o, q = _put(data.o[rows], sharding), _put(data.q[rows], sharding)
             w = _put(data.w[rows] * wmask, sharding)
             if r == 0:
-                return fit(o, q, w, _put(data.size[rows], sharding), tie_d, aspect_d, opts,
-                           *extra)
-            return refine(
+                theta, R, t, override = init(o, q, w, _put(data.size[rows], sharding), tie_d,
+                                             aspect_d)
+                if per_device:  # XLA:CPU with several devices: no launch over a running one
+                    jax.block_until_ready((theta, R, t, override))
+                damping = [_put(x, sharding) for x in _fresh_damping(B, P, V)]
+                return refine(theta, R, t, o, q, w, *damping, tie_d, opts, *extra), override
+            out = refine(
                 _put(state.theta[rows], sharding),
                 _put(state.R[rows], sharding),
                 _put(state.t[rows], sharding),
@@ -364,10 +428,14 @@ def _run(
                 opts,
                 *extra,
             )
+            return out, None
 
-        def collect(idx, out, r=r):
+        def collect(idx, launched, r=r):
             nonlocal paid, max_steps
+            out, override = launched
             host = [_get(x)[: idx.size] for x in out]
+            if override is not None:
+                host = _override_status(host, _get(override)[: idx.size])
             for f, v in zip(FIELDS, host, strict=True):
                 if f == "iterations":
                     getattr(state, f)[idx] += v

@@ -1,7 +1,9 @@
-"""A worker of :mod:`jaxcal.batch.workers`: ``python -m jaxcal.batch._worker FD CORE CACHE``.
+"""A worker of :mod:`jaxcal.batch.workers`: ``python -m jaxcal.batch._worker FD CORE CACHE
+EXPORTED``.
 
 ``FD``: the file descriptor of its end of the socket pair; ``CORE``: the CPU core to pin to
-(``-``: none); ``CACHE``: the persistent compilation cache folder ('': none).
+(``-``: none); ``CACHE``: the persistent compilation cache folder ('': none); ``EXPORTED``: the
+folder of stored exported programs (:mod:`jaxcal._programs`; '': none).
 """
 
 from __future__ import annotations
@@ -13,19 +15,29 @@ from multiprocessing.connection import Connection
 from typing import Any
 
 
-def _worker_main(conn: Connection, core: int | None, cache_dir: str | None) -> None:
+def _worker_main(conn: Connection, core: int | None, cache_dir: str | None,
+                 exported: str | None = None) -> None:
     """A worker's loop: pin, start JAX, then answer ``screen`` / ``fit`` requests until ``stop``."""
     # Ctrl-C in a terminal reaches the whole process group: the parent handles it (and replaces
     # the pool), a worker finishes its request or is stopped by the parent
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     if core is not None and hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {core})
+    import time
+
     import jaxcal  # noqa: F401  (float64, BLAS threads)
-    from jaxcal.batch.fit import fit_prepared, padded_size
+    from jaxcal.batch import _profile
+    from jaxcal.batch.fit import add_uncertainty, fit_prepared, padded_size
     from jaxcal.calib.problem import screen_many
 
     if cache_dir:
         jaxcal.enable_compilation_cache(cache_dir)
+    if exported:
+        from jaxcal import _programs
+
+        _programs.enable(exported)
+    _profile.listen()
+    ready_s = _profile.process_age_s()
     prepared: list[Any] = []
     while True:
         try:
@@ -43,11 +55,21 @@ def _worker_main(conn: Connection, core: int | None, cache_dir: str | None) -> N
                 conn.send(("screened", padded_size(prepared, padding), len(ok)))
             elif kind == "fit":
                 _, model, tie, V, N, kw = msg
+                kw = dict(kw)
+                uncertainty = kw.pop("uncertainty", False)
 
                 def tick(n: int) -> None:
                     conn.send(("progress", int(n)))
 
+                t0, c0 = time.perf_counter(), time.process_time()
                 result = fit_prepared(model, prepared, tie, V, N, mesh=None, tick=tick, **kw)
+                if uncertainty:
+                    add_uncertainty(result)
+                result.stats["profile"] = {
+                    "ready_s": ready_s, **_profile.jax_times(),
+                    "fit_s": round(time.perf_counter() - t0, 4),
+                    "fit_cpu_s": round(time.process_time() - c0, 4),
+                    "process_cpu_s": round(time.process_time(), 4)}
                 prepared = []
                 conn.send(("result", result))
             else:
@@ -61,5 +83,6 @@ def _worker_main(conn: Connection, core: int | None, cache_dir: str | None) -> N
 
 
 if __name__ == "__main__":
-    _fd, _core, _cache = sys.argv[1:4]
-    _worker_main(Connection(int(_fd)), None if _core == "-" else int(_core), _cache or None)
+    _fd, _core, _cache, _exported = (sys.argv[1:5] + [""])[:4]
+    _worker_main(Connection(int(_fd)), None if _core == "-" else int(_core), _cache or None,
+                 _exported or None)

@@ -11,7 +11,7 @@ import numpy as np
 from jax.sharding import Mesh
 
 from jaxcal._errors import InputError
-from jaxcal.batch.fit import finish, fit_prepared, padded_size, progress_bar
+from jaxcal.batch.fit import add_uncertainty, finish, fit_prepared, padded_size, progress_bar
 from jaxcal.batch.result import BatchResult
 from jaxcal.batch.workers import calibrate_in_workers
 from jaxcal.calib.calibrate import tie_matrix
@@ -33,6 +33,18 @@ def device_mesh(devices: Sequence[jax.Device] | None = None, axis: str = "batch"
     return Mesh(np.array(devs), (axis,))
 
 
+def _check_pad_to(pad_to: Any) -> tuple[int, int] | None:
+    if pad_to is None:
+        return None
+    try:
+        out = (int(pad_to[0]), int(pad_to[1]))
+    except (TypeError, ValueError, IndexError):
+        raise InputError(f"pad_to: expected (views, points), got {pad_to!r}") from None
+    if min(out) < 1:
+        raise InputError(f"pad_to: expected positive sizes, got {pad_to!r}")
+    return out
+
+
 def calibrate_batch(
     problems: Sequence[Any],
     model: str | LensModel = "opencv5",
@@ -47,6 +59,8 @@ def calibrate_batch(
     mesh: Mesh | None = None,
     workers: int | None = None,
     prior: bool | float | None = None,
+    pad_to: tuple[int, int] | None = None,
+    uncertainty: bool = False,
 ) -> BatchResult:
     """Calibrate many cameras (one lens model) at once: padded, masked, vmapped, sharded.
 
@@ -85,6 +99,13 @@ def calibrate_batch(
         process. Not with ``mesh``.
       prior: the prior on the rational coefficients, as :func:`jaxcal.calib.calibrate`
         (:mod:`jaxcal.calib.prior`; default none).
+      pad_to: pad to at least (V, N) views and points (None: the size ``padding`` gives):
+        successive calls with the largest size seen so far run the same compiled programs
+        (``jaxcal batch`` does so across its chunks). Padding does not change the results
+        beyond rounding.
+      uncertainty: also put each calibration's ``projection_uncertainty_px`` (what ``jaxcal
+        calibrate`` writes: :func:`jaxcal.diff.uncertainty.calibration_uncertainty`) into its
+        ``extras`` (computed in the worker processes with ``workers``).
 
     Returns:
       A :class:`BatchResult` (items in input order, with statuses and run statistics).
@@ -112,6 +133,7 @@ def calibrate_batch(
             raise InputError(f"{label}: expected a positive integer, got {v!r}")
     if padding not in PADDING:
         raise InputError(f"padding: expected one of {PADDING}, got {padding!r}")
+    pad_to = _check_pad_to(pad_to)
     if mesh is not None and not isinstance(mesh, Mesh):
         raise InputError(f"mesh: expected a jax.sharding.Mesh or None, got {type(mesh).__name__}")
     config = FitConfig(fix=fix, max_iter=max_iter, prior=resolve_strength(model, prior))
@@ -131,16 +153,18 @@ def calibrate_batch(
             tie,
             dict(
                 max_iter=max_iter, round_steps=round_steps, chunk_size=chunk_size,
-                padding=padding, config=config,
+                padding=padding, config=config, pad_to=pad_to, uncertainty=uncertainty,
             ),
             progress,
             t_start,
         )
     prepared = screen_many(problems, names)
-    V, N = padded_size(prepared, padding)
+    V, N = padded_size(prepared, padding, pad_to)
     with progress_bar(len(problems), progress) as tick:
         result = fit_prepared(
             model, prepared, tie, V, N, max_iter=max_iter, round_steps=round_steps,
             chunk_size=chunk_size, mesh=mesh, tick=tick, config=config,
         )
+    if uncertainty:
+        add_uncertainty(result)
     return finish(result, t_start)

@@ -40,13 +40,17 @@ def progress_bar(total: int, enabled: bool) -> Iterator[Any]:
             bar.close()
 
 
-def padded_size(prepared: Sequence[ScreenedViews], padding: str) -> tuple[int, int]:
-    """(V, N) the fit-ready items of ``prepared`` are padded to."""
+def padded_size(
+    prepared: Sequence[ScreenedViews], padding: str, pad_to: tuple[int, int] | None = None
+) -> tuple[int, int]:
+    """(V, N) the fit-ready items of ``prepared`` are padded to (at least ``pad_to``)."""
     ok = [p for p in prepared if p.status is None]
     V = max((p.n_views for p in ok), default=1)
     N = max((p.n_points_max for p in ok), default=1)
     if padding == "bucket":
         V, N = bucket(V), bucket(N)
+    if pad_to is not None:
+        V, N = max(V, pad_to[0]), max(N, pad_to[1])
     return int(V), int(N)
 
 
@@ -108,6 +112,18 @@ def fit_prepared(
         "useful_item_steps": int(useful),
     }
     return assemble(model, prepared, fitted, state, tie, stats, config)
+
+
+def add_uncertainty(result: BatchResult) -> BatchResult:
+    """Each calibration's ``extras["projection_uncertainty_px"]``, as ``jaxcal calibrate``
+    writes it (:func:`jaxcal.diff.uncertainty.calibration_uncertainty`), in place."""
+    from jaxcal.diff.uncertainty import calibration_uncertainty
+
+    for item in result.items:
+        cal = item.calibration
+        if cal is not None and "projection_uncertainty_px" not in cal.extras:
+            cal.extras["projection_uncertainty_px"] = calibration_uncertainty(cal)
+    return result
 
 
 def finish(result: BatchResult, t_start: float) -> BatchResult:

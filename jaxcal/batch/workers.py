@@ -66,7 +66,10 @@ class _Pool:
             raise InputError("workers > 1: worker processes need a POSIX system (Linux, macOS)")
         cores = available_cores()
         pin = len(cores) > 1
+        from jaxcal import _programs
+
         cache_dir = jax.config.jax_compilation_cache_dir or ""
+        exported = str(_programs._state["dir"] or "")
         env = dict(os.environ)
         # one device per worker, and the caller's import path (jaxcal may come from it)
         flags = env.get("XLA_FLAGS", "").split()
@@ -81,7 +84,7 @@ class _Pool:
             # caller's __main__ is not re-imported (no `if __name__ == "__main__"` needed)
             p = subprocess.Popen(
                 [sys.executable, "-m", "jaxcal.batch._worker", str(theirs.fileno()), core,
-                 cache_dir],
+                 cache_dir, exported],
                 pass_fds=(theirs.fileno(),),
                 stdin=subprocess.DEVNULL,
                 env=env,
@@ -118,6 +121,13 @@ def _pool(n: int) -> _Pool:
         if pool is None:
             pool = _POOLS[n] = _Pool(n)
         return pool
+
+
+def start(n: int) -> None:
+    """Start the pool of ``n`` workers now (it is otherwise started by the first call that
+    needs it): their interpreters and JAX start while the caller does other work."""
+    if n > 1:
+        _pool(n)
 
 
 def worker_pids() -> list[int]:
@@ -201,7 +211,7 @@ def calibrate_in_workers(
 ) -> Any:
     """:func:`jaxcal.batch.calibrate_batch` on ``n`` worker processes (module docstring);
     ``tie``: the parameter tie matrix; ``options``: ``max_iter, round_steps, chunk_size,
-    padding, config``."""
+    padding, config`` and optionally ``pad_to``, ``uncertainty``."""
     from jaxcal.batch.fit import finish, progress_bar
     from jaxcal.batch.result import BatchResult
 
@@ -216,7 +226,11 @@ def calibrate_in_workers(
         fitted = [m for (_, m) in screened]
         V = max((s[0] for (s, m) in screened if m), default=1)
         N = max((s[1] for (s, m) in screened if m), default=1)
+        pad_to = options.get("pad_to")
+        if pad_to is not None:
+            V, N = max(V, pad_to[0]), max(N, pad_to[1])
         kw = {k: options[k] for k in ("max_iter", "round_steps", "chunk_size", "config")}
+        kw["uncertainty"] = bool(options.get("uncertainty", False))
         with progress_bar(len(problems), progress) as tick:
             for c in pool.conns:
                 c.send(("fit", model, np.asarray(tie), V, N, kw))
@@ -252,6 +266,7 @@ def calibrate_in_workers(
         "steps_max": int(np.max(steps)) if steps.size else 0,
         "paid_item_steps": int(sum(r.stats["paid_item_steps"] for r in results)),
         "useful_item_steps": int(sum(r.stats["useful_item_steps"] for r in results)),
+        "worker_profiles": [r.stats.get("profile") for r in results],
     }
     return finish(BatchResult(results[0].model, tuple(items), stats), t_start)
 

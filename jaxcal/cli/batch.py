@@ -20,8 +20,14 @@ it already holds (:func:`jaxcal.io.batch_folder.finished`). Output names are uni
 construction (:func:`jaxcal.io.batch_folder.output_names`). ``docs/cli.md``, "Writing
 ``--out``".
 
-``--workers N`` (or ``auto``: one per core) runs the batch in N local worker processes, one CPU
-core each (:mod:`jaxcal.batch.workers`): on a multi-core CPU the fastest way.
+Without ``--workers``/``--devices`` the command chooses how to run (:func:`choose_execution`;
+``docs/batch.md``, "Execution"): one worker process per core on a multi-core CPU
+(:mod:`jaxcal.batch.workers`), every device on an accelerator, this process for a few items.
+``--workers N`` (``auto``: one per core; 1: this process) and ``--devices one|all`` override it.
+Its programs are compiled once per model and padded size in a run (the chunks are padded to
+the largest size so far) and kept across runs (persistent compilation cache and stored
+exported programs, ``jaxcal._programs``). ``JAXCAL_BATCH_PROFILE=1``: the phase times on
+stderr (:mod:`jaxcal.batch._profile`).
 
 Under ``jax.distributed`` (``--coordinator HOST:PORT --num-processes N --process-id I``, the same
 command on every host) the batch is sharded over every device of every process and process 0
@@ -32,6 +38,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import os
 import sys
 import time
 from pathlib import Path
@@ -52,7 +59,7 @@ from jaxcal.io.batch_folder import SUMMARY, output_names
 
 DEFAULT_OUT = "jaxcal_batch_out"
 SAVE_EVERY_MIN = 64  # items per written chunk at least (fewer, larger calls: throughput)
-SAVE_EVERY_BATCHES = 8  # engine batches per written chunk by default (CPU: 8 x 16 = 128 items)
+SAVE_EVERY_BATCHES = 16  # engine batches per written chunk by default (CPU: 16 x 16 = 256 items)
 
 
 def add_batch_arguments(p: argparse.ArgumentParser) -> None:
@@ -94,15 +101,16 @@ def add_batch_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--devices",
         choices=("one", "all"),
-        default="one",
-        help="shard the batch over all devices (default: the default device only)",
+        default=None,
+        help="in this process: the default device only (one) or the batch sharded over all "
+        "devices (all); default: chosen by the command (docs/batch.md, 'Execution')",
     )
     p.add_argument(
         "--workers",
         default=None,
         metavar="N|auto",
-        help="run in N local worker processes, one CPU core each (auto: one per core); "
-        "the fastest way on a multi-core CPU",
+        help="run in N local worker processes, one CPU core each (auto: one per core; 1: in "
+        "this process); default: chosen by the command (workers on a multi-core CPU)",
     )
     p.add_argument(
         "--coordinator",
@@ -139,7 +147,7 @@ def add_batch_arguments(p: argparse.ArgumentParser) -> None:
         default=None,
         metavar="N",
         help=f"calibrate and write the items N at a time (default: {SAVE_EVERY_BATCHES} engine "
-        f"batches per device and worker, at least {SAVE_EVERY_MIN}; 128 on a CPU)",
+        f"batches per device and worker, at least {SAVE_EVERY_MIN}; 256 per CPU process)",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -219,6 +227,55 @@ def _stabilise(by_file, problems, kept, model, fix, args):
         status = cal.status if cal.status in ("converged", "max_steps") else "non_finite"
         out[i] = dataclasses.replace(item, calibration=cal, status=status)
     return out, certified
+
+
+AUTO_WORKERS_MIN_ITEMS = 32  # fewer items: one process (the workers' start costs more)
+AUTO_WORKER_MEMORY_B = 1.0e9  # available memory asked per worker (a JAX runtime each)
+
+
+def _available_memory_b() -> float | None:
+    """Memory available to new processes (Linux ``MemAvailable``; None where unknown)."""
+    try:
+        with open("/proc/meminfo") as f:
+            kb = next(int(x.split()[1]) for x in f if x.startswith("MemAvailable:"))
+        return kb * 1024.0
+    except (OSError, ValueError, IndexError, StopIteration):
+        return None
+
+
+def choose_execution(args: argparse.Namespace, n_items: int) -> tuple[str, int | None]:
+    """How to run ``n_items`` items: ``("mesh", None)`` (sharded over every device of this and,
+    under ``jax.distributed``, every process), ``("one", None)`` (the default device of this
+    process) or ``("workers", n)`` (``n`` local worker processes, one CPU core each).
+
+    ``--coordinator``, ``--workers`` and ``--devices`` decide when given. Otherwise
+    (``docs/batch.md``, "Execution"): on an accelerator, every local device (a mesh when there
+    are several); on a CPU with several usable cores and at least
+    :data:`AUTO_WORKERS_MIN_ITEMS` items, one worker process per core (at most one per
+    :data:`AUTO_WORKER_MEMORY_B` of free memory and per 16 items); else this process.
+    """
+    from jaxcal.batch.workers import available_cores, worker_count
+
+    workers = worker_count(args.workers)
+    if workers is not None and workers > 1 and (args.devices == "all" or args.coordinator):
+        raise InputError("--workers: not with --devices all or --coordinator (choose one)")
+    if args.coordinator or args.devices == "all":
+        return "mesh", None
+    if workers is not None:
+        return ("workers", workers) if workers > 1 else ("one", None)
+    if args.devices == "one":
+        return "one", None
+    import jax
+
+    if jax.default_backend() != "cpu":
+        return ("mesh" if jax.local_device_count() > 1 else "one"), None
+    cores = len(available_cores())
+    memory = _available_memory_b()
+    by_memory = cores if memory is None else max(int(memory // AUTO_WORKER_MEMORY_B), 1)
+    n = min(cores, by_memory, n_items // 16)
+    if n_items < AUTO_WORKERS_MIN_ITEMS or n < 2 or os.name != "posix":
+        return "one", None
+    return "workers", n
 
 
 def _suggest_workers(workers: int | None, mesh: Any, n_items: int) -> bool:
@@ -358,10 +415,11 @@ def _check_and_annotate(args: argparse.Namespace, items: list[tuple[str, Any]]) 
     strict_check(args, [f"{name}: view {d['view']} dropped: {d['reason']}" for name, cal in cals
                         for d in cal.extras.get("dropped_views", ())])
     for _, cal in cals:
-        cal.extras["projection_uncertainty_px"] = calibration_uncertainty(cal)
+        if "projection_uncertainty_px" not in cal.extras:  # computed with the fit already
+            cal.extras["projection_uncertainty_px"] = calibration_uncertainty(cal)
 
 
-def _compute(files, names, todo, model, fix, args, mesh, workers, folder):
+def _compute(files, names, todo, model, fix, args, mesh, workers, folder, phases):
     """Calibrate the inputs ``todo`` chunk after chunk, each chunk's items written (``folder``)
     before the next starts; returns their summary lines and the merged run statistics."""
     from jaxcal.batch import calibrate_batch
@@ -369,34 +427,45 @@ def _compute(files, names, todo, model, fix, args, mesh, workers, folder):
     from jaxcal.io import read_corners
 
     lines: dict[int, dict[str, Any]] = {}
-    stats: dict[str, Any] = {"rounds": 0, "devices": 1, "processes": 1, "workers": 1}
+    stats: dict[str, Any] = {"rounds": 0, "devices": 1, "processes": 1, "workers": 1,
+                             "worker_profiles": []}
     steps: list[int] = []
+    pad_to = None  # the largest padded size so far: later chunks reuse its compiled programs
     with progress_bar(len(todo), not args.no_progress) as tick:
         for chunk in _chunks(todo, save_every(args, mesh, workers)):
             problems, kept, unreadable = [], [], {}
-            for i in chunk:
-                try:
-                    problems.append(read_corners(files[i]))
-                    kept.append(i)
-                except InputError as exc:
-                    unreadable[i] = str(exc)
-            res = calibrate_batch(
-                problems, model, names=[names[i] for i in kept], fix=fix,
-                max_iter=args.max_iter,
-                round_steps=None if args.no_compaction else args.round_steps,
-                chunk_size=args.chunk_size, progress=False, mesh=mesh, workers=workers,
-            )
+            with phases("read"):
+                for i in chunk:
+                    try:
+                        problems.append(read_corners(files[i]))
+                        kept.append(i)
+                    except InputError as exc:
+                        unreadable[i] = str(exc)
+            with phases("calibrate"):
+                res = calibrate_batch(
+                    problems, model, names=[names[i] for i in kept], fix=fix,
+                    max_iter=args.max_iter,
+                    round_steps=None if args.no_compaction else args.round_steps,
+                    chunk_size=args.chunk_size, progress=False, mesh=mesh, workers=workers,
+                    pad_to=pad_to, uncertainty=not args.stable,
+                )
+            if res.stats["n_fitted"]:
+                pad_to = tuple(res.stats["padded"])
             by_file = dict(zip(kept, res.items, strict=True))
             certified = None
             if args.stable:
-                by_file, certified = _stabilise(by_file, problems, kept, model, fix, args)
-            _check_and_annotate(args, [(names[i], by_file.get(i)) for i in chunk])
-            for i in chunk:
-                item = by_file.get(i)
-                cert = None if certified is None else certified.get(i, False)
-                lines[i] = _summary_line(files[i], names[i], unreadable.get(i), item, cert)
-                if folder is not None:
-                    folder.add(lines[i], None if item is None else item.calibration)
+                with phases("stable"):
+                    by_file, certified = _stabilise(by_file, problems, kept, model, fix, args)
+            with phases("annotate"):
+                _check_and_annotate(args, [(names[i], by_file.get(i)) for i in chunk])
+            with phases("write"):
+                for i in chunk:
+                    item = by_file.get(i)
+                    cert = None if certified is None else certified.get(i, False)
+                    lines[i] = _summary_line(files[i], names[i], unreadable.get(i), item, cert)
+                    if folder is not None:
+                        folder.add(lines[i], None if item is None else item.calibration)
+            stats["worker_profiles"].append(res.stats.get("worker_profiles"))
             steps += [it.iterations for it in res.items if it.rounds > 0]
             stats["rounds"] += len(res.stats["rounds"])
             stats.update({k: res.stats.get(k, 1) for k in ("devices", "processes", "workers")})
@@ -409,8 +478,16 @@ def _compute(files, names, todo, model, fix, args, mesh, workers, folder):
 
 def main_batch(args: argparse.Namespace) -> int:
     """Run ``jaxcal batch``; returns the exit status (see the module docstring)."""
+    from jaxcal.batch import _profile
+
+    startup_s = _profile.process_age_s()
+    profiling = _profile.enabled()
+    if profiling:
+        _profile.listen()
+    phases = _profile.Phases()
     from jaxcal._config import enable_compilation_cache
     from jaxcal.batch import device_mesh
+    from jaxcal.batch import workers as worker_pool
     from jaxcal.batch.workers import worker_count
     from jaxcal.io.batch_folder import check_options, finished
     from jaxcal.io.staging import recover
@@ -436,15 +513,19 @@ def main_batch(args: argparse.Namespace) -> int:
         check_options(out, options)
         done = finished(out, files)
     names = output_names(files, {i: str(ln["name"]) for i, ln in done.items()})
-    enable_compilation_cache()
-    mesh = device_mesh() if (multi or args.devices == "all") else None
+    enable_compilation_cache(exported_programs=True)
+    todo = [i for i in range(len(files)) if i not in done]
+    how, workers = choose_execution(args, len(todo))
+    forced = args.workers is not None or args.devices is not None  # the hint: only then
+    if how == "workers":
+        worker_pool.start(workers)  # their start overlaps the reading of the first chunk
+    mesh = device_mesh() if how == "mesh" else None
     writer = jax.process_index() == 0
     t0 = time.perf_counter()
-    todo = [i for i in range(len(files)) if i not in done]
     try:
         with _results_folder(out, options, args.resume, writer) as folder:
             lines, stats = _compute(files, names, todo, model, names_fix, args, mesh, workers,
-                                    folder)
+                                    folder, phases)
     except (KeyboardInterrupt, SystemExit):
         if writer:
             say(f"jaxcal batch: interrupted; {out} is " + (
@@ -457,7 +538,15 @@ def main_batch(args: argparse.Namespace) -> int:
     ordered = [lines[i] for i in range(len(files))]
     if writer:
         _print_summary(model, ordered, stats, elapsed, out,
-                       _suggest_workers(workers, mesh, len(files)), len(done))
+                       forced and _suggest_workers(workers, mesh, len(files)), len(done))
+    if profiling and writer:
+        import json
+
+        report = {"startup_s": startup_s, "total_s": _profile.process_age_s(),
+                  "run_s": round(elapsed, 4), **phases.report(), **_profile.jax_times(),
+                  "workers": [w for w in stats["worker_profiles"] if w],
+                  "programs": _profile.top_programs()}
+        say("jaxcal batch profile: " + json.dumps(report), file=sys.stderr)
     if multi:
         jax.distributed.shutdown()
     return EXIT_OK if all(ln["status"] == "converged" for ln in ordered) else EXIT_FAILED
