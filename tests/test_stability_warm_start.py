@@ -154,12 +154,19 @@ def _cvxpy_polynomial_barrel(A, c, n, t_max):
     return prob.value / scale, a.value
 
 
-def test_polynomial_barrel_matches_cvxpy_model():
+@pytest.fixture(scope="module")
+def barrel():
+    """A lens whose least-squares quartic turns up (f > 1) before r̄ = 1.2, and its convex
+    (polynomial_barrel) warm start with the default margin."""
     rng = np.random.default_rng(4)
     p = _points(rng, 70, 0.7)
-    # a lens whose least-squares quartic turns up (f > 1) before r̄ = 1.2
     u = _distort("polynomial-r2", [-0.25, 0.35, -0.05, 0.08], p, n=4)
     u += 2e-4 * rng.normal(size=u.shape)
+    return p, u, warm_start("polynomial-r2", p, u, 1.2, "polynomial_barrel", n=4)
+
+
+def test_polynomial_barrel_matches_cvxpy_model(barrel):
+    p, u, ws_default = barrel
     ls = np.linalg.lstsq(*design_matrix(radial_family("polynomial-r2", 4), p, u), rcond=None)[0]
     assert not diagnose("polynomial-r2", ls, 1.2, "polynomial_barrel", n=4).stable
     ws = warm_start("polynomial-r2", p, u, 1.2, "polynomial_barrel", n=4, margin=0.0)
@@ -169,7 +176,7 @@ def test_polynomial_barrel_matches_cvxpy_model():
     assert ws.objective == pytest.approx(value, rel=CVXPY_REL_TOL)
     np.testing.assert_allclose(ws.coefficients, a_ref, atol=1e-4)
     # with the default margin the result is certified strictly
-    ws = warm_start("polynomial-r2", p, u, 1.2, "polynomial_barrel", n=4)
+    ws = ws_default
     assert ws.certified and ws.objective == pytest.approx(value, rel=1e-3)
 
 
@@ -283,13 +290,9 @@ def test_global_step_not_tight_falls_back_and_improves(hhp_warm_starts):
     assert np.all(np.diff(L) <= 1e-15) and L.max() <= 1 + 1e-12
 
 
-def test_convex_warm_start_is_globally_optimal():
+def test_convex_warm_start_is_globally_optimal(barrel):
     # no bilinear constraint: the convex QP's optimum is global, no relaxation runs
-    rng = np.random.default_rng(4)
-    p = _points(rng, 70, 0.7)
-    u = _distort("polynomial-r2", [-0.25, 0.35, -0.05, 0.08], p, n=4)
-    ws = warm_start("polynomial-r2", p, u + 2e-4 * rng.normal(size=u.shape), 1.2,
-                    "polynomial_barrel", n=4)
+    ws = barrel[2]
     assert ws.method == "convex" and ws.certified_global and ws.global_fit is None
 
 
