@@ -130,3 +130,41 @@ def symmetry_class(exps: np.ndarray, sym: np.ndarray) -> np.ndarray:
         return np.zeros(exps.shape[0], np.int64)
     bits = (exps @ sym.T) % 2
     return bits @ (1 << np.arange(sym.shape[0], dtype=np.int64))
+
+
+def sign_block_guess(first: np.ndarray, second: np.ndarray, sym: np.ndarray) -> np.ndarray:
+    """A point read from the moments block by block of the sign symmetries (shared by the
+    dense ``solve._guesses`` and ``SparseMomentRelaxation.guesses``).
+
+    The variables odd under some symmetry fall into blocks whose pairwise products are
+    invariant; for a measure on the orbit of one point x* the second moments of a block are
+    ``x*_B x*_Bᵀ``, so the leading eigenvector of that block (times the square root of its
+    eigenvalue) is ``±x*_B``. The other variables keep their first moments.
+
+    Args:
+      first: (n,) first moments E[x].
+      second: (n, n) second moments E[x xᵀ]; a non-finite entry marks a moment the relaxation
+        does not have (a pair of variables in no common clique): its block keeps ``first``.
+      sym: (s, n) sign-symmetry generators (``_monomials.sign_symmetries``).
+
+    Returns:
+      (n,) the point.
+    """
+    n = first.size
+    eye = np.eye(n, dtype=np.int64)
+    odd = symmetry_class(eye, sym) != 0
+    pair_class = symmetry_class((eye[:, None, :] + eye[None, :, :]).reshape(-1, n), sym)
+    same = (pair_class.reshape(n, n) == 0) & odd[:, None] & odd[None, :]
+    guess = first.copy()
+    seen = np.zeros(n, bool)
+    for i in np.nonzero(odd)[0]:
+        if seen[i]:
+            continue
+        block = np.nonzero(same[i])[0]
+        seen[block] = True
+        sub = second[np.ix_(block, block)]
+        if not np.all(np.isfinite(sub)):
+            continue
+        lam, vec = np.linalg.eigh(sub)
+        guess[block] = vec[:, -1] * np.sqrt(max(lam[-1], 0.0))
+    return guess

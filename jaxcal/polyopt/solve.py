@@ -14,7 +14,7 @@ import scipy.sparse as sp
 from jaxcal import _conic
 from jaxcal._errors import InputError
 from jaxcal._status import Status, status_name
-from jaxcal.polyopt._monomials import monomial_basis, symmetry_class
+from jaxcal.polyopt._monomials import monomial_basis, sign_block_guess, symmetry_class
 from jaxcal.polyopt._polish import polish as _polish
 from jaxcal.polyopt.certificate import (
     MIN_GAP,
@@ -502,44 +502,6 @@ def _guesses(relax: MomentRelaxation, y: np.ndarray) -> list[np.ndarray]:
     if relax.sym.shape[0] == 0:
         return [first, whole]
     return [first, sign_block_guess(first, second, relax.sym), whole]
-
-
-def sign_block_guess(first: np.ndarray, second: np.ndarray, sym: np.ndarray) -> np.ndarray:
-    """A point read from the moments block by block of the sign symmetries (shared by the
-    dense :func:`_guesses` and ``SparseMomentRelaxation.guesses``).
-
-    The variables odd under some symmetry fall into blocks whose pairwise products are
-    invariant; for a measure on the orbit of one point x* the second moments of a block are
-    ``x*_B x*_Bᵀ``, so the leading eigenvector of that block (times the square root of its
-    eigenvalue) is ``±x*_B``. The other variables keep their first moments.
-
-    Args:
-      first: (n,) first moments E[x].
-      second: (n, n) second moments E[x xᵀ]; a non-finite entry marks a moment the relaxation
-        does not have (a pair of variables in no common clique): its block keeps ``first``.
-      sym: (s, n) sign-symmetry generators (``_monomials.sign_symmetries``).
-
-    Returns:
-      (n,) the point.
-    """
-    n = first.size
-    eye = np.eye(n, dtype=np.int64)
-    odd = symmetry_class(eye, sym) != 0
-    pair_class = symmetry_class((eye[:, None, :] + eye[None, :, :]).reshape(-1, n), sym)
-    same = (pair_class.reshape(n, n) == 0) & odd[:, None] & odd[None, :]
-    guess = first.copy()
-    seen = np.zeros(n, bool)
-    for i in np.nonzero(odd)[0]:
-        if seen[i]:
-            continue
-        block = np.nonzero(same[i])[0]
-        seen[block] = True
-        sub = second[np.ix_(block, block)]
-        if not np.all(np.isfinite(sub)):
-            continue
-        lam, vec = np.linalg.eigh(sub)
-        guess[block] = vec[:, -1] * np.sqrt(max(lam[-1], 0.0))
-    return guess
 
 
 def _unique_rows(pts: np.ndarray, tol: float) -> np.ndarray:

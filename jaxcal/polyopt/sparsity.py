@@ -53,7 +53,13 @@ from typing import Any
 import numpy as np
 
 from jaxcal._errors import InputError
-from jaxcal.polyopt._monomials import MonomialIndex, monomial_basis, sign_symmetries, symmetry_class
+from jaxcal.polyopt._monomials import (
+    MonomialIndex,
+    monomial_basis,
+    sign_block_guess,
+    sign_symmetries,
+    symmetry_class,
+)
 from jaxcal.polyopt.certificate import Extraction, RankTest, extract, rank_test
 from jaxcal.polyopt.problem import Problem
 from jaxcal.polyopt.relaxation import (
@@ -564,8 +570,6 @@ class SparseMomentRelaxation(MomentRelaxation):
         first = y[self.index(eye)]
         if self.sym.shape[0] == 0:
             return [first]
-        from jaxcal.polyopt.solve import sign_block_guess  # solve imports this module
-
         pair = self.index(eye[:, None, :] + eye[None, :, :])
         second = np.where(pair >= 0, y[pair], np.nan)  # nan: the pair shares no clique
         guess = sign_block_guess(first, second, self.sym)
