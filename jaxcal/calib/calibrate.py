@@ -166,8 +166,10 @@ def fit_views(
     size = np.array([float(w_img), float(h_img)])
     n_views, n_max = views.n_views, views.n_points_max
     padded = pad_views([views], *coarse_size(n_views, n_max))
-    O, Q, mask = jnp.asarray(padded.o[0]), jnp.asarray(padded.q[0]), padded.w[0] > 0
-    args = (O, Q, jnp.asarray(padded.w[0]), size, jnp.asarray(tie), np.asarray(1.0), options)
+    # NumPy arguments: the program takes them as they are (jnp.asarray would compile and run
+    # a copy program per shape, a lowering and a cache look-up each in a fresh process)
+    O, Q, mask = np.asarray(padded.o[0]), np.asarray(padded.q[0]), padded.w[0] > 0
+    args = (O, Q, np.asarray(padded.w[0]), size, np.asarray(tie), np.asarray(1.0), options)
     types = (lm.LMOptions, lm.LMResume, lm.LMResult, core.FitResult)
     if config.prior > 0:  # the coefficient prior (jaxcal.calib.prior)
         scale = (jnp.asarray(coeff_prior.prior_scale(model, config.prior)),)
@@ -190,7 +192,7 @@ def fit_views(
             return refine(r.theta, r.R, r.t, O, Q, jnp.asarray(w), jnp.asarray(tie), options,
                           *scale)
         return _programs.call(f"refine {model!r}", refine, r.theta, r.R, r.t, O, Q,
-                              jnp.asarray(w), jnp.asarray(tie), options, namedtuples=types)
+                              np.asarray(w), np.asarray(tie), options, namedtuples=types)
 
     first_iters = int(res.iterations)
     res, weights, use, rejected, iters = robust_refit(
