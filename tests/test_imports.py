@@ -221,3 +221,29 @@ def test_importing_the_report_loads_no_handeye_stability_or_optimistix():
         [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=300
     )
     assert out.stdout.strip() == "[]", f"import jaxcal.report loaded {out.stdout.strip()}"
+
+
+HEAVY_FOR_CALIBRATE = ("equinox", "optimistix", "jaxcal.handeye", "jaxcal.stability",
+                       "jaxcal.polyopt", "jaxcal.batch", "jaxcal.rig", "jaxcal.report",
+                       "matplotlib", "scipy.linalg._basic", "scipy.sparse", "clarabel")
+
+
+def test_plain_calibrate_loads_no_heavy_module():
+    """``jaxcal calibrate`` without ``--stable`` (and without a report) imports only what it
+    runs: its command line parsed and the modules its run imports, none of
+    :data:`HEAVY_FOR_CALIBRATE` (each costs start-up time; docs/cli.md, "Start-up")."""
+    code = (
+        "import sys\n"
+        "from jaxcal.cli import build_parser\n"
+        "args = build_parser().parse_args(['calibrate', 'c.json', '--model', 'opencv8',"
+        " '--no-report'])\n"
+        "import jaxcal.calib, jaxcal.calib.problem, jaxcal.io, jaxcal.models\n"
+        "import jaxcal.diff.uncertainty\n"
+        f"heavy = {HEAVY_FOR_CALIBRATE!r}\n"
+        "print(sorted(m for m in sys.modules if any(m == h or m.startswith(h + '.') "
+        "for h in heavy)))\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=300
+    )
+    assert out.stdout.strip() == "[]", f"jaxcal calibrate loaded {out.stdout.strip()}"

@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 
-import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import Array
@@ -12,14 +13,17 @@ from jax import Array
 from jaxcal.calib.problem import check_views, normalise_views
 
 
-class Observations(eqx.Module):
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True, eq=False)
+class Observations:
     """Board corners seen in V views, padded to N points per view.
 
     Attributes:
       object_points: (V, N, 3) corner positions in the board frame (z = 0), board units.
       image_points: (V, N, 2) detected corners in pixels (OpenCV's pixel-centre convention).
       mask: (V, N) bool, true for real points (padding and rejected points are false).
-    Masked entries carry finite filler values and no weight.
+    Masked entries carry finite filler values and no weight. A pytree (a frozen dataclass
+    registered with ``jax.tree_util``), all three fields traced.
     """
 
     object_points: Array

@@ -1,6 +1,7 @@
 """The camera: intrinsics, a lens model and its coefficients; projection and its inverses.
 
-``Camera`` is a pytree (an ``equinox.Module``) whose lens model is a static field: the model's
+``Camera`` is a pytree (a frozen dataclass registered with ``jax.tree_util``; no equinox import
+on the command line's path) whose lens model is a static field: the model's
 configuration decides the traced program, the intrinsics and coefficients are traced. All
 functions here broadcast over leading axes ``(...)`` of the points; to batch over cameras,
 ``jax.vmap`` over a stacked ``Camera``.
@@ -8,7 +9,8 @@ functions here broadcast over leading axes ``(...)`` of the points; to batch ove
 
 from __future__ import annotations
 
-import equinox as eqx
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -21,7 +23,9 @@ from jaxcal.models.undistort import DEFAULT_MAX_ITER, DEFAULT_TOL, UndistortResu
 from jaxcal.models.undistort_batch import solve_distortion_batch, solve_theta_batch
 
 
-class Camera(eqx.Module):
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True, eq=False)
+class Camera:
     """A calibrated camera.
 
     Attributes:
@@ -33,7 +37,7 @@ class Camera(eqx.Module):
 
     intrinsics: Array
     coeffs: Array
-    model: LensModel = eqx.field(static=True)
+    model: LensModel = dataclasses.field(metadata={"static": True})
 
     @property
     def K(self) -> Array:
