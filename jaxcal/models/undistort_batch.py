@@ -137,12 +137,18 @@ def _fit_start(
     # unless the fine samples reach the fold
     r_branch = jnp.where(last < GRID_SIZE - 1, r_fold, r_fold_c)
     v_fold = rd_fold * rd_fold if even else rd_fold
-    v_hi = jnp.maximum(jnp.minimum(v_need, v_fold), 1e-12 * jnp.maximum(v_fold, 1e-300))
+    # fmin: a NaN v_need (a NaN target) gives the branch's whole range
+    v_hi = jnp.maximum(jnp.fmin(v_need, v_fold), 1e-12 * jnp.maximum(v_fold, 1e-300))
     v_nodes = v_hi * (0.5 * (jnp.asarray(_NODES, coarse.dtype) + 1.0))
     rd_nodes = jnp.sqrt(v_nodes) if even else v_nodes
     j = jnp.arange(r.shape[0], dtype=r.dtype)
     xp = jnp.where(good, rd, rd_fold + j + 1.0)  # increasing; the tail is never interpolated
-    rn = jnp.interp(rd_nodes, xp, jnp.where(good, r, r_fold))
+    # linear interpolation of r at the nodes; the interval by comparison with every sample
+    # (a (nodes × samples) compare: cheaper on the CPU than jnp.interp's sequential search)
+    k = jnp.clip(jnp.sum(xp[None, :] <= rd_nodes[:, None], axis=1) - 1, 0, r.shape[0] - 2)
+    w = jnp.clip((rd_nodes - xp[k]) / (xp[k + 1] - xp[k]), 0.0, 1.0)
+    r_good = jnp.where(good, r, r_fold)
+    rn = r_good[k] + w * (r_good[k + 1] - r_good[k])
     for _ in range(_NODE_NEWTON):
         val, der = jax.jvp(fwd, (rn,), (jnp.ones_like(rn),))
         rn = jnp.clip(rn - (val - rd_nodes) / der, 0.0, r_fold)
@@ -151,11 +157,12 @@ def _fit_start(
     return _Start(mono, v_hi, rd_fold, r_branch)
 
 
-def _with_fallback(state, ok, target, solve_one, capacity):
-    """Replace the entries ``~ok`` of ``state`` (a tuple of per-point arrays, leading axis N)
-    by ``solve_one``'s (vmapped over ``target``), ``capacity`` points at a time (compacted);
-    nothing is solved (one reduction, a ``lax.cond``) when no point fails."""
-    n = target.shape[0]
+def _with_fallback(state, ok, solve_one, capacity):
+    """Replace the entries ``~ok`` of ``state`` (a tuple of per-point arrays, leading axis N,
+    whose first, ``p``, holds each such point's target) by ``solve_one``'s (vmapped over those
+    targets), ``capacity`` points at a time (compacted); nothing is solved (one reduction, a
+    ``lax.cond``) when no point fails."""
+    n = ok.shape[0]
 
     def cond(carry):
         return jnp.any(carry[1])
@@ -163,7 +170,7 @@ def _with_fallback(state, ok, target, solve_one, capacity):
     def body(carry):
         st, todo = carry
         (idx,) = jnp.nonzero(todo, size=capacity, fill_value=n)
-        new = jax.vmap(solve_one)(target.at[idx].get(mode="fill", fill_value=0.0))
+        new = jax.vmap(solve_one)(st[0].at[idx].get(mode="fill", fill_value=0.0))
         st = jax.tree.map(lambda a, b: a.at[idx].set(b.astype(a.dtype), mode="drop"), st, new)
         return st, todo.at[idx].set(False, mode="drop")
 
@@ -171,6 +178,26 @@ def _with_fallback(state, ok, target, solve_one, capacity):
         return jax.lax.while_loop(cond, body, (st, ~ok))[0]
 
     return jax.lax.cond(jnp.any(~ok), loop, lambda st: st, state)
+
+
+def _settle(p, res2, ok, target, steps, solve_one):
+    """The per-point outputs ``(p, aux)`` of the fast path (``p`` (N, ...) at the last Newton
+    iterate, ``res2`` the squared residual there, ``ok`` where it is accepted), the points
+    ``~ok`` solved again by ``solve_one`` (:func:`_with_fallback`).
+
+    The accepted points are converged, so the fast path's state is two arrays, ``p`` where
+    accepted and the target elsewhere (what the fallback starts from), and the residual where
+    accepted and NaN elsewhere; ``ok`` is read back from the latter. XLA fuses cheap
+    producers into each consumer, so the fewer arrays the verdict leaves, the fewer times it is
+    evaluated per point; and no other copy of the targets is made for the fallback."""
+    n = ok.shape[0]
+    mask = ok.reshape(ok.shape + (1,) * (p.ndim - 1))
+    p = jnp.where(mask, p, target)
+    res = jnp.where(ok, jnp.sqrt(res2), jnp.nan)
+    ok = ~jnp.isnan(res)
+    it = jnp.full((n,), steps, jnp.int32)
+    p, it, conv, res = _with_fallback((p, it, ok, res), ok, solve_one, fallback_capacity(n))
+    return p, _aux(it, conv, res)
 
 
 def _autodiff_value_and_jac(model, coeffs: Array):
@@ -281,7 +308,6 @@ def solve_distortion_batch(
     """
     if steps is None:
         steps = NEWTON_STEPS if isinstance(model, OpenCV) else RADIAL_NEWTON_STEPS
-    n = target.shape[0]
     even = _even_radial(model)
     c_ng = jax.lax.stop_gradient(coeffs)
     t_ng = jax.lax.stop_gradient(target)
@@ -291,8 +317,7 @@ def solve_distortion_batch(
         fun, value_and_jac = _opencv_value_and_jac(model.n, c_ng)
     else:
         fun, value_and_jac = _autodiff_value_and_jac(model, c_ng)
-    # the largest |p_d|² among the finite targets (NaN compares False)
-    u_max = jnp.max(jnp.where(u < jnp.inf, u, 0.0), initial=0.0)
+    u_max = jnp.max(u, initial=0.0)  # NaN if a target is: _fit_start then fits to the fold
 
     def fwd(r):
         return r * model.radial_factor(c_ng, r)
@@ -310,13 +335,13 @@ def solve_distortion_batch(
         for _ in range(steps):  # Newton steps
             xd, yd, a, b, c, d = value_and_jac(x, y)
             ex, ey = xd - tx, yd - ty
-            inv_det = 1 / (a * d - b * c)
-            x, y = x - (d * ex - b * ey) * inv_det, y - (a * ey - c * ex) * inv_det
+            det = a * d - b * c
+            # a division in each coordinate's update: XLA materialises x and y at each step
+            # (one loop each) rather than the reciprocal and recomputing the step for both
+            x, y = x - (d * ex - b * ey) / det, y - (a * ey - c * ex) / det
         # det D' at the result is that at the last Newton iterate up to a relative change of
         # its distance (~1e-6 or less when accepted): a margin keeps the sign certain
-        det_ok = a * d - b * c > DET_MARGIN * (a * a + b * b + c * c + d * d)
-        # materialise the iterate once: the verdict's consumers then do not recompute the steps
-        x, y, det_ok = jax.lax.optimization_barrier((x, y, det_ok))
+        det_ok = det > DET_MARGIN * (a * a + b * b + c * c + d * d)
         xd, yd = fun(x, y)
         ex, ey = xd - tx, yd - ty
         res2 = ex * ex + ey * ey
@@ -327,16 +352,11 @@ def solve_distortion_batch(
         rd_f = start.rd_fold
         ok = conv & settled & (v < (rd_f * rd_f if even else rd_f))
         ok = ok & (x * x + y * y < start.r_fold * start.r_fold)
-        p = jnp.stack([x, y], axis=-1)  # the points ~ok are all solved again below
-        it = jnp.full((n,), steps, jnp.int32)
+        return _settle(jnp.stack([x, y], axis=-1), res2, ok, t_ng, steps, one)
 
-        def one(tg):
-            sol = solve_inverse(lambda z: model.distort(c_ng, z), tg, None, max_iter, tol)
-            return sol.p, sol.iterations, sol.converged, sol.residual
-
-        state = (p, it, conv, jnp.sqrt(res2))
-        p, it, conv, res = _with_fallback(state, ok, t_ng, one, fallback_capacity(n))
-        return p, _aux(it, conv, res)
+    def one(tg):
+        sol = solve_inverse(lambda z: model.distort(c_ng, z), tg, None, max_iter, tol)
+        return sol.p, sol.iterations, sol.converged, sol.residual
 
     def f_root(x):
         return model.distort(coeffs, x) - target
@@ -365,11 +385,10 @@ def solve_theta_batch(
     increasing branch; returns ``(θ, converged, residual, iterations)`` (N,) as the 2-D
     solver of ``(θ_d(θ), 0)`` defines them (``det = θ_d′(θ)``). ``θ_d`` is odd in ``θ``, so
     ``θ/θ_d`` is fitted in ``θ_d²``."""
-    n = target.shape[0]
     c_ng = jax.lax.stop_gradient(coeffs)
     t_ng = jax.lax.stop_gradient(target)
     u = t_ng * t_ng
-    u_max = jnp.max(jnp.where(u < jnp.inf, u, 0.0), initial=0.0)
+    u_max = jnp.max(u, initial=0.0)
 
     def fwd(th):
         return theta_d(c_ng, th)
@@ -385,24 +404,21 @@ def solve_theta_batch(
         one_t = jnp.ones_like(t)
         for _ in range(steps):
             f, der = jax.jvp(fwd, (t,), (one_t,))
-            t = t - (f - t_ng) / der
-        t, der = jax.lax.optimization_barrier((t, der))
-        res = jnp.abs(fwd(t) - t_ng)
-        scale = jnp.maximum(1.0, jnp.abs(t_ng))
-        conv = (res <= tol * scale) & (der > DET_MARGIN) & jnp.isfinite(t)
-        settled = res <= ACCEPT_TOL * tol * scale
+            t = t - (f - t_ng) / der  # a division: XLA materialises each iterate
+        e = fwd(t) - t_ng
+        res2 = e * e
+        scale2 = jnp.maximum(1.0, u)
+        conv = (res2 <= tol * tol * scale2) & (der > DET_MARGIN) & jnp.isfinite(t)
+        settled = res2 <= (ACCEPT_TOL * tol) ** 2 * scale2
         ok = conv & settled & (t_ng < start.rd_fold) & (t < start.r_fold)
-        it = jnp.full((n,), steps, jnp.int32)
+        return _settle(t, res2, ok, t_ng, steps, one)
 
-        def fun2(x):
-            return jnp.stack([theta_d(c_ng, x[0]), x[1]])
+    def fun2(x):
+        return jnp.stack([theta_d(c_ng, x[0]), x[1]])
 
-        def one(tg):
-            sol = solve_inverse(fun2, jnp.stack([tg, jnp.zeros_like(tg)]), None, max_iter, tol)
-            return sol.p[0], sol.iterations, sol.converged, sol.residual
-
-        t, it, conv, res = _with_fallback((t, it, conv, res), ok, t_ng, one, fallback_capacity(n))
-        return t, _aux(it, conv, res)
+    def one(tg):
+        sol = solve_inverse(fun2, jnp.stack([tg, jnp.zeros_like(tg)]), None, max_iter, tol)
+        return sol.p[0], sol.iterations, sol.converged, sol.residual
 
     def f_root(t):
         return theta_d(coeffs, t) - target
