@@ -458,6 +458,10 @@ def _real_row(name, O, Q, size, model, schedule, repeat: int) -> dict:
             "time_split_s": st.get("time_s")}
 
 
+_METHOD_LETTER = {"unconstrained already stable": "u", "warm start + AL refinement": "r",
+                  "warm start only": "w"}
+
+
 def _print_suite(res: dict) -> None:
     sm = res["summary"]
     print(f"\n# stable pipeline, synthetic wide-angle suite ({sm['rational-r']['cases']} cases)")
@@ -498,7 +502,8 @@ def _print_suite(res: dict) -> None:
             m = c[model]
             print(f"{'':10s} {c['seed']:4d} {1e3 * m['unc_time_s']:7.0f} " + " ".join(
                 f"{1e3 * m[lb]['time_s']:17.0f} {m[lb]['time_s'] / m['unc_time_s']:6.1f} "
-                f"{m[lb]['rms_ratio']:7.4f} {m[lb]['method'][0]:>1s}" for lb in labels))
+                f"{m[lb]['rms_ratio']:7.4f} {_METHOD_LETTER[m[lb]['method']]:>1s}"
+                for lb in labels))
         print(f"{'':10s} {'med*':>4s} {'':>7s} " + " ".join(
             f"{1e3 * sm[model][lb]['time_s_median']:17.0f} "
             f"{sm[model][lb]['time_ratio_median']:6.1f} {'':>7s} {'':>1s}" for lb in labels))
