@@ -12,7 +12,9 @@ For each lens (opencv5, opencv8, fisheye, rational-r) and N points (default 10�
 Points/s, best of ``--repeat`` runs; jaxcal's compile time is reported apart (first call minus a
 steady-state call), every jaxcal timing ends with ``block_until_ready``. The table also gives each
 undistortion's largest re-projection miss |K·D(p) − q| in pixels over the points (over jaxcal's
-converged points for jaxcal, with the share of converged points).
+converged points for jaxcal, with the share of converged points), and the largest distance
+f·|p_ours − p_peer| between jaxcal's converged points and the peer's: against the tight peer
+(1e-12), jaxcal's error against an independent tight reference.
 
 Usage: python benchmarks/bench_models.py [--n 1000000] [--repeat 3] [--baseline] [--json out.json]
 """
@@ -184,6 +186,13 @@ def bench_lens(name, n, repeat, cv2, rng, baseline=False):
                 ours_converged=float(conv.mean()),
                 ours_max_miss_px=ours_miss,
                 peer_max_miss_px=_miss_px(cam, p_cv[:, 0], q),
+                # distance to the peer's solution over our converged points, in pixels (f·|Δp|):
+                # against the tight peer, our error against an independent tight reference
+                ours_vs_peer_px=float(
+                    K[0, 0] * np.abs(np.asarray(res.p)[conv] - p_cv[:, 0][conv]).max()
+                )
+                if conv.any()
+                else float("nan"),
             )
         )
     return rows
@@ -236,7 +245,8 @@ def main(argv=None):
         else:
             acc = (
                 f"max miss: ours {r['ours_max_miss_px']:.1e} px "
-                f"({100 * r['ours_converged']:.1f}% conv.), peer {r['peer_max_miss_px']:.1e} px"
+                f"({100 * r['ours_converged']:.1f}% conv.), peer {r['peer_max_miss_px']:.1e} px; "
+                f"max |ours - peer| {r['ours_vs_peer_px']:.1e} px"
             )
         print(
             fmt.format(

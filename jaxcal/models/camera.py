@@ -174,7 +174,7 @@ def undistort(
 ) -> UndistortResult:
     """Normalised distorted (..., 2) → normalised undistorted coordinates, with a verdict.
 
-    Solves ``D(p) = p_d`` per point: a few Newton steps from a tabulated inverse of the radial
+    Solves ``D(p) = p_d`` per point: a few Newton steps from a fitted inverse of the radial
     part, the safeguarded solver of :mod:`jaxcal.models.undistort` for the points they do not
     settle (:mod:`jaxcal.models.undistort_batch`, ``docs/undistortion.md``). Differentiable
     with respect to ``p_d`` and the camera by implicit differentiation.
@@ -188,7 +188,7 @@ def undistort(
 
 
 # Jitted (cached per lens model and shape; max_iter and tol are traced) so that an eager call
-# does not re-trace the solver each time. The batched solver (tabulated start, fixed Newton
+# does not re-trace the solver each time. The batched solver (fitted start, fixed Newton
 # steps, the safeguarded solver as fallback) is in jaxcal.models.undistort_batch.
 @jax.jit
 def _undistort_flat(camera: Camera, p_d: Array, max_iter: int, tol: float) -> UndistortResult:
@@ -196,7 +196,10 @@ def _undistort_flat(camera: Camera, p_d: Array, max_iter: int, tol: float) -> Un
     flat = p_d.reshape(-1, 2)
     model, coeffs = camera.model, camera.coeffs
     if isinstance(model, Fisheye):
-        rd = safe_norm(flat)
+        # safe_norm with the two squares added element-wise: XLA on the CPU runs a reduction
+        # over an axis of 2 as a generic kernel, the slowest loop of this program on 10^6 points
+        sq = flat[:, 0] * flat[:, 0] + flat[:, 1] * flat[:, 1]
+        rd = jnp.where(sq > 0, jnp.sqrt(jnp.where(sq > 0, sq, 1.0)), 0.0)
         theta, conv, res, it = solve_theta_batch(model.theta_d, coeffs, rd, max_iter, tol)
         nz = rd > 0
         scale = jnp.where(nz, jnp.tan(theta) / jnp.where(nz, rd, 1.0), 1.0)
