@@ -84,6 +84,23 @@ def noisy_scenes():
 
 
 @pytest.fixture(scope="module")
+def solved(noisy_scenes):
+    """``solved(k, method, refine)``: handeye.calibrate of noisy scene k with default options,
+    computed once for the file (the median test and the single-scene tests share the solves)."""
+    cache = {}
+
+    def get(k, method="global", refine_result=False):
+        if (k, method, refine_result) not in cache:
+            sc = noisy_scenes[k]
+            cache[k, method, refine_result] = handeye.calibrate(
+                sc.T_base_gripper, sc.T_cam_target, method=method, refine_result=refine_result
+            )
+        return cache[k, method, refine_result]
+
+    return get
+
+
+@pytest.fixture(scope="module")
 def exact_scenes():
     return {s: handeye.make_scene(7, N_POSES, 0.0, 0.0, setup=s) for s in poses.SETUPS}
 
@@ -135,15 +152,15 @@ def test_noise_free_every_method_recovers_truth(exact_scenes, setup):
     np.testing.assert_allclose(r.Z, sc.Z_true, atol=TRUTH_TOL)
 
 
-def test_global_certified_and_no_worse_than_best_opencv_median(noisy_scenes):
+def test_global_certified_and_no_worse_than_best_opencv_median(noisy_scenes, solved):
     errs = {m: ([], []) for m in ["global", "global-axxb", "global+refine", *CV_HE, *CV_RW]}
     scenes = noisy_scenes + [
         handeye.make_scene(200 + k, N_POSES, 0.1, 1.0) for k in range(N_MEDIAN_TRIALS - N_TRIALS)
     ]
-    for sc in scenes:
+    for i, sc in enumerate(scenes):
         Tb, Tc = sc.T_base_gripper, sc.T_cam_target
         for m in ("global", "global-axxb"):
-            r = handeye.calibrate(Tb, Tc, method=m)
+            r = solved(i, m) if i < N_TRIALS else handeye.calibrate(Tb, Tc, method=m)
             assert r.certified and r.status == "certified"
             g = r.global_solution
             # the gap in the units certification is defined in (the cost scaled to unit
@@ -195,7 +212,7 @@ GLOBAL_MEDIAN_SLACK = 1.10
 # ------------------------------------------------------------------ the polynomial
 
 
-def test_estimated_translation_weight_is_the_residual_ratio(noisy_scenes):
+def test_estimated_translation_weight_is_the_residual_ratio(noisy_scenes, solved):
     """Default global solve: w² = Σ‖rotation part‖²_F / Σ|translation part|² at the w = 1
     solution (computed here with numpy), then a certified re-solve at that w."""
     sc = noisy_scenes[2]
@@ -210,7 +227,7 @@ def test_estimated_translation_weight_is_the_residual_ratio(noisy_scenes):
     g1 = globalopt.solve_axzb(A_p, B_p, 1.0)
     s_rot, s_tr = parts(g1.X, g1.Z)
     assert g1.cost == pytest.approx(s_rot + s_tr, rel=1e-8)  # the reduced cost is this sum
-    r = handeye.calibrate(sc.T_base_gripper, sc.T_cam_target)
+    r = solved(2)
     g = r.global_solution
     assert g.weight_rounds == 1 and g.translation_weight == pytest.approx(np.sqrt(s_rot / s_tr))
     assert 1.2 < g.translation_weight < 3.0  # ~√(2 s_r²/s_t²) of the noise (0.1°, 1 mm + lever)
@@ -334,7 +351,7 @@ def test_refinement_and_covariance(noisy_scenes):
     )
 
 
-def test_change_of_base_invariance(noisy_scenes):
+def test_change_of_base_invariance(noisy_scenes, solved):
     """A common change of robot base leaves T_gripper_cam unchanged and moves T_base_target."""
     sc = noisy_scenes[3]
     W = _T(Rotation.from_rotvec([0.3, -1.1, 0.4]).as_matrix(), [0.5, -2.0, 1.0])
@@ -342,15 +359,14 @@ def test_change_of_base_invariance(noisy_scenes):
     # (Shah's and Li's translation least squares are not invariant: they weigh the rotation
     # residuals by the base-frame lever arms.)
     for m in ("global", "global-axxb", "park", "daniilidis"):
-        r1 = handeye.calibrate(sc.T_base_gripper, sc.T_cam_target, method=m)
+        r1 = solved(3, m)
         r2 = handeye.calibrate(Tb2, sc.T_cam_target, method=m)
         np.testing.assert_allclose(r2.T_gripper_cam, r1.T_gripper_cam, atol=1e-8, err_msg=m)
         np.testing.assert_allclose(r2.T_base_target, W @ r1.T_base_target, atol=1e-8, err_msg=m)
 
 
-def test_result_json_and_names(noisy_scenes):
-    sc = noisy_scenes[4]
-    r = handeye.calibrate(sc.T_base_gripper, sc.T_cam_target)
+def test_result_json_and_names(solved):
+    r = solved(4)
     d = json.loads(json.dumps(r.to_json()))
     assert d["setup"] == "eye-in-hand" and d["method"] == "global" and d["certified"] is True
     np.testing.assert_allclose(np.array(d["T_gripper_cam"]), r.X, atol=0)
@@ -469,6 +485,13 @@ def kuka():
     return d, Tb, Tc, keys, ref
 
 
+@pytest.fixture(scope="module")
+def kuka_global_refined(kuka):
+    """The default global + refinement on the KUKA poses (two tests check it)."""
+    _, Tb, Tc, _, _ = kuka
+    return handeye.calibrate(Tb, Tc, method="global", refine_result=True)
+
+
 def test_kuka_classical_match_opencv_and_reference_spread(kuka):
     _, Tb, Tc, keys, ref = kuka
     assert len(keys) == 30
@@ -488,7 +511,7 @@ def test_kuka_classical_match_opencv_and_reference_spread(kuka):
         np.testing.assert_allclose(r.T_gripper_cam, _inv(T_cam_gripper), atol=OPENCV_TOL)
 
 
-def test_kuka_global_refined_consistency_no_worse_than_opencv(kuka):
+def test_kuka_global_refined_consistency_no_worse_than_opencv(kuka, kuka_global_refined):
     _, Tb, Tc, _, ref = kuka
     A_p, B_p = (np.asarray(a) for a in poses.robot_world_sides(Tb, Tc))
     spreads = [
@@ -503,7 +526,7 @@ def test_kuka_global_refined_consistency_no_worse_than_opencv(kuka):
     g = handeye.calibrate(Tb, Tc, method="global")
     assert g.certified
     # default refinement: weights estimated from the residuals (maximum likelihood)
-    r = handeye.calibrate(Tb, Tc, method="global", refine_result=True)
+    r = kuka_global_refined
     assert r.certified and r.consistency.translation_mm <= best_tr
     # it trades a little rotation spread for translation: within KUKA_ROT_TRADE of the best
     assert r.consistency.rotation_deg <= best_rot * KUKA_ROT_TRADE
@@ -535,10 +558,10 @@ def _rms_angle(A_p, B_p, X):
 CHAIN_RMS_TOL_PX = 1e-4  # our chain reprojection against the reference file's (CSV precision)
 
 
-def test_kuka_chain_reprojection_refinement(kuka):
+def test_kuka_chain_reprojection_refinement(kuka, kuka_global_refined):
     from jaxcal import models
 
-    d, Tb, Tc, _, ref = kuka
+    d, Tb, _, _, ref = kuka
     cal = json.loads((d / "opencv_reference.json").read_text())["calibrations"]["pinhole_default"]
     cam = models.make_camera(models.OpenCV(5), np.array(cal["K"]), np.array(cal["dist"]))
     c = np.load(d / "corners.npz")
@@ -550,7 +573,7 @@ def test_kuka_chain_reprojection_refinement(kuka):
     # the chain through OpenCV's PARK solution reproduces the reference's 2.443 px
     assert abs(rr0.rms_px_initial - park["chain_reprojection_rms_px"]) < CHAIN_RMS_TOL_PX
     best = min(v["chain_reprojection_rms_px"] for v in ref["calibrateHandEye"].values())
-    g = handeye.calibrate(Tb, Tc, method="global", refine_result=True)
+    g = kuka_global_refined
     rr = handeye.refine_reprojection(g.X, g.Z, Tb, cam, obj, img)
     assert rr.converged and rr.rms_px < best
     # the same minimum from both starts
