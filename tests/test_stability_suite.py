@@ -77,15 +77,22 @@ def suite():
     return rows
 
 
-def test_unconstrained_rational_fit_fails_often(suite):
+@pytest.fixture(scope="module")
+def unconstrained(suite):
+    """The plain (unconstrained) rational-r fit of every case, by seed."""
+    from jaxcal.calib import calibrate
+
+    return {seed: calibrate(prob.object_points, prob.image_points, SIZE, "rational-r")
+            for seed, _true_cam, prob, _fov, _cal in suite}
+
+
+def test_unconstrained_rational_fit_fails_often(suite, unconstrained):
     unstable = [s for s, *_, cal in suite if not cal.extras["stability"]["unconstrained_certified"]]
     print(f"\nunconstrained rational-r not certified on the image: {len(unstable)}/{len(suite)}")
     assert len(unstable) >= math.ceil(UNSTABLE_FRACTION * len(suite))
     # and the tear is real: pixels of the image without a valid inverse under that fit
     seed, true_cam, prob, fov, cal = next(r for r in suite if r[0] == unstable[0])
-    from jaxcal.calib import calibrate
-
-    unc = calibrate(prob.object_points, prob.image_points, SIZE, "rational-r")
+    unc = unconstrained[seed]
     res = undistort_pixels(unc.camera, jnp.asarray(pixel_grid()))
     print(f"seed {seed}: {int(np.sum(~np.asarray(res.converged)))} grid pixels without inverse")
     d = diagnose("rational-r", unc.dist_coeffs, cal.extras["stability"]["unconstrained_r_max"])
@@ -116,13 +123,11 @@ def test_stable_fit_certified_on_the_whole_image(suite):
         assert np.max(np.abs(back - q)) < ROUNDTRIP_PX
 
 
-def test_report_corner_errors(suite):
+def test_report_corner_errors(suite, unconstrained):
     """Error against the true distortion at the image corners, both fits (reported)."""
-    from jaxcal.calib import calibrate
-
     unc_err, st_err = [], []
-    for _seed, true_cam, prob, _fov, cal in suite:
-        unc = calibrate(prob.object_points, prob.image_points, SIZE, "rational-r")
+    for seed, true_cam, _prob, _fov, cal in suite:
+        unc = unconstrained[seed]
         unc_err.append(corner_error_px(true_cam, unc.camera))
         st_err.append(corner_error_px(true_cam, cal.camera))
         assert np.isfinite(st_err[-1])
