@@ -10,7 +10,9 @@ calibration procedure of Heller, Henrion & Pajdla, ACCV 2014:
 3. otherwise the warm start (:func:`jaxcal.stability.warm_start_covering_image`, Clarabel) with K
    and the poses of step 1 fixed: ``p_i`` the undistorted points from the poses, ``û_i = K⁻¹q_i``;
    OpenCV's tangential terms held fixed through the offset. The interval is enlarged (fit →
-   undistort corners → enlarge) until it covers the image corners;
+   undistort corners → enlarge) until it covers the image corners. Bilinear constraints get a
+   small budget of sequential convex steps (``WARM_BILINEAR_STEPS``): the refinement keeps
+   them exactly, so a feasible start suffices;
 4. the constrained refinement of everything on the reprojection error
    (:func:`jaxcal.stability.refine.refine_stable`), keeping the Gram constraints and the image
    corners inside the certified interval;
