@@ -58,6 +58,7 @@ from jaxcal._status import Status, status_name
 from jaxcal.calib.observations import Observations
 from jaxcal.geometry import se3
 from jaxcal.handeye import refine
+from jaxcal.handeye.poses import SETUPS
 from jaxcal.models import Camera, project
 
 __all__ = [
@@ -236,6 +237,23 @@ def _as_covariances(name: str, cov, n: int) -> np.ndarray:
     return np.array(c)
 
 
+def _check_sides(X, Z, A_prime, B_prime, setup) -> tuple[np.ndarray, np.ndarray]:
+    """``(A', B')`` as float arrays after checking the set-up and the shapes (a Python error
+    before tracing: any other ``setup`` string would silently be taken as eye-in-hand)."""
+    if setup not in SETUPS:
+        raise InputError(f"setup: expected one of {SETUPS}, received {setup!r}")
+    A, B = np.asarray(A_prime, np.float64), np.asarray(B_prime, np.float64)
+    if A.ndim != 3 or A.shape[1:] != (4, 4) or B.shape != A.shape or A.shape[0] == 0:
+        raise InputError(
+            f"A_prime, B_prime: expected two (n, 4, 4) arrays of the same n >= 1, received "
+            f"{A.shape} and {B.shape}"
+        )
+    for name, T in (("X", X), ("Z", Z)):
+        if np.shape(T) != (4, 4):
+            raise InputError(f"{name}: expected a (4, 4) transform, received {np.shape(T)}")
+    return A, B
+
+
 def residual_covariances(
     X, Z, A_prime, B_prime, setup="eye-in-hand", camera_covariance=None, robot_covariance=None
 ) -> np.ndarray:
@@ -251,7 +269,7 @@ def residual_covariances(
       robot_covariance: ``(6, 6)`` or ``(n, 6, 6)`` of the right perturbation of each
         ``T_base_gripper`` (gripper frame), e.g. :func:`robot_covariance`; None: exact.
     """
-    A, B = np.asarray(A_prime, np.float64), np.asarray(B_prime, np.float64)
+    A, B = _check_sides(X, Z, A_prime, B_prime, setup)
     n = A.shape[0]
     Sc = _as_covariances("camera_covariance", camera_covariance, n)
     Sr = _as_covariances("robot_covariance", robot_covariance, n)

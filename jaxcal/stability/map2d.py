@@ -434,7 +434,9 @@ def prove_positive(p: IPoly, R: float, region: Literal["disk", "circle"] = "disk
     (``e0`` from the conversion, :func:`_to_bernstein`; each midpoint split is a convex
     combination with exact weights, ``b_max`` bounds every coefficient)."""
     dx, dy = p.degree
-    flat = dy == 0  # a polynomial in x alone: positive on the disk iff on [−R, R]
+    # a polynomial in x alone: positive on the disk iff on [−R, R], and so on the circle too
+    # (its points have every x in [−R, R]): the circle's box pruning does not apply
+    flat = dy == 0
     quads = _QUADRANTS[:2] if flat else _QUADRANTS
     conv = [_to_bernstein(_quadrant(p, R, int(sx), int(sy))) for sx, sy in quads]
     beta = np.stack([c[0] for c in conv])
@@ -452,7 +454,7 @@ def prove_positive(p: IPoly, R: float, region: Literal["disk", "circle"] = "disk
         keep = s0 * s0 + t0 * t0 <= 1.0  # exact: dyadic with few bits
         if flat:
             keep &= t0 == 0
-        if region == "circle":
+        if region == "circle" and not flat:
             keep &= (s0 + h) ** 2 + (t0 + h) ** 2 >= 1.0
         beta, org, quad, e = beta[keep], org[keep], quad[keep], e[keep]
         if beta.shape[0] == 0:
