@@ -89,8 +89,9 @@ class GlobalFit:
       certified: certified globally optimal (module docstring); ``k*`` is then feasible.
       feasible: ``coefficients`` pass the exact diagnosis and the Gram check.
       bound: lower bound on ``½|A k − c|²`` over every ``k`` meeting the constraints with
-        margin ``τ`` (the largest over the rounds; −inf if none): the local result is within
-        ``objective_local − bound`` of the global minimum even when not certified.
+        margin ``τ`` (the largest over the rounds; −inf if no round gave one, nan when
+        nothing ran): the local result is within ``objective_local − bound`` of the global
+        minimum even when not certified.
       objective: ``½|A k − c|²`` at ``coefficients`` (nan if None).
       order: relaxation order of the last solve; rounds: rounds run (exchange, ball shrink);
       samples: sample points in the last round (all constraints together).
