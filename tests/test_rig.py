@@ -36,14 +36,21 @@ def bumblebee():
     return _bumblebee(), ref
 
 
+@pytest.fixture(scope="module")
+def joint(bumblebee):
+    """The joint opencv5 fit of the Bumblebee2 pair (three tests check it)."""
+    cams, _ = bumblebee
+    return calibrate_rig(cams, "opencv5", names=["left", "right"])
+
+
 def _angle_deg(R1, R2):
     return float(np.degrees(np.linalg.norm(matrix_to_rotvec(R1 @ np.asarray(R2).T))))
 
 
-def test_bumblebee_joint_matches_stereo_calibrate(bumblebee):
-    cams, ref = bumblebee
+def test_bumblebee_joint_matches_stereo_calibrate(bumblebee, joint):
+    _, ref = bumblebee
     s = ref["pinhole_default_joint"]
-    rig = calibrate_rig(cams, "opencv5", names=["left", "right"])
+    rig = joint
     assert rig.status == "converged"
     assert rig.rms_px <= s["rms_px"] * 1.001
     R, T = rig.stereo("left", "right")
@@ -86,9 +93,8 @@ def test_one_camera_rig_is_calibrate(bumblebee):
     assert cal.rms_px == pytest.approx(mono.rms_px, rel=1e-9)
 
 
-def test_rig_json_round_trip(bumblebee, tmp_path):
-    cams, _ = bumblebee
-    rig = calibrate_rig(cams, "opencv5", names=["left", "right"])
+def test_rig_json_round_trip(joint, tmp_path):
+    rig = joint
     write_rig_json(tmp_path / "rig.json", rig)
     back = read_rig_json(tmp_path / "rig.json")
     assert isinstance(back, RigCalibration) and back.camera_names == ("left", "right")
@@ -199,7 +205,7 @@ def test_stable_rig_certifies_each_camera(bumblebee):
     assert rig.rms_px < 0.1
 
 
-def test_rectified_vertical_disparity_no_worse_than_opencv(bumblebee):
+def test_rectified_vertical_disparity_no_worse_than_opencv(bumblebee, joint):
     """The joint fit's rectification aligns the corner pairs at least as well as OpenCV's
     calibration of the same pairs (both rectified by ``stereo_rectify``, corners by exact
     undistortion)."""
@@ -208,7 +214,7 @@ def test_rectified_vertical_disparity_no_worse_than_opencv(bumblebee):
 
     cams, ref = bumblebee
     q1, q2 = (np.stack(c[1]) for c in cams)
-    rig = calibrate_rig(cams, "opencv5")
+    rig = joint
     R, T = rig.stereo(0, 1)
     ours = rectify_pair(rig.cameras[0], rig.cameras[1], R, T)
     dy = vertical_disparity(rectify_points(rig.cameras[0].camera, q1, ours.R1, ours.P1)[0],
