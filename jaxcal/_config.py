@@ -31,6 +31,14 @@ def _limit_blas_threads() -> None:
 _limit_blas_threads()
 
 
+def cache_folder(path: str | None = None) -> str:
+    """The cache folder: ``path``, else ``$JAXCAL_CACHE_DIR``, else ``~/.cache/jaxcal/jax``
+    (not created here)."""
+    return path or os.environ.get(
+        "JAXCAL_CACHE_DIR", os.path.join(os.path.expanduser("~"), ".cache", "jaxcal", "jax")
+    )
+
+
 def enable_compilation_cache(path: str | None = None, exported_programs: bool = False) -> str:
     """Turn on JAX's persistent compilation cache so a second process does not recompile.
 
@@ -43,9 +51,7 @@ def enable_compilation_cache(path: str | None = None, exported_programs: bool = 
     Returns:
       The folder used.
     """
-    path = path or os.environ.get(
-        "JAXCAL_CACHE_DIR", os.path.join(os.path.expanduser("~"), ".cache", "jaxcal", "jax")
-    )
+    path = cache_folder(path)
     os.makedirs(path, exist_ok=True)
     jax.config.update("jax_compilation_cache_dir", path)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)

@@ -16,9 +16,9 @@ which the ``jaxcal`` command uses): a library caller that calibrates many times 
 is better served by the jitted functions themselves, traced once and kept in memory. Any
 failure to read or write a stored program (a read-only or corrupt cache, a program that cannot
 be serialised: host callbacks, effects, hoisted constants) falls back to compiling it in this
-process (or to the jitted function): the result is the same, only slower to start. A program
-compiled for storage bypasses JAX's persistent compilation cache (:func:`_compile_fresh`): the
-stored executable is the cache for it.
+process (or to the jitted function): the result is the same, only slower to start. Only a
+fresh compilation is stored (:func:`_compile`): a program that JAX's persistent compilation
+cache already holds (from an earlier source version) is taken from that cache each time.
 
 A stored executable is machine code: it is used only by the same jaxcal source, JAX and jaxlib
 versions, backend and device kind, XLA flags and CPU features that wrote it, and it is loaded
@@ -35,6 +35,7 @@ import pickle
 import re
 import shutil
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterable
 from pathlib import Path
@@ -126,8 +127,17 @@ def _signature(args: tuple) -> str:
     return ";".join(parts)
 
 
-@functools.cache
+_lapack_lock = threading.Lock()
+
+
 def _init_lapack() -> None:
+    """:func:`_init_lapack_once` (the prefetching thread and the main thread may both come)."""
+    with _lapack_lock:
+        _init_lapack_once()
+
+
+@functools.cache
+def _init_lapack_once() -> None:
     """Make jaxlib's LAPACK kernels callable before a loaded executable calls them.
 
     jaxlib takes LAPACK's function pointers from SciPy's Cython modules
@@ -167,20 +177,97 @@ def _init_lapack() -> None:
     lapack._lapack.initialize()
 
 
-def _load(path: Path, args: tuple) -> Any:
-    """The :class:`jax.stages.Compiled` stored in ``path`` for arguments like ``args``, or
-    ``None`` when the file is of another layout or for other arguments."""
+def _load(path: Path) -> Any:
+    """The :class:`jax.stages.Compiled` stored in ``path`` (its ``in_tree`` checked against the
+    arguments by :func:`call`), or ``None`` when the file is of another layout."""
     from jax.experimental import serialize_executable
 
     stored = pickle.loads(path.read_bytes())
-    in_tree = jax.tree_util.tree_structure((args, {}))
-    if not isinstance(stored, dict) or stored.get("format") != FORMAT or \
-            stored["in_tree"] != in_tree:
+    if not isinstance(stored, dict) or stored.get("format") != FORMAT:
         return None
     if stored["lapack"]:
         _init_lapack()
-    return serialize_executable.deserialize_and_load(stored["payload"], in_tree,
+    return serialize_executable.deserialize_and_load(stored["payload"], stored["in_tree"],
                                                      stored["out_tree"])
+
+
+def _index_path(folder: Path, tag: str) -> Path:
+    return folder / (re.sub(r"[^A-Za-z0-9_.-]+", "_", tag)[:80] + ".uses")
+
+
+def prefetch(folder: str | os.PathLike, tag: str) -> None:
+    """Start loading, in a background thread, the programs that the last process with this
+    ``tag`` (e.g. ``"calibrate opencv5"``) called through :func:`call` with ``folder``
+    enabled; :func:`call` then waits for a program still loading instead of loading it again.
+
+    XLA loads a stored executable (rebuilding its HLO module, linking its kernels) with the
+    GIL released, so on a machine with two cores or more the loading overlaps the command's
+    Python imports and host work. Only reads: nothing is created, and a wrong guess costs
+    CPU, never a result (:func:`call` checks each program's key and arguments). The list is a
+    file ``<tag>.uses`` beside the programs, written by :func:`call` when a process calls a
+    program that the list lacks. The thread is not a daemon: a process ending early (a user
+    error) waits for it rather than stopping XLA mid-load.
+    """
+    if _state.get("prefetch") is not None:  # a second command in this process: its own list
+        _state.update(tag=tag, listed=None, used=[])
+        return
+    ready = threading.Event()
+    _state.update(tag=tag, ready=ready, events={}, listed=None)
+    thread = threading.Thread(target=_prefetch_run, args=(Path(folder), tag, ready),
+                              name="jaxcal-prefetch")
+    _state["prefetch"] = thread
+    thread.start()
+
+
+def _prefetch_run(root: Path, tag: str, ready: threading.Event) -> None:
+    try:
+        here = root / _fingerprint()[:20]
+        try:
+            names = _index_path(here, tag).read_text(encoding="utf-8").split()
+        except OSError:
+            names = []
+        _state["listed"] = names
+        events = {here / n: threading.Event() for n in names}
+        _state["events"] = events
+    except Exception:  # noqa: BLE001 - no prefetch: call() loads what it needs itself
+        return
+    finally:
+        ready.set()
+    for path, done in events.items():
+        try:
+            compiled = _load(path)
+            if compiled is not None:
+                _loaded.setdefault(path, compiled)
+        except Exception:  # noqa: BLE001 - call() loads (or writes again) this one itself
+            pass
+        finally:
+            done.set()
+
+
+def _wait_prefetched(path: Path) -> None:
+    """Wait until the prefetching thread (if any) is done with ``path``."""
+    ready = _state.get("ready")
+    if ready is None:
+        return
+    ready.wait()
+    done = _state["events"].get(path)
+    if done is not None:
+        done.wait()
+
+
+def _note_use(path: Path) -> None:
+    """Add ``path`` to this process's programs; rewrite the tag's list when it lacked it."""
+    used = _state.setdefault("used", [])
+    if path.name not in used:
+        used.append(path.name)
+    tag, listed = _state.get("tag"), _state.get("listed")
+    if tag is None or (listed is not None and path.name in listed):
+        return
+    index = _index_path(path.parent, tag)
+    tmp = index.with_name(f".{index.name}.{os.getpid()}.tmp")
+    tmp.write_text("\n".join(used) + "\n", encoding="utf-8")
+    os.replace(tmp, index)
+    _state["listed"] = list(used)
 
 
 _hits: list[str] = []
@@ -191,32 +278,21 @@ def _count_hits(event: str, **_: Any) -> None:
         _hits.append(event)
 
 
-def _compile_fresh(fn: Callable, args: tuple) -> tuple[Any, bool]:
-    """``fn.lower(*args).compile()`` bypassing JAX's persistent compilation cache, and whether
-    it was compiled here: an executable that the persistent cache loaded runs, but serialised
-    again it lacks some of its kernels (a later load fails with ``Function ... not found``), so
-    only a fresh compilation is stored. The bypass uses JAX's private switch
-    (``compilation_cache._cache_used``); a cache hit seen anyway (``jax.monitoring``) marks the
-    executable as not storable."""
+def _compile(fn: Callable, args: tuple) -> tuple[Any, bool]:
+    """``fn.lower(*args).compile()`` and whether it was compiled here (no hit of JAX's
+    persistent compilation cache seen, ``jax.monitoring``): an executable that the persistent
+    cache loaded runs, but serialised again it lacks some of its kernels (a later load fails
+    with ``Function ... not found``), so only a fresh compilation is stored. A hit (the same
+    program compiled by an earlier source version) keeps the lowering path, as fast as the
+    cache allows, for that program."""
     import jax.monitoring
 
     lowered = fn.lower(*args)
-    try:
-        from jax._src import compilation_cache
-
-        compilation_cache.is_cache_used(jax.devices()[0].client)  # settles the switch first
-        saved = compilation_cache._cache_used
-    except Exception:  # noqa: BLE001 - another JAX: compile through the cache, seen below
-        compilation_cache, saved = None, None
     before = len(_hits)
     jax.monitoring.register_event_listener(_count_hits)
     try:
-        if compilation_cache is not None:
-            compilation_cache._cache_used = False
         compiled = lowered.compile()
     finally:
-        if compilation_cache is not None:
-            compilation_cache._cache_used = saved
         jax.monitoring.unregister_event_listener(_count_hits)
     return compiled, len(_hits) == before
 
@@ -258,22 +334,31 @@ def call(name: str, fn: Callable, *args: Any, namedtuples: Iterable[type] = ()) 
         key = hashlib.sha256(f"{name}|{_signature(args)}".encode()).hexdigest()
         stem = re.sub(r"[^A-Za-z0-9_.-]+", "_", name)[:60]
         path = _version_folder(folder) / f"{stem}-{key[:24]}{SUFFIX}"
+        _wait_prefetched(path)
         compiled = _loaded.get(path)
+        in_tree = jax.tree_util.tree_structure((args, {}))
+        if compiled is not None and compiled.in_tree != in_tree:
+            compiled = None  # the same key for other arguments' structure: not this program
         if compiled is None and path.exists():
             try:
-                compiled = _load(path, args)
+                compiled = _load(path)
             except Exception:  # noqa: BLE001 - a corrupt or foreign file: written again below
                 compiled = None
-            if compiled is None:
+            if compiled is None or compiled.in_tree != in_tree:
+                compiled = None
                 path.unlink(missing_ok=True)
         if compiled is None:
-            compiled, fresh = _compile_fresh(fn, args)
+            compiled, fresh = _compile(fn, args)
             try:
                 if fresh:
                     _store(path, compiled)
             except Exception:  # noqa: BLE001 - not storable (or a read-only cache): run it
                 pass
         _loaded[path] = compiled
+        try:
+            _note_use(path)
+        except OSError:  # a read-only cache: no list, no prefetch next time
+            pass
     except Exception:  # noqa: BLE001 - any storage problem: the plain jitted call
         return fn(*args)
     return compiled(*args)

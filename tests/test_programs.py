@@ -78,23 +78,27 @@ print(json.dumps({"x": np.asarray(x).tolist(), "s": np.asarray(s).tolist(),
 
 
 def test_new_process_loads_lapack_program(tmp_path):
-    """With JAX's persistent cache already holding the program (a plain first run), a second
-    process compiles and stores it, and a third runs the stored program (LAPACK custom calls:
+    """A process stores the program it compiled, and a second runs it (LAPACK custom calls:
     solve, SVD) with the same results, without compiling it and without importing
-    scipy.linalg. (An executable loaded from the persistent cache and stored again would fail
-    in the third: ``Function ... not found``.)"""
+    scipy.linalg. A program that JAX's persistent cache already held (a plain first run) is not
+    stored (an executable loaded from that cache, serialised again, lacks kernels: the next
+    load would fail with ``Function ... not found``) and runs with the same results."""
     import json
 
-    out = []
-    for mode in ("plain", "stored", "stored"):
-        p = subprocess.run([sys.executable, "-c", NEW_PROCESS, str(tmp_path), mode],
+    def run(folder, mode):
+        p = subprocess.run([sys.executable, "-c", NEW_PROCESS, str(folder), mode],
                            capture_output=True, text=True, timeout=300)
         assert p.returncode == 0, p.stderr[-2000:]
-        out.append(json.loads(p.stdout.strip().splitlines()[-1]))
-    assert len(list((tmp_path / "exported").rglob("*.jaxexe"))) == 1
+        return json.loads(p.stdout.strip().splitlines()[-1])
+
+    out = [run(tmp_path / "a", "stored"), run(tmp_path / "a", "stored")]
+    assert len(list((tmp_path / "a" / "exported").rglob("*.jaxexe"))) == 1
     a, b = np.array([[4.0, 1.0, 0.0], [1.0, 3.0, 1.0], [0.0, 1.0, 2.0]]), np.arange(3.0)
-    np.testing.assert_allclose(out[2]["x"], 2 * np.linalg.solve(a, b) + np.sin(b), atol=1e-12)
-    np.testing.assert_allclose(out[2]["s"], np.linalg.svd(a)[1] * np.exp(a).sum(0), rtol=1e-12)
-    np.testing.assert_allclose(out[2]["scipy"], np.linalg.solve(a, b), atol=1e-12)
-    assert out[2]["x"] == out[1]["x"] == out[0]["x"] and out[2]["s"] == out[1]["s"] == out[0]["s"]
-    assert not out[2]["scipy_linalg"]
+    np.testing.assert_allclose(out[1]["x"], 2 * np.linalg.solve(a, b) + np.sin(b), atol=1e-12)
+    np.testing.assert_allclose(out[1]["s"], np.linalg.svd(a)[1] * np.exp(a).sum(0), rtol=1e-12)
+    np.testing.assert_allclose(out[1]["scipy"], np.linalg.solve(a, b), atol=1e-12)
+    assert out[1]["x"] == out[0]["x"] and out[1]["s"] == out[0]["s"]
+    assert not out[1]["scipy_linalg"]
+    out += [run(tmp_path / "b", "plain"), run(tmp_path / "b", "stored")]
+    assert not list((tmp_path / "b" / "exported").rglob("*.jaxexe"))
+    assert out[3]["x"] == out[2]["x"] == out[0]["x"] and out[3]["s"] == out[2]["s"] == out[0]["s"]

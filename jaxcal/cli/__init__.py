@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
+import sys
 from collections.abc import Callable, Sequence
 
 import jaxcal
@@ -102,7 +104,27 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+PREFETCHING = ("calibrate", "demo", "calibrate-rig")
+"""The commands whose compiled programs are stored (``jaxcal._programs``) and prefetched."""
+
+
+def prefetch_programs(argv: Sequence[str]) -> None:
+    """For a command of :data:`PREFETCHING`, start loading (in a background thread) the stored
+    programs that its last run with the same models used, before its modules are imported
+    (:func:`jaxcal._programs.prefetch`; the tag is the command and its ``--model`` values)."""
+    words = [a for a in argv if not a.startswith("-")]
+    if not words or words[0] not in PREFETCHING:
+        return
+    models = [v.split("=", 1)[1] for v in argv if v.startswith("--model=")]
+    models += [argv[i + 1] for i, v in enumerate(argv[:-1]) if v == "--model"]
+    from jaxcal import _config, _programs
+
+    _programs.prefetch(os.path.join(_config.cache_folder(), "exported"),
+                       " ".join([words[0], *(models or ["opencv5"])]))
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line; returns the exit status (0 ok, 1 failed run, 2 user error)."""
+    prefetch_programs(sys.argv[1:] if argv is None else list(argv))
     args = build_parser().parse_args(argv)
     return _common.run(args.func, args)
