@@ -312,7 +312,11 @@ def _programs_for(model, mesh, sharding, size, with_prior):
         return _stored(model, "init", False), _stored(model, "refine", with_prior), False
     if list(mesh.devices.flat)[0].platform == "cpu":
         concurrent = spmd_safe(mesh, lapack_free(model, *size))
-        init = _per_device(jitted_batch(model, "init", None), sharding, 4, concurrent)
+        start = _per_device(jitted_batch(model, "init", None), sharding, 4, concurrent)
+
+        def init(*args):  # XLA:CPU with several devices: no launch over a running one
+            return jax.block_until_ready(start(*args))
+
         refine = _per_device(
             jitted_batch(model, "refine", None, with_prior), sharding, 10, concurrent
         )
@@ -409,8 +413,6 @@ def _run(
             if r == 0:
                 theta, R, t, override = init(o, q, w, _put(data.size[rows], sharding), tie_d,
                                              aspect_d)
-                if per_device:  # XLA:CPU with several devices: no launch over a running one
-                    jax.block_until_ready((theta, R, t, override))
                 damping = [_put(x, sharding) for x in _fresh_damping(B, P, V)]
                 return refine(theta, R, t, o, q, w, *damping, tie_d, opts, *extra), override
             out = refine(
