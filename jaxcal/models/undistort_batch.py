@@ -313,7 +313,8 @@ def solve_distortion_batch(
     t_ng = jax.lax.stop_gradient(target)
     tx, ty = t_ng[:, 0], t_ng[:, 1]
     u = tx * tx + ty * ty
-    if isinstance(model, OpenCV) and model.n <= 12:
+    closed_form = isinstance(model, OpenCV) and model.n <= 12
+    if closed_form:
         fun, value_and_jac = _opencv_value_and_jac(model.n, c_ng)
     else:
         fun, value_and_jac = _autodiff_value_and_jac(model, c_ng)
@@ -336,9 +337,13 @@ def solve_distortion_batch(
             xd, yd, a, b, c, d = value_and_jac(x, y)
             ex, ey = xd - tx, yd - ty
             det = a * d - b * c
-            # a division in each coordinate's update: XLA materialises x and y at each step
-            # (one loop each) rather than the reciprocal and recomputing the step for both
-            x, y = x - (d * ex - b * ey) / det, y - (a * ey - c * ex) / det
+            if closed_form:
+                # a division in each coordinate's update: XLA materialises x and y at each
+                # step (one loop each) rather than the reciprocal, recomputing the step for both
+                x, y = x - (d * ex - b * ey) / det, y - (a * ey - c * ex) / det
+            else:  # the autodiff Jacobian: the reciprocal once (measured faster here)
+                inv_det = 1 / det
+                x, y = x - (d * ex - b * ey) * inv_det, y - (a * ey - c * ex) * inv_det
         # det D' at the result is that at the last Newton iterate up to a relative change of
         # its distance (~1e-6 or less when accepted): a margin keeps the sign certain
         det_ok = det > DET_MARGIN * (a * a + b * b + c * c + d * d)
