@@ -31,6 +31,9 @@ def _limit_blas_threads() -> None:
 _limit_blas_threads()
 
 
+CACHE_MAX_BYTES = 4 * 2**30  # JAX persistent cache limit; a finite value also turns its lock on
+
+
 def cache_folder(path: str | None = None) -> str:
     """The cache folder: ``path``, else ``$JAXCAL_CACHE_DIR``, else ``~/.cache/jaxcal/jax``
     (not created here)."""
@@ -50,9 +53,16 @@ def enable_compilation_cache(path: str | None = None, exported_programs: bool = 
 
     Returns:
       The folder used.
+
+    Several processes may share the folder (two commands at once, ``jaxcal batch``'s worker
+    processes, a test run). JAX writes an entry in place and reads it without a lock unless
+    the cache has a size limit, so a process could load another's half-written executable and
+    crash; with :data:`CACHE_MAX_BYTES` set, JAX takes a file lock (``filelock``) around every
+    read and write and evicts least-recently-used entries beyond the limit.
     """
     path = cache_folder(path)
     os.makedirs(path, exist_ok=True)
+    jax.config.update("jax_compilation_cache_max_size", CACHE_MAX_BYTES)
     jax.config.update("jax_compilation_cache_dir", path)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
