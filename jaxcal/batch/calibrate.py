@@ -18,7 +18,7 @@ from jaxcal.calib.calibrate import tie_matrix
 from jaxcal.calib.config import FitConfig
 from jaxcal.calib.prior import resolve_strength
 from jaxcal.calib.problem import screen_many
-from jaxcal.models import LensModel, model_from_name
+from jaxcal.models import LensModel, as_model
 
 ROUND_STEPS = 20  # LM steps per round: most items of a well-posed problem converge in one
 PADDING = ("bucket", "max")
@@ -114,10 +114,7 @@ def calibrate_batch(
       InputError: a malformed item (named), an unknown model or parameter name, bad options.
     """
     t_start = time.perf_counter()
-    if isinstance(model, str):
-        model = model_from_name(model)
-    elif not isinstance(model, LensModel):
-        raise TypeError(f"model: expected a model name or LensModel, got {type(model).__name__}")
+    model = as_model(model)
     problems = list(problems)
     if names is None:
         names = [f"item {i}" for i in range(len(problems))]

@@ -19,7 +19,7 @@ from jaxcal.calib.problem import ScreenedViews, build_problem, coarse_size, pad_
 from jaxcal.calib.result import Calibration, build_calibration, parameter_names
 from jaxcal.calib.robust import robust_refit, unweighted
 from jaxcal.geometry import so3
-from jaxcal.models import LensModel, model_from_name
+from jaxcal.models import LensModel, as_model
 
 GROUPS = {
     "principal_point": ("cx", "cy"),
@@ -118,10 +118,7 @@ def calibrate(
         parallel, unknown model or parameter names.
     """
     t_start = time.perf_counter()
-    if isinstance(model, str):
-        model = model_from_name(model)
-    elif not isinstance(model, LensModel):
-        raise TypeError(f"model: expected a model name or LensModel, got {type(model).__name__}")
+    model = as_model(model)
     config = FitConfig(
         fix=fix,
         loss=loss,

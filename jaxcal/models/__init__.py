@@ -16,7 +16,7 @@ from jaxcal.models.camera import (
     unproject,
 )
 from jaxcal.models.lens import Division, Fisheye, LensModel, OpenCV, Pinhole, RationalRadial
-from jaxcal.models.registry import MODEL_NAMES, model_from_config, model_from_name
+from jaxcal.models.registry import MODEL_NAMES, as_model, model_from_config, model_from_name
 from jaxcal.models.undistort import UndistortResult, solve_inverse
 
 __all__ = [
@@ -34,6 +34,7 @@ __all__ = [
     "make_camera",
     "model_from_config",
     "model_from_name",
+    "as_model",
     "normalized_to_pixels",
     "pixels_to_normalized",
     "project",

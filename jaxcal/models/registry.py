@@ -46,6 +46,19 @@ def model_from_name(
     return {"pinhole": Pinhole, "division": Division, "fisheye": Fisheye}[key]()
 
 
+def as_model(model: str | LensModel) -> LensModel:
+    """``model`` itself when it is a :class:`LensModel`, else :func:`model_from_name` of it.
+
+    Raises:
+      TypeError: neither a str nor a LensModel. InputError: an unknown name.
+    """
+    if isinstance(model, str):
+        return model_from_name(model)
+    if not isinstance(model, LensModel):
+        raise TypeError(f"model: expected a model name or LensModel, got {type(model).__name__}")
+    return model
+
+
 def model_from_config(name: str, config: dict[str, Any] | None = None) -> LensModel:
     """The lens model of a ``model`` name plus its ``model_config`` (the dataclass fields a
     ``calibration.json`` records; only the rational/polynomial degrees matter)."""

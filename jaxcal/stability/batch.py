@@ -61,7 +61,7 @@ from jaxcal import _programs
 from jaxcal._errors import InputError
 from jaxcal.calib import Calibration, core
 from jaxcal.calib import lm as calib_lm
-from jaxcal.models import LensModel, model_from_name
+from jaxcal.models import LensModel, as_model
 from jaxcal.stability import refine as _refine
 from jaxcal.stability.refine import INNER_OPTIONS, ALOptions, ALResult, ConstraintArrays
 
@@ -324,10 +324,7 @@ def calibrate_stable_batch(
     from jaxcal.stability.pipeline import calibrate_stable
 
     t_start = time.perf_counter()
-    if isinstance(model, str):
-        model = model_from_name(model)
-    elif not isinstance(model, LensModel):
-        raise TypeError(f"model: expected a model name or LensModel, got {type(model).__name__}")
+    model = as_model(model)
     problems = list(problems)
     names = [f"item {i}" for i in range(len(problems))] if names is None else [str(n)
                                                                               for n in names]
