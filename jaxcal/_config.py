@@ -59,8 +59,13 @@ def enable_compilation_cache(path: str | None = None, exported_programs: bool = 
     the cache has a size limit, so a process could load another's half-written executable and
     crash; with :data:`CACHE_MAX_BYTES` set, JAX takes a file lock (``filelock``) around every
     read and write and evicts least-recently-used entries beyond the limit.
+
+    A process whose id is in ``$JAXCAL_NO_CACHE_PID`` keeps both caches off (the variable is
+    inherited, the id is not, so the processes it starts still use them).
     """
     path = cache_folder(path)
+    if os.environ.get("JAXCAL_NO_CACHE_PID") == str(os.getpid()):
+        return path  # this process opted out (the test processes; their subprocesses do not)
     os.makedirs(path, exist_ok=True)
     jax.config.update("jax_compilation_cache_max_size", CACHE_MAX_BYTES)
     jax.config.update("jax_compilation_cache_dir", path)

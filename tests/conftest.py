@@ -20,6 +20,9 @@ REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
 # that had written many programs crashed (SIGSEGV) inside the cache write
 # (compilation_cache.put_executable_and_time), and within one process the in-memory cache serves
 os.environ.setdefault("JAXCAL_CACHE_DIR", str(REPO_ROOT / ".jax_cache"))
+# ... nor the stored programs of commands run in process (main_batch, undistort): a long-lived
+# worker that had enabled them crashed again (SIGSEGV in an XLA compile) in a full run
+os.environ["JAXCAL_NO_CACHE_PID"] = str(os.getpid())
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 SHARED_DATA = REPO.parent / "shared" / "data"
