@@ -37,7 +37,7 @@ import shutil
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -316,17 +316,15 @@ def _store(path: Path, compiled: Any) -> None:
     os.replace(tmp, path)
 
 
-def call(name: str, fn: Callable, *args: Any, namedtuples: Iterable[type] = ()) -> Any:
+def call(name: str, fn: Callable, *args: Any) -> Any:
     """``fn(*args)`` through a stored compiled program when enabled (see the module docstring).
 
     Args:
       name: what the program is (with its static configuration, e.g. the lens model's repr).
       fn: the jitted function (``jax.jit``; its ``lower`` is used).
-      args: its arguments (arrays, Python scalars, and pytrees of them), positional.
-      namedtuples: accepted for compatibility and unused (the result's tree structure is
-        stored with the program).
+      args: its arguments (arrays, Python scalars, and pytrees of them), positional (the
+        result's tree structure is stored with the program).
     """
-    del namedtuples
     folder = _state["dir"]
     if folder is None:
         return fn(*args)

@@ -140,7 +140,7 @@ def _stored(model: LensModel, kind: str, with_prior: bool) -> Callable:
     name = f"batch {kind} {model!r}" + (" prior" if with_prior else "")
 
     def call(*args):
-        return _programs.call(name, fn, *args, namedtuples=(lm.LMOptions,))
+        return _programs.call(name, fn, *args)
 
     return call
 

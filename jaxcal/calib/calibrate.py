@@ -167,7 +167,6 @@ def fit_views(
     # a copy program per shape, a lowering and a cache look-up each in a fresh process)
     O, Q, mask = np.asarray(padded.o[0]), np.asarray(padded.q[0]), padded.w[0] > 0
     args = (O, Q, np.asarray(padded.w[0]), size, np.asarray(tie), np.asarray(1.0), options)
-    types = (lm.LMOptions, lm.LMResume, lm.LMResult, core.FitResult)
     if config.prior > 0:  # the coefficient prior (jaxcal.calib.prior)
         scale = (jnp.asarray(coeff_prior.prior_scale(model, config.prior)),)
         fit, refine = coeff_prior.jitted_fit(model, theta0 is not None), coeff_prior.jitted_refine(
@@ -178,7 +177,7 @@ def fit_views(
             model
         )
     if theta0 is None and not scale:
-        res = _programs.call(f"fit {model!r}", fit, *args, namedtuples=types)
+        res = _programs.call(f"fit {model!r}", fit, *args)
     elif theta0 is None:
         res = fit(*args, *scale)
     else:
@@ -189,7 +188,7 @@ def fit_views(
             return refine(r.theta, r.R, r.t, O, Q, jnp.asarray(w), jnp.asarray(tie), options,
                           *scale)
         return _programs.call(f"refine {model!r}", refine, r.theta, r.R, r.t, O, Q,
-                              np.asarray(w), np.asarray(tie), options, namedtuples=types)
+                              np.asarray(w), np.asarray(tie), options)
 
     first_iters = int(res.iterations)
     res, weights, use, rejected, iters = robust_refit(

@@ -222,12 +222,9 @@ def _joint(problem, names, models, configs, fixes, fix_intr, mono, t_start) -> R
     refine = core.jitted_refine_rig(models)
     R_base, tie_j = jnp.asarray(R_cr), jnp.asarray(tie)
 
-    types = (core.FrameData, lm.LMOptions, lm.LMResult, lm.LMResume)
-
     def solve(th, R, t, w):
         data = core.FrameData(O, Q, jnp.asarray(w))
-        return _programs.call(f"rig {models!r}", refine, th, R_base, R, t, data, tie_j, options,
-                              namedtuples=types)
+        return _programs.call(f"rig {models!r}", refine, th, R_base, R, t, data, tie_j, options)
 
     res = solve(jnp.asarray(theta0), jnp.asarray(Rf), jnp.asarray(tf), mask.astype(np.float64))
     first = int(res.iterations)

@@ -59,7 +59,7 @@ import numpy as np
 
 from jaxcal import _programs
 from jaxcal._errors import InputError
-from jaxcal.calib import Calibration, core
+from jaxcal.calib import Calibration
 from jaxcal.calib import lm as calib_lm
 from jaxcal.models import LensModel, as_model
 from jaxcal.stability import refine as _refine
@@ -256,9 +256,7 @@ def _run_batch(st, args_list: list[tuple], B: int) -> list[ALResult]:
     of one :func:`_key`), padded to ``B`` rows; returns one host-side :class:`ALResult` each.
     A single row runs the unbatched program of :func:`refine_stable` itself."""
     if B == 1:
-        out = _programs.call(f"stable refine {st!r}", _refine.jitted_refine(st), *args_list[0],
-                             namedtuples=(core.ViewData, ConstraintArrays, calib_lm.LMOptions,
-                                          ALOptions, ALResult))
+        out = _programs.call(f"stable refine {st!r}", _refine.jitted_refine(st), *args_list[0])
         return [jax.tree_util.tree_map(np.asarray, out)]
     th = _stack([a[0] for a in args_list], B)
     R0 = _stack([a[1] for a in args_list], B)

@@ -714,8 +714,7 @@ def refine_stable(
     else:
         out = _programs.call(f"stable refine {st!r}", jitted_refine(st), th, R0, t0, data,
                              jnp.asarray(tie_x), ca, jnp.asarray(float(rho_scale)), lm_options,
-                             al_options, namedtuples=(core.ViewData, ConstraintArrays,
-                                                      lm.LMOptions, ALOptions, ALResult))
+                             al_options)
     theta = np.asarray(out.theta)
     n, m = model_degrees(model)
     diag = diagnose(model.name, theta[5:n_cam], forms.x_max, forms.names, n=n, m=m)
