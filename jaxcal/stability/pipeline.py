@@ -201,6 +201,7 @@ def calibrate_stable(
     lm_options: calib_lm.LMOptions = INNER_OPTIONS,
     fallback: bool = True,
     global_warm_start: bool = False,
+    unconstrained: Calibration | None = None,
     **calibrate_kwargs,
 ) -> Calibration:
     """Calibrate with a radial distortion certified stable on the whole image (or ``[0, r_max]``).
@@ -235,6 +236,10 @@ def calibrate_stable(
         warm start"), with a certificate of global optimality where it is tight. Off by
         default: it costs 0.5–10 s per repaired fit, as much as the refinement; the local
         sequential-convex warm start runs either way.
+      unconstrained: the unconstrained fit of step 1, already computed for these views with
+        this ``model``, ``fix`` and ``calibrate_kwargs`` (e.g. by
+        :func:`jaxcal.batch.calibrate_batch`, equal to :func:`jaxcal.calib.calibrate` to the
+        solver's precision); step 1 is then skipped (the fall-back models fit their own).
       calibrate_kwargs: passed to :func:`jaxcal.calib.calibrate` (``loss``,
         ``reject_outliers``, ``max_iter``, ...). Robust losses and outlier rejection act on the
         unconstrained fit; its inlier mask is kept and the constrained refinement is least
@@ -274,12 +279,19 @@ def calibrate_stable(
             return calibrate_stable(
                 object_points, image_points, size, candidate, constraints=names,
                 view_names=view_names, fix=fix, al_options=al_options, lm_options=lm_options,
-                fallback=False, global_warm_start=global_warm_start, **calibrate_kwargs)
+                fallback=False, global_warm_start=global_warm_start,
+                unconstrained=unconstrained if candidate is model else None, **calibrate_kwargs)
 
         return _with_fallback(model, fit)
 
-    cal = calibrate(object_points, image_points, size, model, view_names=view_names, fix=fix,
-                    **calibrate_kwargs)
+    if unconstrained is not None and (model_label(unconstrained.model) != model_label(model)
+                                      or tuple(unconstrained.image_size) != size):
+        raise InputError(f"unconstrained: a {model_label(unconstrained.model)} fit of a "
+                         f"{tuple(unconstrained.image_size)} image, expected "
+                         f"{model_label(model)} {size}")
+    cal = unconstrained if unconstrained is not None else calibrate(
+        object_points, image_points, size, model, view_names=view_names, fix=fix,
+        **calibrate_kwargs)
     t_unc = time.perf_counter() - t_start
     config = dataclasses.replace(cal.config, stable=True, constraints=names, r_max=r_max,
                                  fov_deg=fov_deg)
