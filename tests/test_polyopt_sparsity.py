@@ -111,8 +111,81 @@ def test_term_sparsity_is_a_smaller_valid_relaxation(rosenbrock):
     assert term.size.sparsity == "term"
     assert sum(s * s for s in term.size.psd_blocks) < sum(s * s for s in res.size.psd_blocks)
     assert term.bound <= 1e-6  # a lower bound on the minimum 0
-    assert not term.certified and term.bound_attained  # bound only, attained by best_point
+    # certified by the polished first moments attaining the verified bound; the rank-one test
+    # does not apply (x_0 is odd under a sign symmetry, so its moment is in no block with 1)
+    assert term.bound_attained and term.certified and term.certificate == "bound_attained"
+    assert not term.rank_test.passed and not term.rank_test.covered
     np.testing.assert_allclose(np.abs(term.best_point), 1.0, atol=1e-5)
+    assert term.minimizers.shape == (1, ROSENBROCK_N)
+    np.testing.assert_allclose(np.abs(term.minimizers[0]), 1.0, atol=1e-5)  # (±1, 1, …, 1)
+    assert res.certificate == "flat_extension"
+
+
+def _broyden(n):
+    """Broyden tridiagonal function (Waki, Kim, Kojima & Muramatsu 2006, Section 6)
+    Σ ((3 − 2x_i) x_i − x_{i−1} − 2x_{i+1} + 1)², x_0 = x_{n+1} = 0, on the box |x_i| ≤ 1
+    (ours, for compactness): global minimum 0, where every residual vanishes."""
+    x = po.variables(n)
+    X = [0.0, *x, 0.0]
+    res = [(3 - 2 * X[i]) * X[i] - X[i - 1] - 2 * X[i + 1] + 1 for i in range(1, n + 1)]
+    f = sum(r**2 for r in res)
+    return f / float(np.max(np.abs(f.coefficients))), [1 - v * v for v in x], res
+
+
+def test_term_sparse_broyden_certified_by_the_rank_one_test_as_the_dense_route():
+    """Term sparsity: the blocks holding 1 are rank one and determine every moment of the
+    problem, the polished first moments attain the verified bound (the known minimum 0), and
+    the minimiser is the dense relaxation's flat-extension minimiser."""
+    f, box, residuals = _broyden(6)
+    term = po.solve(f, box, order=2, sparsity="term")
+    dense = po.solve(f, box, order=2, sparsity="none")
+    assert term.size.sparsity == "term" and max(term.size.psd_blocks) < 28
+    assert term.certified and term.certificate == "term_rank_one"
+    rt = term.rank_test
+    assert rt.passed and rt.covered and rt.determined and set(rt.ranks) == {1}
+    assert -1e-6 <= term.bound <= 1e-12 and abs(term.values[0]) < 1e-9
+    assert dense.certified and dense.certificate == "flat_extension"
+    assert len(dense.minimizers) == 1
+    np.testing.assert_allclose(term.minimizers, dense.minimizers, atol=1e-6)
+    x = term.minimizers[0]
+    assert np.abs([float(r.evaluate(x)) for r in residuals]).max() < 1e-4
+    assert np.all(np.abs(x) <= 1)
+
+
+def test_term_sparse_relaxation_that_is_not_tight_does_not_certify():
+    """Henrion & Lasserre (2005): minimum −2 at (1, 2), (2, 2), (2, 3), certified by the dense
+    relaxation at order 2; its one-step term relaxation at order 2 has a bound below −2.5, so
+    no point attains it and nothing is certified."""
+    x1, x2 = po.variables(2)
+    f = -(x1 - 1) ** 2 - (x1 - x2) ** 2 - (x2 - 3) ** 2
+    K = [1 - (x1 - 1) ** 2, 1 - (x1 - x2) ** 2, 1 - (x2 - 3) ** 2]
+    term = po.solve(f, K, order=2, sparsity="term")
+    assert term.bound < -2.5 and term.best_value >= -2 - 1e-7
+    assert not term.certified and not term.bound_attained and term.certificate == "none"
+    assert term.minimizers.shape == (0, 2) and "not certified" in term.message
+    assert not term.rank_test.passed  # several minimisers: rank 2 on a block holding 1
+
+
+def test_term_sparse_steps_on_a_ball_quartic_against_the_dense_route():
+    """A sparse quartic on the unit ball: the one-step term relaxation lies 0.04 below the
+    minimum (not certified), two support steps close the gap (certified by the rank-one test)
+    and extract the dense route's minimiser; reference: multi-start local minimisation."""
+    x, y, z = po.variables(3)
+    f = -0.76 * y + 0.87 * y * z + 0.11 * y**3 * z + 0.84 * x**2 * z**2 + 0.84 * x
+    ball = [1 - x * x - y * y - z * z]
+    rng = np.random.default_rng(2)
+    runs = [minimize(lambda p: float(f.evaluate(p)), rng.uniform(-0.6, 0.6, 3),
+                     constraints=[{"type": "ineq", "fun": lambda p: 1 - p @ p}],
+                     method="SLSQP", options={"ftol": 1e-15}) for _ in range(20)]
+    ref = min(r.fun for r in runs if 1 - r.x @ r.x >= -1e-12)
+    dense = po.solve(f, ball, order=2, sparsity="none")
+    one = po.solve(f, ball, order=2, sparsity="term")
+    two = po.solve(f, ball, order=2, sparsity={"kind": "term", "term_steps": 2})
+    assert dense.certified and dense.values[0] == pytest.approx(ref, abs=1e-7)
+    assert one.bound < ref - 0.01 and not one.certified and one.certificate == "none"
+    assert two.bound <= ref + 1e-9 and two.certified and two.certificate == "term_rank_one"
+    assert two.values[0] == pytest.approx(ref, abs=1e-7)
+    np.testing.assert_allclose(two.minimizers, dense.minimizers, atol=1e-6)
 
 
 def test_chain_problem_sparse_bound_equals_dense_and_the_minimum():
@@ -174,6 +247,8 @@ def test_axzb_14_variables_sparse_bound_attains_the_minimum(axzb_scene, sparsity
     assert sol.cost == pytest.approx(f_ref, rel=1e-7)
     np.testing.assert_allclose(sol.X, X_ref, atol=1e-6)
     np.testing.assert_allclose(sol.Z, Z_ref, atol=1e-6)
+    if sparsity != "auto":  # term sparsity: the attained verified bound certifies
+        assert sol.certified and res.certificate == "bound_attained"
     # and the truth within the noise (0.1° and 1 mm per pose)
     assert np.abs(sol.X[:3, 3] - sc.X_true[:3, 3]).max() < 5e-3
     assert np.abs(sol.Z[:3, :3] - sc.Z_true[:3, :3]).max() < 5e-3

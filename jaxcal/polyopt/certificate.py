@@ -143,3 +143,112 @@ def extract(relax, y: np.ndarray, t: int, r: int, seed: int = 0) -> Extraction |
     fit = (Bv * wts[None, :]) @ Bv.T
     resid = float(np.linalg.norm(M - fit) / np.linalg.norm(M))
     return Extraction(pts, wts, resid, float(comm))
+
+
+# ------------------------------------------------------------------------------ term sparsity
+@dataclass(frozen=True)
+class TermRankTest:
+    """Rank-one test of the term-sparse moment blocks that hold the monomial 1.
+
+    With term sparsity (Wang, Magron & Lasserre, "TSSOS: a moment-SOS hierarchy that exploits
+    term sparsity", SIAM J. Optim. 31 (2021)) each clique's moment matrix is replaced by
+    principal blocks on subsets ``B`` of its basis, so no whole ``M_t`` exists and the
+    flat-extension test does not apply. What does apply, for a feasible moment vector y and
+    ``x* = (y_{e_1}, …, y_{e_n})`` (the first moments):
+
+    * a block ``B ∋ 1`` with ``rank M_B(y) = 1`` is ``M_B = y_B y_Bᵀ`` (its (1, 1) entry is
+      ``y_0 = 1``), so ``y_{β+γ} = y_β y_γ`` for β, γ ∈ B;
+    * starting from ``D = {0, e_1, …, e_n}`` (where ``y_α = x*^α`` by definition of x*), every
+      ``β + γ`` with β, γ ∈ B ∩ D joins D (``determined``): ``y_α = x*^α`` on D;
+    * when D holds the support of the objective and of every constraint, ``L_y(f) = f(x*)``,
+      ``g(x*) = L_y(g) ≥ 0`` (the (1, 1) entry of its localising block), ``h(x*) = L_y(h) = 0``
+      and ``G(x*) = L_y(G) ⪰ 0``: x* is feasible and attains the relaxation's value, so the
+      relaxation is exact and x* a global minimiser (the analogue of the flat extension of
+      Curto & Fialkow used by Henrion & Lasserre 2005, for one atom);
+    * when moreover every variable's ``x_i`` lies in a block with 1 (``covered``), two global
+      minimisers a ≠ b would make ``(δ_a + δ_b)/2`` optimal, with rank 2 on a block holding 1
+      and a coordinate where they differ; an interior-point solution, of maximal rank on the
+      optimal face, then shows x* is the only global minimiser (the same reliance on maximal
+      rank as the dense rank test).
+
+    Sign symmetries leave the odd variables out of the blocks holding 1 (their class differs),
+    so those problems are never ``covered``: only bound attainment certifies them.
+
+    Attributes:
+      ranks, gaps: numerical rank and eigenvalue ratio at the cut (``numerical_rank``) of each
+        moment-matrix block holding 1, over all cliques.
+      covered: every variable's degree-1 monomial is in a block holding 1.
+      determined: the rank-one products determine every moment of the problem's supports.
+      passed: every such block has rank 1 (gap ≥ ``min_gap``), covered and determined.
+      reason: why it failed ("" when it passed).
+    """
+
+    ranks: tuple[int, ...]
+    gaps: tuple[float, ...]
+    covered: bool
+    determined: bool
+    passed: bool
+    reason: str = ""
+
+    @property
+    def flat_order(self) -> int | None:
+        return None
+
+    @property
+    def rank(self) -> int | None:
+        return 1 if self.passed else None
+
+
+def term_rank_test(blocks: list[np.ndarray], y: np.ndarray, index, n_moments: int,
+                   supports: list[np.ndarray], nvars: int, rank_tol: float = RANK_TOL,
+                   min_gap: float = MIN_GAP) -> TermRankTest:
+    """The :class:`TermRankTest` of the moments ``y``.
+
+    Args:
+      blocks: the basis exponents ``(s, n)`` of every principal block of every clique's moment
+        matrix (``SparseMomentRelaxation.term_blocks``, flattened).
+      y: (N,) moments; index: exponents → position in y (−1 when absent); n_moments: N.
+      supports: the exponents of the objective and of every constraint polynomial.
+      nvars: n. rank_tol, min_gap: as :func:`numerical_rank` and :func:`rank_test`.
+    """
+    ones = [b for b in blocks if np.any(np.all(b == 0, axis=1))]
+    ranks, gaps = [], []
+    for b in ones:
+        r, g, _ = numerical_rank(y[index(b[:, None, :] + b[None, :, :])], rank_tol)
+        ranks.append(r)
+        gaps.append(g)
+    lin = np.zeros(nvars, bool)
+    for b in ones:
+        deg1 = b[b.sum(axis=1) == 1]
+        lin[np.argmax(deg1, axis=1)] = True
+    known = np.zeros(n_moments, bool)
+    start = index(np.vstack([np.zeros((1, nvars), np.int64), np.eye(nvars, dtype=np.int64)]))
+    known[start[start >= 0]] = True
+    grew = True
+    while grew:
+        grew = False
+        for b in ones:
+            w = b[known[index(b)]]
+            pairs = index(w[:, None, :] + w[None, :, :]).reshape(-1)
+            new = pairs[~known[pairs]]
+            if new.size:
+                known[new] = True
+                grew = True
+    determined = all(np.all(idx >= 0) and np.all(known[idx])
+                     for idx in (index(s) for s in supports if s.shape[0]))
+    one = all(r == 1 and g >= min_gap for r, g in zip(ranks, gaps, strict=True))
+    passed = bool(ones) and one and bool(lin.all()) and determined
+    reason = ""
+    if not ones:
+        reason = "no moment block holds the monomial 1"
+    elif not one:
+        reason = (f"a block holding 1 is not rank one (ranks {sorted(set(ranks))}, smallest "
+                  f"gap {min(gaps):.3g})")
+    elif not lin.all():
+        reason = (f"variables {list(np.nonzero(~lin)[0])} are in no block with 1 (odd under a "
+                  "sign symmetry, or reduced away)")
+    elif not determined:
+        reason = ("the rank-one blocks do not determine every moment of the objective and "
+                  "constraints")
+    return TermRankTest(tuple(ranks), tuple(gaps), bool(lin.all()), bool(determined), passed,
+                        reason)

@@ -100,7 +100,12 @@ class PolyoptResult:
         (None when the solve failed); verify_time: seconds spent on it (in certify_time).
       certified: True only when the flat-extension rank test passed, the minimisers were
         extracted, and each is feasible and attains the verified bound within tolerance.
-      minimizers: (k, n) global minimisers (polished), empty unless extraction succeeded.
+        For term sparsity (no flat-extension test: its blocks hold no whole moment matrix)
+        True when the point read from the first moments, polished, is feasible and attains
+        the verified bound within the same tolerance (``bound_attained``); ``certificate``
+        says which certificate applied (``docs/polyopt.md``, "Sparsity").
+      minimizers: (k, n) global minimisers (polished), empty unless extraction succeeded;
+        for a certified term-sparse relaxation the one point that attains the bound.
       order: relaxation order δ used.
       status: the name of the solver's :class:`jaxcal._status.Status`: "optimal",
         "optimal_inaccurate" (Clarabel's AlmostSolved), "infeasible", "unbounded" or
@@ -113,7 +118,9 @@ class PolyoptResult:
         is then the global minimum even without the rank test. This is the certificate that
         sign-symmetric problems (hand-eye: minimisers ±q) get at low orders, where the
         symmetric atoms cannot give a flat moment matrix (rank M_1 < number of atoms).
-      rank_test: ranks and eigenvalue gaps of the moment matrices.
+      rank_test: ranks and eigenvalue gaps of the moment matrices (a
+        ``sparsity.SparseRankTest`` per clique; for term sparsity a
+        ``certificate.TermRankTest`` of the blocks holding 1).
       size: the relaxation's size.
       message: a sentence explaining the outcome.
       build_time, solve_time, certify_time: seconds.
@@ -128,6 +135,14 @@ class PolyoptResult:
         moments are those of the uniform measure on the sign orbit of one point (the
         certificate of sign-symmetric problems at orders where the moment matrix cannot be
         flat; ``docs/polyopt.md``, "Symmetry"). ``certified`` stays the flat-extension one.
+      certificate: the strongest certificate of global optimality that holds:
+        "flat_extension" (``certified`` by the rank test: every global minimiser extracted),
+        "term_rank_one" (term sparsity: the blocks holding 1 are rank one and determine the
+        problem's moments, and the point attains the verified bound: the only global
+        minimiser, ``certificate.TermRankTest``), "orbit" (``orbit_certified``),
+        "bound_attained" (best_point attains the verified bound: the global minimum and one
+        global minimiser; ``certified`` is True for it on the term-sparse route only) or
+        "none".
     """
 
     bound: float
@@ -157,6 +172,7 @@ class PolyoptResult:
     verify_time: float = 0.0
     orbit_test: OrbitRankTest | None = field(default=None, repr=False)
     orbit_certified: bool = False
+    certificate: str = "none"
 
 
 @dataclass(frozen=True)
@@ -401,6 +417,7 @@ def finish(problem: Problem, relax: MomentRelaxation, conic: Conic,
     # alone does not prove exactness, the attained bound below does
     d = problem.constraint_half_degree
     sparse = getattr(relax, "is_sparse", False)  # per-clique certificate (polyopt.sparsity)
+    term = getattr(relax, "sparsity", "none") == "term"  # rank-one test, bound attainment
     rt = (relax.rank_test if sparse else partial(rank_test, relax))(
         y, d, d, opts.rank_tol, opts.min_gap)
     # the solver's accuracy is relative to the data (SolveOptions.optimality_tol)
@@ -411,27 +428,17 @@ def finish(problem: Problem, relax: MomentRelaxation, conic: Conic,
 
     mins, vals, reason = empty, np.zeros(0), ""
     extracted_ok = False
-    if rt.passed:
+    if term:
+        reason = ("term sparsity: no flat-extension test, and the point read from the first "
+                  "moments (polished) does not attain the verified bound")
+    elif rt.passed:
         ex = (relax.extract(y, rt, opts.seed) if sparse
               else extract(relax, y, rt.flat_order, rt.rank, opts.seed))
         if ex is None:
             reason = "the rank test passed but the extraction's linear algebra failed"
         else:
-            raw = c_ + w_ * ex.points
-            pts = np.array([refine(p) for p in raw]).reshape(-1, n)
-            moved = np.linalg.norm(pts - raw, axis=1) / (1 + np.linalg.norm(raw, axis=1))
-            vals = np.asarray(f.evaluate(pts)).reshape(-1)
-            viol = np.array([problem.violation(p) for p in pts])
-            feasible = viol <= opts.feasibility_tol
-            attains = np.abs(vals - bound) <= tol  # the verified bound (−inf: never)
-            close = moved <= opts.max_polish_move
-            mins = pts
-            extracted_ok = bool(np.all(feasible & attains & close))
-            if not extracted_ok:
-                bad = int(np.argmin(feasible & attains & close))
-                reason = (f"extracted point {bad} does not certify: violation {viol[bad]:.2e}, "
-                          f"f − bound = {vals[bad] - bound:.2e} (bound verified: "
-                          f"{vb.message}), polish moved it {moved[bad]:.2e}")
+            mins, vals, extracted_ok, reason = _check_extracted(
+                problem, c_ + w_ * ex.points, refine, bound, tol, opts, vb)
     else:
         reason = getattr(rt, "reason", "") or (
             f"rank test failed (ranks {rt.ranks}, gaps "
@@ -455,7 +462,13 @@ def finish(problem: Problem, relax: MomentRelaxation, conic: Conic,
     certified = bool(rt.passed and extracted_ok and not below)
     orbit = None if rt.passed else orbit_rank_test(relax, y, opts.rank_tol, opts.min_gap)
     orbit_certified = bool(orbit is not None and orbit.passed and attained and not below)
-    if certified:
+    certified, certificate = _certificate(term, rt.passed, certified, orbit_certified,
+                                          attained and not below)
+    if certified and term:
+        mins = np.asarray(best_point, np.float64).reshape(1, n)
+        vals = np.asarray(f.evaluate(mins)).reshape(-1)
+        msg = _term_message(order, rt)
+    elif certified:
         msg = (f"global minimum certified at order {order}: rank {rt.rank} flat at t = "
                f"{rt.flat_order}, {len(mins)} minimiser(s)")
         mins = _unique_rows(mins, 1e-6)
@@ -482,9 +495,53 @@ def finish(problem: Problem, relax: MomentRelaxation, conic: Conic,
         status=status_name(sol.status),
         next_order=None if certified else order + 1, values=vals, best_point=best_point,
         best_value=float(best_value), gap=float(gap), bound_attained=attained and not below,
-        rank_test=rt, message=msg,
+        rank_test=rt, message=msg, certificate=certificate,
         certify_time=time.perf_counter() - t0, moments=y, **common,
     )
+
+
+def _check_extracted(problem: Problem, raw: np.ndarray, refine, bound: float, tol: float,
+                     opts: SolveOptions, vb: VerifiedBound):
+    """Polish the extracted atoms ``raw`` (k, n) and check each is feasible, attains the
+    verified ``bound`` within ``tol`` and stayed within ``max_polish_move``. Returns
+    ``(points, values, all passed, reason)``."""
+    n = problem.nvars
+    pts = np.array([refine(p) for p in raw]).reshape(-1, n)
+    moved = np.linalg.norm(pts - raw, axis=1) / (1 + np.linalg.norm(raw, axis=1))
+    vals = np.asarray(problem.objective.evaluate(pts)).reshape(-1)
+    viol = np.array([problem.violation(p) for p in pts])
+    feasible = viol <= opts.feasibility_tol
+    attains = np.abs(vals - bound) <= tol  # the verified bound (−inf: never)
+    close = moved <= opts.max_polish_move
+    ok = bool(np.all(feasible & attains & close))
+    reason = ""
+    if not ok:
+        bad = int(np.argmin(feasible & attains & close))
+        reason = (f"extracted point {bad} does not certify: violation {viol[bad]:.2e}, "
+                  f"f − bound = {vals[bad] - bound:.2e} (bound verified: "
+                  f"{vb.message}), polish moved it {moved[bad]:.2e}")
+    return pts, vals, ok, reason
+
+
+def _certificate(term: bool, rank_passed: bool, flat: bool, orbit: bool,
+                 attained: bool) -> tuple[bool, str]:
+    """``(certified, certificate)`` (``PolyoptResult.certificate``). Dense and correlative
+    relaxations are ``certified`` by the flat extension only; term-sparse ones, which have
+    no flat-extension test, by the verified bound attained (``attained``: feasible, within
+    the optimality tolerance, no point below the solver's value), named "term_rank_one"
+    when the blocks holding 1 also pass the rank-one test (``rank_passed``)."""
+    if term:
+        return attained, ("term_rank_one" if attained and rank_passed
+                          else "bound_attained" if attained else "none")
+    return flat, ("flat_extension" if flat else "orbit" if orbit
+                  else "bound_attained" if attained else "none")
+
+
+def _term_message(order: int, rt: Any) -> str:
+    return (f"global minimum certified at order {order} (term sparsity): the point read from "
+            "the first moments, polished, is feasible and attains the verified bound"
+            + (" and the blocks holding 1 are rank one (the only global minimiser)"
+               if rt.passed else f" (rank-one test: {rt.reason})"))
 
 
 def _guesses(relax: MomentRelaxation, y: np.ndarray) -> list[np.ndarray]:

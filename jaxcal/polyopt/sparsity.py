@@ -60,7 +60,14 @@ from jaxcal.polyopt._monomials import (
     sign_symmetries,
     symmetry_class,
 )
-from jaxcal.polyopt.certificate import Extraction, RankTest, extract, rank_test
+from jaxcal.polyopt.certificate import (
+    Extraction,
+    RankTest,
+    TermRankTest,
+    extract,
+    rank_test,
+    term_rank_test,
+)
 from jaxcal.polyopt.problem import Problem
 from jaxcal.polyopt.relaxation import (
     MomentRelaxation,
@@ -393,8 +400,11 @@ class SparseMomentRelaxation(MomentRelaxation):
             specs.append((self._basis(k, order - (-(-G.degree // 2))), ent, G.size, None))
 
         splits = [None] * len(specs)
+        self.term_blocks: list[list[np.ndarray]] = [[] for _ in cliques]
         if term:
             splits = self._term_splits(specs, term_extension, int(term_steps))
+            for k in range(len(cliques)):  # the moment matrices' blocks, for the rank test
+                splits[k] = _recording(splits[k], self.term_blocks[k])
         blocks: list[_Block] = []
         for (v, ent, m, _), sp_ in zip(specs, splits, strict=True):
             blocks += self._psd_blocks(v, ent, m, sp_)
@@ -473,6 +483,11 @@ class SparseMomentRelaxation(MomentRelaxation):
         for v, *_ in specs:
             idx = self.index(2 * v)
             support[idx[idx >= 0]] = True
+        # 1 and every x_i: the edges 1 — x_i put each first moment y_{e_i} into a block, so a
+        # point can be read from the moments (every variable lies in a clique, so in the table)
+        n = self.nvars
+        lin = self.index(np.vstack([np.zeros((1, n), np.int64), np.eye(n, dtype=np.int64)]))
+        support[lin[lin >= 0]] = True
 
         def subsets(v: np.ndarray, S: np.ndarray, sup: np.ndarray) -> list[np.ndarray]:
             idx = self.index(v[:, None, None, :] + v[None, :, None, :] + S[None, None, :, :])
@@ -525,10 +540,14 @@ class SparseMomentRelaxation(MomentRelaxation):
         return view.moment_matrix(y[self.clique_moments[k]], t)
 
     def rank_test(self, y: np.ndarray, d: int, t_min: int, rank_tol: float,
-                  min_gap: float) -> SparseRankTest:
-        """Flat-extension test of each clique's moment matrices (``certificate.rank_test``)."""
+                  min_gap: float) -> SparseRankTest | TermRankTest:
+        """Flat-extension test of each clique's moment matrices (``certificate.rank_test``);
+        for term sparsity the rank-one test of the blocks holding 1
+        (``certificate.term_rank_test``)."""
         if self.sparsity == "term":
-            return SparseRankTest((), d, "term sparsity: bound only (no rank test)")
+            return term_rank_test([b for bl in self.term_blocks for b in bl], y, self.index,
+                                  len(self.moments), self.problem_supports, self.nvars,
+                                  rank_tol, min_gap)
         tests = tuple(rank_test(_CliqueView(len(c), self.order), y[pos], d, t_min, rank_tol,
                                 min_gap)
                       for c, pos in zip(self.cliques, self.clique_moments, strict=True))
@@ -574,6 +593,16 @@ class SparseMomentRelaxation(MomentRelaxation):
         second = np.where(pair >= 0, y[pair], np.nan)  # nan: the pair shares no clique
         guess = sign_block_guess(first, second, self.sym)
         return [first, guess]
+
+
+def _recording(split, out: list):
+    """``split`` that also appends the basis rows of each block it makes to ``out``."""
+    def run(v: np.ndarray) -> list[np.ndarray]:
+        subsets = split(v)
+        out.extend(v[np.asarray(k)] for k in subsets)
+        return subsets
+
+    return run
 
 
 def _components(adj: np.ndarray) -> list[np.ndarray]:
