@@ -142,36 +142,11 @@ def _init_lapack_once() -> None:
 
     jaxlib takes LAPACK's function pointers from SciPy's Cython modules
     ``scipy.linalg.cython_blas`` and ``cython_lapack`` when it first lowers a linear-algebra
-    operation; a loaded executable is not lowered, so this does it. Importing the two modules
-    through ``scipy.linalg`` would import all of SciPy's linear algebra (most of this
-    function's cost), so they are loaded from their files by their full names first (a later
-    ``import scipy.linalg`` finds them in ``sys.modules``); any failure falls back to jaxlib's
-    own import.
+    operation; a loaded executable is not lowered, so this does it, through jaxlib's own
+    initialisation and the ordinary import system (which imports ``scipy.linalg``, with its
+    module locks: another thread importing SciPy meanwhile waits for a complete module).
+    docs/startup.md says why the cheaper loading of the two modules by file name is not used.
     """
-    try:
-        import importlib.machinery
-        import importlib.util
-
-        if "scipy.linalg" not in sys.modules:
-            spec = importlib.util.find_spec("scipy")
-            folder = Path(next(iter(spec.submodule_search_locations))) / "linalg"
-            for leaf in ("cython_blas", "cython_lapack"):
-                full = f"scipy.linalg.{leaf}"
-                if full in sys.modules:
-                    continue
-                path = next(str(folder / (leaf + s)) for s in importlib.machinery.EXTENSION_SUFFIXES
-                            if (folder / (leaf + s)).is_file())
-                loader = importlib.machinery.ExtensionFileLoader(full, path)
-                module = importlib.util.module_from_spec(
-                    importlib.util.spec_from_file_location(full, path, loader=loader))
-                sys.modules[full] = module
-                try:
-                    loader.exec_module(module)
-                except BaseException:
-                    del sys.modules[full]
-                    raise
-    except Exception:  # noqa: BLE001 - jaxlib imports them itself below
-        pass
     from jax._src.lib import lapack
 
     lapack._lapack.initialize()

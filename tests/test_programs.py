@@ -71,7 +71,7 @@ a = np.array([[4.0, 1.0, 0.0], [1.0, 3.0, 1.0], [0.0, 1.0, 2.0]])
 run = f if sys.argv[2] == "plain" else lambda *z: _programs.call("solve svd", f, *z)
 x, s = run(a, np.arange(3.0))
 loaded = "scipy.linalg" in sys.modules
-import scipy.linalg  # still importable after the two LAPACK modules were loaded by name
+import scipy.linalg
 print(json.dumps({"x": np.asarray(x).tolist(), "s": np.asarray(s).tolist(),
                   "scipy_linalg": loaded, "scipy": scipy.linalg.solve(a, np.arange(3.0)).tolist()}))
 """
@@ -79,8 +79,8 @@ print(json.dumps({"x": np.asarray(x).tolist(), "s": np.asarray(s).tolist(),
 
 def test_new_process_loads_lapack_program(tmp_path):
     """A process stores the program it compiled, and a second runs it (LAPACK custom calls:
-    solve, SVD) with the same results, without compiling it and without importing
-    scipy.linalg. A program that JAX's persistent cache already held (a plain first run) is not
+    solve, SVD) with the same results, without compiling it, after jaxlib's LAPACK
+    initialisation (which imports scipy.linalg through the import system). A program that JAX's persistent cache already held (a plain first run) is not
     stored (an executable loaded from that cache, serialised again, lacks kernels: the next
     load would fail with ``Function ... not found``) and runs with the same results."""
     import json
@@ -98,7 +98,7 @@ def test_new_process_loads_lapack_program(tmp_path):
     np.testing.assert_allclose(out[1]["s"], np.linalg.svd(a)[1] * np.exp(a).sum(0), rtol=1e-12)
     np.testing.assert_allclose(out[1]["scipy"], np.linalg.solve(a, b), atol=1e-12)
     assert out[1]["x"] == out[0]["x"] and out[1]["s"] == out[0]["s"]
-    assert not out[1]["scipy_linalg"]
+    assert out[1]["scipy_linalg"]  # _programs._init_lapack ran jaxlib's own initialisation
     out += [run(tmp_path / "b", "plain"), run(tmp_path / "b", "stored")]
     assert not list((tmp_path / "b" / "exported").rglob("*.jaxexe"))
     assert out[3]["x"] == out[2]["x"] == out[0]["x"] and out[3]["s"] == out[2]["s"] == out[0]["s"]
