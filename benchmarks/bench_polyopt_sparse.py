@@ -15,9 +15,11 @@ Tables:
    the relaxation with the constraints (before), and "symmetric", the sign-symmetric
    relaxation with the point moved to the hemisphere (after; exact, see
    ``jaxcal.handeye.formulations``); the summary lines compare their times and bounds in the
-   same run. Reference: the least-squares minimum from the truth (and the reduced 8-variable
-   solve). Times are wall-clock and process CPU (the machine is shared: wall times grow with
-   the load average, printed with each case).
+   same run, and give the term-sparse route's certificate (``PolyoptResult.certificate``:
+   the polished first moments attaining the verified bound; docs/polyopt.md, "Sparsity").
+   Reference: the least-squares minimum from the truth (and the reduced 8-variable solve).
+   Times are wall-clock and process CPU (the machine is shared: wall times grow with the
+   load average, printed with each case).
 2. Two of the test functions of Waki, Kim, Kojima & Muramatsu (2006), Section 6, in n = 20
    and 30 variables, on boxes (ours, for compactness), order 2: the generalised Rosenbrock
    function on |x_i| ≤ 2 (objective / 1600) and the Broyden tridiagonal function on
@@ -101,7 +103,8 @@ def table_axzb(dense_hemisphere):
     cases = [(False, "correlative", "direct"), (False, "term", "direct"),
              (False, term2, "direct"), (False, "none", "direct"),
              (True, "correlative", "direct"), (True, term2, "direct"),
-             (True, "correlative", "symmetric"), (True, "none", "symmetric")]
+             (True, "correlative", "symmetric"), (True, "none", "symmetric"),
+             (True, term2, "symmetric")]
     if dense_hemisphere:
         cases.append((True, "none", "direct"))
     scale = fm.axzb_problem(A, B).scale
@@ -123,7 +126,7 @@ def table_axzb(dense_hemisphere):
             blocks=str(sorted(r.size.psd_blocks, reverse=True)[:4]), build_s=r.build_time,
             solve_s=r.solve_time, certify_s=r.certify_time, total_s=total, cpu_s=cpu,
             status=r.status, bound_solver=s.bound_solver, bound=s.bound, cost=s.cost,
-            attained=s.bound_attained, certified=s.certified,
+            attained=s.bound_attained, certified=s.certified, certificate=r.certificate,
             q_w=None if s.x is None else [float(s.x[0]), float(s.x[7])]))
     ref = min(rw["cost"] for rw in rows if np.isfinite(rw["cost"]))
     for rw in rows:
@@ -132,19 +135,28 @@ def table_axzb(dense_hemisphere):
           f"{ref:.10g} (reduced 8-variable solve: cost {g.cost:.10g}); cost scale {scale:.4g}")
     print(f"{'formulation':<11} {'relaxation':<10} {'sparsity':<13} {'largest blocks':<18} "
           f"{'build':>6} {'solve':>7} {'certify':>7} {'total':>7} {'CPU':>7} {'status':<19} "
-          f"{'bound (Clarabel)':>17} {'|Δ|/scale':>9} {'verified bound':>15} attained certified")
+          f"{'bound (Clarabel)':>17} {'|Δ|/scale':>9} {'verified bound':>15} attained certified "
+          "certificate")
     for rw in rows:
         print(f"{rw['formulation']:<11} {rw['relaxation']:<10} {rw['sparsity']:<13} "
               f"{rw['blocks']:<18} {rw['build_s']:6.2f} {rw['solve_s']:7.2f} "
               f"{rw['certify_s']:7.2f} {rw['total_s']:7.2f} {rw['cpu_s']:7.2f} {rw['status']:<19} "
               f"{rw['bound_solver']:17.10g} {rw['bound_err_rel_scale']:9.1e} "
-              f"{rw['bound']:15.6e} {rw['attained']!s:<8} {rw['certified']}")
+              f"{rw['bound']:15.6e} {rw['attained']!s:<8} {rw['certified']!s:<9} "
+              f"{rw['certificate']}")
     by = {(rw["formulation"], rw["relaxation"], rw["sparsity"]): rw for rw in rows}
     for form in ("symmetric", "hemisphere"):
         if (form, "direct", "none") in by:
             a, b = by[(form, "direct", "correlative")], by[(form, "direct", "none")]
             print(f"   {form}: dense/sparse solve time {b['solve_s'] / a['solve_s']:.1f}×, "
                   f"bounds differ by {abs(a['bound_solver'] - b['bound_solver']):.2e}")
+    for route in ("direct", "symmetric"):  # the term-sparse route's certificate
+        rw = by.get(("hemisphere", route, "term, 2 steps"))
+        if rw is not None:
+            print(f"   hemisphere program, term sparsity, 2 steps ({route}): certified "
+                  f"{rw['certified']} ({rw['certificate']}); cost {rw['cost']:.10g} − verified "
+                  f"bound {rw['bound']:.6e} = {(rw['cost'] - rw['bound']) / scale:.1e} of the "
+                  f"scale; total {rw['total_s']:.2f} s ({rw['cpu_s']:.2f} s CPU)")
     after = by[("hemisphere", "symmetric", "correlative")]
     for sp_ in ("correlative", "none"):
         before = by.get(("hemisphere", "direct", sp_))

@@ -26,14 +26,23 @@ from the points read from the moments) is reported.
 sparsity", SIAM J. Optim. 31 (2021); "Chordal-TSSOS", 2021). Inside each clique (and each
 symmetry block), the *term-sparsity graph* on the basis monomials ``β`` of a moment or
 localising matrix has an edge ``β_i — β_j`` when ``β_i + β_j + supp(g)`` meets the support
-set ``𝒜`` (the supports of the problem's polynomials and the squares ``2β``). The matrix is
-replaced by its principal blocks on the maximal cliques of a chordal extension of that graph
-(``term_extension="chordal"``, minimum-degree) or on its connected components (``"block"``,
-TSSOS's block closure); ``term_steps`` iterations enlarge ``𝒜`` by the supports of the
-blocks. A valid, weaker relaxation: bound only, no rank test (its blocks do not hold whole
-moment matrices). One step can be much weaker than the correlative relaxation (on the
-14-variable hand-eye program of ``jaxcal.handeye.formulations`` it is; two steps are exact
-there): pass ``sparsity={"kind": "term", "term_steps": 2}``.
+set ``𝒜`` (the supports of the problem's polynomials, the squares ``2β``, and always ``1``
+and every ``x_i``, so that each first moment ``y_{e_i}`` lies in a block with 1). The matrix
+is replaced by its principal blocks on the maximal cliques of a chordal extension of that
+graph (``term_extension="chordal"``, minimum-degree) or on its connected components
+(``"block"``, TSSOS's block closure); ``term_steps`` iterations enlarge ``𝒜`` by the
+supports of the blocks. A valid, weaker relaxation. One step can be much weaker than the
+correlative relaxation (on the 14-variable hand-eye program of ``jaxcal.handeye.formulations``
+it is; two steps are exact there): pass ``sparsity={"kind": "term", "term_steps": 2}``.
+
+Its blocks hold no whole moment matrix, so there is no flat-extension test. The certificate
+(``solve.finish``): the first moments ``x* = (y_{e_i})`` (one unknown per variable, shared by
+the cliques, so no join is needed: Lasserre 2006), polished, feasible and attaining the
+verified bound within the optimality tolerance prove the global minimum and one global
+minimiser (``certificate="bound_attained"``); when also the moment blocks holding 1 are rank
+one, hold every ``x_i`` and their products determine every moment of the problem's supports
+(:class:`~jaxcal.polyopt.certificate.TermRankTest`), the relaxation's moments are those of
+the Dirac measure at x* and x* is the only global minimiser (``"term_rank_one"``).
 
 :func:`build_relaxation` picks the relaxation: ``sparsity="none"`` (dense), ``"correlative"``,
 ``"term"`` (term sparsity inside the correlative cliques) or ``"auto"`` (correlative when its
@@ -247,8 +256,9 @@ class SparseRankTest:
     """The flat-extension rank test of each clique (:class:`~jaxcal.polyopt.RankTest` each).
 
     Attributes:
-      cliques: one :class:`RankTest` per clique (in the relaxation's clique order); empty for
-        term sparsity (no rank test).
+      cliques: one :class:`RankTest` per clique (in the relaxation's clique order). Term
+        sparsity has no flat-extension test: its ``rank_test`` is a
+        :class:`~jaxcal.polyopt.certificate.TermRankTest` instead.
       d: the constraint half-degree of the flatness condition.
       reason: why no test was run ("" when it was).
     """
@@ -334,6 +344,8 @@ class SparseMomentRelaxation(MomentRelaxation):
 
     Attributes (besides the dense ones):
       cliques: list of (k_c,) variable indices.
+      term_blocks: for each clique, the basis exponents ``(s, n)`` of every principal block
+        of its moment matrix (term sparsity; empty lists otherwise).
       clique_moments: for each clique, the positions in ``moments`` of its moments of degree
         ≤ 2δ (in ``monomial_basis(k_c, 2δ)`` order).
       sparsity: "correlative" or "term".
