@@ -237,7 +237,8 @@ class AXZBSolution:
       x: ``(14,)`` that point ``(q_X, t_X, q_Z, t_Z)``, or None.
       cost: ``f(x)``; bound: the relaxation's lower bound on ``f`` (``result.bound · scale``);
         bound_solver: Clarabel's bound (``result.bound_solver · scale``).
-      certified: flat extension and extraction (``result.certified``) or, for the hemisphere
+      certified: flat extension and extraction (``result.certified``; with term sparsity the
+        attained verified bound, ``result.certificate``) or, for the hemisphere
         program solved through the sign symmetries, ``result.orbit_certified`` (module
         docstring); bound_attained: the point attains the bound (``result.bound_attained``):
         either proves ``x`` a global minimiser.
