@@ -166,6 +166,28 @@ def test_term_sparse_relaxation_that_is_not_tight_does_not_certify():
     assert not term.rank_test.passed  # several minimisers: rank 2 on a block holding 1
 
 
+def test_term_rank_one_test_uses_the_equalities_rows():
+    """On the unit sphere the basis drops x² (the equality's leading monomial), so the rank-one
+    products alone do not reach x⁴; the rows L_y(h x^γ) = 0 do (once h(x*) = 0 is known), and
+    the term route is certified "term_rank_one" at the dense route's minimiser."""
+    x, y, z = po.variables(3)
+    f = 0.05 * x**4 - 0.78 * x * y - 0.46 * x * y**2 - 2.71 * x * y * z + 0.04 * x - 1.62 * y \
+        + 1.11 * z
+    sphere = [x * x + y * y + z * z - 1]
+    dense = po.solve(f, equalities=sphere, order=2, sparsity="none")
+    term = po.solve(f, equalities=sphere, order=2, sparsity="term")
+    assert dense.certified and len(dense.minimizers) == 1
+    assert term.certified and term.certificate == "term_rank_one"
+    np.testing.assert_allclose(term.minimizers, dense.minimizers, atol=1e-6)
+    assert abs(term.minimizers[0] @ term.minimizers[0] - 1) < 1e-9
+    relax = sp.build_relaxation(po.make_problem(f, equalities=sphere).normalised(), 2, "auto",
+                                "term")
+    without = relax.rank_test(term.moments, 1, 1, po.SolveOptions().rank_tol,
+                              po.SolveOptions().min_gap)  # no coefficients: no equality rows
+    assert set(without.ranks) == {1} and without.covered and not without.determined
+    assert not without.passed and "determine" in without.reason
+
+
 def test_term_sparse_steps_on_a_ball_quartic_against_the_dense_route():
     """A sparse quartic on the unit ball: the one-step term relaxation lies 0.04 below the
     minimum (not certified), two support steps close the gap (certified by the rank-one test)

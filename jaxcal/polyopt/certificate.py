@@ -159,7 +159,9 @@ class TermRankTest:
     * a block ``B ∋ 1`` with ``rank M_B(y) = 1`` is ``M_B = y_B y_Bᵀ`` (its (1, 1) entry is
       ``y_0 = 1``), so ``y_{β+γ} = y_β y_γ`` for β, γ ∈ B;
     * starting from ``D = {0, e_1, …, e_n}`` (where ``y_α = x*^α`` by definition of x*), every
-      ``β + γ`` with β, γ ∈ B ∩ D joins D (``determined``): ``y_α = x*^α`` on D;
+      ``β + γ`` with β, γ ∈ B ∩ D joins D; and for an equality h with ``supp h ⊆ D`` (so
+      ``h(x*) = L_y(h) = 0``), a row ``L_y(h x^γ) = 0`` with one moment outside D puts it in D
+      (``Σ_α h_α x*^{γ+α} = x*^γ h(x*) = 0`` too): ``y_α = x*^α`` on D (``determined``);
     * when D holds the support of the objective and of every constraint, ``L_y(f) = f(x*)``,
       ``g(x*) = L_y(g) ≥ 0`` (the (1, 1) entry of its localising block), ``h(x*) = L_y(h) = 0``
       and ``G(x*) = L_y(G) ⪰ 0``: x* is feasible and attains the relaxation's value, so the
@@ -201,7 +203,9 @@ class TermRankTest:
 
 def term_rank_test(blocks: list[np.ndarray], y: np.ndarray, index, n_moments: int,
                    supports: list[np.ndarray], nvars: int, rank_tol: float = RANK_TOL,
-                   min_gap: float = MIN_GAP) -> TermRankTest:
+                   min_gap: float = MIN_GAP,
+                   equalities: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = ()
+                   ) -> TermRankTest:
     """The :class:`TermRankTest` of the moments ``y``.
 
     Args:
@@ -210,6 +214,8 @@ def term_rank_test(blocks: list[np.ndarray], y: np.ndarray, index, n_moments: in
       y: (N,) moments; index: exponents → position in y (−1 when absent); n_moments: N.
       supports: the exponents of the objective and of every constraint polynomial.
       nvars: n. rank_tol, min_gap: as :func:`numerical_rank` and :func:`rank_test`.
+      equalities: for each equality h, ``(γ (g, n), supp h (k, n), coefficients (k,))``, its
+        relaxation's rows ``L_y(h x^γ) = 0``.
     """
     ones = [b for b in blocks if np.any(np.all(b == 0, axis=1))]
     ranks, gaps = [], []
@@ -224,6 +230,8 @@ def term_rank_test(blocks: list[np.ndarray], y: np.ndarray, index, n_moments: in
     known = np.zeros(n_moments, bool)
     start = index(np.vstack([np.zeros((1, nvars), np.int64), np.eye(nvars, dtype=np.int64)]))
     known[start[start >= 0]] = True
+    rows = [(index(g[:, None, :] + E[None, :, :]), index(E), np.asarray(h) != 0)
+            for g, E, h in equalities]
     grew = True
     while grew:
         grew = False
@@ -233,6 +241,14 @@ def term_rank_test(blocks: list[np.ndarray], y: np.ndarray, index, n_moments: in
             new = pairs[~known[pairs]]
             if new.size:
                 known[new] = True
+                grew = True
+        for idx, own, nz in rows:  # h(x*) = 0 once supp h ⊆ D; a row with one moment left
+            if np.any(own < 0) or not np.all(known[own]) or np.any(idx < 0):
+                continue
+            left = ~known[idx]
+            one_left = (left.sum(axis=1) == 1) & ~np.any(left & ~nz[None, :], axis=1)
+            if np.any(one_left):
+                known[idx[one_left][left[one_left]]] = True
                 grew = True
     determined = all(np.all(idx >= 0) and np.all(known[idx])
                      for idx in (index(s) for s in supports if s.shape[0]))

@@ -418,7 +418,8 @@ def finish(problem: Problem, relax: MomentRelaxation, conic: Conic,
     d = problem.constraint_half_degree
     sparse = getattr(relax, "is_sparse", False)  # per-clique certificate (polyopt.sparsity)
     term = getattr(relax, "sparsity", "none") == "term"  # rank-one test, bound attainment
-    rt = (relax.rank_test if sparse else partial(rank_test, relax))(
+    rt = (partial(relax.rank_test, coefficients=coefficients) if term
+          else relax.rank_test if sparse else partial(rank_test, relax))(
         y, d, d, opts.rank_tol, opts.min_gap)
     # the solver's accuracy is relative to the data (SolveOptions.optimality_tol)
     f = problem.objective

@@ -346,6 +346,8 @@ class SparseMomentRelaxation(MomentRelaxation):
       cliques: list of (k_c,) variable indices.
       term_blocks: for each clique, the basis exponents ``(s, n)`` of every principal block
         of its moment matrix (term sparsity; empty lists otherwise).
+      equality_rows: for each equality h, ``(γ (g, n), supp h (k, n), slots (k,))``: its
+        rows ``L_y(h x^γ) = 0`` and the coefficient slots of its monomials.
       clique_moments: for each clique, the positions in ``moments`` of its moments of degree
         ≤ 2δ (in ``monomial_basis(k_c, 2δ)`` order).
       sparsity: "correlative" or "term".
@@ -420,6 +422,7 @@ class SparseMomentRelaxation(MomentRelaxation):
         blocks: list[_Block] = []
         for (v, ent, m, _), sp_ in zip(specs, splits, strict=True):
             blocks += self._psd_blocks(v, ent, m, sp_)
+        self.equality_rows: list[tuple[np.ndarray, np.ndarray]] = []
         blocks += [self._equality_block(j, E, o, h)
                    for j, ((E, o), h) in enumerate(zip(eq, problem.equalities, strict=True))]
         order_kind = {"zero": 0, "nonneg": 1, "psd": 2}
@@ -478,6 +481,7 @@ class SparseMomentRelaxation(MomentRelaxation):
             _embed(monomial_basis(len(self.cliques[k]), 2 * order - h.degree), self.cliques[k], n)
             for k in hs]))
         gam = gam[symmetry_class(gam, self.sym) == 0]
+        self.equality_rows.append((gam, E, o + np.arange(E.shape[0])))
         kk = E.shape[0]
         row = np.repeat(np.arange(gam.shape[0]), kk)
         exps = (gam[:, None, :] + E[None, :, :]).reshape(-1, n)
@@ -552,14 +556,19 @@ class SparseMomentRelaxation(MomentRelaxation):
         return view.moment_matrix(y[self.clique_moments[k]], t)
 
     def rank_test(self, y: np.ndarray, d: int, t_min: int, rank_tol: float,
-                  min_gap: float) -> SparseRankTest | TermRankTest:
+                  min_gap: float, coefficients: Any = None) -> SparseRankTest | TermRankTest:
         """Flat-extension test of each clique's moment matrices (``certificate.rank_test``);
         for term sparsity the rank-one test of the blocks holding 1
-        (``certificate.term_rank_test``)."""
+        (``certificate.term_rank_test``; ``coefficients``, the slot vector the relaxation was
+        assembled from, lets it use the equalities' rows: None leaves them out)."""
         if self.sparsity == "term":
+            eqs = []
+            if coefficients is not None:
+                c = np.asarray(coefficients, np.float64)
+                eqs = [(g, E, c[slots]) for g, E, slots in self.equality_rows]
             return term_rank_test([b for bl in self.term_blocks for b in bl], y, self.index,
                                   len(self.moments), self.problem_supports, self.nvars,
-                                  rank_tol, min_gap)
+                                  rank_tol, min_gap, eqs)
         tests = tuple(rank_test(_CliqueView(len(c), self.order), y[pos], d, t_min, rank_tol,
                                 min_gap)
                       for c, pos in zip(self.cliques, self.clique_moments, strict=True))
