@@ -1,7 +1,7 @@
 """The ``jaxcal`` command (``python -m jaxcal`` too): :func:`main` and the sub-commands' wiring.
 
 One module per command (:mod:`~jaxcal.cli.calibrate` with ``demo``, ``handeye``, ``diagnose``,
-``batch``, ``plan_view``, ``convert``), the options several take declared once in
+``batch``, ``plan_view``, ``convert``, ``worker``), the options several take declared once in
 :mod:`~jaxcal.cli._options`, exit statuses and errors in :mod:`~jaxcal.cli._common` (a user
 error: one line ``jaxcal: error: ...``, status 2; a failed run: status 1; nothing written to
 ``--out`` then). A command's module is imported only when that command runs or is parsed, it
@@ -83,6 +83,9 @@ COMMANDS = (
     ("compare", "projection difference of two calibrations of one camera, against their "
      "uncertainty", None, _lazy("compare", "add_compare_arguments"),
      _lazy("compare", "main_compare")),
+    ("worker", "start, stop or query an optional long-lived process that runs calibrate and "
+     "demo for a faster start (off by default)", None,
+     _lazy("worker", "add_worker_arguments"), _lazy("worker", "main_worker")),
 )
 
 
@@ -123,8 +126,29 @@ def prefetch_programs(argv: Sequence[str]) -> None:
                        " ".join([words[0], *(models or ["opencv5"])]))
 
 
+def via_worker(argv: Sequence[str]) -> int | None:
+    """The exit status of ``argv`` run by a ``jaxcal worker`` (:mod:`jaxcal.cli.worker`), or
+    ``None`` to run it in this process: a command that a worker does not run, no worker's
+    socket in the cache folder (one stat), ``JAXCAL_WORKER=0``, or a worker that did not run it
+    (then a line on stderr says why)."""
+    from jaxcal import _config
+
+    words = [a for a in argv if not a.startswith("-")]
+    if not words or words[0] not in ("calibrate", "demo") or \
+            os.environ.get("JAXCAL_WORKER", "") == "0" or \
+            not os.path.exists(os.path.join(_config.cache_folder(), "worker.sock")):
+        return None
+    from jaxcal.cli import worker
+
+    return worker.request(list(argv))
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line; returns the exit status (0 ok, 1 failed run, 2 user error)."""
-    prefetch_programs(sys.argv[1:] if argv is None else list(argv))
+    argv = sys.argv[1:] if argv is None else list(argv)
+    status = via_worker(argv)
+    if status is not None:
+        return status
+    prefetch_programs(argv)
     args = build_parser().parse_args(argv)
     return _common.run(args.func, args)
