@@ -6,17 +6,37 @@ calls (the QR, Cholesky and eigen-decompositions that the solvers make many of) 
 three orders of magnitude slower with multi-threaded OpenBLAS on small machines, so unless the
 user has chosen a thread count (``OPENBLAS_NUM_THREADS`` or ``JAXCAL_BLAS_THREADS``) jaxcal
 limits BLAS to one thread with threadpoolctl.
+
+One process defers both (:func:`setup`) until it needs JAX: a ``jaxcal calibrate`` or
+``jaxcal demo`` command while a ``jaxcal worker`` serves the cache folder
+(:func:`worker_client`), which sends its command line to the worker and imports neither JAX
+nor NumPy unless it runs the command itself (:func:`jaxcal.cli.main` calls :func:`setup` then,
+before anything else).
 """
 
 from __future__ import annotations
 
 import os
+import sys
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", os.environ.get("JAXCAL_BLAS_THREADS", "1"))
+START_ENV = dict(os.environ)
+"""The environment as jaxcal found it (importing JAX sets some variables, e.g.
+``TF_CPP_MIN_LOG_LEVEL``): what :mod:`jaxcal.cli.worker` compares and passes on."""
 
-import jax  # noqa: E402
+_done: list[bool] = []
 
-jax.config.update("jax_enable_x64", True)
+
+def setup() -> None:
+    """Import JAX with float64 on and limit BLAS's threads (once; at import of jaxcal, except
+    in a :func:`worker_client` process)."""
+    if _done:
+        return
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    _limit_blas_threads()
+    _done.append(True)
 
 
 def _limit_blas_threads() -> None:
@@ -28,7 +48,34 @@ def _limit_blas_threads() -> None:
     threadpool_limits(limits=int(n), user_api="blas")
 
 
-_limit_blas_threads()
+WORKER_COMMANDS = ("calibrate", "demo")
+"""The commands a ``jaxcal worker`` runs (:mod:`jaxcal.cli.worker`)."""
+
+
+def command_words() -> list[str] | None:
+    """The words of this process's ``jaxcal`` command line (``jaxcal WORDS`` as the installed
+    script, ``python [options] -m jaxcal WORDS``), ``None`` in any other process."""
+    argv = list(getattr(sys, "orig_argv", ()) or ())
+    i = 1
+    while i < len(argv) - 1 and argv[i].startswith("-") and argv[i] not in ("-", "-c"):
+        if argv[i] == "-m":
+            return argv[i + 2:] if argv[i + 1] == "jaxcal" else None
+        i += 2 if argv[i] in ("-X", "-W") else 1
+    if sys.argv and os.path.basename(sys.argv[0]) == "jaxcal":
+        return sys.argv[1:]
+    return None
+
+
+def worker_client() -> bool:
+    """Whether this process is a ``jaxcal calibrate|demo`` command that a ``jaxcal worker``
+    may serve: the command is one of :data:`WORKER_COMMANDS`, the socket
+    ``<cache folder>/worker.sock`` exists, and ``JAXCAL_WORKER`` is not ``0``."""
+    words = command_words()
+    if not words or os.environ.get("JAXCAL_WORKER", "") == "0":
+        return False
+    words = [w for w in words if not w.startswith("-")]
+    return bool(words) and words[0] in WORKER_COMMANDS and \
+        os.path.exists(os.path.join(cache_folder(), "worker.sock"))
 
 
 CACHE_MAX_BYTES = 4 * 2**30  # JAX persistent cache limit; a finite value also turns its lock on
@@ -63,6 +110,9 @@ def enable_compilation_cache(path: str | None = None, exported_programs: bool = 
     A process whose id is in ``$JAXCAL_NO_CACHE_PID`` keeps both caches off (the variable is
     inherited, the id is not, so the processes it starts still use them).
     """
+    import jax
+
+    setup()
     path = cache_folder(path)
     if os.environ.get("JAXCAL_NO_CACHE_PID") == str(os.getpid()):
         return path  # this process opted out (the test processes; their subprocesses do not)
@@ -76,3 +126,7 @@ def enable_compilation_cache(path: str | None = None, exported_programs: bool = 
 
         _programs.enable(os.path.join(path, "exported"))
     return path
+
+
+if not worker_client():
+    setup()

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from conftest import BUNDLED_DATA
 
-from jaxcal.cli import worker
+from jaxcal.cli import _worker_client, worker
 
 CORNERS = BUNDLED_DATA / "opencv_left_chessboard" / "corners.json"
 ENV = dict(os.environ)  # before anything (cv2's import sets LD_LIBRARY_PATH) changes it
@@ -125,9 +125,9 @@ def test_requests_are_validated(tmp_path):
     assert "list of strings" in worker.validate_run({**ok, "argv": "calibrate c.json"})
     assert "cwd" in worker.validate_run({**ok, "cwd": "relative"})
     assert "cwd" in worker.validate_run({**ok, "cwd": str(tmp_path / "absent")})
-    mine = worker.identity()
-    assert worker._mismatch(mine, mine) is None
-    assert "jax differs" in worker._mismatch({**mine, "jax": "0.0"}, mine)
-    assert "XLA_FLAGS" in worker._mismatch({**mine, "env": {**mine["env"], "XLA_FLAGS": "-x"}},
-                                           mine)
-    assert worker._mismatch("me", mine) == "no identity"
+    mine = _worker_client.identity()
+    assert _worker_client.mismatch(mine, mine) is None
+    assert "jax differs" in _worker_client.mismatch({**mine, "jax": "0.0"}, mine)
+    other = {**mine, "env": {**mine["env"], "XLA_FLAGS": "-x"}}
+    assert "XLA_FLAGS" in _worker_client.mismatch(other, mine)
+    assert _worker_client.mismatch("me", mine) == "no identity"

@@ -19,7 +19,9 @@ from collections.abc import Callable, Sequence
 
 import jaxcal
 from jaxcal.cli import _common, _options
-from jaxcal.cli.calibrate import DEMO_SET
+
+DEMO_SET = "opencv_left_chessboard"
+"""The bundled sample of ``jaxcal demo`` (``data/<DEMO_SET>/corners.json``)."""
 
 
 def _lazy(module: str, name: str, **kwargs) -> Callable:
@@ -134,21 +136,28 @@ def via_worker(argv: Sequence[str]) -> int | None:
     from jaxcal import _config
 
     words = [a for a in argv if not a.startswith("-")]
-    if not words or words[0] not in ("calibrate", "demo") or \
+    if not words or words[0] not in _config.WORKER_COMMANDS or \
             os.environ.get("JAXCAL_WORKER", "") == "0" or \
             not os.path.exists(os.path.join(_config.cache_folder(), "worker.sock")):
         return None
-    from jaxcal.cli import worker
+    from jaxcal.cli import _worker_client
 
-    return worker.request(list(argv))
+    return _worker_client.request(list(argv))
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Run the command line; returns the exit status (0 ok, 1 failed run, 2 user error)."""
+    """Run the command line; returns the exit status (0 ok, 1 failed run, 2 user error).
+
+    A ``jaxcal calibrate|demo`` process that a worker may serve has not imported JAX yet
+    (:func:`jaxcal._config.worker_client`): it does, with float64 on, only when it runs the
+    command itself."""
+    from jaxcal import _config
+
     argv = sys.argv[1:] if argv is None else list(argv)
     status = via_worker(argv)
     if status is not None:
         return status
+    _config.setup()
     prefetch_programs(argv)
     args = build_parser().parse_args(argv)
     return _common.run(args.func, args)

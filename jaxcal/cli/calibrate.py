@@ -29,6 +29,7 @@ import numpy as np
 import jaxcal
 from jaxcal._config import enable_compilation_cache
 from jaxcal._errors import JaxcalWarning
+from jaxcal.cli import DEMO_SET
 from jaxcal.cli._common import EXIT_FAILED, EXIT_OK, InputError, RunFailed, say
 from jaxcal.cli._options import (
     add_loss,
@@ -44,7 +45,6 @@ from jaxcal.cli._options import (
 
 DEFAULT_OUT = "jaxcal_out"
 DEMO_OUT = "demo_out"
-DEMO_SET = "opencv_left_chessboard"
 PRODUCTS = ("calibration.json", "calibration.yaml", "corners.json", "report")
 """What ``calibrate`` writes in ``--out``: replaced as a set (one left from an earlier run that
 this run does not write, e.g. ``report`` with ``--no-report``, is removed; other files stay)."""

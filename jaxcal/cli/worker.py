@@ -15,7 +15,8 @@ the worker is absent, its socket is stale (no process answers), it dies during t
 refuses the request. It refuses — and says why on stderr — a request from another user, of
 another protocol version, from another Python interpreter, jaxcal folder, JAX or NumPy
 version, or with other numerical environment variables (``JAX*``, ``XLA*``, ``OPENBLAS*``,
-``OMP*``, ``MKL*``, ``PYTHON*``, ``MPL*``, ...: :data:`ENV_PREFIXES`); and when jaxcal's
+``OMP*``, ``MKL*``, ``PYTHON*``, ``MPL*``, ...: :data:`ENV_PREFIXES`, as each process found
+them: :data:`jaxcal._config.START_ENV`); and when jaxcal's
 source files have changed since it started, it refuses and ends (it would run the old code).
 Requests are served one at a time, each in the client's working directory.
 
@@ -31,7 +32,6 @@ import argparse
 import contextlib
 import hashlib
 import io
-import json
 import os
 import socket
 import struct
@@ -41,83 +41,14 @@ import traceback
 import warnings
 from pathlib import Path
 
-from jaxcal.cli._common import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE, say
+from jaxcal._config import START_ENV, WORKER_COMMANDS
+from jaxcal.cli._common import EXIT_FAILED, EXIT_OK, EXIT_USAGE, say
+from jaxcal.cli._worker_client import PROTOCOL, ask, identity, mismatch, recv, send, socket_path
 
-PROTOCOL = 1
-SERVED = ("calibrate", "demo")
+SERVED = WORKER_COMMANDS
 """The commands a worker runs (those whose programs :mod:`jaxcal._programs` stores)."""
-ENV_PREFIXES = ("JAX", "XLA", "TF_", "OPENBLAS", "GOTO", "BLIS", "OMP", "MKL", "NPY", "NUMPY",
-                "SCIPY", "PYTHON", "MPL", "CUDA", "LD_", "OPENCV", "CV_")
-"""Environment variables (by prefix) that must be equal in the client and the worker."""
-ENV_IGNORED = ("JAXCAL_WORKER", "JAXCAL_NO_CACHE_PID")
-CONNECT_TIMEOUT_S = 2.0  # a live worker accepts at once (the listen backlog queues a request)
 READ_TIMEOUT_S = 30.0  # the worker's limit for reading one request
-MAX_MESSAGE = 64 * 2**20
 DEFAULT_IDLE_MINUTES = 60.0
-
-
-def socket_path() -> Path:
-    """``<cache folder>/worker.sock`` (:func:`jaxcal._config.cache_folder`)."""
-    from jaxcal import _config
-
-    return Path(_config.cache_folder()) / "worker.sock"
-
-
-def identity() -> dict:
-    """What the client's and the worker's processes must share to give the same results."""
-    import jax
-    import numpy as np
-
-    import jaxcal
-
-    env = {k: v for k, v in os.environ.items()
-           if k.startswith(ENV_PREFIXES) and k not in ENV_IGNORED}
-    return {"python": sys.executable, "version": sys.version,
-            "jaxcal": str(Path(jaxcal.__file__).resolve().parent),
-            "jax": jax.__version__, "numpy": np.__version__, "env": env}
-
-
-def _mismatch(theirs: object, mine: dict) -> str | None:
-    """Why a request's :func:`identity` differs from the worker's (``None`` when equal)."""
-    if not isinstance(theirs, dict):
-        return "no identity"
-    for key in ("python", "version", "jaxcal", "jax", "numpy"):
-        if theirs.get(key) != mine[key]:
-            return f"{key} differs ({theirs.get(key)!r} here, {mine[key]!r} in the worker)"
-    env = theirs.get("env")
-    if not isinstance(env, dict):
-        return "no environment"
-    names = sorted(k for k in set(env) | set(mine["env"]) if env.get(k) != mine["env"].get(k))
-    if names:
-        return f"environment differs: {', '.join(names)}"
-    return None
-
-
-def _send(conn: socket.socket, message: dict) -> None:
-    data = json.dumps(message).encode()
-    conn.sendall(struct.pack("!Q", len(data)) + data)
-
-
-def _recv_exact(conn: socket.socket, n: int) -> bytes:
-    parts, got = [], 0
-    while got < n:
-        chunk = conn.recv(min(n - got, 2**20))
-        if not chunk:
-            raise ConnectionError("connection closed mid-message")
-        parts.append(chunk)
-        got += len(chunk)
-    return b"".join(parts)
-
-
-def _recv(conn: socket.socket) -> dict:
-    """One length-prefixed JSON object; :class:`ValueError` for anything else."""
-    (n,) = struct.unpack("!Q", _recv_exact(conn, 8))
-    if n > MAX_MESSAGE:
-        raise ValueError(f"message of {n} bytes (limit {MAX_MESSAGE})")
-    message = json.loads(_recv_exact(conn, n).decode())
-    if not isinstance(message, dict):
-        raise ValueError("a message is a JSON object")
-    return message
 
 
 def validate_run(message: dict) -> str | None:
@@ -133,69 +64,6 @@ def validate_run(message: dict) -> str | None:
     if not isinstance(cwd, str) or not os.path.isabs(cwd) or not os.path.isdir(cwd):
         return "cwd is not an existing absolute folder"
     return None
-
-
-def _connect(path: Path) -> socket.socket:
-    conn = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-    try:
-        conn.settimeout(CONNECT_TIMEOUT_S)
-        conn.connect(str(path))
-    except BaseException:
-        conn.close()
-        raise
-    return conn
-
-
-def _ask(message: dict, path: Path | None = None) -> dict | None:
-    """The worker's answer to ``message`` (``None`` when no worker answers at ``path``)."""
-    path = path or socket_path()
-    try:
-        conn = _connect(path)
-    except OSError:
-        return None
-    with conn:
-        conn.settimeout(None)
-        _send(conn, message)
-        return _recv(conn)
-
-
-def request(argv: list[str]) -> int | None:
-    """Run the command line ``argv`` in the worker: its exit status, after printing its stdout
-    and stderr here; ``None`` when it must run in this process (no worker, a stale socket, a
-    worker that died or refused: a line on stderr says which, except when there is none)."""
-    path = socket_path()
-    if not path.exists():
-        return None
-    message = {"protocol": PROTOCOL, "op": "run", "argv": list(argv), "cwd": os.getcwd(),
-               "identity": identity()}
-    try:
-        conn = _connect(path)
-    except OSError as exc:
-        say(f"jaxcal: worker socket {path} does not answer ({exc.strerror or exc}); running "
-            "in this process", file=sys.stderr)
-        return None
-    try:
-        with conn:
-            conn.settimeout(None)
-            _send(conn, message)
-            reply = _recv(conn)
-    except KeyboardInterrupt:
-        say("jaxcal: interrupted (the worker finishes the run it was given)", file=sys.stderr)
-        return EXIT_INTERRUPTED
-    except (OSError, ValueError) as exc:
-        say(f"jaxcal: the worker ended without an answer ({exc}); running in this process",
-            file=sys.stderr)
-        return None
-    if reply.get("protocol") != PROTOCOL or reply.get("status") != "done" or \
-            not isinstance(reply.get("rc"), int):
-        say(f"jaxcal: worker not used ({reply.get('reason', 'unexpected answer')}); running in "
-            "this process", file=sys.stderr)
-        return None
-    sys.stdout.write(str(reply.get("stdout", "")))
-    sys.stdout.flush()
-    sys.stderr.write(str(reply.get("stderr", "")))
-    sys.stderr.flush()
-    return reply["rc"]
 
 
 # ---------------------------------------------------------------------------- the worker side
@@ -351,7 +219,7 @@ def _answer(conn: socket.socket, mine: dict, source: _Source, started: float,
     def refuse(reason: str) -> None:
         print(f"refused: {reason}", flush=True)
         with contextlib.suppress(OSError):
-            _send(conn, {"protocol": PROTOCOL, "status": "refused", "reason": reason})
+            send(conn, {"protocol": PROTOCOL, "status": "refused", "reason": reason})
 
     try:
         conn.settimeout(READ_TIMEOUT_S)
@@ -359,23 +227,23 @@ def _answer(conn: socket.socket, mine: dict, source: _Source, started: float,
         if uid is not None and uid != os.getuid():
             refuse("another user's request")
             return None
-        message = _recv(conn)
+        message = recv(conn)
         conn.settimeout(None)
     except (OSError, ValueError, struct.error) as exc:
         print(f"broken request: {exc}", flush=True)
         return None
     op = message.get("op")
     if op == "ping":
-        _send(conn, {"protocol": PROTOCOL, "status": "ok", "pid": os.getpid(),
+        send(conn, {"protocol": PROTOCOL, "status": "ok", "pid": os.getpid(),
                      "since": started, "served": served, "identity": mine})
         return None
     if op == "stop":
-        _send(conn, {"protocol": PROTOCOL, "status": "stopping", "pid": os.getpid()})
+        send(conn, {"protocol": PROTOCOL, "status": "stopping", "pid": os.getpid()})
         return True
     if op != "run":
         refuse(f"unknown request {op!r}")
         return None
-    why = validate_run(message) or _mismatch(message.get("identity"), mine)
+    why = validate_run(message) or mismatch(message.get("identity"), mine)
     if why:
         refuse(why)
         return None
@@ -385,7 +253,7 @@ def _answer(conn: socket.socket, mine: dict, source: _Source, started: float,
         return True
     rc, out, err = run_here(message["argv"], message["cwd"])
     with contextlib.suppress(OSError):
-        _send(conn, {"protocol": PROTOCOL, "status": "done", "rc": rc, "stdout": out,
+        send(conn, {"protocol": PROTOCOL, "status": "done", "rc": rc, "stdout": out,
                      "stderr": err})
     return False
 
@@ -402,7 +270,7 @@ def add_worker_arguments(p: argparse.ArgumentParser) -> None:
 
 def _ping(path: Path) -> dict | None:
     try:
-        reply = _ask({"protocol": PROTOCOL, "op": "ping"}, path)
+        reply = ask({"protocol": PROTOCOL, "op": "ping"}, path)
     except (OSError, ValueError):
         return None
     return reply if reply and reply.get("status") == "ok" else None
@@ -424,7 +292,7 @@ def main_worker(args: argparse.Namespace) -> int:
         if live is None:
             say(f"no worker at {path}")
             return EXIT_OK
-        _ask({"protocol": PROTOCOL, "op": "stop"}, path)
+        ask({"protocol": PROTOCOL, "op": "stop"}, path)
         for _ in range(100):
             if not path.exists():
                 break
@@ -443,7 +311,7 @@ def main_worker(args: argparse.Namespace) -> int:
             f"sys.exit(serve({float(args.idle_minutes)!r}))")
     with open(path.with_name("worker.log"), "ab") as log:
         proc = subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.DEVNULL,
-                                stdout=log, stderr=log, start_new_session=True)
+                                stdout=log, stderr=log, start_new_session=True, env=START_ENV)
     deadline = time.monotonic() + 600
     while time.monotonic() < deadline:
         if proc.poll() is not None:
