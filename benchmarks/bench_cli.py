@@ -16,14 +16,20 @@ set, ``os.wait4``'s ``ru_maxrss`` of each child alone) of
   Python 3.12: ``python3.12 -m venv .mrcal-venv && .mrcal-venv/bin/pip install numpy scipy
   && .mrcal-venv/bin/pip install --no-deps mrcal numpysane``),
 - a short Python script calling ``cv2.calibrateCamera`` on the same corners (when cv2 is
-  installed).
+  installed),
+- the same ``jaxcal calibrate`` served by a ``jaxcal worker`` (``jaxcal.cli.worker``, started on
+  the warm cache folder: the command sends its command line to it and imports neither JAX nor
+  NumPy), with the worker's start as a row of its own; ``same files`` says whether its
+  ``calibration.json`` (but the run time) and ``calibration.yaml`` equal the in-process run's
+  (``--no-worker`` leaves these rows out).
 
 Each warm row is the median of ``--repeat`` fresh processes, run one at a time; each empty row
 is one process with a new cache folder. ``over import jax`` is the row's wall time minus the
 ``import jax`` row's (same run). On a shared machine wall times follow its load: the load
 average is printed, and CPU time is the steadier figure. ``--json PATH`` writes every run.
 
-Usage: ``python benchmarks/bench_cli.py [--repeat N] [--rig] [--mrcal PATH] [--json PATH]``.
+Usage: ``python benchmarks/bench_cli.py [--repeat N] [--rig] [--mrcal PATH] [--no-worker]
+[--json PATH]``.
 """
 
 import os
@@ -33,6 +39,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import argparse  # noqa: E402
 import json  # noqa: E402
 import platform  # noqa: E402
+import re  # noqa: E402
 import shutil  # noqa: E402
 import statistics  # noqa: E402
 import subprocess  # noqa: E402
@@ -98,7 +105,38 @@ def mrcal_case(exe: str, folder: Path) -> tuple[list[str], Path]:
     return argv, folder
 
 
-def rows(repeat: int, rig: bool, mrcal: str | None) -> list[dict]:
+def _files(out: Path) -> tuple[str, str] | None:
+    """calibration.json with its run time blanked, and calibration.yaml (None when absent)."""
+    try:
+        text = (out / "calibration.json").read_text()
+        return re.sub(r'"time_s": [0-9.e+-]+', '"time_s": 0', text), \
+            (out / "calibration.yaml").read_text()
+    except OSError:
+        return None
+
+
+def worker_rows(repeat: int, jaxcal: list[str], env: dict, out_dir: Path) -> list[dict]:
+    """A worker started on the warm cache of ``env``; ``repeat`` calibrate processes it serves;
+    the worker stopped. The rows, with ``same files`` against an in-process run."""
+    argv = [*jaxcal, "calibrate", str(CORNERS), "--model", "opencv5", "--no-report"]
+    inproc = run([*argv, "--out", str(out_dir / "inproc")], {**env, "JAXCAL_WORKER": "0"})
+    start = run([*jaxcal, "worker", "start", "--idle-minutes", "10"], env)
+    res = [{"case": "jaxcal worker start (once)", "cache": "warm", **start}]
+    if start["rc"] == 0:
+        served = [run([*argv, "--out", str(out_dir / "served")], env) for _ in range(repeat)]
+        run([*jaxcal, "worker", "stop"], env)
+        same = inproc["rc"] == 0 and _files(out_dir / "served") == _files(out_dir / "inproc")
+        res.append({
+            "case": "jaxcal calibrate via worker", "cache": "warm",
+            **{k: statistics.median(r[k] for r in served) for k in ("wall_s", "cpu_s", "peak_mb")},
+            "rc": max(r["rc"] for r in served),
+            "stderr": next((r["stderr"] for r in served if r["rc"]), ""),
+            "runs": served, "same_files": same,
+        })
+    return res
+
+
+def rows(repeat: int, rig: bool, mrcal: str | None, worker: bool = True) -> list[dict]:
     py = sys.executable
     jaxcal = [py, "-m", "jaxcal"]
     out_dir = Path(tempfile.mkdtemp(prefix="bench_cli_"))
@@ -140,6 +178,8 @@ def rows(repeat: int, rig: bool, mrcal: str | None) -> list[dict]:
             "stderr": next((r["stderr"] for r in warm if r["rc"]), ""),
             "runs": warm,
         })
+        if worker and name == "jaxcal calibrate opencv5":
+            results += worker_rows(repeat, jaxcal, env, out_dir)
     shutil.rmtree(out_dir, ignore_errors=True)
     return results
 
@@ -149,10 +189,11 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=5, help="fresh processes per warm row")
     ap.add_argument("--rig", action="store_true", help="also time jaxcal calibrate-rig")
     ap.add_argument("--mrcal", help="the mrcal-calibrate-cameras to time")
+    ap.add_argument("--no-worker", action="store_true", help="no jaxcal worker rows")
     ap.add_argument("--json", type=Path)
     a = ap.parse_args()
     load0 = os.getloadavg()[0]
-    res = rows(a.repeat, a.rig, find_mrcal(a.mrcal))
+    res = rows(a.repeat, a.rig, find_mrcal(a.mrcal), worker=not a.no_worker)
     base = next(r for r in res if r["case"] == "import jax")
     print(f"{'case':32s} {'cache':6s} {'wall s':>7s} {'CPU s':>6s} {'peak MB':>8s} "
           f"{'over import jax':>16s} {'rc':>3s}")
@@ -161,6 +202,8 @@ def main() -> None:
               f"{r['peak_mb']:8.0f} {r['wall_s'] - base['wall_s']:16.2f} {r['rc']:3d}")
         if r["stderr"]:
             print("   ", r["stderr"].strip().splitlines()[-1])
+        if "same_files" in r:
+            print(f"    same files as in process: {'yes' if r['same_files'] else 'NO'}")
     print(f"({platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
           f"load {load0:.1f} -> {os.getloadavg()[0]:.1f}; warm rows: median of {a.repeat})")
     if a.json:
