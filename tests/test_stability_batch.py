@@ -1,9 +1,12 @@
-"""``calibrate_stable_batch``: the stable pipeline per item, the refinements vmapped together.
+"""``calibrate_stable_batch``: the stable pipeline per item, the plain fits batched.
 
 References: :func:`calibrate_stable` on each item alone (certified flag, method, interval and
 RMS), a dense grid of the fitted division model's ``g = 1 + λ r_d²`` and ``q = 1 − λ r_d²`` on
 ``[0, ρ]`` (ρ the image corners' ``|K⁻¹q|`` computed here), and the bad item's own error.
 The division model keeps the refinement program small (one coefficient, two Gram blocks).
+Only unbatched refinement programs are compiled here (the one :func:`calibrate_stable` uses):
+the default execution on CPU runs them from threads, and the ``"vmap"`` scheduler is checked
+with one row per batch, which runs that same program.
 """
 
 import math
@@ -11,6 +14,7 @@ import math
 import numpy as np
 import pytest
 
+from jaxcal.calib import calibrate
 from jaxcal.calib.synthetic import synthetic_problem
 from jaxcal.models import Division, make_camera
 from jaxcal.stability.batch import calibrate_stable_batch
@@ -18,7 +22,10 @@ from jaxcal.stability.pipeline import METHOD_UNCONSTRAINED, calibrate_stable
 
 SIZE = (640, 480)
 F_PX = 300.0
-RMS_RTOL = 1e-6  # batched vs single refinement: the same program, vmapped (docs/stability.md)
+# the plain batch's unconstrained fit equals calibrate()'s to ~1e-10 relative; the refinement
+# carries that to its result (docs/stability.md, "Batched")
+RMS_RTOL = 1e-6
+EXACT_RTOL = 1e-12  # the same unconstrained fit and the same unbatched program: bitwise
 DENSE = 20001
 
 
@@ -33,8 +40,9 @@ def _division_item(lam: float, seed: int):
 @pytest.fixture(scope="module")
 def batch():
     """Four items: two division lenses that fold just inside the image (λ ρ² ≈ 1.1: their
-    unconstrained fits are not certified, so both are refined, in one vmapped batch), a mild
-    one certified as it is, and a bad one (a NaN corner in view 2)."""
+    unconstrained fits are not certified, so both are refined), a mild one certified as it
+    is, and a bad one (a NaN corner in view 2). Default execution (threads on CPU, the
+    unconstrained fits by the plain batch)."""
     fold_a, fold_b = _division_item(0.62, 1), _division_item(0.62, 2)
     mild = _division_item(0.1, 3)
     O, Q, size = _division_item(0.1, 4)
@@ -45,12 +53,18 @@ def batch():
     return items, res
 
 
-def test_items_agree_with_calibrate_stable_alone(batch):
+@pytest.fixture(scope="module")
+def alone(batch):
+    """:func:`calibrate_stable` on each good item alone (the references)."""
+    items, _ = batch
+    return {k: calibrate_stable(*items[k], "division") for k in (0, 1, 3)}
+
+
+def test_items_agree_with_calibrate_stable_alone(batch, alone):
     items, res = batch
     assert [it.name for it in res.items] == ["a", "mild", "bad", "b"]
     for k in (0, 1, 3):
-        got = res.items[k]
-        ref = calibrate_stable(*items[k], "division")
+        got, ref = res.items[k], alone[k]
         s, r = got.calibration.extras["stability"], ref.extras["stability"]
         assert got.certified == r["certified"] == s["certified"] is True
         assert got.status == "certified" and got.message == ""
@@ -74,17 +88,40 @@ def test_refined_items_are_stable_on_a_dense_grid(batch):
         assert cal.extras["stability"]["method"] != METHOD_UNCONSTRAINED
 
 
-def test_bad_item_is_its_own_status_and_the_batch_ran_vmapped(batch):
+def test_bad_item_is_its_own_status_and_the_stats_count_the_work(batch):
     _, res = batch
     bad = res.items[2]
     assert bad.status == "not certified" and not bad.certified and bad.calibration is None
     assert "view" in bad.message and ("nan" in bad.message.lower()
                                       or "finite" in bad.message.lower())
     st = res.stats
-    assert st["n_items"] == 4 and st["n_certified"] == 3
-    # the two folding lenses were refined together: one batch row each
-    assert st["batches"] and st["batches"][0]["items"] == 2
-    assert st["useful_item_steps"] <= st["paid_item_steps"]
+    assert st["n_items"] == 4 and st["n_certified"] == 3 and st["execution"] == "threads"
+    assert (st["n_as_is"], st["n_repaired"], st["n_fallback"], st["n_failed"]) == (1, 2, 0, 1)
+    # each folding lens refined at least once (enlargement rounds add more), nothing vmapped
+    assert st["refinements"] >= 2 and st["batches"] == []
+    assert st["useful_item_steps"] == st["paid_item_steps"] > 0
+
+
+def test_vmap_scheduler_gathers_the_refinements(batch, alone):
+    """``execution="vmap"`` with one row per batch (the unbatched program, compiled above)
+    and the unconstrained fits given: each item is exactly its :func:`calibrate_stable`."""
+    items, _ = batch
+    pair = [items[0], items[3]]
+    plain = [calibrate(*it, "division") for it in pair]
+    res = calibrate_stable_batch(pair, "division", execution="vmap", chunk_size=1,
+                                 unconstrained=plain)
+    for got, k in zip(res.items, (0, 3), strict=True):
+        ref = alone[k]
+        assert got.certified is ref.extras["stability"]["certified"] is True
+        assert got.calibration.rms_px == pytest.approx(ref.rms_px, rel=EXACT_RTOL)
+        assert (got.calibration.extras["stability"]["method"]
+                == ref.extras["stability"]["method"])
+    st = res.stats
+    assert st["execution"] == "vmap" and st["n_repaired"] == 2
+    # both lenses asked for their first refinement in the same round (then one row each)
+    first = [b for b in st["batches"] if b["round"] == 0]
+    assert sum(b["items"] for b in first) == 2 and all(b["batch_size"] == 1 for b in first)
+    assert st["useful_item_steps"] == st["paid_item_steps"]
 
 
 def test_input_errors_before_anything_runs():
@@ -94,6 +131,12 @@ def test_input_errors_before_anything_runs():
         calibrate_stable_batch([], "division", names=["x"])
     with pytest.raises(InputError, match="chunk_size"):
         calibrate_stable_batch([], "division", chunk_size=0)
+    with pytest.raises(InputError, match="workers"):
+        calibrate_stable_batch([], "division", workers=0)
+    with pytest.raises(InputError, match="execution"):
+        calibrate_stable_batch([], "division", execution="gpu")
+    with pytest.raises(InputError, match="unconstrained"):
+        calibrate_stable_batch([], "division", unconstrained=[None])
     with pytest.raises(InputError, match="whole image"):
         calibrate_stable_batch([], "division", r_max=1.0)
     assert len(calibrate_stable_batch([], "division")) == 0

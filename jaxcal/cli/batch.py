@@ -207,11 +207,14 @@ def _stabilise(by_file, problems, kept, model, fix, args):
     res = calibrate_stable_batch(
         [problems[k] for k, _ in todo], model, names=[by_file[i].name for _, i in todo],
         constraints=constraints, fix=fix, max_iter=args.max_iter,
+        unconstrained=[by_file[i].calibration for _, i in todo],  # the plain batch's fits
     )
     s = res.stats
     say(f"stable: {s['n_certified']}/{s['n_items']} certified in {s['time_s']:.2f} s; "
         f"{s['refinements']} refinements in {len(s['batches'])} vmapped batches, "
-        f"{s['refine_s']:.2f} s (compilation included), host steps {s['host_s']:.2f} s; "
+        f"{s['refine_s']:.2f} s (compilation included), host steps {s['host_s']:.2f} s "
+        f"({s['n_as_is']} certified as fitted, {s['n_repaired']} repaired, "
+        f"{s['n_fallback']} other model; warm starts {s['warm_start_s']:.2f} s); "
         f"vmapped steps paid/useful {s['paid_item_steps'] / max(s['useful_item_steps'], 1):.2f}")
     for (_, i), st in zip(todo, res.items, strict=True):
         item = by_file[i]

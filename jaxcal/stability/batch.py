@@ -59,6 +59,7 @@ import numpy as np
 
 from jaxcal import _programs
 from jaxcal._errors import InputError
+from jaxcal.batch.workers import available_cores
 from jaxcal.calib import Calibration
 from jaxcal.calib import lm as calib_lm
 from jaxcal.models import LensModel, as_model
@@ -69,6 +70,7 @@ CPU_CHUNK = 16  # items per vmapped refinement batch on CPU (as jaxcal.batch's e
 ACCELERATOR_CHUNK = 256
 HOST_THREADS = 1  # item threads running host work at once (see calibrate_stable_batch)
 ITEM_STATUSES = ("certified", "not certified", "failed")
+EXECUTIONS = ("threads", "vmap")  # how the refinements run (see calibrate_stable_batch)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -129,6 +131,26 @@ def _unpack(problem) -> tuple[list, list, tuple[int, int], Sequence[str] | None]
                          f"a CornerSet, got {type(problem).__name__}")
     names = problem[3] if len(problem) == 4 else None
     return list(problem[0]), list(problem[1]), tuple(problem[2]), names
+
+
+PLAIN_BATCH_KWARGS = ("max_iter", "prior")  # calibrate's options calibrate_batch also has
+
+
+def _plain_fits(problems: list, model: LensModel, fix, calibrate_kwargs: dict) -> list:
+    """Step 1 of every item at once: :func:`jaxcal.batch.calibrate_batch` (vmapped,
+    compacted), one :class:`Calibration` or None (screened out, not finite: the item refits
+    alone and meets its own error) per item. All None when ``calibrate_kwargs`` asks for
+    what the plain batch lacks, or when the batch refuses an item (malformed input: each
+    item's own fit names its error)."""
+    if not problems or set(calibrate_kwargs) - set(PLAIN_BATCH_KWARGS):
+        return [None] * len(problems)
+    from jaxcal.batch import calibrate_batch
+
+    try:
+        res = calibrate_batch(problems, model, fix=fix, **calibrate_kwargs)
+    except InputError:
+        return [None] * len(problems)
+    return [it.calibration for it in res.items]
 
 
 # ----------------------------------------------------------------------------- scheduler
@@ -274,7 +296,143 @@ def _run_batch(st, args_list: list[tuple], B: int) -> list[ALResult]:
     return [ALResult(*(leaf[k] for leaf in host)) for k in range(len(args_list))]
 
 
+def _phases(items) -> dict[str, Any]:
+    """How the items went: ``n_as_is`` (the unconstrained fit certified as it is),
+    ``n_repaired`` (warm start and refinement of the requested model), ``n_fallback``
+    (another model fitted), ``n_failed`` (no calibration), and the items' own ``time_s``
+    phases summed (``warm_start_s``: Clarabel on the host; ``refinement_s``: the item's
+    wall time inside its refinements, waits for the batch included)."""
+    from jaxcal.stability.pipeline import METHOD_UNCONSTRAINED
+
+    out = {"n_as_is": 0, "n_repaired": 0, "n_fallback": 0, "n_failed": 0,
+           "warm_start_s": 0.0, "refinement_s": 0.0}
+    for it in items:
+        if it.calibration is None:
+            out["n_failed"] += 1
+            continue
+        s = it.calibration.extras.get("stability", {})
+        if (s.get("fallback") or {}).get("taken"):
+            out["n_fallback"] += 1
+        elif s.get("method") == METHOD_UNCONSTRAINED:
+            out["n_as_is"] += 1
+        else:
+            out["n_repaired"] += 1
+        t = s.get("time_s") or {}
+        out["warm_start_s"] += float(t.get("warm_start", 0.0))
+        out["refinement_s"] += float(t.get("refinement", 0.0))
+    return out
+
+
+class _Direct:
+    """The refinement runner of ``execution="threads"``: each call runs the unbatched program
+    exactly as :func:`refine_stable` itself does (through :mod:`jaxcal._programs`), from the
+    item's own thread, so an item's result is bitwise the one of :func:`calibrate_stable`
+    alone. The first call of each :func:`_key` runs alone (one compilation; the other threads
+    with that key wait for it); the calls' work is recorded for the statistics."""
+
+    def __init__(self):
+        self.lock = threading.Lock()
+        self.ready: dict[tuple, threading.Event] = {}
+        self.calls: list[tuple[int, int, float]] = []  # (outer iterations, inner steps, s)
+
+    def __call__(self, st, args) -> ALResult:
+        key = _key(st, args)
+        with self.lock:
+            ready = self.ready.get(key)
+            first = ready is None
+            if first:
+                ready = self.ready[key] = threading.Event()
+        if not first:
+            ready.wait()
+        t0 = time.perf_counter()
+        try:
+            out = _programs.call(f"stable refine {st!r}", _refine.jitted_refine(st), *args)
+            out = jax.tree_util.tree_map(np.asarray, out)
+        finally:
+            if first:
+                ready.set()
+        with self.lock:
+            self.calls.append((int(out.outer_iterations), int(out.lm_iterations),
+                               time.perf_counter() - t0))
+        return out
+
+
+def _run_threaded(n: int, fit_item: Callable[[int], None], workers: int) -> _Direct:
+    """``fit_item(i)`` for ``i < n`` in ``workers`` threads (each takes the next item), their
+    refinements through one :class:`_Direct` runner."""
+    runner = _Direct()
+    nxt = iter(range(n))
+    lock = threading.Lock()
+
+    def loop() -> None:
+        _refine.REFINE_RUNNER.set(runner)
+        while True:
+            with lock:
+                i = next(nxt, None)
+            if i is None:
+                return
+            fit_item(i)
+
+    threads = [threading.Thread(target=contextvars.Context().run, args=(loop,), daemon=True,
+                                name=f"jaxcal-stable-{k}") for k in range(min(workers, n))]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join()
+    return runner
+
+
+def _run_vmapped(n: int, fit_item: Callable[[int], None], chunk: int,
+                 host_threads: int) -> _Scheduler:
+    """``fit_item(i)`` for ``i < n``, each in its own thread (``host_threads`` of them on the
+    host at once), their refinements gathered by a :class:`_Scheduler` into vmapped batches
+    run from this thread."""
+    sched = _Scheduler(n, chunk, host_threads)
+
+    def work(i: int) -> None:
+        sched.host.acquire()
+        try:
+            _refine.REFINE_RUNNER.set(sched.submit)
+            fit_item(i)
+        finally:
+            sched.host.release()
+            sched.finished()
+
+    threads = [threading.Thread(target=contextvars.Context().run, args=(work, i), daemon=True,
+                                name=f"jaxcal-stable-{i}") for i in range(n)]
+    for th in threads:
+        th.start()
+    sched.serve()
+    for th in threads:
+        th.join()
+    return sched
+
+
 # ----------------------------------------------------------------------------- entry point
+
+
+def _check_options(n, execution, chunk_size, host_threads, workers, unconstrained,
+                   calibrate_kwargs) -> tuple[str, int, int]:
+    """``(execution, chunk_size, workers)`` with their defaults, or an :class:`InputError`
+    before anything runs."""
+    cpu = jax.default_backend() == "cpu"
+    if execution is None:
+        execution = "threads" if cpu else "vmap"
+    if execution not in EXECUTIONS:
+        raise InputError(f"execution: expected one of {EXECUTIONS}, got {execution!r}")
+    for label, v in (("chunk_size", chunk_size), ("host_threads", host_threads),
+                     ("workers", workers)):
+        if v is not None and (isinstance(v, bool) or not isinstance(v, (int, np.integer))
+                              or v < 1):
+            raise InputError(f"{label}: expected a positive integer, got {v!r}")
+    if "r_max" in calibrate_kwargs or "fov_deg" in calibrate_kwargs:
+        raise InputError("calibrate_stable_batch certifies the whole image: no r_max / fov_deg")
+    if unconstrained is not None and len(unconstrained) != n:
+        raise InputError(f"unconstrained: expected {n} fits (or None), got "
+                         f"{len(unconstrained)}")
+    chunk = int(chunk_size) if chunk_size is not None else (CPU_CHUNK if cpu
+                                                            else ACCELERATOR_CHUNK)
+    return execution, chunk, int(workers) if workers is not None else len(available_cores())
 
 
 def calibrate_stable_batch(
@@ -290,7 +448,10 @@ def calibrate_stable_batch(
     global_warm_start: bool = False,
     chunk_size: int | None = None,
     host_threads: int = HOST_THREADS,
+    execution: str | None = None,
+    workers: int | None = None,
     on_done: Callable[[int, StableItem], None] | None = None,
+    unconstrained: Sequence[Calibration | None] | None = None,
     **calibrate_kwargs,
 ) -> StableBatchResult:
     """:func:`jaxcal.stability.pipeline.calibrate_stable` on every item, refinements batched.
@@ -303,12 +464,28 @@ def calibrate_stable_batch(
       constraints, fix, al_options, lm_options, fallback, global_warm_start,
         calibrate_kwargs: as :func:`calibrate_stable`, the same for every item (whole image:
         no ``r_max`` / ``fov_deg``).
-      chunk_size: most items per vmapped refinement batch (default 16 on CPU, 256 on an
-        accelerator).
-      host_threads: item threads running their host steps at once (≥ 1). Default 1: the
-        host steps hold the GIL, and a run with 4 threads (each also calling JAX
-        programs: the unconstrained fit) stalled on XLA:CPU (not diagnosed further).
+      execution: how the items' pipelines and refinements run. ``"threads"`` (default on
+        CPU): ``workers`` threads each take the next item and run its pipeline, refinements
+        included, through the unbatched program of :func:`refine_stable` (an item's result
+        is bitwise that of :func:`calibrate_stable` alone; XLA runs with the GIL released,
+        so one thread's refinement overlaps another's host steps). ``"vmap"`` (default on
+        an accelerator): the refinements of all items gathered into vmapped batches (the
+        module docstring). On CPU a vmapped row-step costs more than an unbatched step
+        (``docs/stability.md``, "Batched"), and a batch runs as long as its slowest row.
+      workers: threads of ``"threads"`` (default: the cores this process may use).
+      chunk_size: ``"vmap"``: most items per vmapped refinement batch (default 16 on CPU,
+        256 on an accelerator).
+      host_threads: ``"vmap"``: item threads running their host steps at once (≥ 1).
+        Default 1: the host steps hold the GIL, and a run with 4 threads (each also calling
+        JAX programs: the unconstrained fit) stalled on XLA:CPU (not diagnosed further).
       on_done: called as ``on_done(index, item)`` when an item finishes (from its thread).
+      unconstrained: the items' unconstrained fits (step 1 of the pipeline), already computed
+        with this ``model``, ``fix`` and ``calibrate_kwargs`` (``jaxcal batch`` passes its
+        plain batch's); None entries are refitted by their item. Default: all items fitted
+        at once by :func:`jaxcal.batch.calibrate_batch` (the vmapped plain fit, equal to
+        :func:`jaxcal.calib.calibrate` per item to the solver's precision) when
+        ``calibrate_kwargs`` holds nothing it lacks (robust losses, outlier rejection,
+        ``on_bad_view``: each item fits its own).
 
     Returns:
       :class:`StableBatchResult`: items in input order, each with the :class:`Calibration`
@@ -316,8 +493,9 @@ def calibrate_stable_batch(
       and the run's statistics.
 
     Raises:
-      InputError: an unknown model, names of the wrong length, a bad ``chunk_size`` /
-        ``host_threads`` (before anything runs). An item's own errors are its status.
+      InputError: an unknown model, names or ``unconstrained`` of the wrong length, a bad
+        ``execution`` / ``workers`` / ``chunk_size`` / ``host_threads`` (before anything
+        runs). An item's own errors are its status.
     """
     from jaxcal.stability.pipeline import calibrate_stable
 
@@ -328,27 +506,26 @@ def calibrate_stable_batch(
                                                                               for n in names]
     if len(names) != len(problems):
         raise InputError(f"names: expected {len(problems)} names, got {len(names)}")
-    for label, v in (("chunk_size", chunk_size), ("host_threads", host_threads)):
-        if v is not None and (isinstance(v, bool) or not isinstance(v, (int, np.integer))
-                              or v < 1):
-            raise InputError(f"{label}: expected a positive integer, got {v!r}")
-    if "r_max" in calibrate_kwargs or "fov_deg" in calibrate_kwargs:
-        raise InputError("calibrate_stable_batch certifies the whole image: no r_max / fov_deg")
-    if chunk_size is None:
-        chunk_size = CPU_CHUNK if jax.default_backend() == "cpu" else ACCELERATOR_CHUNK
-    sched = _Scheduler(len(problems), int(chunk_size), int(host_threads))
+    execution, chunk_size, workers = _check_options(
+        len(problems), execution, chunk_size, host_threads, workers, unconstrained,
+        calibrate_kwargs)
+    t_plain = time.perf_counter()
+    if unconstrained is None:
+        unconstrained = _plain_fits(problems, model, fix, calibrate_kwargs)
+    unconstrained = list(unconstrained)
+    plain_s = time.perf_counter() - t_plain
     results: list[StableItem | None] = [None] * len(problems)
 
-    def work(i: int) -> None:
+    def fit_item(i: int) -> None:
+        """Item ``i``'s pipeline (its refinements through this thread's REFINE_RUNNER)."""
         t0 = time.perf_counter()
-        sched.host.acquire()
         try:
-            _refine.REFINE_RUNNER.set(sched.submit)
             O, Q, size, view_names = _unpack(problems[i])
             cal = calibrate_stable(O, Q, size, model, constraints=constraints,
                                    view_names=view_names, fix=fix, al_options=al_options,
                                    lm_options=lm_options, fallback=fallback,
-                                   global_warm_start=global_warm_start, **calibrate_kwargs)
+                                   global_warm_start=global_warm_start,
+                                   unconstrained=unconstrained[i], **calibrate_kwargs)
             ok = bool(cal.extras.get("stability", {}).get("certified", False))
             why = "" if ok else (cal.extras["stability"].get("fallback_reason")
                                  or "not certified on the whole image")
@@ -360,20 +537,22 @@ def calibrate_stable_batch(
         except Exception as exc:  # noqa: BLE001 - one item's failure is that item's status
             item = StableItem(names[i], "failed", f"{type(exc).__name__}: {exc}", None, False,
                               time.perf_counter() - t0)
-        finally:
-            sched.host.release()
         results[i] = item
-        sched.finished()
         if on_done is not None:
             on_done(i, item)
 
-    threads = [threading.Thread(target=contextvars.Context().run, args=(work, i), daemon=True,
-                                name=f"jaxcal-stable-{i}") for i in range(len(problems))]
-    for th in threads:
-        th.start()
-    sched.serve()
-    for th in threads:
-        th.join()
+    if execution == "threads":
+        runner = _run_threaded(len(problems), fit_item, int(workers))
+        steps = [c[1] for c in runner.calls]
+        run_stats = {"batches": [], "refinements": len(runner.calls),
+                     "paid_item_steps": int(sum(steps)), "useful_item_steps": int(sum(steps)),
+                     "refine_s": float(sum(c[2] for c in runner.calls))}
+    else:
+        sched = _run_vmapped(len(problems), fit_item, int(chunk_size), int(host_threads))
+        run_stats = {"batches": sched.batches,
+                     "refinements": int(sum(b["items"] for b in sched.batches)),
+                     "paid_item_steps": int(sched.paid), "useful_item_steps": int(sched.useful),
+                     "refine_s": sched.refine_s}
     elapsed = time.perf_counter() - t_start
     items = tuple(r for r in results if r is not None)
     n_cert = sum(it.certified for it in items)
@@ -382,12 +561,13 @@ def calibrate_stable_batch(
         "n_certified": int(n_cert),
         "time_s": elapsed,
         "certified_per_s": n_cert / elapsed if elapsed > 0 else float("inf"),
+        "execution": execution,
+        "workers": int(workers) if execution == "threads" else int(host_threads),
         "chunk_size": int(chunk_size),
-        "batches": sched.batches,
-        "refinements": int(sum(b["items"] for b in sched.batches)),
-        "paid_item_steps": int(sched.paid),
-        "useful_item_steps": int(sched.useful),
-        "refine_s": sched.refine_s,
-        "host_s": elapsed - sched.refine_s,
+        **run_stats,
+        "plain_s": plain_s,
+        "host_s": (sum(it.time_s for it in items) - run_stats["refine_s"]
+                   if execution == "threads" else elapsed - plain_s - run_stats["refine_s"]),
+        **_phases(items),
     }
     return StableBatchResult(model, items, stats)
