@@ -210,12 +210,15 @@ def _stabilise(by_file, problems, kept, model, fix, args):
         unconstrained=[by_file[i].calibration for _, i in todo],  # the plain batch's fits
     )
     s = res.stats
-    say(f"stable: {s['n_certified']}/{s['n_items']} certified in {s['time_s']:.2f} s; "
-        f"{s['refinements']} refinements in {len(s['batches'])} vmapped batches, "
-        f"{s['refine_s']:.2f} s (compilation included), host steps {s['host_s']:.2f} s "
+    how = (f"{s['workers']} threads" if s["execution"] == "threads" else
+           f"{len(s['batches'])} vmapped batches, steps paid/useful "
+           f"{s['paid_item_steps'] / max(s['useful_item_steps'], 1):.2f}")
+    say(f"stable: {s['n_certified']}/{s['n_items']} certified in {s['time_s']:.2f} s "
         f"({s['n_as_is']} certified as fitted, {s['n_repaired']} repaired, "
-        f"{s['n_fallback']} other model; warm starts {s['warm_start_s']:.2f} s); "
-        f"vmapped steps paid/useful {s['paid_item_steps'] / max(s['useful_item_steps'], 1):.2f}")
+        f"{s['n_fallback']} other model, {s['n_failed']} without a fit); "
+        f"{s['refinements']} refinements ({how}), {s['refine_s']:.2f} s in their programs "
+        f"(compilation included), warm starts {s['warm_start_s']:.2f} s, host steps "
+        f"{s['host_s']:.2f} s")
     for (_, i), st in zip(todo, res.items, strict=True):
         item = by_file[i]
         certified[i] = bool(st.certified)
