@@ -12,12 +12,15 @@ central half of the image, 0.3 px noise), written as corners files. Rows:
   process (what ``--stable`` did before), on the first ``--baseline`` cameras (the rate is
   per camera, so a subset of the same seeds compares; compilation excluded: one call first);
 - ``in-process batch``: :func:`calibrate_stable_batch` on the same subset in this process,
-  after one warm-up call (its phases: refinement programs vs host steps).
+  after one warm-up call, once per ``--executions`` entry (``threads:W``: W threads running
+  the unbatched refinement program; ``vmap``: the vmapped scheduler); its phases (plain batch,
+  warm starts, refinements, host steps), how many items needed repair, and its agreement
+  with the sequential rows (certified flags, largest relative RMS gap).
 
 ``ratio``: certified calibrations per second over the sequential path's.
 
 Usage: ``python benchmarks/bench_batch_stable.py [--n 200] [--baseline 20] [--model M]
-[--skip-cli] [--json PATH]``.
+[--skip-cli] [--executions threads:1,threads:2,vmap] [--json PATH]``.
 """
 
 from __future__ import annotations
@@ -83,21 +86,33 @@ def run_sequential(cases, model: str) -> dict:
             "certified_per_s": cert / wall, "rows": rows}
 
 
-def run_inprocess(cases, model: str) -> dict:
+PHASE_KEYS = ("n_as_is", "n_repaired", "n_fallback", "n_failed", "refinements", "plain_s",
+              "warm_start_s", "refinement_s", "refine_s", "host_s", "paid_item_steps",
+              "useful_item_steps")
+
+
+def run_inprocess(cases, model: str, execution: str, workers: int | None) -> dict:
     from jaxcal.stability.batch import calibrate_stable_batch
 
-    calibrate_stable_batch(cases, model)  # compilation (the same batch shapes)
+    kw = {"execution": execution, "workers": workers}
+    calibrate_stable_batch(cases, model, **kw)  # compilation (the same program shapes)
     t = time.perf_counter()
-    res = calibrate_stable_batch(cases, model)
+    res = calibrate_stable_batch(cases, model, **kw)
     wall = time.perf_counter() - t
     s = res.stats
     return {"wall_s": wall, "items": len(cases), "certified": s["n_certified"],
-            "certified_per_s": s["n_certified"] / wall, "refine_s": s["refine_s"],
-            "host_s": s["host_s"], "batches": s["batches"],
-            "paid_item_steps": s["paid_item_steps"],
-            "useful_item_steps": s["useful_item_steps"],
+            "certified_per_s": s["n_certified"] / wall, "execution": s["execution"],
+            "workers": s["workers"], **{k: s[k] for k in PHASE_KEYS}, "batches": s["batches"],
             "rows": [(it.certified, None if it.calibration is None
                       else float(it.calibration.rms_px)) for it in res.items]}
+
+
+def agreement(rows, ref) -> dict:
+    """Certified flags equal to the sequential path's, and the largest relative RMS gap."""
+    pairs = list(zip(rows, ref, strict=False))
+    gaps = [abs(a[1] - b[1]) / b[1] for a, b in pairs if a[1] is not None and b[1] == b[1]]
+    return {"certified_equal": all(a[0] == b[0] for a, b in pairs),
+            "max_rms_rel_gap": max(gaps, default=0.0)}
 
 
 def main(argv=None) -> int:
@@ -109,6 +124,9 @@ def main(argv=None) -> int:
     ap.add_argument("--skip-cli", action="store_true", help="only the in-process rows")
     ap.add_argument("--skip-sequential", action="store_true")
     ap.add_argument("--skip-inprocess", action="store_true")
+    ap.add_argument("--executions", default="threads:1,threads:2,vmap",
+                    help="in-process rows, comma-separated execution[:workers] (default "
+                         "threads:1,threads:2,vmap)")
     ap.add_argument("--cli-runs", type=int, default=2, choices=(1, 2),
                     help="1: the cold command only; 2: cold, then warm (default)")
     ap.add_argument("--json", help="write the results to this file")
@@ -131,28 +149,43 @@ def main(argv=None) -> int:
             out["sequential"] = run_sequential(cases, args.model)
             print(f"sequential: {out['sequential']}", file=sys.stderr, flush=True)
         if not args.skip_inprocess:
-            out["inprocess"] = run_inprocess(cases, args.model)
-            print(f"in-process: {out['inprocess']}", file=sys.stderr, flush=True)
+            for spec in args.executions.split(","):
+                ex, _, w = spec.partition(":")
+                r = run_inprocess(cases, args.model, ex, int(w) if w else None)
+                if "sequential" in out:
+                    r.update(agreement(r["rows"], out["sequential"]["rows"]))
+                out[f"inprocess {spec}"] = r
+                print(f"in-process {spec}: {r}", file=sys.stderr, flush=True)
     base = out.get("sequential", {}).get("certified_per_s")
     print(f"# certified calibrations per second, {args.model}, synthetic wide-angle suite, "
           f"{out['cores']} cores")
     print("| run | cameras | certified | wall s | certified/s | ratio vs sequential |")
     print("|---|---|---|---|---|---|")
-    for key, label in (("cli_cold", "batch --stable (cold cache)"),
-                       ("cli_warm", "batch --stable (warm cache)"),
-                       ("sequential", "sequential calibrate_stable"),
-                       ("inprocess", "in-process calibrate_stable_batch")):
+    rows = [("cli_cold", "batch --stable (cold cache)"),
+            ("cli_warm", "batch --stable (warm cache)"),
+            ("sequential", "sequential calibrate_stable")]
+    rows += [(k, f"in-process calibrate_stable_batch, {k.split()[1]}") for k in out
+             if k.startswith("inprocess ")]
+    for key, label in rows:
         r = out.get(key)
         if r is None:
             continue
         ratio = f"{r['certified_per_s'] / base:.2f}" if base else ""
         print(f"| {label} | {r['items']} | {r['certified']} | {r['wall_s']:.1f} | "
               f"{r['certified_per_s']:.2f} | {ratio} |")
-    if "inprocess" in out:
-        r = out["inprocess"]
-        print(f"\nin-process phases: refinement programs {r['refine_s']:.1f} s, host "
-              f"{r['wall_s'] - r['refine_s']:.1f} s; vmapped work paid/useful "
-              f"{r['paid_item_steps'] / max(r['useful_item_steps'], 1):.2f}")
+    for key, _ in rows:
+        r = out.get(key)
+        if r is None or not key.startswith("inprocess "):
+            continue
+        print(f"\n{key}: {r['n_as_is']} certified as fitted, {r['n_repaired']} repaired, "
+              f"{r['n_fallback']} other model, {r['n_failed']} no fit; {r['refinements']} "
+              f"refinements; plain batch {r['plain_s']:.1f} s, warm starts "
+              f"{r['warm_start_s']:.1f} s, refinements {r['refinement_s']:.1f} s (item "
+              f"seconds), in the refinement programs {r['refine_s']:.1f} s, host steps "
+              f"{r['host_s']:.1f} s; vmapped work paid/useful "
+              f"{r['paid_item_steps'] / max(r['useful_item_steps'], 1):.2f}"
+              + (f"; certified flags equal to sequential: {r['certified_equal']}, largest "
+                 f"RMS gap {r['max_rms_rel_gap']:.1e}" if "certified_equal" in r else ""))
     if args.json:
         pathlib.Path(args.json).write_text(json.dumps(out, indent=1, default=str))
     return 0
