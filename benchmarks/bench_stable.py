@@ -275,35 +275,52 @@ def _use_barrier(barrier: str | None) -> None:
     pipeline.refine_stable = refine_stable
 
 
-BEFORE = "before"  # the schedule before the issue-17 speed work, for a same-run comparison
+BEFORE = "before"  # the settings before the issue-17 speed work
+PREVIOUS = "previous"  # the settings after its second profile, before the third
+# per schedule: the warm start's bilinear budget (steps, relative decrease), the refinement's
+# first penalty, inner solve (steps, ftol), outer loop (mu_decay, mu_min, grow), and whether an
+# enlargement round may be skipped when the RMS is already within ENLARGE_RMS_RATIO
+SCHEDULES = {
+    BEFORE: dict(warm=(20, 1e-6), rho_scale=1.0, inner=(50, 1e-10), outer=(0.1, 1e-12, 10.0),
+                 enlarge_early_stop=False),
+    PREVIOUS: dict(warm=(3, 1e-3), rho_scale=1e-4, inner=(20, 1e-10),
+                   outer=(0.03, 1e-12, 10.0), enlarge_early_stop=False),
+}
 
 
 def _with_schedule(schedule: str | None, fn):
-    """Run ``fn()`` with the pipeline's current settings (None) or, with ``before``, the ones it
-    had before the speed work: the warm start's bilinear budget 20 steps to a relative decrease
-    of 1e-6, the refinement's first penalty ``rho_scale=1``, 50 inner Newton steps, barrier
-    weight ``μ ← 0.1μ``."""
+    """Run ``fn()`` with the pipeline's current settings (None) or with those of
+    :data:`SCHEDULES` (``before``: before the issue-17 speed work; ``previous``: after its
+    second profile), restored afterwards."""
     if schedule is None:
         return fn()
     from jaxcal.stability import pipeline
 
-    saved = (pipeline.WARM_BILINEAR_STEPS, pipeline.WARM_REL_TOL, pipeline.refine_stable)
+    cfg = SCHEDULES[schedule]
+    saved = (pipeline.WARM_BILINEAR_STEPS, pipeline.WARM_REL_TOL, pipeline.refine_stable,
+             pipeline.ENLARGE_RMS_RATIO)
 
-    def refine_before(*args, **kwargs):
-        kwargs.update(rho_scale=1.0,
-                      lm_options=kwargs["lm_options"]._replace(max_iter=50),
-                      al_options=kwargs["al_options"]._replace(mu_decay=0.1))
+    def refine_schedule(*args, **kwargs):
+        decay, mu_min, grow = cfg["outer"]
+        kwargs.update(rho_scale=cfg["rho_scale"],
+                      lm_options=kwargs["lm_options"]._replace(max_iter=cfg["inner"][0],
+                                                               ftol=cfg["inner"][1]),
+                      al_options=kwargs["al_options"]._replace(mu_decay=decay, mu_min=mu_min,
+                                                               grow=grow))
         return saved[2](*args, **kwargs)
 
-    pipeline.WARM_BILINEAR_STEPS, pipeline.WARM_REL_TOL = 20, 1e-6
-    pipeline.refine_stable = refine_before
+    pipeline.WARM_BILINEAR_STEPS, pipeline.WARM_REL_TOL = cfg["warm"]
+    pipeline.refine_stable = refine_schedule
+    if not cfg["enlarge_early_stop"]:
+        pipeline.ENLARGE_RMS_RATIO = 0.0
     try:
         return fn()
     finally:
-        pipeline.WARM_BILINEAR_STEPS, pipeline.WARM_REL_TOL, pipeline.refine_stable = saved
+        (pipeline.WARM_BILINEAR_STEPS, pipeline.WARM_REL_TOL, pipeline.refine_stable,
+         pipeline.ENLARGE_RMS_RATIO) = saved
 
 
-def _suite(n_cases: int, quick: bool = False, compare: bool = False) -> dict:
+def _suite(n_cases: int, quick: bool = False, compare: str | None = None) -> dict:
     from jaxcal.calib import calibrate
     from jaxcal.stability.pipeline import calibrate_stable
 
@@ -326,7 +343,7 @@ def _suite(n_cases: int, quick: bool = False, compare: bool = False) -> dict:
                  "unc_corner_px": _corner_error(true_cam, unc.camera, SUITE_SIZE)}
             labels = [("stable", None, None), ("barrel", BARREL, None)][: 1 if quick else 2]
             if compare:
-                labels.append(("stable_before", None, BEFORE))
+                labels.append(("stable_before", None, compare))
             for label, cons, schedule in labels:
                 t0 = time.perf_counter()
                 cal = _with_schedule(schedule, functools.partial(
@@ -406,7 +423,8 @@ def _summarise(cases, quick: bool = False) -> dict:
     return out
 
 
-def _real_sets(compare: bool = False, repeat: int = 2, only: str | None = None) -> list[dict]:
+def _real_sets(compare: str | None = None, repeat: int = 2, only: str | None = None
+               ) -> list[dict]:
     here = os.path.dirname(os.path.abspath(__file__))
     sets = [os.path.join(here, "..", "data", "opencv_left_chessboard"),
             os.path.join(here, "..", "..", "shared", "data", "handeye_kuka_1"),
@@ -423,7 +441,7 @@ def _real_sets(compare: bool = False, repeat: int = 2, only: str | None = None) 
         for model in ("rational-r", "opencv8", "fisheye"):
             if model == "fisheye" and "fisheye" not in path:
                 continue
-            for schedule in (None, BEFORE) if compare else (None,):
+            for schedule in (None, compare) if compare else (None,):
                 rows.append(_real_row(os.path.basename(path), O, Q, size, model, schedule,
                                       repeat))
                 print(f"  {rows[-1]}", flush=True)
@@ -550,9 +568,11 @@ def main():
     ap.add_argument("--suite", type=int, default=20, help="synthetic suite cases (0: skip)")
     ap.add_argument("--quick", action="store_true",
                     help="suite: the stable constraint set only, no real sets, no warm-start rows")
-    ap.add_argument("--compare", action="store_true",
-                    help="also run every stable fit with the settings before the issue-17 speed "
-                    "work (same process: before/after from the same run)")
+    ap.add_argument("--compare", nargs="?", const=PREVIOUS, default=None,
+                    choices=sorted(SCHEDULES),
+                    help="also run every stable fit with earlier settings (same process: "
+                    "before/after from the same run): 'previous' (default; after the second "
+                    "issue-17 profile) or 'before' (before the issue-17 speed work)")
     ap.add_argument("--real", action="store_true", help="the real sets even with --quick")
     ap.add_argument("--sets", default=None, help="only the real sets whose path contains this")
     ap.add_argument("--batch", type=int, default=0,

@@ -152,15 +152,20 @@ class ALOptions(NamedTuple):
 
     max_outer: int = 40
     tol: float = 1e-10
-    grow: float = 10.0
+    grow: float = 100.0
     shrink: float = 0.25
     rho_max: float = 1e16
     mu0: float = 1e-2
-    mu_min: float = 1e-12
-    mu_decay: float = 0.03
+    mu_min: float = 1e-10
+    mu_decay: float = 1e-3
 
 
-INNER_OPTIONS = lm.LMOptions(max_iter=20, ftol=1e-10)  # inner solve per outer iteration
+# inner solve per outer iteration: inexact (≤ 10 steps, stopping when a step gains less than
+# 1e-6 of the start's cost); with the barrier weight falling 1000× per outer iteration and ρ
+# growing 100× when the violation stalls, a refinement takes 6–11 outer iterations and 30–60
+# inner steps where the earlier schedule (20 steps to 1e-10, μ ← 0.03μ, ρ ← 10ρ) took 150–340
+# to the same cost (docs/stability.md, "Third profile")
+INNER_OPTIONS = lm.LMOptions(max_iter=10, ftol=1e-6)
 # the first penalty relative to the balance of curvatures (see al_refine_arrays): a soft one
 # lets the first inner solves move across the constraint manifold instead of along it; the
 # multipliers and ρ's growth reach the tolerance in as many outer iterations
