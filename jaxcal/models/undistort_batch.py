@@ -192,9 +192,11 @@ def _settle(p, res2, ok, target, steps, solve_one):
     evaluated per point; and no other copy of the targets is made for the fallback."""
     n = ok.shape[0]
     mask = ok.reshape(ok.shape + (1,) * (p.ndim - 1))
-    p = jnp.where(mask, p, target)
-    res = jnp.where(ok, jnp.sqrt(res2), jnp.nan)
+    # the square root last (an expensive operation with several users, which XLA evaluates
+    # once into an array), then the rest read from it
+    res = jnp.sqrt(jnp.where(ok, res2, jnp.nan))
     ok = ~jnp.isnan(res)
+    p = jnp.where(ok.reshape(mask.shape), p, target)
     it = jnp.full((n,), steps, jnp.int32)
     p, it, conv, res = _with_fallback((p, it, ok, res), ok, solve_one, fallback_capacity(n))
     return p, _aux(it, conv, res)
@@ -329,30 +331,36 @@ def solve_distortion_batch(
     coarse = jnp.tan(jnp.linspace(0.0, _T_MAX, GRID_SIZE, dtype=target.dtype))
     start = _fit_start(fwd, valid, coarse, u_max if even else jnp.sqrt(u_max), even)
 
+    def newton(i, z):
+        # (x, y) as one complex array, the loop's carry: one loop per step evaluates the
+        # distortion and its Jacobian once per point (two real arrays would make XLA emit a
+        # loop per coordinate, each evaluating them)
+        x, y = jnp.real(z), jnp.imag(z)
+        xd, yd, a, b, c, d = value_and_jac(x, y)
+        ex, ey = xd - tx, yd - ty
+        det = a * d - b * c
+        if closed_form:
+            x, y = x - (d * ex - b * ey) / det, y - (a * ey - c * ex) / det
+        else:
+            inv_det = 1 / det
+            x, y = x - (d * ex - b * ey) * inv_det, y - (a * ey - c * ex) * inv_det
+        # det D' at the result is that at the last Newton iterate up to a relative change of
+        # its distance (~1e-6 or less when accepted): a margin keeps the sign certain; a
+        # point failing it leaves the last step as NaN (not finite: not accepted)
+        det_ok = (det > DET_MARGIN * (a * a + b * b + c * c + d * d)) | (i < steps - 1)
+        return jax.lax.complex(jnp.where(det_ok, x, jnp.nan), y)
+
     def solve(_g, _x0):
         v = u if even else jnp.sqrt(u)
         s = start(v)
-        x, y = tx * s, ty * s
-        for _ in range(steps):  # Newton steps
-            xd, yd, a, b, c, d = value_and_jac(x, y)
-            ex, ey = xd - tx, yd - ty
-            det = a * d - b * c
-            if closed_form:
-                # a division in each coordinate's update: XLA materialises x and y at each
-                # step (one loop each) rather than the reciprocal, recomputing the step for both
-                x, y = x - (d * ex - b * ey) / det, y - (a * ey - c * ex) / det
-            else:  # the autodiff Jacobian: the reciprocal once (measured faster here)
-                inv_det = 1 / det
-                x, y = x - (d * ex - b * ey) * inv_det, y - (a * ey - c * ex) * inv_det
-        # det D' at the result is that at the last Newton iterate up to a relative change of
-        # its distance (~1e-6 or less when accepted): a margin keeps the sign certain
-        det_ok = det > DET_MARGIN * (a * a + b * b + c * c + d * d)
+        z = jax.lax.fori_loop(0, steps, newton, jax.lax.complex(tx * s, ty * s))
+        x, y = jnp.real(z), jnp.imag(z)
         xd, yd = fun(x, y)
         ex, ey = xd - tx, yd - ty
         res2 = ex * ex + ey * ey
         scale2 = jnp.maximum(1.0, u)
         finite = jnp.isfinite(x) & jnp.isfinite(y)
-        conv = (res2 <= tol * tol * scale2) & det_ok & finite
+        conv = (res2 <= tol * tol * scale2) & finite
         settled = res2 <= (ACCEPT_TOL * tol) ** 2 * scale2
         rd_f = start.rd_fold
         ok = conv & settled & (v < (rd_f * rd_f if even else rd_f))
