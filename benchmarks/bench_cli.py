@@ -62,7 +62,11 @@ print(rms)
 
 
 def run(argv: list[str], env: dict, cwd: Path | None = None) -> dict:
-    """One child process: wall s, CPU s (user + system), peak RSS MB of that child, status."""
+    """One child process: wall s, CPU s (user + system), peak RSS MB of that child, status.
+
+    Linux counts in a child's peak the memory of the process it was started from (``vfork``,
+    then ``exec``: the kernel keeps the larger high-water mark), so this process imports
+    nothing large (about 20 MB): a smaller peak reads as that."""
     with tempfile.TemporaryFile() as err:
         t = time.perf_counter()
         p = subprocess.Popen(argv, env=env, cwd=cwd, stdout=subprocess.DEVNULL, stderr=err)
@@ -156,13 +160,13 @@ def rows(repeat: int, rig: bool, mrcal: str | None, worker: bool = True) -> list
         cases.append(("mrcal-calibrate-cameras OPENCV5", argv, False, cwd))
     else:
         print("mrcal-calibrate-cameras not found (see --mrcal): no mrcal row")
-    try:
-        import cv2  # noqa: F401
+    import importlib.util
 
+    if importlib.util.find_spec("cv2") is not None:  # not imported: see run() on peak memory
         script = out_dir / "cv2_calibrate.py"
         script.write_text(CV2_SCRIPT.format(path=str(CORNERS)))
         cases.append(("python + cv2.calibrateCamera", [py, str(script)], False, None))
-    except ImportError:
+    else:
         print("cv2 not installed: no OpenCV row")
     results = []
     for name, argv, cached, cwd in cases:
