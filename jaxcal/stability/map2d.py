@@ -71,7 +71,6 @@ from fractions import Fraction
 from typing import Any, Literal, NamedTuple
 
 import numpy as np
-from scipy.signal import convolve2d
 
 from jaxcal._errors import InputError
 from jaxcal.stability.families import _OPENCV_LEN, radial_coefficients, radial_family
@@ -156,14 +155,32 @@ def _scale(a: IPoly, s: float, s_rad: float = 0.0) -> IPoly:
     return _trim(IPoly(mid, rad))
 
 
+@functools.lru_cache(maxsize=256)
+def _convolution_index(ai: int, aj: int, bi: int, bj: int) -> np.ndarray:
+    """Flat output index ``(i + k)·(aj + bj − 1) + (j + l)`` of the product ``a_ij b_kl``."""
+    i, j, k, l_ = np.meshgrid(np.arange(ai), np.arange(aj), np.arange(bi), np.arange(bj),
+                              indexing="ij")
+    return ((i + k) * (aj + bj - 1) + (j + l_)).ravel()
+
+
+def _convolve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Full 2-D convolution of coefficient arrays (the product of the polynomials). The
+    products are summed in some order (``np.bincount``); the rounding bound of :func:`_mul`
+    holds for any order."""
+    (ai, aj), (bi, bj) = a.shape, b.shape
+    out = np.bincount(_convolution_index(ai, aj, bi, bj), weights=np.multiply.outer(a, b).ravel(),
+                      minlength=(ai + bi - 1) * (aj + bj - 1))
+    return out.reshape(ai + bi - 1, aj + bj - 1)
+
+
 def _mul(a: IPoly, b: IPoly) -> IPoly:
     """Product (direct 2-D convolution). Each output coefficient is a sum of at most ``k``
     non-zero products (zero terms add exactly), so its rounding is within ``γ_k Σ|terms|``."""
-    count = convolve2d(_pattern(a).astype(float), _pattern(b).astype(float))
+    count = _convolve(_pattern(a).astype(float), _pattern(b).astype(float))
     k = max(1, int(np.max(count)))
     am, bm = np.abs(a.mid), np.abs(b.mid)
-    mid = convolve2d(a.mid, b.mid)
-    rad = convolve2d(am, b.rad) + convolve2d(a.rad, bm + b.rad) + _gamma(k) * convolve2d(am, bm)
+    mid = _convolve(a.mid, b.mid)
+    rad = _convolve(am, b.rad) + _convolve(a.rad, bm + b.rad) + _gamma(k) * _convolve(am, bm)
     return _trim(IPoly(mid, _up(rad, 2 * k + 4, count > 0)))
 
 
