@@ -19,6 +19,7 @@ Everything here is plain numpy (host side); ``svec``/``smat`` also accept jax ar
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import numpy as np
@@ -59,10 +60,29 @@ def unstack(sides, v) -> list:
     return [smat(v[off : off + svec_size(s)]) for off, s in psd_cones(sides)]
 
 
+def _frozen(*arrays: np.ndarray) -> tuple[np.ndarray, ...]:
+    for a in arrays:
+        a.setflags(write=False)
+    return arrays
+
+
+@functools.lru_cache(maxsize=64)
 def _svec_index(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Row index, column index (row ≤ col) and scale of each svec entry, in Clarabel order."""
+    """Row index, column index (row ≤ col) and scale of each svec entry, in Clarabel order
+    (cached, read-only)."""
     cols, rows = np.tril_indices(n)  # (j, i) with i ≤ j, by j then i
-    return rows, cols, np.where(rows == cols, 1.0, SQRT2)
+    return _frozen(rows, cols, np.where(rows == cols, 1.0, SQRT2))
+
+
+@functools.lru_cache(maxsize=64)
+def _smat_lift(n: int) -> np.ndarray:
+    """(n², n(n+1)/2) linear map of :func:`smat` (cached, read-only)."""
+    rows, cols, scale = _svec_index(n)
+    m = rows.size
+    lift = np.zeros((n * n, m))
+    k = np.arange(m)
+    lift[rows * n + cols, k] = lift[cols * n + rows, k] = 1.0 / scale
+    return _frozen(lift.T.copy())[0]
 
 
 def svec(X):
@@ -76,12 +96,8 @@ def svec(X):
 def smat(v):
     """Inverse of :func:`svec`: (..., n(n+1)/2) → symmetric (..., n, n). numpy or jax input."""
     n = svec_side(v.shape[-1])
-    rows, cols, scale = _svec_index(n)
-    # Build with a fixed linear map so that the same code serves numpy and jax arrays.
-    lift = np.zeros((n * n, v.shape[-1]))
-    k = np.arange(v.shape[-1])
-    lift[rows * n + cols, k] = lift[cols * n + rows, k] = 1.0 / scale
-    flat = v @ lift.T
+    # a fixed linear map, so that the same code serves numpy and jax arrays
+    flat = v @ _smat_lift(n)
     return flat.reshape(*v.shape[:-1], n, n)
 
 
@@ -154,9 +170,14 @@ def markov_lukacs(degree: int, a: float = 0.0, b: float = 1.0) -> MarkovLukacs:
     a, b = float(a), float(b)
     if not (math.isfinite(a) and math.isfinite(b) and a < b):
         raise InputError(f"interval [a, b] must be finite with a < b, got [{a}, {b}]")
-    d = int(degree)
+    return _markov_lukacs(int(degree), a, b)
+
+
+@functools.lru_cache(maxsize=256)
+def _markov_lukacs(d: int, a: float, b: float) -> MarkovLukacs:
+    """:func:`markov_lukacs` after its checks (cached; the matrix is read-only)."""
     if d == 0:
-        return MarkovLukacs(0, a, b, (1, 0), np.ones((1, 1)))
+        return MarkovLukacs(0, a, b, (1, 0), _frozen(np.ones((1, 1)))[0])
     half = d // 2
     if d % 2 == 0:
         side_s, side_t = half + 1, half
@@ -171,7 +192,7 @@ def markov_lukacs(degree: int, a: float = 0.0, b: float = 1.0) -> MarkovLukacs:
     M = np.zeros((d + 1, Ms.shape[1] + Mt.shape[1]))
     M[: Ms.shape[0], : Ms.shape[1]] = Ms
     M[: Mt.shape[0], Ms.shape[1] :] = Mt
-    return MarkovLukacs(d, a, b, (side_s, side_t), M)
+    return MarkovLukacs(d, a, b, (side_s, side_t), _frozen(M)[0])
 
 
 def gram_polynomial(S: np.ndarray, T: np.ndarray, a: float, b: float) -> np.ndarray:
