@@ -19,13 +19,19 @@ CORNERS = BUNDLED_DATA / "opencv_left_chessboard" / "corners.json"
 ENV = dict(os.environ)  # before anything (cv2's import sets LD_LIBRARY_PATH) changes it
 
 
+SOURCE: list = []  # the frozen copy of jaxcal the subprocesses import (module fixture cache)
+
+
 def _env(cache, **more):
     env = {k: v for k, v in ENV.items() if k != "JAXCAL_WORKER"}
-    return {**env, "JAXCAL_CACHE_DIR": str(cache), "OPENBLAS_NUM_THREADS": "1", **more}
+    path = os.pathsep.join([*map(str, SOURCE), *filter(None, [env.get("PYTHONPATH")])])
+    return {**env, "JAXCAL_CACHE_DIR": str(cache), "OPENBLAS_NUM_THREADS": "1",
+            "PYTHONPATH": path, **more}
 
 
-def _jaxcal(env, *argv, cwd=None):
-    p = subprocess.run([sys.executable, "-m", "jaxcal", *argv], env=env, cwd=cwd,
+def _jaxcal(env, *argv):
+    # run in the copy's folder: a command line's first import path is its working directory
+    p = subprocess.run([sys.executable, "-m", "jaxcal", *argv], env=env, cwd=SOURCE[0],
                        capture_output=True, text=True, timeout=600)
     return p
 
@@ -47,13 +53,26 @@ def _files(out):
 
 @pytest.fixture(scope="module")
 def cache(tmp_path_factory):
-    """A cache folder with a worker serving it (stopped at the end)."""
+    """A cache folder with a worker serving it (stopped at the end). The processes import a
+    copy of jaxcal (with the bundled corners of the worker's warm-up): a worker ends when its
+    source changes, and the tree may be edited during the run."""
+    import shutil
+
+    src = tmp_path_factory.mktemp("src")
+    shutil.copytree(CORNERS.parents[2] / "jaxcal", src / "jaxcal",
+                    ignore=shutil.ignore_patterns("__pycache__"))
+    shutil.copytree(CORNERS.parent, src / "data" / CORNERS.parent.name)
+    SOURCE[:] = [src]
     folder = tmp_path_factory.mktemp("wcache")
     env = _env(folder)
+    where = subprocess.run([sys.executable, "-c", "import jaxcal; print(jaxcal.__file__)"],
+                           env=env, cwd=src, capture_output=True, text=True, timeout=300).stdout
+    assert where.startswith(str(src)), where
     p = _jaxcal(env, "worker", "start")
     assert p.returncode == 0, p.stdout + p.stderr + (folder / "worker.log").read_text()
     yield folder
     _jaxcal(env, "worker", "stop")
+    SOURCE.clear()
     assert not (folder / "worker.sock").exists()
 
 

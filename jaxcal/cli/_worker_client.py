@@ -20,7 +20,7 @@ from jaxcal.cli._common import EXIT_INTERRUPTED, say
 
 PROTOCOL = 1
 ENV_PREFIXES = ("JAX", "XLA", "TF_", "OPENBLAS", "GOTO", "BLIS", "OMP", "MKL", "NPY", "NUMPY",
-                "SCIPY", "PYTHON", "MPL", "CUDA", "LD_", "OPENCV", "CV_")
+                "SCIPY", "PYTHON", "MPL", "CUDA", "LD_", "OPENCV", "CV_", "LANG", "LC_", "TZ")
 """Environment variables (by prefix) that must be equal in the client and the worker."""
 ENV_IGNORED = ("JAXCAL_WORKER", "JAXCAL_NO_CACHE_PID")
 CONNECT_TIMEOUT_S = 2.0  # a live worker accepts at once (the listen backlog queues a request)
@@ -49,17 +49,21 @@ def identity() -> dict:
 
     env = {k: v for k, v in START_ENV.items()
            if k.startswith(ENV_PREFIXES) and k not in ENV_IGNORED}
+    mask = os.umask(0o022)  # read (and put back): the written files' permissions
+    os.umask(mask)
     return {"python": sys.executable, "version": sys.version,
             "jaxcal": str(Path(jaxcal.__file__).resolve().parent),
             "jax": version("jax"), "jaxlib": version("jaxlib"), "numpy": version("numpy"),
-            "scipy": version("scipy"), "env": env}
+            "scipy": version("scipy"), "env": env,
+            "flags": [repr(sys.flags), list(sys.warnoptions), repr(sorted(sys._xoptions.items())),
+                      sys.getfilesystemencoding(), mask]}
 
 
 def mismatch(theirs: object, mine: dict) -> str | None:
     """Why a request's :func:`identity` differs from the worker's (``None`` when equal)."""
     if not isinstance(theirs, dict):
         return "no identity"
-    for key in ("python", "version", "jaxcal", "jax", "jaxlib", "numpy", "scipy"):
+    for key in ("python", "version", "jaxcal", "jax", "jaxlib", "numpy", "scipy", "flags"):
         if theirs.get(key) != mine[key]:
             return f"{key} differs ({theirs.get(key)!r} here, {mine[key]!r} in the worker)"
     env = theirs.get("env")
