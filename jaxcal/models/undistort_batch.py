@@ -54,6 +54,7 @@ START_DEGREE = 16  # degree of the Chebyshev interpolant of r/r_d (the start)
 NEWTON_STEPS = 3  # after the start when the lens has terms that are not radial
 # (tangential: start error ~1e-3 → 1e-6 → 1e-12 → rounding)
 RADIAL_NEWTON_STEPS = 2  # purely radial lenses and the fisheye θ: start error ≤ ~1e-6 → rounding
+ONE_STEP_START_ERR = 1e-10  # ... one step where the start's measured relative error is below it
 ACCEPT_TOL = 1e-3  # accepted where the residual is below 1e-3·tol (where solve_inverse stops)
 DET_MARGIN = 1e-4  # det D' ≥ DET_MARGIN·|D'|_F² at the last Newton iterate to accept
 _T_MAX = 1.55  # atan r of the last coarse sample (r ≈ 48)
@@ -97,10 +98,21 @@ def _branch(r: Array, rd: Array, ok: Array) -> tuple[Array, Array]:
 class _Start:
     """The start polynomial ``s(v)`` (monomial coefficients in ``t = 2v/v_hi − 1``), the upper
     end ``v_hi`` of its range, the largest sampled ``r_d`` on the branch (the fold's, when the
-    samples reach it) and a radius below which the branch extends."""
+    samples reach it), a radius below which the branch extends and ``err``, the largest
+    relative error ``|r_d·s(v) − r|/r`` of the start over the samples in its range."""
 
     def __init__(self, mono, v_hi, rd_fold, r_fold):
         self.mono, self.v_hi, self.rd_fold, self.r_fold = mono, v_hi, rd_fold, r_fold
+        self.err = jnp.inf
+
+    def newton_steps(self, steps: int | None) -> int | Array:
+        """``steps`` if given, else ``RADIAL_NEWTON_STEPS`` or one step where the measured
+        error ``err`` is below ``ONE_STEP_START_ERR`` (Newton's error after one step is
+        ``~κ·err²``, ``κ = |r r_d″/(2 r_d′)|`` of order one away from the fold: far below the
+        acceptance threshold; a point it does not settle goes to the fallback)."""
+        if steps is not None:
+            return steps
+        return jnp.where(self.err <= ONE_STEP_START_ERR, 1, RADIAL_NEWTON_STEPS)
 
     def __call__(self, v: Array) -> Array:
         t = jnp.minimum(v * (2.0 / self.v_hi) - 1.0, 1.0)
@@ -154,7 +166,13 @@ def _fit_start(
         rn = jnp.clip(rn - (val - rd_nodes) / der, 0.0, r_fold)
     s = rn / fwd(rn)
     mono = jnp.asarray(_VALUES_TO_MONOMIALS, coarse.dtype) @ s
-    return _Start(mono, v_hi, rd_fold, r_branch)
+    start = _Start(mono, v_hi, rd_fold, r_branch)
+    # the start's error on the fine samples inside its range (exact pairs r, r_d)
+    v = rd * rd if even else rd
+    inside = good & (r > 0) & (v <= v_hi)
+    rel = jnp.abs(rd * start(jnp.where(inside, v, 0.0)) - r) / jnp.where(inside, r, 1.0)
+    start.err = jnp.max(jnp.where(inside, rel, 0.0))  # NaN (a NaN sample) counts as large
+    return start
 
 
 def _with_fallback(state, ok, solve_one, capacity):
@@ -306,10 +324,10 @@ def solve_distortion_batch(
       target: (N, 2) normalised distorted points.
       max_iter, tol: those of ``solve_inverse`` (``tol`` also decides acceptance).
       steps: fixed Newton steps after the start (static); default ``NEWTON_STEPS`` for the
-        OpenCV models, ``RADIAL_NEWTON_STEPS`` for the purely radial ones.
+        OpenCV models with tangential, prism or tilt terms, and for the purely radial lenses
+        ``RADIAL_NEWTON_STEPS`` or one where the start is measured accurate enough
+        (:meth:`_Start.newton_steps`).
     """
-    if steps is None:
-        steps = NEWTON_STEPS if isinstance(model, OpenCV) else RADIAL_NEWTON_STEPS
     even = _even_radial(model)
     c_ng = jax.lax.stop_gradient(coeffs)
     t_ng = jax.lax.stop_gradient(target)
@@ -330,6 +348,14 @@ def solve_distortion_batch(
 
     coarse = jnp.tan(jnp.linspace(0.0, _T_MAX, GRID_SIZE, dtype=target.dtype))
     start = _fit_start(fwd, valid, coarse, u_max if even else jnp.sqrt(u_max), even)
+    if steps is None and isinstance(model, OpenCV):
+        # radial only when the tangential, prism and tilt coefficients are zero
+        nonradial = [i for i in range(model.n) if i in (2, 3) or i >= 8]
+        steps = jnp.where(
+            jnp.all(c_ng[jnp.asarray(nonradial)] == 0), start.newton_steps(None), NEWTON_STEPS
+        )
+    else:
+        steps = start.newton_steps(steps)
 
     def newton(i, z):
         # (x, y) as one complex array, the loop's carry: one loop per step evaluates the
@@ -392,12 +418,13 @@ def solve_theta_batch(
     target: Array,
     max_iter,
     tol,
-    steps: int = RADIAL_NEWTON_STEPS,
+    steps: int | None = None,
 ):
     """Solve the fisheye equation ``theta_d(coeffs, θ) = target`` (N,) for ``θ`` on its
     increasing branch; returns ``(θ, converged, residual, iterations)`` (N,) as the 2-D
     solver of ``(θ_d(θ), 0)`` defines them (``det = θ_d′(θ)``). ``θ_d`` is odd in ``θ``, so
-    ``θ/θ_d`` is fitted in ``θ_d²``."""
+    ``θ/θ_d`` is fitted in ``θ_d²``. ``steps``: fixed Newton steps (static); by default
+    ``RADIAL_NEWTON_STEPS`` or one (:meth:`_Start.newton_steps`)."""
     c_ng = jax.lax.stop_gradient(coeffs)
     t_ng = jax.lax.stop_gradient(target)
     u = t_ng * t_ng
@@ -411,17 +438,20 @@ def solve_theta_batch(
 
     coarse = jnp.linspace(0.0, jnp.pi, GRID_SIZE, dtype=target.dtype)
     start = _fit_start(fwd, valid, coarse, u_max, True)
+    steps = start.newton_steps(steps)
+
+    def newton(i, t):
+        f, der = jax.jvp(fwd, (t,), (jnp.ones_like(t),))
+        t = t - (f - t_ng) / der
+        # the last step's derivative decides acceptance (a failure leaves NaN: not finite)
+        return jnp.where((der > DET_MARGIN) | (i < steps - 1), t, jnp.nan)
 
     def solve(_g, _x0):
-        t = t_ng * start(u)
-        one_t = jnp.ones_like(t)
-        for _ in range(steps):
-            f, der = jax.jvp(fwd, (t,), (one_t,))
-            t = t - (f - t_ng) / der  # a division: XLA materialises each iterate
+        t = jax.lax.fori_loop(0, steps, newton, t_ng * start(u))
         e = fwd(t) - t_ng
         res2 = e * e
         scale2 = jnp.maximum(1.0, u)
-        conv = (res2 <= tol * tol * scale2) & (der > DET_MARGIN) & jnp.isfinite(t)
+        conv = (res2 <= tol * tol * scale2) & jnp.isfinite(t)
         settled = res2 <= (ACCEPT_TOL * tol) ** 2 * scale2
         ok = conv & settled & (t_ng < start.rd_fold) & (t < start.r_fold)
         return _settle(t, res2, ok, t_ng, steps, one)
