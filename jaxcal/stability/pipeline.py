@@ -78,16 +78,20 @@ MAX_PINHOLE_ANGLE_DEG = 85.0  # a pinhole model's certified interval may reach a
 CORNER_SLACK = 1e-6  # r̄ = (1 + slack) × the corners' radius when the fit is checked as it is
 COVER_GROW = 1.15  # r̄ ← grow × r_corners in the covering warm start
 COVER_ROUNDS = 12
+FIRST_COVER_FROM_FIT = True  # the covering warm start starts from the unconstrained fit's corners
 WARM_MARGIN = 1e-6  # margin of the warm start (relative, system.py normalisation)
 REFINE_MARGIN = 1e-7  # margin of the refinement (relative, refine.py normalisation)
 ENLARGE_ROUNDS = 4  # refinements with r̄ enlarged while the corners press against its end
 PRESSING_RATIO = 1.02  # the corners press when their radius × this exceeds r̄
+# no enlargement round once a certified round's RMS is within this factor of the unconstrained
+# fit's (the interval's end then costs the fit too little for another warm start + refinement)
+ENLARGE_RMS_RATIO = 1.003
 FALLBACK_OUTER = 3  # outer iterations of the K/pose refinement at fixed distortion
 # the warm start's budget for bilinear constraints: a feasible, roughly fitted start is all the
 # refinement needs (it keeps the bilinear constraints exactly); the warm start's own default
 # (20 sequential convex steps to a relative decrease of 1e-6) took most of a repaired fit's
 # time and gave no better refinement (docs/stability.md, "Where the time goes")
-WARM_BILINEAR_STEPS = 3
+WARM_BILINEAR_STEPS = 1
 WARM_REL_TOL = 1e-3
 
 REFINEMENT_KEYS = ("status", "violation", "outer_iterations", "lm_iterations", "certified",
@@ -314,10 +318,12 @@ def calibrate_stable(
     d_unc = diagnose(model.name, coeffs_unc, r_unc, names, n=n, m=m)
     if user_r is None and covers_unc and d_unc.stable and family.argument == "r_d":
         _check_reach(model, family, True, r_unc, _undistorted_end(family, d_unc.g, r_unc))
+    radial_ok = bool(d_unc.stable and (covers_unc or user_r is not None))
+    # the 2-D certificate decides only when the radial one passes (it is not recorded otherwise)
     m2_unc = certify_calibration(model.name, np.asarray(cal.camera.intrinsics), coeffs_unc, size,
-                                 r_unc, whole_image=user_r is None, n=n, m=m)
-    unc_ok = bool(d_unc.stable and (covers_unc or user_r is not None)
-                  and m2_unc.certified is not False)
+                                 r_unc, whole_image=user_r is None, n=n,
+                                 m=m) if radial_ok or model.name == "pinhole" else None
+    unc_ok = radial_ok and m2_unc.certified is not False
     base_info: dict[str, Any] = {
         "constraints": list(names),
         "argument": family.argument,
@@ -349,7 +355,7 @@ def calibrate_stable(
     Rp[:V], tp[:V] = R0, t0
     theta_unc = np.concatenate([np.asarray(cal.camera.intrinsics), coeffs_unc])
     corners = image_corners(size) if user_r is None else None
-    r_start = user_r
+    r_start = user_r if user_r is not None else _first_cover_radius(family, r_unc, data_r)
     t_ws = t_ref = 0.0
     rounds: list[dict[str, Any]] = []
     candidates = []
@@ -379,15 +385,18 @@ def calibrate_stable(
         rounds.append({"r_max": float(r_bar), "rms_px": rms, "certified": bool(good),
                        "corner_radius": corner_r, "status": ref.status})
         if good:
-            candidates.append((rms, ws, r_bar, ref))
+            candidates.append((rms, ws, r_bar, ref, (covers, corner_r)))
         pressing = user_r is None and corner_r is not None and (
-            corner_r * PRESSING_RATIO > r_bar)
+            corner_r * PRESSING_RATIO > r_bar) and not (
+            good and rms <= ENLARGE_RMS_RATIO * float(cal.rms_px))
         if not pressing:
             break
         r_start = COVER_GROW * r_bar
-    method, reason = METHOD_REFINED, None
+    method, reason, known = METHOD_REFINED, None, {}
     if candidates:
-        _, ws, r_bar, final = min(candidates, key=lambda c: c[0])
+        _, ws, r_bar, final, coverage = min(candidates, key=lambda c: c[0])
+        # the refinement's own diagnosis (exact, on [0, r̄]) and coverage, not recomputed
+        known = dict(diagnosis=final.diagnosis, coverage=coverage)
     else:
         ws, r_bar = first_ws
         reason = (
@@ -406,7 +415,7 @@ def calibrate_stable(
         method = METHOD_WARM
 
     d_fin, r_cert, covers, corner_r = image_certificate(model, final.theta, size, names, r_bar,
-                                                        whole_image=user_r is None)
+                                                        whole_image=user_r is None, **known)
     info = {
         **base_info,
         **_verdict(d_fin, family, r_cert, covers, corner_r, method, reason, user_r is None,
@@ -431,6 +440,21 @@ def _rms(ref: StableRefinement, use: np.ndarray) -> float:
     V, N = use.shape
     r = ref.residuals[:V, :N]
     return float(np.sqrt(np.sum(np.sum(r**2, axis=-1) * use) / use.sum()))
+
+
+def _first_cover_radius(family, r_unc: float, data_r: float) -> float | None:
+    """The covering warm start's first interval on the whole image: ``COVER_GROW`` × where the
+    unconstrained fit says the corners are (its corners' radius, or the end of its increasing
+    branch when it folds before them: the corners lie beyond), at least ``COVER_GROW`` × the
+    data's radius; None (the warm start's own default, the data) for the division model,
+    whose argument ``r_d`` the unconstrained interval does not give. Starting there instead of
+    at the data saves the enlarging rounds that would reach it (one Clarabel warm start
+    each)."""
+    if family.argument == "r_d" or not FIRST_COVER_FROM_FIT:
+        return None
+    est = r_unc / 1.05 if r_unc > 0 else data_r  # _unconstrained_interval's 1.05 undone
+    r = COVER_GROW * max(est, data_r)
+    return min(r, math.pi) if family.argument == "theta" else r
 
 
 def _warm(model, family, names, theta, R, t, o, q, use, size, r_start, cover: bool,
@@ -471,7 +495,9 @@ def _fixed_coeff_tie(tie: np.ndarray) -> np.ndarray:
 
 
 def image_certificate(model: LensModel, theta, image_size, constraints, r_bar: float, *,
-                      whole_image: bool = True) -> tuple[Diagnosis, float, bool, float | None]:
+                      whole_image: bool = True, diagnosis: Diagnosis | None = None,
+                      coverage: tuple[bool, float | None] | None = None,
+                      ) -> tuple[Diagnosis, float, bool, float | None]:
     """The certificate of a fitted model, checked after the fit and independently of it.
 
     The image corners' radius is found under the model itself (:func:`radius_from_image`:
@@ -484,7 +510,10 @@ def image_certificate(model: LensModel, theta, image_size, constraints, r_bar: f
       model: the lens model; theta: (5 + n_coeffs,) intrinsics ``fx fy cx cy s`` and
         coefficients; image_size: (W, H); constraints: catalogue names; r_bar: the interval
         the fit was made on (radial argument); whole_image: False when the user chose
-        ``r̄`` (only ``[0, r̄]`` is diagnosed).
+        ``r̄`` (only ``[0, r̄]`` is diagnosed). diagnosis, coverage: the exact
+      :func:`diagnose` of ``theta``'s coefficients on ``[0, r̄]`` with ``constraints`` and
+      :func:`_coverage`'s ``(covers, corner radius)``, when the caller has them already (the
+      refinement's, :attr:`StableRefinement.diagnosis`); computed here otherwise.
 
     Returns:
       ``(diagnosis, interval end, covers, corner radius or None)``: ``covers`` is whether the
@@ -493,8 +522,10 @@ def image_certificate(model: LensModel, theta, image_size, constraints, r_bar: f
     """
     n, m = model_degrees(model)
     theta = np.asarray(theta, float)
-    d = diagnose(model.name, theta[5:], r_bar, constraints, n=n, m=m)
-    covers, corner_r = _coverage(model, theta, image_size, r_bar)
+    d = diagnosis if diagnosis is not None else diagnose(model.name, theta[5:], r_bar,
+                                                         constraints, n=n, m=m)
+    covers, corner_r = coverage if coverage is not None else _coverage(model, theta,
+                                                                       image_size, r_bar)
     if whole_image and corner_r is not None and not (d.stable and covers):
         r_img = corner_r * (1 + CORNER_SLACK)
         return diagnose(model.name, theta[5:], r_img, constraints, n=n, m=m), r_img, True, corner_r
