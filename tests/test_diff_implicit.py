@@ -51,19 +51,28 @@ def _calib(o, q, w, pm, pw=jnp.asarray(PRIOR_W)):
                                     prior_mean=pm, prior_weight=pw, with_covariance=True)
 
 
-def _outputs(o, q, w, pm):
-    """A few outputs of every kind: fx, cx, k1, an rvec, a tvec entry, RMS, std(fx)."""
-    r = _calib(o, q, w, pm)
+def _select(r):
+    """:func:`_outputs` of a result of :func:`_calib`."""
     return jnp.concatenate([
         r.theta[jnp.array([0, 2, 5])], r.rvecs[1], r.tvecs[3, 2:3], r.rms[None],
         jnp.sqrt(r.covariance[0, 0])[None],
     ])
 
 
+def _outputs(o, q, w, pm):
+    """A few outputs of every kind: fx, cx, k1, an rvec, a tvec entry, RMS, std(fx)."""
+    return _select(_calib(o, q, w, pm))
+
+
 OUT_NAMES = ("fx", "cx", "k1", "rvec1_x", "rvec1_y", "rvec1_z", "tvec3_z", "rms", "std_fx")
-_forward = jax.jit(_outputs)
 _jac = jax.jit(jax.jacrev(_outputs, argnums=(0, 1, 3)))
 _full = jax.jit(_calib)
+
+
+def _forward(o, q, w, pm):
+    """:func:`_outputs` by the jitted whole calibration (one compiled program for the forward
+    test and every finite difference; the selection is outside it)."""
+    return _select(_full(o, q, w, pm, jnp.asarray(PRIOR_W)))
 
 
 def _prior_mean(prob):

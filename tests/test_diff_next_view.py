@@ -3,6 +3,7 @@
 import argparse
 import json
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -21,10 +22,17 @@ MODEL = model_from_name("opencv4")
 SIZE = (640, 480)
 CAMERA = make_camera(MODEL, intrinsics=[800.0, 790.0, 322.0, 236.0, 0.0],
                      coeffs=[-0.2, 0.08, 0.001, -0.0005])
-N_RANDOM = 20  # random reachable poses to beat
 N_STARTS, N_STEPS = 16, 300  # planner settings (one compilation for the API and the CLI test)
+# random reachable poses to beat: drawn N_STARTS at a time and scored in chunks of N_STARTS
+# candidates (the plan itself in the first), the shapes the planner already compiled
+N_CHUNKS = 2
+N_RANDOM = N_CHUNKS * N_STARTS - 1
+DRAW = 4  # poses per random_reachable_poses call: it draws max(4·n, 16) = N_STARTS candidates
 REACH = nv.Reachable(distance=(0.3, 1.0), tilt_max_deg=50.0)
 INFO_TOL = 1e-8  # planner's predicted worst case vs recomputing S with the view appended
+# the 5-view reference state, as one compiled program (plan_state run eagerly compiles each of
+# its operations again for the new view count)
+_plan_state_jit = jax.jit(nv.plan_state, static_argnums=0)
 
 
 @pytest.fixture(scope="module")
@@ -52,14 +60,29 @@ def plan(start):
                              n_steps=N_STEPS, seed=0)
 
 
+def _random_poses(camera, board, n):
+    """``n`` random reachable poses, ``DRAW`` per call (independent seeds 1, 2, …)."""
+    rv, tv = zip(*(nv.random_reachable_poses(camera, board, SIZE, REACH, min(DRAW, n - k),
+                                             seed=1 + k // DRAW)
+                   for k in range(0, n, DRAW)), strict=True)
+    return np.concatenate(rv), np.concatenate(tv)
+
+
 def test_planned_view_beats_random_reachable_views(start, plan):
     prob, _, _, state, *_ = start
     board = prob.object_points[0]
-    rv, tv = nv.random_reachable_poses(state.camera, board, SIZE, REACH, N_RANDOM, seed=1)
-    worst_random, visible = nv.evaluate_views(state, board, SIZE, rv, tv, REACH)
-    assert visible.all()
-    worst_plan, visible_plan = nv.evaluate_views(state, board, SIZE, plan.rvec[None],
-                                                 plan.tvec[None], REACH)
+    rv, tv = _random_poses(state.camera, board, N_RANDOM)
+    assert rv.shape == (N_RANDOM, 3) and len({tuple(r) for r in rv}) == N_RANDOM
+    # the plan and the random poses scored together, N_STARTS candidates per call
+    rv = np.concatenate([plan.rvec[None], rv]).reshape(N_CHUNKS, N_STARTS, 3)
+    tv = np.concatenate([plan.tvec[None], tv]).reshape(N_CHUNKS, N_STARTS, 3)
+    worst, visible = (np.concatenate(x) for x in zip(
+        *(nv.evaluate_views(state, board, SIZE, r, t, REACH) for r, t in zip(rv, tv,
+                                                                              strict=True)),
+        strict=True))
+    worst_plan, visible_plan = worst[:1], visible[:1]
+    worst_random = worst[1:]
+    assert visible[1:].all()
     print(f"worst now {plan.worst_before:.4f}, planned {worst_plan[0]:.4f}, random best "
           f"{worst_random.min():.4f}, random median {np.median(worst_random):.4f}")
     assert visible_plan[0]
@@ -86,7 +109,7 @@ def test_planned_information_matches_refit_information(start, plan):
                       n_params=theta.shape[0])
     R5 = jnp.concatenate([R, jnp.asarray(Rn)[None]])
     t5 = jnp.concatenate([jnp.asarray(start[1].tvecs), jnp.asarray(plan.tvec)[None]])
-    state5 = nv.plan_state(MODEL, theta, R5, t5, data5, state.tie, state.sigma2)
+    state5 = _plan_state_jit(MODEL, theta, R5, t5, data5, state.tie, state.sigma2)
     np.testing.assert_allclose(nv.worst_uncertainty(state5, SIZE), plan.worst_after, rtol=INFO_TOL)
 
 
