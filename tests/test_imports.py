@@ -14,6 +14,7 @@ importing its own submodules, which import each other, is the ordinary layout).
 from __future__ import annotations
 
 import ast
+import os
 import pkgutil
 import subprocess
 import sys
@@ -247,3 +248,37 @@ def test_plain_calibrate_loads_no_heavy_module():
         [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=300
     )
     assert out.stdout.strip() == "[]", f"jaxcal calibrate loaded {out.stdout.strip()}"
+
+
+DEFERRED = """
+import sys
+import jaxcal
+print("jax" in sys.modules, "numpy" in sys.modules)
+jaxcal._config.setup()
+import jax
+print(jax.config.jax_enable_x64)
+"""
+
+
+def test_a_command_a_worker_may_serve_imports_no_jax(tmp_path):
+    """``jaxcal calibrate`` with a worker's socket in the cache folder imports neither JAX nor
+    NumPy with jaxcal (it asks the worker first; ``jaxcal._config.worker_client``), and
+    :func:`jaxcal._config.setup` then gives float64 JAX; without the socket, or for another
+    command, ``import jaxcal`` imports JAX at once."""
+    script = tmp_path / "jaxcal"  # run as the installed script is: sys.argv[0] ends in jaxcal
+    script.write_text(DEFERRED)
+    env = {**os.environ, "JAXCAL_CACHE_DIR": str(tmp_path / "cache")}
+    env.pop("JAXCAL_WORKER", None)
+
+    def run(*argv):
+        p = subprocess.run([sys.executable, str(script), *argv], env=env, capture_output=True,
+                           text=True, timeout=300)
+        assert p.returncode == 0, p.stderr[-2000:]
+        return p.stdout.split()
+
+    (tmp_path / "cache").mkdir()
+    (tmp_path / "cache" / "worker.sock").write_text("")  # only its existence is looked at
+    assert run("calibrate", "c.json", "--model", "opencv5") == ["False", "False", "True"]
+    assert run("batch", "d") == ["True", "True", "True"]
+    (tmp_path / "cache" / "worker.sock").unlink()
+    assert run("demo") == ["True", "True", "True"]
