@@ -27,6 +27,9 @@ SIZE = (640, 480)
 CAMERA = make_camera(MODEL, intrinsics=[800.0, 790.0, 322.0, 236.0, 0.0],
                      coeffs=[-0.2, 0.08, 0.001, -0.0005])
 TIE = jnp.asarray(default_tie(MODEL))
+# reprojections (K, B, 2) of points p (K, B, 3) by each refit θ (K, P): one compiled program
+# for the camera-frame and the board-frame checks
+_project_refits = jax.jit(jax.vmap(lambda th, p: project(core.camera_from_theta(MODEL, th), p)))
 
 
 @pytest.fixture(scope="module")
@@ -84,8 +87,8 @@ def test_camera_frame_matches_monte_carlo(study):
     ray, ok = unproject(CAMERA, jnp.asarray(pts))  # the point: fixed in the camera frame
     assert bool(jnp.all(ok))
     thetas = chunks[0][1].theta
-    q = np.asarray(jax.vmap(lambda th: project(core.camera_from_theta(MODEL, th), ray))(
-        jnp.asarray(thetas)))
+    q = np.asarray(_project_refits(jnp.asarray(thetas),
+                                   jnp.broadcast_to(ray, (thetas.shape[0],) + ray.shape)))
     mc_worst, mc_rms = _mc_spread(np.swapaxes(q, 0, 1))
     print("camera frame, worst: pred", pred_worst, "MC", mc_worst)
     print("camera frame, rms:   pred", pred_rms, "MC", mc_rms)
@@ -125,9 +128,7 @@ def test_board_frame_matches_monte_carlo(study, distance):
     for _, r in chunks:
         moved = np.einsum("bvij,kvj->bkvi", r.R, back) + ts * r.t[:, None]
         pm = moved.mean(axis=2)
-        qs.append(np.asarray(jax.vmap(
-            lambda th, pp: project(core.camera_from_theta(MODEL, th), pp))(
-                jnp.asarray(r.theta), jnp.asarray(pm))))
+        qs.append(np.asarray(_project_refits(jnp.asarray(r.theta), jnp.asarray(pm))))
     mc_worst, _ = _mc_spread(np.swapaxes(np.concatenate(qs), 0, 1))
     print(f"board frame at {d}: pred", pred, "MC", mc_worst)
     np.testing.assert_allclose(pred, mc_worst, rtol=MC_TOL)
@@ -138,11 +139,11 @@ def test_uncertainty_map_shape_and_symmetry():
     cov = np.diag([4.0, 4.0, 9.0, 9.0, 0.0, 1e-4, 1e-5, 1e-8, 1e-8])
     u, v, m = uncertainty.uncertainty_map(CAMERA, cov, SIZE, n_cols=16)
     assert m.shape == (v.size, u.size)
-    corners = np.asarray(uncertainty.projection_uncertainty(
-        CAMERA, cov, uncertainty.image_corners(SIZE)))
+    # centre and corners in one call (_points(): the shape the Monte-Carlo tests compiled)
+    centre_and_corners = np.asarray(uncertainty.projection_uncertainty(CAMERA, cov, _points()))
+    centre, corners = float(centre_and_corners[0]), centre_and_corners[1:]
     np.testing.assert_allclose([m[0, 0], m[0, -1], m[-1, -1], m[-1, 0]], corners, rtol=1e-12)
     # isotropic, centred parameters: the principal point's 3 px dominates at the centre
-    centre = float(uncertainty.projection_uncertainty(CAMERA, cov, uncertainty.image_centre(SIZE)))
     assert 3.0 <= centre <= corners.min()
 
 
