@@ -230,7 +230,9 @@ def _stabilise(by_file, problems, kept, model, fix, args):
             out[i] = dataclasses.replace(item, message=f"not certified: {why}")
             continue
         cal = st.calibration
-        status = cal.status if cal.status in ("converged", "max_steps") else "non_finite"
+        # the refinement's iteration cap (constrained: max_outer) is the batch's max_steps
+        status = cal.status if cal.status in ("converged", "max_steps") else (
+            "max_steps" if cal.status == "constrained: max_outer" else "non_finite")
         out[i] = dataclasses.replace(item, calibration=cal, status=status)
     return out, certified
 

@@ -70,7 +70,7 @@ CPU_CHUNK = 16  # items per vmapped refinement batch on CPU (as jaxcal.batch's e
 ACCELERATOR_CHUNK = 256
 HOST_THREADS = 1  # item threads running host work at once (see calibrate_stable_batch)
 ITEM_STATUSES = ("certified", "not certified", "failed")
-EXECUTIONS = ("threads", "vmap")  # how the refinements run (see calibrate_stable_batch)
+EXECUTIONS = ("threads", "vmap")  # how the items run (see calibrate_stable_batch)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -408,6 +408,28 @@ def _run_vmapped(n: int, fit_item: Callable[[int], None], chunk: int,
     return sched
 
 
+def _fit_one(problem, model: LensModel, name: str, unconstrained, options: dict) -> StableItem:
+    """:func:`calibrate_stable` on one item, its outcome as a :class:`StableItem` (an error
+    is the item's status)."""
+    from jaxcal.stability.pipeline import calibrate_stable
+
+    t0 = time.perf_counter()
+    try:
+        O, Q, size, view_names = _unpack(problem)
+        cal = calibrate_stable(O, Q, size, model, view_names=view_names,
+                               unconstrained=unconstrained, **options)
+        ok = bool(cal.extras.get("stability", {}).get("certified", False))
+        why = "" if ok else (cal.extras["stability"].get("fallback_reason")
+                             or "not certified on the whole image")
+        return StableItem(name, "certified" if ok else "not certified", why, cal, ok,
+                          time.perf_counter() - t0)
+    except InputError as exc:
+        return StableItem(name, "not certified", str(exc), None, False, time.perf_counter() - t0)
+    except Exception as exc:  # noqa: BLE001 - one item's failure is that item's status
+        return StableItem(name, "failed", f"{type(exc).__name__}: {exc}", None, False,
+                          time.perf_counter() - t0)
+
+
 # ----------------------------------------------------------------------------- entry point
 
 
@@ -497,8 +519,6 @@ def calibrate_stable_batch(
         ``execution`` / ``workers`` / ``chunk_size`` / ``host_threads`` (before anything
         runs). An item's own errors are its status.
     """
-    from jaxcal.stability.pipeline import calibrate_stable
-
     t_start = time.perf_counter()
     model = as_model(model)
     problems = list(problems)
@@ -516,37 +536,22 @@ def calibrate_stable_batch(
     plain_s = time.perf_counter() - t_plain
     results: list[StableItem | None] = [None] * len(problems)
 
+    options = dict(constraints=constraints, fix=fix, al_options=al_options,
+                   lm_options=lm_options, fallback=fallback,
+                   global_warm_start=global_warm_start, **calibrate_kwargs)
+
     def fit_item(i: int) -> None:
         """Item ``i``'s pipeline (its refinements through this thread's REFINE_RUNNER)."""
-        t0 = time.perf_counter()
-        try:
-            O, Q, size, view_names = _unpack(problems[i])
-            cal = calibrate_stable(O, Q, size, model, constraints=constraints,
-                                   view_names=view_names, fix=fix, al_options=al_options,
-                                   lm_options=lm_options, fallback=fallback,
-                                   global_warm_start=global_warm_start,
-                                   unconstrained=unconstrained[i], **calibrate_kwargs)
-            ok = bool(cal.extras.get("stability", {}).get("certified", False))
-            why = "" if ok else (cal.extras["stability"].get("fallback_reason")
-                                 or "not certified on the whole image")
-            item = StableItem(names[i], "certified" if ok else "not certified", why, cal, ok,
-                              time.perf_counter() - t0)
-        except InputError as exc:
-            item = StableItem(names[i], "not certified", str(exc), None, False,
-                              time.perf_counter() - t0)
-        except Exception as exc:  # noqa: BLE001 - one item's failure is that item's status
-            item = StableItem(names[i], "failed", f"{type(exc).__name__}: {exc}", None, False,
-                              time.perf_counter() - t0)
-        results[i] = item
+        results[i] = _fit_one(problems[i], model, names[i], unconstrained[i], options)
         if on_done is not None:
-            on_done(i, item)
+            on_done(i, results[i])
 
     if execution == "threads":
-        runner = _run_threaded(len(problems), fit_item, int(workers))
-        steps = [c[1] for c in runner.calls]
-        run_stats = {"batches": [], "refinements": len(runner.calls),
+        calls = _run_threaded(len(problems), fit_item, int(workers)).calls
+        steps = [c[1] for c in calls]
+        run_stats = {"batches": [], "refinements": len(calls),
                      "paid_item_steps": int(sum(steps)), "useful_item_steps": int(sum(steps)),
-                     "refine_s": float(sum(c[2] for c in runner.calls))}
+                     "refine_s": float(sum(c[2] for c in calls))}
     else:
         sched = _run_vmapped(len(problems), fit_item, int(chunk_size), int(host_threads))
         run_stats = {"batches": sched.batches,
@@ -562,12 +567,12 @@ def calibrate_stable_batch(
         "time_s": elapsed,
         "certified_per_s": n_cert / elapsed if elapsed > 0 else float("inf"),
         "execution": execution,
-        "workers": int(workers) if execution == "threads" else int(host_threads),
+        "workers": int(host_threads) if execution == "vmap" else int(workers),
         "chunk_size": int(chunk_size),
         **run_stats,
         "plain_s": plain_s,
-        "host_s": (sum(it.time_s for it in items) - run_stats["refine_s"]
-                   if execution == "threads" else elapsed - plain_s - run_stats["refine_s"]),
+        "host_s": (elapsed - plain_s - run_stats["refine_s"] if execution == "vmap"
+                   else sum(it.time_s for it in items) - run_stats["refine_s"]),
         **_phases(items),
     }
     return StableBatchResult(model, items, stats)
