@@ -1,21 +1,30 @@
 """Certified-stable calibration of many cameras: :func:`calibrate_stable` per item, the
-constrained refinements of all items vmapped together.
+unconstrained fits batched, the items over the cores.
 
 :func:`calibrate_stable_batch` runs the pipeline of ``docs/stability.md`` ("Pipeline") on every
-item, each in its own host thread, exactly as :func:`jaxcal.stability.pipeline.calibrate_stable`
-does (unconstrained fit, diagnosis, warm start, enlargement rounds, ``warm start only``, image
-certificate, 2-D map certificate, fall-back order), with one difference in *where* the traced
-constrained refinement runs: every call of :func:`jaxcal.stability.refine.refine_stable` in an
-item's thread hands its arguments to a scheduler (:data:`jaxcal.stability.refine.REFINE_RUNNER`)
-and waits. When every item's thread is either waiting there or finished, the scheduler groups
-the waiting refinements by static structure (model, Gram sides, corner count, padded shapes,
-tie and options) and runs each group as vmapped batches of :func:`al_refine_arrays`
-(:func:`jaxcal.stability.refine.jitted_refine_batch`), then hands every item its own row back.
-So the host steps (Clarabel warm starts, exact root isolation, 2-D map checks) stay per item,
-and an item needing two refinements (an enlargement round, ``warm start only``, a fall-back
-model) simply joins a later batch.
+item exactly as :func:`jaxcal.stability.pipeline.calibrate_stable` does (unconstrained fit,
+diagnosis, warm start, enlargement rounds, ``warm start only``, image certificate, 2-D map
+certificate, fall-back order), with two differences in *where* things run
+(``docs/stability.md``, "Batched"):
 
-**Compaction.** An item takes a row only while its pipeline asks for a refinement: the
+- step 1, the unconstrained fit, of all items at once by the plain batch
+  (:func:`jaxcal.batch.calibrate_batch`), or given by the caller (``jaxcal batch --stable``
+  passes its own), handed to each item's :func:`calibrate_stable` (``unconstrained=``);
+- ``execution="threads"`` (default on CPU): a few threads (one per core) each take the next
+  item; its refinements run through the unbatched program of :func:`refine_stable` (a
+  :class:`_Direct` runner in :data:`jaxcal.stability.refine.REFINE_RUNNER`), overlapping other
+  items' host steps. ``execution="vmap"`` (default on an accelerator): every item in its own
+  host thread, and every call of :func:`jaxcal.stability.refine.refine_stable` in an item's
+  thread hands its arguments to a scheduler (:data:`jaxcal.stability.refine.REFINE_RUNNER`)
+  and waits. When every item's thread is either waiting there or finished, the scheduler
+  groups the waiting refinements by static structure (model, Gram sides, corner count,
+  padded shapes, tie and options) and runs each group as vmapped batches of
+  :func:`al_refine_arrays` (:func:`jaxcal.stability.refine.jitted_refine_batch`), then hands
+  every item its own row back. So the host steps (Clarabel warm starts, exact root
+  isolation, 2-D map checks) stay per item, and an item needing two refinements (an
+  enlargement round, ``warm start only``, a fall-back model) simply joins a later batch.
+
+**Compaction** (``"vmap"``). An item takes a row only while its pipeline asks for a refinement: the
 pipeline's rounds (enlargement, ``warm start only``, fall-back) become rounds over the items,
 and an item that is done takes no further row. Inside one vmapped batch the ``while_loop``
 runs until its slowest row stops: the augmented-Lagrangian loop takes 10–14 outer iterations
@@ -26,8 +35,10 @@ the per-outer-iteration maximum of the inner steps (``stats``: ``paid_item_steps
 ``chunk_size`` rows and one of the smallest power of 4 holding the rest (at most three program
 shapes per structure, so few compilations), a lone row through the unbatched program.
 
-**Same results.** Each item's refinement is the same traced program as the single call's,
-vmapped; XLA orders a batched reduction differently, so a row agrees with the single call to
+**Same results.** ``"threads"``: the single call's program itself (bitwise, given the same
+unconstrained fit; the plain batch's agrees with :func:`jaxcal.calib.calibrate` to ~1e-10
+relative). ``"vmap"``: each item's refinement is the same traced program as the single
+call's, vmapped; XLA orders a batched reduction differently, so a row agrees with the single call to
 rounding at its first step. On well-conditioned refinements the loops stop at the same
 iterations and the RMS agrees to ~1e-9 relative; on ill-conditioned ones (the rational
 model's valley) rounding-level differences can grow to a different certified optimum, as
@@ -101,12 +112,18 @@ class StableItem:
 class StableBatchResult:
     """Per-item results in input order, and the run's statistics.
 
-    ``stats``: ``n_items``, ``n_certified``, ``time_s``, ``certified_per_s``, ``batches``
-    (per vmapped batch: ``round``, ``items``, ``batch_size``, ``outer_max``, ``steps_max``,
-    ``time_s``), ``refinements`` (rows computed), ``paid_item_steps`` (Σ batch size × its
-    longest item's inner steps) and ``useful_item_steps`` (Σ inner steps of the real rows),
-    ``refine_s`` (wall time in the batched programs, compilation included), ``host_s``
-    (the rest).
+    ``stats``: ``n_items``, ``n_certified``, ``time_s``, ``certified_per_s``, ``execution``,
+    ``workers`` (threads, or ``host_threads`` for ``"vmap"``), ``chunk_size``, ``batches``
+    (``"vmap"``: per vmapped batch ``round``, ``items``, ``batch_size``, ``outer_max``,
+    ``steps_max``, ``time_s``; empty for ``"threads"``), ``refinements`` (refinement calls),
+    ``paid_item_steps`` (Σ batch size × its longest item's inner steps) and
+    ``useful_item_steps`` (Σ inner steps of the real rows; equal for ``"threads"``),
+    ``refine_s`` (``"vmap"``: wall time in the batched programs; ``"threads"``: seconds in
+    the refinement programs summed over the threads; compilation included), ``plain_s`` (the
+    plain batch of step 1), ``host_s`` (``"vmap"``: the rest of the wall time;
+    ``"threads"``: the items' own seconds outside the refinement programs, summed),
+    ``n_as_is`` / ``n_repaired`` / ``n_fallback`` / ``n_failed`` and ``warm_start_s`` /
+    ``refinement_s`` (:func:`_phases`).
     """
 
     model: LensModel
