@@ -110,6 +110,16 @@ def test_worker_writes_the_in_process_files(cache, in_process, tmp_path):
         rms, abs=1e-4)
 
 
+def test_usage_and_help_as_in_process(cache):
+    """A usage error and ``--help`` (formatted for the client's terminal width) as in process."""
+    for argv in (["calibrate", "--help"], ["calibrate", str(CORNERS), "--model", "nope"]):
+        served = _jaxcal(_env(cache, COLUMNS="133"), *argv)
+        alone = _jaxcal(_env(cache, COLUMNS="133", JAXCAL_WORKER="0"), *argv)
+        assert (served.returncode, served.stdout, served.stderr) == \
+            (alone.returncode, alone.stdout, alone.stderr)
+    assert served.returncode == 2 and "nope" in served.stderr
+
+
 def test_refused_request_runs_in_process(cache, in_process, tmp_path):
     """A client whose numerical environment differs is refused, says so, runs in process."""
     env = _env(cache, JAXCAL_TEST_WORKER_ENV="1")

@@ -137,8 +137,10 @@ def request(argv: list[str]) -> int | None:
     path = socket_path()
     if not path.exists():
         return None
+    import shutil
+
     message = {"protocol": PROTOCOL, "op": "run", "argv": list(argv), "cwd": os.getcwd(),
-               "identity": identity()}
+               "columns": shutil.get_terminal_size().columns, "identity": identity()}
     try:
         conn = connect(path)
     except OSError as exc:

@@ -121,16 +121,19 @@ def _peer_uid(conn: socket.socket) -> int | None:
     return uid
 
 
-def run_here(argv: list[str], cwd: str) -> tuple[int, str, str]:
+def run_here(argv: list[str], cwd: str, columns: int | None = None) -> tuple[int, str, str]:
     """``jaxcal ARGV`` run in this process in ``cwd``, as :func:`jaxcal.cli.main` runs it (its
     parser, :func:`jaxcal.cli._common.run`): exit status, stdout, stderr. Warnings are shown
-    as in a fresh process (``catch_warnings`` forgets the ones already shown)."""
+    as in a fresh process (``catch_warnings`` forgets the ones already shown); ``columns``,
+    the client's terminal width, is what ``--help`` is formatted for (``COLUMNS``)."""
     from jaxcal.cli import _common, build_parser
 
     out, err = io.StringIO(), io.StringIO()
-    here = os.getcwd()
+    here, width = os.getcwd(), os.environ.get("COLUMNS")
     try:
         os.chdir(cwd)
+        if columns is not None:
+            os.environ["COLUMNS"] = str(columns)
         with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err), \
                 warnings.catch_warnings():
             try:
@@ -145,6 +148,10 @@ def run_here(argv: list[str], cwd: str) -> tuple[int, str, str]:
                 rc = EXIT_FAILED
     finally:
         os.chdir(here)
+        if width is None:
+            os.environ.pop("COLUMNS", None)
+        else:
+            os.environ["COLUMNS"] = width
     return rc, out.getvalue(), err.getvalue()
 
 
@@ -251,7 +258,9 @@ def _answer(conn: socket.socket, mine: dict, source: _Source, started: float,
         refuse("jaxcal's source changed since the worker started (the worker ends; "
                "`jaxcal worker start` starts a current one)")
         return True
-    rc, out, err = run_here(message["argv"], message["cwd"])
+    columns = message.get("columns")
+    rc, out, err = run_here(message["argv"], message["cwd"],
+                            columns if isinstance(columns, int) and 0 < columns < 10**4 else None)
     with contextlib.suppress(OSError):
         send(conn, {"protocol": PROTOCOL, "status": "done", "rc": rc, "stdout": out,
                      "stderr": err})
