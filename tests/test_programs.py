@@ -80,9 +80,10 @@ print(json.dumps({"x": np.asarray(x).tolist(), "s": np.asarray(s).tolist(),
 def test_new_process_loads_lapack_program(tmp_path):
     """A process stores the program it compiled, and a second runs it (LAPACK custom calls:
     solve, SVD) with the same results, without compiling it, after jaxlib's LAPACK
-    initialisation (which imports scipy.linalg through the import system). A program that JAX's persistent cache already held (a plain first run) is not
-    stored (an executable loaded from that cache, serialised again, lacks kernels: the next
-    load would fail with ``Function ... not found``) and runs with the same results."""
+    initialisation (which imports scipy.linalg through the import system). A program that
+    JAX's persistent cache already held (a plain first run) is not stored (an executable
+    loaded from that cache, serialised again, lacks kernels: the next load would fail with
+    ``Function ... not found``) and runs with the same results."""
     import json
 
     def run(folder, mode):
