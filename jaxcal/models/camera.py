@@ -218,6 +218,13 @@ def undistort_pixels(
     non-converged points are flagged.
     """
     q = _check_points("q", q, 2)
+    return _undistort_pixels_flat(camera, q, max_iter, tol)
+
+
+# K⁻¹ inside the compiled program: run eagerly, each of its element-wise operations is one
+# more pass over the points (on 10^6 points, as long as the undistortion itself)
+@jax.jit
+def _undistort_pixels_flat(camera: Camera, q: Array, max_iter: int, tol: float) -> UndistortResult:
     return _undistort_flat(camera, pixels_to_normalized(camera.intrinsics, q), max_iter, tol)
 
 
