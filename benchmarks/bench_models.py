@@ -9,6 +9,13 @@ For each lens (opencv5, opencv8, fisheye, rational-r) and N points (default 10�
              its row has no peer);
   --baseline adds the previous path, ``solve_inverse`` (the safeguarded Newton) vmapped over
              the points alone, as ``jaxcal solve_inverse`` rows (ratio = batched / it).
+The undistort rows time jaxcal three ways: ``ours`` is the jitted ``undistort_pixels`` on points
+already in a JAX array, one call (the default, what the ratio column compares); ``numpy`` is the
+plain ``undistort_pixels(camera, q)`` call on the NumPy array, its result read back with
+``np.asarray`` (input check, copy in and out included, as cv2 is timed); ``pool2`` splits the
+points in two halves undistorted by a pool of two threads, each calling the compiled program
+(XLA releases the GIL), and uses the second core, which cv2.undistortPoints does not: it is not
+the default, and is reported apart.
 Points/s, best of ``--repeat`` runs; jaxcal's compile time is reported apart (first call minus a
 steady-state call), every jaxcal timing ends with ``block_until_ready``. The table also gives each
 undistortion's largest re-projection miss |K·D(p) − q| in pixels over the points (over jaxcal's
@@ -29,6 +36,7 @@ import argparse  # noqa: E402
 import json  # noqa: E402
 import platform  # noqa: E402
 import time  # noqa: E402
+from concurrent.futures import ThreadPoolExecutor  # noqa: E402
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
@@ -132,6 +140,16 @@ def bench_lens(name, n, repeat, cv2, rng, baseline=False):
     undistort_jit = jax.jit(undistort_pixels)
     q_dev = jnp.asarray(q)
     comp, steady, res = _ours(lambda: undistort_jit(cam, q_dev), repeat)
+    np.asarray(undistort_pixels(cam, q).p)  # compiles
+    np_t, _ = _best(lambda: np.asarray(undistort_pixels(cam, q).p), repeat)
+    halves = [q_dev[: n // 2], q_dev[n // 2 :]]
+    with ThreadPoolExecutor(2) as pool:
+
+        def pooled():
+            return list(pool.map(lambda h: jax.block_until_ready(undistort_jit(cam, h)), halves))
+
+        pooled()  # compiles the half size
+        pool_t, _ = _best(pooled, repeat)
     conv = np.asarray(res.converged)
     ours_miss = _miss_px(cam, res.p, q, conv)
     peers = []
@@ -181,6 +199,8 @@ def bench_lens(name, n, repeat, cv2, rng, baseline=False):
                 op="undistort",
                 peer=peer,
                 ours_pts_s=n / steady,
+                ours_numpy_pts_s=n / np_t,
+                ours_pool2_pts_s=n / pool_t,
                 peer_pts_s=n / cv_t,
                 compile_s=comp,
                 ours_converged=float(conv.mean()),
@@ -235,9 +255,20 @@ def main(argv=None):
     for name in args.lenses.split(","):
         rows += bench_lens(name.strip(), args.n, args.repeat, cv2, rng, args.baseline)
 
-    fmt = "{:<8} {:<10} {:<40} {:>12} {:>12} {:>7} {:>9}  {}"
+    fmt = "{:<8} {:<10} {:<40} {:>12} {:>12} {:>7} {:>7} {:>7} {:>9}  {}"
     print(
-        fmt.format("lens", "op", "peer", "ours pts/s", "peer pts/s", "ratio", "compile", "accuracy")
+        fmt.format(
+            "lens",
+            "op",
+            "peer",
+            "ours pts/s",
+            "peer pts/s",
+            "ratio",
+            "numpy",
+            "pool2",
+            "compile",
+            "accuracy",
+        )
     )
     for r in rows:
         if r["op"] == "project":
@@ -256,6 +287,8 @@ def main(argv=None):
                 f"{r['ours_pts_s']:.3g}",
                 f"{r['peer_pts_s']:.3g}",
                 f"{r['ours_pts_s'] / r['peer_pts_s']:.2f}",
+                f"{r.get('ours_numpy_pts_s', np.nan) / r['peer_pts_s']:.2f}",
+                f"{r.get('ours_pool2_pts_s', np.nan) / r['peer_pts_s']:.2f}",
                 f"{r['compile_s']:.2f}s",
                 acc,
             )
