@@ -10,7 +10,8 @@ central half of the image, 0.3 px noise), written as corners files. Rows:
   ``cold``: an empty compilation cache, ``warm``: the same command again (cache filled);
 - ``sequential``: :func:`jaxcal.stability.pipeline.calibrate_stable` item after item in this
   process (what ``--stable`` did before), on the first ``--baseline`` cameras (the rate is
-  per camera, so a subset of the same seeds compares; compilation excluded: one call first);
+  per camera, so a subset of the same seeds compares; compilation excluded: the cases up to
+  the first repaired one are run first);
 - ``in-process batch``: :func:`calibrate_stable_batch` on the same subset in this process,
   after one warm-up call, once per ``--executions`` entry (``threads:W``: W threads running
   the unbatched refinement program; ``vmap``: the vmapped scheduler); its phases (plain batch,
@@ -71,7 +72,13 @@ def run_cli(folder: pathlib.Path, out: pathlib.Path, model: str, cache: pathlib.
 def run_sequential(cases, model: str) -> dict:
     from jaxcal.stability.pipeline import calibrate_stable
 
-    calibrate_stable(*cases[0], model)  # compilation
+    for c in cases:  # compilation: up to the first case that needs the refinement
+        try:
+            cal = calibrate_stable(*c, model)
+        except Exception:  # noqa: BLE001 - a refusal: try the next case
+            continue
+        if cal.extras["stability"]["method"] != "unconstrained already stable":
+            break
     t = time.perf_counter()
     rows = []
     for c in cases:
