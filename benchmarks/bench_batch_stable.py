@@ -5,8 +5,8 @@ The cameras are the synthetic wide-angle suite of ``benchmarks/bench_stable.py``
 central half of the image, 0.3 px noise), written as corners files. Rows:
 
 - ``batch --stable``: the command itself, ``jaxcal batch DIR --stable --model M`` in a fresh
-  process, end to end (start, reading, the plain batch, the stable pipeline per item with the
-  refinements vmapped — :func:`jaxcal.stability.batch.calibrate_stable_batch` — writing);
+  process, end to end (start, reading, the plain batch, the stable pipeline per item from the
+  batch's fits — :func:`jaxcal.stability.batch.calibrate_stable_batch` — writing);
   ``cold``: an empty compilation cache, ``warm``: the same command again (cache filled);
 - ``sequential``: :func:`jaxcal.stability.pipeline.calibrate_stable` item after item in this
   process (what ``--stable`` did before), on the first ``--baseline`` cameras (the rate is

@@ -7,8 +7,9 @@ them together with :func:`jaxcal.batch.calibrate_batch`, and writes ``OUT/<name>
 one line per input: ``file``, ``name``, ``status``, ``rms_px``, ``iterations``, ``message``,
 ``calibration`` (the written file, relative to OUT, or null) and, with ``--stable``,
 ``certified``. ``--stable`` runs :func:`jaxcal.stability.pipeline.calibrate_stable` on every
-fitted item after the batch, its constrained refinements vmapped over the items
-(:func:`jaxcal.stability.batch.calibrate_stable_batch`). The command prints
+fitted item after the batch, reusing the batch's fits
+(:func:`jaxcal.stability.batch.calibrate_stable_batch`: one thread per core on CPU, the
+refinements vmapped on an accelerator). The command prints
 the status counts and the throughput. Exit status: 0 when every item converged, 1 when some did
 not (their lines say why), 2 for a usage error (no inputs).
 
@@ -124,8 +125,8 @@ def add_batch_arguments(p: argparse.ArgumentParser) -> None:
         "--stable",
         action="store_true",
         help="then certify each fitted item's distortion on the whole image "
-        "(jaxcal.stability.pipeline.calibrate_stable per item, the constrained refinements "
-        "batched: jaxcal.stability.batch)",
+        "(jaxcal.stability.pipeline.calibrate_stable per item from the batch's fits: "
+        "jaxcal.stability.batch)",
     )
     p.add_argument(
         "--constraints",
@@ -192,9 +193,9 @@ def _distributed(args: argparse.Namespace) -> bool:
 
 
 def _stabilise(by_file, problems, kept, model, fix, args):
-    """``--stable``: :func:`calibrate_stable` on every fitted item, the constrained refinements
-    of all items vmapped together (:func:`jaxcal.stability.batch.calibrate_stable_batch`: the
-    same per-item results and ``stability`` records)."""
+    """``--stable``: :func:`calibrate_stable` on every fitted item from its batch fit
+    (:func:`jaxcal.stability.batch.calibrate_stable_batch`: the same per-item results and
+    ``stability`` records)."""
     import dataclasses
 
     try:
