@@ -226,19 +226,8 @@ def _check_real(path, model="rational-r"):
     return cal
 
 
-def test_bundled_chessboard_certified(tmp_path, capsys):
-    cal = _check_real(BUNDLED_DATA / "opencv_left_chessboard")
-    from jaxcal.io import write_calibration_json
-
-    path = tmp_path / "calibration.json"
-    write_calibration_json(path, cal)
-    stored = json.loads(path.read_text())
-    assert stored["stability"]["certified"] is True
-    # the written file passes `jaxcal diagnose` on the image, with the same constraints
-    args = _diagnose_parser().parse_args(
-        [str(path), "--constraints", ",".join(stored["stability"]["constraints"])])
-    assert main_diagnose(args) == 0
-    assert "certified stable" in capsys.readouterr().out
+# the bundled chessboard (13 views of 9×6, rational-r) is checked in test_stability_suite.py,
+# whose synthetic cases have the same model and padded size: it runs on their compiled programs
 
 
 @pytest.mark.slow

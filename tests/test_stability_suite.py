@@ -4,17 +4,22 @@ True camera: equidistant fisheye (coefficients 0) with a 120–145° diagonal fi
 the board seen only in the central half of the image (``region=0.5``), 0.3 px noise. Fitted with
 ``rational-r`` (3/3). References: the true camera (corner rays), a dense evaluation of f, g and
 the injectivity polynomial, and the undistortion of a pixel grid over the whole image. The full
-sweep (20 cases, opencv8, OpenCV's own rational fit) is ``benchmarks/bench_stable.py``.
+sweep (20 cases, opencv8, OpenCV's own rational fit) is ``benchmarks/bench_stable.py``. Also the
+bundled chessboard (13 views of 9×6 like these cases, rational-r: the same compiled programs).
 """
 
+import json
 import math
 
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import BUNDLED_DATA
 from numpy.polynomial import polynomial as npoly
+from test_stability_pipeline import _check_real, _diagnose_parser
 
 from jaxcal.calib.synthetic import synthetic_problem
+from jaxcal.cli.diagnose import main_diagnose
 from jaxcal.models import Camera, make_camera, model_from_name, project, undistort_pixels, unproject
 from jaxcal.stability import diagnose, image_corners, radial_polynomials, radius_from_image
 from jaxcal.stability.pipeline import calibrate_stable
@@ -68,22 +73,31 @@ def dense_minima(model, coeffs, r_max):
 
 
 @pytest.fixture(scope="module")
-def suite():
+def fits():
+    """Per case: seed, true camera, problem, fov, the plain (unconstrained) rational-r fit and
+    the stable one; the stable pipeline is handed that fit as its step 1 (``unconstrained``)
+    instead of computing the same calibration again."""
+    from jaxcal.calib import calibrate
+
     rows = []
     for seed in SEEDS:
         true_cam, prob, fov = wide_angle_case(seed)
-        cal = calibrate_stable(prob.object_points, prob.image_points, SIZE, "rational-r")
-        rows.append((seed, true_cam, prob, fov, cal))
+        unc = calibrate(prob.object_points, prob.image_points, SIZE, "rational-r")
+        cal = calibrate_stable(prob.object_points, prob.image_points, SIZE, "rational-r",
+                               unconstrained=unc)
+        rows.append((seed, true_cam, prob, fov, unc, cal))
     return rows
 
 
 @pytest.fixture(scope="module")
-def unconstrained(suite):
-    """The plain (unconstrained) rational-r fit of every case, by seed."""
-    from jaxcal.calib import calibrate
+def suite(fits):
+    return [(seed, true_cam, prob, fov, cal) for seed, true_cam, prob, fov, _unc, cal in fits]
 
-    return {seed: calibrate(prob.object_points, prob.image_points, SIZE, "rational-r")
-            for seed, _true_cam, prob, _fov, _cal in suite}
+
+@pytest.fixture(scope="module")
+def unconstrained(fits):
+    """The plain (unconstrained) rational-r fit of every case, by seed."""
+    return {seed: unc for seed, *_, unc, _cal in fits}
 
 
 def test_unconstrained_rational_fit_fails_often(suite, unconstrained):
@@ -133,3 +147,20 @@ def test_report_corner_errors(suite, unconstrained):
         assert np.isfinite(st_err[-1])
     for name, e in (("unconstrained", unc_err), ("stable", st_err)):
         print(f"\ncorner error px, {name:14s} {np.round(e, 1)} median {np.median(e):.1f}")
+
+
+def test_bundled_chessboard_certified(tmp_path, capsys):
+    """The bundled chessboard (tests/test_stability_pipeline.py's real-data check): 13 views of
+    9×6 fitted with rational-r, the model and padded size of the cases above."""
+    cal = _check_real(BUNDLED_DATA / "opencv_left_chessboard")
+    from jaxcal.io import write_calibration_json
+
+    path = tmp_path / "calibration.json"
+    write_calibration_json(path, cal)
+    stored = json.loads(path.read_text())
+    assert stored["stability"]["certified"] is True
+    # the written file passes `jaxcal diagnose` on the image, with the same constraints
+    args = _diagnose_parser().parse_args(
+        [str(path), "--constraints", ",".join(stored["stability"]["constraints"])])
+    assert main_diagnose(args) == 0
+    assert "certified stable" in capsys.readouterr().out
