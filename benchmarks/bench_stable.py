@@ -279,7 +279,8 @@ BEFORE = "before"  # the settings before the issue-17 speed work
 PREVIOUS = "previous"  # the settings after its second profile, before the third
 # per schedule: the warm start's bilinear budget (steps, relative decrease), the refinement's
 # first penalty, inner solve (steps, ftol), outer loop (mu_decay, mu_min, grow), and whether an
-# enlargement round may be skipped when the RMS is already within ENLARGE_RMS_RATIO
+# enlargement round may be skipped when the RMS is already within ENLARGE_RMS_RATIO (the
+# pipeline's other savings of the third profile, repeated work removed, are not undone)
 SCHEDULES = {
     BEFORE: dict(warm=(20, 1e-6), rho_scale=1.0, inner=(50, 1e-10), outer=(0.1, 1e-12, 10.0),
                  enlarge_early_stop=False),

@@ -78,7 +78,6 @@ MAX_PINHOLE_ANGLE_DEG = 85.0  # a pinhole model's certified interval may reach a
 CORNER_SLACK = 1e-6  # r̄ = (1 + slack) × the corners' radius when the fit is checked as it is
 COVER_GROW = 1.15  # r̄ ← grow × r_corners in the covering warm start
 COVER_ROUNDS = 12
-FIRST_COVER_FROM_FIT = True  # the covering warm start starts from the unconstrained fit's corners
 WARM_MARGIN = 1e-6  # margin of the warm start (relative, system.py normalisation)
 REFINE_MARGIN = 1e-7  # margin of the refinement (relative, refine.py normalisation)
 ENLARGE_ROUNDS = 4  # refinements with r̄ enlarged while the corners press against its end
@@ -91,7 +90,7 @@ FALLBACK_OUTER = 3  # outer iterations of the K/pose refinement at fixed distort
 # refinement needs (it keeps the bilinear constraints exactly); the warm start's own default
 # (20 sequential convex steps to a relative decrease of 1e-6) took most of a repaired fit's
 # time and gave no better refinement (docs/stability.md, "Where the time goes")
-WARM_BILINEAR_STEPS = 1
+WARM_BILINEAR_STEPS = 3
 WARM_REL_TOL = 1e-3
 
 REFINEMENT_KEYS = ("status", "violation", "outer_iterations", "lm_iterations", "certified",
@@ -355,7 +354,7 @@ def calibrate_stable(
     Rp[:V], tp[:V] = R0, t0
     theta_unc = np.concatenate([np.asarray(cal.camera.intrinsics), coeffs_unc])
     corners = image_corners(size) if user_r is None else None
-    r_start = user_r if user_r is not None else _first_cover_radius(family, r_unc, data_r)
+    r_start = user_r
     t_ws = t_ref = 0.0
     rounds: list[dict[str, Any]] = []
     candidates = []
@@ -440,21 +439,6 @@ def _rms(ref: StableRefinement, use: np.ndarray) -> float:
     V, N = use.shape
     r = ref.residuals[:V, :N]
     return float(np.sqrt(np.sum(np.sum(r**2, axis=-1) * use) / use.sum()))
-
-
-def _first_cover_radius(family, r_unc: float, data_r: float) -> float | None:
-    """The covering warm start's first interval on the whole image: ``COVER_GROW`` × where the
-    unconstrained fit says the corners are (its corners' radius, or the end of its increasing
-    branch when it folds before them: the corners lie beyond), at least ``COVER_GROW`` × the
-    data's radius; None (the warm start's own default, the data) for the division model,
-    whose argument ``r_d`` the unconstrained interval does not give. Starting there instead of
-    at the data saves the enlarging rounds that would reach it (one Clarabel warm start
-    each)."""
-    if family.argument == "r_d" or not FIRST_COVER_FROM_FIT:
-        return None
-    est = r_unc / 1.05 if r_unc > 0 else data_r  # _unconstrained_interval's 1.05 undone
-    r = COVER_GROW * max(est, data_r)
-    return min(r, math.pi) if family.argument == "theta" else r
 
 
 def _warm(model, family, names, theta, R, t, o, q, use, size, r_start, cover: bool,
