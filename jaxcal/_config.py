@@ -55,14 +55,14 @@ WORKER_COMMANDS = ("calibrate", "demo")
 def command_words() -> list[str] | None:
     """The words of this process's ``jaxcal`` command line (``jaxcal WORDS`` as the installed
     script, ``python [options] -m jaxcal WORDS``), ``None`` in any other process."""
-    argv = list(getattr(sys, "orig_argv", ()) or ())
+    argv = list(getattr(sys, "orig_argv", ()) or ())  # as launched (not a spawned child's)
     i = 1
-    while i < len(argv) - 1 and argv[i].startswith("-") and argv[i] not in ("-", "-c"):
+    while i < len(argv) and argv[i].startswith("-") and argv[i] not in ("-", "-c"):
         if argv[i] == "-m":
-            return argv[i + 2:] if argv[i + 1] == "jaxcal" else None
+            return argv[i + 2:] if argv[i + 1:i + 2] == ["jaxcal"] else None
         i += 2 if argv[i] in ("-X", "-W") else 1
-    if sys.argv and os.path.basename(sys.argv[0]) == "jaxcal":
-        return sys.argv[1:]
+    if i < len(argv) and os.path.basename(argv[i]) == "jaxcal":
+        return argv[i + 1:]
     return None
 
 
