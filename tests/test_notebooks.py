@@ -7,6 +7,12 @@ that looks only there. So a fresh venv needs ``ipykernel``, ``nbclient`` and ``n
 in ``~/.local/share/jupyter`` that points at another Python cannot shadow the venv's.
 The kernel runs with ``JAXCAL_NOTEBOOK_SMALL=1`` (notebooks shrink their sizes) and
 ``MPLBACKEND=Agg``.
+
+One kernel serves every notebook of the module (a kernel start and the imports of JAX, jaxcal
+and matplotlib cost seconds each): before each notebook its namespace is cleared
+(``%reset -f``) and its figures closed, so a notebook that uses a name it does not define or
+import itself still fails. What a notebook changes in imported modules stays for the next, so
+the one that turns JAX's persistent compilation cache on (``rig.ipynb``) runs last.
 """
 
 import json
@@ -23,9 +29,16 @@ from jupyter_client.kernelspec import KernelSpecManager  # noqa: E402
 from jupyter_client.manager import KernelManager  # noqa: E402
 
 NOTEBOOK_DIR = pathlib.Path(__file__).resolve().parents[1] / "notebooks"
-NOTEBOOKS = sorted(NOTEBOOK_DIR.glob("*.ipynb"))
+# rig.ipynb last: it enables JAX's persistent compilation cache in the shared kernel
+NOTEBOOKS = sorted(NOTEBOOK_DIR.glob("*.ipynb"), key=lambda p: (p.name == "rig.ipynb", p.name))
 CELL_TIMEOUT_S = 120
 KERNEL_NAME = "jaxcal-test-python"
+# run first in the shared kernel for each notebook: a clean namespace, no figures left open
+RESET_CELL = """%reset -f
+import sys as _sys
+if "matplotlib.pyplot" in _sys.modules:
+    _sys.modules["matplotlib.pyplot"].close("all")
+del _sys"""
 
 
 def _kernel_manager(tmp_path: pathlib.Path) -> KernelManager:
@@ -58,21 +71,45 @@ def test_notebook_is_stored_without_outputs(path):
             assert cell.execution_count is None, f"{path.name}: cell {i} has an execution count"
 
 
+def _start_kernel(km: KernelManager) -> None:
+    with pytest.MonkeyPatch.context() as mp:  # the kernel inherits the environment at start
+        mp.setenv("JAXCAL_NOTEBOOK_SMALL", "1")
+        mp.setenv("MPLBACKEND", "Agg")
+        mp.setenv("OPENBLAS_NUM_THREADS", "1")
+        km.start_kernel(cwd=str(NOTEBOOK_DIR))
+
+
+@pytest.fixture(scope="module")
+def kernel(tmp_path_factory):
+    """One running kernel for the module's notebooks (module docstring)."""
+    km = _kernel_manager(tmp_path_factory.mktemp("notebook-kernel"))
+    _start_kernel(km)
+    try:
+        yield km
+    finally:
+        km.shutdown_kernel(now=True)
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.name for p in NOTEBOOKS])
-def test_notebook_executes(path, tmp_path, monkeypatch):
-    monkeypatch.setenv("JAXCAL_NOTEBOOK_SMALL", "1")
-    monkeypatch.setenv("MPLBACKEND", "Agg")
-    monkeypatch.setenv("OPENBLAS_NUM_THREADS", "1")
+def test_notebook_executes(path, kernel):
+    if not kernel.is_alive():  # an earlier notebook killed it: a fresh one
+        kernel.cleanup_resources()
+        _start_kernel(kernel)
     nb = nbformat.read(path, as_version=4)
+    nb.cells.insert(0, nbformat.v4.new_code_cell(RESET_CELL))
     client = nbclient.NotebookClient(
         nb,
-        km=_kernel_manager(tmp_path),
+        km=kernel,  # not owned: the client leaves it running
         timeout=CELL_TIMEOUT_S,
         resources={"metadata": {"path": str(path.parent)}},
     )
     start = time.perf_counter()
-    client.execute()  # raises CellExecutionError, with the traceback, if a cell fails
+    try:
+        client.execute()  # raises CellExecutionError, with the traceback, if a cell fails
+    finally:
+        if client.kc is not None:
+            client.kc.stop_channels()
     elapsed = time.perf_counter() - start
     errors = [
         out
@@ -83,4 +120,4 @@ def test_notebook_executes(path, tmp_path, monkeypatch):
     ]
     assert not errors
     # times are not asserted (shared CI machines); the budget is < 30 s, see -s output
-    print(f"{path.name}: executed in {elapsed:.1f} s (kernel start-up included)")
+    print(f"{path.name}: executed in {elapsed:.1f} s (in the shared kernel)")
