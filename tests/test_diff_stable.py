@@ -22,7 +22,13 @@ import pytest
 from jaxcal import InputError
 from jaxcal.calib import tie_matrix
 from jaxcal.calib.synthetic import synthetic_problem
-from jaxcal.diff.stable import jitted_stable_kkt, polish_stable, prepare_kkt, stable_kkt
+from jaxcal.diff.stable import (
+    NEWTON_ITERS,
+    jitted_stable_kkt,
+    polish_stable,
+    prepare_kkt,
+    stable_kkt,
+)
 from jaxcal.models import make_camera, model_from_name
 from jaxcal.stability import diagnose
 from jaxcal.stability.pipeline import calibrate_stable
@@ -134,7 +140,9 @@ def test_gradient_wrt_image_points(case):
     prob, data = res.problem, res.data
     q = np.asarray(data.image_points)
     w = np.asarray(data.weights)[..., None]
-    polish = jitted_stable_kkt()
+    # the program polish_stable compiled (its max_iter: jitted_stable_kkt() would be another
+    # cache entry of functools.cache, so another jit and another compilation)
+    polish = jitted_stable_kkt(NEWTON_ITERS)
 
     def rerun(q):
         return np.asarray(_outputs(polish(prob, data._replace(image_points=jnp.asarray(q)))))
