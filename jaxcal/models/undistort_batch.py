@@ -16,10 +16,16 @@ interval converges geometrically in the degree (Trefethen 2013, *Approximation T
 Approximation Practice*, ch. 8): the start is exact up to the tangential, prism and tilt terms
 and to ~1e-8 or better of the radial inverse for a lens whose fold is outside the points' range.
 
-A few unguarded Newton steps (quadratic convergence) follow, fixed in number (no loop); for the
-OpenCV models without tilt the distortion and its 2×2 Jacobian are written out in closed form
-(``_opencv_value_and_jac``), for the others they come from forward-mode autodiff. A point is
-*accepted* when the verdict of ``solve_inverse`` holds at the result (residual
+A few unguarded Newton steps (quadratic convergence) follow, fixed in number: ``NEWTON_STEPS``
+for the OpenCV models with tangential, prism or tilt terms, and for the purely radial lenses
+``RADIAL_NEWTON_STEPS`` or a single one where the start's relative error, measured on the fit's
+own samples, is below ``ONE_STEP_START_ERR``. For the OpenCV models without tilt the distortion
+and its 2×2 Jacobian are written out in closed form (``_opencv_value_and_jac``), for the others
+they come from forward-mode autodiff. The steps run in a ``lax.fori_loop`` whose carry is the
+point as one complex array ``x + iy``: the loop body is one element-wise loop evaluating the
+distortion and its Jacobian once per point (two real arrays make XLA emit one loop per
+coordinate, each evaluating them; outside a loop it splits the complex array back into them).
+A point is *accepted* when the verdict of ``solve_inverse`` holds at the result (residual
 ``≤ tol·max(1, |p_d|)``, ``det D′ > 0`` — taken at the last Newton iterate with a relative
 margin ``DET_MARGIN`` —, finite) and, in addition, its ``|p_d|`` is inside the fitted range
 below the sampled fold and its solution within the radius of the sampled fold, so that it is
@@ -27,7 +33,8 @@ the branch's preimage (the one ``solve_inverse`` returns), and its residual is b
 ``ACCEPT_TOL·tol``, where ``solve_inverse`` itself stops, so that it is as accurate. Every other
 point is solved again by ``solve_inverse``, in compacted chunks of ``fallback_capacity(n)``
 points, inside a ``lax.cond`` taken only when such a point exists, so results and flags are
-those of the safeguarded solver wherever the fast path does not settle a point.
+those of the safeguarded solver wherever the fast path does not settle a point
+(``docs/undistortion.md``).
 
 The fisheye model's θ equation ``θ_d(θ) = |p_d|`` is one-dimensional and is fitted (``θ/θ_d``
 in ``θ_d²``) and solved the same way (:func:`solve_theta_batch`).
@@ -365,7 +372,7 @@ def solve_distortion_batch(
         xd, yd, a, b, c, d = value_and_jac(x, y)
         ex, ey = xd - tx, yd - ty
         det = a * d - b * c
-        if closed_form:
+        if closed_form:  # divisions or the reciprocal: the same speed here, within noise
             x, y = x - (d * ex - b * ey) / det, y - (a * ey - c * ex) / det
         else:
             inv_det = 1 / det
