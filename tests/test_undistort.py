@@ -192,3 +192,20 @@ def test_batched_fisheye_equals_the_safeguarded_solver():
     p_ref = p_ref * (np.tan(theta_ref[:, 0]) / np.where(rd > 0, rd, 1.0))[:, None]
     assert np.abs(np.asarray(res.p) - p_ref)[conv].max() * 250.0 < ROUNDTRIP_TOL_PX
     assert miss_px(cam, res.p, q)[conv].max() < ROUNDTRIP_TOL_PX
+
+
+def test_radial_lens_with_an_accurate_start_takes_one_newton_step():
+    """A mild fisheye lens (the one of benchmarks/bench_models.py): the fitted start is within
+    1e-10 of the inverse, so one Newton step settles every point (iterations = 1) and the
+    result is the known undistorted point to 1e-9 px (rays drawn up to 55° off axis)."""
+    k = np.array([-0.02, 0.003, -0.001, 0.0002])
+    cam = make_camera(Fisheye(), K, k)
+    rng = np.random.default_rng(9)
+    theta = np.radians(55.0) * np.sqrt(rng.uniform(0.0, 1.0, N))
+    a = rng.uniform(-np.pi, np.pi, N)
+    p = np.tan(theta)[:, None] * np.column_stack([np.cos(a), np.sin(a)])
+    q = np.asarray(normalized_to_pixels(cam.intrinsics, cam.model.distort(cam.coeffs, p)))
+    res = undistort_pixels(cam, q)
+    assert bool(np.all(res.converged))
+    np.testing.assert_array_equal(np.asarray(res.iterations), 1)
+    assert np.abs(np.asarray(res.p) - p).max() * K[0, 0] < ROUNDTRIP_TOL_PX
