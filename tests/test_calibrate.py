@@ -1,7 +1,9 @@
 """Planar calibration against OpenCV's results on real data and against synthetic ground truth."""
 
+import functools
 import json
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -19,6 +21,7 @@ RMS_RATIO = 1.001  # ours ≤ OpenCV's RMS × this
 FOCAL_REL = 0.002  # fx, fy within 0.2 %
 PP_PX = 0.5  # cx, cy within 0.5 px
 STD_REL = 0.10  # standard deviations within 10 %
+ASPECT = np.asarray(1.0)  # the fx/fy argument of the fit, as calibrate() passes it
 OPENCV_KEYS = {"opencv5": "pinhole_default", "opencv8": "pinhole_rational", "fisheye": "fisheye"}
 
 
@@ -161,26 +164,31 @@ def test_batch_equals_separate_and_isolates_bad_items():
     batch = core.jitted_fit_batch(model)(
         jnp.asarray(O), jnp.asarray(Q_bad), jnp.asarray(W), size, jnp.asarray(tie), 1.0, opts
     )
-    single = core.jitted_fit(model)
+    single = core.jitted_fit(model, False)  # the cache key calibrate() uses
     for k in range(8):
         if k == 3:
             assert int(batch.status[k]) == Status.non_finite
             continue
+        # aspect as calibrate() passes it (a float64 array, not a weakly typed Python float):
+        # the same compiled program as the 12-view calibrations of this file
         one = single(
             jnp.asarray(O[k]),
             jnp.asarray(Q[k]),
             jnp.asarray(W[k]),
             size[k],
             jnp.asarray(tie),
-            1.0,
+            ASPECT,
             opts,
         )
         assert int(batch.status[k]) == Status.converged
         np.testing.assert_allclose(batch.theta[k], one.theta, rtol=1e-9, atol=1e-9)
-    # padding does not change the answer: item 0 without padding, through the public API
-    cal = calibrate(*items[0], SIZE, "opencv5")
-    np.testing.assert_allclose(cal.camera.intrinsics, batch.theta[0][:5], rtol=1e-9, atol=1e-9)
-    np.testing.assert_allclose(cal.camera.coeffs, batch.theta[0][5:], rtol=1e-9, atol=1e-9)
+    # padding does not change the answer: item 4 (9 views of 45 points) unpadded through the
+    # public API, which pads it itself (copies of real points, weight 0) where the batch has
+    # zeros; 9 views pad to the 16 views of the 12-view calibrations, whose program it reuses
+    cal = calibrate(*items[4], SIZE, "opencv5")
+    assert len(items[4][0]) == 9 and len(items[4][0][0]) == 45
+    np.testing.assert_allclose(cal.camera.intrinsics, batch.theta[4][:5], rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(cal.camera.coeffs, batch.theta[4][5:], rtol=1e-9, atol=1e-9)
 
 
 def test_robust_loss_and_outlier_rejection():
@@ -294,11 +302,11 @@ def _padded(name="rational-r", noise_px=0.2, seed=4):
 def test_resumed_solve_repeats_the_uninterrupted_one():
     model, (O, Q, W), tie = _padded("opencv5")
     size = jnp.asarray(SIZE, float)
-    fit = core.jitted_fit(model)
-    full = fit(O, Q, W, size, tie, 1.0, lm.LMOptions())
+    fit = core.jitted_fit(model, False)
+    full = fit(O, Q, W, size, tie, ASPECT, lm.LMOptions())
     assert int(full.status) == Status.converged and int(full.iterations) >= 4
     k = int(full.iterations) // 2
-    part = fit(O, Q, W, size, tie, 1.0, lm.LMOptions(max_iter=k))
+    part = fit(O, Q, W, size, tie, ASPECT, lm.LMOptions(max_iter=k))
     assert int(part.status) == Status.max_steps and int(part.iterations) == k
     rest = core.jitted_refine(model)(part.theta, part.R, part.t, O, Q, W, tie, lm.LMOptions(),
                                      part.resume)
@@ -311,15 +319,27 @@ def test_resumed_solve_repeats_the_uninterrupted_one():
     assert int(cold.iterations) != int(rest.iterations)
 
 
+@functools.partial(jax.jit, static_argnums=(0, 1))
+def _plain_solve(model, geodesic, th0, R0, t0, O, Q, W, tie, options):
+    """lm.solve on the autodiff residuals alone (no closed-form view Jacobian), compiled."""
+    data = core.ViewData(O, Q, W)
+    return lm.solve(core.make_residual(model), th0, R0, t0, data, tie, jnp.any(W > 0, axis=-1),
+                    options, geodesic=geodesic)
+
+
 def test_geodesic_acceleration_reaches_the_same_minimum():
     model, (O, Q, W), tie = _padded("rational-r")
-    th0, R0, t0 = core.initialise(model, O, Q, W > 0, jnp.asarray(SIZE, float))
-    data = core.ViewData(O, Q, W)
-    vmask = jnp.any(W > 0, axis=-1)
+    # the calibration's own start (core.initialise), from its compiled fit stopped before the
+    # first step: the program of the 12-view rational-r calibration above
+    start = core.jitted_fit(model, False)(O, Q, W, jnp.asarray(SIZE, float), tie, ASPECT,
+                                   lm.LMOptions(max_iter=0))
+    assert int(start.iterations) == 0
+    np.testing.assert_array_equal(start.theta, start.theta_init)
+    th0, R0, t0 = start.theta_init, start.R, start.t
     out = {}
     for geo in (False, True):
-        out[geo] = lm.solve(core.make_residual(model), th0, R0, t0, data, tie, vmask,
-                            lm.LMOptions(max_iter=300, dtol=0.0), geodesic=geo)
+        out[geo] = _plain_solve(model, geo, th0, R0, t0, O, Q, W, tie,
+                                lm.LMOptions(max_iter=300, dtol=0.0))
         assert int(out[geo].status) == Status.converged
     np.testing.assert_allclose(out[True].cost, out[False].cost, rtol=1e-9)
     # the coefficients lie in a flat valley (numerator and denominator nearly cancel): only
