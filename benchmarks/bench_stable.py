@@ -299,7 +299,7 @@ def _with_schedule(schedule: str | None, fn):
 
     cfg = SCHEDULES[schedule]
     saved = (pipeline.WARM_BILINEAR_STEPS, pipeline.WARM_REL_TOL, pipeline.refine_stable,
-             pipeline.ENLARGE_RMS_RATIO)
+             pipeline.ENLARGE_RMS_RATIO, pipeline.RETRY_OPTIONS)
 
     def refine_schedule(*args, **kwargs):
         decay, mu_min, grow = cfg["outer"]
@@ -314,11 +314,12 @@ def _with_schedule(schedule: str | None, fn):
     pipeline.refine_stable = refine_schedule
     if not cfg["enlarge_early_stop"]:
         pipeline.ENLARGE_RMS_RATIO = 0.0
+    pipeline.RETRY_OPTIONS = None  # the retry with the slower schedule came with the faster
     try:
         return fn()
     finally:
         (pipeline.WARM_BILINEAR_STEPS, pipeline.WARM_REL_TOL, pipeline.refine_stable,
-         pipeline.ENLARGE_RMS_RATIO) = saved
+         pipeline.ENLARGE_RMS_RATIO, pipeline.RETRY_OPTIONS) = saved
 
 
 def _suite(n_cases: int, quick: bool = False, compare: str | None = None) -> dict:

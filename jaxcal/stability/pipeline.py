@@ -93,6 +93,14 @@ FALLBACK_OUTER = 3  # outer iterations of the K/pose refinement at fixed distort
 WARM_BILINEAR_STEPS = 3
 WARM_REL_TOL = 1e-3
 
+# when a refinement with the default (fast) schedule fails (not certified, not covering, or
+# ending above its start; opencv8 suite case 15: 40 outer iterations, cost 58 → 138 px²), it
+# is run once more with the schedule before the third issue-17 profile (20 inner steps to
+# 1e-10, μ ← 0.03μ down to 1e-12, ρ ← 10ρ) before the pipeline falls back to "warm start only";
+# None: no retry
+RETRY_OPTIONS = (ALOptions(grow=10.0, mu_min=1e-12, mu_decay=0.03),
+                 calib_lm.LMOptions(max_iter=20, ftol=1e-10))
+
 REFINEMENT_KEYS = ("status", "violation", "outer_iterations", "lm_iterations", "certified",
                    "min_gram_eigenvalue")  # of StableRefinement, in extras["stability"]
 METHOD_UNCONSTRAINED = "unconstrained already stable"
@@ -375,11 +383,17 @@ def calibrate_stable(
         ref = refine_stable(model, theta_ws, Rp, tp, Op, Qp, Wp, tie, r_bar, names,
                             margin=REFINE_MARGIN, lm_options=lm_options, al_options=al_options,
                             corners=corners)
-        t_ref += time.perf_counter() - t_ref0
         covers, corner_r = _coverage(model, ref.theta, size, r_bar)
-        # a refinement that ends above its start has failed, whatever its certificate
-        good = (ref.certified and ref.status != "non_finite" and (user_r is not None or covers)
-                and ref.reprojection_cost <= ref.start_cost)
+        good = _refined_ok(ref, covers, user_r)
+        if not good and RETRY_OPTIONS is not None and (al_options, lm_options) == (
+                ALOptions(), INNER_OPTIONS):
+            # the fast default schedule failed: once more with the slower, stiffer one
+            ref = refine_stable(model, theta_ws, Rp, tp, Op, Qp, Wp, tie, r_bar, names,
+                                margin=REFINE_MARGIN, lm_options=RETRY_OPTIONS[1],
+                                al_options=RETRY_OPTIONS[0], corners=corners)
+            covers, corner_r = _coverage(model, ref.theta, size, r_bar)
+            good = _refined_ok(ref, covers, user_r)
+        t_ref += time.perf_counter() - t_ref0
         rms = _rms(ref, use)
         rounds.append({"r_max": float(r_bar), "rms_px": rms, "certified": bool(good),
                        "corner_radius": corner_r, "status": ref.status})
@@ -433,6 +447,14 @@ def calibrate_stable(
         tie if method == METHOD_REFINED else _fixed_coeff_tie(tie), final.reduced, status,
         cal.iterations + final.lm_iterations, rejected=cal.rejected, config=config,
         extras={**cal.extras, "stability": info, "time_s": time.perf_counter() - t_start})
+
+
+def _refined_ok(ref: StableRefinement, covers: bool, user_r) -> bool:
+    """A refinement is kept when certified, finite, covering the image (unless the user chose
+    the interval) and not above its start: one that ends above its start has failed, whatever
+    its certificate."""
+    return bool(ref.certified and ref.status != "non_finite" and (user_r is not None or covers)
+                and ref.reprojection_cost <= ref.start_cost)
 
 
 def _rms(ref: StableRefinement, use: np.ndarray) -> float:
