@@ -417,9 +417,14 @@ def prepare_kkt(
     return prob, active
 
 
-@functools.cache
 def jitted_stable_kkt(max_iter: int = NEWTON_ITERS):
-    """``jax.jit`` of :func:`stable_kkt` (cached; what :func:`polish_stable` runs)."""
+    """``jax.jit`` of :func:`stable_kkt` (cached per ``max_iter``, whether given or defaulted;
+    what :func:`polish_stable` runs)."""
+    return _jitted_stable_kkt(int(max_iter))
+
+
+@functools.cache
+def _jitted_stable_kkt(max_iter: int):
     return jax.jit(functools.partial(stable_kkt, max_iter=max_iter))
 
 
