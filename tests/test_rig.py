@@ -118,13 +118,15 @@ def test_rotation_median_ignores_an_outlier():
 
 
 def test_chain_connected_mixed_rig():
-    """Cameras 0 and 3 never see the board together; three lens models in one rig."""
+    """Cameras 0 and 3 never see the board together; three lens models in one rig. The 6×4
+    board of the Bumblebee2 set and 9–16 views for the opencv5 cameras (seed 1: 11 and 12): their
+    single-camera fits run on the program of the Bumblebee2 cameras' fits."""
     models = ["opencv5", "pinhole", "fisheye", "opencv5"]
     cams = [_camera("opencv5", [-0.2, 0.05, 1e-3, -1e-3, 0.0]), _camera("pinhole", []),
             _camera("fisheye", [0.05, -0.01, 2e-3, 0.0], f=300.0),
             _camera("opencv5", [-0.1, 0.02, 0.0, 0.0, 0.0])]
     T = line_rig(4, spacing=0.2, yaw_step_deg=30.0)
-    syn = synthetic_rig(cams, [(640, 480)] * 4, T, 24, seed=2)
+    syn = synthetic_rig(cams, [(640, 480)] * 4, T, 24, board=(6, 4), seed=1)
     assert not np.any(syn.seen[0] & syn.seen[3])
     rig = calibrate_rig(list(syn.views), models)
     assert rig.status == "converged"
