@@ -3,7 +3,8 @@ refinement, and ``jaxcal handeye --corners ... --intrinsics ...``.
 
 Synthetic scenes (ground truth) run everywhere; the KUKA checks skip without
 ../shared/data/handeye_kuka_1. Every synthetic scene has N_VIEWS views of the same board so the
-jitted kernels compile once for the file.
+jitted kernels compile once for the file: the KUKA set's 30 views of a 28×17 board, so that its
+checks run on the same programs.
 """
 
 import argparse
@@ -22,9 +23,9 @@ from jaxcal.handeye import corners, diagnostics, poses
 from jaxcal.handeye.synthetic import _perturb
 from jaxcal.io import CornerSet, read_corners, write_corners
 
-N_VIEWS = 15  # as N_POSES of test_handeye.py: the global and SE(3) kernels are shared
-BOARD = (8, 6)
-SQUARE_M = 0.04
+N_VIEWS = 30  # as the KUKA set (handeye_kuka_1): PnP, chain and SE(3) kernels are shared
+BOARD = (28, 17)  # the KUKA board's inner corners (476 points per view)
+SQUARE_M = 0.01
 PIXEL_NOISE = 0.2  # px, standard deviation per coordinate
 K = np.array([[820.0, 0.0, 330.0], [0.0, 815.0, 245.0], [0.0, 0.0, 1.0]])
 DIST = np.array([-0.12, 0.05, 1e-3, -5e-4, 0.0])
@@ -138,7 +139,7 @@ def test_reprojection_refinement_reaches_the_chain_minimum(noisy):
     assert fit.chain_rms_px <= g.corners.chain_rms_px + 1e-12
     assert fit.chain_rms_px <= rms_truth + 1e-12
     assert fit.chain_rms_px < fit.chain_rms_px_before
-    # and it is close to the truth: robot noise 0.05°, 0.5 mm over 15 views
+    # and it is close to the truth: robot noise 0.05°, 0.5 mm over N_VIEWS views
     rot = np.degrees(Rotation.from_matrix(r.X[:3, :3] @ sc.X_true[:3, :3].T).magnitude())
     assert rot < 0.1 and np.linalg.norm(r.X[:3, 3] - sc.X_true[:3, 3]) < 2e-3
     # the per-pose diagnostics refer to the refined transforms
