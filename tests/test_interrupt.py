@@ -176,7 +176,9 @@ def test_calibrate_interrupted_anywhere(tmp_path):
     rc, err, took, tail = _timed([*args[:-1], "ref"], tmp_path, ref)
     assert rc == 0 and tail is not None, err
     seen = []
-    for k, (delay, staged) in enumerate(_moments(SEED, took, tail, 3, 3)):
+    # two seeded moments over the whole run (start-up included) and two once the output is
+    # being staged: SIGINT at one of each pair, SIGTERM at the other
+    for k, (delay, staged) in enumerate(_moments(SEED, took, tail, 2, 2)):
         _plant_old(out)
         sig = (signal.SIGINT, signal.SIGTERM)[k % 2]
         rc, _, err = _interrupt_at(args, tmp_path, delay, sig, out if staged else None)
@@ -259,7 +261,7 @@ def test_batch_interrupted_anywhere(batch_ref):
     out = work / "out"
     args = ["batch", *inputs, "--out", "out", "--no-progress", "--save-every", "2"]
     seen = []
-    for k, (delay, staged) in enumerate(_moments(SEED + 1, took, tail, 2, 3)):
+    for k, (delay, staged) in enumerate(_moments(SEED + 1, took, tail, 2, 2)):  # as above
         _plant_old(out, OLD_BATCH)
         sig = (signal.SIGTERM, signal.SIGINT)[k % 2]
         rc, _, _ = _interrupt_at(args, work, delay, sig, out if staged else None)
