@@ -109,10 +109,17 @@ class ViewPlan(NamedTuple):
 
 def plan_state(model, theta, R, t, data, tie, sigma2) -> PlanState:
     """:class:`PlanState` from a solution and its data (:class:`jaxcal.diff.CalibData`)."""
-    _, _, _, S = reduced_information(model, jnp.asarray(theta), jnp.asarray(R), jnp.asarray(t),
-                                     data, jnp.asarray(tie))
+    S = _reduced_schur(model, jnp.asarray(theta), jnp.asarray(R), jnp.asarray(t), data,
+                       jnp.asarray(tie))
     return PlanState(core.camera_from_theta(model, jnp.asarray(theta)), S,
                      jnp.asarray(sigma2, jnp.float64), jnp.asarray(tie, jnp.float64))
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _reduced_schur(model, theta, R, t, data, tie):
+    """The Schur complement of :func:`reduced_information`, as one compiled program (run
+    eagerly, each of its operations is compiled on its own)."""
+    return reduced_information(model, theta, R, t, data, tie)[3]
 
 
 def grid_points(image_size, grid: tuple[int, int] = (9, 7)) -> np.ndarray:
