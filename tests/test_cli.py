@@ -323,10 +323,11 @@ def test_diagnose_certifies_or_rejects(tmp_path, capsys):
     assert "constraint" in line
 
 
-def test_calibrate_imports_no_other_command_library(tmp_path):
+def test_calibrate_imports_no_other_command_library(tmp_path, cache):
     """The options of a command are declared when it is parsed and its libraries imported when
     it runs: ``jaxcal calibrate`` (``--help`` too, and a whole calibration with its projection
-    uncertainty) imports neither hand-eye, stability, optimistix nor matplotlib."""
+    uncertainty) imports neither hand-eye, stability, optimistix nor matplotlib. (In the cache
+    folder of the subprocess test above, which holds the programs of this calibration.)"""
     corners = BUNDLED_DATA / "opencv_left_chessboard" / "corners.json"
     code = f"""if True:
         import contextlib, sys
@@ -337,7 +338,9 @@ def test_calibrate_imports_no_other_command_library(tmp_path):
                      {str(tmp_path / "out")!r}]) == 0
         heavy = ("jaxcal.handeye", "jaxcal.stability", "optimistix", "matplotlib")
         print(sorted(m for m in sys.modules if m.startswith(heavy)))"""
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
+    env = dict(os.environ, JAXCAL_CACHE_DIR=str(cache), OPENBLAS_NUM_THREADS="1")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600,
+                          env=env)
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.strip().splitlines()[-1] == "[]"
 
