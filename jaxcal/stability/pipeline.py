@@ -15,7 +15,10 @@ calibration procedure of Heller, Henrion & Pajdla, ACCV 2014:
    them exactly, so a feasible start suffices;
 4. the constrained refinement of everything on the reprojection error
    (:func:`jaxcal.stability.refine.refine_stable`), keeping the Gram constraints and the image
-   corners inside the certified interval;
+   corners inside the certified interval; a refinement that fails with the fast default
+   schedule is run once more with the earlier one (``RETRY_OPTIONS``); while the corners press
+   against the interval's end it is enlarged and the warm start and refinement redone, unless
+   the RMS is already within ``ENLARGE_RMS_RATIO`` of the unconstrained fit's;
 5. the certificate: :func:`diagnose` on the final coefficients, independently of the Gram
    matrices. If the refinement does not pass it, the warm start's certified coefficients are kept
    and only K and the poses are refined (``method = "warm start only"``). On the whole image
