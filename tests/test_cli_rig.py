@@ -132,9 +132,10 @@ def test_pair_outside_the_opencv_family_gets_a_note(corners_run, tmp_path):
 
 def test_chain_rig_with_detections_from_either_end(tmp_path, capsys, no_cache):
     """Three cameras on a line, diverging (0 and 2 share no frame); every other view of each
-    camera listed from the far end, as a detector may list a symmetric 8x6 board: the canonical
+    camera listed from the far end, as a detector may list a symmetric 6x4 board: the canonical
     order restores them, the poses come out within 4σ of the truth, and only the pairs that
-    share frames get a stereo file."""
+    share frames get a stereo file. (The Bumblebee2 board: camera 1's 12 views pad to the size
+    of the Bumblebee2 cameras' fits, and cameras 0 and 2 (8 views each) share one program.)"""
     from jaxcal.models import Camera, model_from_name
     from jaxcal.rig.init import matrix_to_rotvec
     from jaxcal.rig.synthetic import line_rig, synthetic_rig
@@ -144,7 +145,7 @@ def test_chain_rig_with_detections_from_either_end(tmp_path, capsys, no_cache):
     cams = [Camera(np.array([500.0, 505.0, 317.0, 242.0, 0.0]), np.array(c),
                    model_from_name("opencv5")) for c in coeffs]
     T = line_rig(3, spacing=0.2, yaw_step_deg=35.0)
-    syn = synthetic_rig(cams, [(640, 480)] * 3, T, 16, seed=1)
+    syn = synthetic_rig(cams, [(640, 480)] * 3, T, 16, board=(6, 4), seed=4)
     assert syn.seen[0].any() and not np.any(syn.seen[0] & syn.seen[2])
     argv = ["calibrate-rig"]
     for c, (obj, img, size, frames) in enumerate(syn.views):
@@ -152,7 +153,7 @@ def test_chain_rig_with_detections_from_either_end(tmp_path, capsys, no_cache):
                    "image_points": np.asarray(q)[::-1 if v % 2 else 1].tolist()}
                   for v, (o, q, f) in enumerate(zip(obj, img, frames, strict=True))]
         path = tmp_path / f"cam{c}.json"
-        path.write_text(json.dumps({"image_size": list(size), "pattern_size": [8, 6],
+        path.write_text(json.dumps({"image_size": list(size), "pattern_size": [6, 4],
                                     "square_size": 0.04, "images": images}))
         argv += ["--camera", f"cam{c}={path}"]
     out = tmp_path / "out"
