@@ -1,4 +1,4 @@
-"""``calibrate_stable_batch``: the stable pipeline per item, the plain fits batched.
+"""``calibrate_stable_batch``: the stable pipeline per item, over threads or vmapped.
 
 References: :func:`calibrate_stable` on each item alone (certified flag, method, interval and
 RMS), a dense grid of the fitted division model's ``g = 1 + λ r_d²`` and ``q = 1 − λ r_d²`` on
@@ -22,9 +22,6 @@ from jaxcal.stability.pipeline import METHOD_UNCONSTRAINED, calibrate_stable
 
 SIZE = (640, 480)
 F_PX = 300.0
-# the plain batch's unconstrained fit equals calibrate()'s to ~1e-10 relative; the refinement
-# carries that to its result (docs/stability.md, "Batched")
-RMS_RTOL = 1e-6
 EXACT_RTOL = 1e-12  # the same unconstrained fit and the same unbatched program: bitwise
 DENSE = 20001
 
@@ -41,8 +38,8 @@ def _division_item(lam: float, seed: int):
 def batch():
     """Four items: two division lenses that fold just inside the image (λ ρ² ≈ 1.1: their
     unconstrained fits are not certified, so both are refined), a mild one certified as it
-    is, and a bad one (a NaN corner in view 2). Default execution (threads on CPU, the
-    unconstrained fits by the plain batch)."""
+    is, and a bad one (a NaN corner in view 2). Default execution (threads on CPU, each
+    item's own unconstrained fit)."""
     fold_a, fold_b = _division_item(0.62, 1), _division_item(0.62, 2)
     mild = _division_item(0.1, 3)
     O, Q, size = _division_item(0.1, 4)
@@ -69,8 +66,8 @@ def test_items_agree_with_calibrate_stable_alone(batch, alone):
         assert got.certified == r["certified"] == s["certified"] is True
         assert got.status == "certified" and got.message == ""
         assert s["method"] == r["method"] and s.keys() == r.keys()
-        assert s["r_max"] == pytest.approx(r["r_max"], rel=RMS_RTOL)
-        assert got.calibration.rms_px == pytest.approx(ref.rms_px, rel=RMS_RTOL)
+        assert s["r_max"] == pytest.approx(r["r_max"], rel=EXACT_RTOL)
+        assert got.calibration.rms_px == pytest.approx(ref.rms_px, rel=EXACT_RTOL)
         assert got.calibration.model.name == ref.model.name == "division"
     assert res.items[1].calibration.extras["stability"]["method"] == METHOD_UNCONSTRAINED
 

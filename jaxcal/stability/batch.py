@@ -7,9 +7,10 @@ diagnosis, warm start, enlargement rounds, ``warm start only``, image certificat
 certificate, fall-back order), with two differences in *where* things run
 (``docs/stability.md``, "Batched"):
 
-- step 1, the unconstrained fit, of all items at once by the plain batch
-  (:func:`jaxcal.batch.calibrate_batch`), or given by the caller (``jaxcal batch --stable``
-  passes its own), handed to each item's :func:`calibrate_stable` (``unconstrained=``);
+- step 1, the unconstrained fit, given by the caller (``jaxcal batch --stable`` passes its
+  plain batch's) or, with ``"vmap"``, of all items at once by the plain batch
+  (:func:`jaxcal.batch.calibrate_batch`), handed to each item's :func:`calibrate_stable`
+  (``unconstrained=``);
 - ``execution="threads"`` (default on CPU): a few threads (one per core) each take the next
   item; its refinements run through the unbatched program of :func:`refine_stable` (a
   :class:`_Direct` runner in :data:`jaxcal.stability.refine.REFINE_RUNNER`), overlapping other
@@ -36,8 +37,8 @@ the per-outer-iteration maximum of the inner steps (``stats``: ``paid_item_steps
 shapes per structure, so few compilations), a lone row through the unbatched program.
 
 **Same results.** ``"threads"``: the single call's program itself (bitwise, given the same
-unconstrained fit; the plain batch's agrees with :func:`jaxcal.calib.calibrate` to ~1e-10
-relative). ``"vmap"``: each item's refinement is the same traced program as the single
+unconstrained fit, as by default; a plain batch's agrees with :func:`jaxcal.calib.calibrate`
+to ~1e-10 relative). ``"vmap"``: each item's refinement is the same traced program as the single
 call's, vmapped; XLA orders a batched reduction differently, so a row agrees with the single call to
 rounding at its first step. On well-conditioned refinements the loops stop at the same
 iterations and the RMS agrees to ~1e-9 relative; on ill-conditioned ones (the rational
@@ -344,16 +345,28 @@ class _Direct:
     """The refinement runner of ``execution="threads"``: each call runs the unbatched program
     exactly as :func:`refine_stable` itself does (through :mod:`jaxcal._programs`), from the
     item's own thread, so an item's result is bitwise the one of :func:`calibrate_stable`
-    alone. The first call of each :func:`_key` runs alone (one compilation; the other threads
-    with that key wait for it); the calls' work is recorded for the statistics."""
+    alone. Only the refinement programs of different items run at once: every other step
+    (host work, the unconstrained fit and any other JAX call) runs while holding ``host``,
+    which a thread gives up only inside a refinement (two threads calling other JAX programs
+    at once stalled XLA:CPU, not diagnosed further). The first call of each :func:`_key` runs
+    alone (one compilation; the other threads with that key wait for it); the calls' work is
+    recorded for the statistics."""
 
     def __init__(self):
+        self.host = threading.Lock()
         self.lock = threading.Lock()
         self.ready: dict[tuple, threading.Event] = {}
         self.calls: list[tuple[int, int, float]] = []  # (outer iterations, inner steps, s)
 
     def __call__(self, st, args) -> ALResult:
         key = _key(st, args)
+        self.host.release()
+        try:
+            return self._run(st, args, key)
+        finally:
+            self.host.acquire()
+
+    def _run(self, st, args, key) -> ALResult:
         with self.lock:
             ready = self.ready.get(key)
             first = ready is None
@@ -388,7 +401,8 @@ def _run_threaded(n: int, fit_item: Callable[[int], None], workers: int) -> _Dir
                 i = next(nxt, None)
             if i is None:
                 return
-            fit_item(i)
+            with runner.host:
+                fit_item(i)
 
     threads = [threading.Thread(target=contextvars.Context().run, args=(loop,), daemon=True,
                                 name=f"jaxcal-stable-{k}") for k in range(min(workers, n))]
@@ -520,11 +534,14 @@ def calibrate_stable_batch(
       on_done: called as ``on_done(index, item)`` when an item finishes (from its thread).
       unconstrained: the items' unconstrained fits (step 1 of the pipeline), already computed
         with this ``model``, ``fix`` and ``calibrate_kwargs`` (``jaxcal batch`` passes its
-        plain batch's); None entries are refitted by their item. Default: all items fitted
-        at once by :func:`jaxcal.batch.calibrate_batch` (the vmapped plain fit, equal to
-        :func:`jaxcal.calib.calibrate` per item to the solver's precision) when
-        ``calibrate_kwargs`` holds nothing it lacks (robust losses, outlier rejection,
-        ``on_bad_view``: each item fits its own).
+        plain batch's); None entries are refitted by their item. Default: with ``"vmap"``
+        all items fitted at once by :func:`jaxcal.batch.calibrate_batch` (the vmapped plain
+        fit, equal to :func:`jaxcal.calib.calibrate` per item to the solver's precision)
+        when ``calibrate_kwargs`` holds nothing it lacks (robust losses, outlier rejection,
+        ``on_bad_view``: each item fits its own); with ``"threads"`` each item fits its own
+        in its thread (on CPU the in-process vmapped plain fit of 20 suite cameras took
+        longer than their 20 single fits), so each result is bitwise
+        :func:`calibrate_stable`'s.
 
     Returns:
       :class:`StableBatchResult`: items in input order, each with the :class:`Calibration`
@@ -548,7 +565,8 @@ def calibrate_stable_batch(
         calibrate_kwargs)
     t_plain = time.perf_counter()
     if unconstrained is None:
-        unconstrained = _plain_fits(problems, model, fix, calibrate_kwargs)
+        unconstrained = (_plain_fits(problems, model, fix, calibrate_kwargs)
+                         if execution == "vmap" else [None] * len(problems))
     unconstrained = list(unconstrained)
     plain_s = time.perf_counter() - t_plain
     results: list[StableItem | None] = [None] * len(problems)
