@@ -257,9 +257,14 @@ def fit_arrays(
     )
 
 
-@functools.cache
 def jitted_fit(model: LensModel, with_theta0: bool = False):
-    """A jitted :func:`fit_arrays` for ``model``, cached: each model compiles once per process."""
+    """A jitted :func:`fit_arrays` for ``model``, cached: each model compiles once per process
+    (one cache entry whether ``with_theta0`` is given or defaulted)."""
+    return _jitted_fit(model, bool(with_theta0))
+
+
+@functools.cache
+def _jitted_fit(model: LensModel, with_theta0: bool):
     if with_theta0:
         return jax.jit(
             lambda o, q, w, s, tie, a, opt, th0: fit_arrays(model, o, q, w, s, tie, a, opt, th0)
