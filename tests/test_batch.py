@@ -1,8 +1,10 @@
 """Batched calibration: equal to one-at-a-time, bad items isolated, identical when sharded.
 
-Every batch here has the same padded shape (8 fitted items, V ≤ 12, N = 70 → 80), so the
+Every batch here has the same padded shape (8 fitted items, V = 12, N ≤ 70 → 72), so the
 process compiles the batched fit and refine once; the sharded runs happen in subprocesses (the
-fake-device flag must be set before jax is imported).
+fake-device flag must be set before jax is imported). The two worker processes of
+``workers=2`` share a persistent compilation cache (``subprocess_cache``): the second loads
+what the first compiled.
 """
 
 import json
@@ -40,11 +42,14 @@ def _rotation(rvec: np.ndarray) -> np.ndarray:
     return np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * K @ K
 
 
-def make_item(seed: int, n_views: int, n_rows: int = 7, noise: float = NOISE_PX):
-    """A board of 10 × n_rows corners seen in n_views random poses, all inside the image."""
+def make_item(
+    seed: int, n_views: int, n_rows: int = 7, noise: float = NOISE_PX, n_points: int | None = None
+):
+    """A board of 10 × n_rows corners (its first ``n_points`` when given) seen in n_views
+    random poses, all inside the image."""
     rng = np.random.default_rng(seed)
     cam = make_camera(model_from_name(MODEL), TRUE_K, TRUE_COEFFS)
-    obj = board_points(10, 7, 0.03)[: 10 * n_rows]
+    obj = board_points(10, 7, 0.03)[: 10 * n_rows if n_points is None else n_points]
     n_try = 4 * n_views
     p = np.zeros((n_try, obj.shape[0], 3))
     for i in range(n_try):
@@ -61,8 +66,10 @@ def make_item(seed: int, n_views: int, n_rows: int = 7, noise: float = NOISE_PX)
 
 
 def good_items():
-    """8 items of two shapes: 8 views of 70 points, 12 views of 60 points."""
-    return [make_item(100 + k, n_views=8 + 4 * (k % 2), n_rows=7 - (k % 2)) for k in range(8)]
+    """8 items of two shapes: 12 views of 70 points, 10 views of 65 points (one program of
+    :func:`jaxcal.calib.calibrate` serves both: their coarse padded size is the same)."""
+    return [make_item(100 + k, n_views=12 - 2 * (k % 2), n_points=70 - 5 * (k % 2))
+            for k in range(8)]
 
 
 def bad_items(objs, imgs):
@@ -273,6 +280,13 @@ def shard_data(tmp_path_factory, goods):
     return tmp, ref
 
 
+@pytest.fixture(scope="module")
+def subprocess_cache(tmp_path_factory):
+    """A persistent compilation cache folder shared by the worker processes of ``workers=2``,
+    not by the test process itself (``tests/conftest.py``)."""
+    return tmp_path_factory.mktemp("batch_jax_cache")
+
+
 def _env(n_devices: int) -> dict:
     env = dict(os.environ)
     env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={n_devices}"
@@ -364,7 +378,23 @@ def test_batch_result_is_json_ready(mixed):
     assert d["status"] == "converged" and d["rounds"] >= 1
 
 
-def test_worker_processes_equal_the_in_process_batch(mixed):
+def _start_workers_with_cache(workers, folder) -> None:
+    """A fresh pool of two workers that share the persistent compilation cache ``folder`` (a
+    pool takes the folder of its parent's JAX option when it starts). The option is set only
+    while the pool starts: this test process decided at its first compilation not to use the
+    persistent cache (``tests/conftest.py``) and does not look at the option again."""
+    import jax
+
+    workers.shutdown()
+    saved = jax.config.jax_compilation_cache_dir
+    jax.config.update("jax_compilation_cache_dir", str(folder))
+    try:
+        workers.start(2)
+    finally:
+        jax.config.update("jax_compilation_cache_dir", saved)
+
+
+def test_worker_processes_equal_the_in_process_batch(goods, mixed, separate, subprocess_cache):
     """workers=2: items split over two worker processes (one core each), results merged in
     input order; a bad item's error comes back from its worker and the pool stays usable."""
     from jaxcal.batch import workers
@@ -372,18 +402,29 @@ def test_worker_processes_equal_the_in_process_batch(mixed):
     problems, names, ref = mixed
     malformed = list(problems)
     malformed[3] = ([np.zeros((70, 4))] * 3, [np.zeros((70, 2))] * 3, SIZE)
+    # item i goes to worker i mod 2: four good items for worker 0, four empty ones for worker 1,
+    # at the padded size of the full batch below, so that worker 0 compiles its programs first
+    # and worker 1 loads them from the shared cache there
+    first = [(o, q, SIZE) for o, q in goods[:4]]
+    warm = [p for g in first for p in (g, ([], [], SIZE))]
     try:
+        _start_workers_with_cache(workers, subprocess_cache)
+        pids = workers.worker_pids()
         with pytest.raises(InputError, match="bad item"):
             calibrate_batch(
                 malformed, MODEL, names=names[:3] + ["bad item"] + names[4:], workers=2
             )
-        pids = workers.worker_pids()
+        pre = calibrate_batch(warm, MODEL, round_steps=ROUND_STEPS, workers=2,
+                              pad_to=ref.stats["padded"], uncertainty=True)
         # pad_to below the natural size: the natural size; uncertainty: computed in the workers
         res = calibrate_batch(problems, MODEL, names=names, round_steps=ROUND_STEPS, workers=2,
                               pad_to=(1, 1), uncertainty=True)
         assert len(pids) == 2 and workers.worker_pids() == pids  # the same two processes
     finally:
         workers.shutdown()
+    assert list(pre.statuses) == ["converged", "empty"] * 4
+    for item, want in zip(list(pre)[::2], separate[:4], strict=True):
+        assert_same_calibration(item.calibration, want)
     assert workers.worker_pids() == []
     assert res.stats["workers"] == 2 and res.stats["n_fitted"] == ref.stats["n_fitted"]
     assert res.stats["padded"] == ref.stats["padded"]

@@ -29,7 +29,9 @@ def _run(argv):
 def test_batch_command_writes_calibrations_and_summary(tmp_path, capsys):
     data = tmp_path / "in"
     (data / "cam_a").mkdir(parents=True)
-    good = {"cam_a": make_item(501, 8), "cam_b": make_item(502, 12, n_rows=6)}
+    # two sizes (cam_b is padded in the batch) with one coarse size for the reference fits, and
+    # the padded batch of test_batch_command_stable_reports_certificate (no new compilation)
+    good = {"cam_a": make_item(501, 8), "cam_b": make_item(502, 6, n_points=65)}
     write_corners(data / "cam_a" / "corners.json", _corner_set(*good["cam_a"]))
     write_corners(data / "cam_b.json", _corner_set(*good["cam_b"]))
     objs, imgs = make_item(503, 8)
@@ -75,18 +77,24 @@ def test_input_expansion_and_names(tmp_path):
 def test_batch_command_stable_reports_certificate(tmp_path):
     data = tmp_path / "in"
     data.mkdir()
-    objs, imgs = make_item(504, 8)
-    write_corners(data / "cam_s.json", _corner_set(objs, imgs))
+    # two items of the sizes of test_batch_command_writes_calibrations_and_summary: the same
+    # padded batch, so the fit's programs are compiled once for both tests
+    items = {"cam_s": make_item(504, 8), "cam_t": make_item(505, 6, n_points=65)}
+    for name, (objs, imgs) in items.items():
+        write_corners(data / f"{name}.json", _corner_set(objs, imgs))
     out = tmp_path / "out"
     rc = _run([str(data), "--out", str(out), "--no-progress", "--stable"])
     assert rc == 0
-    (line,) = [json.loads(s) for s in (out / SUMMARY).read_text().splitlines()]
-    d, camera = read_calibration_json(out / line["calibration"])
-    # a moderate barrel lens: its unconstrained fit is monotonic over the image, so certified
-    assert line["certified"] is True and d["stability"]["certified"] is True
-    ref = calibrate(objs, imgs, SIZE, "opencv5")
-    np.testing.assert_allclose(np.asarray(camera.K), ref.K, rtol=EQ_REL)
-    assert abs(line["rms_px"] - ref.rms_px) <= EQ_REL * ref.rms_px
+    lines = [json.loads(s) for s in (out / SUMMARY).read_text().splitlines()]
+    assert sorted(ln["name"] for ln in lines) == sorted(items)
+    for line in lines:
+        d, camera = read_calibration_json(out / line["calibration"])
+        # a moderate barrel lens: its unconstrained fit is monotonic over the image, so certified
+        assert line["certified"] is True and d["stability"]["certified"] is True
+        objs, imgs = items[line["name"]]
+        ref = calibrate(objs, imgs, SIZE, "opencv5")
+        np.testing.assert_allclose(np.asarray(camera.K), ref.K, rtol=EQ_REL)
+        assert abs(line["rms_px"] - ref.rms_px) <= EQ_REL * ref.rms_px
 
 
 def test_batch_command_workers_option_is_checked(tmp_path):
