@@ -58,7 +58,7 @@ def _endpoint_case():
 
 def _interior_case():
     """opencv5 lens with injectivity polynomial ``h(t) = (1 − t)²(1 + t/2) + 0.002 t`` (t = r²):
-    injective, but nearly folding at r = 1; certified on [0, 1.3]."""
+    injective, but nearly folding at r = 1; certified on [0, 1.35] (the corners are at r ≈ 1.30)."""
     b, eps = 0.5, 0.002
     coeffs = [(b - 2 + eps) / 3, (1 - 2 * b) / 5, 0.0, 0.0, b / 7]
     f = 400 / 0.65
@@ -66,7 +66,7 @@ def _interior_case():
                       coeffs=coeffs)
     prob = synthetic_problem(cam, SIZE, n_views=4, region=1.0, noise_px=0.3, seed=0,
                              board=(6, 4))
-    return prob, 1.3
+    return prob, 1.35
 
 
 CASES = {"endpoint": _endpoint_case, "interior": _interior_case}

@@ -75,7 +75,10 @@ __all__ = [
 ]
 
 DEFAULT_MARGIN = 1e-7  # the refinement's margin (jaxcal.stability.pipeline.REFINE_MARGIN)
-ACTIVE_TOL = 1e-3  # a local minimum of a normalised constraint polynomial below this touches
+# A local minimum of a normalised constraint polynomial below this touches. The refinement
+# stops at a relative cost gain of 1e-6 and can leave ĥ ~1e-3 above 0 at the point that
+# binds; a point taken that does not bind gets a negative multiplier and is dropped.
+ACTIVE_TOL = 1e-2
 GRID_POINTS = 4001  # dense grid of [0, 1] for the minima of the constraint polynomials
 NEWTON_ITERS = 30  # most Newton steps on the KKT conditions
 NEWTON_STEP_TOL = 1e-12  # stop when max |step| / max(|y|, 1) falls below this, or stops falling
