@@ -245,12 +245,13 @@ def _note_use(path: Path) -> None:
     _state["listed"] = list(used)
 
 
-_hits: list[str] = []
+_listener_lock = threading.Lock()
+_hits = threading.local()  # per thread: a program may compile in a thread of its own
 
 
 def _count_hits(event: str, **_: Any) -> None:
-    if event == "/jax/compilation_cache/cache_hits":
-        _hits.append(event)
+    if event == "/jax/compilation_cache/cache_hits":  # recorded by the compiling thread
+        _hits.n = getattr(_hits, "n", 0) + 1
 
 
 def _compile(fn: Callable, args: tuple) -> tuple[Any, bool]:
@@ -263,13 +264,15 @@ def _compile(fn: Callable, args: tuple) -> tuple[Any, bool]:
     import jax.monitoring
 
     lowered = fn.lower(*args)
-    before = len(_hits)
-    jax.monitoring.register_event_listener(_count_hits)
+    before = getattr(_hits, "n", 0)
+    with _listener_lock:
+        jax.monitoring.register_event_listener(_count_hits)
     try:
         compiled = lowered.compile()
     finally:
-        jax.monitoring.unregister_event_listener(_count_hits)
-    return compiled, len(_hits) == before
+        with _listener_lock:
+            jax.monitoring.unregister_event_listener(_count_hits)
+    return compiled, getattr(_hits, "n", 0) == before
 
 
 def _store(path: Path, compiled: Any) -> None:
@@ -291,6 +294,63 @@ def _store(path: Path, compiled: Any) -> None:
     os.replace(tmp, path)
 
 
+def _program_path(folder: Path, name: str, args: tuple) -> Path:
+    """The stored program's file: ``name`` and the arguments' :func:`_signature`, in the
+    folder of this code and machine version."""
+    key = hashlib.sha256(f"{name}|{_signature(args)}".encode()).hexdigest()
+    stem = re.sub(r"[^A-Za-z0-9_.-]+", "_", name)[:60]
+    return _version_folder(folder) / f"{stem}-{key[:24]}{SUFFIX}"
+
+
+_pending: dict[Path, threading.Event] = {}
+
+
+def precompile(name: str, fn: Callable, *args: Any) -> threading.Thread | None:
+    """Start compiling (and storing) in a background thread the program that a later
+    ``call(name, fn, *args)`` of this process runs, when it is neither stored nor loaded.
+
+    ``args`` may be :class:`jax.ShapeDtypeStruct` s: a program depends on its arguments'
+    shapes and dtypes only, so one whose inputs come from an earlier program (the projection
+    uncertainty from the fit's covariance) can compile while that program compiles and runs.
+    XLA compiles with the GIL released, so on two cores or more the two compilations overlap
+    (an empty cache's start is about the longer one, not their sum; the compilers' working
+    memory adds up meanwhile). :func:`call` waits for it rather than compiling it again. Any
+    failure leaves :func:`call` to compile it itself; a wrong guess (no such call) costs CPU,
+    never a result. The thread is not a daemon (the process waits for it rather than stopping
+    XLA mid-compilation). Returns the thread, or ``None`` when there is nothing to do
+    (``JAXCAL_PRECOMPILE=0``: never, for the smaller peak memory of one compilation at a
+    time).
+    """
+    folder = _state["dir"]
+    if folder is None or os.environ.get("JAXCAL_PRECOMPILE", "") == "0":
+        return None
+    try:
+        path = _program_path(folder, name, args)
+        if path in _loaded or path in _pending or path.exists():
+            return None  # loaded, compiling, or stored (prefetch() or call() loads it)
+    except Exception:  # noqa: BLE001 - call() does it all itself
+        return None
+    done = _pending[path] = threading.Event()
+
+    def run() -> None:
+        try:
+            compiled, fresh = _compile(fn, args)
+            if fresh:
+                try:
+                    _store(path, compiled)
+                except Exception:  # noqa: BLE001 - not storable (or a read-only cache)
+                    pass
+            _loaded.setdefault(path, compiled)
+        except Exception:  # noqa: BLE001 - call() compiles it itself
+            pass
+        finally:
+            done.set()
+
+    thread = threading.Thread(target=run, name="jaxcal-precompile")
+    thread.start()
+    return thread
+
+
 def call(name: str, fn: Callable, *args: Any) -> Any:
     """``fn(*args)`` through a stored compiled program when enabled (see the module docstring).
 
@@ -304,10 +364,11 @@ def call(name: str, fn: Callable, *args: Any) -> Any:
     if folder is None:
         return fn(*args)
     try:
-        key = hashlib.sha256(f"{name}|{_signature(args)}".encode()).hexdigest()
-        stem = re.sub(r"[^A-Za-z0-9_.-]+", "_", name)[:60]
-        path = _version_folder(folder) / f"{stem}-{key[:24]}{SUFFIX}"
+        path = _program_path(folder, name, args)
         _wait_prefetched(path)
+        pending = _pending.get(path)
+        if pending is not None:  # compiling in precompile()'s thread: its result, not twice
+            pending.wait()
         compiled = _loaded.get(path)
         in_tree = jax.tree_util.tree_structure((args, {}))
         if compiled is not None and compiled.in_tree != in_tree:
