@@ -191,12 +191,18 @@ def fit_views(
                               np.asarray(w), np.asarray(tie), options)
 
     first_iters = int(res.iterations)
-    res, weights, use, rejected, iters = robust_refit(
-        res, np.asarray(mask), resume, lambda idx: (names[idx[0]], idx[1]),
-        lambda idx: names[idx[0]], loss=config.loss, loss_scale_px=config.loss_scale_px,
-        reject_outliers=config.reject_outliers, irls_rounds=config.irls_rounds,
-    )
-    r = unweighted(res.residuals, weights)[:n_views, :n_max]
+    if config.loss == "linear" and config.reject_outliers is None:
+        # the plain fit: weights 1 on the points, 0 elsewhere, so the solver's √w·e already is
+        # the residual and is 0 off the points (core.make_residual); build_calibration masks it
+        use, rejected, iters = mask, [], 0
+        r = np.asarray(res.residuals)[:n_views, :n_max]
+    else:
+        res, weights, use, rejected, iters = robust_refit(
+            res, np.asarray(mask), resume, lambda idx: (names[idx[0]], idx[1]),
+            lambda idx: names[idx[0]], loss=config.loss, loss_scale_px=config.loss_scale_px,
+            reject_outliers=config.reject_outliers, irls_rounds=config.irls_rounds,
+        )
+        r = unweighted(res.residuals, weights)[:n_views, :n_max]
     extras: dict = {"time_s": time.perf_counter() - t_start}
     if views.dropped_views:
         extras["dropped_views"] = [{"view": v, "reason": why} for v, why in views.dropped_views]
@@ -211,7 +217,7 @@ def fit_views(
         np.asarray(res.t),
         r,
         use[:n_views, :n_max],
-        np.asarray(tie),
+        tie,
         np.asarray(res.reduced),
         status_name(res.status),
         first_iters + iters,

@@ -401,9 +401,10 @@ def _bad_views(objs, imgs, names) -> tuple[list[int], list[tuple[str, str]], str
         z_max = np.maximum.reduceat(np.abs(o_all[:, 2]), starts)
         xy_max = np.maximum.reduceat(np.max(np.abs(o_all[:, :2]), axis=1), starts)
         off_plane = z_max > PLANE_RTOL * np.maximum(1.0, xy_max)
-        flat_board = _collinear_views([objs[i][:, :2] for i in enough])
+        boards = [objs[i][:, :2] for i in enough]
+        flat_board = _per_board(boards, _collinear_views)
         flat_image = _collinear_views([imgs[i] for i in enough])
-        twice_board = _repeated_points([objs[i][:, :2] for i in enough])
+        twice_board = _per_board(boards, _repeated_points)
         twice_image = _repeated_points([imgs[i] for i in enough])
     usable = {i: k for k, i in enumerate(enough)}
     first_seen: dict[bytes, str] = {}
@@ -438,6 +439,20 @@ def _bad_views(objs, imgs, names) -> tuple[list[int], list[tuple[str, str]], str
     order = {vn: j for j, vn in enumerate(names)}
     dropped.sort(key=lambda d: order.get(d[0], len(names)))
     return [keep[k] for k in kept], dropped, None
+
+
+def _per_board(boards: Sequence[np.ndarray], test) -> np.ndarray:
+    """``test(boards)`` (one value per point set) evaluated once per distinct board: the views
+    of one calibration usually show the same board points, so the board-side checks run on
+    one point set instead of all."""
+    first: dict[bytes, int] = {}
+    distinct, which = [], []
+    for b in boards:
+        k = first.setdefault(b.tobytes(), len(distinct))
+        if k == len(distinct):
+            distinct.append(b)
+        which.append(k)
+    return np.asarray(test(distinct))[np.array(which, np.int64)]
 
 
 def _repeated_points(views: Sequence[np.ndarray]) -> np.ndarray:
