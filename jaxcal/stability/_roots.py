@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from fractions import Fraction
 
 import numpy as np
 
@@ -99,6 +98,22 @@ def _variations(seq: list[IntPoly], x: float) -> int:
     return sum(1 for u, w in zip(signs, signs[1:], strict=False) if u != w)
 
 
+def _squarefree_sequence(p: IntPoly) -> tuple[IntPoly, list[IntPoly]]:
+    """``(squarefree(p), sturm_sequence(squarefree(p)))`` for a primitive ``p``.
+
+    The last element of ``p``'s own Sturm sequence is ``gcd(p, p′)`` up to a positive factor;
+    when it is a constant, ``p`` is already square-free and that sequence is the one wanted
+    (the same integers: :func:`sturm_sequence` is deterministic), so it is not built twice."""
+    seq = sturm_sequence(p)
+    g = seq[-1]
+    if len(g) <= 1:
+        return p, seq
+    q, r = _pseudo_divmod(p, g)
+    assert not r, "division by the gcd left a remainder"
+    h = _primitive(q)
+    return h, sturm_sequence(h)
+
+
 def squarefree(p: IntPoly) -> IntPoly:
     """``p / gcd(p, p′)`` up to a positive factor: the same real roots, all simple."""
     g = sturm_sequence(p)[-1]
@@ -123,11 +138,17 @@ def isolate_roots(
         raise ValueError("the zero polynomial has every point as a root")
     if len(p) == 1:
         return []
-    h = squarefree(p)
+    h, seq = _squarefree_sequence(p)
     dh = _derivative(h)
-    seq = sturm_sequence(h)
     fa, fb = float(a), float(b)
     found = [fa] if sign(h, fa) == 0 else []
+    counted: dict[float, int] = {}  # sign variations at the points met (each counted once)
+
+    def variations(x: float) -> int:
+        v = counted.get(x)
+        if v is None:
+            v = counted[x] = _variations(seq, x)
+        return v
 
     def refine(lo: float, hi: float) -> float:
         # exactly one simple root in (lo, hi]
@@ -146,7 +167,7 @@ def isolate_roots(
             else:
                 hi = mid
 
-    stack = [(fa, fb, _variations(seq, fa) - _variations(seq, fb))]
+    stack = [(fa, fb, variations(fa) - variations(fb))]
     while stack:
         lo, hi, n = stack.pop()
         if n == 0:
@@ -158,18 +179,29 @@ def isolate_roots(
         if mid <= lo or mid >= hi:  # cannot split further at float resolution
             found.append(mid)
             continue
-        v_mid = _variations(seq, mid)
-        stack.append((lo, mid, _variations(seq, lo) - v_mid))
-        stack.append((mid, hi, v_mid - _variations(seq, hi)))
+        v_mid = variations(mid)
+        stack.append((lo, mid, variations(lo) - v_mid))
+        stack.append((mid, hi, v_mid - variations(hi)))
     return sorted(set(found))
 
 
 def evaluate(coeffs: Sequence[float], x: float) -> float:
-    """``p(x)`` computed exactly, then rounded to float."""
-    acc, fx = Fraction(0), Fraction(float(x))
-    for c in reversed(coeffs):
-        acc = acc * fx + Fraction(float(c))
-    return float(acc)
+    """``p(x)`` computed exactly, then rounded to float (correctly rounded: the exact value is
+    a ratio of integers, and Python's integer true division rounds it to nearest).
+
+    Every float is ``n / 2^k``: with the coefficients over their common denominator ``D`` and
+    ``x = u / v``, ``D v^d p(x) = Σ C_i u^i v^(d−i)`` (homogenised Horner in integers)."""
+    ratios = [float(c).as_integer_ratio() for c in coeffs]
+    if not ratios:
+        return 0.0
+    den = max(d for _, d in ratios)
+    u, v = float(x).as_integer_ratio()
+    acc, v_pow = 0, 1
+    for n, d in reversed(ratios):
+        acc = acc * u + n * (den // d) * v_pow
+        v_pow *= v
+    # v_pow = v^(d+1) now; the sum above is D v^d p(x)
+    return acc / (den * (v_pow // v))
 
 
 def positive_root_bound(coeffs: Sequence[float]) -> float:

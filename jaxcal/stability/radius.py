@@ -106,6 +106,15 @@ def image_corners(image_size, corners: Literal["extent", "pixel_centres"] = "ext
     return np.array([[lo, lo], [hx, lo], [lo, hy], [hx, hy]])
 
 
+def _horner(c: list[float], x: float) -> float:
+    """``Σ c_i x^i`` (ascending ``c``) as :func:`numpy.polynomial.polynomial.polyval`
+    computes it for a scalar ``x``: ``c_d + 0·x``, then ``c_i + acc·x``."""
+    acc = c[-1] + x * 0.0
+    for ci in reversed(c[:-1]):
+        acc = ci + acc * x
+    return acc
+
+
 def _first_positive_root(p: np.ndarray) -> float | None:
     p = np.trim_zeros(np.asarray(p, float), "b")
     if p.size <= 1:
@@ -138,9 +147,12 @@ def invert_radial_map(f, g, target: float) -> tuple[float | None, float | None, 
       the supremum of ``φ`` on the branch.
     """
     f, g = np.asarray(f, float), np.asarray(g, float)
+    fl, gl = f.tolist(), g.tolist()
 
     def phi(x):
-        return x * npoly.polyval(x, f) / npoly.polyval(x, g)
+        # npoly.polyval's Horner, in the same float64 operations on Python floats (the same
+        # bits, without numpy's per-call overhead); the division stays numpy's (x / 0 → inf)
+        return np.float64(x * _horner(fl, x)) / _horner(gl, x)
 
     q = constraint_polynomial("injective", f, g, 1)
     fold, pole_at = _first_positive_root(q), _first_positive_root(g)
