@@ -135,8 +135,8 @@ def add_out(p: argparse.ArgumentParser, help: str = "output folder", report: boo
 
 
 def add_stable_arguments(parser: argparse.ArgumentParser) -> None:
-    """Add ``--stable``, ``--constraints``, ``--r-max``, ``--fov`` and ``--global-warm-start``
-    to a calibrate parser."""
+    """Add ``--stable``, ``--constraints``, ``--r-max``, ``--fov``, ``--global-warm-start`` and
+    ``--shape`` to a calibrate parser."""
     g = parser.add_argument_group("certified-stable distortion (jaxcal.stability)")
     g.add_argument(
         "--stable",
@@ -172,6 +172,15 @@ def add_stable_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="also solve the warm start globally by the moment relaxation (jaxcal.polyopt), "
         "with a certificate of global optimality where it is tight (implies --stable; slower)",
+    )
+    g.add_argument(
+        "--shape",
+        choices=("auto", "none"),
+        default="auto",
+        help="auto (default): without --constraints, when the board does not reach the image "
+        "corners and the unconstrained fit is barrel (pincushion) over the whole observed "
+        "range, add barrel,decreasing (pincushion,increasing) to bound the extrapolation, kept "
+        "only at RMS <= 1.02x the unconstrained fit's; none: the stable set only",
     )
 
 
@@ -252,4 +261,6 @@ def stable_kwargs(args: argparse.Namespace) -> dict[str, Any]:
         "r_max": r_max,
         "fov_deg": fov,
         "global_warm_start": bool(getattr(args, "global_warm_start", False)),
+        # the automatic shape choice is the library's default: passed only when turned off
+        **({"shape": "none"} if getattr(args, "shape", "auto") == "none" else {}),
     }

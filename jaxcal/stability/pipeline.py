@@ -73,6 +73,14 @@ from jaxcal.stability.refine import (
     model_degrees,
     refine_stable,
 )
+from jaxcal.stability.shape_choice import (
+    check_mode,
+    choose_shape,
+    cover_px,
+    fit_with_shape,
+    pixel_coverage,
+    shape_record,
+)
 from jaxcal.stability.warm_start import data_radius, warm_start, warm_start_covering_image
 
 SUPPORTED_MODELS = ("pinhole", *_FREE_DEGREES, "opencv4", "opencv5", "opencv8", "opencv12",
@@ -216,6 +224,7 @@ def calibrate_stable(
     fallback: bool = True,
     global_warm_start: bool = False,
     unconstrained: Calibration | None = None,
+    shape: str = "auto",
     **calibrate_kwargs,
 ) -> Calibration:
     """Calibrate with a radial distortion certified stable on the whole image (or ``[0, r_max]``).
@@ -235,7 +244,16 @@ def calibrate_stable(
         ``stable`` = no pole, ``L > 0``, injective radial map: what "the undistortion is
         well-defined on the whole image" means, for any lens (barrel or pincushion). Add
         ``barrel`` / ``decreasing`` (or ``pincushion`` / ``increasing``) when the lens type
-        is known; the ``f ≥ 1, g ≥ 1`` of Heller et al. 2014 is the alias ``seed``.
+        is known; the ``f ≥ 1, g ≥ 1`` of Heller et al. 2014 is the alias ``seed``. With None
+        (and ``shape="auto"``, on the whole image) those shape constraints may be added
+        automatically (``shape`` below); given names are never changed.
+      shape: ``"auto"`` (default): with ``constraints`` None, on the whole image, and the
+        observed points short of the image corners, add ``barrel,decreasing`` (or
+        ``pincushion,increasing``) when the unconstrained fit's ``L`` has that shape on the
+        whole observed range, keeping that fit only if certified at RMS ≤ 1.02× the
+        unconstrained fit's (:mod:`jaxcal.stability.shape_choice`; ``docs/stability.md``,
+        "Extrapolation to the image corners"); ``extras["stability"]["shape"]`` records the
+        decision. ``"none"``: the constraints as given.
       r_max: certify on ``[0, r_max]`` (radial argument: r, or θ for fisheye) instead of the
         image corners' radius; the result says whether it covers the image.
       fov_deg: certify up to this diagonal field of view instead (``r = tan(fov/2)``; θ for
@@ -286,12 +304,14 @@ def calibrate_stable(
     """
     t_start = time.perf_counter()
     model, names, family, user_r = _request(model, constraints, r_max, fov_deg)
+    auto_shape = check_mode(shape) == "auto" and constraints is None and user_r is None
     n, m = model_degrees(model)
     size = (int(image_size[0]), int(image_size[1]))
     if fallback and user_r is None:
         def fit(candidate: LensModel) -> Calibration:
             return calibrate_stable(
-                object_points, image_points, size, candidate, constraints=names,
+                object_points, image_points, size, candidate,
+                constraints=None if auto_shape else names, shape=shape,
                 view_names=view_names, fix=fix, al_options=al_options, lm_options=lm_options,
                 fallback=False, global_warm_start=global_warm_start,
                 unconstrained=unconstrained if candidate is model else None, **calibrate_kwargs)
@@ -343,6 +363,17 @@ def calibrate_stable(
         "unconstrained_roots": _roots_by_constraint(d_unc),
         "data_radius": data_r,  # the observed points reach this radius (vs corner_radius)
     }
+    # the shape constraints that bound the extrapolation (shape_choice.py): the record, and
+    # the pipeline's result with them (or without, if they cost the fit) when it adds any
+    base_info["shape"], out = _auto_shape(
+        auto_shape, model, cal, q[use], size, data_r, names, t_start, t_unc, base_info,
+        lambda cons: calibrate_stable(
+            object_points, image_points, size, model, constraints=cons, shape="none",
+            view_names=view_names, fix=fix, al_options=al_options, lm_options=lm_options,
+            fallback=False, global_warm_start=global_warm_start, unconstrained=cal,
+            **calibrate_kwargs))
+    if out is not None:
+        return out
     if unc_ok or model.name == "pinhole":
         info = {
             **base_info,
@@ -450,6 +481,36 @@ def calibrate_stable(
         tie if method == METHOD_REFINED else _fixed_coeff_tie(tie), final.reduced, status,
         cal.iterations + final.lm_iterations, rejected=cal.rejected, config=config,
         extras={**cal.extras, "stability": info, "time_s": time.perf_counter() - t_start})
+
+
+def _auto_shape(active: bool, model, cal, q_obs, size, data_r, names, t_start, t_unc,
+                base_info, fit):
+    """``(record, calibration or None)``: :func:`choose_shape` on the unconstrained fit
+    ``cal``; when it adds constraints, :func:`fit_with_shape` with ``fit`` (names → the
+    pipeline, ``shape="none"``) and its result, else None (the caller goes on with
+    ``names``). ``q_obs`` (M, 2): the observed pixels. Not ``active``: ``(None, None)``.
+    The result's ``unconstrained_certified`` / ``unconstrained_roots`` stay those of the
+    plain ``names`` (``base_info``); with the shape's names added they are kept as
+    ``unconstrained_certified_with_shape`` / ``unconstrained_roots_with_shape``."""
+    if not active:
+        return None, None
+    n, m = model_degrees(model)
+    cover = pixel_coverage(q_obs, cal.K, size)
+    choice = choose_shape(model.name, np.asarray(cal.dist_coeffs), data_r, cover[0] / cover[1],
+                          n=n, m=m)
+    rec = {**shape_record(choice, [], None, False, choice.reason), **cover_px(cover)}
+    if not choice.extra:
+        return rec, None
+    out = fit_with_shape(choice, fit, names, float(cal.rms_px))
+    stab = out.extras["stability"]
+    stab = {**stab, "shape": {**stab["shape"], **cover_px(cover)},
+            "time_s": {**stab["time_s"], "unconstrained": t_unc},
+            "unconstrained_certified_with_shape": stab["unconstrained_certified"],
+            "unconstrained_roots_with_shape": stab["unconstrained_roots"],
+            "unconstrained_certified": base_info["unconstrained_certified"],
+            "unconstrained_roots": base_info["unconstrained_roots"]}
+    return rec, dataclasses.replace(out, extras={**out.extras, "stability": stab,
+                                                 "time_s": time.perf_counter() - t_start})
 
 
 def _refined_ok(ref: StableRefinement, covers: bool, user_r) -> bool:
