@@ -12,6 +12,7 @@ set from ``os.wait4``, which include the worker processes the command waited for
 - ``jaxcal cold``: ``jaxcal batch DIR --model M --out OUT --no-progress`` with an empty cache
   folder (``JAXCAL_CACHE_DIR``: first run after install: start-up, tracing, compilation);
 - ``jaxcal warm``: the same command again, the cache now filled (``--repeat`` runs, median);
+  every run writes a new ``OUT`` (the previous run's is removed before it starts);
 - ``opencv seq``: a Python script that reads the same corners files (``json``), calls
   ``cv2.calibrateCamera`` on each camera one after the other (``flags=0`` for opencv5,
   ``CALIB_RATIONAL_MODEL`` for opencv8, its default termination) and writes one JSON result
@@ -148,6 +149,9 @@ def jaxcal_runs(args, model: str, data: Path, root: Path, env: dict) -> dict:
     rows, warm = {}, []
     for label in runs:
         out = root / f"out_{model}"
+        # every run writes a new folder, as OpenCV's script does (replacing an existing OUT
+        # also removes the old one: a cost of its own, not of the calibration)
+        shutil.rmtree(out, ignore_errors=True)
         r = timed([sys.executable, "-m", "jaxcal", "batch", str(data), "--model", model,
                    "--out", str(out), "--no-progress", *args.jaxcal_args],
                   dict(env, JAXCAL_CACHE_DIR=str(cache)))

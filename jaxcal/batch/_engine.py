@@ -151,8 +151,11 @@ def batch_sharding(mesh: Mesh) -> NamedSharding:
 
 
 def _put(x: np.ndarray, sharding: NamedSharding | None):
+    """``x`` for a program call: as it is without a sharding (the call transfers it; an
+    eager ``jnp.asarray`` would trace, lower and look up a small program per shape and dtype
+    in every process), else laid out over ``sharding``'s devices."""
     if sharding is None:
-        return jnp.asarray(x)
+        return np.asarray(x)
     return jax.make_array_from_callback(x.shape, sharding, lambda idx: x[idx])
 
 
@@ -345,6 +348,42 @@ def _options(k: int) -> lm.LMOptions:
     return lm.LMOptions(**{f: np.asarray(v) for f, v in d.items()})
 
 
+def local_batch(n: int, chunk_size: int, ndev: int = 1) -> int:
+    """Items per device in every batch of a call fitting ``n`` items (module docstring)."""
+    return min(chunk_size, next_pow2(math.ceil(n / ndev)))
+
+
+def warm_up(
+    model: LensModel,
+    kinds: tuple[str, ...],
+    tie: np.ndarray,
+    V: int,
+    N: int,
+    B: int,
+    prior_scale: np.ndarray | None = None,
+) -> None:
+    """Compile (or load) the single-device programs ``kinds`` (``"init"``, ``"refine"``) of a
+    run whose batches hold ``B`` items padded to (V, N), by calling them as :func:`run` does on
+    a batch of zero-weight items (one LM step). With a persistent compilation cache or stored
+    programs (:mod:`jaxcal._programs`) shared with other processes, those then load them
+    instead of compiling them: the worker processes split the compilation of a cold start
+    (:mod:`jaxcal.batch.workers`)."""
+    with lapack_free_tracing():
+        with_prior = prior_scale is not None
+        P = tie.shape[0]
+        init, refine, _ = _programs_for(model, None, None, (V, N, P), with_prior)
+        tie_d, aspect_d = _put(np.asarray(tie, np.float64), None), _put(np.asarray(1.0), None)
+        extra = (_put(np.asarray(prior_scale, np.float64), None),) if with_prior else ()
+        o, q, w = np.zeros((B, V, N, 3)), np.zeros((B, V, N, 2)), np.zeros((B, V, N))
+        if "init" in kinds:
+            jax.block_until_ready(init(o, q, w, np.ones((B, 2)), tie_d, aspect_d))
+        if "refine" in kinds:
+            R = np.broadcast_to(np.eye(3), (B, V, 3, 3)).copy()
+            opts = jax.tree_util.tree_map(lambda x: _put(x, None), _options(1))
+            jax.block_until_ready(refine(np.zeros((B, P)), R, np.zeros((B, V, 3)), o, q, w,
+                                         *_fresh_damping(B, P, V), tie_d, opts, *extra))
+
+
 def run(model: LensModel, *args, **kwargs) -> tuple[State, list[RoundStats]]:
     """Fit every item of ``data`` (see the module docstring); returns the state and round stats.
 
@@ -383,7 +422,7 @@ def _run(
     sharding = None if mesh is None else batch_sharding(mesh)
     # one batch shape for the whole call: every device always runs the same program on
     # `local` items, so an item's result does not depend on the device count or its neighbours
-    local = min(chunk_size, next_pow2(math.ceil(n / ndev)))
+    local = local_batch(n, chunk_size, ndev)
     B = local * ndev
     # on CPU meshes (fake devices of one host) each device runs the single-device program on
     # its shard: results are then bitwise those of one device; at once when the program has no

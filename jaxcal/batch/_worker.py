@@ -26,8 +26,8 @@ def _worker_main(conn: Connection, core: int | None, cache_dir: str | None,
     import time
 
     import jaxcal  # noqa: F401  (float64, BLAS threads)
-    from jaxcal.batch import _profile
-    from jaxcal.batch.fit import add_uncertainty, fit_prepared, padded_size
+    from jaxcal.batch import _engine, _profile
+    from jaxcal.batch.fit import add_uncertainty, fit_prepared, padded_size, warm_programs
     from jaxcal.calib.problem import screen_many
 
     if cache_dir:
@@ -37,8 +37,12 @@ def _worker_main(conn: Connection, core: int | None, cache_dir: str | None,
 
         _programs.enable(exported)
     _profile.listen()
+    import gc
+
+    gc.freeze()  # the imported modules stay: later collections need not walk them
     ready_s = _profile.process_age_s()
     prepared: list[Any] = []
+    warm: dict[str, Any] = {}
     while True:
         try:
             msg = conn.recv()
@@ -49,10 +53,19 @@ def _worker_main(conn: Connection, core: int | None, cache_dir: str | None,
             return
         try:
             if kind == "screen":
-                _, problems, names, padding = msg
+                _, problems, names, padding, chunk_size = msg
                 prepared = screen_many(problems, names)
                 ok = [p for p in prepared if p.status is None]
-                conn.send(("screened", padded_size(prepared, padding), len(ok)))
+                B = _engine.local_batch(len(ok), chunk_size or _engine.default_chunk_size(None))
+                sizes = sorted({tuple(float(x) for x in p.image_size) for p in ok})
+                conn.send(("screened", padded_size(prepared, padding), len(ok), B, sizes))
+            elif kind == "warm":
+                _, model, tie, V, N, B, config, jobs = msg
+                t0 = time.perf_counter()
+                warm_programs(model, jobs, tie, V, N, B, config)
+                warm = {"warm_s": round(time.perf_counter() - t0, 4),
+                        "warm_jobs": [k for k, _ in jobs]}
+                conn.send(("warmed",))
             elif kind == "fit":
                 _, model, tie, V, N, kw = msg
                 kw = dict(kw)
@@ -66,11 +79,11 @@ def _worker_main(conn: Connection, core: int | None, cache_dir: str | None,
                 if uncertainty:
                     add_uncertainty(result)
                 result.stats["profile"] = {
-                    "ready_s": ready_s, **_profile.jax_times(),
+                    "ready_s": ready_s, **warm, **_profile.jax_times(),
                     "fit_s": round(time.perf_counter() - t0, 4),
                     "fit_cpu_s": round(time.process_time() - c0, 4),
                     "process_cpu_s": round(time.process_time(), 4)}
-                prepared = []
+                prepared, warm = [], {}
                 conn.send(("result", result))
             else:
                 conn.send(("error", RuntimeError(f"unknown request {kind!r}")))

@@ -85,10 +85,7 @@ def fit_prepared(
             chunk_size=chunk,
             mesh=mesh,
             on_done=tick,
-            prior_scale=(
-                prior.prior_scale(model, config.prior)
-                if config is not None and config.prior > 0 else None
-            ),
+            prior_scale=_prior_scale(model, config),
         )
     else:
         state, rounds = _engine.State.empty(0, tie.shape[0], V, N), []
@@ -112,6 +109,47 @@ def fit_prepared(
         "useful_item_steps": int(useful),
     }
     return assemble(model, prepared, fitted, state, tie, stats, config)
+
+
+def _prior_scale(model: LensModel, config: FitConfig | None) -> np.ndarray | None:
+    if config is None or config.prior <= 0:
+        return None
+    return prior.prior_scale(model, config.prior)
+
+
+WARM_COST = {"refine": 2.5, "init": 1.5, "uncertainty": 1.0}
+"""Relative compilation times of a batch's programs (measured for ``opencv5``: the LM refine
+program, Zhang's start, the projection uncertainty summary of one image size), used to share
+them out between worker processes (:mod:`jaxcal.batch.workers`)."""
+
+
+def warm_programs(
+    model: LensModel,
+    jobs: Sequence[tuple[str, Any]],
+    tie: np.ndarray,
+    V: int,
+    N: int,
+    B: int,
+    config: FitConfig | None = None,
+) -> None:
+    """Compile (or load) the programs ``jobs`` of a fit at padded size (V, N) with ``B`` items
+    per batch: ``("init", None)``, ``("refine", None)`` (:func:`jaxcal.batch._engine.warm_up`)
+    and ``("uncertainty", (width, height))`` (the projection uncertainty summary of one image
+    size, :func:`jaxcal.diff.uncertainty.uncertainty_summary`, on a placeholder camera).
+    Through a shared cache, another process then loads them instead of compiling them."""
+    kinds = tuple(k for k, _ in jobs if k in ("init", "refine"))
+    if kinds:
+        _engine.warm_up(model, kinds, tie, V, N, B, _prior_scale(model, config))
+    sizes = [size for k, size in jobs if k == "uncertainty"]
+    if sizes:
+        from jaxcal.diff.uncertainty import uncertainty_summary
+        from jaxcal.models import Camera
+
+        P = 5 + model.n_coeffs
+        for w, h in sizes:
+            camera = Camera(np.array([w, w, w / 2, h / 2, 0.0], np.float64),
+                            np.zeros(model.n_coeffs), model)
+            uncertainty_summary(camera, np.eye(P), (w, h))
 
 
 def add_uncertainty(result: BatchResult) -> BatchResult:

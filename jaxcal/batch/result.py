@@ -7,7 +7,6 @@ from collections import Counter
 from collections.abc import Iterator, Sequence
 from typing import Any
 
-import jax.numpy as jnp
 import numpy as np
 
 from jaxcal._status import Status, status_name
@@ -157,7 +156,9 @@ def assemble(
 ) -> BatchResult:
     """Items in input order: screened ones with their status, fitted ones from row ``k`` of
     ``st`` where ``fitted[k]`` is their input index."""
-    rvecs = np.asarray(so3.log(jnp.asarray(st.R))) if len(fitted) else np.zeros((0, 0, 3))
+    # NumPy (so3.log_host): the eager jnp log would trace and compile some thirty small
+    # programs in every process
+    rvecs = so3.log_host(st.R) if len(fitted) else np.zeros((0, 0, 3))
     row = {int(i): k for k, i in enumerate(fitted)}
     items = []
     for i, p in enumerate(prepared):

@@ -70,6 +70,7 @@ class _Pool:
 
         cache_dir = jax.config.jax_compilation_cache_dir or ""
         exported = str(_programs._state["dir"] or "")
+        self.shared_cache = bool(cache_dir or exported)  # one compiles, the others load
         env = dict(os.environ)
         # one device per worker, and the caller's import path (jaxcal may come from it)
         flags = env.get("XLA_FLAGS", "").split()
@@ -163,18 +164,50 @@ def _discard(pool: _Pool) -> None:
         pool.close()
 
 
-def _gather(pool: _Pool, expect: str, tick: Any = None) -> list[Any]:
-    """One answer of kind ``expect`` from every worker (forwarding progress to ``tick``).
+def share_compilation(screened: Sequence[tuple], uncertainty: bool) -> dict[int, list]:
+    """Which worker compiles which program of a cold start: ``{worker: [(kind, arg), ...]}``.
+
+    ``screened``: every worker's screening answer (padded size, fitted items, items per
+    batch, image sizes). Each worker needs the same programs (Zhang's start, the LM refine and,
+    with ``uncertainty``, the projection uncertainty summary of each image size) when their
+    batches have the same shape; compiled once each, by the least loaded worker (costs
+    :data:`jaxcal.batch.fit.WARM_COST`), they are loaded by the others from the shared cache,
+    so the workers compile in parallel instead of each compiling all of them. Empty (each
+    worker compiles what it needs) with fewer than two workers with items or batches of
+    different sizes."""
+    from jaxcal.batch.fit import WARM_COST
+
+    busy = [k for k, a in enumerate(screened) if a[1]]
+    if len(busy) < 2 or len({screened[k][2] for k in busy}) != 1:
+        return {}
+    jobs: list[tuple[str, Any]] = [("refine", None), ("init", None)]
+    if uncertainty:
+        common = set.intersection(*(set(screened[k][3]) for k in busy))
+        jobs += [("uncertainty", size) for size in sorted(common)]
+    load = dict.fromkeys(busy, 0.0)
+    out: dict[int, list] = {}
+    for job in sorted(jobs, key=lambda j: -WARM_COST[j[0]]):
+        k = min(busy, key=lambda k: (load[k], k))
+        load[k] += WARM_COST[job[0]]
+        out.setdefault(k, []).append(job)
+    return out
+
+
+def _gather(pool: _Pool, expect: str, tick: Any = None,
+            only: Sequence[int] | None = None) -> list[Any]:
+    """One answer of kind ``expect`` from every worker (``only``: from these), forwarding
+    progress to ``tick``.
 
     An error raised in a worker (bad input, say) comes back as :class:`_RemoteError` once every
     worker has answered (the pool is then in step and stays usable); a worker that died takes
     its pool with it."""
     answers: dict[int, Any] = {}
+    asked = range(len(pool.conns)) if only is None else list(only)
     index = {id(c): k for k, c in enumerate(pool.conns)}
     errors: list[BaseException] = []
     died = False
-    while len(answers) < len(pool.conns):
-        pending = [c for k, c in enumerate(pool.conns) if k not in answers]
+    while len(answers) < len(asked):
+        pending = [pool.conns[k] for k in asked if k not in answers]
         for c in wait(pending):
             k = index[id(c)]
             try:
@@ -196,7 +229,7 @@ def _gather(pool: _Pool, expect: str, tick: Any = None) -> list[Any]:
         raise errors[0]
     if errors:
         raise _RemoteError(errors[0])
-    return [answers[k] for k in range(len(pool.conns))]
+    return [answers[k] for k in asked]
 
 
 def calibrate_in_workers(
@@ -221,16 +254,23 @@ def calibrate_in_workers(
     try:
         for c, idx in zip(pool.conns, parts, strict=True):
             c.send(("screen", [problems[i] for i in idx], [names[i] for i in idx],
-                    options["padding"]))
+                    options["padding"], options["chunk_size"]))
         screened = _gather(pool, "screened")
-        fitted = [m for (_, m) in screened]
-        V = max((s[0] for (s, m) in screened if m), default=1)
-        N = max((s[1] for (s, m) in screened if m), default=1)
+        fitted = [a[1] for a in screened]
+        V = max((a[0][0] for a in screened if a[1]), default=1)
+        N = max((a[0][1] for a in screened if a[1]), default=1)
         pad_to = options.get("pad_to")
         if pad_to is not None:
             V, N = max(V, pad_to[0]), max(N, pad_to[1])
         kw = {k: options[k] for k in ("max_iter", "round_steps", "chunk_size", "config")}
         kw["uncertainty"] = bool(options.get("uncertainty", False))
+        shares = share_compilation(screened, kw["uncertainty"]) if pool.shared_cache else {}
+        if shares:
+            B = next(a[2] for a in screened if a[1])
+            for k, jobs in shares.items():
+                pool.conns[k].send(("warm", model, np.asarray(tie), V, N, B, options["config"],
+                                    jobs))
+            _gather(pool, "warmed", only=sorted(shares))
         with progress_bar(len(problems), progress) as tick:
             for c in pool.conns:
                 c.send(("fit", model, np.asarray(tie), V, N, kw))

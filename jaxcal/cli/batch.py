@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import gc
 import os
 import sys
 import time
@@ -428,6 +429,20 @@ def _check_and_annotate(args: argparse.Namespace, items: list[tuple[str, Any]]) 
             cal.extras["projection_uncertainty_px"] = calibration_uncertainty(cal)
 
 
+@contextlib.contextmanager
+def _no_gc():
+    """The cyclic garbage collector paused: parsing corners files makes millions of small
+    lists, freed by reference counting (no cycles), whose allocations would otherwise run
+    collections over the whole heap of imported modules again and again."""
+    was = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was:
+            gc.enable()
+
+
 def _compute(files, names, todo, model, fix, args, mesh, workers, folder, phases):
     """Calibrate the inputs ``todo`` chunk after chunk, each chunk's items written (``folder``)
     before the next starts; returns their summary lines and the merged run statistics."""
@@ -443,7 +458,7 @@ def _compute(files, names, todo, model, fix, args, mesh, workers, folder, phases
     with progress_bar(len(todo), not args.no_progress) as tick:
         for chunk in _chunks(todo, save_every(args, mesh, workers)):
             problems, kept, unreadable = [], [], {}
-            with phases("read"):
+            with phases("read"), _no_gc():
                 for i in chunk:
                     try:
                         problems.append(read_corners(files[i]))
@@ -502,6 +517,8 @@ def main_batch(args: argparse.Namespace) -> int:
     from jaxcal.io.staging import recover
     from jaxcal.models import model_from_name
 
+    # the modules imported so far stay: later collections need not walk them (gc.freeze)
+    gc.freeze()
     workers = worker_count(args.workers)
     if workers is not None and workers > 1 and (args.devices == "all" or args.coordinator):
         raise InputError("--workers: not with --devices all or --coordinator (choose one)")

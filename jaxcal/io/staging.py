@@ -156,8 +156,34 @@ def _fsync_file(path: Path) -> None:
         os.fsync(fh.fileno())
 
 
+def _syncfs(root: Path, dev: int) -> bool:
+    """Linux ``syncfs(2)`` of the file system holding ``root`` (device ``dev``): every file on
+    it on disk, in one call (the guarantee of an ``fsync`` of each file and folder, which costs
+    a disk flush each: hundreds of them for a batch's output). False where it is not
+    available."""
+    import ctypes
+    import sys
+
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        fn = ctypes.CDLL(None, use_errno=True).syncfs
+        fd = os.open(root, os.O_RDONLY)
+    except (OSError, AttributeError):
+        return False
+    try:
+        return os.fstat(fd).st_dev == dev and fn(fd) == 0
+    finally:
+        os.close(fd)
+
+
 def _fsync_tree(root: Path) -> None:
-    """Every file under ``root`` on disk before the folder is renamed into place."""
+    """Every file under ``root`` on disk before the folder is renamed into place: one
+    ``syncfs`` when the whole tree is on one file system (Linux), else each file and folder."""
+    dev = os.stat(root).st_dev
+    if all(os.stat(folder).st_dev == dev for folder, _d, _f in os.walk(root)) and \
+            _syncfs(root, dev):
+        return
     for folder, _dirs, files in os.walk(root):
         for f in files:
             p = Path(folder, f)
