@@ -317,12 +317,13 @@ def precompile(name: str, fn: Callable, *args: Any) -> threading.Thread | None:
     memory adds up meanwhile). :func:`call` waits for it rather than compiling it again. Any
     failure leaves :func:`call` to compile it itself; a wrong guess (no such call) costs CPU,
     never a result. The thread is not a daemon (the process waits for it rather than stopping
-    XLA mid-compilation). Returns the thread, or ``None`` when there is nothing to do
-    (``JAXCAL_PRECOMPILE=0``: never, for the smaller peak memory of one compilation at a
-    time).
+    XLA mid-compilation). Returns the thread, or ``None`` when there is nothing to do.
+
+    Only with ``JAXCAL_PRECOMPILE=1``: by default programs compile one at a time, for the
+    smaller peak memory (``docs/startup.md``, "Cold cache").
     """
     folder = _state["dir"]
-    if folder is None or os.environ.get("JAXCAL_PRECOMPILE", "") == "0":
+    if folder is None or os.environ.get("JAXCAL_PRECOMPILE", "") != "1":
         return None
     try:
         path = _program_path(folder, name, args)

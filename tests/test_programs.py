@@ -108,13 +108,16 @@ def test_new_process_loads_lapack_program(tmp_path):
 def test_precompile_from_shapes_then_call(exported, monkeypatch):
     """A program compiled ahead from its arguments' shapes and dtypes (``precompile``, in a
     thread) is what ``call`` runs, stored and not compiled again, with the jitted function's
-    results bit for bit (and NumPy's to rounding)."""
+    results bit for bit (and NumPy's to rounding); without JAXCAL_PRECOMPILE=1, nothing."""
     import jax
     import jax.numpy as jnp
 
     f = jax.jit(lambda a, b: (jnp.sin(a) @ b + 1.0, jnp.cumsum(b, axis=0)))
     a, b = np.arange(6.0).reshape(2, 3), np.linspace(0.5, 2.0, 6).reshape(3, 2)
     shapes = [jax.ShapeDtypeStruct(x.shape, x.dtype) for x in (a, b)]
+    monkeypatch.delenv("JAXCAL_PRECOMPILE", raising=False)
+    assert _programs.precompile("tiny", f, *shapes) is None
+    monkeypatch.setenv("JAXCAL_PRECOMPILE", "1")
     thread = _programs.precompile("tiny", f, *shapes)
     assert thread is not None
     thread.join()

@@ -153,8 +153,9 @@ def run_calibration(corner_set, args: argparse.Namespace, out: Path, detected: b
         screen_views(corner_set, source).raise_if_bad("raise")
         from jaxcal.diff.uncertainty import calibration_uncertainty, precompile_summary
 
-        # the summary's program compiles beside the fit's (an empty cache: about the longer
-        # of the two compilations instead of their sum, on two cores or more)
+        # JAXCAL_PRECOMPILE=1: the summary's program compiles beside the fit's (an empty
+        # cache: about the longer of the two compilations instead of their sum, on two cores
+        # or more, for the memory of both at once)
         precompile_summary(model, corner_set.image_size)
         cal = fit_fn(
             list(corner_set.object_points),
@@ -232,12 +233,6 @@ def _say_stability(stab: dict | None) -> None:
             f"image corners {cr:.4g} ({100 * dr / cr:.0f} %)"
             + ("" if dr >= cr else "; beyond, the distortion is extrapolated (see the "
                "projection uncertainty at the corners)"))
-    shape = stab.get("shape")
-    if shape:  # the automatic shape choice (jaxcal.stability.shape_choice)
-        ratio = shape.get("rms_ratio")
-        say(f"  shape: {'+'.join(shape.get('chosen') or []) or 'none added'}"
-            + ("" if ratio is None else f" (RMS x{ratio:.4f} of the unconstrained fit)")
-            + f": {shape.get('reason')}")
     if (stab.get("fallback") or {}).get("taken"):
         say(f"stability fall-back: {stab['fallback']['note']}")
 
