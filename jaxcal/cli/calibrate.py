@@ -233,6 +233,12 @@ def _say_stability(stab: dict | None) -> None:
             f"image corners {cr:.4g} ({100 * dr / cr:.0f} %)"
             + ("" if dr >= cr else "; beyond, the distortion is extrapolated (see the "
                "projection uncertainty at the corners)"))
+    shape = stab.get("shape")
+    if shape:  # the automatic shape choice (jaxcal.stability.shape_choice)
+        ratio = shape.get("rms_ratio")
+        say(f"  shape: {'+'.join(shape.get('chosen') or []) or 'none added'}"
+            + ("" if ratio is None else f" (RMS x{ratio:.4f} of the unconstrained fit)")
+            + f": {shape.get('reason')}")
     if (stab.get("fallback") or {}).get("taken"):
         say(f"stability fall-back: {stab['fallback']['note']}")
 
