@@ -128,37 +128,6 @@ def enable_compilation_cache(path: str | None = None, exported_programs: bool = 
     return path
 
 
-COMMAND_XLA_FLAGS = "--xla_cpu_use_fusion_emitters=false"
-"""XLA options of the processes that run :data:`WORKER_COMMANDS` (and of the worker that runs
-them for others), unless the user set ``XLA_FLAGS``: XLA:CPU's loop emitters instead of its
-MLIR fusion emitters. A command compiles each of its programs once (an empty cache: most of
-its start) and then runs it in milliseconds; with these emitters XLA compiles the fit and the
-projection-uncertainty programs in about two thirds of the CPU time and about half the
-compiler's working memory, and the programs run about as fast (``docs/startup.md``, "Cold
-cache"). The results equal those of the library's own programs (the default emitters) to
-rounding, not bit for bit (the same as another XLA version's would): a command's stored
-programs are kept apart from the library's by :mod:`jaxcal._programs`'s fingerprint, which
-covers ``XLA_FLAGS``."""
-
-
-def command_xla_flags() -> bool:
-    """Set ``XLA_FLAGS`` to :data:`COMMAND_XLA_FLAGS` in this process (and the processes it
-    starts) unless it is set already or JAX's backend has started (XLA reads the variable
-    when it does); whether it was set."""
-    if "XLA_FLAGS" in os.environ:
-        return False  # the user's choice, whatever it is
-    if "jax" in sys.modules:
-        try:
-            from jax._src import xla_bridge
-
-            if xla_bridge._backends:
-                return False
-        except (ImportError, AttributeError):
-            return False
-    os.environ["XLA_FLAGS"] = COMMAND_XLA_FLAGS
-    return True
-
-
 M_ARENA_MAX = -8  # glibc's mallopt parameter (malloc.h)
 
 
@@ -180,7 +149,6 @@ def single_malloc_arena() -> bool:
 
 _words = [w for w in command_words() or () if not w.startswith("-")]
 if _words[:1] and _words[0] in WORKER_COMMANDS:
-    command_xla_flags()
     single_malloc_arena()
 if not worker_client():
     setup()

@@ -41,7 +41,7 @@ import traceback
 import warnings
 from pathlib import Path
 
-from jaxcal._config import START_ENV, WORKER_COMMANDS, command_xla_flags
+from jaxcal._config import START_ENV, WORKER_COMMANDS
 from jaxcal.cli._common import EXIT_FAILED, EXIT_OK, EXIT_USAGE, say
 from jaxcal.cli._worker_client import PROTOCOL, ask, identity, mismatch, recv, send, socket_path
 
@@ -174,8 +174,6 @@ def serve(idle_minutes: float = DEFAULT_IDLE_MINUTES, warm_up: bool = True) -> i
     """Answer requests on :func:`socket_path` until ``stop``, ``idle_minutes`` without one
     (0: no limit), or a change of jaxcal's source; one worker per cache folder (a lock)."""
     import fcntl
-
-    command_xla_flags()  # the XLA options of a command run in its own process, before XLA starts
 
     path = socket_path()
     path.parent.mkdir(parents=True, exist_ok=True)
