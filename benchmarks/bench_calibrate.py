@@ -134,19 +134,20 @@ def _steady(fn, repeat: int, budget_s: float = BUDGET_S):
 
 # ---------------------------------------------------------------------------------------- ours
 def _core_call(obj, img, size, model_name):
-    """The jitted core exactly as ``calibrate()`` calls it, with its inputs prepared once."""
+    """The jitted core exactly as ``calibrate()`` calls it (the same screening, the same padded
+    size, ``problem.coarse_size``, NumPy arguments), with its inputs prepared once."""
     from jaxcal.calib import core, lm
     from jaxcal.calib.calibrate import tie_matrix
-    from jaxcal.calib.observations import make_observations
+    from jaxcal.calib.problem import build_problem, coarse_size, pad_views
     from jaxcal.models import model_from_name
 
     model = model_from_name(model_name)
-    obs = make_observations(obj, img)
+    views = build_problem([(obj, img, size, None)]).cameras[0]
+    padded = pad_views([views], *coarse_size(views.n_views, views.n_points_max))
     tie, _ = tie_matrix(model, FIX)
     fit = core.jitted_fit(model)
-    args = (obs.object_points, obs.image_points, jnp.asarray(np.asarray(obs.mask, np.float64)),
-            jnp.array([float(size[0]), float(size[1])]), jnp.asarray(tie), jnp.asarray(1.0),
-            lm.LMOptions(max_iter=MAX_ITER))
+    args = (padded.o[0], padded.q[0], padded.w[0], np.array([float(size[0]), float(size[1])]),
+            tie, np.asarray(1.0), lm.LMOptions(max_iter=MAX_ITER))
     return lambda: jax.block_until_ready(fit(*args))
 
 
@@ -161,7 +162,7 @@ def run_ours(obj, img, size, model_name, repeat):
     first = time.perf_counter() - t0
     cal, med, best, n = _steady(call, repeat)
     core_fn = _core_call(obj, img, size, model_name)
-    core_fn()  # its inputs are padded as make_observations pads them: compile before timing
+    core_fn()  # calibrate()'s program, already compiled: a warm-up call
     _, core_med, core_best, _ = _steady(core_fn, repeat)
     return {
         "first_call_s": first, "ms": 1e3 * med, "core_ms": 1e3 * core_med, "n_timed": n,

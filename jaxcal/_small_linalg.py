@@ -21,6 +21,7 @@ import contextvars
 
 import jax
 import jax.numpy as jnp
+import jax.scipy.linalg
 from jax import Array
 
 UNROLL_MAX = 9  # sizes up to this are unrolled (9: the DLT's 9×9): fast, the program grows as n²
@@ -200,6 +201,19 @@ def lapack_free_tracing(on: bool = True):
 def solve_spd(A: Array, b: Array) -> Array:
     """``A⁻¹ b`` for symmetric positive definite ``A``; ``b`` (..., n) or (..., n, k)."""
     return spd_solve(A, b) if _LAPACK_FREE.get() else _lapack_solve(A, b)
+
+
+def solve_spd_cholesky(A: Array, b: Array) -> Array:
+    """:func:`solve_spd` by a Cholesky factorisation (LAPACK ``potrf`` and two triangular solves)
+    instead of ``jnp.linalg.solve``'s pivoted LU, whose pivots become a permutation in a small
+    loop per call; NaN where ``A`` is not numerically positive definite. Inside
+    :func:`lapack_free_tracing`, :func:`solve_spd`."""
+    if _LAPACK_FREE.get():
+        return spd_solve(A, b)
+    L = jnp.linalg.cholesky(A)
+    B = b[..., None] if b.ndim == A.ndim - 1 else b
+    X = jax.scipy.linalg.cho_solve((L, True), B)
+    return X[..., 0] if b.ndim == A.ndim - 1 else X
 
 
 def solve3(A: Array, B: Array) -> Array:

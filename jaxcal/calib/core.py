@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
+from jaxcal._small_linalg import solve_spd_cholesky
 from jaxcal._status import Status
 from jaxcal.calib import lm, zhang
 from jaxcal.geometry import apply_homography, find_homography
@@ -184,7 +185,8 @@ def refine(
     prior=None,
 ):
     """The structured LM from (theta0, R0, t0); ``prior``: optional ``(mean, weight)`` (P,)
-    adding the residuals ``weight·(θ − mean)`` (pixels) to the cost."""
+    adding the residuals ``weight·(θ − mean)`` (pixels) to the cost. Its positive definite
+    systems are solved by Cholesky (:func:`jaxcal._small_linalg.solve_spd_cholesky`)."""
     view_mask = jnp.any(weights > 0, axis=-1)
     data = ViewData(obs_o, obs_q, weights)
     theta0 = theta0 @ jnp.eye(theta0.shape[0])  # copy
@@ -200,6 +202,7 @@ def refine(
         global_res_fn=None if prior is None else (lambda th: prior[1] * (th - prior[0])),
         view_jacobian=make_view_jacobian(model),
         resume=resume,
+        spd_solver=solve_spd_cholesky,
     )
 
 

@@ -199,9 +199,9 @@ def _curvature(res_fn, theta, R, t, data, tie, dz, dxi, global_res_fn):
     return rvv, second(lambda h: global_res_fn(theta + h * step))
 
 
-def reduced_matrix(U, W, V, free):
+def reduced_matrix(U, W, V, free, spd_solver=solve_spd):
     """Schur complement ``U − Σ W V⁻¹ Wᵀ`` (undamped), with fixed directions set to identity."""
-    Vinv_Wt = solve_spd(V, jnp.swapaxes(W, -1, -2))
+    Vinv_Wt = spd_solver(V, jnp.swapaxes(W, -1, -2))
     S = U - jnp.einsum("vpk,vkq->pq", W, Vinv_Wt)
     return jnp.where(free[:, None] & free[None, :], S, jnp.diag(jnp.where(free, 0.0, 1.0)))
 
@@ -219,6 +219,7 @@ def solve(
     view_jacobian: ViewJacobianFn | None = None,
     geodesic: bool = False,
     resume: LMResume | None = None,
+    spd_solver: Callable[[Array, Array], Array] = solve_spd,
 ) -> LMResult:
     """Minimise ``½ Σ_v |res_fn(θ, R_v, t_v, data_v)|²`` (see the module docstring).
 
@@ -247,6 +248,8 @@ def solve(
       resume: the ``resume`` field of an earlier result whose ``theta, R, t`` are the start:
         the solve continues with its damping instead of ``options.lambda0`` (the iteration
         count restarts at 0).
+      spd_solver: static; the solver of the positive definite systems (the pose blocks and the
+        reduced system), ``spd_solver(A, b)`` as :func:`jaxcal._small_linalg.solve_spd`.
     """
     dtype = theta0.dtype
     free = jnp.any(tie != 0, axis=0)
@@ -301,11 +304,12 @@ def solve(
         )
         Vd = s["V"] + jax.vmap(jnp.diag)(lam * dV_f)
         gt = jnp.where(free, s["gt"], 0.0)
-        X = solve_spd(Vd, jnp.concatenate([jnp.swapaxes(s["W"], -1, -2), s["gx"][..., None]], -1))
+        X = spd_solver(Vd, jnp.concatenate([jnp.swapaxes(s["W"], -1, -2), s["gx"][..., None]],
+                                           -1))
         Vinv_Wt, Vinv_g = X[..., :-1], X[..., -1]  # (V, 6, P), (V, 6)
         S = Ud - jnp.einsum("vpk,vkq->pq", s["W"], Vinv_Wt)
         b = gt - jnp.einsum("vpk,vk->p", s["W"], Vinv_g)
-        dz = jnp.where(free, -solve_spd(S, b), 0.0)
+        dz = jnp.where(free, -spd_solver(S, b), 0.0)
         dxi = -(Vinv_g + jnp.einsum("vkp,p->vk", Vinv_Wt, dz))
         dxi = jnp.where(view_mask[:, None], dxi, 0.0)
         return dz, dxi, gt, Vd, S, Vinv_Wt
@@ -347,8 +351,8 @@ def solve(
             ga_t = ga_t + tie.T @ pull(rgvv)[0]
         ga_t = jnp.where(free, ga_t, 0.0)
         ga_x = jnp.einsum("vmk,vm->vk", s["Jx"], rvv)
-        Vinv_ga = solve_spd(Vd, ga_x)
-        az = -solve_spd(S, ga_t - jnp.einsum("vpk,vk->p", s["W"], Vinv_ga))
+        Vinv_ga = spd_solver(Vd, ga_x)
+        az = -spd_solver(S, ga_t - jnp.einsum("vpk,vk->p", s["W"], Vinv_ga))
         az = jnp.where(free, az, 0.0)
         ax = -(Vinv_ga + jnp.einsum("vkp,p->vk", Vinv_Wt, az))
         ax = jnp.where(view_mask[:, None], ax, 0.0)
@@ -423,7 +427,7 @@ def solve(
 
     out = jax.lax.while_loop(cond, body, init)
     status = jnp.where(jnp.isfinite(out["cost"]), out["status"], Status.non_finite)
-    S = reduced_matrix(out["U"], out["W"], out["V"], free)
+    S = reduced_matrix(out["U"], out["W"], out["V"], free, spd_solver)
     resume_out = LMResume(out["lam"], out["nu"], out["dU"], out["dV"])
     return LMResult(
         out["theta"], out["R"], out["t"], out["cost"], out["it"], status, S, out["r"], resume_out
