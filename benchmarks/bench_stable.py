@@ -277,22 +277,26 @@ def _use_barrier(barrier: str | None) -> None:
 
 BEFORE = "before"  # the settings before the issue-17 speed work
 PREVIOUS = "previous"  # the settings after its second profile, before the third
+THIRD = "third"  # the settings after its third profile, before the fourth
 # per schedule: the warm start's bilinear budget (steps, relative decrease), the refinement's
-# first penalty, inner solve (steps, ftol), outer loop (mu_decay, mu_min, grow), and whether an
-# enlargement round may be skipped when the RMS is already within ENLARGE_RMS_RATIO (the
-# pipeline's other savings of the third profile, repeated work removed, are not undone)
+# first penalty, inner solve (steps, ftol), outer loop (mu_decay, mu_min, grow), the first
+# barrier weight (mu0, default the library's), whether an enlargement round may be skipped when
+# the RMS is already within ENLARGE_RMS_RATIO and whether a failed refinement is retried with
+# RETRY_OPTIONS (the pipeline's other savings, repeated work removed, are not undone)
 SCHEDULES = {
     BEFORE: dict(warm=(20, 1e-6), rho_scale=1.0, inner=(50, 1e-10), outer=(0.1, 1e-12, 10.0),
                  enlarge_early_stop=False),
     PREVIOUS: dict(warm=(3, 1e-3), rho_scale=1e-4, inner=(20, 1e-10),
                    outer=(0.03, 1e-12, 10.0), enlarge_early_stop=False),
+    THIRD: dict(warm=(3, 1e-3), rho_scale=1e-4, inner=(10, 1e-6), outer=(1e-3, 1e-10, 100.0),
+                mu0=1e-2, enlarge_early_stop=True, retry=True),
 }
 
 
 def _with_schedule(schedule: str | None, fn):
     """Run ``fn()`` with the pipeline's current settings (None) or with those of
     :data:`SCHEDULES` (``before``: before the issue-17 speed work; ``previous``: after its
-    second profile), restored afterwards."""
+    second profile; ``third``: after its third), restored afterwards."""
     if schedule is None:
         return fn()
     from jaxcal.stability import pipeline
@@ -302,19 +306,22 @@ def _with_schedule(schedule: str | None, fn):
              pipeline.ENLARGE_RMS_RATIO, pipeline.RETRY_OPTIONS)
 
     def refine_schedule(*args, **kwargs):
+        if saved[4] is not None and kwargs["al_options"] == saved[4][0]:
+            return saved[2](*args, **kwargs)  # the pipeline's retry, as it is
         decay, mu_min, grow = cfg["outer"]
+        al = kwargs["al_options"]._replace(mu_decay=decay, mu_min=mu_min, grow=grow)
         kwargs.update(rho_scale=cfg["rho_scale"],
                       lm_options=kwargs["lm_options"]._replace(max_iter=cfg["inner"][0],
                                                                ftol=cfg["inner"][1]),
-                      al_options=kwargs["al_options"]._replace(mu_decay=decay, mu_min=mu_min,
-                                                               grow=grow))
+                      al_options=al._replace(mu0=cfg.get("mu0", al.mu0)))
         return saved[2](*args, **kwargs)
 
     pipeline.WARM_BILINEAR_STEPS, pipeline.WARM_REL_TOL = cfg["warm"]
     pipeline.refine_stable = refine_schedule
     if not cfg["enlarge_early_stop"]:
         pipeline.ENLARGE_RMS_RATIO = 0.0
-    pipeline.RETRY_OPTIONS = None  # the retry with the slower schedule came with the faster
+    if not cfg.get("retry", False):
+        pipeline.RETRY_OPTIONS = None  # the retry with the slower schedule came with the third
     try:
         return fn()
     finally:
@@ -574,7 +581,8 @@ def main():
                     choices=sorted(SCHEDULES),
                     help="also run every stable fit with earlier settings (same process: "
                     "before/after from the same run): 'previous' (default; after the second "
-                    "issue-17 profile) or 'before' (before the issue-17 speed work)")
+                    "issue-17 profile), 'third' (after the third) or 'before' (before the "
+                    "issue-17 speed work)")
     ap.add_argument("--real", action="store_true", help="the real sets even with --quick")
     ap.add_argument("--sets", default=None, help="only the real sets whose path contains this")
     ap.add_argument("--batch", type=int, default=0,

@@ -147,7 +147,10 @@ class ALOptions(NamedTuple):
       rho_max: cap of ``ρ``.
       mu0, mu_min, mu_decay: barrier weight, relative to the start's reprojection cost
         (``μ = mu0·cost₀`` first, ``μ ← mu_decay·μ`` per outer iteration, down to
-        ``mu_min·cost₀``).
+        ``mu_min·cost₀``). The start is the warm start's, strictly inside with a margin, so a
+        small first weight (1e-4) suffices: it reaches the floor one outer iteration sooner
+        than 1e-2 and its first inner solves move the fit rather than centre the Gram
+        matrices (``docs/stability.md``, "Fourth profile").
     """
 
     max_outer: int = 40
@@ -155,17 +158,19 @@ class ALOptions(NamedTuple):
     grow: float = 100.0
     shrink: float = 0.25
     rho_max: float = 1e16
-    mu0: float = 1e-2
+    mu0: float = 1e-4
     mu_min: float = 1e-10
     mu_decay: float = 1e-3
 
 
 # inner solve per outer iteration: inexact (≤ 10 steps, stopping when a step gains less than
-# 1e-6 of the start's cost); with the barrier weight falling 1000× per outer iteration and ρ
-# growing 100× when the violation stalls, a refinement takes 6–11 outer iterations and 30–60
-# inner steps where the earlier schedule (20 steps to 1e-10, μ ← 0.03μ, ρ ← 10ρ) took 150–340
-# to the same cost (docs/stability.md, "Third profile")
-INNER_OPTIONS = lm.LMOptions(max_iter=10, ftol=1e-6)
+# 1e-5 of the start's cost); with the barrier weight starting at 1e-4 of the cost and falling
+# 1000× per outer iteration and ρ growing 100× when the violation stalls, a refinement of the
+# synthetic suite takes 25–40 inner steps (median 32, opencv8) where 1e-6 and μ₀ = 1e-2 took
+# 37–97 and one case failed (the retry of pipeline.RETRY_OPTIONS, 244 steps), and the earlier
+# schedule (20 steps to 1e-10, μ ← 0.03μ, ρ ← 10ρ) 150–340, at the same RMS
+# (docs/stability.md, "Third profile" and "Fourth profile")
+INNER_OPTIONS = lm.LMOptions(max_iter=10, ftol=1e-5)
 # the first penalty relative to the balance of curvatures (see al_refine_arrays): a soft one
 # lets the first inner solves move across the constraint manifold instead of along it; the
 # multipliers and ρ's growth reach the tolerance in as many outer iterations

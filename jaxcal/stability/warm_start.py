@@ -101,7 +101,7 @@ class WarmStart:
       unconstrained_objective: the same for the unconstrained least-squares fit (reference).
       bilinear_steps: conic solves spent on bilinear constraints (0: none was needed).
       certified: the independent :func:`diagnose` passes on ``[0, r_max]``.
-      diagnosis: that diagnosis.
+      diagnosis: that diagnosis (None when :func:`warm_start` ran with ``certify=False``).
       solve_time_s: total Clarabel solve time of the convex subproblems (its own clock).
       method: which fit the coefficients come from: ``"unconstrained"`` (the least-squares
         fit satisfies every constraint), ``"convex"`` (the fit under the affine constraints,
@@ -130,7 +130,7 @@ class WarmStart:
     unconstrained_objective: float
     bilinear_steps: int
     certified: bool
-    diagnosis: Diagnosis
+    diagnosis: Diagnosis | None
     solve_time_s: float
     method: str = "unconstrained"
     certified_global: bool = False
@@ -320,6 +320,7 @@ def warm_start(
     solver_settings: dict | None = None,
     global_step: bool = True,
     polyopt_options=None,
+    certify: bool = True,
 ) -> WarmStart:
     """Linearised, Gram-constrained distortion fit with K and poses fixed.
 
@@ -343,6 +344,9 @@ def warm_start(
         moment relaxation (:func:`jaxcal.stability.global_warm.global_fit`) after the local
         method, and keep its result when it is certified and not worse.
       polyopt_options: :class:`jaxcal.polyopt.SolveOptions` of that relaxation.
+      certify: run the exact :func:`diagnose` on the result (False: ``diagnosis`` None and
+        ``certified`` False, for a result that is only looked at for its corners, e.g. a
+        covering round that does not cover; :func:`_certified` adds it later).
 
     Returns:
       :class:`WarmStart`. ``certified`` comes from :func:`diagnose` on the result, not from
@@ -405,14 +409,13 @@ def warm_start(
                         n, m, max_bilinear_steps, rel_tol, feasible_at, polyopt_options)
                     bilinear_steps += steps
     full = _full(model, family, coeffs0, k)
-    diag = diagnose(model, full, r_max, names, n=n, m=m)
     if method == METHOD_LOCAL:
         certified_global = False
     elif method == METHOD_GLOBAL:
         certified_global = glob.certified
     else:  # the least-squares minimum, or a convex problem solved to optimality
         certified_global = bool(ok)
-    return WarmStart(
+    ws = WarmStart(
         coefficients=k,
         model_coefficients=full,
         gram=grams,
@@ -421,17 +424,26 @@ def warm_start(
         objective=prob.objective(k),
         unconstrained_objective=prob.obj_ls,
         bilinear_steps=bilinear_steps,
-        certified=bool(diag.stable),
-        diagnosis=diag,
+        certified=False,
+        diagnosis=None,
         solve_time_s=prob.solve_time,
         method=method,
-        certified_global=bool(certified_global) and bool(diag.stable),
+        certified_global=bool(certified_global),
         objective_local=obj_local,
         objective_polyopt=(glob.objective if glob is not None and glob.coefficients is not None
                            else None),
         global_fit=glob,
         local_from_polyopt=local_from_polyopt,
     )
+    return _certified(ws, model, r_max, names, n, m) if certify else ws
+
+
+def _certified(ws: WarmStart, model: str, r_max: float, names, n, m) -> WarmStart:
+    """``ws`` with the exact :func:`diagnose` of its coefficients on ``[0, r_max]``:
+    ``certified`` its verdict, ``certified_global`` only if it passes."""
+    diag = diagnose(model, ws.model_coefficients, r_max, names, n=n, m=m)
+    return dataclasses.replace(ws, diagnosis=diag, certified=bool(diag.stable),
+                               certified_global=bool(ws.certified_global) and bool(diag.stable))
 
 
 def _global_step(prob, model, family, names, r_max, margin, k, grams, k_aff, coeffs0, n, m,
@@ -631,12 +643,16 @@ def warm_start_covering_image(
         return radius_from_image(model, w.model_coefficients, K, image_size, n=kwargs.get("n"),
                                  m=kwargs.get("m"), corners=corners)
 
+    names = expand(constraints)
     for _ in range(max_rounds):
         tried.append(r_bar)
-        ws = warm_start(model, p, u_hat, r_bar, constraints, global_step=False, **kwargs)
+        # the exact diagnosis only on the round that covers (the others' is never read)
+        ws = warm_start(model, p, u_hat, r_bar, names, global_step=False, certify=False,
+                        **kwargs)
         rad = corner_radius(ws)
         rc = rad.r_max
         if rc is not None and rc <= r_bar:
+            ws = _certified(ws, model, r_bar, names, kwargs.get("n"), kwargs.get("m"))
             if glob and ws.method == METHOD_LOCAL:  # the global step on the final interval
                 wg = warm_start(model, p, u_hat, r_bar, constraints, global_step=True, **kwargs)
                 rg = corner_radius(wg).r_max
@@ -654,4 +670,5 @@ def warm_start_covering_image(
         r_bar = grow * (rc if rc is not None else max(r_bar, rad.branch_end or r_bar))
         if family.argument == "theta":
             r_bar = min(r_bar, np.pi)
+    ws = _certified(ws, model, tried[-1], names, kwargs.get("n"), kwargs.get("m"))
     return CoveringWarmStart(ws, tried[-1], rc, False, tuple(tried))
