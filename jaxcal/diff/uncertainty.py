@@ -133,11 +133,22 @@ def projection_uncertainty(camera: Camera, cov_theta: Array, q: Array, statistic
 _projection_uncertainty_jit = jax.jit(projection_uncertainty, static_argnames=("statistic",))
 
 
+SUMMARY_COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False,
+                            "xla_backend_optimization_level": 0}
+"""XLA:CPU options of :func:`uncertainty_summary`'s program: its loop emitters instead of
+the MLIR fusion emitters, and no LLVM optimisation. The program runs once per calibration
+(about a millisecond either way) but its compilation is a good part of a command's first
+start; with these it takes about a third of the CPU time. Its result differs from the default
+options' by rounding (~1e-15 relative: a closed-form Jacobian and the unprojection's Newton
+iterations, not an iterative fit; ``docs/startup.md``, "Cold cache")."""
+
+
 @functools.cache
 def _summary_jit(model, statistic: str):
     """:func:`projection_uncertainty` of arrays only (the exported program's arguments)."""
     return jax.jit(lambda intr, coeffs, cov, q: projection_uncertainty(
-        Camera(intr, coeffs, model), cov, q, statistic))
+        Camera(intr, coeffs, model), cov, q, statistic),
+        compiler_options=SUMMARY_COMPILER_OPTIONS)
 
 
 def uncertainty_map(camera: Camera, cov_theta: Array, image_size, n_cols: int = 64,
