@@ -105,9 +105,11 @@ WARM_BILINEAR_STEPS = 3
 WARM_REL_TOL = 1e-3
 
 # when a refinement with the default (fast) schedule fails (not certified, not covering, or
-# ending above its start; opencv8 suite case 15: 40 outer iterations, cost 58 → 138 px²), it
-# is run once more with the schedule before the third issue-17 profile (20 inner steps to
-# 1e-10, μ ← 0.03μ down to 1e-12, ρ ← 10ρ) before the pipeline falls back to "warm start only";
+# ending above its start), it is run once more with the schedule before the third issue-17
+# profile (20 inner steps to 1e-10, μ ← 0.03μ down to 1e-12, ρ ← 10ρ) before the pipeline
+# falls back to "warm start only"; a safeguard: with the fourth profile's schedule
+# (refine.INNER_OPTIONS, ALOptions.mu0) no suite case needs it (opencv8 case 15, which did
+# under the third's, converges in 34 inner steps; docs/stability.md, "Fourth profile");
 # None: no retry
 RETRY_OPTIONS = (ALOptions(grow=10.0, mu_min=1e-12, mu_decay=0.03),
                  calib_lm.LMOptions(max_iter=20, ftol=1e-10))
