@@ -239,7 +239,7 @@ WORKER = textwrap.dedent(
                  [q[: d["npts"][k]] for q in d["Q"][k, : d["nv"][k]]], (640, 480))
                 for k in range(d["O"].shape[0])]
     mesh = device_mesh()
-    assert mesh.size == 4, mesh
+    assert mesh.size == (2 if mode == "devices" else 4), mesh
     res = calibrate_batch(problems, "opencv5", round_steps=int(d["round_steps"]), mesh=mesh,
                           chunk_size=int(d["chunk"]))
     cals = [it.calibration for it in res]
@@ -301,7 +301,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _assert_identical(path, ref):
+def _assert_identical(path, ref, devices):
     got = np.load(path)
     cals = [it.calibration for it in ref]
     np.testing.assert_array_equal(got["theta"], ref.theta)
@@ -310,7 +310,7 @@ def _assert_identical(path, ref):
     np.testing.assert_array_equal(got["rvecs"], np.concatenate([c.rvecs for c in cals]))
     np.testing.assert_array_equal(got["tvecs"], np.concatenate([c.tvecs for c in cals]))
     np.testing.assert_array_equal(got["std"], np.stack([c.std_dev for c in cals]))
-    assert int(got["devices"]) == 4
+    assert int(got["devices"]) == devices
     return got
 
 
@@ -318,23 +318,29 @@ def _fail(proc_or_text) -> str:
     return f"worker failed:\n{proc_or_text}"
 
 
-def test_sharded_over_four_devices_is_identical(shard_data):
+def test_sharded_over_two_devices_is_identical(shard_data):
+    """Two fake CPU devices in one process, each running its shard: bitwise the single-device
+    batches (the same 8 items per device and batch). Two devices, not four: each device
+    compiles its own copy of the programs (a CPU executable is bound to its device)."""
     tmp, ref = shard_data
     assert all(it.status == "converged" for it in ref)
     out = tmp / "devices.npz"
     proc = subprocess.run(
         [sys.executable, str(tmp / "worker.py"), "devices", str(tmp / "data.npz"), str(out)],
-        env=_env(4),
+        env=_env(2),
         capture_output=True,
         text=True,
         timeout=SUBPROCESS_TIMEOUT_S,
     )
     assert proc.returncode == 0, _fail(proc.stderr[-3000:])
-    got = _assert_identical(out, ref)
+    got = _assert_identical(out, ref, 2)
     assert int(got["processes"]) == 1
 
 
 def test_two_processes_with_jax_distributed_are_identical(shard_data):
+    """2 processes × 2 fake devices (4 in the mesh), ``jax.distributed`` over loopback. No
+    shared compilation cache: a process that loaded its programs would reach the first
+    collective while the other still compiles, and gloo gives up after 30 s."""
     tmp, ref = shard_data
     port = _free_port()
     procs = [
@@ -367,7 +373,7 @@ def test_two_processes_with_jax_distributed_are_identical(shard_data):
     for p, log in zip(procs, logs, strict=True):
         assert p.returncode == 0, _fail(log[-3000:])
     for i in range(2):
-        got = _assert_identical(tmp / f"process{i}.npz", ref)
+        got = _assert_identical(tmp / f"process{i}.npz", ref, 4)
         assert int(got["processes"]) == 2
 
 
