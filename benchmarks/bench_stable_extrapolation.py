@@ -4,8 +4,8 @@ choice (``jaxcal.stability.shape_choice``) on the synthetic wide-angle suite of
 the image, 0.3 px noise, 640×480, 13 views of a 9×6 board).
 
 Per case and model (``rational-r``, ``opencv8``): the unconstrained fit, then
-``calibrate_stable`` with ``constraints="stable"`` (plain) and with the default (``constraints``
-None, ``shape="auto"``), both handed the same unconstrained fit. Columns: certified (and
+``calibrate_stable`` with the default constraints (``stable``) and ``shape="none"`` (plain, the
+default) or ``shape="auto"``, both handed the same unconstrained fit. Columns: certified (and
 covering the image), RMS over the unconstrained RMS, the corner error against the true camera
 (largest distance over the 4 image corners between the corner and its true ray projected by
 the fit, px), the call's wall time and auto / plain time ratio, and what the choice did.
@@ -33,12 +33,12 @@ from bench_stable import SUITE_SIZE, _corner_error, _suite_case  # noqa: E402
 MODELS = ("rational-r", "opencv8")
 
 
-def _one(prob, true_cam, unc, model, constraints):
+def _one(prob, true_cam, unc, model, shape):
     from jaxcal.stability.pipeline import calibrate_stable
 
     t0 = time.perf_counter()
     cal = calibrate_stable(prob.object_points, prob.image_points, SUITE_SIZE, model,
-                           constraints=constraints, unconstrained=unc)
+                           shape=shape, unconstrained=unc)
     t = time.perf_counter() - t0
     st = cal.extras["stability"]
     shape = st.get("shape") or {}
@@ -62,8 +62,8 @@ def run(n_cases: int) -> dict:
         for model in MODELS:
             unc = calibrate(prob.object_points, prob.image_points, SUITE_SIZE, model)
             row[model] = {"unc_corner_px": _corner_error(true_cam, unc.camera, SUITE_SIZE),
-                          "plain": _one(prob, true_cam, unc, model, "stable"),
-                          "auto": _one(prob, true_cam, unc, model, None)}
+                          "plain": _one(prob, true_cam, unc, model, "none"),
+                          "auto": _one(prob, true_cam, unc, model, "auto")}
             p, a = row[model]["plain"], row[model]["auto"]
             print(f"  case {seed:2d} {model:10s} plain {p['corner_px']:6.1f} px "
                   f"×{p['rms_ratio']:.4f} {p['time_s']:5.2f} s | auto {a['corner_px']:6.1f} px "
@@ -106,7 +106,7 @@ def _print(res: dict) -> None:
               f"{s['unc_corner_px_median']:13.1f}")
         for lab in ("plain", "auto"):
             x = s[lab]
-            name = f"{model} " + ("stable" if lab == "plain" else "auto (default)")
+            name = f"{model} " + ("stable" if lab == "plain" else "stable, shape auto")
             print(f"{name:26s} {x['certified']:>6d} {x['rms_ratio_max']:13.4f} "
                   f"{x['rms_ratio_median']:13.4f} {x['corner_px_median']:13.1f} "
                   f"{x['corner_px_max']:13.1f} {x['time_s_median']:7.2f} "
@@ -123,7 +123,15 @@ def main():
     ap.add_argument("--suite", type=int, default=20, help="synthetic suite cases")
     ap.add_argument("--quick", action="store_true", help="6 cases")
     ap.add_argument("--json", help="write results to this file")
+    ap.add_argument("--barrel-set", default=None, metavar="a,b",
+                    help="the names the choice adds for a barrel lens (default: the library's "
+                    "shape_choice.SHAPE_CONSTRAINTS, barrel,decreasing), for comparisons")
     args = ap.parse_args()
+    if args.barrel_set:
+        from jaxcal.stability import shape_choice
+
+        shape_choice.SHAPE_CONSTRAINTS = {**shape_choice.SHAPE_CONSTRAINTS,
+                                          "barrel": tuple(args.barrel_set.split(","))}
     import jax
 
     n = 6 if args.quick else args.suite
@@ -135,7 +143,8 @@ def main():
     _print(res)
     if args.json:
         with open(args.json, "w") as fh:
-            json.dump({"header": header, **res}, fh, indent=2, default=float)
+            json.dump({"header": header, "barrel_set": args.barrel_set, **res}, fh, indent=2,
+                      default=float)
 
 
 if __name__ == "__main__":

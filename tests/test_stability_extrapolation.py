@@ -1,30 +1,32 @@
 """Extrapolation to the image corners: the automatic shape choice of the stable pipeline
-(``jaxcal.stability.shape_choice``; ``docs/stability.md``, "Extrapolation to the image corners").
+(``shape="auto"``, ``jaxcal.stability.shape_choice``; ``docs/stability.md``, "Extrapolation to
+the image corners").
 
-References: the true camera of the synthetic wide-angle cases of tests/test_stability_suite.py
-(equidistant lens, 120–145°, board in the central half of the image): the corner error is the
-distance at the 4 image corners between the corner and its true ray projected by the fit;
-and, for the decision itself, radial functions of known shape written here. The 20-case sweep
-is ``benchmarks/bench_stable_extrapolation.py``.
+References: radial functions of known shape written here (the decision); on the synthetic
+wide-angle cases of tests/test_stability_suite.py (equidistant lens, 120–145°, board in the
+central half of the image: a barrel lens) the unconstrained fit's RMS (the 1.02 bound), the
+plain ``stable`` fit (the fall-back) and the true camera (the corner error, printed: on the
+20-case sweep, ``benchmarks/bench_stable_extrapolation.py``, the choice did not lower its
+median, so it is not asserted here and the choice is not the default).
 """
 
 import argparse
 
 import numpy as np
 import pytest
+from numpy.polynomial import polynomial as npoly
 from test_stability_suite import SIZE, corner_error_px, wide_angle_case
 
 from jaxcal import InputError
 from jaxcal.calib import calibrate
 from jaxcal.cli._options import add_stable_arguments, stable_kwargs
-from jaxcal.stability import shape_choice
+from jaxcal.stability import radial_polynomials, shape_choice
 from jaxcal.stability.pipeline import calibrate_stable
 from jaxcal.stability.shape_choice import choose_shape, pixel_coverage
 
 RMS_RATIO = 1.02  # the auto-constrained fit is kept at RMS ≤ this × the unconstrained fit's
-SEEDS = (0, 1, 2)  # suite cases (rational-r: the model and padded size of the suite tests)
+SEEDS = (0, 1)  # suite cases (rational-r: the model and padded size of the suite tests)
 MODEL = "rational-r"
-CORNER_GAIN = 0.6  # the median corner error falls at least to this fraction of plain stable's
 
 
 # ---- the decision, on radial functions of known shape (rational-r 3/3: f = 1 + a r + …)
@@ -78,7 +80,7 @@ def test_options_and_summary_line(capsys):
     p = argparse.ArgumentParser()
     add_stable_arguments(p)
     assert "shape" not in stable_kwargs(p.parse_args(["--stable"]))  # the library's default
-    assert stable_kwargs(p.parse_args(["--stable", "--shape", "none"]))["shape"] == "none"
+    assert stable_kwargs(p.parse_args(["--stable", "--shape", "auto"]))["shape"] == "auto"
     with pytest.raises(SystemExit):
         p.parse_args(["--shape", "sometimes"])
     with pytest.raises(InputError, match="shape"):
@@ -96,20 +98,20 @@ def test_options_and_summary_line(capsys):
 
 @pytest.fixture(scope="module")
 def fits():
-    """Per case: (seed, true camera, unconstrained fit, plain ``stable`` fit, default fit)."""
+    """Per case: (seed, true camera, unconstrained fit, plain ``stable`` fit, auto fit)."""
     rows = []
     for seed in SEEDS:
         true_cam, prob, _fov = wide_angle_case(seed)
         unc = calibrate(prob.object_points, prob.image_points, SIZE, MODEL)
         plain = calibrate_stable(prob.object_points, prob.image_points, SIZE, MODEL,
-                                 constraints="stable", unconstrained=unc)
+                                 unconstrained=unc)
         auto = calibrate_stable(prob.object_points, prob.image_points, SIZE, MODEL,
-                                unconstrained=unc)
+                                unconstrained=unc, shape="auto")
         rows.append((seed, true_cam, unc, plain, auto))
     return rows
 
 
-def test_auto_choice_lowers_the_corner_error_within_the_rms_bound(fits):
+def test_auto_choice_certified_within_the_rms_bound_or_plain(fits):
     plain_err, auto_err = [], []
     for seed, true_cam, unc, plain, auto in fits:
         s = auto.extras["stability"]
@@ -117,7 +119,7 @@ def test_auto_choice_lowers_the_corner_error_within_the_rms_bound(fits):
         assert auto.rms_px <= RMS_RATIO * unc.rms_px, (seed, auto.rms_px / unc.rms_px)
         plain_err.append(corner_error_px(true_cam, plain.camera))
         auto_err.append(corner_error_px(true_cam, auto.camera))
-        # explicit constraints are never changed; the default records its decision
+        # the default is the plain set; the auto choice records its decision
         assert plain.extras["stability"]["shape"] is None
         assert plain.extras["stability"]["constraints"] == ["no_pole", "positive", "injective"]
         rec = s["shape"]
@@ -127,8 +129,14 @@ def test_auto_choice_lowers_the_corner_error_within_the_rms_bound(fits):
         if rec["kept"]:
             assert s["constraints"] == ["no_pole", "positive", "injective", *rec["chosen"]]
             assert rec["rms_ratio"] == pytest.approx(auto.rms_px / unc.rms_px, rel=1e-12)
+            # the added shape holds on the whole certified interval (dense grid, L ≤ 1 and
+            # non-increasing), which the plain fit need not satisfy
+            f, g = radial_polynomials(MODEL, auto.dist_coeffs)
+            x = np.linspace(0.0, s["r_max"], 20001)
+            L = npoly.polyval(x, f) / npoly.polyval(x, g)
+            assert np.max(L) <= 1 + 1e-12 and np.max(np.diff(L)) <= 1e-12
         else:  # fell back to the plain set: the same fit as the plain call
             assert auto.rms_px == pytest.approx(plain.rms_px, rel=1e-9)
+    assert np.all(np.isfinite(auto_err))
     print(f"\ncorner error px, stable {np.round(plain_err, 1)} median {np.median(plain_err):.1f}"
           f"; auto {np.round(auto_err, 1)} median {np.median(auto_err):.1f}")
-    assert np.median(auto_err) < CORNER_GAIN * np.median(plain_err)

@@ -176,11 +176,12 @@ def add_stable_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument(
         "--shape",
         choices=("auto", "none"),
-        default="auto",
-        help="auto (default): without --constraints, when the board does not reach the image "
-        "corners and the unconstrained fit is barrel (pincushion) over the whole observed "
-        "range, add barrel,decreasing (pincushion,increasing) to bound the extrapolation, kept "
-        "only at RMS <= 1.02x the unconstrained fit's; none: the stable set only",
+        default="none",
+        help="none (default): the constraints as given (stable); auto: without --constraints, "
+        "when the board does not reach the image corners and the unconstrained fit is barrel "
+        "(pincushion) over the whole observed range, add barrel,decreasing "
+        "(pincushion,increasing), kept only at RMS <= 1.02x the unconstrained fit's (on the "
+        "synthetic wide-angle suite it did not lower the corner error: docs/stability.md)",
     )
 
 
@@ -261,6 +262,6 @@ def stable_kwargs(args: argparse.Namespace) -> dict[str, Any]:
         "r_max": r_max,
         "fov_deg": fov,
         "global_warm_start": bool(getattr(args, "global_warm_start", False)),
-        # the automatic shape choice is the library's default: passed only when turned off
-        **({"shape": "none"} if getattr(args, "shape", "auto") == "none" else {}),
+        # the automatic shape choice (off by default, as in the library): passed only when on
+        **({"shape": "auto"} if getattr(args, "shape", "none") == "auto" else {}),
     }

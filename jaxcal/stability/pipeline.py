@@ -226,7 +226,7 @@ def calibrate_stable(
     fallback: bool = True,
     global_warm_start: bool = False,
     unconstrained: Calibration | None = None,
-    shape: str = "auto",
+    shape: str = "none",
     **calibrate_kwargs,
 ) -> Calibration:
     """Calibrate with a radial distortion certified stable on the whole image (or ``[0, r_max]``).
@@ -247,15 +247,16 @@ def calibrate_stable(
         well-defined on the whole image" means, for any lens (barrel or pincushion). Add
         ``barrel`` / ``decreasing`` (or ``pincushion`` / ``increasing``) when the lens type
         is known; the ``f ≥ 1, g ≥ 1`` of Heller et al. 2014 is the alias ``seed``. With None
-        (and ``shape="auto"``, on the whole image) those shape constraints may be added
+        and ``shape="auto"`` (on the whole image) those shape constraints may be added
         automatically (``shape`` below); given names are never changed.
-      shape: ``"auto"`` (default): with ``constraints`` None, on the whole image, and the
-        observed points short of the image corners, add ``barrel,decreasing`` (or
-        ``pincushion,increasing``) when the unconstrained fit's ``L`` has that shape on the
-        whole observed range, keeping that fit only if certified at RMS ≤ 1.02× the
-        unconstrained fit's (:mod:`jaxcal.stability.shape_choice`; ``docs/stability.md``,
-        "Extrapolation to the image corners"); ``extras["stability"]["shape"]`` records the
-        decision. ``"none"``: the constraints as given.
+      shape: ``"none"`` (default): the constraints as given. ``"auto"``: with ``constraints``
+        None, on the whole image, and the observed points short of the image corners, add
+        ``barrel,decreasing`` (or ``pincushion,increasing``) when the unconstrained fit's
+        ``L`` has that shape on the whole observed range, keeping that fit only if certified
+        at RMS ≤ 1.02× the unconstrained fit's (:mod:`jaxcal.stability.shape_choice`);
+        ``extras["stability"]["shape"]`` records the decision. Not the default: on the
+        synthetic wide-angle suite it did not lower the corner error (``docs/stability.md``,
+        "Extrapolation to the image corners").
       r_max: certify on ``[0, r_max]`` (radial argument: r, or θ for fisheye) instead of the
         image corners' radius; the result says whether it covers the image.
       fov_deg: certify up to this diagonal field of view instead (``r = tan(fov/2)``; θ for

@@ -9,7 +9,9 @@ constraints (:mod:`jaxcal.stability.constraints`: ``barrel`` ``L ≤ 1`` and ``d
 ``dL/dx ≤ 0``, or ``pincushion`` and ``increasing``) hold the extrapolation to that shape out to
 the corners — the constraints of Heller, Henrion & Pajdla, "Stable radial distortion calibration
 by polynomial matrix inequalities programming", ACCV 2014, chosen per lens instead of by hand.
-``docs/stability.md``, "Extrapolation to the image corners", has the measured effect.
+``docs/stability.md``, "Extrapolation to the image corners", has the measured effect: on the
+synthetic wide-angle suite it did not lower the median corner error, so
+:func:`jaxcal.stability.pipeline.calibrate_stable` runs it only with ``shape="auto"``.
 
 The decision (:func:`choose_shape`) is made on host (numpy) from the unconstrained fit:
 
