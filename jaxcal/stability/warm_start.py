@@ -45,6 +45,7 @@ The constrained refinement on the true reprojection error comes after.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Sequence
 
 import numpy as np
@@ -76,12 +77,16 @@ MAX_BACKTRACK = 12
 @dataclasses.dataclass(frozen=True)
 class GramBlocks:
     """Gram matrices of one constraint (in the scaled variable ``x = t/t̄``, see
-    :mod:`jaxcal.stability.system`): ``ĥ − margin = ML(svec S, svec T)``."""
+    :mod:`jaxcal.stability.system`): ``ĥ − margin = ML(svec S, svec T)``; ``min_eigenvalue``
+    their smallest eigenvalue (computed when first read: most solves' Gram matrices never are)."""
 
     name: str
     S: np.ndarray
     T: np.ndarray
-    min_eigenvalue: float
+
+    @functools.cached_property
+    def min_eigenvalue(self) -> float:
+        return _min_eigenvalue(self.S, self.T)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -284,7 +289,7 @@ class _Problem:
         off = 2 * nk
         for blk in system.blocks:
             S, T = blk.ml.split(sol.x[off : off + blk.ml.n_gram])
-            grams.append(GramBlocks(blk.name, S, T, _min_eigenvalue(S, T)))
+            grams.append(GramBlocks(blk.name, S, T))
             off += blk.ml.n_gram
         return k, tuple(grams), sol
 
