@@ -185,7 +185,18 @@ def solve_qp(
         A[row + np.arange(ln), start + np.arange(ln)] = -1.0
         row += ln
         layout.append(("nonneg", 1) if side == 1 else ("psd", side))
-    Pm = None if P is None else sp.csc_matrix(np.triu(P))
-    solver = make_solver(np.asarray(q, float), sp.csc_matrix(A), b, cones(layout),
+    Pm = None if P is None else dense_to_csc(np.triu(P))
+    solver = make_solver(np.asarray(q, float), dense_to_csc(A), b, cones(layout),
                          opts if opts is not None else settings(), Pm)
     return run(solver)
+
+
+def dense_to_csc(M: np.ndarray) -> sp.csc_matrix:
+    """``scipy.sparse.csc_matrix(M)`` of a dense 2-D float array (its non-zeros, rows sorted in
+    each column, int32 indices: the same arrays) built directly, without the COO round trip
+    (most of the host time of a small solve's set-up)."""
+    M = np.asarray(M, float)
+    cols, rows = np.nonzero(M.T)
+    indptr = np.zeros(M.shape[1] + 1, np.int32)
+    np.cumsum(np.bincount(cols, minlength=M.shape[1]), out=indptr[1:])
+    return sp.csc_matrix((M.T[cols, rows], rows.astype(np.int32), indptr), shape=M.shape)
