@@ -339,7 +339,7 @@ def calibrate_stable(
     V, N = use.shape
     padded = pad_views([views], *coarse_size(V, N))
     o, q = padded.o[0, :V, :N], padded.q[0, :V, :N]
-    R0 = np.asarray(so3.exp(jnp.asarray(cal.rvecs)))
+    R0 = so3.exp_host(cal.rvecs)  # NumPy: no eager JAX dispatch on the as-is path
     t0 = np.asarray(cal.tvecs)
     p_cam = np.einsum("vij,vnj->vni", R0, o) + t0[:, None, :]
     data_r = float(np.max(data_radius(family, p_cam[use])))
