@@ -7,6 +7,7 @@ See :mod:`jaxcal.stability.refine` for how they are used. numpy and Clarabel; ne
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Sequence
 
 import numpy as np
@@ -95,6 +96,29 @@ def _probe_quadratic(fn, nk: int):
     return f0, E, H
 
 
+@functools.lru_cache(maxsize=128)
+def _catalogue_form(family: RadialFamily, name: str) -> tuple[np.ndarray, ...]:
+    """``(e, E, H)`` of catalogue constraint ``name`` in ``t`` (unscaled, padded to a common
+    length), probed from :func:`constraint_polynomial` and checked at a random point. It depends
+    on the family and the name only, so it is cached (read-only arrays)."""
+    nk = family.n_radial
+    length = 1 + 2 * (family.n + family.m) + 2
+
+    def P(k):
+        p = constraint_polynomial(name, *variable_polynomials(family, k), family.power)
+        return np.pad(p, (0, length - p.size))
+
+    e, E, H = _probe_quadratic(P, nk)
+    k_test = np.random.default_rng(0).normal(size=nk) * 0.3
+    ref = P(k_test)
+    err = np.max(np.abs(_quadratic(e, E, H, k_test) - ref))
+    if err > FORM_CHECK_TOL * max(1.0, np.max(np.abs(ref))):
+        raise AssertionError(f"constraint {name!r} is not quadratic in the coefficients")
+    for a in (e, E, H):
+        a.setflags(write=False)
+    return e, E, H
+
+
 def constraint_forms(
     family: RadialFamily,
     constraints: str | Sequence[str] | None,
@@ -123,20 +147,9 @@ def constraint_forms(
     nk = family.n_radial
     t_max = x_max**family.power
     k_ref = np.zeros(nk) if k_ref is None else np.asarray(k_ref, float)
-    k_test = np.random.default_rng(0).normal(size=nk) * 0.3
-    length = 1 + 2 * (family.n + family.m) + 2
     blocks, dropped = [], []  # blocks: (name, Markov–Lukács map, μ, s, e, E, H)
     for name in names:
-
-        def P(k, name=name):
-            p = constraint_polynomial(name, *variable_polynomials(family, k), family.power)
-            return np.pad(p, (0, length - p.size))
-
-        e, E, H = _probe_quadratic(P, nk)
-        ref = P(k_test)
-        err = np.max(np.abs(_quadratic(e, E, H, k_test) - ref))
-        if err > FORM_CHECK_TOL * max(1.0, np.max(np.abs(ref))):
-            raise AssertionError(f"constraint {name!r} is not quadratic in the coefficients")
+        e, E, H = _catalogue_form(family, name)
         nz = np.flatnonzero((e != 0) | np.any(E != 0, axis=1) | np.any(H != 0, axis=(1, 2)))
         if nz.size == 0:
             raise InputError(f"constraint {name!r} is identically zero for {family.name}")
