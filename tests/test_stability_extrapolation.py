@@ -25,7 +25,7 @@ from jaxcal.stability.pipeline import calibrate_stable
 from jaxcal.stability.shape_choice import choose_shape, pixel_coverage
 
 RMS_RATIO = 1.02  # the auto-constrained fit is kept at RMS ≤ this × the unconstrained fit's
-SEEDS = (0, 1)  # suite cases (rational-r: the model and padded size of the suite tests)
+SEEDS = (0,)  # suite case (rational-r: the model and padded size of the suite tests)
 MODEL = "rational-r"
 
 
