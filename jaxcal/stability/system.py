@@ -78,6 +78,35 @@ class ConstraintSystem:
         return sum(b.ml.n_gram for b in self.blocks)
 
 
+_FORM_CACHE: dict = {}
+_FORM_CACHE_SIZE = 4096
+
+
+def _form(name: str, family: RadialFamily, linearize_at, k_fixed: np.ndarray, free: np.ndarray):
+    """``(e, E)`` in ``t`` of one constraint (:func:`constraints.linearized_form` at
+    ``linearize_at``, else :func:`constraints.affine_form`), cached on the exact input values
+    (bytes; the interval does not enter): the warm start asks for the same forms again across
+    its covering rounds and backtracking steps. Read-only arrays."""
+    if linearize_at is not None:
+        k0 = np.asarray(linearize_at, float)
+        key = (name, family, True, k0.tobytes())
+    else:  # affine_form reads k_fixed on the fixed entries only
+        key = (name, family, False, np.where(free, 0.0, k_fixed).tobytes(), free.tobytes())
+    hit = _FORM_CACHE.get(key)
+    if hit is not None:
+        return hit
+    if linearize_at is not None:
+        e_t, E_t = linearized_form(name, family, k0)
+    else:
+        e_t, E_t = affine_form(name, family, k_fixed, free)
+    e_t.setflags(write=False)
+    E_t.setflags(write=False)
+    if len(_FORM_CACHE) >= _FORM_CACHE_SIZE:
+        _FORM_CACHE.clear()
+    _FORM_CACHE[key] = (e_t, E_t)
+    return e_t, E_t
+
+
 def build_system(
     family: RadialFamily,
     constraints: str | Sequence[str] | None,
@@ -114,10 +143,7 @@ def build_system(
     names = expand(constraints)
     blocks, dropped, infeasible = [], [], []
     for name in names:
-        if linearize_at is not None:
-            e_t, E_t = linearized_form(name, family, linearize_at)
-        else:
-            e_t, E_t = affine_form(name, family, k_fixed, free)
+        e_t, E_t = _form(name, family, linearize_at, k_fixed, free)
         mu, top = structure(e_t, E_t)
         if top < mu:  # identically zero: holds with equality (non-strict), no margin possible
             (dropped if margin <= 0 else infeasible).append(name)
