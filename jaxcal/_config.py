@@ -89,6 +89,32 @@ def cache_folder(path: str | None = None) -> str:
     )
 
 
+def _mend_access_times(path: str) -> int:
+    """Give every entry of JAX's cache folder ``path`` that lacks one an access-time file
+    (time 0: evicted first); how many were mended.
+
+    With a size limit, JAX's cache reads the ``<key>-atime`` file of every ``<key>-cache``
+    entry before each write and gives up the write, with a warning, when one is missing: a
+    single entry left by a process killed between its two files, or written by a process
+    without the limit (which keeps no access times), would stop the folder from ever storing
+    a program again, and every command would start cold. One directory listing per start
+    (about a millisecond for a thousand entries)."""
+    try:
+        names = {e.name for e in os.scandir(path)}
+    except OSError:
+        return 0
+    mended = 0
+    for name in names:
+        if name.endswith("-cache") and name[:-6] + "-atime" not in names:
+            try:
+                with open(os.path.join(path, name[:-6] + "-atime"), "xb") as f:
+                    f.write(bytes(8))
+                mended += 1
+            except OSError:
+                pass  # written meanwhile by the process that made the entry, or read-only
+    return mended
+
+
 def enable_compilation_cache(path: str | None = None, exported_programs: bool = False) -> str:
     """Turn on JAX's persistent compilation cache so a second process does not recompile.
 
@@ -117,6 +143,7 @@ def enable_compilation_cache(path: str | None = None, exported_programs: bool = 
     if os.environ.get("JAXCAL_NO_CACHE_PID") == str(os.getpid()):
         return path  # this process opted out (the test processes; their subprocesses do not)
     os.makedirs(path, exist_ok=True)
+    _mend_access_times(path)
     jax.config.update("jax_compilation_cache_max_size", CACHE_MAX_BYTES)
     jax.config.update("jax_compilation_cache_dir", path)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)

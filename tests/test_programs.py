@@ -134,3 +134,27 @@ def test_precompile_from_shapes_then_call(exported, monkeypatch):
     np.testing.assert_array_equal(c, rc)
     np.testing.assert_allclose(x, np.sin(a) @ b + 1.0, rtol=1e-15)
     np.testing.assert_allclose(c, np.cumsum(b, axis=0), rtol=1e-15)
+
+
+def test_cache_entries_without_access_time_are_mended(tmp_path):
+    """An entry left without its ``-atime`` file (a process killed between the two writes)
+    makes JAX's size-limited cache refuse every later write; enabling the cache mends it, and
+    JAX's own cache then stores new entries and evicts the mended one first."""
+    import warnings
+
+    from jax._src.lru_cache import LRUCache
+
+    from jaxcal._config import _mend_access_times
+
+    (tmp_path / "old-cache").write_bytes(b"x" * 10)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        with pytest.raises(FileNotFoundError):  # what JAX meets without the mending
+            LRUCache(str(tmp_path), max_size=100).put("new", b"y" * 10)
+    assert _mend_access_times(str(tmp_path)) == 1
+    assert _mend_access_times(str(tmp_path)) == 0
+    cache = LRUCache(str(tmp_path), max_size=25)
+    cache.put("new", b"y" * 10)
+    assert cache.get("new") == b"y" * 10
+    cache.put("newer", b"z" * 10)  # 30 bytes > 25: the mended entry (time 0) goes first
+    assert cache.get("old") is None and cache.get("new") == b"y" * 10
