@@ -28,11 +28,8 @@ is one process with a new cache folder. ``over import jax`` is the row's wall ti
 ``import jax`` row's (same run). On a shared machine wall times follow its load: the load
 average is printed, and CPU time is the steadier figure. ``--json PATH`` writes every run.
 
-``--precompile`` adds an empty-cache row with ``JAXCAL_PRECOMPILE=1`` (the uncertainty
-program compiled beside the fit's, ``jaxcal._programs.precompile``).
-
 Usage: ``python benchmarks/bench_cli.py [--repeat N] [--rig] [--mrcal PATH] [--no-worker]
-[--precompile] [--json PATH]``.
+[--json PATH]``.
 """
 
 import os
@@ -143,8 +140,7 @@ def worker_rows(repeat: int, jaxcal: list[str], env: dict, out_dir: Path) -> lis
     return res
 
 
-def rows(repeat: int, rig: bool, mrcal: str | None, worker: bool = True,
-         precompile: bool = False) -> list[dict]:
+def rows(repeat: int, rig: bool, mrcal: str | None, worker: bool = True) -> list[dict]:
     py = sys.executable
     jaxcal = [py, "-m", "jaxcal"]
     out_dir = Path(tempfile.mkdtemp(prefix="bench_cli_"))
@@ -179,11 +175,6 @@ def rows(repeat: int, rig: bool, mrcal: str | None, worker: bool = True,
             env["JAXCAL_CACHE_DIR"] = str(out_dir / f"cache_{len(results)}")
             results.append({"case": name, "cache": "empty", **run(argv, env, cwd)})
         warm = [run(argv, env, cwd) for _ in range(repeat)]
-        if cached and precompile:  # the empty cache again, the two compilations at once
-            env_pc = {**env, "JAXCAL_CACHE_DIR": str(out_dir / f"cache_pc_{len(results)}"),
-                      "JAXCAL_PRECOMPILE": "1"}
-            results.append({"case": name + " (JAXCAL_PRECOMPILE=1)", "cache": "empty",
-                            **run(argv, env_pc, cwd)})
         results.append({
             "case": name, "cache": "warm" if cached else "-",
             **{k: statistics.median(r[k] for r in warm) for k in ("wall_s", "cpu_s", "peak_mb")},
@@ -203,14 +194,10 @@ def main() -> None:
     ap.add_argument("--rig", action="store_true", help="also time jaxcal calibrate-rig")
     ap.add_argument("--mrcal", help="the mrcal-calibrate-cameras to time")
     ap.add_argument("--no-worker", action="store_true", help="no jaxcal worker rows")
-    ap.add_argument("--precompile", action="store_true",
-                    help="also an empty-cache row with JAXCAL_PRECOMPILE=1 (programs compiled "
-                    "at once, jaxcal._programs.precompile)")
     ap.add_argument("--json", type=Path)
     a = ap.parse_args()
     load0 = os.getloadavg()[0]
-    res = rows(a.repeat, a.rig, find_mrcal(a.mrcal), worker=not a.no_worker,
-               precompile=a.precompile)
+    res = rows(a.repeat, a.rig, find_mrcal(a.mrcal), worker=not a.no_worker)
     base = next(r for r in res if r["case"] == "import jax")
     print(f"{'case':32s} {'cache':6s} {'wall s':>7s} {'CPU s':>6s} {'peak MB':>8s} "
           f"{'over import jax':>16s} {'rc':>3s}")

@@ -155,27 +155,5 @@ def enable_compilation_cache(path: str | None = None, exported_programs: bool = 
     return path
 
 
-M_ARENA_MAX = -8  # glibc's mallopt parameter (malloc.h)
-
-
-def single_malloc_arena() -> bool:
-    """Let every thread of this process allocate from one glibc ``malloc`` arena (``mallopt
-    (M_ARENA_MAX, 1)``, as ``MALLOC_ARENA_MAX=1``); whether it was set (glibc only).
-
-    XLA compiles with several threads (LLVM's code generation, its thread pool); each would
-    take an arena of its own, whose freed memory the others cannot reuse, so a command's peak
-    memory while it compiles is higher by the arenas' slack (``docs/startup.md``, "Cold
-    cache"). A command's threads allocate little once its programs are compiled."""
-    try:
-        import ctypes
-
-        return bool(ctypes.CDLL(None).mallopt(M_ARENA_MAX, 1))
-    except (OSError, AttributeError):
-        return False
-
-
-_words = [w for w in command_words() or () if not w.startswith("-")]
-if _words[:1] and _words[0] in WORKER_COMMANDS:
-    single_malloc_arena()
 if not worker_client():
     setup()

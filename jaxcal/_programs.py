@@ -302,56 +302,6 @@ def _program_path(folder: Path, name: str, args: tuple) -> Path:
     return _version_folder(folder) / f"{stem}-{key[:24]}{SUFFIX}"
 
 
-_pending: dict[Path, threading.Event] = {}
-
-
-def precompile(name: str, fn: Callable, *args: Any) -> threading.Thread | None:
-    """Start compiling (and storing) in a background thread the program that a later
-    ``call(name, fn, *args)`` of this process runs, when it is neither stored nor loaded.
-
-    ``args`` may be :class:`jax.ShapeDtypeStruct` s: a program depends on its arguments'
-    shapes and dtypes only, so one whose inputs come from an earlier program (the projection
-    uncertainty from the fit's covariance) can compile while that program compiles and runs.
-    XLA compiles with the GIL released, so on two cores or more the two compilations overlap
-    (an empty cache's start is about the longer one, not their sum; the compilers' working
-    memory adds up meanwhile). :func:`call` waits for it rather than compiling it again. Any
-    failure leaves :func:`call` to compile it itself; a wrong guess (no such call) costs CPU,
-    never a result. The thread is not a daemon (the process waits for it rather than stopping
-    XLA mid-compilation). Returns the thread, or ``None`` when there is nothing to do.
-
-    Only with ``JAXCAL_PRECOMPILE=1``: by default programs compile one at a time, for the
-    smaller peak memory (``docs/startup.md``, "Cold cache").
-    """
-    folder = _state["dir"]
-    if folder is None or os.environ.get("JAXCAL_PRECOMPILE", "") != "1":
-        return None
-    try:
-        path = _program_path(folder, name, args)
-        if path in _loaded or path in _pending or path.exists():
-            return None  # loaded, compiling, or stored (prefetch() or call() loads it)
-    except Exception:  # noqa: BLE001 - call() does it all itself
-        return None
-    done = _pending[path] = threading.Event()
-
-    def run() -> None:
-        try:
-            compiled, fresh = _compile(fn, args)
-            if fresh:
-                try:
-                    _store(path, compiled)
-                except Exception:  # noqa: BLE001 - not storable (or a read-only cache)
-                    pass
-            _loaded.setdefault(path, compiled)
-        except Exception:  # noqa: BLE001 - call() compiles it itself
-            pass
-        finally:
-            done.set()
-
-    thread = threading.Thread(target=run, name="jaxcal-precompile")
-    thread.start()
-    return thread
-
-
 def call(name: str, fn: Callable, *args: Any) -> Any:
     """``fn(*args)`` through a stored compiled program when enabled (see the module docstring).
 
@@ -367,9 +317,6 @@ def call(name: str, fn: Callable, *args: Any) -> Any:
     try:
         path = _program_path(folder, name, args)
         _wait_prefetched(path)
-        pending = _pending.get(path)
-        if pending is not None:  # compiling in precompile()'s thread: its result, not twice
-            pending.wait()
         compiled = _loaded.get(path)
         in_tree = jax.tree_util.tree_structure((args, {}))
         if compiled is not None and compiled.in_tree != in_tree:

@@ -105,37 +105,6 @@ def test_new_process_loads_lapack_program(tmp_path):
     assert out[3]["x"] == out[2]["x"] == out[0]["x"] and out[3]["s"] == out[2]["s"] == out[0]["s"]
 
 
-def test_precompile_from_shapes_then_call(exported, monkeypatch):
-    """A program compiled ahead from its arguments' shapes and dtypes (``precompile``, in a
-    thread) is what ``call`` runs, stored and not compiled again, with the jitted function's
-    results bit for bit (and NumPy's to rounding); without JAXCAL_PRECOMPILE=1, nothing."""
-    import jax
-    import jax.numpy as jnp
-
-    f = jax.jit(lambda a, b: (jnp.sin(a) @ b + 1.0, jnp.cumsum(b, axis=0)))
-    a, b = np.arange(6.0).reshape(2, 3), np.linspace(0.5, 2.0, 6).reshape(3, 2)
-    shapes = [jax.ShapeDtypeStruct(x.shape, x.dtype) for x in (a, b)]
-    monkeypatch.delenv("JAXCAL_PRECOMPILE", raising=False)
-    assert _programs.precompile("tiny", f, *shapes) is None
-    monkeypatch.setenv("JAXCAL_PRECOMPILE", "1")
-    thread = _programs.precompile("tiny", f, *shapes)
-    assert thread is not None
-    thread.join()
-    assert len(list(exported.rglob("tiny-*.jaxexe"))) == 1
-    assert _programs.precompile("tiny", f, *shapes) is None  # loaded: nothing to do
-
-    def no_compile(fn, args):
-        raise AssertionError("call() compiled a precompiled program again")
-
-    monkeypatch.setattr(_programs, "_compile", no_compile)
-    x, c = _programs.call("tiny", f, a, b)
-    rx, rc = f(a, b)
-    np.testing.assert_array_equal(x, rx)
-    np.testing.assert_array_equal(c, rc)
-    np.testing.assert_allclose(x, np.sin(a) @ b + 1.0, rtol=1e-15)
-    np.testing.assert_allclose(c, np.cumsum(b, axis=0), rtol=1e-15)
-
-
 def test_cache_entries_without_access_time_are_mended(tmp_path):
     """An entry left without its ``-atime`` file (a process killed between the two writes)
     makes JAX's size-limited cache refuse every later write; enabling the cache mends it, and

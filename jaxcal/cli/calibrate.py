@@ -151,12 +151,6 @@ def run_calibration(corner_set, args: argparse.Namespace, out: Path, detected: b
         fit_fn, extra = calibrate_stable, stable_kwargs(args)
     with staged_output(out, drop=PRODUCTS) as tmp:
         screen_views(corner_set, source).raise_if_bad("raise")
-        from jaxcal.diff.uncertainty import calibration_uncertainty, precompile_summary
-
-        # JAXCAL_PRECOMPILE=1: the summary's program compiles beside the fit's (an empty
-        # cache: about the longer of the two compilations instead of their sum, on two cores
-        # or more, for the memory of both at once)
-        precompile_summary(model, corner_set.image_size)
         cal = fit_fn(
             list(corner_set.object_points),
             list(corner_set.image_points),
@@ -172,6 +166,8 @@ def run_calibration(corner_set, args: argparse.Namespace, out: Path, detected: b
         )
         if str(cal.status).startswith("failed") or not np.isfinite(cal.rms_px):
             raise RunFailed(f"calibration failed ({cal.status}); nothing written to {out}")
+        from jaxcal.diff.uncertainty import calibration_uncertainty
+
         cal.extras["projection_uncertainty_px"] = calibration_uncertainty(cal)
         write_calibration_json(tmp / "calibration.json", cal)
         write_opencv_yaml(tmp / "calibration.yaml", cal)

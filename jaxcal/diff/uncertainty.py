@@ -214,19 +214,6 @@ def _summary_name(model, statistic: str) -> str:
     return f"projection uncertainty {model!r} {statistic}"
 
 
-def precompile_summary(model, image_size, statistic: str = "worst") -> None:
-    """Start compiling :func:`uncertainty_summary`'s program for ``model`` and ``image_size``
-    in a background thread (:func:`jaxcal._programs.precompile`; nothing without stored
-    programs): its arguments' shapes are known before the calibration, so a command can
-    compile it while the fit compiles and runs."""
-    f64 = np.dtype(np.float64)
-    P = 5 + model.n_coeffs
-    n = 5 + 32 * _n_rows(image_size, 32)  # the centre, the 4 corners and the grid
-    shapes = ((5,), (model.n_coeffs,), (P, P), (n, 2))
-    _programs.precompile(_summary_name(model, statistic), _summary_jit(model, statistic),
-                         *(jax.ShapeDtypeStruct(s, f64) for s in shapes))
-
-
 def calibration_uncertainty(calibration, statistic: str = "worst") -> dict[str, Any] | None:
     """:func:`uncertainty_summary` of a :class:`jaxcal.calib.Calibration` (None: no covariance)."""
     cov = np.asarray(calibration.covariance)
