@@ -1,10 +1,8 @@
-"""The warm start's host-side shortcuts equal what they replace, bit for bit: the catalogue's
-polynomial arithmetic (numpy.polynomial.polynomial), the direct CSC build
-(scipy.sparse.csc_matrix) and the cached constraint forms (the uncached computation)."""
+"""The warm start's host-side shortcuts equal what they replace, bit for bit: the direct CSC
+build (scipy.sparse.csc_matrix) and the cached constraint forms (the uncached computation)."""
 
 import numpy as np
 import scipy.sparse as sp
-from numpy.polynomial import polynomial as npoly
 
 from jaxcal._conic import dense_to_csc
 from jaxcal.stability import constraints as C
@@ -15,19 +13,6 @@ from jaxcal.stability.system import _form
 def _same(a, b):
     return a.shape == b.shape and np.array_equal(a, b) and np.array_equal(np.signbit(a),
                                                                           np.signbit(b))
-
-
-def test_polynomial_arithmetic_bitwise_numpy():
-    rng = np.random.default_rng(3)
-    for _ in range(600):
-        a, b = rng.normal(size=rng.integers(1, 8)), rng.normal(size=rng.integers(1, 8))
-        for x in (a, b):  # interior and trailing zeros (trimmed by numpy)
-            x[rng.random(x.size) < 0.3] = 0.0
-        assert _same(C._padd(a, b), npoly.polyadd(a, b))
-        assert _same(C._psub(a, b), npoly.polysub(a, b))
-        assert _same(C._pmul(a, b), npoly.polymul(a, b))
-        if a.size > 1:
-            assert _same(C._d(a), npoly.polyder(a))
 
 
 def test_dense_to_csc_equals_scipy():

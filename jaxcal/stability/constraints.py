@@ -32,80 +32,36 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 
 import numpy as np
+from numpy.polynomial import polynomial as npoly
 
 from jaxcal._errors import InputError
 from jaxcal.stability.families import RadialFamily, variable_polynomials
 
-# The polynomial arithmetic of numpy.polynomial.polynomial (polyadd, polysub, polymul, polyder)
-# operation for operation: the same trimming of trailing zeros and the same floating-point
-# operations, hence the same results bit for bit, without its argument handling (most of the
-# host time of the warm start's constraint forms).
-
-
-def _trim(c: np.ndarray) -> np.ndarray:
-    """Trailing zeros removed, at least one entry kept (``polyutils.trimseq``)."""
-    if c.size == 0 or c[-1] != 0:
-        return c
-    nz = np.flatnonzero(c)
-    return c[: nz[-1] + 1] if nz.size else c[:1]
-
-
-def _series(c) -> np.ndarray:
-    """A trimmed float copy (``polyutils.as_series``)."""
-    return _trim(np.array(c, dtype=float, ndmin=1))
-
-
-def _padd(c1, c2) -> np.ndarray:
-    c1, c2 = _series(c1), _series(c2)
-    if len(c1) > len(c2):
-        c1[: c2.size] += c2
-        return _trim(c1)
-    c2[: c1.size] += c1
-    return _trim(c2)
-
-
-def _psub(c1, c2) -> np.ndarray:
-    c1, c2 = _series(c1), _series(c2)
-    if len(c1) > len(c2):
-        c1[: c2.size] -= c2
-        return _trim(c1)
-    c2 = -c2
-    c2[: c1.size] += c1
-    return _trim(c2)
-
-
-def _pmul(c1, c2) -> np.ndarray:
-    return _trim(np.convolve(_series(c1), _series(c2)))
-
 
 def _d(p: np.ndarray) -> np.ndarray:
-    """Derivative (``polyder``: ``j·c_j``, untrimmed); ``[0]`` for a constant."""
-    if len(p) <= 1:
-        return np.zeros(1)
-    c = np.asarray(p, dtype=float)
-    return np.arange(1, len(c), dtype=float) * c[1:]
+    return npoly.polyder(p) if len(p) > 1 else np.zeros(1)
 
 
 def _wronskian(F: np.ndarray, G: np.ndarray) -> np.ndarray:
     """``F′G − FG′``."""
-    return _psub(_pmul(_d(F), G), _pmul(F, _d(G)))
+    return npoly.polysub(npoly.polymul(_d(F), G), npoly.polymul(F, _d(G)))
 
 
 _CATALOGUE: dict[str, tuple[str, Callable[[np.ndarray, np.ndarray, int], np.ndarray], bool]] = {
     # name: (description, P(F, G, power), bilinear when both f and g are free)
     "no_pole": ("g > 0: no pole", lambda F, G, p: G, False),
     "positive": ("f > 0: L > 0, no zero crossing (given g > 0)", lambda F, G, p: F, False),
-    "f_ge_1": ("f ≥ 1 (seed)", lambda F, G, p: _psub(F, [1.0]), False),
-    "g_ge_1": ("g ≥ 1 (seed)", lambda F, G, p: _psub(G, [1.0]), False),
-    "f_le_1": ("f ≤ 1 (polynomial barrel)", lambda F, G, p: _psub([1.0], F), False),
-    "barrel": ("L ≤ 1: g − f ≥ 0", lambda F, G, p: _psub(G, F), False),
-    "pincushion": ("L ≥ 1: f − g ≥ 0", lambda F, G, p: _psub(F, G), False),
+    "f_ge_1": ("f ≥ 1 (seed)", lambda F, G, p: npoly.polysub(F, [1.0]), False),
+    "g_ge_1": ("g ≥ 1 (seed)", lambda F, G, p: npoly.polysub(G, [1.0]), False),
+    "f_le_1": ("f ≤ 1 (polynomial barrel)", lambda F, G, p: npoly.polysub([1.0], F), False),
+    "barrel": ("L ≤ 1: g − f ≥ 0", lambda F, G, p: npoly.polysub(G, F), False),
+    "pincushion": ("L ≥ 1: f − g ≥ 0", lambda F, G, p: npoly.polysub(F, G), False),
     "decreasing": ("L non-increasing: f g′ − f′ g ≥ 0", lambda F, G, p: -_wronskian(F, G), True),
     "increasing": ("L non-decreasing: f′ g − f g′ ≥ 0", lambda F, G, p: _wronskian(F, G), True),
     "injective": (
         "d(x L)/dx > 0: the radial map is injective (no fold-over)",
-        lambda F, G, p: _padd(
-            _pmul(F, G), _pmul([0.0, float(p)], _wronskian(F, G))
+        lambda F, G, p: npoly.polyadd(
+            npoly.polymul(F, G), npoly.polymul([0.0, float(p)], _wronskian(F, G))
         ),
         True,
     ),
