@@ -254,6 +254,80 @@ def _count_hits(event: str, **_: Any) -> None:
         _hits.n = getattr(_hits, "n", 0) + 1
 
 
+EMITTER_NICE = 19
+"""How much lower the scheduling priority of XLA:CPU's compiling thread is made than that of
+its code-generation threads (:func:`_yield_to_codegen`; 0: unchanged)."""
+
+_yielded: list[bool] = []
+
+
+def _thread_cpu_ticks() -> dict[int, int]:
+    """CPU time (user + system, clock ticks) of each thread of this process, by thread id
+    (``/proc/self/task``; empty where there is none)."""
+    ticks = {}
+    try:
+        tids = os.listdir("/proc/self/task")
+    except OSError:
+        return ticks
+    for tid in tids:
+        try:
+            with open(f"/proc/self/task/{tid}/stat", encoding="ascii") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+            ticks[int(tid)] = int(fields[11]) + int(fields[12])
+        except (OSError, ValueError, IndexError):
+            pass
+    return ticks
+
+
+def _yield_to_codegen() -> None:
+    """Lower the scheduling priority (``nice``) of XLA's own threads, once per process,
+    before its first compilation of a program, leaving XLA:CPU's code-generation threads as
+    they are, so that those run first: the compile's peak memory drops by about 200 MB, its
+    code and so the results are the same.
+
+    XLA:CPU's compiling thread emits each fusion of the program as an MLIR module and hands
+    it to a pool of code-generation threads (as many as cores), each fusion with an MLIR
+    context of its own (all dialects loaded, rewrite patterns frozen: ~2.5 MB) that is kept
+    until the whole program is compiled. Emitting is several times cheaper than compiling
+    a fusion, so at equal priority the compiling thread runs far ahead: on two cores about
+    half of the fit's ~200 fusions were waiting at once, with as many contexts (~240 MB).
+    With the emitting thread at a lower priority it runs only when a code-generation thread
+    is idle, and few contexts exist at a time. The kernels are still compiled one by one and
+    sorted by name before linking, so the executable does not depend on the order.
+
+    The code-generation pool is made by the first compilation of the process, and its
+    threads take the priority of the thread that makes them, so a tiny probe program is
+    compiled first (not written to the persistent cache): the threads it creates are that
+    pool, and every thread that existed before it, other than Python's own, is XLA's
+    client's (the compiling threads among them) and gets the lower priority. When the probe
+    creates no thread (the pool existed: something compiled earlier in the process),
+    nothing is changed. Linux only (``/proc/self/task``); anything that fails leaves the
+    priorities as they are."""
+    if _yielded or not EMITTER_NICE or not hasattr(os, "setpriority"):
+        return
+    _yielded.append(True)
+    try:
+        import jax.numpy as jnp
+
+        python_threads = {t.native_id for t in threading.enumerate()}
+        before = set(_thread_cpu_ticks())
+        if not before:
+            return
+        min_time = jax.config.jax_persistent_cache_min_compile_time_secs
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1e9)
+        try:
+            jax.jit(lambda x: jnp.sin(x) * x + 1.0).lower(np.zeros(3)).compile()
+        finally:
+            jax.config.update("jax_persistent_cache_min_compile_time_secs", min_time)
+        if not set(_thread_cpu_ticks()) - before:
+            return
+        for tid in before - python_threads:
+            nice = min(19, os.getpriority(os.PRIO_PROCESS, tid) + EMITTER_NICE)
+            os.setpriority(os.PRIO_PROCESS, tid, nice)
+    except Exception:  # noqa: BLE001 - priorities unchanged: only the peak memory is higher
+        pass
+
+
 def _compile(fn: Callable, args: tuple) -> tuple[Any, bool]:
     """``fn.lower(*args).compile()`` and whether it was compiled here (no hit of JAX's
     persistent compilation cache seen, ``jax.monitoring``): an executable that the persistent
@@ -264,6 +338,7 @@ def _compile(fn: Callable, args: tuple) -> tuple[Any, bool]:
     import jax.monitoring
 
     lowered = fn.lower(*args)
+    _yield_to_codegen()
     before = getattr(_hits, "n", 0)
     with _listener_lock:
         jax.monitoring.register_event_listener(_count_hits)
