@@ -23,8 +23,15 @@ run also sets ``JAXCAL_BATCH_PROFILE=1`` and the command's phase times (start-up
 compute with compilation, writing; ``jaxcal.cli.batch``) are printed and kept in the JSON.
 Extra arguments for the jaxcal command (e.g. ``--workers 1``) go after ``--jaxcal-args``.
 
+``--source DIR`` runs jaxcal from the copy of the repository in ``DIR`` (its ``jaxcal`` package
+first on the import path; a frozen copy: the stored programs are keyed by a hash of jaxcal's
+source, so a tree edited during the run would start cold every time), and ``--baseline DIR``
+adds the same rows for another copy (``git worktree add DIR <commit>``), run in turn with ours
+(cold, cold, warm, warm), with its ratio to ours in the ``vs base`` column.
+
 Usage: ``python benchmarks/bench_batch_cli.py [--cameras 400] [--views 20] [--models opencv8
-opencv5] [--repeat 1] [--profile] [--keep DIR] [--json PATH] [--jaxcal-args ...]``.
+opencv5] [--repeat 1] [--profile] [--keep DIR] [--json PATH] [--source DIR] [--baseline DIR]
+[--jaxcal-args ...]``.
 """
 
 import os
@@ -81,12 +88,12 @@ def write_fleet(folder: Path, model: str, n: int, views: int, seed: int) -> floa
     return time.perf_counter() - t0
 
 
-def timed(argv: list[str], env: dict) -> dict:
+def timed(argv: list[str], env: dict, cwd: str | None = None) -> dict:
     """One child process to its end: wall s, and from ``os.wait4`` its CPU s (user + system)
     and peak resident set MB, each including the children it waited for (the workers)."""
     with tempfile.TemporaryFile("w+") as out, tempfile.TemporaryFile("w+") as err:
         t = time.perf_counter()
-        p = subprocess.Popen(argv, env=env, stdout=out, stderr=err, text=True)
+        p = subprocess.Popen(argv, env=env, stdout=out, stderr=err, text=True, cwd=cwd)
         _, status, ru = os.wait4(p.pid, 0)
         wall = time.perf_counter() - t
         p.returncode = os.waitstatus_to_exitcode(status)
@@ -133,39 +140,87 @@ def parse_args():
     ap.add_argument("--no-opencv", action="store_true")
     ap.add_argument("--keep", default=None, help="keep the data and outputs in this folder")
     ap.add_argument("--json", default=None)
+    ap.add_argument("--source", default=None, help="run jaxcal from this copy of the repository")
+    ap.add_argument("--baseline", default=None, help="also run this copy (same rows, in turn)")
     ap.add_argument("--jaxcal-args", nargs=argparse.REMAINDER, default=[])
     return ap.parse_args()
 
 
+def _env_for(env: dict, source: str | None) -> tuple[dict, str | None]:
+    """The environment and working directory that run jaxcal from ``source`` (None: as
+    installed)."""
+    if source is None:
+        return env, None
+    src = str(Path(source).resolve())
+    path = os.pathsep.join([src, *filter(None, [env.get("PYTHONPATH")])])
+    return dict(env, PYTHONPATH=path), src
+
+
 def jaxcal_runs(args, model: str, data: Path, root: Path, env: dict) -> dict:
-    """The cold run (empty cache folder) and ``--repeat`` warm runs (median kept)."""
-    cache = root / f"cache_{model}"
-    if not args.no_cold:
-        shutil.rmtree(cache, ignore_errors=True)
+    """The cold run (empty cache folder) and ``--repeat`` warm runs (median kept), for ours
+    and, with ``--baseline``, the baseline in turn (keys ``cold``, ``warm``, ``base cold``,
+    ``base warm``)."""
+    sides = [("", args.source)] + ([("base ", args.baseline)] if args.baseline else [])
+    for tag, _ in sides:
+        cache = root / f"cache_{tag.strip() or 'ours'}_{model}"
+        if not args.no_cold:
+            shutil.rmtree(cache, ignore_errors=True)
     runs = ([] if args.no_cold else ["cold"]) + ["warm"] * args.repeat
-    if args.no_cold and not cache.is_dir():
-        runs = ["fill", *runs]  # fill the cache first (reported as neither)
     n = len(list(data.glob("*/corners.json")))
-    rows, warm = {}, []
+    rows: dict = {}
+    warm: dict = {tag: [] for tag, _ in sides}
     for label in runs:
-        out = root / f"out_{model}"
-        # every run writes a new folder, as OpenCV's script does (replacing an existing OUT
-        # also removes the old one: a cost of its own, not of the calibration)
-        shutil.rmtree(out, ignore_errors=True)
-        r = timed([sys.executable, "-m", "jaxcal", "batch", str(data), "--model", model,
-                   "--out", str(out), "--no-progress", *args.jaxcal_args],
-                  dict(env, JAXCAL_CACHE_DIR=str(cache)))
-        r.update(model=model, run=f"jaxcal {label}", cameras=n,
-                 profile=profile_of(r["stderr"]), **summary_counts(out))
-        if label == "cold":
-            rows["cold"] = r
-        elif label == "warm":
-            warm.append(r)
-    if warm:
-        mid = sorted(warm, key=lambda r: r["wall_s"])[len(warm) // 2]
-        mid["warm_walls_s"] = [r["wall_s"] for r in warm]
-        rows["warm"] = mid
+        for tag, source in sides:
+            cache = root / f"cache_{tag.strip() or 'ours'}_{model}"
+            run_env, cwd = _env_for(env, source)
+            run_env = dict(run_env, JAXCAL_CACHE_DIR=str(cache))
+            out = root / f"out_{model}"
+            argv = [sys.executable, "-m", "jaxcal", "batch", str(data), "--model", model,
+                    "--no-progress", *args.jaxcal_args]
+            if label == "warm" and args.no_cold and not cache.is_dir():
+                shutil.rmtree(out, ignore_errors=True)  # fill the cache first (not reported)
+                timed([*argv, "--out", str(out)], run_env, cwd)
+            # every run writes a new folder, as OpenCV's script does (replacing an existing OUT
+            # also removes the old one: a cost of its own, not of the calibration)
+            shutil.rmtree(out, ignore_errors=True)
+            r = timed([*argv, "--out", str(out)], run_env, cwd)
+            r.update(model=model, run=f"{tag or 'jaxcal '}{label}", cameras=n,
+                     profile=profile_of(r["stderr"]), **summary_counts(out))
+            if tag and out.is_dir():  # the baseline's results, to compare with ours
+                shutil.rmtree(root / f"out_base_{model}", ignore_errors=True)
+                out.rename(root / f"out_base_{model}")
+            elif out.is_dir():
+                shutil.rmtree(root / f"out_ours_{model}", ignore_errors=True)
+                out.rename(root / f"out_ours_{model}")
+            if label == "cold":
+                rows[f"{tag}cold"] = r
+            else:
+                warm[tag].append(r)
+    for tag, rs in warm.items():
+        if rs:
+            mid = sorted(rs, key=lambda r: r["wall_s"])[len(rs) // 2]
+            mid["warm_walls_s"] = [r["wall_s"] for r in rs]
+            rows[f"{tag}warm"] = mid
     return rows
+
+
+def same_results(root: Path, model: str) -> str | None:
+    """How ours and the baseline's last outputs compare (statuses, iterations, RMS)."""
+    a = root / f"out_ours_{model}" / "summary.jsonl"
+    b = root / f"out_base_{model}" / "summary.jsonl"
+    if not (a.is_file() and b.is_file()):
+        return None
+    la = {json.loads(t)["name"]: json.loads(t) for t in a.read_text().splitlines()}
+    lb = {json.loads(t)["name"]: json.loads(t) for t in b.read_text().splitlines()}
+    if la.keys() != lb.keys():
+        return "different items"
+    status = sum(la[k]["status"] != lb[k]["status"] for k in la)
+    iters = sum(la[k]["iterations"] != lb[k]["iterations"] for k in la)
+    rel = [abs(la[k]["rms_px"] - lb[k]["rms_px"]) / abs(lb[k]["rms_px"]) for k in la
+           if la[k]["rms_px"] is not None and lb[k]["rms_px"] is not None]
+    bitwise = sum(la[k]["rms_px"] == lb[k]["rms_px"] for k in la)
+    return (f"ours vs baseline: {status} status and {iters} iteration differences, RMS bitwise "
+            f"equal {bitwise}/{len(la)}, max relative difference {max(rel, default=0.0):.2g}")
 
 
 def print_row(r: dict, cv: dict | None) -> None:
@@ -173,8 +228,9 @@ def print_row(r: dict, cv: dict | None) -> None:
     r["cal_per_s"] = n / r["wall_s"]
     r["ratio_vs_cv"] = cv["wall_s"] / r["wall_s"] if cv is not None and r is not cv else None
     ratio = "" if r["ratio_vs_cv"] is None else f"{r['ratio_vs_cv']:7.2f}"
+    vs = "" if r.get("ratio_vs_base") is None else f"{r['ratio_vs_base']:7.2f}"
     print(f"{r['model']:8} {r['run']:12} {r['wall_s']:8.2f} {r['cpu_s']:8.2f} "
-          f"{r['peak_mb']:8.0f} {r['cal_per_s']:8.1f} {ratio:>7}  {r.get('counts', '')}",
+          f"{r['peak_mb']:8.0f} {r['cal_per_s']:8.1f} {ratio:>7} {vs:>7}  {r.get('counts', '')}",
           flush=True)
     if r.get("profile"):
         print(f"{'':22}profile {json.dumps(r['profile'])}", flush=True)
@@ -192,7 +248,7 @@ def main() -> None:
     report = {"args": vars(args), "cpu_count": os.cpu_count(), "load_avg_start": os.getloadavg(),
               "rows": []}
     print(f"{'model':8} {'run':12} {'wall s':>8} {'CPU s':>8} {'peak MB':>8} {'cal/s':>8} "
-          f"{'ratio':>7}  statuses")
+          f"{'ratio':>7} {'vs base':>7}  statuses")
     try:
         for model in args.models:
             data = root / f"fleet_{model}"
@@ -207,7 +263,13 @@ def main() -> None:
                 cv.update(model=model, run="opencv seq", cameras=n, data_s=gen_s,
                           rms=cv_rms(cv_out))
             rows = jaxcal_runs(args, model, data, root, env)
-            for r in (rows.get("cold"), rows.get("warm"), cv):
+            for label in ("cold", "warm"):
+                if rows.get(label) and rows.get(f"base {label}"):
+                    # the baseline's wall time over ours (> 1: ours faster)
+                    rows[label]["ratio_vs_base"] = (rows[f"base {label}"]["wall_s"]
+                                                    / rows[label]["wall_s"])
+            for r in (rows.get("cold"), rows.get("warm"), rows.get("base cold"),
+                      rows.get("base warm"), cv):
                 if r is not None:
                     print_row(r, cv)
                     report["rows"].append(r)
@@ -217,6 +279,10 @@ def main() -> None:
                 print(f"{'':22}RMS ours/OpenCV: median {med:.5f}, max {max(ratios):.5f}")
                 rows["warm"]["rms_ratio_median"] = med
                 rows["warm"]["rms_ratio_max"] = max(ratios)
+            same = same_results(root, model)
+            if same:
+                print(f"{'':22}{same}", flush=True)
+                report.setdefault("same_results", {})[model] = same
         report["load_avg_end"] = os.getloadavg()
     finally:
         if not args.keep:

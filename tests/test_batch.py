@@ -451,6 +451,41 @@ def test_worker_processes_equal_the_in_process_batch(goods, mixed, separate, sub
     assert abs(got["centre"] - want["centre"]) <= 1e-6 * want["centre"]
 
 
+def test_host_share_fits_its_share_here(mixed):
+    """host_share (what ``jaxcal batch`` runs): this process fits share 0 itself, here every item
+    of ``mixed`` (interleaved with empty items, which go to the one worker process), by the
+    same program at the same batch size as the in-process batch: bit for bit its results; the
+    worker's items keep their status, in input order. pin_process gives the cores back."""
+    from jaxcal.batch import workers
+
+    problems, names, ref = mixed
+    both = [p for item in problems for p in (item, ([], [], SIZE))]
+    both_names = [x for name in names for x in (name, f"{name} (empty)")]
+    assert workers._padded_bound(both[1::2], "bucket") is None  # no views: ask the worker
+    assert workers._padded_bound(problems[:1], "max") == (len(problems[0][0]), 70)
+    try:
+        res = calibrate_batch(both, MODEL, names=both_names, round_steps=ROUND_STEPS, workers=2,
+                              host_share=True)
+        assert len(workers.worker_pids()) == 1
+    finally:
+        workers.shutdown()
+    assert [it.name for it in res] == both_names
+    assert res.statuses == tuple(s for st in ref.statuses for s in (st, "empty"))
+    assert res.stats["workers"] == 2 and res.stats["padded"] == ref.stats["padded"]
+    for a, b in zip(list(res)[::2], ref, strict=True):
+        assert a.iterations == b.iterations and a.message == b.message
+        if b.calibration is not None:
+            assert a.rms_px == b.rms_px
+            np.testing.assert_array_equal(a.calibration.camera.intrinsics,
+                                          b.calibration.camera.intrinsics)
+    if hasattr(os, "sched_setaffinity"):
+        before = os.sched_getaffinity(0)
+        restore = workers.pin_process(min(before))
+        assert os.sched_getaffinity(0) == {min(before)}
+        restore()
+        assert os.sched_getaffinity(0) == before
+
+
 def test_worker_options_are_checked(mixed):
     from jaxcal.batch import device_mesh
     from jaxcal.batch.workers import worker_count

@@ -137,12 +137,17 @@ def _stored(model: LensModel, kind: str, with_prior: bool) -> Callable:
     command), a later process loads it instead of tracing it (the same program, the same
     results); otherwise the jitted function itself."""
     fn = jitted_batch(model, kind, None, with_prior)
-    name = f"batch {kind} {model!r}" + (" prior" if with_prior else "")
+    name = _program_name(model, kind, with_prior)
 
     def call(*args):
         return _programs.call(name, fn, *args)
 
     return call
+
+
+def _program_name(model: LensModel, kind: str, with_prior: bool) -> str:
+    """The name of a single-device batch program among the stored programs."""
+    return f"batch {kind} {model!r}" + (" prior" if with_prior else "")
 
 
 def batch_sharding(mesh: Mesh) -> NamedSharding:
@@ -353,6 +358,22 @@ def local_batch(n: int, chunk_size: int, ndev: int = 1) -> int:
     return min(chunk_size, next_pow2(math.ceil(n / ndev)))
 
 
+def _warm_args(kind: str, tie: np.ndarray, V: int, N: int, B: int,
+               prior_scale: np.ndarray | None) -> tuple:
+    """The arguments :func:`warm_up` calls the program ``kind`` with: a batch of ``B``
+    zero-weight items padded to (V, N) (the shapes and types of :func:`run`'s calls)."""
+    P = tie.shape[0]
+    tie_d, aspect_d = _put(np.asarray(tie, np.float64), None), _put(np.asarray(1.0), None)
+    o, q, w = np.zeros((B, V, N, 3)), np.zeros((B, V, N, 2)), np.zeros((B, V, N))
+    if kind == "init":
+        return o, q, w, np.ones((B, 2)), tie_d, aspect_d
+    extra = () if prior_scale is None else (_put(np.asarray(prior_scale, np.float64), None),)
+    R = np.broadcast_to(np.eye(3), (B, V, 3, 3)).copy()
+    opts = jax.tree_util.tree_map(lambda x: _put(x, None), _options(1))
+    return (np.zeros((B, P)), R, np.zeros((B, V, 3)), o, q, w, *_fresh_damping(B, P, V),
+            tie_d, opts, *extra)
+
+
 def warm_up(
     model: LensModel,
     kinds: tuple[str, ...],
@@ -372,16 +393,38 @@ def warm_up(
         with_prior = prior_scale is not None
         P = tie.shape[0]
         init, refine, _ = _programs_for(model, None, None, (V, N, P), with_prior)
-        tie_d, aspect_d = _put(np.asarray(tie, np.float64), None), _put(np.asarray(1.0), None)
-        extra = (_put(np.asarray(prior_scale, np.float64), None),) if with_prior else ()
-        o, q, w = np.zeros((B, V, N, 3)), np.zeros((B, V, N, 2)), np.zeros((B, V, N))
         if "init" in kinds:
-            jax.block_until_ready(init(o, q, w, np.ones((B, 2)), tie_d, aspect_d))
+            jax.block_until_ready(init(*_warm_args("init", tie, V, N, B, prior_scale)))
         if "refine" in kinds:
-            R = np.broadcast_to(np.eye(3), (B, V, 3, 3)).copy()
-            opts = jax.tree_util.tree_map(lambda x: _put(x, None), _options(1))
-            jax.block_until_ready(refine(np.zeros((B, P)), R, np.zeros((B, V, 3)), o, q, w,
-                                         *_fresh_damping(B, P, V), tie_d, opts, *extra))
+            jax.block_until_ready(refine(*_warm_args("refine", tie, V, N, B, prior_scale)))
+
+
+def programs_stored(
+    model: LensModel,
+    kinds: tuple[str, ...],
+    tie: np.ndarray,
+    V: int,
+    N: int,
+    B: int,
+    prior_scale: np.ndarray | None = None,
+) -> bool:
+    """Whether the stored programs (:mod:`jaxcal._programs`, when enabled) already hold the
+    single-device programs ``kinds`` of a run at (V, N) with ``B`` items per batch: a later
+    process then loads them, and nothing is left to share out (:mod:`jaxcal.batch.workers`).
+    False when programs are not stored, or on any doubt (a wrong False costs a wait, never a
+    result)."""
+    if not _programs.enabled():
+        return False
+    try:
+        with_prior = prior_scale is not None
+        for kind in kinds:
+            args = _warm_args(kind, tie, V, N, B, prior_scale)
+            name = _program_name(model, kind, with_prior and kind == "refine")
+            if not _programs._program_path(_programs._state["dir"], name, args).exists():
+                return False
+    except Exception:  # noqa: BLE001 - the layout of the stored programs changed: assume not
+        return False
+    return True
 
 
 def run(model: LensModel, *args, **kwargs) -> tuple[State, list[RoundStats]]:

@@ -61,6 +61,7 @@ def calibrate_batch(
     prior: bool | float | None = None,
     pad_to: tuple[int, int] | None = None,
     uncertainty: bool = False,
+    host_share: bool = False,
 ) -> BatchResult:
     """Calibrate many cameras (one lens model) at once: padded, masked, vmapped, sharded.
 
@@ -106,6 +107,10 @@ def calibrate_batch(
       uncertainty: also put each calibration's ``projection_uncertainty_px`` (what ``jaxcal
         calibrate`` writes: :func:`jaxcal.diff.uncertainty.calibration_uncertainty`) into its
         ``extras`` (computed in the worker processes with ``workers``).
+      host_share: with ``workers``, this process fits one share of the items itself and
+        starts ``workers - 1`` worker processes (one interpreter and JAX start-up fewer:
+        ``jaxcal batch`` does so, pinned to a core of its own before JAX starts;
+        :func:`jaxcal.batch.workers.calibrate_in_workers`).
 
     Returns:
       A :class:`BatchResult` (items in input order, with statuses and run statistics).
@@ -154,6 +159,7 @@ def calibrate_batch(
             ),
             progress,
             t_start,
+            host_share=host_share,
         )
     prepared = screen_many(problems, names)
     V, N = padded_size(prepared, padding, pad_to)

@@ -34,6 +34,7 @@ import socket
 import subprocess
 import sys
 import threading
+import time
 from collections.abc import Sequence
 from multiprocessing.connection import Connection, wait
 from typing import Any
@@ -42,7 +43,7 @@ import numpy as np
 
 from jaxcal._errors import InputError
 
-_POOLS: dict[int, _Pool] = {}
+_POOLS: dict[tuple[int, int], _Pool] = {}
 _LOCK = threading.Lock()
 _FORCED_DEVICES = "--xla_force_host_platform_device_count"
 
@@ -56,10 +57,46 @@ def available_cores() -> list[int]:
         return list(range(os.cpu_count() or 1))
 
 
-class _Pool:
-    """``n`` live worker processes and their pipes."""
+def pin_process(core: int) -> Any:
+    """Pin every thread of this process (and the threads it starts later) to ``core``; returns
+    a function that gives each its former cores back (``None`` where the platform cannot pin).
 
-    def __init__(self, n: int):
+    ``jaxcal batch`` fits a share of its items itself (:func:`calibrate_in_workers`'s
+    ``host_share``) on one core, as a worker does, pinned before JAX starts its CPU client."""
+    if not hasattr(os, "sched_setaffinity"):
+        return None
+    try:
+        tids = [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        tids = [0]
+    before = {}
+    for tid in tids:
+        try:
+            before[tid] = os.sched_getaffinity(tid)
+            os.sched_setaffinity(tid, {core})
+        except OSError:  # a thread that ended meanwhile
+            pass
+
+    def restore() -> None:
+        try:
+            now = [int(t) for t in os.listdir("/proc/self/task")]
+        except OSError:
+            now = list(before)
+        wide = before.get(os.getpid(), set(available_cores()) | {core})
+        for tid in now:
+            try:
+                os.sched_setaffinity(tid, before.get(tid, wide))
+            except OSError:
+                pass
+
+    return restore
+
+
+class _Pool:
+    """``n`` live worker processes and their pipes; worker ``k`` is pinned to the
+    ``first + k``-th available core (modulo their number)."""
+
+    def __init__(self, n: int, first: int = 0):
         import jax
 
         if os.name != "posix":
@@ -80,7 +117,7 @@ class _Pool:
         self.conns: list[Connection] = []
         for k in range(n):
             mine, theirs = socket.socketpair()
-            core = str(cores[k % len(cores)]) if pin else "-"
+            core = str(cores[(first + k) % len(cores)]) if pin else "-"
             # a fresh interpreter running jaxcal.batch._worker, not multiprocessing's spawn: the
             # caller's __main__ is not re-imported (no `if __name__ == "__main__"` needed)
             p = subprocess.Popen(
@@ -113,21 +150,25 @@ class _Pool:
             c.close()
 
 
-def _pool(n: int) -> _Pool:
+def _pool(n: int, first: int = 0) -> _Pool:
     with _LOCK:
-        pool = _POOLS.get(n)
+        pool = _POOLS.get((n, first))
         if pool is not None and not pool.alive():
             pool.close()
             pool = None
         if pool is None:
-            pool = _POOLS[n] = _Pool(n)
+            pool = _POOLS[(n, first)] = _Pool(n, first)
         return pool
 
 
-def start(n: int) -> None:
+def start(n: int, host_share: bool = False) -> None:
     """Start the pool of ``n`` workers now (it is otherwise started by the first call that
-    needs it): their interpreters and JAX start while the caller does other work."""
-    if n > 1:
+    needs it): their interpreters and JAX start while the caller does other work. With
+    ``host_share``, the pool of a :func:`calibrate_in_workers` call with ``host_share``:
+    ``n - 1`` workers, on the cores after the caller's."""
+    if host_share and n > 1:
+        _pool(n - 1, 1)
+    elif n > 1:
         _pool(n)
 
 
@@ -232,6 +273,57 @@ def _gather(pool: _Pool, expect: str, tick: Any = None,
     return [answers[k] for k in asked]
 
 
+class _Sender:
+    """Messages to the workers sent in order by a thread of their own: a worker still starting
+    (an interpreter and JAX) reads nothing, and a large message would hold the caller in
+    ``send`` meanwhile, instead of fitting its own share."""
+
+    def __init__(self, pool: _Pool):
+        import queue
+
+        self.pool = pool
+        self.queue: queue.Queue = queue.Queue()
+        self.thread = threading.Thread(target=self._run, name="jaxcal-batch-send", daemon=True)
+        self.thread.start()
+
+    def _run(self) -> None:
+        while True:
+            item = self.queue.get()
+            if item is None:
+                return
+            k, msg = item
+            try:
+                self.pool.conns[k].send(msg)
+            except (OSError, ValueError):
+                pass  # the worker died: its receive fails in _gather, which says so
+
+    def put(self, k: int, msg: tuple) -> None:
+        self.queue.put((k, msg))
+
+    def close(self, wait: bool = True) -> None:
+        self.queue.put(None)
+        if wait:
+            self.thread.join()
+
+
+def _ask_here(server: Any, replies: list, msg: tuple, tick: Any = None) -> tuple:
+    """``msg`` answered by ``server`` in this process (:class:`jaxcal.batch._worker.Server`):
+    its answer, progress forwarded to ``tick``, an error raised."""
+    replies.clear()
+    server.handle(msg)
+    answer: tuple = ()
+    for r in replies:
+        if r[0] == "progress":
+            if tick is not None:
+                tick(r[1])
+        elif r[0] == "error":
+            raise r[1]
+        else:
+            answer = r[1:]
+    replies.clear()
+    return answer
+
+
 def calibrate_in_workers(
     n: int,
     problems: Sequence[Any],
@@ -241,16 +333,19 @@ def calibrate_in_workers(
     options: dict[str, Any],
     progress: bool,
     t_start: float,
+    host_share: bool = False,
 ) -> Any:
     """:func:`jaxcal.batch.calibrate_batch` on ``n`` worker processes (module docstring);
     ``tie``: the parameter tie matrix; ``options``: ``max_iter, round_steps, chunk_size,
-    padding, config`` and optionally ``pad_to``, ``uncertainty``."""
-    from jaxcal.batch.fit import finish, progress_bar
-    from jaxcal.batch.result import BatchResult
+    padding, config`` and optionally ``pad_to``, ``uncertainty``.
 
+    ``host_share``: ``n`` shares, of which this process fits the first itself and ``n - 1``
+    worker processes the others (one interpreter and JAX start-up fewer; :func:`_host_share`)."""
     n = min(n, max(len(problems), 1))
-    pool = _pool(n)
     parts = [list(range(k, len(problems), n)) for k in range(n)]
+    if host_share and n > 1:
+        return _host_share(n, parts, problems, model, names, tie, options, progress, t_start)
+    pool = _pool(n)
     try:
         for c, idx in zip(pool.conns, parts, strict=True):
             c.send(("screen", [problems[i] for i in idx], [names[i] for i in idx],
@@ -262,8 +357,7 @@ def calibrate_in_workers(
         pad_to = options.get("pad_to")
         if pad_to is not None:
             V, N = max(V, pad_to[0]), max(N, pad_to[1])
-        kw = {k: options[k] for k in ("max_iter", "round_steps", "chunk_size", "config")}
-        kw["uncertainty"] = bool(options.get("uncertainty", False))
+        kw = _fit_options(options)
         shares = share_compilation(screened, kw["uncertainty"]) if pool.shared_cache else {}
         if shares:
             B = next(a[2] for a in screened if a[1])
@@ -271,6 +365,8 @@ def calibrate_in_workers(
                 pool.conns[k].send(("warm", model, np.asarray(tie), V, N, B, options["config"],
                                     jobs))
             _gather(pool, "warmed", only=sorted(shares))
+        from jaxcal.batch.fit import progress_bar
+
         with progress_bar(len(problems), progress) as tick:
             for c in pool.conns:
                 c.send(("fit", model, np.asarray(tie), V, N, kw))
@@ -282,6 +378,154 @@ def calibrate_in_workers(
         # this pool is out of step; the next call starts a fresh one
         _discard(pool)
         raise
+    return _merge(problems, parts, results, sum(fitted), V, N, n, t_start)
+
+
+def _fit_options(options: dict[str, Any]) -> dict[str, Any]:
+    kw = {k: options[k] for k in ("max_iter", "round_steps", "chunk_size", "config")}
+    kw["uncertainty"] = bool(options.get("uncertainty", False))
+    return kw
+
+
+def _raw_size(problem: Any) -> tuple[int, int] | None:
+    """Views and most points per view of an unscreened item (a :class:`jaxcal.io.CornerSet`
+    or a tuple whose first element holds the views' board points), None where it cannot say:
+    bounds of its screened size (screening only drops views and points)."""
+    try:
+        views = getattr(problem, "object_points", None)
+        if views is None:
+            views = problem[0]
+        return len(views), max(int(np.shape(o)[0]) for o in views)
+    except Exception:  # noqa: BLE001 - a malformed item: its worker's screening says so
+        return None
+
+
+def _padded_bound(problems: Sequence[Any], padding: str) -> tuple[int, int] | None:
+    """An upper bound of :func:`jaxcal.batch.fit.padded_size` of ``problems`` once screened
+    (None: unknown)."""
+    from jaxcal.calib.problem import bucket
+
+    sizes = [_raw_size(p) for p in problems]
+    if not sizes or any(s is None for s in sizes):
+        return None
+    V, N = max(s[0] for s in sizes), max(s[1] for s in sizes)
+    return (bucket(V), bucket(N)) if padding == "bucket" else (V, N)
+
+
+def _padded_of(screened: Sequence[tuple], pad_to: tuple[int, int] | None) -> tuple[int, int]:
+    """The padded (V, N) of the shares' screening answers (at least ``pad_to``)."""
+    V = max((a[0][0] for a in screened if a[1]), default=1)
+    N = max((a[0][1] for a in screened if a[1]), default=1)
+    if pad_to is not None:
+        V, N = max(V, pad_to[0]), max(N, pad_to[1])
+    return V, N
+
+
+def _cold_shares(pool, model, tie, V, N, B, options, screened) -> dict[int, list]:
+    """:func:`share_compilation` of a cold start: empty where the workers share no cache, or
+    where the stored programs already hold the fit's
+    (:func:`jaxcal.batch._engine.programs_stored`)."""
+    from jaxcal.batch import _engine
+    from jaxcal.batch.fit import _prior_scale
+
+    if not pool.shared_cache or _engine.programs_stored(
+            model, ("init", "refine"), tie, V, N, B, _prior_scale(model, options["config"])):
+        return {}
+    return share_compilation(screened, bool(options.get("uncertainty", False)))
+
+
+def _host_share(n, parts, problems, model, names, tie, options, progress, t_start):
+    """:func:`calibrate_in_workers` with this process fitting share 0 (``host_share``).
+
+    Each worker is sent its items at once, from a thread (:class:`_Sender`: a worker still
+    starting reads nothing), screens them and fits them as soon as its JAX is up, while this
+    process screens and fits its own share. The padded size (V, N) is that of every share's
+    screened items; when the unscreened items of the workers are no larger than this
+    process's screened ones (:func:`_padded_bound`) it is known without the workers' answer,
+    and when the stored programs hold the fit's programs at that size
+    (:func:`jaxcal.batch._engine.programs_stored`) no share waits for another. Otherwise (a
+    cold start, or larger items elsewhere) the workers' screening is awaited and a cold
+    start's compilation shared out (:func:`share_compilation`), as without ``host_share``.
+
+    Each share runs the same requests (:class:`jaxcal.batch._worker.Server`) on the same
+    programs as a worker would, so an item's result is that of :func:`calibrate_in_workers`
+    without ``host_share`` when this process runs on one core as the workers do (the caller's
+    business: ``jaxcal batch`` pins itself before JAX starts its CPU client)."""
+    from jaxcal.batch._worker import Server
+    from jaxcal.batch.fit import progress_bar
+
+    padding, chunk, pad_to = options["padding"], options["chunk_size"], options.get("pad_to")
+    kw = _fit_options(options)
+    tie = np.asarray(tie)
+    pool = _pool(n - 1, 1)
+    replies: list = []
+    here = Server(replies.append)
+    sender = _Sender(pool)
+    remote = list(range(n - 1))
+    early = False
+    try:
+        for k in remote:
+            idx = parts[k + 1]
+            sender.put(k, ("screen", [problems[i] for i in idx], [names[i] for i in idx],
+                           padding, chunk))
+        mine = _ask_here(here, replies, ("screen", [problems[i] for i in parts[0]],
+                                         [names[i] for i in parts[0]], padding, chunk))
+        V, N = _padded_of([mine], pad_to)
+        bounds = [_padded_bound([problems[i] for i in parts[k + 1]], padding) for k in remote]
+        # early: (V, N) known from this share alone (the workers' items are no larger), so the
+        # workers' screening is not awaited before the programs are compiled or loaded
+        early = mine[1] > 0 and all(b is not None and b[0] <= V and b[1] <= N for b in bounds)
+        screened: list[Any] = [mine]
+        if not early:  # wait for the workers' screening (as calibrate_in_workers does)
+            screened += _gather(pool, "screened")
+            V, N = _padded_of(screened, pad_to)
+        B = next(a[2] for a in screened if a[1]) if any(a[1] for a in screened) else 1
+        # early, the workers' batches are taken to be of this share's size (a worker whose
+        # batches differ compiles what it lacks)
+        shares = _cold_shares(pool, model, tie, V, N, B, options,
+                              screened if not early else [mine] * n)
+        for k in remote:
+            if k + 1 in shares:
+                sender.put(k, ("warm", model, tie, V, N, B, options["config"], shares[k + 1]))
+        if 0 in shares:
+            _ask_here(here, replies, ("warm", model, tie, V, N, B, options["config"],
+                                      shares[0]))
+        for k in remote:
+            sender.put(k, ("fit", model, tie, V, N, kw))
+        waits = sorted(k - 1 for k in shares if k > 0)
+        if early and waits:  # the programs of the others are needed before this share's fit
+            screened += _gather(pool, "screened")
+        if waits:
+            _gather(pool, "warmed", only=waits)
+        with progress_bar(len(problems), progress) as tick:
+            result = _ask_here(here, replies, ("fit", model, tie, V, N, kw), tick)[0]
+            t_mine = time.perf_counter()
+            if early and not waits:
+                screened += _gather(pool, "screened")
+            results = [result] + [a[0] for a in _gather(pool, "result", tick)]
+        if isinstance(result.stats.get("profile"), dict):
+            # how long this share waited for the workers' after its own (0: this share
+            # finished last)
+            result.stats["profile"]["waited_s"] = round(time.perf_counter() - t_mine, 4)
+    except _RemoteError as exc:
+        sender.close()
+        if early:  # the fit requests went out before the screening's answers came back
+            _discard(pool)
+        raise exc.error from None
+    except BaseException:
+        sender.close(wait=False)  # the pool is out of step (see calibrate_in_workers)
+        _discard(pool)
+        raise
+    sender.close()
+    fitted = sum(a[1] for a in screened)
+    return _merge(problems, parts, results, fitted, V, N, n, t_start)
+
+
+def _merge(problems, parts, results, fitted, V, N, n, t_start):
+    """The shares' results merged in input order, with the run's statistics."""
+    from jaxcal.batch.fit import finish
+    from jaxcal.batch.result import BatchResult
+
     items: list[Any] = [None] * len(problems)
     for idx, res in zip(parts, results, strict=True):
         for i, it in zip(idx, res.items, strict=True):
@@ -293,7 +537,7 @@ def calibrate_in_workers(
     first = results[0].stats
     stats = {
         "n_items": len(problems),
-        "n_fitted": int(sum(fitted)),
+        "n_fitted": int(fitted),
         "padded": [int(V), int(N)],
         "chunk_size": first["chunk_size"],
         "devices": 1,

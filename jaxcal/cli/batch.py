@@ -253,7 +253,8 @@ def _available_memory_b() -> float | None:
         return None
 
 
-def choose_execution(args: argparse.Namespace, n_items: int) -> tuple[str, int | None]:
+def choose_execution(args: argparse.Namespace, n_items: int,
+                     before_backend: Any = None) -> tuple[str, int | None]:
     """How to run ``n_items`` items: ``("mesh", None)`` (sharded over every device of this and,
     under ``jax.distributed``, every process), ``("one", None)`` (the default device of this
     process) or ``("workers", n)`` (``n`` local worker processes, one CPU core each).
@@ -263,6 +264,8 @@ def choose_execution(args: argparse.Namespace, n_items: int) -> tuple[str, int |
     are several); on a CPU with several usable cores and at least
     :data:`AUTO_WORKERS_MIN_ITEMS` items, one worker process per core (at most one per
     :data:`AUTO_WORKER_MEMORY_B` of free memory and per 16 items); else this process.
+    ``before_backend()``: called just before JAX's backends start when the answer on a CPU
+    would be workers (``jaxcal batch`` pins itself to a core then: :func:`main_batch`).
     """
     from jaxcal.batch.workers import available_cores, worker_count
 
@@ -277,15 +280,16 @@ def choose_execution(args: argparse.Namespace, n_items: int) -> tuple[str, int |
         return "one", None
     import jax
 
-    if jax.default_backend() != "cpu":
-        return ("mesh" if jax.local_device_count() > 1 else "one"), None
     cores = len(available_cores())
     memory = _available_memory_b()
     by_memory = cores if memory is None else max(int(memory // AUTO_WORKER_MEMORY_B), 1)
     n = min(cores, by_memory, n_items // 16)
-    if n_items < AUTO_WORKERS_MIN_ITEMS or n < 2 or os.name != "posix":
-        return "one", None
-    return "workers", n
+    on_cpu = n_items >= AUTO_WORKERS_MIN_ITEMS and n >= 2 and os.name == "posix"
+    if on_cpu and before_backend is not None:
+        before_backend()
+    if jax.default_backend() != "cpu":
+        return ("mesh" if jax.local_device_count() > 1 else "one"), None
+    return ("workers", n) if on_cpu else ("one", None)
 
 
 def _suggest_workers(workers: int | None, mesh: Any, n_items: int) -> bool:
@@ -339,7 +343,8 @@ def _print_summary(model, lines, st, elapsed, out, hint_workers: bool, resumed: 
         f"{n / max(elapsed, 1e-9):.1f}/s (compilation included); LM steps median "
         f"{st['steps_median']:.0f}, max {st['steps_max']}; {st['rounds']} round(s) on "
         f"{st['devices']} device(s), {st['processes']} process(es)"
-        + (f", {st['workers']} worker processes" if st.get("workers", 1) > 1 else "")
+        + (f", {st['workers']} shares (this process and {st['workers'] - 1} worker "
+           "processes)" if st.get("workers", 1) > 1 else "")
     )
     say(f"files: {out / SUMMARY} and {out}/<name>/calibration.json")
     if hint_workers:
@@ -472,6 +477,7 @@ def _compute(files, names, todo, model, fix, args, mesh, workers, folder, phases
                     round_steps=None if args.no_compaction else args.round_steps,
                     chunk_size=args.chunk_size, progress=False, mesh=mesh, workers=workers,
                     pad_to=pad_to, uncertainty=not args.stable,
+                    host_share=workers is not None and workers > 1,
                 )
             if res.stats["n_fitted"]:
                 pad_to = tuple(res.stats["padded"])
@@ -510,7 +516,6 @@ def main_batch(args: argparse.Namespace) -> int:
         _profile.listen()
     phases = _profile.Phases()
     from jaxcal._config import enable_compilation_cache
-    from jaxcal.batch import device_mesh
     from jaxcal.batch import workers as worker_pool
     from jaxcal.batch.workers import worker_count
     from jaxcal.io.batch_folder import check_options, finished
@@ -526,8 +531,6 @@ def main_batch(args: argparse.Namespace) -> int:
         raise InputError("--resume: not with --coordinator (each process would have to see "
                          "the same output folder)")
     multi = _distributed(args)
-    import jax
-
     model = model_from_name(args.model)
     names_fix = parse_fix(args.fix, args.fit_skew)
     files = expand_inputs(list(args.inputs))
@@ -541,10 +544,44 @@ def main_batch(args: argparse.Namespace) -> int:
     names = output_names(files, {i: str(ln["name"]) for i, ln in done.items()})
     enable_compilation_cache(exported_programs=True)
     todo = [i for i in range(len(files)) if i not in done]
-    how, workers = choose_execution(args, len(todo))
-    forced = args.workers is not None or args.devices is not None  # the hint: only then
+    restore: list[Any] = []  # this process fits a share on one core, as a worker does
+
+    def pin() -> None:
+        if not restore:
+            restore.append(worker_pool.pin_process(worker_pool.available_cores()[0]))
+
+    how, workers = choose_execution(args, len(todo), before_backend=pin)
     if how == "workers":
-        worker_pool.start(workers)  # their start overlaps the reading of the first chunk
+        pin()  # before JAX's CPU client starts (--workers N)
+    elif restore:
+        _unpin(restore)  # an accelerator
+    forced = args.workers is not None or args.devices is not None  # the hint: only then
+    try:
+        return _run_batch(args, how, workers, forced, model, names_fix, files, out, options,
+                          done, names, todo, multi, startup_s, profiling, phases)
+    finally:
+        _unpin(restore)
+
+
+def _unpin(restore: list[Any]) -> None:
+    while restore:
+        undo = restore.pop()
+        if undo is not None:
+            undo()
+
+
+def _run_batch(args, how, workers, forced, model, names_fix, files, out, options, done, names,
+               todo, multi, startup_s, profiling, phases) -> int:
+    """:func:`main_batch` once the execution is chosen."""
+    import jax
+
+    from jaxcal.batch import _profile, device_mesh
+    from jaxcal.batch import workers as worker_pool
+
+    if how == "workers":
+        # this process and workers - 1 worker processes, whose start overlaps the reading of
+        # the first chunk
+        worker_pool.start(workers, host_share=True)
     mesh = device_mesh() if how == "mesh" else None
     writer = jax.process_index() == 0
     t0 = time.perf_counter()
