@@ -8,20 +8,27 @@ central half of the image, 0.3 px noise), written as corners files. Rows:
   process, end to end (start, reading, the plain batch, the stable pipeline per item from the
   batch's fits — :func:`jaxcal.stability.batch.calibrate_stable_batch` — writing);
   ``cold``: an empty compilation cache, ``warm``: the same command again (cache filled);
+  with ``--before TREE`` (a checkout of an earlier commit, e.g. ``git worktree add
+  /tmp/before <commit>``) the same command of that tree too (``PYTHONPATH=TREE``, its own
+  cache), cold and warm runs alternating between the two trees, so that both see the same
+  load;
 - ``sequential``: :func:`jaxcal.stability.pipeline.calibrate_stable` item after item in this
   process (what ``--stable`` did before), on the first ``--baseline`` cameras (the rate is
   per camera, so a subset of the same seeds compares; compilation excluded: the cases up to
   the first repaired one are run first);
 - ``in-process batch``: :func:`calibrate_stable_batch` on the same subset in this process,
   after one warm-up call, once per ``--executions`` entry (``threads:W``: W threads running
-  the unbatched refinement program; ``vmap``: the vmapped scheduler); its phases (plain batch,
+  the unbatched refinement program; ``processes:W``: this process and W − 1 worker
+  processes of :mod:`jaxcal.batch.workers`, started by the warm-up call; ``vmap``: the
+  vmapped scheduler); its phases (plain batch,
   warm starts, refinements, host steps), how many items needed repair, and its agreement
   with the sequential rows (certified flags, largest relative RMS gap).
 
 ``ratio``: certified calibrations per second over the sequential path's.
 
 Usage: ``python benchmarks/bench_batch_stable.py [--n 200] [--baseline 20] [--model M]
-[--skip-cli] [--executions threads:1,threads:2,vmap] [--json PATH]``.
+[--skip-cli] [--before TREE] [--executions threads:1,threads:2,processes:2,vmap]
+[--json PATH]``.
 """
 
 from __future__ import annotations
@@ -52,8 +59,12 @@ def write_suite(folder: pathlib.Path, n: int) -> None:
                                 image_points=tuple(Q)))
 
 
-def run_cli(folder: pathlib.Path, out: pathlib.Path, model: str, cache: pathlib.Path) -> dict:
+def run_cli(folder: pathlib.Path, out: pathlib.Path, model: str, cache: pathlib.Path,
+            tree: str | None = None) -> dict:
     env = dict(os.environ, JAXCAL_CACHE_DIR=str(cache), OPENBLAS_NUM_THREADS="1")
+    if tree:
+        env["PYTHONPATH"] = os.pathsep.join([tree] + [p for p in env.get("PYTHONPATH", "")
+                                                      .split(os.pathsep) if p])
     t = time.perf_counter()
     proc = subprocess.run([sys.executable, "-m", "jaxcal", "batch", str(folder), "--stable",
                            "--model", model, "--out", str(out), "--no-progress"],
@@ -136,6 +147,9 @@ def main(argv=None) -> int:
                          "threads:1,threads:2,vmap)")
     ap.add_argument("--cli-runs", type=int, default=2, choices=(1, 2),
                     help="1: the cold command only; 2: cold, then warm (default)")
+    ap.add_argument("--before", metavar="TREE",
+                    help="also run the command of this source tree (an earlier commit's "
+                         "checkout), alternating with this one's")
     ap.add_argument("--json", help="write the results to this file")
     args = ap.parse_args(argv)
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
@@ -146,11 +160,14 @@ def main(argv=None) -> int:
         tmp = pathlib.Path(tmp)
         if not args.skip_cli:
             write_suite(tmp / "suite", args.n)
-            cache = tmp / "cache"
+            trees = [("before_", args.before)] if args.before else []
+            trees.append(("", None))
             for label in ("cold", "warm")[: args.cli_runs]:
-                out[f"cli_{label}"] = run_cli(tmp / "suite", tmp / f"out_{label}", args.model,
-                                              cache)
-                print(f"cli {label}: {out[f'cli_{label}']}", file=sys.stderr, flush=True)
+                for pre, tree in trees:
+                    key = f"{pre}cli_{label}"
+                    out[key] = run_cli(tmp / "suite", tmp / f"out_{pre}{label}", args.model,
+                                       tmp / f"cache_{pre}", tree)
+                    print(f"{key}: {out[key]}", file=sys.stderr, flush=True)
         cases = [suite_case(s) for s in range(args.baseline)]
         if not args.skip_sequential:
             out["sequential"] = run_sequential(cases, args.model)
@@ -168,7 +185,9 @@ def main(argv=None) -> int:
           f"{out['cores']} cores")
     print("| run | cameras | certified | wall s | certified/s | ratio vs sequential |")
     print("|---|---|---|---|---|---|")
-    rows = [("cli_cold", "batch --stable (cold cache)"),
+    rows = [("before_cli_cold", "batch --stable, before (cold cache)"),
+            ("cli_cold", "batch --stable (cold cache)"),
+            ("before_cli_warm", "batch --stable, before (warm cache)"),
             ("cli_warm", "batch --stable (warm cache)"),
             ("sequential", "sequential calibrate_stable")]
     rows += [(k, f"in-process calibrate_stable_batch, {k.split()[1]}") for k in out
@@ -180,6 +199,13 @@ def main(argv=None) -> int:
         ratio = f"{r['certified_per_s'] / base:.2f}" if base else ""
         print(f"| {label} | {r['items']} | {r['certified']} | {r['wall_s']:.1f} | "
               f"{r['certified_per_s']:.2f} | {ratio} |")
+    for label in ("cold", "warm"):
+        r, r0 = out.get(f"cli_{label}"), out.get(f"before_cli_{label}")
+        if r and r0 and r0["certified_per_s"]:
+            gain = r["certified_per_s"] / r0["certified_per_s"]
+            print(f"\n{label} cache: {r['certified_per_s']:.2f} certified/s vs "
+                  f"{r0['certified_per_s']:.2f} before, x{gain:.2f}"
+                  f"\n  now:    {r['stable_line']}\n  before: {r0['stable_line']}")
     for key, _ in rows:
         r = out.get(key)
         if r is None or not key.startswith("inprocess "):

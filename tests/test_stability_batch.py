@@ -137,3 +137,61 @@ def test_input_errors_before_anything_runs():
     with pytest.raises(InputError, match="whole image"):
         calibrate_stable_batch([], "division", r_max=1.0)
     assert len(calibrate_stable_batch([], "division")) == 0
+
+
+class _ThreadWorker:
+    """A stand-in for :mod:`jaxcal.batch.workers`' pool of one worker process: the worker's
+    request server (:class:`jaxcal.batch._worker.Server`) on one end of a socket pair, served
+    by a thread of this process (the same messages, pickled both ways, without a new
+    interpreter and its compilations)."""
+
+    def __init__(self):
+        import socket
+        import threading
+        from multiprocessing.connection import Connection
+
+        from jaxcal.batch._worker import Server
+
+        mine, theirs = socket.socketpair()
+        self.conns = [Connection(mine.detach())]
+        self._theirs = Connection(theirs.detach())
+        self.served = []
+        server = Server(self._theirs.send)
+
+        def serve():
+            while True:
+                try:
+                    msg = self._theirs.recv()
+                except (EOFError, OSError):
+                    return
+                self.served.append(msg[2][2])  # the item's name
+                server.handle(msg)
+
+        threading.Thread(target=serve, daemon=True).start()
+
+
+def test_processes_share_the_items_with_a_worker(batch, alone, monkeypatch):
+    """``execution="processes"`` (``jaxcal batch --stable`` with worker processes): items
+    shared out between this process and a worker, the worker's sent as pickles through its
+    ``("call", ...)`` request: each item is exactly its :func:`calibrate_stable` alone."""
+    import jaxcal.stability.batch as sb
+
+    items, _ = batch
+    worker = _ThreadWorker()
+    monkeypatch.setattr(sb, "_worker_pool", lambda shares: worker)
+    order = (0, 1, 3)
+    plain = [calibrate(*items[k], "division") for k in order]
+    done = []
+    res = calibrate_stable_batch([items[k] for k in order], "division", names=["a", "m", "b"],
+                                 execution="processes", workers=2, unconstrained=plain,
+                                 on_done=lambda i, it: done.append(i))
+    assert worker.served and sorted(done) == [0, 1, 2]
+    for got, k in zip(res.items, order, strict=True):
+        ref = alone[k]
+        assert got.certified is ref.extras["stability"]["certified"] is True
+        assert got.calibration.rms_px == pytest.approx(ref.rms_px, rel=EXACT_RTOL)
+        assert (got.calibration.extras["stability"]["method"]
+                == ref.extras["stability"]["method"])
+    st = res.stats
+    assert st["execution"] == "processes" and st["workers"] == 2
+    assert (st["n_as_is"], st["n_repaired"]) == (1, 2) and st["refinements"] >= 2

@@ -193,10 +193,12 @@ def _distributed(args: argparse.Namespace) -> bool:
     return True
 
 
-def _stabilise(by_file, problems, kept, model, fix, args):
+def _stabilise(by_file, problems, kept, model, fix, args, workers=None):
     """``--stable``: :func:`calibrate_stable` on every fitted item from its batch fit
     (:func:`jaxcal.stability.batch.calibrate_stable_batch`: the same per-item results and
-    ``stability`` records)."""
+    ``stability`` records); with ``workers`` > 1 (the plain batch's shares) the items are
+    shared out between this process and the plain batch's worker processes
+    (``execution="processes"``)."""
     import dataclasses
 
     try:
@@ -210,9 +212,10 @@ def _stabilise(by_file, problems, kept, model, fix, args):
         [problems[k] for k, _ in todo], model, names=[by_file[i].name for _, i in todo],
         constraints=constraints, fix=fix, max_iter=args.max_iter,
         unconstrained=[by_file[i].calibration for _, i in todo],  # the plain batch's fits
+        **({"execution": "processes", "workers": workers} if workers and workers > 1 else {}),
     )
     s = res.stats
-    how = (f"{s['workers']} threads" if s["execution"] == "threads" else
+    how = (f"{s['workers']} {s['execution']}" if s["execution"] != "vmap" else
            f"{len(s['batches'])} vmapped batches, steps paid/useful "
            f"{s['paid_item_steps'] / max(s['useful_item_steps'], 1):.2f}")
     say(f"stable: {s['n_certified']}/{s['n_items']} certified in {s['time_s']:.2f} s "
@@ -485,7 +488,8 @@ def _compute(files, names, todo, model, fix, args, mesh, workers, folder, phases
             certified = None
             if args.stable:
                 with phases("stable"):
-                    by_file, certified = _stabilise(by_file, problems, kept, model, fix, args)
+                    by_file, certified = _stabilise(by_file, problems, kept, model, fix, args,
+                                                     workers)
             with phases("annotate"):
                 _check_and_annotate(args, [(names[i], by_file.get(i)) for i in chunk])
             with phases("write"):

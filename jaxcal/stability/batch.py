@@ -14,7 +14,12 @@ certificate, fall-back order), with two differences in *where* things run
 - ``execution="threads"`` (default on CPU): a few threads (one per core) each take the next
   item; its refinements run through the unbatched program of :func:`refine_stable` (a
   :class:`_Direct` runner in :data:`jaxcal.stability.refine.REFINE_RUNNER`), overlapping other
-  items' host steps. ``execution="vmap"`` (default on an accelerator): every item in its own
+  items' host steps. ``execution="processes"`` (``jaxcal batch --stable`` with worker
+  processes): this process and the worker processes of :mod:`jaxcal.batch.workers` (those
+  of the plain batch, already started) each take the next item and run its whole pipeline,
+  one item after the other, on a core of their own (:func:`_run_processes`): the host steps,
+  which hold the GIL, then run on every core, not only the refinements.
+  ``execution="vmap"`` (default on an accelerator): every item in its own
   host thread, and every call of :func:`jaxcal.stability.refine.refine_stable` in an item's
   thread hands its arguments to a scheduler (:data:`jaxcal.stability.refine.REFINE_RUNNER`)
   and waits. When every item's thread is either waiting there or finished, the scheduler
@@ -36,15 +41,17 @@ the per-outer-iteration maximum of the inner steps (``stats``: ``paid_item_steps
 ``chunk_size`` rows and one of the smallest power of 4 holding the rest (at most three program
 shapes per structure, so few compilations), a lone row through the unbatched program.
 
-**Same results.** ``"threads"``: the single call's program itself (bitwise, given the same
-unconstrained fit, as by default; a plain batch's agrees with :func:`jaxcal.calib.calibrate`
-to ~1e-10 relative). ``"vmap"``: each item's refinement is the same traced program as the single
-call's, vmapped; XLA orders a batched reduction differently, so a row agrees with the single call to
-rounding at its first step. On well-conditioned refinements the loops stop at the same
-iterations and the RMS agrees to ~1e-9 relative; on ill-conditioned ones (the rational
-model's valley) rounding-level differences can grow to a different certified optimum, as
-they do for the single call under 1e-10 px perturbations of the data (``docs/stability.md``,
-"Batched"). Certificates are the exact host-side ones, per item.
+**Same results.** ``"threads"`` and ``"processes"``: the single call's program itself, bitwise
+given the same unconstrained fit, as by default; a plain batch's fit agrees with
+:func:`jaxcal.calib.calibrate` to ~1e-10 relative (``"processes"``: the program compiled in
+each process, where XLA may order a reduction differently on one pinned core; 1e-12 relative in
+RMS measured on 30 suite cameras). ``"vmap"``: each item's refinement is the same traced
+program as the single call's, vmapped; XLA orders a batched reduction differently, so a row
+agrees with the single call to rounding at its first step. On well-conditioned refinements the
+loops stop at the same iterations and the RMS agrees to ~1e-9 relative; on ill-conditioned ones
+(the rational model's valley) rounding-level differences can grow to a different certified
+optimum, as they do for the single call under 1e-10 px perturbations of the data
+(``docs/stability.md``, "Batched"). Certificates are the exact host-side ones, per item.
 
 **Isolation.** An item's error (an :class:`InputError` such as
 :class:`jaxcal.stability.pipeline.ConstraintsNotMet`, a numerical failure, anything else) is
@@ -82,7 +89,8 @@ CPU_CHUNK = 16  # items per vmapped refinement batch on CPU (as jaxcal.batch's e
 ACCELERATOR_CHUNK = 256
 HOST_THREADS = 1  # item threads running host work at once (see calibrate_stable_batch)
 ITEM_STATUSES = ("certified", "not certified", "failed")
-EXECUTIONS = ("threads", "vmap")  # how the items run (see calibrate_stable_batch)
+EXECUTIONS = ("threads", "vmap", "processes")  # how the items run (see calibrate_stable_batch)
+IN_FLIGHT = 2  # "processes": items sent ahead to each worker process
 
 
 @dataclasses.dataclass(frozen=True)
@@ -439,6 +447,113 @@ def _run_vmapped(n: int, fit_item: Callable[[int], None], chunk: int,
     return sched
 
 
+class _Recorder(_Direct):
+    """The refinement runner of one thread alone (``"processes"``: each share's items run one
+    after the other): the unbatched program, as :func:`refine_stable` itself runs it, each
+    call's work recorded."""
+
+    def __call__(self, st, args) -> ALResult:
+        return self._run(st, args, _key(st, args))
+
+
+def fit_remote(problem, model: LensModel, name: str, unconstrained,
+               options: dict) -> tuple[StableItem, list[tuple[int, int, float]]]:
+    """``"processes"``: one item's pipeline in a worker process (``("call", ...)`` of
+    :class:`jaxcal.batch._worker.Server`): its :class:`StableItem` and its refinements'
+    ``(outer iterations, inner steps, seconds)``."""
+    runner = _Recorder()
+    token = _refine.REFINE_RUNNER.set(runner)
+    try:
+        item = _fit_one(problem, model, name, unconstrained, options)
+    finally:
+        _refine.REFINE_RUNNER.reset(token)
+    return item, runner.calls
+
+
+def _worker_pool(shares: int):
+    """The ``shares - 1`` worker processes of :mod:`jaxcal.batch.workers` on the cores after
+    this process's (those of ``jaxcal batch``'s plain batch with ``host_share``, still alive:
+    no start-up), or None."""
+    from jaxcal.batch import workers as _workers
+
+    if shares < 2:
+        return None
+    try:
+        return _workers._pool(shares - 1, 1)
+    except TypeError:  # a pool keyed by its size alone
+        return _workers._pool(shares - 1)
+
+
+def _run_processes(n: int, fit_item: Callable[[int], None], remote: Callable[[int], tuple],
+                   done: Callable[[int, Any], None], shares: int) -> list:
+    """``"processes"``: items ``0 … n-1`` shared out dynamically between this process (its
+    own share, one item after the other: ``fit_item(i)``) and the worker processes of
+    :func:`_worker_pool` (``remote(i)``: the arguments of :func:`fit_remote`; each worker
+    has up to :data:`IN_FLIGHT` items sent ahead, ``done(i, answer)`` on its answer), each
+    taking the next item when it has finished one, so slow (repaired) and fast (as fitted)
+    items spread by themselves. A worker that fails or dies hands its items back to this
+    process. Returns the refinement calls of this process's share."""
+    import collections
+    from multiprocessing.connection import wait
+
+    queue = collections.deque(range(n))
+    lock = threading.Lock()
+
+    def take() -> int | None:
+        with lock:
+            return queue.popleft() if queue else None
+
+    pool = _worker_pool(shares) if n > 1 else None
+
+    def give_back(items) -> None:
+        with lock:
+            queue.extendleft(reversed(list(items)))
+
+    def feed(conn) -> None:
+        flight: collections.deque = collections.deque()
+        failed = False  # an answer that is not an item's (whose own errors are its status)
+        try:
+            while True:
+                while not failed and len(flight) < IN_FLIGHT and (i := take()) is not None:
+                    flight.append(i)
+                    conn.send(("call", f"{__name__}:fit_remote", remote(i)))
+                if not flight:
+                    return
+                wait([conn])
+                msg, i = conn.recv(), flight.popleft()
+                if msg[0] == "called":
+                    done(i, msg[1])
+                else:  # this worker takes no further item; this process fits this one
+                    failed = True
+                    give_back([i])
+        except Exception:  # noqa: BLE001 - the worker died (or an item could not be sent): its
+            give_back(flight)  # items go back to this process, the pool is out of step
+            from jaxcal.batch import workers as _workers
+
+            _workers._discard(pool)
+
+    feeders = [threading.Thread(target=feed, args=(c,), daemon=True,
+                                name=f"jaxcal-stable-feed-{k}")
+               for k, c in enumerate(pool.conns if pool is not None else [])]
+    for th in feeders:
+        th.start()
+    runner = _Recorder()
+    token = _refine.REFINE_RUNNER.set(runner)
+    try:
+        while True:
+            i = take()
+            if i is None:
+                for th in feeders:  # a worker's last items, or items handed back
+                    th.join()
+                i = take()
+                if i is None:
+                    break
+            fit_item(i)
+    finally:
+        _refine.REFINE_RUNNER.reset(token)
+    return runner.calls
+
+
 def _fit_one(problem, model: LensModel, name: str, unconstrained, options: dict) -> StableItem:
     """:func:`calibrate_stable` on one item, its outcome as a :class:`StableItem` (an error
     is the item's status)."""
@@ -521,11 +636,17 @@ def calibrate_stable_batch(
         CPU): ``workers`` threads each take the next item and run its pipeline, refinements
         included, through the unbatched program of :func:`refine_stable` (an item's result
         is bitwise that of :func:`calibrate_stable` alone; XLA runs with the GIL released,
-        so one thread's refinement overlaps another's host steps). ``"vmap"`` (default on
+        so one thread's refinement overlaps another's host steps). ``"processes"``: the
+        items shared out dynamically between this process and ``workers - 1`` worker
+        processes (:mod:`jaxcal.batch.workers`, on the cores after this process's: the pool
+        ``jaxcal batch`` started for its plain batch, or a new one), each item's whole
+        pipeline in one of them, one item after the other in each (the host steps hold the
+        GIL: threads overlap only the refinements, processes everything). ``"vmap"`` (default on
         an accelerator): the refinements of all items gathered into vmapped batches (the
         module docstring). On CPU a vmapped row-step costs more than an unbatched step
         (``docs/stability.md``, "Batched"), and a batch runs as long as its slowest row.
-      workers: threads of ``"threads"`` (default: the cores this process may use).
+      workers: threads of ``"threads"``, or shares of ``"processes"`` (this process and
+        ``workers - 1`` worker processes); default: the cores this process may use.
       chunk_size: ``"vmap"``: most items per vmapped refinement batch (default 16 on CPU,
         256 on an accelerator).
       host_threads: ``"vmap"``: item threads running their host steps at once (≥ 1).
@@ -581,8 +702,22 @@ def calibrate_stable_batch(
         if on_done is not None:
             on_done(i, results[i])
 
-    if execution == "threads":
-        calls = _run_threaded(len(problems), fit_item, int(workers)).calls
+    if execution in ("threads", "processes"):
+        if execution == "threads":
+            calls = _run_threaded(len(problems), fit_item, int(workers)).calls
+        else:
+            calls = []
+
+            def done(i: int, answer) -> None:
+                results[i], remote_calls = answer
+                calls.extend(remote_calls)
+                if on_done is not None:
+                    on_done(i, results[i])
+
+            calls += _run_processes(
+                len(problems), fit_item,
+                lambda i: (problems[i], model, names[i], unconstrained[i], options), done,
+                int(workers))
         steps = [c[1] for c in calls]
         run_stats = {"batches": [], "refinements": len(calls),
                      "paid_item_steps": int(sum(steps)), "useful_item_steps": int(sum(steps)),
