@@ -61,14 +61,16 @@ def write_suite(folder: pathlib.Path, n: int) -> None:
 
 def run_cli(folder: pathlib.Path, out: pathlib.Path, model: str, cache: pathlib.Path,
             tree: str | None = None) -> dict:
+    """The command of source tree ``tree`` (default: this script's), run from ``folder``'s
+    parent (``python -m`` would import the current directory's ``jaxcal`` first)."""
+    tree = tree or str(pathlib.Path(__file__).resolve().parents[1])
     env = dict(os.environ, JAXCAL_CACHE_DIR=str(cache), OPENBLAS_NUM_THREADS="1")
-    if tree:
-        env["PYTHONPATH"] = os.pathsep.join([tree] + [p for p in env.get("PYTHONPATH", "")
-                                                      .split(os.pathsep) if p])
+    env["PYTHONPATH"] = os.pathsep.join([tree] + [p for p in env.get("PYTHONPATH", "")
+                                                  .split(os.pathsep) if p])
     t = time.perf_counter()
     proc = subprocess.run([sys.executable, "-m", "jaxcal", "batch", str(folder), "--stable",
                            "--model", model, "--out", str(out), "--no-progress"],
-                          env=env, capture_output=True, text=True)
+                          env=env, capture_output=True, text=True, cwd=folder.parent)
     wall = time.perf_counter() - t
     lines = [json.loads(s) for s in (out / "summary.jsonl").read_text().splitlines()]
     cert = sum(bool(ln.get("certified")) for ln in lines)
