@@ -29,13 +29,14 @@ compilation (in parallel, one core each, or loaded from the cache; times in ``do
 from __future__ import annotations
 
 import atexit
+import contextlib
 import os
 import socket
 import subprocess
 import sys
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from multiprocessing.connection import Connection, wait
 from typing import Any
 
@@ -55,6 +56,38 @@ def available_cores() -> list[int]:
         return sorted(os.sched_getaffinity(0))
     except AttributeError:  # pragma: no cover - not Linux
         return list(range(os.cpu_count() or 1))
+
+
+_PINNED: dict[str, Any] = {}  # pin_process: the core, and the cores the process had before
+
+
+def _set_threads(cores: set[int]) -> None:
+    """Every thread of this process onto ``cores``."""
+    try:
+        tids = [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        tids = [0]
+    for tid in tids:
+        try:
+            os.sched_setaffinity(tid, cores)
+        except OSError:  # a thread that ended meanwhile
+            pass
+
+
+@contextlib.contextmanager
+def _unpinned() -> Iterator[None]:
+    """This process's threads on all the cores it had before :func:`pin_process` while
+    compiling: XLA:CPU's code-generation threads then also run on the cores of workers that
+    wait (their own compilation done). The executable does not depend on where its kernels
+    were compiled, and the threads are pinned again before anything runs."""
+    if not _PINNED:
+        yield
+        return
+    _set_threads(_PINNED["wide"])
+    try:
+        yield
+    finally:
+        _set_threads({_PINNED["core"]})
 
 
 def pin_process(core: int) -> Any:
@@ -77,7 +110,10 @@ def pin_process(core: int) -> Any:
         except OSError:  # a thread that ended meanwhile
             pass
 
+    _PINNED.update(core=core, wide=set(before.get(os.getpid(), available_cores())))
+
     def restore() -> None:
+        _PINNED.clear()
         try:
             now = [int(t) for t in os.listdir("/proc/self/task")]
         except OSError:
@@ -488,8 +524,9 @@ def _host_share(n, parts, problems, model, names, tie, options, progress, t_star
             if k + 1 in shares:
                 sender.put(k, ("warm", model, tie, V, N, B, options["config"], shares[k + 1]))
         if 0 in shares:
-            _ask_here(here, replies, ("warm", model, tie, V, N, B, options["config"],
-                                      shares[0]))
+            with _unpinned():
+                _ask_here(here, replies, ("warm", model, tie, V, N, B, options["config"],
+                                          shares[0]))
         for k in remote:
             sender.put(k, ("fit", model, tie, V, N, kw))
         waits = sorted(k - 1 for k in shares if k > 0)
