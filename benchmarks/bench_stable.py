@@ -281,15 +281,16 @@ THIRD = "third"  # the settings after its third profile, before the fourth
 # per schedule: the warm start's bilinear budget (steps, relative decrease), the refinement's
 # first penalty, inner solve (steps, ftol), outer loop (mu_decay, mu_min, grow), the first
 # barrier weight (mu0, default the library's), whether an enlargement round may be skipped when
-# the RMS is already within ENLARGE_RMS_RATIO and whether a failed refinement is retried with
-# RETRY_OPTIONS (the pipeline's other savings, repeated work removed, are not undone)
+# the RMS is already within ENLARGE_RMS_RATIO (the pipeline's other savings, repeated work
+# removed, are not undone; the third profile's retry of a failed refinement with a slower
+# schedule, pipeline.RETRY_OPTIONS, was removed: no suite case nor real set needed it)
 SCHEDULES = {
     BEFORE: dict(warm=(20, 1e-6), rho_scale=1.0, inner=(50, 1e-10), outer=(0.1, 1e-12, 10.0),
                  enlarge_early_stop=False),
     PREVIOUS: dict(warm=(3, 1e-3), rho_scale=1e-4, inner=(20, 1e-10),
                    outer=(0.03, 1e-12, 10.0), enlarge_early_stop=False),
     THIRD: dict(warm=(3, 1e-3), rho_scale=1e-4, inner=(10, 1e-6), outer=(1e-3, 1e-10, 100.0),
-                mu0=1e-2, enlarge_early_stop=True, retry=True),
+                mu0=1e-2, enlarge_early_stop=True),
 }
 
 
@@ -303,11 +304,9 @@ def _with_schedule(schedule: str | None, fn):
 
     cfg = SCHEDULES[schedule]
     saved = (pipeline.WARM_BILINEAR_STEPS, pipeline.WARM_REL_TOL, pipeline.refine_stable,
-             pipeline.ENLARGE_RMS_RATIO, pipeline.RETRY_OPTIONS)
+             pipeline.ENLARGE_RMS_RATIO)
 
     def refine_schedule(*args, **kwargs):
-        if saved[4] is not None and kwargs["al_options"] == saved[4][0]:
-            return saved[2](*args, **kwargs)  # the pipeline's retry, as it is
         decay, mu_min, grow = cfg["outer"]
         al = kwargs["al_options"]._replace(mu_decay=decay, mu_min=mu_min, grow=grow)
         kwargs.update(rho_scale=cfg["rho_scale"],
@@ -320,13 +319,11 @@ def _with_schedule(schedule: str | None, fn):
     pipeline.refine_stable = refine_schedule
     if not cfg["enlarge_early_stop"]:
         pipeline.ENLARGE_RMS_RATIO = 0.0
-    if not cfg.get("retry", False):
-        pipeline.RETRY_OPTIONS = None  # the retry with the slower schedule came with the third
     try:
         return fn()
     finally:
         (pipeline.WARM_BILINEAR_STEPS, pipeline.WARM_REL_TOL, pipeline.refine_stable,
-         pipeline.ENLARGE_RMS_RATIO, pipeline.RETRY_OPTIONS) = saved
+         pipeline.ENLARGE_RMS_RATIO) = saved
 
 
 def _suite(n_cases: int, quick: bool = False, compare: str | None = None) -> dict:

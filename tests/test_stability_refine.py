@@ -149,3 +149,30 @@ def test_batch_stable_numerical_failure_is_the_items_own_status(tmp_path, monkey
     assert lines["cam_bad"]["certified"] is False
     assert "stable fit failed" in lines["cam_bad"]["message"]
     assert "overflow" in lines["cam_bad"]["message"]
+
+
+@pytest.mark.parametrize("side", [3])
+def test_inverse_barrier_derivatives_match_autodiff(side):
+    """The closed-form gradient and Hessian of ``tr(G⁻¹)`` in the svec entries (the inner
+    Newton step's barrier curvature) equal JAX's autodiff of ``tr(inv(smat(x)))``; NaN outside
+    the cone."""
+    import jax
+    import jax.numpy as jnp
+
+    from jaxcal.stability.gram import smat, svec
+    from jaxcal.stability.refine import _inverse_barrier_derivatives
+
+    rng = np.random.default_rng(side)
+    A = rng.normal(size=(side, side))
+    x = jnp.asarray(svec(A @ A.T + 0.3 * np.eye(side)))
+
+    def f(v):
+        return jnp.trace(jnp.linalg.inv(smat(v)))
+
+    closed = jax.jit(lambda v: _inverse_barrier_derivatives(v, side))  # one compile each
+    g, h = closed(x)
+    g_ad, h_ad = jax.jit(lambda v: (jax.grad(f)(v), jax.hessian(f)(v)))(x)
+    np.testing.assert_allclose(g, g_ad, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(h, h_ad, rtol=1e-10, atol=1e-12)
+    g_out, _ = closed(jnp.asarray(svec(-np.eye(side))))
+    assert np.all(np.isnan(np.asarray(g_out)))

@@ -15,9 +15,8 @@ calibration procedure of Heller, Henrion & Pajdla, ACCV 2014:
    them exactly, so a feasible start suffices;
 4. the constrained refinement of everything on the reprojection error
    (:func:`jaxcal.stability.refine.refine_stable`), keeping the Gram constraints and the image
-   corners inside the certified interval; a refinement that fails with the fast default
-   schedule is run once more with the earlier one (``RETRY_OPTIONS``); while the corners press
-   against the interval's end it is enlarged and the warm start and refinement redone, unless
+   corners inside the certified interval; while the corners press against the interval's
+   end it is enlarged and the warm start and refinement redone, unless
    the RMS is already within ``ENLARGE_RMS_RATIO`` of the unconstrained fit's;
 5. the certificate: :func:`diagnose` on the final coefficients, independently of the Gram
    matrices. If the refinement does not pass it, the warm start's certified coefficients are kept
@@ -103,16 +102,6 @@ FALLBACK_OUTER = 3  # outer iterations of the K/pose refinement at fixed distort
 # time and gave no better refinement (docs/stability.md, "Where the time goes")
 WARM_BILINEAR_STEPS = 3
 WARM_REL_TOL = 1e-3
-
-# when a refinement with the default (fast) schedule fails (not certified, not covering, or
-# ending above its start), it is run once more with the schedule before the third issue-17
-# profile (20 inner steps to 1e-10, μ ← 0.03μ down to 1e-12, ρ ← 10ρ) before the pipeline
-# falls back to "warm start only"; a safeguard: with the fourth profile's schedule
-# (refine.INNER_OPTIONS, ALOptions.mu0) no suite case needs it (opencv8 case 15, which did
-# under the third's, converges in 34 inner steps; docs/stability.md, "Fourth profile");
-# None: no retry
-RETRY_OPTIONS = (ALOptions(grow=10.0, mu_min=1e-12, mu_decay=0.03),
-                 calib_lm.LMOptions(max_iter=20, ftol=1e-10))
 
 REFINEMENT_KEYS = ("status", "violation", "outer_iterations", "lm_iterations", "certified",
                    "min_gram_eigenvalue")  # of StableRefinement, in extras["stability"]
@@ -422,14 +411,6 @@ def calibrate_stable(
                             corners=corners)
         covers, corner_r = _coverage(model, ref.theta, size, r_bar)
         good = _refined_ok(ref, covers, user_r)
-        if not good and RETRY_OPTIONS is not None and (al_options, lm_options) == (
-                ALOptions(), INNER_OPTIONS):
-            # the fast default schedule failed: once more with the slower, stiffer one
-            ref = refine_stable(model, theta_ws, Rp, tp, Op, Qp, Wp, tie, r_bar, names,
-                                margin=REFINE_MARGIN, lm_options=RETRY_OPTIONS[1],
-                                al_options=RETRY_OPTIONS[0], corners=corners)
-            covers, corner_r = _coverage(model, ref.theta, size, r_bar)
-            good = _refined_ok(ref, covers, user_r)
         t_ref += time.perf_counter() - t_ref0
         rms = _rms(ref, use)
         rounds.append({"r_max": float(r_bar), "rms_px": rms, "certified": bool(good),

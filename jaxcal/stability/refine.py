@@ -73,7 +73,7 @@ from jaxcal.stability._forms import (
 )
 from jaxcal.stability.diagnose import Diagnosis, diagnose
 from jaxcal.stability.families import radial_family, radial_indices
-from jaxcal.stability.gram import psd_cones, smat, svec_size, unstack
+from jaxcal.stability.gram import _smat_lift, psd_cones, smat, svec_size, unstack
 
 __all__ = [
     "ALOptions",
@@ -167,7 +167,7 @@ class ALOptions(NamedTuple):
 # 1e-5 of the start's cost); with the barrier weight starting at 1e-4 of the cost and falling
 # 1000× per outer iteration and ρ growing 100× when the violation stalls, a refinement of the
 # synthetic suite takes 25–40 inner steps (median 32, opencv8) where 1e-6 and μ₀ = 1e-2 took
-# 37–97 and one case failed (the retry of pipeline.RETRY_OPTIONS, 244 steps), and the earlier
+# 37–97 and one case failed (retried then with the earlier schedule: 244 steps), and the earlier
 # schedule (20 steps to 1e-10, μ ← 0.03μ, ρ ← 10ρ) 150–340, at the same RMS
 # (docs/stability.md, "Third profile" and "Fourth profile")
 INNER_OPTIONS = lm.LMOptions(max_iter=10, ftol=1e-5)
@@ -308,9 +308,13 @@ def _barrier_derivatives(st: _Structure, n_cam: int, reach, theta: Array):
 
     for off, side in psd_cones(_gram_layout(st.sides), n_cam):
         sl = slice(off, off + svec_size(side))
-        f = functools.partial(block, side=side)
-        grad = grad.at[sl].set(jax.grad(f)(theta[sl]))
-        hess = hess.at[sl, sl].set(jax.hessian(f)(theta[sl]))
+        if logdet:
+            f = functools.partial(block, side=side)
+            g, h = jax.grad(f)(theta[sl]), jax.hessian(f)(theta[sl])
+        else:
+            g, h = _inverse_barrier_derivatives(theta[sl], side)
+        grad = grad.at[sl].set(g)
+        hess = hess.at[sl, sl].set(h)
     if st.n_corners:
         def corner(x):
             s = reach(jnp.concatenate([x, theta[n_cam:]]))
@@ -320,6 +324,25 @@ def _barrier_derivatives(st: _Structure, n_cam: int, reach, theta: Array):
 
         grad = grad.at[:n_cam].add(jax.grad(corner)(theta[:n_cam]))
         hess = hess.at[:n_cam, :n_cam].add(jax.hessian(corner)(theta[:n_cam]))
+    return grad, hess
+
+
+def _inverse_barrier_derivatives(x: Array, side: int) -> tuple[Array, Array]:
+    """Gradient and Hessian of ``tr(G⁻¹)`` in the svec entries ``x`` of ``G``, in closed form.
+
+    With ``vec(G) = Λᵀx`` (:func:`jaxcal.stability.gram.smat`'s lift ``Λ``, row-major vec):
+    ``d tr(G⁻¹) = −tr(G⁻¹ dG G⁻¹)`` and ``d² tr(G⁻¹)[X, Y] = 2 tr(G⁻¹XG⁻¹YG⁻¹)``, so the
+    gradient is ``−Λ vec(G⁻²)`` and the Hessian ``Λ (G⁻² ⊗ G⁻¹ + G⁻¹ ⊗ G⁻²) Λᵀ`` (Magnus &
+    Neudecker 1999, *Matrix Differential Calculus*, ch. 8): the same values as ``jax.hessian``
+    through the Cholesky factor, at a fraction of its operations. ``G⁻¹ = L⁻ᵀL⁻¹`` from the
+    Cholesky factor: NaN when ``G`` is not positive definite, as the barrier itself."""
+    lift = jnp.asarray(_smat_lift(side), x.dtype)
+    L = jnp.linalg.cholesky((x @ lift).reshape(side, side))
+    Linv = jax.scipy.linalg.solve_triangular(L, jnp.eye(side, dtype=x.dtype), lower=True)
+    Gi = Linv.T @ Linv
+    Gi2 = Gi @ Gi
+    grad = -(lift @ Gi2.reshape(-1))
+    hess = lift @ (jnp.kron(Gi2, Gi) + jnp.kron(Gi, Gi2)) @ lift.T
     return grad, hess
 
 

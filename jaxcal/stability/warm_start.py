@@ -293,9 +293,20 @@ class _Problem:
             off += blk.ml.n_gram
         return k, tuple(grams), sol
 
-    def solve_scaled(self, system: ConstraintSystem, k_fixed, free, max_passes: int = 4):
-        """Solve, re-weighting the objective until its optimum is of order one."""
-        weight = 1.0 / max(float(np.linalg.norm(self.c)), 1e-300)
+    def solve_scaled(self, system: ConstraintSystem, k_fixed, free, max_passes: int = 4,
+                     excess_hint: float | None = None):
+        """Solve, re-weighting the objective until its optimum is of order one.
+
+        ``excess_hint``: the objective excess over the least-squares minimum
+        (``objective − obj_ls``) of a point near this subproblem's optimum (the current iterate
+        of the sequential convex steps, feasible for their linearisation; the affine fit, a
+        relaxation's optimum, for the fixed-denominator solve): the first weight is then
+        ``1/√hint`` (within the bounds the passes keep), so the first solve is usually the
+        only one, where from ``1/|c|`` every solve took a second pass."""
+        c_norm = max(float(np.linalg.norm(self.c)), 1e-300)
+        weight = 1.0 / c_norm
+        if excess_hint is not None and np.isfinite(excess_hint) and excess_hint > 0:
+            weight = min(max(weight, 1.0 / np.sqrt(excess_hint)), 1e8 / c_norm)
         for _ in range(max_passes):
             k, grams, sol = self.solve(system, k_fixed, free, weight)
             if not sol.solved:
@@ -494,7 +505,8 @@ def _bilinear_fit(
         if sysk.infeasible:
             status = "Infeasible"
             continue
-        k0, grams, sol = prob.solve_scaled(sysk, kk, num)
+        k0, grams, sol = prob.solve_scaled(sysk, kk, num,
+                                           excess_hint=prob.objective(k) - prob.obj_ls)
         status = sol.clarabel_status
         if sol.status is Status.optimal:
             break
@@ -514,7 +526,8 @@ def _sequential_convex(prob, family, names, r_max, margin, k0, grams, max_iter, 
     steps = 0
     for _ in range(max_iter):
         sysl = build_system(family, names, r_max, margin=margin, linearize_at=k0)
-        kt, _, sol = prob.solve_scaled(sysl, k0, all_free)
+        kt, _, sol = prob.solve_scaled(sysl, k0, all_free,
+                                       excess_hint=obj0 - prob.obj_ls)
         steps += 1
         if not sol.solved or prob.objective(kt) >= obj0 * (1.0 - rel_tol):
             break
