@@ -149,9 +149,9 @@ def main(argv=None) -> int:
                          "threads:1,threads:2,vmap)")
     ap.add_argument("--cli-runs", type=int, default=2, choices=(1, 2),
                     help="1: the cold command only; 2: cold, then warm (default)")
-    ap.add_argument("--before", metavar="TREE",
+    ap.add_argument("--before", metavar="TREE", action="append", default=[],
                     help="also run the command of this source tree (an earlier commit's "
-                         "checkout), alternating with this one's")
+                         "checkout), alternating with this one's (repeatable)")
     ap.add_argument("--json", help="write the results to this file")
     args = ap.parse_args(argv)
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
@@ -162,7 +162,7 @@ def main(argv=None) -> int:
         tmp = pathlib.Path(tmp)
         if not args.skip_cli:
             write_suite(tmp / "suite", args.n)
-            trees = [("before_", args.before)] if args.before else []
+            trees = [(f"before{k if k else ''}_", t) for k, t in enumerate(args.before)]
             trees.append(("", None))
             for label in ("cold", "warm")[: args.cli_runs]:
                 for pre, tree in trees:
@@ -187,10 +187,10 @@ def main(argv=None) -> int:
           f"{out['cores']} cores")
     print("| run | cameras | certified | wall s | certified/s | ratio vs sequential |")
     print("|---|---|---|---|---|---|")
-    rows = [("before_cli_cold", "batch --stable, before (cold cache)"),
-            ("cli_cold", "batch --stable (cold cache)"),
-            ("before_cli_warm", "batch --stable, before (warm cache)"),
-            ("cli_warm", "batch --stable (warm cache)"),
+    pres = [(f"before{k if k else ''}_", f", {t}") for k, t in enumerate(args.before)]
+    rows = [(f"{pre}cli_{label}", f"batch --stable{tree} ({label} cache)")
+            for label in ("cold", "warm") for pre, tree in pres + [("", "")]]
+    rows += [
             ("sequential", "sequential calibrate_stable")]
     rows += [(k, f"in-process calibrate_stable_batch, {k.split()[1]}") for k in out
              if k.startswith("inprocess ")]
@@ -201,12 +201,12 @@ def main(argv=None) -> int:
         ratio = f"{r['certified_per_s'] / base:.2f}" if base else ""
         print(f"| {label} | {r['items']} | {r['certified']} | {r['wall_s']:.1f} | "
               f"{r['certified_per_s']:.2f} | {ratio} |")
-    for label in ("cold", "warm"):
-        r, r0 = out.get(f"cli_{label}"), out.get(f"before_cli_{label}")
+    for (pre, tree), label in ((p, lb) for p in pres for lb in ("cold", "warm")):
+        r, r0 = out.get(f"cli_{label}"), out.get(f"{pre}cli_{label}")
         if r and r0 and r0["certified_per_s"]:
             gain = r["certified_per_s"] / r0["certified_per_s"]
             print(f"\n{label} cache: {r['certified_per_s']:.2f} certified/s vs "
-                  f"{r0['certified_per_s']:.2f} before, x{gain:.2f}"
+                  f"{r0['certified_per_s']:.2f} ({tree[2:]}), x{gain:.2f}"
                   f"\n  now:    {r['stable_line']}\n  before: {r0['stable_line']}")
     for key, _ in rows:
         r = out.get(key)
