@@ -254,9 +254,18 @@ def _count_hits(event: str, **_: Any) -> None:
         _hits.n = getattr(_hits, "n", 0) + 1
 
 
-EMITTER_NICE = 19
+def _emitter_nice() -> int:
+    try:
+        return max(0, min(19, int(os.environ.get("JAXCAL_COMPILE_NICE", "10"))))
+    except ValueError:
+        return 10
+
+
+EMITTER_NICE = _emitter_nice()
 """How much lower the scheduling priority of XLA:CPU's compiling thread is made than that of
-its code-generation threads (:func:`_yield_to_codegen`; 0: unchanged)."""
+its code-generation threads (:func:`_yield_to_codegen`; ``$JAXCAL_COMPILE_NICE``, default
+10: a tenth of the CPU share against a thread of normal priority, which kept as few MLIR
+contexts as 19 did; 0: unchanged)."""
 
 _yielded: list[bool] = []
 
@@ -277,6 +286,48 @@ def _thread_cpu_ticks() -> dict[int, int]:
         except (OSError, ValueError, IndexError):
             pass
     return ticks
+
+
+def _cpu_group(pid: str) -> tuple[str, ...]:
+    """What the kernel shares CPU time by for process ``pid``: its ``cpu`` control group and,
+    when the kernel groups a session's processes (``sched_autogroup_enabled``), its
+    autogroup."""
+    with open(f"/proc/{pid}/cgroup", encoding="ascii", errors="replace") as f:
+        lines = f.read().splitlines()
+    cpu = [ln.split(":", 2)[2] for ln in lines
+           if "cpu" in ln.split(":", 2)[1].split(",") or ln.startswith("0::")]
+    group = tuple(cpu[:1])
+    try:
+        with open("/proc/sys/kernel/sched_autogroup_enabled", encoding="ascii") as f:
+            autogroup = f.read().strip() == "1"
+    except OSError:
+        autogroup = False
+    if autogroup:
+        with open(f"/proc/{pid}/autogroup", encoding="ascii", errors="replace") as f:
+            group += (f.read().split()[0],)
+    return group
+
+
+def _others_running() -> bool:
+    """Whether another process of this one's CPU group (:func:`_cpu_group`) is running or
+    runnable now (its main thread's state in ``/proc/<pid>/stat``; a few milliseconds).
+    True when it cannot be told."""
+    try:
+        mine = _cpu_group("self")
+        me = os.getpid()
+        for name in os.listdir("/proc"):
+            if not name.isdigit() or int(name) == me:
+                continue
+            try:
+                with open(f"/proc/{name}/stat", encoding="ascii", errors="replace") as f:
+                    state = f.read().rsplit(")", 1)[1].split()[0]
+                if state == "R" and _cpu_group(name) == mine:
+                    return True
+            except (OSError, IndexError):
+                continue  # ended meanwhile, or not readable
+    except (OSError, IndexError):
+        return True
+    return False
 
 
 def _yield_to_codegen() -> None:
@@ -301,12 +352,21 @@ def _yield_to_codegen() -> None:
     pool, and every thread that existed before it, other than Python's own, is XLA's
     client's (the compiling threads among them) and gets the lower priority. When the probe
     creates no thread (the pool existed: something compiled earlier in the process),
-    nothing is changed. Linux only (``/proc/self/task``); anything that fails leaves the
+    nothing is changed.
+
+    A lowered priority cannot be raised again (without privileges), and against *other*
+    busy processes of the same CPU group (:func:`_cpu_group`: another test worker, a build)
+    the compiling thread would then get a tenth of their share: with one busy process
+    beside it the empty-cache command took 80 s instead of 46 s. So nothing is changed
+    either when another process of the group is running (:func:`_others_running`): only
+    the memory is then higher. Linux only (``/proc``); anything that fails leaves the
     priorities as they are."""
     if _yielded or not EMITTER_NICE or not hasattr(os, "setpriority"):
         return
     _yielded.append(True)
     try:
+        if _others_running():
+            return
         import jax.numpy as jnp
 
         python_threads = {t.native_id for t in threading.enumerate()}
@@ -326,6 +386,29 @@ def _yield_to_codegen() -> None:
             os.setpriority(os.PRIO_PROCESS, tid, nice)
     except Exception:  # noqa: BLE001 - priorities unchanged: only the peak memory is higher
         pass
+
+
+@functools.cache
+def _malloc_trim() -> Callable[[int], int] | None:
+    """glibc's ``malloc_trim`` (None with another C library)."""
+    import ctypes
+
+    try:
+        return ctypes.CDLL(None).malloc_trim
+    except (OSError, AttributeError):
+        return None
+
+
+def _release_freed() -> None:
+    """Give the memory that a compilation freed back to the system (``malloc_trim``).
+
+    XLA's compiler frees most of its working memory when a program is compiled, but
+    ``malloc`` keeps the freed pages (spread through its heaps, so few can be returned at
+    their tops) for later allocations: the next program's tracing and compilation would
+    then start from the first one's high-water mark. About a millisecond."""
+    trim = _malloc_trim()
+    if trim is not None:
+        trim(0)
 
 
 def _compile(fn: Callable, args: tuple) -> tuple[Any, bool]:
@@ -411,6 +494,7 @@ def call(name: str, fn: Callable, *args: Any) -> Any:
                     _store(path, compiled)
             except Exception:  # noqa: BLE001 - not storable (or a read-only cache): run it
                 pass
+            _release_freed()
         _loaded[path] = compiled
         try:
             _note_use(path)
