@@ -6,8 +6,9 @@ References: radial functions of known shape written here (the decision); on the 
 wide-angle cases of tests/test_stability_suite.py (equidistant lens, 120–145°, board in the
 central half of the image: a barrel lens) the unconstrained fit's RMS (the 1.02 bound), the
 plain ``stable`` fit (the fall-back) and the true camera (the corner error, printed: on the
-20-case sweep, ``benchmarks/bench_stable_extrapolation.py``, the choice did not lower its
-median, so it is not asserted here and the choice is not the default).
+20-case sweep, ``benchmarks/bench_stable_extrapolation.py`` (``--rules``: the other selection
+rules tried), neither it nor any rule lowered the median on both models robustly from run to
+run, so it is not asserted here and the choice is not the default).
 """
 
 import argparse
