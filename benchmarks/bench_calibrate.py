@@ -135,15 +135,15 @@ def _steady(fn, repeat: int, budget_s: float = BUDGET_S):
 # ---------------------------------------------------------------------------------------- ours
 def _core_call(obj, img, size, model_name):
     """The jitted core exactly as ``calibrate()`` calls it (the same screening, the same padded
-    size, ``problem.coarse_size``, NumPy arguments), with its inputs prepared once."""
+    size, ``problem.fit_size``, NumPy arguments), with its inputs prepared once."""
     from jaxcal.calib import core, lm
     from jaxcal.calib.calibrate import tie_matrix
-    from jaxcal.calib.problem import build_problem, coarse_size, pad_views
+    from jaxcal.calib.problem import build_problem, fit_size, pad_views
     from jaxcal.models import model_from_name
 
     model = model_from_name(model_name)
     views = build_problem([(obj, img, size, None)]).cameras[0]
-    padded = pad_views([views], *coarse_size(views.n_views, views.n_points_max))
+    padded = pad_views([views], *fit_size(views.n_views, views.n_points_max))
     tie, _ = tie_matrix(model, FIX)
     fit = core.jitted_fit(model)
     args = (padded.o[0], padded.q[0], padded.w[0], np.array([float(size[0]), float(size[1])]),

@@ -15,7 +15,13 @@ from jaxcal.calib import core, lm
 from jaxcal.calib import prior as coeff_prior
 from jaxcal.calib.config import FitConfig
 from jaxcal.calib.observations import Observations
-from jaxcal.calib.problem import ScreenedViews, build_problem, coarse_size, pad_views
+from jaxcal.calib.problem import (
+    ScreenedViews,
+    build_problem,
+    fit_size,
+    normalise_views,
+    pad_views,
+)
 from jaxcal.calib.result import Calibration, build_calibration, parameter_names
 from jaxcal.calib.robust import robust_refit, unweighted
 from jaxcal.geometry import so3
@@ -134,9 +140,58 @@ def calibrate(
         object_points = [np.asarray(object_points.object_points)[v][m[v]] for v in range(len(m))]
     elif image_points is None:
         raise InputError("image_points: required with per-view object_points")
-    problem = build_problem([(object_points, image_points, image_size, view_names)],
-                            on_bad_view=on_bad_view)
-    return fit_views(problem.cameras[0], model, config, t_start=t_start)
+    given = (object_points, image_points, image_size, view_names)
+    early = _start_early(given, model, config)
+    problem = build_problem([given], on_bad_view=on_bad_view)
+    return fit_views(problem.cameras[0], model, config, t_start=t_start, _early=early)
+
+
+# (model, V, N) of the plain fit programs this process has run: calibrate() starts those before
+# screening the views (_start_early)
+_WARM: set = set()
+
+
+def _fit_args(views: ScreenedViews, model: LensModel, config: FitConfig) -> tuple:
+    """The fit program's arguments for ``views`` (padded to :func:`fit_size`) and ``tie``."""
+    w_img, h_img = views.image_size
+    tie, _ = tie_matrix(model, config.fix)
+    size = np.array([float(w_img), float(h_img)])
+    padded = pad_views([views], *fit_size(views.n_views, views.n_points_max))
+    # NumPy arguments: the program takes them as they are (jnp.asarray would compile and run
+    # a copy program per shape, a lowering and a cache look-up each in a fresh process)
+    O, Q = np.asarray(padded.o[0]), np.asarray(padded.q[0])
+    options = lm.LMOptions(max_iter=config.max_iter)
+    return (O, Q, np.asarray(padded.w[0]), size, np.asarray(tie), np.asarray(1.0), options), tie
+
+
+def _start_early(given: tuple, model: LensModel, config: FitConfig) -> tuple | None:
+    """Start the plain fit of every given view before they are screened, when its program is
+    already compiled in this process (never a compilation for views that screening may
+    reject): ``(args, result)``, the result still being computed (JAX dispatches
+    asynchronously) while the host screens the views (:func:`jaxcal.calib.problem.build_problem`,
+    about a millisecond for a dozen views). :func:`fit_views` uses it when screening kept
+    every view unchanged (then its arguments are the same arrays), else it is dropped. None
+    when not started."""
+    if config.prior > 0:
+        return None
+    try:
+        objs, imgs, size, names = normalise_views(given)
+        views = ScreenedViews("", None, "", size, tuple(names), tuple(objs), tuple(imgs))
+        if views.n_views == 0 or not all(o.shape[0] for o in objs):
+            return None
+        args, _ = _fit_args(views, model, config)
+        if (model, args[0].shape[0], args[0].shape[1]) not in _WARM:
+            return None
+        if not (np.isfinite(args[0]).all() and np.isfinite(args[1]).all()):
+            return None
+        return args, _programs.call(f"fit {model!r}", core.jitted_fit(model, False), *args)
+    except Exception:  # noqa: BLE001 - anything odd: screening reports it, nothing started
+        return None
+
+
+def _same_args(a: tuple, b: tuple) -> bool:
+    return all(x.shape == y.shape and np.array_equal(x, y) for x, y in zip(a[:6], b[:6],
+                                                                            strict=True))
 
 
 def fit_views(
@@ -146,27 +201,25 @@ def fit_views(
     *,
     t_start: float | None = None,
     theta0: np.ndarray | None = None,
+    _early: tuple | None = None,
 ) -> Calibration:
     """Calibrate one camera from screened views (:func:`jaxcal.calib.problem.build_problem`).
 
-    The traced fit (:func:`jaxcal.calib.core.fit_arrays`) on the coarse padded size, then the
+    The traced fit (:func:`jaxcal.calib.core.fit_arrays`) on the padded size of
+    :func:`jaxcal.calib.problem.fit_size`, then the
     robust loss and outlier rejection of ``config`` (:mod:`jaxcal.calib.robust`), then the
     result (:func:`jaxcal.calib.result.build_calibration`). :func:`calibrate` is this after
     validation; a rig (:mod:`jaxcal.rig`) starts from it per camera. ``theta0`` (P,) replaces
     the Zhang start of the intrinsics and coefficients (the poses still start from Zhang's).
+    ``_early``: the fit :func:`calibrate` started before screening (:func:`_start_early`).
     """
     t_start = time.perf_counter() if t_start is None else t_start
     names = views.view_names
     w_img, h_img = views.image_size
-    tie, aspect = tie_matrix(model, config.fix)
-    options = lm.LMOptions(max_iter=config.max_iter)
-    size = np.array([float(w_img), float(h_img)])
     n_views, n_max = views.n_views, views.n_points_max
-    padded = pad_views([views], *coarse_size(n_views, n_max))
-    # NumPy arguments: the program takes them as they are (jnp.asarray would compile and run
-    # a copy program per shape, a lowering and a cache look-up each in a fresh process)
-    O, Q, mask = np.asarray(padded.o[0]), np.asarray(padded.q[0]), padded.w[0] > 0
-    args = (O, Q, np.asarray(padded.w[0]), size, np.asarray(tie), np.asarray(1.0), options)
+    args, tie = _fit_args(views, model, config)
+    O, Q, options = args[0], args[1], args[6]
+    mask = args[2] > 0
     if config.prior > 0:  # the coefficient prior (jaxcal.calib.prior)
         scale = (jnp.asarray(coeff_prior.prior_scale(model, config.prior)),)
         fit, refine = coeff_prior.jitted_fit(model, theta0 is not None), coeff_prior.jitted_refine(
@@ -177,7 +230,10 @@ def fit_views(
             model
         )
     if theta0 is None and not scale:
-        res = _programs.call(f"fit {model!r}", fit, *args)
+        if _early is not None and _same_args(_early[0], args):
+            res = _early[1]  # started before screening, on these very arrays
+        else:
+            res = _programs.call(f"fit {model!r}", fit, *args)
     elif theta0 is None:
         res = fit(*args, *scale)
     else:
@@ -191,6 +247,8 @@ def fit_views(
                               np.asarray(w), np.asarray(tie), options)
 
     first_iters = int(res.iterations)
+    if theta0 is None and not scale:
+        _WARM.add((model, O.shape[0], O.shape[1]))
     if config.loss == "linear" and config.reject_outliers is None:
         # the plain fit: weights 1 on the points, 0 elsewhere, so the solver's √w·e already is
         # the residual and is 0 off the points (core.make_residual); build_calibration masks it

@@ -406,7 +406,11 @@ def solve(
         )
         small_g = jnp.max(g_scaled) <= opts["gtol"] * jnp.maximum(jnp.sqrt(2 * new["cost"]), 1e-300)
         tiny_cost = new["cost"] <= 1e-30
-        small_d = accept & (decrement(new, dU_f, dV_f) <= opts["dtol"] * new["cost"])
+        # the decrement decides only after an accepted step outside the polishing (a rejected
+        # step keeps the state, and the polishing ignores every test): skip its solve otherwise
+        dec = jax.lax.cond(accept & ~polishing, lambda: decrement(new, dU_f, dV_f),
+                           lambda: jnp.asarray(jnp.inf, dtype))
+        small_d = accept & (dec <= opts["dtol"] * new["cost"])
         # the quadratic model promises nothing above rounding: at the optimum
         flat = (~accept) & finite & (pred <= 16 * eps * s["cost"])
         converged = small_f | small_x | small_g | tiny_cost | flat | small_d

@@ -615,6 +615,27 @@ def coarse_size(n_views: int, n_points: int) -> tuple[int, int]:
     return (-(-n_views // VIEW_BUCKET) * VIEW_BUCKET, -(-n_points // POINT_BUCKET) * POINT_BUCKET)
 
 
+FIT_VIEWS_EXACT = 16  # single calibrations of 9…16 views are not padded in views (see fit_size)
+
+
+def fit_size(n_views: int, n_points: int) -> tuple[int, int]:
+    """The padded (V, N) of the program :func:`jaxcal.calib.calibrate` runs: finer than
+    :func:`coarse_size`, since the fit's work grows with V·N (the Jacobian and ``JᵀJ`` of every
+    padded point are computed, with weight 0) while a new size only costs one more compiled
+    program. Views: up to 8 → 8, 9…:data:`FIT_VIEWS_EXACT` as they are, more → a multiple of
+    :data:`VIEW_BUCKET`. Points per view: a multiple of 8 up to 64, of 16 up to 128, else of
+    :data:`POINT_BUCKET`. The bundled 13 views of 54 points run at 13×56 instead of 16×64 (29 %
+    fewer padded points; docs/startup.md, "Steady-state latency of ``calibrate()``")."""
+    if n_views <= VIEW_BUCKET:
+        V = VIEW_BUCKET
+    elif n_views <= FIT_VIEWS_EXACT:
+        V = int(n_views)
+    else:
+        V = -(-n_views // VIEW_BUCKET) * VIEW_BUCKET
+    step = 8 if n_points <= 64 else 16 if n_points <= 128 else POINT_BUCKET
+    return V, max(-(-int(n_points) // step) * step, step)
+
+
 def next_pow2(n: int) -> int:
     """The smallest power of two ≥ ``n`` (1 for n ≤ 1)."""
     return 1 << max(int(n) - 1, 0).bit_length()
