@@ -14,6 +14,9 @@ processes on a multi-core CPU", with ``benchmarks/bench_batch.py``).
 2. every worker fits its items at that size with the in-process engine and returns its
    :class:`BatchResult`; the parent merges them in input order.
 
+With ``host_share`` (``jaxcal batch``), the caller is one of the ``n`` shares and starts
+``n - 1`` workers (:func:`_host_share`: one interpreter and JAX start-up fewer).
+
 Each item is computed by the same traced program as in one process, so the results equal
 ``workers=1`` to rounding (XLA compiles it for one core in a worker and may order reductions
 differently; measured 9e-13 px on fx). Workers are fresh interpreters (``python -m

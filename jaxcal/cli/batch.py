@@ -22,8 +22,10 @@ construction (:func:`jaxcal.io.batch_folder.output_names`). ``docs/cli.md``, "Wr
 ``--out``".
 
 Without ``--workers``/``--devices`` the command chooses how to run (:func:`choose_execution`;
-``docs/batch.md``, "Execution"): one worker process per core on a multi-core CPU
-(:mod:`jaxcal.batch.workers`), every device on an accelerator, this process for a few items.
+``docs/batch.md``, "Execution"): one share of the items per core on a multi-core CPU, the
+first fitted by this process itself (pinned to a core) and the others by worker processes
+(:mod:`jaxcal.batch.workers`, ``host_share``), every device on an accelerator, this process
+for a few items.
 ``--workers N`` (``auto``: one per core; 1: this process) and ``--devices one|all`` override it.
 Its programs are compiled once per model and padded size in a run (the chunks are padded to
 the largest size so far) and kept across runs (persistent compilation cache and stored
