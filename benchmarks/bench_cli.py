@@ -7,7 +7,9 @@ set, ``os.wait4``'s ``ru_maxrss`` of each child alone) of
 - ``jaxcal calibrate CORNERS --model opencv5 --no-report`` on the bundled chessboard corners
   (``data/opencv_left_chessboard/corners.json``), with an empty cache folder (first run after
   install) and then warm (its stored compiled programs, ``jaxcal._programs``, and JAX's
-  persistent compilation cache),
+  persistent compilation cache); the empty-cache run again with ``JAXCAL_COMPILE_NICE=0``
+  (XLA's compiling thread at its normal priority, ``jaxcal._programs._yield_to_codegen``:
+  the peak memory without that), before the default one,
 - ``jaxcal calibrate-rig`` on the bundled Bumblebee2 pair, empty and warm (``--rig``),
 - mrcal's ``mrcal-calibrate-cameras`` on the same corners (``LENSMODEL_OPENCV5``, its outlier
   rejection and board-warp solve; a corners cache written from the JSON file, ``--imagersize``
@@ -172,6 +174,11 @@ def rows(repeat: int, rig: bool, mrcal: str | None, worker: bool = True) -> list
     for name, argv, cached, cwd in cases:
         env = dict(os.environ)
         if cached:
+            if name == "jaxcal calibrate opencv5":
+                env0 = {**env, "JAXCAL_CACHE_DIR": str(out_dir / "cache_nice0"),
+                        "JAXCAL_COMPILE_NICE": "0"}
+                results.append({"case": "calibrate opencv5, nice 0", "cache": "empty",
+                                **run(argv, env0, cwd)})
             env["JAXCAL_CACHE_DIR"] = str(out_dir / f"cache_{len(results)}")
             results.append({"case": name, "cache": "empty", **run(argv, env, cwd)})
         warm = [run(argv, env, cwd) for _ in range(repeat)]
