@@ -65,6 +65,7 @@ Host-side orchestration (threads, numpy); the traced part is the refinement prog
 
 from __future__ import annotations
 
+import contextlib
 import contextvars
 import dataclasses
 import threading
@@ -450,10 +451,54 @@ def _run_vmapped(n: int, fit_item: Callable[[int], None], chunk: int,
 class _Recorder(_Direct):
     """The refinement runner of one thread alone (``"processes"``: each share's items run one
     after the other): the unbatched program, as :func:`refine_stable` itself runs it, each
-    call's work recorded."""
+    call's work recorded.
+
+    With a persistent compilation cache, a process's first call of each :func:`_key` holds
+    an exclusive lock on a file of the cache folder named for that key (:func:`_compile_lock`):
+    one process compiles a program while the others wait for it and then load it from the
+    cache, instead of every process compiling it at once (on a cold start under load, the
+    duplicated compilations made ``"processes"`` slower than one thread)."""
+
+    def __init__(self):
+        super().__init__()
+        self.seen: set[tuple] = set()
 
     def __call__(self, st, args) -> ALResult:
-        return self._run(st, args, _key(st, args))
+        key = _key(st, args)
+        if key in self.seen:
+            return self._run(st, args, key)
+        self.seen.add(key)
+        with _compile_lock(st, key):
+            return self._run(st, args, key)
+
+
+@contextlib.contextmanager
+def _compile_lock(st, key: tuple):
+    """An exclusive ``fcntl.flock`` on ``<cache>/stable-refine-<sha1 of st and key>.lock``
+    while the block runs (nothing without a persistent cache folder or ``fcntl``)."""
+    folder = jax.config.jax_compilation_cache_dir
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - not POSIX
+        fcntl = None
+    if not folder or fcntl is None:
+        yield
+        return
+    import hashlib
+    import os
+
+    name = hashlib.sha1(repr((repr(st), key)).encode()).hexdigest()[:20]
+    try:
+        fd = os.open(os.path.join(folder, f"stable-refine-{name}.lock"),
+                     os.O_CREAT | os.O_RDWR, 0o644)
+    except OSError:
+        yield
+        return
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)  # releases the lock
 
 
 def fit_remote(problem, model: LensModel, name: str, unconstrained,
