@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from jaxcal import InputError
-from jaxcal.calib.problem import build_problem, pad_views
+from jaxcal.calib.problem import build_problem, coarse_size, fit_size, pad_views
 from jaxcal.calib.synthetic import synthetic_problem
 from jaxcal.models import make_camera, model_from_name
 
@@ -113,3 +113,16 @@ def test_a_duplicated_view_is_a_bad_view():
         build_problem([(objs, imgs, SIZE, names)])
     assert "f2 again" not in build_problem([(objs, imgs, SIZE, names)],
                                            on_bad_view="drop").frame_names
+
+
+def test_fit_size_pads_less_than_coarse_size():
+    # the bundled 13 views of 54 points: no view padding, points to a multiple of 8
+    assert fit_size(13, 54) == (13, 56)
+    assert coarse_size(13, 54) == (16, 64)
+    assert fit_size(4, 54) == (8, 56) and fit_size(20, 70) == (24, 80)
+    assert fit_size(30, 476) == (32, 480) and fit_size(9, 3) == (9, 8)
+    for v in range(3, 41):
+        for n in (4, 35, 54, 63, 64, 65, 70, 129, 476):
+            V, N = fit_size(v, n)
+            cV, cN = coarse_size(v, n)
+            assert v <= V <= cV and n <= N <= cN
