@@ -19,7 +19,6 @@ from jaxcal.calib.problem import (
     ScreenedViews,
     build_problem,
     fit_size,
-    normalise_views,
     pad_views,
 )
 from jaxcal.calib.result import Calibration, build_calibration, parameter_names
@@ -140,15 +139,9 @@ def calibrate(
         object_points = [np.asarray(object_points.object_points)[v][m[v]] for v in range(len(m))]
     elif image_points is None:
         raise InputError("image_points: required with per-view object_points")
-    given = (object_points, image_points, image_size, view_names)
-    early = _start_early(given, model, config)
-    problem = build_problem([given], on_bad_view=on_bad_view)
-    return fit_views(problem.cameras[0], model, config, t_start=t_start, _early=early)
-
-
-# (model, V, N) of the plain fit programs this process has run: calibrate() starts those before
-# screening the views (_start_early)
-_WARM: set = set()
+    problem = build_problem([(object_points, image_points, image_size, view_names)],
+                            on_bad_view=on_bad_view)
+    return fit_views(problem.cameras[0], model, config, t_start=t_start)
 
 
 def _fit_args(views: ScreenedViews, model: LensModel, config: FitConfig) -> tuple:
@@ -164,36 +157,6 @@ def _fit_args(views: ScreenedViews, model: LensModel, config: FitConfig) -> tupl
     return (O, Q, np.asarray(padded.w[0]), size, np.asarray(tie), np.asarray(1.0), options), tie
 
 
-def _start_early(given: tuple, model: LensModel, config: FitConfig) -> tuple | None:
-    """Start the plain fit of every given view before they are screened, when its program is
-    already compiled in this process (never a compilation for views that screening may
-    reject): ``(args, result)``, the result still being computed (JAX dispatches
-    asynchronously) while the host screens the views (:func:`jaxcal.calib.problem.build_problem`,
-    about a millisecond for a dozen views). :func:`fit_views` uses it when screening kept
-    every view unchanged (then its arguments are the same arrays), else it is dropped. None
-    when not started."""
-    if config.prior > 0:
-        return None
-    try:
-        objs, imgs, size, names = normalise_views(given)
-        views = ScreenedViews("", None, "", size, tuple(names), tuple(objs), tuple(imgs))
-        if views.n_views == 0 or not all(o.shape[0] for o in objs):
-            return None
-        args, _ = _fit_args(views, model, config)
-        if (model, args[0].shape[0], args[0].shape[1]) not in _WARM:
-            return None
-        if not (np.isfinite(args[0]).all() and np.isfinite(args[1]).all()):
-            return None
-        return args, _programs.call(f"fit {model!r}", core.jitted_fit(model, False), *args)
-    except Exception:  # noqa: BLE001 - anything odd: screening reports it, nothing started
-        return None
-
-
-def _same_args(a: tuple, b: tuple) -> bool:
-    return all(x.shape == y.shape and np.array_equal(x, y) for x, y in zip(a[:6], b[:6],
-                                                                            strict=True))
-
-
 def fit_views(
     views: ScreenedViews,
     model: LensModel,
@@ -201,7 +164,6 @@ def fit_views(
     *,
     t_start: float | None = None,
     theta0: np.ndarray | None = None,
-    _early: tuple | None = None,
 ) -> Calibration:
     """Calibrate one camera from screened views (:func:`jaxcal.calib.problem.build_problem`).
 
@@ -211,7 +173,6 @@ def fit_views(
     result (:func:`jaxcal.calib.result.build_calibration`). :func:`calibrate` is this after
     validation; a rig (:mod:`jaxcal.rig`) starts from it per camera. ``theta0`` (P,) replaces
     the Zhang start of the intrinsics and coefficients (the poses still start from Zhang's).
-    ``_early``: the fit :func:`calibrate` started before screening (:func:`_start_early`).
     """
     t_start = time.perf_counter() if t_start is None else t_start
     names = views.view_names
@@ -230,10 +191,7 @@ def fit_views(
             model
         )
     if theta0 is None and not scale:
-        if _early is not None and _same_args(_early[0], args):
-            res = _early[1]  # started before screening, on these very arrays
-        else:
-            res = _programs.call(f"fit {model!r}", fit, *args)
+        res = _programs.call(f"fit {model!r}", fit, *args)
     elif theta0 is None:
         res = fit(*args, *scale)
     else:
@@ -247,8 +205,6 @@ def fit_views(
                               np.asarray(w), np.asarray(tie), options)
 
     first_iters = int(res.iterations)
-    if theta0 is None and not scale:
-        _WARM.add((model, O.shape[0], O.shape[1]))
     if config.loss == "linear" and config.reject_outliers is None:
         # the plain fit: weights 1 on the points, 0 elsewhere, so the solver's √w·e already is
         # the residual and is 0 off the points (core.make_residual); build_calibration masks it
