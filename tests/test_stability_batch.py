@@ -171,7 +171,7 @@ class _ThreadWorker:
 
 
 def test_processes_share_the_items_with_a_worker(batch, alone, monkeypatch):
-    """``execution="processes"`` (``jaxcal batch --stable`` with worker processes): items
+    """``execution="processes"`` (this process and worker processes): items
     shared out between this process and a worker, the worker's sent as pickles through its
     ``("call", ...)`` request: each item is exactly its :func:`calibrate_stable` alone."""
     import jaxcal.stability.batch as sb

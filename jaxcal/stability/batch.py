@@ -14,11 +14,11 @@ certificate, fall-back order), with two differences in *where* things run
 - ``execution="threads"`` (default on CPU): a few threads (one per core) each take the next
   item; its refinements run through the unbatched program of :func:`refine_stable` (a
   :class:`_Direct` runner in :data:`jaxcal.stability.refine.REFINE_RUNNER`), overlapping other
-  items' host steps. ``execution="processes"`` (``jaxcal batch --stable`` with worker
-  processes): this process and the worker processes of :mod:`jaxcal.batch.workers` (those
-  of the plain batch, already started) each take the next item and run its whole pipeline,
-  one item after the other, on a core of their own (:func:`_run_processes`): the host steps,
-  which hold the GIL, then run on every core, not only the refinements.
+  items' host steps. ``execution="processes"`` (opt-in: end to end it gained nothing over
+  ``"threads"``, ``docs/stability.md``, "Batched"): this process and the worker processes of
+  :mod:`jaxcal.batch.workers` (a live pool, e.g. the plain batch's) each take the next item
+  and run its whole pipeline, one item after the other (:func:`_run_processes`): the host
+  steps, which hold the GIL, can then run on every core, not only the refinements.
   ``execution="vmap"`` (default on an accelerator): every item in its own
   host thread, and every call of :func:`jaxcal.stability.refine.refine_stable` in an item's
   thread hands its arguments to a scheduler (:data:`jaxcal.stability.refine.REFINE_RUNNER`)
@@ -684,7 +684,7 @@ def calibrate_stable_batch(
         so one thread's refinement overlaps another's host steps). ``"processes"``: the
         items shared out dynamically between this process and ``workers - 1`` worker
         processes (:mod:`jaxcal.batch.workers`, on the cores after this process's: the pool
-        ``jaxcal batch`` started for its plain batch, or a new one), each item's whole
+        ``jaxcal batch`` starts for its plain batch, or a new one), each item's whole
         pipeline in one of them, one item after the other in each (the host steps hold the
         GIL: threads overlap only the refinements, processes everything). ``"vmap"`` (default on
         an accelerator): the refinements of all items gathered into vmapped batches (the
