@@ -198,9 +198,9 @@ def _distributed(args: argparse.Namespace) -> bool:
 def _stabilise(by_file, problems, kept, model, fix, args, workers=None):
     """``--stable``: :func:`calibrate_stable` on every fitted item from its batch fit
     (:func:`jaxcal.stability.batch.calibrate_stable_batch`: the same per-item results and
-    ``stability`` records). ``workers``: the plain batch's shares, unused: sharing the items
-    out with its worker processes (``execution="processes"``) gained nothing when measured
-    (``docs/stability.md``, "Batched")."""
+    ``stability`` records); with ``workers`` > 1 (the plain batch's shares) the items are
+    shared out between this process and the plain batch's worker processes
+    (``execution="processes"``)."""
     import dataclasses
 
     try:
@@ -214,6 +214,7 @@ def _stabilise(by_file, problems, kept, model, fix, args, workers=None):
         [problems[k] for k, _ in todo], model, names=[by_file[i].name for _, i in todo],
         constraints=constraints, fix=fix, max_iter=args.max_iter,
         unconstrained=[by_file[i].calibration for _, i in todo],  # the plain batch's fits
+        **({"execution": "processes", "workers": workers} if workers and workers > 1 else {}),
     )
     s = res.stats
     how = (f"{s['workers']} {s['execution']}" if s["execution"] != "vmap" else

@@ -14,8 +14,8 @@ certificate, fall-back order), with two differences in *where* things run
 - ``execution="threads"`` (default on CPU): a few threads (one per core) each take the next
   item; its refinements run through the unbatched program of :func:`refine_stable` (a
   :class:`_Direct` runner in :data:`jaxcal.stability.refine.REFINE_RUNNER`), overlapping other
-  items' host steps. ``execution="processes"`` (opt-in: end to end it gained nothing over
-  ``"threads"``, ``docs/stability.md``, "Batched"): this process and the worker processes of
+  items' host steps. ``execution="processes"`` (``jaxcal batch --stable`` with worker processes,
+  ``docs/stability.md``, "Batched"): this process and the worker processes of
   :mod:`jaxcal.batch.workers` (a live pool, e.g. the plain batch's) each take the next item
   and run its whole pipeline, one item after the other (:func:`_run_processes`): the host
   steps, which hold the GIL, can then run on every core, not only the refinements.
@@ -524,9 +524,36 @@ def _worker_pool(shares: int):
     if shares < 2:
         return None
     try:
-        return _workers._pool(shares - 1, 1)
+        pool = _workers._pool(shares - 1, 1)
     except TypeError:  # a pool keyed by its size alone
-        return _workers._pool(shares - 1)
+        pool = _workers._pool(shares - 1)
+    _off_my_cores(pool)
+    return pool
+
+
+def _off_my_cores(pool) -> None:
+    """Move each worker process whose cores are all this thread's (a worker started while
+    this process was pinned to one core inherits that core) onto a core this thread does not
+    run on, so that the shares run side by side; nothing where the platform cannot pin."""
+    import os
+
+    if not hasattr(os, "sched_setaffinity"):
+        return
+    try:
+        mine = os.sched_getaffinity(0)
+        free = sorted(set(range(os.cpu_count() or 1)) - mine)
+    except OSError:
+        return
+    if not free:
+        return
+    for k, proc in enumerate(getattr(pool, "procs", [])):
+        try:
+            if not os.sched_getaffinity(proc.pid) <= mine:
+                continue
+            for tid in os.listdir(f"/proc/{proc.pid}/task"):
+                os.sched_setaffinity(int(tid), {free[k % len(free)]})
+        except OSError:  # an ended thread, a disallowed core: leave it
+            continue
 
 
 def _run_processes(n: int, fit_item: Callable[[int], None], remote: Callable[[int], tuple],
