@@ -52,16 +52,19 @@ _LOCK = threading.Lock()
 _FORCED_DEVICES = "--xla_force_host_platform_device_count"
 
 
+_PINNED: dict[str, Any] = {}  # pin_process: the core, and the cores the process had before
+
+
 def available_cores() -> list[int]:
     """The CPU cores this process may run on (all of ``os.cpu_count()`` where the platform
-    cannot say)."""
+    cannot say); while :func:`pin_process` holds it on one core, the cores it had before, so
+    that the workers it starts then are pinned to theirs and do not inherit its one core."""
+    if _PINNED:
+        return sorted(_PINNED["wide"])
     try:
         return sorted(os.sched_getaffinity(0))
     except AttributeError:  # pragma: no cover - not Linux
         return list(range(os.cpu_count() or 1))
-
-
-_PINNED: dict[str, Any] = {}  # pin_process: the core, and the cores the process had before
 
 
 def _set_threads(cores: set[int]) -> None:

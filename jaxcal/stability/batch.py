@@ -527,33 +527,7 @@ def _worker_pool(shares: int):
         pool = _workers._pool(shares - 1, 1)
     except TypeError:  # a pool keyed by its size alone
         pool = _workers._pool(shares - 1)
-    _off_my_cores(pool)
     return pool
-
-
-def _off_my_cores(pool) -> None:
-    """Move each worker process whose cores are all this thread's (a worker started while
-    this process was pinned to one core inherits that core) onto a core this thread does not
-    run on, so that the shares run side by side; nothing where the platform cannot pin."""
-    import os
-
-    if not hasattr(os, "sched_setaffinity"):
-        return
-    try:
-        mine = os.sched_getaffinity(0)
-        free = sorted(set(range(os.cpu_count() or 1)) - mine)
-    except OSError:
-        return
-    if not free:
-        return
-    for k, proc in enumerate(getattr(pool, "procs", [])):
-        try:
-            if not os.sched_getaffinity(proc.pid) <= mine:
-                continue
-            for tid in os.listdir(f"/proc/{proc.pid}/task"):
-                os.sched_setaffinity(int(tid), {free[k % len(free)]})
-        except OSError:  # an ended thread, a disallowed core: leave it
-            continue
 
 
 def _run_processes(n: int, fit_item: Callable[[int], None], remote: Callable[[int], tuple],
