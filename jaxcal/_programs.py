@@ -270,22 +270,12 @@ contexts as 19 did; 0: unchanged)."""
 _yielded: list[bool] = []
 
 
-def _thread_cpu_ticks() -> dict[int, int]:
-    """CPU time (user + system, clock ticks) of each thread of this process, by thread id
-    (``/proc/self/task``; empty where there is none)."""
-    ticks = {}
+def _thread_ids() -> set[int]:
+    """Ids of this process's threads (``/proc/self/task``; empty where there is none)."""
     try:
-        tids = os.listdir("/proc/self/task")
-    except OSError:
-        return ticks
-    for tid in tids:
-        try:
-            with open(f"/proc/self/task/{tid}/stat", encoding="ascii") as f:
-                fields = f.read().rsplit(")", 1)[1].split()
-            ticks[int(tid)] = int(fields[11]) + int(fields[12])
-        except (OSError, ValueError, IndexError):
-            pass
-    return ticks
+        return {int(tid) for tid in os.listdir("/proc/self/task")}
+    except (OSError, ValueError):
+        return set()
 
 
 def _cpu_group(pid: str) -> tuple[str, ...]:
@@ -370,7 +360,7 @@ def _yield_to_codegen() -> None:
         import jax.numpy as jnp
 
         python_threads = {t.native_id for t in threading.enumerate()}
-        before = set(_thread_cpu_ticks())
+        before = _thread_ids()
         if not before:
             return
         min_time = jax.config.jax_persistent_cache_min_compile_time_secs
@@ -379,7 +369,7 @@ def _yield_to_codegen() -> None:
             jax.jit(lambda x: jnp.sin(x) * x + 1.0).lower(np.zeros(3)).compile()
         finally:
             jax.config.update("jax_persistent_cache_min_compile_time_secs", min_time)
-        if not set(_thread_cpu_ticks()) - before:
+        if not _thread_ids() - before:
             return
         for tid in before - python_threads:
             nice = min(19, os.getpriority(os.PRIO_PROCESS, tid) + EMITTER_NICE)

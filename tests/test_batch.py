@@ -482,6 +482,8 @@ def test_host_share_fits_its_share_here(mixed):
         before = os.sched_getaffinity(0)
         restore = workers.pin_process(min(before))
         assert os.sched_getaffinity(0) == {min(before)}
+        # the workers started while pinned are pinned to the cores it had before
+        assert workers.available_cores() == sorted(before)
         restore()
         assert os.sched_getaffinity(0) == before
 

@@ -523,11 +523,7 @@ def _worker_pool(shares: int):
 
     if shares < 2:
         return None
-    try:
-        pool = _workers._pool(shares - 1, 1)
-    except TypeError:  # a pool keyed by its size alone
-        pool = _workers._pool(shares - 1)
-    return pool
+    return _workers._pool(shares - 1, 1)
 
 
 def _run_processes(n: int, fit_item: Callable[[int], None], remote: Callable[[int], tuple],
